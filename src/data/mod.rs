@@ -1,0 +1,1 @@
+//! Datasets: procedural shapes, preparation (SDF grids, PoNQ targets, occupancy samples), dataset files, loaders. CPU only.

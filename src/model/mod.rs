@@ -1,0 +1,1 @@
+//! The QEMesh model: VAE, occupancy decoder, U-Net, diffusion schedule and samplers.

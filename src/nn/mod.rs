@@ -1,0 +1,1 @@
+//! Layers (Conv3d, GroupNorm, Linear, Attention, ResBlock), AdamW, and safetensors checkpoints.

@@ -1,0 +1,1 @@
+//! GPU tensors (f32) and the reverse-mode autograd tape.

@@ -19,5 +19,6 @@ pub mod nn;
 pub mod ops;
 pub mod ponq;
 pub mod tensor;
+pub mod testing;
 
 pub use error::{Error, Result};

@@ -1,1 +1,547 @@
-//! wgpu runtime: adapter selection, device (own or the host's), pipeline cache, buffer pool, command batching.
+//! wgpu runtime: adapter selection, device features/limits, the pipeline cache, the buffer
+//! pool and command batching. Kernels (src/ops) talk to the GPU only through [`Gpu::launch`].
+//!
+//! Threading: [`Gpu`] is a cheap `Clone` handle (`Arc`) and is `Send + Sync`; all mutable
+//! state sits behind mutexes, so test threads may share one `Gpu`. Recording order is the
+//! order in which threads take the recording lock.
+mod device;
+mod pool;
+
+pub use device::{adapter_summary, list_adapters, AdapterSummary};
+pub use pool::{PoolStats, Storage};
+
+use std::collections::HashMap;
+use std::num::NonZeroU64;
+use std::sync::{Arc, Mutex};
+
+use crate::{Error, Result};
+use pool::Pool;
+
+/// Dispatches queued in one command encoder before it is submitted automatically.
+pub const DISPATCHES_PER_SUBMIT: usize = 64;
+/// Bytes reserved per params uniform (the `Params` struct of one launch must fit).
+pub const PARAMS_SLOT_BYTES: u64 = 256;
+
+/// One kernel family: one WGSL file, loaded with `include_str!`.
+pub struct Kernel {
+    /// Family name, the key of the shader-module cache ("elementwise", "conv3d", ...).
+    pub family: &'static str,
+    /// The WGSL source: `include_str!("../../shaders/<family>.wgsl")`.
+    pub source: &'static str,
+}
+
+/// A storage buffer bound to a launch, at bindings 1, 2, ... in the order given.
+pub struct Arg<'a> {
+    storage: &'a Storage,
+    read_only: bool,
+}
+
+impl<'a> Arg<'a> {
+    /// Bound as `var<storage, read>`.
+    pub fn read(storage: &'a Storage) -> Self {
+        Arg {
+            storage,
+            read_only: true,
+        }
+    }
+    /// Bound as `var<storage, read_write>`.
+    pub fn write(storage: &'a Storage) -> Self {
+        Arg {
+            storage,
+            read_only: false,
+        }
+    }
+}
+
+/// How many workgroups to run.
+#[derive(Clone, Copy, Debug)]
+pub enum Workgroups {
+    /// A linear count of workgroups; folded into x, y, z when it exceeds the per-dimension
+    /// limit (65535). The kernel must recompute the linear workgroup index as
+    /// `wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y` and bounds-check against its own count,
+    /// because the folded grid can be a little larger than asked.
+    Linear(u32),
+    /// An explicit grid (each dimension must be within the limit).
+    Grid([u32; 3]),
+}
+
+/// Workgroups for `items` work items when each workgroup covers `per_workgroup` of them.
+pub fn workgroups_for(items: usize, per_workgroup: usize) -> Workgroups {
+    Workgroups::Linear(items.div_ceil(per_workgroup.max(1)).max(1) as u32)
+}
+
+/// Everything one dispatch needs. See README "### Adding a kernel".
+pub struct Launch<'a> {
+    pub kernel: &'a Kernel,
+    /// The `@compute` entry point in the kernel's WGSL.
+    pub entry: &'static str,
+    /// Values of WGSL `override` constants (workgroup sizes, variant switches). Part of the
+    /// pipeline cache key.
+    pub constants: &'a [(&'static str, f64)],
+    /// Bytes of the `params` uniform at binding 0 (`bytemuck::bytes_of(&params)`), at most
+    /// [`PARAMS_SLOT_BYTES`].
+    pub params: &'a [u8],
+    /// Storage buffers from binding 1 on.
+    pub args: &'a [Arg<'a>],
+    pub workgroups: Workgroups,
+}
+
+/// Optional device features the kernels may use; kernels pick variants with [`Gpu::has`].
+pub const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_FLOAT32_ATOMIC
+    .union(wgpu::Features::TIMESTAMP_QUERY)
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES)
+    .union(wgpu::Features::SUBGROUP)
+    .union(wgpu::Features::SHADER_F16)
+    .union(wgpu::Features::PIPELINE_CACHE);
+
+#[derive(Hash, PartialEq, Eq, Clone)]
+struct PipelineKey {
+    family: &'static str,
+    entry: &'static str,
+    constants: Vec<(&'static str, u64)>,
+    read_only: Vec<bool>,
+}
+
+struct Recording {
+    encoder: Option<wgpu::CommandEncoder>,
+    // The open pass, kept across dispatches so consecutive launches share one pass.
+    pass: Option<wgpu::ComputePass<'static>>,
+    queued: usize,
+    // One params uniform per dispatch of the current batch; slot i is rewritten only after
+    // the batch that used it was submitted (queue.write_buffer runs at the next submit,
+    // i.e. after every earlier submitted command), so no dispatch sees another's params.
+    params_slots: Vec<wgpu::Buffer>,
+    params_bytes: Vec<u8>,
+}
+
+pub(crate) struct Shared {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    features: wgpu::Features,
+    limits: wgpu::Limits,
+    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
+    pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+    recording: Mutex<Recording>,
+    pool: Arc<Mutex<Pool>>,
+    // Uncaptured errors and device loss, reported as Error::Gpu at the next flush/readback.
+    fault: Arc<Mutex<Option<String>>>,
+}
+
+/// The GPU handle. Cheap to clone; `Send + Sync`.
+#[derive(Clone)]
+pub struct Gpu(Arc<Shared>);
+
+impl std::fmt::Debug for Gpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Gpu({} on {:?})", self.0.info.name, self.0.info.backend)
+    }
+}
+
+impl Gpu {
+    /// Create a device on the adapter chosen by `QEMESH_ADAPTER` (case-insensitive substring of
+    /// the adapter name; the first adapter when unset) among those `WGPU_BACKEND` allows,
+    /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has.
+    pub fn new() -> Result<Gpu> {
+        let filter = std::env::var("QEMESH_ADAPTER")
+            .ok()
+            .filter(|s| !s.is_empty());
+        device::create(filter.as_deref())
+    }
+
+    /// Like [`Gpu::new`] with an explicit adapter-name filter (None: first adapter).
+    pub fn with_adapter_filter(filter: Option<&str>) -> Result<Gpu> {
+        device::create(filter)
+    }
+
+    /// Embedded use: run on a host application's device and queue. Features and limits are
+    /// read from the device. The host's uncaptured-error handler is left alone; allocation
+    /// and pipeline errors are still caught with error scopes.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Gpu {
+        Gpu::assemble(device, queue, info, false)
+    }
+
+    pub(crate) fn assemble(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        info: wgpu::AdapterInfo,
+        own_device: bool,
+    ) -> Gpu {
+        let fault = Arc::new(Mutex::new(None::<String>));
+        if own_device {
+            let f = fault.clone();
+            device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+                let mut slot = f.lock().unwrap_or_else(|p| p.into_inner());
+                slot.get_or_insert_with(|| e.to_string());
+            }));
+            let f = fault.clone();
+            device.set_device_lost_callback(move |reason, msg| {
+                if reason != wgpu::DeviceLostReason::Destroyed {
+                    let mut slot = f.lock().unwrap_or_else(|p| p.into_inner());
+                    slot.get_or_insert_with(|| format!("device lost ({reason:?}): {msg}"));
+                }
+            });
+        }
+        let features = device.features();
+        let limits = device.limits();
+        Gpu(Arc::new(Shared {
+            device,
+            queue,
+            info,
+            features,
+            limits,
+            modules: Mutex::new(HashMap::new()),
+            layouts: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+            recording: Mutex::new(Recording {
+                encoder: None,
+                pass: None,
+                queued: 0,
+                params_slots: Vec::new(),
+                params_bytes: Vec::new(),
+            }),
+            pool: Arc::new(Mutex::new(Pool::default())),
+            fault,
+        }))
+    }
+
+    pub fn device(&self) -> &wgpu::Device {
+        &self.0.device
+    }
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.0.queue
+    }
+    pub fn info(&self) -> &wgpu::AdapterInfo {
+        &self.0.info
+    }
+    /// Features enabled on the device.
+    pub fn features(&self) -> wgpu::Features {
+        self.0.features
+    }
+    /// True when `feature` is enabled (e.g. `Features::SHADER_FLOAT32_ATOMIC`).
+    pub fn has(&self, feature: wgpu::Features) -> bool {
+        self.0.features.contains(feature)
+    }
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.0.limits
+    }
+    /// Largest tensor in bytes: the storage-binding cap (128 MiB on lavapipe).
+    pub fn max_tensor_bytes(&self) -> u64 {
+        (self.0.limits.max_storage_buffer_binding_size as u64).min(self.0.limits.max_buffer_size)
+    }
+    /// Buffer-pool counters.
+    pub fn pool_stats(&self) -> PoolStats {
+        lock(&self.0.pool).stats
+    }
+
+    fn check_fault(&self) -> Result<()> {
+        match lock(&self.0.fault).clone() {
+            Some(msg) => Err(Error::gpu(msg)),
+            None => Ok(()),
+        }
+    }
+
+    /// A storage buffer of at least `bytes` bytes from the pool; `what` names the tensor in
+    /// the error when it is larger than the binding cap.
+    pub fn alloc(&self, bytes: u64, what: &str) -> Result<Storage> {
+        let cap = self.max_tensor_bytes();
+        if bytes > cap {
+            return Err(Error::gpu(format!(
+                "{what}: {bytes} bytes exceeds this adapter's storage-binding limit of {cap} bytes \
+                 (maxStorageBufferBindingSize on {}); split it into smaller tensors",
+                self.0.info.name
+            )));
+        }
+        pool::take(&self.0.pool, &self.0.device, bytes.max(4), cap)
+    }
+
+    /// Upload `data` into `storage` (from offset 0).
+    pub fn write(&self, storage: &Storage, data: &[u8]) -> Result<()> {
+        // queue.write_buffer is executed at the start of the next submit, i.e. before the
+        // dispatches still waiting in the encoder. Those may still read this (recycled)
+        // buffer's previous contents, so submit them first.
+        self.flush()?;
+        if !data.is_empty() {
+            self.0.queue.write_buffer(storage.buffer(), 0, data);
+        }
+        Ok(())
+    }
+
+    /// Record one dispatch. It runs when the batch is submitted (every
+    /// [`DISPATCHES_PER_SUBMIT`] launches, on readback, or on [`Gpu::flush`]).
+    pub fn launch(&self, launch: &Launch<'_>) -> Result<()> {
+        if launch.params.len() as u64 > PARAMS_SLOT_BYTES {
+            return Err(Error::gpu(format!(
+                "{}::{}: params are {} bytes, more than the {PARAMS_SLOT_BYTES}-byte slot",
+                launch.kernel.family,
+                launch.entry,
+                launch.params.len()
+            )));
+        }
+        let read_only: Vec<bool> = launch.args.iter().map(|a| a.read_only).collect();
+        let pipeline = self.pipeline(launch, &read_only)?;
+        let (wx, wy, wz) = self.fold(launch)?;
+        let mut rec = lock(&self.0.recording);
+        let slot = rec.queued;
+        if slot == rec.params_slots.len() {
+            let buffer = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: PARAMS_SLOT_BYTES,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            lock(&self.0.pool).count_fixed(PARAMS_SLOT_BYTES);
+            rec.params_slots.push(buffer);
+        }
+        let start = slot * PARAMS_SLOT_BYTES as usize;
+        rec.params_bytes
+            .resize(start + PARAMS_SLOT_BYTES as usize, 0);
+        rec.params_bytes[start..start + launch.params.len()].copy_from_slice(launch.params);
+        let layout = &lock(&self.0.layouts)[&read_only].0.clone();
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: rec.params_slots[slot].as_entire_binding(),
+        }];
+        for (i, arg) in launch.args.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: arg.storage.buffer(),
+                    offset: 0,
+                    size: NonZeroU64::new(arg.storage.bytes().max(4).next_multiple_of(4)),
+                }),
+            });
+        }
+        let bind_group = self.0.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(launch.entry),
+            layout,
+            entries: &entries,
+        });
+        if rec.encoder.is_none() {
+            rec.encoder = Some(self.0.device.create_command_encoder(&Default::default()));
+        }
+        if rec.pass.is_none() {
+            let pass = rec
+                .encoder
+                .as_mut()
+                .expect("encoder created above")
+                .begin_compute_pass(&Default::default())
+                .forget_lifetime();
+            rec.pass = Some(pass);
+        }
+        let pass = rec.pass.as_mut().expect("pass opened above");
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(wx, wy, wz);
+        rec.queued += 1;
+        if rec.queued >= DISPATCHES_PER_SUBMIT {
+            self.submit_locked(&mut rec);
+        }
+        Ok(())
+    }
+
+    fn fold(&self, launch: &Launch<'_>) -> Result<(u32, u32, u32)> {
+        let max = self.0.limits.max_compute_workgroups_per_dimension.max(1);
+        match launch.workgroups {
+            Workgroups::Grid([x, y, z]) => {
+                if x > max || y > max || z > max {
+                    return Err(Error::gpu(format!(
+                        "{}::{}: workgroup grid {x}x{y}x{z} exceeds {max} per dimension",
+                        launch.kernel.family, launch.entry
+                    )));
+                }
+                Ok((x, y, z))
+            }
+            Workgroups::Linear(n) => {
+                let n = n.max(1);
+                let x = n.min(max);
+                let rest = n.div_ceil(x);
+                let y = rest.min(max);
+                let z = rest.div_ceil(y);
+                if z > max {
+                    return Err(Error::gpu(format!(
+                        "{}::{}: {n} workgroups is more than can be dispatched",
+                        launch.kernel.family, launch.entry
+                    )));
+                }
+                Ok((x, y, z))
+            }
+        }
+    }
+
+    fn pipeline(&self, launch: &Launch<'_>, read_only: &[bool]) -> Result<wgpu::ComputePipeline> {
+        let key = PipelineKey {
+            family: launch.kernel.family,
+            entry: launch.entry,
+            constants: launch
+                .constants
+                .iter()
+                .map(|(k, v)| (*k, v.to_bits()))
+                .collect(),
+            read_only: read_only.to_vec(),
+        };
+        if let Some(p) = lock(&self.0.pipelines).get(&key) {
+            return Ok(p.clone());
+        }
+        let device = &self.0.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = lock(&self.0.modules)
+            .entry(launch.kernel.family)
+            .or_insert_with(|| {
+                device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(launch.kernel.family),
+                    source: wgpu::ShaderSource::Wgsl(launch.kernel.source.into()),
+                })
+            })
+            .clone();
+        let pipeline_layout = {
+            let mut layouts = lock(&self.0.layouts);
+            layouts
+                .entry(read_only.to_vec())
+                .or_insert_with(|| make_layout(device, read_only))
+                .1
+                .clone()
+        };
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(launch.entry),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some(launch.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: launch.constants,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
+        if let Some(err) = pollster::block_on(scope.pop()) {
+            // Forget the module too: a broken source must not stay cached.
+            lock(&self.0.modules).remove(launch.kernel.family);
+            return Err(Error::gpu(format!(
+                "pipeline {}::{} failed: {err}",
+                launch.kernel.family, launch.entry
+            )));
+        }
+        lock(&self.0.pipelines).insert(key, pipeline.clone());
+        Ok(pipeline)
+    }
+
+    fn submit_locked(&self, rec: &mut Recording) {
+        rec.pass = None; // ends the pass
+        if let Some(encoder) = rec.encoder.take() {
+            let used = rec.queued * PARAMS_SLOT_BYTES as usize;
+            for (i, buf) in rec.params_slots.iter().enumerate().take(rec.queued) {
+                let s = i * PARAMS_SLOT_BYTES as usize;
+                self.0.queue.write_buffer(
+                    buf,
+                    0,
+                    &rec.params_bytes[s..s + PARAMS_SLOT_BYTES as usize],
+                );
+            }
+            debug_assert!(used <= rec.params_bytes.len());
+            self.0.queue.submit([encoder.finish()]);
+        }
+        rec.queued = 0;
+    }
+
+    /// Submit everything recorded so far (does not wait for it).
+    pub fn flush(&self) -> Result<()> {
+        let mut rec = lock(&self.0.recording);
+        self.submit_locked(&mut rec);
+        drop(rec);
+        self.check_fault()
+    }
+
+    /// Wait until the GPU has finished all submitted work.
+    pub fn sync(&self) -> Result<()> {
+        self.flush()?;
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
+        self.check_fault()
+    }
+
+    /// Copy the first `bytes` bytes of `storage` back to the CPU (flushes and waits).
+    pub fn read(&self, storage: &Storage, bytes: u64) -> Result<Vec<u8>> {
+        let padded = bytes.max(4).next_multiple_of(4);
+        let staging = pool::take_staging(&self.0.pool, &self.0.device, padded)?;
+        {
+            let mut rec = lock(&self.0.recording);
+            rec.pass = None;
+            let mut encoder = rec
+                .encoder
+                .take()
+                .unwrap_or_else(|| self.0.device.create_command_encoder(&Default::default()));
+            encoder.copy_buffer_to_buffer(storage.buffer(), 0, staging.buffer(), 0, padded);
+            rec.encoder = Some(encoder);
+            self.submit_locked(&mut rec);
+        }
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging
+            .buffer()
+            .map_async(wgpu::MapMode::Read, 0..padded, move |r| {
+                let _ = tx.send(r);
+            });
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
+        self.check_fault()?;
+        rx.recv()
+            .map_err(|_| Error::gpu("readback callback never ran"))?
+            .map_err(|e| Error::gpu(format!("mapping the readback buffer: {e}")))?;
+        let out = {
+            let view = staging
+                .buffer()
+                .get_mapped_range(0..padded)
+                .map_err(|e| Error::gpu(format!("reading the readback buffer: {e}")))?;
+            view[..bytes as usize].to_vec()
+        };
+        staging.buffer().unmap();
+        Ok(out)
+    }
+}
+
+fn make_layout(
+    device: &wgpu::Device,
+    read_only: &[bool],
+) -> (wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+    let mut entries = vec![wgpu::BindGroupLayoutEntry {
+        binding: 0,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Uniform,
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }];
+    for (i, &ro) in read_only.iter().enumerate() {
+        entries.push(wgpu::BindGroupLayoutEntry {
+            binding: i as u32 + 1,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only: ro },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        });
+    }
+    let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: None,
+        entries: &entries,
+    });
+    let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: None,
+        bind_group_layouts: &[Some(&bgl)],
+        immediate_size: 0,
+    });
+    (bgl, pl)
+}
+
+/// Lock a mutex, ignoring poisoning (a panicking test thread must not wedge the others).
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}

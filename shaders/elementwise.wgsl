@@ -1,0 +1,155 @@
+// Elementwise kernels: binary arithmetic with numpy broadcasting, unary functions and their
+// derivatives, fill. The op is an override constant, so each op is its own specialized
+// pipeline. Each invocation handles ITEMS elements spaced WG apart (neighbouring invocations
+// touch neighbouring elements: coalesced on GPUs, vectorized across lanes on lavapipe).
+
+struct ElementwiseParams {
+    n: u32,
+    rank: u32,
+    alpha: f32,
+    beta: f32,
+    shape: array<vec4<u32>, 2>,     // output shape
+    a_strides: array<vec4<u32>, 2>, // strides of a per output dim (0 on broadcast dims)
+    b_strides: array<vec4<u32>, 2>,
+}
+
+override WG: u32 = 256u;
+override ITEMS: u32 = 4u;
+override OP: u32 = 0u;
+override BROADCAST: bool = true;
+
+@group(0) @binding(0) var<uniform> params: ElementwiseParams;
+// The output comes first so that every entry point uses bindings 1..n without gaps.
+@group(0) @binding(1) var<storage, read_write> out0: array<f32>;
+@group(0) @binding(2) var<storage, read> in0: array<f32>;
+@group(0) @binding(3) var<storage, read> in1: array<f32>;
+
+fn dim(a: array<vec4<u32>, 2>, d: u32) -> u32 {
+    return a[d / 4u][d % 4u];
+}
+
+fn first_item(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    let wg = wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y;
+    return wg * WG * ITEMS + lid;
+}
+
+fn binary_op(a: f32, b: f32) -> f32 {
+    switch OP {
+        case 0u: { return a + b; }
+        case 1u: { return a - b; }
+        case 2u: { return a * b; }
+        default: { return a / b; }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        var ia = i;
+        var ib = i;
+        if (BROADCAST) {
+            ia = 0u;
+            ib = 0u;
+            var rest = i;
+            for (var d = i32(params.rank) - 1; d >= 0; d--) {
+                let size = dim(params.shape, u32(d));
+                let c = rest % size;
+                rest = rest / size;
+                ia += c * dim(params.a_strides, u32(d));
+                ib += c * dim(params.b_strides, u32(d));
+            }
+        }
+        out0[i] = binary_op(in0[ia], in1[ib]);
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    if (x >= 0.0) { return 1.0 / (1.0 + exp(-x)); }
+    let e = exp(x);
+    return e / (1.0 + e);
+}
+
+fn stable_tanh(x: f32) -> f32 {
+    let t = exp(-2.0 * abs(x));
+    return sign(x) * (1.0 - t) / (1.0 + t);
+}
+
+// OP codes shared with elementwise.rs `Unary`.
+fn unary_op(x: f32) -> f32 {
+    switch OP {
+        case 0u: { return x * sigmoid(x); }                          // silu
+        case 1u: { return select(params.alpha * x, x, x > 0.0); }    // leaky_relu(alpha)
+        case 2u: { return sigmoid(x); }
+        case 3u: { return stable_tanh(x); }
+        case 4u: { return max(x, 0.0) + log(1.0 + exp(-abs(x))); }   // softplus
+        case 5u: { return exp(x); }
+        case 6u: { return log(x); }
+        case 7u: { return sqrt(x); }
+        case 8u: { return x * x; }
+        case 9u: { return -x; }
+        case 10u: { return abs(x); }
+        case 11u: { return x + params.alpha; }                       // add_scalar
+        default: { return x * params.alpha; }                        // mul_scalar
+    }
+}
+
+// d op / dx, given x and y = op(x).
+fn unary_derivative(x: f32, y: f32) -> f32 {
+    switch OP {
+        case 0u: { let s = sigmoid(x); return s * (1.0 + x * (1.0 - s)); }
+        case 1u: { return select(params.alpha, 1.0, x > 0.0); }
+        case 2u: { return y * (1.0 - y); }
+        case 3u: { return 1.0 - y * y; }
+        case 4u: { return sigmoid(x); }
+        case 5u: { return y; }
+        case 6u: { return 1.0 / x; }
+        case 7u: { return 0.5 / y; }
+        case 8u: { return 2.0 * x; }
+        case 9u: { return -1.0; }
+        case 10u: { return sign(x); }
+        case 11u: { return 1.0; }
+        default: { return params.alpha; }
+    }
+}
+
+// out0 = y, in0 = x.
+@compute @workgroup_size(WG)
+fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        out0[i] = unary_op(in0[i]);
+    }
+}
+
+// out0 = grad_x, in0 = x, in1 = y, grad_y.
+@group(0) @binding(4) var<storage, read> grad_y: array<f32>;
+
+@compute @workgroup_size(WG)
+fn unary_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        out0[i] = grad_y[i] * unary_derivative(in0[i], in1[i]);
+    }
+}
+
+// out0[i] = alpha.
+@compute @workgroup_size(WG)
+fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        out0[i] = params.alpha;
+    }
+}

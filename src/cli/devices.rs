@@ -1,0 +1,85 @@
+//! `qemesh devices`: every adapter wgpu sees, with the limits and features kernels care about.
+use crate::gpu::{list_adapters, WANTED_FEATURES};
+use crate::{Error, Result};
+
+#[derive(clap::Args, Debug)]
+pub struct DevicesArgs {
+    /// Also list every feature of each adapter, not only those qemesh kernels use.
+    #[arg(long)]
+    pub all_features: bool,
+}
+
+pub fn run(args: &DevicesArgs) -> Result<()> {
+    let adapters = list_adapters();
+    if adapters.is_empty() {
+        // Same message as Gpu::new, so the user learns which driver to install.
+        return Err(crate::gpu::Gpu::new()
+            .err()
+            .unwrap_or_else(|| Error::gpu("no GPU adapter found")));
+    }
+    let chosen = std::env::var("QEMESH_ADAPTER")
+        .ok()
+        .filter(|s| !s.is_empty());
+    for (i, a) in adapters.iter().enumerate() {
+        let info = &a.info;
+        let l = &a.limits;
+        let matched = match &chosen {
+            Some(f) => info.name.to_lowercase().contains(&f.to_lowercase()),
+            None => false,
+        };
+        println!(
+            "[{i}] {}{}",
+            info.name,
+            if matched {
+                "  (matches QEMESH_ADAPTER)"
+            } else {
+                ""
+            }
+        );
+        println!(
+            "    backend: {:?}, type: {:?}",
+            info.backend, info.device_type
+        );
+        println!("    driver: {} {}", info.driver, info.driver_info);
+        println!(
+            "    limits: storage binding {} MiB, buffer {} MiB, workgroups/dim {}, invocations/workgroup {}, \
+             workgroup size {}x{}x{}, workgroup memory {} KiB, storage buffers/stage {}",
+            l.max_storage_buffer_binding_size as u64 >> 20,
+            l.max_buffer_size >> 20,
+            l.max_compute_workgroups_per_dimension,
+            l.max_compute_invocations_per_workgroup,
+            l.max_compute_workgroup_size_x,
+            l.max_compute_workgroup_size_y,
+            l.max_compute_workgroup_size_z,
+            l.max_compute_workgroup_storage_size >> 10,
+            l.max_storage_buffers_per_shader_stage,
+        );
+        if info.subgroup_min_size > 0 {
+            println!(
+                "    subgroup size: {}..{}",
+                info.subgroup_min_size, info.subgroup_max_size
+            );
+        }
+        let used: Vec<String> = (a.features & WANTED_FEATURES)
+            .iter_names()
+            .map(|(n, _)| n.to_string())
+            .collect();
+        println!(
+            "    kernel features: {}",
+            if used.is_empty() {
+                "none".into()
+            } else {
+                used.join(", ")
+            }
+        );
+        if args.all_features {
+            let all: Vec<String> = a
+                .features
+                .iter_names()
+                .map(|(n, _)| n.to_string())
+                .collect();
+            println!("    all features: {}", all.join(", "));
+        }
+    }
+    Ok(())
+}

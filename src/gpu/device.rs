@@ -1,0 +1,93 @@
+//! Adapter enumeration and device creation.
+use super::{Gpu, WANTED_FEATURES};
+use crate::{Error, Result};
+
+const NO_ADAPTER_HELP: &str = "no GPU adapter found. qemesh needs a Vulkan driver; on a CPU-only \
+Debian/Ubuntu machine install Mesa's lavapipe, package `mesa-vulkan-drivers` version 25 or newer \
+(on Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`). Check with \
+`vulkaninfo --summary` or `qemesh devices`";
+
+fn instance() -> wgpu::Instance {
+    // Honours WGPU_BACKEND (and the other WGPU_* variables).
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+/// What `qemesh devices` prints for one adapter.
+#[derive(Debug, Clone)]
+pub struct AdapterSummary {
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+}
+
+/// All adapters the instance sees (after WGPU_BACKEND filtering).
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    let instance = instance();
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+        .iter()
+        .map(adapter_summary)
+        .collect()
+}
+
+pub fn adapter_summary(adapter: &wgpu::Adapter) -> AdapterSummary {
+    AdapterSummary {
+        info: adapter.get_info(),
+        limits: adapter.limits(),
+        features: adapter.features(),
+    }
+}
+
+pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
+    let instance = instance();
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    if adapters.is_empty() {
+        return Err(Error::gpu(NO_ADAPTER_HELP));
+    }
+    let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+    let adapter = match filter {
+        Some(f) => {
+            let f_low = f.to_lowercase();
+            adapters
+                .into_iter()
+                .find(|a| a.get_info().name.to_lowercase().contains(&f_low))
+                .ok_or_else(|| {
+                    Error::gpu(format!(
+                        "QEMESH_ADAPTER={f:?} matches none of the adapters found ({}); unset it or \
+                         use a substring of one of these names",
+                        names.join(", ")
+                    ))
+                })?
+        }
+        // Prefer a real GPU over a CPU implementation, and a native backend over GL.
+        None => {
+            let rank = |a: &wgpu::Adapter| {
+                let info = a.get_info();
+                let kind = match info.device_type {
+                    wgpu::DeviceType::DiscreteGpu => 0,
+                    wgpu::DeviceType::IntegratedGpu => 1,
+                    wgpu::DeviceType::VirtualGpu => 2,
+                    wgpu::DeviceType::Other => 3,
+                    wgpu::DeviceType::Cpu => 4,
+                };
+                (kind, info.backend == wgpu::Backend::Gl)
+            };
+            adapters
+                .into_iter()
+                .min_by_key(rank)
+                .expect("adapters is not empty")
+        }
+    };
+    let info = adapter.get_info();
+    let features = adapter.features() & WANTED_FEATURES;
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("qemesh"),
+        required_features: features,
+        // The defaults are far lower than what adapters offer (e.g. the 128 MiB binding cap).
+        required_limits: adapter.limits(),
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .map_err(|e| Error::gpu(format!("creating a device on {}: {e}", info.name)))?;
+    Ok(Gpu::assemble(device, queue, info, true))
+}

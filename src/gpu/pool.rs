@@ -1,0 +1,174 @@
+//! Buffer pool: storage buffers are reused by size class, so a repeated training step
+//! allocates nothing new from wgpu after its first run.
+//!
+//! Why reusing a buffer as soon as its last tensor drops is safe: every command goes to the
+//! one queue, in recording order. A recycled buffer is first written by a dispatch recorded
+//! *after* every dispatch that read its old contents — in the same not-yet-submitted encoder
+//! (commands execute in order; wgpu inserts the barriers between dispatches of a pass) or in a
+//! later submission (submissions execute in order). The one operation that jumps the queue is
+//! `queue.write_buffer`, which runs at the start of the next submit; `Gpu::write` therefore
+//! submits pending work before writing, and params uniforms are never reused within a batch.
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::lock;
+use crate::{Error, Result};
+
+/// Counters of the pool (bytes are size-class bytes, i.e. what wgpu actually holds).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PoolStats {
+    /// Total bytes ever allocated from wgpu (buffers are never freed back to wgpu).
+    pub bytes_allocated: u64,
+    /// Bytes currently held by live storages.
+    pub bytes_in_use: u64,
+    /// Number of `create_buffer` calls made (storage, readback staging, params slots).
+    pub allocations: u64,
+}
+
+#[derive(Clone, Copy, Hash, PartialEq, Eq)]
+enum Kind {
+    Storage,
+    Staging,
+}
+
+#[derive(Default)]
+pub(crate) struct Pool {
+    free: HashMap<(Kind, u64), Vec<wgpu::Buffer>>,
+    pub(crate) stats: PoolStats,
+}
+
+impl Pool {
+    pub(crate) fn count_fixed(&mut self, bytes: u64) {
+        self.stats.allocations += 1;
+        self.stats.bytes_allocated += bytes;
+    }
+}
+
+/// A pooled GPU buffer; it returns to the pool when dropped. Tensors share it through `Arc`.
+pub struct Storage {
+    buffer: Option<wgpu::Buffer>,
+    bytes: u64,
+    class: u64,
+    kind: Kind,
+    pool: Arc<Mutex<Pool>>,
+}
+
+impl Storage {
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buffer
+            .as_ref()
+            .expect("a live Storage always holds its buffer")
+    }
+    /// Bytes requested (the bound range); the buffer itself may be larger (its size class).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+}
+
+impl Drop for Storage {
+    fn drop(&mut self) {
+        if let Some(buffer) = self.buffer.take() {
+            let mut pool = lock(&self.pool);
+            pool.stats.bytes_in_use -= self.class;
+            pool.free
+                .entry((self.kind, self.class))
+                .or_default()
+                .push(buffer);
+        }
+    }
+}
+
+/// Four size classes per power of two: at most 25 % waste, few distinct classes.
+fn size_class(bytes: u64) -> u64 {
+    let bytes = bytes.max(16);
+    let p = 63 - (bytes - 1).leading_zeros() as u64; // 2^p < bytes <= 2^(p+1)
+    let step = (1u64 << p) / 4;
+    bytes.div_ceil(step.max(1)) * step.max(1)
+}
+
+fn take_kind(
+    pool: &Arc<Mutex<Pool>>,
+    device: &wgpu::Device,
+    bytes: u64,
+    cap: u64,
+    kind: Kind,
+) -> Result<Storage> {
+    let class = size_class(bytes).min(cap.max(bytes)).next_multiple_of(4);
+    let reused = {
+        let mut p = lock(pool);
+        let b = p.free.get_mut(&(kind, class)).and_then(|v| v.pop());
+        if b.is_some() {
+            p.stats.bytes_in_use += class;
+        }
+        b
+    };
+    let buffer = match reused {
+        Some(b) => b,
+        None => {
+            let usage = match kind {
+                Kind::Storage => {
+                    wgpu::BufferUsages::STORAGE
+                        | wgpu::BufferUsages::COPY_SRC
+                        | wgpu::BufferUsages::COPY_DST
+                }
+                Kind::Staging => wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            };
+            let scope = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+            let b = device.create_buffer(&wgpu::BufferDescriptor {
+                label: None,
+                size: class,
+                usage,
+                mapped_at_creation: false,
+            });
+            if let Some(err) = pollster::block_on(scope.pop()) {
+                return Err(Error::gpu(format!(
+                    "allocating a {class}-byte buffer: {err}"
+                )));
+            }
+            let mut p = lock(pool);
+            p.count_fixed(class);
+            p.stats.bytes_in_use += class;
+            b
+        }
+    };
+    Ok(Storage {
+        buffer: Some(buffer),
+        bytes,
+        class,
+        kind,
+        pool: pool.clone(),
+    })
+}
+
+pub(crate) fn take(
+    pool: &Arc<Mutex<Pool>>,
+    device: &wgpu::Device,
+    bytes: u64,
+    cap: u64,
+) -> Result<Storage> {
+    take_kind(pool, device, bytes, cap, Kind::Storage)
+}
+
+pub(crate) fn take_staging(
+    pool: &Arc<Mutex<Pool>>,
+    device: &wgpu::Device,
+    bytes: u64,
+) -> Result<Storage> {
+    take_kind(pool, device, bytes, u64::MAX, Kind::Staging)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::size_class;
+    #[test]
+    fn size_classes_cover_and_waste_little() {
+        for bytes in [1u64, 4, 15, 16, 17, 100, 1000, 4097, 1 << 20, (1 << 20) + 1] {
+            let c = size_class(bytes);
+            assert!(c >= bytes, "{bytes} -> {c}");
+            assert!(
+                c as f64 <= (bytes.max(16) as f64) * 1.25 + 4.0,
+                "{bytes} -> {c}"
+            );
+        }
+    }
+}

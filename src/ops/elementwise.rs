@@ -1,0 +1,363 @@
+//! Elementwise ops (shaders/elementwise.wgsl): binary arithmetic with numpy broadcasting,
+//! scalar ops and unary activations, each with its backward. This file is the worked
+//! example of a kernel family: a params struct, a launcher per entry point, and
+//! `Tensor::from_op` with a backward made of GPU ops.
+use bytemuck::{Pod, Zeroable};
+
+use super::{pack_dims, MAX_RANK};
+use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "elementwise",
+    source: include_str!("../../shaders/elementwise.wgsl"),
+};
+
+const WG: usize = 256;
+const ITEMS: usize = 4;
+
+/// Mirrors `ElementwiseParams` in the WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ElementwiseParams {
+    n: u32,
+    rank: u32,
+    alpha: f32,
+    beta: f32,
+    shape: [u32; MAX_RANK],
+    a_strides: [u32; MAX_RANK],
+    b_strides: [u32; MAX_RANK],
+}
+
+impl ElementwiseParams {
+    fn flat(n: usize, alpha: f32) -> Self {
+        ElementwiseParams {
+            n: n as u32,
+            alpha,
+            ..Zeroable::zeroed()
+        }
+    }
+}
+
+fn run(
+    gpu: &Gpu,
+    entry: &'static str,
+    op: u32,
+    broadcast: bool,
+    params: &ElementwiseParams,
+    args: &[Arg<'_>],
+) -> Result<()> {
+    gpu.launch(&Launch {
+        kernel: &KERNEL,
+        entry,
+        constants: &[
+            ("WG", WG as f64),
+            ("ITEMS", ITEMS as f64),
+            ("OP", op as f64),
+            ("BROADCAST", if broadcast { 1.0 } else { 0.0 }),
+        ],
+        params: bytemuck::bytes_of(params),
+        args,
+        workgroups: workgroups_for(params.n as usize, WG * ITEMS),
+    })
+}
+
+/// Write `value` into every element of `t` (in place; used by `Tensor::full`).
+pub fn fill_into(t: &Tensor, value: f32) -> Result<()> {
+    if t.numel() == 0 {
+        return Ok(());
+    }
+    let p = ElementwiseParams::flat(t.numel(), value);
+    run(t.gpu(), "fill", 0, false, &p, &[Arg::write(t.storage())])
+}
+
+/// numpy broadcasting: align shapes on the right; each pair of dims must be equal or 1.
+pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<Vec<usize>> {
+    let rank = a.len().max(b.len());
+    let mut out = vec![0; rank];
+    for i in 0..rank {
+        let da = if i < rank - a.len() {
+            1
+        } else {
+            a[i - (rank - a.len())]
+        };
+        let db = if i < rank - b.len() {
+            1
+        } else {
+            b[i - (rank - b.len())]
+        };
+        out[i] = match (da, db) {
+            (x, y) if x == y => x,
+            (1, y) => y,
+            (x, 1) => x,
+            _ => {
+                return Err(Error::shape(format!(
+                    "shapes {a:?} and {b:?} do not broadcast (dim {i}: {da} vs {db})"
+                )))
+            }
+        };
+    }
+    Ok(out)
+}
+
+/// Strides of `shape` read as an operand of `out_shape` (0 on broadcast dims).
+pub(crate) fn broadcast_strides(shape: &[usize], out_shape: &[usize]) -> Vec<usize> {
+    let lead = out_shape.len() - shape.len();
+    let own = super::contiguous_strides(shape);
+    (0..out_shape.len())
+        .map(|d| {
+            if d < lead || shape[d - lead] == 1 {
+                0
+            } else {
+                own[d - lead]
+            }
+        })
+        .collect()
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BinaryOp {
+    Add = 0,
+    Sub = 1,
+    Mul = 2,
+    Div = 3,
+}
+
+/// Forward only (no node): `op(a, b)` with broadcasting.
+pub fn binary_raw(op: BinaryOp, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let shape =
+        broadcast_shapes(a.shape(), b.shape()).map_err(|e| Error::shape(format!("{op:?}: {e}")))?;
+    let gpu = a.gpu();
+    let out = Tensor::empty(gpu, &shape)?;
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    let broadcast = a.shape() != shape.as_slice() || b.shape() != shape.as_slice();
+    let what = format!("{op:?}");
+    let p = ElementwiseParams {
+        n: out.numel() as u32,
+        rank: shape.len() as u32,
+        alpha: 0.0,
+        beta: 0.0,
+        shape: pack_dims(&shape, &what)?,
+        a_strides: pack_dims(&broadcast_strides(a.shape(), &shape), &what)?,
+        b_strides: pack_dims(&broadcast_strides(b.shape(), &shape), &what)?,
+    };
+    run(
+        gpu,
+        "binary",
+        op as u32,
+        broadcast,
+        &p,
+        &[
+            Arg::write(out.storage()),
+            Arg::read(a.storage()),
+            Arg::read(b.storage()),
+        ],
+    )?;
+    Ok(out)
+}
+
+/// `a op b` with numpy broadcasting, differentiable. The backward sums each gradient over
+/// the dims its input was broadcast along ([`super::reduce::sum_to_shape`]).
+pub fn binary(op: BinaryOp, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let out = binary_raw(op, a, b)?;
+    Ok(Tensor::from_op(
+        out,
+        binary_name(op),
+        &[a, b],
+        move |inputs, output, g| {
+            let (a, b) = (&inputs[0], &inputs[1]);
+            let to_a = |t: Tensor| super::reduce::sum_to_shape(&t, a.shape());
+            let to_b = |t: Tensor| super::reduce::sum_to_shape(&t, b.shape());
+            let (ga, gb) = match op {
+                BinaryOp::Add => (to_a(g.clone())?, to_b(g.clone())?),
+                BinaryOp::Sub => (to_a(g.clone())?, to_b(neg(g)?)?),
+                BinaryOp::Mul => (to_a(mul(g, b)?)?, to_b(mul(g, a)?)?),
+                // d(a/b)/db = -a/b² = -(a/b)/b
+                BinaryOp::Div => {
+                    let g_over_b = div(g, b)?;
+                    let gb = neg(&mul(&g_over_b, output)?)?;
+                    (to_a(g_over_b)?, to_b(gb)?)
+                }
+            };
+            Ok(vec![
+                a.requires_grad().then_some(ga),
+                b.requires_grad().then_some(gb),
+            ])
+        },
+    ))
+}
+
+fn binary_name(op: BinaryOp) -> &'static str {
+    match op {
+        BinaryOp::Add => "add",
+        BinaryOp::Sub => "sub",
+        BinaryOp::Mul => "mul",
+        BinaryOp::Div => "div",
+    }
+}
+
+pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Add, a, b)
+}
+pub fn sub(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Sub, a, b)
+}
+pub fn mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Mul, a, b)
+}
+pub fn div(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Div, a, b)
+}
+
+/// Unary functions; the discriminant is the WGSL `OP` code.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Unary {
+    Silu,
+    /// max(x, 0) + slope * min(x, 0)
+    LeakyRelu(f32),
+    Sigmoid,
+    Tanh,
+    Softplus,
+    Exp,
+    Log,
+    Sqrt,
+    Square,
+    Neg,
+    Abs,
+    AddScalar(f32),
+    MulScalar(f32),
+}
+
+impl Unary {
+    fn code_and_alpha(self) -> (u32, f32) {
+        match self {
+            Unary::Silu => (0, 0.0),
+            Unary::LeakyRelu(s) => (1, s),
+            Unary::Sigmoid => (2, 0.0),
+            Unary::Tanh => (3, 0.0),
+            Unary::Softplus => (4, 0.0),
+            Unary::Exp => (5, 0.0),
+            Unary::Log => (6, 0.0),
+            Unary::Sqrt => (7, 0.0),
+            Unary::Square => (8, 0.0),
+            Unary::Neg => (9, 0.0),
+            Unary::Abs => (10, 0.0),
+            Unary::AddScalar(s) => (11, s),
+            Unary::MulScalar(s) => (12, s),
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Unary::Silu => "silu",
+            Unary::LeakyRelu(_) => "leaky_relu",
+            Unary::Sigmoid => "sigmoid",
+            Unary::Tanh => "tanh",
+            Unary::Softplus => "softplus",
+            Unary::Exp => "exp",
+            Unary::Log => "log",
+            Unary::Sqrt => "sqrt",
+            Unary::Square => "square",
+            Unary::Neg => "neg",
+            Unary::Abs => "abs",
+            Unary::AddScalar(_) => "add_scalar",
+            Unary::MulScalar(_) => "mul_scalar",
+        }
+    }
+}
+
+/// Forward only (no node).
+pub fn unary_raw(f: Unary, x: &Tensor) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), x.shape())?;
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    let (code, alpha) = f.code_and_alpha();
+    let p = ElementwiseParams::flat(x.numel(), alpha);
+    run(
+        x.gpu(),
+        "unary",
+        code,
+        false,
+        &p,
+        &[Arg::write(out.storage()), Arg::read(x.storage())],
+    )?;
+    Ok(out)
+}
+
+/// `grad_x = grad_y * f'(x)` in one kernel (it reads x and y = f(x)).
+pub fn unary_backward(f: Unary, x: &Tensor, y: &Tensor, grad_y: &Tensor) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), x.shape())?;
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    let (code, alpha) = f.code_and_alpha();
+    let p = ElementwiseParams::flat(x.numel(), alpha);
+    run(
+        x.gpu(),
+        "unary_backward",
+        code,
+        false,
+        &p,
+        &[
+            Arg::write(out.storage()),
+            Arg::read(x.storage()),
+            Arg::read(y.storage()),
+            Arg::read(grad_y.storage()),
+        ],
+    )?;
+    Ok(out)
+}
+
+/// `f(x)`, differentiable.
+pub fn unary(f: Unary, x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(f, x)?;
+    Ok(Tensor::from_op(
+        out,
+        f.name(),
+        &[x],
+        move |inputs, output, g| Ok(vec![Some(unary_backward(f, &inputs[0], output, g)?)]),
+    ))
+}
+
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Silu, x)
+}
+pub fn leaky_relu(x: &Tensor, slope: f32) -> Result<Tensor> {
+    unary(Unary::LeakyRelu(slope), x)
+}
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Sigmoid, x)
+}
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Tanh, x)
+}
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Softplus, x)
+}
+pub fn exp(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Exp, x)
+}
+pub fn log(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Log, x)
+}
+pub fn sqrt(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Sqrt, x)
+}
+pub fn square(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Square, x)
+}
+pub fn neg(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Neg, x)
+}
+pub fn abs(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Abs, x)
+}
+pub fn add_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
+    unary(Unary::AddScalar(s), x)
+}
+pub fn mul_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
+    unary(Unary::MulScalar(s), x)
+}

@@ -1,0 +1,167 @@
+//! Helpers shared by every kernel test: the shared test [`gpu`], the one tolerance check
+//! [`assert_close`], the finite-difference [`grad_check`], and seeded random data.
+//!
+//! Threading: the test harness runs the tests of one binary on several threads. [`Gpu`] is
+//! `Send + Sync` (an `Arc` over mutex-guarded state), so all of them share one device
+//! created on first use; recording is serialized by the GPU's internal lock. Tests that
+//! assert on global pool counters must therefore live alone in their own test binary.
+use std::sync::OnceLock;
+
+use crate::geometry::rng::Rng;
+use crate::gpu::Gpu;
+use crate::tensor::{no_grad, Tensor};
+use crate::Result;
+
+/// The test binary's shared GPU (QEMESH_ADAPTER / WGPU_BACKEND apply). Panics with the
+/// runtime's message (which names the driver to install) when there is no adapter: CI
+/// always has lavapipe, so a missing adapter is a failure, never a skip.
+pub fn gpu() -> &'static Gpu {
+    static GPU: OnceLock<std::result::Result<Gpu, String>> = OnceLock::new();
+    match GPU.get_or_init(|| Gpu::new().map_err(|e| e.to_string())) {
+        Ok(g) => g,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// Assert `|got - want| <= atol + rtol * |want|` elementwise; on failure report the worst
+/// element (index, values, excess) and how many failed. NaN never passes.
+#[track_caller]
+pub fn assert_close(got: &[f32], want: &[f32], rtol: f32, atol: f32, what: &str) {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: got {} values, want {}",
+        got.len(),
+        want.len()
+    );
+    let mut worst: Option<(usize, f32)> = None;
+    let mut failures = 0;
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let excess = (g - w).abs() - (atol + rtol * w.abs());
+        // `!(excess <= 0)` also catches NaN in either value.
+        if !(excess <= 0.0) {
+            failures += 1;
+            let e = if excess.is_nan() {
+                f32::INFINITY
+            } else {
+                excess
+            };
+            if worst.is_none_or(|(_, we)| e > we) {
+                worst = Some((i, e));
+            }
+        }
+    }
+    if let Some((i, e)) = worst {
+        panic!(
+            "{what}: {failures} of {} elements differ; worst at index {i}: got {} want {} (excess {e:e} over atol {atol:e} + rtol {rtol:e})",
+            got.len(),
+            got[i],
+            want[i]
+        );
+    }
+}
+
+/// `n` uniform values in `[lo, hi)` from `seed` (same seed, same values).
+pub fn random_vec(seed: u64, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    let mut rng = Rng::new(seed);
+    (0..n)
+        .map(|_| rng.range(lo as f64, hi as f64) as f32)
+        .collect()
+}
+
+/// Upload seeded uniform values in `[lo, hi)` as a tensor of `shape`.
+pub fn random_tensor(seed: u64, shape: &[usize], lo: f32, hi: f32) -> Tensor {
+    let n = shape.iter().product();
+    Tensor::from_slice(gpu(), shape, &random_vec(seed, n, lo, hi)).expect("upload test data")
+}
+
+/// Step and tolerances of [`grad_check`]. The defaults suit f32 kernels with O(1) inputs.
+#[derive(Clone, Copy, Debug)]
+pub struct GradCheck {
+    /// Central-difference step.
+    pub eps: f32,
+    pub rtol: f32,
+    pub atol: f32,
+    /// Seed of the random projection of the output to a scalar.
+    pub seed: u64,
+}
+
+impl Default for GradCheck {
+    fn default() -> Self {
+        GradCheck {
+            eps: 1e-2,
+            rtol: 2e-2,
+            atol: 2e-3,
+            seed: 0x5eed,
+        }
+    }
+}
+
+/// Compare autograd gradients of `f` against central finite differences.
+///
+/// `inputs` are `(shape, values)`; `f` builds the op's output from GPU tensors (any shape).
+/// The output is projected to a scalar `L = Σ w ⊙ f(x)` with seeded random weights `w`, so
+/// every output element matters; `dL/dx` from `backward()` is checked, for each input
+/// element, against `(L(x + eps) - L(x - eps)) / 2 eps`, with `L` summed on the CPU in f64.
+/// Keep inputs small (tens of elements): it runs two forwards per element.
+#[track_caller]
+pub fn grad_check(
+    inputs: &[(&[usize], &[f32])],
+    opts: GradCheck,
+    what: &str,
+    f: impl Fn(&[Tensor]) -> Result<Tensor>,
+) {
+    let gpu = gpu();
+    let leaves: Vec<Tensor> = inputs
+        .iter()
+        .map(|(s, v)| {
+            Tensor::from_slice(gpu, s, v)
+                .expect("upload")
+                .requires_grad_leaf()
+        })
+        .collect();
+    let out = f(&leaves).unwrap_or_else(|e| panic!("{what}: forward failed: {e}"));
+    let w = random_vec(opts.seed, out.numel(), -1.0, 1.0);
+    let w_t = Tensor::from_slice(gpu, out.shape(), &w).expect("upload weights");
+    let loss =
+        crate::ops::elementwise::mul(&out, &w_t).and_then(|p| crate::ops::reduce::sum_all(&p));
+    let grads = loss
+        .and_then(|l| l.backward())
+        .unwrap_or_else(|e| panic!("{what}: backward failed: {e}"));
+    let projected = |vals: &[Vec<f32>]| -> f64 {
+        let _g = no_grad();
+        let ts: Vec<Tensor> = inputs
+            .iter()
+            .zip(vals)
+            .map(|((s, _), v)| Tensor::from_slice(gpu, s, v).expect("upload"))
+            .collect();
+        let y = f(&ts)
+            .and_then(|y| y.to_vec())
+            .unwrap_or_else(|e| panic!("{what}: forward failed: {e}"));
+        y.iter().zip(&w).map(|(&a, &b)| a as f64 * b as f64).sum()
+    };
+    for (k, ((shape, vals), leaf)) in inputs.iter().zip(&leaves).enumerate() {
+        let auto = match grads.get(leaf) {
+            Some(g) => g.to_vec().expect("download grad"),
+            None => vec![0.0; vals.len()],
+        };
+        let mut current: Vec<Vec<f32>> = inputs.iter().map(|(_, v)| v.to_vec()).collect();
+        let mut numeric = Vec::with_capacity(vals.len());
+        for i in 0..vals.len() {
+            let x0 = vals[i];
+            current[k][i] = x0 + opts.eps;
+            let up = projected(&current);
+            current[k][i] = x0 - opts.eps;
+            let down = projected(&current);
+            current[k][i] = x0;
+            numeric.push(((up - down) / (2.0 * opts.eps as f64)) as f32);
+        }
+        assert_close(
+            &auto,
+            &numeric,
+            opts.rtol,
+            opts.atol,
+            &format!("{what}: d/d input {k} {shape:?} (autograd vs finite differences)"),
+        );
+    }
+}

@@ -235,8 +235,9 @@ impl Gpu {
         lock(&self.0.pool).stats
     }
 
+    /// Report (once) an uncaptured error or a device loss recorded by the callbacks.
     fn check_fault(&self) -> Result<()> {
-        match lock(&self.0.fault).clone() {
+        match lock(&self.0.fault).take() {
             Some(msg) => Err(Error::gpu(msg)),
             None => Ok(()),
         }

@@ -8,8 +8,7 @@ struct ElementwiseParams {
     rank: u32,
     alpha: f32,
     beta: f32,
-    shape: array<vec4<u32>, 2>,     // output shape
-    a_strides: array<vec4<u32>, 2>, // strides of a per output dim (0 on broadcast dims)
+    a_strides: array<vec4<u32>, 2>, // strides of a per output dim, innermost first (0: broadcast)
     b_strides: array<vec4<u32>, 2>,
 }
 
@@ -17,6 +16,24 @@ override WG: u32 = 256u;
 override ITEMS: u32 = 4u;
 override OP: u32 = 0u;
 override BROADCAST: bool = true;
+// Output dims as override constants, innermost first (E0 is the last axis): the compiler
+// turns `/` and `%` into multiply-shifts; integer division dominates on CPU adapters.
+override RANK: u32 = 0u;
+override E0: u32 = 1u;
+override E1: u32 = 1u;
+override E2: u32 = 1u;
+override E3: u32 = 1u;
+override E4: u32 = 1u;
+override E5: u32 = 1u;
+override E6: u32 = 1u;
+override E7: u32 = 1u;
+
+fn split(rest: ptr<function, u32>, size: u32, d: u32, ia: ptr<function, u32>, ib: ptr<function, u32>) {
+    let c = *rest % size;
+    *rest = *rest / size;
+    *ia += c * dim(params.a_strides, d);
+    *ib += c * dim(params.b_strides, d);
+}
 
 @group(0) @binding(0) var<uniform> params: ElementwiseParams;
 // The output comes first so that every entry point uses bindings 1..n without gaps.
@@ -55,13 +72,14 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
             ia = 0u;
             ib = 0u;
             var rest = i;
-            for (var d = i32(params.rank) - 1; d >= 0; d--) {
-                let size = dim(params.shape, u32(d));
-                let c = rest % size;
-                rest = rest / size;
-                ia += c * dim(params.a_strides, u32(d));
-                ib += c * dim(params.b_strides, u32(d));
-            }
+            if (RANK > 0u) { split(&rest, E0, 0u, &ia, &ib); }
+            if (RANK > 1u) { split(&rest, E1, 1u, &ia, &ib); }
+            if (RANK > 2u) { split(&rest, E2, 2u, &ia, &ib); }
+            if (RANK > 3u) { split(&rest, E3, 3u, &ia, &ib); }
+            if (RANK > 4u) { split(&rest, E4, 4u, &ia, &ib); }
+            if (RANK > 5u) { split(&rest, E5, 5u, &ia, &ib); }
+            if (RANK > 6u) { split(&rest, E6, 6u, &ia, &ib); }
+            if (RANK > 7u) { split(&rest, E7, 7u, &ia, &ib); }
         }
         out0[i] = binary_op(in0[ia], in1[ib]);
     }

@@ -8,8 +8,7 @@ struct ShapeParams {
     rank: u32,
     offset: u32,   // element offset of the strided side
     pad: u32,
-    shape: array<vec4<u32>, 2>,   // shape of the contiguous side
-    strides: array<vec4<u32>, 2>, // strides of the strided side, per contiguous-side dim
+    strides: array<vec4<u32>, 2>, // strides of the strided side per dim, innermost first
 }
 
 override WG: u32 = 256u;
@@ -23,14 +22,31 @@ fn dim(a: array<vec4<u32>, 2>, d: u32) -> u32 {
     return a[d / 4u][d % 4u];
 }
 
+// Dims are override constants, innermost first (E0 is the last axis), so the compiler turns
+// every `/` and `%` into a multiply-shift: integer division is what dominates this kernel on
+// CPU adapters otherwise. Unused dims stay 1 and fold away. `params.strides` is innermost
+// first too.
+override RANK: u32 = 0u;
+override E0: u32 = 1u;
+override E1: u32 = 1u;
+override E2: u32 = 1u;
+override E3: u32 = 1u;
+override E4: u32 = 1u;
+override E5: u32 = 1u;
+override E6: u32 = 1u;
+override E7: u32 = 1u;
+
 fn strided_index(i: u32) -> u32 {
     var rest = i;
     var idx = params.offset;
-    for (var d = i32(params.rank) - 1; d >= 0; d--) {
-        let size = dim(params.shape, u32(d));
-        idx += (rest % size) * dim(params.strides, u32(d));
-        rest = rest / size;
-    }
+    if (RANK > 0u) { idx += (rest % E0) * dim(params.strides, 0u); rest = rest / E0; }
+    if (RANK > 1u) { idx += (rest % E1) * dim(params.strides, 1u); rest = rest / E1; }
+    if (RANK > 2u) { idx += (rest % E2) * dim(params.strides, 2u); rest = rest / E2; }
+    if (RANK > 3u) { idx += (rest % E3) * dim(params.strides, 3u); rest = rest / E3; }
+    if (RANK > 4u) { idx += (rest % E4) * dim(params.strides, 4u); rest = rest / E4; }
+    if (RANK > 5u) { idx += (rest % E5) * dim(params.strides, 5u); rest = rest / E5; }
+    if (RANK > 6u) { idx += (rest % E6) * dim(params.strides, 6u); rest = rest / E6; }
+    if (RANK > 7u) { idx += (rest % E7) * dim(params.strides, 7u); }
     return idx;
 }
 

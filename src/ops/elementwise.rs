@@ -4,7 +4,7 @@
 //! `Tensor::from_op` with a backward made of GPU ops.
 use bytemuck::{Pod, Zeroable};
 
-use super::{pack_dims, MAX_RANK};
+use super::MAX_RANK;
 use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
@@ -25,7 +25,6 @@ struct ElementwiseParams {
     rank: u32,
     alpha: f32,
     beta: f32,
-    shape: [u32; MAX_RANK],
     a_strides: [u32; MAX_RANK],
     b_strides: [u32; MAX_RANK],
 }
@@ -40,23 +39,28 @@ impl ElementwiseParams {
     }
 }
 
+/// `dims`: the output dims, only for a broadcasting binary op (shape-specialized pipeline).
 fn run(
     gpu: &Gpu,
     entry: &'static str,
     op: u32,
-    broadcast: bool,
+    dims: Option<&[usize]>,
     params: &ElementwiseParams,
     args: &[Arg<'_>],
 ) -> Result<()> {
+    let mut constants = vec![
+        ("WG", WG as f64),
+        ("ITEMS", ITEMS as f64),
+        ("OP", op as f64),
+        ("BROADCAST", if dims.is_some() { 1.0 } else { 0.0 }),
+    ];
+    if let Some(dims) = dims {
+        constants.extend(super::dim_constants(dims));
+    }
     gpu.launch(&Launch {
         kernel: &KERNEL,
         entry,
-        constants: &[
-            ("WG", WG as f64),
-            ("ITEMS", ITEMS as f64),
-            ("OP", op as f64),
-            ("BROADCAST", if broadcast { 1.0 } else { 0.0 }),
-        ],
+        constants: &constants,
         params: bytemuck::bytes_of(params),
         args,
         workgroups: workgroups_for(params.n as usize, WG * ITEMS),
@@ -69,7 +73,7 @@ pub fn fill_into(t: &Tensor, value: f32) -> Result<()> {
         return Ok(());
     }
     let p = ElementwiseParams::flat(t.numel(), value);
-    run(t.gpu(), "fill", 0, false, &p, &[Arg::write(t.storage())])
+    run(t.gpu(), "fill", 0, None, &p, &[Arg::write(t.storage())])
 }
 
 /// numpy broadcasting: align shapes on the right; each pair of dims must be equal or 1.
@@ -133,22 +137,27 @@ pub fn binary_raw(op: BinaryOp, a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if out.numel() == 0 {
         return Ok(out);
     }
-    let broadcast = a.shape() != shape.as_slice() || b.shape() != shape.as_slice();
     let what = format!("{op:?}");
+    let operands = [
+        super::contiguous_strides(&shape),
+        broadcast_strides(a.shape(), &shape),
+        broadcast_strides(b.shape(), &shape),
+    ];
+    let (dims, strides) = super::collapse_dims(&shape, &operands);
+    let broadcast = strides[1] != strides[0] || strides[2] != strides[0];
     let p = ElementwiseParams {
         n: out.numel() as u32,
-        rank: shape.len() as u32,
+        rank: dims.len() as u32,
         alpha: 0.0,
         beta: 0.0,
-        shape: pack_dims(&shape, &what)?,
-        a_strides: pack_dims(&broadcast_strides(a.shape(), &shape), &what)?,
-        b_strides: pack_dims(&broadcast_strides(b.shape(), &shape), &what)?,
+        a_strides: super::pack_reversed(&strides[1], &what)?,
+        b_strides: super::pack_reversed(&strides[2], &what)?,
     };
     run(
         gpu,
         "binary",
         op as u32,
-        broadcast,
+        broadcast.then_some(dims.as_slice()),
         &p,
         &[
             Arg::write(out.storage()),
@@ -280,7 +289,7 @@ pub fn unary_raw(f: Unary, x: &Tensor) -> Result<Tensor> {
         x.gpu(),
         "unary",
         code,
-        false,
+        None,
         &p,
         &[Arg::write(out.storage()), Arg::read(x.storage())],
     )?;
@@ -299,7 +308,7 @@ pub fn unary_backward(f: Unary, x: &Tensor, y: &Tensor, grad_y: &Tensor) -> Resu
         x.gpu(),
         "unary_backward",
         code,
-        false,
+        None,
         &p,
         &[
             Arg::write(out.storage()),

@@ -3,7 +3,7 @@
 //! movement is one strided `gather` or `scatter` kernel.
 use bytemuck::{Pod, Zeroable};
 
-use super::{contiguous_strides, pack_dims, MAX_RANK};
+use super::{contiguous_strides, MAX_RANK};
 use crate::gpu::{workgroups_for, Arg, Kernel, Launch};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
@@ -24,7 +24,6 @@ struct ShapeParams {
     rank: u32,
     offset: u32,
     pad: u32,
-    shape: [u32; MAX_RANK],
     strides: [u32; MAX_RANK],
 }
 
@@ -40,18 +39,20 @@ fn run(
     if n == 0 {
         return Ok(());
     }
+    let (dims, st) = super::collapse_dims(shape, &[contiguous_strides(shape), strides.to_vec()]);
     let p = ShapeParams {
         n: n as u32,
-        rank: shape.len() as u32,
+        rank: dims.len() as u32,
         offset: offset as u32,
         pad: 0,
-        shape: pack_dims(shape, entry)?,
-        strides: pack_dims(strides, entry)?,
+        strides: super::pack_reversed(&st[1], entry)?,
     };
+    let mut constants = vec![("WG", WG as f64), ("ITEMS", ITEMS as f64)];
+    constants.extend(super::dim_constants(&dims));
     dst.gpu().launch(&Launch {
         kernel: &KERNEL,
         entry,
-        constants: &[("WG", WG as f64), ("ITEMS", ITEMS as f64)],
+        constants: &constants,
         params: bytemuck::bytes_of(&p),
         args: &[Arg::write(dst.storage()), Arg::read(src.storage())],
         workgroups: workgroups_for(n, WG * ITEMS),

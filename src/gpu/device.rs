@@ -7,6 +7,16 @@ Debian/Ubuntu machine install Mesa's lavapipe, package `mesa-vulkan-drivers` ver
 (on Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`). Check with \
 `vulkaninfo --summary` or `qemesh devices`";
 
+/// The no-adapter error text; it names WGPU_BACKEND when that variable narrowed the search.
+pub fn no_adapter_message() -> String {
+    match std::env::var("WGPU_BACKEND") {
+        Ok(b) if !b.is_empty() => {
+            format!("{NO_ADAPTER_HELP} (WGPU_BACKEND={b:?} restricts the backends searched)")
+        }
+        _ => NO_ADAPTER_HELP.to_string(),
+    }
+}
+
 fn instance() -> wgpu::Instance {
     // Honours WGPU_BACKEND (and the other WGPU_* variables).
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
@@ -41,7 +51,7 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
     let instance = instance();
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     if adapters.is_empty() {
-        return Err(Error::gpu(NO_ADAPTER_HELP));
+        return Err(Error::gpu(no_adapter_message()));
     }
     let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
     let adapter = match filter {

@@ -7,7 +7,7 @@
 mod device;
 mod pool;
 
-pub use device::{adapter_summary, list_adapters, AdapterSummary};
+pub use device::{adapter_summary, list_adapters, no_adapter_message, AdapterSummary};
 pub use pool::{PoolStats, Storage};
 
 use std::collections::HashMap;

@@ -38,8 +38,8 @@ pub fn assert_close(got: &[f32], want: &[f32], rtol: f32, atol: f32, what: &str)
     let mut failures = 0;
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let excess = (g - w).abs() - (atol + rtol * w.abs());
-        // `!(excess <= 0)` also catches NaN in either value.
-        if !(excess <= 0.0) {
+        // NaN in either value makes `excess` NaN, which must fail too.
+        if excess > 0.0 || excess.is_nan() {
             failures += 1;
             let e = if excess.is_nan() {
                 f32::INFINITY

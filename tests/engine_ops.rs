@@ -42,6 +42,9 @@ fn cpu_binary(
     (v, out)
 }
 
+type BinaryFn = fn(&Tensor, &Tensor) -> qemesh::Result<Tensor>;
+type CpuFn = fn(f32, f32) -> f32;
+
 #[test]
 fn binary_broadcast_matches_cpu() {
     let cases: [(&[usize], &[usize]); 4] = [
@@ -55,8 +58,7 @@ fn binary_broadcast_matches_cpu() {
         let b = random_vec(100 + k as u64, sb.iter().product(), 0.5, 2.0);
         let ta = Tensor::from_slice(gpu(), sa, &a).unwrap();
         let tb = Tensor::from_slice(gpu(), sb, &b).unwrap();
-        type F = fn(f32, f32) -> f32;
-        let ops: [(&str, fn(&Tensor, &Tensor) -> qemesh::Result<Tensor>, F); 4] = [
+        let ops: [(&str, BinaryFn, CpuFn); 4] = [
             ("add", ops::add, |x, y| x + y),
             ("sub", ops::sub, |x, y| x - y),
             ("mul", ops::mul, |x, y| x * y),

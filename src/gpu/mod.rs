@@ -228,7 +228,10 @@ impl Gpu {
     }
     /// Largest tensor in bytes: the storage-binding cap (128 MiB on lavapipe).
     pub fn max_tensor_bytes(&self) -> u64 {
-        (self.0.limits.max_storage_buffer_binding_size as u64).min(self.0.limits.max_buffer_size)
+        self.0
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.0.limits.max_buffer_size)
     }
     /// Buffer-pool counters.
     pub fn pool_stats(&self) -> PoolStats {

@@ -235,3 +235,27 @@ fn deep_graphs_backpropagate_and_drop_without_overflow() {
     let grads = ops::sum_all(&y).unwrap().backward().unwrap();
     assert_eq!(grads.get(&x).unwrap().to_vec().unwrap(), vec![1.0, 1.0]);
 }
+
+static TRUSTED: Kernel = Kernel {
+    family: "test_trusted_linear_id",
+    source: LINEAR_ID.source,
+};
+
+#[test]
+fn trusted_families_compile_without_runtime_checks_and_still_compute() {
+    let g = gpu();
+    // SAFETY: the kernel bounds-checks its only write against params.n = out's length.
+    unsafe { g.trust_kernel_family("test_trusted_linear_id") };
+    let out = Tensor::zeros(g, &[33]).unwrap();
+    g.launch(&Launch {
+        kernel: &TRUSTED,
+        entry: "main",
+        constants: &[],
+        params: bytemuck::cast_slice(&[33u32, 0, 0, 0]),
+        args: &[Arg::write(out.storage())],
+        workgroups: Workgroups::Linear(40),
+    })
+    .unwrap();
+    let want: Vec<f32> = (0..33).map(|i| i as f32).collect();
+    assert_close(&out.to_vec().unwrap(), &want, 0.0, 0.0, "trusted kernel");
+}

@@ -121,6 +121,8 @@ pub(crate) struct Shared {
     features: wgpu::Features,
     limits: wgpu::Limits,
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    // Families compiled without bounds checks (see `Gpu::trust_kernel_family`).
+    trusted: Mutex<std::collections::HashSet<&'static str>>,
     layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
     recording: Mutex<Recording>,
@@ -192,6 +194,7 @@ impl Gpu {
             features,
             limits,
             modules: Mutex::new(HashMap::new()),
+            trusted: Mutex::new(Default::default()),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             recording: Mutex::new(Recording {
@@ -244,6 +247,17 @@ impl Gpu {
             Some(msg) => Err(Error::gpu(msg)),
             None => Ok(()),
         }
+    }
+
+    /// Compile `family` without wgpu's runtime bounds checks (15–30 % faster on lavapipe).
+    /// Call before the family's first launch (modules are cached).
+    ///
+    /// # Safety
+    /// Every entry point of the family must index only in bounds for every launch its
+    /// launchers make (proven by its tests on odd sizes); out-of-bounds access is undefined
+    /// behaviour on the device.
+    pub unsafe fn trust_kernel_family(&self, family: &'static str) {
+        lock(&self.0.trusted).insert(family);
     }
 
     /// A storage buffer of at least `bytes` bytes from the pool; `what` names the tensor in
@@ -393,10 +407,21 @@ impl Gpu {
         let module = lock(&self.0.modules)
             .entry(launch.kernel.family)
             .or_insert_with(|| {
-                device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                let desc = wgpu::ShaderModuleDescriptor {
                     label: Some(launch.kernel.family),
                     source: wgpu::ShaderSource::Wgsl(launch.kernel.source.into()),
-                })
+                };
+                if lock(&self.0.trusted).contains(launch.kernel.family) {
+                    // SAFETY: the caller of `trust_kernel_family` vouched for its indexing.
+                    unsafe {
+                        device.create_shader_module_trusted(
+                            desc,
+                            wgpu::ShaderRuntimeChecks::unchecked(),
+                        )
+                    }
+                } else {
+                    device.create_shader_module(desc)
+                }
             })
             .clone();
         let pipeline_layout = {

@@ -1,0 +1,483 @@
+// Conv3d family: forward, backward-input, backward-weight (split-K + reduce), bias
+// gradient, weight repacks, and nearest x2 upsampling forward/backward.
+//
+// Layouts: activations [batch, channels, x, y, z] contiguous, z fastest; weight
+// [c_out, c_in, k, k, k] (PyTorch). The GEMM-like entry points read a repacked weight
+// whose innermost axis is a channel block padded to CO_TILE, so 8 channels are two
+// vec4 loads. Kernel size, stride and padding are specialization constants: with them
+// known at pipeline creation every loop over taps unrolls and all window indices are
+// compile-time, which keeps the accumulators and windows in registers.
+//
+// Each invocation of the GEMM-like entry points owns CO_TILE (8) channels x Z_TILE (4)
+// consecutive z positions: 32 independent accumulators, and every loaded input value
+// feeds 8 FMAs (lavapipe is bound by storage loads, not arithmetic).
+
+struct Conv3dParams {
+    batch: u32,
+    c_in: u32,
+    c_out: u32,
+    // c_out rounded up to CO_TILE (forward / weight-grad) and c_in rounded up (input grad).
+    c_out_padded: u32,
+    in_x: u32,
+    in_y: u32,
+    in_z: u32,
+    c_in_padded: u32,
+    out_x: u32,
+    out_y: u32,
+    out_z: u32,
+    // Weight-grad split-K: output rows (b, x, y) per split and the number of splits.
+    rows_per_split: u32,
+    splits: u32,
+    // Element count for the elementwise entry points (repacks, upsample, reduce).
+    count: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+override KSIZE: u32 = 3u;
+override STRIDE: u32 = 1u;
+override PAD: u32 = 1u;
+override WG: u32 = 64u;
+
+const CO_TILE: u32 = 8u;
+const Z_TILE: u32 = 4u;
+// Largest z window any (KSIZE <= 4, STRIDE <= 2, PAD <= 3) combination needs; the host
+// rejects combinations that do not fit.
+const WIN_MAX: u32 = 12u;
+
+@group(0) @binding(0) var<uniform> params: Conv3dParams;
+
+fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.y * nwg.x + wid.x) * WG + lid;
+}
+
+// ---------------------------------------------------------------------------
+// Weight repacks (run once per step; cheap).
+// forward:  packed[((ci * K^3 + tap) * c_out_padded + co]  (zero for co >= c_out)
+// backward-input: packed[((co * K^3 + tap) * c_in_padded + ci]  (zero for ci >= c_in)
+// ---------------------------------------------------------------------------
+
+@group(0) @binding(1) var<storage, read> repack_src: array<f32>;
+@group(0) @binding(2) var<storage, read_write> repack_dst: array<f32>;
+
+@compute @workgroup_size(WG)
+fn conv3d_repack_weight_forward(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let taps = KSIZE * KSIZE * KSIZE;
+    if (idx >= params.c_in * taps * params.c_out_padded) {
+        return;
+    }
+    let co = idx % params.c_out_padded;
+    let rest = idx / params.c_out_padded;
+    let tap = rest % taps;
+    let ci = rest / taps;
+    var v = 0.0;
+    if (co < params.c_out) {
+        v = repack_src[(co * params.c_in + ci) * taps + tap];
+    }
+    repack_dst[idx] = v;
+}
+
+@compute @workgroup_size(WG)
+fn conv3d_repack_weight_backward_input(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let taps = KSIZE * KSIZE * KSIZE;
+    if (idx >= params.c_out * taps * params.c_in_padded) {
+        return;
+    }
+    let ci = idx % params.c_in_padded;
+    let rest = idx / params.c_in_padded;
+    let tap = rest % taps;
+    let co = rest / taps;
+    var v = 0.0;
+    if (ci < params.c_in) {
+        v = repack_src[(co * params.c_in + ci) * taps + tap];
+    }
+    repack_dst[idx] = v;
+}
+
+// Activations to channels-last with the channel axis padded to CO_TILE:
+// dst[(b * voxels + v) * c_padded + c]. Used for the output gradient of backward-weight.
+// Here c_out / c_out_padded / out_* describe the tensor being repacked.
+@compute @workgroup_size(WG)
+fn conv3d_pack_channels_last(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let voxels = params.out_x * params.out_y * params.out_z;
+    if (idx >= params.batch * voxels * params.c_out_padded) {
+        return;
+    }
+    let c = idx % params.c_out_padded;
+    let rest = idx / params.c_out_padded;
+    let v = rest % voxels;
+    let b = rest / voxels;
+    var value = 0.0;
+    if (c < params.c_out) {
+        value = repack_src[(b * params.c_out + c) * voxels + v];
+    }
+    repack_dst[idx] = value;
+}
+
+// ---------------------------------------------------------------------------
+// Forward: y[b, co, o] = bias[co] + sum_{ci, tap} x[b, ci, o * STRIDE - PAD + tap] w[co, ci, tap]
+// bindings: 1 x, 2 packed weight (forward repack), 3 bias [c_out], 4 y
+// one invocation per (b, co block, ox, oy, z block)
+// ---------------------------------------------------------------------------
+
+@group(0) @binding(1) var<storage, read> fwd_x: array<f32>;
+@group(0) @binding(2) var<storage, read> fwd_w: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> fwd_bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> fwd_y: array<f32>;
+
+@compute @workgroup_size(WG)
+fn conv3d_forward(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let z_blocks = (params.out_z + Z_TILE - 1u) / Z_TILE;
+    let co_blocks = params.c_out_padded / CO_TILE;
+    if (idx >= params.batch * co_blocks * params.out_x * params.out_y * z_blocks) {
+        return;
+    }
+    var r = idx;
+    let zb = r % z_blocks;
+    r = r / z_blocks;
+    let oy = r % params.out_y;
+    r = r / params.out_y;
+    let ox = r % params.out_x;
+    r = r / params.out_x;
+    let cb = r % co_blocks;
+    let b = r / co_blocks;
+
+    let oz0 = zb * Z_TILE;
+    let iz_base = i32(oz0 * STRIDE) - i32(PAD);
+    let in_z = i32(params.in_z);
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let taps = KSIZE * KSIZE * KSIZE;
+    // vec4 units per tap row of the packed weight
+    let w_tap_stride = params.c_out_padded / 4u;
+
+    var acc: array<vec4<f32>, 8>;
+    for (var i = 0u; i < 8u; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    var win: array<f32, WIN_MAX>;
+
+    for (var ci = 0u; ci < params.c_in; ci++) {
+        let x_chan = (b * params.c_in + ci) * in_vox;
+        let w_ci = ci * taps;
+        for (var kd = 0u; kd < KSIZE; kd++) {
+            let ix = i32(ox * STRIDE + kd) - i32(PAD);
+            if (ix < 0 || ix >= i32(params.in_x)) {
+                continue;
+            }
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                let iy = i32(oy * STRIDE + kh) - i32(PAD);
+                if (iy < 0 || iy >= i32(params.in_y)) {
+                    continue;
+                }
+                let row = x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+                for (var t = 0u; t < (Z_TILE - 1u) * STRIDE + KSIZE; t++) {
+                    let iz = iz_base + i32(t);
+                    let inside = iz >= 0 && iz < in_z;
+                    let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
+                    win[t] = select(0.0, v, inside);
+                }
+                let w_row = ((w_ci + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    let w0 = fwd_w[w_row + kw * w_tap_stride];
+                    let w1 = fwd_w[w_row + kw * w_tap_stride + 1u];
+                    for (var j = 0u; j < Z_TILE; j++) {
+                        let xv = win[j * STRIDE + kw];
+                        acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
+                        acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
+                    }
+                }
+            }
+        }
+    }
+
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let out_row = (ox * params.out_y + oy) * params.out_z;
+    for (var j = 0u; j < Z_TILE; j++) {
+        let oz = oz0 + j;
+        if (oz >= params.out_z) {
+            break;
+        }
+        for (var c = 0u; c < CO_TILE; c++) {
+            let co = cb * CO_TILE + c;
+            if (co < params.c_out) {
+                let a = acc[2u * j + c / 4u];
+                fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = a[c % 4u] + fwd_bias[co];
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Backward-input: gx[b, ci, i] = sum_{co, tap : o * STRIDE - PAD + tap = i} gy[b, co, o] w[co, ci, tap]
+// (the gather form of the transposed conv: for each input position, the output
+// positions whose window covers it). Z_TILE is a multiple of STRIDE, so which taps hit
+// which of the 4 z positions is known at compile time.
+// bindings: 1 gy, 2 packed weight (backward-input repack), 3 gx
+// one invocation per (b, ci block, ix, iy, z block); c_in_padded sets the blocks.
+// ---------------------------------------------------------------------------
+
+@group(0) @binding(1) var<storage, read> bwi_gy: array<f32>;
+@group(0) @binding(2) var<storage, read> bwi_w: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> bwi_gx: array<f32>;
+
+// floor((PAD + 1 - KSIZE) / STRIDE) without signed division: lowest window offset.
+fn bwi_lo() -> i32 {
+    return i32((PAD + STRIDE * KSIZE + 1u - KSIZE) / STRIDE) - i32(KSIZE);
+}
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_input(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let z_blocks = (params.in_z + Z_TILE - 1u) / Z_TILE;
+    let ci_blocks = params.c_in_padded / CO_TILE;
+    if (idx >= params.batch * ci_blocks * params.in_x * params.in_y * z_blocks) {
+        return;
+    }
+    var r = idx;
+    let zb = r % z_blocks;
+    r = r / z_blocks;
+    let iy = r % params.in_y;
+    r = r / params.in_y;
+    let ix = r % params.in_x;
+    r = r / params.in_x;
+    let cb = r % ci_blocks;
+    let b = r / ci_blocks;
+
+    let iz0 = zb * Z_TILE;
+    let lo = bwi_lo();
+    let hi = i32((Z_TILE - 1u + PAD) / STRIDE);
+    let win_len = u32(hi - lo + 1);
+    let oz_base = i32(iz0 / STRIDE) + lo;
+    let out_z = i32(params.out_z);
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let taps = KSIZE * KSIZE * KSIZE;
+    let w_tap_stride = params.c_in_padded / 4u;
+
+    var acc: array<vec4<f32>, 8>;
+    for (var i = 0u; i < 8u; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    var win: array<f32, WIN_MAX>;
+
+    for (var co = 0u; co < params.c_out; co++) {
+        let gy_chan = (b * params.c_out + co) * out_vox;
+        let w_co = co * taps;
+        for (var kd = 0u; kd < KSIZE; kd++) {
+            let td = i32(ix + PAD) - i32(kd);
+            if (td < 0 || (u32(td) % STRIDE) != 0u || u32(td) / STRIDE >= params.out_x) {
+                continue;
+            }
+            let od = u32(td) / STRIDE;
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                let th = i32(iy + PAD) - i32(kh);
+                if (th < 0 || (u32(th) % STRIDE) != 0u || u32(th) / STRIDE >= params.out_y) {
+                    continue;
+                }
+                let oh = u32(th) / STRIDE;
+                let row = gy_chan + (od * params.out_y + oh) * params.out_z;
+                for (var t = 0u; t < win_len; t++) {
+                    let oz = oz_base + i32(t);
+                    let inside = oz >= 0 && oz < out_z;
+                    let v = bwi_gy[row + u32(clamp(oz, 0, out_z - 1))];
+                    win[t] = select(0.0, v, inside);
+                }
+                let w_row = ((w_co + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    let w0 = bwi_w[w_row + kw * w_tap_stride];
+                    let w1 = bwi_w[w_row + kw * w_tap_stride + 1u];
+                    for (var j = 0u; j < Z_TILE; j++) {
+                        // z offset j + PAD - kw must be a multiple of STRIDE (kept non-negative).
+                        let shifted = j + PAD + STRIDE * KSIZE - kw;
+                        if (shifted % STRIDE == 0u) {
+                            let xv = win[u32(i32(shifted / STRIDE) - i32(KSIZE) - lo)];
+                            acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
+                            acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let in_row = (ix * params.in_y + iy) * params.in_z;
+    for (var j = 0u; j < Z_TILE; j++) {
+        let iz = iz0 + j;
+        if (iz >= params.in_z) {
+            break;
+        }
+        for (var c = 0u; c < CO_TILE; c++) {
+            let ci = cb * CO_TILE + c;
+            if (ci < params.c_in) {
+                let a = acc[2u * j + c / 4u];
+                bwi_gx[(b * params.c_in + ci) * in_vox + in_row + iz] = a[c % 4u];
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Backward-weight, split-K: partial[split][co][ci][tap] (co up to c_out_padded)
+// = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] x[b, ci, o*S-P+tap].
+// bindings: 1 x, 2 gy packed channels-last (conv3d_pack_channels_last, padded to c_out_padded),
+// 3 partial [splits * c_out_padded * c_in * K^3]
+// one invocation per (split, co block, ci, kd, kh); each owns 8 co x KSIZE kw taps.
+// ---------------------------------------------------------------------------
+
+@group(0) @binding(1) var<storage, read> bww_x: array<f32>;
+@group(0) @binding(2) var<storage, read> bww_gy: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> bww_partial: array<f32>;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let co_blocks = params.c_out_padded / CO_TILE;
+    let per_split = co_blocks * params.c_in * KSIZE * KSIZE;
+    if (idx >= params.splits * per_split) {
+        return;
+    }
+    var r = idx;
+    let kh = r % KSIZE;
+    r = r / KSIZE;
+    let kd = r % KSIZE;
+    r = r / KSIZE;
+    let ci = r % params.c_in;
+    r = r / params.c_in;
+    let cb = r % co_blocks;
+    let split = r / co_blocks;
+
+    let rows = params.batch * params.out_x * params.out_y;
+    let row_begin = split * params.rows_per_split;
+    let row_end = min(row_begin + params.rows_per_split, rows);
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let in_z = i32(params.in_z);
+    let gy_stride = params.c_out_padded / 4u;
+
+    var acc: array<vec4<f32>, 8>;
+    for (var i = 0u; i < 8u; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+
+    for (var row = row_begin; row < row_end; row++) {
+        let oy = row % params.out_y;
+        let ox = (row / params.out_y) % params.out_x;
+        let b = row / (params.out_x * params.out_y);
+        let ix = i32(ox * STRIDE + kd) - i32(PAD);
+        let iy = i32(oy * STRIDE + kh) - i32(PAD);
+        if (ix < 0 || ix >= i32(params.in_x) || iy < 0 || iy >= i32(params.in_y)) {
+            continue;
+        }
+        let x_row = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 2u;
+        for (var oz = 0u; oz < params.out_z; oz++) {
+            let g0 = bww_gy[gy_row + oz * gy_stride];
+            let g1 = bww_gy[gy_row + oz * gy_stride + 1u];
+            let iz0 = i32(oz * STRIDE) - i32(PAD);
+            for (var kw = 0u; kw < KSIZE; kw++) {
+                let iz = iz0 + i32(kw);
+                let v = bww_x[x_row + u32(clamp(iz, 0, in_z - 1))];
+                let xv = select(0.0, v, iz >= 0 && iz < in_z);
+                acc[2u * kw] = fma(vec4<f32>(xv), g0, acc[2u * kw]);
+                acc[2u * kw + 1u] = fma(vec4<f32>(xv), g1, acc[2u * kw + 1u]);
+            }
+        }
+    }
+
+    let taps = KSIZE * KSIZE * KSIZE;
+    let split_base = split * params.c_out_padded * params.c_in * taps;
+    for (var kw = 0u; kw < KSIZE; kw++) {
+        let tap = (kd * KSIZE + kh) * KSIZE + kw;
+        for (var c = 0u; c < CO_TILE; c++) {
+            let co = cb * CO_TILE + c;
+            let a = acc[2u * kw + c / 4u];
+            bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
+        }
+    }
+}
+
+// Sums the split-K partials into the PyTorch-layout weight gradient [c_out, c_in, K^3].
+// bindings: 1 partial, 2 gw. count = c_out * c_in * K^3.
+@group(0) @binding(1) var<storage, read> reduce_partial: array<f32>;
+@group(0) @binding(2) var<storage, read_write> reduce_gw: array<f32>;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight_reduce(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    if (idx >= params.count) {
+        return;
+    }
+    // Partials are laid out with c_out_padded rows; idx's co-major layout matches for co < c_out.
+    let split_size = params.c_out_padded * params.c_in * KSIZE * KSIZE * KSIZE;
+    var s = 0.0;
+    for (var k = 0u; k < params.splits; k++) {
+        s += reduce_partial[k * split_size + idx];
+    }
+    reduce_gw[idx] = s;
+}
+
+// Bias gradient gb[co] = sum over batch and voxels of gy[b, co, :]; one workgroup per co
+// (dispatch x = c_out), a tree reduction in workgroup memory (WG must be a power of two).
+// bindings: 1 gy, 2 gb
+@group(0) @binding(1) var<storage, read> bias_gy: array<f32>;
+@group(0) @binding(2) var<storage, read_write> bias_gb: array<f32>;
+var<workgroup> bias_scratch: array<f32, 256>;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_bias(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let co = wid.x;
+    let voxels = params.out_x * params.out_y * params.out_z;
+    var s = 0.0;
+    for (var b = 0u; b < params.batch; b++) {
+        let base = (b * params.c_out + co) * voxels;
+        for (var v = lid; v < voxels; v += WG) {
+            s += bias_gy[base + v];
+        }
+    }
+    bias_scratch[lid] = s;
+    workgroupBarrier();
+    for (var half = WG / 2u; half > 0u; half = half / 2u) {
+        if (lid < half) {
+            bias_scratch[lid] += bias_scratch[lid + half];
+        }
+        workgroupBarrier();
+    }
+    if (lid == 0u) {
+        bias_gb[co] = bias_scratch[0];
+    }
+}

@@ -1,0 +1,198 @@
+// Batched matmul: C[b] = op(A[b]) . op(B[b]) (+ bias[n] per column), row-major.
+// op(A) is M x K: A stored M x K, or K x M when TRANS_A. op(B) is K x N: B stored K x N,
+// or N x K when TRANS_B (a Linear layer y = x W^T + bias is TRANS_B with W [out, in]).
+// Batch strides of 0 broadcast an operand over the batch.
+//
+// Two variants, one source:
+// - `matmul` (CPUs / lavapipe): no workgroup memory, no barriers; each invocation keeps a
+//   4 x 8 block of C in registers (32 independent accumulators), so each loaded A value
+//   feeds 8 FMAs and each B value 4.
+// - `matmul_tiled` (discrete / integrated GPUs): 64 x 64 block of C per 256-invocation
+//   workgroup, K staged through workgroup memory in 16-deep slices, 4 x 4 per invocation.
+
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch: u32,
+    a_batch_stride: u32,
+    b_batch_stride: u32,
+    c_batch_stride: u32,
+    _pad0: u32,
+}
+
+override TRANS_A: bool = false;
+override TRANS_B: bool = false;
+override HAS_BIAS: bool = false;
+override WG: u32 = 64u;
+
+@group(0) @binding(0) var<uniform> params: MatmulParams;
+@group(0) @binding(1) var<storage, read> mat_a: array<f32>;
+@group(0) @binding(2) var<storage, read> mat_b: array<f32>;
+// Always bound (a 4-byte dummy when HAS_BIAS is false) so every variant shares one layout.
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> mat_c: array<f32>;
+
+// op(A)[row, kk] for batch offset a0; indices are clamped by the callers.
+fn load_a(a0: u32, row: u32, kk: u32) -> f32 {
+    if (TRANS_A) {
+        return mat_a[a0 + kk * params.m + row];
+    }
+    return mat_a[a0 + row * params.k + kk];
+}
+
+fn load_b(b0: u32, kk: u32, col: u32) -> f32 {
+    if (TRANS_B) {
+        return mat_b[b0 + col * params.k + kk];
+    }
+    return mat_b[b0 + kk * params.n + col];
+}
+
+const RM: u32 = 4u;
+const RN: u32 = 8u;
+
+// one invocation per (batch, 4-row block, 8-column block), column blocks fastest
+@compute @workgroup_size(WG)
+fn matmul(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = (wid.y * nwg.x + wid.x) * WG + lid;
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + RM - 1u) / RM;
+    if (idx >= params.batch * row_blocks * col_blocks) {
+        return;
+    }
+    let cbk = idx % col_blocks;
+    let rbk = (idx / col_blocks) % row_blocks;
+    let bt = idx / (col_blocks * row_blocks);
+    let row0 = rbk * RM;
+    let col0 = cbk * RN;
+    let a0 = bt * params.a_batch_stride;
+    let b0 = bt * params.b_batch_stride;
+
+    // Clamped rows/columns compute duplicates that are never stored: no branches inside.
+    var rows: array<u32, 4>;
+    for (var i = 0u; i < RM; i++) {
+        rows[i] = min(row0 + i, params.m - 1u);
+    }
+    var cols: array<u32, 8>;
+    for (var j = 0u; j < RN; j++) {
+        cols[j] = min(col0 + j, params.n - 1u);
+    }
+
+    var acc0: array<vec4<f32>, 4>;
+    var acc1: array<vec4<f32>, 4>;
+    for (var i = 0u; i < RM; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = 0u; kk < params.k; kk++) {
+        let bl = vec4<f32>(load_b(b0, kk, cols[0]), load_b(b0, kk, cols[1]), load_b(b0, kk, cols[2]), load_b(b0, kk, cols[3]));
+        let bh = vec4<f32>(load_b(b0, kk, cols[4]), load_b(b0, kk, cols[5]), load_b(b0, kk, cols[6]), load_b(b0, kk, cols[7]));
+        for (var i = 0u; i < RM; i++) {
+            let av = vec4<f32>(load_a(a0, rows[i], kk));
+            acc0[i] = fma(av, bl, acc0[i]);
+            acc1[i] = fma(av, bh, acc1[i]);
+        }
+    }
+
+    let c0 = bt * params.c_batch_stride;
+    for (var i = 0u; i < RM; i++) {
+        let row = row0 + i;
+        if (row >= params.m) {
+            break;
+        }
+        for (var j = 0u; j < RN; j++) {
+            let col = col0 + j;
+            if (col < params.n) {
+                let pair = select(acc1[i], acc0[i], j < 4u);
+                var v = pair[j % 4u];
+                if (HAS_BIAS) {
+                    v += bias[col];
+                }
+                mat_c[c0 + row * params.n + col] = v;
+            }
+        }
+    }
+}
+
+const TILE: u32 = 64u;
+const BK: u32 = 16u;
+var<workgroup> tile_a: array<f32, 1024>; // [BK][TILE]
+var<workgroup> tile_b: array<f32, 1024>; // [BK][TILE]
+
+// workgroups (ceil(n / 64), ceil(m / 64), batch); 16 x 16 invocations, 4 x 4 outputs each
+@compute @workgroup_size(16, 16)
+fn matmul_tiled(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_id) lid3: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let bt = wid.z;
+    let row_tile = wid.y * TILE;
+    let col_tile = wid.x * TILE;
+    let a0 = bt * params.a_batch_stride;
+    let b0 = bt * params.b_batch_stride;
+    // Thread (tx, ty) owns rows ty + 16 i and columns tx + 16 j: strided so that
+    // workgroup-memory reads are conflict-free.
+    let tx = lid3.x;
+    let ty = lid3.y;
+    var acc: array<array<f32, 4>, 4>;
+    for (var i = 0u; i < 4u; i++) {
+        for (var j = 0u; j < 4u; j++) {
+            acc[i][j] = 0.0;
+        }
+    }
+    for (var k0 = 0u; k0 < params.k; k0 += BK) {
+        // 1024 elements per tile, 256 invocations: 4 each.
+        for (var e = 0u; e < 4u; e++) {
+            let flat = lid + e * 256u;
+            let kk = flat / TILE;
+            let mm = flat % TILE;
+            let gk = k0 + kk;
+            let grow = row_tile + mm;
+            let gcol = col_tile + mm;
+            var va = 0.0;
+            if (gk < params.k && grow < params.m) {
+                va = load_a(a0, grow, gk);
+            }
+            var vb = 0.0;
+            if (gk < params.k && gcol < params.n) {
+                vb = load_b(b0, gk, gcol);
+            }
+            tile_a[kk * TILE + mm] = va;
+            tile_b[kk * TILE + mm] = vb;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk++) {
+            var av: array<f32, 4>;
+            var bv: array<f32, 4>;
+            for (var i = 0u; i < 4u; i++) {
+                av[i] = tile_a[kk * TILE + ty + 16u * i];
+                bv[i] = tile_b[kk * TILE + tx + 16u * i];
+            }
+            for (var i = 0u; i < 4u; i++) {
+                for (var j = 0u; j < 4u; j++) {
+                    acc[i][j] = fma(av[i], bv[j], acc[i][j]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    let c0 = bt * params.c_batch_stride;
+    for (var i = 0u; i < 4u; i++) {
+        let row = row_tile + ty + 16u * i;
+        for (var j = 0u; j < 4u; j++) {
+            let col = col_tile + tx + 16u * j;
+            if (row < params.m && col < params.n) {
+                var v = acc[i][j];
+                if (HAS_BIAS) {
+                    v += bias[col];
+                }
+                mat_c[c0 + row * params.n + col] = v;
+            }
+        }
+    }
+}

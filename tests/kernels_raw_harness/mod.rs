@@ -71,11 +71,24 @@ impl Gpu {
             ..Default::default()
         }))
         .expect("request_device failed");
+        let checked = std::env::var_os("QEMESH_UNCHECKED_SHADERS").is_none();
         let module = |label: &str, src: &str| {
-            device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            let desc = wgpu::ShaderModuleDescriptor {
                 label: Some(label),
                 source: wgpu::ShaderSource::Wgsl(src.into()),
-            })
+            };
+            if checked {
+                device.create_shader_module(desc)
+            } else {
+                // SAFETY: every index in these kernels is clamped or guarded in WGSL (the
+                // tests cover odd sizes on every entry point), so dropping wgpu's injected
+                // bounds checks cannot read or write out of bounds; Measured on Mesa 25 lavapipe it did not help (forward
+                // slower), so checked modules are the default; QEMESH_UNCHECKED_SHADERS=1 opts in.
+                unsafe {
+                    device
+                        .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+                }
+            }
         };
         Gpu {
             conv3d: module("conv3d", CONV3D_WGSL),
@@ -232,8 +245,29 @@ impl Gpu {
     /// Seconds per repetition of the sequence, `reps` repetitions in one pass after a
     /// warm-up run; GPU timestamps around the pass when the adapter has them, otherwise
     /// wall clock around submit + wait.
+    /// The best of three such batches is returned: the machine is shared, and the
+    /// fastest batch is the one least disturbed by other processes.
     pub fn time(&self, dispatches: &[Dispatch], reps: usize) -> f64 {
         self.run(dispatches);
+        (0..3)
+            .map(|_| self.time_once(dispatches, reps))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Process CPU seconds (user + system, all threads) per repetition of the sequence:
+    /// on a CPU adapter such as lavapipe this is insensitive to other processes sharing
+    /// the cores, which makes it the better signal for comparing kernel variants.
+    pub fn cpu_time(&self, dispatches: &[Dispatch], reps: usize) -> Option<f64> {
+        self.run(dispatches);
+        let before = process_cpu_seconds()?;
+        self.queue.submit([self.encode(dispatches, reps, None)]);
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("poll failed");
+        Some((process_cpu_seconds()? - before) / reps as f64)
+    }
+
+    fn time_once(&self, dispatches: &[Dispatch], reps: usize) -> f64 {
         if self.timestamps {
             let qs = self.device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: None,
@@ -298,7 +332,7 @@ impl Gpu {
             &[&params, &sink],
             groups_for(invocations, WG),
         );
-        let secs = self.time(&[d], 2);
+        let secs = self.time(&[d], 1);
         (invocations as f64 * iterations as f64 * 64.0) / secs * 1e-9
     }
 }
@@ -601,4 +635,14 @@ pub fn matmul(
         &[&params, a, b, bias_buf, c],
         groups,
     )]
+}
+
+/// utime + stime of this process from /proc/self/stat (Linux; 100 Hz ticks).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }

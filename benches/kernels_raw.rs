@@ -36,6 +36,14 @@ fn measure(gpu: &Gpu, name: &str, flops: f64, dispatches: &[harness::Dispatch], 
         }
     }
     println!("{line}");
+    // Per-dispatch CPU time, to see which step of a sequence dominates.
+    if std::env::var_os("QEMESH_BENCH_BREAKDOWN").is_some() && dispatches.len() > 1 {
+        for (i, d) in dispatches.iter().enumerate() {
+            if let Some(cpu) = gpu.cpu_time(std::slice::from_ref(d), reps) {
+                println!("  step {i}: {:.2} ms CPU", cpu * 1e3);
+            }
+        }
+    }
 }
 
 /// Repetitions so that one timed batch of dispatches costs about 0.3 s at `guess` GFLOP/s.

@@ -40,10 +40,10 @@ override PAD: u32 = 1u;
 override WG: u32 = 64u;
 
 const CO_TILE: u32 = 8u;
-const Z_TILE: u32 = 4u;
+const Z_TILE: u32 = 8u;
 // Largest z window any (KSIZE <= 4, STRIDE <= 2, PAD <= 3) combination needs; the host
 // rejects combinations that do not fit.
-const WIN_MAX: u32 = 12u;
+const WIN_MAX: u32 = 20u;
 
 @group(0) @binding(0) var<uniform> params: Conv3dParams;
 
@@ -170,8 +170,8 @@ fn conv3d_forward(
     // vec4 units per tap row of the packed weight
     let w_tap_stride = params.c_out_padded / 4u;
 
-    var acc: array<vec4<f32>, 8>;
-    for (var i = 0u; i < 8u; i++) {
+    var acc: array<vec4<f32>, 2u * Z_TILE>;
+    for (var i = 0u; i < 2u * Z_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
     var win: array<f32, WIN_MAX>;
@@ -277,8 +277,8 @@ fn conv3d_backward_input(
     let taps = KSIZE * KSIZE * KSIZE;
     let w_tap_stride = params.c_in_padded / 4u;
 
-    var acc: array<vec4<f32>, 8>;
-    for (var i = 0u; i < 8u; i++) {
+    var acc: array<vec4<f32>, 2u * Z_TILE>;
+    for (var i = 0u; i < 2u * Z_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
     var win: array<f32, WIN_MAX>;
@@ -344,13 +344,17 @@ fn conv3d_backward_input(
 // Backward-weight, split-K: partial[split][co][ci][tap] (co up to c_out_padded)
 // = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] x[b, ci, o*S-P+tap].
 // bindings: 1 x, 2 gy packed channels-last (conv3d_pack_channels_last, padded to c_out_padded),
-// 3 partial [splits * c_out_padded * c_in * K^3]
-// one invocation per (split, co block, ci, kd, kh); each owns 8 co x KSIZE kw taps.
+// 3 partial [splits * c_out_padded * c_in * K^3]; here c_out_padded is c_out rounded up to BWW_CO.
+// one invocation per (split, 16-channel co block, ci, kd, kh).
 // ---------------------------------------------------------------------------
 
 @group(0) @binding(1) var<storage, read> bww_x: array<f32>;
 @group(0) @binding(2) var<storage, read> bww_gy: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> bww_partial: array<f32>;
+
+// Channel block of backward-weight: 16 output channels (four vec4 loads of the packed
+// gradient) x KSIZE kw taps per invocation, so each loaded x value feeds 16 FMAs.
+const BWW_CO: u32 = 16u;
 
 @compute @workgroup_size(WG)
 fn conv3d_backward_weight(
@@ -359,7 +363,7 @@ fn conv3d_backward_weight(
     @builtin(local_invocation_index) lid: u32,
 ) {
     let idx = flat_index(wid, nwg, lid);
-    let co_blocks = params.c_out_padded / CO_TILE;
+    let co_blocks = params.c_out_padded / BWW_CO;
     let per_split = co_blocks * params.c_in * KSIZE * KSIZE;
     if (idx >= params.splits * per_split) {
         return;
@@ -382,8 +386,8 @@ fn conv3d_backward_weight(
     let in_z = i32(params.in_z);
     let gy_stride = params.c_out_padded / 4u;
 
-    var acc: array<vec4<f32>, 8>;
-    for (var i = 0u; i < 8u; i++) {
+    var acc: array<vec4<f32>, 16>;
+    for (var i = 0u; i < 16u; i++) {
         acc[i] = vec4<f32>(0.0);
     }
 
@@ -397,17 +401,22 @@ fn conv3d_backward_weight(
             continue;
         }
         let x_row = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
-        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 2u;
+        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 4u;
         for (var oz = 0u; oz < params.out_z; oz++) {
-            let g0 = bww_gy[gy_row + oz * gy_stride];
-            let g1 = bww_gy[gy_row + oz * gy_stride + 1u];
+            let g = gy_row + oz * gy_stride;
+            let g0 = bww_gy[g];
+            let g1 = bww_gy[g + 1u];
+            let g2 = bww_gy[g + 2u];
+            let g3 = bww_gy[g + 3u];
             let iz0 = i32(oz * STRIDE) - i32(PAD);
             for (var kw = 0u; kw < KSIZE; kw++) {
                 let iz = iz0 + i32(kw);
                 let v = bww_x[x_row + u32(clamp(iz, 0, in_z - 1))];
-                let xv = select(0.0, v, iz >= 0 && iz < in_z);
-                acc[2u * kw] = fma(vec4<f32>(xv), g0, acc[2u * kw]);
-                acc[2u * kw + 1u] = fma(vec4<f32>(xv), g1, acc[2u * kw + 1u]);
+                let xv = vec4<f32>(select(0.0, v, iz >= 0 && iz < in_z));
+                acc[4u * kw] = fma(xv, g0, acc[4u * kw]);
+                acc[4u * kw + 1u] = fma(xv, g1, acc[4u * kw + 1u]);
+                acc[4u * kw + 2u] = fma(xv, g2, acc[4u * kw + 2u]);
+                acc[4u * kw + 3u] = fma(xv, g3, acc[4u * kw + 3u]);
             }
         }
     }
@@ -416,9 +425,9 @@ fn conv3d_backward_weight(
     let split_base = split * params.c_out_padded * params.c_in * taps;
     for (var kw = 0u; kw < KSIZE; kw++) {
         let tap = (kd * KSIZE + kh) * KSIZE + kw;
-        for (var c = 0u; c < CO_TILE; c++) {
-            let co = cb * CO_TILE + c;
-            let a = acc[2u * kw + c / 4u];
+        for (var c = 0u; c < BWW_CO; c++) {
+            let co = cb * BWW_CO + c;
+            let a = acc[4u * kw + c / 4u];
             bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
         }
     }

@@ -132,33 +132,49 @@ fn conv3d_entry_points_match_reference_and_are_adjoint() {
             }
         }
     }
-    // More than one channel block each way, and a z extent that is not a multiple of 4.
-    check_conv(
-        &gpu,
+    // More than one channel block each way, and z extents spanning several z blocks of
+    // the kernels (Z_TILE = 8) with a partial last block.
+    let extra = [
         Conv3dShape {
             batch: 1,
             c_in: 11,
             c_out: 17,
-            in_dims: [5, 4, 6],
+            in_dims: [5, 4, 11],
             kernel: 3,
             stride: 1,
             pad: 1,
         },
-        &mut rng,
-    );
-    check_conv(
-        &gpu,
         Conv3dShape {
             batch: 3,
             c_in: 9,
             c_out: 10,
-            in_dims: [6, 5, 7],
+            in_dims: [6, 5, 21],
             kernel: 3,
             stride: 2,
             pad: 1,
         },
-        &mut rng,
-    );
+        Conv3dShape {
+            batch: 1,
+            c_in: 2,
+            c_out: 19,
+            in_dims: [3, 3, 19],
+            kernel: 2,
+            stride: 1,
+            pad: 0,
+        },
+        Conv3dShape {
+            batch: 2,
+            c_in: 4,
+            c_out: 3,
+            in_dims: [4, 5, 18],
+            kernel: 4,
+            stride: 2,
+            pad: 1,
+        },
+    ];
+    for shape in extra {
+        check_conv(&gpu, shape, &mut rng);
+    }
     assert_eq!(n, 16);
 }
 

@@ -24,6 +24,12 @@ pub const WG: u32 = 64;
 const MAX_GROUPS_PER_DIM: u32 = 65535;
 /// Channel block of the conv3d GEMM-like entry points (CO_TILE in conv3d.wgsl).
 pub const CO_TILE: usize = 8;
+/// z positions per invocation of forward / backward-input (Z_TILE in conv3d.wgsl).
+pub const Z_TILE: usize = 8;
+/// Output-channel block of backward-weight (BWW_CO in conv3d.wgsl).
+pub const BWW_CO: usize = 16;
+/// Private z-window capacity (WIN_MAX in conv3d.wgsl).
+const WIN_MAX: usize = 20;
 
 pub struct Gpu {
     pub device: wgpu::Device,
@@ -365,11 +371,11 @@ pub fn round_up(n: usize, m: usize) -> usize {
 /// Largest z window (WIN_MAX in conv3d.wgsl) the forward and backward-input need.
 pub fn conv_window_problem(shape: &Conv3dShape) -> Option<String> {
     let (k, s, p) = (shape.kernel, shape.stride, shape.pad);
-    let forward = 3 * s + k;
+    let forward = (Z_TILE - 1) * s + k;
     let lo = (p + s * k + 1 - k) as isize / s as isize - k as isize;
-    let hi = ((3 + p) / s) as isize;
+    let hi = ((Z_TILE - 1 + p) / s) as isize;
     let backward = (hi - lo + 1) as usize;
-    if !(1..=4).contains(&k) || !(1..=2).contains(&s) || forward > 12 || backward > 12 {
+    if !(1..=4).contains(&k) || !(1..=2).contains(&s) || forward > WIN_MAX || backward > WIN_MAX {
         return Some(format!(
             "conv3d kernel {k} stride {s} pad {p} is outside the supported set"
         ));
@@ -428,7 +434,8 @@ pub fn conv3d_forward(
     );
     let o = shape.out_dims();
     // one invocation per (b, co block, ox, oy, z block of 4)
-    let inv = shape.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(4);
+    let inv =
+        shape.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
     let fwd = gpu.dispatch(
         gpu.pipeline(&gpu.conv3d, "conv3d_forward", &c),
         &[&params, x, &packed, bias, y],
@@ -458,7 +465,8 @@ pub fn conv3d_backward_input(
     );
     let i = shape.in_dims;
     // one invocation per (b, ci block, ix, iy, z block of 4)
-    let inv = shape.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(4);
+    let inv =
+        shape.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
     let bwi = gpu.dispatch(
         gpu.pipeline(&gpu.conv3d, "conv3d_backward_input", &c),
         &[&params, gy, &packed, gx],
@@ -495,6 +503,7 @@ pub fn conv3d_backward_weight(
     p.splits = splits as u32;
     p.rows_per_split = rows_per_split as u32;
     p.count = shape.weight_len() as u32;
+    p.c_out_padded = round_up(shape.c_out, BWW_CO) as u32;
     let params = gpu.uniform(&p);
     let o = shape.out_dims();
     let cop = p.c_out_padded as usize;
@@ -508,7 +517,7 @@ pub fn conv3d_backward_weight(
     let taps = shape.kernel.pow(3);
     let partial = gpu.zeros(splits * cop * shape.c_in * taps);
     // one invocation per (split, co block, ci, kd, kh)
-    let inv = splits * (cop / CO_TILE) * shape.c_in * shape.kernel * shape.kernel;
+    let inv = splits * (cop / BWW_CO) * shape.c_in * shape.kernel * shape.kernel;
     let bww = gpu.dispatch(
         gpu.pipeline(&gpu.conv3d, "conv3d_backward_weight", &c),
         &[&params, x, &packed, &partial],

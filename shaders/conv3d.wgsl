@@ -245,6 +245,17 @@ fn bwi_lo() -> i32 {
     return i32((PAD + STRIDE * KSIZE + 1u - KSIZE) / STRIDE) - i32(KSIZE);
 }
 
+// With STRIDE 2, which kd/kh taps hit depends on the parity of ix/iy; visiting all even
+// positions before all odd ones keeps neighbouring invocations (the SIMD lanes on a CPU)
+// on the same branch instead of executing both halves masked.
+fn parity_major(i: u32, n: u32) -> u32 {
+    if (STRIDE == 1u) {
+        return i;
+    }
+    let evens = (n + 1u) / 2u;
+    return select(2u * (i - evens) + 1u, 2u * i, i < evens);
+}
+
 @compute @workgroup_size(WG)
 fn conv3d_backward_input(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -260,9 +271,9 @@ fn conv3d_backward_input(
     var r = idx;
     let zb = r % z_blocks;
     r = r / z_blocks;
-    let iy = r % params.in_y;
+    let iy = parity_major(r % params.in_y, params.in_y);
     r = r / params.in_y;
-    let ix = r % params.in_x;
+    let ix = parity_major(r % params.in_x, params.in_x);
     r = r / params.in_x;
     let cb = r % ci_blocks;
     let b = r / ci_blocks;

@@ -8,15 +8,17 @@
 // known at pipeline creation every loop over taps unrolls and all window indices are
 // compile-time, which keeps the accumulators and windows in registers.
 //
-// Each invocation of the GEMM-like entry points owns CO_TILE (8) channels x Z_TILE (4)
-// consecutive z positions: 32 independent accumulators, and every loaded input value
-// feeds 8 FMAs (lavapipe is bound by storage loads, not arithmetic).
+// Each invocation of forward / backward-input owns CO_TILE (8) channels x Z_TILE (8)
+// consecutive z positions: 64 independent accumulators, and every loaded input value
+// feeds 8 FMAs (lavapipe is bound by storage loads, not arithmetic). Backward-weight
+// owns 16 channels x KSIZE taps.
 
 struct Conv3dParams {
     batch: u32,
     c_in: u32,
     c_out: u32,
-    // c_out rounded up to CO_TILE (forward / weight-grad) and c_in rounded up (input grad).
+    // c_out rounded up to CO_TILE (forward, its repack) or to BWW_CO (channels-last pack,
+    // backward-weight, its reduce); c_in_padded: c_in rounded up to CO_TILE (input grad).
     c_out_padded: u32,
     in_x: u32,
     in_y: u32,
@@ -41,8 +43,9 @@ override WG: u32 = 64u;
 
 const CO_TILE: u32 = 8u;
 const Z_TILE: u32 = 8u;
-// Largest z window any (KSIZE <= 4, STRIDE <= 2, PAD <= 3) combination needs; the host
-// rejects combinations that do not fit.
+// Capacity of the private z window: (Z_TILE - 1) * STRIDE + KSIZE for forward and the
+// gather window of backward-input must fit (KSIZE <= 4, STRIDE <= 2, small PAD); the host
+// rejects combinations that do not.
 const WIN_MAX: u32 = 20u;
 
 @group(0) @binding(0) var<uniform> params: Conv3dParams;
@@ -132,7 +135,7 @@ fn conv3d_pack_channels_last(
 // ---------------------------------------------------------------------------
 // Forward: y[b, co, o] = bias[co] + sum_{ci, tap} x[b, ci, o * STRIDE - PAD + tap] w[co, ci, tap]
 // bindings: 1 x, 2 packed weight (forward repack), 3 bias [c_out], 4 y
-// one invocation per (b, co block, ox, oy, z block)
+// one invocation per (b, 8-channel co block, ox, oy, block of Z_TILE z)
 // ---------------------------------------------------------------------------
 
 @group(0) @binding(1) var<storage, read> fwd_x: array<f32>;
@@ -233,7 +236,7 @@ fn conv3d_forward(
 // positions whose window covers it). Z_TILE is a multiple of STRIDE, so which taps hit
 // which of the 4 z positions is known at compile time.
 // bindings: 1 gy, 2 packed weight (backward-input repack), 3 gx
-// one invocation per (b, ci block, ix, iy, z block); c_in_padded sets the blocks.
+// one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z); c_in_padded sets the blocks.
 // ---------------------------------------------------------------------------
 
 @group(0) @binding(1) var<storage, read> bwi_gy: array<f32>;

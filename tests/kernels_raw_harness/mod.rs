@@ -433,7 +433,7 @@ pub fn conv3d_forward(
         groups_for(packed_len, WG),
     );
     let o = shape.out_dims();
-    // one invocation per (b, co block, ox, oy, z block of 4)
+    // one invocation per (b, co block of 8, ox, oy, z block of Z_TILE)
     let inv =
         shape.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
     let fwd = gpu.dispatch(
@@ -464,7 +464,7 @@ pub fn conv3d_backward_input(
         groups_for(packed_len, WG),
     );
     let i = shape.in_dims;
-    // one invocation per (b, ci block, ix, iy, z block of 4)
+    // one invocation per (b, ci block of 8, ix, iy, z block of Z_TILE)
     let inv =
         shape.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
     let bwi = gpu.dispatch(
@@ -585,6 +585,12 @@ pub struct MatmulParams {
     pub b_batch_stride: u32,
     pub c_batch_stride: u32,
     pub pad: u32,
+}
+
+/// The matmul variant per adapter type: the workgroup-memory tiles only pay off on real
+/// GPUs; on CPU adapters (lavapipe) the register-blocked `matmul` is 3-20x faster.
+pub fn matmul_prefers_tiled(device_type: wgpu::DeviceType) -> bool {
+    !matches!(device_type, wgpu::DeviceType::Cpu)
 }
 
 /// Batched matmul; `tiled` picks the workgroup-memory variant (real GPUs).

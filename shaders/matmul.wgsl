@@ -5,8 +5,8 @@
 //
 // Two variants, one source:
 // - `matmul` (CPUs / lavapipe): no workgroup memory, no barriers; each invocation keeps a
-//   4 x 8 block of C in registers (32 independent accumulators), so each loaded A value
-//   feeds 8 FMAs and each B value 4.
+//   8 x 8 block of C in registers (64 independent accumulators), so each loaded A or B
+//   value feeds 8 FMAs.
 // - `matmul_tiled` (discrete / integrated GPUs): 64 x 64 block of C per 256-invocation
 //   workgroup, K staged through workgroup memory in 16-deep slices, 4 x 4 per invocation.
 
@@ -48,10 +48,10 @@ fn load_b(b0: u32, kk: u32, col: u32) -> f32 {
     return mat_b[b0 + kk * params.n + col];
 }
 
-const RM: u32 = 4u;
+const RM: u32 = 8u;
 const RN: u32 = 8u;
 
-// one invocation per (batch, 4-row block, 8-column block), column blocks fastest
+// one invocation per (batch, 8-row block, 8-column block), column blocks fastest
 @compute @workgroup_size(WG)
 fn matmul(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -73,7 +73,7 @@ fn matmul(
     let b0 = bt * params.b_batch_stride;
 
     // Clamped rows/columns compute duplicates that are never stored: no branches inside.
-    var rows: array<u32, 4>;
+    var rows: array<u32, RM>;
     for (var i = 0u; i < RM; i++) {
         rows[i] = min(row0 + i, params.m - 1u);
     }
@@ -82,8 +82,8 @@ fn matmul(
         cols[j] = min(col0 + j, params.n - 1u);
     }
 
-    var acc0: array<vec4<f32>, 4>;
-    var acc1: array<vec4<f32>, 4>;
+    var acc0: array<vec4<f32>, RM>;
+    var acc1: array<vec4<f32>, RM>;
     for (var i = 0u; i < RM; i++) {
         acc0[i] = vec4<f32>(0.0);
         acc1[i] = vec4<f32>(0.0);

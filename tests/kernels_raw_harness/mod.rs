@@ -639,10 +639,10 @@ pub fn matmul(
             ],
         )
     } else {
-        // one invocation per (batch, 4-row block, 8-column block)
+        // one invocation per (batch, 8-row block, 8-column block)
         (
             "matmul",
-            groups_for(shape.batch * shape.m.div_ceil(4) * shape.n.div_ceil(8), WG),
+            groups_for(shape.batch * shape.m.div_ceil(8) * shape.n.div_ceil(8), WG),
         )
     };
     vec![gpu.dispatch(

@@ -2,11 +2,7 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(
-    name = "qemesh",
-    version,
-    about = "Watertight 3D mesh generation with PoNQ (QEMesh)"
-)]
+#[command(name = "qemesh", version, about = "Watertight 3D mesh generation with PoNQ (QEMesh)")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

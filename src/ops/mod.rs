@@ -2,6 +2,7 @@
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod elementwise;
 pub mod reduce;
+pub mod reference;
 pub mod shape;
 
 pub use elementwise::{add, div, mul, sub};

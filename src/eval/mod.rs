@@ -1,1 +1,17 @@
 //! Evaluation: point clouds, CD / EMD / LFD distances, MMD / COV / 1-NNA / JSD, mesh-quality rates, reports.
+//!
+//! The protocol follows ../shared/design/metrics.md (the PointFlow lineage):
+//! - [`shapes`]: load a folder of meshes (sampled, normalized, cached) or point clouds.
+//! - [`distance`] / [`assignment`]: CPU Chamfer, approxmatch EMD and exact EMD.
+//! - [`matrix`]: multi-threaded pairwise matrices behind a CPU/GPU backend switch.
+//! - [`lfd`]: the light field descriptor (silhouette features and the rotation-min distance).
+//! - [`metrics`]: MMD, COV, 1-NNA, JSD; [`report`]: the paper-style table and the JSON.
+pub mod assignment;
+pub mod distance;
+pub mod lfd;
+pub mod matrix;
+pub mod metrics;
+pub mod npy;
+pub mod ply_points;
+pub mod report;
+pub mod shapes;

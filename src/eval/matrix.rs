@@ -1,0 +1,148 @@
+//! Pairwise distance matrices between two sets of shapes, multi-threaded over pairs.
+//! The backend is one switch so that the GPU kernels slot in without touching the metrics.
+use super::distance::{approx_emd_with, chamfer, exact_emd, ApproxScratch, Cloud};
+use crate::{Error, Result};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// Row-major distance matrix, `rows` × `cols`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DistMatrix {
+    pub rows: usize,
+    pub cols: usize,
+    pub data: Vec<f64>,
+}
+
+impl DistMatrix {
+    pub fn new(rows: usize, cols: usize, data: Vec<f64>) -> Self {
+        assert_eq!(data.len(), rows * cols);
+        DistMatrix { rows, cols, data }
+    }
+    pub fn get(&self, r: usize, c: usize) -> f64 {
+        self.data[r * self.cols + c]
+    }
+    pub fn transpose(&self) -> DistMatrix {
+        let mut data = vec![0.0; self.data.len()];
+        for r in 0..self.rows {
+            for c in 0..self.cols {
+                data[c * self.rows + r] = self.get(r, c);
+            }
+        }
+        DistMatrix::new(self.cols, self.rows, data)
+    }
+}
+
+/// Which point-cloud distance a matrix holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PointDistance {
+    Chamfer,
+    /// approxmatch EMD (Fan et al.), the field's reported number.
+    ApproxEmd,
+    /// Exact EMD by assignment (slow, O(n³) per pair).
+    ExactEmd,
+}
+
+/// Where the distance matrices are computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DistanceBackend {
+    /// Multi-threaded CPU reference implementations.
+    Cpu,
+    /// WGSL kernels on the wgpu device.
+    Gpu,
+}
+
+/// Number of worker threads for CPU matrices (all cores the OS gives us).
+pub fn worker_count() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+/// Fill an `a.len()` × `b.len()` matrix with `dist(a[i], b[j], scratch)`, spreading pairs over
+/// threads (each with its own scratch). `symmetric` (a and b the same set) computes only
+/// i < j, mirrors it and puts 0 on the diagonal. `progress` is told of each finished pair.
+pub fn pairwise<T: Sync, S>(
+    a: &[T],
+    b: &[T],
+    symmetric: bool,
+    make_scratch: impl Fn() -> S + Sync,
+    dist: impl Fn(&T, &T, &mut S) -> Result<f64> + Sync,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
+    let (n, m) = (a.len(), b.len());
+    if symmetric && n != m {
+        return Err(Error::input("a symmetric distance matrix needs one set"));
+    }
+    let pairs: Vec<(u32, u32)> = if symmetric {
+        (0..n).flat_map(|i| (i + 1..n).map(move |j| (i as u32, j as u32))).collect()
+    } else {
+        (0..n).flat_map(|i| (0..m).map(move |j| (i as u32, j as u32))).collect()
+    };
+    let next = AtomicUsize::new(0);
+    let first_error: Mutex<Option<Error>> = Mutex::new(None);
+    let results: Mutex<Vec<(usize, f64)>> = Mutex::new(Vec::with_capacity(pairs.len()));
+    std::thread::scope(|scope| {
+        for _ in 0..worker_count().min(pairs.len().max(1)) {
+            scope.spawn(|| {
+                let mut scratch = make_scratch();
+                let mut local = Vec::new();
+                loop {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    if k >= pairs.len() || first_error.lock().unwrap().is_some() {
+                        break;
+                    }
+                    let (i, j) = pairs[k];
+                    match dist(&a[i as usize], &b[j as usize], &mut scratch) {
+                        Ok(d) => local.push((k, d)),
+                        Err(e) => {
+                            first_error.lock().unwrap().get_or_insert(e);
+                            break;
+                        }
+                    }
+                    progress(1);
+                }
+                results.lock().unwrap().extend(local);
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().unwrap() {
+        return Err(e);
+    }
+    let mut data = vec![0.0; n * m];
+    for (k, d) in results.into_inner().unwrap() {
+        let (i, j) = (pairs[k].0 as usize, pairs[k].1 as usize);
+        data[i * m + j] = d;
+        if symmetric {
+            data[j * m + i] = d;
+        }
+    }
+    Ok(DistMatrix::new(n, m, data))
+}
+
+/// Pairs a matrix needs (for progress bars).
+pub fn pair_count(n: usize, m: usize, symmetric: bool) -> u64 {
+    if symmetric {
+        (n * n.saturating_sub(1) / 2) as u64
+    } else {
+        (n * m) as u64
+    }
+}
+
+/// A point-cloud distance matrix on the chosen backend.
+pub fn cloud_matrix(
+    a: &[Cloud],
+    b: &[Cloud],
+    symmetric: bool,
+    kind: PointDistance,
+    backend: DistanceBackend,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
+    match backend {
+        DistanceBackend::Cpu => match kind {
+            PointDistance::Chamfer => pairwise(a, b, symmetric, || (), |x, y, _| Ok(chamfer(x, y)), progress),
+            PointDistance::ApproxEmd => pairwise(a, b, symmetric, ApproxScratch::default, |x, y, s| approx_emd_with(x, y, s), progress),
+            PointDistance::ExactEmd => pairwise(a, b, symmetric, || (), |x, y, _| exact_emd(x, y), progress),
+        },
+        DistanceBackend::Gpu => Err(Error::gpu(
+            "the GPU Chamfer/EMD kernels are not part of this build; use the CPU backend",
+        )),
+    }
+}

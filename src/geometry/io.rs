@@ -1,0 +1,523 @@
+//! Mesh files: OBJ (read with tobj, written as text) and PLY (ASCII and binary little
+//! endian read; binary little endian written).
+//!
+//! Import rules, the same for both formats:
+//! - every object / group of an OBJ is kept and merged into one mesh (a ShapeNet model is
+//!   a union of parts); [`load_obj_parts`] keeps them apart;
+//! - polygons are fan-triangulated;
+//! - material libraries are never opened (a missing or broken .mtl cannot fail a load);
+//! - vertices with bit-identical positions are welded (after -0.0 -> +0.0), so parts that
+//!   share a vertex share its index;
+//! - faces that repeat a vertex after welding or have exactly zero area are dropped; a file
+//!   left with no face is an error, as are non-finite coordinates, out-of-range indices,
+//!   empty files and non-UTF-8 text. Every error names the file and the problem.
+use super::Mesh;
+use crate::{Error, Result};
+use glam::DVec3;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Load an OBJ or PLY mesh (by extension, case-insensitive; anything else is read as OBJ).
+pub fn load_mesh(path: &Path) -> Result<Mesh> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let mesh = if has_extension(path, "ply") {
+        parse_ply(&bytes).map_err(|e| e.in_file(path))?
+    } else {
+        let parts = parse_obj_parts(&bytes).map_err(|e| e.in_file(path))?;
+        let mut all = Mesh::default();
+        for p in &parts {
+            all.append(p);
+        }
+        all
+    };
+    clean(mesh).map_err(|e| e.in_file(path))
+}
+
+/// Load an OBJ keeping each object / group (tobj model) as its own mesh, each welded and
+/// cleaned like [`load_mesh`]; parts whose faces are all degenerate are dropped (an error
+/// only if every part is).
+pub fn load_obj_parts(path: &Path) -> Result<Vec<Mesh>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let parts = parse_obj_parts(&bytes).map_err(|e| e.in_file(path))?;
+    let mut out = Vec::new();
+    let mut last_err = None;
+    for p in parts {
+        match clean(p) {
+            Ok(m) => out.push(m),
+            Err(e) => last_err = Some(e),
+        }
+    }
+    if out.is_empty() {
+        return Err(last_err
+            .unwrap_or_else(|| Error::input("no faces"))
+            .in_file(path));
+    }
+    Ok(out)
+}
+
+/// Save a mesh as OBJ (`.obj`) or binary little-endian PLY (`.ply`), atomically.
+pub fn save_mesh(path: &Path, mesh: &Mesh) -> Result<()> {
+    mesh.validate().map_err(|e| e.in_file(path))?;
+    let bytes = if has_extension(path, "ply") {
+        ply_bytes(mesh)
+    } else if has_extension(path, "obj") {
+        obj_bytes(mesh).into_bytes()
+    } else {
+        return Err(Error::config(format!(
+            "{}: unknown mesh extension (use .obj or .ply)",
+            path.display()
+        )));
+    };
+    crate::error::write_atomic(path, &bytes)
+}
+
+fn has_extension(path: &Path, ext: &str) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(ext))
+}
+
+/// OBJ text: `v x y z` lines (shortest round-trip formatting, so f64 values survive), `vn`
+/// lines when the mesh has normals, 1-based `f` lines.
+pub fn obj_bytes(mesh: &Mesh) -> String {
+    use std::fmt::Write;
+    let mut s = String::with_capacity(mesh.positions.len() * 40 + mesh.triangles.len() * 24);
+    s.push_str("# written by qemesh\n");
+    for p in &mesh.positions {
+        let _ = writeln!(s, "v {} {} {}", p.x, p.y, p.z);
+    }
+    if let Some(normals) = &mesh.normals {
+        for n in normals {
+            let _ = writeln!(s, "vn {} {} {}", n.x, n.y, n.z);
+        }
+        for t in &mesh.triangles {
+            let _ = writeln!(
+                s,
+                "f {0}//{0} {1}//{1} {2}//{2}",
+                t[0] + 1,
+                t[1] + 1,
+                t[2] + 1
+            );
+        }
+    } else {
+        for t in &mesh.triangles {
+            let _ = writeln!(s, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
+        }
+    }
+    s
+}
+
+fn ply_bytes(mesh: &Mesh) -> Vec<u8> {
+    let mut header =
+        String::from("ply\nformat binary_little_endian 1.0\ncomment written by qemesh\n");
+    header.push_str(&format!("element vertex {}\n", mesh.positions.len()));
+    header.push_str("property double x\nproperty double y\nproperty double z\n");
+    if mesh.normals.is_some() {
+        header.push_str("property double nx\nproperty double ny\nproperty double nz\n");
+    }
+    header.push_str(&format!(
+        "element face {}\nproperty list uchar uint vertex_indices\nend_header\n",
+        mesh.triangles.len()
+    ));
+    let mut out = header.into_bytes();
+    for (i, p) in mesh.positions.iter().enumerate() {
+        for c in p.to_array() {
+            out.extend_from_slice(&c.to_le_bytes());
+        }
+        if let Some(normals) = &mesh.normals {
+            for c in normals[i].to_array() {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+    }
+    for t in &mesh.triangles {
+        out.push(3);
+        for &v in t {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Parse OBJ bytes into one raw (unwelded, unvalidated) mesh per tobj model.
+fn parse_obj_parts(bytes: &[u8]) -> Result<Vec<Mesh>> {
+    if bytes.iter().all(|b| b.is_ascii_whitespace()) {
+        return Err(Error::input("empty file"));
+    }
+    if let Err(e) = std::str::from_utf8(bytes) {
+        return Err(Error::input(format!(
+            "not a text OBJ file: invalid UTF-8 at byte {}",
+            e.valid_up_to()
+        )));
+    }
+    if bytes.contains(&0) {
+        return Err(Error::input("not a text OBJ file: contains NUL bytes"));
+    }
+    let opts = tobj::LoadOptions {
+        triangulate: true,
+        single_index: false,
+        ignore_points: true,
+        ignore_lines: true,
+        ..Default::default()
+    };
+    let mut reader = std::io::BufReader::new(bytes);
+    // Materials are irrelevant to geometry; never touching the file system for them is
+    // what makes missing or broken .mtl files harmless.
+    let loaded = tobj::load_obj_buf(&mut reader, &opts, |_| Err(tobj::LoadError::OpenFileFailed));
+    let (models, _materials) = loaded.map_err(|e| Error::input(format!("OBJ parse error: {e}")))?;
+    let mut parts = Vec::with_capacity(models.len());
+    for model in models {
+        let m = &model.mesh;
+        if m.positions.len() % 3 != 0 || m.indices.len() % 3 != 0 {
+            return Err(Error::input(format!(
+                "object '{}': malformed vertex or face arrays",
+                model.name
+            )));
+        }
+        let positions: Vec<DVec3> = m
+            .positions
+            .chunks_exact(3)
+            .map(|c| DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64))
+            .collect();
+        let triangles: Vec<[u32; 3]> = m
+            .indices
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
+        parts.push(Mesh::new(positions, triangles));
+    }
+    if parts.iter().all(|p| p.triangles.is_empty()) {
+        return Err(Error::input("no faces"));
+    }
+    Ok(parts)
+}
+
+/// Validate, weld exact duplicates, drop degenerate faces and unused vertices.
+fn clean(mut mesh: Mesh) -> Result<Mesh> {
+    if mesh.triangles.is_empty() {
+        return Err(Error::input("no faces"));
+    }
+    mesh.normals = None;
+    mesh.validate()?;
+    let mut index_of: HashMap<[u64; 3], u32> = HashMap::with_capacity(mesh.positions.len());
+    let mut positions = Vec::with_capacity(mesh.positions.len());
+    let remap: Vec<u32> = mesh
+        .positions
+        .iter()
+        .map(|p| {
+            let key = (*p + DVec3::ZERO).to_array().map(f64::to_bits); // -0.0 + 0.0 = +0.0
+            *index_of.entry(key).or_insert_with(|| {
+                positions.push(*p);
+                (positions.len() - 1) as u32
+            })
+        })
+        .collect();
+    let total = mesh.triangles.len();
+    let triangles: Vec<[u32; 3]> = mesh
+        .triangles
+        .iter()
+        .map(|t| t.map(|v| remap[v as usize]))
+        .filter(|&[a, b, c]| {
+            if a == b || b == c || a == c {
+                return false;
+            }
+            let (pa, pb, pc) = (
+                positions[a as usize],
+                positions[b as usize],
+                positions[c as usize],
+            );
+            (pb - pa).cross(pc - pa) != DVec3::ZERO
+        })
+        .collect();
+    if triangles.is_empty() {
+        return Err(Error::input(format!(
+            "all {total} faces are degenerate (repeated vertices or zero area)"
+        )));
+    }
+    let mut out = Mesh::new(positions, triangles);
+    out.remove_unused_vertices();
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------
+// PLY
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Scalar {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Scalar {
+    fn parse(name: &str) -> Option<Scalar> {
+        Some(match name {
+            "char" | "int8" => Scalar::I8,
+            "uchar" | "uint8" => Scalar::U8,
+            "short" | "int16" => Scalar::I16,
+            "ushort" | "uint16" => Scalar::U16,
+            "int" | "int32" => Scalar::I32,
+            "uint" | "uint32" => Scalar::U32,
+            "float" | "float32" => Scalar::F32,
+            "double" | "float64" => Scalar::F64,
+            _ => return None,
+        })
+    }
+    fn size(self) -> usize {
+        match self {
+            Scalar::I8 | Scalar::U8 => 1,
+            Scalar::I16 | Scalar::U16 => 2,
+            Scalar::I32 | Scalar::U32 | Scalar::F32 => 4,
+            Scalar::F64 => 8,
+        }
+    }
+    fn read_le(self, b: &[u8]) -> f64 {
+        match self {
+            Scalar::I8 => b[0] as i8 as f64,
+            Scalar::U8 => b[0] as f64,
+            Scalar::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
+            Scalar::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
+            Scalar::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::F64 => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]),
+        }
+    }
+}
+
+#[derive(Debug)]
+enum Property {
+    Scalar {
+        name: String,
+        ty: Scalar,
+    },
+    List {
+        name: String,
+        count: Scalar,
+        item: Scalar,
+    },
+}
+
+#[derive(Debug)]
+struct Element {
+    name: String,
+    count: usize,
+    props: Vec<Property>,
+}
+
+/// A reader over the PLY body that yields scalars, either from whitespace-separated ASCII
+/// tokens or from little-endian binary.
+enum Body<'a> {
+    Ascii(std::str::SplitAsciiWhitespace<'a>),
+    Binary { data: &'a [u8], pos: usize },
+}
+
+impl Body<'_> {
+    fn next(&mut self, ty: Scalar) -> Result<f64> {
+        match self {
+            Body::Ascii(tokens) => {
+                let tok = tokens
+                    .next()
+                    .ok_or_else(|| Error::input("PLY body ends early"))?;
+                tok.parse::<f64>()
+                    .map_err(|_| Error::input(format!("PLY body: '{tok}' is not a number")))
+            }
+            Body::Binary { data, pos } => {
+                let end = *pos + ty.size();
+                if end > data.len() {
+                    return Err(Error::input("PLY body ends early"));
+                }
+                let v = ty.read_le(&data[*pos..end]);
+                *pos = end;
+                Ok(v)
+            }
+        }
+    }
+}
+
+fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
+    if bytes.iter().all(|b| b.is_ascii_whitespace()) {
+        return Err(Error::input("empty file"));
+    }
+    const END: &[u8] = b"end_header";
+    let header_end = bytes
+        .windows(END.len())
+        .position(|w| w == END)
+        .ok_or_else(|| Error::input("PLY: no end_header line"))?;
+    let mut body_start = header_end + END.len();
+    // the header line ends with \n or \r\n
+    while body_start < bytes.len() && bytes[body_start] != b'\n' {
+        body_start += 1;
+    }
+    body_start = (body_start + 1).min(bytes.len());
+    let header = std::str::from_utf8(&bytes[..header_end])
+        .map_err(|_| Error::input("PLY header is not text"))?;
+    let mut lines = header.lines().map(str::trim);
+    if lines.next() != Some("ply") {
+        return Err(Error::input("not a PLY file (first line is not 'ply')"));
+    }
+    let mut format = None;
+    let mut elements: Vec<Element> = Vec::new();
+    for line in lines {
+        let words: Vec<&str> = line.split_ascii_whitespace().collect();
+        match words.as_slice() {
+            [] | ["comment", ..] | ["obj_info", ..] => {}
+            ["format", f, _version] => format = Some(f.to_string()),
+            ["element", name, count] => {
+                let count = count
+                    .parse()
+                    .map_err(|_| Error::input(format!("PLY: bad element count '{count}'")))?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                });
+            }
+            ["property", "list", count, item, name] => {
+                let (Some(count), Some(item)) = (Scalar::parse(count), Scalar::parse(item)) else {
+                    return Err(Error::input(format!("PLY: unknown list types in '{line}'")));
+                };
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| Error::input("PLY: property before any element"))?;
+                el.props.push(Property::List {
+                    name: name.to_string(),
+                    count,
+                    item,
+                });
+            }
+            ["property", ty, name] => {
+                let ty = Scalar::parse(ty)
+                    .ok_or_else(|| Error::input(format!("PLY: unknown type in '{line}'")))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| Error::input("PLY: property before any element"))?;
+                el.props.push(Property::Scalar {
+                    name: name.to_string(),
+                    ty,
+                });
+            }
+            _ => {
+                return Err(Error::input(format!(
+                    "PLY: unexpected header line '{line}'"
+                )))
+            }
+        }
+    }
+    let data = &bytes[body_start..];
+    let mut body = match format.as_deref() {
+        Some("ascii") => Body::Ascii(
+            std::str::from_utf8(data)
+                .map_err(|_| Error::input("PLY ascii body is not text"))?
+                .split_ascii_whitespace(),
+        ),
+        Some("binary_little_endian") => Body::Binary { data, pos: 0 },
+        Some(other) => {
+            return Err(Error::input(format!(
+                "PLY format '{other}' is not supported"
+            )))
+        }
+        None => return Err(Error::input("PLY: no format line")),
+    };
+    // A count larger than the file could hold is a corrupt header: refuse before allocating.
+    let limit = bytes.len();
+    let mut positions = Vec::new();
+    let mut triangles = Vec::new();
+    for el in &elements {
+        if el.count > limit {
+            return Err(Error::input(format!(
+                "PLY: element '{}' claims {} entries",
+                el.name, el.count
+            )));
+        }
+        let is_vertex = el.name == "vertex";
+        let is_face = el.name == "face";
+        let xyz: Vec<Option<usize>> = ["x", "y", "z"]
+            .iter()
+            .map(|axis| {
+                el.props
+                    .iter()
+                    .position(|p| matches!(p, Property::Scalar { name, .. } if name == axis))
+            })
+            .collect();
+        if is_vertex && xyz.iter().any(Option::is_none) {
+            return Err(Error::input("PLY: vertex element lacks x, y or z"));
+        }
+        for _ in 0..el.count {
+            let mut p = [0.0; 3];
+            for (pi, prop) in el.props.iter().enumerate() {
+                match prop {
+                    Property::Scalar { ty, .. } => {
+                        let v = body.next(*ty)?;
+                        if let Some(axis) = xyz.iter().position(|&a| a == Some(pi)) {
+                            p[axis] = v;
+                        }
+                    }
+                    Property::List { name, count, item } => {
+                        let n = body.next(*count)?;
+                        if !(0.0..=1024.0).contains(&n) || n.fract() != 0.0 {
+                            return Err(Error::input(format!("PLY: bad list length {n}")));
+                        }
+                        let mut idx = Vec::with_capacity(n as usize);
+                        for _ in 0..n as usize {
+                            let v = body.next(*item)?;
+                            if !(0.0..=u32::MAX as f64).contains(&v) || v.fract() != 0.0 {
+                                return Err(Error::input(format!("PLY: bad vertex index {v}")));
+                            }
+                            idx.push(v as u32);
+                        }
+                        if is_face && (name == "vertex_indices" || name == "vertex_index") {
+                            for i in 1..idx.len().saturating_sub(1) {
+                                triangles.push([idx[0], idx[i], idx[i + 1]]);
+                            }
+                        }
+                    }
+                }
+            }
+            if is_vertex {
+                positions.push(DVec3::from_array(p));
+            }
+        }
+    }
+    if triangles.is_empty() {
+        return Err(Error::input("no faces"));
+    }
+    Ok(Mesh::new(positions, triangles))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ply_round_trip_and_ascii() {
+        let m = Mesh::new(
+            vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z],
+            vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+        );
+        let back = parse_ply(&ply_bytes(&m)).unwrap();
+        assert_eq!(clean(back).unwrap(), m);
+        let ascii = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n\
+                     element face 1\nproperty list uchar int vertex_indices\nend_header\n\
+                     0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+        let q = clean(parse_ply(ascii.as_bytes()).unwrap()).unwrap();
+        assert_eq!(q.triangles, vec![[0, 1, 2], [0, 2, 3]]);
+    }
+
+    #[test]
+    fn obj_groups_are_merged_and_welded() {
+        let obj = "mtllib missing.mtl\no a\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\no b\nv 0 0 0\nv 1 0 0\nv 0 0 1\nf 4 5 6\n";
+        let parts = parse_obj_parts(obj.as_bytes()).unwrap();
+        assert_eq!(parts.len(), 2);
+        let mut all = Mesh::default();
+        parts.iter().for_each(|p| all.append(p));
+        let m = clean(all).unwrap();
+        assert_eq!(m.num_vertices(), 4);
+        assert_eq!(m.num_triangles(), 2);
+    }
+}

@@ -1,17 +1,39 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod synth;
+
 #[derive(Parser, Debug)]
-#[command(name = "qemesh", version, about = "Watertight 3D mesh generation with PoNQ (QEMesh)")]
+#[command(
+    name = "qemesh",
+    version,
+    about = "Watertight 3D mesh generation with PoNQ (QEMesh)"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
 }
 
 #[derive(Subcommand, Debug)]
-pub enum Command {}
+pub enum Command {
+    /// Dataset tools: procedural shapes, merging sharded manifests.
+    Data {
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum DataCommand {
+    /// Write procedural shapes of one category as OBJ files.
+    Synth(synth::SynthArgs),
+}
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> crate::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Data { command } => match command {
+            DataCommand::Synth(args) => synth::run(args),
+        },
+    }
 }

@@ -11,6 +11,7 @@ pub mod grid;
 pub mod io;
 pub mod mesh;
 pub mod normalize;
+pub mod primitives;
 pub mod rng;
 pub mod sample;
 

@@ -39,11 +39,19 @@ impl Grid {
     }
     pub fn corner_pos(&self, i: usize, j: usize, k: usize) -> DVec3 {
         let h = self.h();
-        DVec3::new(-1.0 + i as f64 * h, -1.0 + j as f64 * h, -1.0 + k as f64 * h)
+        DVec3::new(
+            -1.0 + i as f64 * h,
+            -1.0 + j as f64 * h,
+            -1.0 + k as f64 * h,
+        )
     }
     pub fn cell_center(&self, i: usize, j: usize, k: usize) -> DVec3 {
         let h = self.h();
-        DVec3::new(-1.0 + (i as f64 + 0.5) * h, -1.0 + (j as f64 + 0.5) * h, -1.0 + (k as f64 + 0.5) * h)
+        DVec3::new(
+            -1.0 + (i as f64 + 0.5) * h,
+            -1.0 + (j as f64 + 0.5) * h,
+            -1.0 + (k as f64 + 0.5) * h,
+        )
     }
     /// The cell containing `p`, clamped to the grid (points on the far border belong to the
     /// last cell). Returns None for non-finite points.

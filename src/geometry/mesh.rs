@@ -14,7 +14,11 @@ pub struct Mesh {
 
 impl Mesh {
     pub fn new(positions: Vec<DVec3>, triangles: Vec<[u32; 3]>) -> Self {
-        Mesh { positions, triangles, normals: None }
+        Mesh {
+            positions,
+            triangles,
+            normals: None,
+        }
     }
 
     pub fn num_vertices(&self) -> usize {
@@ -26,7 +30,11 @@ impl Mesh {
 
     pub fn triangle(&self, t: usize) -> [DVec3; 3] {
         let [a, b, c] = self.triangles[t];
-        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
+        [
+            self.positions[a as usize],
+            self.positions[b as usize],
+            self.positions[c as usize],
+        ]
     }
 
     /// Unnormalized face normal (length = 2 x area).
@@ -48,7 +56,11 @@ impl Mesh {
         self.triangles
             .iter()
             .map(|&[a, b, c]| {
-                let (a, b, c) = (self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]);
+                let (a, b, c) = (
+                    self.positions[a as usize],
+                    self.positions[b as usize],
+                    self.positions[c as usize],
+                );
                 a.dot(b.cross(c)) / 6.0
             })
             .sum()
@@ -57,7 +69,11 @@ impl Mesh {
     /// Axis-aligned bounding box (min, max); None for a mesh with no vertices.
     pub fn bounds(&self) -> Option<(DVec3, DVec3)> {
         let first = *self.positions.first()?;
-        Some(self.positions.iter().fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))))
+        Some(
+            self.positions
+                .iter()
+                .fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))),
+        )
     }
 
     /// Check the invariants every consumer relies on: at least one face, finite
@@ -67,10 +83,17 @@ impl Mesh {
             return Err(Error::input("mesh has no faces"));
         }
         if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
-            return Err(Error::input(format!("vertex {i} has a non-finite coordinate {:?}", self.positions[i])));
+            return Err(Error::input(format!(
+                "vertex {i} has a non-finite coordinate {:?}",
+                self.positions[i]
+            )));
         }
         let n = self.positions.len() as u32;
-        if let Some(t) = self.triangles.iter().position(|tri| tri.iter().any(|&v| v >= n)) {
+        if let Some(t) = self
+            .triangles
+            .iter()
+            .position(|tri| tri.iter().any(|&v| v >= n))
+        {
             return Err(Error::input(format!(
                 "face {t} references vertex {:?} but the mesh has {n} vertices",
                 self.triangles[t]
@@ -127,7 +150,12 @@ impl Mesh {
     pub fn append(&mut self, other: &Mesh) {
         let off = self.positions.len() as u32;
         self.positions.extend_from_slice(&other.positions);
-        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + off, t[1] + off, t[2] + off]));
+        self.triangles.extend(
+            other
+                .triangles
+                .iter()
+                .map(|t| [t[0] + off, t[1] + off, t[2] + off]),
+        );
         self.normals = None;
     }
 }
@@ -148,7 +176,11 @@ mod tests {
         assert!(m.validate().is_ok());
         let mut bad = m.clone();
         bad.positions[1].x = f64::NAN;
-        assert!(bad.validate().unwrap_err().to_string().contains("non-finite"));
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
         let mut bad = m.clone();
         bad.triangles[0][0] = 9;
         assert!(bad.validate().is_err());

@@ -7,6 +7,7 @@
 //!   [-1 + i h, -1 + (i + 1) h] on x (i), y (j), z (k). See [`grid::Grid`].
 //! - Every grid tensor is stored in [x][y][z] order with z fastest:
 //!   flat index = (i * ny + j) * nz + k.
+pub mod bvh;
 pub mod grid;
 pub mod io;
 pub mod mesh;
@@ -14,6 +15,8 @@ pub mod normalize;
 pub mod primitives;
 pub mod rng;
 pub mod sample;
+pub mod sdf;
+pub mod winding;
 
 pub use grid::Grid;
 pub use mesh::Mesh;

@@ -15,7 +15,10 @@ pub struct Normalization {
 
 impl Normalization {
     pub fn identity() -> Self {
-        Normalization { center: [0.0; 3], scale: 1.0 }
+        Normalization {
+            center: [0.0; 3],
+            scale: 1.0,
+        }
     }
 
     /// The normalization that maps the mesh's bounding box into [-margin, margin]^3.
@@ -24,8 +27,15 @@ impl Normalization {
         let (lo, hi) = mesh.bounds().unwrap_or((DVec3::ZERO, DVec3::ZERO));
         let center = (lo + hi) * 0.5;
         let extent = (hi - lo).max_element();
-        let scale = if extent > 0.0 && extent.is_finite() { 2.0 * margin / extent } else { 1.0 };
-        Normalization { center: center.to_array(), scale }
+        let scale = if extent > 0.0 && extent.is_finite() {
+            2.0 * margin / extent
+        } else {
+            1.0
+        };
+        Normalization {
+            center: center.to_array(),
+            scale,
+        }
     }
 
     pub fn apply(&self, p: DVec3) -> DVec3 {
@@ -57,7 +67,14 @@ mod tests {
     use super::*;
     #[test]
     fn longest_side_maps_to_two_margin_and_inverts() {
-        let mut m = Mesh::new(vec![DVec3::new(1.0, 2.0, 3.0), DVec3::new(5.0, 3.0, 4.0), DVec3::new(2.0, 2.5, 3.5)], vec![[0, 1, 2]]);
+        let mut m = Mesh::new(
+            vec![
+                DVec3::new(1.0, 2.0, 3.0),
+                DVec3::new(5.0, 3.0, 4.0),
+                DVec3::new(2.0, 2.5, 3.5),
+            ],
+            vec![[0, 1, 2]],
+        );
         let orig = m.clone();
         let n = normalize_mesh(&mut m, 0.9);
         let (lo, hi) = m.bounds().unwrap();

@@ -51,7 +51,14 @@ mod tests {
     fn samples_follow_area_and_are_seeded() {
         // two unit-height triangles, the second with 3x the area
         let m = Mesh::new(
-            vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::new(10.0, 0.0, 0.0), DVec3::new(13.0, 0.0, 0.0), DVec3::new(10.0, 1.0, 0.0)],
+            vec![
+                DVec3::ZERO,
+                DVec3::X,
+                DVec3::Y,
+                DVec3::new(10.0, 0.0, 0.0),
+                DVec3::new(13.0, 0.0, 0.0),
+                DVec3::new(10.0, 1.0, 0.0),
+            ],
             vec![[0, 1, 2], [3, 4, 5]],
         );
         let s = sample_surface(&m, 4000, &mut Rng::new(1));

@@ -2,6 +2,9 @@
 //! manifold repair, mesh checks. CPU only; depends only on `geometry`.
 use glam::DVec3;
 
+pub mod fit;
+pub mod qem;
+
 /// A PoNQ on a grid of `grid_n`^3 cells over [-1, 1]^3 (see `geometry::grid` for the cell
 /// convention): exactly `k` points per active cell, stored cell-major, so point `c * k + j`
 /// is the j-th point of the active cell `cells[c]`.

@@ -3,6 +3,7 @@
 use glam::DVec3;
 
 pub mod fit;
+pub mod predicates;
 pub mod qem;
 
 /// A PoNQ on a grid of `grid_n`^3 cells over [-1, 1]^3 (see `geometry::grid` for the cell

@@ -1,0 +1,385 @@
+//! Incremental 3D Delaunay tetrahedralization (Bowyer–Watson) with exact predicates.
+//!
+//! - Points are inserted in a BRIO order (random rounds of doubling size, each round
+//!   sorted along a Morton curve), located by a visibility walk from the last created
+//!   tet.
+//! - The convex hull is closed by "ghost" tets that share the point at infinity
+//!   ([`GHOST`]), so points outside the current hull need no special case.
+//! - Degeneracies: a tet is in conflict with a point only when the point lies strictly
+//!   inside its circumsphere. That rule alone gives a valid Delaunay tetrahedralization
+//!   for cospherical input (grid corners), because the new point then always lies
+//!   strictly on the inner side of every cavity face, so no flat tet is ever created.
+//!   Exact duplicates are detected and mapped to the first copy. A point coplanar with a
+//!   hull face conflicts with its ghost tet only when it lies strictly inside the face's
+//!   circumcircle (tested through the finite neighbour's circumsphere).
+//! - All finite tets are positively oriented: `orient(v0, v1, v2, v3) > 0`.
+use super::{collinear, in_sphere, orient};
+use crate::geometry::Rng;
+use glam::DVec3;
+
+/// The vertex at infinity shared by the ghost tets (only inside the builder).
+pub const GHOST: u32 = u32::MAX;
+/// "No neighbour" across a hull face, in the finished triangulation.
+pub const NONE: u32 = u32::MAX;
+
+/// Face opposite vertex i of a positively oriented tet, wound so that its right-hand
+/// normal points out of the tet.
+pub const FACES_OUT: [[usize; 3]; 4] = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
+
+#[derive(Clone, Debug, Default)]
+pub struct Delaunay {
+    /// The input points, unchanged (duplicates included, but used by no tet).
+    pub points: Vec<DVec3>,
+    /// Finite tets, positively oriented.
+    pub tets: Vec<[u32; 4]>,
+    /// `neighbors[t][i]`: the tet across the face opposite `tets[t][i]`, or [`NONE`] on
+    /// the hull.
+    pub neighbors: Vec<[u32; 4]>,
+    /// For each input point, the index of the point that represents it in the tets
+    /// (itself, or the first exact duplicate inserted).
+    pub representative: Vec<u32>,
+}
+
+impl Delaunay {
+    /// Tetrahedralize `points` (any count; fewer than 4 affinely independent points give
+    /// no tets). Non-finite points are not allowed (the caller validates).
+    pub fn build(points: &[DVec3], seed: u64) -> Delaunay {
+        let order = brio_order(points, seed);
+        let mut b = Builder::new(points);
+        let Some(start) = b.initial_simplex(&order) else {
+            return Delaunay {
+                points: points.to_vec(),
+                tets: Vec::new(),
+                neighbors: Vec::new(),
+                representative: (0..points.len() as u32).collect(),
+            };
+        };
+        for &i in &order {
+            if !start.contains(&i) {
+                b.insert(i);
+            }
+        }
+        b.finish()
+    }
+
+    /// Vertex positions of tet `t`.
+    pub fn tet_points(&self, t: usize) -> [DVec3; 4] {
+        self.tets[t].map(|v| self.points[v as usize])
+    }
+}
+
+/// BRIO (Amenta, Choi, Rote): shuffle, split into rounds of doubling size, sort each
+/// round along a Morton curve so consecutive points are close and walks stay short.
+pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
+    let n = points.len();
+    let mut idx: Vec<u32> = (0..n as u32).collect();
+    let mut rng = Rng::new(seed);
+    for i in (1..n).rev() {
+        idx.swap(i, rng.below(i + 1));
+    }
+    if n == 0 {
+        return idx;
+    }
+    let (lo, hi) = points
+        .iter()
+        .fold((points[0], points[0]), |(l, h), &p| (l.min(p), h.max(p)));
+    let scale = (hi - lo).max_element();
+    let scale = if scale > 0.0 { scale } else { 1.0 };
+    let key = |i: u32| morton(((points[i as usize] - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
+    // rounds: [0, n/2^r) ... so the last round holds half the points
+    let mut ends = vec![n];
+    while *ends.last().unwrap() > 1000 {
+        let e = *ends.last().unwrap() / 2;
+        ends.push(e);
+    }
+    ends.push(0);
+    ends.reverse();
+    for w in ends.windows(2) {
+        idx[w[0]..w[1]].sort_by_cached_key(|&i| key(i));
+    }
+    idx
+}
+
+fn spread_bits(mut x: u64) -> u64 {
+    x &= 0x1f_ffff;
+    x = (x | x << 32) & 0x1f00000000ffff;
+    x = (x | x << 16) & 0x1f0000ff0000ff;
+    x = (x | x << 8) & 0x100f00f00f00f00f;
+    x = (x | x << 4) & 0x10c30c30c30c30c3;
+    x = (x | x << 2) & 0x1249249249249249;
+    x
+}
+
+fn morton(p: DVec3) -> u64 {
+    let q = |x: f64| (x * 2097151.0) as u64;
+    spread_bits(q(p.x)) | spread_bits(q(p.y)) << 1 | spread_bits(q(p.z)) << 2
+}
+
+struct Builder<'a> {
+    pts: &'a [DVec3],
+    verts: Vec<[u32; 4]>,
+    adj: Vec<[u32; 4]>,
+    alive: Vec<bool>,
+    free: Vec<u32>,
+    stamp: Vec<u32>,
+    conflict: Vec<bool>,
+    epoch: u32,
+    last: u32,
+    representative: Vec<u32>,
+    walk_rng: u32,
+    // scratch, reused between insertions
+    cavity: Vec<u32>,
+    stack: Vec<u32>,
+    boundary: Vec<([u32; 3], u32, u8)>,
+    pending_edges: Vec<(u64, u32, u8)>,
+}
+
+impl<'a> Builder<'a> {
+    fn new(pts: &'a [DVec3]) -> Self {
+        let cap = pts.len() * 7 + 16;
+        Builder {
+            pts,
+            verts: Vec::with_capacity(cap),
+            adj: Vec::with_capacity(cap),
+            alive: Vec::with_capacity(cap),
+            free: Vec::new(),
+            stamp: Vec::with_capacity(cap),
+            conflict: Vec::with_capacity(cap),
+            epoch: 0,
+            last: 0,
+            representative: (0..pts.len() as u32).collect(),
+            walk_rng: 0x9e37_79b9,
+            cavity: Vec::new(),
+            stack: Vec::new(),
+            boundary: Vec::new(),
+            pending_edges: Vec::new(),
+        }
+    }
+
+    #[inline]
+    fn p(&self, v: u32) -> DVec3 {
+        self.pts[v as usize]
+    }
+
+    /// The first four affinely independent points of the order, as a positive tet with
+    /// its four ghost tets; None when all points are coplanar.
+    fn initial_simplex(&mut self, order: &[u32]) -> Option<[u32; 4]> {
+        let a = *order.first()?;
+        let pa = self.p(a);
+        let b = *order.iter().find(|&&i| self.p(i) != pa)?;
+        let pb = self.p(b);
+        let c = *order.iter().find(|&&i| !collinear(pa, pb, self.p(i)))?;
+        let pc = self.p(c);
+        let d = *order
+            .iter()
+            .find(|&&i| orient(pa, pb, pc, self.p(i)) != 0.0)?;
+        let tet = if orient(pa, pb, pc, self.p(d)) > 0.0 {
+            [a, b, c, d]
+        } else {
+            [a, c, b, d]
+        };
+        let t0 = self.alloc(tet);
+        let mut all = vec![t0];
+        for f in FACES_OUT {
+            // the ghost's finite face, seen from the ghost, is the reversed hull face
+            let g = self.alloc([tet[f[0]], tet[f[1]], tet[f[2]], GHOST]);
+            all.push(g);
+        }
+        // link the five tets by matching their faces' vertex sets
+        let mut faces: Vec<([u32; 3], u32, u8)> = Vec::new();
+        for &t in &all {
+            for (i, f) in FACES_OUT.iter().enumerate() {
+                let v = self.verts[t as usize];
+                let mut key = [v[f[0]], v[f[1]], v[f[2]]];
+                key.sort_unstable();
+                faces.push((key, t, i as u8));
+            }
+        }
+        faces.sort_unstable();
+        for pair in faces.chunks(2) {
+            debug_assert_eq!(pair[0].0, pair[1].0);
+            self.adj[pair[0].1 as usize][pair[0].2 as usize] = pair[1].1;
+            self.adj[pair[1].1 as usize][pair[1].2 as usize] = pair[0].1;
+        }
+        self.last = t0;
+        Some(tet)
+    }
+
+    fn alloc(&mut self, v: [u32; 4]) -> u32 {
+        if let Some(t) = self.free.pop() {
+            self.verts[t as usize] = v;
+            self.adj[t as usize] = [NONE; 4];
+            self.alive[t as usize] = true;
+            t
+        } else {
+            self.verts.push(v);
+            self.adj.push([NONE; 4]);
+            self.alive.push(true);
+            self.stamp.push(0);
+            self.conflict.push(false);
+            (self.verts.len() - 1) as u32
+        }
+    }
+
+    #[inline]
+    fn ghost_index(v: &[u32; 4]) -> Option<usize> {
+        v.iter().position(|&x| x == GHOST)
+    }
+
+    fn finite_in_sphere(&self, t: u32, p: DVec3) -> bool {
+        let v = self.verts[t as usize];
+        in_sphere(self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3]), p) > 0.0
+    }
+
+    fn in_conflict(&self, t: u32, p: DVec3) -> bool {
+        let v = self.verts[t as usize];
+        match Self::ghost_index(&v) {
+            None => self.finite_in_sphere(t, p),
+            Some(j) => {
+                let f = FACES_OUT[j];
+                let o = orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p);
+                if o < 0.0 {
+                    true
+                } else if o > 0.0 {
+                    false
+                } else {
+                    self.finite_in_sphere(self.adj[t as usize][j], p)
+                }
+            }
+        }
+    }
+
+    /// A tet containing p (closed), or a ghost tet whose hull face p sees strictly.
+    fn locate(&mut self, p: DVec3) -> u32 {
+        let mut t = self.last;
+        if let Some(j) = Self::ghost_index(&self.verts[t as usize]) {
+            t = self.adj[t as usize][j];
+        }
+        let limit = 4 * self.verts.len() + 64;
+        'walk: for _ in 0..limit {
+            let v = self.verts[t as usize];
+            // a varying first face breaks the (theoretical) cycles of a fixed order
+            self.walk_rng ^= self.walk_rng << 13;
+            self.walk_rng ^= self.walk_rng >> 17;
+            self.walk_rng ^= self.walk_rng << 5;
+            let off = (self.walk_rng >> 7) as usize;
+            for r in 0..4 {
+                let i = (r + off) & 3;
+                let f = FACES_OUT[i];
+                if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
+                    let n = self.adj[t as usize][i];
+                    if Self::ghost_index(&self.verts[n as usize]).is_some() {
+                        return n;
+                    }
+                    t = n;
+                    continue 'walk;
+                }
+            }
+            return t;
+        }
+        // never expected on a Delaunay triangulation; an exhaustive search is the fallback
+        (0..self.verts.len() as u32)
+            .find(|&t| self.alive[t as usize] && self.in_conflict(t, p))
+            .expect("a point always conflicts with some tet")
+    }
+
+    fn insert(&mut self, pi: u32) {
+        let p = self.p(pi);
+        let t = self.locate(p);
+        let v = self.verts[t as usize];
+        if let Some(&dup) = v.iter().find(|&&x| x != GHOST && self.p(x) == p) {
+            self.representative[pi as usize] = self.representative[dup as usize];
+            return;
+        }
+        self.epoch = self.epoch.wrapping_add(1);
+        if self.epoch == 0 {
+            self.stamp.iter_mut().for_each(|s| *s = 0);
+            self.epoch = 1;
+        }
+        let ep = self.epoch;
+        self.cavity.clear();
+        self.boundary.clear();
+        self.stack.clear();
+        self.stamp[t as usize] = ep;
+        self.conflict[t as usize] = true;
+        self.cavity.push(t);
+        self.stack.push(t);
+        while let Some(c) = self.stack.pop() {
+            for i in 0..4 {
+                let n = self.adj[c as usize][i];
+                let inside = if self.stamp[n as usize] == ep {
+                    self.conflict[n as usize]
+                } else {
+                    let k = self.in_conflict(n, p);
+                    self.stamp[n as usize] = ep;
+                    self.conflict[n as usize] = k;
+                    if k {
+                        self.cavity.push(n);
+                        self.stack.push(n);
+                    }
+                    k
+                };
+                if !inside {
+                    let cv = self.verts[c as usize];
+                    let f = FACES_OUT[i];
+                    let back = self.adj[n as usize].iter().position(|&x| x == c).unwrap() as u8;
+                    self.boundary
+                        .push(([cv[f[0]], cv[f[1]], cv[f[2]]], n, back));
+                }
+            }
+        }
+        for k in 0..self.cavity.len() {
+            let c = self.cavity[k];
+            self.alive[c as usize] = false;
+            self.free.push(c);
+        }
+        self.pending_edges.clear();
+        for k in 0..self.boundary.len() {
+            let ([f0, f1, f2], outer, back) = self.boundary[k];
+            let nt = self.alloc([f0, f2, f1, pi]);
+            self.adj[nt as usize][3] = outer;
+            self.adj[outer as usize][back as usize] = nt;
+            // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
+            for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
+                let key = if x < y {
+                    (x as u64) << 32 | y as u64
+                } else {
+                    (y as u64) << 32 | x as u64
+                };
+                if let Some(pos) = self.pending_edges.iter().position(|e| e.0 == key) {
+                    let (_, ot, oi) = self.pending_edges.swap_remove(pos);
+                    self.adj[nt as usize][i] = ot;
+                    self.adj[ot as usize][oi as usize] = nt;
+                } else {
+                    self.pending_edges.push((key, nt, i as u8));
+                }
+            }
+            self.last = nt;
+        }
+        debug_assert!(self.pending_edges.is_empty());
+    }
+
+    fn finish(self) -> Delaunay {
+        let mut new_id = vec![NONE; self.verts.len()];
+        let mut tets = Vec::new();
+        for (t, v) in self.verts.iter().enumerate() {
+            if self.alive[t] && Self::ghost_index(v).is_none() {
+                new_id[t] = tets.len() as u32;
+                tets.push(*v);
+            }
+        }
+        let mut neighbors = Vec::with_capacity(tets.len());
+        for (t, v) in self.verts.iter().enumerate() {
+            if new_id[t] != NONE {
+                let _ = v;
+                neighbors.push(self.adj[t].map(|n| new_id[n as usize]));
+            }
+        }
+        Delaunay {
+            points: self.pts.to_vec(),
+            tets,
+            neighbors,
+            representative: self.representative,
+        }
+    }
+}

@@ -1,6 +1,7 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod eval;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -21,6 +22,9 @@ pub enum Command {
         #[command(subcommand)]
         command: DataCommand,
     },
+    /// Evaluate generated shapes against reference shapes: MMD / COV / 1-NNA with CD, EMD
+    /// and LFD, JSD, and mesh-quality rates, in the paper's layout.
+    Eval(eval::EvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -35,5 +39,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Data { command } => match command {
             DataCommand::Synth(args) => synth::run(args),
         },
+        Command::Eval(args) => eval::run(args),
     }
 }

@@ -117,6 +117,28 @@ pub fn pairwise<T: Sync, S>(
     Ok(DistMatrix::new(n, m, data))
 }
 
+/// `f` over every item on all cores, results in item order; `progress` told of each item.
+pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync, progress: &(dyn Fn(u64) + Sync)) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<(usize, R)>> = Mutex::new(Vec::with_capacity(items.len()));
+    std::thread::scope(|scope| {
+        for _ in 0..worker_count().min(items.len().max(1)) {
+            scope.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                if k >= items.len() {
+                    break;
+                }
+                let r = f(&items[k]);
+                results.lock().unwrap().push((k, r));
+                progress(1);
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap();
+    results.sort_by_key(|(k, _)| *k);
+    results.into_iter().map(|(_, r)| r).collect()
+}
+
 /// Pairs a matrix needs (for progress bars).
 pub fn pair_count(n: usize, m: usize, symmetric: bool) -> u64 {
     if symmetric {

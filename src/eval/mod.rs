@@ -13,5 +13,8 @@ pub mod matrix;
 pub mod metrics;
 pub mod npy;
 pub mod ply_points;
+pub mod pipeline;
+pub mod prepared;
+pub mod quality;
 pub mod report;
 pub mod shapes;

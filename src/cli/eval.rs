@@ -1,0 +1,107 @@
+//! `qemesh eval`: the paper's table (MMD / COV / 1-NNA × CD, EMD, LFD, JSD, mesh rates)
+//! for a folder of generated shapes against reference shapes.
+use crate::eval::matrix::DistanceBackend;
+use crate::eval::pipeline::{evaluate, EmdVariant, EvalConfig, MetricSet, Phase, Progress};
+use crate::eval::shapes::Normalize;
+use crate::{Error, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Folder of generated shapes: meshes (.obj, .ply) or point clouds (.npy N×3, vertex-only .ply).
+    #[arg(long)]
+    pub generated: PathBuf,
+    /// Folder of reference shapes, or a folder made by `qemesh prepare`.
+    #[arg(long)]
+    pub reference: PathBuf,
+    /// Split of prepared reference data (default test).
+    #[arg(long)]
+    pub split: Option<String>,
+    /// Comma-separated metrics: cd, emd, lfd, jsd, mesh.
+    #[arg(long, default_value = "cd,emd,lfd,jsd,mesh")]
+    pub metrics: String,
+    /// Write every number and the protocol as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Points sampled per mesh.
+    #[arg(long, default_value_t = 2048)]
+    pub points: usize,
+    /// Sampling seed (each shape's stream is derived from it and its file name).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// unit ([-0.5, 0.5]), minus-one-one ([-1, 1]) or none. Default: meshes unit, point clouds as given.
+    #[arg(long)]
+    pub normalize: Option<String>,
+    /// approx (approxmatch, the field's number) or exact (assignment; ≤ 1024 points).
+    #[arg(long, default_value = "approx")]
+    pub emd: String,
+    /// Do not read or write the sampled-cloud cache (<dir>/.qemesh-eval-cache).
+    #[arg(long)]
+    pub no_cache: bool,
+}
+
+struct Bars {
+    multi: MultiProgress,
+}
+
+struct Bar(ProgressBar);
+
+impl Phase for Bar {
+    fn inc(&self, n: u64) {
+        self.0.inc(n);
+    }
+    fn finish(&self) {
+        self.0.finish();
+    }
+}
+
+impl Progress for Bars {
+    fn phase(&self, label: &str, total: u64) -> Box<dyn Phase + '_> {
+        let bar = self.multi.add(ProgressBar::new(total));
+        let style = ProgressStyle::with_template("{msg:<26} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        bar.set_style(style);
+        bar.set_message(label.to_string());
+        Box::new(Bar(bar))
+    }
+    fn note(&self, message: &str) {
+        let _ = self.multi.println(format!("warning: {message}"));
+    }
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let emd = match args.emd.as_str() {
+        "approx" => EmdVariant::Approx,
+        "exact" => EmdVariant::Exact,
+        other => return Err(Error::config(format!("--emd {other}: expected approx or exact"))),
+    };
+    let config = EvalConfig {
+        generated: args.generated,
+        reference: args.reference,
+        split: args.split,
+        metrics: MetricSet::parse(&args.metrics)?,
+        points: args.points,
+        seed: args.seed,
+        normalize: args.normalize.as_deref().map(Normalize::parse).transpose()?,
+        emd,
+        use_cache: !args.no_cache,
+        backend: DistanceBackend::Cpu,
+    };
+    let bars = Bars { multi: MultiProgress::new() };
+    let report = evaluate(&config, &bars)?;
+    let p = &report.protocol;
+    println!(
+        "generated: {} shapes ({} failed), reference: {} shapes ({} failed); {} points, normalization {}, EMD {}",
+        p["generated"]["count"], p["generated"]["failed"], p["reference"]["count"], p["reference"]["failed"],
+        p["points"], p["normalize_meshes"], p["emd"]
+    );
+    print!("{}", report.table());
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report.to_json()).map_err(|e| Error::config(format!("JSON: {e}")))?;
+        crate::error::write_atomic(path, text.as_bytes())?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,290 @@
+//! The whole evaluation: load both sets, build the distance matrices, compute the metrics.
+//! `qemesh eval` is a thin wrapper around [`evaluate`].
+use super::distance::Cloud;
+use super::lfd::{lfd_distance, lfd_features, LfdFeatures};
+use super::matrix::{cloud_matrix, pair_count, pairwise, parallel_map, DistMatrix, DistanceBackend, PointDistance};
+use super::metrics::{jsd_sets, mmd_cov, one_nna};
+use super::prepared::{is_prepared, split_sources};
+use super::report::{EvalReport, SetScores};
+use super::shapes::{list_shape_files, load_shapes, CloudParams, LoadFailure, Normalize, Shape, ShapeKind};
+use crate::{Error, Result};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Exact EMD is O(n³) per pair: refuse clouds it would take minutes per pair on.
+pub const EXACT_EMD_MAX_POINTS: usize = 1024;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EmdVariant {
+    Approx,
+    Exact,
+}
+
+/// Which metrics to compute.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MetricSet {
+    pub cd: bool,
+    pub emd: bool,
+    pub lfd: bool,
+    pub jsd: bool,
+    pub mesh: bool,
+}
+
+impl MetricSet {
+    pub fn all() -> Self {
+        MetricSet { cd: true, emd: true, lfd: true, jsd: true, mesh: true }
+    }
+    /// Parse a comma-separated list such as `cd,emd,jsd`.
+    pub fn parse(list: &str) -> Result<Self> {
+        let mut m = MetricSet { cd: false, emd: false, lfd: false, jsd: false, mesh: false };
+        for item in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            match item {
+                "cd" => m.cd = true,
+                "emd" => m.emd = true,
+                "lfd" => m.lfd = true,
+                "jsd" => m.jsd = true,
+                "mesh" => m.mesh = true,
+                other => return Err(Error::config(format!("--metrics: unknown metric {other:?} (expected cd, emd, lfd, jsd, mesh)"))),
+            }
+        }
+        if m == (MetricSet { cd: false, emd: false, lfd: false, jsd: false, mesh: false }) {
+            return Err(Error::config("--metrics: no metric given"));
+        }
+        Ok(m)
+    }
+    fn names(&self) -> Vec<&'static str> {
+        [("cd", self.cd), ("emd", self.emd), ("lfd", self.lfd), ("jsd", self.jsd), ("mesh", self.mesh)]
+            .iter()
+            .filter(|(_, on)| *on)
+            .map(|(n, _)| *n)
+            .collect()
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub generated: PathBuf,
+    /// A folder of shapes, or a folder made by `qemesh prepare` (then `split` picks the shapes).
+    pub reference: PathBuf,
+    pub split: Option<String>,
+    pub metrics: MetricSet,
+    pub points: usize,
+    pub seed: u64,
+    /// None: meshes to [-0.5, 0.5], point clouds as given. Some: both as asked.
+    pub normalize: Option<Normalize>,
+    pub emd: EmdVariant,
+    pub use_cache: bool,
+    pub backend: DistanceBackend,
+}
+
+/// Progress reporting for the long phases (the CLI draws bars; tests pass [`NoProgress`]).
+pub trait Progress: Sync {
+    fn phase(&self, label: &str, total: u64) -> Box<dyn Phase + '_>;
+    /// A line for the user (skipped files...).
+    fn note(&self, message: &str);
+}
+pub trait Phase: Sync {
+    fn inc(&self, n: u64);
+    fn finish(&self);
+}
+
+pub struct NoProgress;
+struct NoPhase;
+impl Phase for NoPhase {
+    fn inc(&self, _: u64) {}
+    fn finish(&self) {}
+}
+impl Progress for NoProgress {
+    fn phase(&self, _: &str, _: u64) -> Box<dyn Phase + '_> {
+        Box::new(NoPhase)
+    }
+    fn note(&self, _: &str) {}
+}
+
+fn failures_json(f: &[LoadFailure]) -> serde_json::Value {
+    serde_json::Value::Array(f.iter().map(|x| serde_json::json!({"file": x.path.display().to_string(), "error": x.error})).collect())
+}
+
+/// Three matrices (gen×ref, gen×gen, ref×ref) and the set scores from them.
+fn set_scores(
+    label: &str,
+    progress: &dyn Progress,
+    n_gen: usize,
+    n_ref: usize,
+    matrix: &dyn Fn(bool, bool, &(dyn Fn(u64) + Sync)) -> Result<DistMatrix>,
+) -> Result<SetScores> {
+    let total = pair_count(n_gen, n_ref, false) + pair_count(n_gen, n_gen, true) + pair_count(n_ref, n_ref, true);
+    let phase = progress.phase(label, total);
+    let tick = |n| phase.inc(n);
+    // (generated rows?, reference columns?) selects the pair of sets
+    let gen_ref = matrix(true, true, &tick)?;
+    let gen_gen = matrix(true, false, &tick)?;
+    let ref_ref = matrix(false, true, &tick)?;
+    phase.finish();
+    let mc = mmd_cov(&gen_ref)?;
+    Ok(SetScores { mmd: mc.mmd, cov: mc.cov, nna: one_nna(&gen_gen, &ref_ref, &gen_ref)? })
+}
+
+fn lfd_set_features(shapes: &[Shape], progress: &dyn Progress, label: &str) -> Vec<LfdFeatures> {
+    let phase = progress.phase(label, shapes.len() as u64);
+    let features = parallel_map(shapes, |s| lfd_features(s.mesh.as_ref().expect("meshes were kept for LFD")), &|n| phase.inc(n));
+    phase.finish();
+    features
+}
+
+/// Run the evaluation described by `config`.
+pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalReport> {
+    let started = Instant::now();
+    let mut timings = serde_json::Map::new();
+    let params = CloudParams {
+        points: config.points,
+        seed: config.seed,
+        mesh_normalize: config.normalize.unwrap_or(Normalize::Unit),
+        cloud_normalize: config.normalize.unwrap_or(Normalize::None),
+    };
+    if config.points == 0 {
+        return Err(Error::config("--points must be at least 1"));
+    }
+    let gen_files = list_shape_files(&config.generated)?;
+    let mut ref_failures = Vec::new();
+    let (ref_files, ref_source) = if is_prepared(&config.reference) {
+        let split = config.split.clone().unwrap_or_else(|| "test".to_string());
+        let mut files = Vec::new();
+        for r in split_sources(&config.reference, &split)? {
+            match r {
+                Ok(p) => files.push(p),
+                Err((path, error)) => ref_failures.push(LoadFailure { path, error }),
+            }
+        }
+        (files, format!("prepared data, split {split}"))
+    } else {
+        if let Some(split) = &config.split {
+            return Err(Error::config(format!(
+                "--split {split}: {} is a plain folder (no manifest.json or split files)",
+                config.reference.display()
+            )));
+        }
+        (list_shape_files(&config.reference)?, "folder".to_string())
+    };
+    let keep_gen_mesh = config.metrics.lfd || config.metrics.mesh;
+    let load = |files: &[PathBuf], keep: bool, label: &str| {
+        let phase = progress.phase(label, files.len() as u64);
+        let r = load_shapes(files, &params, config.use_cache, keep, &|n| phase.inc(n));
+        phase.finish();
+        r
+    };
+    let (generated, gen_failures) = load(&gen_files, keep_gen_mesh, "load generated");
+    let (reference, more_ref_failures) = load(&ref_files, config.metrics.lfd, "load reference");
+    ref_failures.extend(more_ref_failures);
+    for f in gen_failures.iter().chain(&ref_failures) {
+        progress.note(&format!("skipped {}: {}", f.path.display(), f.error));
+    }
+    if generated.is_empty() {
+        return Err(Error::config(format!("no usable shape in {}", config.generated.display())));
+    }
+    if reference.is_empty() {
+        return Err(Error::config(format!("no usable shape in {}", config.reference.display())));
+    }
+    timings.insert("load".into(), started.elapsed().as_secs_f64().into());
+
+    let gen_clouds: Vec<Cloud> = generated.iter().map(|s| Cloud::from_points(&s.points)).collect();
+    let ref_clouds: Vec<Cloud> = reference.iter().map(|s| Cloud::from_points(&s.points)).collect();
+    let cloud_fn = |kind: PointDistance| {
+        let (g, r) = (&gen_clouds, &ref_clouds);
+        move |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| -> Result<DistMatrix> {
+            match (rows_gen, cols_ref) {
+                (true, true) => cloud_matrix(g, r, false, kind, config.backend, tick),
+                (true, false) => cloud_matrix(g, g, true, kind, config.backend, tick),
+                _ => cloud_matrix(r, r, true, kind, config.backend, tick),
+            }
+        }
+    };
+    let mut report = EvalReport::default();
+    let mut notes = Vec::new();
+    if config.metrics.cd {
+        let t = Instant::now();
+        report.cd = Some(set_scores("Chamfer", progress, generated.len(), reference.len(), &cloud_fn(PointDistance::Chamfer))?);
+        timings.insert("cd".into(), t.elapsed().as_secs_f64().into());
+    }
+    if config.metrics.emd {
+        let sizes: std::collections::BTreeSet<usize> = generated.iter().chain(&reference).map(|s| s.points.len()).collect();
+        if sizes.len() > 1 {
+            return Err(Error::config(format!("EMD needs every cloud to have the same number of points; found sizes {sizes:?}")));
+        }
+        let n = *sizes.iter().next().unwrap();
+        if config.emd == EmdVariant::Exact && n > EXACT_EMD_MAX_POINTS {
+            return Err(Error::config(format!(
+                "--emd exact is O(n³) per pair; {n} points is above {EXACT_EMD_MAX_POINTS} (use --points or --emd approx)"
+            )));
+        }
+        let kind = if config.emd == EmdVariant::Exact { PointDistance::ExactEmd } else { PointDistance::ApproxEmd };
+        let t = Instant::now();
+        report.emd = Some(set_scores("EMD", progress, generated.len(), reference.len(), &cloud_fn(kind))?);
+        timings.insert("emd".into(), t.elapsed().as_secs_f64().into());
+    }
+    if config.metrics.lfd {
+        if generated.iter().chain(&reference).any(|s| s.kind != ShapeKind::Mesh) {
+            notes.push("LFD skipped: it needs meshes and a set holds point clouds".to_string());
+            progress.note("LFD skipped: it needs meshes and a set holds point clouds");
+        } else {
+            let t = Instant::now();
+            let gf = lfd_set_features(&generated, progress, "LFD features (generated)");
+            let rf = lfd_set_features(&reference, progress, "LFD features (reference)");
+            timings.insert("lfd_features".into(), t.elapsed().as_secs_f64().into());
+            let t = Instant::now();
+            let lfd = |a: &LfdFeatures, b: &LfdFeatures, _: &mut ()| Ok(lfd_distance(a, b) as f64);
+            let matrix = |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| match (rows_gen, cols_ref) {
+                (true, true) => pairwise(&gf, &rf, false, || (), lfd, tick),
+                (true, false) => pairwise(&gf, &gf, true, || (), lfd, tick),
+                _ => pairwise(&rf, &rf, true, || (), lfd, tick),
+            };
+            report.lfd = Some(set_scores("LFD", progress, generated.len(), reference.len(), &matrix)?);
+            timings.insert("lfd_distances".into(), t.elapsed().as_secs_f64().into());
+        }
+    }
+    if config.metrics.jsd {
+        let t = Instant::now();
+        let g: Vec<&[[f32; 3]]> = generated.iter().map(|s| s.points.as_slice()).collect();
+        let r: Vec<&[[f32; 3]]> = reference.iter().map(|s| s.points.as_slice()).collect();
+        report.jsd = Some(jsd_sets(&g, &r)?);
+        timings.insert("jsd".into(), t.elapsed().as_secs_f64().into());
+    }
+    if config.metrics.mesh {
+        // The checks come from ponq::check (the remesh issue); until that module is part of
+        // this build the rates are reported as not computed rather than guessed.
+        let msg = "mesh rates not computed: the mesh checks (ponq::check) are not in this build";
+        notes.push(msg.to_string());
+        progress.note(msg);
+    }
+    timings.insert("total".into(), started.elapsed().as_secs_f64().into());
+    let kinds = |s: &[Shape]| {
+        let meshes = s.iter().filter(|x| x.kind == ShapeKind::Mesh).count();
+        serde_json::json!({"meshes": meshes, "point_clouds": s.len() - meshes})
+    };
+    report.protocol = serde_json::json!({
+        "points": config.points,
+        "seed": config.seed,
+        "normalize_meshes": params.mesh_normalize.name(),
+        "normalize_point_clouds": params.cloud_normalize.name(),
+        "emd": match config.emd { EmdVariant::Approx => "approxmatch (Fan et al., 10 rounds, float32)", EmdVariant::Exact => "exact assignment (mean matched distance)" },
+        "cd": "squared distances, mean_x min_y + mean_y min_x",
+        "lfd": "Chen et al. 2003: 10 camera sets x 10 views, 256x256, ART35 + 2 FD10 + 2 circ + ecc, min over 10x10 sets x 60 rotations",
+        "jsd": "28^3 grid on [-0.5,0.5]^3 (spacing 1/27) clipped to radius 0.5, nearest-point histograms, log base 2",
+        "watertight_definition": "every edge used by exactly two faces, in opposite directions",
+        "backend": match config.backend { DistanceBackend::Cpu => "cpu", DistanceBackend::Gpu => "gpu" },
+        "metrics": config.metrics.names(),
+        "generated": {
+            "dir": config.generated.display().to_string(),
+            "count": generated.len(), "kinds": kinds(&generated),
+            "failed": gen_failures.len(), "failures": failures_json(&gen_failures),
+        },
+        "reference": {
+            "dir": config.reference.display().to_string(), "source": ref_source,
+            "count": reference.len(), "kinds": kinds(&reference),
+            "failed": ref_failures.len(), "failures": failures_json(&ref_failures),
+        },
+        "notes": notes,
+        "timings_s": timings,
+    });
+    Ok(report)
+}

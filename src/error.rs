@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug)]
 pub enum Error {
     /// An I/O error on a named file.
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// A file that exists but whose content is wrong (malformed OBJ, truncated safetensors...).
     BadFile { path: PathBuf, problem: String },
     /// Invalid input data that did not come from a file (NaN coordinates, empty mesh...).
@@ -23,10 +26,16 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
-        Error::Io { path: path.as_ref().to_path_buf(), source }
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
     }
     pub fn bad_file(path: impl AsRef<Path>, problem: impl Into<String>) -> Self {
-        Error::BadFile { path: path.as_ref().to_path_buf(), problem: problem.into() }
+        Error::BadFile {
+            path: path.as_ref().to_path_buf(),
+            problem: problem.into(),
+        }
     }
     pub fn input(msg: impl Into<String>) -> Self {
         Error::BadInput(msg.into())

@@ -8,7 +8,9 @@ fn cloud(points: &[[f32; 3]]) -> Cloud {
 }
 
 fn random_cloud(rng: &mut Rng, n: usize) -> Cloud {
-    let p: Vec<[f32; 3]> = (0..n).map(|_| [rng.f32() - 0.5, rng.f32() - 0.5, rng.f32() - 0.5]).collect();
+    let p: Vec<[f32; 3]> = (0..n)
+        .map(|_| [rng.f32() - 0.5, rng.f32() - 0.5, rng.f32() - 0.5])
+        .collect();
     cloud(&p)
 }
 
@@ -40,10 +42,18 @@ fn exact_emd_hand_computed() {
     let z = cloud(&[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]);
     assert!(exact_emd(&x, &z).unwrap().abs() < 1e-12);
     // crossing is never optimal: 4 corners of a unit square vs the same shifted by (0, 0, 1)
-    let sq = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]];
+    let sq = [
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [1.0, 1.0, 0.0],
+    ];
     let up: Vec<[f32; 3]> = sq.iter().rev().map(|p| [p[0], p[1], 1.0]).collect();
     assert!((exact_emd(&cloud(&sq), &cloud(&up)).unwrap() - 1.0).abs() < 1e-6);
-    assert!(exact_emd(&x, &cloud(&[[0.0; 3]])).is_err(), "unequal sizes are an error");
+    assert!(
+        exact_emd(&x, &cloud(&[[0.0; 3]])).is_err(),
+        "unequal sizes are an error"
+    );
 }
 
 #[test]
@@ -73,15 +83,28 @@ fn approxmatch_gap_to_exact_emd() {
         let approx = approx_emd(&a, &b).unwrap();
         let exact = exact_emd(&a, &b).unwrap();
         let gap = (approx - exact) / exact;
-        println!("n={n}: approxmatch {approx:.5}, exact {exact:.5}, relative gap {:+.2}%", 100.0 * gap);
+        println!(
+            "n={n}: approxmatch {approx:.5}, exact {exact:.5}, relative gap {:+.2}%",
+            100.0 * gap
+        );
         worst = worst.max(gap.abs());
         sum += gap;
         // approxmatch is a (soft) transport plan; it cannot beat the optimum by more than the
         // little mass it leaves unmatched
-        assert!(approx > 0.97 * exact, "approx {approx} far below exact {exact}");
+        assert!(
+            approx > 0.97 * exact,
+            "approx {approx} far below exact {exact}"
+        );
     }
-    println!("mean relative gap {:+.2}%, worst {:.2}%", 100.0 * sum / trials as f64, 100.0 * worst);
-    assert!(worst < 0.3, "approxmatch within 30% of exact EMD on uniform clouds, got {worst}");
+    println!(
+        "mean relative gap {:+.2}%, worst {:.2}%",
+        100.0 * sum / trials as f64,
+        100.0 * worst
+    );
+    assert!(
+        worst < 0.3,
+        "approxmatch within 30% of exact EMD on uniform clouds, got {worst}"
+    );
 }
 
 #[test]
@@ -90,13 +113,29 @@ fn matrices_match_pairwise_calls_and_are_symmetric() {
     let a: Vec<Cloud> = (0..4).map(|_| random_cloud(&mut rng, 32)).collect();
     let b: Vec<Cloud> = (0..3).map(|_| random_cloud(&mut rng, 32)).collect();
     let none = |_: u64| {};
-    let m = cloud_matrix(&a, &b, false, PointDistance::Chamfer, DistanceBackend::Cpu, &none).unwrap();
+    let m = cloud_matrix(
+        &a,
+        &b,
+        false,
+        PointDistance::Chamfer,
+        DistanceBackend::Cpu,
+        &none,
+    )
+    .unwrap();
     for i in 0..4 {
         for j in 0..3 {
             assert_eq!(m.get(i, j), chamfer(&a[i], &b[j]));
         }
     }
-    let s = cloud_matrix(&a, &a, true, PointDistance::ApproxEmd, DistanceBackend::Cpu, &none).unwrap();
+    let s = cloud_matrix(
+        &a,
+        &a,
+        true,
+        PointDistance::ApproxEmd,
+        DistanceBackend::Cpu,
+        &none,
+    )
+    .unwrap();
     for i in 0..4 {
         assert_eq!(s.get(i, i), 0.0);
         for j in 0..4 {

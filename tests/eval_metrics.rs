@@ -5,7 +5,15 @@ use qemesh::eval::metrics::{jsd_histograms, jsd_sets, mmd_cov, one_nna};
 use qemesh::geometry::Rng;
 
 fn blob(rng: &mut Rng, centre: [f32; 3], n: usize, spread: f32) -> Vec<[f32; 3]> {
-    (0..n).map(|_| [centre[0] + spread * (rng.f32() - 0.5), centre[1] + spread * (rng.f32() - 0.5), centre[2] + spread * (rng.f32() - 0.5)]).collect()
+    (0..n)
+        .map(|_| {
+            [
+                centre[0] + spread * (rng.f32() - 0.5),
+                centre[1] + spread * (rng.f32() - 0.5),
+                centre[2] + spread * (rng.f32() - 0.5),
+            ]
+        })
+        .collect()
 }
 
 #[test]
@@ -22,26 +30,55 @@ fn mmd_cov_hand_computed() {
 #[test]
 fn identical_sets_cover_everything_with_zero_mmd() {
     let mut rng = Rng::new(1);
-    let clouds: Vec<Cloud> = (0..5).map(|i| Cloud::from_points(&blob(&mut rng, [i as f32, 0.0, 0.0], 64, 0.3))).collect();
+    let clouds: Vec<Cloud> = (0..5)
+        .map(|i| Cloud::from_points(&blob(&mut rng, [i as f32, 0.0, 0.0], 64, 0.3)))
+        .collect();
     let none = |_: u64| {};
-    let d = cloud_matrix(&clouds, &clouds, false, PointDistance::Chamfer, DistanceBackend::Cpu, &none).unwrap();
+    let d = cloud_matrix(
+        &clouds,
+        &clouds,
+        false,
+        PointDistance::Chamfer,
+        DistanceBackend::Cpu,
+        &none,
+    )
+    .unwrap();
     let r = mmd_cov(&d).unwrap();
     assert_eq!(r.mmd, 0.0);
     assert_eq!(r.cov, 1.0);
     // a set compared with itself is indistinguishable... except that leave-one-out always
     // finds the copy in the other set: 1-NNA 0 %
-    let s = cloud_matrix(&clouds, &clouds, true, PointDistance::Chamfer, DistanceBackend::Cpu, &none).unwrap();
+    let s = cloud_matrix(
+        &clouds,
+        &clouds,
+        true,
+        PointDistance::Chamfer,
+        DistanceBackend::Cpu,
+        &none,
+    )
+    .unwrap();
     assert_eq!(one_nna(&s, &s, &d).unwrap(), 0.0);
 }
 
 #[test]
 fn disjoint_clusters_give_full_1nna() {
     let mut rng = Rng::new(2);
-    let gen: Vec<Cloud> = (0..4).map(|_| Cloud::from_points(&blob(&mut rng, [0.0, 0.0, 0.0], 64, 0.2))).collect();
-    let refs: Vec<Cloud> = (0..6).map(|_| Cloud::from_points(&blob(&mut rng, [5.0, 0.0, 0.0], 64, 0.2))).collect();
+    let gen: Vec<Cloud> = (0..4)
+        .map(|_| Cloud::from_points(&blob(&mut rng, [0.0, 0.0, 0.0], 64, 0.2)))
+        .collect();
+    let refs: Vec<Cloud> = (0..6)
+        .map(|_| Cloud::from_points(&blob(&mut rng, [5.0, 0.0, 0.0], 64, 0.2)))
+        .collect();
     let none = |_: u64| {};
-    let m = |a: &[Cloud], b: &[Cloud], s| cloud_matrix(a, b, s, PointDistance::Chamfer, DistanceBackend::Cpu, &none).unwrap();
-    let acc = one_nna(&m(&gen, &gen, true), &m(&refs, &refs, true), &m(&gen, &refs, false)).unwrap();
+    let m = |a: &[Cloud], b: &[Cloud], s| {
+        cloud_matrix(a, b, s, PointDistance::Chamfer, DistanceBackend::Cpu, &none).unwrap()
+    };
+    let acc = one_nna(
+        &m(&gen, &gen, true),
+        &m(&refs, &refs, true),
+        &m(&gen, &refs, false),
+    )
+    .unwrap();
     assert_eq!(acc, 1.0);
     // and COV: every generated shape picks some reference; 4 generated cover at most 4 of 6
     assert!(mmd_cov(&m(&gen, &refs, false)).unwrap().cov <= 4.0 / 6.0);
@@ -60,8 +97,12 @@ fn one_nna_hand_computed() {
 #[test]
 fn jsd_is_zero_for_identical_sets_symmetric_and_positive_otherwise() {
     let mut rng = Rng::new(3);
-    let a: Vec<Vec<[f32; 3]>> = (0..3).map(|_| blob(&mut rng, [0.0, 0.0, 0.0], 500, 0.8)).collect();
-    let b: Vec<Vec<[f32; 3]>> = (0..3).map(|_| blob(&mut rng, [0.15, 0.0, 0.0], 500, 0.4)).collect();
+    let a: Vec<Vec<[f32; 3]>> = (0..3)
+        .map(|_| blob(&mut rng, [0.0, 0.0, 0.0], 500, 0.8))
+        .collect();
+    let b: Vec<Vec<[f32; 3]>> = (0..3)
+        .map(|_| blob(&mut rng, [0.15, 0.0, 0.0], 500, 0.4))
+        .collect();
     let ra: Vec<&[[f32; 3]]> = a.iter().map(|c| c.as_slice()).collect();
     let rb: Vec<&[[f32; 3]]> = b.iter().map(|c| c.as_slice()).collect();
     assert_eq!(jsd_sets(&ra, &ra).unwrap(), 0.0);
@@ -73,6 +114,7 @@ fn jsd_is_zero_for_identical_sets_symmetric_and_positive_otherwise() {
     // disjoint histograms: exactly 1 bit
     assert!((jsd_histograms(&[1.0, 0.0], &[0.0, 3.0]).unwrap() - 1.0).abs() < 1e-12);
     // hand value: P = (1/2, 1/2), Q = (1, 0): M = (3/4, 1/4)
-    let expected = 0.5 * (0.5 * (0.5f64 / 0.75).log2() + 0.5 * (0.5f64 / 0.25).log2()) + 0.5 * (1.0f64 / 0.75).log2();
+    let expected = 0.5 * (0.5 * (0.5f64 / 0.75).log2() + 0.5 * (0.5f64 / 0.25).log2())
+        + 0.5 * (1.0f64 / 0.75).log2();
     assert!((jsd_histograms(&[1.0, 1.0], &[2.0, 0.0]).unwrap() - expected).abs() < 1e-12);
 }

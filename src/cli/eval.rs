@@ -59,9 +59,10 @@ impl Phase for Bar {
 impl Progress for Bars {
     fn phase(&self, label: &str, total: u64) -> Box<dyn Phase + '_> {
         let bar = self.multi.add(ProgressBar::new(total));
-        let style = ProgressStyle::with_template("{msg:<26} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> ");
+        let style =
+            ProgressStyle::with_template("{msg:<26} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> ");
         bar.set_style(style);
         bar.set_message(label.to_string());
         Box::new(Bar(bar))
@@ -75,7 +76,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let emd = match args.emd.as_str() {
         "approx" => EmdVariant::Approx,
         "exact" => EmdVariant::Exact,
-        other => return Err(Error::config(format!("--emd {other}: expected approx or exact"))),
+        other => {
+            return Err(Error::config(format!(
+                "--emd {other}: expected approx or exact"
+            )))
+        }
     };
     let config = EvalConfig {
         generated: args.generated,
@@ -84,12 +89,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
         metrics: MetricSet::parse(&args.metrics)?,
         points: args.points,
         seed: args.seed,
-        normalize: args.normalize.as_deref().map(Normalize::parse).transpose()?,
+        normalize: args
+            .normalize
+            .as_deref()
+            .map(Normalize::parse)
+            .transpose()?,
         emd,
         use_cache: !args.no_cache,
         backend: DistanceBackend::Cpu,
     };
-    let bars = Bars { multi: MultiProgress::new() };
+    let bars = Bars {
+        multi: MultiProgress::new(),
+    };
     let report = evaluate(&config, &bars)?;
     let p = &report.protocol;
     println!(
@@ -99,7 +110,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
     );
     print!("{}", report.table());
     if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report.to_json()).map_err(|e| Error::config(format!("JSON: {e}")))?;
+        let text = serde_json::to_string_pretty(&report.to_json())
+            .map_err(|e| Error::config(format!("JSON: {e}")))?;
         crate::error::write_atomic(path, text.as_bytes())?;
         println!("wrote {}", path.display());
     }

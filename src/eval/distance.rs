@@ -61,8 +61,9 @@ pub fn chamfer(a: &Cloud, b: &Cloud) -> f64 {
 /// LION) runs j = 7, 6, ..., -1 with level = -4^j and then one last round with level 0 that
 /// spreads whatever mass is still unmatched uniformly; without that round up to a few percent
 /// of the mass stays unmatched and the EMD comes out low.
-pub const APPROXMATCH_LEVELS: [f32; 10] =
-    [-16384.0, -4096.0, -1024.0, -256.0, -64.0, -16.0, -4.0, -1.0, -0.25, 0.0];
+pub const APPROXMATCH_LEVELS: [f32; 10] = [
+    -16384.0, -4096.0, -1024.0, -256.0, -64.0, -16.0, -4.0, -1.0, -0.25, 0.0,
+];
 
 /// Approximate EMD by approxmatch, float32 throughout like the reference: the matching cost
 /// Σ match(x,y)·|x−y| divided by n. Both clouds must have the same size.
@@ -81,7 +82,9 @@ pub struct ApproxScratch {
 pub fn approx_emd_with(a: &Cloud, b: &Cloud, s: &mut ApproxScratch) -> Result<f64> {
     let (n, m) = (a.len(), b.len());
     if n != m {
-        return Err(Error::input(format!("EMD needs clouds of equal size, got {n} and {m} points")));
+        return Err(Error::input(format!(
+            "EMD needs clouds of equal size, got {n} and {m} points"
+        )));
     }
     if n == 0 {
         return Ok(f64::NAN);
@@ -151,7 +154,9 @@ pub fn approx_emd_with(a: &Cloud, b: &Cloud, s: &mut ApproxScratch) -> Result<f6
 pub fn exact_emd(a: &Cloud, b: &Cloud) -> Result<f64> {
     let (n, m) = (a.len(), b.len());
     if n != m {
-        return Err(Error::input(format!("exact EMD needs clouds of equal size, got {n} and {m} points")));
+        return Err(Error::input(format!(
+            "exact EMD needs clouds of equal size, got {n} and {m} points"
+        )));
     }
     if n == 0 {
         return Ok(f64::NAN);
@@ -166,6 +171,10 @@ pub fn exact_emd(a: &Cloud, b: &Cloud) -> Result<f64> {
         }
     }
     let assignment = min_cost_assignment(&cost, n);
-    let total: f64 = assignment.iter().enumerate().map(|(i, &j)| cost[i * n + j]).sum();
+    let total: f64 = assignment
+        .iter()
+        .enumerate()
+        .map(|(i, &j)| cost[i * n + j])
+        .sum();
     Ok(total / n as f64)
 }

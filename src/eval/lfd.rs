@@ -73,7 +73,13 @@ fn dodecahedron_vertices() -> Vec<DVec3> {
 }
 
 fn nearest_vertex(vertices: &[DVec3], p: DVec3) -> usize {
-    (0..vertices.len()).min_by(|&a, &b| (vertices[a] - p).length().total_cmp(&(vertices[b] - p).length())).unwrap()
+    (0..vertices.len())
+        .min_by(|&a, &b| {
+            (vertices[a] - p)
+                .length()
+                .total_cmp(&(vertices[b] - p).length())
+        })
+        .unwrap()
 }
 
 fn frame(p: DVec3, q: DVec3) -> DMat3 {
@@ -86,9 +92,14 @@ fn frame(p: DVec3, q: DVec3) -> DMat3 {
 /// directed edge (v0, n0), with a any vertex and b any of its three neighbours.
 pub fn dodecahedron_rotations() -> Vec<DMat3> {
     let v = dodecahedron_vertices();
-    let edge = (0..20).filter(|&j| j != 0).map(|j| (v[0] - v[j]).length()).fold(f64::INFINITY, f64::min);
+    let edge = (0..20)
+        .filter(|&j| j != 0)
+        .map(|j| (v[0] - v[j]).length())
+        .fold(f64::INFINITY, f64::min);
     let vr = &v;
-    let neighbours = |i: usize| (0..20).filter(move |&j| j != i && ((vr[i] - vr[j]).length() - edge).abs() < 1e-9);
+    let neighbours = |i: usize| {
+        (0..20).filter(move |&j| j != i && ((vr[i] - vr[j]).length() - edge).abs() < 1e-9)
+    };
     let n0 = neighbours(0).next().unwrap();
     let source = frame(v[0], v[n0]);
     let mut out = Vec::with_capacity(60);
@@ -132,7 +143,8 @@ fn cameras() -> &'static Cameras {
                 let q = if s == 0 {
                     DQuat::IDENTITY
                 } else {
-                    DQuat::from_xyzw(rng.normal(), rng.normal(), rng.normal(), rng.normal()).normalize()
+                    DQuat::from_xyzw(rng.normal(), rng.normal(), rng.normal(), rng.normal())
+                        .normalize()
                 };
                 let mut dirs = [DVec3::ZERO; VIEWS];
                 for (c, &rep) in reps.iter().enumerate() {
@@ -148,14 +160,25 @@ fn cameras() -> &'static Cameras {
 /// The silhouette seen from `dir`: orthographic, window [-1, 1]², `IMAGE_SIZE`² pixels,
 /// a pixel covered when its centre is inside a projected triangle.
 pub fn render_silhouette(positions: &[DVec3], triangles: &[[u32; 3]], dir: DVec3) -> Vec<bool> {
-    let up = if dir.y.abs() < 0.9 { DVec3::Y } else { DVec3::X };
+    let up = if dir.y.abs() < 0.9 {
+        DVec3::Y
+    } else {
+        DVec3::X
+    };
     let u = up.cross(dir).normalize();
     let w = dir.cross(u);
     let half = IMAGE_SIZE as f64 / 2.0;
-    let projected: Vec<(f64, f64)> = positions.iter().map(|p| ((p.dot(u) + 1.0) * half, (p.dot(w) + 1.0) * half)).collect();
+    let projected: Vec<(f64, f64)> = positions
+        .iter()
+        .map(|p| ((p.dot(u) + 1.0) * half, (p.dot(w) + 1.0) * half))
+        .collect();
     let mut image = vec![false; IMAGE_SIZE * IMAGE_SIZE];
     for t in triangles {
-        let [a, b, c] = [projected[t[0] as usize], projected[t[1] as usize], projected[t[2] as usize]];
+        let [a, b, c] = [
+            projected[t[0] as usize],
+            projected[t[1] as usize],
+            projected[t[2] as usize],
+        ];
         let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
         if area == 0.0 || !area.is_finite() {
             continue;
@@ -168,12 +191,17 @@ pub fn render_silhouette(positions: &[DVec3], triangles: &[[u32; 3]], dir: DVec3
         if x1 < 0.0 || y1 < 0.0 {
             continue;
         }
-        let edge = |p: (f64, f64), q: (f64, f64), x: f64, y: f64| s * ((q.0 - p.0) * (y - p.1) - (q.1 - p.1) * (x - p.0));
+        let edge = |p: (f64, f64), q: (f64, f64), x: f64, y: f64| {
+            s * ((q.0 - p.0) * (y - p.1) - (q.1 - p.1) * (x - p.0))
+        };
         for y in y0..=y1 as usize {
             let py = y as f64 + 0.5;
             for x in x0..=x1 as usize {
                 let px = x as f64 + 0.5;
-                if edge(a, b, px, py) >= 0.0 && edge(b, c, px, py) >= 0.0 && edge(c, a, px, py) >= 0.0 {
+                if edge(a, b, px, py) >= 0.0
+                    && edge(b, c, px, py) >= 0.0
+                    && edge(c, a, px, py) >= 0.0
+                {
                     image[y * IMAGE_SIZE + x] = true;
                 }
             }
@@ -227,7 +255,11 @@ fn art_coefficients(image: &[bool], (cx, cy): (f64, f64), radius: f64) -> [f64; 
         if rho > 1.0 {
             continue;
         }
-        let (c1, s1) = if d > 0.0 { (dx / d, dy / d) } else { (1.0, 0.0) };
+        let (c1, s1) = if d > 0.0 {
+            (dx / d, dy / d)
+        } else {
+            (1.0, 0.0)
+        };
         let r1 = (std::f64::consts::PI * rho).cos();
         let radial = [1.0, r1, 2.0 * r1 * r1 - 1.0];
         // cos(mθ), sin(mθ) by the angle-addition recurrence
@@ -246,7 +278,10 @@ fn art_coefficients(image: &[bool], (cx, cy): (f64, f64), radius: f64) -> [f64; 
     let mut out = [0f64; ART_COEFFS];
     if f00 > 0.0 {
         let mut k = 0;
-        for (m, n) in (1..ART_RADIAL).map(|n| (0, n)).chain((1..ART_ANGULAR).flat_map(|m| (0..ART_RADIAL).map(move |n| (m, n)))) {
+        for (m, n) in (1..ART_RADIAL)
+            .map(|n| (0, n))
+            .chain((1..ART_ANGULAR).flat_map(|m| (0..ART_RADIAL).map(move |n| (m, n))))
+        {
             out[k] = re[m][n].hypot(im[m][n]) / f00;
             k += 1;
         }
@@ -254,7 +289,16 @@ fn art_coefficients(image: &[bool], (cx, cy): (f64, f64), radius: f64) -> [f64; 
     out
 }
 
-const NEIGHBOURS: [(i64, i64); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)];
+const NEIGHBOURS: [(i64, i64); 8] = [
+    (1, 0),
+    (1, 1),
+    (0, 1),
+    (-1, 1),
+    (-1, 0),
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+];
 
 /// Mask of the largest 8-connected group of covered pixels.
 fn largest_component(image: &[bool]) -> Vec<bool> {
@@ -296,7 +340,9 @@ fn largest_component(image: &[bool]) -> Vec<bool> {
 fn trace_contour(mask: &[bool]) -> Vec<(i64, i64)> {
     let n = IMAGE_SIZE as i64;
     let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < n && y < n && mask[(y * n + x) as usize];
-    let Some(start) = mask.iter().position(|&c| c) else { return Vec::new() };
+    let Some(start) = mask.iter().position(|&c| c) else {
+        return Vec::new();
+    };
     let start = ((start % IMAGE_SIZE) as i64, (start / IMAGE_SIZE) as i64);
     // The raster-first pixel's west neighbour is outside the shape: enter from there.
     let start_back = 4usize;
@@ -313,8 +359,8 @@ fn trace_contour(mask: &[bool]) -> Vec<(i64, i64)> {
             }
         }
         let Some((d, next)) = found else { break }; // isolated pixel
-        // The neighbour checked just before `next` is outside and adjacent to `next`:
-        // express it as a direction from `next`.
+                                                    // The neighbour checked just before `next` is outside and adjacent to `next`:
+                                                    // express it as a direction from `next`.
         let prev_d = (d + 7) % 8;
         let outside = (cur.0 + NEIGHBOURS[prev_d].0, cur.1 + NEIGHBOURS[prev_d].1);
         let rel = (outside.0 - next.0, outside.1 - next.1);
@@ -343,7 +389,10 @@ fn fourier_descriptors(image: &[bool], (cx, cy): (f64, f64)) -> [f64; FD_COEFFS]
     if n < 8 {
         return out;
     }
-    let dist: Vec<f64> = contour.iter().map(|&(x, y)| ((x as f64 - cx).powi(2) + (y as f64 - cy).powi(2)).sqrt()).collect();
+    let dist: Vec<f64> = contour
+        .iter()
+        .map(|&(x, y)| ((x as f64 - cx).powi(2) + (y as f64 - cy).powi(2)).sqrt())
+        .collect();
     let magnitude = |k: usize| {
         let (mut re, mut im) = (0.0, 0.0);
         let step = -std::f64::consts::TAU * k as f64 / n as f64;
@@ -405,14 +454,30 @@ pub fn lfd_features(mesh: &Mesh) -> LfdFeatures {
     let (lo, hi) = mesh.bounds().unwrap_or((DVec3::ZERO, DVec3::ZERO));
     let centre = (lo + hi) * 0.5;
     let extent = (hi - lo).max_element();
-    let scale = if extent > 0.0 && extent.is_finite() { 1.0 / extent } else { 1.0 };
-    let positions: Vec<DVec3> = mesh.positions.iter().map(|&p| (p - centre) * scale).collect();
+    let scale = if extent > 0.0 && extent.is_finite() {
+        1.0 / extent
+    } else {
+        1.0
+    };
+    let positions: Vec<DVec3> = mesh
+        .positions
+        .iter()
+        .map(|&p| (p - centre) * scale)
+        .collect();
     let cams = cameras();
     let mut views = Vec::with_capacity(CAMERA_SETS * VIEWS);
     for set in &cams.directions {
-        let images: Vec<Vec<bool>> = set.iter().map(|&d| render_silhouette(&positions, &mesh.triangles, d)).collect();
-        let centres: Vec<Option<(f64, f64)>> = images.iter().map(|im| silhouette_centre(im)).collect();
-        let radius = images.iter().zip(&centres).filter_map(|(im, c)| c.map(|c| max_radius(im, c))).fold(0.0, f64::max);
+        let images: Vec<Vec<bool>> = set
+            .iter()
+            .map(|&d| render_silhouette(&positions, &mesh.triangles, d))
+            .collect();
+        let centres: Vec<Option<(f64, f64)>> =
+            images.iter().map(|im| silhouette_centre(im)).collect();
+        let radius = images
+            .iter()
+            .zip(&centres)
+            .filter_map(|(im, c)| c.map(|c| max_radius(im, c)))
+            .fold(0.0, f64::max);
         for (image, centre) in images.iter().zip(&centres) {
             let mut bytes = [0u8; VIEW_BYTES];
             if let Some(c) = *centre {
@@ -502,7 +567,10 @@ mod tests {
         }
         let c = trace_contour(&largest_component(&image));
         assert_eq!(c.len(), 36, "a 10×10 square has 36 border pixels");
-        assert!((circularity(&image) - (4.0 * std::f64::consts::PI * 100.0 / (36.0 * 36.0))).abs() < 1e-12);
+        assert!(
+            (circularity(&image) - (4.0 * std::f64::consts::PI * 100.0 / (36.0 * 36.0))).abs()
+                < 1e-12
+        );
         assert!(eccentricity(&image, (34.5, 14.5)) < 1e-12);
     }
 }

@@ -53,7 +53,9 @@ pub enum DistanceBackend {
 
 /// Number of worker threads for CPU matrices (all cores the OS gives us).
 pub fn worker_count() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
 }
 
 /// Fill an `a.len()` × `b.len()` matrix with `dist(a[i], b[j], scratch)`, spreading pairs over
@@ -72,9 +74,13 @@ pub fn pairwise<T: Sync, S>(
         return Err(Error::input("a symmetric distance matrix needs one set"));
     }
     let pairs: Vec<(u32, u32)> = if symmetric {
-        (0..n).flat_map(|i| (i + 1..n).map(move |j| (i as u32, j as u32))).collect()
+        (0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i as u32, j as u32)))
+            .collect()
     } else {
-        (0..n).flat_map(|i| (0..m).map(move |j| (i as u32, j as u32))).collect()
+        (0..n)
+            .flat_map(|i| (0..m).map(move |j| (i as u32, j as u32)))
+            .collect()
     };
     let next = AtomicUsize::new(0);
     let first_error: Mutex<Option<Error>> = Mutex::new(None);
@@ -118,7 +124,11 @@ pub fn pairwise<T: Sync, S>(
 }
 
 /// `f` over every item on all cores, results in item order; `progress` told of each item.
-pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync, progress: &(dyn Fn(u64) + Sync)) -> Vec<R> {
+pub fn parallel_map<T: Sync, R: Send>(
+    items: &[T],
+    f: impl Fn(&T) -> R + Sync,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Vec<R> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<(usize, R)>> = Mutex::new(Vec::with_capacity(items.len()));
     std::thread::scope(|scope| {
@@ -159,9 +169,25 @@ pub fn cloud_matrix(
 ) -> Result<DistMatrix> {
     match backend {
         DistanceBackend::Cpu => match kind {
-            PointDistance::Chamfer => pairwise(a, b, symmetric, || (), |x, y, _| Ok(chamfer(x, y)), progress),
-            PointDistance::ApproxEmd => pairwise(a, b, symmetric, ApproxScratch::default, |x, y, s| approx_emd_with(x, y, s), progress),
-            PointDistance::ExactEmd => pairwise(a, b, symmetric, || (), |x, y, _| exact_emd(x, y), progress),
+            PointDistance::Chamfer => pairwise(
+                a,
+                b,
+                symmetric,
+                || (),
+                |x, y, _| Ok(chamfer(x, y)),
+                progress,
+            ),
+            PointDistance::ApproxEmd => pairwise(
+                a,
+                b,
+                symmetric,
+                ApproxScratch::default,
+                |x, y, s| approx_emd_with(x, y, s),
+                progress,
+            ),
+            PointDistance::ExactEmd => {
+                pairwise(a, b, symmetric, || (), |x, y, _| exact_emd(x, y), progress)
+            }
         },
         DistanceBackend::Gpu => Err(Error::gpu(
             "the GPU Chamfer/EMD kernels are not part of this build; use the CPU backend",

@@ -15,11 +15,15 @@ pub struct MmdCov {
 pub fn mmd_cov(gen_ref: &DistMatrix) -> Result<MmdCov> {
     let (g, r) = (gen_ref.rows, gen_ref.cols);
     if g == 0 || r == 0 {
-        return Err(Error::input("MMD/COV need at least one generated and one reference shape"));
+        return Err(Error::input(
+            "MMD/COV need at least one generated and one reference shape",
+        ));
     }
     let mut mmd = 0.0;
     for c in 0..r {
-        mmd += (0..g).map(|row| gen_ref.get(row, c)).fold(f64::INFINITY, f64::min);
+        mmd += (0..g)
+            .map(|row| gen_ref.get(row, c))
+            .fold(f64::INFINITY, f64::min);
     }
     let mut covered = vec![false; r];
     for row in 0..g {
@@ -32,7 +36,10 @@ pub fn mmd_cov(gen_ref: &DistMatrix) -> Result<MmdCov> {
         }
         covered[best] = true;
     }
-    Ok(MmdCov { mmd: mmd / r as f64, cov: covered.iter().filter(|&&c| c).count() as f64 / r as f64 })
+    Ok(MmdCov {
+        mmd: mmd / r as f64,
+        cov: covered.iter().filter(|&&c| c).count() as f64 / r as f64,
+    })
 }
 
 /// 1-NNA: leave-one-out 1-nearest-neighbour accuracy of telling generated from reference on
@@ -92,7 +99,11 @@ fn jsd_grid() -> JsdGrid {
     for i in 0..res {
         for j in 0..res {
             for k in 0..res {
-                let p = [i as f64 * spacing - 0.5, j as f64 * spacing - 0.5, k as f64 * spacing - 0.5];
+                let p = [
+                    i as f64 * spacing - 0.5,
+                    j as f64 * spacing - 0.5,
+                    k as f64 * spacing - 0.5,
+                ];
                 if (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= 0.5 {
                     kept_of[(i * res + j) * res + k] = kept.len() as u32;
                     kept.push([p[0] as f32, p[1] as f32, p[2] as f32]);
@@ -112,7 +123,10 @@ fn occupancy(grid: &JsdGrid, clouds: &[&[[f32; 3]]]) -> Vec<f64> {
         for p in cloud.iter() {
             // The nearest point of a product grid is the per-axis nearest; if it is kept, it is
             // also the nearest kept point. Otherwise scan the kept points.
-            let idx: Vec<usize> = p.iter().map(|&v| (((v + 0.5) / spacing).round().max(0.0) as usize).min(res - 1)).collect();
+            let idx: Vec<usize> = p
+                .iter()
+                .map(|&v| (((v + 0.5) / spacing).round().max(0.0) as usize).min(res - 1))
+                .collect();
             let flat = (idx[0] * res + idx[1]) * res + idx[2];
             let kept = grid.kept_of[flat];
             let nearest = if kept != u32::MAX {
@@ -139,7 +153,9 @@ fn occupancy(grid: &JsdGrid, clouds: &[&[[f32; 3]]]) -> Vec<f64> {
 pub fn jsd_histograms(p: &[f64], q: &[f64]) -> Result<f64> {
     let (sp, sq): (f64, f64) = (p.iter().sum(), q.iter().sum());
     if p.len() != q.len() || !(sp > 0.0) || !(sq > 0.0) {
-        return Err(Error::input("JSD needs two non-empty histograms of equal length"));
+        return Err(Error::input(
+            "JSD needs two non-empty histograms of equal length",
+        ));
     }
     let kl = |a: &[f64], sa: f64| -> f64 {
         let mut s = 0.0;

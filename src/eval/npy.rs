@@ -19,7 +19,10 @@ pub fn parse_points(path: &Path, bytes: &[u8]) -> Result<Vec<[f32; 3]>> {
             if bytes.len() < 12 {
                 return Err(bad("truncated .npy header".into()));
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         v => return Err(bad(format!("unsupported .npy format version {v}"))),
     };
@@ -29,34 +32,55 @@ pub fn parse_points(path: &Path, bytes: &[u8]) -> Result<Vec<[f32; 3]>> {
     }
     let header = std::str::from_utf8(&bytes[header_start..data_start])
         .map_err(|_| bad("the .npy header is not text".into()))?;
-    let descr = dict_value(header, "descr").ok_or_else(|| bad(format!("no 'descr' in header {header:?}")))?;
+    let descr = dict_value(header, "descr")
+        .ok_or_else(|| bad(format!("no 'descr' in header {header:?}")))?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"');
     let elem_size = match descr {
         "<f4" => 4,
         "<f8" => 8,
-        ">f4" | ">f8" => return Err(bad(format!("dtype {descr} is big-endian; save it little-endian ('<f4' or '<f8')"))),
-        other => return Err(bad(format!("dtype {other} is not supported; expected float32 '<f4' or float64 '<f8'"))),
+        ">f4" | ">f8" => {
+            return Err(bad(format!(
+                "dtype {descr} is big-endian; save it little-endian ('<f4' or '<f8')"
+            )))
+        }
+        other => {
+            return Err(bad(format!(
+                "dtype {other} is not supported; expected float32 '<f4' or float64 '<f8'"
+            )))
+        }
     };
-    let fortran = dict_value(header, "fortran_order").ok_or_else(|| bad(format!("no 'fortran_order' in header {header:?}")))?;
+    let fortran = dict_value(header, "fortran_order")
+        .ok_or_else(|| bad(format!("no 'fortran_order' in header {header:?}")))?;
     if fortran.trim() != "False" {
-        return Err(bad("array is in Fortran order; save a C-ordered array (np.ascontiguousarray)".into()));
+        return Err(bad(
+            "array is in Fortran order; save a C-ordered array (np.ascontiguousarray)".into(),
+        ));
     }
-    let shape_text = dict_value(header, "shape").ok_or_else(|| bad(format!("no 'shape' in header {header:?}")))?;
+    let shape_text = dict_value(header, "shape")
+        .ok_or_else(|| bad(format!("no 'shape' in header {header:?}")))?;
     let dims: Vec<usize> = shape_text
         .trim_matches(|c| c == '(' || c == ')')
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|_| bad(format!("bad shape {shape_text}"))))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| bad(format!("bad shape {shape_text}")))
+        })
         .collect::<Result<_>>()?;
     if dims.len() != 2 || dims[1] != 3 {
-        return Err(bad(format!("shape {shape_text} is not N×3 (a point cloud must be an (N, 3) array)")));
+        return Err(bad(format!(
+            "shape {shape_text} is not N×3 (a point cloud must be an (N, 3) array)"
+        )));
     }
     let n = dims[0];
     let need = n * 3 * elem_size;
     let data = &bytes[data_start..];
     if data.len() < need {
-        return Err(bad(format!("truncated data: shape ({n}, 3) needs {need} bytes, found {}", data.len())));
+        return Err(bad(format!(
+            "truncated data: shape ({n}, 3) needs {need} bytes, found {}",
+            data.len()
+        )));
     }
     let mut points = Vec::with_capacity(n);
     for i in 0..n {
@@ -81,7 +105,10 @@ pub fn parse_points(path: &Path, bytes: &[u8]) -> Result<Vec<[f32; 3]>> {
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let pattern_sq = format!("'{key}'");
     let pattern_dq = format!("\"{key}\"");
-    let at = header.find(&pattern_sq).map(|i| i + pattern_sq.len()).or_else(|| header.find(&pattern_dq).map(|i| i + pattern_dq.len()))?;
+    let at = header
+        .find(&pattern_sq)
+        .map(|i| i + pattern_sq.len())
+        .or_else(|| header.find(&pattern_dq).map(|i| i + pattern_dq.len()))?;
     let rest = header[at..].trim_start().strip_prefix(':')?.trim_start();
     let mut depth = 0;
     for (i, c) in rest.char_indices() {
@@ -108,7 +135,10 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>> {
 
 /// Serialize points as a version-1.0 `.npy` file: float32, little-endian, C order.
 pub fn points_bytes(points: &[[f32; 3]]) -> Vec<u8> {
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, 3), }}", points.len());
+    let mut header = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, 3), }}",
+        points.len()
+    );
     // numpy pads the header with spaces so the data starts on a 64-byte boundary.
     let unpadded = MAGIC.len() + 4 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));

@@ -2,11 +2,15 @@
 //! `qemesh eval` is a thin wrapper around [`evaluate`].
 use super::distance::Cloud;
 use super::lfd::{lfd_distance, lfd_features, LfdFeatures};
-use super::matrix::{cloud_matrix, pair_count, pairwise, parallel_map, DistMatrix, DistanceBackend, PointDistance};
+use super::matrix::{
+    cloud_matrix, pair_count, pairwise, parallel_map, DistMatrix, DistanceBackend, PointDistance,
+};
 use super::metrics::{jsd_sets, mmd_cov, one_nna};
 use super::prepared::{is_prepared, split_sources};
 use super::report::{EvalReport, SetScores};
-use super::shapes::{list_shape_files, load_shapes, CloudParams, LoadFailure, Normalize, Shape, ShapeKind};
+use super::shapes::{
+    list_shape_files, load_shapes, CloudParams, LoadFailure, Normalize, Shape, ShapeKind,
+};
 use crate::{Error, Result};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -32,11 +36,23 @@ pub struct MetricSet {
 
 impl MetricSet {
     pub fn all() -> Self {
-        MetricSet { cd: true, emd: true, lfd: true, jsd: true, mesh: true }
+        MetricSet {
+            cd: true,
+            emd: true,
+            lfd: true,
+            jsd: true,
+            mesh: true,
+        }
     }
     /// Parse a comma-separated list such as `cd,emd,jsd`.
     pub fn parse(list: &str) -> Result<Self> {
-        let mut m = MetricSet { cd: false, emd: false, lfd: false, jsd: false, mesh: false };
+        let mut m = MetricSet {
+            cd: false,
+            emd: false,
+            lfd: false,
+            jsd: false,
+            mesh: false,
+        };
         for item in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
             match item {
                 "cd" => m.cd = true,
@@ -44,20 +60,36 @@ impl MetricSet {
                 "lfd" => m.lfd = true,
                 "jsd" => m.jsd = true,
                 "mesh" => m.mesh = true,
-                other => return Err(Error::config(format!("--metrics: unknown metric {other:?} (expected cd, emd, lfd, jsd, mesh)"))),
+                other => {
+                    return Err(Error::config(format!(
+                        "--metrics: unknown metric {other:?} (expected cd, emd, lfd, jsd, mesh)"
+                    )))
+                }
             }
         }
-        if m == (MetricSet { cd: false, emd: false, lfd: false, jsd: false, mesh: false }) {
+        if m == (MetricSet {
+            cd: false,
+            emd: false,
+            lfd: false,
+            jsd: false,
+            mesh: false,
+        }) {
             return Err(Error::config("--metrics: no metric given"));
         }
         Ok(m)
     }
     fn names(&self) -> Vec<&'static str> {
-        [("cd", self.cd), ("emd", self.emd), ("lfd", self.lfd), ("jsd", self.jsd), ("mesh", self.mesh)]
-            .iter()
-            .filter(|(_, on)| *on)
-            .map(|(n, _)| *n)
-            .collect()
+        [
+            ("cd", self.cd),
+            ("emd", self.emd),
+            ("lfd", self.lfd),
+            ("jsd", self.jsd),
+            ("mesh", self.mesh),
+        ]
+        .iter()
+        .filter(|(_, on)| *on)
+        .map(|(n, _)| *n)
+        .collect()
     }
 }
 
@@ -102,7 +134,11 @@ impl Progress for NoProgress {
 }
 
 fn failures_json(f: &[LoadFailure]) -> serde_json::Value {
-    serde_json::Value::Array(f.iter().map(|x| serde_json::json!({"file": x.path.display().to_string(), "error": x.error})).collect())
+    serde_json::Value::Array(
+        f.iter()
+            .map(|x| serde_json::json!({"file": x.path.display().to_string(), "error": x.error}))
+            .collect(),
+    )
 }
 
 /// Three matrices (gen×ref, gen×gen, ref×ref) and the set scores from them.
@@ -113,7 +149,9 @@ fn set_scores(
     n_ref: usize,
     matrix: &dyn Fn(bool, bool, &(dyn Fn(u64) + Sync)) -> Result<DistMatrix>,
 ) -> Result<SetScores> {
-    let total = pair_count(n_gen, n_ref, false) + pair_count(n_gen, n_gen, true) + pair_count(n_ref, n_ref, true);
+    let total = pair_count(n_gen, n_ref, false)
+        + pair_count(n_gen, n_gen, true)
+        + pair_count(n_ref, n_ref, true);
     let phase = progress.phase(label, total);
     let tick = |n| phase.inc(n);
     // (generated rows?, reference columns?) selects the pair of sets
@@ -122,12 +160,20 @@ fn set_scores(
     let ref_ref = matrix(false, true, &tick)?;
     phase.finish();
     let mc = mmd_cov(&gen_ref)?;
-    Ok(SetScores { mmd: mc.mmd, cov: mc.cov, nna: one_nna(&gen_gen, &ref_ref, &gen_ref)? })
+    Ok(SetScores {
+        mmd: mc.mmd,
+        cov: mc.cov,
+        nna: one_nna(&gen_gen, &ref_ref, &gen_ref)?,
+    })
 }
 
 fn lfd_set_features(shapes: &[Shape], progress: &dyn Progress, label: &str) -> Vec<LfdFeatures> {
     let phase = progress.phase(label, shapes.len() as u64);
-    let features = parallel_map(shapes, |s| lfd_features(s.mesh.as_ref().expect("meshes were kept for LFD")), &|n| phase.inc(n));
+    let features = parallel_map(
+        shapes,
+        |s| lfd_features(s.mesh.as_ref().expect("meshes were kept for LFD")),
+        &|n| phase.inc(n),
+    );
     phase.finish();
     features
 }
@@ -180,15 +226,27 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         progress.note(&format!("skipped {}: {}", f.path.display(), f.error));
     }
     if generated.is_empty() {
-        return Err(Error::config(format!("no usable shape in {}", config.generated.display())));
+        return Err(Error::config(format!(
+            "no usable shape in {}",
+            config.generated.display()
+        )));
     }
     if reference.is_empty() {
-        return Err(Error::config(format!("no usable shape in {}", config.reference.display())));
+        return Err(Error::config(format!(
+            "no usable shape in {}",
+            config.reference.display()
+        )));
     }
     timings.insert("load".into(), started.elapsed().as_secs_f64().into());
 
-    let gen_clouds: Vec<Cloud> = generated.iter().map(|s| Cloud::from_points(&s.points)).collect();
-    let ref_clouds: Vec<Cloud> = reference.iter().map(|s| Cloud::from_points(&s.points)).collect();
+    let gen_clouds: Vec<Cloud> = generated
+        .iter()
+        .map(|s| Cloud::from_points(&s.points))
+        .collect();
+    let ref_clouds: Vec<Cloud> = reference
+        .iter()
+        .map(|s| Cloud::from_points(&s.points))
+        .collect();
     let cloud_fn = |kind: PointDistance| {
         let (g, r) = (&gen_clouds, &ref_clouds);
         move |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| -> Result<DistMatrix> {
@@ -203,13 +261,25 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
     let mut notes = Vec::new();
     if config.metrics.cd {
         let t = Instant::now();
-        report.cd = Some(set_scores("Chamfer", progress, generated.len(), reference.len(), &cloud_fn(PointDistance::Chamfer))?);
+        report.cd = Some(set_scores(
+            "Chamfer",
+            progress,
+            generated.len(),
+            reference.len(),
+            &cloud_fn(PointDistance::Chamfer),
+        )?);
         timings.insert("cd".into(), t.elapsed().as_secs_f64().into());
     }
     if config.metrics.emd {
-        let sizes: std::collections::BTreeSet<usize> = generated.iter().chain(&reference).map(|s| s.points.len()).collect();
+        let sizes: std::collections::BTreeSet<usize> = generated
+            .iter()
+            .chain(&reference)
+            .map(|s| s.points.len())
+            .collect();
         if sizes.len() > 1 {
-            return Err(Error::config(format!("EMD needs every cloud to have the same number of points; found sizes {sizes:?}")));
+            return Err(Error::config(format!(
+                "EMD needs every cloud to have the same number of points; found sizes {sizes:?}"
+            )));
         }
         let n = *sizes.iter().next().unwrap();
         if config.emd == EmdVariant::Exact && n > EXACT_EMD_MAX_POINTS {
@@ -217,13 +287,27 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
                 "--emd exact is O(n³) per pair; {n} points is above {EXACT_EMD_MAX_POINTS} (use --points or --emd approx)"
             )));
         }
-        let kind = if config.emd == EmdVariant::Exact { PointDistance::ExactEmd } else { PointDistance::ApproxEmd };
+        let kind = if config.emd == EmdVariant::Exact {
+            PointDistance::ExactEmd
+        } else {
+            PointDistance::ApproxEmd
+        };
         let t = Instant::now();
-        report.emd = Some(set_scores("EMD", progress, generated.len(), reference.len(), &cloud_fn(kind))?);
+        report.emd = Some(set_scores(
+            "EMD",
+            progress,
+            generated.len(),
+            reference.len(),
+            &cloud_fn(kind),
+        )?);
         timings.insert("emd".into(), t.elapsed().as_secs_f64().into());
     }
     if config.metrics.lfd {
-        if generated.iter().chain(&reference).any(|s| s.kind != ShapeKind::Mesh) {
+        if generated
+            .iter()
+            .chain(&reference)
+            .any(|s| s.kind != ShapeKind::Mesh)
+        {
             notes.push("LFD skipped: it needs meshes and a set holds point clouds".to_string());
             progress.note("LFD skipped: it needs meshes and a set holds point clouds");
         } else {
@@ -233,12 +317,20 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
             timings.insert("lfd_features".into(), t.elapsed().as_secs_f64().into());
             let t = Instant::now();
             let lfd = |a: &LfdFeatures, b: &LfdFeatures, _: &mut ()| Ok(lfd_distance(a, b) as f64);
-            let matrix = |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| match (rows_gen, cols_ref) {
+            let matrix = |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| match (
+                rows_gen, cols_ref,
+            ) {
                 (true, true) => pairwise(&gf, &rf, false, || (), lfd, tick),
                 (true, false) => pairwise(&gf, &gf, true, || (), lfd, tick),
                 _ => pairwise(&rf, &rf, true, || (), lfd, tick),
             };
-            report.lfd = Some(set_scores("LFD", progress, generated.len(), reference.len(), &matrix)?);
+            report.lfd = Some(set_scores(
+                "LFD",
+                progress,
+                generated.len(),
+                reference.len(),
+                &matrix,
+            )?);
             timings.insert("lfd_distances".into(), t.elapsed().as_secs_f64().into());
         }
     }

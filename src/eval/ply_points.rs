@@ -59,7 +59,8 @@ pub fn parse_ply_points(path: &Path, bytes: &[u8]) -> Result<PlyContent> {
         body_start += 1;
     }
     body_start += 1;
-    let header = std::str::from_utf8(&bytes[..header_end]).map_err(|_| bad("PLY header is not text".into()))?;
+    let header = std::str::from_utf8(&bytes[..header_end])
+        .map_err(|_| bad("PLY header is not text".into()))?;
     let mut lines = header.lines();
     if lines.next().map(str::trim) != Some("ply") {
         return Err(bad("not a PLY file (first line is not 'ply')".into()));
@@ -79,17 +80,25 @@ pub fn parse_ply_points(path: &Path, bytes: &[u8]) -> Result<PlyContent> {
             }
             ["element", name, count] => elements.push(Element {
                 name: name.to_string(),
-                count: count.parse().map_err(|_| bad(format!("bad element count in {line:?}")))?,
+                count: count
+                    .parse()
+                    .map_err(|_| bad(format!("bad element count in {line:?}")))?,
                 props: Vec::new(),
             }),
             ["property", "list", ct, it, name] => {
-                let el = elements.last_mut().ok_or_else(|| bad("property before any element".into()))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| bad("property before any element".into()))?;
                 let (c, i) = (type_size(ct), type_size(it));
-                let (Some(c), Some(i)) = (c, i) else { return Err(bad(format!("unknown type in {line:?}"))) };
+                let (Some(c), Some(i)) = (c, i) else {
+                    return Err(bad(format!("unknown type in {line:?}")));
+                };
                 el.props.push((name.to_string(), Prop::List(c, i)));
             }
             ["property", t, name] => {
-                let el = elements.last_mut().ok_or_else(|| bad("property before any element".into()))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| bad("property before any element".into()))?;
                 let size = type_size(t).ok_or_else(|| bad(format!("unknown type in {line:?}")))?;
                 el.props.push((format!("{name}:{t}"), Prop::Scalar(size)));
             }
@@ -100,16 +109,24 @@ pub fn parse_ply_points(path: &Path, bytes: &[u8]) -> Result<PlyContent> {
     if elements.iter().any(|e| e.name == "face" && e.count > 0) {
         return Ok(PlyContent::Mesh);
     }
-    let vertex_index = elements.iter().position(|e| e.name == "vertex").ok_or_else(|| bad("PLY has no vertex element".into()))?;
+    let vertex_index = elements
+        .iter()
+        .position(|e| e.name == "vertex")
+        .ok_or_else(|| bad("PLY has no vertex element".into()))?;
     let vertex = &elements[vertex_index];
     let find = |axis: &str| {
-        vertex.props.iter().position(|(n, _)| n.split(':').next() == Some(axis)).ok_or_else(|| bad(format!("vertex element has no '{axis}' property")))
+        vertex
+            .props
+            .iter()
+            .position(|(n, _)| n.split(':').next() == Some(axis))
+            .ok_or_else(|| bad(format!("vertex element has no '{axis}' property")))
     };
     let (ix, iy, iz) = (find("x")?, find("y")?, find("z")?);
     let body = &bytes[body_start.min(bytes.len())..];
     let mut points = Vec::with_capacity(vertex.count);
     if format == Format::Ascii {
-        let text = std::str::from_utf8(body).map_err(|_| bad("ASCII PLY body is not text".into()))?;
+        let text =
+            std::str::from_utf8(body).map_err(|_| bad("ASCII PLY body is not text".into()))?;
         let mut rows = text.lines().filter(|l| !l.trim().is_empty());
         // Elements before `vertex` are skipped row by row (one row per item).
         for e in &elements[..vertex_index] {
@@ -118,10 +135,16 @@ pub fn parse_ply_points(path: &Path, bytes: &[u8]) -> Result<PlyContent> {
             }
         }
         for i in 0..vertex.count {
-            let row = rows.next().ok_or_else(|| bad(format!("file ends at vertex {i} of {}", vertex.count)))?;
+            let row = rows
+                .next()
+                .ok_or_else(|| bad(format!("file ends at vertex {i} of {}", vertex.count)))?;
             let values: Vec<&str> = row.split_whitespace().collect();
             let get = |k: usize| -> Result<f32> {
-                values.get(k).and_then(|s| s.parse::<f64>().ok()).map(|v| v as f32).ok_or_else(|| bad(format!("vertex {i}: bad row {row:?}")))
+                values
+                    .get(k)
+                    .and_then(|s| s.parse::<f64>().ok())
+                    .map(|v| v as f32)
+                    .ok_or_else(|| bad(format!("vertex {i}: bad row {row:?}")))
             };
             points.push([get(ix)?, get(iy)?, get(iz)?]);
         }
@@ -159,28 +182,50 @@ pub fn parse_ply_points(path: &Path, bytes: &[u8]) -> Result<PlyContent> {
             let mut p = [0f32; 3];
             for (k, (name, prop)) in vertex.props.iter().enumerate() {
                 let Prop::Scalar(size) = *prop else {
-                    let Prop::List(c, isz) = *prop else { unreachable!() };
+                    let Prop::List(c, isz) = *prop else {
+                        unreachable!()
+                    };
                     let n = read_uint(at, c).ok_or_else(truncated)? as usize;
                     at += c + n * isz;
                     continue;
                 };
-                let slot = if k == ix { Some(0) } else if k == iy { Some(1) } else if k == iz { Some(2) } else { None };
+                let slot = if k == ix {
+                    Some(0)
+                } else if k == iy {
+                    Some(1)
+                } else if k == iz {
+                    Some(2)
+                } else {
+                    None
+                };
                 if let Some(slot) = slot {
                     let raw = read_uint(at, size).ok_or_else(truncated)?;
                     let ty = name.split(':').nth(1).unwrap_or("float");
                     p[slot] = match (ty, size) {
                         ("float" | "float32", 4) => f32::from_bits(raw as u32),
-                        (_, 8) if ty.starts_with('d') || ty == "float64" => f64::from_bits(raw) as f32,
-                        _ => return Err(bad(format!("vertex {i}: coordinate type {ty} is not a float"))),
+                        (_, 8) if ty.starts_with('d') || ty == "float64" => {
+                            f64::from_bits(raw) as f32
+                        }
+                        _ => {
+                            return Err(bad(format!(
+                                "vertex {i}: coordinate type {ty} is not a float"
+                            )))
+                        }
                     };
                 }
                 at += size;
+            }
+            if at > body.len() {
+                return Err(truncated());
             }
             points.push(p);
         }
     }
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        return Err(bad(format!("vertex {i} has a non-finite coordinate {:?}", points[i])));
+        return Err(bad(format!(
+            "vertex {i} has a non-finite coordinate {:?}",
+            points[i]
+        )));
     }
     if points.is_empty() {
         return Err(bad("PLY has neither faces nor vertices".into()));

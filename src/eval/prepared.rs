@@ -9,7 +9,9 @@ pub const SOURCE_KEYS: [&str; 5] = ["source_path", "source", "source_mesh", "mes
 
 /// Whether `dir` looks like prepared data (has a manifest or a split file).
 pub fn is_prepared(dir: &Path) -> bool {
-    ["manifest.json", "train.txt", "test.txt", "val.txt"].iter().any(|f| dir.join(f).is_file())
+    ["manifest.json", "train.txt", "test.txt", "val.txt"]
+        .iter()
+        .any(|f| dir.join(f).is_file())
 }
 
 /// The `__metadata__` map of a safetensors file, reading only its header.
@@ -20,13 +22,20 @@ pub fn safetensors_metadata(path: &Path) -> Result<serde_json::Map<String, serde
     f.read_exact(&mut len).map_err(|e| Error::io(path, e))?;
     let len = u64::from_le_bytes(len);
     if len > 100 << 20 {
-        return Err(Error::bad_file(path, format!("safetensors header of {len} bytes is implausible")));
+        return Err(Error::bad_file(
+            path,
+            format!("safetensors header of {len} bytes is implausible"),
+        ));
     }
     let mut header = vec![0u8; len as usize];
     f.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
-    let json: serde_json::Value =
-        serde_json::from_slice(&header).map_err(|e| Error::bad_file(path, format!("bad safetensors header: {e}")))?;
-    Ok(json.get("__metadata__").and_then(|m| m.as_object()).cloned().unwrap_or_default())
+    let json: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| Error::bad_file(path, format!("bad safetensors header: {e}")))?;
+    Ok(json
+        .get("__metadata__")
+        .and_then(|m| m.as_object())
+        .cloned()
+        .unwrap_or_default())
 }
 
 /// The source meshes of the shapes listed in `<dir>/<split>.txt`. A shape whose file or
@@ -35,21 +44,32 @@ pub fn split_sources(dir: &Path, split: &str) -> Result<Vec<Result<PathBuf, (Pat
     let list = dir.join(format!("{split}.txt"));
     let text = std::fs::read_to_string(&list).map_err(|e| Error::io(&list, e))?;
     let mut out = Vec::new();
-    for id in text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')) {
+    for id in text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+    {
         let st = dir.join(format!("{id}.safetensors"));
-        let resolved = safetensors_metadata(&st).map_err(|e| (st.clone(), e.to_string())).and_then(|meta| {
-            let source = SOURCE_KEYS
-                .iter()
-                .find_map(|k| meta.get(*k).and_then(|v| v.as_str()))
-                .ok_or_else(|| (st.clone(), format!("metadata has none of the keys {SOURCE_KEYS:?}")))?;
-            let p = PathBuf::from(source);
-            let p = if p.is_relative() { dir.join(p) } else { p };
-            if p.is_file() {
-                Ok(p)
-            } else {
-                Err((st.clone(), format!("source mesh {} not found", p.display())))
-            }
-        });
+        let resolved = safetensors_metadata(&st)
+            .map_err(|e| (st.clone(), e.to_string()))
+            .and_then(|meta| {
+                let source = SOURCE_KEYS
+                    .iter()
+                    .find_map(|k| meta.get(*k).and_then(|v| v.as_str()))
+                    .ok_or_else(|| {
+                        (
+                            st.clone(),
+                            format!("metadata has none of the keys {SOURCE_KEYS:?}"),
+                        )
+                    })?;
+                let p = PathBuf::from(source);
+                let p = if p.is_relative() { dir.join(p) } else { p };
+                if p.is_file() {
+                    Ok(p)
+                } else {
+                    Err((st.clone(), format!("source mesh {} not found", p.display())))
+                }
+            });
         out.push(resolved);
     }
     if out.is_empty() {

@@ -14,8 +14,12 @@ pub struct MeshFlags {
 }
 
 /// Rates over `meshes` with `check` deciding each mesh's flags; None for no mesh.
-pub fn rates_with<'a>(meshes: impl IntoIterator<Item = &'a Mesh>, check: impl Fn(&Mesh) -> MeshFlags) -> Option<MeshRates> {
-    let (mut n, mut wt, mut mf, mut si, mut verts, mut faces) = (0usize, 0usize, 0usize, 0usize, 0usize, 0usize);
+pub fn rates_with<'a>(
+    meshes: impl IntoIterator<Item = &'a Mesh>,
+    check: impl Fn(&Mesh) -> MeshFlags,
+) -> Option<MeshRates> {
+    let (mut n, mut wt, mut mf, mut si, mut verts, mut faces) =
+        (0usize, 0usize, 0usize, 0usize, 0usize, 0usize);
     for m in meshes {
         let f = check(m);
         n += 1;

@@ -38,9 +38,12 @@ impl EvalReport {
         let f = |s: &Option<SetScores>, g: fn(&SetScores) -> f64| s.as_ref().map(g);
         let mut protocol = self.protocol.clone();
         if let (Some(m), Some(obj)) = (&self.mesh, protocol.as_object_mut()) {
-            obj.insert("mesh_stats".into(), serde_json::json!({
-                "meshes": m.meshes, "mean_vertices": m.mean_vertices, "mean_faces": m.mean_faces
-            }));
+            obj.insert(
+                "mesh_stats".into(),
+                serde_json::json!({
+                    "meshes": m.meshes, "mean_vertices": m.mean_vertices, "mean_faces": m.mean_faces
+                }),
+            );
         }
         serde_json::json!({
             "mmd_cd": f(&self.cd, |s| s.mmd),
@@ -69,7 +72,10 @@ impl EvalReport {
             None => "-".to_string(),
         };
         let mut out = String::new();
-        out.push_str(&format!("{:<14}{:>12}{:>12}{:>12}\n", "", "CD (x10^3)", "EMD (x10)", "LFD"));
+        out.push_str(&format!(
+            "{:<14}{:>12}{:>12}{:>12}\n",
+            "", "CD (x10^3)", "EMD (x10)", "LFD"
+        ));
         let rows: [(&str, fn(&SetScores) -> f64, [f64; 3], [usize; 3]); 3] = [
             ("MMD (lower)", |s| s.mmd, [1e3, 10.0, 1.0], [3, 3, 0]),
             ("COV % (higher)", |s| s.cov, [100.0; 3], [2; 3]),
@@ -84,13 +90,28 @@ impl EvalReport {
                 cell(self.lfd.as_ref().map(get), scales[2], decimals[2]),
             ));
         }
-        out.push_str(&format!("JSD (x10^2, lower)        {}\n", cell(self.jsd, 100.0, 3)));
+        out.push_str(&format!(
+            "JSD (x10^2, lower)        {}\n",
+            cell(self.jsd, 100.0, 3)
+        ));
         match &self.mesh {
             Some(m) => {
-                out.push_str(&format!("Watertight % (higher)     {}\n", cell(Some(m.watertight), 100.0, 2)));
-                out.push_str(&format!("Manifold %                {}\n", cell(Some(m.manifold), 100.0, 2)));
-                out.push_str(&format!("Self-intersection % (lower) {}\n", cell(Some(m.self_intersecting), 100.0, 2)));
-                out.push_str(&format!("Mean vertices / faces     {:.0} / {:.0}  (over {} meshes)\n", m.mean_vertices, m.mean_faces, m.meshes));
+                out.push_str(&format!(
+                    "Watertight % (higher)     {}\n",
+                    cell(Some(m.watertight), 100.0, 2)
+                ));
+                out.push_str(&format!(
+                    "Manifold %                {}\n",
+                    cell(Some(m.manifold), 100.0, 2)
+                ));
+                out.push_str(&format!(
+                    "Self-intersection % (lower) {}\n",
+                    cell(Some(m.self_intersecting), 100.0, 2)
+                ));
+                out.push_str(&format!(
+                    "Mean vertices / faces     {:.0} / {:.0}  (over {} meshes)\n",
+                    m.mean_vertices, m.mean_faces, m.meshes
+                ));
             }
             None => out.push_str("Watertight / manifold / self-intersection: -\n"),
         }

@@ -28,7 +28,9 @@ impl Normalize {
             "unit" => Ok(Normalize::Unit),
             "minus-one-one" => Ok(Normalize::MinusOneOne),
             "none" => Ok(Normalize::None),
-            other => Err(Error::config(format!("--normalize {other}: expected unit, minus-one-one or none"))),
+            other => Err(Error::config(format!(
+                "--normalize {other}: expected unit, minus-one-one or none"
+            ))),
         }
     }
     pub fn name(self) -> &'static str {
@@ -96,7 +98,9 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 fn extension(path: &Path) -> Option<String> {
-    path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase())
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
 }
 
 /// The shape files of a folder (.obj, .ply, .npy; hidden files skipped), sorted by name.
@@ -106,8 +110,14 @@ pub fn list_shape_files(dir: &Path) -> Result<Vec<PathBuf>> {
     for entry in entries {
         let entry = entry.map_err(|e| Error::io(dir, e))?;
         let path = entry.path();
-        let hidden = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.'));
-        if !hidden && path.is_file() && matches!(extension(&path).as_deref(), Some("obj" | "ply" | "npy")) {
+        let hidden = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with('.'));
+        if !hidden
+            && path.is_file()
+            && matches!(extension(&path).as_deref(), Some("obj" | "ply" | "npy"))
+        {
             files.push(path);
         }
     }
@@ -116,7 +126,9 @@ pub fn list_shape_files(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn normalize_points(points: &mut [[f32; 3]], how: Normalize) {
-    let Some(half) = how.half_extent() else { return };
+    let Some(half) = how.half_extent() else {
+        return;
+    };
     if points.is_empty() {
         return;
     }
@@ -129,7 +141,11 @@ fn normalize_points(points: &mut [[f32; 3]], how: Normalize) {
         }
     }
     let extent = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
-    let scale = if extent > 0.0 { 2.0 * half / extent } else { 1.0 };
+    let scale = if extent > 0.0 {
+        2.0 * half / extent
+    } else {
+        1.0
+    };
     for p in points.iter_mut() {
         for k in 0..3 {
             p[k] = ((p[k] as f64 - 0.5 * (lo[k] + hi[k])) * scale) as f32;
@@ -147,7 +163,9 @@ pub fn sample_mesh(mesh: &Mesh, name: &str, params: &CloudParams) -> Result<Vec<
     let mut rng = Rng::derive(params.seed, fnv1a(name.as_bytes()));
     let samples = sample_surface(mesh, params.points, &mut rng);
     if samples.points.len() != params.points {
-        return Err(Error::input("mesh has zero surface area, nothing to sample"));
+        return Err(Error::input(
+            "mesh has zero surface area, nothing to sample",
+        ));
     }
     Ok(samples
         .points
@@ -163,7 +181,11 @@ pub fn sample_mesh(mesh: &Mesh, name: &str, params: &CloudParams) -> Result<Vec<
 /// that changes the samples.
 fn cache_path(path: &Path, name: &str, params: &CloudParams) -> Option<PathBuf> {
     let meta = std::fs::metadata(path).ok()?;
-    let mtime = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?;
+    let mtime = meta
+        .modified()
+        .ok()?
+        .duration_since(std::time::UNIX_EPOCH)
+        .ok()?;
     let key = format!(
         "v1;size={};mtime={}.{};points={};seed={};normalize={}",
         meta.len(),
@@ -179,8 +201,17 @@ fn cache_path(path: &Path, name: &str, params: &CloudParams) -> Option<PathBuf> 
 
 /// Load one shape file. Meshes are sampled (reading the cache when `use_cache` and the mesh
 /// is not needed); point clouds are normalized only if `params.cloud_normalize` says so.
-pub fn load_shape(path: &Path, params: &CloudParams, use_cache: bool, keep_mesh: bool) -> Result<Shape> {
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("shape").to_string();
+pub fn load_shape(
+    path: &Path,
+    params: &CloudParams,
+    use_cache: bool,
+    keep_mesh: bool,
+) -> Result<Shape> {
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("shape")
+        .to_string();
     let ext = extension(path);
     let stored_points = match ext.as_deref() {
         Some("npy") => Some(npy::read_points(path)?),
@@ -195,13 +226,29 @@ pub fn load_shape(path: &Path, params: &CloudParams, use_cache: bool, keep_mesh:
             return Err(Error::bad_file(path, "point cloud has no points"));
         }
         normalize_points(&mut points, params.cloud_normalize);
-        return Ok(Shape { name, path: path.to_path_buf(), kind: ShapeKind::PointCloud, points, mesh: None });
+        return Ok(Shape {
+            name,
+            path: path.to_path_buf(),
+            kind: ShapeKind::PointCloud,
+            points,
+            mesh: None,
+        });
     }
-    let cache = if use_cache { cache_path(path, &name, params) } else { None };
+    let cache = if use_cache {
+        cache_path(path, &name, params)
+    } else {
+        None
+    };
     if let (Some(cache), false) = (&cache, keep_mesh) {
         if let Ok(points) = npy::read_points(cache) {
             if points.len() == params.points {
-                return Ok(Shape { name, path: path.to_path_buf(), kind: ShapeKind::Mesh, points, mesh: None });
+                return Ok(Shape {
+                    name,
+                    path: path.to_path_buf(),
+                    kind: ShapeKind::Mesh,
+                    points,
+                    mesh: None,
+                });
             }
         }
     }
@@ -215,7 +262,13 @@ pub fn load_shape(path: &Path, params: &CloudParams, use_cache: bool, keep_mesh:
             }
         }
     }
-    Ok(Shape { name, path: path.to_path_buf(), kind: ShapeKind::Mesh, points, mesh: keep_mesh.then_some(mesh) })
+    Ok(Shape {
+        name,
+        path: path.to_path_buf(),
+        kind: ShapeKind::Mesh,
+        points,
+        mesh: keep_mesh.then_some(mesh),
+    })
 }
 
 /// Load many shapes in parallel; files that fail are collected, not fatal.
@@ -226,13 +279,20 @@ pub fn load_shapes(
     keep_mesh: bool,
     progress: &(dyn Fn(u64) + Sync),
 ) -> (Vec<Shape>, Vec<LoadFailure>) {
-    let results = super::matrix::parallel_map(paths, |p| load_shape(p, params, use_cache, keep_mesh), progress);
+    let results = super::matrix::parallel_map(
+        paths,
+        |p| load_shape(p, params, use_cache, keep_mesh),
+        progress,
+    );
     let mut shapes = Vec::new();
     let mut failures = Vec::new();
     for (k, r) in results.into_iter().enumerate() {
         match r {
             Ok(s) => shapes.push(s),
-            Err(e) => failures.push(LoadFailure { path: paths[k].clone(), error: e.to_string() }),
+            Err(e) => failures.push(LoadFailure {
+                path: paths[k].clone(),
+                error: e.to_string(),
+            }),
         }
     }
     (shapes, failures)

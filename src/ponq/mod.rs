@@ -3,6 +3,7 @@
 use glam::DVec3;
 
 pub mod fit;
+pub mod maxflow;
 pub mod predicates;
 pub mod qem;
 

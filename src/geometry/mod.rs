@@ -10,6 +10,7 @@
 pub mod bvh;
 pub mod grid;
 pub mod io;
+pub mod kdtree;
 pub mod mesh;
 pub mod normalize;
 pub mod primitives;

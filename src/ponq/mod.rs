@@ -2,8 +2,12 @@
 //! manifold repair, mesh checks. CPU only; depends only on `geometry`.
 use glam::DVec3;
 
+pub mod check;
+pub mod extract;
 pub mod fit;
+pub mod manifold;
 pub mod maxflow;
+pub mod metrics;
 pub mod predicates;
 pub mod qem;
 

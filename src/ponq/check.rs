@@ -1,0 +1,600 @@
+//! Mesh checks every extraction output must pass (ponq.md "Checks"): closed, edge and
+//! vertex manifold, self-intersection free (AABB tree + exact triangle–triangle tests
+//! that let faces sharing a vertex or an edge touch only there), orientation, genus.
+use super::predicates::orient;
+use crate::geometry::Mesh;
+use glam::DVec3;
+use serde::Serialize;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ComponentInfo {
+    pub faces: usize,
+    pub vertices: usize,
+    pub euler_characteristic: i64,
+    /// (2 − χ) / 2 for a closed component; None when the component has boundary edges.
+    pub genus: Option<i64>,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct MeshCheck {
+    pub vertices: usize,
+    pub faces: usize,
+    /// Every edge used by exactly two faces, in opposite directions.
+    pub closed: bool,
+    /// Edges used by one face only.
+    pub boundary_edges: usize,
+    /// Edges used by two faces in the same direction (inconsistent winding).
+    pub misoriented_edges: usize,
+    /// Edges used by more than two faces.
+    pub non_manifold_edges: usize,
+    pub edge_manifold: bool,
+    /// Vertices whose faces form more than one fan.
+    pub non_manifold_vertices: usize,
+    pub vertex_manifold: bool,
+    pub self_intersecting: bool,
+    pub intersecting_pairs: usize,
+    /// Faces with collinear (or repeated) vertices; skipped by the intersection test.
+    pub degenerate_faces: usize,
+    pub signed_volume: f64,
+    /// Positive signed volume (outward-oriented).
+    pub outward: bool,
+    pub components: usize,
+    pub euler_characteristic: i64,
+    pub per_component: Vec<ComponentInfo>,
+}
+
+impl MeshCheck {
+    /// Closed, manifold, self-intersection free and outward: what every extraction
+    /// output guarantees.
+    pub fn is_valid_solid(&self) -> bool {
+        self.closed
+            && self.edge_manifold
+            && self.vertex_manifold
+            && !self.self_intersecting
+            && self.outward
+            && self.degenerate_faces == 0
+    }
+}
+
+fn find(parent: &mut [u32], mut x: u32) -> u32 {
+    while parent[x as usize] != x {
+        parent[x as usize] = parent[parent[x as usize] as usize];
+        x = parent[x as usize];
+    }
+    x
+}
+
+/// Run every check. Indices must be in range (see `Mesh::validate`).
+pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
+    let nv = mesh.positions.len();
+    let nf = mesh.triangles.len();
+    let mut out = MeshCheck {
+        vertices: nv,
+        faces: nf,
+        ..Default::default()
+    };
+
+    // edges: (min, max, forward?) sorted
+    let mut half: Vec<(u32, u32, bool)> = Vec::with_capacity(nf * 3);
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            half.push((a.min(b), a.max(b), a < b));
+        }
+    }
+    half.sort_unstable();
+    let mut num_edges = 0usize;
+    let mut i = 0;
+    while i < half.len() {
+        let mut j = i;
+        while j < half.len() && half[j].0 == half[i].0 && half[j].1 == half[i].1 {
+            j += 1;
+        }
+        num_edges += 1;
+        let uses = j - i;
+        let forward = half[i..j].iter().filter(|h| h.2).count();
+        match uses {
+            1 => out.boundary_edges += 1,
+            2 if forward != 1 => out.misoriented_edges += 1,
+            2 => {}
+            _ => out.non_manifold_edges += 1,
+        }
+        i = j;
+    }
+    out.closed =
+        out.boundary_edges == 0 && out.misoriented_edges == 0 && out.non_manifold_edges == 0;
+    out.edge_manifold = out.non_manifold_edges == 0;
+
+    // vertex fans: the link edges of each vertex must form one connected graph
+    let mut start = vec![0u32; nv + 1];
+    for t in &mesh.triangles {
+        for &v in t {
+            start[v as usize + 1] += 1;
+        }
+    }
+    for v in 0..nv {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    let mut vf = vec![0u32; nf * 3];
+    for (fi, t) in mesh.triangles.iter().enumerate() {
+        for &v in t {
+            vf[fill[v as usize] as usize] = fi as u32;
+            fill[v as usize] += 1;
+        }
+    }
+    let mut ids: Vec<u32> = Vec::new();
+    let mut par: Vec<u32> = Vec::new();
+    for v in 0..nv {
+        let faces = &vf[start[v] as usize..start[v + 1] as usize];
+        if faces.is_empty() {
+            continue;
+        }
+        ids.clear();
+        par.clear();
+        let id_of =
+            |x: u32, ids: &mut Vec<u32>, par: &mut Vec<u32>| match ids.iter().position(|&y| y == x)
+            {
+                Some(p) => p as u32,
+                None => {
+                    ids.push(x);
+                    par.push(par.len() as u32);
+                    (ids.len() - 1) as u32
+                }
+            };
+        for &f in faces {
+            let t = mesh.triangles[f as usize];
+            let others: Vec<u32> = t.iter().copied().filter(|&x| x != v as u32).collect();
+            if others.len() != 2 {
+                continue; // degenerate face repeating v
+            }
+            let a = id_of(others[0], &mut ids, &mut par);
+            let b = id_of(others[1], &mut ids, &mut par);
+            let (ra, rb) = (find(&mut par, a), find(&mut par, b));
+            par[ra as usize] = rb;
+        }
+        let roots = (0..par.len() as u32)
+            .filter(|&x| find(&mut par, x) == x)
+            .count();
+        if roots > 1 {
+            out.non_manifold_vertices += 1;
+        }
+    }
+    out.vertex_manifold = out.non_manifold_vertices == 0 && out.edge_manifold;
+
+    // components (vertex-connected) and Euler characteristic per component
+    let mut parent: Vec<u32> = (0..nv as u32).collect();
+    for t in &mesh.triangles {
+        let r0 = find(&mut parent, t[0]);
+        for &v in &t[1..] {
+            let r = find(&mut parent, v);
+            parent[r as usize] = r0;
+        }
+    }
+    let mut comp_of_root = vec![u32::MAX; nv];
+    let mut comps: Vec<(usize, usize, usize, usize)> = Vec::new(); // V, E, F, boundary edges
+    let mut comp_of =
+        |v: u32, parent: &mut Vec<u32>, comps: &mut Vec<(usize, usize, usize, usize)>| {
+            let r = find(parent, v) as usize;
+            if comp_of_root[r] == u32::MAX {
+                comp_of_root[r] = comps.len() as u32;
+                comps.push((0, 0, 0, 0));
+            }
+            comp_of_root[r] as usize
+        };
+    let mut used = vec![false; nv];
+    for t in &mesh.triangles {
+        let c = comp_of(t[0], &mut parent, &mut comps);
+        comps[c].2 += 1;
+        for &v in t {
+            if !used[v as usize] {
+                used[v as usize] = true;
+                comps[c].0 += 1;
+            }
+        }
+    }
+    let mut i = 0;
+    while i < half.len() {
+        let mut j = i;
+        while j < half.len() && half[j].0 == half[i].0 && half[j].1 == half[i].1 {
+            j += 1;
+        }
+        let c = comp_of(half[i].0, &mut parent, &mut comps);
+        comps[c].1 += 1;
+        if j - i != 2 {
+            comps[c].3 += 1;
+        }
+        i = j;
+    }
+    out.components = comps.len();
+    out.per_component = comps
+        .iter()
+        .map(|&(v, e, f, b)| {
+            let chi = v as i64 - e as i64 + f as i64;
+            ComponentInfo {
+                faces: f,
+                vertices: v,
+                euler_characteristic: chi,
+                genus: (b == 0).then_some((2 - chi) / 2),
+            }
+        })
+        .collect();
+    let used_vertices = used.iter().filter(|&&u| u).count();
+    out.euler_characteristic = used_vertices as i64 - num_edges as i64 + nf as i64;
+
+    out.signed_volume = mesh.signed_volume();
+    out.outward = out.signed_volume > 0.0;
+
+    let (pairs, degenerate) = self_intersections(mesh);
+    out.intersecting_pairs = pairs;
+    out.degenerate_faces = degenerate;
+    out.self_intersecting = pairs > 0;
+    out
+}
+
+// ---------------------------------------------------------------------------------------
+// exact triangle–triangle tests
+
+fn sign(x: f64) -> i32 {
+    (x > 0.0) as i32 - (x < 0.0) as i32
+}
+
+/// 2D orientation of three coplanar points, read through the exact 3D orientation with
+/// a point `x` off their plane (any such point gives consistent signs).
+fn o2(a: DVec3, b: DVec3, c: DVec3, x: DVec3) -> i32 {
+    sign(orient(a, b, c, x))
+}
+
+fn on_segment_collinear(p: DVec3, a: DVec3, b: DVec3) -> bool {
+    p.cmpge(a.min(b)).all() && p.cmple(a.max(b)).all()
+}
+
+fn seg_seg_coplanar(p: DVec3, q: DVec3, r: DVec3, s: DVec3, x: DVec3) -> bool {
+    let d1 = o2(r, s, p, x);
+    let d2 = o2(r, s, q, x);
+    let d3 = o2(p, q, r, x);
+    let d4 = o2(p, q, s, x);
+    if d1 * d2 < 0 && d3 * d4 < 0 {
+        return true;
+    }
+    (d1 == 0 && on_segment_collinear(p, r, s))
+        || (d2 == 0 && on_segment_collinear(q, r, s))
+        || (d3 == 0 && on_segment_collinear(r, p, q))
+        || (d4 == 0 && on_segment_collinear(s, p, q))
+}
+
+fn point_in_tri_coplanar(p: DVec3, a: DVec3, b: DVec3, c: DVec3, x: DVec3) -> bool {
+    let (s1, s2, s3) = (o2(a, b, p, x), o2(b, c, p, x), o2(c, a, p, x));
+    (s1 >= 0 && s2 >= 0 && s3 >= 0) || (s1 <= 0 && s2 <= 0 && s3 <= 0)
+}
+
+/// A point off the plane of the non-degenerate triangle (a, b, c).
+fn off_plane(a: DVec3, b: DVec3, c: DVec3) -> DVec3 {
+    let n = (b - a).cross(c - a);
+    let scale = (b - a).length() + (c - a).length();
+    a + n.normalize_or_zero() * scale.max(1e-300)
+}
+
+/// Closed segment [p, q] against the closed non-degenerate triangle (a, b, c).
+fn seg_tri(p: DVec3, q: DVec3, a: DVec3, b: DVec3, c: DVec3) -> bool {
+    let (op, oq) = (sign(orient(a, b, c, p)), sign(orient(a, b, c, q)));
+    if op == 0 && oq == 0 {
+        let x = off_plane(a, b, c);
+        return point_in_tri_coplanar(p, a, b, c, x)
+            || point_in_tri_coplanar(q, a, b, c, x)
+            || seg_seg_coplanar(p, q, a, b, x)
+            || seg_seg_coplanar(p, q, b, c, x)
+            || seg_seg_coplanar(p, q, c, a, x);
+    }
+    if op * oq > 0 {
+        return false;
+    }
+    let (s1, s2, s3) = (
+        sign(orient(p, q, a, b)),
+        sign(orient(p, q, b, c)),
+        sign(orient(p, q, c, a)),
+    );
+    (s1 >= 0 && s2 >= 0 && s3 >= 0) || (s1 <= 0 && s2 <= 0 && s3 <= 0)
+}
+
+/// Is the direction w − v inside the closed wedge at v spanned by a − v and b − v
+/// (coplanar, the wedge of a non-degenerate triangle)?
+fn in_wedge(v: DVec3, a: DVec3, b: DVec3, w: DVec3, x: DVec3) -> bool {
+    let s = o2(v, a, b, x);
+    o2(v, a, w, x) * s >= 0 && o2(v, w, b, x) * s >= 0
+}
+
+/// Do two non-degenerate triangles intersect anywhere but in the vertices they share
+/// (given by index)? `ta`, `tb` are the vertex indices, `pa`, `pb` the positions.
+pub fn triangles_intersect(ta: [u32; 3], pa: [DVec3; 3], tb: [u32; 3], pb: [DVec3; 3]) -> bool {
+    let shared: Vec<(usize, usize)> = (0..3)
+        .flat_map(|i| (0..3).map(move |j| (i, j)))
+        .filter(|&(i, j)| ta[i] == tb[j])
+        .collect();
+    match shared.len() {
+        0 => {
+            (0..3).any(|k| seg_tri(pa[k], pa[(k + 1) % 3], pb[0], pb[1], pb[2]))
+                || (0..3).any(|k| seg_tri(pb[k], pb[(k + 1) % 3], pa[0], pa[1], pa[2]))
+        }
+        1 => {
+            let (i, j) = shared[0];
+            let v = pa[i];
+            let (a, b) = (pa[(i + 1) % 3], pa[(i + 2) % 3]);
+            let (c, d) = (pb[(j + 1) % 3], pb[(j + 2) % 3]);
+            if orient(v, a, b, c) == 0.0 && orient(v, a, b, d) == 0.0 {
+                let x = off_plane(v, a, b);
+                in_wedge(v, a, b, c, x)
+                    || in_wedge(v, a, b, d, x)
+                    || in_wedge(v, c, d, a, x)
+                    || in_wedge(v, c, d, b, x)
+            } else {
+                seg_tri(a, b, v, c, d) || seg_tri(c, d, v, a, b)
+            }
+        }
+        2 => {
+            let (i0, j0) = shared[0];
+            let (i1, _) = shared[1];
+            let ia = 3 - i0 - i1;
+            let jb = (0..3)
+                .find(|&j| tb[j] != ta[i0] && tb[j] != ta[i1])
+                .unwrap();
+            let (v, w, a, b) = (pa[i0], pa[i1], pa[ia], pb[jb]);
+            let _ = j0;
+            if orient(v, w, a, b) != 0.0 {
+                return false;
+            }
+            let x = off_plane(v, w, a);
+            o2(v, w, a, x) * o2(v, w, b, x) > 0
+        }
+        _ => true,
+    }
+}
+
+fn is_degenerate(p: [DVec3; 3]) -> bool {
+    super::predicates::collinear(p[0], p[1], p[2])
+}
+
+struct Node {
+    lo: DVec3,
+    hi: DVec3,
+    left: u32,
+    right: u32,
+    start: u32,
+    end: u32,
+}
+
+fn build(
+    lo_t: &[DVec3],
+    hi_t: &[DVec3],
+    order: &mut [u32],
+    base: u32,
+    nodes: &mut Vec<Node>,
+) -> u32 {
+    let mut lo = DVec3::splat(f64::INFINITY);
+    let mut hi = DVec3::splat(f64::NEG_INFINITY);
+    for &t in order.iter() {
+        lo = lo.min(lo_t[t as usize]);
+        hi = hi.max(hi_t[t as usize]);
+    }
+    let id = nodes.len() as u32;
+    nodes.push(Node {
+        lo,
+        hi,
+        left: u32::MAX,
+        right: u32::MAX,
+        start: base,
+        end: base + order.len() as u32,
+    });
+    if order.len() > 4 {
+        let ext = hi - lo;
+        let axis = if ext.x >= ext.y && ext.x >= ext.z {
+            0
+        } else if ext.y >= ext.z {
+            1
+        } else {
+            2
+        };
+        let mid = order.len() / 2;
+        order.select_nth_unstable_by(mid, |&a, &b| {
+            let ca = lo_t[a as usize][axis] + hi_t[a as usize][axis];
+            let cb = lo_t[b as usize][axis] + hi_t[b as usize][axis];
+            ca.total_cmp(&cb)
+        });
+        let (l, r) = order.split_at_mut(mid);
+        let left = build(lo_t, hi_t, l, base, nodes);
+        let right = build(lo_t, hi_t, r, base + mid as u32, nodes);
+        nodes[id as usize].left = left;
+        nodes[id as usize].right = right;
+    }
+    id
+}
+
+/// Number of intersecting face pairs (non-degenerate faces only) and of degenerate faces.
+pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
+    let nf = mesh.triangles.len();
+    let mut keep = Vec::with_capacity(nf);
+    let mut degenerate = 0;
+    for t in 0..nf {
+        if is_degenerate(mesh.triangle(t)) {
+            degenerate += 1;
+        } else {
+            keep.push(t as u32);
+        }
+    }
+    if keep.len() < 2 {
+        return (0, degenerate);
+    }
+    let lo_t: Vec<DVec3> = (0..nf)
+        .map(|t| {
+            mesh.triangle(t)
+                .iter()
+                .fold(DVec3::splat(f64::INFINITY), |a, &p| a.min(p))
+        })
+        .collect();
+    let hi_t: Vec<DVec3> = (0..nf)
+        .map(|t| {
+            mesh.triangle(t)
+                .iter()
+                .fold(DVec3::splat(f64::NEG_INFINITY), |a, &p| a.max(p))
+        })
+        .collect();
+    let mut nodes = Vec::new();
+    let mut order = keep;
+    build(&lo_t, &hi_t, &mut order, 0, &mut nodes);
+    let overlap = |alo: DVec3, ahi: DVec3, blo: DVec3, bhi: DVec3| {
+        alo.cmple(bhi).all() && blo.cmple(ahi).all()
+    };
+    let mut count = 0usize;
+    let test = |a: u32, b: u32, count: &mut usize| {
+        let (a, b) = (a as usize, b as usize);
+        if overlap(lo_t[a], hi_t[a], lo_t[b], hi_t[b])
+            && triangles_intersect(
+                mesh.triangles[a],
+                mesh.triangle(a),
+                mesh.triangles[b],
+                mesh.triangle(b),
+            )
+        {
+            *count += 1;
+        }
+    };
+    let mut stack: Vec<(u32, u32)> = vec![(0, 0)];
+    while let Some((a, b)) = stack.pop() {
+        let (na, nb) = (&nodes[a as usize], &nodes[b as usize]);
+        if !overlap(na.lo, na.hi, nb.lo, nb.hi) {
+            continue;
+        }
+        let (la, lb) = (na.left == u32::MAX, nb.left == u32::MAX);
+        if a == b {
+            if la {
+                let s = &order[na.start as usize..na.end as usize];
+                for i in 0..s.len() {
+                    for j in i + 1..s.len() {
+                        test(s[i], s[j], &mut count);
+                    }
+                }
+            } else {
+                stack.push((na.left, na.left));
+                stack.push((na.right, na.right));
+                stack.push((na.left, na.right));
+            }
+        } else if la && lb {
+            for &x in &order[na.start as usize..na.end as usize] {
+                for &y in &order[nb.start as usize..nb.end as usize] {
+                    test(x, y, &mut count);
+                }
+            }
+        } else if lb || (!la && na.end - na.start >= nb.end - nb.start) {
+            stack.push((na.left, b));
+            stack.push((na.right, b));
+        } else {
+            stack.push((a, nb.left));
+            stack.push((a, nb.right));
+        }
+    }
+    (count, degenerate)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tri(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [DVec3; 3] {
+        [DVec3::from(a), DVec3::from(b), DVec3::from(c)]
+    }
+
+    #[test]
+    fn pairwise_cases() {
+        let t1 = tri([0., 0., 0.], [1., 0., 0.], [0., 1., 0.]);
+        // crossing, no shared vertex
+        let t2 = tri([0.2, 0.2, -1.], [0.2, 0.2, 1.], [2., 2., 0.5]);
+        assert!(triangles_intersect([0, 1, 2], t1, [3, 4, 5], t2));
+        // separated
+        let t3 = tri([0., 0., 1.], [1., 0., 1.], [0., 1., 1.]);
+        assert!(!triangles_intersect([0, 1, 2], t1, [3, 4, 5], t3));
+        // touching at a point without sharing it: an intersection
+        let t4 = tri([1., 0., 0.], [2., 0., 1.], [2., 0., -1.]);
+        assert!(triangles_intersect([0, 1, 2], t1, [3, 4, 5], t4));
+        assert!(!triangles_intersect([0, 1, 2], t1, [1, 4, 5], t4));
+        // shared edge, folded onto the same side (coplanar overlap) vs opposite sides
+        let same = tri([0., 0., 0.], [1., 0., 0.], [0.5, 0.5, 0.]);
+        assert!(triangles_intersect([0, 1, 2], t1, [0, 1, 9], same));
+        let opp = tri([0., 0., 0.], [1., 0., 0.], [0.5, -0.5, 0.]);
+        assert!(!triangles_intersect([0, 1, 2], t1, [0, 1, 9], opp));
+        let bent = tri([0., 0., 0.], [1., 0., 0.], [0.5, 0.3, 0.4]);
+        assert!(!triangles_intersect([0, 1, 2], t1, [0, 1, 9], bent));
+        // shared vertex: coplanar overlapping wedge vs disjoint wedge
+        let w1 = tri([0., 0., 0.], [1., 1., 0.], [0.2, 1., 0.]);
+        assert!(triangles_intersect([0, 1, 2], t1, [0, 7, 8], w1));
+        let w2 = tri([0., 0., 0.], [-1., -0.1, 0.], [-0.2, -1., 0.]);
+        assert!(!triangles_intersect([0, 1, 2], t1, [0, 7, 8], w2));
+        // shared vertex, non-coplanar, piercing vs fanning away
+        let p1 = tri([0., 0., 0.], [0.3, 0.3, 1.], [0.3, 0.3, -1.]);
+        assert!(triangles_intersect([0, 1, 2], t1, [0, 7, 8], p1));
+        let p2 = tri([0., 0., 0.], [-0.3, -0.3, 1.], [-0.3, 0.1, 1.]);
+        assert!(!triangles_intersect([0, 1, 2], t1, [0, 7, 8], p2));
+    }
+
+    #[test]
+    fn cube_is_valid_and_two_overlapping_cubes_intersect() {
+        let cube = |o: DVec3| {
+            let p: Vec<DVec3> = (0..8)
+                .map(|i| o + DVec3::new((i >> 2 & 1) as f64, (i >> 1 & 1) as f64, (i & 1) as f64))
+                .collect();
+            let t = vec![
+                [0, 1, 3],
+                [0, 3, 2],
+                [4, 6, 7],
+                [4, 7, 5],
+                [0, 4, 5],
+                [0, 5, 1],
+                [2, 3, 7],
+                [2, 7, 6],
+                [0, 2, 6],
+                [0, 6, 4],
+                [1, 5, 7],
+                [1, 7, 3],
+            ];
+            Mesh::new(p, t)
+        };
+        let c = check_mesh(&cube(DVec3::ZERO));
+        assert!(
+            c.closed && c.edge_manifold && c.vertex_manifold && !c.self_intersecting,
+            "{c:?}"
+        );
+        assert!((c.signed_volume - 1.0).abs() < 1e-12 && c.outward);
+        assert_eq!(c.per_component[0].genus, Some(0));
+        let mut two = cube(DVec3::ZERO);
+        two.append(&cube(DVec3::splat(0.5)));
+        let c2 = check_mesh(&two);
+        assert!(
+            c2.closed && c2.self_intersecting && c2.components == 2,
+            "{c2:?}"
+        );
+        // two cubes sharing one corner vertex: closed but not vertex-manifold
+        let mut touch = cube(DVec3::ZERO);
+        let other = cube(DVec3::ONE);
+        let off = touch.positions.len() as u32;
+        touch.positions.extend_from_slice(&other.positions[1..]);
+        touch.triangles.extend(
+            other
+                .triangles
+                .iter()
+                .map(|t| t.map(|v| if v == 0 { 7 } else { v - 1 + off })),
+        );
+        let c3 = check_mesh(&touch);
+        assert!(
+            c3.closed && c3.edge_manifold && !c3.vertex_manifold && c3.non_manifold_vertices == 1,
+            "{c3:?}"
+        );
+        assert!(!c3.self_intersecting);
+        // an open box (one face removed) and a flipped one
+        let mut open = cube(DVec3::ZERO);
+        open.triangles.truncate(10);
+        assert!(!check_mesh(&open).closed);
+        let mut flipped = cube(DVec3::ZERO);
+        flipped.triangles.iter_mut().for_each(|t| t.swap(1, 2));
+        let cf = check_mesh(&flipped);
+        assert!(cf.closed && !cf.outward);
+    }
+}

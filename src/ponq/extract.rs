@@ -1,0 +1,443 @@
+//! Watertight mesh extraction from a PoNQ (ponq.md steps 1–9): Delaunay of the points
+//! and the domain corners, QEM + normal face costs, circumcentre votes, seeding, a
+//! min-cut, then (ours) a manifold repair of the inside set and the removal of tiny
+//! spurious components. The output is the boundary of a union of Delaunay tets that
+//! never touches the hull: closed, outward-oriented and free of self-intersections.
+use super::manifold::{repair_manifold, RepairStats};
+use super::maxflow::{MaxFlow, Segment};
+use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
+use super::qem::{optimal_vertex, sym3_mul_vec, Quadric4, Sym3};
+use super::Ponq;
+use crate::geometry::Mesh;
+use glam::DVec3;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Corners of the extraction domain: slightly outside [-1, 1]^3 so every point is
+/// strictly inside the hull (ponq.md step 1).
+pub const CORNER: f64 = 1.05;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExtractOptions {
+    /// Also seed "outside" (a vertex with no incident label-0 tet gets its most compact
+    /// incident tet set to 0), symmetric to PoNQ's inside seeding.
+    pub seed_outside: bool,
+    /// Repair singular edges and vertices so the output is 2-manifold.
+    pub repair_manifold: bool,
+    /// Inside components with fewer boundary faces than this (and under 5 % of the largest
+    /// component) are dropped as spurious.
+    pub min_component_faces: usize,
+    /// Seed of the Delaunay insertion order.
+    pub delaunay_seed: u64,
+}
+
+impl Default for ExtractOptions {
+    fn default() -> Self {
+        ExtractOptions {
+            seed_outside: true,
+            repair_manifold: true,
+            min_component_faces: 24,
+            delaunay_seed: 1,
+        }
+    }
+}
+
+/// Per-stage timings (milliseconds) and counts of one extraction.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ExtractStats {
+    pub points: usize,
+    pub tets: usize,
+    pub free_tets: usize,
+    pub zero_normal_points: usize,
+    pub ms_delaunay: f64,
+    pub ms_costs: f64,
+    pub ms_labels: f64,
+    pub ms_maxflow: f64,
+    pub ms_repair: f64,
+    pub ms_output: f64,
+    pub cut_cost: f64,
+    pub repair: RepairStats,
+    pub dropped_components: usize,
+}
+
+impl ExtractStats {
+    pub fn ms_total(&self) -> f64 {
+        self.ms_delaunay
+            + self.ms_costs
+            + self.ms_labels
+            + self.ms_maxflow
+            + self.ms_repair
+            + self.ms_output
+    }
+}
+
+/// Extraction input: points with unit (or zero) normals and their full quadrics, and the
+/// grid scale g of the face cost.
+pub struct ExtractInput {
+    pub points: Vec<DVec3>,
+    pub normals: Vec<DVec3>,
+    pub quadrics: Vec<Quadric4>,
+    pub grid_scale: f64,
+}
+
+impl ExtractInput {
+    /// All K points per cell with Q rebuilt from A and v̂ (g = N).
+    pub fn from_ponq(ponq: &Ponq) -> Self {
+        let quadrics = ponq
+            .points
+            .iter()
+            .zip(&ponq.quadric_a)
+            .map(|(&v, a)| Quadric4::from_a_and_vertex(a, v))
+            .collect();
+        ExtractInput {
+            points: ponq.points.clone(),
+            normals: ponq.normals.clone(),
+            quadrics,
+            grid_scale: ponq.grid_n as f64,
+        }
+    }
+
+    /// PoNQ-lite: per cell the mean of the K quadrics and normals and one QEM-optimal
+    /// vertex (reference point: the mean of the K points), with g = N / 2.
+    pub fn lite_from_ponq(ponq: &Ponq) -> Self {
+        let k = ponq.k;
+        let mut out = ExtractInput {
+            points: Vec::new(),
+            normals: Vec::new(),
+            quadrics: Vec::new(),
+            grid_scale: ponq.grid_n as f64 / 2.0,
+        };
+        for c in 0..ponq.cells.len() {
+            let mut a: Sym3 = [0.0; 6];
+            let mut b = DVec3::ZERO;
+            let mut n = DVec3::ZERO;
+            let mut p0 = DVec3::ZERO;
+            for j in c * k..(c + 1) * k {
+                for (x, y) in a.iter_mut().zip(ponq.quadric_a[j]) {
+                    *x += y / k as f64;
+                }
+                b += sym3_mul_vec(&ponq.quadric_a[j], ponq.points[j]) / k as f64;
+                n += ponq.normals[j];
+                p0 += ponq.points[j] / k as f64;
+            }
+            let v = optimal_vertex(&a, b, p0, 0.05);
+            out.points.push(v);
+            out.normals.push(n.normalize_or_zero());
+            out.quadrics.push(Quadric4::from_a_and_vertex(&a, v));
+        }
+        out
+    }
+}
+
+/// Extract the watertight mesh of a PoNQ (all K points), in the [-1, 1] frame.
+pub fn extract(ponq: &Ponq, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
+    extract_input(&ExtractInput::from_ponq(ponq), opts)
+}
+
+/// PoNQ-lite extraction (one merged vertex per cell, g = N / 2).
+pub fn extract_lite(ponq: &Ponq, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
+    extract_input(&ExtractInput::lite_from_ponq(ponq), opts)
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Angle between two unit vectors, safe against rounding outside [-1, 1].
+fn angle(a: DVec3, b: DVec3) -> f64 {
+    a.dot(b).clamp(-1.0, 1.0).acos()
+}
+
+/// Circumcentre of a tet, or None when it is too flat for a stable one.
+fn circumcentre(p: [DVec3; 4]) -> Option<DVec3> {
+    let (a, b, c) = (p[1] - p[0], p[2] - p[0], p[3] - p[0]);
+    let det = 2.0 * a.dot(b.cross(c));
+    let scale = a.length() * b.length() * c.length();
+    if !(det.abs() > 1e-12 * scale) {
+        return None;
+    }
+    let x = (b.cross(c) * a.length_squared()
+        + c.cross(a) * b.length_squared()
+        + a.cross(b) * c.length_squared())
+        / det;
+    Some(p[0] + x)
+}
+
+/// Tet labels of the min-cut problem.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Label {
+    Inside,
+    Outside,
+    Free,
+}
+
+pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
+    let mut stats = ExtractStats::default();
+    let n_in = input.points.len();
+    // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
+    let t0 = Instant::now();
+    let mut pos: Vec<DVec3> = input
+        .points
+        .iter()
+        .map(|p| p.clamp(DVec3::splat(-1.0), DVec3::ONE))
+        .collect();
+    let mut normals = input.normals.clone();
+    let mut quad: Vec<Quadric4> = input.quadrics.iter().map(|q| q.normalized()).collect();
+    for i in 0..8 {
+        let c = DVec3::new(
+            if i & 4 != 0 { CORNER } else { -CORNER },
+            if i & 2 != 0 { CORNER } else { -CORNER },
+            if i & 1 != 0 { CORNER } else { -CORNER },
+        );
+        pos.push(c);
+        normals.push(-c.normalize());
+        quad.push(Quadric4::identity());
+    }
+    // a NaN normal (from a network) is treated like a cancelled one
+    for n in normals.iter_mut() {
+        if !n.is_finite() || n.length_squared() < 0.25 {
+            *n = DVec3::ZERO;
+        }
+    }
+    stats.zero_normal_points = normals[..n_in]
+        .iter()
+        .filter(|n| **n == DVec3::ZERO)
+        .count();
+    stats.points = n_in;
+    // step 3
+    let del = Delaunay::build(&pos, opts.delaunay_seed);
+    stats.ms_delaunay = ms(t0);
+    let nt = del.tets.len();
+    stats.tets = nt;
+    let is_corner = |v: u32| v as usize >= n_in;
+
+    // steps 4–5: cost of each (tet, face) record; the face normal points into the tet
+    let t1 = Instant::now();
+    let g2 = input.grid_scale * input.grid_scale;
+    let mut cost = vec![[0.0f64; 4]; nt];
+    for t in 0..nt {
+        let tv = del.tets[t];
+        for (i, f) in FACES_OUT.iter().enumerate() {
+            let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
+            let p = vs.map(|v| pos[v]);
+            let mut e_q = 0.0;
+            for a in 0..3 {
+                for b in 0..3 {
+                    if a != b {
+                        e_q += quad[vs[a]].eval(p[b]);
+                    }
+                }
+            }
+            let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+            let mut w = g2 * e_q;
+            if vs.iter().all(|&v| normals[v] != DVec3::ZERO) && inward != DVec3::ZERO {
+                let e_n: f64 = vs.iter().map(|&v| angle(inward, normals[v])).sum();
+                w += (e_n / 1.5) * (e_n / 1.5);
+            }
+            cost[t][i] = if w.is_finite() { w.max(0.0) } else { 0.0 };
+        }
+    }
+    stats.ms_costs = ms(t1);
+
+    // step 6: circumcentre vote, barycentre correction, corner tets outside
+    let t2 = Instant::now();
+    let mut label = vec![Label::Free; nt];
+    let mut fixed = vec![false; nt];
+    let mut compact = vec![0.0f64; nt];
+    for t in 0..nt {
+        let tv = del.tets[t];
+        let p = del.tet_points(t);
+        let bary = (p[0] + p[1] + p[2] + p[3]) * 0.25;
+        compact[t] = p.iter().map(|&q| q.distance_squared(bary)).sum::<f64>() * 0.25;
+        if tv.iter().any(|&v| is_corner(v)) {
+            label[t] = Label::Outside;
+            fixed[t] = true;
+            continue;
+        }
+        let cc = circumcentre(p).unwrap_or(bary);
+        let votes = (0..4)
+            .filter(|&k| (p[k] - cc).dot(normals[tv[k] as usize]) > 0.0)
+            .count();
+        let m: f64 = (0..4)
+            .map(|k| (bary - p[k]).dot(normals[tv[k] as usize]))
+            .sum::<f64>()
+            * 0.25;
+        label[t] = match votes {
+            4 if !(m > 0.0) => Label::Inside,
+            0 if !(m < 0.0) => Label::Outside,
+            _ => Label::Free,
+        };
+    }
+    // step 7: seeding through the vertex → tet incidence
+    let inc = VertexTets::new(&del.tets, pos.len());
+    let limit = 3.0 * (2.0 / input.grid_scale).powi(2);
+    let seed = |want: Label, label: &mut Vec<Label>| {
+        for v in 0..n_in {
+            let star = inc.star(v);
+            if star.is_empty() || star.iter().any(|&t| label[t as usize] == want) {
+                continue;
+            }
+            // outside seeding never undoes an inside label; corner tets stay outside
+            let best = star
+                .iter()
+                .copied()
+                .filter(|&t| {
+                    !fixed[t as usize]
+                        && !(want == Label::Outside && label[t as usize] == Label::Inside)
+                })
+                .min_by(|&a, &b| compact[a as usize].total_cmp(&compact[b as usize]));
+            if let Some(t) = best {
+                if compact[t as usize] < limit {
+                    label[t as usize] = want;
+                }
+            }
+        }
+    };
+    seed(Label::Inside, &mut label);
+    if opts.seed_outside {
+        seed(Label::Outside, &mut label);
+    }
+    stats.ms_labels = ms(t2);
+
+    // step 8: min-cut; arc b→a with the cost of a's face record
+    let t3 = Instant::now();
+    let mut node = vec![u32::MAX; nt];
+    let mut free = 0usize;
+    for t in 0..nt {
+        if label[t] == Label::Free {
+            node[t] = free as u32;
+            free += 1;
+        }
+    }
+    stats.free_tets = free;
+    let mut g = MaxFlow::new(free);
+    let mut constant = 0.0;
+    for a in 0..nt {
+        for i in 0..4 {
+            let b = del.neighbors[a][i];
+            if b == NONE {
+                continue;
+            }
+            let b = b as usize;
+            let w = cost[a][i];
+            match (label[b], label[a]) {
+                (Label::Free, Label::Free) => {
+                    g.add_edge(node[b] as usize, node[a] as usize, w, 0.0)
+                }
+                (Label::Inside, Label::Free) => g.add_terminal(node[a] as usize, w, 0.0),
+                (Label::Free, Label::Outside) => g.add_terminal(node[b] as usize, 0.0, w),
+                (Label::Inside, Label::Outside) => constant += w,
+                _ => {}
+            }
+        }
+    }
+    stats.cut_cost = g.solve() + constant;
+    let mut inside: Vec<bool> = (0..nt)
+        .map(|t| match label[t] {
+            Label::Inside => true,
+            Label::Outside => false,
+            Label::Free => g.segment(node[t] as usize) == Segment::Source,
+        })
+        .collect();
+    stats.ms_maxflow = ms(t3);
+
+    // (ours) manifold repair and spurious components
+    let t4 = Instant::now();
+    if opts.repair_manifold {
+        stats.repair = repair_manifold(&del, &inc, &cost, &fixed, &mut inside);
+    }
+    stats.dropped_components = drop_small_components(&del, &mut inside, opts.min_component_faces);
+    stats.ms_repair = ms(t4);
+
+    // step 9: faces of inside tets facing outside tets, outward; unused vertices dropped
+    let t5 = Instant::now();
+    let mut mesh = Mesh::new(pos, Vec::new());
+    for t in 0..nt {
+        if !inside[t] {
+            continue;
+        }
+        for (i, f) in FACES_OUT.iter().enumerate() {
+            let n = del.neighbors[t][i];
+            if n == NONE || !inside[n as usize] {
+                let tv = del.tets[t];
+                mesh.triangles.push([tv[f[0]], tv[f[1]], tv[f[2]]]);
+            }
+        }
+    }
+    mesh.remove_unused_vertices();
+    stats.ms_output = ms(t5);
+    (mesh, stats)
+}
+
+/// Drop face-connected inside components with fewer than `min_faces` boundary faces and
+/// under 5 % of the largest component's; returns how many were dropped.
+fn drop_small_components(del: &Delaunay, inside: &mut [bool], min_faces: usize) -> usize {
+    let nt = del.tets.len();
+    let mut comp = vec![u32::MAX; nt];
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut stack = Vec::new();
+    for s in 0..nt {
+        if !inside[s] || comp[s] != u32::MAX {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        let mut faces = 0usize;
+        comp[s] = id;
+        stack.push(s);
+        while let Some(t) = stack.pop() {
+            for &n in &del.neighbors[t] {
+                if n == NONE || !inside[n as usize] {
+                    faces += 1;
+                } else if comp[n as usize] == u32::MAX {
+                    comp[n as usize] = id;
+                    stack.push(n as usize);
+                }
+            }
+        }
+        sizes.push(faces);
+    }
+    let largest = sizes.iter().copied().max().unwrap_or(0);
+    let drop: Vec<bool> = sizes
+        .iter()
+        .map(|&f| f < min_faces && f * 20 < largest)
+        .collect();
+    for t in 0..nt {
+        if inside[t] && drop[comp[t] as usize] {
+            inside[t] = false;
+        }
+    }
+    drop.iter().filter(|&&d| d).count()
+}
+
+/// Vertex → incident tets, in CSR form.
+pub struct VertexTets {
+    start: Vec<u32>,
+    tets: Vec<u32>,
+}
+
+impl VertexTets {
+    pub fn new(tets: &[[u32; 4]], num_vertices: usize) -> Self {
+        let mut start = vec![0u32; num_vertices + 1];
+        for t in tets {
+            for &v in t {
+                start[v as usize + 1] += 1;
+            }
+        }
+        for i in 0..num_vertices {
+            start[i + 1] += start[i];
+        }
+        let mut fill = start.clone();
+        let mut out = vec![0u32; tets.len() * 4];
+        for (ti, t) in tets.iter().enumerate() {
+            for &v in t {
+                out[fill[v as usize] as usize] = ti as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        VertexTets { start, tets: out }
+    }
+
+    pub fn star(&self, v: usize) -> &[u32] {
+        &self.tets[self.start[v] as usize..self.start[v + 1] as usize]
+    }
+}

@@ -1,0 +1,294 @@
+//! (ours) Manifold repair of an extraction's inside set. The boundary of a union of tets
+//! is closed but can be pinched: two inside tets meeting only at an edge (a singular
+//! edge, used by 4+ boundary faces) or only at a vertex (a vertex whose boundary faces
+//! form several fans). Around each singular edge or vertex we flip one whole run /
+//! component of tets (fill an outside one or empty an inside one), choosing the flip
+//! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
+use super::extract::VertexTets;
+use super::predicates::delaunay::{Delaunay, NONE};
+use serde::Serialize;
+use std::collections::HashMap;
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RepairStats {
+    pub singular_edges_fixed: usize,
+    pub singular_vertices_fixed: usize,
+    pub rounds: usize,
+    /// Cut cost added by the flips (can be negative: a flip can also lower it).
+    pub extra_cost: f64,
+    /// Tets emptied by the last-resort monotone pass (0 unless the cost-driven flips
+    /// kept creating new singularities).
+    pub fallback_removals: usize,
+}
+
+const MAX_ROUNDS: usize = 30;
+
+struct Repair<'a> {
+    del: &'a Delaunay,
+    inc: &'a VertexTets,
+    cost: &'a [[f64; 4]],
+    fixed: &'a [bool],
+    mark: Vec<u32>,
+    epoch: u32,
+}
+
+impl<'a> Repair<'a> {
+    /// Change of the cut cost (arc b→a of weight cost[a][i] cut when b inside, a outside)
+    /// if every tet of `set` (all with the same label) flips.
+    fn flip_delta(&mut self, set: &[u32], inside: &[bool]) -> f64 {
+        self.epoch += 1;
+        for &t in set {
+            self.mark[t as usize] = self.epoch;
+        }
+        let mut delta = 0.0;
+        for &x in set {
+            let x = x as usize;
+            let xin = inside[x];
+            for i in 0..4 {
+                let y = self.del.neighbors[x][i];
+                if y == NONE || self.mark[y as usize] == self.epoch {
+                    continue;
+                }
+                let y = y as usize;
+                let yin = inside[y];
+                let back = self.del.neighbors[y]
+                    .iter()
+                    .position(|&n| n as usize == x)
+                    .unwrap();
+                let cut = |xin: bool| {
+                    if yin && !xin {
+                        self.cost[x][i]
+                    } else if xin && !yin {
+                        self.cost[y][back]
+                    } else {
+                        0.0
+                    }
+                };
+                delta += cut(!xin) - cut(xin);
+            }
+        }
+        delta
+    }
+
+    fn can_flip(&self, set: &[u32], inside: &[bool]) -> bool {
+        // outside → inside is forbidden for corner tets (the output must not reach the hull)
+        set.iter()
+            .all(|&t| inside[t as usize] || !self.fixed[t as usize])
+    }
+
+    /// Tets around edge (u, v) in cyclic order, starting from `t0`.
+    fn edge_ring(&self, u: u32, v: u32, t0: u32) -> Vec<u32> {
+        let mut ring = Vec::new();
+        let mut prev = NONE;
+        let mut cur = t0;
+        loop {
+            ring.push(cur);
+            let tv = self.del.tets[cur as usize];
+            let others: Vec<usize> = (0..4).filter(|&k| tv[k] != u && tv[k] != v).collect();
+            let (c1, c2) = (
+                self.del.neighbors[cur as usize][others[0]],
+                self.del.neighbors[cur as usize][others[1]],
+            );
+            let next = if c1 != prev { c1 } else { c2 };
+            if next == NONE || next == t0 || ring.len() > 100_000 {
+                return ring;
+            }
+            prev = cur;
+            cur = next;
+        }
+    }
+
+    /// Apply the cheapest allowed flip among `groups`; returns whether one was applied.
+    fn apply_cheapest(
+        &mut self,
+        groups: &[Vec<u32>],
+        inside: &mut [bool],
+        stats: &mut RepairStats,
+    ) -> bool {
+        let mut best: Option<(f64, usize)> = None;
+        for (gi, g) in groups.iter().enumerate() {
+            if !self.can_flip(g, inside) {
+                continue;
+            }
+            let d = self.flip_delta(g, inside);
+            if best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, gi));
+            }
+        }
+        let Some((d, gi)) = best else { return false };
+        for &t in &groups[gi] {
+            inside[t as usize] = !inside[t as usize];
+        }
+        stats.extra_cost += d;
+        true
+    }
+
+    /// Runs of equal labels around a ring (cyclic); None when the edge is not singular
+    /// (fewer than two inside runs).
+    fn singular_edge_runs(ring: &[u32], inside: &[bool]) -> Option<Vec<Vec<u32>>> {
+        let n = ring.len();
+        let lab = |k: usize| inside[ring[k % n] as usize];
+        let start = (0..n).find(|&k| lab(k) != lab(k + n - 1))?;
+        let mut runs: Vec<Vec<u32>> = Vec::new();
+        for k in start..start + n {
+            if k == start || lab(k) != lab(k - 1) {
+                runs.push(Vec::new());
+            }
+            runs.last_mut().unwrap().push(ring[k % n]);
+        }
+        let inside_runs = runs.iter().filter(|r| inside[r[0] as usize]).count();
+        (inside_runs >= 2).then_some(runs)
+    }
+
+    /// Components (through faces containing v) of the inside and the outside tets of v's
+    /// star; None when v is regular (at most one of each).
+    fn singular_vertex_components(&self, v: u32, inside: &[bool]) -> Option<Vec<Vec<u32>>> {
+        let star = self.inc.star(v as usize);
+        let mut comp = vec![usize::MAX; star.len()];
+        let mut groups: Vec<Vec<u32>> = Vec::new();
+        let mut stack = Vec::new();
+        for s in 0..star.len() {
+            if comp[s] != usize::MAX {
+                continue;
+            }
+            let id = groups.len();
+            groups.push(Vec::new());
+            comp[s] = id;
+            stack.push(s);
+            while let Some(a) = stack.pop() {
+                let t = star[a] as usize;
+                groups[id].push(t as u32);
+                for (k, &n) in self.del.neighbors[t].iter().enumerate() {
+                    if self.del.tets[t][k] == v || n == NONE || inside[n as usize] != inside[t] {
+                        continue;
+                    }
+                    if let Some(b) = star.iter().position(|&x| x == n) {
+                        if comp[b] == usize::MAX {
+                            comp[b] = id;
+                            stack.push(b);
+                        }
+                    }
+                }
+            }
+        }
+        let ins = groups.iter().filter(|g| inside[g[0] as usize]).count();
+        let outs = groups.len() - ins;
+        (ins >= 1 && outs >= 1 && (ins > 1 || outs > 1)).then_some(groups)
+    }
+}
+
+/// Boundary faces' edges with their use count and one inside tet holding each.
+fn boundary_edges(del: &Delaunay, inside: &[bool]) -> (HashMap<u64, (u32, u32)>, Vec<u32>) {
+    let mut edges: HashMap<u64, (u32, u32)> = HashMap::new();
+    let mut verts = Vec::new();
+    for t in 0..del.tets.len() {
+        if !inside[t] {
+            continue;
+        }
+        for i in 0..4 {
+            let n = del.neighbors[t][i];
+            if n != NONE && inside[n as usize] {
+                continue;
+            }
+            let tv = del.tets[t];
+            let f: Vec<u32> = (0..4).filter(|&k| k != i).map(|k| tv[k]).collect();
+            for (a, b) in [(f[0], f[1]), (f[1], f[2]), (f[0], f[2])] {
+                let key = (a.min(b) as u64) << 32 | a.max(b) as u64;
+                edges.entry(key).or_insert((0, t as u32)).0 += 1;
+            }
+            verts.extend_from_slice(&f);
+        }
+    }
+    verts.sort_unstable();
+    verts.dedup();
+    (edges, verts)
+}
+
+/// Make the boundary of `inside` 2-manifold (see the module doc). `fixed` tets (those
+/// touching the domain corners) never become inside.
+pub fn repair_manifold(
+    del: &Delaunay,
+    inc: &VertexTets,
+    cost: &[[f64; 4]],
+    fixed: &[bool],
+    inside: &mut [bool],
+) -> RepairStats {
+    let mut stats = RepairStats::default();
+    let mut r = Repair {
+        del,
+        inc,
+        cost,
+        fixed,
+        mark: vec![0; del.tets.len()],
+        epoch: 0,
+    };
+    for round in 0..MAX_ROUNDS {
+        stats.rounds = round + 1;
+        let mut changed = false;
+        let (edges, verts) = boundary_edges(del, inside);
+        let mut singular: Vec<(u64, u32)> = edges
+            .iter()
+            .filter(|(_, &(c, _))| c > 2)
+            .map(|(&k, &(_, t))| (k, t))
+            .collect();
+        singular.sort_unstable();
+        for (key, t0) in singular {
+            let (u, v) = ((key >> 32) as u32, key as u32);
+            // an earlier flip may have changed this edge's tets: recheck from a tet on it
+            let ring = r.edge_ring(u, v, t0);
+            if let Some(runs) = Repair::singular_edge_runs(&ring, inside) {
+                if r.apply_cheapest(&runs, inside, &mut stats) {
+                    stats.singular_edges_fixed += 1;
+                    changed = true;
+                }
+            }
+        }
+        if changed {
+            continue;
+        }
+        for v in verts {
+            if let Some(groups) = r.singular_vertex_components(v, inside) {
+                if r.apply_cheapest(&groups, inside, &mut stats) {
+                    stats.singular_vertices_fixed += 1;
+                    changed = true;
+                }
+            }
+        }
+        if !changed {
+            return stats;
+        }
+    }
+    // last resort: empty every inside tet around what is still singular; the inside set
+    // only shrinks, so this terminates
+    loop {
+        let (edges, verts) = boundary_edges(del, inside);
+        let mut removed = 0;
+        for (&key, &(c, t0)) in &edges {
+            if c > 2 {
+                let ring = r.edge_ring((key >> 32) as u32, key as u32, t0);
+                for t in ring {
+                    if inside[t as usize] {
+                        inside[t as usize] = false;
+                        removed += 1;
+                    }
+                }
+            }
+        }
+        if removed == 0 {
+            for v in verts {
+                if r.singular_vertex_components(v, inside).is_some() {
+                    for &t in inc.star(v as usize) {
+                        if inside[t as usize] {
+                            inside[t as usize] = false;
+                            removed += 1;
+                        }
+                    }
+                }
+            }
+        }
+        if removed == 0 {
+            return stats;
+        }
+        stats.fallback_removals += removed;
+    }
+}

@@ -1,0 +1,184 @@
+//! Extraction on analytic shapes: every output must be closed, manifold, free of
+//! self-intersections and outward, and close to the input.
+use glam::DVec3;
+use qemesh::geometry::normalize::normalize_mesh;
+use qemesh::geometry::primitives::{cuboid, ellipsoid};
+use qemesh::geometry::sample::sample_surface;
+use qemesh::geometry::{Mesh, Rng};
+use qemesh::ponq::check::check_mesh;
+use qemesh::ponq::extract::{extract, extract_lite, ExtractOptions};
+use qemesh::ponq::fit::{fit_ground_truth, FitOptions};
+use qemesh::ponq::metrics::{surface_metrics, MetricOptions};
+
+fn torus(r_major: f64, r_minor: f64, nu: usize, nv: usize) -> Mesh {
+    let mut p = Vec::new();
+    let mut t = Vec::new();
+    for i in 0..nu {
+        let u = std::f64::consts::TAU * i as f64 / nu as f64;
+        for j in 0..nv {
+            let v = std::f64::consts::TAU * j as f64 / nv as f64;
+            p.push(DVec3::new(
+                (r_major + r_minor * v.cos()) * u.cos(),
+                (r_major + r_minor * v.cos()) * u.sin(),
+                r_minor * v.sin(),
+            ));
+        }
+    }
+    let id = |i: usize, j: usize| ((i % nu) * nv + j % nv) as u32;
+    for i in 0..nu {
+        for j in 0..nv {
+            t.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+            t.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+        }
+    }
+    Mesh::new(p, t)
+}
+
+/// Remesh a shape (already in the [-1, 1] frame) and check the guarantees; returns the
+/// output mesh, the Chamfer distance of the output and that of the PoNQ points.
+fn remesh_and_check(name: &str, mesh: &Mesh, n: usize, lite: bool) -> (Mesh, f64, f64) {
+    let mut rng = Rng::new(17);
+    let samples = sample_surface(mesh, 100_000 * n * n / 1024, &mut rng);
+    let ponq = fit_ground_truth(&samples, n, 4, &FitOptions::default(), &mut rng);
+    let (out, stats) = if lite {
+        extract_lite(&ponq, &ExtractOptions::default())
+    } else {
+        extract(&ponq, &ExtractOptions::default())
+    };
+    let c = check_mesh(&out);
+    assert!(c.faces > 0, "{name} at {n}: empty output");
+    assert!(
+        c.is_valid_solid(),
+        "{name} at {n} (lite {lite}): {c:?}\n{stats:?}"
+    );
+    let m = surface_metrics(mesh, &out, &MetricOptions::default(), 3);
+    // the sampling floor: the input against an independent sampling of itself
+    let floor = surface_metrics(mesh, mesh, &MetricOptions::default(), 4).chamfer;
+    let own = qemesh::ponq::metrics::points_chamfer(
+        &ponq.points,
+        &sample_surface(mesh, 20_000, &mut Rng::new(3)),
+    );
+    println!("{name} n={n} lite={lite}: faces {} CD {:.3e} (PoNQ points {own:.3e}) NC {:.3} F {:.3} P {:.3} R {:.3} ({:.0} ms) floor {floor:.3e} {stats:?}", c.faces, m.chamfer, m.normal_consistency, m.f_score, m.precision, m.recall, stats.ms_total());
+    (out, m.chamfer, floor)
+}
+
+fn sphere() -> Mesh {
+    ellipsoid(DVec3::ZERO, DVec3::splat(0.8), 48, 96)
+}
+
+#[test]
+fn sphere_and_its_genus() {
+    for n in [16, 32] {
+        let (out, cd, floor) = remesh_and_check("sphere", &sphere(), n, false);
+        let c = check_mesh(&out);
+        assert_eq!(c.components, 1);
+        assert_eq!(c.per_component[0].genus, Some(0));
+        assert!(
+            cd < floor + 2e-4 * (32.0 / n as f64).powi(2),
+            "{cd} (floor {floor})"
+        );
+        // volume within a few % of the sphere's
+        let v = 4.0 / 3.0 * std::f64::consts::PI * 0.8f64.powi(3);
+        assert!(
+            (c.signed_volume - v).abs() < 0.05 * v,
+            "{} vs {v}",
+            c.signed_volume
+        );
+    }
+    remesh_and_check("sphere", &sphere(), 32, true);
+}
+
+#[test]
+fn cube_keeps_sharp_corners() {
+    let (out, cd, floor) = remesh_and_check(
+        "cube",
+        &cuboid(DVec3::new(0.03, -0.02, 0.01), DVec3::splat(0.7)),
+        32,
+        false,
+    );
+    // flat faces are reproduced exactly: only the sampling floor remains
+    assert!(cd < 1.3 * floor, "{cd} (floor {floor})");
+    // the QEM vertices reach the true corner
+    let corner = DVec3::new(0.73, 0.68, 0.71);
+    let best = out
+        .positions
+        .iter()
+        .map(|p| p.distance(corner))
+        .fold(f64::INFINITY, f64::min);
+    assert!(best < 0.02, "{best}");
+}
+
+#[test]
+fn torus_has_genus_one() {
+    let (out, _, _) = remesh_and_check("torus", &torus(0.6, 0.25, 96, 48), 32, false);
+    let c = check_mesh(&out);
+    assert_eq!(c.components, 1, "{c:?}");
+    assert_eq!(c.per_component[0].genus, Some(1));
+}
+
+#[test]
+fn two_touching_boxes_and_back_to_back_normals() {
+    // two boxes sharing the face plane x = 0: samples there have opposite normals
+    let mut m = cuboid(DVec3::new(-0.4, 0.0, 0.0), DVec3::new(0.4, 0.3, 0.3));
+    m.append(&cuboid(
+        DVec3::new(0.4, 0.05, 0.0),
+        DVec3::new(0.4, 0.3, 0.35),
+    ));
+    normalize_mesh(&mut m, 0.9);
+    for n in [32, 64] {
+        remesh_and_check("touching boxes", &m, n, false);
+    }
+}
+
+#[test]
+fn thin_plate() {
+    // a plate thinner than a cell at 32³ (h = 0.0625)
+    let m = cuboid(DVec3::ZERO, DVec3::new(0.8, 0.6, 0.02));
+    remesh_and_check("thin plate", &m, 32, false);
+}
+
+#[test]
+fn one_cell_gap() {
+    // two boxes separated by exactly one cell at 32³
+    let h = 2.0 / 32.0;
+    let mut m = cuboid(
+        DVec3::new(-0.4 - h / 2.0, 0.0, 0.0),
+        DVec3::new(0.4, 0.4, 0.4),
+    );
+    m.append(&cuboid(
+        DVec3::new(0.4 + h / 2.0, 0.0, 0.0),
+        DVec3::new(0.4, 0.4, 0.4),
+    ));
+    let (out, _, _) = remesh_and_check("one-cell gap", &m, 32, false);
+    assert_eq!(check_mesh(&out).components, 2, "the gap must stay open");
+}
+
+#[test]
+fn options_inside_only_seeding_and_no_repair_still_closed() {
+    let m = torus(0.6, 0.25, 64, 32);
+    let mut rng = Rng::new(3);
+    let s = sample_surface(&m, 50_000, &mut rng);
+    let ponq = fit_ground_truth(&s, 32, 4, &FitOptions::default(), &mut rng);
+    for opts in [
+        ExtractOptions {
+            seed_outside: false,
+            ..Default::default()
+        },
+        ExtractOptions {
+            repair_manifold: false,
+            ..Default::default()
+        },
+    ] {
+        let (out, _) = extract(&ponq, &opts);
+        let c = check_mesh(&out);
+        // without repair the output may be non-manifold, but it is always closed,
+        // outward and self-intersection free (a union of tets)
+        assert!(
+            c.closed && !c.self_intersecting && c.outward,
+            "{opts:?}: {c:?}"
+        );
+        if opts.repair_manifold {
+            assert!(c.vertex_manifold);
+        }
+    }
+}

@@ -1,6 +1,8 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod inspect;
+pub mod prepare;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -21,12 +23,25 @@ pub enum Command {
         #[command(subcommand)]
         command: DataCommand,
     },
+    /// Turn a folder of OBJ/PLY files or a ShapeNet root into a dataset (SDF, samples,
+    /// PoNQ targets, occupancy points).
+    Prepare(prepare::PrepareArgs),
+    /// Print what a prepared dataset file holds.
+    Inspect(inspect::InspectArgs),
 }
 
 #[derive(Subcommand, Debug)]
 pub enum DataCommand {
     /// Write procedural shapes of one category as OBJ files.
     Synth(synth::SynthArgs),
+    /// Merge shard manifests (from `prepare --shard I/N`) into manifest.json and splits.
+    Merge {
+        /// The dataset folder holding manifest.shard-*-of-*.json.
+        dir: std::path::PathBuf,
+        /// Folder with train.txt / test.txt / val.txt to use instead of the hash split.
+        #[arg(long)]
+        split_lists: Option<std::path::PathBuf>,
+    },
 }
 
 /// Run a parsed command line.
@@ -34,6 +49,11 @@ pub fn run(cli: Cli) -> crate::Result<()> {
     match cli.command {
         Command::Data { command } => match command {
             DataCommand::Synth(args) => synth::run(args),
+            DataCommand::Merge { dir, split_lists } => {
+                prepare::run_merge(&dir, split_lists.as_deref())
+            }
         },
+        Command::Prepare(args) => prepare::run_prepare(args),
+        Command::Inspect(args) => inspect::run(args),
     }
 }

@@ -244,3 +244,37 @@ fn sdf_sign_all_shared_meshes_at_64() {
     let Some(dir) = shared_meshes() else { return };
     check(&mesh_files(&dir), 64);
 }
+
+/// Small holes (a few faces removed from closed parts) barely move the winding-number sign.
+#[test]
+fn sdf_sign_survives_small_holes() {
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::geometry::primitives::subdivide;
+    let mut closed = subdivide(&generate(Category::Car, 2));
+    qemesh::geometry::normalize::normalize_mesh(&mut closed, DEFAULT_MARGIN);
+    let grid = Grid::new(32);
+    let (reference, _) = signed_distance_grid(&Bvh::new(&closed), grid, &SdfOptions::default());
+    let mut holey = closed.clone();
+    let mut rng = qemesh::geometry::Rng::new(3);
+    let remove = holey.triangles.len() / 100; // 1 % of the faces, scattered single-face holes
+    for _ in 0..remove {
+        let t = rng.below(holey.triangles.len());
+        holey.triangles.swap_remove(t);
+    }
+    let (sdf, _) = signed_distance_grid(&Bvh::new(&holey), grid, &SdfOptions::default());
+    let differ = reference
+        .iter()
+        .zip(&sdf)
+        .filter(|(a, b)| (**a < 0.0) != (**b < 0.0))
+        .count();
+    let inside = reference.iter().filter(|d| **d < 0.0).count();
+    println!(
+        "{remove} faces removed: {differ} of {} corner signs changed ({inside} inside)",
+        sdf.len()
+    );
+    assert!(inside > 100);
+    assert!(
+        (differ as f64) < 0.001 * sdf.len() as f64,
+        "{differ} corner signs changed"
+    );
+}

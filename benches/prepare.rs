@@ -1,0 +1,68 @@
+//! `cargo bench --bench prepare`: time per stage of `prepare` on ~10k-face meshes
+//! (a subdivided procedural airplane, and the largest shared mesh subdivided once) at
+//! 32^3, 64^3 and 128^3, one core. Prints a plain table (no criterion: one run of a
+//! second-long pipeline needs no statistics beyond a few repetitions).
+use qemesh::data::prepare::{prepare_mesh, PrepareOptions, StageTimes};
+use qemesh::data::synth::{generate, Category};
+use qemesh::geometry::primitives::subdivide;
+use qemesh::geometry::Mesh;
+use std::path::PathBuf;
+
+fn shared_mesh(name: &str) -> Option<Mesh> {
+    let dirs = [
+        std::env::var_os("QEMESH_SHARED_DATA").map(PathBuf::from),
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")),
+        Some(PathBuf::from("/work/shared/data/meshes")),
+    ];
+    let dir = dirs.into_iter().flatten().find(|d| d.is_dir())?;
+    qemesh::geometry::io::load_mesh(&dir.join(name)).ok()
+}
+
+fn row(label: &str, mesh: &Mesh, n: usize, reps: usize) {
+    let opts = PrepareOptions {
+        resolution: n,
+        ..Default::default()
+    };
+    let mut sum = StageTimes::default();
+    for r in 0..reps {
+        let (_, t) = prepare_mesh(mesh.clone(), &format!("bench{r}"), "bench", None, &opts)
+            .expect("prepare");
+        sum.add(&t);
+    }
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1000.0 / reps as f64;
+    println!(
+        "| {label:<28} | {:>6} | {n:>4}^3 | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} |",
+        mesh.num_triangles(),
+        ms(sum.bvh),
+        ms(sum.distance),
+        ms(sum.winding),
+        ms(sum.sampling),
+        ms(sum.targets),
+        ms(sum.total()),
+    );
+}
+
+fn main() {
+    // 2 subdivisions of a 600-700 face airplane give ~10k faces
+    let base = (0..200)
+        .map(|s| generate(Category::Airplane, s))
+        .find(|m| (600..700).contains(&m.num_triangles()));
+    let synthetic = subdivide(&subdivide(
+        &base.unwrap_or_else(|| generate(Category::Airplane, 0)),
+    ));
+    println!("prepare, one core, ms per shape (mean of the repetitions); samples 100k*(N/32)^2, K = 4, 16384 occupancy points");
+    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | targets  | total    |");
+    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|");
+    for (n, reps) in [(32, 3), (64, 3), (128, 1)] {
+        row("synthetic airplane, subdiv 2", &synthetic, n, reps);
+    }
+    match shared_mesh("teddy_vhacd.obj") {
+        Some(m) => {
+            let m = subdivide(&m);
+            for (n, reps) in [(64, 3), (128, 1)] {
+                row("teddy_vhacd, subdiv 1", &m, n, reps);
+            }
+        }
+        None => println!("(shared meshes not found: teddy_vhacd row skipped)"),
+    }
+}

@@ -118,3 +118,32 @@ fn jsd_is_zero_for_identical_sets_symmetric_and_positive_otherwise() {
         + 0.5 * (1.0f64 / 0.75).log2();
     assert!((jsd_histograms(&[1.0, 1.0], &[2.0, 0.0]).unwrap() - expected).abs() < 1e-12);
 }
+
+#[test]
+fn mesh_rates_from_the_mesh_checks() {
+    use glam::DVec3;
+    use qemesh::eval::quality::{check_flags, rates_with};
+    use qemesh::geometry::primitives::cuboid;
+    let cube = cuboid(DVec3::ZERO, DVec3::splat(0.5));
+    let f = check_flags(&cube);
+    assert!(f.watertight && f.manifold && !f.self_intersecting, "{f:?}");
+    // an open box: drop two faces
+    let mut open = cube.clone();
+    open.triangles.truncate(open.triangles.len() - 2);
+    let f_open = check_flags(&open);
+    assert!(!f_open.watertight, "{f_open:?}");
+    // two overlapping boxes: closed but self-intersecting
+    let mut two = cube.clone();
+    two.append(&cuboid(DVec3::splat(0.3), DVec3::splat(0.5)));
+    assert!(check_flags(&two).self_intersecting);
+    let meshes = [cube.clone(), open.clone(), two.clone(), cube.clone()];
+    let r = rates_with(meshes.iter(), check_flags).unwrap();
+    assert_eq!(r.meshes, 4);
+    assert_eq!(r.watertight, 0.75);
+    assert_eq!(r.self_intersecting, 0.25);
+    let faces = (3 * cube.num_triangles() + open.num_triangles() + two.num_triangles()
+        - cube.num_triangles()) as f64
+        / 4.0;
+    assert_eq!(r.mean_faces, faces);
+    assert!(rates_with(std::iter::empty(), check_flags).is_none());
+}

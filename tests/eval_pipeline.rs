@@ -198,19 +198,9 @@ fn point_cloud_folders_are_used_as_given() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
-fn write_safetensors_with_metadata(path: &Path, metadata: &[(&str, &str)]) {
-    let meta: serde_json::Map<String, serde_json::Value> = metadata
-        .iter()
-        .map(|(k, v)| (k.to_string(), serde_json::Value::from(*v)))
-        .collect();
-    let header = serde_json::to_vec(&serde_json::json!({ "__metadata__": meta })).unwrap();
-    let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
-    bytes.extend_from_slice(&header);
-    std::fs::write(path, bytes).unwrap();
-}
-
 #[test]
 fn prepared_reference_uses_the_split_sources() {
+    use qemesh::data::prepare::{Manifest, ManifestEntry};
     let root = temp_dir("prepared");
     let (gen, meshes, prepared) = (root.join("gen"), root.join("meshes"), root.join("prepared"));
     for d in [&gen, &meshes, &prepared] {
@@ -220,13 +210,35 @@ fn prepared_reference_uses_the_split_sources() {
     write_chairs(&meshes, 0..4);
     std::fs::write(prepared.join("test.txt"), "a\nb\nmissing\n").unwrap();
     std::fs::write(prepared.join("train.txt"), "c\nd\n").unwrap();
-    for (id, seed) in [("a", 0), ("b", 1), ("c", 2), ("d", 3)] {
-        let src = meshes.join(format!("chair_{seed:03}.obj"));
-        write_safetensors_with_metadata(
-            &prepared.join(format!("{id}.safetensors")),
-            &[("source_path", src.to_str().unwrap())],
-        );
-    }
+    let shapes = [("a", 0), ("b", 1), ("c", 2), ("d", 3)]
+        .iter()
+        .map(|&(id, seed)| ManifestEntry {
+            id: id.to_string(),
+            file: format!("{id}.safetensors"),
+            source: meshes
+                .join(format!("chair_{seed:03}.obj"))
+                .to_string_lossy()
+                .into_owned(),
+            category: Some("chair".into()),
+            faces: 0,
+            active_cells: 0,
+        })
+        .collect();
+    let manifest = Manifest {
+        format_version: 1,
+        resolution: 32,
+        truncation_cells: 3.0,
+        k: 4,
+        seed: 0,
+        shard: (0, 1),
+        shapes,
+        failures: vec![],
+    };
+    std::fs::write(
+        prepared.join("manifest.json"),
+        serde_json::to_vec(&manifest).unwrap(),
+    )
+    .unwrap();
     let mut c = config(&gen, &prepared, "cd");
     let test = evaluate(&c, &NoProgress).unwrap();
     // test split = chairs 0 and 1 = the generated folder: a perfect match

@@ -342,11 +342,19 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         timings.insert("jsd".into(), t.elapsed().as_secs_f64().into());
     }
     if config.metrics.mesh {
-        // The checks come from ponq::check (the remesh issue); until that module is part of
-        // this build the rates are reported as not computed rather than guessed.
-        let msg = "mesh rates not computed: the mesh checks (ponq::check) are not in this build";
-        notes.push(msg.to_string());
-        progress.note(msg);
+        let t = Instant::now();
+        let meshes = generated.iter().filter(|s| s.mesh.is_some()).count() as u64;
+        let phase = progress.phase("mesh checks", meshes);
+        match super::quality::mesh_rates(&generated, &|n| phase.inc(n)) {
+            Some(rates) => report.mesh = Some(rates),
+            None => {
+                let msg = "mesh rates skipped: the generated set holds no meshes";
+                notes.push(msg.to_string());
+                progress.note(msg);
+            }
+        }
+        phase.finish();
+        timings.insert("mesh".into(), t.elapsed().as_secs_f64().into());
     }
     timings.insert("total".into(), started.elapsed().as_secs_f64().into());
     let kinds = |s: &[Shape]| {

@@ -1,11 +1,12 @@
 //! Reading a folder made by `qemesh prepare` as the reference set: split files
 //! (`train.txt`, `test.txt`, `val.txt`, one shape id a line) and one safetensors file per
-//! shape whose metadata records the source mesh it was made from.
+//! shape whose metadata records the source mesh it was made from; `manifest.json` lists
+//! every shape's id, file and source.
+use crate::data::dataset::read_meta_checked;
+use crate::data::prepare::Manifest;
 use crate::{Error, Result};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-
-/// Metadata keys that may hold the source mesh path, in the order they are tried.
-pub const SOURCE_KEYS: [&str; 5] = ["source_path", "source", "source_mesh", "mesh", "path"];
 
 /// Whether `dir` looks like prepared data (has a manifest or a split file).
 pub fn is_prepared(dir: &Path) -> bool {
@@ -14,63 +15,56 @@ pub fn is_prepared(dir: &Path) -> bool {
         .any(|f| dir.join(f).is_file())
 }
 
-/// The `__metadata__` map of a safetensors file, reading only its header.
-pub fn safetensors_metadata(path: &Path) -> Result<serde_json::Map<String, serde_json::Value>> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut len = [0u8; 8];
-    f.read_exact(&mut len).map_err(|e| Error::io(path, e))?;
-    let len = u64::from_le_bytes(len);
-    if len > 100 << 20 {
-        return Err(Error::bad_file(
-            path,
-            format!("safetensors header of {len} bytes is implausible"),
-        ));
+/// Resolve a recorded source path: absolute as is; relative first from the current
+/// directory (where `prepare` was run), then from the dataset folder and its parent (the
+/// usual layout when `--input` and `--out` were siblings).
+fn resolve_source(dir: &Path, source: &str) -> Option<PathBuf> {
+    let p = PathBuf::from(source);
+    if p.is_absolute() {
+        return p.is_file().then_some(p);
     }
-    let mut header = vec![0u8; len as usize];
-    f.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
-    let json: serde_json::Value = serde_json::from_slice(&header)
-        .map_err(|e| Error::bad_file(path, format!("bad safetensors header: {e}")))?;
-    Ok(json
-        .get("__metadata__")
-        .and_then(|m| m.as_object())
-        .cloned()
-        .unwrap_or_default())
+    let parent = dir.parent().map(|d| d.join(&p));
+    [Some(p.clone()), Some(dir.join(&p)), parent]
+        .into_iter()
+        .flatten()
+        .find(|c| c.is_file())
 }
 
-/// The source meshes of the shapes listed in `<dir>/<split>.txt`. A shape whose file or
-/// source cannot be found is returned as an error entry (reported and counted by the caller).
+/// The source meshes of the shapes listed in `<dir>/<split>.txt`, looked up in
+/// `manifest.json` (or, for an id the manifest lacks, in the shape file's `qemesh` metadata).
+/// A shape whose source cannot be found is an error entry (reported and counted by the caller).
 pub fn split_sources(dir: &Path, split: &str) -> Result<Vec<Result<PathBuf, (PathBuf, String)>>> {
     let list = dir.join(format!("{split}.txt"));
     let text = std::fs::read_to_string(&list).map_err(|e| Error::io(&list, e))?;
+    let manifest_path = dir.join("manifest.json");
+    let mut sources: HashMap<String, String> = HashMap::new();
+    if manifest_path.is_file() {
+        let bytes = std::fs::read(&manifest_path).map_err(|e| Error::io(&manifest_path, e))?;
+        let manifest: Manifest = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::bad_file(&manifest_path, format!("bad manifest: {e}")))?;
+        sources.extend(manifest.shapes.into_iter().map(|e| (e.id, e.source)));
+    }
     let mut out = Vec::new();
     for id in text
         .lines()
         .map(str::trim)
         .filter(|l| !l.is_empty() && !l.starts_with('#'))
     {
-        let st = dir.join(format!("{id}.safetensors"));
-        let resolved = safetensors_metadata(&st)
-            .map_err(|e| (st.clone(), e.to_string()))
-            .and_then(|meta| {
-                let source = SOURCE_KEYS
-                    .iter()
-                    .find_map(|k| meta.get(*k).and_then(|v| v.as_str()))
-                    .ok_or_else(|| {
-                        (
-                            st.clone(),
-                            format!("metadata has none of the keys {SOURCE_KEYS:?}"),
-                        )
-                    })?;
-                let p = PathBuf::from(source);
-                let p = if p.is_relative() { dir.join(p) } else { p };
-                if p.is_file() {
-                    Ok(p)
-                } else {
-                    Err((st.clone(), format!("source mesh {} not found", p.display())))
-                }
-            });
-        out.push(resolved);
+        let shape_file = dir.join(format!("{}.safetensors", id.replace('/', "__")));
+        let source = match sources.get(id) {
+            Some(s) => Ok(s.clone()),
+            None => read_meta_checked(&shape_file)
+                .map(|m| m.source)
+                .map_err(|e| (shape_file.clone(), e.to_string())),
+        };
+        out.push(source.and_then(|s| {
+            resolve_source(dir, &s).ok_or_else(|| {
+                (
+                    shape_file.clone(),
+                    format!("source mesh {s} of shape {id} not found"),
+                )
+            })
+        }));
     }
     if out.is_empty() {
         return Err(Error::bad_file(&list, "split lists no shapes"));

@@ -1,7 +1,9 @@
 //! Mesh-quality rates of the generated set: watertight %, manifold %, self-intersection %,
 //! mean vertex and face counts.
 use super::report::MeshRates;
+use super::shapes::Shape;
 use crate::geometry::Mesh;
+use crate::ponq::check::check_mesh;
 
 /// What one mesh check says about a mesh.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -16,7 +18,7 @@ pub struct MeshFlags {
 /// Rates over `meshes` with `check` deciding each mesh's flags; None for no mesh.
 pub fn rates_with<'a>(
     meshes: impl IntoIterator<Item = &'a Mesh>,
-    check: impl Fn(&Mesh) -> MeshFlags,
+    mut check: impl FnMut(&Mesh) -> MeshFlags,
 ) -> Option<MeshRates> {
     let (mut n, mut wt, mut mf, mut si, mut verts, mut faces) =
         (0usize, 0usize, 0usize, 0usize, 0usize, 0usize);
@@ -39,5 +41,26 @@ pub fn rates_with<'a>(
             mean_faces: faces as f64 / d,
             meshes: n,
         }
+    })
+}
+
+/// The flags of `ponq::check::check_mesh`: watertight = closed (every edge used by exactly
+/// two faces, in opposite directions), manifold = edge- and vertex-manifold.
+pub fn check_flags(mesh: &Mesh) -> MeshFlags {
+    let c = check_mesh(mesh);
+    MeshFlags {
+        watertight: c.closed,
+        manifold: c.edge_manifold && c.vertex_manifold,
+        self_intersecting: c.self_intersecting,
+    }
+}
+
+/// Rates over the shapes that are meshes (checked on all cores); None if there is none.
+pub fn mesh_rates(shapes: &[Shape], progress: &(dyn Fn(u64) + Sync)) -> Option<MeshRates> {
+    let meshes: Vec<&Mesh> = shapes.iter().filter_map(|s| s.mesh.as_ref()).collect();
+    let flags = super::matrix::parallel_map(&meshes, |m| check_flags(m), progress);
+    let mut next = flags.into_iter();
+    rates_with(meshes.iter().copied(), |_| {
+        next.next().expect("one flag set per mesh")
     })
 }

@@ -144,3 +144,77 @@ fn matrices_match_pairwise_calls_and_are_symmetric() {
     }
     assert!((s.get(0, 1) - approx_emd(&a[0], &a[1]).unwrap()).abs() < 1e-12);
 }
+
+/// approxmatch exactly as metrics.md / the reference kernel state it, with libm exp and the
+/// full n×m matrices: the oracle for the optimized implementation.
+fn approx_emd_oracle(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+    let (n, m) = (a.len(), b.len());
+    let d2: Vec<f32> = (0..n * m)
+        .map(|k| (0..3).map(|c| (a[k / m][c] - b[k % m][c]).powi(2)).sum())
+        .collect();
+    let (mut remain_l, mut remain_r) = (vec![1f32; n], vec![1f32; m]);
+    let mut cost = 0f64;
+    for j in (-2..=7).rev() {
+        let level = if j == -2 { 0.0 } else { -(4f32.powi(j)) };
+        let e: Vec<f32> = d2.iter().map(|&d| (level * d).exp()).collect();
+        let ratio_l: Vec<f32> = (0..n)
+            .map(|x| remain_l[x] / (1e-9 + (0..m).map(|y| e[x * m + y] * remain_r[y]).sum::<f32>()))
+            .collect();
+        let mut ratio_r = vec![0f32; m];
+        for y in 0..m {
+            let s = remain_r[y] * (0..n).map(|x| e[x * m + y] * ratio_l[x]).sum::<f32>();
+            ratio_r[y] = (remain_r[y] / (s + 1e-9)).min(1.0) * remain_r[y];
+            remain_r[y] = (remain_r[y] - s).max(0.0);
+        }
+        for x in 0..n {
+            let mut used = 0f32;
+            for y in 0..m {
+                let w = e[x * m + y] * ratio_l[x] * ratio_r[y];
+                used += w;
+                cost += (w * d2[x * m + y].sqrt()) as f64;
+            }
+            remain_l[x] = (remain_l[x] - used).max(0.0);
+        }
+    }
+    cost / n as f64
+}
+
+#[test]
+fn approx_emd_matches_the_plain_algorithm() {
+    let mut rng = Rng::new(21);
+    for (n, spread) in [(50, 1.0f32), (300, 1.0), (300, 0.1)] {
+        let pa: Vec<[f32; 3]> = (0..n)
+            .map(|_| [spread * rng.f32(), spread * rng.f32(), spread * rng.f32()])
+            .collect();
+        let pb: Vec<[f32; 3]> = (0..n)
+            .map(|_| {
+                [
+                    spread * rng.f32(),
+                    spread * rng.f32(),
+                    spread * rng.f32() + 0.05,
+                ]
+            })
+            .collect();
+        let fast = approx_emd(&cloud(&pa), &cloud(&pb)).unwrap();
+        let plain = approx_emd_oracle(&pa, &pb);
+        assert!(
+            (fast - plain).abs() <= 1e-4 * plain,
+            "n={n}: optimized {fast} vs plain {plain}"
+        );
+    }
+}
+
+#[test]
+fn fast_exp_is_accurate() {
+    use qemesh::eval::distance::exp_neg;
+    let mut worst: f64 = 0.0;
+    for k in 0..=200_000 {
+        let x = -87.0 * k as f32 / 200_000.0;
+        let rel = ((exp_neg(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
+        worst = worst.max(rel);
+    }
+    assert!(worst < 5e-7, "worst relative error {worst}");
+    assert_eq!(exp_neg(0.0), 1.0);
+    assert_eq!(exp_neg(-100.0), 0.0);
+    assert_eq!(exp_neg(-1e30), 0.0);
+}

@@ -32,19 +32,68 @@ impl Cloud {
     }
 }
 
+const LANES: usize = 8;
+
+/// Σ a·b with 8 independent accumulators so that the loop vectorizes (a strict
+/// left-to-right float sum cannot be reordered by the compiler).
+#[inline]
+fn dot_lanes(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+#[inline]
+fn sum_lanes(a: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let chunks = a.chunks_exact(LANES);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for x in chunks {
+        for l in 0..LANES {
+            acc[l] += x[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// mean over a of min over b of the squared distance, in float32 like the reference kernels.
 fn mean_nearest_sq(a: &Cloud, b: &Cloud) -> f64 {
     let mut sum = 0f64;
+    let chunks = b.len() / LANES;
     for i in 0..a.len() {
         let (px, py, pz) = (a.x[i], a.y[i], a.z[i]);
-        let mut best = f32::INFINITY;
-        for j in 0..b.len() {
-            let dx = px - b.x[j];
-            let dy = py - b.y[j];
-            let dz = pz - b.z[j];
-            best = best.min(dx * dx + dy * dy + dz * dz);
+        // 8 running minima so that the loop vectorizes
+        let mut best = [f32::INFINITY; LANES];
+        let coords =
+            b.x.chunks_exact(LANES)
+                .zip(b.y.chunks_exact(LANES))
+                .zip(b.z.chunks_exact(LANES));
+        for ((x, y), z) in coords {
+            for l in 0..LANES {
+                let (dx, dy, dz) = (px - x[l], py - y[l], pz - z[l]);
+                let d = dx * dx + dy * dy + dz * dz;
+                best[l] = if d < best[l] { d } else { best[l] };
+            }
         }
-        sum += best as f64;
+        let mut m = best
+            .iter()
+            .fold(f32::INFINITY, |x, &y| if y < x { y } else { x });
+        for j in chunks * LANES..b.len() {
+            let d = (px - b.x[j]).powi(2) + (py - b.y[j]).powi(2) + (pz - b.z[j]).powi(2);
+            m = if d < m { d } else { m };
+        }
+        sum += m as f64;
     }
     sum / a.len() as f64
 }
@@ -72,11 +121,47 @@ pub fn approx_emd(a: &Cloud, b: &Cloud) -> Result<f64> {
     approx_emd_with(a, b, &mut scratch)
 }
 
-/// Buffers reused across pairs by one worker thread (n×m squared distances dominate).
+/// exp(x) for x ≤ 0 in float32, written so the compiler vectorizes it: Cody–Waite range
+/// reduction to r in [-ln2/2, ln2/2], a degree-6 polynomial, and 2^n built from the
+/// exponent bits. Relative error about 2e-7 (1–2 ulp, the accuracy class of CUDA's expf
+/// that the reference kernel uses); underflows to exactly 0 below -87.
+#[inline(always)]
+pub fn exp_neg(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
+    let xc = x.max(-87.0);
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // n as an integer straight from t's mantissa bits (no float-to-int conversion)
+    let n_int = t.to_bits() as i32 - ROUND.to_bits() as i32;
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// Buffers reused across pairs by one worker thread.
 #[derive(Default)]
 pub struct ApproxScratch {
-    d2: Vec<f32>,
-    e: Vec<f32>,
+    e_row: Vec<f32>,
+    /// distances (not squared) of the current row in the matching sweep
+    dist_row: Vec<f32>,
+    bx: Vec<f32>,
+    by: Vec<f32>,
+    bz: Vec<f32>,
+    remain_rc: Vec<f32>,
+    ratio_rc: Vec<f32>,
+    col: Vec<f32>,
+    active_r: Vec<usize>,
 }
 
 pub fn approx_emd_with(a: &Cloud, b: &Cloud, s: &mut ApproxScratch) -> Result<f64> {
@@ -89,59 +174,82 @@ pub fn approx_emd_with(a: &Cloud, b: &Cloud, s: &mut ApproxScratch) -> Result<f6
     if n == 0 {
         return Ok(f64::NAN);
     }
-    s.d2.resize(n * m, 0.0);
-    s.e.resize(n * m, 0.0);
-    for i in 0..n {
-        let row = &mut s.d2[i * m..(i + 1) * m];
-        for (j, d) in row.iter_mut().enumerate() {
-            let dx = a.x[i] - b.x[j];
-            let dy = a.y[i] - b.y[j];
-            let dz = a.z[i] - b.z[j];
-            *d = dx * dx + dy * dy + dz * dz;
-        }
-    }
     let mut remain_l = vec![1f32; n];
     let mut remain_r = vec![1f32; m];
     let mut ratio_l = vec![0f32; n];
-    let mut ratio_r = vec![0f32; m];
-    let mut col = vec![0f32; m];
     let mut cost = 0f64;
     for &level in &APPROXMATCH_LEVELS {
-        for (e, &d) in s.e.iter_mut().zip(&s.d2) {
-            *e = (level * d).exp();
+        // Points whose mass is used up contribute exact zeros: compact the live columns (as
+        // the reference kernel does with its listR) and skip the dead rows.
+        s.active_r.clear();
+        s.active_r.extend((0..m).filter(|&j| remain_r[j] > 0.0));
+        let k = s.active_r.len();
+        if k == 0 {
+            break;
         }
+        s.bx.clear();
+        s.by.clear();
+        s.bz.clear();
+        s.remain_rc.clear();
+        for &j in &s.active_r {
+            s.bx.push(b.x[j]);
+            s.by.push(b.y[j]);
+            s.bz.push(b.z[j]);
+            s.remain_rc.push(remain_r[j]);
+        }
+        s.col.clear();
+        s.col.resize(k, 0.0);
+        s.e_row.resize(k, 0.0);
+        s.dist_row.resize(k, 0.0);
         for i in 0..n {
-            let row = &s.e[i * m..(i + 1) * m];
-            let mut sum = 1e-9f32;
-            for j in 0..m {
-                sum += row[j] * remain_r[j];
+            ratio_l[i] = 0.0;
+            if remain_l[i] <= 0.0 {
+                continue;
             }
-            ratio_l[i] = remain_l[i] / sum;
+            let (px, py, pz) = (a.x[i], a.y[i], a.z[i]);
+            // zipped slices: no bounds checks, so the exp loop vectorizes
+            let coords = s.bx[..k].iter().zip(&s.by[..k]).zip(&s.bz[..k]);
+            for (e, ((&x, &y), &z)) in s.e_row[..k].iter_mut().zip(coords) {
+                let (dx, dy, dz) = (px - x, py - y, pz - z);
+                *e = exp_neg(level * (dx * dx + dy * dy + dz * dz));
+            }
+            let sum = 1e-9f32 + dot_lanes(&s.e_row, &s.remain_rc);
+            let r = remain_l[i] / sum;
+            ratio_l[i] = r;
+            for jc in 0..k {
+                s.col[jc] += s.e_row[jc] * r;
+            }
         }
-        col.iter_mut().for_each(|c| *c = 0.0);
+        s.ratio_rc.clear();
+        for jc in 0..k {
+            let rem = s.remain_rc[jc];
+            let consumed = s.col[jc] * rem;
+            s.ratio_rc.push((rem / (consumed + 1e-9)).min(1.0) * rem);
+            remain_r[s.active_r[jc]] = (rem - consumed).max(0.0);
+        }
         for i in 0..n {
-            let row = &s.e[i * m..(i + 1) * m];
             let r = ratio_l[i];
-            for j in 0..m {
-                col[j] += row[j] * r;
+            if r == 0.0 {
+                continue;
             }
-        }
-        for j in 0..m {
-            let sj = col[j] * remain_r[j];
-            ratio_r[j] = (remain_r[j] / (sj + 1e-9)).min(1.0) * remain_r[j];
-            remain_r[j] = (remain_r[j] - sj).max(0.0);
-        }
-        for i in 0..n {
-            let row = &s.e[i * m..(i + 1) * m];
-            let drow = &s.d2[i * m..(i + 1) * m];
-            let r = ratio_l[i];
-            let mut used = 0f32;
-            let mut row_cost = 0f32;
-            for j in 0..m {
-                let w = row[j] * r * ratio_r[j];
-                used += w;
-                row_cost += w * drow[j].sqrt();
+            let (px, py, pz) = (a.x[i], a.y[i], a.z[i]);
+            let coords = s.bx[..k]
+                .iter()
+                .zip(&s.by[..k])
+                .zip(&s.bz[..k])
+                .zip(&s.ratio_rc[..k]);
+            for ((w, dist), (((&x, &y), &z), &rr)) in s.e_row[..k]
+                .iter_mut()
+                .zip(s.dist_row[..k].iter_mut())
+                .zip(coords)
+            {
+                let (dx, dy, dz) = (px - x, py - y, pz - z);
+                let d2 = dx * dx + dy * dy + dz * dz;
+                *dist = d2.sqrt();
+                *w = exp_neg(level * d2) * r * rr;
             }
+            let used = sum_lanes(&s.e_row);
+            let row_cost = dot_lanes(&s.e_row, &s.dist_row);
             remain_l[i] = (remain_l[i] - used).max(0.0);
             cost += row_cost as f64;
         }

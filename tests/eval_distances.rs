@@ -101,6 +101,21 @@ fn approxmatch_gap_to_exact_emd() {
         100.0 * sum / trials as f64,
         100.0 * worst
     );
+    // and on surface samples of two different shapes normalized to [-0.5, 0.5]
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
+    let params = CloudParams {
+        points: 256,
+        seed: 0,
+        mesh_normalize: Normalize::Unit,
+        cloud_normalize: Normalize::None,
+    };
+    let a = cloud(&sample_mesh(&generate(Category::Chair, 1), "a", &params).unwrap());
+    let b = cloud(&sample_mesh(&generate(Category::Chair, 2), "b", &params).unwrap());
+    let (approx, exact) = (approx_emd(&a, &b).unwrap(), exact_emd(&a, &b).unwrap());
+    let gap = (approx - exact) / exact;
+    println!("two chairs, 256 surface samples: approxmatch {approx:.5}, exact {exact:.5}, relative gap {:+.2}%", 100.0 * gap);
+    assert!(approx > 0.97 * exact && gap < 0.3, "{approx} vs {exact}");
     assert!(
         worst < 0.3,
         "approxmatch within 30% of exact EMD on uniform clouds, got {worst}"

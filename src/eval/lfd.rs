@@ -547,7 +547,7 @@ mod tests {
         // all distinct, and each alignment a permutation of the 10 views
         for i in 0..60 {
             for j in 0..i {
-                assert!((rots[i] - rots[j]).abs_diff_eq(DMat3::ZERO, 1e-9) == false);
+                assert!(!(rots[i] - rots[j]).abs_diff_eq(DMat3::ZERO, 1e-9));
             }
         }
         for row in &cameras().align {

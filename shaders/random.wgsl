@@ -1,0 +1,112 @@
+// Seeded random numbers: Philox4x32-10 (Salmon et al., SC'11), a counter-based generator.
+// Element i of a fill uses the block with counter (i / 4, offset_lo, offset_hi, 0) and key
+// (seed_lo, seed_hi), word i % 4 of it. Each value depends only on (seed, offset, i), never
+// on the workgroup size or the dispatch shape, so every run and every adapter gives the
+// same 32-bit words. The CPU twin is `ops::random::philox4x32_10`.
+
+struct RandomParams {
+    n: u32,
+    key_lo: u32,
+    key_hi: u32,
+    offset_lo: u32,
+    offset_hi: u32,
+    // uniform: lo + (hi - lo) * u; normal: a = mean, b = std.
+    a: f32,
+    b: f32,
+    pad: u32,
+}
+
+override WG: u32 = 64u;
+
+@group(0) @binding(0) var<uniform> params: RandomParams;
+@group(0) @binding(1) var<storage, read_write> out0: array<f32>;
+
+const M0: u32 = 0xD2511F53u;
+const M1: u32 = 0xCD9E8D57u;
+const W0: u32 = 0x9E3779B9u;
+const W1: u32 = 0xBB67AE85u;
+
+// The 64-bit product a * b as (hi, lo): WGSL has no 64-bit integers, so the high word is
+// assembled from 16-bit halves (every partial sum below fits in 32 bits).
+fn mul_hi_lo(a: u32, b: u32) -> vec2<u32> {
+    let a0 = a & 0xFFFFu;
+    let a1 = a >> 16u;
+    let b0 = b & 0xFFFFu;
+    let b1 = b >> 16u;
+    let p00 = a0 * b0;
+    let p01 = a0 * b1;
+    let p10 = a1 * b0;
+    let p11 = a1 * b1;
+    let mid = (p00 >> 16u) + (p01 & 0xFFFFu) + (p10 & 0xFFFFu);
+    let hi = p11 + (p01 >> 16u) + (p10 >> 16u) + (mid >> 16u);
+    return vec2<u32>(hi, a * b);
+}
+
+fn philox(counter: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
+    var c = counter;
+    var k = key;
+    for (var round = 0u; round < 10u; round++) {
+        let p0 = mul_hi_lo(M0, c.x);
+        let p1 = mul_hi_lo(M1, c.z);
+        c = vec4<u32>(p1.x ^ c.y ^ k.x, p1.y, p0.x ^ c.w ^ k.y, p0.y);
+        k = k + vec2<u32>(W0, W1);
+    }
+    return c;
+}
+
+fn block_of(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG + lid;
+}
+
+fn bits(block: u32) -> vec4<u32> {
+    return philox(vec4<u32>(block, params.offset_lo, params.offset_hi, 0u),
+                  vec2<u32>(params.key_lo, params.key_hi));
+}
+
+// [0, 1): the top 24 bits, exactly representable in f32.
+fn to_unit(x: u32) -> f32 {
+    return f32(x >> 8u) * 5.9604645e-8; // 2^-24
+}
+
+// (0, 1]: never 0, so log() below is finite.
+fn to_unit_open0(x: u32) -> f32 {
+    return f32((x >> 8u) + 1u) * 5.9604645e-8;
+}
+
+@compute @workgroup_size(WG)
+fn uniform_fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let block = block_of(wid, nwg, lid);
+    let first = block * 4u;
+    if (first >= params.n) { return; }
+    let r = bits(block);
+    let scale = params.b - params.a;
+    for (var j = 0u; j < 4u; j++) {
+        if (first + j < params.n) {
+            out0[first + j] = params.a + scale * to_unit(r[j]);
+        }
+    }
+}
+
+// Box–Muller on word pairs (0, 1) and (2, 3). The angle stays in [-pi, pi), where WGSL
+// bounds the error of cos and sin.
+@compute @workgroup_size(WG)
+fn normal_fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let block = block_of(wid, nwg, lid);
+    let first = block * 4u;
+    if (first >= params.n) { return; }
+    let r = bits(block);
+    var z: array<f32, 4>;
+    for (var pair = 0u; pair < 2u; pair++) {
+        let radius = sqrt(-2.0 * log(to_unit_open0(r[2u * pair])));
+        let angle = 3.1415927 * (2.0 * to_unit(r[2u * pair + 1u]) - 1.0);
+        z[2u * pair] = radius * cos(angle);
+        z[2u * pair + 1u] = radius * sin(angle);
+    }
+    for (var j = 0u; j < 4u; j++) {
+        if (first + j < params.n) {
+            out0[first + j] = params.a + params.b * z[j];
+        }
+    }
+}

@@ -1,0 +1,193 @@
+//! Seeded random tensors on the GPU (shaders/random.wgsl): uniform and normal fills from a
+//! Philox4x32-10 counter-based generator.
+//!
+//! Reproducibility contract: the value of element `i` is a function of `(seed, offset, i)`
+//! alone. The 32-bit words are identical on every run and every adapter (integer
+//! arithmetic only), so uniform values are bit-exact everywhere. Normal values go through
+//! `log`, `sqrt`, `cos`, `sin`, whose last bits the WGSL spec leaves to the adapter; they
+//! agree across adapters to within that precision (measured in `tests/ops_random.rs`).
+//!
+//! `offset` selects an independent stream for the same seed (the counter's high words), so
+//! callers draw successive noise tensors with `offset = 0, 1, 2, ...` (e.g. the diffusion
+//! step) instead of re-deriving seeds.
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "random",
+    source: include_str!("../../shaders/random.wgsl"),
+};
+
+const WG: usize = 64;
+/// Each invocation computes one Philox block: four values.
+const PER_BLOCK: usize = 4;
+
+/// Mirrors `RandomParams` in the WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RandomParams {
+    n: u32,
+    key_lo: u32,
+    key_hi: u32,
+    offset_lo: u32,
+    offset_hi: u32,
+    a: f32,
+    b: f32,
+    pad: u32,
+}
+
+fn fill(t: &Tensor, entry: &'static str, seed: u64, offset: u64, a: f32, b: f32) -> Result<()> {
+    if t.numel() == 0 {
+        return Ok(());
+    }
+    let n = u32::try_from(t.numel()).map_err(|_| {
+        Error::shape(format!(
+            "random {entry}: {} elements is more than one launch indexes",
+            t.numel()
+        ))
+    })?;
+    let p = RandomParams {
+        n,
+        key_lo: seed as u32,
+        key_hi: (seed >> 32) as u32,
+        offset_lo: offset as u32,
+        offset_hi: (offset >> 32) as u32,
+        a,
+        b,
+        pad: 0,
+    };
+    t.gpu().launch(&Launch {
+        kernel: &KERNEL,
+        entry,
+        constants: &[("WG", WG as f64)],
+        params: bytemuck::bytes_of(&p),
+        args: &[Arg::write(t.storage())],
+        workgroups: workgroups_for(t.numel().div_ceil(PER_BLOCK), WG),
+    })
+}
+
+/// Overwrite `t` with uniform values `lo + (hi - lo) * u`, `u` in `[0, 1)` on a 2^-24 grid.
+pub fn fill_uniform(t: &Tensor, seed: u64, offset: u64, lo: f32, hi: f32) -> Result<()> {
+    fill(t, "uniform_fill", seed, offset, lo, hi)
+}
+
+/// Overwrite `t` with normal values `mean + std * z` (Box–Muller; `z` is always finite:
+/// the radius's uniform lies in `(0, 1]`, so `|z| <= sqrt(-2 ln 2^-24) ≈ 5.77`).
+pub fn fill_normal(t: &Tensor, seed: u64, offset: u64, mean: f32, std: f32) -> Result<()> {
+    fill(t, "normal_fill", seed, offset, mean, std)
+}
+
+/// In place: uniform `[0, 1)`.
+pub fn uniform_(t: &Tensor, seed: u64, offset: u64) -> Result<()> {
+    fill_uniform(t, seed, offset, 0.0, 1.0)
+}
+
+/// In place: standard normal.
+pub fn normal_(t: &Tensor, seed: u64, offset: u64) -> Result<()> {
+    fill_normal(t, seed, offset, 0.0, 1.0)
+}
+
+/// A new tensor of uniform `[0, 1)` values.
+pub fn uniform(gpu: &Gpu, shape: &[usize], seed: u64, offset: u64) -> Result<Tensor> {
+    let t = Tensor::empty(gpu, shape)?;
+    uniform_(&t, seed, offset)?;
+    Ok(t)
+}
+
+/// A new tensor of standard normal values.
+pub fn normal(gpu: &Gpu, shape: &[usize], seed: u64, offset: u64) -> Result<Tensor> {
+    let t = Tensor::empty(gpu, shape)?;
+    normal_(&t, seed, offset)?;
+    Ok(t)
+}
+
+const M0: u32 = 0xD251_1F53;
+const M1: u32 = 0xCD9E_8D57;
+const W0: u32 = 0x9E37_79B9;
+const W1: u32 = 0xBB67_AE85;
+
+/// Philox4x32-10 of one 128-bit counter under a 64-bit key: the CPU twin of the shader's
+/// generator (and its reference in tests).
+pub fn philox4x32_10(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
+    let mut c = counter;
+    let mut k = key;
+    for _ in 0..10 {
+        let p0 = u64::from(M0) * u64::from(c[0]);
+        let p1 = u64::from(M1) * u64::from(c[2]);
+        c = [
+            (p1 >> 32) as u32 ^ c[1] ^ k[0],
+            p1 as u32,
+            (p0 >> 32) as u32 ^ c[3] ^ k[1],
+            p0 as u32,
+        ];
+        k = [k[0].wrapping_add(W0), k[1].wrapping_add(W1)];
+    }
+    c
+}
+
+/// The four words of block `block` for `(seed, offset)`, as the shader computes them.
+pub fn block_bits(seed: u64, offset: u64, block: u32) -> [u32; 4] {
+    philox4x32_10(
+        [block, offset as u32, (offset >> 32) as u32, 0],
+        [seed as u32, (seed >> 32) as u32],
+    )
+}
+
+fn to_unit(x: u32) -> f32 {
+    (x >> 8) as f32 * (1.0 / 16_777_216.0)
+}
+
+fn to_unit_open0(x: u32) -> f32 {
+    ((x >> 8) + 1) as f32 * (1.0 / 16_777_216.0)
+}
+
+/// CPU reference of [`uniform`]: bit-identical to the GPU.
+pub fn uniform_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
+    (0..n)
+        .map(|i| to_unit(block_bits(seed, offset, (i / PER_BLOCK) as u32)[i % PER_BLOCK]))
+        .collect()
+}
+
+/// CPU reference of [`normal`], with the same f32 formula (the transcendentals are the
+/// CPU's, so it matches the GPU to within the adapter's `log`/`cos`/`sin` precision).
+pub fn normal_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n);
+    for block in 0..n.div_ceil(PER_BLOCK) {
+        let r = block_bits(seed, offset, block as u32);
+        for pair in 0..2 {
+            let radius = (-2.0 * to_unit_open0(r[2 * pair]).ln()).sqrt();
+            let angle = std::f32::consts::PI * (2.0 * to_unit(r[2 * pair + 1]) - 1.0);
+            out.push(radius * angle.cos());
+            out.push(radius * angle.sin());
+        }
+    }
+    out.truncate(n);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::philox4x32_10;
+
+    #[test]
+    fn philox_matches_random123_known_answers() {
+        assert_eq!(
+            philox4x32_10([0; 4], [0; 2]),
+            [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]
+        );
+        assert_eq!(
+            philox4x32_10([u32::MAX; 4], [u32::MAX; 2]),
+            [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]
+        );
+        assert_eq!(
+            philox4x32_10(
+                [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
+                [0xa4093822, 0x299f31d0]
+            ),
+            [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]
+        );
+    }
+}

@@ -88,8 +88,47 @@ fn uniform_fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     }
 }
 
-// Box–Muller on word pairs (0, 1) and (2, 3). The angle stays in [-pi, pi), where WGSL
-// bounds the error of cos and sin.
+// ln(u) for 0 < u <= 1 from adds, multiplies and one divide (no builtin log, whose last
+// bits vary by adapter): u = 2^e m with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh(s),
+// s = (m - 1) / (m + 1), |s| < 0.172, series to s^13; e ln 2 in two parts (Cody–Waite).
+// About 1 ulp; `ops::random::ln_unit` is its CPU twin, operation for operation.
+fn ln_unit(u: f32) -> f32 {
+    let bits = bitcast<u32>(u);
+    var e = i32(bits >> 23u) - 127;
+    var m = bitcast<f32>((bits & 0x007FFFFFu) | 0x3F800000u);
+    if (m > 1.4142135) {
+        m = m * 0.5;
+        e = e + 1;
+    }
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let s2 = s * s;
+    let p = 0.6666667 + s2 * (0.4 + s2 * (0.2857143 + s2 * (0.22222222 + s2 * (0.18181819
+        + s2 * 0.15384616))));
+    let ln_m = 2.0 * s + (s * s2) * p;
+    let ef = f32(e);
+    return ef * 0.69314575 + (ef * 1.4286068e-6 + ln_m);
+}
+
+// (sin(pi t), cos(pi t)) for |t| <= 1: t = q/2 + r exactly (|r| <= 1/4), Taylor series of
+// sin(pi r) to r^11 and cos(pi r) to r^12, then the quadrant's rotation. Twin: `sincos_pi`.
+fn sincos_pi(t: f32) -> vec2<f32> {
+    let q = round(2.0 * t);
+    let r = t - 0.5 * q;
+    let r2 = r * r;
+    let s = r * (3.1415927 + r2 * (-5.1677127 + r2 * (2.550164 + r2 * (-0.5992645
+        + r2 * (0.082145885 + r2 * -0.007370431)))));
+    let c = 1.0 + r2 * (-4.934802 + r2 * (4.058712 + r2 * (-1.3352628 + r2 * (0.23533063
+        + r2 * (-0.02580689 + r2 * 0.0019295743)))));
+    switch (i32(q) & 3) {
+        case 0: { return vec2<f32>(s, c); }
+        case 1: { return vec2<f32>(c, -s); }
+        case 2: { return vec2<f32>(-s, -c); }
+        default: { return vec2<f32>(-c, s); }
+    }
+}
+
+// Box–Muller on word pairs (0, 1) and (2, 3): z = sqrt(-2 ln u1) (cos, sin)(pi (2 u2 - 1)).
 @compute @workgroup_size(WG)
 fn normal_fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
@@ -99,10 +138,10 @@ fn normal_fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     let r = bits(block);
     var z: array<f32, 4>;
     for (var pair = 0u; pair < 2u; pair++) {
-        let radius = sqrt(-2.0 * log(to_unit_open0(r[2u * pair])));
-        let angle = 3.1415927 * (2.0 * to_unit(r[2u * pair + 1u]) - 1.0);
-        z[2u * pair] = radius * cos(angle);
-        z[2u * pair + 1u] = radius * sin(angle);
+        let radius = sqrt(-2.0 * ln_unit(to_unit_open0(r[2u * pair])));
+        let sc = sincos_pi(2.0 * to_unit(r[2u * pair + 1u]) - 1.0);
+        z[2u * pair] = radius * sc.y;
+        z[2u * pair + 1u] = radius * sc.x;
     }
     for (var j = 0u; j < 4u; j++) {
         if (first + j < params.n) {

@@ -189,23 +189,27 @@ fn normal_statistics_and_finiteness() {
 }
 
 #[test]
-fn normal_matches_the_cpu_reference_within_transcendental_precision() {
+fn normal_matches_the_cpu_reference_within_an_ulp() {
     let got = random::normal(gpu(), &[N], 31337, 2)
         .unwrap()
         .to_vec()
         .unwrap();
     let want = random::normal_cpu(N, 31337, 2);
-    // Same 32-bit words, same f32 formula; only log/sqrt/cos/sin may differ in their last
-    // bits between the adapter and the CPU's libm.
-    let worst = got
-        .iter()
-        .zip(&want)
-        .map(|(g, w)| (g - w).abs() / (1.0 + w.abs()))
-        .fold(0.0f32, f32::max);
-    eprintln!("normal: worst |gpu - cpu| / (1 + |cpu|) = {worst:e}");
+    // Same words, same f32 operations in the same order; an adapter may only differ in
+    // how it rounds divide/sqrt or fuses multiply-adds.
+    let mut identical = 0;
+    let mut worst_ulps = 0.0f32;
+    for (g, w) in got.iter().zip(&want) {
+        if g.to_bits() == w.to_bits() {
+            identical += 1;
+        }
+        let ulp = (w.abs().max(1e-6) * f32::EPSILON).max(f32::MIN_POSITIVE);
+        worst_ulps = worst_ulps.max((g - w).abs() / ulp);
+    }
+    eprintln!("normal: {identical} of {N} bit-identical to the CPU twin, worst {worst_ulps} ulp");
     assert!(
-        worst < 2e-5,
-        "GPU normals differ from the CPU reference by {worst}"
+        worst_ulps <= 4.0,
+        "GPU normals differ from the CPU twin by {worst_ulps} ulp"
     );
 }
 

@@ -3,9 +3,11 @@
 //!
 //! Reproducibility contract: the value of element `i` is a function of `(seed, offset, i)`
 //! alone. The 32-bit words are identical on every run and every adapter (integer
-//! arithmetic only), so uniform values are bit-exact everywhere. Normal values go through
-//! `log`, `sqrt`, `cos`, `sin`, whose last bits the WGSL spec leaves to the adapter; they
-//! agree across adapters to within that precision (measured in `tests/ops_random.rs`).
+//! arithmetic only), so uniform values are bit-exact everywhere. Normal values use no
+//! builtin `log`/`cos`/`sin` (whose precision the WGSL spec leaves loose: cos and sin only
+//! to 2^-11 absolute): their own series from `+ - * /` and `sqrt`, mirrored on the CPU by
+//! [`normal_cpu`], so adapters agree to the rounding of those operations (a few ulp at
+//! most, bit for bit on lavapipe; `tests/ops_random.rs`).
 //!
 //! `offset` selects an independent stream for the same seed (the counter's high words), so
 //! callers draw successive noise tensors with `offset = 0, 1, 2, ...` (e.g. the diffusion
@@ -151,17 +153,62 @@ pub fn uniform_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
         .collect()
 }
 
-/// CPU reference of [`normal`], with the same f32 formula (the transcendentals are the
-/// CPU's, so it matches the GPU to within the adapter's `log`/`cos`/`sin` precision).
+/// The shader's `ln_unit`, operation for operation in f32: `ln u` for `0 < u <= 1` to about
+/// 1 ulp without the platform's `log`.
+pub fn ln_unit(u: f32) -> f32 {
+    let bits = u.to_bits();
+    let mut e = (bits >> 23) as i32 - 127;
+    let mut m = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
+    if m > 1.414_213_5 {
+        m *= 0.5;
+        e += 1;
+    }
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let s2 = s * s;
+    let p = 0.666_666_7
+        + s2 * (0.4
+            + s2 * (0.285_714_3 + s2 * (0.222_222_22 + s2 * (0.181_818_19 + s2 * 0.153_846_16))));
+    let ln_m = 2.0 * s + (s * s2) * p;
+    let ef = e as f32;
+    ef * 0.693_145_75 + (ef * 1.428_606_8e-6 + ln_m)
+}
+
+/// The shader's `sincos_pi`: `(sin(pi t), cos(pi t))` for `|t| <= 1`.
+pub fn sincos_pi(t: f32) -> (f32, f32) {
+    let q = (2.0 * t).round_ties_even();
+    let r = t - 0.5 * q;
+    let r2 = r * r;
+    let s = r
+        * (std::f32::consts::PI
+            + r2 * (-5.167_712_7
+                + r2 * (2.550_164
+                    + r2 * (-0.599_264_5 + r2 * (0.082_145_885 + r2 * -0.007_370_431)))));
+    let c = 1.0
+        + r2 * (-4.934_802
+            + r2 * (4.058_712
+                + r2 * (-1.335_262_8
+                    + r2 * (0.235_330_63 + r2 * (-0.025_806_89 + r2 * 0.001_929_574_3)))));
+    match (q as i32) & 3 {
+        0 => (s, c),
+        1 => (c, -s),
+        2 => (-s, -c),
+        _ => (-c, s),
+    }
+}
+
+/// CPU reference of [`normal`]: the shader's arithmetic in the same order, so it matches
+/// the GPU bit for bit where the adapter rounds `+ - * / sqrt` like IEEE and does not fuse
+/// multiply-adds, and to a few ulp where it does.
 pub fn normal_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
     let mut out = Vec::with_capacity(n);
     for block in 0..n.div_ceil(PER_BLOCK) {
         let r = block_bits(seed, offset, block as u32);
         for pair in 0..2 {
-            let radius = (-2.0 * to_unit_open0(r[2 * pair]).ln()).sqrt();
-            let angle = std::f32::consts::PI * (2.0 * to_unit(r[2 * pair + 1]) - 1.0);
-            out.push(radius * angle.cos());
-            out.push(radius * angle.sin());
+            let radius = (-2.0 * ln_unit(to_unit_open0(r[2 * pair]))).sqrt();
+            let (sin, cos) = sincos_pi(2.0 * to_unit(r[2 * pair + 1]) - 1.0);
+            out.push(radius * cos);
+            out.push(radius * sin);
         }
     }
     out.truncate(n);
@@ -171,6 +218,41 @@ pub fn normal_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::philox4x32_10;
+
+    #[test]
+    fn series_match_the_platform_functions() {
+        let mut worst_ln = 0.0f64;
+        for k in (1..=1u32 << 24)
+            .step_by(997)
+            .chain([1, 2, (1 << 24) - 1, 1 << 24])
+        {
+            let u = k as f32 / 16_777_216.0;
+            let want = (u as f64).ln();
+            let got = super::ln_unit(u) as f64;
+            if want != 0.0 {
+                worst_ln = worst_ln.max((got - want).abs() / want.abs());
+            } else {
+                assert_eq!(got, 0.0);
+            }
+        }
+        assert!(worst_ln < 2.5e-7, "ln_unit relative error {worst_ln:e}");
+        let mut worst_trig = 0.0f64;
+        for k in -(1i32 << 23)..(1 << 23) {
+            if k % 613 != 0 && k.abs() != 1 << 23 {
+                continue;
+            }
+            let t = k as f32 / 8_388_608.0;
+            let (s, c) = super::sincos_pi(t);
+            let a = std::f64::consts::PI * t as f64;
+            worst_trig = worst_trig
+                .max((s as f64 - a.sin()).abs())
+                .max((c as f64 - a.cos()).abs());
+        }
+        assert!(
+            worst_trig < 2.5e-7,
+            "sincos_pi absolute error {worst_trig:e}"
+        );
+    }
 
     #[test]
     fn philox_matches_random123_known_answers() {

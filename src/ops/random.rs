@@ -159,7 +159,7 @@ pub fn ln_unit(u: f32) -> f32 {
     let bits = u.to_bits();
     let mut e = (bits >> 23) as i32 - 127;
     let mut m = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
-    if m > 1.414_213_5 {
+    if m > std::f32::consts::SQRT_2 {
         m *= 0.5;
         e += 1;
     }

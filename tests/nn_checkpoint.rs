@@ -370,3 +370,100 @@ fn saving_checks_config_names_and_paths() {
     assert!(matches!(err, Error::Io { .. }), "{err:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Gradients Σ p ⊙ c_step for every parameter (a deterministic stand-in for a loss).
+fn set_grads(ps: &[&Parameter], step: u64) {
+    let g = gpu();
+    let mut loss: Option<Tensor> = None;
+    for (i, p) in ps.iter().enumerate() {
+        let n = p.tensor().numel();
+        let c = Tensor::from_slice(
+            g,
+            p.shape(),
+            &random_vec(77 * step + i as u64, n, -1.0, 1.0),
+        )
+        .unwrap();
+        let term = qemesh::ops::sum_all(&qemesh::ops::mul(&p.tensor(), &c).unwrap()).unwrap();
+        loss = Some(match loss {
+            Some(l) => qemesh::ops::add(&l, &term).unwrap(),
+            None => term,
+        });
+    }
+    let grads = loss.unwrap().backward().unwrap();
+    for p in ps {
+        p.zero_grad();
+        p.accumulate_grad(&grads).unwrap();
+    }
+}
+
+#[test]
+fn resuming_from_weights_and_optimizer_state_continues_exactly() {
+    use qemesh::nn::AdamW;
+    let dir = scratch_dir("resume");
+    let path = dir.join("train.safetensors");
+    // Uninterrupted: 4 steps.
+    let straight = model(40);
+    let sr = refs(&straight);
+    let mut opt = AdamW::new(&sr).unwrap();
+    for step in 1..=4 {
+        set_grads(&sr, step);
+        opt.step(&sr).unwrap();
+    }
+    // Interrupted after 2 steps: weights, moments and step counts go to one file.
+    let first = model(40);
+    let fr = refs(&first);
+    let mut opt1 = AdamW::new(&fr).unwrap();
+    for step in 1..=2 {
+        set_grads(&fr, step);
+        opt1.step(&fr).unwrap();
+    }
+    let state = opt1.state_tensors();
+    let mut named: Vec<(&str, &Tensor)> = Vec::new();
+    let values: Vec<Tensor> = first.iter().map(|p| p.tensor()).collect();
+    for (p, v) in first.iter().zip(&values) {
+        named.push((p.name(), v));
+    }
+    for (name, t) in &state {
+        named.push((name.as_str(), t));
+    }
+    let mut meta = BTreeMap::from([("step".to_string(), opt1.step.to_string())]);
+    for (name, steps) in opt1.parameter_steps() {
+        meta.insert(format!("optim.step.{name}"), steps.to_string());
+    }
+    checkpoint::save(&path, &named, CONFIG, &meta).unwrap();
+    drop((opt1, first));
+    // Resume into a fresh model and optimizer.
+    let resumed = zeros_model();
+    let rr = refs(&resumed);
+    let mut opt2 = AdamW::new(&rr).unwrap();
+    let ck = Checkpoint::read(&path).unwrap();
+    let unused = ck.load_parameters(&rr, false).unwrap();
+    let state2 = opt2.state_tensors();
+    let targets: Vec<(&str, &Tensor)> = state2.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    // Each load leaves exactly the other group unused.
+    assert_eq!(unused.len(), targets.len());
+    assert_eq!(
+        ck.load_tensors(&targets, false).unwrap().len(),
+        resumed.len()
+    );
+    opt2.step = ck.metadata["step"].parse().unwrap();
+    for p in &resumed {
+        let steps = ck.metadata[&format!("optim.step.{}", p.name())]
+            .parse()
+            .unwrap();
+        opt2.set_parameter_step(p.name(), steps).unwrap();
+    }
+    for step in 3..=4 {
+        set_grads(&rr, step);
+        opt2.step(&rr).unwrap();
+    }
+    for (a, b) in straight.iter().zip(&resumed) {
+        assert_eq!(
+            a.tensor().to_vec().unwrap(),
+            b.tensor().to_vec().unwrap(),
+            "{}: resumed training diverged",
+            a.name()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

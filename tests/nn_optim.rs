@@ -267,6 +267,11 @@ fn adamw_rejects_a_different_parameter_list() {
         "{err}"
     );
     assert!(AdamW::new(&[]).is_err());
+    opt.betas = (0.9, 1.0);
+    let err = opt.step(&refs).unwrap_err().to_string();
+    assert!(err.contains("betas"), "{err}");
+    assert!(AdamW::with(&refs, 1e-3, (0.9, 0.999), 1e-8, 0.0, Some(0.0)).is_err());
+    assert!(AdamW::with(&refs, f32::NAN, (0.9, 0.999), 1e-8, 0.0, None).is_err());
     assert!(AdamW::new(&[refs[0], refs[0]]).is_err());
 }
 

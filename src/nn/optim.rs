@@ -109,7 +109,7 @@ impl AdamW {
         }
         let partials = Tensor::zeros(&gpu, &[offset.max(1)])?;
         let norm = Tensor::from_slice(&gpu, &[2], &[f32::NAN, 1.0])?;
-        Ok(AdamW {
+        let opt = AdamW {
             lr,
             betas,
             eps,
@@ -120,7 +120,37 @@ impl AdamW {
             slots,
             partials,
             norm,
-        })
+        };
+        opt.check_hyper()?;
+        Ok(opt)
+    }
+
+    /// The hyper-parameters PyTorch accepts (the fields are public, so checked each step).
+    fn check_hyper(&self) -> Result<()> {
+        let (b1, b2) = self.betas;
+        let problem = if !(self.lr >= 0.0 && self.lr.is_finite()) {
+            Some(format!("lr must be finite and >= 0, got {}", self.lr))
+        } else if !((0.0..1.0).contains(&b1) && (0.0..1.0).contains(&b2)) {
+            Some(format!("betas must lie in [0, 1), got ({b1}, {b2})"))
+        } else if !(self.eps >= 0.0 && self.eps.is_finite()) {
+            Some(format!("eps must be finite and >= 0, got {}", self.eps))
+        } else if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            Some(format!(
+                "weight_decay must be finite and >= 0, got {}",
+                self.weight_decay
+            ))
+        } else if self.max_grad_norm.is_some_and(|m| m.is_nan() || m <= 0.0) {
+            Some(format!(
+                "max_grad_norm must be > 0, got {:?}",
+                self.max_grad_norm
+            ))
+        } else {
+            None
+        };
+        match problem {
+            Some(p) => Err(Error::config(format!("AdamW: {p}"))),
+            None => Ok(()),
+        }
     }
 
     fn check_params(&self, params: &[&Parameter]) -> Result<()> {
@@ -146,6 +176,7 @@ impl AdamW {
     /// One optimization step from the parameters' accumulated gradients (it does not zero
     /// them: call [`AdamW::zero_grad`]). Records GPU work and submits it; never waits.
     pub fn step(&mut self, params: &[&Parameter]) -> Result<()> {
+        self.check_hyper()?;
         self.check_params(params)?;
         let grads: Vec<Option<Tensor>> = params.iter().map(|p| p.grad()).collect();
         for ((g, s), p) in grads.iter().zip(&self.slots).zip(params) {

@@ -207,10 +207,18 @@ fn normal_matches_the_cpu_reference_within_an_ulp() {
         worst_ulps = worst_ulps.max((g - w).abs() / ulp);
     }
     eprintln!("normal: {identical} of {N} bit-identical to the CPU twin, worst {worst_ulps} ulp");
+    // WGSL allows 2.5 ulp for divide and sqrt, and adapters may fuse multiply-adds.
     assert!(
-        worst_ulps <= 4.0,
+        worst_ulps <= 8.0,
         "GPU normals differ from the CPU twin by {worst_ulps} ulp"
     );
+    // lavapipe (CI) rounds like the CPU and does not fuse: bit for bit there.
+    if gpu().info().device_type == wgpu::DeviceType::Cpu {
+        assert_eq!(
+            identical, N,
+            "a CPU adapter should match the CPU twin exactly"
+        );
+    }
 }
 
 #[test]

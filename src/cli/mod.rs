@@ -1,6 +1,7 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
 pub mod inspect;
@@ -35,6 +36,8 @@ pub enum Command {
     Prepare(prepare::PrepareArgs),
     /// Print what a prepared dataset file holds.
     Inspect(inspect::InspectArgs),
+    /// Show a checkpoint's config, metadata and tensors (dtype, shape, value statistics).
+    CheckpointInfo(checkpoint_info::CheckpointInfoArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -64,5 +67,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Prepare(args) => prepare::run_prepare(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::CheckpointInfo(args) => checkpoint_info::run(&args),
     }
 }

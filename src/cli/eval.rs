@@ -1,6 +1,6 @@
 //! `qemesh eval`: the paper's table (MMD / COV / 1-NNA × CD, EMD, LFD, JSD, mesh rates)
 //! for a folder of generated shapes against reference shapes.
-use crate::eval::matrix::DistanceBackend;
+use crate::eval::matrix::{shared_gpu, DistanceBackend};
 use crate::eval::pipeline::{evaluate, EmdVariant, EvalConfig, MetricSet, Phase, Progress};
 use crate::eval::shapes::Normalize;
 use crate::{Error, Result};
@@ -36,6 +36,10 @@ pub struct EvalArgs {
     /// approx (approxmatch, the field's number) or exact (assignment; ≤ 1024 points).
     #[arg(long, default_value = "approx")]
     pub emd: String,
+    /// Where the CD / EMD distance matrices run: gpu (WGSL kernels on the wgpu adapter; falls
+    /// back to the CPU with a warning when there is none) or cpu (all cores).
+    #[arg(long, default_value = "gpu")]
+    pub device: String,
     /// Do not read or write the sampled-cloud cache (<dir>/.qemesh-eval-cache).
     #[arg(long)]
     pub no_cache: bool,
@@ -82,11 +86,38 @@ pub fn run(args: EvalArgs) -> Result<()> {
             )))
         }
     };
+    let metrics = MetricSet::parse(&args.metrics)?;
+    let backend = match args.device.as_str() {
+        "cpu" => DistanceBackend::Cpu,
+        // Only CD and EMD use the device; don't open one for the other metrics.
+        "gpu" if !(metrics.cd || metrics.emd) => DistanceBackend::Cpu,
+        "gpu" => match shared_gpu() {
+            Ok(gpu) => {
+                eprintln!(
+                    "distances on {} ({:?})",
+                    gpu.info().name,
+                    gpu.info().backend
+                );
+                DistanceBackend::Gpu
+            }
+            Err(e) => {
+                eprintln!(
+                    "warning: --device gpu: {e}\nwarning: computing the CD / EMD matrices on the CPU instead (slow: hours for 200 vs 200 EMD)"
+                );
+                DistanceBackend::Cpu
+            }
+        },
+        other => {
+            return Err(Error::config(format!(
+                "--device {other}: expected gpu or cpu"
+            )))
+        }
+    };
     let config = EvalConfig {
         generated: args.generated,
         reference: args.reference,
         split: args.split,
-        metrics: MetricSet::parse(&args.metrics)?,
+        metrics,
         points: args.points,
         seed: args.seed,
         normalize: args
@@ -96,7 +127,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .transpose()?,
         emd,
         use_cache: !args.no_cache,
-        backend: DistanceBackend::Cpu,
+        backend,
     };
     let bars = Bars {
         multi: MultiProgress::new(),

@@ -1,9 +1,13 @@
 //! Pairwise distance matrices between two sets of shapes, multi-threaded over pairs.
 //! The backend is one switch so that the GPU kernels slot in without touching the metrics.
 use super::distance::{approx_emd_with, chamfer, exact_emd, ApproxScratch, Cloud};
+use crate::gpu::Gpu;
+use crate::ops::chamfer::{chamfer_pairs, GpuClouds};
+use crate::ops::emd::approx_emd_pairs;
 use crate::{Error, Result};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::OnceLock;
 
 /// Row-major distance matrix, `rows` × `cols`.
 #[derive(Clone, Debug, PartialEq)]
@@ -189,8 +193,64 @@ pub fn cloud_matrix(
                 pairwise(a, b, symmetric, || (), |x, y, _| exact_emd(x, y), progress)
             }
         },
-        DistanceBackend::Gpu => Err(Error::gpu(
-            "the GPU Chamfer/EMD kernels are not part of this build; use the CPU backend",
-        )),
+        DistanceBackend::Gpu => cloud_matrix_gpu(&shared_gpu()?, a, b, symmetric, kind, progress),
     }
+}
+
+/// The process's GPU for distance matrices, created on first use (QEMESH_ADAPTER /
+/// WGPU_BACKEND apply); the error names the driver to install when there is no adapter.
+pub fn shared_gpu() -> Result<Gpu> {
+    static GPU: OnceLock<std::result::Result<Gpu, String>> = OnceLock::new();
+    GPU.get_or_init(|| Gpu::new().map_err(|e| e.to_string()))
+        .clone()
+        .map_err(Error::gpu)
+}
+
+/// [`cloud_matrix`] on a given GPU: both sets are uploaded once, then the pairs run in
+/// batches (shaders/chamfer.wgsl, shaders/emd.wgsl). Exact EMD has no GPU kernel (an
+/// assignment problem, not a dense sweep) and runs on the CPU.
+pub fn cloud_matrix_gpu(
+    gpu: &Gpu,
+    a: &[Cloud],
+    b: &[Cloud],
+    symmetric: bool,
+    kind: PointDistance,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
+    let (n, m) = (a.len(), b.len());
+    if symmetric && n != m {
+        return Err(Error::input("a symmetric distance matrix needs one set"));
+    }
+    if kind == PointDistance::ExactEmd {
+        return cloud_matrix(a, b, symmetric, kind, DistanceBackend::Cpu, progress);
+    }
+    // One upload: a's clouds are 0..n, b's follow (a symmetric matrix uploads a once).
+    let mut all: Vec<&Cloud> = a.iter().collect();
+    let offset = if symmetric { 0 } else { n as u32 };
+    if !symmetric {
+        all.extend(b.iter());
+    }
+    let clouds = GpuClouds::upload(gpu, &all)?;
+    let pairs: Vec<(u32, u32)> = if symmetric {
+        (0..n as u32)
+            .flat_map(|i| (i + 1..n as u32).map(move |j| (i, j)))
+            .collect()
+    } else {
+        (0..n as u32)
+            .flat_map(|i| (0..m as u32).map(move |j| (i, offset + j)))
+            .collect()
+    };
+    let values = match kind {
+        PointDistance::Chamfer => chamfer_pairs(gpu, &clouds, &pairs, progress)?,
+        _ => approx_emd_pairs(gpu, &clouds, &pairs, progress)?,
+    };
+    let mut data = vec![0.0; n * m];
+    for (&(i, j), d) in pairs.iter().zip(values) {
+        let (i, j) = (i as usize, (j - offset) as usize);
+        data[i * m + j] = d;
+        if symmetric {
+            data[j * m + i] = d;
+        }
+    }
+    Ok(DistMatrix::new(n, m, data))
 }

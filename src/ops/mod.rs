@@ -1,6 +1,8 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
+pub mod chamfer;
 pub mod elementwise;
+pub mod emd;
 pub mod optim;
 pub mod random;
 pub mod reduce;

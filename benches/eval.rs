@@ -3,11 +3,15 @@
 //! - Chamfer, approxmatch EMD (2048 points) and exact EMD (256, 512 points) per pair, one core;
 //! - the three CD + EMD matrices of an 8 vs 8 table on all cores, extrapolated to 200 vs 200;
 //! - LFD features per shape and LFD distance per pair;
-//! - JSD of 200 vs 200 clouds, mesh checks per mesh.
+//! - JSD of 200 vs 200 clouds, mesh checks per mesh;
+//! - on the wgpu adapter (lavapipe in CI): CD and approxmatch EMD matrices of a 20 × 20 block
+//!   at 2048 points, per pair and extrapolated to the 200 vs 200 table's three matrices.
 use qemesh::data::synth::{generate, Category};
 use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
 use qemesh::eval::lfd::{lfd_distance, lfd_features};
-use qemesh::eval::matrix::{cloud_matrix, worker_count, DistanceBackend, PointDistance};
+use qemesh::eval::matrix::{
+    cloud_matrix, cloud_matrix_gpu, shared_gpu, worker_count, DistanceBackend, PointDistance,
+};
 use qemesh::eval::metrics::jsd_sets;
 use qemesh::eval::quality::check_flags;
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
@@ -147,5 +151,45 @@ fn main() {
         "| mesh checks per mesh ({:.0} faces avg), 1 core | {:.1} ms |",
         meshes.iter().map(|m| m.num_triangles()).sum::<usize>() as f64 / meshes.len() as f64,
         check * 1e3
+    );
+    gpu_rows(&c2048);
+}
+
+/// GPU matrices: a 20 × 20 block of 2048-point clouds (the 24 bench clouds, overlapping),
+/// timed after a warm-up block that compiles the pipelines.
+fn gpu_rows(c2048: &[Cloud]) {
+    let gpu = match shared_gpu() {
+        Ok(g) => g,
+        Err(e) => {
+            println!("| GPU rows | skipped: {e} |");
+            return;
+        }
+    };
+    let none = |_: u64| {};
+    let (g, r) = (&c2048[..20], &c2048[4..24]);
+    let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
+    let mut total_200 = 0.0;
+    for (kind, name) in [
+        (PointDistance::Chamfer, "Chamfer"),
+        (PointDistance::ApproxEmd, "approxmatch EMD"),
+    ] {
+        cloud_matrix_gpu(&gpu, &g[..2], &r[..2], false, kind, &none).unwrap();
+        let t = Instant::now();
+        cloud_matrix_gpu(&gpu, g, r, false, kind, &none).unwrap();
+        let block = t.elapsed().as_secs_f64();
+        let per_pair = block / 400.0;
+        total_200 += per_pair * pairs_200;
+        println!(
+            "| {name} matrix 20 x 20 at 2048 pts on {} | {:.2} s ({:.2} ms per pair) -> 200 vs 200 (3 matrices, {pairs_200} pairs): {:.1} min |",
+            gpu.info().name,
+            block,
+            per_pair * 1e3,
+            per_pair * pairs_200 / 60.0
+        );
+    }
+    println!(
+        "| CD + EMD matrices 200 vs 200 on {}, extrapolated | {:.1} min |",
+        gpu.info().name,
+        total_200 / 60.0
     );
 }

@@ -12,6 +12,10 @@
 //               remain_r[j] = max(remain_r[j] - consumed, 0)
 //   row_cost:   w_ij = e_ij ratio_l[i] ratio_r[j]; remain_l[i] = max(remain_l[i] - sum_j w_ij, 0);
 //               cost[i] += sum_j w_ij |x_i - y_j|
+// row_cost also runs the next level's row_ratio in the same sweep (FUSE_NEXT): that sum
+// needs only remain_r, already final for this level, and remain_l[i], final at the end of
+// the sweep. Consecutive levels differ by a factor 4, so this level's weight is the next
+// one's to the 4th power (QUARTER): two exps per weight and level instead of three.
 // Used-up points have zero mass and contribute exact zeros, as the skipped ones on the CPU.
 //
 // Layout: one workgroup covers WG * 8 rows (or columns) of one pair; each invocation keeps
@@ -23,9 +27,17 @@ struct EmdParams {
     chunks: u32, // workgroups per pair: ceil(N / (WG * 8))
     n: u32,
     level: f32,
+    next_level: f32, // with FUSE_NEXT
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 override WG: u32 = 64u;
+// row_cost: also compute the next level's ratio_l (see above)
+override FUSE_NEXT: bool = false;
+// row_cost with FUSE_NEXT: level == 4 * next_level, so exp(level d²) = exp(next_level d²)^4
+override QUARTER: bool = false;
 
 @group(0) @binding(0) var<uniform> params: EmdParams;
 
@@ -184,9 +196,32 @@ fn col_update(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
 }
 
 @group(0) @binding(1) var<storage, read_write> remain_l_io: array<f32>;
-@group(0) @binding(4) var<storage, read> ratio_l_cost: array<f32>;
+@group(0) @binding(4) var<storage, read_write> ratio_l_io: array<f32>;
 @group(0) @binding(5) var<storage, read> ratio_r_in: array<f32>;
 @group(0) @binding(6) var<storage, read_write> cost_rows: array<f32>;
+@group(0) @binding(7) var<storage, read> remain_r_next: array<f32>;
+
+// The weights of this level (.cur) and, with FUSE_NEXT, of the next one (.next).
+struct Weights {
+    cur: vec4<f32>,
+    next: vec4<f32>,
+}
+
+fn weights(d2: vec4<f32>) -> Weights {
+    var w: Weights;
+    if FUSE_NEXT {
+        w.next = exp_neg(params.next_level * d2);
+        if QUARTER {
+            let sq = w.next * w.next;
+            w.cur = sq * sq;
+        } else {
+            w.cur = exp_neg(params.level * d2);
+        }
+    } else {
+        w.cur = exp_neg(params.level * d2);
+    }
+    return w;
+}
 
 @compute @workgroup_size(WG)
 fn row_cost(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -196,18 +231,19 @@ fn row_cost(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
         return;
     }
     let o = load_owned(b);
-    let level = params.level;
     let state = b.pair * params.n;
     var ra: vec4<f32>;
     var rb: vec4<f32>;
     for (var k = 0u; k < 4u; k++) {
-        ra[k] = ratio_l_cost[state + owned(b, k)];
-        rb[k] = ratio_l_cost[state + owned(b, k + 4u)];
+        ra[k] = ratio_l_io[state + owned(b, k)];
+        rb[k] = ratio_l_io[state + owned(b, k + 4u)];
     }
     var ua = vec4<f32>(0.0);
     var ub = vec4<f32>(0.0);
     var costa = vec4<f32>(0.0);
     var costb = vec4<f32>(0.0);
+    var sa = vec4<f32>(0.0);
+    var sb = vec4<f32>(0.0);
     let other = b.other_cloud * params.n;
     for (var j = 0u; j < params.n; j++) {
         let t = points[other + j];
@@ -216,22 +252,33 @@ fn row_cost(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
         let day = o.ay - t.y;
         let daz = o.az - t.z;
         let da = dax * dax + day * day + daz * daz;
-        let wa = exp_neg(level * da) * ra * rr;
+        let ea = weights(da);
+        let wa = ea.cur * ra * rr;
         ua += wa;
         costa += wa * sqrt(da);
         let dbx = o.bx - t.x;
         let dby = o.by - t.y;
         let dbz = o.bz - t.z;
         let db = dbx * dbx + dby * dby + dbz * dbz;
-        let wb = exp_neg(level * db) * rb * rr;
+        let eb = weights(db);
+        let wb = eb.cur * rb * rr;
         ub += wb;
         costb += wb * sqrt(db);
+        if FUSE_NEXT {
+            let rem = remain_r_next[state + j];
+            sa += ea.next * rem;
+            sb += eb.next * rem;
+        }
     }
     for (var k = 0u; k < 8u; k++) {
         let i = b.first + k * WG;
         if i < params.n {
-            remain_l_io[state + i] = max(remain_l_io[state + i] - unpack(ua, ub, k), 0.0);
+            let remain = max(remain_l_io[state + i] - unpack(ua, ub, k), 0.0);
+            remain_l_io[state + i] = remain;
             cost_rows[state + i] += unpack(costa, costb, k);
+            if FUSE_NEXT {
+                ratio_l_io[state + i] = remain / (1e-9 + unpack(sa, sb, k));
+            }
         }
     }
 }

@@ -150,6 +150,11 @@ fn one_pair_at_2048_points_matches_cpu() {
     );
     let emd = approx_emd_pairs(gpu(), &clouds, &[(0, 1)], &none).unwrap()[0];
     let want_emd = approx_emd(&a, &b).unwrap();
+    println!(
+        "2048 points: CD GPU {cd:.9} CPU {want_cd:.9} ({:.1e}), EMD GPU {emd:.7} CPU {want_emd:.7} ({:.1e})",
+        (cd - want_cd).abs() / want_cd,
+        (emd - want_emd).abs() / want_emd
+    );
     assert!(
         (emd - want_emd).abs() <= 1e-3 * want_emd,
         "EMD GPU {emd} vs CPU {want_emd}"

@@ -1,6 +1,6 @@
 //! approxmatch EMD for a batch of cloud pairs (shaders/emd.wgsl): the algorithm of
-//! [`crate::eval::distance::approx_emd`] (same levels, same formulas, float32), three launches
-//! per level, weights recomputed on the fly. A metric, not a loss: no autograd node and no
+//! [`crate::eval::distance::approx_emd`] (same levels, same formulas, float32), two launches
+//! per level (a row sweep fused with the next level's ratios), weights recomputed on the fly. A metric, not a loss: no autograd node and no
 //! backward.
 use bytemuck::{Pod, Zeroable};
 
@@ -22,6 +22,8 @@ struct EmdParams {
     chunks: u32,
     n: u32,
     level: f32,
+    next_level: f32,
+    _pad: [u32; 3],
 }
 
 /// approxmatch EMD (matching cost / n) of each pair of cloud indices. Every cloud of
@@ -67,35 +69,48 @@ pub fn approx_emd_pairs(
         let ratio_l = gpu.alloc(bytes, "EMD left ratios")?;
         let ratio_r = gpu.alloc(bytes, "EMD right ratios")?;
         let workgroups = workgroups_for(p * chunks, 1);
-        for &level in &APPROXMATCH_LEVELS {
+        let levels = APPROXMATCH_LEVELS;
+        for (step, &level) in levels.iter().enumerate() {
+            let next = levels.get(step + 1).copied();
             let params = EmdParams {
                 pair_count: p as u32,
                 chunks: chunks as u32,
                 n: n as u32,
                 level,
+                next_level: next.unwrap_or(0.0),
+                _pad: [0; 3],
             };
-            let launch = |entry: &'static str, args: &[Arg<'_>]| {
-                gpu.launch(&Launch {
-                    kernel: &KERNEL,
-                    entry,
-                    constants: &[("WG", WG as f64)],
-                    params: bytemuck::bytes_of(&params),
-                    args,
-                    workgroups,
-                })
-            };
-            launch(
-                "row_ratio",
-                &[
-                    Arg::write(&ratio_l),
-                    Arg::read(&clouds.points),
-                    Arg::read(&pairs_buf),
-                    Arg::read(&remain_l),
-                    Arg::read(&remain_r),
-                ],
-            )?;
+            let fuse = next.is_some();
+            let quarter = next.is_some_and(|nl| level == 4.0 * nl);
+            let launch =
+                |entry: &'static str, constants: &[(&'static str, f64)], args: &[Arg<'_>]| {
+                    gpu.launch(&Launch {
+                        kernel: &KERNEL,
+                        entry,
+                        constants,
+                        params: bytemuck::bytes_of(&params),
+                        args,
+                        workgroups,
+                    })
+                };
+            let wg = [("WG", WG as f64)];
+            // Later levels get their ratio_l from the previous level's fused row_cost.
+            if step == 0 {
+                launch(
+                    "row_ratio",
+                    &wg,
+                    &[
+                        Arg::write(&ratio_l),
+                        Arg::read(&clouds.points),
+                        Arg::read(&pairs_buf),
+                        Arg::read(&remain_l),
+                        Arg::read(&remain_r),
+                    ],
+                )?;
+            }
             launch(
                 "col_update",
+                &wg,
                 &[
                     Arg::write(&remain_r),
                     Arg::read(&clouds.points),
@@ -104,15 +119,23 @@ pub fn approx_emd_pairs(
                     Arg::write(&ratio_r),
                 ],
             )?;
+            // ratio_r and remain_r are separate buffers: the fused sweep reads the updated
+            // remain_r for the next level and this level's ratio_r.
             launch(
                 "row_cost",
+                &[
+                    ("WG", WG as f64),
+                    ("FUSE_NEXT", f64::from(u8::from(fuse))),
+                    ("QUARTER", f64::from(u8::from(quarter))),
+                ],
                 &[
                     Arg::write(&remain_l),
                     Arg::read(&clouds.points),
                     Arg::read(&pairs_buf),
-                    Arg::read(&ratio_l),
+                    Arg::write(&ratio_l),
                     Arg::read(&ratio_r),
                     Arg::write(&cost),
+                    Arg::read(&remain_r),
                 ],
             )?;
         }

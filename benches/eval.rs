@@ -5,7 +5,8 @@
 //! - LFD features per shape and LFD distance per pair;
 //! - JSD of 200 vs 200 clouds, mesh checks per mesh;
 //! - on the wgpu adapter (lavapipe in CI): CD and approxmatch EMD matrices of a 20 × 20 block
-//!   at 2048 points, per pair and extrapolated to the 200 vs 200 table's three matrices.
+//!   at 2048 points, per pair and extrapolated to the 200 vs 200 table's three matrices
+//!   (only these with QEMESH_BENCH_GPU_ONLY=1).
 use qemesh::data::synth::{generate, Category};
 use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
 use qemesh::eval::lfd::{lfd_distance, lfd_features};
@@ -54,6 +55,12 @@ fn main() {
             .collect()
     };
     let c2048 = clouds(2048);
+    if std::env::var_os("QEMESH_BENCH_GPU_ONLY").is_some() {
+        println!("| measurement | value |");
+        println!("|---|---|");
+        gpu_rows(&c2048);
+        return;
+    }
     println!("| measurement | value |");
     println!("|---|---|");
     let cd = per(20, || {

@@ -112,6 +112,12 @@ pub fn chamfer_pairs(
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Vec<f64>> {
     clouds.check_pairs(pairs, "Chamfer")?;
+    // SAFETY: every index the kernel forms is in bounds by construction: query and target
+    // indices stay inside the spans `GpuClouds::upload` built (past-the-end query slots are
+    // clamped to the last point), clouds were checked against the upload just above, and
+    // outputs go to offset + i < the minima buffer this function sized (tested on odd sizes
+    // in tests/eval_gpu.rs).
+    unsafe { gpu.trust_kernel_family(KERNEL.family) };
     let mut out = vec![f64::NAN; pairs.len()];
     let live: Vec<usize> = (0..pairs.len())
         .filter(|&k| {

@@ -47,6 +47,10 @@ pub fn approx_emd_pairs(
         progress(pairs.len() as u64);
         return Ok(vec![f64::NAN; pairs.len()]);
     }
+    // SAFETY: the kernels index points at cloud·n + i with cloud checked above and i < n
+    // (past-the-end slots clamp to n − 1), and state at pair·n + i < P·n, the size of every
+    // state buffer allocated below (tested on odd sizes in tests/eval_gpu.rs).
+    unsafe { gpu.trust_kernel_family(KERNEL.family) };
     let budget = work_per_batch(gpu, 1 << 26, 1 << 30);
     let by_memory = (gpu.max_tensor_bytes() / (4 * n as u64)).max(1);
     let per_batch = (budget / (n * n) as u64).clamp(1, by_memory) as usize;

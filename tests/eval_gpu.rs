@@ -237,6 +237,30 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
     ] {
         assert_eq!(cpu[key], gpu[key], "{key}");
     }
+    // No usable adapter: a warning and the CPU backend, not a failure.
+    let fallback = Command::new(env!("CARGO_BIN_EXE_qemesh"))
+        .env("QEMESH_ADAPTER", "no-such-adapter-anywhere")
+        .args([
+            "eval",
+            "--generated",
+            gen.to_str().unwrap(),
+            "--reference",
+            refs.to_str().unwrap(),
+        ])
+        .args(["--metrics", "cd", "--points", "64", "--no-cache", "--json"])
+        .arg(root.join("fallback.json"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&fallback.stderr);
+    assert!(fallback.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("warning: --device gpu") && stderr.contains("on the CPU instead"),
+        "{stderr}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("fallback.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["protocol"]["backend"], "cpu");
     let bad = Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .args([
             "eval",

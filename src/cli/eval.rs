@@ -98,6 +98,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     gpu.info().name,
                     gpu.info().backend
                 );
+                if gpu.info().device_type == wgpu::DeviceType::Cpu {
+                    // measured on 2 cores: approxmatch EMD runs ~2x faster in the CPU code
+                    eprintln!(
+                        "note: this adapter runs on the CPU; --device cpu computes approxmatch EMD faster here"
+                    );
+                }
                 DistanceBackend::Gpu
             }
             Err(e) => {

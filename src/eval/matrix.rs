@@ -201,9 +201,15 @@ pub fn cloud_matrix(
 /// WGPU_BACKEND apply); the error names the driver to install when there is no adapter.
 pub fn shared_gpu() -> Result<Gpu> {
     static GPU: OnceLock<std::result::Result<Gpu, String>> = OnceLock::new();
-    GPU.get_or_init(|| Gpu::new().map_err(|e| e.to_string()))
-        .clone()
-        .map_err(Error::gpu)
+    GPU.get_or_init(|| {
+        // keep the bare message: Error::gpu adds the "GPU error" prefix again below
+        Gpu::new().map_err(|e| match e {
+            Error::Gpu(message) => message,
+            other => other.to_string(),
+        })
+    })
+    .clone()
+    .map_err(Error::gpu)
 }
 
 /// [`cloud_matrix`] on a given GPU: both sets are uploaded once, then the pairs run in

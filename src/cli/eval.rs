@@ -99,9 +99,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     gpu.info().backend
                 );
                 if gpu.info().device_type == wgpu::DeviceType::Cpu {
-                    // measured on 2 cores: approxmatch EMD runs ~2x faster in the CPU code
+                    // measured on 2 cores (README "## Evaluation"): the CPU code is 1.6-1.8x faster than lavapipe
                     eprintln!(
-                        "note: this adapter runs on the CPU; --device cpu computes approxmatch EMD faster here"
+                        "note: this adapter runs on the CPU; --device cpu computes the same CD / EMD matrices faster here"
                     );
                 }
                 DistanceBackend::Gpu

@@ -1,7 +1,7 @@
 //! approxmatch EMD for a batch of cloud pairs (shaders/emd.wgsl): the algorithm of
 //! [`crate::eval::distance::approx_emd`] (same levels, same formulas, float32), two launches
-//! per level (a row sweep fused with the next level's ratios), weights recomputed on the fly. A metric, not a loss: no autograd node and no
-//! backward.
+//! per level (the cost sweep is fused with the next level's ratios), weights recomputed on
+//! the fly. A metric, not a loss: no autograd node and no backward.
 use bytemuck::{Pod, Zeroable};
 
 use super::chamfer::{read_f32, work_per_batch, GpuClouds, POINTS_PER_INVOCATION, WG};

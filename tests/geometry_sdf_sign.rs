@@ -278,3 +278,45 @@ fn sdf_sign_survives_small_holes() {
         "{differ} corner signs changed"
     );
 }
+
+/// Randomly flipped faces (as in scraped ShapeNet models) break the raw winding number;
+/// prepare's orientation repair restores the sign.
+#[test]
+fn orientation_repair_restores_the_sign_of_flipped_faces() {
+    use qemesh::data::prepare::{prepare_mesh, PrepareOptions};
+    use qemesh::data::synth::{generate, Category};
+    let clean = generate(Category::Chair, 7);
+    let mut flipped = clean.clone();
+    let mut rng = qemesh::geometry::Rng::new(11);
+    for t in &mut flipped.triangles {
+        if rng.bool(0.3) {
+            t.swap(1, 2);
+        }
+    }
+    let opts = PrepareOptions {
+        resolution: 32,
+        samples: Some(20_000),
+        ..Default::default()
+    };
+    let raw = PrepareOptions {
+        orient: false,
+        ..opts.clone()
+    };
+    let (reference, _) = prepare_mesh(clean, "c", "c", None, &raw).unwrap();
+    let (repaired, _) = prepare_mesh(flipped.clone(), "c", "c", None, &opts).unwrap();
+    let (broken, _) = prepare_mesh(flipped, "c", "c", None, &raw).unwrap();
+    let differ = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .filter(|(x, y)| (**x < 0.0) != (**y < 0.0))
+            .count()
+    };
+    let inside = reference.sdf.iter().filter(|d| **d < 0.0).count();
+    assert!(inside > 200);
+    assert!(repaired.meta.counts.faces_flipped > 0);
+    assert_eq!(differ(&reference.sdf, &repaired.sdf), 0);
+    assert!(
+        differ(&reference.sdf, &broken.sdf) > inside / 10,
+        "the unrepaired sign should be visibly wrong"
+    );
+}

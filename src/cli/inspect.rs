@@ -41,6 +41,17 @@ pub fn run(args: InspectArgs) -> Result<()> {
         m.counts.active_cells,
         m.counts.occupancy_points
     );
+    println!(
+        "  orientation   {}",
+        if m.oriented {
+            format!(
+                "repaired: {} faces flipped, {} duplicate faces dropped",
+                m.counts.faces_flipped, m.counts.duplicate_faces_removed
+            )
+        } else {
+            "as in the file".to_string()
+        }
+    );
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| crate::Error::bad_file(&args.file, e.to_string()))?;
     println!("  tensors:");

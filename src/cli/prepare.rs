@@ -46,6 +46,10 @@ pub struct PrepareArgs {
     /// instead of the 70/20/10 hash split.
     #[arg(long)]
     pub split_lists: Option<PathBuf>,
+    /// Keep face orientation as in the files (by default it is made consistent per patch
+    /// and outward before the winding-number sign).
+    #[arg(long)]
+    pub no_orient: bool,
     /// Merge the shard manifests in this dataset folder and write the splits.
     #[arg(long, conflicts_with_all = ["input", "out", "shard"])]
     pub merge: Option<PathBuf>,
@@ -102,6 +106,7 @@ pub fn run_prepare(args: PrepareArgs) -> Result<()> {
             truncation_cells: args.truncation,
             samples: args.samples,
             seed: args.seed,
+            orient: !args.no_orient,
             targets: TargetOptions {
                 k: args.k,
                 occupancy_points: args.occupancy_points,

@@ -18,7 +18,8 @@
 //! | `ponq.quadric_a`  | F32   | [C, K, 6]         | A = [xx, xy, xz, yy, yz, zz]                     |
 //!
 //! Metadata: key `qemesh` holds a JSON [`ShapeMeta`] (format version, shape id, source
-//! path, category, normalization, resolution, truncation, seed, K, counts).
+//! path, category, normalization, resolution, truncation, seed, K, orientation repair,
+//! counts).
 use crate::geometry::normalize::Normalization;
 use crate::ponq::Ponq;
 use crate::{Error, Result};
@@ -53,6 +54,11 @@ pub struct Counts {
     pub samples: usize,
     pub active_cells: usize,
     pub occupancy_points: usize,
+    /// Orientation repair: faces turned and exact duplicate faces dropped.
+    #[serde(default)]
+    pub faces_flipped: usize,
+    #[serde(default)]
+    pub duplicate_faces_removed: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -68,6 +74,8 @@ pub struct ShapeMeta {
     pub truncation_cells: f64,
     pub seed: u64,
     pub k: usize,
+    /// Whether face orientation was repaired before the SDF.
+    pub oriented: bool,
     pub counts: Counts,
 }
 

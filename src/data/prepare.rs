@@ -7,6 +7,7 @@ use super::synth::Category;
 use super::targets::{compute_targets, TargetOptions};
 use crate::geometry::bvh::Bvh;
 use crate::geometry::normalize::{normalize_mesh, DEFAULT_MARGIN};
+use crate::geometry::orient::{orient_consistently, OrientReport};
 use crate::geometry::sample::sample_surface;
 use crate::geometry::sdf::{signed_distance_grid, SdfOptions};
 use crate::geometry::{Grid, Mesh, Rng};
@@ -27,6 +28,9 @@ pub struct PrepareOptions {
     pub seed: u64,
     pub targets: TargetOptions,
     pub beta: f64,
+    /// Repair face orientation first (see `geometry::orient`); on by default because a
+    /// flipped face corrupts the winding-number sign.
+    pub orient: bool,
 }
 
 impl Default for PrepareOptions {
@@ -39,6 +43,7 @@ impl Default for PrepareOptions {
             seed: 0,
             targets: TargetOptions::default(),
             beta: SdfOptions::default().beta,
+            orient: true,
         }
     }
 }
@@ -60,6 +65,7 @@ impl PrepareOptions {
             && meta.margin == self.margin
             && meta.counts.samples == self.sample_count()
             && meta.counts.occupancy_points == self.targets.occupancy_points
+            && meta.oriented == self.orient
     }
 }
 
@@ -103,6 +109,11 @@ pub fn prepare_mesh(
     mesh.validate()?;
     let mut times = StageTimes::default();
     let grid = Grid::new(opts.resolution);
+    let oriented = if opts.orient {
+        orient_consistently(&mut mesh)
+    } else {
+        OrientReport::default()
+    };
     let normalization = normalize_mesh(&mut mesh, opts.margin);
     let t = Instant::now();
     let bvh = Bvh::new(&mesh);
@@ -135,12 +146,15 @@ pub fn prepare_mesh(
         truncation_cells: opts.truncation_cells,
         seed: opts.seed,
         k: opts.targets.k,
+        oriented: opts.orient,
         counts: Counts {
             vertices: mesh.num_vertices(),
             faces: mesh.num_triangles(),
             samples: targets.buckets.points.len(),
             active_cells: targets.buckets.cells.len(),
             occupancy_points: targets.occ_points.len(),
+            faces_flipped: oriented.faces_flipped,
+            duplicate_faces_removed: oriented.duplicates_removed,
         },
     };
     let p = &targets.ponq;

@@ -12,6 +12,7 @@ pub mod grid;
 pub mod io;
 pub mod mesh;
 pub mod normalize;
+pub mod orient;
 pub mod primitives;
 pub mod rng;
 pub mod sample;

@@ -59,6 +59,22 @@ fn main() {
     match shared_mesh("teddy_vhacd.obj") {
         Some(m) => {
             let m = subdivide(&m);
+            let mut normalized = m.clone();
+            qemesh::geometry::normalize::normalize_mesh(&mut normalized, 0.9);
+            let bvh = qemesh::geometry::bvh::Bvh::new(&normalized);
+            for n in [64, 128] {
+                let grid = qemesh::geometry::Grid::new(n);
+                let (_, st) =
+                    qemesh::geometry::sdf::signed_distance_grid(&bvh, grid, &Default::default());
+                println!(
+                    "teddy_vhacd subdiv 1 at {n}^3: {} corners, {} near the surface with their own winding number, \
+                     {} far components signed with {} winding numbers",
+                    grid.num_corners(),
+                    st.near_corners,
+                    st.far_components,
+                    st.far_evaluations
+                );
+            }
             for (n, reps) in [(64, 3), (128, 1)] {
                 row("teddy_vhacd, subdiv 1", &m, n, reps);
             }

@@ -7,8 +7,9 @@
 //!   Winding numbers are only evaluated where needed: at every corner closer to the surface
 //!   than `SIGN_BAND_CELLS` cells (hierarchically, exact near the query), and at a few
 //!   corners of each 6-connected component of the remaining far corners. Two adjacent far
-//!   corners are both more than h from the surface, so no surface passes between them: a
-//!   component has one sign, which its samples' mean winding number decides.
+//!   corners are both at least 0.75 h from the surface and every point of the edge between
+//!   them is within h/2 of one of them, so no surface crosses a far edge: a component has
+//!   one sign, which the mean winding number of a few of its corners decides.
 //!
 //! Output order is the grid's: [x][y][z], z fastest (see [`super::grid`]).
 use super::bvh::Bvh;
@@ -17,7 +18,7 @@ use super::Grid;
 use std::time::{Duration, Instant};
 
 /// Corners nearer than this many cells get their own winding number.
-pub const SIGN_BAND_CELLS: f64 = 1.5;
+pub const SIGN_BAND_CELLS: f64 = 0.75;
 /// Winding numbers evaluated per far component (spread over its flood-fill order).
 const SAMPLES_PER_COMPONENT: usize = 7;
 

@@ -172,7 +172,8 @@ fn shapenet_root_category_filter_and_shards_merge() {
             assert!(e.contains("[1]"), "merge must name the missing shard: {e}");
         }
     }
-    let merged = merge(&out, None).unwrap();
+    let (merged, shards) = merge(&out, None).unwrap();
+    assert_eq!(shards, 2);
     assert_eq!(
         merged
             .shapes

@@ -72,10 +72,10 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 }
 
 pub fn run_merge(dir: &std::path::Path, split_lists: Option<&std::path::Path>) -> Result<()> {
-    let m = merge(dir, split_lists)?;
+    let (m, shards) = merge(dir, split_lists)?;
     eprintln!(
         "merged {} shards: {} shapes, {} failures -> {}",
-        m.shard.1.max(1),
+        shards,
         m.shapes.len(),
         m.failures.len(),
         dir.join("manifest.json").display()

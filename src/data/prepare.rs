@@ -408,8 +408,9 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
 }
 
 /// Merge the shard manifests in `dir` into manifest.json and write the splits. Fails if
-/// the shards disagree on settings or a shard of the set is missing.
-pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<Manifest> {
+/// the shards disagree on settings or a shard of the set is missing. Returns the merged
+/// manifest and the number of shards merged.
+pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<(Manifest, usize)> {
     let mut parts: Vec<Manifest> = Vec::new();
     for e in std::fs::read_dir(dir)
         .map_err(|e| Error::io(dir, e))?
@@ -471,7 +472,7 @@ pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<Manifest> {
     merged.failures.sort_by(|a, b| a.source.cmp(&b.source));
     write_json(&dir.join("manifest.json"), &merged)?;
     write_splits(dir, &merged, split_lists)?;
-    Ok(merged)
+    Ok((merged, n))
 }
 
 /// Which split a shape id falls in by the stable hash: 70 % train, 20 % test, 10 % val.

@@ -103,8 +103,10 @@ pub fn prepare_mesh(
     category: Option<Category>,
     opts: &PrepareOptions,
 ) -> Result<(ShapeRecord, StageTimes)> {
-    if opts.resolution == 0 || opts.targets.k == 0 {
-        return Err(Error::config("resolution and k must be positive"));
+    if opts.resolution == 0 || opts.targets.k == 0 || opts.sample_count() == 0 {
+        return Err(Error::config(
+            "resolution, k and the sample count must be positive",
+        ));
     }
     mesh.validate()?;
     let mut times = StageTimes::default();
@@ -279,6 +281,25 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     crate::error::write_atomic(path, text.as_bytes())
 }
 
+/// Run one shape's work, turning a panic (a bug this input exposed) into that shape's
+/// failure, so one bad file among thousands cannot stop a cluster job.
+fn guarded<T>(src: &ShapeSource, work: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            Err(Error::bad_file(
+                &src.path,
+                format!("internal error while preparing (please report): {msg}"),
+            ))
+        }
+    }
+}
+
 /// Prepare every shape of this shard; skip shapes whose file exists, is complete and was
 /// made with the same settings; record failures with their reasons and go on.
 pub fn run(opts: &RunOptions) -> Result<RunSummary> {
@@ -288,8 +309,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
             "--shard {shard_i}/{shard_n}: need 0 <= I < N"
         )));
     }
-    if opts.prepare.resolution == 0 || opts.prepare.targets.k == 0 {
-        return Err(Error::config("resolution and k must be positive"));
+    if opts.prepare.resolution == 0
+        || opts.prepare.targets.k == 0
+        || opts.prepare.sample_count() == 0
+    {
+        return Err(Error::config(
+            "resolution, k and the sample count must be positive",
+        ));
     }
     let all = discover(&opts.input, opts.category)?;
     if all.is_empty() {
@@ -339,7 +365,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
                     .filter(|m| opts.prepare.matches(m) && m.shape_id == src.id);
                 let outcome = match existing {
                     Some(meta) => Ok((meta, true)),
-                    None => match prepare_source(src, &opts.prepare).and_then(|(rec, t)| {
+                    None => match guarded(src, || {
+                        let (rec, t) = prepare_source(src, &opts.prepare)?;
                         rec.save(&out_path)?;
                         Ok((rec.meta, t))
                     }) {

@@ -6,7 +6,9 @@
 use super::Mesh;
 use glam::{DMat3, DVec3};
 
-const LEAF_SIZE: usize = 4;
+/// Triangles per leaf. Measured on teddy_vhacd subdivided (9.7k faces) at 64^3: leaves of
+/// 8 beat 2, 4 and 16 by about 10 % on distance + winding.
+pub const LEAF_SIZE: usize = 8;
 
 #[derive(Clone, Debug)]
 pub struct Node {
@@ -117,6 +119,11 @@ pub fn closest_point_on_triangle(p: DVec3, a: DVec3, b: DVec3, c: DVec3) -> DVec
 
 impl Bvh {
     pub fn new(mesh: &Mesh) -> Bvh {
+        Self::with_leaf_size(mesh, LEAF_SIZE)
+    }
+
+    pub fn with_leaf_size(mesh: &Mesh, leaf_size: usize) -> Bvh {
+        let leaf_size = leaf_size.max(1);
         let n = mesh.triangles.len();
         let mut order: Vec<u32> = (0..n as u32).collect();
         let centroids: Vec<DVec3> = (0..n)
@@ -127,7 +134,7 @@ impl Bvh {
             .collect();
         let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 2);
         if n > 0 {
-            build(mesh, &centroids, &mut order, 0, n, &mut nodes);
+            build(mesh, &centroids, &mut order, 0, n, leaf_size, &mut nodes);
         }
         let tris = order.iter().map(|&t| mesh.triangle(t as usize)).collect();
         Bvh { tris, order, nodes }
@@ -200,6 +207,7 @@ fn build(
     order: &mut [u32],
     start: usize,
     end: usize,
+    leaf_size: usize,
     nodes: &mut Vec<Node>,
 ) -> usize {
     let idx = nodes.len();
@@ -250,7 +258,7 @@ fn build(
         radius,
         second_moment,
     });
-    if end - start <= LEAF_SIZE {
+    if end - start <= leaf_size {
         return idx;
     }
     let ext = chi - clo;
@@ -265,8 +273,8 @@ fn build(
     order[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
         centroids[a as usize][axis].total_cmp(&centroids[b as usize][axis])
     });
-    let left = build(mesh, centroids, order, start, mid, nodes);
-    let right = build(mesh, centroids, order, mid, end, nodes);
+    let left = build(mesh, centroids, order, start, mid, leaf_size, nodes);
+    let right = build(mesh, centroids, order, mid, end, leaf_size, nodes);
     nodes[idx].left = left;
     nodes[idx].right = right;
     idx

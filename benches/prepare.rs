@@ -18,20 +18,37 @@ fn shared_mesh(name: &str) -> Option<Mesh> {
     qemesh::geometry::io::load_mesh(&dir.join(name)).ok()
 }
 
+/// CPU time this thread has used (user + system, Linux /proc/thread-self/stat, in ns; the
+/// kernel counts in ticks of 10 ms, USER_HZ = 100): on a shared, loaded machine it is close
+/// to what the wall time would be on an idle core.
+fn thread_cpu_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // fields after the ")" that closes the command name: state is field 3, utime 14, stime 15
+    let rest = &text[text.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks * 10_000_000)
+}
+
 fn row(label: &str, mesh: &Mesh, n: usize, reps: usize) {
     let opts = PrepareOptions {
         resolution: n,
         ..Default::default()
     };
     let mut sum = StageTimes::default();
+    let cpu0 = thread_cpu_ns();
     for r in 0..reps {
         let (_, t) = prepare_mesh(mesh.clone(), &format!("bench{r}"), "bench", None, &opts)
             .expect("prepare");
         sum.add(&t);
     }
+    let cpu = match (cpu0, thread_cpu_ns()) {
+        (Some(a), Some(b)) => format!("{:>8.1}", (b - a) as f64 / 1e6 / reps as f64),
+        _ => format!("{:>8}", "-"),
+    };
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1000.0 / reps as f64;
     println!(
-        "| {label:<28} | {:>6} | {n:>4}^3 | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} |",
+        "| {label:<28} | {:>6} | {n:>4}^3 | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {cpu} |",
         mesh.num_triangles(),
         ms(sum.bvh),
         ms(sum.distance),
@@ -51,8 +68,9 @@ fn main() {
         &base.unwrap_or_else(|| generate(Category::Airplane, 0)),
     ));
     println!("prepare, one core, ms per shape (mean of the repetitions); samples 100k*(N/32)^2, K = 4, 16384 occupancy points");
-    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | targets  | total    |");
-    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|");
+    println!("stage columns are wall time; 'cpu' is this thread's on-CPU time for the whole shape (robust to other load)");
+    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | targets  | total    | cpu      |");
+    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|----------|");
     for (n, reps) in [(32, 3), (64, 3), (128, 1)] {
         row("synthetic airplane, subdiv 2", &synthetic, n, reps);
     }

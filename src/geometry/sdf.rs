@@ -50,6 +50,8 @@ pub struct SdfStats {
     /// Far components and the winding numbers evaluated for them.
     pub far_components: usize,
     pub far_evaluations: usize,
+    /// Corner blocks found entirely beyond the truncation by one query at their centre.
+    pub skipped_blocks: usize,
 }
 
 /// Signed distance at every corner of `grid`, negative inside, clamped to the truncation.
@@ -60,11 +62,34 @@ pub fn signed_distance_grid(bvh: &Bvh, grid: Grid, opts: &SdfOptions) -> (Vec<f3
     let sign_band = SIGN_BAND_CELLS * h;
     let cap = (opts.truncation_cells * h).max(sign_band);
     let t0 = Instant::now();
-    let mut dist = vec![0.0f64; grid.num_corners()];
-    for i in 0..m {
-        for j in 0..m {
-            for k in 0..m {
-                dist[grid.corner_index(i, j, k)] = bvh.distance(grid.corner_pos(i, j, k), cap);
+    // Blocks of BLOCK^3 corners: distance is 1-Lipschitz, so if the block's centre is at
+    // least cap + (half diagonal) from the surface, every corner of it is at least cap away
+    // and needs no query of its own.
+    const BLOCK: usize = 4;
+    let mut dist = vec![cap; grid.num_corners()];
+    for bi in (0..m).step_by(BLOCK) {
+        for bj in (0..m).step_by(BLOCK) {
+            for bk in (0..m).step_by(BLOCK) {
+                let (ei, ej, ek) = (
+                    (bi + BLOCK).min(m),
+                    (bj + BLOCK).min(m),
+                    (bk + BLOCK).min(m),
+                );
+                let lo = grid.corner_pos(bi, bj, bk);
+                let hi = grid.corner_pos(ei - 1, ej - 1, ek - 1);
+                let reach = cap + (hi - lo).length() * 0.5;
+                if bvh.distance((lo + hi) * 0.5, reach) >= reach {
+                    stats.skipped_blocks += 1;
+                    continue;
+                }
+                for i in bi..ei {
+                    for j in bj..ej {
+                        for k in bk..ek {
+                            dist[grid.corner_index(i, j, k)] =
+                                bvh.distance(grid.corner_pos(i, j, k), cap);
+                        }
+                    }
+                }
             }
         }
     }

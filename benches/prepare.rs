@@ -85,12 +85,15 @@ fn main() {
                 let (_, st) =
                     qemesh::geometry::sdf::signed_distance_grid(&bvh, grid, &Default::default());
                 println!(
-                    "teddy_vhacd subdiv 1 at {n}^3: {} corners, {} near the surface with their own winding number, \
-                     {} far components signed with {} winding numbers",
+                    "teddy_vhacd subdiv 1 at {n}^3: {} corners in {} certified components signed with {} winding numbers; \
+                     {} corners with their own ({} ambiguous components); {} of {} distance blocks skipped",
                     grid.num_corners(),
-                    st.near_corners,
-                    st.far_components,
-                    st.far_evaluations
+                    st.components,
+                    st.component_samples,
+                    st.individual_corners,
+                    st.ambiguous_components,
+                    st.skipped_blocks,
+                    (n / 4 + 1).pow(3)
                 );
             }
             for (n, reps) in [(64, 3), (128, 1)] {

@@ -245,12 +245,14 @@ fn sdf_sign_all_shared_meshes_at_64() {
     check(&mesh_files(&dir), 64);
 }
 
-/// Small holes (a few faces removed from closed parts) barely move the winding-number sign.
+/// Small holes (scattered faces, each smaller than a cell, removed from closed parts)
+/// barely move the winding-number sign.
 #[test]
 fn sdf_sign_survives_small_holes() {
     use qemesh::data::synth::{generate, Category};
     use qemesh::geometry::primitives::subdivide;
-    let mut closed = subdivide(&generate(Category::Car, 2));
+    // three subdivisions make every face smaller than a cell face (h = 1/16 at 32^3)
+    let mut closed = subdivide(&subdivide(&subdivide(&generate(Category::Car, 2))));
     qemesh::geometry::normalize::normalize_mesh(&mut closed, DEFAULT_MARGIN);
     let grid = Grid::new(32);
     let (reference, _) = signed_distance_grid(&Bvh::new(&closed), grid, &SdfOptions::default());
@@ -319,4 +321,59 @@ fn orientation_repair_restores_the_sign_of_flipped_faces() {
         differ(&reference.sdf, &broken.sdf) > inside / 10,
         "the unrepaired sign should be visibly wrong"
     );
+}
+
+/// The accelerated sign (certified components, sampled) equals a per-corner winding-number
+/// sign: on overlapping closed parts, and on a shape with a large hole that joins inside
+/// and outside (a whole side of the car body removed), where components must fall back to
+/// corner-by-corner evaluation.
+#[test]
+fn component_signs_equal_per_corner_winding_numbers() {
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::geometry::winding::{winding_fast, DEFAULT_BETA};
+    let mut closed = generate(Category::Car, 2);
+    qemesh::geometry::normalize::normalize_mesh(&mut closed, DEFAULT_MARGIN);
+    let mut holed = closed.clone();
+    // the body is the first part: drop its faces that look along +z (one whole side)
+    let body_faces = 2 * 6 + 2 * 6; // prism of a 6-point profile: 12 side + 12 cap triangles
+    let mut t = 0;
+    holed.triangles.retain(|_| {
+        t += 1;
+        let f = t - 1;
+        !(f < body_faces && closed.face_cross(f).normalize().z > 0.9)
+    });
+    assert!(holed.num_triangles() < closed.num_triangles());
+    for (name, mesh) in [("closed", &closed), ("holed", &holed)] {
+        let grid = Grid::new(32);
+        let bvh = Bvh::new(mesh);
+        let (sdf, st) = signed_distance_grid(&bvh, grid, &SdfOptions::default());
+        let mut differ = 0;
+        let mut inside = 0;
+        for i in 0..=32 {
+            for j in 0..=32 {
+                for k in 0..=32 {
+                    let w = winding_fast(&bvh, grid.corner_pos(i, j, k), DEFAULT_BETA);
+                    let reference = w > 0.5;
+                    inside += reference as usize;
+                    differ += (reference != (sdf[grid.corner_index(i, j, k)] < 0.0)) as usize;
+                }
+            }
+        }
+        println!(
+            "{name}: {differ} of {} signs differ from per-corner winding ({inside} inside); {} components, \
+             {} ambiguous, {} corners evaluated one by one",
+            sdf.len(),
+            st.components,
+            st.ambiguous_components,
+            st.individual_corners
+        );
+        assert!(inside > 1000, "{name}");
+        assert_eq!(differ, 0, "{name}");
+        if name == "holed" {
+            assert!(
+                st.ambiguous_components > 0,
+                "the hole should make a component ambiguous"
+            );
+        }
+    }
 }

@@ -1,15 +1,21 @@
 //! Signed distance at the (N+1)^3 grid corners of a normalized mesh.
 //!
 //! - Magnitude: unsigned distance to the triangles through the BVH, capped at the
-//!   truncation band (far corners stop searching as soon as no box is within the band).
-//! - Sign (negative inside): from the generalized winding number (w > 0.5 = inside), which
-//!   is right for unions of overlapping closed parts and tolerant of small holes.
-//!   Winding numbers are only evaluated where needed: at every corner closer to the surface
-//!   than `SIGN_BAND_CELLS` cells (hierarchically, exact near the query), and at a few
-//!   corners of each 6-connected component of the remaining far corners. Two adjacent far
-//!   corners are both at least 0.75 h from the surface and every point of the edge between
-//!   them is within h/2 of one of them, so no surface crosses a far edge: a component has
-//!   one sign, which the mean winding number of a few of its corners decides.
+//!   truncation band (blocks of corners whose centre is far beyond the band are skipped
+//!   whole, since distance is 1-Lipschitz).
+//! - Sign (negative inside): from the generalized winding number w (inside = w > 0.5),
+//!   which is right for unions of overlapping closed parts and tolerant of holes.
+//!
+//! Winding numbers are evaluated only where needed. A grid edge between corners p and q
+//! with d(p) + d(q) > h cannot meet the surface: every point x of it has
+//! d(x) >= max(d(p) - |x - p|, d(q) - |x - q|) >= (d(p) + d(q) - h) / 2 > 0. Corners joined by such "certified" edges form components that no
+//! surface crosses, on which w of a closed mesh is constant. Each component is signed by
+//! the winding numbers of a few of its corners (spread over it; more for big components);
+//! if those disagree or any lies in the ambiguous range (0.5 +- `AMBIGUOUS`), as happens
+//! where a large hole connects inside and outside, every corner of the component gets its
+//! own winding number instead. Corners with no certified edge get their own as well.
+//! The result equals a per-corner winding-number sign on closed meshes and is checked
+//! against one on meshes with holes (tests/geometry_sdf_sign.rs).
 //!
 //! Output order is the grid's: [x][y][z], z fastest (see [`super::grid`]).
 use super::bvh::Bvh;
@@ -17,10 +23,12 @@ use super::winding::{winding_fast, DEFAULT_BETA};
 use super::Grid;
 use std::time::{Duration, Instant};
 
-/// Corners nearer than this many cells get their own winding number.
-pub const SIGN_BAND_CELLS: f64 = 0.75;
-/// Winding numbers evaluated per far component (spread over its flood-fill order).
-const SAMPLES_PER_COMPONENT: usize = 7;
+/// A component whose sampled winding numbers fall within this of 0.5 is evaluated corner
+/// by corner (closed meshes give values within ~0.05 of an integer).
+const AMBIGUOUS: f64 = 0.3;
+/// Winding numbers sampled per component: this many, plus one per `CORNERS_PER_SAMPLE`.
+const MIN_SAMPLES: usize = 7;
+const CORNERS_PER_SAMPLE: usize = 2048;
 
 #[derive(Clone, Copy, Debug)]
 pub struct SdfOptions {
@@ -43,13 +51,15 @@ impl Default for SdfOptions {
 pub struct SdfStats {
     /// Time spent in unsigned distance queries.
     pub distance_time: Duration,
-    /// Time spent in winding numbers and the far-corner flood fill.
+    /// Time spent in winding numbers and the flood fill.
     pub winding_time: Duration,
-    /// Corners that got their own winding number.
-    pub near_corners: usize,
-    /// Far components and the winding numbers evaluated for them.
-    pub far_components: usize,
-    pub far_evaluations: usize,
+    /// Certified components (see the module doc) and the winding numbers sampled in them.
+    pub components: usize,
+    pub component_samples: usize,
+    /// Components whose samples were ambiguous or disagreed (evaluated corner by corner).
+    pub ambiguous_components: usize,
+    /// Corners that got their own winding number (isolated or in ambiguous components).
+    pub individual_corners: usize,
     /// Corner blocks found entirely beyond the truncation by one query at their centre.
     pub skipped_blocks: usize,
 }
@@ -59,8 +69,8 @@ pub fn signed_distance_grid(bvh: &Bvh, grid: Grid, opts: &SdfOptions) -> (Vec<f3
     let mut stats = SdfStats::default();
     let h = grid.h();
     let m = grid.n + 1;
-    let sign_band = SIGN_BAND_CELLS * h;
-    let cap = (opts.truncation_cells * h).max(sign_band);
+    // the cap must exceed h / 2 for far corners to certify their edges
+    let cap = (opts.truncation_cells * h).max(h);
     let t0 = Instant::now();
     // Blocks of BLOCK^3 corners: distance is 1-Lipschitz, so if the block's centre is at
     // least cap + (half diagonal) from the surface, every corner of it is at least cap away
@@ -96,23 +106,12 @@ pub fn signed_distance_grid(bvh: &Bvh, grid: Grid, opts: &SdfOptions) -> (Vec<f3
     stats.distance_time = t0.elapsed();
 
     let t1 = Instant::now();
+    let corner_pos = |c: usize| grid.corner_pos(c / (m * m), (c / m) % m, c % m);
+    let winding = |c: usize| winding_fast(bvh, corner_pos(c), opts.beta);
     let mut inside = vec![false; dist.len()];
     let mut visited = vec![false; dist.len()];
-    for i in 0..m {
-        for j in 0..m {
-            for k in 0..m {
-                let c = grid.corner_index(i, j, k);
-                if dist[c] < sign_band {
-                    inside[c] = winding_fast(bvh, grid.corner_pos(i, j, k), opts.beta) > 0.5;
-                    visited[c] = true;
-                    stats.near_corners += 1;
-                }
-            }
-        }
-    }
-    // flood fill the far corners
     let mut queue: Vec<usize> = Vec::new();
-    let coords = |c: usize| [c / (m * m), (c / m) % m, c % m];
+    let certified = |a: usize, b: usize| dist[a] + dist[b] > h;
     for start in 0..dist.len() {
         if visited[start] {
             continue;
@@ -122,47 +121,65 @@ pub fn signed_distance_grid(bvh: &Bvh, grid: Grid, opts: &SdfOptions) -> (Vec<f3
         queue.push(start);
         let mut head = 0;
         while head < queue.len() {
-            let [i, j, k] = coords(queue[head]);
+            let c = queue[head];
             head += 1;
-            let mut visit = |ni: usize, nj: usize, nk: usize| {
-                let nc = grid.corner_index(ni, nj, nk);
-                if !visited[nc] {
+            let (i, j, k) = (c / (m * m), (c / m) % m, c % m);
+            let mut visit = |nc: usize| {
+                if !visited[nc] && certified(c, nc) {
                     visited[nc] = true;
                     queue.push(nc);
                 }
             };
             if i > 0 {
-                visit(i - 1, j, k);
+                visit(c - m * m);
             }
             if i + 1 < m {
-                visit(i + 1, j, k);
+                visit(c + m * m);
             }
             if j > 0 {
-                visit(i, j - 1, k);
+                visit(c - m);
             }
             if j + 1 < m {
-                visit(i, j + 1, k);
+                visit(c + m);
             }
             if k > 0 {
-                visit(i, j, k - 1);
+                visit(c - 1);
             }
             if k + 1 < m {
-                visit(i, j, k + 1);
+                visit(c + 1);
             }
         }
-        let picks = SAMPLES_PER_COMPONENT.min(queue.len());
-        let mean_w = (0..picks)
-            .map(|s| {
-                let [i, j, k] = coords(queue[s * queue.len() / picks]);
-                winding_fast(bvh, grid.corner_pos(i, j, k), opts.beta)
-            })
-            .sum::<f64>()
-            / picks as f64;
-        stats.far_components += 1;
-        stats.far_evaluations += picks;
-        if mean_w > 0.5 {
+        stats.components += 1;
+        if queue.len() <= MIN_SAMPLES {
+            // as cheap to evaluate every corner as to sample
+            stats.individual_corners += queue.len();
             for &c in &queue {
-                inside[c] = true;
+                inside[c] = winding(c) > 0.5;
+            }
+            continue;
+        }
+        let picks = MIN_SAMPLES + queue.len() / CORNERS_PER_SAMPLE;
+        let (mut n_in, mut n_out) = (0usize, 0usize);
+        for s in 0..picks {
+            let w = winding(queue[s * queue.len() / picks]);
+            if w > 0.5 + AMBIGUOUS {
+                n_in += 1;
+            } else if w < 0.5 - AMBIGUOUS {
+                n_out += 1;
+            }
+        }
+        stats.component_samples += picks;
+        if n_in == picks || n_out == picks {
+            if n_in == picks {
+                for &c in &queue {
+                    inside[c] = true;
+                }
+            }
+        } else {
+            stats.ambiguous_components += 1;
+            stats.individual_corners += queue.len();
+            for &c in &queue {
+                inside[c] = winding(c) > 0.5;
             }
         }
     }

@@ -142,11 +142,24 @@ fn shapenet_root_category_filter_and_shards_merge() {
         ("02691156", "7a8b", Category::Airplane),
     ];
     for (i, (synset, id, cat)) in models.iter().enumerate() {
-        let dir = root.join(synset).join(id);
+        // the last one in the ShapeNet v2 layout
+        let dir = if i == 3 {
+            root.join(synset).join(id).join("models")
+        } else {
+            root.join(synset).join(id)
+        };
         std::fs::create_dir_all(&dir).unwrap();
         let mut text = String::from("mtllib model.mtl\n"); // ShapeNet v1 style; the .mtl is absent
         text.push_str(&qemesh::geometry::io::obj_bytes(&generate(*cat, i as u64)));
-        std::fs::write(dir.join("model.obj"), text).unwrap();
+        std::fs::write(
+            dir.join(if i == 3 {
+                "model_normalized.obj"
+            } else {
+                "model.obj"
+            }),
+            text,
+        )
+        .unwrap();
     }
     let chairs = discover(&root, Some(Category::Chair)).unwrap();
     assert_eq!(

@@ -1,5 +1,6 @@
 //! Where shapes come from: any folder of OBJ/PLY files (recursive), or a ShapeNet Core v1
-//! root (`<root>/<synset>/<model_id>/model.obj`).
+//! root (`<root>/<synset>/<model_id>/model.obj`; the v2 layout
+//! `<model_id>/models/model_normalized.obj` is accepted too).
 use super::synth::Category;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -54,7 +55,18 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-/// True when `root` has at least one `<8-digit synset>/<model>/model.obj`.
+/// The mesh of a ShapeNet model folder: `model.obj` (Core v1) or
+/// `models/model_normalized.obj` (Core v2).
+fn model_file(model_dir: &Path) -> Option<PathBuf> {
+    [
+        model_dir.join("model.obj"),
+        model_dir.join("models").join("model_normalized.obj"),
+    ]
+    .into_iter()
+    .find(|p| p.is_file())
+}
+
+/// True when `root` has at least one `<8-digit synset>/<model>/` holding a model file.
 pub fn looks_like_shapenet(root: &Path) -> bool {
     let Ok(entries) = std::fs::read_dir(root) else {
         return false;
@@ -63,11 +75,7 @@ pub fn looks_like_shapenet(root: &Path) -> bool {
         let name = e.file_name();
         is_synset_dir(&name.to_string_lossy())
             && std::fs::read_dir(e.path())
-                .map(|models| {
-                    models
-                        .flatten()
-                        .any(|m| m.path().join("model.obj").is_file())
-                })
+                .map(|models| models.flatten().any(|m| model_file(&m.path()).is_some()))
                 .unwrap_or(false)
     })
 }
@@ -111,8 +119,7 @@ pub fn discover(input: &Path, category: Option<Category>) -> Result<Vec<ShapeSou
                 .map_err(|e| Error::io(&dir, e))?
                 .flatten()
             {
-                let obj = model.path().join("model.obj");
-                if obj.is_file() {
+                if let Some(obj) = model_file(&model.path()) {
                     let id = format!("{synset}/{}", model.file_name().to_string_lossy());
                     shapes.push(ShapeSource {
                         id,

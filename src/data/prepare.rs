@@ -281,6 +281,14 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     crate::error::write_atomic(path, text.as_bytes())
 }
 
+/// (index in this shard's list, Ok((metadata, skipped as already done)) or the failure
+/// reason, stage times).
+type ShapeOutcome = (
+    usize,
+    std::result::Result<(ShapeMeta, bool), String>,
+    StageTimes,
+);
+
 /// Run one shape's work, turning a panic (a bug this input exposed) into that shape's
 /// failure, so one bad file among thousands cannot stop a cluster job.
 fn guarded<T>(src: &ShapeSource, work: impl FnOnce() -> Result<T>) -> Result<T> {
@@ -345,13 +353,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
         .progress_chars("=> "),
     );
     let next = AtomicUsize::new(0);
-    let results: Mutex<
-        Vec<(
-            usize,
-            std::result::Result<(ShapeMeta, bool), String>,
-            StageTimes,
-        )>,
-    > = Mutex::new(Vec::new());
+    let results: Mutex<Vec<ShapeOutcome>> = Mutex::new(Vec::new());
     let jobs = opts.jobs.max(1).min(mine.len().max(1));
     std::thread::scope(|scope| {
         for _ in 0..jobs {

@@ -153,6 +153,9 @@ fn parse_obj_parts(bytes: &[u8]) -> Result<Vec<Mesh>> {
     if bytes.contains(&0) {
         return Err(Error::input("not a text OBJ file: contains NUL bytes"));
     }
+    // The update keeps this compiling if another crate turns on a tobj feature that adds
+    // option fields (merging, reordering).
+    #[allow(clippy::needless_update)]
     let opts = tobj::LoadOptions {
         triangulate: true,
         single_index: false,

@@ -1,6 +1,8 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod check;
+pub mod remesh;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -21,6 +23,11 @@ pub enum Command {
         #[command(subcommand)]
         command: DataCommand,
     },
+    /// Remesh a mesh through its ground-truth PoNQ into a watertight, manifold,
+    /// self-intersection-free mesh.
+    Remesh(remesh::RemeshArgs),
+    /// Check a mesh: closed, manifold, self-intersections, orientation, genus.
+    Check(check::CheckArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -35,5 +42,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Data { command } => match command {
             DataCommand::Synth(args) => synth::run(args),
         },
+        Command::Remesh(args) => remesh::run(args),
+        Command::Check(args) => check::run(args),
     }
 }

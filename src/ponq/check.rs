@@ -64,6 +64,71 @@ fn find(parent: &mut [u32], mut x: u32) -> u32 {
     x
 }
 
+/// Vertices whose faces form more than one fan (the link edges of the vertex, one per
+/// incident face, form more than one connected graph).
+pub fn non_manifold_vertices(nv: usize, triangles: &[[u32; 3]]) -> Vec<u32> {
+    let mut start = vec![0u32; nv + 1];
+    for t in triangles {
+        for &v in t {
+            start[v as usize + 1] += 1;
+        }
+    }
+    for v in 0..nv {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    let mut vf = vec![0u32; triangles.len() * 3];
+    for (fi, t) in triangles.iter().enumerate() {
+        for &v in t {
+            vf[fill[v as usize] as usize] = fi as u32;
+            fill[v as usize] += 1;
+        }
+    }
+    let mut out = Vec::new();
+    let mut ids: Vec<u32> = Vec::new();
+    let mut par: Vec<u32> = Vec::new();
+    for v in 0..nv {
+        let faces = &vf[start[v] as usize..start[v + 1] as usize];
+        if faces.is_empty() {
+            continue;
+        }
+        ids.clear();
+        par.clear();
+        let id_of =
+            |x: u32, ids: &mut Vec<u32>, par: &mut Vec<u32>| match ids.iter().position(|&y| y == x)
+            {
+                Some(p) => p as u32,
+                None => {
+                    ids.push(x);
+                    par.push(par.len() as u32);
+                    (ids.len() - 1) as u32
+                }
+            };
+        for &f in faces {
+            let t = triangles[f as usize];
+            let k = match t.iter().position(|&x| x == v as u32) {
+                Some(k) => k,
+                None => continue,
+            };
+            let (o1, o2) = (t[(k + 1) % 3], t[(k + 2) % 3]);
+            if o1 == v as u32 || o2 == v as u32 {
+                continue; // degenerate face repeating v
+            }
+            let a = id_of(o1, &mut ids, &mut par);
+            let b = id_of(o2, &mut ids, &mut par);
+            let (ra, rb) = (find(&mut par, a), find(&mut par, b));
+            par[ra as usize] = rb;
+        }
+        let roots = (0..par.len() as u32)
+            .filter(|&x| find(&mut par, x) == x)
+            .count();
+        if roots > 1 {
+            out.push(v as u32);
+        }
+    }
+    out
+}
+
 /// Run every check. Indices must be in range (see `Mesh::validate`).
 pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
     let nv = mesh.positions.len();
@@ -105,61 +170,7 @@ pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
         out.boundary_edges == 0 && out.misoriented_edges == 0 && out.non_manifold_edges == 0;
     out.edge_manifold = out.non_manifold_edges == 0;
 
-    // vertex fans: the link edges of each vertex must form one connected graph
-    let mut start = vec![0u32; nv + 1];
-    for t in &mesh.triangles {
-        for &v in t {
-            start[v as usize + 1] += 1;
-        }
-    }
-    for v in 0..nv {
-        start[v + 1] += start[v];
-    }
-    let mut fill = start.clone();
-    let mut vf = vec![0u32; nf * 3];
-    for (fi, t) in mesh.triangles.iter().enumerate() {
-        for &v in t {
-            vf[fill[v as usize] as usize] = fi as u32;
-            fill[v as usize] += 1;
-        }
-    }
-    let mut ids: Vec<u32> = Vec::new();
-    let mut par: Vec<u32> = Vec::new();
-    for v in 0..nv {
-        let faces = &vf[start[v] as usize..start[v + 1] as usize];
-        if faces.is_empty() {
-            continue;
-        }
-        ids.clear();
-        par.clear();
-        let id_of =
-            |x: u32, ids: &mut Vec<u32>, par: &mut Vec<u32>| match ids.iter().position(|&y| y == x)
-            {
-                Some(p) => p as u32,
-                None => {
-                    ids.push(x);
-                    par.push(par.len() as u32);
-                    (ids.len() - 1) as u32
-                }
-            };
-        for &f in faces {
-            let t = mesh.triangles[f as usize];
-            let others: Vec<u32> = t.iter().copied().filter(|&x| x != v as u32).collect();
-            if others.len() != 2 {
-                continue; // degenerate face repeating v
-            }
-            let a = id_of(others[0], &mut ids, &mut par);
-            let b = id_of(others[1], &mut ids, &mut par);
-            let (ra, rb) = (find(&mut par, a), find(&mut par, b));
-            par[ra as usize] = rb;
-        }
-        let roots = (0..par.len() as u32)
-            .filter(|&x| find(&mut par, x) == x)
-            .count();
-        if roots > 1 {
-            out.non_manifold_vertices += 1;
-        }
-    }
+    out.non_manifold_vertices = non_manifold_vertices(nv, &mesh.triangles).len();
     out.vertex_manifold = out.non_manifold_vertices == 0 && out.edge_manifold;
 
     // components (vertex-connected) and Euler characteristic per component

@@ -4,10 +4,10 @@
 //! form several fans). Around each singular edge or vertex we flip one whole run /
 //! component of tets (fill an outside one or empty an inside one), choosing the flip
 //! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
+use super::check::non_manifold_vertices;
 use super::extract::VertexTets;
-use super::predicates::delaunay::{Delaunay, NONE};
+use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
 use serde::Serialize;
-use std::collections::HashMap;
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct RepairStats {
@@ -21,13 +21,16 @@ pub struct RepairStats {
     pub fallback_removals: usize,
 }
 
-const MAX_ROUNDS: usize = 30;
+const MAX_ROUNDS: usize = 50;
 
 struct Repair<'a> {
     del: &'a Delaunay,
     inc: &'a VertexTets,
     cost: &'a [[f64; 4]],
     fixed: &'a [bool],
+    /// Tets flipped once never flip again, so the repair terminates (at most one flip per
+    /// tet) instead of cycling between fills and empties.
+    frozen: Vec<bool>,
     mark: Vec<u32>,
     epoch: u32,
 }
@@ -73,7 +76,7 @@ impl<'a> Repair<'a> {
     fn can_flip(&self, set: &[u32], inside: &[bool]) -> bool {
         // outside → inside is forbidden for corner tets (the output must not reach the hull)
         set.iter()
-            .all(|&t| inside[t as usize] || !self.fixed[t as usize])
+            .all(|&t| !self.frozen[t as usize] && (inside[t as usize] || !self.fixed[t as usize]))
     }
 
     /// Tets around edge (u, v) in cyclic order, starting from `t0`.
@@ -118,6 +121,7 @@ impl<'a> Repair<'a> {
         let Some((d, gi)) = best else { return false };
         for &t in &groups[gi] {
             inside[t as usize] = !inside[t as usize];
+            self.frozen[t as usize] = true;
         }
         stats.extra_cost += d;
         true
@@ -177,10 +181,11 @@ impl<'a> Repair<'a> {
     }
 }
 
-/// Boundary faces' edges with their use count and one inside tet holding each.
-fn boundary_edges(del: &Delaunay, inside: &[bool]) -> (HashMap<u64, (u32, u32)>, Vec<u32>) {
-    let mut edges: HashMap<u64, (u32, u32)> = HashMap::new();
-    let mut verts = Vec::new();
+/// The boundary of the inside set: its singular edges (used by more than two boundary
+/// faces; with one inside tet on each) and its vertices whose faces form several fans.
+fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>) {
+    let mut edges: Vec<(u64, u32)> = Vec::new();
+    let mut faces: Vec<[u32; 3]> = Vec::new();
     for t in 0..del.tets.len() {
         if !inside[t] {
             continue;
@@ -191,17 +196,27 @@ fn boundary_edges(del: &Delaunay, inside: &[bool]) -> (HashMap<u64, (u32, u32)>,
                 continue;
             }
             let tv = del.tets[t];
-            let f: Vec<u32> = (0..4).filter(|&k| k != i).map(|k| tv[k]).collect();
+            let f = FACES_OUT[i].map(|k| tv[k]);
             for (a, b) in [(f[0], f[1]), (f[1], f[2]), (f[0], f[2])] {
-                let key = (a.min(b) as u64) << 32 | a.max(b) as u64;
-                edges.entry(key).or_insert((0, t as u32)).0 += 1;
+                edges.push(((a.min(b) as u64) << 32 | a.max(b) as u64, t as u32));
             }
-            verts.extend_from_slice(&f);
+            faces.push(f);
         }
     }
-    verts.sort_unstable();
-    verts.dedup();
-    (edges, verts)
+    edges.sort_unstable_by_key(|e| e.0);
+    let mut singular = Vec::new();
+    let mut i = 0;
+    while i < edges.len() {
+        let mut j = i + 1;
+        while j < edges.len() && edges[j].0 == edges[i].0 {
+            j += 1;
+        }
+        if j - i > 2 {
+            singular.push(edges[i]);
+        }
+        i = j;
+    }
+    (singular, non_manifold_vertices(del.points.len(), &faces))
 }
 
 /// Make the boundary of `inside` 2-manifold (see the module doc). `fixed` tets (those
@@ -219,19 +234,14 @@ pub fn repair_manifold(
         inc,
         cost,
         fixed,
+        frozen: vec![false; del.tets.len()],
         mark: vec![0; del.tets.len()],
         epoch: 0,
     };
     for round in 0..MAX_ROUNDS {
         stats.rounds = round + 1;
         let mut changed = false;
-        let (edges, verts) = boundary_edges(del, inside);
-        let mut singular: Vec<(u64, u32)> = edges
-            .iter()
-            .filter(|(_, &(c, _))| c > 2)
-            .map(|(&k, &(_, t))| (k, t))
-            .collect();
-        singular.sort_unstable();
+        let (singular, verts) = singularities(del, inside);
         for (key, t0) in singular {
             let (u, v) = ((key >> 32) as u32, key as u32);
             // an earlier flip may have changed this edge's tets: recheck from a tet on it
@@ -261,10 +271,10 @@ pub fn repair_manifold(
     // last resort: empty every inside tet around what is still singular; the inside set
     // only shrinks, so this terminates
     loop {
-        let (edges, verts) = boundary_edges(del, inside);
+        let (singular, verts) = singularities(del, inside);
         let mut removed = 0;
-        for (&key, &(c, t0)) in &edges {
-            if c > 2 {
+        for &(key, t0) in &singular {
+            {
                 let ring = r.edge_ring((key >> 32) as u32, key as u32, t0);
                 for t in ring {
                     if inside[t as usize] {

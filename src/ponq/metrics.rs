@@ -65,6 +65,18 @@ pub fn surface_metrics(
     samples_metrics(&a, &b, opts)
 }
 
+/// Compare an output surface against given reference samples (e.g. the input's outer
+/// surface, see `pipeline::reference_samples`).
+pub fn metrics_against(
+    reference: &SurfaceSamples,
+    output: &Mesh,
+    opts: &MetricOptions,
+    seed: u64,
+) -> SurfaceMetrics {
+    let b = sample_surface(output, opts.samples, &mut Rng::new(seed));
+    samples_metrics(reference, &b, opts)
+}
+
 /// Metrics between two sample sets (reference `a`, output `b`).
 pub fn samples_metrics(
     a: &SurfaceSamples,

@@ -1,0 +1,164 @@
+//! Extraction bench (harness = false): Delaunay throughput, then the remesh sweep over
+//! the shared real meshes and synthetic shapes, printed as a table.
+//!
+//! cargo bench --bench extract -- [--delaunay-only] [--res 32,64,128] [--synthetic N]
+//!                                [--real-limit N] [--k 4] [--lite] [--no-outside-seeding]
+use glam::DVec3;
+use qemesh::geometry::io::load_mesh;
+use qemesh::geometry::normalize::normalize_mesh;
+use qemesh::geometry::{Mesh, Rng};
+use qemesh::ponq::check::check_mesh;
+use qemesh::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
+use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
+use qemesh::ponq::predicates::delaunay::Delaunay;
+use std::path::PathBuf;
+use std::time::Instant;
+
+fn shared_meshes_dir() -> Option<PathBuf> {
+    let cands = [
+        std::env::var("QEMESH_SHARED_DATA").ok().map(PathBuf::from),
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")),
+        Some(PathBuf::from("/work/shared/data/meshes")),
+    ];
+    cands.into_iter().flatten().find(|p| p.is_dir())
+}
+
+fn delaunay_bench() {
+    println!("## Delaunay throughput (single thread)");
+    let mut rng = Rng::new(1);
+    let uniform: Vec<DVec3> = (0..1_000_000)
+        .map(|_| DVec3::new(rng.f64(), rng.f64(), rng.f64()))
+        .collect();
+    let mut grid = Vec::new();
+    for i in 0..100 {
+        for j in 0..100 {
+            for k in 0..100 {
+                grid.push(DVec3::new(i as f64, j as f64, k as f64));
+            }
+        }
+    }
+    for (name, pts) in [
+        ("uniform random 1M", &uniform),
+        ("grid 100^3 (cospherical)", &grid),
+    ] {
+        let t = Instant::now();
+        let d = Delaunay::build(pts, 7);
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "{name}: {} tets in {:.2} s = {:.2} M points/s",
+            d.tets.len(),
+            s,
+            pts.len() as f64 / s / 1e6
+        );
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let has = |flag: &str| args.iter().any(|a| a == flag);
+    if !has("--sweep-only") {
+        delaunay_bench();
+    }
+    if has("--delaunay-only") {
+        return;
+    }
+    let res: Vec<usize> = value("--res")
+        .unwrap_or("32,64,128".into())
+        .split(',')
+        .filter_map(|s| s.parse().ok())
+        .collect();
+    let synthetic: usize = value("--synthetic")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(50);
+    let real_limit: usize = value("--real-limit")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(usize::MAX);
+    let k: usize = value("--k").and_then(|s| s.parse().ok()).unwrap_or(4);
+
+    let mut shapes: Vec<(String, Mesh)> = Vec::new();
+    match shared_meshes_dir() {
+        Some(dir) => {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+                .unwrap()
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "obj"))
+                .collect();
+            files.sort();
+            for f in files.into_iter().take(real_limit) {
+                match load_mesh(&f) {
+                    Ok(m) => {
+                        shapes.push((f.file_stem().unwrap().to_string_lossy().into_owned(), m))
+                    }
+                    Err(e) => println!("skip {}: {e}", f.display()),
+                }
+            }
+        }
+        None => println!("shared meshes not found (set QEMESH_SHARED_DATA): real meshes skipped"),
+    }
+    use qemesh::data::synth::{generate, Category};
+    for s in 0..synthetic {
+        let cat = Category::ALL[s % Category::ALL.len()];
+        shapes.push((format!("synth-{}-{s}", cat.name()), generate(cat, s as u64)));
+    }
+    println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
+    println!("| mesh | res | points | faces | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut summary: Vec<(usize, usize, usize, f64, f64, f64)> = Vec::new();
+    for &n in &res {
+        let (mut ok, mut count, mut within2x, mut ms_sum, mut cd_sum, mut cdp_sum) =
+            (0, 0, 0, 0.0, 0.0, 0.0);
+        for (name, mesh) in &shapes {
+            let mut m = mesh.clone();
+            normalize_mesh(&mut m, 0.9);
+            let opts = RemeshOptions {
+                grid_n: n,
+                k,
+                lite: has("--lite"),
+                extract: qemesh::ponq::extract::ExtractOptions {
+                    seed_outside: !has("--no-outside-seeding"),
+                    ..Default::default()
+                },
+                ..Default::default()
+            };
+            let r = remesh_normalized(&m, &opts);
+            let c = check_mesh(&r.mesh);
+            let ref_samples = r.reference(100_000);
+            let met = metrics_against(&ref_samples, &r.mesh, &MetricOptions::default(), 11);
+            let cdp = points_chamfer(&r.ponq.points, &ref_samples);
+            let s = &r.stats;
+            let valid = c.is_valid_solid();
+            println!(
+                "| {name} | {n} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                s.points, c.faces, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total()
+            );
+            count += 1;
+            ok += valid as usize;
+            within2x += (met.chamfer <= 2.0 * cdp) as usize;
+            ms_sum += s.ms_total();
+            cd_sum += met.chamfer;
+            cdp_sum += cdp;
+        }
+        summary.push((
+            n,
+            count,
+            ok,
+            ms_sum / count.max(1) as f64,
+            cd_sum / count.max(1) as f64,
+            cdp_sum / count.max(1) as f64,
+        ));
+        println!(
+            "<!-- res {n}: {ok}/{count} valid, {within2x}/{count} CD within 2x of PoNQ points -->"
+        );
+    }
+    println!("\n## Summary");
+    println!("| res | shapes | closed+manifold+no self-int+outward | mean extract ms | mean CD | mean CD PoNQ points |");
+    println!("|---|---|---|---|---|---|");
+    for (n, count, ok, ms, cd, cdp) in summary {
+        println!("| {n} | {count} | {ok}/{count} | {ms:.0} | {cd:.3e} | {cdp:.3e} |");
+    }
+}

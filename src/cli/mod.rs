@@ -1,8 +1,10 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod check;
 pub mod inspect;
 pub mod prepare;
+pub mod remesh;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -28,6 +30,11 @@ pub enum Command {
     Prepare(prepare::PrepareArgs),
     /// Print what a prepared dataset file holds.
     Inspect(inspect::InspectArgs),
+    /// Remesh a mesh through its ground-truth PoNQ into a watertight, manifold,
+    /// self-intersection-free mesh.
+    Remesh(remesh::RemeshArgs),
+    /// Check a mesh: closed, manifold, self-intersections, orientation, genus.
+    Check(check::CheckArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -55,5 +62,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         },
         Command::Prepare(args) => prepare::run_prepare(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::Remesh(args) => remesh::run(args),
+        Command::Check(args) => check::run(args),
     }
 }

@@ -2,7 +2,13 @@
 //! manifold repair, mesh checks. CPU only; depends only on `geometry`.
 use glam::DVec3;
 
+pub mod check;
+pub mod extract;
 pub mod fit;
+pub mod manifold;
+pub mod maxflow;
+pub mod metrics;
+pub mod pipeline;
 pub mod predicates;
 pub mod qem;
 

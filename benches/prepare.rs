@@ -48,12 +48,13 @@ fn row(label: &str, mesh: &Mesh, n: usize, reps: usize) {
     };
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1000.0 / reps as f64;
     println!(
-        "| {label:<28} | {:>6} | {n:>4}^3 | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {cpu} |",
+        "| {label:<28} | {:>6} | {n:>4}^3 | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {:>8.1} | {cpu} |",
         mesh.num_triangles(),
         ms(sum.bvh),
         ms(sum.distance),
         ms(sum.winding),
         ms(sum.sampling),
+        ms(sum.outer),
         ms(sum.targets),
         ms(sum.total()),
     );
@@ -69,8 +70,8 @@ fn main() {
     ));
     println!("prepare, one core, ms per shape (mean of the repetitions); samples 100k*(N/32)^2, K = 4, 16384 occupancy points");
     println!("stage columns are wall time; 'cpu' is this thread's on-CPU time for the whole shape (robust to other load)");
-    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | targets  | total    | cpu      |");
-    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|----------|");
+    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | outer    | targets  | total    | cpu      |");
+    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|----------|----------|");
     for (n, reps) in [(32, 3), (64, 3), (128, 1)] {
         row("synthetic airplane, subdiv 2", &synthetic, n, reps);
     }

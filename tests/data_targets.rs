@@ -163,3 +163,40 @@ fn cube_ponq_puts_vstar_on_faces_edges_and_corners_with_the_right_rank() {
     assert_eq!(edges, 12 * (n - 2));
     assert_eq!(faces, 6 * (n - 2) * (n - 2));
 }
+
+/// Samples (and so active cells and PoNQ points) of faces buried inside another part are
+/// dropped by default: with the L-shape's two overlapping boxes, no stored sample lies
+/// strictly inside the union; with the filter off, the buried faces' samples are there.
+#[test]
+fn buried_part_faces_give_no_targets_inside_the_solid() {
+    let (mesh, inside) = l_shape();
+    let strictly_inside = |p: &[f32; 3]| {
+        let p = DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        [DVec3::X, DVec3::Y, DVec3::Z]
+            .iter()
+            .all(|&e| inside(p + e * 1e-4) && inside(p - e * 1e-4))
+    };
+    let opts = small_opts(16, 2, 20_000);
+    let (filtered, _) = prepare_mesh(mesh.clone(), "l", "l", None, &opts).unwrap();
+    assert!(filtered.meta.counts.inner_samples_removed > 1000);
+    assert_eq!(
+        filtered
+            .sample_points
+            .iter()
+            .filter(|p| strictly_inside(p))
+            .count(),
+        0
+    );
+    let raw = PrepareOptions {
+        outer_surface_only: false,
+        ..opts
+    };
+    let (unfiltered, _) = prepare_mesh(mesh, "l", "l", None, &raw).unwrap();
+    let buried = unfiltered
+        .sample_points
+        .iter()
+        .filter(|p| strictly_inside(p))
+        .count();
+    assert!(buried > 1000, "{buried}");
+    assert!(unfiltered.cells.len() > filtered.cells.len());
+}

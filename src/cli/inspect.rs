@@ -52,6 +52,16 @@ pub fn run(args: InspectArgs) -> Result<()> {
             "as in the file".to_string()
         }
     );
+    println!(
+        "  samples       {} drawn, {} buried inside other parts {}",
+        m.counts.samples_requested,
+        m.counts.inner_samples_removed,
+        if m.outer_surface_only {
+            "(dropped)"
+        } else {
+            "(filter off)"
+        }
+    );
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| crate::Error::bad_file(&args.file, e.to_string()))?;
     println!("  tensors:");

@@ -50,6 +50,10 @@ pub struct PrepareArgs {
     /// and outward before the winding-number sign).
     #[arg(long)]
     pub no_orient: bool,
+    /// Keep samples on faces buried inside other closed parts (by default they are
+    /// dropped so the targets describe the solid's outer surface).
+    #[arg(long)]
+    pub keep_inner_samples: bool,
     /// Merge the shard manifests in this dataset folder and write the splits.
     #[arg(long, conflicts_with_all = ["input", "out", "shard"])]
     pub merge: Option<PathBuf>,
@@ -107,6 +111,7 @@ pub fn run_prepare(args: PrepareArgs) -> Result<()> {
             samples: args.samples,
             seed: args.seed,
             orient: !args.no_orient,
+            outer_surface_only: !args.keep_inner_samples,
             targets: TargetOptions {
                 k: args.k,
                 occupancy_points: args.occupancy_points,
@@ -122,7 +127,7 @@ pub fn run_prepare(args: PrepareArgs) -> Result<()> {
     let t = &s.times;
     eprintln!(
         "prepare: {} shapes: {} prepared, {} skipped (already done), {} failed in {:.1} s ({:.2} s per prepared shape per job: \
-         distance {:.2}, winding {:.2}, sampling {:.2}, targets {:.2}); manifest {}",
+         distance {:.2}, winding {:.2}, sampling {:.2}, outer filter {:.2}, targets {:.2}); manifest {}",
         s.total,
         s.prepared,
         s.skipped,
@@ -132,6 +137,7 @@ pub fn run_prepare(args: PrepareArgs) -> Result<()> {
         t.distance.as_secs_f64() / done,
         t.winding.as_secs_f64() / done,
         t.sampling.as_secs_f64() / done,
+        t.outer.as_secs_f64() / done,
         t.targets.as_secs_f64() / done,
         s.manifest.display()
     );

@@ -6,7 +6,7 @@
 //! | name              | dtype | shape             | content                                         |
 //! |-------------------|-------|-------------------|-------------------------------------------------|
 //! | `sdf`             | F32   | [N+1, N+1, N+1]   | signed distance at the corners, < 0 inside, clamped to ±truncation_cells·h |
-//! | `samples.points`  | F32   | [S, 3]            | surface samples, sorted by cell                 |
+//! | `samples.points`  | F32   | [S, 3]            | outer-surface samples, sorted by cell           |
 //! | `samples.normals` | F32   | [S, 3]            | unit face normal of each sample                 |
 //! | `cells.active`    | U32   | [C]               | flat indices of cells holding samples, ascending |
 //! | `cells.offsets`   | U32   | [C + 1]           | samples of cells.active[c] are rows offsets[c]..offsets[c+1] |
@@ -19,7 +19,7 @@
 //!
 //! Metadata: key `qemesh` holds a JSON [`ShapeMeta`] (format version, shape id, source
 //! path, category, normalization, resolution, truncation, seed, K, orientation repair,
-//! counts).
+//! outer-surface filter, counts).
 use crate::geometry::normalize::Normalization;
 use crate::ponq::Ponq;
 use crate::{Error, Result};
@@ -51,7 +51,11 @@ pub const TENSOR_NAMES: [&str; 11] = [
 pub struct Counts {
     pub vertices: usize,
     pub faces: usize,
+    /// Samples stored (after the outer-surface filter).
     pub samples: usize,
+    /// Samples drawn, and how many of them the outer-surface filter dropped.
+    pub samples_requested: usize,
+    pub inner_samples_removed: usize,
     pub active_cells: usize,
     pub occupancy_points: usize,
     /// Orientation repair: faces turned and exact duplicate faces dropped.
@@ -76,6 +80,8 @@ pub struct ShapeMeta {
     pub k: usize,
     /// Whether face orientation was repaired before the SDF.
     pub oriented: bool,
+    /// Whether samples buried inside other closed parts were dropped.
+    pub outer_surface_only: bool,
     pub counts: Counts,
 }
 

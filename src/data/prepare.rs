@@ -2,6 +2,7 @@
 //! targets), and the runner over a whole source (parallel, resumable, sharded) that
 //! writes the per-shape files, a manifest and the train/test/val splits.
 use super::dataset::{read_meta_checked, to_f32x3, Counts, ShapeMeta, ShapeRecord, FORMAT_VERSION};
+use super::outer::{filter_samples, outer_surface_mask};
 use super::source::{discover, fnv1a64, ShapeSource};
 use super::synth::Category;
 use super::targets::{compute_targets, TargetOptions};
@@ -28,6 +29,9 @@ pub struct PrepareOptions {
     pub seed: u64,
     pub targets: TargetOptions,
     pub beta: f64,
+    /// Drop samples buried inside another closed part (see `data::outer`), so the targets
+    /// describe the solid's outer surface.
+    pub outer_surface_only: bool,
     /// Repair face orientation first (see `geometry::orient`); on by default because a
     /// flipped face corrupts the winding-number sign.
     pub orient: bool,
@@ -44,6 +48,7 @@ impl Default for PrepareOptions {
             targets: TargetOptions::default(),
             beta: SdfOptions::default().beta,
             orient: true,
+            outer_surface_only: true,
         }
     }
 }
@@ -63,7 +68,8 @@ impl PrepareOptions {
             && meta.seed == self.seed
             && meta.k == self.targets.k
             && meta.margin == self.margin
-            && meta.counts.samples == self.sample_count()
+            && meta.counts.samples_requested == self.sample_count()
+            && meta.outer_surface_only == self.outer_surface_only
             && meta.counts.occupancy_points == self.targets.occupancy_points
             && meta.oriented == self.orient
     }
@@ -77,6 +83,8 @@ pub struct StageTimes {
     pub distance: Duration,
     pub winding: Duration,
     pub sampling: Duration,
+    /// The outer-surface filter of the samples.
+    pub outer: Duration,
     pub targets: Duration,
 }
 
@@ -87,10 +95,17 @@ impl StageTimes {
         self.distance += o.distance;
         self.winding += o.winding;
         self.sampling += o.sampling;
+        self.outer += o.outer;
         self.targets += o.targets;
     }
     pub fn total(&self) -> Duration {
-        self.load + self.bvh + self.distance + self.winding + self.sampling + self.targets
+        self.load
+            + self.bvh
+            + self.distance
+            + self.winding
+            + self.sampling
+            + self.outer
+            + self.targets
     }
 }
 
@@ -129,8 +144,19 @@ pub fn prepare_mesh(
     times.winding = stats.winding_time;
     let mut rng = Rng::derive(opts.seed, fnv1a64(shape_id));
     let t = Instant::now();
-    let samples = sample_surface(&mesh, opts.sample_count(), &mut rng);
+    let mut samples = sample_surface(&mesh, opts.sample_count(), &mut rng);
     times.sampling = t.elapsed();
+    let t = Instant::now();
+    let mut inner_removed = 0;
+    if opts.outer_surface_only {
+        let (keep, st) = outer_surface_mask(&mesh, &samples);
+        // a shape whose every sample is covered is malformed; keep them rather than fail
+        if st.removed < samples.points.len() {
+            inner_removed = st.removed;
+            samples = filter_samples(&samples, &keep);
+        }
+    }
+    times.outer = t.elapsed();
     if samples.points.is_empty() {
         return Err(Error::input("mesh has zero surface area"));
     }
@@ -149,10 +175,13 @@ pub fn prepare_mesh(
         seed: opts.seed,
         k: opts.targets.k,
         oriented: opts.orient,
+        outer_surface_only: opts.outer_surface_only,
         counts: Counts {
             vertices: mesh.num_vertices(),
             faces: mesh.num_triangles(),
             samples: targets.buckets.points.len(),
+            samples_requested: opts.sample_count(),
+            inner_samples_removed: inner_removed,
             active_cells: targets.buckets.cells.len(),
             occupancy_points: targets.occ_points.len(),
             faces_flipped: oriented.faces_flipped,

@@ -1,12 +1,20 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
+pub mod attention;
 pub mod elementwise;
+pub mod loss;
+pub mod norm;
 pub mod reduce;
 pub mod shape;
+pub mod trilinear;
 
+pub use attention::attention;
 pub use elementwise::{add, div, mul, sub};
+pub use loss::{bce_with_logits, kl_normal, l1, mse, weighted_loss, Loss};
+pub use norm::group_norm;
 pub use reduce::{mean, mean_all, sum, sum_all};
 pub use shape::{concat, expand, narrow, permute, reshape};
+pub use trilinear::trilinear;
 
 use crate::{Error, Result};
 

@@ -1,0 +1,229 @@
+// GroupNorm over [N, C, spatial...] (contiguous): group g of sample n is the contiguous
+// block of CPG = C / G channels × S spatial elements, so every reduction here is a
+// reduction over contiguous rows.
+//
+// Row reductions (`row_reduce`) come in two shapes: one workgroup per row for long rows
+// (neighbouring invocations read neighbouring elements: vector loads on lavapipe,
+// coalesced on GPUs) and one invocation per row for short rows (many rows, e.g. [N, C]
+// features of an MLP). The statistics are two-pass (mean, then the mean of squared
+// deviations from it), so a large common offset costs no precision.
+
+struct NormParams {
+    rows: u32,      // rows reduced by row_reduce
+    row_len: u32,   // their length
+    n: u32,         // elements of x (normalize, input_grad)
+    batch: u32,     // N
+    groups: u32,    // G
+    eps: f32,
+    inv_group: f32, // 1 / (CPG · S)
+    pad0: u32,
+}
+
+override WG: u32 = 64u;
+override ITEMS: u32 = 4u;
+// row_reduce: MODE 0 = group statistics of x, MODE 1 = per-channel sums of g and g·x̂.
+override MODE: u32 = 0u;
+// row_reduce: one workgroup per row (true) or one invocation per row.
+override COOPERATIVE: bool = true;
+override AFFINE: bool = true;
+// Shape as constants, so `/` and `%` compile to multiply-shifts.
+override S: u32 = 1u;   // spatial size
+override C: u32 = 1u;   // channels
+override CPG: u32 = 1u; // channels per group
+// param_grad: 0 = d weight (Σ g·x̂), 1 = d bias (Σ g).
+override WHICH: u32 = 0u;
+
+@group(0) @binding(0) var<uniform> params: NormParams;
+
+fn linear_wg(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y;
+}
+
+// ---- row_reduce: MODE 0 -> out[row] = (mean, rstd) of x's row (row = n·G + g, length
+// CPG·S); MODE 1 -> out[row] = (Σ g, Σ g·x̂) over row = n·C + c (length S).
+@group(0) @binding(1) var<storage, read_write> rr_out: array<vec2<f32>>;
+@group(0) @binding(2) var<storage, read> rr_x: array<f32>;
+@group(0) @binding(3) var<storage, read> rr_g: array<f32>;
+@group(0) @binding(4) var<storage, read> rr_stats: array<vec2<f32>>;
+
+var<workgroup> partial: array<vec2<f32>, 256>;
+
+fn tree_sum(lid: u32, v: vec2<f32>) -> vec2<f32> {
+    partial[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (lid < s) {
+            partial[lid] += partial[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let total = partial[0];
+    workgroupBarrier(); // partial is reused by the next tree_sum
+    return total;
+}
+
+// Sums of this invocation's strided share of a row: stride = WG (cooperative) or 1.
+fn row_sum(start: u32, first: u32, step: u32, len: u32) -> f32 {
+    var a = vec4<f32>(0.0);
+    var i = first;
+    for (; i + 3u * step < len; i += 4u * step) {
+        a += vec4<f32>(rr_x[start + i], rr_x[start + i + step], rr_x[start + i + 2u * step],
+                       rr_x[start + i + 3u * step]);
+    }
+    for (; i < len; i += step) { a.x += rr_x[start + i]; }
+    return (a.x + a.y) + (a.z + a.w);
+}
+
+fn row_sq_dev(start: u32, first: u32, step: u32, len: u32, mean: f32) -> f32 {
+    var a = vec4<f32>(0.0);
+    var i = first;
+    for (; i + 3u * step < len; i += 4u * step) {
+        let d = vec4<f32>(rr_x[start + i], rr_x[start + i + step], rr_x[start + i + 2u * step],
+                          rr_x[start + i + 3u * step]) - mean;
+        a += d * d;
+    }
+    for (; i < len; i += step) { let d = rr_x[start + i] - mean; a.x += d * d; }
+    return (a.x + a.y) + (a.z + a.w);
+}
+
+// (Σ g, Σ g·(x − mean)) of the share; the caller scales the second by rstd.
+fn row_grad_sums(start: u32, first: u32, step: u32, len: u32, mean: f32) -> vec2<f32> {
+    var sg = vec4<f32>(0.0);
+    var sgx = vec4<f32>(0.0);
+    var i = first;
+    for (; i + 3u * step < len; i += 4u * step) {
+        let j = start + i;
+        let g = vec4<f32>(rr_g[j], rr_g[j + step], rr_g[j + 2u * step], rr_g[j + 3u * step]);
+        let x = vec4<f32>(rr_x[j], rr_x[j + step], rr_x[j + 2u * step], rr_x[j + 3u * step]);
+        sg += g;
+        sgx += g * (x - mean);
+    }
+    for (; i < len; i += step) {
+        let g = rr_g[start + i];
+        sg.x += g;
+        sgx.x += g * (rr_x[start + i] - mean);
+    }
+    return vec2<f32>((sg.x + sg.y) + (sg.z + sg.w), (sgx.x + sgx.y) + (sgx.z + sgx.w));
+}
+
+@compute @workgroup_size(WG)
+fn row_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let len = params.row_len;
+    let inv_len = 1.0 / f32(len);
+    if (COOPERATIVE) {
+        let row = linear_wg(wid, nwg);
+        if (row >= params.rows) { return; }
+        let start = row * len;
+        if (MODE == 0u) {
+            let mean = tree_sum(lid, vec2<f32>(row_sum(start, lid, WG, len), 0.0)).x * inv_len;
+            let variance = tree_sum(lid, vec2<f32>(row_sq_dev(start, lid, WG, len, mean), 0.0)).x * inv_len;
+            if (lid == 0u) { rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps)); }
+        } else {
+            let st = rr_stats[row / CPG];
+            let s = tree_sum(lid, row_grad_sums(start, lid, WG, len, st.x));
+            if (lid == 0u) { rr_out[row] = vec2<f32>(s.x, s.y * st.y); }
+        }
+    } else {
+        let row = linear_wg(wid, nwg) * WG + lid;
+        if (row >= params.rows) { return; }
+        let start = row * len;
+        if (MODE == 0u) {
+            let mean = row_sum(start, 0u, 1u, len) * inv_len;
+            let variance = row_sq_dev(start, 0u, 1u, len, mean) * inv_len;
+            rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps));
+        } else {
+            let st = rr_stats[row / CPG];
+            let s = row_grad_sums(start, 0u, 1u, len, st.x);
+            rr_out[row] = vec2<f32>(s.x, s.y * st.y);
+        }
+    }
+}
+
+// ---- normalize: y = (x − mean) · rstd · w[c] + b[c]
+@group(0) @binding(1) var<storage, read_write> nz_y: array<f32>;
+@group(0) @binding(2) var<storage, read> nz_x: array<f32>;
+@group(0) @binding(3) var<storage, read> nz_stats: array<vec2<f32>>;
+@group(0) @binding(4) var<storage, read> nz_w: array<f32>;
+@group(0) @binding(5) var<storage, read> nz_b: array<f32>;
+
+@compute @workgroup_size(WG)
+fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let base = linear_wg(wid, nwg) * WG * ITEMS + lid;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        let nc = i / S;
+        let st = nz_stats[nc / CPG];
+        var y = (nz_x[i] - st.x) * st.y;
+        if (AFFINE) {
+            let c = nc % C;
+            y = y * nz_w[c] + nz_b[c];
+        }
+        nz_y[i] = y;
+    }
+}
+
+// ---- param_grad: out[c] = Σ_n sums[n·C + c] (component WHICH of the channel sums)
+@group(0) @binding(1) var<storage, read_write> pg_out: array<f32>;
+@group(0) @binding(2) var<storage, read> pg_sums: array<vec2<f32>>;
+
+@compute @workgroup_size(WG)
+fn param_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let c = linear_wg(wid, nwg) * WG + lid;
+    if (c >= C) { return; }
+    var acc = 0.0;
+    for (var n = 0u; n < params.batch; n++) {
+        let s = pg_sums[n * C + c];
+        acc += select(s.y, s.x, WHICH == 1u);
+    }
+    pg_out[c] = acc;
+}
+
+// ---- group_coeffs: per (n, g): (mean over the group of w·g, mean of w·g·x̂)
+@group(0) @binding(1) var<storage, read_write> gc_out: array<vec2<f32>>;
+@group(0) @binding(2) var<storage, read> gc_sums: array<vec2<f32>>;
+@group(0) @binding(3) var<storage, read> gc_w: array<f32>;
+
+@compute @workgroup_size(WG)
+fn group_coeffs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let row = linear_wg(wid, nwg) * WG + lid;
+    if (row >= params.batch * params.groups) { return; }
+    var acc = vec2<f32>(0.0);
+    for (var j = 0u; j < CPG; j++) {
+        let nc = row * CPG + j;
+        var w = 1.0;
+        if (AFFINE) { w = gc_w[nc % C]; }
+        acc += w * gc_sums[nc];
+    }
+    gc_out[row] = acc * params.inv_group;
+}
+
+// ---- input_grad: dx = rstd · (w·g − mean(w·g) − x̂ · mean(w·g·x̂))
+@group(0) @binding(1) var<storage, read_write> ig_dx: array<f32>;
+@group(0) @binding(2) var<storage, read> ig_x: array<f32>;
+@group(0) @binding(3) var<storage, read> ig_g: array<f32>;
+@group(0) @binding(4) var<storage, read> ig_stats: array<vec2<f32>>;
+@group(0) @binding(5) var<storage, read> ig_w: array<f32>;
+@group(0) @binding(6) var<storage, read> ig_coeffs: array<vec2<f32>>;
+
+@compute @workgroup_size(WG)
+fn input_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let base = linear_wg(wid, nwg) * WG * ITEMS + lid;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        let nc = i / S;
+        let row = nc / CPG;
+        let st = ig_stats[row];
+        let co = ig_coeffs[row];
+        var wg = ig_g[i];
+        if (AFFINE) { wg *= ig_w[nc % C]; }
+        let xhat = (ig_x[i] - st.x) * st.y;
+        ig_dx[i] = st.y * (wg - co.x - xhat * co.y);
+    }
+}

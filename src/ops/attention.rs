@@ -1,0 +1,218 @@
+//! Multi-head scaled dot-product self-attention (shaders/attention.wgsl), differentiable in
+//! q, k and v.
+//!
+//! Layout: q, k, v and the output are `[B, T, E]` (T tokens, e.g. the 8³ = 512 voxels of a
+//! latent, E channels) with E = H · Dh; head h is the channel slice `[h·Dh, (h+1)·Dh)`. This
+//! is what the caller's q/k/v projections (`[B·T, E] × [E, E]` matmuls) produce, and the
+//! output feeds the output projection directly: no permutes on either side.
+//!
+//! `out_i = Σ_j softmax_j(scale · q_i·k_j) v_j` per head, scale = 1/√Dh by default. The
+//! softmax is computed online (running max and sum, flash-style), so logits of any size are
+//! safe; the forward keeps the per-row log-sum-exp and the backward recomputes the
+//! probabilities from it (no T×T matrix is ever stored).
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{workgroups_for, Arg, Kernel, Launch};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "attention",
+    source: include_str!("../../shaders/attention.wgsl"),
+};
+
+const WG: usize = 64;
+/// Largest head dim (the WGSL `DMAX`).
+pub const MAX_HEAD_DIM: usize = 64;
+/// Largest rows per invocation (the WGSL `RMAX`).
+const MAX_ROWS: usize = 4;
+
+/// Mirrors `AttentionParams` in the WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct AttentionParams {
+    batch: u32,
+    tokens: u32,
+    heads: u32,
+    blocks: u32,
+    scale: f32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+#[derive(Clone, Copy)]
+struct Plan {
+    params: AttentionParams,
+    head_dim: usize,
+    rows: usize,
+}
+
+impl Plan {
+    fn constants(&self) -> [(&'static str, f64); 3] {
+        [
+            ("WG", WG as f64),
+            ("DH", self.head_dim as f64),
+            ("QB", self.rows as f64),
+        ]
+    }
+    fn invocations(&self) -> usize {
+        let p = &self.params;
+        (p.batch * p.heads * p.blocks) as usize
+    }
+}
+
+/// Self-attention of `heads` heads with the default scale 1/√Dh.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
+    let e = q.shape().last().copied().unwrap_or(0);
+    let head_dim = if heads > 0 { e / heads } else { 0 };
+    attention_scaled(q, k, v, heads, 1.0 / (head_dim.max(1) as f32).sqrt())
+}
+
+/// Self-attention with an explicit logit scale.
+pub fn attention_scaled(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f32,
+) -> Result<Tensor> {
+    let plan = plan(q, k, v, heads, scale)?;
+    let gpu = q.gpu();
+    let p = &plan.params;
+    let out = Tensor::empty(gpu, q.shape())?;
+    let lse = Tensor::empty(
+        gpu,
+        &[p.batch as usize, p.heads as usize, p.tokens as usize],
+    )?;
+    gpu.launch(&Launch {
+        kernel: &KERNEL,
+        entry: "attn_forward",
+        constants: &plan.constants(),
+        params: bytemuck::bytes_of(p),
+        args: &[
+            Arg::write(out.storage()),
+            Arg::write(lse.storage()),
+            Arg::read(q.storage()),
+            Arg::read(k.storage()),
+            Arg::read(v.storage()),
+        ],
+        workgroups: workgroups_for(plan.invocations(), WG),
+    })?;
+    // The closure keeps the log-sum-exp (not the output, which it is given).
+    Ok(Tensor::from_op(
+        out,
+        "attention",
+        &[q, k, v],
+        move |inputs, output, g| backward(&plan, inputs, output, g, &lse),
+    ))
+}
+
+fn plan(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, scale: f32) -> Result<Plan> {
+    let s = q.shape();
+    if s.len() != 3 || k.shape() != s || v.shape() != s {
+        return Err(Error::shape(format!(
+            "attention: q {s:?}, k {:?}, v {:?} must all be [B, T, E]",
+            k.shape(),
+            v.shape()
+        )));
+    }
+    let (batch, tokens, e) = (s[0], s[1], s[2]);
+    if heads == 0 || e % heads != 0 {
+        return Err(Error::shape(format!(
+            "attention: {heads} heads do not divide the {e} channels of {s:?}"
+        )));
+    }
+    let head_dim = e / heads;
+    if head_dim > MAX_HEAD_DIM {
+        return Err(Error::shape(format!(
+            "attention: head dim {head_dim} ({e} channels / {heads} heads) exceeds the \
+             supported {MAX_HEAD_DIM}"
+        )));
+    }
+    if batch == 0 || tokens == 0 {
+        return Err(Error::shape(format!("attention: empty input {s:?}")));
+    }
+    if u32::try_from(q.numel()).is_err() {
+        return Err(Error::shape(format!("attention: {s:?} is too large")));
+    }
+    if !scale.is_finite() {
+        return Err(Error::input(format!(
+            "attention: scale {scale} is not finite"
+        )));
+    }
+    // Several rows per invocation reuse each loaded k/v row; keep their registers ≤ ~32
+    // floats per array.
+    let rows = (32 / head_dim).clamp(1, MAX_ROWS).min(tokens);
+    Ok(Plan {
+        params: AttentionParams {
+            batch: batch as u32,
+            tokens: tokens as u32,
+            heads: heads as u32,
+            blocks: tokens.div_ceil(rows) as u32,
+            scale,
+            pad0: 0,
+            pad1: 0,
+            pad2: 0,
+        },
+        head_dim,
+        rows,
+    })
+}
+
+fn backward(
+    plan: &Plan,
+    inputs: &[Tensor],
+    output: &Tensor,
+    g: &Tensor,
+    lse: &Tensor,
+) -> Result<Vec<Option<Tensor>>> {
+    let (q, k, v) = (&inputs[0], &inputs[1], &inputs[2]);
+    let gpu = q.gpu();
+    let p = &plan.params;
+    let dq = Tensor::empty(gpu, q.shape())?;
+    let delta = Tensor::empty(gpu, lse.shape())?;
+    // dq's kernel also produces D = rowsum(dO ∘ O), which dk/dv need, so it always runs.
+    gpu.launch(&Launch {
+        kernel: &KERNEL,
+        entry: "attn_grad_q",
+        constants: &plan.constants(),
+        params: bytemuck::bytes_of(p),
+        args: &[
+            Arg::write(dq.storage()),
+            Arg::write(delta.storage()),
+            Arg::read(q.storage()),
+            Arg::read(k.storage()),
+            Arg::read(v.storage()),
+            Arg::read(g.storage()),
+            Arg::read(lse.storage()),
+            Arg::read(output.storage()),
+        ],
+        workgroups: workgroups_for(plan.invocations(), WG),
+    })?;
+    let (dk, dv) = if k.requires_grad() || v.requires_grad() {
+        let dk = Tensor::empty(gpu, k.shape())?;
+        let dv = Tensor::empty(gpu, v.shape())?;
+        gpu.launch(&Launch {
+            kernel: &KERNEL,
+            entry: "attn_grad_kv",
+            constants: &plan.constants(),
+            params: bytemuck::bytes_of(p),
+            args: &[
+                Arg::write(dk.storage()),
+                Arg::write(dv.storage()),
+                Arg::read(q.storage()),
+                Arg::read(k.storage()),
+                Arg::read(v.storage()),
+                Arg::read(g.storage()),
+                Arg::read(lse.storage()),
+                Arg::read(delta.storage()),
+            ],
+            workgroups: workgroups_for(plan.invocations(), WG),
+        })?;
+        (Some(dk), Some(dv))
+    } else {
+        (None, None)
+    };
+    Ok(vec![q.requires_grad().then_some(dq), dk, dv])
+}

@@ -90,12 +90,13 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         m[r] = LOWEST;
         l[r] = 0.0;
     }
+    // Declared outside the loop: WGSL zero-initializes every `var` at its declaration.
+    var kr: array<f32, DMAX>;
+    var p: array<f32, RMAX>;
+    var corr: array<f32, RMAX>;
     for (var j = 0u; j < params.tokens; j++) {
         let kb = row_base(blk, j);
-        var kr: array<f32, DMAX>;
         for (var d = 0u; d < DH; d++) { kr[d] = fw_k[kb + d]; }
-        var p: array<f32, RMAX>;
-        var corr: array<f32, RMAX>;
         for (var r = 0u; r < QB; r++) {
             var s = 0.0;
             for (var d = 0u; d < DH; d++) { s += q[r][d] * kr[d]; }
@@ -155,10 +156,10 @@ fn attn_grad_q(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
         delta[r] = dd;
         lse[r] = gq_lse[lse_index(blk, t)];
     }
+    var kr: array<f32, DMAX>;
+    var vr: array<f32, DMAX>;
     for (var j = 0u; j < params.tokens; j++) {
         let kb = row_base(blk, j);
-        var kr: array<f32, DMAX>;
-        var vr: array<f32, DMAX>;
         for (var d = 0u; d < DH; d++) { kr[d] = gq_k[kb + d]; vr[d] = gq_v[kb + d]; }
         for (var r = 0u; r < QB; r++) {
             var s = 0.0;
@@ -206,10 +207,10 @@ fn attn_grad_kv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
             dv[r][d] = 0.0;
         }
     }
+    var qr: array<f32, DMAX>;
+    var gr: array<f32, DMAX>;
     for (var i = 0u; i < params.tokens; i++) {
         let qb = row_base(blk, i);
-        var qr: array<f32, DMAX>;
-        var gr: array<f32, DMAX>;
         for (var d = 0u; d < DH; d++) { qr[d] = gk_q[qb + d]; gr[d] = gk_do[qb + d]; }
         let li = lse_index(blk, i);
         let lse = gk_lse[li];

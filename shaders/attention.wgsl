@@ -23,7 +23,10 @@ struct AttentionParams {
 override WG: u32 = 64u;
 override DH: u32 = 8u;  // head dim, ≤ DMAX
 override QB: u32 = 1u;  // rows per invocation, ≤ RMAX
-const DMAX: u32 = 64u;
+// Rows are held as DH4 = ceil(DH / 4) vec4 chunks (lanes past DH are 0): a quarter of the
+// loop trips and array elements of scalar rows, which keeps lavapipe's compile time sane.
+override DH4: u32 = (DH + 3u) / 4u;
+const D4MAX: u32 = 16u; // 64 channels
 const RMAX: u32 = 4u;
 // Finite stand-in for −∞: exp(LOWEST − s) is 0 without inf − inf = NaN on the first key.
 const LOWEST: f32 = -3.0e38;
@@ -58,6 +61,22 @@ fn row_base(blk: Block, t: u32) -> u32 {
     return blk.bh_row0 + t * params.heads * DH;
 }
 
+// Element indices of chunk c of the row at `base`, clamped into the row (so every load is
+// in bounds), and the mask of the lanes that are inside the head dim.
+fn chunk_index(base: u32, c: u32) -> vec4<u32> {
+    return base + min(4u * c + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(DH - 1u));
+}
+fn chunk_mask(c: u32, v: vec4<f32>) -> vec4<f32> {
+    return select(vec4<f32>(0.0), v, 4u * c + vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(DH));
+}
+fn lse_index(blk: Block, t: u32) -> u32 {
+    return blk.lse_row0 + t;
+}
+
+fn chunk_lanes(c: u32) -> u32 {
+    return min(4u, DH - 4u * c);
+}
+
 // ---- forward: out O [B, T, E], lse [B, H, T]
 @group(0) @binding(1) var<storage, read_write> fw_o: array<f32>;
 @group(0) @binding(2) var<storage, read_write> fw_lse: array<f32>;
@@ -65,8 +84,17 @@ fn row_base(blk: Block, t: u32) -> u32 {
 @group(0) @binding(4) var<storage, read> fw_k: array<f32>;
 @group(0) @binding(5) var<storage, read> fw_v: array<f32>;
 
-fn lse_index(blk: Block, t: u32) -> u32 {
-    return blk.lse_row0 + t;
+fn fw_q4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(fw_q[i.x], fw_q[i.y], fw_q[i.z], fw_q[i.w]));
+}
+fn fw_k4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(fw_k[i.x], fw_k[i.y], fw_k[i.z], fw_k[i.w]));
+}
+fn fw_v4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(fw_v[i.x], fw_v[i.y], fw_v[i.z], fw_v[i.w]));
 }
 
 @compute @workgroup_size(WG)
@@ -75,41 +103,40 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var ok: bool;
     let blk = block_of(wid, nwg, lid, &ok);
     if (!ok) { return; }
-    var q: array<array<f32, DMAX>, RMAX>;
-    var acc: array<array<f32, DMAX>, RMAX>;
+    var q: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var acc: array<array<vec4<f32>, D4MAX>, RMAX>;
     var m: array<f32, RMAX>;
     var l: array<f32, RMAX>;
     for (var r = 0u; r < QB; r++) {
         // Rows past the end repeat the last valid row; they are computed, never stored.
-        let t = blk.first + min(r, blk.count - 1u);
-        let base = row_base(blk, t);
-        for (var d = 0u; d < DH; d++) {
-            q[r][d] = fw_q[base + d] * params.scale;
-            acc[r][d] = 0.0;
+        let base = row_base(blk, blk.first + min(r, blk.count - 1u));
+        for (var c = 0u; c < DH4; c++) {
+            q[r][c] = fw_q4(base, c) * params.scale;
+            acc[r][c] = vec4<f32>(0.0);
         }
         m[r] = LOWEST;
         l[r] = 0.0;
     }
     // Declared outside the loop: WGSL zero-initializes every `var` at its declaration.
-    var kr: array<f32, DMAX>;
+    var kr: array<vec4<f32>, D4MAX>;
     var p: array<f32, RMAX>;
     var corr: array<f32, RMAX>;
     for (var j = 0u; j < params.tokens; j++) {
         let kb = row_base(blk, j);
-        for (var d = 0u; d < DH; d++) { kr[d] = fw_k[kb + d]; }
+        for (var c = 0u; c < DH4; c++) { kr[c] = fw_k4(kb, c); }
         for (var r = 0u; r < QB; r++) {
             var s = 0.0;
-            for (var d = 0u; d < DH; d++) { s += q[r][d] * kr[d]; }
+            for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); }
             let m_new = max(m[r], s);
             corr[r] = exp(m[r] - m_new);
             p[r] = exp(s - m_new);
             l[r] = l[r] * corr[r] + p[r];
             m[r] = m_new;
         }
-        for (var d = 0u; d < DH; d++) {
-            let vd = fw_v[kb + d];
+        for (var c = 0u; c < DH4; c++) {
+            let vc = fw_v4(kb, c);
             for (var r = 0u; r < QB; r++) {
-                acc[r][d] = acc[r][d] * corr[r] + p[r] * vd;
+                acc[r][c] = acc[r][c] * corr[r] + p[r] * vc;
             }
         }
     }
@@ -117,7 +144,10 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         let t = blk.first + r;
         let base = row_base(blk, t);
         let inv_l = 1.0 / l[r];
-        for (var d = 0u; d < DH; d++) { fw_o[base + d] = acc[r][d] * inv_l; }
+        for (var c = 0u; c < DH4; c++) {
+            let o = acc[r][c] * inv_l;
+            for (var e = 0u; e < chunk_lanes(c); e++) { fw_o[base + 4u * c + e] = o[e]; }
+        }
         fw_lse[lse_index(blk, t)] = m[r] + log(l[r]);
     }
 }
@@ -132,47 +162,71 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 @group(0) @binding(7) var<storage, read> gq_lse: array<f32>;
 @group(0) @binding(8) var<storage, read> gq_o: array<f32>;
 
+fn gq_q4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gq_q[i.x], gq_q[i.y], gq_q[i.z], gq_q[i.w]));
+}
+fn gq_k4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gq_k[i.x], gq_k[i.y], gq_k[i.z], gq_k[i.w]));
+}
+fn gq_v4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gq_v[i.x], gq_v[i.y], gq_v[i.z], gq_v[i.w]));
+}
+fn gq_do4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gq_do[i.x], gq_do[i.y], gq_do[i.z], gq_do[i.w]));
+}
+fn gq_o4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gq_o[i.x], gq_o[i.y], gq_o[i.z], gq_o[i.w]));
+}
+
 @compute @workgroup_size(WG)
 fn attn_grad_q(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
     var ok: bool;
     let blk = block_of(wid, nwg, lid, &ok);
     if (!ok) { return; }
-    var q: array<array<f32, DMAX>, RMAX>;
-    var g: array<array<f32, DMAX>, RMAX>;
-    var dq: array<array<f32, DMAX>, RMAX>;
+    var q: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var g: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var dq: array<array<vec4<f32>, D4MAX>, RMAX>;
     var lse: array<f32, RMAX>;
     var delta: array<f32, RMAX>;
     for (var r = 0u; r < QB; r++) {
         let t = blk.first + min(r, blk.count - 1u);
         let base = row_base(blk, t);
         var dd = 0.0;
-        for (var d = 0u; d < DH; d++) {
-            q[r][d] = gq_q[base + d] * params.scale;
-            g[r][d] = gq_do[base + d];
-            dq[r][d] = 0.0;
-            dd += g[r][d] * gq_o[base + d];
+        for (var c = 0u; c < DH4; c++) {
+            q[r][c] = gq_q4(base, c) * params.scale;
+            g[r][c] = gq_do4(base, c);
+            dq[r][c] = vec4<f32>(0.0);
+            dd += dot(g[r][c], gq_o4(base, c));
         }
         delta[r] = dd;
         lse[r] = gq_lse[lse_index(blk, t)];
     }
-    var kr: array<f32, DMAX>;
-    var vr: array<f32, DMAX>;
+    var kr: array<vec4<f32>, D4MAX>;
+    var vr: array<vec4<f32>, D4MAX>;
     for (var j = 0u; j < params.tokens; j++) {
         let kb = row_base(blk, j);
-        for (var d = 0u; d < DH; d++) { kr[d] = gq_k[kb + d]; vr[d] = gq_v[kb + d]; }
+        for (var c = 0u; c < DH4; c++) { kr[c] = gq_k4(kb, c); vr[c] = gq_v4(kb, c); }
         for (var r = 0u; r < QB; r++) {
             var s = 0.0;
             var dp = 0.0;
-            for (var d = 0u; d < DH; d++) { s += q[r][d] * kr[d]; dp += g[r][d] * vr[d]; }
+            for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); dp += dot(g[r][c], vr[c]); }
             let ds = exp(s - lse[r]) * (dp - delta[r]);
-            for (var d = 0u; d < DH; d++) { dq[r][d] += ds * kr[d]; }
+            for (var c = 0u; c < DH4; c++) { dq[r][c] += ds * kr[c]; }
         }
     }
     for (var r = 0u; r < blk.count; r++) {
         let t = blk.first + r;
         let base = row_base(blk, t);
-        for (var d = 0u; d < DH; d++) { gq_dq[base + d] = dq[r][d] * params.scale; }
+        for (var c = 0u; c < DH4; c++) {
+            let v = dq[r][c] * params.scale;
+            for (var e = 0u; e < chunk_lanes(c); e++) { gq_dq[base + 4u * c + e] = v[e]; }
+        }
         gq_delta[lse_index(blk, t)] = delta[r];
     }
 }
@@ -187,52 +241,71 @@ fn attn_grad_q(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 @group(0) @binding(7) var<storage, read> gk_lse: array<f32>;
 @group(0) @binding(8) var<storage, read> gk_delta: array<f32>;
 
+fn gk_q4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gk_q[i.x], gk_q[i.y], gk_q[i.z], gk_q[i.w]));
+}
+fn gk_k4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gk_k[i.x], gk_k[i.y], gk_k[i.z], gk_k[i.w]));
+}
+fn gk_v4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gk_v[i.x], gk_v[i.y], gk_v[i.z], gk_v[i.w]));
+}
+fn gk_do4(base: u32, c: u32) -> vec4<f32> {
+    let i = chunk_index(base, c);
+    return chunk_mask(c, vec4<f32>(gk_do[i.x], gk_do[i.y], gk_do[i.z], gk_do[i.w]));
+}
+
 @compute @workgroup_size(WG)
 fn attn_grad_kv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) lid: u32) {
     var ok: bool;
     let blk = block_of(wid, nwg, lid, &ok);
     if (!ok) { return; }
-    var k: array<array<f32, DMAX>, RMAX>;
-    var v: array<array<f32, DMAX>, RMAX>;
-    var dk: array<array<f32, DMAX>, RMAX>;
-    var dv: array<array<f32, DMAX>, RMAX>;
+    var k: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var v: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var dk: array<array<vec4<f32>, D4MAX>, RMAX>;
+    var dv: array<array<vec4<f32>, D4MAX>, RMAX>;
     for (var r = 0u; r < QB; r++) {
-        let t = blk.first + min(r, blk.count - 1u);
-        let base = row_base(blk, t);
-        for (var d = 0u; d < DH; d++) {
-            k[r][d] = gk_k[base + d] * params.scale;
-            v[r][d] = gk_v[base + d];
-            dk[r][d] = 0.0;
-            dv[r][d] = 0.0;
+        let base = row_base(blk, blk.first + min(r, blk.count - 1u));
+        for (var c = 0u; c < DH4; c++) {
+            k[r][c] = gk_k4(base, c) * params.scale;
+            v[r][c] = gk_v4(base, c);
+            dk[r][c] = vec4<f32>(0.0);
+            dv[r][c] = vec4<f32>(0.0);
         }
     }
-    var qr: array<f32, DMAX>;
-    var gr: array<f32, DMAX>;
+    var qr: array<vec4<f32>, D4MAX>;
+    var gr: array<vec4<f32>, D4MAX>;
     for (var i = 0u; i < params.tokens; i++) {
         let qb = row_base(blk, i);
-        for (var d = 0u; d < DH; d++) { qr[d] = gk_q[qb + d]; gr[d] = gk_do[qb + d]; }
+        for (var c = 0u; c < DH4; c++) { qr[c] = gk_q4(qb, c); gr[c] = gk_do4(qb, c); }
         let li = lse_index(blk, i);
         let lse = gk_lse[li];
         let delta = gk_delta[li];
         for (var r = 0u; r < QB; r++) {
             var s = 0.0;
             var dp = 0.0;
-            for (var d = 0u; d < DH; d++) { s += qr[d] * k[r][d]; dp += gr[d] * v[r][d]; }
+            for (var c = 0u; c < DH4; c++) { s += dot(qr[c], k[r][c]); dp += dot(gr[c], v[r][c]); }
             let p = exp(s - lse);
             let ds = p * (dp - delta);
-            for (var d = 0u; d < DH; d++) {
-                dv[r][d] += p * gr[d];
-                dk[r][d] += ds * qr[d];
+            for (var c = 0u; c < DH4; c++) {
+                dv[r][c] += p * gr[c];
+                dk[r][c] += ds * qr[c];
             }
         }
     }
     for (var r = 0u; r < blk.count; r++) {
-        let t = blk.first + r;
-        let base = row_base(blk, t);
-        for (var d = 0u; d < DH; d++) {
-            gk_dk[base + d] = dk[r][d] * params.scale;
-            gk_dv[base + d] = dv[r][d];
+        let base = row_base(blk, blk.first + r);
+        for (var c = 0u; c < DH4; c++) {
+            let a = dk[r][c] * params.scale;
+            let b = dv[r][c];
+            for (var e = 0u; e < chunk_lanes(c); e++) {
+                gk_dk[base + 4u * c + e] = a[e];
+                gk_dv[base + 4u * c + e] = b[e];
+            }
         }
     }
 }

@@ -138,12 +138,12 @@ fn check(b: usize, t: usize, e: usize, h: usize, logit_gain: f32, seed: u64) {
 
 #[test]
 fn matches_cpu_reference_on_odd_sizes() {
-    // head dims 4 (4 rows per invocation, T = 37 leaves a ragged block), 5 and 7.
+    // Head dims 4 (4 rows per invocation; T = 37 leaves a ragged block), 5 (a partial vec4
+    // chunk) and 20 (one row per invocation, five chunks). Few distinct head dims: each is
+    // its own set of pipelines, and lavapipe compiles each for seconds on a cold cache.
     check(2, 37, 12, 3, 1.0, 1);
     check(2, 7, 15, 3, 1.0, 2);
-    check(1, 23, 14, 2, 1.0, 3);
-    // one head of dim 32 (one row per invocation), B = 3
-    check(3, 19, 32, 1, 1.0, 4);
+    check(3, 19, 40, 2, 1.0, 3);
 }
 
 #[test]
@@ -151,7 +151,7 @@ fn large_logits_are_stable() {
     // q and k scaled by 50: logits up to ~2500·√Dh, far past f32 exp overflow (88) without
     // the running-max subtraction.
     check(2, 29, 12, 3, 50.0, 5);
-    check(1, 64, 16, 2, 50.0, 6);
+    check(1, 64, 15, 3, 50.0, 6);
 }
 
 #[test]
@@ -173,12 +173,12 @@ fn gradients_match_finite_differences() {
 #[test]
 fn only_the_requested_gradients_are_returned() {
     let g = gpu();
-    let shape = [1, 5, 4];
-    let q = Tensor::from_slice(g, &shape, &random_vec(10, 20, -1.0, 1.0))
+    let shape = [1, 5, 10];
+    let q = Tensor::from_slice(g, &shape, &random_vec(10, 50, -1.0, 1.0))
         .unwrap()
         .requires_grad_leaf();
-    let k = Tensor::from_slice(g, &shape, &random_vec(11, 20, -1.0, 1.0)).unwrap();
-    let v = Tensor::from_slice(g, &shape, &random_vec(12, 20, -1.0, 1.0)).unwrap();
+    let k = Tensor::from_slice(g, &shape, &random_vec(11, 50, -1.0, 1.0)).unwrap();
+    let v = Tensor::from_slice(g, &shape, &random_vec(12, 50, -1.0, 1.0)).unwrap();
     let out = attention_scaled(&q, &k, &v, 2, 0.3).unwrap();
     let grads = qemesh::ops::sum_all(&out).unwrap().backward().unwrap();
     assert_eq!(grads.len(), 1);

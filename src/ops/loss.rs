@@ -19,7 +19,7 @@ pub static KERNEL: Kernel = Kernel {
 
 /// Must match the WGSL's `shared_sums` length.
 const WG: usize = 256;
-const ITEMS: usize = 8;
+const ITEMS: usize = 32;
 
 /// Mirrors `LossParams` in the WGSL.
 #[repr(C)]

@@ -56,10 +56,8 @@ fn cpu_attention(
                     })
                     .collect();
                 let delta: f64 = (0..dh).map(|d| at(g, bi, i, hi, d) * o[d]).sum();
-                for d in 0..dh {
-                    let idx = (bi * t + i) * e + hi * dh + d;
-                    out[idx] = o[d];
-                }
+                let row = (bi * t + i) * e + hi * dh;
+                out[row..row + dh].copy_from_slice(&o);
                 for j in 0..t {
                     let ds = p[j] * (dp[j] - delta);
                     for d in 0..dh {

@@ -65,7 +65,7 @@ impl Plan {
 /// Self-attention of `heads` heads with the default scale 1/√Dh.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
     let e = q.shape().last().copied().unwrap_or(0);
-    let head_dim = if heads > 0 { e / heads } else { 0 };
+    let head_dim = e.checked_div(heads).unwrap_or(0);
     attention_scaled(q, k, v, heads, 1.0 / (head_dim.max(1) as f32).sqrt())
 }
 

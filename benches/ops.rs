@@ -8,19 +8,34 @@ use qemesh::ops::{self, attention, loss, norm, trilinear};
 use qemesh::tensor::{no_grad, Tensor};
 use qemesh::testing::random_vec;
 
+/// Process CPU seconds (user + system) so far, from /proc/self/stat; None off Linux.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0) // USER_HZ
+}
+
 /// Seconds per call of `f`: the fastest of `reps` synced calls after a warm-up call that
-/// builds the pipelines (the minimum, because the CI-kind machine is shared).
+/// builds the pipelines (the minimum, because the CI-kind machine is shared). Also prints
+/// the mean CPU seconds per call of the whole process (on lavapipe the kernels run on this
+/// process's threads), which other load on the machine does not inflate.
 fn time(gpu: &Gpu, reps: usize, mut f: impl FnMut()) -> f64 {
     f();
     gpu.sync().unwrap();
-    (0..reps)
+    let cpu0 = cpu_seconds();
+    let best = (0..reps)
         .map(|_| {
             let t = Instant::now();
             f();
             gpu.sync().unwrap();
             t.elapsed().as_secs_f64()
         })
-        .fold(f64::INFINITY, f64::min)
+        .fold(f64::INFINITY, f64::min);
+    if let (Some(a), Some(b)) = (cpu0, cpu_seconds()) {
+        print!("[cpu {:.1} ms/call] ", (b - a) / reps as f64 * 1e3);
+    }
+    best
 }
 
 fn tensor(gpu: &Gpu, shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {

@@ -9,7 +9,9 @@
 //!   0 the first (slowest) spatial axis, component 2 the last (fastest), matching
 //!   `geometry::grid` (flat index `[x][y][z]`, z fastest). **PyTorch's `grid_sample` is
 //!   reversed**: there the point's first component indexes W (the last axis); to get the
-//!   same sample from PyTorch, flip the point components to `(z, y, x)`.
+//!   same sample from PyTorch, flip the point components to `(z, y, x)` (and note that
+//!   `grid_sample` returns `[B, C, ...points]`, channels first, where this op returns
+//!   `[B, P, C]`).
 //! - Alignment: values sit at cell centres. With n cells along an axis, coordinate p maps
 //!   to the continuous index `u = (p + 1) / 2 · n − 0.5` (PyTorch's `align_corners=False`):
 //!   p = −1 and p = 1 are the outer faces of the first and last cell, and cell i's centre

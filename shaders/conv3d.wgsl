@@ -40,6 +40,8 @@ override KSIZE: u32 = 3u;
 override STRIDE: u32 = 1u;
 override PAD: u32 = 1u;
 override WG: u32 = 64u;
+// Forward without a bias binds another read-only buffer at binding 3 and never reads it.
+override HAS_BIAS: bool = true;
 
 const CO_TILE: u32 = 8u;
 const Z_TILE: u32 = 8u;
@@ -50,8 +52,9 @@ const WIN_MAX: u32 = 20u;
 
 @group(0) @binding(0) var<uniform> params: Conv3dParams;
 
+// The engine folds large linear dispatches into y and z (Workgroups::Linear).
 fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * WG + lid;
+    return ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
 }
 
 // ---------------------------------------------------------------------------
@@ -224,7 +227,11 @@ fn conv3d_forward(
             let co = cb * CO_TILE + c;
             if (co < params.c_out) {
                 let a = acc[2u * j + c / 4u];
-                fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = a[c % 4u] + fwd_bias[co];
+                var v = a[c % 4u];
+                if (HAS_BIAS) {
+                    v += fwd_bias[co];
+                }
+                fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = v;
             }
         }
     }

@@ -1,4 +1,5 @@
-// Batched matmul: C[b] = op(A[b]) . op(B[b]) (+ bias[n] per column), row-major.
+// Batched matmul: C[b] = op(A[b]) . op(B[b]) (+ bias[n] per column, or bias[m] per
+// row with BIAS_ROWS), row-major.
 // op(A) is M x K: A stored M x K, or K x M when TRANS_A. op(B) is K x N: B stored K x N,
 // or N x K when TRANS_B (a Linear layer y = x W^T + bias is TRANS_B with W [out, in]).
 // Batch strides of 0 broadcast an operand over the batch.
@@ -24,6 +25,8 @@ struct MatmulParams {
 override TRANS_A: bool = false;
 override TRANS_B: bool = false;
 override HAS_BIAS: bool = false;
+// The bias is per row (m entries; the 1x1x1 conv C = W X) instead of per column (n).
+override BIAS_ROWS: bool = false;
 override WG: u32 = 64u;
 
 @group(0) @binding(0) var<uniform> params: MatmulParams;
@@ -58,7 +61,8 @@ fn matmul(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let idx = (wid.y * nwg.x + wid.x) * WG + lid;
+    // The engine folds large linear dispatches into y and z (Workgroups::Linear).
+    let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
     let col_blocks = (params.n + RN - 1u) / RN;
     let row_blocks = (params.m + RM - 1u) / RM;
     if (idx >= params.batch * row_blocks * col_blocks) {
@@ -110,7 +114,11 @@ fn matmul(
                 let pair = select(acc1[i], acc0[i], j < 4u);
                 var v = pair[j % 4u];
                 if (HAS_BIAS) {
-                    v += bias[col];
+                    if (BIAS_ROWS) {
+                        v += bias[row];
+                    } else {
+                        v += bias[col];
+                    }
                 }
                 mat_c[c0 + row * params.n + col] = v;
             }
@@ -189,7 +197,11 @@ fn matmul_tiled(
             if (row < params.m && col < params.n) {
                 var v = acc[i][j];
                 if (HAS_BIAS) {
-                    v += bias[col];
+                    if (BIAS_ROWS) {
+                        v += bias[row];
+                    } else {
+                        v += bias[col];
+                    }
                 }
                 mat_c[c0 + row * params.n + col] = v;
             }

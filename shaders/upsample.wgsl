@@ -16,8 +16,9 @@ override WG: u32 = 64u;
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 
+// The engine folds large linear dispatches into y and z (Workgroups::Linear).
 fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * WG + lid;
+    return ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
 }
 
 // one invocation per fine voxel: dst [planes, 2x, 2y, 2z] from src [planes, x, y, z]

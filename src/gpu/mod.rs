@@ -112,7 +112,19 @@ struct Recording {
     // i.e. after every earlier submitted command), so no dispatch sees another's params.
     params_slots: Vec<wgpu::Buffer>,
     params_bytes: Vec<u8>,
+    // While `Gpu::gpu_seconds` runs: timestamps at the start and end of every pass.
+    timing: Option<PassTiming>,
 }
+
+/// Timestamp pairs of the passes recorded inside one [`Gpu::gpu_seconds`] call.
+struct PassTiming {
+    query_set: wgpu::QuerySet,
+    passes: u32,
+    capacity: u32,
+}
+
+/// Passes one [`Gpu::gpu_seconds`] call can time (two queries each).
+const TIMED_PASSES: u32 = 512;
 
 pub(crate) struct Shared {
     device: wgpu::Device,
@@ -203,6 +215,7 @@ impl Gpu {
                 queued: 0,
                 params_slots: Vec::new(),
                 params_bytes: Vec::new(),
+                timing: None,
             }),
             pool: Arc::new(Mutex::new(Pool::default())),
             fault,
@@ -340,11 +353,24 @@ impl Gpu {
             rec.encoder = Some(self.0.device.create_command_encoder(&Default::default()));
         }
         if rec.pass.is_none() {
+            let rec = &mut *rec;
+            let timestamp_writes = rec.timing.as_mut().and_then(|t| {
+                let i = t.passes;
+                t.passes += 1;
+                (i < t.capacity).then(|| wgpu::ComputePassTimestampWrites {
+                    query_set: &t.query_set,
+                    beginning_of_pass_write_index: Some(2 * i),
+                    end_of_pass_write_index: Some(2 * i + 1),
+                })
+            });
             let pass = rec
                 .encoder
                 .as_mut()
                 .expect("encoder created above")
-                .begin_compute_pass(&Default::default())
+                .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: None,
+                    timestamp_writes,
+                })
                 .forget_lifetime();
             rec.pass = Some(pass);
         }
@@ -489,6 +515,86 @@ impl Gpu {
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
         self.check_fault()
+    }
+
+    /// GPU seconds spent in the compute passes that `work` records, from timestamps
+    /// written at the start and end of each pass (gaps between passes are not counted).
+    /// `Ok(None)` when the device lacks `TIMESTAMP_QUERY`, when `work` reads back data
+    /// (which splits passes outside the timing), or when it records more passes than one
+    /// query set holds; time it on the wall clock then. For benches: `work` runs to
+    /// completion (this waits for the GPU).
+    pub fn gpu_seconds(&self, work: impl FnOnce() -> Result<()>) -> Result<Option<f64>> {
+        if !self.has(wgpu::Features::TIMESTAMP_QUERY) {
+            work()?;
+            self.sync()?;
+            return Ok(None);
+        }
+        self.flush()?;
+        let query_set = self.0.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("gpu_seconds"),
+            ty: wgpu::QueryType::Timestamp,
+            count: 2 * TIMED_PASSES,
+        });
+        lock(&self.0.recording).timing = Some(PassTiming {
+            query_set,
+            passes: 0,
+            capacity: TIMED_PASSES,
+        });
+        let result = work();
+        let flushed = self.flush();
+        let timing = lock(&self.0.recording)
+            .timing
+            .take()
+            .expect("set above; only this call clears it");
+        result?;
+        flushed?;
+        let passes = timing.passes;
+        if passes == 0 || passes > timing.capacity {
+            self.sync()?;
+            return Ok(None);
+        }
+        let bytes = 16 * passes as u64;
+        let resolve = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("gpu_seconds resolve"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("gpu_seconds staging"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.0.device.create_command_encoder(&Default::default());
+        encoder.resolve_query_set(&timing.query_set, 0..2 * passes, &resolve, 0);
+        encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
+        self.0.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
+        self.check_fault()?;
+        rx.recv()
+            .map_err(|_| Error::gpu("timestamp readback callback never ran"))?
+            .map_err(|e| Error::gpu(format!("mapping the timestamp buffer: {e}")))?;
+        let ticks: u64 = {
+            let view = staging
+                .get_mapped_range(..)
+                .map_err(|e| Error::gpu(format!("reading the timestamp buffer: {e}")))?;
+            let stamps: &[u64] = bytemuck::cast_slice(&view);
+            stamps
+                .chunks_exact(2)
+                .map(|p| p[1].saturating_sub(p[0]))
+                .sum()
+        };
+        staging.unmap();
+        let seconds = ticks as f64 * self.0.queue.get_timestamp_period() as f64 * 1e-9;
+        Ok((seconds > 0.0).then_some(seconds))
     }
 
     /// Copy the first `bytes` bytes of `storage` back to the CPU (flushes and waits).

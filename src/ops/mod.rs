@@ -1,13 +1,19 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
+pub mod conv3d;
 pub mod elementwise;
+pub mod matmul;
 pub mod reduce;
 pub mod reference;
 pub mod shape;
+pub mod upsample;
 
+pub use conv3d::conv3d;
 pub use elementwise::{add, div, mul, sub};
+pub use matmul::{linear, matmul};
 pub use reduce::{mean, mean_all, sum, sum_all};
 pub use shape::{concat, expand, narrow, permute, reshape};
+pub use upsample::upsample_nearest2;
 
 use crate::{Error, Result};
 

@@ -1,0 +1,394 @@
+//! Compute-bound kernel throughput through the engine: `cargo bench --bench kernels`.
+//!
+//! Line 1 names the adapter and the timing method, line 2 the FMA ceiling measured in the
+//! same run, then one line per case: `<op> <shape>: X GFLOP/s (P% of ceiling) | Y GFLOP per
+//! CPU-s`. Times are GPU timestamps around the compute passes where the adapter has
+//! TIMESTAMP_QUERY (else wall clock around a sync), median of several repetitions after a
+//! warm-up. GFLOP per CPU-second divides by this process's CPU time (user + system, all
+//! threads: on a CPU adapter such as lavapipe the "GPU" is this process's threads), so it
+//! stays interpretable when other processes load the machine.
+//!
+//! Options: QEMESH_BENCH_REPS (repetitions, default 3), QEMESH_BENCH_PAPER_BATCH (batch of
+//! the paper-config conv cases; default 1 on CPU adapters to keep the run under ~3
+//! minutes, 4 elsewhere, lowered to fit the storage-binding cap).
+use std::time::Instant;
+
+use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
+use qemesh::ops::conv3d::{self, Conv3dShape};
+use qemesh::ops::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
+use qemesh::tensor::{no_grad, Tensor};
+use qemesh::testing::random_vec;
+use qemesh::Result;
+
+static FMA: Kernel = Kernel {
+    family: "fma_ceiling",
+    source: include_str!("../shaders/fma_ceiling.wgsl"),
+};
+
+/// One measured case: seconds per run (median) and CPU seconds per run (mean).
+struct Measured {
+    seconds: f64,
+    cpu_seconds: Option<f64>,
+}
+
+struct Bench {
+    gpu: Gpu,
+    reps: usize,
+    ceiling: f64,
+}
+
+/// utime + stime of this process from /proc/self/stat (Linux; clock ticks of 1/100 s).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+impl Bench {
+    /// `warm` compiles the pipelines (same override constants as `run`, smaller data);
+    /// then `reps` timed runs of `run`.
+    fn measure(
+        &self,
+        warm: impl FnOnce() -> Result<()>,
+        mut run: impl FnMut() -> Result<()>,
+    ) -> Result<Measured> {
+        warm()?;
+        self.gpu.sync()?;
+        let mut times = Vec::with_capacity(self.reps);
+        let cpu_start = process_cpu_seconds();
+        for _ in 0..self.reps {
+            let wall = Instant::now();
+            let gpu_time = self.gpu.gpu_seconds(&mut run)?;
+            self.gpu.sync()?;
+            times.push(gpu_time.unwrap_or_else(|| wall.elapsed().as_secs_f64()));
+        }
+        let cpu = cpu_start
+            .zip(process_cpu_seconds())
+            .map(|(a, b)| (b - a) / self.reps as f64)
+            .filter(|&c| c > 0.0);
+        times.sort_by(f64::total_cmp);
+        Ok(Measured {
+            seconds: times[times.len() / 2],
+            cpu_seconds: cpu,
+        })
+    }
+
+    fn report(&self, what: &str, flops: f64, m: &Measured) {
+        let gflops = flops / m.seconds * 1e-9;
+        let cpu = m
+            .cpu_seconds
+            .map_or("n/a".to_string(), |c| format!("{:.1}", flops / c * 1e-9));
+        println!(
+            "{what}: {gflops:.1} GFLOP/s ({:.0}% of ceiling) | {cpu} GFLOP per CPU-s",
+            100.0 * gflops / self.ceiling
+        );
+    }
+
+    fn fma(&self, entry: &'static str, flops_per_iteration: f64) -> Result<(f64, Measured)> {
+        #[repr(C)]
+        #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+        struct FmaParams {
+            iterations: u32,
+            invocations: u32,
+            pad: [u32; 2],
+        }
+        let invocations = 65536usize;
+        let iterations = 4096u32;
+        let sink = Tensor::empty(&self.gpu, &[invocations])?;
+        let launch = |iterations: u32| {
+            let p = FmaParams {
+                iterations,
+                invocations: invocations as u32,
+                pad: [0; 2],
+            };
+            self.gpu.launch(&Launch {
+                kernel: &FMA,
+                entry,
+                constants: &[("WG", 64.0)],
+                params: bytemuck::bytes_of(&p),
+                args: &[Arg::write(sink.storage())],
+                workgroups: workgroups_for(invocations, 64),
+            })
+        };
+        let m = self.measure(|| launch(16), || launch(iterations))?;
+        let flops = flops_per_iteration * iterations as f64 * invocations as f64;
+        Ok((flops, m))
+    }
+
+    fn random(&self, seed: u64, shape: &[usize]) -> Result<Tensor> {
+        let n = shape.iter().product();
+        Tensor::from_slice(&self.gpu, shape, &random_vec(seed, n, -1.0, 1.0))
+    }
+
+    /// Forward, backward-input and backward-weight of one conv shape on the conv kernels.
+    fn conv(&self, s: Conv3dShape, label: &str) -> Result<()> {
+        let o = s.out_dims();
+        let x = self.random(
+            1,
+            &[s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]],
+        )?;
+        let k = s.kernel;
+        let w = self.random(2, &[s.c_out, s.c_in, k, k, k])?;
+        let b = self.random(3, &[s.c_out])?;
+        let gy = self.random(4, &[s.batch, s.c_out, o[0], o[1], o[2]])?;
+        // Warm-up shape: the same pipelines (constants), little data.
+        let small = Conv3dShape {
+            batch: 1,
+            in_dims: [8, 8, 8],
+            ..s
+        };
+        let so = small.out_dims();
+        let xs = self.random(5, &[1, s.c_in, 8, 8, 8])?;
+        let gys = self.random(6, &[1, s.c_out, so[0], so[1], so[2]])?;
+        let flops = 2.0 * s.macs() as f64;
+        let m = self.measure(
+            || conv3d::forward_raw(&xs, &w, Some(&b), &small).map(drop),
+            || conv3d::forward_raw(&x, &w, Some(&b), &s).map(drop),
+        )?;
+        self.report(&format!("conv3d forward {label}"), flops, &m);
+        let m = self.measure(
+            || conv3d::backward_input_raw(&gys, &w, &small).map(drop),
+            || conv3d::backward_input_raw(&gy, &w, &s).map(drop),
+        )?;
+        self.report(&format!("conv3d backward-input {label}"), flops, &m);
+        let m = self.measure(
+            || conv3d::backward_weight_raw(&xs, &gys, &small).map(drop),
+            || conv3d::backward_weight_raw(&x, &gy, &s).map(drop),
+        )?;
+        self.report(&format!("conv3d backward-weight {label}"), flops, &m);
+        Ok(())
+    }
+
+    /// The 1x1x1 conv forward on the matmul kernel (the alternative `conv3d` may route to).
+    fn pointwise_on_matmul(&self, s: Conv3dShape, label: &str) -> Result<()> {
+        let variant = MatmulVariant::for_gpu(&self.gpu);
+        let x = self.random(
+            1,
+            &[s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]],
+        )?;
+        let w = self.random(2, &[s.c_out, s.c_in, 1, 1, 1])?;
+        let b = self.random(3, &[s.c_out])?;
+        let m = self.measure(
+            || conv3d::pointwise_forward_raw(&x, &w, Some(&b), &s, variant).map(drop),
+            || conv3d::pointwise_forward_raw(&x, &w, Some(&b), &s, variant).map(drop),
+        )?;
+        self.report(
+            &format!("conv3d forward {label} on matmul"),
+            2.0 * s.macs() as f64,
+            &m,
+        );
+        Ok(())
+    }
+
+    fn matmul(&self, label: &str, g: Gemm, with_bias: bool) -> Result<()> {
+        let a_len = g.m * g.k * if g.a_broadcast { 1 } else { g.batch };
+        let b_len = g.k * g.n * if g.b_broadcast { 1 } else { g.batch };
+        let a = self.random(7, &[a_len])?;
+        let b = self.random(8, &[b_len])?;
+        let bias = self.random(9, &[g.n])?;
+        let bias = with_bias.then_some((&bias, BiasAxis::Columns));
+        let out = [g.batch, g.m, g.n];
+        let run = || gemm(&a, &b, bias, &g, &out).map(drop);
+        let m = self.measure(run, run)?;
+        self.report(
+            &format!("matmul {label} [{:?}]", g.variant),
+            g.flops() as f64,
+            &m,
+        );
+        Ok(())
+    }
+}
+
+fn env_usize(name: &str) -> Option<usize> {
+    std::env::var(name).ok().and_then(|v| v.parse().ok())
+}
+
+/// `s` with the batch lowered until its largest buffer fits the binding cap.
+fn fit_batch(gpu: &Gpu, mut s: Conv3dShape) -> Conv3dShape {
+    let largest = |s: &Conv3dShape| {
+        let voxels_out: usize = s.out_dims().iter().product();
+        let channels_last = s.batch * voxels_out * s.c_out.next_multiple_of(16);
+        (s.input_len().max(s.output_len()).max(channels_last) * 4) as u64
+    };
+    while s.batch > 1 && largest(&s) > gpu.max_tensor_bytes() {
+        s.batch -= 1;
+    }
+    s
+}
+
+fn conv_shape(batch: usize, c_in: usize, c_out: usize, n: usize, stride: usize) -> Conv3dShape {
+    Conv3dShape {
+        batch,
+        c_in,
+        c_out,
+        in_dims: [n; 3],
+        kernel: 3,
+        stride,
+        pad: 1,
+    }
+}
+
+fn label(s: &Conv3dShape, note: &str) -> String {
+    let stride = if s.stride == 1 {
+        String::new()
+    } else {
+        format!(" s{}", s.stride)
+    };
+    format!(
+        "{}->{} {}^3 k{}{stride} b{}{note}",
+        s.c_in, s.c_out, s.in_dims[0], s.kernel, s.batch
+    )
+}
+
+fn main() -> Result<()> {
+    let gpu = Gpu::new()?;
+    let info = gpu.info().clone();
+    let timestamps = gpu.has(wgpu::Features::TIMESTAMP_QUERY);
+    let reps = env_usize("QEMESH_BENCH_REPS").unwrap_or(3).max(1);
+    println!(
+        "adapter: {} | driver: {} {} | type: {:?} | backend: {:?} | timing: {}, median of {reps} after warm-up",
+        info.name,
+        info.driver,
+        info.driver_info,
+        info.device_type,
+        info.backend,
+        if timestamps {
+            "GPU timestamps around each compute pass"
+        } else {
+            "wall clock around submit + wait"
+        }
+    );
+    let _no_graph = no_grad();
+    let mut bench = Bench {
+        gpu: gpu.clone(),
+        reps,
+        ceiling: 1.0,
+    };
+    // 8 independent chains per invocation either way; vec4 chains give the compiler 4-wide
+    // SIMD inside an invocation, scalar chains only across invocations.
+    let (vf, vm) = bench.fma("fma_ceiling", 64.0)?;
+    let (sf, sm) = bench.fma("fma_ceiling_scalar", 16.0)?;
+    let (vec4, scalar) = (vf / vm.seconds * 1e-9, sf / sm.seconds * 1e-9);
+    bench.ceiling = vec4.max(scalar);
+    let per_cpu = |f: f64, m: &Measured| {
+        m.cpu_seconds
+            .map_or("n/a".to_string(), |c| format!("{:.1}", f / c * 1e-9))
+    };
+    println!(
+        "FMA ceiling: {:.1} GFLOP/s (the larger of: vec4 chains {vec4:.1} | {} GFLOP per CPU-s; scalar chains {scalar:.1} | {} GFLOP per CPU-s)",
+        bench.ceiling,
+        per_cpu(vf, &vm),
+        per_cpu(sf, &sm)
+    );
+
+    let cpu_adapter = info.device_type == wgpu::DeviceType::Cpu;
+    let paper_batch = env_usize("QEMESH_BENCH_PAPER_BATCH")
+        .unwrap_or(if cpu_adapter { 1 } else { 4 })
+        .max(1);
+    let mut cases: Vec<(Conv3dShape, &str)> = vec![
+        // the representative case
+        (conv_shape(4, 32, 32, 32, 1), ""),
+        // tiny config (model.md): Down(8->16), ResBlock(16) at 16^3, ResBlock(32) at 8^3,
+        // the conv of Up(32->16) at 16^3
+        (conv_shape(8, 8, 16, 32, 2), " (tiny Down)"),
+        (conv_shape(8, 16, 16, 16, 1), " (tiny ResBlock)"),
+        (conv_shape(8, 32, 32, 8, 1), " (tiny ResBlock)"),
+        (conv_shape(8, 32, 16, 16, 1), " (tiny up-conv)"),
+    ];
+    for (c, n) in [(32, 64), (64, 32), (128, 16)] {
+        cases.push((conv_shape(paper_batch, c, c, n, 1), " (paper ResBlock)"));
+    }
+    for (s, note) in cases {
+        let fitted = fit_batch(&gpu, s);
+        let note = if fitted.batch != s.batch {
+            format!("{note} (b{} exceeds the binding cap)", s.batch)
+        } else {
+            note.to_string()
+        };
+        bench.conv(fitted, &label(&fitted, &note))?;
+    }
+    // The 1x1x1 conv (the heads' Conv1, tiny: 16->32 over 32^3) on both kernels.
+    let head = Conv3dShape {
+        batch: 8,
+        c_in: 16,
+        c_out: 32,
+        in_dims: [32; 3],
+        kernel: 1,
+        stride: 1,
+        pad: 0,
+    };
+    bench.conv(head, &label(&head, " (head Conv1) on conv"))?;
+    bench.pointwise_on_matmul(head, &label(&head, " (head Conv1)"))?;
+
+    let variant = MatmulVariant::for_gpu(&gpu);
+    let linear = |rows, inf, outf| Gemm {
+        batch: 1,
+        m: rows,
+        n: outf,
+        k: inf,
+        trans_a: false,
+        trans_b: true,
+        a_broadcast: false,
+        b_broadcast: false,
+        variant,
+    };
+    bench.matmul(
+        "Linear 59->128 x16384 rows (D_occ)",
+        linear(16384, 59, 128),
+        true,
+    )?;
+    bench.matmul(
+        "Linear 128->128 x16384 rows (D_occ)",
+        linear(16384, 128, 128),
+        true,
+    )?;
+    let other = match variant {
+        MatmulVariant::Register => MatmulVariant::Tiled,
+        MatmulVariant::Tiled => MatmulVariant::Register,
+    };
+    bench.matmul(
+        "Linear 128->128 x16384 rows (D_occ)",
+        Gemm {
+            variant: other,
+            ..linear(16384, 128, 128)
+        },
+        true,
+    )?;
+    let heads = 4;
+    // scores Q K^T: [512, 64] x [512, 64]^T per head
+    bench.matmul(
+        "attention QK^T 512x512x64 b4",
+        Gemm {
+            batch: heads,
+            m: 512,
+            n: 512,
+            k: 64,
+            trans_a: false,
+            trans_b: true,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant,
+        },
+        false,
+    )?;
+    // P V: [512, 512] x [512, 64] per head
+    bench.matmul(
+        "attention PV 512x64x512 b4",
+        Gemm {
+            batch: heads,
+            m: 512,
+            n: 64,
+            k: 512,
+            trans_a: false,
+            trans_b: false,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant,
+        },
+        false,
+    )?;
+    Ok(())
+}

@@ -1,0 +1,472 @@
+//! 3D convolution (shaders/conv3d.wgsl): `conv3d` on [batch, channels, x, y, z] with a
+//! PyTorch-layout weight [c_out, c_in, k, k, k], zero padding, stride 1 or 2, kernel 1-4,
+//! differentiable in the input, the weight and the bias.
+//!
+//! Each pass is a weight (or gradient) repack followed by a register-blocked kernel; the
+//! pipelines are specialised by (kernel, stride, padding) through override constants, so
+//! the tap loops unroll. The weight gradient is split-K over output rows (no atomics)
+//! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
+//! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]).
+use bytemuck::{Pod, Zeroable};
+
+use super::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
+pub use super::reference::Conv3dShape;
+use crate::gpu::{workgroups_for, Arg, Kernel, Launch, Workgroups};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "conv3d",
+    source: include_str!("../../shaders/conv3d.wgsl"),
+};
+
+/// Invocations per workgroup of the 1-D entry points (also the bias reduction's width,
+/// which must be a power of two <= 256).
+const WG: usize = 64;
+/// Channel block of forward / backward-input (CO_TILE in the WGSL).
+const CO_TILE: usize = 8;
+/// z positions per invocation of forward / backward-input (Z_TILE).
+const Z_TILE: usize = 8;
+/// Output-channel block of backward-weight (BWW_CO).
+const BWW_CO: usize = 16;
+/// Private z-window capacity (WIN_MAX).
+const WIN_MAX: usize = 20;
+/// Invocations the split-K weight gradient aims for (enough to fill the device).
+const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
+
+/// Route k=1, stride 1, pad 0 convs to the matmul kernel. Measured on llvmpipe (Mesa
+/// 25.0.7), see benches/kernels.rs "conv3d k1" lines.
+pub const POINTWISE_VIA_MATMUL: bool = true;
+
+/// Mirrors `Conv3dParams` in the WGSL (16 u32).
+#[repr(C)]
+#[derive(Clone, Copy, Default, Pod, Zeroable)]
+struct Conv3dParams {
+    batch: u32,
+    c_in: u32,
+    c_out: u32,
+    c_out_padded: u32,
+    in_x: u32,
+    in_y: u32,
+    in_z: u32,
+    c_in_padded: u32,
+    out_x: u32,
+    out_y: u32,
+    out_z: u32,
+    rows_per_split: u32,
+    splits: u32,
+    count: u32,
+    pad: [u32; 2],
+}
+
+impl Conv3dParams {
+    fn new(s: &Conv3dShape) -> Self {
+        let o = s.out_dims();
+        // Every tensor is under the 128 MiB-class binding cap, so its dims fit in u32.
+        Conv3dParams {
+            batch: s.batch as u32,
+            c_in: s.c_in as u32,
+            c_out: s.c_out as u32,
+            c_out_padded: s.c_out.next_multiple_of(CO_TILE) as u32,
+            in_x: s.in_dims[0] as u32,
+            in_y: s.in_dims[1] as u32,
+            in_z: s.in_dims[2] as u32,
+            c_in_padded: s.c_in.next_multiple_of(CO_TILE) as u32,
+            out_x: o[0] as u32,
+            out_y: o[1] as u32,
+            out_z: o[2] as u32,
+            ..Default::default()
+        }
+    }
+}
+
+/// Why the kernels cannot run `kernel` / `stride` / `pad`, or None when they can: kernel
+/// 1-4, stride 1-2, and padding small enough that the private z windows fit.
+pub fn unsupported(kernel: usize, stride: usize, pad: usize) -> Option<String> {
+    let ok_ks = (1..=4).contains(&kernel) && (1..=2).contains(&stride);
+    if ok_ks && pad < kernel + 4 {
+        let forward = (Z_TILE - 1) * stride + kernel;
+        let lo = (pad + stride * kernel + 1 - kernel) as isize / stride as isize - kernel as isize;
+        let hi = ((Z_TILE - 1 + pad) / stride) as isize;
+        let backward = (hi - lo + 1) as usize;
+        if forward <= WIN_MAX && backward <= WIN_MAX {
+            return None;
+        }
+    }
+    Some(format!(
+        "conv3d kernel {kernel} stride {stride} padding {pad} is outside the supported set \
+         (kernel 1-4, stride 1-2, small padding)"
+    ))
+}
+
+/// The shape of `conv3d(x, w, stride, padding)`, validated.
+pub fn conv3d_shape(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Conv3dShape> {
+    let (xs, ws) = (x.shape(), w.shape());
+    if xs.len() != 5 || ws.len() != 5 {
+        return Err(Error::shape(format!(
+            "conv3d needs x [batch, c_in, x, y, z] and w [c_out, c_in, k, k, k], got {xs:?} and {ws:?}"
+        )));
+    }
+    if ws[1] != xs[1] || ws[2] != ws[3] || ws[3] != ws[4] {
+        return Err(Error::shape(format!(
+            "conv3d: weight {ws:?} does not fit input {xs:?} (needs [c_out, {}, k, k, k])",
+            xs[1]
+        )));
+    }
+    if let Some(problem) = unsupported(ws[2], stride, padding) {
+        return Err(Error::shape(problem));
+    }
+    let shape = Conv3dShape {
+        batch: xs[0],
+        c_in: xs[1],
+        c_out: ws[0],
+        in_dims: [xs[2], xs[3], xs[4]],
+        kernel: ws[2],
+        stride,
+        pad: padding,
+    };
+    if let Some(problem) = shape.problem() {
+        return Err(Error::shape(problem));
+    }
+    Ok(shape)
+}
+
+fn constants(s: &Conv3dShape) -> Vec<(&'static str, f64)> {
+    vec![
+        ("KSIZE", s.kernel as f64),
+        ("STRIDE", s.stride as f64),
+        ("PAD", s.pad as f64),
+        ("WG", WG as f64),
+    ]
+}
+
+fn out_shape(s: &Conv3dShape) -> Vec<usize> {
+    let o = s.out_dims();
+    vec![s.batch, s.c_out, o[0], o[1], o[2]]
+}
+
+fn is_pointwise(s: &Conv3dShape) -> bool {
+    s.kernel == 1 && s.stride == 1 && s.pad == 0
+}
+
+fn launch(
+    x: &Tensor,
+    entry: &'static str,
+    constants: &[(&'static str, f64)],
+    params: &Conv3dParams,
+    args: &[Arg<'_>],
+    workgroups: Workgroups,
+) -> Result<()> {
+    x.gpu().launch(&Launch {
+        kernel: &KERNEL,
+        entry,
+        constants,
+        params: bytemuck::bytes_of(params),
+        args,
+        workgroups,
+    })
+}
+
+/// Forward on the conv kernels: y = conv3d(x, w) (+ bias). No graph.
+pub fn forward_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    s: &Conv3dShape,
+) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let c = constants(s);
+    let mut with_bias = c.clone();
+    with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
+    let p = Conv3dParams::new(s);
+    let taps = s.kernel.pow(3);
+    let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
+    launch(
+        x,
+        "conv3d_repack_weight_forward",
+        &c,
+        &p,
+        &[Arg::read(w.storage()), Arg::write(packed.storage())],
+        workgroups_for(packed.numel(), WG),
+    )?;
+    let y = Tensor::empty(gpu, &out_shape(s))?;
+    let o = s.out_dims();
+    // one invocation per (b, 8-channel block, ox, oy, block of Z_TILE z)
+    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
+    launch(
+        x,
+        "conv3d_forward",
+        &with_bias,
+        &p,
+        &[
+            Arg::read(x.storage()),
+            Arg::read(packed.storage()),
+            Arg::read(bias.map_or(w.storage(), |b| b.storage())),
+            Arg::write(y.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
+    Ok(y)
+}
+
+/// Input gradient on the conv kernels (the gather form of the transposed conv).
+pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let gpu = gy.gpu();
+    let c = constants(s);
+    let p = Conv3dParams::new(s);
+    let taps = s.kernel.pow(3);
+    let packed = Tensor::empty(gpu, &[s.c_out * taps * p.c_in_padded as usize])?;
+    launch(
+        gy,
+        "conv3d_repack_weight_backward_input",
+        &c,
+        &p,
+        &[Arg::read(w.storage()), Arg::write(packed.storage())],
+        workgroups_for(packed.numel(), WG),
+    )?;
+    let i = s.in_dims;
+    let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
+    // one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z)
+    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
+    launch(
+        gy,
+        "conv3d_backward_input",
+        &c,
+        &p,
+        &[
+            Arg::read(gy.storage()),
+            Arg::read(packed.storage()),
+            Arg::write(gx.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
+    Ok(gx)
+}
+
+/// (splits, output rows per split) of the split-K weight gradient: about
+/// [`WEIGHT_GRAD_INVOCATIONS`] invocations, at most one split per output row (b, x, y).
+pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
+    let o = s.out_dims();
+    let rows = s.batch * o[0] * o[1];
+    let per_split = s.c_out.next_multiple_of(BWW_CO) / BWW_CO * s.c_in * s.kernel * s.kernel;
+    let wanted = WEIGHT_GRAD_INVOCATIONS
+        .div_ceil(per_split)
+        .clamp(1, rows.max(1));
+    let rows_per_split = rows.div_ceil(wanted).max(1);
+    (rows.div_ceil(rows_per_split), rows_per_split)
+}
+
+/// Weight gradient [c_out, c_in, k, k, k] on the conv kernels: gy to channels-last, the
+/// split-K GEMM, the reduce over splits.
+pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let c = constants(s);
+    let mut p = Conv3dParams::new(s);
+    let (splits, rows_per_split) = weight_grad_splits(s);
+    p.splits = splits as u32;
+    p.rows_per_split = rows_per_split as u32;
+    p.count = s.weight_len() as u32;
+    p.c_out_padded = s.c_out.next_multiple_of(BWW_CO) as u32;
+    let cop = p.c_out_padded as usize;
+    let o = s.out_dims();
+    let packed = Tensor::empty(gpu, &[s.batch * o.iter().product::<usize>() * cop])?;
+    launch(
+        x,
+        "conv3d_pack_channels_last",
+        &c,
+        &p,
+        &[Arg::read(gy.storage()), Arg::write(packed.storage())],
+        workgroups_for(packed.numel(), WG),
+    )?;
+    let taps = s.kernel.pow(3);
+    let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
+    // one invocation per (split, 16-channel block, ci, kd, kh)
+    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel * s.kernel;
+    launch(
+        x,
+        "conv3d_backward_weight",
+        &c,
+        &p,
+        &[
+            Arg::read(x.storage()),
+            Arg::read(packed.storage()),
+            Arg::write(partial.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
+    let k = s.kernel;
+    let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
+    launch(
+        x,
+        "conv3d_backward_weight_reduce",
+        &c,
+        &p,
+        &[Arg::read(partial.storage()), Arg::write(gw.storage())],
+        workgroups_for(gw.numel(), WG),
+    )?;
+    Ok(gw)
+}
+
+/// Bias gradient [c_out]: gy summed over batch and voxels, one workgroup per channel.
+pub fn backward_bias_raw(gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let groups = u32::try_from(s.c_out)
+        .ok()
+        .filter(|&n| n <= gy.gpu().limits().max_compute_workgroups_per_dimension)
+        .ok_or_else(|| Error::shape(format!("conv3d bias gradient: {} channels", s.c_out)))?;
+    let gb = Tensor::empty(gy.gpu(), &[s.c_out])?;
+    launch(
+        gy,
+        "conv3d_backward_bias",
+        &constants(s),
+        &Conv3dParams::new(s),
+        &[Arg::read(gy.storage()), Arg::write(gb.storage())],
+        Workgroups::Grid([groups, 1, 1]),
+    )?;
+    Ok(gb)
+}
+
+/// The 1x1x1 conv as GEMMs on `matmul.wgsl`: y[b] = W x[b] with x[b] a [c_in, voxels]
+/// matrix and W [c_out, c_in] shared by the batch.
+fn pointwise_gemm(s: &Conv3dShape, variant: MatmulVariant) -> Gemm {
+    Gemm {
+        batch: s.batch,
+        m: s.c_out,
+        n: s.in_dims.iter().product(),
+        k: s.c_in,
+        trans_a: false,
+        trans_b: false,
+        a_broadcast: true,
+        b_broadcast: false,
+        variant,
+    }
+}
+
+/// Forward of the 1x1x1 stride-1 unpadded conv on the matmul kernel. No graph.
+pub fn pointwise_forward_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    s: &Conv3dShape,
+    variant: MatmulVariant,
+) -> Result<Tensor> {
+    if !is_pointwise(s) {
+        return Err(Error::shape(format!(
+            "conv3d on the matmul kernel needs kernel 1, stride 1, padding 0: {s:?}"
+        )));
+    }
+    let g = pointwise_gemm(s, variant);
+    gemm(w, x, bias.map(|b| (b, BiasAxis::Rows)), &g, &out_shape(s))
+}
+
+/// Input gradient of the pointwise conv: gx[b] = W^T gy[b].
+fn pointwise_backward_input(
+    gy: &Tensor,
+    w: &Tensor,
+    s: &Conv3dShape,
+    variant: MatmulVariant,
+) -> Result<Tensor> {
+    let g = Gemm {
+        m: s.c_in,
+        k: s.c_out,
+        trans_a: true,
+        ..pointwise_gemm(s, variant)
+    };
+    let i = s.in_dims;
+    gemm(w, gy, None, &g, &[s.batch, s.c_in, i[0], i[1], i[2]])
+}
+
+/// Weight gradient of the pointwise conv: sum over b of gy[b] x[b]^T.
+fn pointwise_backward_weight(
+    x: &Tensor,
+    gy: &Tensor,
+    s: &Conv3dShape,
+    variant: MatmulVariant,
+) -> Result<Tensor> {
+    let voxels: usize = s.in_dims.iter().product();
+    let g = Gemm {
+        batch: s.batch,
+        m: s.c_out,
+        n: s.c_in,
+        k: voxels,
+        trans_a: false,
+        trans_b: true,
+        a_broadcast: false,
+        b_broadcast: false,
+        variant,
+    };
+    let per_batch = gemm(gy, x, None, &g, &[s.batch, s.c_out * s.c_in])?;
+    let summed = if s.batch == 1 {
+        per_batch
+    } else {
+        super::sum(&per_batch, &[0], false)?
+    };
+    super::reshape(&summed, &[s.c_out, s.c_in, 1, 1, 1])
+}
+
+/// `conv3d(x [B, c_in, X, Y, Z], w [c_out, c_in, k, k, k], bias [c_out])` with zero
+/// `padding` on every side and `stride` (1 or 2) on every axis; kernel 1-4. Output
+/// [B, c_out, (X + 2 padding - k) / stride + 1, ..]. Differentiable in x, w and bias.
+pub fn conv3d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let s = conv3d_shape(x, w, stride, padding)?;
+    if let Some(b) = bias {
+        if b.shape() != [s.c_out] {
+            return Err(Error::shape(format!(
+                "conv3d: bias of shape {:?}, expected [{}]",
+                b.shape(),
+                s.c_out
+            )));
+        }
+    }
+    let via_matmul = POINTWISE_VIA_MATMUL && is_pointwise(&s);
+    let variant = MatmulVariant::for_gpu(x.gpu());
+    let y = if via_matmul {
+        pointwise_forward_raw(x, w, bias, &s, variant)?
+    } else {
+        forward_raw(x, w, bias, &s)?
+    };
+    let mut inputs = vec![x, w];
+    inputs.extend(bias);
+    Ok(Tensor::from_op(
+        y,
+        "conv3d",
+        &inputs,
+        move |inputs, _, gy| {
+            let (x, w) = (&inputs[0], &inputs[1]);
+            let gx = x
+                .requires_grad()
+                .then(|| {
+                    if via_matmul {
+                        pointwise_backward_input(gy, w, &s, variant)
+                    } else {
+                        backward_input_raw(gy, w, &s)
+                    }
+                })
+                .transpose()?;
+            let gw = w
+                .requires_grad()
+                .then(|| {
+                    if via_matmul {
+                        pointwise_backward_weight(x, gy, &s, variant)
+                    } else {
+                        backward_weight_raw(x, gy, &s)
+                    }
+                })
+                .transpose()?;
+            let mut grads = vec![gx, gw];
+            if let Some(b) = inputs.get(2) {
+                grads.push(
+                    b.requires_grad()
+                        .then(|| backward_bias_raw(gy, &s))
+                        .transpose()?,
+                );
+            }
+            Ok(grads)
+        },
+    ))
+}

@@ -1,0 +1,423 @@
+//! Matrix products (shaders/matmul.wgsl): batched `matmul` with a broadcast batch, the
+//! PyTorch-layout `linear`, and the raw [`gemm`] launcher the 1x1x1 conv path shares.
+//! Every backward is again a GEMM, using the kernel's TRANS_A / TRANS_B variants instead
+//! of explicit transposes.
+use bytemuck::{Pod, Zeroable};
+
+use super::elementwise::broadcast_shapes;
+use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch, Workgroups};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "matmul",
+    source: include_str!("../../shaders/matmul.wgsl"),
+};
+
+const WG: usize = 64;
+/// Output block of one `matmul` invocation (RM x RN in the WGSL).
+const BLOCK: usize = 8;
+/// Output tile of one `matmul_tiled` workgroup.
+const TILE: usize = 64;
+
+/// Mirrors `MatmulParams` in the WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch: u32,
+    a_batch_stride: u32,
+    b_batch_stride: u32,
+    c_batch_stride: u32,
+    pad: u32,
+}
+
+/// Which of the two entry points runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatmulVariant {
+    /// `matmul`: an 8x8 register block per invocation, no workgroup memory. The fast one
+    /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower.
+    Register,
+    /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
+    Tiled,
+}
+
+impl MatmulVariant {
+    /// The variant for this adapter type.
+    pub fn for_gpu(gpu: &Gpu) -> MatmulVariant {
+        match gpu.info().device_type {
+            wgpu::DeviceType::Cpu => MatmulVariant::Register,
+            _ => MatmulVariant::Tiled,
+        }
+    }
+}
+
+/// Where the bias of a [`gemm`] goes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BiasAxis {
+    /// `bias[n]` added to every row (Linear).
+    Columns,
+    /// `bias[m]` added to every column (the 1x1x1 conv `W X`).
+    Rows,
+}
+
+/// One batched product `C[b] = op(A[b]) op(B[b])` on contiguous operands; op(A) is m x k,
+/// op(B) k x n. `trans_a`: A is stored k x m; `trans_b`: B is stored n x k. A broadcast
+/// operand holds one matrix used for every batch entry.
+#[derive(Clone, Copy, Debug)]
+pub struct Gemm {
+    pub batch: usize,
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub trans_a: bool,
+    pub trans_b: bool,
+    pub a_broadcast: bool,
+    pub b_broadcast: bool,
+    pub variant: MatmulVariant,
+}
+
+impl Gemm {
+    /// FLOPs of the product (2 per multiply-add).
+    pub fn flops(&self) -> u64 {
+        2 * (self.batch * self.m * self.n) as u64 * self.k as u64
+    }
+}
+
+fn to_u32(v: usize, what: &str) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(format!("{what}: {v} does not fit in 32 bits")))
+}
+
+/// Launch one GEMM into a new tensor of `out_shape` (batch * m * n elements); `bias` with
+/// its axis. Checks the operands' element counts against the description.
+pub fn gemm(
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<(&Tensor, BiasAxis)>,
+    g: &Gemm,
+    out_shape: &[usize],
+) -> Result<Tensor> {
+    let a_len = g.m * g.k * if g.a_broadcast { 1 } else { g.batch };
+    let b_len = g.k * g.n * if g.b_broadcast { 1 } else { g.batch };
+    if a.numel() != a_len || b.numel() != b_len {
+        return Err(Error::shape(format!(
+            "matmul {g:?}: operands of {} and {} elements, expected {a_len} and {b_len}",
+            a.numel(),
+            b.numel()
+        )));
+    }
+    if out_shape.iter().product::<usize>() != g.batch * g.m * g.n {
+        return Err(Error::shape(format!(
+            "matmul {g:?}: output shape {out_shape:?} does not hold batch * m * n elements"
+        )));
+    }
+    if let Some((t, axis)) = bias {
+        let want = if axis == BiasAxis::Rows { g.m } else { g.n };
+        if t.numel() != want {
+            return Err(Error::shape(format!(
+                "matmul {g:?}: bias of shape {:?}, expected {want} elements ({axis:?})",
+                t.shape()
+            )));
+        }
+    }
+    let gpu = a.gpu();
+    let out = Tensor::empty(gpu, out_shape)?;
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    let what = "matmul";
+    let params = MatmulParams {
+        m: to_u32(g.m, what)?,
+        n: to_u32(g.n, what)?,
+        k: to_u32(g.k, what)?,
+        batch: to_u32(g.batch, what)?,
+        a_batch_stride: if g.a_broadcast {
+            0
+        } else {
+            to_u32(g.m * g.k, what)?
+        },
+        b_batch_stride: if g.b_broadcast {
+            0
+        } else {
+            to_u32(g.k * g.n, what)?
+        },
+        c_batch_stride: to_u32(g.m * g.n, what)?,
+        pad: 0,
+    };
+    let flag = |on: bool| if on { 1.0 } else { 0.0 };
+    let constants = [
+        ("TRANS_A", flag(g.trans_a)),
+        ("TRANS_B", flag(g.trans_b)),
+        ("HAS_BIAS", flag(bias.is_some())),
+        ("BIAS_ROWS", flag(matches!(bias, Some((_, BiasAxis::Rows))))),
+        ("WG", WG as f64),
+    ];
+    let (entry, workgroups) = match g.variant {
+        MatmulVariant::Register => (
+            "matmul",
+            workgroups_for(g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK), WG),
+        ),
+        MatmulVariant::Tiled => (
+            "matmul_tiled",
+            Workgroups::Grid([
+                to_u32(g.n.div_ceil(TILE), what)?,
+                to_u32(g.m.div_ceil(TILE), what)?,
+                to_u32(g.batch, what)?,
+            ]),
+        ),
+    };
+    // Unused bias binding: any read-only buffer (never read with HAS_BIAS off).
+    let bias_storage = bias.map_or(a.storage(), |(t, _)| t.storage());
+    gpu.launch(&Launch {
+        kernel: &KERNEL,
+        entry,
+        constants: &constants,
+        params: bytemuck::bytes_of(&params),
+        args: &[
+            Arg::read(a.storage()),
+            Arg::read(b.storage()),
+            Arg::read(bias_storage),
+            Arg::write(out.storage()),
+        ],
+        workgroups,
+    })?;
+    Ok(out)
+}
+
+/// `a @ b` over the last two axes (`[.., m, k] @ [.., k, n]`, both of rank 2 or more) with
+/// numpy broadcasting of the batch axes, differentiable; the adapter's variant.
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    matmul_with(a, b, MatmulVariant::for_gpu(a.gpu()))
+}
+
+/// [`matmul`] with an explicit kernel variant (tests and benches compare both).
+pub fn matmul_with(a: &Tensor, b: &Tensor, variant: MatmulVariant) -> Result<Tensor> {
+    let (ra, rb) = (a.rank(), b.rank());
+    if ra < 2 || rb < 2 {
+        return Err(Error::shape(format!(
+            "matmul needs operands of rank 2 or more, got {:?} and {:?}",
+            a.shape(),
+            b.shape()
+        )));
+    }
+    let (m, k) = (a.shape()[ra - 2], a.shape()[ra - 1]);
+    let (kb, n) = (b.shape()[rb - 2], b.shape()[rb - 1]);
+    if k != kb {
+        return Err(Error::shape(format!(
+            "matmul {:?} @ {:?}: inner dimensions {k} and {kb} differ",
+            a.shape(),
+            b.shape()
+        )));
+    }
+    let batch_shape = broadcast_shapes(&a.shape()[..ra - 2], &b.shape()[..rb - 2])
+        .map_err(|e| Error::shape(format!("matmul batch axes: {e}")))?;
+    let batch: usize = batch_shape.iter().product();
+    // The kernel takes a batch stride of 0 or one full matrix per batch entry; an operand
+    // broadcast along only some batch axes is expanded first (differentiably).
+    let fit = |t: &Tensor, rows: usize, cols: usize| -> Result<(Tensor, bool)> {
+        let own = &t.shape()[..t.rank() - 2];
+        let own_batch: usize = own.iter().product();
+        if own_batch == 1 && batch != 1 {
+            return Ok((t.clone(), true));
+        }
+        if own_batch == batch {
+            return Ok((t.clone(), false));
+        }
+        let mut full = batch_shape.clone();
+        full.extend([rows, cols]);
+        let lead = full.len() - t.rank();
+        let mut padded = vec![1; lead];
+        padded.extend_from_slice(t.shape());
+        let aligned = super::reshape(t, &padded)?;
+        Ok((super::expand(&aligned, &full)?, false))
+    };
+    let (a, a_broadcast) = fit(a, m, k)?;
+    let (b, b_broadcast) = fit(b, k, n)?;
+    let g = Gemm {
+        batch,
+        m,
+        n,
+        k,
+        trans_a: false,
+        trans_b: false,
+        a_broadcast,
+        b_broadcast,
+        variant,
+    };
+    let mut out_shape = batch_shape;
+    out_shape.extend([m, n]);
+    let out = gemm(&a, &b, None, &g, &out_shape)?;
+    Ok(Tensor::from_op(
+        out,
+        "matmul",
+        &[&a, &b],
+        move |inputs, _output, grad| {
+            let (a, b) = (&inputs[0], &inputs[1]);
+            // At most one operand is broadcast: both broadcast means a batch of one.
+            let ga = if !a.requires_grad() {
+                None
+            } else {
+                // dA[b] = G[b] B[b]^T, summed over the batch when A was broadcast.
+                let t = Gemm {
+                    m,
+                    n: k,
+                    k: n,
+                    trans_a: false,
+                    trans_b: true,
+                    a_broadcast: false,
+                    ..g
+                };
+                let per_batch = gemm(grad, b, None, &t, &[batch, m * k])?;
+                let ga = if a_broadcast {
+                    super::sum(&per_batch, &[0], false)?
+                } else {
+                    per_batch
+                };
+                Some(super::reshape(&ga, a.shape())?)
+            };
+            let gb = if !b.requires_grad() {
+                None
+            } else if b_broadcast {
+                // dB = sum_b A[b]^T G[b] = A_flat^T G_flat with the batch folded into k:
+                // the rows of A and of G are contiguous across batch entries.
+                let t = Gemm {
+                    batch: 1,
+                    m: k,
+                    n,
+                    k: batch * m,
+                    trans_a: true,
+                    trans_b: false,
+                    a_broadcast: false,
+                    b_broadcast: false,
+                    ..g
+                };
+                Some(super::reshape(
+                    &gemm(a, grad, None, &t, &[k, n])?,
+                    b.shape(),
+                )?)
+            } else {
+                let t = Gemm {
+                    m: k,
+                    n,
+                    k: m,
+                    trans_a: true,
+                    trans_b: false,
+                    b_broadcast: false,
+                    ..g
+                };
+                Some(super::reshape(
+                    &gemm(a, grad, None, &t, &[batch, k * n])?,
+                    b.shape(),
+                )?)
+            };
+            Ok(vec![ga, gb])
+        },
+    ))
+}
+
+/// PyTorch `Linear`: `y = x w^T + bias` for `x [.., in]`, `w [out, in]`, `bias [out]`;
+/// differentiable in all three; the adapter's variant.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    linear_with(x, w, bias, MatmulVariant::for_gpu(x.gpu()))
+}
+
+/// [`linear`] with an explicit kernel variant.
+pub fn linear_with(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    variant: MatmulVariant,
+) -> Result<Tensor> {
+    if x.rank() < 1 || w.rank() != 2 {
+        return Err(Error::shape(format!(
+            "linear needs x [.., in] and w [out, in], got {:?} and {:?}",
+            x.shape(),
+            w.shape()
+        )));
+    }
+    let (out_f, in_f) = (w.shape()[0], w.shape()[1]);
+    if x.shape()[x.rank() - 1] != in_f {
+        return Err(Error::shape(format!(
+            "linear: x {:?} has {} input features, w {:?} takes {in_f}",
+            x.shape(),
+            x.shape()[x.rank() - 1],
+            w.shape()
+        )));
+    }
+    if let Some(b) = bias {
+        if b.shape() != [out_f] {
+            return Err(Error::shape(format!(
+                "linear: bias of shape {:?}, expected [{out_f}]",
+                b.shape()
+            )));
+        }
+    }
+    let rows = x.numel() / in_f.max(1);
+    let g = Gemm {
+        batch: 1,
+        m: rows,
+        n: out_f,
+        k: in_f,
+        trans_a: false,
+        trans_b: true,
+        a_broadcast: false,
+        b_broadcast: false,
+        variant,
+    };
+    let mut out_shape = x.shape().to_vec();
+    *out_shape.last_mut().expect("rank >= 1") = out_f;
+    let out = gemm(x, w, bias.map(|b| (b, BiasAxis::Columns)), &g, &out_shape)?;
+    let mut inputs = vec![x, w];
+    inputs.extend(bias);
+    Ok(Tensor::from_op(
+        out,
+        "linear",
+        &inputs,
+        move |inputs, _, grad| {
+            let (x, w) = (&inputs[0], &inputs[1]);
+            // dx = G w: [rows, out] [out, in]
+            let gx = x
+                .requires_grad()
+                .then(|| {
+                    let t = Gemm {
+                        m: rows,
+                        n: in_f,
+                        k: out_f,
+                        trans_b: false,
+                        ..g
+                    };
+                    gemm(grad, w, None, &t, x.shape())
+                })
+                .transpose()?;
+            // dw = G^T x: [out, rows] [rows, in]
+            let gw = w
+                .requires_grad()
+                .then(|| {
+                    let t = Gemm {
+                        m: out_f,
+                        n: in_f,
+                        k: rows,
+                        trans_a: true,
+                        trans_b: false,
+                        ..g
+                    };
+                    gemm(grad, x, None, &t, w.shape())
+                })
+                .transpose()?;
+            let mut grads = vec![gx, gw];
+            if let Some(b) = inputs.get(2) {
+                let gb = b
+                    .requires_grad()
+                    .then(|| {
+                        let flat = super::reshape(grad, &[rows, out_f])?;
+                        super::sum(&flat, &[0], false)
+                    })
+                    .transpose()?;
+                grads.push(gb);
+            }
+            Ok(grads)
+        },
+    ))
+}

@@ -1,0 +1,70 @@
+//! Nearest x2 upsampling of [batch, channels, x, y, z] volumes (shaders/upsample.wgsl),
+//! differentiable: the backward sums each coarse cell's 8 children.
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{workgroups_for, Arg, Kernel, Launch};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "upsample",
+    source: include_str!("../../shaders/upsample.wgsl"),
+};
+
+const WG: usize = 64;
+
+/// Mirrors `UpsampleParams` in the WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct UpsampleParams {
+    planes: u32,
+    in_x: u32,
+    in_y: u32,
+    in_z: u32,
+}
+
+/// `src` -> `dst` through `entry`; `coarse` is the coarse shape [B, C, X, Y, Z].
+fn run(entry: &'static str, src: &Tensor, dst: &Tensor, coarse: &[usize]) -> Result<()> {
+    let p = UpsampleParams {
+        planes: (coarse[0] * coarse[1]) as u32,
+        in_x: coarse[2] as u32,
+        in_y: coarse[3] as u32,
+        in_z: coarse[4] as u32,
+    };
+    // one invocation per destination element
+    src.gpu().launch(&Launch {
+        kernel: &KERNEL,
+        entry,
+        constants: &[("WG", WG as f64)],
+        params: bytemuck::bytes_of(&p),
+        args: &[Arg::read(src.storage()), Arg::write(dst.storage())],
+        workgroups: workgroups_for(dst.numel(), WG),
+    })
+}
+
+/// Nearest-neighbour x2 upsampling of `x [B, C, X, Y, Z]` to `[B, C, 2X, 2Y, 2Z]`.
+pub fn upsample_nearest2(x: &Tensor) -> Result<Tensor> {
+    let s = x.shape().to_vec();
+    if s.len() != 5 {
+        return Err(Error::shape(format!(
+            "upsample_nearest2 needs [batch, channels, x, y, z], got {s:?}"
+        )));
+    }
+    let fine = [s[0], s[1], 2 * s[2], 2 * s[3], 2 * s[4]];
+    let y = Tensor::empty(x.gpu(), &fine)?;
+    if y.numel() > 0 {
+        run("upsample2_forward", x, &y, &s)?;
+    }
+    Ok(Tensor::from_op(
+        y,
+        "upsample_nearest2",
+        &[x],
+        move |_, _, gy| {
+            let gx = Tensor::empty(gy.gpu(), &s)?;
+            if gx.numel() > 0 {
+                run("upsample2_backward", gy, &gx, &s)?;
+            }
+            Ok(vec![Some(gx)])
+        },
+    ))
+}

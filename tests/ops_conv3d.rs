@@ -1,0 +1,264 @@
+//! conv3d through the engine: every (kernel, stride, padding) the kernels take against the
+//! CPU reference on odd sizes (forward and the three gradients via autograd), multi-block
+//! shapes with z tails, both paths of the 1x1x1 conv, finite-difference gradient checks,
+//! and the errors for unsupported input.
+use qemesh::ops::conv3d::{self, Conv3dShape};
+use qemesh::ops::matmul::MatmulVariant;
+use qemesh::ops::{self, reference};
+use qemesh::tensor::Tensor;
+use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
+
+const RTOL: f32 = 1e-4;
+const ATOL: f32 = 1e-4;
+
+fn upload(shape: &[usize], data: &[f32]) -> Tensor {
+    Tensor::from_slice(gpu(), shape, data).expect("upload")
+}
+
+fn x_shape(s: &Conv3dShape) -> Vec<usize> {
+    vec![s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]]
+}
+
+fn w_shape(s: &Conv3dShape) -> Vec<usize> {
+    vec![s.c_out, s.c_in, s.kernel, s.kernel, s.kernel]
+}
+
+/// Forward with bias, then backward of <y, gy>: every output and gradient vs the reference.
+fn check_op(s: Conv3dShape, seed: u64) {
+    let what = format!("{s:?}");
+    let x = random_vec(seed, s.input_len(), -1.0, 1.0);
+    let w = random_vec(seed + 1, s.weight_len(), -1.0, 1.0);
+    let b = random_vec(seed + 2, s.c_out, -1.0, 1.0);
+    let gy = random_vec(seed + 3, s.output_len(), -1.0, 1.0);
+    let xt = upload(&x_shape(&s), &x).requires_grad_leaf();
+    let wt = upload(&w_shape(&s), &w).requires_grad_leaf();
+    let bt = upload(&[s.c_out], &b).requires_grad_leaf();
+    let y = ops::conv3d(&xt, &wt, Some(&bt), s.stride, s.pad).expect("conv3d");
+    let o = s.out_dims();
+    assert_eq!(y.shape(), [s.batch, s.c_out, o[0], o[1], o[2]], "{what}");
+    let want = reference::conv3d_forward(&s, &x, &w, Some(&b));
+    assert_close(
+        &y.to_vec().unwrap(),
+        &want,
+        RTOL,
+        ATOL,
+        &format!("forward {what}"),
+    );
+    let gyt = upload(y.shape(), &gy);
+    let loss = ops::sum_all(&ops::mul(&y, &gyt).unwrap()).unwrap();
+    let grads = loss.backward().expect("backward");
+    let gx = grads.get(&xt).expect("x grad").to_vec().unwrap();
+    let gw = grads.get(&wt).expect("w grad").to_vec().unwrap();
+    let gb = grads.get(&bt).expect("bias grad").to_vec().unwrap();
+    let (want_gw, want_gb) = reference::conv3d_backward_weight(&s, &x, &gy);
+    let want_gx = reference::conv3d_backward_input(&s, &gy, &w);
+    assert_close(&gx, &want_gx, RTOL, ATOL, &format!("input grad {what}"));
+    assert_close(&gw, &want_gw, RTOL, 1e-3, &format!("weight grad {what}"));
+    assert_close(&gb, &want_gb, RTOL, 1e-3, &format!("bias grad {what}"));
+}
+
+#[test]
+fn every_configuration_matches_the_reference() {
+    let mut n = 0;
+    for kernel in 1..=4 {
+        for stride in 1..=2 {
+            for pad in 0..=1 {
+                let in_dims = if (kernel + stride + pad) % 2 == 0 {
+                    [7, 7, 7]
+                } else {
+                    [9, 6, 5]
+                };
+                let s = Conv3dShape {
+                    batch: 2,
+                    c_in: 3,
+                    c_out: 5,
+                    in_dims,
+                    kernel,
+                    stride,
+                    pad,
+                };
+                check_op(s, 100 + n);
+                n += 1;
+            }
+        }
+    }
+    assert_eq!(n, 16);
+}
+
+#[test]
+fn multi_block_shapes_with_z_tails_match_the_reference() {
+    // More than one channel block each way, and z extents spanning several z blocks of
+    // the kernels (8 z per invocation) with a partial last block.
+    let shapes = [
+        (1, 11, 17, [5, 4, 11], 3, 1, 1),
+        (3, 9, 10, [6, 5, 21], 3, 2, 1),
+        (1, 2, 19, [3, 3, 19], 2, 1, 0),
+        (2, 4, 3, [4, 5, 18], 4, 2, 1),
+        (2, 20, 18, [3, 2, 13], 1, 1, 0),
+    ];
+    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad)) in shapes.into_iter().enumerate() {
+        let s = Conv3dShape {
+            batch,
+            c_in,
+            c_out,
+            in_dims,
+            kernel,
+            stride,
+            pad,
+        };
+        check_op(s, 200 + i as u64);
+    }
+}
+
+/// The 1x1x1 conv has two implementations (conv kernels, matmul kernel): both agree with
+/// the reference whichever one `conv3d` routes to.
+#[test]
+fn pointwise_conv_on_both_kernels_matches_the_reference() {
+    let s = Conv3dShape {
+        batch: 2,
+        c_in: 13,
+        c_out: 9,
+        in_dims: [5, 3, 11],
+        kernel: 1,
+        stride: 1,
+        pad: 0,
+    };
+    let x = random_vec(1, s.input_len(), -1.0, 1.0);
+    let w = random_vec(2, s.weight_len(), -1.0, 1.0);
+    let b = random_vec(3, s.c_out, -1.0, 1.0);
+    let gy = random_vec(4, s.output_len(), -1.0, 1.0);
+    let (xt, wt, bt) = (
+        upload(&x_shape(&s), &x),
+        upload(&w_shape(&s), &w),
+        upload(&[s.c_out], &b),
+    );
+    let gyt = upload(&[s.batch, s.c_out, 5, 3, 11], &gy);
+    let want = reference::conv3d_forward(&s, &x, &w, Some(&b));
+    let want_nobias = reference::conv3d_forward(&s, &x, &w, None);
+    let conv = conv3d::forward_raw(&xt, &wt, Some(&bt), &s).unwrap();
+    assert_close(&conv.to_vec().unwrap(), &want, RTOL, ATOL, "conv kernel");
+    let conv = conv3d::forward_raw(&xt, &wt, None, &s).unwrap();
+    assert_close(
+        &conv.to_vec().unwrap(),
+        &want_nobias,
+        RTOL,
+        ATOL,
+        "conv kernel, no bias",
+    );
+    for variant in [MatmulVariant::Register, MatmulVariant::Tiled] {
+        let mm = conv3d::pointwise_forward_raw(&xt, &wt, Some(&bt), &s, variant).unwrap();
+        assert_close(
+            &mm.to_vec().unwrap(),
+            &want,
+            RTOL,
+            ATOL,
+            &format!("{variant:?}"),
+        );
+    }
+    let gx = conv3d::backward_input_raw(&gyt, &wt, &s).unwrap();
+    let want_gx = reference::conv3d_backward_input(&s, &gy, &w);
+    assert_close(
+        &gx.to_vec().unwrap(),
+        &want_gx,
+        RTOL,
+        ATOL,
+        "conv kernel input grad",
+    );
+    let gw = conv3d::backward_weight_raw(&xt, &gyt, &s).unwrap();
+    let (want_gw, want_gb) = reference::conv3d_backward_weight(&s, &x, &gy);
+    assert_close(
+        &gw.to_vec().unwrap(),
+        &want_gw,
+        RTOL,
+        1e-3,
+        "conv kernel weight grad",
+    );
+    let gb = conv3d::backward_bias_raw(&gyt, &s).unwrap();
+    assert_close(&gb.to_vec().unwrap(), &want_gb, RTOL, 1e-3, "bias grad");
+}
+
+#[test]
+fn conv3d_gradients_match_finite_differences() {
+    let opts = GradCheck::default();
+    // The autograd wiring is the same for every kernel size (the kernels themselves are
+    // checked against the reference for all of them above); two forwards per element
+    // keep these tiny. (1, 1, 0) runs the matmul path when POINTWISE_VIA_MATMUL is on.
+    for (i, (kernel, stride, pad)) in [(3, 2, 1), (2, 1, 0), (1, 1, 0)]
+        .into_iter()
+        .enumerate()
+    {
+        let xs = [1, 2, 4, 3, 3];
+        let ws = [2, 2, kernel, kernel, kernel];
+        let x = random_vec(10 + i as u64, xs.iter().product(), -1.0, 1.0);
+        let w = random_vec(20 + i as u64, ws.iter().product(), -1.0, 1.0);
+        let b = random_vec(30 + i as u64, 2, -1.0, 1.0);
+        grad_check(
+            &[(&xs, &x), (&ws, &w), (&[2], &b)],
+            opts,
+            &format!("conv3d k{kernel} s{stride} p{pad}"),
+            |t| ops::conv3d(&t[0], &t[1], Some(&t[2]), stride, pad),
+        );
+    }
+}
+
+#[test]
+fn conv3d_without_bias_and_with_frozen_inputs() {
+    let s = Conv3dShape {
+        batch: 1,
+        c_in: 3,
+        c_out: 4,
+        in_dims: [4, 5, 6],
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+    };
+    let x = random_vec(5, s.input_len(), -1.0, 1.0);
+    let w = random_vec(6, s.weight_len(), -1.0, 1.0);
+    let xt = upload(&x_shape(&s), &x);
+    let wt = upload(&w_shape(&s), &w).requires_grad_leaf();
+    let y = ops::conv3d(&xt, &wt, None, 1, 1).unwrap();
+    let want = reference::conv3d_forward(&s, &x, &w, None);
+    assert_close(&y.to_vec().unwrap(), &want, RTOL, ATOL, "no bias");
+    // Only the weight requires grad: the graph returns just its gradient.
+    let grads = ops::sum_all(&y).unwrap().backward().unwrap();
+    assert_eq!(grads.len(), 1);
+    let ones = vec![1.0; s.output_len()];
+    let (want_gw, _) = reference::conv3d_backward_weight(&s, &x, &ones);
+    assert_close(
+        &grads.get(&wt).unwrap().to_vec().unwrap(),
+        &want_gw,
+        RTOL,
+        1e-3,
+        "gw",
+    );
+}
+
+#[test]
+fn unsupported_conv3d_input_is_a_clear_error() {
+    let x = upload(&[1, 2, 8, 8, 8], &vec![0.0; 1024]);
+    let err = |w: &[usize], bias: Option<&[usize]>, stride, pad| {
+        let wt = Tensor::zeros(gpu(), w).unwrap();
+        let bt = bias.map(|b| Tensor::zeros(gpu(), b).unwrap());
+        ops::conv3d(&x, &wt, bt.as_ref(), stride, pad)
+            .expect_err("must be rejected")
+            .to_string()
+    };
+    let msg = err(&[3, 2, 5, 5, 5], None, 1, 2);
+    assert!(msg.contains("kernel 5"), "{msg}");
+    let msg = err(&[3, 2, 3, 3, 3], None, 3, 1);
+    assert!(msg.contains("stride 3"), "{msg}");
+    let msg = err(&[3, 4, 3, 3, 3], None, 1, 1);
+    assert!(msg.contains("does not fit"), "{msg}");
+    let msg = err(&[3, 2, 3, 3, 2], None, 1, 1);
+    assert!(msg.contains("does not fit"), "{msg}");
+    let msg = err(&[3, 2, 3, 3, 3], Some(&[4]), 1, 1);
+    assert!(msg.contains("bias"), "{msg}");
+    let small = upload(&[1, 2, 2, 8, 8], &vec![0.0; 256]);
+    let w = Tensor::zeros(gpu(), &[3, 2, 3, 3, 3]).unwrap();
+    let msg = ops::conv3d(&small, &w, None, 1, 0)
+        .expect_err("too small")
+        .to_string();
+    assert!(msg.contains("smaller than the kernel"), "{msg}");
+    let flat = upload(&[2, 8, 8, 8], &vec![0.0; 1024]);
+    assert!(ops::conv3d(&flat, &w, None, 1, 1).is_err());
+}

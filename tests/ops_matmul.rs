@@ -1,0 +1,257 @@
+//! matmul / linear through the engine: both kernel variants with every transpose and
+//! bias combination against the CPU reference, batch broadcasting, the backward via
+//! finite differences, and shape errors.
+use qemesh::ops::matmul::{self, BiasAxis, Gemm, MatmulVariant};
+use qemesh::ops::reference::{self, MatmulShape};
+use qemesh::tensor::Tensor;
+use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
+
+const VARIANTS: [MatmulVariant; 2] = [MatmulVariant::Register, MatmulVariant::Tiled];
+
+fn upload(shape: &[usize], data: &[f32]) -> Tensor {
+    Tensor::from_slice(gpu(), shape, data).expect("upload")
+}
+
+#[test]
+fn gemm_variants_match_the_reference() {
+    let mut seed = 0;
+    for variant in VARIANTS {
+        for trans_a in [false, true] {
+            for trans_b in [false, true] {
+                for (with_bias, b_broadcast) in [(false, false), (true, true), (false, true)] {
+                    seed += 1;
+                    let (batch, m, n, k) = (2, 37, 29, 71);
+                    let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
+                    if b_broadcast {
+                        shape.b_batch_stride = 0;
+                    }
+                    let a = random_vec(seed, batch * m * k, -1.0, 1.0);
+                    let b_len = if b_broadcast { k * n } else { batch * k * n };
+                    let b = random_vec(seed + 100, b_len, -1.0, 1.0);
+                    let bias = random_vec(seed + 200, n, -1.0, 1.0);
+                    let g = Gemm {
+                        batch,
+                        m,
+                        n,
+                        k,
+                        trans_a,
+                        trans_b,
+                        a_broadcast: false,
+                        b_broadcast,
+                        variant,
+                    };
+                    let (at, bt, biast) = (
+                        upload(&[a.len()], &a),
+                        upload(&[b_len], &b),
+                        upload(&[n], &bias),
+                    );
+                    let bias_arg = with_bias.then_some((&biast, BiasAxis::Columns));
+                    let c = matmul::gemm(&at, &bt, bias_arg, &g, &[batch, m, n]).unwrap();
+                    let want = reference::matmul(&shape, &a, &b, with_bias.then_some(&bias[..]));
+                    assert_close(
+                        &c.to_vec().unwrap(),
+                        &want,
+                        1e-5,
+                        1e-4,
+                        &format!("{g:?} bias={with_bias}"),
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gemm_row_bias_and_broadcast_a() {
+    // The 1x1x1-conv form: one A for the whole batch, one bias per row.
+    let (batch, m, n, k) = (3, 9, 70, 13);
+    let a = random_vec(1, m * k, -1.0, 1.0);
+    let b = random_vec(2, batch * k * n, -1.0, 1.0);
+    let bias = random_vec(3, m, -1.0, 1.0);
+    let mut shape = MatmulShape::dense(batch, m, n, k, false, false);
+    shape.a_batch_stride = 0;
+    let plain = reference::matmul(&shape, &a, &b, None);
+    let want: Vec<f32> = plain
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v + bias[(i / n) % m])
+        .collect();
+    for variant in VARIANTS {
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a: false,
+            trans_b: false,
+            a_broadcast: true,
+            b_broadcast: false,
+            variant,
+        };
+        let (at, bt, biast) = (
+            upload(&[m, k], &a),
+            upload(&[batch, k, n], &b),
+            upload(&[m], &bias),
+        );
+        let c = matmul::gemm(&at, &bt, Some((&biast, BiasAxis::Rows)), &g, &[batch, m, n]).unwrap();
+        assert_close(
+            &c.to_vec().unwrap(),
+            &want,
+            1e-5,
+            1e-4,
+            &format!("{variant:?}"),
+        );
+    }
+}
+
+#[test]
+fn matmul_broadcasts_the_batch_and_matches_the_reference() {
+    // (a shape, b shape, the batch the output gets)
+    let cases: [(&[usize], &[usize]); 4] = [
+        (&[2, 3, 5, 7], &[7, 4]),
+        (&[5, 7], &[3, 7, 4]),
+        (&[2, 1, 5, 7], &[1, 3, 7, 4]),
+        (&[3, 5, 7], &[3, 7, 4]),
+    ];
+    for variant in VARIANTS {
+        for (i, (sa, sb)) in cases.iter().enumerate() {
+            let a = random_vec(10 + i as u64, sa.iter().product(), -1.0, 1.0);
+            let b = random_vec(20 + i as u64, sb.iter().product(), -1.0, 1.0);
+            let c = matmul::matmul_with(&upload(sa, &a), &upload(sb, &b), variant).unwrap();
+            // Reference: materialize each operand per output batch entry.
+            let out_batch: Vec<usize> = c.shape()[..c.rank() - 2].to_vec();
+            let batch: usize = out_batch.iter().product();
+            let pick = |shape: &[usize], data: &[f32], bi: usize, mat: usize| -> Vec<f32> {
+                let own = &shape[..shape.len() - 2];
+                let lead = out_batch.len() - own.len();
+                let (mut idx, mut rem, mut stride) = (0, bi, 1);
+                for d in (0..out_batch.len()).rev() {
+                    let coord = rem % out_batch[d];
+                    rem /= out_batch[d];
+                    if d >= lead {
+                        let od = own[d - lead];
+                        idx += if od == 1 { 0 } else { coord } * stride;
+                        stride *= od;
+                    }
+                }
+                data[idx * mat..(idx + 1) * mat].to_vec()
+            };
+            let mut want = Vec::new();
+            for bi in 0..batch {
+                let am = pick(sa, &a, bi, 35);
+                let bm = pick(sb, &b, bi, 28);
+                want.extend(reference::matmul(
+                    &MatmulShape::dense(1, 5, 4, 7, false, false),
+                    &am,
+                    &bm,
+                    None,
+                ));
+            }
+            assert_close(
+                &c.to_vec().unwrap(),
+                &want,
+                1e-5,
+                1e-5,
+                &format!("{variant:?} {sa:?} @ {sb:?}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn matmul_gradients_match_finite_differences() {
+    let cases: [(&[usize], &[usize]); 4] = [
+        (&[2, 3, 4], &[4, 5]),
+        (&[3, 4], &[2, 4, 5]),
+        (&[2, 3, 4], &[2, 4, 5]),
+        (&[2, 1, 3, 2], &[1, 2, 2, 3]),
+    ];
+    for variant in VARIANTS {
+        for (i, (sa, sb)) in cases.iter().enumerate() {
+            let a = random_vec(30 + i as u64, sa.iter().product(), -1.0, 1.0);
+            let b = random_vec(40 + i as u64, sb.iter().product(), -1.0, 1.0);
+            grad_check(
+                &[(sa, &a), (sb, &b)],
+                GradCheck::default(),
+                &format!("matmul {variant:?} {sa:?} @ {sb:?}"),
+                |t| matmul::matmul_with(&t[0], &t[1], variant),
+            );
+        }
+    }
+}
+
+#[test]
+fn linear_matches_the_reference_and_its_gradients() {
+    for variant in VARIANTS {
+        let (rows, inf, outf) = (19, 13, 10);
+        let x = random_vec(1, rows * inf, -1.0, 1.0);
+        let w = random_vec(2, outf * inf, -1.0, 1.0);
+        let b = random_vec(3, outf, -1.0, 1.0);
+        let y = matmul::linear_with(
+            &upload(&[rows, inf], &x),
+            &upload(&[outf, inf], &w),
+            Some(&upload(&[outf], &b)),
+            variant,
+        )
+        .unwrap();
+        // y = x w^T + b: B stored [out, in] is TRANS_B.
+        let want = reference::matmul(
+            &MatmulShape::dense(1, rows, outf, inf, false, true),
+            &x,
+            &w,
+            Some(&b),
+        );
+        assert_close(
+            &y.to_vec().unwrap(),
+            &want,
+            1e-5,
+            1e-5,
+            &format!("linear {variant:?}"),
+        );
+        let xs = [2, 3, 5];
+        let x = random_vec(4, 30, -1.0, 1.0);
+        let w = random_vec(5, 20, -1.0, 1.0);
+        let b = random_vec(6, 4, -1.0, 1.0);
+        grad_check(
+            &[(&xs, &x), (&[4, 5], &w), (&[4], &b)],
+            GradCheck::default(),
+            &format!("linear {variant:?}"),
+            |t| matmul::linear_with(&t[0], &t[1], Some(&t[2]), variant),
+        );
+        grad_check(
+            &[(&xs, &x), (&[4, 5], &w)],
+            GradCheck::default(),
+            &format!("linear without bias {variant:?}"),
+            |t| matmul::linear_with(&t[0], &t[1], None, variant),
+        );
+    }
+}
+
+#[test]
+fn matmul_shape_errors_are_clear() {
+    let a = Tensor::zeros(gpu(), &[3, 4]).unwrap();
+    let b = Tensor::zeros(gpu(), &[5, 2]).unwrap();
+    let msg = matmul::matmul(&a, &b)
+        .expect_err("inner mismatch")
+        .to_string();
+    assert!(msg.contains("inner dimensions 4 and 5"), "{msg}");
+    let v = Tensor::zeros(gpu(), &[4]).unwrap();
+    assert!(matmul::matmul(&a, &v).is_err());
+    let a3 = Tensor::zeros(gpu(), &[2, 3, 4]).unwrap();
+    let b3 = Tensor::zeros(gpu(), &[3, 4, 2]).unwrap();
+    let msg = matmul::matmul(&a3, &b3)
+        .expect_err("batch mismatch")
+        .to_string();
+    assert!(msg.contains("batch"), "{msg}");
+    let w = Tensor::zeros(gpu(), &[6, 5]).unwrap();
+    let msg = matmul::linear(&a, &w, None)
+        .expect_err("features")
+        .to_string();
+    assert!(msg.contains("input features"), "{msg}");
+    let w = Tensor::zeros(gpu(), &[6, 4]).unwrap();
+    let bias = Tensor::zeros(gpu(), &[5]).unwrap();
+    let msg = matmul::linear(&a, &w, Some(&bias))
+        .expect_err("bias")
+        .to_string();
+    assert!(msg.contains("bias"), "{msg}");
+}

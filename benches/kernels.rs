@@ -162,24 +162,27 @@ impl Bench {
         Ok(())
     }
 
-    /// The 1x1x1 conv forward on the matmul kernel (the alternative `conv3d` may route to).
+    /// The 1x1x1 conv's three passes on the matmul kernel (the path `conv3d` may route to).
     fn pointwise_on_matmul(&self, s: Conv3dShape, label: &str) -> Result<()> {
         let variant = MatmulVariant::for_gpu(&self.gpu);
-        let x = self.random(
-            1,
-            &[s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]],
-        )?;
+        let dims = [s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]];
+        let x = self.random(1, &dims)?;
         let w = self.random(2, &[s.c_out, s.c_in, 1, 1, 1])?;
         let b = self.random(3, &[s.c_out])?;
-        let m = self.measure(
-            || conv3d::pointwise_forward_raw(&x, &w, Some(&b), &s, variant).map(drop),
-            || conv3d::pointwise_forward_raw(&x, &w, Some(&b), &s, variant).map(drop),
+        let gy = self.random(
+            4,
+            &[s.batch, s.c_out, s.in_dims[0], s.in_dims[1], s.in_dims[2]],
         )?;
-        self.report(
-            &format!("conv3d forward {label} on matmul"),
-            2.0 * s.macs() as f64,
-            &m,
-        );
+        let flops = 2.0 * s.macs() as f64;
+        let run = || conv3d::pointwise_forward_raw(&x, &w, Some(&b), &s, variant).map(drop);
+        let m = self.measure(run, run)?;
+        self.report(&format!("conv3d forward {label}"), flops, &m);
+        let run = || conv3d::pointwise_backward_input_raw(&gy, &w, &s, variant).map(drop);
+        let m = self.measure(run, run)?;
+        self.report(&format!("conv3d backward-input {label}"), flops, &m);
+        let run = || conv3d::pointwise_backward_weight_raw(&x, &gy, &s, variant).map(drop);
+        let m = self.measure(run, run)?;
+        self.report(&format!("conv3d backward-weight {label}"), flops, &m);
         Ok(())
     }
 
@@ -321,7 +324,7 @@ fn main() -> Result<()> {
         pad: 0,
     };
     bench.conv(head, &label(&head, " (head Conv1) on conv"))?;
-    bench.pointwise_on_matmul(head, &label(&head, " (head Conv1)"))?;
+    bench.pointwise_on_matmul(head, &label(&head, " (head Conv1) on matmul"))?;
 
     let variant = MatmulVariant::for_gpu(&gpu);
     let linear = |rows, inf, outf| Gemm {

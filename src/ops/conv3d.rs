@@ -34,8 +34,10 @@ const WIN_MAX: usize = 20;
 /// Invocations the split-K weight gradient aims for (enough to fill the device).
 const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
 
-/// Route k=1, stride 1, pad 0 convs to the matmul kernel. Measured on llvmpipe (Mesa
-/// 25.0.7), see benches/kernels.rs "conv3d k1" lines.
+/// Route k=1, stride 1, pad 0 convs to the matmul kernel. `cargo bench --bench kernels`,
+/// llvmpipe (Mesa 25.0.7), 16->32 32^3 b8, GFLOP per CPU-second conv kernel vs matmul:
+/// forward 3.7 vs 4.0, backward-input 5.0 vs 5.8, backward-weight 1.2 vs 6.2 (the
+/// split-K weight gradient has one tap per invocation there, so it is load-bound).
 pub const POINTWISE_VIA_MATMUL: bool = true;
 
 /// Mirrors `Conv3dParams` in the WGSL (16 u32).
@@ -358,8 +360,8 @@ pub fn pointwise_forward_raw(
     gemm(w, x, bias.map(|b| (b, BiasAxis::Rows)), &g, &out_shape(s))
 }
 
-/// Input gradient of the pointwise conv: gx[b] = W^T gy[b].
-fn pointwise_backward_input(
+/// Input gradient of the pointwise conv on the matmul kernel: gx[b] = W^T gy[b].
+pub fn pointwise_backward_input_raw(
     gy: &Tensor,
     w: &Tensor,
     s: &Conv3dShape,
@@ -375,8 +377,8 @@ fn pointwise_backward_input(
     gemm(w, gy, None, &g, &[s.batch, s.c_in, i[0], i[1], i[2]])
 }
 
-/// Weight gradient of the pointwise conv: sum over b of gy[b] x[b]^T.
-fn pointwise_backward_weight(
+/// Weight gradient of the pointwise conv on the matmul kernel: sum over b of gy[b] x[b]^T.
+pub fn pointwise_backward_weight_raw(
     x: &Tensor,
     gy: &Tensor,
     s: &Conv3dShape,
@@ -442,7 +444,7 @@ pub fn conv3d(
                 .requires_grad()
                 .then(|| {
                     if via_matmul {
-                        pointwise_backward_input(gy, w, &s, variant)
+                        pointwise_backward_input_raw(gy, w, &s, variant)
                     } else {
                         backward_input_raw(gy, w, &s)
                     }
@@ -452,7 +454,7 @@ pub fn conv3d(
                 .requires_grad()
                 .then(|| {
                     if via_matmul {
-                        pointwise_backward_weight(x, gy, &s, variant)
+                        pointwise_backward_weight_raw(x, gy, &s, variant)
                     } else {
                         backward_weight_raw(x, gy, &s)
                     }

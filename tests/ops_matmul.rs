@@ -255,3 +255,32 @@ fn matmul_shape_errors_are_clear() {
         .to_string();
     assert!(msg.contains("bias"), "{msg}");
 }
+
+/// `Gpu::gpu_seconds` (the bench's timer) times the passes a closure records and leaves
+/// the results intact.
+#[test]
+fn gpu_seconds_times_the_recorded_work() {
+    let (m, n, k) = (33, 17, 65);
+    let a = random_vec(1, m * k, -1.0, 1.0);
+    let b = random_vec(2, k * n, -1.0, 1.0);
+    let (at, bt) = (upload(&[m, k], &a), upload(&[k, n], &b));
+    let mut out = None;
+    let seconds = gpu()
+        .gpu_seconds(|| {
+            // More dispatches than one submit holds, so several passes are timed.
+            for _ in 0..70 {
+                out = Some(matmul::matmul(&at, &bt)?);
+            }
+            Ok(())
+        })
+        .expect("timed work");
+    if gpu().has(wgpu::Features::TIMESTAMP_QUERY) {
+        let s = seconds.expect("timestamps on an adapter that has them");
+        assert!(s > 0.0 && s < 60.0, "{s} s");
+    } else {
+        assert!(seconds.is_none());
+    }
+    let want = reference::matmul(&MatmulShape::dense(1, m, n, k, false, false), &a, &b, None);
+    let got = out.expect("ran").to_vec().unwrap();
+    assert_close(&got, &want, 1e-5, 1e-5, "matmul recorded under gpu_seconds");
+}

@@ -519,10 +519,9 @@ impl Gpu {
 
     /// GPU seconds spent in the compute passes that `work` records, from timestamps
     /// written at the start and end of each pass (gaps between passes are not counted).
-    /// `Ok(None)` when the device lacks `TIMESTAMP_QUERY`, when `work` reads back data
-    /// (which splits passes outside the timing), or when it records more passes than one
-    /// query set holds; time it on the wall clock then. For benches: `work` runs to
-    /// completion (this waits for the GPU).
+    /// `Ok(None)` when the device lacks `TIMESTAMP_QUERY` or `work` records more than 512
+    /// passes (a pass ends at every 64 dispatches and at each readback); time it on the
+    /// wall clock then. For benches: `work` runs to completion (this waits for the GPU).
     pub fn gpu_seconds(&self, work: impl FnOnce() -> Result<()>) -> Result<Option<f64>> {
         if !self.has(wgpu::Features::TIMESTAMP_QUERY) {
             work()?;

@@ -64,7 +64,8 @@ struct Conv3dParams {
 impl Conv3dParams {
     fn new(s: &Conv3dShape) -> Self {
         let o = s.out_dims();
-        // Every tensor is under the 128 MiB-class binding cap, so its dims fit in u32.
+        // Every tensor is under the storage-binding cap (at most 4 GiB), so element counts
+        // and dims fit in u32.
         Conv3dParams {
             batch: s.batch as u32,
             c_in: s.c_in as u32,
@@ -250,7 +251,7 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let o = s.out_dims();
     let rows = s.batch * o[0] * o[1];
-    let per_split = s.c_out.next_multiple_of(BWW_CO) / BWW_CO * s.c_in * s.kernel * s.kernel;
+    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel * s.kernel;
     let wanted = WEIGHT_GRAD_INVOCATIONS
         .div_ceil(per_split)
         .clamp(1, rows.max(1));

@@ -301,8 +301,13 @@ fn main() -> Result<()> {
         (conv_shape(8, 32, 32, 8, 1), " (tiny ResBlock)"),
         (conv_shape(8, 32, 16, 16, 1), " (tiny up-conv)"),
     ];
+    let paper_note = if env_usize("QEMESH_BENCH_PAPER_BATCH").is_none() && cpu_adapter {
+        " (paper ResBlock; b4: QEMESH_BENCH_PAPER_BATCH=4)"
+    } else {
+        " (paper ResBlock)"
+    };
     for (c, n) in [(32, 64), (64, 32), (128, 16)] {
-        cases.push((conv_shape(paper_batch, c, c, n, 1), " (paper ResBlock)"));
+        cases.push((conv_shape(paper_batch, c, c, n, 1), paper_note));
     }
     for (s, note) in cases {
         let fitted = fit_batch(&gpu, s);

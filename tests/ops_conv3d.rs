@@ -183,10 +183,7 @@ fn conv3d_gradients_match_finite_differences() {
     // The autograd wiring is the same for every kernel size (the kernels themselves are
     // checked against the reference for all of them above); two forwards per element
     // keep these tiny. (1, 1, 0) runs the matmul path when POINTWISE_VIA_MATMUL is on.
-    for (i, (kernel, stride, pad)) in [(3, 2, 1), (2, 1, 0), (1, 1, 0)]
-        .into_iter()
-        .enumerate()
-    {
+    for (i, (kernel, stride, pad)) in [(3, 2, 1), (2, 1, 0), (1, 1, 0)].into_iter().enumerate() {
         let xs = [1, 2, 4, 3, 3];
         let ws = [2, 2, kernel, kernel, kernel];
         let x = random_vec(10 + i as u64, xs.iter().product(), -1.0, 1.0);

@@ -8,6 +8,7 @@ use qemesh::geometry::io::load_mesh;
 use qemesh::geometry::normalize::normalize_mesh;
 use qemesh::geometry::{Mesh, Rng};
 use qemesh::ponq::check::check_mesh;
+use qemesh::ponq::extract::thread_cpu_ns;
 use qemesh::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
 use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
 use qemesh::ponq::predicates::delaunay::Delaunay;
@@ -42,13 +43,19 @@ fn delaunay_bench() {
         ("grid 100^3 (cospherical)", &grid),
     ] {
         let t = Instant::now();
+        let c0 = thread_cpu_ns();
         let d = Delaunay::build(pts, 7);
         let s = t.elapsed().as_secs_f64();
+        let cpu = c0
+            .and_then(|c0| thread_cpu_ns().map(|c1| (c1 - c0) as f64 * 1e-9))
+            .unwrap_or(f64::NAN);
         println!(
-            "{name}: {} tets in {:.2} s = {:.2} M points/s",
+            "{name}: {} tets; wall {:.2} s = {:.2} M points/s; thread CPU {:.2} s = {:.2} M points/s",
             d.tets.len(),
             s,
-            pts.len() as f64 / s / 1e6
+            pts.len() as f64 / s / 1e6,
+            cpu,
+            pts.len() as f64 / cpu / 1e6
         );
     }
 }
@@ -106,12 +113,14 @@ fn main() {
         shapes.push((format!("synth-{}-{s}", cat.name()), generate(cat, s as u64)));
     }
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
-    println!("| mesh | res | points | faces | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut summary: Vec<(usize, usize, usize, f64, f64, f64)> = Vec::new();
+    println!("| mesh | res | points | faces | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
+    println!(
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    let mut summary: Vec<(usize, usize, usize, usize, f64, f64, f64, f64)> = Vec::new();
     for &n in &res {
-        let (mut ok, mut count, mut within2x, mut ms_sum, mut cd_sum, mut cdp_sum) =
-            (0, 0, 0, 0.0, 0.0, 0.0);
+        let (mut ok, mut count, mut within2x, mut ms_sum, mut cd_sum, mut cdp_sum, mut cpu_sum) =
+            (0, 0, 0, 0.0, 0.0, 0.0, 0.0);
         for (name, mesh) in &shapes {
             let mut m = mesh.clone();
             normalize_mesh(&mut m, 0.9);
@@ -126,6 +135,7 @@ fn main() {
                 ..Default::default()
             };
             let r = remesh_normalized(&m, &opts);
+            let cpu_ms = r.stats.cpu_ms.unwrap_or(f64::NAN);
             let c = check_mesh(&r.mesh);
             let ref_samples = r.reference(100_000);
             let met = metrics_against(&ref_samples, &r.mesh, &MetricOptions::default(), 11);
@@ -133,13 +143,14 @@ fn main() {
             let s = &r.stats;
             let valid = c.is_valid_solid();
             println!(
-                "| {name} | {n} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
-                s.points, c.faces, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total()
+                "| {name} | {n} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                s.points, c.faces, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), cpu_ms
             );
             count += 1;
             ok += valid as usize;
             within2x += (met.chamfer <= 2.0 * cdp) as usize;
             ms_sum += s.ms_total();
+            cpu_sum += cpu_ms;
             cd_sum += met.chamfer;
             cdp_sum += cdp;
         }
@@ -147,6 +158,8 @@ fn main() {
             n,
             count,
             ok,
+            within2x,
+            cpu_sum / count.max(1) as f64,
             ms_sum / count.max(1) as f64,
             cd_sum / count.max(1) as f64,
             cdp_sum / count.max(1) as f64,
@@ -156,9 +169,9 @@ fn main() {
         );
     }
     println!("\n## Summary");
-    println!("| res | shapes | closed+manifold+no self-int+outward | mean extract ms | mean CD | mean CD PoNQ points |");
-    println!("|---|---|---|---|---|---|");
-    for (n, count, ok, ms, cd, cdp) in summary {
-        println!("| {n} | {count} | {ok}/{count} | {ms:.0} | {cd:.3e} | {cdp:.3e} |");
+    println!("| res | shapes | closed+manifold+no self-int+outward | CD ≤ 2× PoNQ points' | mean extract CPU ms | mean extract wall ms | mean CD | mean CD PoNQ points |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (n, count, ok, w2, cpu, ms, cd, cdp) in summary {
+        println!("| {n} | {count} | {ok}/{count} | {w2}/{count} | {cpu:.0} | {ms:.0} | {cd:.3e} | {cdp:.3e} |");
     }
 }

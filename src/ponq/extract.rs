@@ -58,6 +58,9 @@ pub struct ExtractStats {
     pub cut_cost: f64,
     pub repair: RepairStats,
     pub dropped_components: usize,
+    /// CPU time of the extracting thread (Linux: /proc/thread-self/schedstat), which on
+    /// a shared machine is the honest single-thread cost; None elsewhere.
+    pub cpu_ms: Option<f64>,
 }
 
 impl ExtractStats {
@@ -139,6 +142,16 @@ pub fn extract_lite(ponq: &Ponq, opts: &ExtractOptions) -> (Mesh, ExtractStats) 
     extract_input(&ExtractInput::lite_from_ponq(ponq), opts)
 }
 
+/// CPU nanoseconds of the calling thread, where the OS reports them.
+pub fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -173,6 +186,7 @@ enum Label {
 
 pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
     let mut stats = ExtractStats::default();
+    let cpu0 = thread_cpu_ns();
     let n_in = input.points.len();
     // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
     let t0 = Instant::now();
@@ -215,9 +229,16 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     let t1 = Instant::now();
     let g2 = input.grid_scale * input.grid_scale;
     let mut cost = vec![[0.0f64; 4]; nt];
+    let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
     for t in 0..nt {
         let tv = del.tets[t];
         for (i, f) in FACES_OUT.iter().enumerate() {
+            let nb = del.neighbors[t][i];
+            // each interior face is evaluated once, for both of its records: E_Q is
+            // symmetric and the angles to the opposite normal are π − angle
+            if nb != NONE && (nb as usize) < t {
+                continue;
+            }
             let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
             let p = vs.map(|v| pos[v]);
             let mut e_q = 0.0;
@@ -229,12 +250,22 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
                 }
             }
             let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
-            let mut w = g2 * e_q;
+            let (mut w_in, mut w_out) = (g2 * e_q, g2 * e_q);
+            // zero (cancelled) normals: quadric-only cost
             if vs.iter().all(|&v| normals[v] != DVec3::ZERO) && inward != DVec3::ZERO {
                 let e_n: f64 = vs.iter().map(|&v| angle(inward, normals[v])).sum();
-                w += (e_n / 1.5) * (e_n / 1.5);
+                let e_n_opposite = 3.0 * std::f64::consts::PI - e_n;
+                w_in += (e_n / 1.5) * (e_n / 1.5);
+                w_out += (e_n_opposite / 1.5) * (e_n_opposite / 1.5);
             }
-            cost[t][i] = if w.is_finite() { w.max(0.0) } else { 0.0 };
+            cost[t][i] = finite(w_in);
+            if nb != NONE {
+                let back = del.neighbors[nb as usize]
+                    .iter()
+                    .position(|&x| x as usize == t)
+                    .expect("adjacency is symmetric");
+                cost[nb as usize][back] = finite(w_out);
+            }
         }
     }
     stats.ms_costs = ms(t1);
@@ -366,6 +397,8 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     }
     mesh.remove_unused_vertices();
     stats.ms_output = ms(t5);
+    stats.cpu_ms =
+        cpu0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6));
     (mesh, stats)
 }
 

@@ -45,8 +45,12 @@ impl Delaunay {
     /// no tets). Non-finite points are not allowed (the caller validates).
     pub fn build(points: &[DVec3], seed: u64) -> Delaunay {
         let order = brio_order(points, seed);
-        let mut b = Builder::new(points);
-        let Some(start) = b.initial_simplex(&order) else {
+        // the builder works on a copy in insertion order, so that points inserted one
+        // after the other (close in space) are close in memory too
+        let sorted: Vec<DVec3> = order.iter().map(|&i| points[i as usize]).collect();
+        let sorted_ids: Vec<u32> = (0..points.len() as u32).collect();
+        let mut b = Builder::new(&sorted);
+        let Some(start) = b.initial_simplex(&sorted_ids) else {
             return Delaunay {
                 points: points.to_vec(),
                 tets: Vec::new(),
@@ -54,12 +58,22 @@ impl Delaunay {
                 representative: (0..points.len() as u32).collect(),
             };
         };
-        for &i in &order {
+        for i in 0..points.len() as u32 {
             if !start.contains(&i) {
                 b.insert(i);
             }
         }
-        b.finish()
+        let mut d = b.finish();
+        for t in d.tets.iter_mut() {
+            *t = t.map(|v| order[v as usize]);
+        }
+        let mut representative = vec![0u32; points.len()];
+        for (k, &rep) in d.representative.iter().enumerate() {
+            representative[order[k] as usize] = order[rep as usize];
+        }
+        d.representative = representative;
+        d.points = points.to_vec();
+        d
     }
 
     /// Vertex positions of tet `t`.
@@ -115,14 +129,21 @@ fn morton(p: DVec3) -> u64 {
     spread_bits(q(p.x)) | spread_bits(q(p.y)) << 1 | spread_bits(q(p.z)) << 2
 }
 
+/// One tet of the builder: vertices, neighbours and the cavity-search marks side by
+/// side, so that a conflict test touches one cache line instead of four arrays.
+#[derive(Clone, Copy)]
+struct Tet {
+    v: [u32; 4],
+    n: [u32; 4],
+    stamp: u32,
+    conflict: bool,
+    alive: bool,
+}
+
 struct Builder<'a> {
     pts: &'a [DVec3],
-    verts: Vec<[u32; 4]>,
-    adj: Vec<[u32; 4]>,
-    alive: Vec<bool>,
+    t: Vec<Tet>,
     free: Vec<u32>,
-    stamp: Vec<u32>,
-    conflict: Vec<bool>,
     epoch: u32,
     last: u32,
     representative: Vec<u32>,
@@ -139,12 +160,8 @@ impl<'a> Builder<'a> {
         let cap = pts.len() * 7 + 16;
         Builder {
             pts,
-            verts: Vec::with_capacity(cap),
-            adj: Vec::with_capacity(cap),
-            alive: Vec::with_capacity(cap),
+            t: Vec::with_capacity(cap),
             free: Vec::new(),
-            stamp: Vec::with_capacity(cap),
-            conflict: Vec::with_capacity(cap),
             epoch: 0,
             last: 0,
             representative: (0..pts.len() as u32).collect(),
@@ -189,7 +206,7 @@ impl<'a> Builder<'a> {
         let mut faces: Vec<([u32; 3], u32, u8)> = Vec::new();
         for &t in &all {
             for (i, f) in FACES_OUT.iter().enumerate() {
-                let v = self.verts[t as usize];
+                let v = self.t[t as usize].v;
                 let mut key = [v[f[0]], v[f[1]], v[f[2]]];
                 key.sort_unstable();
                 faces.push((key, t, i as u8));
@@ -198,8 +215,8 @@ impl<'a> Builder<'a> {
         faces.sort_unstable();
         for pair in faces.chunks(2) {
             debug_assert_eq!(pair[0].0, pair[1].0);
-            self.adj[pair[0].1 as usize][pair[0].2 as usize] = pair[1].1;
-            self.adj[pair[1].1 as usize][pair[1].2 as usize] = pair[0].1;
+            self.t[pair[0].1 as usize].n[pair[0].2 as usize] = pair[1].1;
+            self.t[pair[1].1 as usize].n[pair[1].2 as usize] = pair[0].1;
         }
         self.last = t0;
         Some(tet)
@@ -207,17 +224,20 @@ impl<'a> Builder<'a> {
 
     fn alloc(&mut self, v: [u32; 4]) -> u32 {
         if let Some(t) = self.free.pop() {
-            self.verts[t as usize] = v;
-            self.adj[t as usize] = [NONE; 4];
-            self.alive[t as usize] = true;
+            let rec = &mut self.t[t as usize];
+            rec.v = v;
+            rec.n = [NONE; 4];
+            rec.alive = true;
             t
         } else {
-            self.verts.push(v);
-            self.adj.push([NONE; 4]);
-            self.alive.push(true);
-            self.stamp.push(0);
-            self.conflict.push(false);
-            (self.verts.len() - 1) as u32
+            self.t.push(Tet {
+                v,
+                n: [NONE; 4],
+                stamp: 0,
+                conflict: false,
+                alive: true,
+            });
+            (self.t.len() - 1) as u32
         }
     }
 
@@ -227,12 +247,12 @@ impl<'a> Builder<'a> {
     }
 
     fn finite_in_sphere(&self, t: u32, p: DVec3) -> bool {
-        let v = self.verts[t as usize];
+        let v = self.t[t as usize].v;
         in_sphere(self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3]), p) > 0.0
     }
 
     fn in_conflict(&self, t: u32, p: DVec3) -> bool {
-        let v = self.verts[t as usize];
+        let v = self.t[t as usize].v;
         match Self::ghost_index(&v) {
             None => self.finite_in_sphere(t, p),
             Some(j) => {
@@ -243,7 +263,7 @@ impl<'a> Builder<'a> {
                 } else if o > 0.0 {
                     false
                 } else {
-                    self.finite_in_sphere(self.adj[t as usize][j], p)
+                    self.finite_in_sphere(self.t[t as usize].n[j], p)
                 }
             }
         }
@@ -252,12 +272,12 @@ impl<'a> Builder<'a> {
     /// A tet containing p (closed), or a ghost tet whose hull face p sees strictly.
     fn locate(&mut self, p: DVec3) -> u32 {
         let mut t = self.last;
-        if let Some(j) = Self::ghost_index(&self.verts[t as usize]) {
-            t = self.adj[t as usize][j];
+        if let Some(j) = Self::ghost_index(&self.t[t as usize].v) {
+            t = self.t[t as usize].n[j];
         }
-        let limit = 4 * self.verts.len() + 64;
+        let limit = 4 * self.t.len() + 64;
         'walk: for _ in 0..limit {
-            let v = self.verts[t as usize];
+            let v = self.t[t as usize].v;
             // a varying first face breaks the (theoretical) cycles of a fixed order
             self.walk_rng ^= self.walk_rng << 13;
             self.walk_rng ^= self.walk_rng >> 17;
@@ -267,8 +287,8 @@ impl<'a> Builder<'a> {
                 let i = (r + off) & 3;
                 let f = FACES_OUT[i];
                 if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
-                    let n = self.adj[t as usize][i];
-                    if Self::ghost_index(&self.verts[n as usize]).is_some() {
+                    let n = self.t[t as usize].n[i];
+                    if Self::ghost_index(&self.t[n as usize].v).is_some() {
                         return n;
                     }
                     t = n;
@@ -278,41 +298,41 @@ impl<'a> Builder<'a> {
             return t;
         }
         // never expected on a Delaunay triangulation; an exhaustive search is the fallback
-        (0..self.verts.len() as u32)
-            .find(|&t| self.alive[t as usize] && self.in_conflict(t, p))
+        (0..self.t.len() as u32)
+            .find(|&t| self.t[t as usize].alive && self.in_conflict(t, p))
             .expect("a point always conflicts with some tet")
     }
 
     fn insert(&mut self, pi: u32) {
         let p = self.p(pi);
         let t = self.locate(p);
-        let v = self.verts[t as usize];
+        let v = self.t[t as usize].v;
         if let Some(&dup) = v.iter().find(|&&x| x != GHOST && self.p(x) == p) {
             self.representative[pi as usize] = self.representative[dup as usize];
             return;
         }
         self.epoch = self.epoch.wrapping_add(1);
         if self.epoch == 0 {
-            self.stamp.iter_mut().for_each(|s| *s = 0);
+            self.t.iter_mut().for_each(|r| r.stamp = 0);
             self.epoch = 1;
         }
         let ep = self.epoch;
         self.cavity.clear();
         self.boundary.clear();
         self.stack.clear();
-        self.stamp[t as usize] = ep;
-        self.conflict[t as usize] = true;
+        self.t[t as usize].stamp = ep;
+        self.t[t as usize].conflict = true;
         self.cavity.push(t);
         self.stack.push(t);
         while let Some(c) = self.stack.pop() {
             for i in 0..4 {
-                let n = self.adj[c as usize][i];
-                let inside = if self.stamp[n as usize] == ep {
-                    self.conflict[n as usize]
+                let n = self.t[c as usize].n[i];
+                let inside = if self.t[n as usize].stamp == ep {
+                    self.t[n as usize].conflict
                 } else {
                     let k = self.in_conflict(n, p);
-                    self.stamp[n as usize] = ep;
-                    self.conflict[n as usize] = k;
+                    self.t[n as usize].stamp = ep;
+                    self.t[n as usize].conflict = k;
                     if k {
                         self.cavity.push(n);
                         self.stack.push(n);
@@ -320,9 +340,9 @@ impl<'a> Builder<'a> {
                     k
                 };
                 if !inside {
-                    let cv = self.verts[c as usize];
+                    let cv = self.t[c as usize].v;
                     let f = FACES_OUT[i];
-                    let back = self.adj[n as usize].iter().position(|&x| x == c).unwrap() as u8;
+                    let back = self.t[n as usize].n.iter().position(|&x| x == c).unwrap() as u8;
                     self.boundary
                         .push(([cv[f[0]], cv[f[1]], cv[f[2]]], n, back));
                 }
@@ -330,15 +350,15 @@ impl<'a> Builder<'a> {
         }
         for k in 0..self.cavity.len() {
             let c = self.cavity[k];
-            self.alive[c as usize] = false;
+            self.t[c as usize].alive = false;
             self.free.push(c);
         }
         self.pending_edges.clear();
         for k in 0..self.boundary.len() {
             let ([f0, f1, f2], outer, back) = self.boundary[k];
             let nt = self.alloc([f0, f2, f1, pi]);
-            self.adj[nt as usize][3] = outer;
-            self.adj[outer as usize][back as usize] = nt;
+            self.t[nt as usize].n[3] = outer;
+            self.t[outer as usize].n[back as usize] = nt;
             // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {
@@ -348,8 +368,8 @@ impl<'a> Builder<'a> {
                 };
                 if let Some(pos) = self.pending_edges.iter().position(|e| e.0 == key) {
                     let (_, ot, oi) = self.pending_edges.swap_remove(pos);
-                    self.adj[nt as usize][i] = ot;
-                    self.adj[ot as usize][oi as usize] = nt;
+                    self.t[nt as usize].n[i] = ot;
+                    self.t[ot as usize].n[oi as usize] = nt;
                 } else {
                     self.pending_edges.push((key, nt, i as u8));
                 }
@@ -360,19 +380,18 @@ impl<'a> Builder<'a> {
     }
 
     fn finish(self) -> Delaunay {
-        let mut new_id = vec![NONE; self.verts.len()];
+        let mut new_id = vec![NONE; self.t.len()];
         let mut tets = Vec::new();
-        for (t, v) in self.verts.iter().enumerate() {
-            if self.alive[t] && Self::ghost_index(v).is_none() {
+        for (t, rec) in self.t.iter().enumerate() {
+            if rec.alive && Self::ghost_index(&rec.v).is_none() {
                 new_id[t] = tets.len() as u32;
-                tets.push(*v);
+                tets.push(rec.v);
             }
         }
         let mut neighbors = Vec::with_capacity(tets.len());
-        for (t, v) in self.verts.iter().enumerate() {
+        for (t, rec) in self.t.iter().enumerate() {
             if new_id[t] != NONE {
-                let _ = v;
-                neighbors.push(self.adj[t].map(|n| new_id[n as usize]));
+                neighbors.push(rec.n.map(|n| new_id[n as usize]));
             }
         }
         Delaunay {

@@ -113,9 +113,9 @@ fn main() {
         shapes.push((format!("synth-{}-{s}", cat.name()), generate(cat, s as u64)));
     }
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
-    println!("| mesh | res | points | faces | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
+    println!("| mesh | res | points | faces | comps | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
     println!(
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     let mut summary: Vec<(usize, usize, usize, usize, f64, f64, f64, f64)> = Vec::new();
     for &n in &res {
@@ -143,8 +143,8 @@ fn main() {
             let s = &r.stats;
             let valid = c.is_valid_solid();
             println!(
-                "| {name} | {n} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
-                s.points, c.faces, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), cpu_ms
+                "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), cpu_ms
             );
             count += 1;
             ok += valid as usize;

@@ -25,7 +25,7 @@ pub struct ExtractOptions {
     /// Repair singular edges and vertices so the output is 2-manifold.
     pub repair_manifold: bool,
     /// Inside components with fewer boundary faces than this (and under 5 % of the largest
-    /// component) are dropped as spurious.
+    /// component) are dropped as spurious; enclosed outside bubbles that small are filled.
     pub min_component_faces: usize,
     /// Seed of the Delaunay insertion order.
     pub delaunay_seed: u64,
@@ -377,7 +377,8 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     if opts.repair_manifold {
         stats.repair = repair_manifold(&del, &inc, &cost, &fixed, &mut inside);
     }
-    stats.dropped_components = drop_small_components(&del, &mut inside, opts.min_component_faces);
+    stats.dropped_components =
+        drop_small_components(&del, &mut inside, &fixed, opts.min_component_faces);
     stats.ms_repair = ms(t4);
 
     // step 9: faces of inside tets facing outside tets, outward; unused vertices dropped
@@ -402,24 +403,32 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     (mesh, stats)
 }
 
-/// Drop face-connected inside components with fewer than `min_faces` boundary faces and
-/// under 5 % of the largest component's; returns how many were dropped.
-fn drop_small_components(del: &Delaunay, inside: &mut [bool], min_faces: usize) -> usize {
+/// Face-connected components of the tets with `inside[t] == side`: per tet its component
+/// id, per component (boundary face count, touches the hull or a corner tet).
+fn components(
+    del: &Delaunay,
+    inside: &[bool],
+    side: bool,
+    fixed: &[bool],
+) -> (Vec<u32>, Vec<(usize, bool)>) {
     let nt = del.tets.len();
     let mut comp = vec![u32::MAX; nt];
-    let mut sizes: Vec<usize> = Vec::new();
+    let mut info: Vec<(usize, bool)> = Vec::new();
     let mut stack = Vec::new();
     for s in 0..nt {
-        if !inside[s] || comp[s] != u32::MAX {
+        if inside[s] != side || comp[s] != u32::MAX {
             continue;
         }
-        let id = sizes.len() as u32;
-        let mut faces = 0usize;
+        let id = info.len() as u32;
+        let (mut faces, mut exterior) = (0usize, false);
         comp[s] = id;
         stack.push(s);
         while let Some(t) = stack.pop() {
+            exterior |= fixed[t];
             for &n in &del.neighbors[t] {
-                if n == NONE || !inside[n as usize] {
+                if n == NONE {
+                    exterior = true;
+                } else if inside[n as usize] != side {
                     faces += 1;
                 } else if comp[n as usize] == u32::MAX {
                     comp[n as usize] = id;
@@ -427,19 +436,45 @@ fn drop_small_components(del: &Delaunay, inside: &mut [bool], min_faces: usize) 
                 }
             }
         }
-        sizes.push(faces);
+        info.push((faces, exterior));
     }
-    let largest = sizes.iter().copied().max().unwrap_or(0);
-    let drop: Vec<bool> = sizes
+    (comp, info)
+}
+
+/// Remove tiny spurious pieces: inside components with fewer than `min_faces` boundary
+/// faces (and under 5 % of the largest) become outside, and enclosed outside bubbles
+/// with fewer than `min_faces` faces become inside. Returns how many were changed.
+fn drop_small_components(
+    del: &Delaunay,
+    inside: &mut [bool],
+    fixed: &[bool],
+    min_faces: usize,
+) -> usize {
+    let mut changed = 0;
+    let (comp, info) = components(del, inside, true, fixed);
+    let largest = info.iter().map(|c| c.0).max().unwrap_or(0);
+    let drop: Vec<bool> = info
         .iter()
-        .map(|&f| f < min_faces && f * 20 < largest)
+        .map(|&(f, _)| f < min_faces && f * 20 < largest)
         .collect();
-    for t in 0..nt {
+    changed += drop.iter().filter(|&&d| d).count();
+    for t in 0..inside.len() {
         if inside[t] && drop[comp[t] as usize] {
             inside[t] = false;
         }
     }
-    drop.iter().filter(|&&d| d).count()
+    let (comp, info) = components(del, inside, false, fixed);
+    let fill: Vec<bool> = info
+        .iter()
+        .map(|&(f, exterior)| !exterior && f < min_faces)
+        .collect();
+    changed += fill.iter().filter(|&&d| d).count();
+    for t in 0..inside.len() {
+        if !inside[t] && fill[comp[t] as usize] {
+            inside[t] = true;
+        }
+    }
+    changed
 }
 
 /// Vertex → incident tets, in CSR form.

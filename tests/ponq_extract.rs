@@ -182,3 +182,31 @@ fn options_inside_only_seeding_and_no_repair_still_closed() {
         }
     }
 }
+
+#[test]
+fn non_finite_and_empty_inputs_do_not_panic() {
+    use qemesh::ponq::extract::{extract_input, ExtractInput};
+    use qemesh::ponq::qem::Quadric4;
+    let empty = ExtractInput {
+        points: vec![],
+        normals: vec![],
+        quadrics: vec![],
+        grid_scale: 32.0,
+    };
+    let (m, _) = extract_input(&empty, &ExtractOptions::default());
+    assert!(m.triangles.is_empty());
+    // a sphere's PoNQ with a few NaN points mixed in still gives a valid solid
+    let mut rng = Rng::new(8);
+    let s = sample_surface(&sphere(), 50_000, &mut rng);
+    let ponq = fit_ground_truth(&s, 16, 2, &FitOptions::default(), &mut rng);
+    let mut input = qemesh::ponq::extract::ExtractInput::from_ponq(&ponq);
+    input.points[3] = DVec3::NAN;
+    input.normals[5] = DVec3::NAN;
+    input.quadrics[7] = Quadric4 {
+        a: [f64::NAN; 6],
+        b: DVec3::ZERO,
+        c: 0.0,
+    };
+    let (m, _) = extract_input(&input, &ExtractOptions::default());
+    assert!(check_mesh(&m).is_valid_solid());
+}

@@ -187,16 +187,32 @@ enum Label {
 pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
     let mut stats = ExtractStats::default();
     let cpu0 = thread_cpu_ns();
-    let n_in = input.points.len();
     // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
     let t0 = Instant::now();
-    let mut pos: Vec<DVec3> = input
-        .points
-        .iter()
-        .map(|p| p.clamp(DVec3::splat(-1.0), DVec3::ONE))
+    // non-finite points (a network can emit them) cannot enter exact predicates: skip
+    let keep: Vec<usize> = (0..input.points.len())
+        .filter(|&i| input.points[i].is_finite())
         .collect();
-    let mut normals = input.normals.clone();
-    let mut quad: Vec<Quadric4> = input.quadrics.iter().map(|q| q.normalized()).collect();
+    let mut pos: Vec<DVec3> = keep
+        .iter()
+        .map(|&i| input.points[i].clamp(DVec3::splat(-1.0), DVec3::ONE))
+        .collect();
+    let mut normals: Vec<DVec3> = keep
+        .iter()
+        .map(|&i| input.normals.get(i).copied().unwrap_or(DVec3::ZERO))
+        .collect();
+    let mut quad: Vec<Quadric4> = keep
+        .iter()
+        .map(|&i| {
+            input
+                .quadrics
+                .get(i)
+                .copied()
+                .unwrap_or(Quadric4::identity())
+                .normalized()
+        })
+        .collect();
+    let n_in = pos.len();
     for i in 0..8 {
         let c = DVec3::new(
             if i & 4 != 0 { CORNER } else { -CORNER },

@@ -1,8 +1,9 @@
 //! Extraction bench (harness = false): Delaunay throughput, then the remesh sweep over
 //! the shared real meshes and synthetic shapes, printed as a table.
 //!
-//! cargo bench --bench extract -- [--delaunay-only] [--res 32,64,128] [--synthetic N]
-//!                                [--real-limit N] [--k 4] [--lite] [--no-outside-seeding]
+//! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--res 32,64,128]
+//!     [--synthetic N] [--real-limit N] [--k 4] [--lite] [--no-outside-seeding] [--lloyd 3]
+//! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
 use qemesh::geometry::io::load_mesh;
 use qemesh::geometry::normalize::normalize_mesh;
@@ -85,6 +86,7 @@ fn main() {
     let real_limit: usize = value("--real-limit")
         .and_then(|s| s.parse().ok())
         .unwrap_or(usize::MAX);
+    let lloyd: usize = value("--lloyd").and_then(|s| s.parse().ok()).unwrap_or(3);
     let k: usize = value("--k").and_then(|s| s.parse().ok()).unwrap_or(4);
 
     let mut shapes: Vec<(String, Mesh)> = Vec::new();
@@ -128,6 +130,10 @@ fn main() {
                 grid_n: n,
                 k,
                 lite: has("--lite"),
+                fit: qemesh::ponq::fit::FitOptions {
+                    lloyd_iterations: lloyd,
+                    ..Default::default()
+                },
                 extract: qemesh::ponq::extract::ExtractOptions {
                     seed_outside: !has("--no-outside-seeding"),
                     ..Default::default()

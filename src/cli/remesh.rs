@@ -165,7 +165,15 @@ pub fn run(args: RemeshArgs) -> Result<()> {
             args.seed ^ 0xfeed,
         );
         let m = metrics_against(&ref_samples, &r.mesh, &mopts, args.seed ^ 0x5eed);
-        let own = points_chamfer(&r.ponq.points, &ref_samples);
+        // the points the extraction used (PoNQ-lite merges the K points of a cell)
+        let own = if args.lite {
+            points_chamfer(
+                &crate::ponq::extract::ExtractInput::lite_from_ponq(&r.ponq).points,
+                &ref_samples,
+            )
+        } else {
+            points_chamfer(&r.ponq.points, &ref_samples)
+        };
         println!(
             "report ([-1,1] frame, {} samples each way{}): Chamfer (squared, both ways summed) {:.4e} (the PoNQ points' own: {:.4e}), normal consistency {:.4}, F-score@{} {:.4} (precision {:.4}, recall {:.4}), faces {} ({:.0} ms)",
             mopts.samples,

@@ -25,7 +25,7 @@ pub struct ExtractOptions {
     /// Repair singular edges and vertices so the output is 2-manifold.
     pub repair_manifold: bool,
     /// Inside components with fewer boundary faces than this (and under 5 % of the largest
-    /// component) are dropped as spurious.
+    /// component) are dropped as spurious; enclosed outside bubbles that small are filled.
     pub min_component_faces: usize,
     /// Seed of the Delaunay insertion order.
     pub delaunay_seed: u64,
@@ -58,6 +58,9 @@ pub struct ExtractStats {
     pub cut_cost: f64,
     pub repair: RepairStats,
     pub dropped_components: usize,
+    /// CPU time of the extracting thread (Linux: /proc/thread-self/schedstat), which on
+    /// a shared machine is the honest single-thread cost; None elsewhere.
+    pub cpu_ms: Option<f64>,
 }
 
 impl ExtractStats {
@@ -139,6 +142,16 @@ pub fn extract_lite(ponq: &Ponq, opts: &ExtractOptions) -> (Mesh, ExtractStats) 
     extract_input(&ExtractInput::lite_from_ponq(ponq), opts)
 }
 
+/// CPU nanoseconds of the calling thread, where the OS reports them.
+pub fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -173,16 +186,33 @@ enum Label {
 
 pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
     let mut stats = ExtractStats::default();
-    let n_in = input.points.len();
+    let cpu0 = thread_cpu_ns();
     // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
     let t0 = Instant::now();
-    let mut pos: Vec<DVec3> = input
-        .points
-        .iter()
-        .map(|p| p.clamp(DVec3::splat(-1.0), DVec3::ONE))
+    // non-finite points (a network can emit them) cannot enter exact predicates: skip
+    let keep: Vec<usize> = (0..input.points.len())
+        .filter(|&i| input.points[i].is_finite())
         .collect();
-    let mut normals = input.normals.clone();
-    let mut quad: Vec<Quadric4> = input.quadrics.iter().map(|q| q.normalized()).collect();
+    let mut pos: Vec<DVec3> = keep
+        .iter()
+        .map(|&i| input.points[i].clamp(DVec3::splat(-1.0), DVec3::ONE))
+        .collect();
+    let mut normals: Vec<DVec3> = keep
+        .iter()
+        .map(|&i| input.normals.get(i).copied().unwrap_or(DVec3::ZERO))
+        .collect();
+    let mut quad: Vec<Quadric4> = keep
+        .iter()
+        .map(|&i| {
+            input
+                .quadrics
+                .get(i)
+                .copied()
+                .unwrap_or(Quadric4::identity())
+                .normalized()
+        })
+        .collect();
+    let n_in = pos.len();
     for i in 0..8 {
         let c = DVec3::new(
             if i & 4 != 0 { CORNER } else { -CORNER },
@@ -215,9 +245,16 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     let t1 = Instant::now();
     let g2 = input.grid_scale * input.grid_scale;
     let mut cost = vec![[0.0f64; 4]; nt];
+    let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
     for t in 0..nt {
         let tv = del.tets[t];
         for (i, f) in FACES_OUT.iter().enumerate() {
+            let nb = del.neighbors[t][i];
+            // each interior face is evaluated once, for both of its records: E_Q is
+            // symmetric and the angles to the opposite normal are π − angle
+            if nb != NONE && (nb as usize) < t {
+                continue;
+            }
             let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
             let p = vs.map(|v| pos[v]);
             let mut e_q = 0.0;
@@ -229,12 +266,22 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
                 }
             }
             let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
-            let mut w = g2 * e_q;
+            let (mut w_in, mut w_out) = (g2 * e_q, g2 * e_q);
+            // zero (cancelled) normals: quadric-only cost
             if vs.iter().all(|&v| normals[v] != DVec3::ZERO) && inward != DVec3::ZERO {
                 let e_n: f64 = vs.iter().map(|&v| angle(inward, normals[v])).sum();
-                w += (e_n / 1.5) * (e_n / 1.5);
+                let e_n_opposite = 3.0 * std::f64::consts::PI - e_n;
+                w_in += (e_n / 1.5) * (e_n / 1.5);
+                w_out += (e_n_opposite / 1.5) * (e_n_opposite / 1.5);
             }
-            cost[t][i] = if w.is_finite() { w.max(0.0) } else { 0.0 };
+            cost[t][i] = finite(w_in);
+            if nb != NONE {
+                let back = del.neighbors[nb as usize]
+                    .iter()
+                    .position(|&x| x as usize == t)
+                    .expect("adjacency is symmetric");
+                cost[nb as usize][back] = finite(w_out);
+            }
         }
     }
     stats.ms_costs = ms(t1);
@@ -346,7 +393,8 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     if opts.repair_manifold {
         stats.repair = repair_manifold(&del, &inc, &cost, &fixed, &mut inside);
     }
-    stats.dropped_components = drop_small_components(&del, &mut inside, opts.min_component_faces);
+    stats.dropped_components =
+        drop_small_components(&del, &mut inside, &fixed, opts.min_component_faces);
     stats.ms_repair = ms(t4);
 
     // step 9: faces of inside tets facing outside tets, outward; unused vertices dropped
@@ -366,27 +414,37 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     }
     mesh.remove_unused_vertices();
     stats.ms_output = ms(t5);
+    stats.cpu_ms =
+        cpu0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6));
     (mesh, stats)
 }
 
-/// Drop face-connected inside components with fewer than `min_faces` boundary faces and
-/// under 5 % of the largest component's; returns how many were dropped.
-fn drop_small_components(del: &Delaunay, inside: &mut [bool], min_faces: usize) -> usize {
+/// Face-connected components of the tets with `inside[t] == side`: per tet its component
+/// id, per component (boundary face count, touches the hull or a corner tet).
+fn components(
+    del: &Delaunay,
+    inside: &[bool],
+    side: bool,
+    fixed: &[bool],
+) -> (Vec<u32>, Vec<(usize, bool)>) {
     let nt = del.tets.len();
     let mut comp = vec![u32::MAX; nt];
-    let mut sizes: Vec<usize> = Vec::new();
+    let mut info: Vec<(usize, bool)> = Vec::new();
     let mut stack = Vec::new();
     for s in 0..nt {
-        if !inside[s] || comp[s] != u32::MAX {
+        if inside[s] != side || comp[s] != u32::MAX {
             continue;
         }
-        let id = sizes.len() as u32;
-        let mut faces = 0usize;
+        let id = info.len() as u32;
+        let (mut faces, mut exterior) = (0usize, false);
         comp[s] = id;
         stack.push(s);
         while let Some(t) = stack.pop() {
+            exterior |= fixed[t];
             for &n in &del.neighbors[t] {
-                if n == NONE || !inside[n as usize] {
+                if n == NONE {
+                    exterior = true;
+                } else if inside[n as usize] != side {
                     faces += 1;
                 } else if comp[n as usize] == u32::MAX {
                     comp[n as usize] = id;
@@ -394,19 +452,45 @@ fn drop_small_components(del: &Delaunay, inside: &mut [bool], min_faces: usize) 
                 }
             }
         }
-        sizes.push(faces);
+        info.push((faces, exterior));
     }
-    let largest = sizes.iter().copied().max().unwrap_or(0);
-    let drop: Vec<bool> = sizes
+    (comp, info)
+}
+
+/// Remove tiny spurious pieces: inside components with fewer than `min_faces` boundary
+/// faces (and under 5 % of the largest) become outside, and enclosed outside bubbles
+/// with fewer than `min_faces` faces become inside. Returns how many were changed.
+fn drop_small_components(
+    del: &Delaunay,
+    inside: &mut [bool],
+    fixed: &[bool],
+    min_faces: usize,
+) -> usize {
+    let mut changed = 0;
+    let (comp, info) = components(del, inside, true, fixed);
+    let largest = info.iter().map(|c| c.0).max().unwrap_or(0);
+    let drop: Vec<bool> = info
         .iter()
-        .map(|&f| f < min_faces && f * 20 < largest)
+        .map(|&(f, _)| f < min_faces && f * 20 < largest)
         .collect();
-    for t in 0..nt {
+    changed += drop.iter().filter(|&&d| d).count();
+    for t in 0..inside.len() {
         if inside[t] && drop[comp[t] as usize] {
             inside[t] = false;
         }
     }
-    drop.iter().filter(|&&d| d).count()
+    let (comp, info) = components(del, inside, false, fixed);
+    let fill: Vec<bool> = info
+        .iter()
+        .map(|&(f, exterior)| !exterior && f < min_faces)
+        .collect();
+    changed += fill.iter().filter(|&&d| d).count();
+    for t in 0..inside.len() {
+        if !inside[t] && fill[comp[t] as usize] {
+            inside[t] = true;
+        }
+    }
+    changed
 }
 
 /// Vertex → incident tets, in CSR form.

@@ -13,9 +13,17 @@ use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
 pub struct RemeshArgs {
-    /// Input mesh (.obj or .ply).
+    /// Input mesh (.obj or .ply). Without --input or --synth, a built-in procedural chair
+    /// (seed 0) is remeshed, so the pipeline runs with no data at hand.
+    #[arg(long, conflicts_with = "synth")]
+    pub input: Option<PathBuf>,
+    /// Remesh a built-in procedural shape of this category instead of a file
+    /// (airplane, car, chair, rifle, table).
     #[arg(long)]
-    pub input: PathBuf,
+    pub synth: Option<crate::data::synth::Category>,
+    /// Seed of the procedural shape (with --synth or the built-in default).
+    #[arg(long, default_value_t = 0)]
+    pub synth_seed: u64,
     /// Grid resolution N (cells per axis): 32, 64 or 128 (any value in 4..=256 works).
     #[arg(long, default_value_t = 64)]
     pub resolution: usize,
@@ -91,8 +99,18 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         )));
     }
     let t = Instant::now();
-    let input = load_mesh(&args.input)?;
-    input.validate().map_err(|e| e.in_file(&args.input))?;
+    let (input, input_name) = match &args.input {
+        Some(path) => {
+            let mesh = load_mesh(path)?;
+            mesh.validate().map_err(|e| e.in_file(path))?;
+            (mesh, path.display().to_string())
+        }
+        None => {
+            let category = args.synth.unwrap_or(crate::data::synth::Category::Chair);
+            let mesh = crate::data::synth::generate(category, args.synth_seed);
+            (mesh, format!("built-in {category} (seed {})", args.synth_seed))
+        }
+    };
     let mut normalized_input = input.clone();
     let norm = normalize_mesh(
         &mut normalized_input,
@@ -120,7 +138,7 @@ pub fn run(args: RemeshArgs) -> Result<()> {
     if r.mesh.triangles.is_empty() {
         return Err(Error::input(format!(
             "{}: the extraction produced no faces (no surface samples?)",
-            args.input.display()
+            input_name
         )));
     }
     let mut out = r.mesh.clone();

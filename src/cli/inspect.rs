@@ -41,6 +41,27 @@ pub fn run(args: InspectArgs) -> Result<()> {
         m.counts.active_cells,
         m.counts.occupancy_points
     );
+    println!(
+        "  orientation   {}",
+        if m.oriented {
+            format!(
+                "repaired: {} faces flipped, {} duplicate faces dropped",
+                m.counts.faces_flipped, m.counts.duplicate_faces_removed
+            )
+        } else {
+            "as in the file".to_string()
+        }
+    );
+    println!(
+        "  samples       {} drawn, {} buried inside other parts {}",
+        m.counts.samples_requested,
+        m.counts.inner_samples_removed,
+        if m.outer_surface_only {
+            "(dropped)"
+        } else {
+            "(filter off)"
+        }
+    );
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| crate::Error::bad_file(&args.file, e.to_string()))?;
     println!("  tensors:");

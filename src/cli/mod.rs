@@ -4,8 +4,10 @@ use clap::{Parser, Subcommand};
 pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
+pub mod check;
 pub mod inspect;
 pub mod prepare;
+pub mod remesh;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -38,6 +40,11 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Show a checkpoint's config, metadata and tensors (dtype, shape, value statistics).
     CheckpointInfo(checkpoint_info::CheckpointInfoArgs),
+    /// Remesh a mesh through its ground-truth PoNQ into a watertight, manifold,
+    /// self-intersection-free mesh.
+    Remesh(remesh::RemeshArgs),
+    /// Check a mesh: closed, manifold, self-intersections, orientation, genus.
+    Check(check::CheckArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -68,5 +75,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Prepare(args) => prepare::run_prepare(args),
         Command::Inspect(args) => inspect::run(args),
         Command::CheckpointInfo(args) => checkpoint_info::run(&args),
+        Command::Remesh(args) => remesh::run(args),
+        Command::Check(args) => check::run(args),
     }
 }

@@ -2,11 +2,13 @@
 //! targets), and the runner over a whole source (parallel, resumable, sharded) that
 //! writes the per-shape files, a manifest and the train/test/val splits.
 use super::dataset::{read_meta_checked, to_f32x3, Counts, ShapeMeta, ShapeRecord, FORMAT_VERSION};
+use super::outer::{filter_samples, outer_surface_mask};
 use super::source::{discover, fnv1a64, ShapeSource};
 use super::synth::Category;
 use super::targets::{compute_targets, TargetOptions};
 use crate::geometry::bvh::Bvh;
 use crate::geometry::normalize::{normalize_mesh, DEFAULT_MARGIN};
+use crate::geometry::orient::{orient_consistently, OrientReport};
 use crate::geometry::sample::sample_surface;
 use crate::geometry::sdf::{signed_distance_grid, SdfOptions};
 use crate::geometry::{Grid, Mesh, Rng};
@@ -27,6 +29,12 @@ pub struct PrepareOptions {
     pub seed: u64,
     pub targets: TargetOptions,
     pub beta: f64,
+    /// Drop samples buried inside another closed part (see `data::outer`), so the targets
+    /// describe the solid's outer surface.
+    pub outer_surface_only: bool,
+    /// Repair face orientation first (see `geometry::orient`); on by default because a
+    /// flipped face corrupts the winding-number sign.
+    pub orient: bool,
 }
 
 impl Default for PrepareOptions {
@@ -39,6 +47,8 @@ impl Default for PrepareOptions {
             seed: 0,
             targets: TargetOptions::default(),
             beta: SdfOptions::default().beta,
+            orient: true,
+            outer_surface_only: true,
         }
     }
 }
@@ -58,8 +68,10 @@ impl PrepareOptions {
             && meta.seed == self.seed
             && meta.k == self.targets.k
             && meta.margin == self.margin
-            && meta.counts.samples == self.sample_count()
+            && meta.counts.samples_requested == self.sample_count()
+            && meta.outer_surface_only == self.outer_surface_only
             && meta.counts.occupancy_points == self.targets.occupancy_points
+            && meta.oriented == self.orient
     }
 }
 
@@ -71,6 +83,8 @@ pub struct StageTimes {
     pub distance: Duration,
     pub winding: Duration,
     pub sampling: Duration,
+    /// The outer-surface filter of the samples.
+    pub outer: Duration,
     pub targets: Duration,
 }
 
@@ -81,10 +95,17 @@ impl StageTimes {
         self.distance += o.distance;
         self.winding += o.winding;
         self.sampling += o.sampling;
+        self.outer += o.outer;
         self.targets += o.targets;
     }
     pub fn total(&self) -> Duration {
-        self.load + self.bvh + self.distance + self.winding + self.sampling + self.targets
+        self.load
+            + self.bvh
+            + self.distance
+            + self.winding
+            + self.sampling
+            + self.outer
+            + self.targets
     }
 }
 
@@ -97,12 +118,19 @@ pub fn prepare_mesh(
     category: Option<Category>,
     opts: &PrepareOptions,
 ) -> Result<(ShapeRecord, StageTimes)> {
-    if opts.resolution == 0 || opts.targets.k == 0 {
-        return Err(Error::config("resolution and k must be positive"));
+    if opts.resolution == 0 || opts.targets.k == 0 || opts.sample_count() == 0 {
+        return Err(Error::config(
+            "resolution, k and the sample count must be positive",
+        ));
     }
     mesh.validate()?;
     let mut times = StageTimes::default();
     let grid = Grid::new(opts.resolution);
+    let oriented = if opts.orient {
+        orient_consistently(&mut mesh)
+    } else {
+        OrientReport::default()
+    };
     let normalization = normalize_mesh(&mut mesh, opts.margin);
     let t = Instant::now();
     let bvh = Bvh::new(&mesh);
@@ -116,8 +144,19 @@ pub fn prepare_mesh(
     times.winding = stats.winding_time;
     let mut rng = Rng::derive(opts.seed, fnv1a64(shape_id));
     let t = Instant::now();
-    let samples = sample_surface(&mesh, opts.sample_count(), &mut rng);
+    let mut samples = sample_surface(&mesh, opts.sample_count(), &mut rng);
     times.sampling = t.elapsed();
+    let t = Instant::now();
+    let mut inner_removed = 0;
+    if opts.outer_surface_only {
+        let (keep, st) = outer_surface_mask(&mesh, &samples);
+        // a shape whose every sample is covered is malformed; keep them rather than fail
+        if st.removed < samples.points.len() {
+            inner_removed = st.removed;
+            samples = filter_samples(&samples, &keep);
+        }
+    }
+    times.outer = t.elapsed();
     if samples.points.is_empty() {
         return Err(Error::input("mesh has zero surface area"));
     }
@@ -135,12 +174,18 @@ pub fn prepare_mesh(
         truncation_cells: opts.truncation_cells,
         seed: opts.seed,
         k: opts.targets.k,
+        oriented: opts.orient,
+        outer_surface_only: opts.outer_surface_only,
         counts: Counts {
             vertices: mesh.num_vertices(),
             faces: mesh.num_triangles(),
             samples: targets.buckets.points.len(),
+            samples_requested: opts.sample_count(),
+            inner_samples_removed: inner_removed,
             active_cells: targets.buckets.cells.len(),
             occupancy_points: targets.occ_points.len(),
+            faces_flipped: oriented.faces_flipped,
+            duplicate_faces_removed: oriented.duplicates_removed,
         },
     };
     let p = &targets.ponq;
@@ -265,6 +310,33 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     crate::error::write_atomic(path, text.as_bytes())
 }
 
+/// (index in this shard's list, Ok((metadata, skipped as already done)) or the failure
+/// reason, stage times).
+type ShapeOutcome = (
+    usize,
+    std::result::Result<(ShapeMeta, bool), String>,
+    StageTimes,
+);
+
+/// Run one shape's work, turning a panic (a bug this input exposed) into that shape's
+/// failure, so one bad file among thousands cannot stop a cluster job.
+fn guarded<T>(src: &ShapeSource, work: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            Err(Error::bad_file(
+                &src.path,
+                format!("internal error while preparing (please report): {msg}"),
+            ))
+        }
+    }
+}
+
 /// Prepare every shape of this shard; skip shapes whose file exists, is complete and was
 /// made with the same settings; record failures with their reasons and go on.
 pub fn run(opts: &RunOptions) -> Result<RunSummary> {
@@ -274,8 +346,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
             "--shard {shard_i}/{shard_n}: need 0 <= I < N"
         )));
     }
-    if opts.prepare.resolution == 0 || opts.prepare.targets.k == 0 {
-        return Err(Error::config("resolution and k must be positive"));
+    if opts.prepare.resolution == 0
+        || opts.prepare.targets.k == 0
+        || opts.prepare.sample_count() == 0
+    {
+        return Err(Error::config(
+            "resolution, k and the sample count must be positive",
+        ));
     }
     let all = discover(&opts.input, opts.category)?;
     if all.is_empty() {
@@ -305,13 +382,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
         .progress_chars("=> "),
     );
     let next = AtomicUsize::new(0);
-    let results: Mutex<
-        Vec<(
-            usize,
-            std::result::Result<(ShapeMeta, bool), String>,
-            StageTimes,
-        )>,
-    > = Mutex::new(Vec::new());
+    let results: Mutex<Vec<ShapeOutcome>> = Mutex::new(Vec::new());
     let jobs = opts.jobs.max(1).min(mine.len().max(1));
     std::thread::scope(|scope| {
         for _ in 0..jobs {
@@ -325,7 +396,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
                     .filter(|m| opts.prepare.matches(m) && m.shape_id == src.id);
                 let outcome = match existing {
                     Some(meta) => Ok((meta, true)),
-                    None => match prepare_source(src, &opts.prepare).and_then(|(rec, t)| {
+                    None => match guarded(src, || {
+                        let (rec, t) = prepare_source(src, &opts.prepare)?;
                         rec.save(&out_path)?;
                         Ok((rec.meta, t))
                     }) {
@@ -394,8 +466,9 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
 }
 
 /// Merge the shard manifests in `dir` into manifest.json and write the splits. Fails if
-/// the shards disagree on settings or a shard of the set is missing.
-pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<Manifest> {
+/// the shards disagree on settings or a shard of the set is missing. Returns the merged
+/// manifest and the number of shards merged.
+pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<(Manifest, usize)> {
     let mut parts: Vec<Manifest> = Vec::new();
     for e in std::fs::read_dir(dir)
         .map_err(|e| Error::io(dir, e))?
@@ -457,7 +530,7 @@ pub fn merge(dir: &Path, split_lists: Option<&Path>) -> Result<Manifest> {
     merged.failures.sort_by(|a, b| a.source.cmp(&b.source));
     write_json(&dir.join("manifest.json"), &merged)?;
     write_splits(dir, &merged, split_lists)?;
-    Ok(merged)
+    Ok((merged, n))
 }
 
 /// Which split a shape id falls in by the stable hash: 70 % train, 20 % test, 10 % val.

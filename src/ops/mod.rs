@@ -1,17 +1,31 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
+pub mod attention;
 pub mod chamfer;
+pub mod conv3d;
 pub mod elementwise;
 pub mod emd;
+pub mod loss;
+pub mod matmul;
+pub mod norm;
 pub mod optim;
 pub mod random;
 pub mod reduce;
 pub mod reference;
 pub mod shape;
+pub mod trilinear;
+pub mod upsample;
 
+pub use attention::attention;
+pub use conv3d::conv3d;
 pub use elementwise::{add, div, mul, sub};
+pub use loss::{bce_with_logits, kl_normal, l1, mse, weighted_loss, Loss};
+pub use matmul::{linear, matmul};
+pub use norm::group_norm;
 pub use reduce::{mean, mean_all, sum, sum_all};
 pub use shape::{concat, expand, narrow, permute, reshape};
+pub use trilinear::trilinear;
+pub use upsample::upsample_nearest2;
 
 use crate::{Error, Result};
 

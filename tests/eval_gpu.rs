@@ -273,6 +273,6 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
         .output()
         .unwrap();
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--device tpu: expected gpu or cpu"));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--device tpu: expected auto, gpu or cpu"));
     std::fs::remove_dir_all(&root).unwrap();
 }

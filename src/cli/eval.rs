@@ -36,9 +36,11 @@ pub struct EvalArgs {
     /// approx (approxmatch, the field's number) or exact (assignment; ≤ 1024 points).
     #[arg(long, default_value = "approx")]
     pub emd: String,
-    /// Where the CD / EMD distance matrices run: gpu (WGSL kernels on the wgpu adapter; falls
-    /// back to the CPU with a warning when there is none) or cpu (all cores).
-    #[arg(long, default_value = "gpu")]
+    /// Where the CD / EMD distance matrices run: auto (the GPU kernels when the adapter is a
+    /// real GPU, the CPU code when it runs on the CPU, like lavapipe, where the CPU code is
+    /// faster), gpu (the WGSL kernels on whatever adapter; falls back to the CPU with a
+    /// warning when there is none) or cpu (all cores).
+    #[arg(long, default_value = "auto")]
     pub device: String,
     /// Do not read or write the sampled-cloud cache (<dir>/.qemesh-eval-cache).
     #[arg(long)]
@@ -90,7 +92,23 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let backend = match args.device.as_str() {
         "cpu" => DistanceBackend::Cpu,
         // Only CD and EMD use the device; don't open one for the other metrics.
-        "gpu" if !(metrics.cd || metrics.emd) => DistanceBackend::Cpu,
+        "gpu" | "auto" if !(metrics.cd || metrics.emd) => DistanceBackend::Cpu,
+        "auto" => match shared_gpu() {
+            Ok(gpu) if gpu.info().device_type != wgpu::DeviceType::Cpu => {
+                eprintln!(
+                    "distances on {} ({:?})",
+                    gpu.info().name,
+                    gpu.info().backend
+                );
+                DistanceBackend::Gpu
+            }
+            // measured on 2 cores (README "## Evaluation"): the CPU code is 1.6-1.8x
+            // faster than the same kernels on lavapipe
+            Ok(_) | Err(_) => {
+                eprintln!("distances on the CPU (no real GPU adapter; --device gpu forces the kernels)");
+                DistanceBackend::Cpu
+            }
+        },
         "gpu" => match shared_gpu() {
             Ok(gpu) => {
                 eprintln!(
@@ -115,7 +133,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         },
         other => {
             return Err(Error::config(format!(
-                "--device {other}: expected gpu or cpu"
+                "--device {other}: expected auto, gpu or cpu"
             )))
         }
     };

@@ -247,7 +247,8 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
             "--reference",
             refs.to_str().unwrap(),
         ])
-        .args(["--metrics", "cd", "--points", "64", "--no-cache", "--json"])
+        .args(["--device", "gpu", "--metrics", "cd", "--points", "64", "--no-cache"])
+        .arg("--json")
         .arg(root.join("fallback.json"))
         .output()
         .unwrap();

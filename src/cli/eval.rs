@@ -104,8 +104,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
             }
             // measured on 2 cores (README "## Evaluation"): the CPU code is 1.6-1.8x
             // faster than the same kernels on lavapipe
-            Ok(_) | Err(_) => {
-                eprintln!("distances on the CPU (no real GPU adapter; --device gpu forces the kernels)");
+            Ok(_) => {
+                eprintln!("distances on the CPU (the adapter runs on the CPU; --device gpu forces the kernels)");
+                DistanceBackend::Cpu
+            }
+            Err(e) => {
+                eprintln!("distances on the CPU (no GPU adapter: {e})");
                 DistanceBackend::Cpu
             }
         },

@@ -247,7 +247,15 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
             "--reference",
             refs.to_str().unwrap(),
         ])
-        .args(["--device", "gpu", "--metrics", "cd", "--points", "64", "--no-cache"])
+        .args([
+            "--device",
+            "gpu",
+            "--metrics",
+            "cd",
+            "--points",
+            "64",
+            "--no-cache",
+        ])
         .arg("--json")
         .arg(root.join("fallback.json"))
         .output()
@@ -274,6 +282,8 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
         .output()
         .unwrap();
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--device tpu: expected auto, gpu or cpu"));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--device tpu: expected auto, gpu or cpu")
+    );
     std::fs::remove_dir_all(&root).unwrap();
 }

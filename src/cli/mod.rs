@@ -1,10 +1,10 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
-pub mod check;
 pub mod inspect;
 pub mod prepare;
 pub mod remesh;

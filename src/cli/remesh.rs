@@ -108,7 +108,10 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         None => {
             let category = args.synth.unwrap_or(crate::data::synth::Category::Chair);
             let mesh = crate::data::synth::generate(category, args.synth_seed);
-            (mesh, format!("built-in {category} (seed {})", args.synth_seed))
+            (
+                mesh,
+                format!("built-in {category} (seed {})", args.synth_seed),
+            )
         }
     };
     let mut normalized_input = input.clone();

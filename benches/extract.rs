@@ -1,7 +1,8 @@
 //! Extraction bench (harness = false): Delaunay throughput, then the remesh sweep over
 //! the shared real meshes and synthetic shapes, printed as a table.
 //!
-//! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--res 32,64,128]
+//! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--delaunay-case uniform|grid]
+//!     [--res 32,64,128]
 //!     [--synthetic N] [--real-limit N] [--k 4] [--lite] [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
@@ -25,7 +26,7 @@ fn shared_meshes_dir() -> Option<PathBuf> {
     cands.into_iter().flatten().find(|p| p.is_dir())
 }
 
-fn delaunay_bench() {
+fn delaunay_bench(which: &str) {
     println!("## Delaunay throughput (single thread)");
     let mut rng = Rng::new(1);
     let uniform: Vec<DVec3> = (0..1_000_000)
@@ -43,6 +44,10 @@ fn delaunay_bench() {
         ("uniform random 1M", &uniform),
         ("grid 100^3 (cospherical)", &grid),
     ] {
+        // `--delaunay-case uniform|grid` runs one of the two (e.g. under a profiler)
+        if !(which == "both" || name.starts_with(which)) {
+            continue;
+        }
         let t = Instant::now();
         let c0 = thread_cpu_ns();
         let d = Delaunay::build(pts, 7);
@@ -70,7 +75,7 @@ fn main() {
     };
     let has = |flag: &str| args.iter().any(|a| a == flag);
     if !has("--sweep-only") {
-        delaunay_bench();
+        delaunay_bench(&value("--delaunay-case").unwrap_or("both".into()));
     }
     if has("--delaunay-only") {
         return;

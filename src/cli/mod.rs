@@ -1,10 +1,10 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
-pub mod check;
 pub mod inspect;
 pub mod prepare;
 pub mod remesh;
@@ -44,6 +44,10 @@ pub enum Command {
     /// self-intersection-free mesh.
     Remesh(remesh::RemeshArgs),
     /// Check a mesh: closed, manifold, self-intersections, orientation, genus.
+    ///
+    /// Exit status: 0 when the mesh is a valid solid (closed, edge- and vertex-manifold,
+    /// no self-intersection, no degenerate face, outward), 2 when it is not, 1 on an error
+    /// (unreadable or malformed file).
     Check(check::CheckArgs),
 }
 
@@ -76,6 +80,12 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Inspect(args) => inspect::run(args),
         Command::CheckpointInfo(args) => checkpoint_info::run(&args),
         Command::Remesh(args) => remesh::run(args),
-        Command::Check(args) => check::run(args),
+        Command::Check(args) => {
+            if !check::run(args)? {
+                // the report is already on stdout; the status tells scripts the verdict
+                std::process::exit(check::EXIT_NOT_A_VALID_SOLID);
+            }
+            Ok(())
+        }
     }
 }

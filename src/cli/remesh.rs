@@ -55,6 +55,25 @@ pub struct RemeshArgs {
     pub no_manifold_repair: bool,
 }
 
+/// Write `lines` to stdout, one `writeln!` each. A closed pipe (`qemesh check M | head`)
+/// ends the output quietly instead of panicking as `println!` would; other write errors
+/// are reported.
+pub fn print_lines(lines: &[String]) -> Result<()> {
+    use std::io::Write;
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    let written = lines
+        .iter()
+        .try_for_each(|l| writeln!(out, "{l}"))
+        .and_then(|_| out.flush());
+    match written {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(Error::io("<standard output>", e))
+        }
+        _ => Ok(()),
+    }
+}
+
 pub fn summary_line(c: &MeshCheck) -> String {
     let genus: Vec<String> = c
         .per_component
@@ -135,8 +154,12 @@ pub fn run(args: RemeshArgs) -> Result<()> {
     let check = check_mesh(&out);
     let ms_check = t.elapsed().as_secs_f64() * 1e3;
     let s = &r.stats;
-    println!("{}: {}", args.output.display(), summary_line(&check));
-    println!(
+    let mut lines = vec![format!(
+        "{}: {}",
+        args.output.display(),
+        summary_line(&check)
+    )];
+    lines.push(format!(
         "PoNQ {}³ K={}{}: {} points, {} tets ({} free), {} zero normals; repair: {} singular edges, {} singular vertices fixed in {} rounds ({} tets by the fallback), {} spurious components dropped",
         args.resolution,
         args.k,
@@ -150,11 +173,11 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         s.repair.rounds,
         s.repair.fallback_removals,
         s.dropped_components
-    );
-    println!(
+    ));
+    lines.push(format!(
         "time ms: load {:.0}, sample {:.0}, outer-surface filter {:.0} ({} samples removed), fit {:.0}, delaunay {:.0}, costs {:.0}, labels {:.0}, maxflow {:.0}, repair {:.0}, output {:.0} (extraction {:.0}), save {:.0}, check {:.0}",
         ms_load, r.ms_sample, r.ms_filter, r.removed_inner_samples, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), ms_save, ms_check
-    );
+    ));
     if args.report {
         let t = Instant::now();
         let mopts = MetricOptions::default();
@@ -174,7 +197,7 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         } else {
             points_chamfer(&r.ponq.points, &ref_samples)
         };
-        println!(
+        lines.push(format!(
             "report ([-1,1] frame, {} samples each way{}): Chamfer (squared, both ways summed) {:.4e} (the PoNQ points' own: {:.4e}), normal consistency {:.4}, F-score@{} {:.4} (precision {:.4}, recall {:.4}), faces {} ({:.0} ms)",
             mopts.samples,
             if opts.outer_surface_only { ", input restricted to its outer surface" } else { "" },
@@ -187,7 +210,7 @@ pub fn run(args: RemeshArgs) -> Result<()> {
             m.recall,
             check.faces,
             t.elapsed().as_secs_f64() * 1e3
-        );
+        ));
     }
-    Ok(())
+    print_lines(&lines)
 }

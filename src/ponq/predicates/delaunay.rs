@@ -242,6 +242,20 @@ impl<'a> Builder<'a> {
     }
 
     #[inline]
+    fn prefetch(&self, t: u32) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(rec) = self.t.get(t as usize) {
+            // SAFETY: a prefetch is only a hint; the address is a valid element
+            unsafe {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                _mm_prefetch::<_MM_HINT_T0>((rec as *const Tet).cast::<i8>());
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = t;
+    }
+
+    #[inline]
     fn ghost_index(v: &[u32; 4]) -> Option<usize> {
         v.iter().position(|&x| x == GHOST)
     }
@@ -325,6 +339,11 @@ impl<'a> Builder<'a> {
         self.cavity.push(t);
         self.stack.push(t);
         while let Some(c) = self.stack.pop() {
+            // the four neighbours are usually far apart in the tet array (cache misses
+            // dominated the profile): request them together so their loads overlap
+            for i in 0..4 {
+                self.prefetch(self.t[c as usize].n[i]);
+            }
             for i in 0..4 {
                 let n = self.t[c as usize].n[i];
                 let inside = if self.t[n as usize].stamp == ep {
@@ -353,7 +372,13 @@ impl<'a> Builder<'a> {
             self.t[c as usize].alive = false;
             self.free.push(c);
         }
+        // the new tets' faces through p pair up by their edge on the cavity boundary: an
+        // open-addressing table keyed by that edge (a linear list was quadratic in the
+        // cavity size, which dominated on coplanar / cospherical input)
+        let slots = (self.boundary.len() * 4).next_power_of_two().max(16);
         self.pending_edges.clear();
+        self.pending_edges.resize(slots, (u64::MAX, 0, 0));
+        let mask = slots - 1;
         for k in 0..self.boundary.len() {
             let ([f0, f1, f2], outer, back) = self.boundary[k];
             let nt = self.alloc([f0, f2, f1, pi]);
@@ -366,17 +391,26 @@ impl<'a> Builder<'a> {
                 } else {
                     (y as u64) << 32 | x as u64
                 };
-                if let Some(pos) = self.pending_edges.iter().position(|e| e.0 == key) {
-                    let (_, ot, oi) = self.pending_edges.swap_remove(pos);
-                    self.t[nt as usize].n[i] = ot;
-                    self.t[ot as usize].n[oi as usize] = nt;
-                } else {
-                    self.pending_edges.push((key, nt, i as u8));
+                let mut h = (key.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 40) as usize & mask;
+                loop {
+                    let (k2, ot, oi) = self.pending_edges[h];
+                    if k2 == u64::MAX {
+                        self.pending_edges[h] = (key, nt, i as u8);
+                        break;
+                    }
+                    if k2 == key {
+                        // each edge is shared by exactly two new tets: the slot is done
+                        // (marked with a key no edge has, so probing continues past it)
+                        self.pending_edges[h].0 = u64::MAX - 1;
+                        self.t[nt as usize].n[i] = ot;
+                        self.t[ot as usize].n[oi as usize] = nt;
+                        break;
+                    }
+                    h = (h + 1) & mask;
                 }
             }
             self.last = nt;
         }
-        debug_assert!(self.pending_edges.is_empty());
     }
 
     fn finish(self) -> Delaunay {

@@ -121,6 +121,7 @@ fn main() {
     }
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
     println!("| mesh | res | points | faces | comps | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
+    println!("(delaunay … output: the extracting thread's CPU ms per stage)");
     println!(
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
@@ -155,7 +156,7 @@ fn main() {
             let valid = c.is_valid_solid();
             println!(
                 "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
-                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), cpu_ms
+                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.cpu_ms_stages[0], s.cpu_ms_stages[1], s.cpu_ms_stages[2], s.cpu_ms_stages[3], s.cpu_ms_stages[4], s.cpu_ms_stages[5], s.ms_total(), cpu_ms
             );
             count += 1;
             ok += valid as usize;

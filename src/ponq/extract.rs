@@ -61,6 +61,10 @@ pub struct ExtractStats {
     /// CPU time of the extracting thread (Linux: /proc/thread-self/schedstat), which on
     /// a shared machine is the honest single-thread cost; None elsewhere.
     pub cpu_ms: Option<f64>,
+    /// The extracting thread's CPU ms per stage, in the order delaunay, costs, labels,
+    /// maxflow, repair, output (NaN where thread CPU time is unavailable): on a shared
+    /// machine the wall times above also count the time spent waiting for a core.
+    pub cpu_ms_stages: [f64; 6],
 }
 
 impl ExtractStats {
@@ -152,6 +156,12 @@ pub fn thread_cpu_ns() -> Option<u64> {
         .ok()
 }
 
+/// Thread CPU ms since `c0` (NaN when unavailable).
+fn cpu_since(c0: Option<u64>) -> f64 {
+    c0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6))
+        .unwrap_or(f64::NAN)
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -159,6 +169,33 @@ fn ms(t: Instant) -> f64 {
 /// Angle between two unit vectors, safe against rounding outside [-1, 1].
 fn angle(a: DVec3, b: DVec3) -> f64 {
     a.dot(b).clamp(-1.0, 1.0).acos()
+}
+
+/// E_Q of a face: Σ over the 6 ordered pairs i ≠ j of Q̂_i(v_j). Each Q_i is summed over
+/// the two other vertices at once, Σ_j Q_i(v_j) = tr(A_i M_i) − 2 b_i·s_i + 2 c_i with
+/// M_i = Σ_j v_j v_jᵀ and s_i = Σ_j v_j, about half the work of six evaluations.
+fn face_quadric_cost(q: &[&Quadric4; 3], p: &[DVec3; 3]) -> f64 {
+    let mut e = 0.0;
+    for i in 0..3 {
+        let (x, y) = (p[(i + 1) % 3], p[(i + 2) % 3]);
+        let a = &q[i].a;
+        let s = x + y;
+        // M = x xᵀ + y yᵀ in the [xx, xy, xz, yy, yz, zz] layout of Sym3
+        let m = [
+            x.x * x.x + y.x * y.x,
+            x.x * x.y + y.x * y.y,
+            x.x * x.z + y.x * y.z,
+            x.y * x.y + y.y * y.y,
+            x.y * x.z + y.y * y.z,
+            x.z * x.z + y.z * y.z,
+        ];
+        let trace = a[0] * m[0]
+            + a[3] * m[3]
+            + a[5] * m[5]
+            + 2.0 * (a[1] * m[1] + a[2] * m[2] + a[4] * m[4]);
+        e += trace - 2.0 * q[i].b.dot(s) + 2.0 * q[i].c;
+    }
+    e
 }
 
 /// Circumcentre of a tet, or None when it is too flat for a stable one.
@@ -189,6 +226,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     let cpu0 = thread_cpu_ns();
     // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
     let t0 = Instant::now();
+    let c0 = thread_cpu_ns();
     // non-finite points (a network can emit them) cannot enter exact predicates: skip
     let keep: Vec<usize> = (0..input.points.len())
         .filter(|&i| input.points[i].is_finite())
@@ -237,12 +275,14 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     // step 3
     let del = Delaunay::build(&pos, opts.delaunay_seed);
     stats.ms_delaunay = ms(t0);
+    stats.cpu_ms_stages[0] = cpu_since(c0);
     let nt = del.tets.len();
     stats.tets = nt;
     let is_corner = |v: u32| v as usize >= n_in;
 
     // steps 4–5: cost of each (tet, face) record; the face normal points into the tet
     let t1 = Instant::now();
+    let c1 = thread_cpu_ns();
     let g2 = input.grid_scale * input.grid_scale;
     let mut cost = vec![[0.0f64; 4]; nt];
     let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
@@ -257,14 +297,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
             }
             let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
             let p = vs.map(|v| pos[v]);
-            let mut e_q = 0.0;
-            for a in 0..3 {
-                for b in 0..3 {
-                    if a != b {
-                        e_q += quad[vs[a]].eval(p[b]);
-                    }
-                }
-            }
+            let e_q = face_quadric_cost(&vs.map(|v| &quad[v]), &p);
             let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
             let (mut w_in, mut w_out) = (g2 * e_q, g2 * e_q);
             // zero (cancelled) normals: quadric-only cost
@@ -285,9 +318,11 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         }
     }
     stats.ms_costs = ms(t1);
+    stats.cpu_ms_stages[1] = cpu_since(c1);
 
     // step 6: circumcentre vote, barycentre correction, corner tets outside
     let t2 = Instant::now();
+    let c2 = thread_cpu_ns();
     let mut label = vec![Label::Free; nt];
     let mut fixed = vec![false; nt];
     let mut compact = vec![0.0f64; nt];
@@ -345,9 +380,11 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         seed(Label::Outside, &mut label);
     }
     stats.ms_labels = ms(t2);
+    stats.cpu_ms_stages[2] = cpu_since(c2);
 
     // step 8: min-cut; arc b→a with the cost of a's face record
     let t3 = Instant::now();
+    let c3 = thread_cpu_ns();
     let mut node = vec![u32::MAX; nt];
     let mut free = 0usize;
     for t in 0..nt {
@@ -387,18 +424,22 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         })
         .collect();
     stats.ms_maxflow = ms(t3);
+    stats.cpu_ms_stages[3] = cpu_since(c3);
 
     // (ours) manifold repair and spurious components
     let t4 = Instant::now();
+    let c4 = thread_cpu_ns();
     if opts.repair_manifold {
         stats.repair = repair_manifold(&del, &inc, &cost, &fixed, &mut inside);
     }
     stats.dropped_components =
         drop_small_components(&del, &mut inside, &fixed, opts.min_component_faces);
     stats.ms_repair = ms(t4);
+    stats.cpu_ms_stages[4] = cpu_since(c4);
 
     // step 9: faces of inside tets facing outside tets, outward; unused vertices dropped
     let t5 = Instant::now();
+    let c5 = thread_cpu_ns();
     let mut mesh = Mesh::new(pos, Vec::new());
     for t in 0..nt {
         if !inside[t] {
@@ -414,6 +455,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     }
     mesh.remove_unused_vertices();
     stats.ms_output = ms(t5);
+    stats.cpu_ms_stages[5] = cpu_since(c5);
     stats.cpu_ms =
         cpu0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6));
     (mesh, stats)
@@ -523,5 +565,43 @@ impl VertexTets {
 
     pub fn star(&self, v: usize) -> &[u32] {
         &self.tets[self.start[v] as usize..self.start[v + 1] as usize]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Rng;
+
+    #[test]
+    fn face_quadric_cost_matches_six_evaluations() {
+        let mut rng = Rng::new(3);
+        let mut v = || DVec3::new(rng.f64(), rng.f64(), rng.f64()) * 2.0 - DVec3::ONE;
+        for _ in 0..100 {
+            let q: Vec<Quadric4> = (0..3)
+                .map(|_| {
+                    let (a, b, c) = (v(), v(), v());
+                    Quadric4 {
+                        a: [a.x, a.y, a.z, b.x, b.y, b.z],
+                        b: c,
+                        c: a.x * a.x + 0.5,
+                    }
+                })
+                .collect();
+            let p = [v(), v(), v()];
+            let mut direct = 0.0;
+            for i in 0..3 {
+                for j in 0..3 {
+                    if i != j {
+                        direct += q[i].eval(p[j]);
+                    }
+                }
+            }
+            let fast = face_quadric_cost(&[&q[0], &q[1], &q[2]], &p);
+            assert!(
+                (fast - direct).abs() <= 1e-12 * (1.0 + direct.abs()),
+                "{fast} vs {direct}"
+            );
+        }
     }
 }

@@ -33,6 +33,8 @@ struct Repair<'a> {
     frozen: Vec<bool>,
     mark: Vec<u32>,
     epoch: u32,
+    /// Tets flipped since the last `take_flipped_elements`.
+    flipped: Vec<u32>,
 }
 
 impl<'a> Repair<'a> {
@@ -79,6 +81,28 @@ impl<'a> Repair<'a> {
             .all(|&t| !self.frozen[t as usize] && (inside[t as usize] || !self.fixed[t as usize]))
     }
 
+    /// The edges (with a tet on each) and the vertices of the tets flipped since the last
+    /// call, each once: the only places where singularities can have appeared or gone.
+    fn take_flipped_elements(&mut self) -> (Vec<(u64, u32)>, Vec<u32>) {
+        let mut edges: Vec<(u64, u32)> = Vec::new();
+        let mut verts: Vec<u32> = Vec::new();
+        for t in std::mem::take(&mut self.flipped) {
+            let tv = self.del.tets[t as usize];
+            verts.extend_from_slice(&tv);
+            for a in 0..4 {
+                for b in a + 1..4 {
+                    let (x, y) = (tv[a].min(tv[b]), tv[a].max(tv[b]));
+                    edges.push(((x as u64) << 32 | y as u64, t));
+                }
+            }
+        }
+        edges.sort_unstable_by_key(|e| e.0);
+        edges.dedup_by_key(|e| e.0);
+        verts.sort_unstable();
+        verts.dedup();
+        (edges, verts)
+    }
+
     /// Tets around edge (u, v) in cyclic order, starting from `t0`.
     fn edge_ring(&self, u: u32, v: u32, t0: u32) -> Vec<u32> {
         let mut ring = Vec::new();
@@ -122,6 +146,7 @@ impl<'a> Repair<'a> {
         for &t in &groups[gi] {
             inside[t as usize] = !inside[t as usize];
             self.frozen[t as usize] = true;
+            self.flipped.push(t);
         }
         stats.extra_cost += d;
         true
@@ -237,12 +262,16 @@ pub fn repair_manifold(
         frozen: vec![false; del.tets.len()],
         mark: vec![0; del.tets.len()],
         epoch: 0,
+        flipped: Vec::new(),
     };
+    // Round 1 scans the whole boundary. A flip changes the singularity of an edge or a
+    // vertex only if one of its tets flipped, so later rounds recheck just the edges and
+    // vertices of the tets flipped since (a full rescan per round dominated the stage).
+    let (mut dirty_edges, mut dirty_verts) = singularities(del, inside);
     for round in 0..MAX_ROUNDS {
         stats.rounds = round + 1;
         let mut changed = false;
-        let (singular, verts) = singularities(del, inside);
-        for (key, t0) in singular {
+        for (key, t0) in std::mem::take(&mut dirty_edges) {
             let (u, v) = ((key >> 32) as u32, key as u32);
             // an earlier flip may have changed this edge's tets: recheck from a tet on it
             let ring = r.edge_ring(u, v, t0);
@@ -253,20 +282,25 @@ pub fn repair_manifold(
                 }
             }
         }
-        if changed {
-            continue;
-        }
-        for v in verts {
-            if let Some(groups) = r.singular_vertex_components(v, inside) {
-                if r.apply_cheapest(&groups, inside, &mut stats) {
-                    stats.singular_vertices_fixed += 1;
-                    changed = true;
+        if !changed {
+            for v in std::mem::take(&mut dirty_verts) {
+                if let Some(groups) = r.singular_vertex_components(v, inside) {
+                    if r.apply_cheapest(&groups, inside, &mut stats) {
+                        stats.singular_vertices_fixed += 1;
+                        changed = true;
+                    }
                 }
             }
         }
         if !changed {
             return stats;
         }
+        // vertices not yet tried this round stay dirty; add those of the flipped tets
+        let (edges, verts) = r.take_flipped_elements();
+        dirty_edges = edges;
+        dirty_verts.extend(verts);
+        dirty_verts.sort_unstable();
+        dirty_verts.dedup();
     }
     // last resort: empty every inside tet around what is still singular; the inside set
     // only shrinks, so this terminates

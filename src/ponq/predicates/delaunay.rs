@@ -1,7 +1,7 @@
 //! Incremental 3D Delaunay tetrahedralization (Bowyer–Watson) with exact predicates.
 //!
 //! - Points are inserted in a BRIO order (random rounds of doubling size, each round
-//!   sorted along a Morton curve), located by a visibility walk from the last created
+//!   sorted along a Hilbert curve), located by a visibility walk from the last created
 //!   tet.
 //! - The convex hull is closed by "ghost" tets that share the point at infinity
 //!   ([`GHOST`]), so points outside the current hull need no special case.
@@ -83,7 +83,7 @@ impl Delaunay {
 }
 
 /// BRIO (Amenta, Choi, Rote): shuffle, split into rounds of doubling size, sort each
-/// round along a Morton curve so consecutive points are close and walks stay short.
+/// round along a Hilbert curve so consecutive points are close and walks stay short.
 pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     let n = points.len();
     let mut idx: Vec<u32> = (0..n as u32).collect();
@@ -99,7 +99,7 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
         .fold((points[0], points[0]), |(l, h), &p| (l.min(p), h.max(p)));
     let scale = (hi - lo).max_element();
     let scale = if scale > 0.0 { scale } else { 1.0 };
-    let key = |i: u32| morton(((points[i as usize] - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
+    let key = |i: u32| hilbert(((points[i as usize] - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
     // rounds: [0, n/2^r) ... so the last round holds half the points
     let mut ends = vec![n];
     while *ends.last().unwrap() > 1000 {
@@ -114,19 +114,78 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     idx
 }
 
-fn spread_bits(mut x: u64) -> u64 {
-    x &= 0x1f_ffff;
-    x = (x | x << 32) & 0x1f00000000ffff;
-    x = (x | x << 16) & 0x1f0000ff0000ff;
-    x = (x | x << 8) & 0x100f00f00f00f00f;
-    x = (x | x << 4) & 0x10c30c30c30c30c3;
-    x = (x | x << 2) & 0x1249249249249249;
-    x
+/// Index of p ∈ [0,1]^3 along a 3D Hilbert curve (21 bits per axis). Unlike Morton's,
+/// consecutive Hilbert cells always touch, so the walk between consecutive points stays
+/// short. Skilling's transpose form ("Programming the Hilbert curve", 2004): undo the
+/// excess rotations/reflections, Gray-encode, then interleave the bits.
+fn hilbert(p: DVec3) -> u64 {
+    const BITS: u32 = 21;
+    let q = |x: f64| ((x * ((1u32 << BITS) - 1) as f64) as u32).min((1 << BITS) - 1);
+    let mut x = [q(p.x), q(p.y), q(p.z)];
+    let top = 1u32 << (BITS - 1);
+    let mut bit = top;
+    while bit > 1 {
+        let low = bit - 1;
+        for i in 0..3 {
+            if x[i] & bit != 0 {
+                x[0] ^= low;
+            } else {
+                let t = (x[0] ^ x[i]) & low;
+                x[0] ^= t;
+                x[i] ^= t;
+            }
+        }
+        bit >>= 1;
+    }
+    x[1] ^= x[0];
+    x[2] ^= x[1];
+    let mut t = 0;
+    let mut bit = top;
+    while bit > 1 {
+        if x[2] & bit != 0 {
+            t ^= bit - 1;
+        }
+        bit >>= 1;
+    }
+    for v in x.iter_mut() {
+        *v ^= t;
+    }
+    let mut key = 0u64;
+    for b in (0..BITS).rev() {
+        for v in x {
+            key = key << 1 | ((v >> b) & 1) as u64;
+        }
+    }
+    key
 }
 
-fn morton(p: DVec3) -> u64 {
-    let q = |x: f64| (x * 2097151.0) as u64;
-    spread_bits(q(p.x)) | spread_bits(q(p.y)) << 1 | spread_bits(q(p.z)) << 2
+#[cfg(test)]
+mod tests {
+    use super::hilbert;
+    use glam::DVec3;
+    #[test]
+    fn hilbert_steps_between_neighbouring_cells() {
+        // on an 8^3 lattice, sorting by the key must visit the cells so that each step
+        // moves to a face-adjacent cell
+        let n = 8;
+        let cell = 1.0 / (1u64 << 21) as f64;
+        let mut pts: Vec<(u64, [i32; 3])> = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                for k in 0..n {
+                    // the lattice's cells are the 2^18-wide top-level blocks of the curve
+                    let s = (1u64 << 18) as f64 * cell;
+                    let p = DVec3::new(i as f64, j as f64, k as f64) * s + DVec3::splat(0.5 * s);
+                    pts.push((hilbert(p), [i, j, k]));
+                }
+            }
+        }
+        pts.sort();
+        for w in pts.windows(2) {
+            let d: i32 = (0..3).map(|a| (w[0].1[a] - w[1].1[a]).abs()).sum();
+            assert_eq!(d, 1, "{:?} -> {:?}", w[0].1, w[1].1);
+        }
+    }
 }
 
 /// One tet of the builder: vertices, neighbours and the cavity-search marks side by
@@ -242,20 +301,6 @@ impl<'a> Builder<'a> {
     }
 
     #[inline]
-    fn prefetch(&self, t: u32) {
-        #[cfg(target_arch = "x86_64")]
-        if let Some(rec) = self.t.get(t as usize) {
-            // SAFETY: a prefetch is only a hint; the address is a valid element
-            unsafe {
-                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                _mm_prefetch::<_MM_HINT_T0>((rec as *const Tet).cast::<i8>());
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = t;
-    }
-
-    #[inline]
     fn ghost_index(v: &[u32; 4]) -> Option<usize> {
         v.iter().position(|&x| x == GHOST)
     }
@@ -339,11 +384,6 @@ impl<'a> Builder<'a> {
         self.cavity.push(t);
         self.stack.push(t);
         while let Some(c) = self.stack.pop() {
-            // the four neighbours are usually far apart in the tet array (cache misses
-            // dominated the profile): request them together so their loads overlap
-            for i in 0..4 {
-                self.prefetch(self.t[c as usize].n[i]);
-            }
             for i in 0..4 {
                 let n = self.t[c as usize].n[i];
                 let inside = if self.t[n as usize].stamp == ep {
@@ -414,18 +454,34 @@ impl<'a> Builder<'a> {
     }
 
     fn finish(self) -> Delaunay {
+        // Number the finite tets by their last-inserted vertex (a counting sort): the
+        // insertion order follows a Hilbert curve, so tets close in space get close
+        // indices and every later pass over tets and their neighbours (costs, labels,
+        // max-flow, repair) stays in cache; the slot order of the builder is scattered.
+        let finite = |rec: &Tet| rec.alive && Self::ghost_index(&rec.v).is_none();
+        let key = |rec: &Tet| *rec.v.iter().max().unwrap() as usize;
+        let mut start = vec![0u32; self.pts.len() + 1];
+        for rec in self.t.iter().filter(|r| finite(r)) {
+            start[key(rec) + 1] += 1;
+        }
+        for k in 0..self.pts.len() {
+            start[k + 1] += start[k];
+        }
+        let count = start[self.pts.len()] as usize;
         let mut new_id = vec![NONE; self.t.len()];
-        let mut tets = Vec::new();
+        let mut tets = vec![[0u32; 4]; count];
         for (t, rec) in self.t.iter().enumerate() {
-            if rec.alive && Self::ghost_index(&rec.v).is_none() {
-                new_id[t] = tets.len() as u32;
-                tets.push(rec.v);
+            if finite(rec) {
+                let slot = &mut start[key(rec)];
+                new_id[t] = *slot;
+                tets[*slot as usize] = rec.v;
+                *slot += 1;
             }
         }
-        let mut neighbors = Vec::with_capacity(tets.len());
+        let mut neighbors = vec![[NONE; 4]; count];
         for (t, rec) in self.t.iter().enumerate() {
             if new_id[t] != NONE {
-                neighbors.push(rec.n.map(|n| new_id[n as usize]));
+                neighbors[new_id[t] as usize] = rec.n.map(|n| new_id[n as usize]);
             }
         }
         Delaunay {

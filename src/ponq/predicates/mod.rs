@@ -49,6 +49,9 @@ pub fn orient(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
         // every product is zero (e.g. four points on one axis-aligned plane): exactly 0
         return 0.0;
     }
+    if let Some(det) = exact_orient_det(a, b, c, d) {
+        return -det;
+    }
     -robust::orient3d(c3(a), c3(b), c3(c), c3(d))
 }
 
@@ -100,7 +103,93 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     if det > bound || -det > bound {
         return -det;
     }
+    if let Some(det) = exact_insphere_det(a, b, c, d, e) {
+        return -det;
+    }
     -robust::insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
+}
+
+/// Floating-point arithmetic that records whether every operation was exact, through
+/// error-free transformations: Knuth's TwoSum recovers a sum's rounding error, one fused
+/// multiply-add a product's. When all were exact the float result *is* the exact value.
+/// Points with few significant bits (grids: cospherical corners whose determinants are
+/// exactly zero) are then decided at about twice the cost of the float filter, instead
+/// of by `robust`'s exact expansion stage.
+struct Tracked {
+    exact: std::cell::Cell<bool>,
+}
+
+impl Tracked {
+    #[inline]
+    fn add(&self, a: f64, b: f64) -> f64 {
+        let s = a + b;
+        let bv = s - a;
+        let err = (a - (s - bv)) + (b - bv);
+        self.exact
+            .set(self.exact.get() && err == 0.0 && s.is_finite());
+        s
+    }
+    #[inline]
+    fn sub(&self, a: f64, b: f64) -> f64 {
+        self.add(a, -b)
+    }
+    #[inline]
+    fn mul(&self, a: f64, b: f64) -> f64 {
+        let p = a * b;
+        // below ~1e-290 the residual itself could underflow and hide an inexact product
+        let safe = p.abs() > 1e-290 || a == 0.0 || b == 0.0;
+        self.exact
+            .set(self.exact.get() && safe && a.mul_add(b, -p) == 0.0);
+        p
+    }
+}
+
+/// robust's orient3d determinant, when the float evaluation is exact.
+fn exact_orient_det(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> Option<f64> {
+    let t = Tracked {
+        exact: std::cell::Cell::new(true),
+    };
+    let ad = [t.sub(a.x, d.x), t.sub(a.y, d.y), t.sub(a.z, d.z)];
+    let bd = [t.sub(b.x, d.x), t.sub(b.y, d.y), t.sub(b.z, d.z)];
+    let cd = [t.sub(c.x, d.x), t.sub(c.y, d.y), t.sub(c.z, d.z)];
+    let m_bc = t.sub(t.mul(bd[0], cd[1]), t.mul(cd[0], bd[1]));
+    let m_ca = t.sub(t.mul(cd[0], ad[1]), t.mul(ad[0], cd[1]));
+    let m_ab = t.sub(t.mul(ad[0], bd[1]), t.mul(bd[0], ad[1]));
+    let det = t.add(
+        t.add(t.mul(ad[2], m_bc), t.mul(bd[2], m_ca)),
+        t.mul(cd[2], m_ab),
+    );
+    t.exact.get().then_some(det)
+}
+
+/// robust's insphere determinant, when the float evaluation is exact.
+fn exact_insphere_det(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> Option<f64> {
+    let t = Tracked {
+        exact: std::cell::Cell::new(true),
+    };
+    let diff = |p: DVec3| [t.sub(p.x, e.x), t.sub(p.y, e.y), t.sub(p.z, e.z)];
+    let (ae, be, ce, de) = (diff(a), diff(b), diff(c), diff(d));
+    let minor = |p: [f64; 3], q: [f64; 3]| t.sub(t.mul(p[0], q[1]), t.mul(q[0], p[1]));
+    let ab = minor(ae, be);
+    let bc = minor(be, ce);
+    let cd = minor(ce, de);
+    let da = minor(de, ae);
+    let ac = minor(ae, ce);
+    let bd = minor(be, de);
+    let abc = t.add(t.sub(t.mul(ae[2], bc), t.mul(be[2], ac)), t.mul(ce[2], ab));
+    let bcd = t.add(t.sub(t.mul(be[2], cd), t.mul(ce[2], bd)), t.mul(de[2], bc));
+    let cda = t.add(t.add(t.mul(ce[2], da), t.mul(de[2], ac)), t.mul(ae[2], cd));
+    let dab = t.add(t.add(t.mul(de[2], ab), t.mul(ae[2], bd)), t.mul(be[2], da));
+    let lift = |p: [f64; 3]| {
+        let xy = t.add(t.mul(p[0], p[0]), t.mul(p[1], p[1]));
+        t.add(xy, t.mul(p[2], p[2]))
+    };
+    let (al, bl, cl, dl) = (lift(ae), lift(be), lift(ce), lift(de));
+    let det = t.add(
+        t.sub(t.mul(dl, abc), t.mul(cl, dab)),
+        t.sub(t.mul(bl, cda), t.mul(al, bcd)),
+    );
+    t.exact.get().then_some(det)
 }
 
 /// Exact: are the three points collinear (all three coordinate projections degenerate)?
@@ -115,6 +204,49 @@ pub fn collinear(a: DVec3, b: DVec3, c: DVec3) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Rng;
+
+    #[test]
+    fn filtered_and_tracked_signs_match_robust() {
+        let mut rng = Rng::new(5);
+        let mut zeros = 0;
+        for round in 0..20_000 {
+            // small-integer lattices (many exact zeros, all decided by the tracked stage),
+            // fractional lattices (inexact differences) and near-degenerate float points
+            let mut pt = || match round % 3 {
+                0 => DVec3::new(
+                    rng.below(4) as f64,
+                    rng.below(4) as f64,
+                    rng.below(4) as f64,
+                ),
+                1 => {
+                    DVec3::new(
+                        rng.below(4) as f64,
+                        rng.below(4) as f64,
+                        rng.below(4) as f64,
+                    ) * 0.1
+                }
+                _ => DVec3::new(rng.f64(), rng.f64(), 0.5 + 1e-15 * rng.f64()),
+            };
+            let (a, b, c, d, e) = (pt(), pt(), pt(), pt(), pt());
+            let want_o = -robust::orient3d(c3(a), c3(b), c3(c), c3(d));
+            let sign = |x: f64| (x > 0.0) as i32 - (x < 0.0) as i32;
+            assert_eq!(sign(orient(a, b, c, d)), sign(want_o), "{a} {b} {c} {d}");
+            let want_s = -robust::insphere(c3(a), c3(b), c3(c), c3(d), c3(e));
+            let got_s = in_sphere(a, b, c, d, e);
+            assert_eq!(sign(got_s), sign(want_s), "{a} {b} {c} {d} {e}");
+            if round % 3 == 0 {
+                assert!(exact_insphere_det(a, b, c, d, e).is_some());
+                assert!(exact_orient_det(a, b, c, d).is_some());
+                zeros += (want_s == 0.0) as usize;
+            }
+        }
+        assert!(
+            zeros > 100,
+            "the lattice cases must exercise exact zeros ({zeros})"
+        );
+    }
+
     #[test]
     fn sign_conventions() {
         assert!(orient(DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z) > 0.0);

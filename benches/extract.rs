@@ -1,7 +1,8 @@
 //! Extraction bench (harness = false): Delaunay throughput, then the remesh sweep over
 //! the shared real meshes and synthetic shapes, printed as a table.
 //!
-//! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--res 32,64,128]
+//! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--delaunay-case uniform|grid]
+//!     [--res 32,64,128]
 //!     [--synthetic N] [--real-limit N] [--k 4] [--lite] [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
@@ -25,7 +26,7 @@ fn shared_meshes_dir() -> Option<PathBuf> {
     cands.into_iter().flatten().find(|p| p.is_dir())
 }
 
-fn delaunay_bench() {
+fn delaunay_bench(which: &str) {
     println!("## Delaunay throughput (single thread)");
     let mut rng = Rng::new(1);
     let uniform: Vec<DVec3> = (0..1_000_000)
@@ -43,6 +44,10 @@ fn delaunay_bench() {
         ("uniform random 1M", &uniform),
         ("grid 100^3 (cospherical)", &grid),
     ] {
+        // `--delaunay-case uniform|grid` runs one of the two (e.g. under a profiler)
+        if !(which == "both" || name.starts_with(which)) {
+            continue;
+        }
         let t = Instant::now();
         let c0 = thread_cpu_ns();
         let d = Delaunay::build(pts, 7);
@@ -70,7 +75,7 @@ fn main() {
     };
     let has = |flag: &str| args.iter().any(|a| a == flag);
     if !has("--sweep-only") {
-        delaunay_bench();
+        delaunay_bench(&value("--delaunay-case").unwrap_or("both".into()));
     }
     if has("--delaunay-only") {
         return;
@@ -116,6 +121,7 @@ fn main() {
     }
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
     println!("| mesh | res | points | faces | comps | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
+    println!("(delaunay … output: the extracting thread's CPU ms per stage)");
     println!(
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
@@ -150,7 +156,7 @@ fn main() {
             let valid = c.is_valid_solid();
             println!(
                 "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
-                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), cpu_ms
+                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.cpu_ms_stages[0], s.cpu_ms_stages[1], s.cpu_ms_stages[2], s.cpu_ms_stages[3], s.cpu_ms_stages[4], s.cpu_ms_stages[5], s.ms_total(), cpu_ms
             );
             count += 1;
             ok += valid as usize;

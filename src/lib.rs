@@ -2,7 +2,8 @@
 //!
 //! Layers (data flows one way, top to bottom):
 //! - [`cli`]: one file per subcommand; `main.rs` only parses and dispatches.
-//! - [`model`], [`data`], [`eval`]: the VAE / diffusion, dataset preparation, metrics.
+//! - [`data`], [`eval`]: dataset preparation, metrics (the model layer, VAE + diffusion,
+//!   will sit beside them).
 //! - [`nn`]: layers, optimizer, checkpoints.
 //! - [`ops`]: one file per WGSL kernel family (forward + backward launchers).
 //! - [`tensor`]: GPU tensors and reverse-mode autograd.
@@ -14,7 +15,6 @@ pub mod error;
 pub mod eval;
 pub mod geometry;
 pub mod gpu;
-pub mod model;
 pub mod nn;
 pub mod ops;
 pub mod ponq;

@@ -1,1 +1,0 @@
-//! The QEMesh model: VAE, occupancy decoder, U-Net, diffusion schedule and samplers.

@@ -4,7 +4,7 @@
 //! - [`cli`]: one file per subcommand; `main.rs` only parses and dispatches.
 //! - [`data`], [`eval`]: dataset preparation, metrics (the model layer, VAE + diffusion,
 //!   will sit beside them).
-//! - [`nn`]: layers, optimizer, checkpoints.
+//! - [`nn`]: AdamW, EMA, safetensors checkpoints (layers come with the model).
 //! - [`ops`]: one file per WGSL kernel family (forward + backward launchers).
 //! - [`tensor`]: GPU tensors and reverse-mode autograd.
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).

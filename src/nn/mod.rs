@@ -1,4 +1,6 @@
-//! Layers (Conv3d, GroupNorm, Linear, Attention, ResBlock), AdamW, and safetensors checkpoints.
+//! Training machinery on the GPU: AdamW with gradient-norm clipping, the weight EMA, and
+//! safetensors checkpoints in PyTorch layouts. (The layers, Conv3d, GroupNorm, Linear,
+//! Attention, ResBlock, come with the model; the ops they wrap are in `ops`.)
 pub mod checkpoint;
 pub mod ema;
 pub mod optim;

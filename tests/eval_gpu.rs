@@ -270,6 +270,7 @@ fn eval_table_is_the_same_on_gpu_and_cpu() {
         serde_json::from_str(&std::fs::read_to_string(root.join("fallback.json")).unwrap())
             .unwrap();
     assert_eq!(json["protocol"]["backend"], "cpu");
+    assert_eq!(json["protocol"]["backend_emd"], "cpu");
     let bad = Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .args([
             "eval",

@@ -371,7 +371,12 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         "lfd": "Chen et al. 2003: 10 camera sets x 10 views, 256x256, ART35 + 2 FD10 + 2 circ + ecc, min over 10x10 sets x 60 rotations",
         "jsd": "28^3 grid on [-0.5,0.5]^3 (spacing 1/27) clipped to radius 0.5, nearest-point histograms, log base 2",
         "watertight_definition": "every edge used by exactly two faces, in opposite directions",
+        // CD and approxmatch follow the chosen backend; the exact EMD always runs on the CPU.
         "backend": match config.backend { DistanceBackend::Cpu => "cpu", DistanceBackend::Gpu => "gpu" },
+        "backend_emd": match (config.backend, config.emd) {
+            (DistanceBackend::Gpu, EmdVariant::Approx) => "gpu",
+            _ => "cpu",
+        },
         "metrics": config.metrics.names(),
         "generated": {
             "dir": config.generated.display().to_string(),

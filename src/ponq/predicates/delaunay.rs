@@ -47,7 +47,9 @@ impl Delaunay {
         let order = brio_order(points, seed);
         // the builder works on a copy in insertion order, so that points inserted one
         // after the other (close in space) are close in memory too
-        let sorted: Vec<DVec3> = order.iter().map(|&i| points[i as usize]).collect();
+        let mut sorted: Vec<DVec3> = Vec::with_capacity(points.len());
+        advise_huge_pages(&sorted);
+        sorted.extend(order.iter().map(|&i| points[i as usize]));
         let sorted_ids: Vec<u32> = (0..points.len() as u32).collect();
         let mut b = Builder::new(&sorted);
         let Some(start) = b.initial_simplex(&sorted_ids) else {
@@ -126,14 +128,13 @@ fn hilbert(p: DVec3) -> u64 {
     let mut bit = top;
     while bit > 1 {
         let low = bit - 1;
+        // branch-free (the bits are random: a branch here mispredicts half the time)
         for i in 0..3 {
-            if x[i] & bit != 0 {
-                x[0] ^= low;
-            } else {
-                let t = (x[0] ^ x[i]) & low;
-                x[0] ^= t;
-                x[i] ^= t;
-            }
+            let set = 0u32.wrapping_sub((x[i] & bit != 0) as u32);
+            x[0] ^= low & set;
+            let t = (x[0] ^ x[i]) & low & !set;
+            x[0] ^= t;
+            x[i] ^= t;
         }
         bit >>= 1;
     }
@@ -142,27 +143,43 @@ fn hilbert(p: DVec3) -> u64 {
     let mut t = 0;
     let mut bit = top;
     while bit > 1 {
-        if x[2] & bit != 0 {
-            t ^= bit - 1;
-        }
+        t ^= (bit - 1) & 0u32.wrapping_sub((x[2] & bit != 0) as u32);
         bit >>= 1;
     }
     for v in x.iter_mut() {
         *v ^= t;
     }
-    let mut key = 0u64;
-    for b in (0..BITS).rev() {
-        for v in x {
-            key = key << 1 | ((v >> b) & 1) as u64;
-        }
-    }
-    key
+    // interleave: bit b of x[0] goes to bit 3b + 2, of x[1] to 3b + 1, of x[2] to 3b
+    spread3(x[0]) << 2 | spread3(x[1]) << 1 | spread3(x[2])
+}
+
+/// The 21 low bits of v moved to every third bit (bit b to bit 3b).
+fn spread3(v: u32) -> u64 {
+    let mut x = (v & 0x1f_ffff) as u64;
+    x = (x | x << 32) & 0x001f_0000_0000_ffff;
+    x = (x | x << 16) & 0x001f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    x = (x | x << 2) & 0x1249_2492_4924_9249;
+    x
 }
 
 #[cfg(test)]
 mod tests {
-    use super::hilbert;
+    use super::{hilbert, spread3};
     use glam::DVec3;
+    #[test]
+    fn spread3_matches_bit_loop() {
+        let mut v = 0x9e37_79b9u32;
+        for _ in 0..1000 {
+            v ^= v << 13;
+            v ^= v >> 17;
+            v ^= v << 5;
+            let x = v & 0x1f_ffff;
+            let want = (0..21).fold(0u64, |k, b| k | (((x >> b) & 1) as u64) << (3 * b));
+            assert_eq!(spread3(v), want, "{x:#x}");
+        }
+    }
     #[test]
     fn hilbert_steps_between_neighbouring_cells() {
         // on an 8^3 lattice, sorting by the key must visit the cells so that each step
@@ -188,20 +205,77 @@ mod tests {
     }
 }
 
-/// One tet of the builder: vertices, neighbours and the cavity-search marks side by
-/// side, so that a conflict test touches one cache line instead of four arrays.
+/// One tet of the builder in 32 bytes (two per cache line): vertices, and neighbour
+/// links `tet << 2 | face`, where `face` is the index of the shared face in the
+/// neighbour, so that a gluing needs no search of the neighbour's record.
 #[derive(Clone, Copy)]
+#[repr(align(32))]
 struct Tet {
     v: [u32; 4],
     n: [u32; 4],
-    stamp: u32,
-    conflict: bool,
-    alive: bool,
+}
+
+/// `v[0]` of a tet slot on the free list.
+const DEAD: u32 = u32::MAX - 1;
+
+/// Hint the cache to load `slice[i]` (no effect where there is no prefetch instruction).
+/// The cavity search is bound by cache misses on neighbour records and their marks:
+/// asking for all neighbours of a tet at once overlaps those misses.
+#[inline(always)]
+fn prefetch<T>(slice: &[T], i: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // a prefetch never faults; the address is only computed, wrapping
+        let ptr = slice.as_ptr().wrapping_add(i) as *const i8;
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (slice, i);
+}
+
+/// Ask Linux for transparent huge pages on a vector's (untouched) capacity. The builder's
+/// arrays are hundreds of MB read at scattered places, so with 4 KiB pages nearly every
+/// neighbour access also misses the TLB. Only a hint: a failure changes nothing, and
+/// systems with THP set to "always" or "never" ignore it.
+fn advise_huge_pages<T>(v: &Vec<T>) {
+    #[cfg(target_os = "linux")]
+    {
+        unsafe extern "C" {
+            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: i32) -> i32;
+        }
+        const MADV_HUGEPAGE: i32 = 14;
+        const PAGE: usize = 4096;
+        let start = v.as_ptr() as usize;
+        let end = start + v.capacity() * std::mem::size_of::<T>();
+        let aligned = start.next_multiple_of(PAGE);
+        if end > aligned + (2 << 20) {
+            // SAFETY: the range lies inside the vector's own allocation, and
+            // MADV_HUGEPAGE does not change its contents or mapping, only its page size
+            unsafe {
+                madvise(
+                    aligned as *mut std::ffi::c_void,
+                    end - aligned,
+                    MADV_HUGEPAGE,
+                )
+            };
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = v;
+}
+
+#[inline]
+fn link(t: u32, face: usize) -> u32 {
+    t << 2 | face as u32
 }
 
 struct Builder<'a> {
     pts: &'a [DVec3],
     t: Vec<Tet>,
+    /// Per tet slot: `epoch << 1 | in conflict`, the cavity search's visited marks
+    /// (apart from the records, so they stay 32 bytes).
+    mark: Vec<u32>,
     free: Vec<u32>,
     epoch: u32,
     last: u32,
@@ -209,24 +283,29 @@ struct Builder<'a> {
     walk_rng: u32,
     // scratch, reused between insertions
     cavity: Vec<u32>,
-    stack: Vec<u32>,
-    boundary: Vec<([u32; 3], u32, u8)>,
-    pending_edges: Vec<(u64, u32, u8)>,
+    /// Cavity boundary faces (as seen from inside) with the link to the outer tet.
+    boundary: Vec<([u32; 3], u32)>,
+    /// Open-addressing table: edge key, link of the new tet face waiting for its twin.
+    pending_edges: Vec<(u64, u32)>,
 }
 
 impl<'a> Builder<'a> {
     fn new(pts: &'a [DVec3]) -> Self {
         let cap = pts.len() * 7 + 16;
+        let t = Vec::with_capacity(cap);
+        let mark = Vec::with_capacity(cap);
+        advise_huge_pages(&t);
+        advise_huge_pages(&mark);
         Builder {
             pts,
-            t: Vec::with_capacity(cap),
+            t,
+            mark,
             free: Vec::new(),
             epoch: 0,
             last: 0,
             representative: (0..pts.len() as u32).collect(),
             walk_rng: 0x9e37_79b9,
             cavity: Vec::new(),
-            stack: Vec::new(),
             boundary: Vec::new(),
             pending_edges: Vec::new(),
         }
@@ -274,8 +353,8 @@ impl<'a> Builder<'a> {
         faces.sort_unstable();
         for pair in faces.chunks(2) {
             debug_assert_eq!(pair[0].0, pair[1].0);
-            self.t[pair[0].1 as usize].n[pair[0].2 as usize] = pair[1].1;
-            self.t[pair[1].1 as usize].n[pair[1].2 as usize] = pair[0].1;
+            self.t[pair[0].1 as usize].n[pair[0].2 as usize] = link(pair[1].1, pair[1].2 as usize);
+            self.t[pair[1].1 as usize].n[pair[1].2 as usize] = link(pair[0].1, pair[0].2 as usize);
         }
         self.last = t0;
         Some(tet)
@@ -283,19 +362,13 @@ impl<'a> Builder<'a> {
 
     fn alloc(&mut self, v: [u32; 4]) -> u32 {
         if let Some(t) = self.free.pop() {
-            let rec = &mut self.t[t as usize];
-            rec.v = v;
-            rec.n = [NONE; 4];
-            rec.alive = true;
+            self.t[t as usize] = Tet { v, n: [NONE; 4] };
             t
         } else {
-            self.t.push(Tet {
-                v,
-                n: [NONE; 4],
-                stamp: 0,
-                conflict: false,
-                alive: true,
-            });
+            // links keep the tet index in 30 bits
+            assert!(self.t.len() < 1 << 30, "too many tets");
+            self.t.push(Tet { v, n: [NONE; 4] });
+            self.mark.push(0);
             (self.t.len() - 1) as u32
         }
     }
@@ -322,7 +395,7 @@ impl<'a> Builder<'a> {
                 } else if o > 0.0 {
                     false
                 } else {
-                    self.finite_in_sphere(self.t[t as usize].n[j], p)
+                    self.finite_in_sphere(self.t[t as usize].n[j] >> 2, p)
                 }
             }
         }
@@ -332,7 +405,7 @@ impl<'a> Builder<'a> {
     fn locate(&mut self, p: DVec3) -> u32 {
         let mut t = self.last;
         if let Some(j) = Self::ghost_index(&self.t[t as usize].v) {
-            t = self.t[t as usize].n[j];
+            t = self.t[t as usize].n[j] >> 2;
         }
         let limit = 4 * self.t.len() + 64;
         'walk: for _ in 0..limit {
@@ -346,7 +419,7 @@ impl<'a> Builder<'a> {
                 let i = (r + off) & 3;
                 let f = FACES_OUT[i];
                 if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
-                    let n = self.t[t as usize].n[i];
+                    let n = self.t[t as usize].n[i] >> 2;
                     if Self::ghost_index(&self.t[n as usize].v).is_some() {
                         return n;
                     }
@@ -358,7 +431,7 @@ impl<'a> Builder<'a> {
         }
         // never expected on a Delaunay triangulation; an exhaustive search is the fallback
         (0..self.t.len() as u32)
-            .find(|&t| self.t[t as usize].alive && self.in_conflict(t, p))
+            .find(|&t| self.t[t as usize].v[0] != DEAD && self.in_conflict(t, p))
             .expect("a point always conflicts with some tet")
     }
 
@@ -370,46 +443,57 @@ impl<'a> Builder<'a> {
             self.representative[pi as usize] = self.representative[dup as usize];
             return;
         }
-        self.epoch = self.epoch.wrapping_add(1);
-        if self.epoch == 0 {
-            self.t.iter_mut().for_each(|r| r.stamp = 0);
+        self.epoch += 1;
+        if self.epoch == 1 << 31 {
+            // the epoch must fit the mark's upper 31 bits
+            self.mark.iter_mut().for_each(|m| *m = 0);
             self.epoch = 1;
         }
         let ep = self.epoch;
         self.cavity.clear();
         self.boundary.clear();
-        self.stack.clear();
-        self.t[t as usize].stamp = ep;
-        self.t[t as usize].conflict = true;
+        self.mark[t as usize] = ep << 1 | 1;
+        for l in self.t[t as usize].n {
+            prefetch(&self.t, (l >> 2) as usize);
+            prefetch(&self.mark, (l >> 2) as usize);
+        }
         self.cavity.push(t);
-        self.stack.push(t);
-        while let Some(c) = self.stack.pop() {
+        // breadth-first over the cavity list itself: a tet found in conflict is expanded
+        // only after the ones before it, which leaves time for its neighbours' prefetches
+        let mut next = 0;
+        while next < self.cavity.len() {
+            let c = self.cavity[next];
+            next += 1;
+            let rec = self.t[c as usize];
             for i in 0..4 {
-                let n = self.t[c as usize].n[i];
-                let inside = if self.t[n as usize].stamp == ep {
-                    self.t[n as usize].conflict
+                let outer = rec.n[i];
+                let n = outer >> 2;
+                let m = self.mark[n as usize];
+                let inside = if m >> 1 == ep {
+                    m & 1 != 0
                 } else {
                     let k = self.in_conflict(n, p);
-                    self.t[n as usize].stamp = ep;
-                    self.t[n as usize].conflict = k;
+                    self.mark[n as usize] = ep << 1 | k as u32;
                     if k {
                         self.cavity.push(n);
-                        self.stack.push(n);
+                        // n's neighbours are tested next: start their loads now
+                        for l in self.t[n as usize].n {
+                            prefetch(&self.t, (l >> 2) as usize);
+                            prefetch(&self.mark, (l >> 2) as usize);
+                        }
                     }
                     k
                 };
                 if !inside {
-                    let cv = self.t[c as usize].v;
                     let f = FACES_OUT[i];
-                    let back = self.t[n as usize].n.iter().position(|&x| x == c).unwrap() as u8;
                     self.boundary
-                        .push(([cv[f[0]], cv[f[1]], cv[f[2]]], n, back));
+                        .push(([rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]], outer));
                 }
             }
         }
         for k in 0..self.cavity.len() {
             let c = self.cavity[k];
-            self.t[c as usize].alive = false;
+            self.t[c as usize].v[0] = DEAD;
             self.free.push(c);
         }
         // the new tets' faces through p pair up by their edge on the cavity boundary: an
@@ -417,13 +501,13 @@ impl<'a> Builder<'a> {
         // cavity size, which dominated on coplanar / cospherical input)
         let slots = (self.boundary.len() * 4).next_power_of_two().max(16);
         self.pending_edges.clear();
-        self.pending_edges.resize(slots, (u64::MAX, 0, 0));
+        self.pending_edges.resize(slots, (u64::MAX, 0));
         let mask = slots - 1;
         for k in 0..self.boundary.len() {
-            let ([f0, f1, f2], outer, back) = self.boundary[k];
+            let ([f0, f1, f2], outer) = self.boundary[k];
             let nt = self.alloc([f0, f2, f1, pi]);
             self.t[nt as usize].n[3] = outer;
-            self.t[outer as usize].n[back as usize] = nt;
+            self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
             // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {
@@ -433,17 +517,17 @@ impl<'a> Builder<'a> {
                 };
                 let mut h = (key.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 40) as usize & mask;
                 loop {
-                    let (k2, ot, oi) = self.pending_edges[h];
+                    let (k2, other) = self.pending_edges[h];
                     if k2 == u64::MAX {
-                        self.pending_edges[h] = (key, nt, i as u8);
+                        self.pending_edges[h] = (key, link(nt, i));
                         break;
                     }
                     if k2 == key {
                         // each edge is shared by exactly two new tets: the slot is done
                         // (marked with a key no edge has, so probing continues past it)
                         self.pending_edges[h].0 = u64::MAX - 1;
-                        self.t[nt as usize].n[i] = ot;
-                        self.t[ot as usize].n[oi as usize] = nt;
+                        self.t[nt as usize].n[i] = other;
+                        self.t[(other >> 2) as usize].n[(other & 3) as usize] = link(nt, i);
                         break;
                     }
                     h = (h + 1) & mask;
@@ -458,7 +542,7 @@ impl<'a> Builder<'a> {
         // insertion order follows a Hilbert curve, so tets close in space get close
         // indices and every later pass over tets and their neighbours (costs, labels,
         // max-flow, repair) stays in cache; the slot order of the builder is scattered.
-        let finite = |rec: &Tet| rec.alive && Self::ghost_index(&rec.v).is_none();
+        let finite = |rec: &Tet| rec.v[0] != DEAD && Self::ghost_index(&rec.v).is_none();
         let key = |rec: &Tet| *rec.v.iter().max().unwrap() as usize;
         let mut start = vec![0u32; self.pts.len() + 1];
         for rec in self.t.iter().filter(|r| finite(r)) {
@@ -481,7 +565,7 @@ impl<'a> Builder<'a> {
         let mut neighbors = vec![[NONE; 4]; count];
         for (t, rec) in self.t.iter().enumerate() {
             if new_id[t] != NONE {
-                neighbors[new_id[t] as usize] = rec.n.map(|n| new_id[n as usize]);
+                neighbors[new_id[t] as usize] = rec.n.map(|n| new_id[(n >> 2) as usize]);
             }
         }
         Delaunay {

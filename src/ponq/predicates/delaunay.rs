@@ -88,20 +88,28 @@ impl Delaunay {
 /// round along a Hilbert curve so consecutive points are close and walks stay short.
 pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     let n = points.len();
-    let mut idx: Vec<u32> = (0..n as u32).collect();
-    let mut rng = Rng::new(seed);
-    for i in (1..n).rev() {
-        idx.swap(i, rng.below(i + 1));
-    }
     if n == 0 {
-        return idx;
+        return Vec::new();
     }
     let (lo, hi) = points
         .iter()
         .fold((points[0], points[0]), |(l, h), &p| (l.min(p), h.max(p)));
     let scale = (hi - lo).max_element();
     let scale = if scale > 0.0 { scale } else { 1.0 };
-    let key = |i: u32| hilbert(((points[i as usize] - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
+    // keys computed in input order (sequential reads) and shuffled along with the
+    // indices, so the sorts below never chase an index into the points
+    let mut keyed: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let key = hilbert(((p - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
+            (key, i as u32)
+        })
+        .collect();
+    let mut rng = Rng::new(seed);
+    for i in (1..n).rev() {
+        keyed.swap(i, rng.below(i + 1));
+    }
     // rounds: [0, n/2^r) ... so the last round holds half the points
     let mut ends = vec![n];
     while *ends.last().unwrap() > 1000 {
@@ -111,9 +119,10 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     ends.push(0);
     ends.reverse();
     for w in ends.windows(2) {
-        idx[w[0]..w[1]].sort_by_cached_key(|&i| key(i));
+        // stable: equal keys keep their shuffled order
+        keyed[w[0]..w[1]].sort_by_key(|e| e.0);
     }
-    idx
+    keyed.into_iter().map(|e| e.1).collect()
 }
 
 /// Index of p ∈ [0,1]^3 along a 3D Hilbert curve (21 bits per axis). Unlike Morton's,

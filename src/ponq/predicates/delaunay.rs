@@ -578,7 +578,8 @@ impl<'a> Builder<'a> {
             }
         }
         Delaunay {
-            points: self.pts.to_vec(),
+            // the caller puts back the points in input order
+            points: Vec::new(),
             tets,
             neighbors,
             representative: self.representative,

@@ -224,6 +224,10 @@ struct Tet {
     n: [u32; 4],
 }
 
+/// Cavity-search marks: the tet was tested, and it is in conflict.
+const VISITED: u8 = 1;
+const CONFLICT: u8 = 2;
+
 /// `v[0]` of a tet slot on the free list.
 const DEAD: u32 = u32::MAX - 1;
 
@@ -282,11 +286,11 @@ fn link(t: u32, face: usize) -> u32 {
 struct Builder<'a> {
     pts: &'a [DVec3],
     t: Vec<Tet>,
-    /// Per tet slot: `epoch << 1 | in conflict`, the cavity search's visited marks
-    /// (apart from the records, so they stay 32 bytes).
-    mark: Vec<u32>,
+    /// Per tet slot: the cavity search's [`VISITED`] / [`CONFLICT`] bits, apart from the
+    /// records (so they stay 32 bytes) and one byte each (so the array mostly stays in
+    /// cache); zero again after each insertion.
+    mark: Vec<u8>,
     free: Vec<u32>,
-    epoch: u32,
     last: u32,
     representative: Vec<u32>,
     walk_rng: u32,
@@ -310,7 +314,6 @@ impl<'a> Builder<'a> {
             t,
             mark,
             free: Vec::new(),
-            epoch: 0,
             last: 0,
             representative: (0..pts.len() as u32).collect(),
             walk_rng: 0x9e37_79b9,
@@ -452,16 +455,9 @@ impl<'a> Builder<'a> {
             self.representative[pi as usize] = self.representative[dup as usize];
             return;
         }
-        self.epoch += 1;
-        if self.epoch == 1 << 31 {
-            // the epoch must fit the mark's upper 31 bits
-            self.mark.iter_mut().for_each(|m| *m = 0);
-            self.epoch = 1;
-        }
-        let ep = self.epoch;
         self.cavity.clear();
         self.boundary.clear();
-        self.mark[t as usize] = ep << 1 | 1;
+        self.mark[t as usize] = VISITED | CONFLICT;
         for l in self.t[t as usize].n {
             prefetch(&self.t, (l >> 2) as usize);
             prefetch(&self.mark, (l >> 2) as usize);
@@ -478,11 +474,11 @@ impl<'a> Builder<'a> {
                 let outer = rec.n[i];
                 let n = outer >> 2;
                 let m = self.mark[n as usize];
-                let inside = if m >> 1 == ep {
-                    m & 1 != 0
+                let inside = if m != 0 {
+                    m & CONFLICT != 0
                 } else {
                     let k = self.in_conflict(n, p);
-                    self.mark[n as usize] = ep << 1 | k as u32;
+                    self.mark[n as usize] = if k { VISITED | CONFLICT } else { VISITED };
                     if k {
                         self.cavity.push(n);
                         // n's neighbours are tested next: start their loads now
@@ -503,6 +499,7 @@ impl<'a> Builder<'a> {
         for k in 0..self.cavity.len() {
             let c = self.cavity[k];
             self.t[c as usize].v[0] = DEAD;
+            self.mark[c as usize] = 0;
             self.free.push(c);
         }
         // the new tets' faces through p pair up by their edge on the cavity boundary: an
@@ -517,6 +514,7 @@ impl<'a> Builder<'a> {
             let nt = self.alloc([f0, f2, f1, pi]);
             self.t[nt as usize].n[3] = outer;
             self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
+            self.mark[(outer >> 2) as usize] = 0;
             // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {

@@ -165,3 +165,28 @@ pub fn grad_check(
         );
     }
 }
+
+/// A fresh, empty temporary folder for one test (`qemesh-<tag>-<pid>`), removed first if a
+/// previous run left it behind.
+pub fn temp_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("qemesh-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("creating a temporary test folder");
+    dir
+}
+
+/// Write procedural shapes `<prefix><seed>.obj` of one category into `dir` (created if
+/// needed): the shared fixture of the tests that need folders of meshes.
+pub fn write_synth_meshes(
+    dir: &std::path::Path,
+    category: crate::data::synth::Category,
+    prefix: &str,
+    seeds: std::ops::Range<u64>,
+) {
+    std::fs::create_dir_all(dir).expect("creating a test mesh folder");
+    for seed in seeds {
+        let mesh = crate::data::synth::generate(category, seed);
+        crate::geometry::io::save_mesh(&dir.join(format!("{prefix}{seed}.obj")), &mesh)
+            .expect("writing a test mesh");
+    }
+}

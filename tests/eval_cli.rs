@@ -1,27 +1,14 @@
 //! The `qemesh eval` binary: prints the paper-style table, writes the JSON, rejects bad flags.
-use qemesh::data::synth::{generate, Category};
-use qemesh::geometry::io::save_mesh;
+use qemesh::data::synth::Category;
+use qemesh::testing::{temp_dir, write_synth_meshes};
 use std::process::Command;
 
 #[test]
 fn eval_prints_the_table_and_writes_json() {
-    let root = std::env::temp_dir().join(format!("qemesh-eval-cli-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = temp_dir("eval-cli");
     let (gen, refs) = (root.join("gen"), root.join("ref"));
-    std::fs::create_dir_all(&gen).unwrap();
-    std::fs::create_dir_all(&refs).unwrap();
-    for s in 0..3u64 {
-        save_mesh(
-            &gen.join(format!("a{s}.obj")),
-            &generate(Category::Table, s),
-        )
-        .unwrap();
-        save_mesh(
-            &refs.join(format!("b{s}.obj")),
-            &generate(Category::Table, 10 + s),
-        )
-        .unwrap();
-    }
+    write_synth_meshes(&gen, Category::Table, "a", 0..3);
+    write_synth_meshes(&refs, Category::Table, "b", 10..13);
     let json = root.join("report.json");
     let out = Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .args([

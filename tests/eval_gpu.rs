@@ -6,10 +6,9 @@ use qemesh::eval::matrix::{
     cloud_matrix, cloud_matrix_gpu, DistMatrix, DistanceBackend, PointDistance,
 };
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
-use qemesh::geometry::io::save_mesh;
 use qemesh::ops::chamfer::{chamfer_pairs, GpuClouds};
 use qemesh::ops::emd::approx_emd_pairs;
-use qemesh::testing::{gpu, random_vec};
+use qemesh::testing::{gpu, random_vec, temp_dir, write_synth_meshes};
 use std::process::Command;
 
 fn none(_: u64) {}
@@ -198,23 +197,10 @@ fn eval_json(
 
 #[test]
 fn eval_table_is_the_same_on_gpu_and_cpu() {
-    let root = std::env::temp_dir().join(format!("qemesh-eval-gpu-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = temp_dir("eval-gpu");
     let (gen, refs) = (root.join("gen"), root.join("ref"));
-    std::fs::create_dir_all(&gen).unwrap();
-    std::fs::create_dir_all(&refs).unwrap();
-    for s in 0..4u64 {
-        save_mesh(
-            &gen.join(format!("g{s}.obj")),
-            &generate(Category::Chair, s),
-        )
-        .unwrap();
-        save_mesh(
-            &refs.join(format!("r{s}.obj")),
-            &generate(Category::Chair, 20 + s),
-        )
-        .unwrap();
-    }
+    write_synth_meshes(&gen, Category::Chair, "g", 0..4);
+    write_synth_meshes(&refs, Category::Chair, "r", 20..24);
     let cpu = eval_json(&gen, &refs, "cpu", &root.join("cpu.json"));
     let gpu = eval_json(&gen, &refs, "gpu", &root.join("gpu.json"));
     assert_eq!(cpu["protocol"]["backend"], "cpu");

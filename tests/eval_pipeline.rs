@@ -1,27 +1,14 @@
 //! `qemesh eval` end to end on small folders: the JSON keys, bad files counted not fatal,
 //! identical folders, the sample cache, point-cloud folders and prepared reference data.
-use qemesh::data::synth::{generate, Category};
+use qemesh::data::synth::Category;
 use qemesh::eval::matrix::DistanceBackend;
 use qemesh::eval::npy::write_points;
 use qemesh::eval::pipeline::{evaluate, EmdVariant, EvalConfig, MetricSet, NoProgress};
-use qemesh::geometry::io::save_mesh;
+use qemesh::testing::{temp_dir, write_synth_meshes};
 use std::path::{Path, PathBuf};
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("qemesh-eval-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 fn write_chairs(dir: &Path, seeds: std::ops::Range<u64>) {
-    for s in seeds {
-        save_mesh(
-            &dir.join(format!("chair_{s:03}.obj")),
-            &generate(Category::Chair, s),
-        )
-        .unwrap();
-    }
+    write_synth_meshes(dir, Category::Chair, "chair_", seeds);
 }
 
 fn config(generated: &Path, reference: &Path, metrics: &str) -> EvalConfig {
@@ -216,7 +203,7 @@ fn prepared_reference_uses_the_split_sources() {
             id: id.to_string(),
             file: format!("{id}.safetensors"),
             source: meshes
-                .join(format!("chair_{seed:03}.obj"))
+                .join(format!("chair_{seed}.obj"))
                 .to_string_lossy()
                 .into_owned(),
             category: Some("chair".into()),

@@ -167,8 +167,30 @@ fn ms(t: Instant) -> f64 {
 }
 
 /// Angle between two unit vectors, safe against rounding outside [-1, 1].
+/// Angle between unit vectors, by [`fast_acos`]: the cost loop takes three per face of
+/// the Delaunay (about 1.5 M per shape at 64³), and libm's acos was a quarter of it.
 fn angle(a: DVec3, b: DVec3) -> f64 {
-    a.dot(b).clamp(-1.0, 1.0).acos()
+    fast_acos(a.dot(b))
+}
+
+/// acos(x) within 3e-8 rad on [-1, 1] (x clamped): Abramowitz & Stegun 4.4.46,
+/// acos(x) ≈ √(1 − x)·P₇(x) on [0, 1], and acos(−x) = π − acos(x). The energy only needs
+/// a few digits; the min-cut is unchanged unless two cuts tie to 1e-7.
+fn fast_acos(x: f64) -> f64 {
+    let x = x.clamp(-1.0, 1.0);
+    let a = x.abs();
+    let p = 1.570_796_305_0
+        + a * (-0.214_598_801_6
+            + a * (0.088_978_987_4
+                + a * (-0.050_174_304_6
+                    + a * (0.030_891_881_0
+                        + a * (-0.017_088_125_6 + a * (0.006_670_090_1 - a * 0.001_262_491_1))))));
+    let r = (1.0 - a).sqrt() * p;
+    if x < 0.0 {
+        std::f64::consts::PI - r
+    } else {
+        r
+    }
 }
 
 /// E_Q of a face: Σ over the 6 ordered pairs i ≠ j of Q̂_i(v_j). Each Q_i is summed over
@@ -572,6 +594,19 @@ impl VertexTets {
 mod tests {
     use super::*;
     use crate::geometry::Rng;
+
+    #[test]
+    fn fast_acos_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -1.0 + i as f64 * 1e-5;
+            worst = worst.max((super::fast_acos(x) - x.clamp(-1.0, 1.0).acos()).abs());
+        }
+        assert!(worst < 3e-8, "max error {worst}");
+        // rounding can push a dot product of unit vectors just past ±1
+        assert_eq!(super::fast_acos(1.0 + 1e-15), 0.0);
+        assert!((super::fast_acos(-1.0 - 1e-15) - std::f64::consts::PI).abs() < 3e-8);
+    }
 
     #[test]
     fn face_quadric_cost_matches_six_evaluations() {

@@ -23,7 +23,40 @@ pub fn triangle_winding(q: DVec3, a: DVec3, b: DVec3, c: DVec3) -> f64 {
     let (la, lb, lc) = (a.length(), b.length(), c.length());
     let det = a.dot(b.cross(c));
     let denom = la * lb * lc + a.dot(b) * lc + b.dot(c) * la + c.dot(a) * lb;
-    2.0 * det.atan2(denom) * INV_4PI
+    2.0 * fast_atan2(det, denom) * INV_4PI
+}
+
+/// atan2(y, x) within 2e-8 rad (Abramowitz & Stegun 4.4.49 on the octant-reduced ratio),
+/// with libm's signs at zeros and infinities of the ratio. The exact near-field solid
+/// angles are most of a winding query, and libm's atan2 was about half of those; the
+/// winding number only needs to be decided against 0.5.
+pub fn fast_atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = if ay > ax { (ax, ay) } else { (ay, ax) };
+    // 0/0 (both zero) reduces to angle 0 before the quadrant fix-ups, as in libm
+    let t = if hi == 0.0 { 0.0 } else { lo / hi };
+    let t2 = t * t;
+    let mut r = t
+        * (1.0
+            + t2 * (-0.333_331_452_8
+                + t2 * (0.199_935_508_5
+                    + t2 * (-0.142_088_994_4
+                        + t2 * (0.106_562_639_3
+                            + t2 * (-0.075_289_640_0
+                                + t2 * (0.042_909_613_8
+                                    + t2 * (-0.016_165_736_7 + t2 * 0.002_866_225_7))))))));
+    if ay > ax {
+        r = FRAC_PI_2 - r;
+    }
+    if x.is_sign_negative() {
+        r = PI - r;
+    }
+    if y.is_sign_negative() {
+        -r
+    } else {
+        r
+    }
 }
 
 /// Exact winding number: the sum over every triangle (O(faces); for tests and references).
@@ -64,6 +97,40 @@ pub fn winding_fast(bvh: &Bvh, q: DVec3, beta: f64) -> f64 {
         }
     }
     w
+}
+
+#[cfg(test)]
+mod fast_atan2_tests {
+    use super::fast_atan2;
+    use crate::geometry::Rng;
+
+    #[test]
+    fn matches_libm_everywhere() {
+        let mut rng = Rng::new(4);
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            // random directions, and ratios spread over many orders of magnitude
+            let scale = 10f64.powi((i % 13) as i32 - 6);
+            let (y, x) = (rng.normal() * scale, rng.normal());
+            worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
+        }
+        assert!(worst < 2e-8, "max error {worst}");
+        for (y, x) in [
+            (0.0, 0.0),
+            (-0.0, 0.0),
+            (0.0, -0.0),
+            (-0.0, -0.0),
+            (0.0, -1.0),
+            (-0.0, -1.0),
+            (1.0, 0.0),
+            (-1.0, -0.0),
+            (f64::INFINITY, 1.0),
+            (1.0, f64::NEG_INFINITY),
+        ] {
+            assert_eq!(fast_atan2(y, x), y.atan2(x), "atan2({y}, {x})");
+        }
+        assert!(fast_atan2(f64::NAN, 1.0).is_nan());
+    }
 }
 
 #[cfg(test)]

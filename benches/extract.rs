@@ -2,6 +2,7 @@
 //! the shared real meshes and synthetic shapes, printed as a table.
 //!
 //! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--delaunay-case uniform|grid]
+//!     [--delaunay-points FILE.npy]   (only that Delaunay; see benches/cgal_delaunay.py)
 //!     [--res 32,64,128]
 //!     [--synthetic N] [--real-limit N] [--k 4] [--lite] [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
@@ -66,6 +67,34 @@ fn delaunay_bench(which: &str) {
     }
 }
 
+/// Delaunay of the points in an N×3 `.npy` file (what benches/cgal_delaunay.py writes,
+/// so that CGAL and this crate triangulate the same points in one run).
+fn delaunay_points_bench(path: &std::path::Path) {
+    let pts: Vec<DVec3> = match qemesh::eval::npy::read_points(path) {
+        Ok(p) => p
+            .iter()
+            .map(|q| DVec3::new(q[0] as f64, q[1] as f64, q[2] as f64))
+            .collect(),
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    };
+    let c0 = thread_cpu_ns();
+    let t = Instant::now();
+    let d = Delaunay::build(&pts, 7);
+    let s = t.elapsed().as_secs_f64();
+    let cpu = c0
+        .and_then(|c0| thread_cpu_ns().map(|c1| (c1 - c0) as f64 * 1e-9))
+        .unwrap_or(s);
+    println!(
+        "qemesh Delaunay {}: {} tets, wall {s:.2} s, thread CPU {cpu:.2} s = {:.3} M points/s",
+        path.display(),
+        d.tets.len(),
+        pts.len() as f64 / cpu / 1e6
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let value = |flag: &str| {
@@ -74,6 +103,10 @@ fn main() {
             .and_then(|i| args.get(i + 1).cloned())
     };
     let has = |flag: &str| args.iter().any(|a| a == flag);
+    if let Some(path) = value("--delaunay-points") {
+        delaunay_points_bench(std::path::Path::new(&path));
+        return;
+    }
     if !has("--sweep-only") {
         delaunay_bench(&value("--delaunay-case").unwrap_or("both".into()));
     }

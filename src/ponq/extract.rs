@@ -235,6 +235,48 @@ fn circumcentre(p: [DVec3; 4]) -> Option<DVec3> {
     Some(p[0] + x)
 }
 
+/// Steps 4–5 on demand: the cost of a (tet, face) record, g²E_Q + (E_n/1.5)² with the
+/// face normal pointing into the tet (quadric-only where a normal cancelled out). The
+/// min-cut needs the faces next to free tets and the repair a few around singular
+/// edges, so evaluating every face of the Delaunay up front was mostly wasted.
+pub struct FaceCosts<'a> {
+    del: &'a Delaunay,
+    pos: &'a [DVec3],
+    normals: &'a [DVec3],
+    quad: &'a [Quadric4],
+    g2: f64,
+}
+
+impl FaceCosts<'_> {
+    /// Cost of record (t, i) and of its twin (the same face seen from the neighbour):
+    /// E_Q is symmetric and the angles to the opposite normal are π − angle.
+    pub fn pair(&self, t: usize, i: usize) -> (f64, f64) {
+        let tv = self.del.tets[t];
+        let f = FACES_OUT[i];
+        let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
+        let p = vs.map(|v| self.pos[v]);
+        let e_q = face_quadric_cost(&vs.map(|v| &self.quad[v]), &p);
+        let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+        let (mut w_in, mut w_out) = (self.g2 * e_q, self.g2 * e_q);
+        let n = vs.map(|v| self.normals[v]);
+        if n.iter().all(|&m| m != DVec3::ZERO) && inward != DVec3::ZERO {
+            let e_n: f64 = n.iter().map(|&m| angle(inward, m)).sum();
+            let e_n_opposite = 3.0 * std::f64::consts::PI - e_n;
+            w_in += (e_n / 1.5) * (e_n / 1.5);
+            w_out += (e_n_opposite / 1.5) * (e_n_opposite / 1.5);
+        }
+        let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
+        (finite(w_in), finite(w_out))
+    }
+
+    /// Cost of record (t, i): the cut weight when t is outside and its neighbour across
+    /// face i inside.
+    #[inline]
+    pub fn get(&self, t: usize, i: usize) -> f64 {
+        self.pair(t, i).0
+    }
+}
+
 /// Tet labels of the min-cut problem.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Label {
@@ -302,45 +344,15 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     stats.tets = nt;
     let is_corner = |v: u32| v as usize >= n_in;
 
-    // steps 4–5: cost of each (tet, face) record; the face normal points into the tet
-    let t1 = Instant::now();
-    let c1 = thread_cpu_ns();
-    let g2 = input.grid_scale * input.grid_scale;
-    let mut cost = vec![[0.0f64; 4]; nt];
-    let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
-    for t in 0..nt {
-        let tv = del.tets[t];
-        for (i, f) in FACES_OUT.iter().enumerate() {
-            let nb = del.neighbors[t][i];
-            // each interior face is evaluated once, for both of its records: E_Q is
-            // symmetric and the angles to the opposite normal are π − angle
-            if nb != NONE && (nb as usize) < t {
-                continue;
-            }
-            let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
-            let p = vs.map(|v| pos[v]);
-            let e_q = face_quadric_cost(&vs.map(|v| &quad[v]), &p);
-            let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
-            let (mut w_in, mut w_out) = (g2 * e_q, g2 * e_q);
-            // zero (cancelled) normals: quadric-only cost
-            if vs.iter().all(|&v| normals[v] != DVec3::ZERO) && inward != DVec3::ZERO {
-                let e_n: f64 = vs.iter().map(|&v| angle(inward, normals[v])).sum();
-                let e_n_opposite = 3.0 * std::f64::consts::PI - e_n;
-                w_in += (e_n / 1.5) * (e_n / 1.5);
-                w_out += (e_n_opposite / 1.5) * (e_n_opposite / 1.5);
-            }
-            cost[t][i] = finite(w_in);
-            if nb != NONE {
-                let back = del.neighbors[nb as usize]
-                    .iter()
-                    .position(|&x| x as usize == t)
-                    .expect("adjacency is symmetric");
-                cost[nb as usize][back] = finite(w_out);
-            }
-        }
-    }
-    stats.ms_costs = ms(t1);
-    stats.cpu_ms_stages[1] = cpu_since(c1);
+    // steps 4–5 (face costs) are evaluated on demand, below: the cut needs only the
+    // faces next to free tets, a few percent of them
+    let costs = FaceCosts {
+        del: &del,
+        pos: &pos,
+        normals: &normals,
+        quad: &quad,
+        g2: input.grid_scale * input.grid_scale,
+    };
 
     // step 6: circumcentre vote, barycentre correction, corner tets outside
     let t2 = Instant::now();
@@ -404,9 +416,10 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     stats.ms_labels = ms(t2);
     stats.cpu_ms_stages[2] = cpu_since(c2);
 
-    // step 8: min-cut; arc b→a with the cost of a's face record
-    let t3 = Instant::now();
-    let c3 = thread_cpu_ns();
+    // step 8: min-cut; arc b→a with the cost of a's face record. The costs stage is the
+    // evaluation of the costs the graph needs and the graph's construction.
+    let t1 = Instant::now();
+    let c1 = thread_cpu_ns();
     let mut node = vec![u32::MAX; nt];
     let mut free = 0usize;
     for t in 0..nt {
@@ -425,18 +438,27 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
                 continue;
             }
             let b = b as usize;
-            let w = cost[a][i];
             match (label[b], label[a]) {
-                (Label::Free, Label::Free) => {
-                    g.add_edge(node[b] as usize, node[a] as usize, w, 0.0)
+                // one edge per face, both directions' capacities at once
+                (Label::Free, Label::Free) if a < b => {
+                    let (w_a, w_b) = costs.pair(a, i);
+                    g.add_edge(node[b] as usize, node[a] as usize, w_a, w_b)
                 }
-                (Label::Inside, Label::Free) => g.add_terminal(node[a] as usize, w, 0.0),
-                (Label::Free, Label::Outside) => g.add_terminal(node[b] as usize, 0.0, w),
-                (Label::Inside, Label::Outside) => constant += w,
+                (Label::Inside, Label::Free) => {
+                    g.add_terminal(node[a] as usize, costs.get(a, i), 0.0)
+                }
+                (Label::Free, Label::Outside) => {
+                    g.add_terminal(node[b] as usize, 0.0, costs.get(a, i))
+                }
+                (Label::Inside, Label::Outside) => constant += costs.get(a, i),
                 _ => {}
             }
         }
     }
+    stats.ms_costs = ms(t1);
+    stats.cpu_ms_stages[1] = cpu_since(c1);
+    let t3 = Instant::now();
+    let c3 = thread_cpu_ns();
     stats.cut_cost = g.solve() + constant;
     let mut inside: Vec<bool> = (0..nt)
         .map(|t| match label[t] {
@@ -452,7 +474,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     let t4 = Instant::now();
     let c4 = thread_cpu_ns();
     if opts.repair_manifold {
-        stats.repair = repair_manifold(&del, &inc, &cost, &fixed, &mut inside);
+        stats.repair = repair_manifold(&del, &inc, &costs, &fixed, &mut inside);
     }
     stats.dropped_components =
         drop_small_components(&del, &mut inside, &fixed, opts.min_component_faces);

@@ -5,7 +5,7 @@
 //! component of tets (fill an outside one or empty an inside one), choosing the flip
 //! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
 use super::check::non_manifold_vertices;
-use super::extract::VertexTets;
+use super::extract::{FaceCosts, VertexTets};
 use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
 use serde::Serialize;
 
@@ -26,7 +26,7 @@ const MAX_ROUNDS: usize = 50;
 struct Repair<'a> {
     del: &'a Delaunay,
     inc: &'a VertexTets,
-    cost: &'a [[f64; 4]],
+    cost: &'a FaceCosts<'a>,
     fixed: &'a [bool],
     /// Tets flipped once never flip again, so the repair terminates (at most one flip per
     /// tet) instead of cycling between fills and empties.
@@ -62,9 +62,9 @@ impl<'a> Repair<'a> {
                     .unwrap();
                 let cut = |xin: bool| {
                     if yin && !xin {
-                        self.cost[x][i]
+                        self.cost.get(x, i)
                     } else if xin && !yin {
-                        self.cost[y][back]
+                        self.cost.get(y, back)
                     } else {
                         0.0
                     }
@@ -249,7 +249,7 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
 pub fn repair_manifold(
     del: &Delaunay,
     inc: &VertexTets,
-    cost: &[[f64; 4]],
+    cost: &FaceCosts,
     fixed: &[bool],
     inside: &mut [bool],
 ) -> RepairStats {

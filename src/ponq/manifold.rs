@@ -4,7 +4,6 @@
 //! form several fans). Around each singular edge or vertex we flip one whole run /
 //! component of tets (fill an outside one or empty an inside one), choosing the flip
 //! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
-use super::check::non_manifold_vertices;
 use super::extract::{FaceCosts, VertexTets};
 use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
 use serde::Serialize;
@@ -208,9 +207,12 @@ impl<'a> Repair<'a> {
 
 /// The boundary of the inside set: its singular edges (used by more than two boundary
 /// faces; with one inside tet on each) and its vertices whose faces form several fans.
+/// One pass over each vertex's boundary faces finds both: the faces' far edges form the
+/// vertex's link, whose components are the fans, and a link vertex w seen by more than
+/// two faces is a singular edge (v, w). (A global sort of all boundary edges was most of
+/// the repair stage.)
 fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>) {
-    let mut edges: Vec<(u64, u32)> = Vec::new();
-    let mut faces: Vec<[u32; 3]> = Vec::new();
+    let mut faces: Vec<([u32; 3], u32)> = Vec::new();
     for t in 0..del.tets.len() {
         if !inside[t] {
             continue;
@@ -221,27 +223,83 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
                 continue;
             }
             let tv = del.tets[t];
-            let f = FACES_OUT[i].map(|k| tv[k]);
-            for (a, b) in [(f[0], f[1]), (f[1], f[2]), (f[0], f[2])] {
-                edges.push(((a.min(b) as u64) << 32 | a.max(b) as u64, t as u32));
+            faces.push((FACES_OUT[i].map(|k| tv[k]), t as u32));
+        }
+    }
+    // vertex → boundary faces (CSR)
+    let nv = del.points.len();
+    let mut start = vec![0u32; nv + 1];
+    for (f, _) in &faces {
+        for &v in f {
+            start[v as usize + 1] += 1;
+        }
+    }
+    for v in 0..nv {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    let mut vf = vec![0u32; faces.len() * 3];
+    for (fi, (f, _)) in faces.iter().enumerate() {
+        for &v in f {
+            vf[fill[v as usize] as usize] = fi as u32;
+            fill[v as usize] += 1;
+        }
+    }
+    let mut edges = Vec::new();
+    let mut verts = Vec::new();
+    // per link vertex: id, union-find parent, faces seen, a tet of one of them
+    let (mut ids, mut par, mut seen, mut tet) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    fn find(par: &mut [u32], mut x: u32) -> u32 {
+        while par[x as usize] != x {
+            par[x as usize] = par[par[x as usize] as usize];
+            x = par[x as usize];
+        }
+        x
+    }
+    for v in 0..nv as u32 {
+        let star = &vf[start[v as usize] as usize..start[v as usize + 1] as usize];
+        if star.is_empty() {
+            continue;
+        }
+        ids.clear();
+        par.clear();
+        seen.clear();
+        tet.clear();
+        for &fi in star {
+            let (f, t) = faces[fi as usize];
+            let k = f.iter().position(|&x| x == v).expect("face of the star");
+            let mut link = [0u32; 2];
+            for (slot, w) in [f[(k + 1) % 3], f[(k + 2) % 3]].into_iter().enumerate() {
+                let id = match ids.iter().position(|&y| y == w) {
+                    Some(p) => p,
+                    None => {
+                        ids.push(w);
+                        par.push(par.len() as u32);
+                        seen.push(0u32);
+                        tet.push(t);
+                        ids.len() - 1
+                    }
+                };
+                seen[id] += 1;
+                link[slot] = id as u32;
             }
-            faces.push(f);
+            let (ra, rb) = (find(&mut par, link[0]), find(&mut par, link[1]));
+            par[ra as usize] = rb;
+        }
+        for (id, &w) in ids.iter().enumerate() {
+            if seen[id] > 2 && v < w {
+                edges.push(((v as u64) << 32 | w as u64, tet[id]));
+            }
+        }
+        let fans = (0..par.len() as u32)
+            .filter(|&x| find(&mut par, x) == x)
+            .count();
+        if fans > 1 {
+            verts.push(v);
         }
     }
     edges.sort_unstable_by_key(|e| e.0);
-    let mut singular = Vec::new();
-    let mut i = 0;
-    while i < edges.len() {
-        let mut j = i + 1;
-        while j < edges.len() && edges[j].0 == edges[i].0 {
-            j += 1;
-        }
-        if j - i > 2 {
-            singular.push(edges[i]);
-        }
-        i = j;
-    }
-    (singular, non_manifold_vertices(del.points.len(), &faces))
+    (edges, verts)
 }
 
 /// Make the boundary of `inside` 2-manifold (see the module doc). `fixed` tets (those
@@ -334,5 +392,73 @@ pub fn repair_manifold(
             return stats;
         }
         stats.fallback_removals += removed;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::singularities;
+    use crate::geometry::Rng;
+    use crate::ponq::check::non_manifold_vertices;
+    use crate::ponq::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
+    use glam::DVec3;
+
+    /// The definition, directly: every boundary edge counted over a sorted list, and the
+    /// mesh check's fan test on the boundary faces.
+    fn reference(del: &Delaunay, inside: &[bool]) -> (Vec<u64>, Vec<u32>) {
+        let mut edges = Vec::new();
+        let mut faces = Vec::new();
+        for t in 0..del.tets.len() {
+            for i in 0..4 {
+                let n = del.neighbors[t][i];
+                if inside[t] && (n == NONE || !inside[n as usize]) {
+                    let f = FACES_OUT[i].map(|k| del.tets[t][k]);
+                    for (a, b) in [(f[0], f[1]), (f[1], f[2]), (f[0], f[2])] {
+                        edges.push((a.min(b) as u64) << 32 | a.max(b) as u64);
+                    }
+                    faces.push(f);
+                }
+            }
+        }
+        edges.sort_unstable();
+        let mut singular: Vec<u64> = edges
+            .chunk_by(|a, b| a == b)
+            .filter(|run| run.len() > 2)
+            .map(|run| run[0])
+            .collect();
+        singular.dedup();
+        (singular, non_manifold_vertices(del.points.len(), &faces))
+    }
+
+    #[test]
+    fn one_pass_singularities_match_the_definition() {
+        let mut rng = Rng::new(11);
+        let pts: Vec<DVec3> = (0..400)
+            .map(|_| DVec3::new(rng.f64(), rng.f64(), rng.f64()))
+            .collect();
+        let del = Delaunay::build(&pts, 1);
+        let (mut total_edges, mut total_verts) = (0, 0);
+        for density in [0.1, 0.3, 0.5, 0.8] {
+            for _ in 0..5 {
+                let inside: Vec<bool> = (0..del.tets.len()).map(|_| rng.f64() < density).collect();
+                let (edges, verts) = singularities(&del, &inside);
+                let (want_edges, want_verts) = reference(&del, &inside);
+                let keys: Vec<u64> = edges.iter().map(|e| e.0).collect();
+                assert_eq!(keys, want_edges, "density {density}");
+                assert_eq!(verts, want_verts, "density {density}");
+                for &(key, t) in &edges {
+                    let (u, v) = ((key >> 32) as u32, key as u32);
+                    assert!(inside[t as usize] && del.tets[t as usize].contains(&u));
+                    assert!(del.tets[t as usize].contains(&v));
+                }
+                total_edges += keys.len();
+                total_verts += verts.len();
+            }
+        }
+        // random sets are full of singularities: the comparison is not vacuous
+        assert!(
+            total_edges > 100 && total_verts > 100,
+            "{total_edges} {total_verts}"
+        );
     }
 }

@@ -44,27 +44,38 @@ impl Delaunay {
     /// Tetrahedralize `points` (any count; fewer than 4 affinely independent points give
     /// no tets). Non-finite points are not allowed (the caller validates).
     pub fn build(points: &[DVec3], seed: u64) -> Delaunay {
+        Self::build_with_table(points, seed, TABLE_SIDE).0
+    }
+
+    /// [`Delaunay::build`] with a given dense gluing table size (tests force the hashed
+    /// path with a small one), and the number of insertions that took the hashed path.
+    fn build_with_table(points: &[DVec3], seed: u64, table_side: usize) -> (Delaunay, usize) {
         let order = brio_order(points, seed);
         // the builder works on a copy in insertion order, so that points inserted one
         // after the other (close in space) are close in memory too
-        let mut sorted: Vec<DVec3> = Vec::with_capacity(points.len());
+        let mut sorted: Vec<Pt> = Vec::with_capacity(points.len());
         advise_huge_pages(&sorted);
-        sorted.extend(order.iter().map(|&i| points[i as usize]));
+        sorted.extend(order.iter().map(|&i| Pt {
+            p: points[i as usize],
+            local: NO_LOCAL,
+        }));
         let sorted_ids: Vec<u32> = (0..points.len() as u32).collect();
-        let mut b = Builder::new(&sorted);
+        let mut b = Builder::new(sorted, table_side);
         let Some(start) = b.initial_simplex(&sorted_ids) else {
-            return Delaunay {
+            let d = Delaunay {
                 points: points.to_vec(),
                 tets: Vec::new(),
                 neighbors: Vec::new(),
                 representative: (0..points.len() as u32).collect(),
             };
+            return (d, 0);
         };
         for i in 0..points.len() as u32 {
             if !start.contains(&i) {
                 b.insert(i);
             }
         }
+        let hashed = b.hashed_insertions;
         let mut d = b.finish();
         for t in d.tets.iter_mut() {
             *t = t.map(|v| order[v as usize]);
@@ -75,7 +86,7 @@ impl Delaunay {
         }
         d.representative = representative;
         d.points = points.to_vec();
-        d
+        (d, hashed)
     }
 
     /// Vertex positions of tet `t`.
@@ -98,14 +109,21 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     let scale = if scale > 0.0 { scale } else { 1.0 };
     // keys computed in input order (sequential reads) and shuffled along with the
     // indices, so the sorts below never chase an index into the points
-    let mut keyed: Vec<(u64, u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, &p)| {
-            let key = hilbert(((p - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
-            (key, i as u32)
-        })
-        .collect();
+    let mut keyed: Vec<(u64, u32)> = Vec::with_capacity(n);
+    const LANES: usize = 8;
+    for (c, chunk) in points.chunks(LANES).enumerate() {
+        let mut x = [[0u32; LANES]; 3];
+        for (l, &p) in chunk.iter().enumerate() {
+            let u = ((p - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE);
+            x[0][l] = quantize(u.x);
+            x[1][l] = quantize(u.y);
+            x[2][l] = quantize(u.z);
+        }
+        let keys = hilbert_lanes(x);
+        for l in 0..chunk.len() {
+            keyed.push((keys[l], (c * LANES + l) as u32));
+        }
+    }
     let mut rng = Rng::new(seed);
     for i in (1..n).rev() {
         keyed.swap(i, rng.below(i + 1));
@@ -127,39 +145,57 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
 
 /// Index of p ∈ [0,1]^3 along a 3D Hilbert curve (21 bits per axis). Unlike Morton's,
 /// consecutive Hilbert cells always touch, so the walk between consecutive points stays
-/// short. Skilling's transpose form ("Programming the Hilbert curve", 2004): undo the
-/// excess rotations/reflections, Gray-encode, then interleave the bits.
+/// short.
+#[cfg(test)]
 fn hilbert(p: DVec3) -> u64 {
-    const BITS: u32 = 21;
-    let q = |x: f64| ((x * ((1u32 << BITS) - 1) as f64) as u32).min((1 << BITS) - 1);
-    let mut x = [q(p.x), q(p.y), q(p.z)];
-    let top = 1u32 << (BITS - 1);
+    hilbert_lanes::<1>([[quantize(p.x)], [quantize(p.y)], [quantize(p.z)]])[0]
+}
+
+const HILBERT_BITS: u32 = 21;
+
+/// x ∈ [0, 1] to the Hilbert grid's cell coordinate.
+#[inline]
+fn quantize(x: f64) -> u32 {
+    let top = (1u32 << HILBERT_BITS) - 1;
+    ((x * top as f64) as u32).min(top)
+}
+
+/// Hilbert indices of L cells at once (`x[axis][lane]`): Skilling's transpose form
+/// ("Programming the Hilbert curve", 2004): undo the excess rotations/reflections,
+/// Gray-encode, then interleave the bits. The steps are branch-free bit operations, the
+/// same for every lane, so the compiler runs the lanes in SIMD registers (a lone key
+/// is a chain of ~200 dependent operations).
+#[inline]
+fn hilbert_lanes<const L: usize>(mut x: [[u32; L]; 3]) -> [u64; L] {
+    let top = 1u32 << (HILBERT_BITS - 1);
     let mut bit = top;
     while bit > 1 {
         let low = bit - 1;
-        // branch-free (the bits are random: a branch here mispredicts half the time)
         for i in 0..3 {
-            let set = 0u32.wrapping_sub((x[i] & bit != 0) as u32);
-            x[0] ^= low & set;
-            let t = (x[0] ^ x[i]) & low & !set;
-            x[0] ^= t;
-            x[i] ^= t;
+            for l in 0..L {
+                let set = 0u32.wrapping_sub((x[i][l] & bit != 0) as u32);
+                x[0][l] ^= low & set;
+                let t = (x[0][l] ^ x[i][l]) & low & !set;
+                x[0][l] ^= t;
+                x[i][l] ^= t;
+            }
         }
         bit >>= 1;
     }
-    x[1] ^= x[0];
-    x[2] ^= x[1];
-    let mut t = 0;
-    let mut bit = top;
-    while bit > 1 {
-        t ^= (bit - 1) & 0u32.wrapping_sub((x[2] & bit != 0) as u32);
-        bit >>= 1;
+    let mut key = [0u64; L];
+    for l in 0..L {
+        x[1][l] ^= x[0][l];
+        x[2][l] ^= x[1][l];
+        let mut t = 0;
+        let mut bit = top;
+        while bit > 1 {
+            t ^= (bit - 1) & 0u32.wrapping_sub((x[2][l] & bit != 0) as u32);
+            bit >>= 1;
+        }
+        // interleave: bit b of x[0] goes to bit 3b + 2, of x[1] to 3b + 1, of x[2] to 3b
+        key[l] = spread3(x[0][l] ^ t) << 2 | spread3(x[1][l] ^ t) << 1 | spread3(x[2][l] ^ t);
     }
-    for v in x.iter_mut() {
-        *v ^= t;
-    }
-    // interleave: bit b of x[0] goes to bit 3b + 2, of x[1] to 3b + 1, of x[2] to 3b
-    spread3(x[0]) << 2 | spread3(x[1]) << 1 | spread3(x[2])
+    key
 }
 
 /// The 21 low bits of v moved to every third bit (bit b to bit 3b).
@@ -175,8 +211,74 @@ fn spread3(v: u32) -> u64 {
 
 #[cfg(test)]
 mod tests {
-    use super::{hilbert, spread3};
+    use super::{hilbert, spread3, Delaunay};
+    use crate::geometry::Rng;
     use glam::DVec3;
+
+    /// The hashed gluing (cavities with more boundary vertices than the dense table
+    /// holds) must give exactly the dense table's triangulation.
+    fn same_with_tables(points: &[DVec3], small: usize, large: usize) -> (usize, usize) {
+        let (a, ha) = Delaunay::build_with_table(points, 3, small);
+        let (b, hb) = Delaunay::build_with_table(points, 3, large);
+        assert!(!a.tets.is_empty());
+        assert_eq!(a.tets, b.tets);
+        assert_eq!(a.neighbors, b.neighbors);
+        assert_eq!(a.representative, b.representative);
+        (ha, hb)
+    }
+
+    #[test]
+    fn hashed_gluing_matches_dense_table() {
+        let mut rng = Rng::new(11);
+        let pts: Vec<DVec3> = (0..3000)
+            .map(|_| DVec3::new(rng.f64(), rng.f64(), rng.f64()))
+            .collect();
+        // side 0: every insertion hashed; 8: a mix of both paths
+        let (h0, h_dense) = same_with_tables(&pts, 0, 256);
+        assert_eq!(h_dense, 0);
+        assert!(h0 > 2900, "{h0}");
+        let (h8, _) = same_with_tables(&pts, 8, 256);
+        assert!(h8 > 0 && h8 < h0, "{h8}");
+        let grid: Vec<DVec3> = (0..512)
+            .map(|i| DVec3::new((i % 8) as f64, (i / 8 % 8) as f64, (i / 64) as f64))
+            .collect();
+        same_with_tables(&grid, 0, 256);
+    }
+
+    #[test]
+    fn large_cospherical_cavity_takes_hashed_path() {
+        // the 192 integer points with x² + y² + z² = 146 and one point strictly inside:
+        // once it comes, every tet's circumsphere is that sphere, so its cavity is the
+        // whole triangulation and the boundary holds every sphere point inserted so far
+        let mut sphere = Vec::new();
+        for x in -13i32..=13 {
+            for y in -13i32..=13 {
+                for z in -13i32..=13 {
+                    if x * x + y * y + z * z == 146 {
+                        sphere.push(DVec3::new(x as f64, y as f64, z as f64));
+                    }
+                }
+            }
+        }
+        assert_eq!(sphere.len(), 192);
+        // the inner point inserted last (the order depends on where it lies)
+        let with = |c: DVec3| [vec![c], sphere.clone()].concat();
+        let inner = (-6..=6)
+            .flat_map(|x| (-6..=6).map(move |y| DVec3::new(x as f64, y as f64, 0.5)))
+            .max_by_key(|&c| {
+                let order = super::brio_order(&with(c), 3);
+                order.iter().position(|&i| i == 0)
+            })
+            .unwrap();
+        let pts = with(inner);
+        let (h64, h256) = same_with_tables(&pts, super::TABLE_SIDE, 256);
+        assert!(
+            h64 > 0,
+            "the inner point's cavity must overflow the dense table"
+        );
+        assert_eq!(h256, 0);
+    }
+
     #[test]
     fn spread3_matches_bit_loop() {
         let mut v = 0x9e37_79b9u32;
@@ -227,6 +329,12 @@ struct Tet {
 /// Cavity-search marks: the tet was tested, and it is in conflict.
 const VISITED: u8 = 1;
 const CONFLICT: u8 = 2;
+
+/// Local id of a vertex not on the current cavity boundary.
+const NO_LOCAL: u32 = u32::MAX;
+/// Cavity-boundary vertices the dense gluing table holds (64² links, 16 KiB); larger
+/// boundaries (rare: cospherical input) take the hashed path.
+const TABLE_SIDE: usize = 64;
 
 /// `v[0]` of a tet slot on the free list.
 const DEAD: u32 = u32::MAX - 1;
@@ -283,8 +391,18 @@ fn link(t: u32, face: usize) -> u32 {
     t << 2 | face as u32
 }
 
-struct Builder<'a> {
-    pts: &'a [DVec3],
+/// A point of the builder, padded to 32 bytes so that it never straddles two cache
+/// lines; the padding holds the point's local id on the current cavity boundary
+/// ([`NO_LOCAL`] when not on it), read when the point is hot in cache anyway.
+#[derive(Clone, Copy)]
+#[repr(C, align(32))]
+struct Pt {
+    p: DVec3,
+    local: u32,
+}
+
+struct Builder {
+    pts: Vec<Pt>,
     t: Vec<Tet>,
     /// Per tet slot: the cavity search's [`VISITED`] / [`CONFLICT`] bits, apart from the
     /// records (so they stay 32 bytes) and one byte each (so the array mostly stays in
@@ -296,36 +414,57 @@ struct Builder<'a> {
     walk_rng: u32,
     // scratch, reused between insertions
     cavity: Vec<u32>,
-    /// Cavity boundary faces (as seen from inside) with the link to the outer tet.
-    boundary: Vec<([u32; 3], u32)>,
+    /// Cavity boundary faces (as seen from inside) with the link to the outer tet and
+    /// their vertices' local ids.
+    boundary: Vec<([u32; 3], u32, [u8; 3])>,
+    /// GHOST's local id on the current cavity boundary (the points' are in [`Pt`]).
+    ghost_local: u32,
+    /// The vertices given a local id during this insertion (reset after it).
+    local_verts: Vec<u32>,
+    /// More boundary vertices than `table_side`: glue through `pending_edges` instead.
+    local_overflow: bool,
+    table_side: usize,
+    hashed_insertions: usize,
+    /// `table_side`² links of new tet faces by the local ids of their directed edge.
+    edge_table: Vec<u32>,
+    new_tets: Vec<u32>,
     /// Open-addressing table: edge key, link of the new tet face waiting for its twin.
     pending_edges: Vec<(u64, u32)>,
 }
 
-impl<'a> Builder<'a> {
-    fn new(pts: &'a [DVec3]) -> Self {
+impl Builder {
+    fn new(pts: Vec<Pt>, table_side: usize) -> Self {
+        // local ids are stored as u8
+        let table_side = table_side.min(256);
         let cap = pts.len() * 7 + 16;
         let t = Vec::with_capacity(cap);
         let mark = Vec::with_capacity(cap);
         advise_huge_pages(&t);
         advise_huge_pages(&mark);
         Builder {
+            representative: (0..pts.len() as u32).collect(),
             pts,
             t,
             mark,
             free: Vec::new(),
             last: 0,
-            representative: (0..pts.len() as u32).collect(),
             walk_rng: 0x9e37_79b9,
             cavity: Vec::new(),
             boundary: Vec::new(),
+            ghost_local: NO_LOCAL,
+            local_verts: Vec::new(),
+            local_overflow: false,
+            table_side,
+            hashed_insertions: 0,
+            edge_table: vec![NONE; table_side * table_side],
+            new_tets: Vec::new(),
             pending_edges: Vec::new(),
         }
     }
 
     #[inline]
     fn p(&self, v: u32) -> DVec3 {
-        self.pts[v as usize]
+        self.pts[v as usize].p
     }
 
     /// The first four affinely independent points of the order, as a positive tet with
@@ -420,6 +559,8 @@ impl<'a> Builder<'a> {
             t = self.t[t as usize].n[j] >> 2;
         }
         let limit = 4 * self.t.len() + 64;
+        // the face of t the walk came through: p lies behind it, no need to test it
+        let mut from = 4;
         'walk: for _ in 0..limit {
             let v = self.t[t as usize].v;
             // a varying first face breaks the (theoretical) cycles of a fixed order
@@ -429,13 +570,18 @@ impl<'a> Builder<'a> {
             let off = (self.walk_rng >> 7) as usize;
             for r in 0..4 {
                 let i = (r + off) & 3;
+                if i == from {
+                    continue;
+                }
                 let f = FACES_OUT[i];
                 if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
-                    let n = self.t[t as usize].n[i] >> 2;
+                    let l = self.t[t as usize].n[i];
+                    let n = l >> 2;
                     if Self::ghost_index(&self.t[n as usize].v).is_some() {
                         return n;
                     }
                     t = n;
+                    from = (l & 3) as usize;
                     continue 'walk;
                 }
             }
@@ -491,31 +637,100 @@ impl<'a> Builder<'a> {
                 };
                 if !inside {
                     let f = FACES_OUT[i];
-                    self.boundary
-                        .push(([rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]], outer));
+                    let face = [rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]];
+                    let ids = face.map(|v| self.local_id(v));
+                    self.boundary.push((face, outer, ids));
                 }
             }
         }
         for k in 0..self.cavity.len() {
-            let c = self.cavity[k];
-            self.t[c as usize].v[0] = DEAD;
-            self.mark[c as usize] = 0;
-            self.free.push(c);
+            self.mark[self.cavity[k] as usize] = 0;
         }
-        // the new tets' faces through p pair up by their edge on the cavity boundary: an
-        // open-addressing table keyed by that edge (a linear list was quadratic in the
-        // cavity size, which dominated on coplanar / cospherical input)
+        if self.local_overflow {
+            self.hashed_insertions += 1;
+            self.glue_hashed(pi);
+        } else {
+            self.glue_dense(pi);
+        }
+        for &v in &self.local_verts {
+            match self.pts.get_mut(v as usize) {
+                Some(pt) => pt.local = NO_LOCAL,
+                None => self.ghost_local = NO_LOCAL,
+            }
+        }
+        self.local_verts.clear();
+        self.local_overflow = false;
+    }
+
+    /// The local id of cavity-boundary vertex `v` (GHOST included), assigned on first
+    /// sight; sets `local_overflow` once more than `table_side` vertices were seen.
+    #[inline]
+    fn local_id(&mut self, v: u32) -> u8 {
+        let id = match self.pts.get(v as usize) {
+            Some(pt) => pt.local,
+            None => self.ghost_local,
+        };
+        if id != NO_LOCAL {
+            return id as u8;
+        }
+        let next = self.local_verts.len();
+        if next >= self.table_side {
+            self.local_overflow = true;
+            return 0;
+        }
+        match self.pts.get_mut(v as usize) {
+            Some(pt) => pt.local = next as u32,
+            None => self.ghost_local = next as u32,
+        }
+        self.local_verts.push(v);
+        next as u8
+    }
+
+    /// Create the new tets on the boundary faces; their faces through p pair up by the
+    /// boundary edge they hold: each directed boundary edge x→y occurs in exactly one
+    /// boundary face (the boundary is a closed oriented surface), its twin y→x in the
+    /// neighbour's. A dense table indexed by the edge's local vertex ids holds the link
+    /// of each directed edge's face; every entry read was written in this insertion, so
+    /// the table is never cleared.
+    fn glue_dense(&mut self, pi: u32) {
+        let side = self.table_side;
+        for k in 0..self.boundary.len() {
+            let ([f0, f1, f2], outer, [l0, l1, l2]) = self.boundary[k];
+            let nt = self.alloc_new(k, [f0, f2, f1, pi]);
+            self.t[nt as usize].n[3] = outer;
+            self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
+            self.mark[(outer >> 2) as usize] = 0;
+            // faces through p: opposite vertex 0 holds f1→f2, 1 f0→f1, 2 f2→f0
+            let (l0, l1, l2) = (l0 as usize, l1 as usize, l2 as usize);
+            self.edge_table[l1 * side + l2] = link(nt, 0);
+            self.edge_table[l0 * side + l1] = link(nt, 1);
+            self.edge_table[l2 * side + l0] = link(nt, 2);
+            self.new_tets.push(nt);
+        }
+        for k in 0..self.boundary.len() {
+            let (_, _, [l0, l1, l2]) = self.boundary[k];
+            let (l0, l1, l2) = (l0 as usize, l1 as usize, l2 as usize);
+            let nt = self.new_tets[k] as usize;
+            self.t[nt].n[0] = self.edge_table[l2 * side + l1];
+            self.t[nt].n[1] = self.edge_table[l1 * side + l0];
+            self.t[nt].n[2] = self.edge_table[l0 * side + l2];
+        }
+        self.finish_insert();
+    }
+
+    /// The same gluing for cavities with more boundary vertices than the dense table
+    /// holds: an open-addressing table keyed by the undirected edge.
+    fn glue_hashed(&mut self, pi: u32) {
         let slots = (self.boundary.len() * 4).next_power_of_two().max(16);
         self.pending_edges.clear();
         self.pending_edges.resize(slots, (u64::MAX, 0));
         let mask = slots - 1;
         for k in 0..self.boundary.len() {
-            let ([f0, f1, f2], outer) = self.boundary[k];
-            let nt = self.alloc([f0, f2, f1, pi]);
+            let ([f0, f1, f2], outer, _) = self.boundary[k];
+            let nt = self.alloc_new(k, [f0, f2, f1, pi]);
             self.t[nt as usize].n[3] = outer;
             self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
             self.mark[(outer >> 2) as usize] = 0;
-            // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {
                     (x as u64) << 32 | y as u64
@@ -540,8 +755,36 @@ impl<'a> Builder<'a> {
                     h = (h + 1) & mask;
                 }
             }
+            self.new_tets.push(nt);
+        }
+        self.finish_insert();
+    }
+
+    /// The slot for the k-th new tet: the cavity's own slots first (their records are
+    /// hot in cache), then the free list, then fresh ones.
+    #[inline]
+    fn alloc_new(&mut self, k: usize, v: [u32; 4]) -> u32 {
+        if k < self.cavity.len() {
+            let t = self.cavity[k];
+            self.t[t as usize] = Tet { v, n: [NONE; 4] };
+            t
+        } else {
+            self.alloc(v)
+        }
+    }
+
+    /// Cavity slots left unused go to the free list; the walk starts next time from the
+    /// last new tet.
+    fn finish_insert(&mut self) {
+        for k in self.boundary.len()..self.cavity.len() {
+            let c = self.cavity[k];
+            self.t[c as usize].v[0] = DEAD;
+            self.free.push(c);
+        }
+        if let Some(&nt) = self.new_tets.last() {
             self.last = nt;
         }
+        self.new_tets.clear();
     }
 
     fn finish(self) -> Delaunay {

@@ -88,19 +88,20 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     let clift = ce.length_squared();
     let dlift = de.length_squared();
     let det = (dlift * abc - clift * dab) + (blift * cda - alift * bcd);
-    let (az, bz, cz, dz) = (ae.z.abs(), be.z.abs(), ce.z.abs(), de.z.abs());
-    let p_ab = aex_bey.abs() + bex_aey.abs();
-    let p_bc = bex_cey.abs() + cex_bey.abs();
-    let p_cd = cex_dey.abs() + dex_cey.abs();
-    let p_da = dex_aey.abs() + aex_dey.abs();
-    let p_ac = aex_cey.abs() + cex_aey.abs();
-    let p_bd = bex_dey.abs() + dex_bey.abs();
-    let permanent = (p_cd * bz + p_bd * cz + p_bc * dz) * alift
-        + (p_da * cz + p_ac * dz + p_cd * az) * blift
-        + (p_ab * dz + p_bd * az + p_da * bz) * clift
-        + (p_bc * az + p_ac * bz + p_ab * cz) * dlift;
-    let bound = INSPHERE_BOUND * permanent;
-    if det > bound || -det > bound {
+    // Shewchuk's bound is INSPHERE_BOUND times the permanent (the determinant's
+    // expansion with every product replaced by its absolute value), computed from the
+    // float differences. Instead of that permanent (~45 more operations) a cheap upper
+    // bound of it: with L the largest of the four lifts (squared lengths), every
+    // coordinate is at most √L in magnitude, so each 2×2 pair term
+    // |x.x·y.y| + |y.x·x.y| ≤ |x|·|y| ≤ L (Cauchy–Schwarz), each z factor ≤ √L and each
+    // lift ≤ L: each of the 4 groups of 3 terms is at most 3·L·√L·L, the permanent at
+    // most 12·L^2.5. The factor 13 covers the roundings of L, √L and the products (a
+    // relative 1e-15 each). Looser, but for non-degenerate input |det| is still far
+    // above it (the exact stages run about as rarely as before). L below 1e-100 could
+    // make the products underflow: those go to the exact path.
+    let lmax = alift.max(blift).max(clift.max(dlift));
+    let bound = INSPHERE_BOUND * 13.0 * (lmax * lmax) * lmax.sqrt();
+    if det.abs() > bound && lmax > 1e-100 {
         return -det;
     }
     if let Some(det) = exact_insphere_det(a, b, c, d, e) {

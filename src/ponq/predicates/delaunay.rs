@@ -13,7 +13,7 @@
 //!   hull face conflicts with its ghost tet only when it lies strictly inside the face's
 //!   circumcircle (tested through the finite neighbour's circumsphere).
 //! - All finite tets are positively oriented: `orient(v0, v1, v2, v3) > 0`.
-use super::{collinear, in_sphere, orient};
+use super::{collinear, in_sphere, orient, orient_diffs};
 use crate::geometry::Rng;
 use glam::DVec3;
 
@@ -512,13 +512,18 @@ impl Builder {
     }
 
     fn alloc(&mut self, v: [u32; 4]) -> u32 {
+        self.alloc_rec(Tet { v, n: [NONE; 4] })
+    }
+
+    #[inline(always)]
+    fn alloc_rec(&mut self, rec: Tet) -> u32 {
         if let Some(t) = self.free.pop() {
-            self.t[t as usize] = Tet { v, n: [NONE; 4] };
+            self.t[t as usize] = rec;
             t
         } else {
             // links keep the tet index in 30 bits
             assert!(self.t.len() < 1 << 30, "too many tets");
-            self.t.push(Tet { v, n: [NONE; 4] });
+            self.t.push(rec);
             self.mark.push(0);
             (self.t.len() - 1) as u32
         }
@@ -529,11 +534,13 @@ impl Builder {
         v.iter().position(|&x| x == GHOST)
     }
 
+    #[inline(always)]
     fn finite_in_sphere(&self, t: u32, p: DVec3) -> bool {
         let v = self.t[t as usize].v;
         in_sphere(self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3]), p) > 0.0
     }
 
+    #[inline(always)]
     fn in_conflict(&self, t: u32, p: DVec3) -> bool {
         let v = self.t[t as usize].v;
         match Self::ghost_index(&v) {
@@ -568,13 +575,16 @@ impl Builder {
             self.walk_rng ^= self.walk_rng >> 17;
             self.walk_rng ^= self.walk_rng << 5;
             let off = (self.walk_rng >> 7) as usize;
+            let q = v.map(|x| self.p(x));
+            let dq = q.map(|x| x - p);
             for r in 0..4 {
                 let i = (r + off) & 3;
                 if i == from {
                     continue;
                 }
                 let f = FACES_OUT[i];
-                if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
+                let o = orient_diffs(dq[f[0]], dq[f[1]], dq[f[2]], [q[f[0]], q[f[1]], q[f[2]], p]);
+                if o > 0.0 {
                     let l = self.t[t as usize].n[i];
                     let n = l >> 2;
                     if Self::ghost_index(&self.t[n as usize].v).is_some() {
@@ -696,8 +706,13 @@ impl Builder {
         let side = self.table_side;
         for k in 0..self.boundary.len() {
             let ([f0, f1, f2], outer, [l0, l1, l2]) = self.boundary[k];
-            let nt = self.alloc_new(k, [f0, f2, f1, pi]);
-            self.t[nt as usize].n[3] = outer;
+            let nt = self.alloc_new(
+                k,
+                Tet {
+                    v: [f0, f2, f1, pi],
+                    n: [NONE, NONE, NONE, outer],
+                },
+            );
             self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
             self.mark[(outer >> 2) as usize] = 0;
             // faces through p: opposite vertex 0 holds f1→f2, 1 f0→f1, 2 f2→f0
@@ -727,8 +742,13 @@ impl Builder {
         let mask = slots - 1;
         for k in 0..self.boundary.len() {
             let ([f0, f1, f2], outer, _) = self.boundary[k];
-            let nt = self.alloc_new(k, [f0, f2, f1, pi]);
-            self.t[nt as usize].n[3] = outer;
+            let nt = self.alloc_new(
+                k,
+                Tet {
+                    v: [f0, f2, f1, pi],
+                    n: [NONE, NONE, NONE, outer],
+                },
+            );
             self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
             self.mark[(outer >> 2) as usize] = 0;
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
@@ -761,15 +781,16 @@ impl Builder {
     }
 
     /// The slot for the k-th new tet: the cavity's own slots first (their records are
-    /// hot in cache), then the free list, then fresh ones.
-    #[inline]
-    fn alloc_new(&mut self, k: usize, v: [u32; 4]) -> u32 {
-        if k < self.cavity.len() {
-            let t = self.cavity[k];
-            self.t[t as usize] = Tet { v, n: [NONE; 4] };
+    /// hot in cache), then the free list, then fresh ones. Always inlined: through a
+    /// call the record went by the stack, written in 4-byte and reloaded in 16-byte
+    /// pieces, a store-forwarding stall per new tet (5 % of the build).
+    #[inline(always)]
+    fn alloc_new(&mut self, k: usize, rec: Tet) -> u32 {
+        if let Some(&t) = self.cavity.get(k) {
+            self.t[t as usize] = rec;
             t
         } else {
-            self.alloc(v)
+            self.alloc_rec(rec)
         }
     }
 
@@ -802,21 +823,28 @@ impl Builder {
             start[k + 1] += start[k];
         }
         let count = start[self.pts.len()] as usize;
+        // the new numbering, and its inverse: the outputs are then written in order
+        // (a scattered write per tet costs more than a scattered, prefetched read)
         let mut new_id = vec![NONE; self.t.len()];
-        let mut tets = vec![[0u32; 4]; count];
+        let mut slot_of = vec![0u32; count];
         for (t, rec) in self.t.iter().enumerate() {
             if finite(rec) {
                 let slot = &mut start[key(rec)];
                 new_id[t] = *slot;
-                tets[*slot as usize] = rec.v;
+                slot_of[*slot as usize] = t as u32;
                 *slot += 1;
             }
         }
-        let mut neighbors = vec![[NONE; 4]; count];
-        for (t, rec) in self.t.iter().enumerate() {
-            if new_id[t] != NONE {
-                neighbors[new_id[t] as usize] = rec.n.map(|n| new_id[(n >> 2) as usize]);
+        let mut tets = Vec::with_capacity(count);
+        let mut neighbors = Vec::with_capacity(count);
+        const AHEAD: usize = 16;
+        for (k, &t) in slot_of.iter().enumerate() {
+            if let Some(&ahead) = slot_of.get(k + AHEAD) {
+                prefetch(&self.t, ahead as usize);
             }
+            let rec = &self.t[t as usize];
+            tets.push(rec.v);
+            neighbors.push(rec.n.map(|n| new_id[(n >> 2) as usize]));
         }
         Delaunay {
             // the caller puts back the points in input order

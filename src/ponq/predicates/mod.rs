@@ -29,7 +29,15 @@ const INSPHERE_BOUND: f64 = (16.0 + 224.0 * HALF_EPS) * HALF_EPS;
 /// call and the `Coord3D` conversion on the hot path of the Delaunay.
 #[inline]
 pub fn orient(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
-    let (ad, bd, cd) = (a - d, b - d, c - d);
+    orient_diffs(a - d, b - d, c - d, [a, b, c, d])
+}
+
+/// [`orient`] from the differences a − d, b − d, c − d already at hand (the Delaunay
+/// walk tests the four faces of a tet against one point and shares them); `pts` are
+/// a, b, c, d themselves, for the exact stages.
+#[inline]
+pub(crate) fn orient_diffs(ad: DVec3, bd: DVec3, cd: DVec3, pts: [DVec3; 4]) -> f64 {
+    let [a, b, c, d] = pts;
     let bdx_cdy = bd.x * cd.y;
     let cdx_bdy = cd.x * bd.y;
     let cdx_ady = cd.x * ad.y;

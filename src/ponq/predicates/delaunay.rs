@@ -559,6 +559,35 @@ impl Builder {
         }
     }
 
+    /// [`Builder::in_conflict`] for the neighbour across face i of a cavity tet (its
+    /// points `cp`, its ghost vertex `cg`), through link `outer`. The shared face F, wound out of
+    /// `rec`, followed by the neighbour's far vertex o is a positive ordering of the
+    /// neighbour, an even permutation of its own: the same insphere determinant with
+    /// one point load instead of four. When o is GHOST, F is a hull face seen from
+    /// inside: p conflicts when beyond F, or on its plane and inside the circumsphere
+    /// of the finite tet on F, which is `rec` itself, in conflict.
+    #[inline(always)]
+    fn neighbour_in_conflict(
+        &self,
+        cp: &[DVec3; 4],
+        cg: Option<usize>,
+        i: usize,
+        outer: u32,
+        p: DVec3,
+    ) -> bool {
+        let n = outer >> 2;
+        if cg.is_some_and(|g| g != i) {
+            // F holds GHOST: n is a ghost tet too
+            return self.in_conflict(n, p);
+        }
+        let o = self.t[n as usize].v[(outer & 3) as usize];
+        let f = FACES_OUT[i];
+        match self.pts.get(o as usize) {
+            Some(q) => in_sphere(cp[f[0]], cp[f[1]], cp[f[2]], q.p, p) > 0.0,
+            None => orient(cp[f[0]], cp[f[1]], cp[f[2]], p) >= 0.0,
+        }
+    }
+
     /// A tet containing p (closed), or a ghost tet whose hull face p sees strictly.
     fn locate(&mut self, p: DVec3) -> u32 {
         let mut t = self.last;
@@ -575,8 +604,9 @@ impl Builder {
             self.walk_rng ^= self.walk_rng >> 17;
             self.walk_rng ^= self.walk_rng << 5;
             let off = (self.walk_rng >> 7) as usize;
-            let q = v.map(|x| self.p(x));
-            let dq = q.map(|x| x - p);
+            // (arrays written out: `map` closures are not always inlined here)
+            let q = [self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3])];
+            let dq = [q[0] - p, q[1] - p, q[2] - p, q[3] - p];
             for r in 0..4 {
                 let i = (r + off) & 3;
                 if i == from {
@@ -626,6 +656,10 @@ impl Builder {
             let c = self.cavity[next];
             next += 1;
             let rec = self.t[c as usize];
+            // c's points, loaded once for the tests of its four neighbours
+            let cg = Self::ghost_index(&rec.v);
+            let ld = |x: u32| self.pts.get(x as usize).map_or(DVec3::ZERO, |q| q.p);
+            let cp = [ld(rec.v[0]), ld(rec.v[1]), ld(rec.v[2]), ld(rec.v[3])];
             for i in 0..4 {
                 let outer = rec.n[i];
                 let n = outer >> 2;
@@ -633,7 +667,7 @@ impl Builder {
                 let inside = if m != 0 {
                     m & CONFLICT != 0
                 } else {
-                    let k = self.in_conflict(n, p);
+                    let k = self.neighbour_in_conflict(&cp, cg, i, outer, p);
                     self.mark[n as usize] = if k { VISITED | CONFLICT } else { VISITED };
                     if k {
                         self.cavity.push(n);
@@ -648,7 +682,11 @@ impl Builder {
                 if !inside {
                     let f = FACES_OUT[i];
                     let face = [rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]];
-                    let ids = face.map(|v| self.local_id(v));
+                    let ids = [
+                        self.local_id(face[0]),
+                        self.local_id(face[1]),
+                        self.local_id(face[2]),
+                    ];
                     self.boundary.push((face, outer, ids));
                 }
             }

@@ -57,6 +57,13 @@ pub(crate) fn orient_diffs(ad: DVec3, bd: DVec3, cd: DVec3, pts: [DVec3; 4]) -> 
         // every product is zero (e.g. four points on one axis-aligned plane): exactly 0
         return 0.0;
     }
+    orient_exact(a, b, c, d)
+}
+
+/// The exact stages of [`orient`], out of line so that the filter inlines small.
+#[cold]
+#[inline(never)]
+fn orient_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
     if let Some(det) = exact_orient_det(a, b, c, d) {
         return -det;
     }
@@ -66,7 +73,7 @@ pub(crate) fn orient_diffs(ad: DVec3, bd: DVec3, cd: DVec3, pts: [DVec3; 4]) -> 
 /// Positive when e lies strictly inside the sphere through a, b, c, d, for a positively
 /// oriented (orient(a, b, c, d) > 0) tetrahedron; zero when cospherical. Exact, with
 /// the same inline float filter as [`orient`].
-#[inline]
+#[inline(always)]
 pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     let (ae, be, ce, de) = (a - e, b - e, c - e, d - e);
     let aex_bey = ae.x * be.y;
@@ -112,6 +119,13 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     if det.abs() > bound && lmax > 1e-100 {
         return -det;
     }
+    in_sphere_exact(a, b, c, d, e)
+}
+
+/// The exact stages of [`in_sphere`], out of line so that the filter inlines small.
+#[cold]
+#[inline(never)]
+fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     if let Some(det) = exact_insphere_det(a, b, c, d, e) {
         return -det;
     }

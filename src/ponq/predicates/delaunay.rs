@@ -59,9 +59,8 @@ impl Delaunay {
             p: points[i as usize],
             local: NO_LOCAL,
         }));
-        let sorted_ids: Vec<u32> = (0..points.len() as u32).collect();
         let mut b = Builder::new(sorted, table_side);
-        let Some(start) = b.initial_simplex(&sorted_ids) else {
+        let Some(start) = b.initial_simplex() else {
             let d = Delaunay {
                 points: points.to_vec(),
                 tets: Vec::new(),
@@ -467,18 +466,17 @@ impl Builder {
         self.pts[v as usize].p
     }
 
-    /// The first four affinely independent points of the order, as a positive tet with
-    /// its four ghost tets; None when all points are coplanar.
-    fn initial_simplex(&mut self, order: &[u32]) -> Option<[u32; 4]> {
-        let a = *order.first()?;
+    /// The first four affinely independent points (in insertion order), as a positive
+    /// tet with its four ghost tets; None when all points are coplanar.
+    fn initial_simplex(&mut self) -> Option<[u32; 4]> {
+        let mut order = 0..self.pts.len() as u32;
+        let a = order.next()?;
         let pa = self.p(a);
-        let b = *order.iter().find(|&&i| self.p(i) != pa)?;
+        let b = order.clone().find(|&i| self.p(i) != pa)?;
         let pb = self.p(b);
-        let c = *order.iter().find(|&&i| !collinear(pa, pb, self.p(i)))?;
+        let c = order.clone().find(|&i| !collinear(pa, pb, self.p(i)))?;
         let pc = self.p(c);
-        let d = *order
-            .iter()
-            .find(|&&i| orient(pa, pb, pc, self.p(i)) != 0.0)?;
+        let d = order.find(|&i| orient(pa, pb, pc, self.p(i)) != 0.0)?;
         let tet = if orient(pa, pb, pc, self.p(d)) > 0.0 {
             [a, b, c, d]
         } else {

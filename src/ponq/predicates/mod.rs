@@ -119,13 +119,28 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     if det.abs() > bound && lmax > 1e-100 {
         return -det;
     }
-    in_sphere_exact(a, b, c, d, e)
+    in_sphere_exact(a, b, c, d, e, det, lmax)
 }
 
-/// The exact stages of [`in_sphere`], out of line so that the filter inlines small.
+/// The exact stages of [`in_sphere`], out of line so that the filter inlines small;
+/// `det` and `lmax` are the filter's determinant and largest lift.
 #[cold]
 #[inline(never)]
-fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
+fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3, det: f64, lmax: f64) -> f64 {
+    // Integer coordinates below 2^52 (voxel grids; cospherical, so they come here
+    // often): the differences are exact integers, and so is every product and sum of
+    // the evaluation, none above the permanent ≤ 12·L^2.5 (see `in_sphere`). Below
+    // 2^53 each is representable, so the float determinant is the exact one.
+    let int = |p: DVec3| p == p.trunc() && p.abs().max_element() < (1u64 << 52) as f64;
+    if int(a)
+        && int(b)
+        && int(c)
+        && int(d)
+        && int(e)
+        && 13.0 * (lmax * lmax) * lmax.sqrt() < (1u64 << 53) as f64
+    {
+        return -det;
+    }
     if let Some(det) = exact_insphere_det(a, b, c, d, e) {
         return -det;
     }
@@ -133,8 +148,8 @@ fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
 }
 
 /// Floating-point arithmetic that records whether every operation was exact, through
-/// error-free transformations: Knuth's TwoSum recovers a sum's rounding error, one fused
-/// multiply-add a product's. When all were exact the float result *is* the exact value.
+/// error-free transformations: Knuth's TwoSum recovers a sum's rounding error, Dekker's
+/// TwoProduct a product's. When all were exact the float result *is* the exact value.
 /// Points with few significant bits (grids: cospherical corners whose determinants are
 /// exactly zero) are then decided at about twice the cost of the float filter, instead
 /// of by `robust`'s exact expansion stage.
@@ -161,8 +176,18 @@ impl Tracked {
         let p = a * b;
         // below ~1e-290 the residual itself could underflow and hide an inexact product
         let safe = p.abs() > 1e-290 || a == 0.0 || b == 0.0;
-        self.exact
-            .set(self.exact.get() && safe && a.mul_add(b, -p) == 0.0);
+        // Dekker's exact product error (Veltkamp split) rather than `mul_add`, which on
+        // the baseline x86-64 target is a libm call (7 % of the grid's build). An
+        // overflowing split gives NaN, read as inexact.
+        let split = |x: f64| {
+            let c = 134_217_729.0 * x; // 2^27 + 1
+            let hi = c - (c - x);
+            (hi, x - hi)
+        };
+        let (ah, al) = split(a);
+        let (bh, bl) = split(b);
+        let err = al * bl - (((p - ah * bh) - al * bh) - ah * bl);
+        self.exact.set(self.exact.get() && safe && err == 0.0);
         p
     }
 }

@@ -873,10 +873,17 @@ impl Builder {
         }
         let mut tets = Vec::with_capacity(count);
         let mut neighbors = Vec::with_capacity(count);
-        const AHEAD: usize = 16;
+        // two-stage prefetch: the record AHEAD tets on, and the new ids of the neighbours
+        // of the one half as far (its record has arrived by then)
+        const AHEAD: usize = 32;
         for (k, &t) in slot_of.iter().enumerate() {
             if let Some(&ahead) = slot_of.get(k + AHEAD) {
                 prefetch(&self.t, ahead as usize);
+            }
+            if let Some(&half) = slot_of.get(k + AHEAD / 2) {
+                for l in self.t[half as usize].n {
+                    prefetch(&new_id, (l >> 2) as usize);
+                }
             }
             let rec = &self.t[t as usize];
             tets.push(rec.v);

@@ -131,7 +131,9 @@ fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3, det: f64, l
     // often): the differences are exact integers, and so is every product and sum of
     // the evaluation, none above the permanent ≤ 12·L^2.5 (see `in_sphere`). Below
     // 2^53 each is representable, so the float determinant is the exact one.
-    let int = |p: DVec3| p == p.trunc() && p.abs().max_element() < (1u64 << 52) as f64;
+    // (through i64: `trunc` is a libm call on baseline x86-64)
+    let int1 = |x: f64| x.abs() < (1u64 << 52) as f64 && (x as i64) as f64 == x;
+    let int = |p: DVec3| int1(p.x) && int1(p.y) && int1(p.z);
     if int(a)
         && int(b)
         && int(c)

@@ -94,8 +94,9 @@ impl Delaunay {
     }
 }
 
-/// BRIO (Amenta, Choi, Rote): shuffle, split into rounds of doubling size, sort each
-/// round along a Hilbert curve so consecutive points are close and walks stay short.
+/// BRIO (Amenta, Choi, Rote): each point joins a random round (the last about half the
+/// points, the one before a quarter, …, the first at most ~1000), and each round is sorted
+/// along a Hilbert curve so consecutive points are close and walks stay short.
 pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     let n = points.len();
     if n == 0 {
@@ -106,9 +107,28 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
         .fold((points[0], points[0]), |(l, h), &p| (l.min(p), h.max(p)));
     let scale = (hi - lo).max_element();
     let scale = if scale > 0.0 { scale } else { 1.0 };
-    // keys computed in input order (sequential reads) and shuffled along with the
-    // indices, so the sorts below never chase an index into the points
-    let mut keyed: Vec<(u64, u32)> = Vec::with_capacity(n);
+    // rounds 0..=last; a point lands in round last − j with probability 2^-(j+1) (the
+    // trailing zeros of a random word), the first round taking the remainder
+    let mut last = 0;
+    while (n >> last) > 1000 {
+        last += 1;
+    }
+    let mut rng = Rng::new(seed);
+    let round: Vec<u8> = (0..n)
+        .map(|_| (last - (rng.next_u64().trailing_zeros() as usize).min(last)) as u8)
+        .collect();
+    let mut start = vec![0usize; last + 2];
+    for &r in &round {
+        start[r as usize + 1] += 1;
+    }
+    for r in 0..=last {
+        start[r + 1] += start[r];
+    }
+    let ends = start.clone();
+    // keys computed in input order (sequential reads) and dealt to the rounds with the
+    // indices (a few sequential streams: no random swaps), so the sorts below never
+    // chase an index into the points
+    let mut keyed: Vec<(u64, u32)> = vec![(0, 0); n];
     const LANES: usize = 8;
     for (c, chunk) in points.chunks(LANES).enumerate() {
         let mut x = [[0u32; LANES]; 3];
@@ -120,23 +140,14 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
         }
         let keys = hilbert_lanes(x);
         for l in 0..chunk.len() {
-            keyed.push((keys[l], (c * LANES + l) as u32));
+            let i = c * LANES + l;
+            let slot = &mut start[round[i] as usize];
+            keyed[*slot] = (keys[l], i as u32);
+            *slot += 1;
         }
     }
-    let mut rng = Rng::new(seed);
-    for i in (1..n).rev() {
-        keyed.swap(i, rng.below(i + 1));
-    }
-    // rounds: [0, n/2^r) ... so the last round holds half the points
-    let mut ends = vec![n];
-    while *ends.last().unwrap() > 1000 {
-        let e = *ends.last().unwrap() / 2;
-        ends.push(e);
-    }
-    ends.push(0);
-    ends.reverse();
     for w in ends.windows(2) {
-        // stable: equal keys keep their shuffled order
+        // stable: equal keys (one Hilbert cell) keep their input order
         keyed[w[0]..w[1]].sort_by_key(|e| e.0);
     }
     keyed.into_iter().map(|e| e.1).collect()

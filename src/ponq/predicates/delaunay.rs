@@ -3,6 +3,9 @@
 //! - Points are inserted in a BRIO order (random rounds of doubling size, each round
 //!   sorted along a Hilbert curve), located by a visibility walk from the last created
 //!   tet.
+//! - Each insertion reuses its cavity's slots for the new tets, and glues their faces
+//!   through a dense table indexed by the boundary vertices' local ids (a hash table
+//!   for the rare boundaries with more than 64 vertices).
 //! - The convex hull is closed by "ghost" tets that share the point at infinity
 //!   ([`GHOST`]), so points outside the current hull need no special case.
 //! - Degeneracies: a tet is in conflict with a point only when the point lies strictly

@@ -71,8 +71,8 @@ fn orient_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
 }
 
 /// Positive when e lies strictly inside the sphere through a, b, c, d, for a positively
-/// oriented (orient(a, b, c, d) > 0) tetrahedron; zero when cospherical. Exact, with
-/// the same inline float filter as [`orient`].
+/// oriented (orient(a, b, c, d) > 0) tetrahedron; zero when cospherical. Exact: an
+/// inline float filter like [`orient`]'s (with a cheaper bound), then exact stages.
 #[inline(always)]
 pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     let (ae, be, ce, de) = (a - e, b - e, c - e, d - e);

@@ -3,6 +3,9 @@
 //! - Points are inserted in a BRIO order (random rounds of doubling size, each round
 //!   sorted along a Hilbert curve), located by a visibility walk from the last created
 //!   tet.
+//! - Each insertion reuses its cavity's slots for the new tets, and glues their faces
+//!   through a dense table indexed by the boundary vertices' local ids (a hash table
+//!   for the rare boundaries with more than 64 vertices).
 //! - The convex hull is closed by "ghost" tets that share the point at infinity
 //!   ([`GHOST`]), so points outside the current hull need no special case.
 //! - Degeneracies: a tet is in conflict with a point only when the point lies strictly
@@ -13,7 +16,7 @@
 //!   hull face conflicts with its ghost tet only when it lies strictly inside the face's
 //!   circumcircle (tested through the finite neighbour's circumsphere).
 //! - All finite tets are positively oriented: `orient(v0, v1, v2, v3) > 0`.
-use super::{collinear, in_sphere, orient};
+use super::{collinear, in_sphere, orient, orient_diffs};
 use crate::geometry::Rng;
 use glam::DVec3;
 
@@ -44,27 +47,37 @@ impl Delaunay {
     /// Tetrahedralize `points` (any count; fewer than 4 affinely independent points give
     /// no tets). Non-finite points are not allowed (the caller validates).
     pub fn build(points: &[DVec3], seed: u64) -> Delaunay {
+        Self::build_with_table(points, seed, TABLE_SIDE).0
+    }
+
+    /// [`Delaunay::build`] with a given dense gluing table size (tests force the hashed
+    /// path with a small one), and the number of insertions that took the hashed path.
+    fn build_with_table(points: &[DVec3], seed: u64, table_side: usize) -> (Delaunay, usize) {
         let order = brio_order(points, seed);
         // the builder works on a copy in insertion order, so that points inserted one
         // after the other (close in space) are close in memory too
-        let mut sorted: Vec<DVec3> = Vec::with_capacity(points.len());
+        let mut sorted: Vec<Pt> = Vec::with_capacity(points.len());
         advise_huge_pages(&sorted);
-        sorted.extend(order.iter().map(|&i| points[i as usize]));
-        let sorted_ids: Vec<u32> = (0..points.len() as u32).collect();
-        let mut b = Builder::new(&sorted);
-        let Some(start) = b.initial_simplex(&sorted_ids) else {
-            return Delaunay {
+        sorted.extend(order.iter().map(|&i| Pt {
+            p: points[i as usize],
+            local: NO_LOCAL,
+        }));
+        let mut b = Builder::new(sorted, table_side);
+        let Some(start) = b.initial_simplex() else {
+            let d = Delaunay {
                 points: points.to_vec(),
                 tets: Vec::new(),
                 neighbors: Vec::new(),
                 representative: (0..points.len() as u32).collect(),
             };
+            return (d, 0);
         };
         for i in 0..points.len() as u32 {
             if !start.contains(&i) {
                 b.insert(i);
             }
         }
+        let hashed = b.hashed_insertions;
         let mut d = b.finish();
         for t in d.tets.iter_mut() {
             *t = t.map(|v| order[v as usize]);
@@ -75,7 +88,7 @@ impl Delaunay {
         }
         d.representative = representative;
         d.points = points.to_vec();
-        d
+        (d, hashed)
     }
 
     /// Vertex positions of tet `t`.
@@ -84,8 +97,9 @@ impl Delaunay {
     }
 }
 
-/// BRIO (Amenta, Choi, Rote): shuffle, split into rounds of doubling size, sort each
-/// round along a Hilbert curve so consecutive points are close and walks stay short.
+/// BRIO (Amenta, Choi, Rote): each point joins a random round (the last about half the
+/// points, the one before a quarter, …, the first at most ~1000), and each round is sorted
+/// along a Hilbert curve so consecutive points are close and walks stay short.
 pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
     let n = points.len();
     if n == 0 {
@@ -96,30 +110,47 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
         .fold((points[0], points[0]), |(l, h), &p| (l.min(p), h.max(p)));
     let scale = (hi - lo).max_element();
     let scale = if scale > 0.0 { scale } else { 1.0 };
-    // keys computed in input order (sequential reads) and shuffled along with the
-    // indices, so the sorts below never chase an index into the points
-    let mut keyed: Vec<(u64, u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, &p)| {
-            let key = hilbert(((p - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE));
-            (key, i as u32)
-        })
-        .collect();
+    // rounds 0..=last; a point lands in round last − j with probability 2^-(j+1) (the
+    // trailing zeros of a random word), the first round taking the remainder
+    let mut last = 0;
+    while (n >> last) > 1000 {
+        last += 1;
+    }
     let mut rng = Rng::new(seed);
-    for i in (1..n).rev() {
-        keyed.swap(i, rng.below(i + 1));
+    let round: Vec<u8> = (0..n)
+        .map(|_| (last - (rng.next_u64().trailing_zeros() as usize).min(last)) as u8)
+        .collect();
+    let mut start = vec![0usize; last + 2];
+    for &r in &round {
+        start[r as usize + 1] += 1;
     }
-    // rounds: [0, n/2^r) ... so the last round holds half the points
-    let mut ends = vec![n];
-    while *ends.last().unwrap() > 1000 {
-        let e = *ends.last().unwrap() / 2;
-        ends.push(e);
+    for r in 0..=last {
+        start[r + 1] += start[r];
     }
-    ends.push(0);
-    ends.reverse();
+    let ends = start.clone();
+    // keys computed in input order (sequential reads) and dealt to the rounds with the
+    // indices (a few sequential streams: no random swaps), so the sorts below never
+    // chase an index into the points
+    let mut keyed: Vec<(u64, u32)> = vec![(0, 0); n];
+    const LANES: usize = 8;
+    for (c, chunk) in points.chunks(LANES).enumerate() {
+        let mut x = [[0u32; LANES]; 3];
+        for (l, &p) in chunk.iter().enumerate() {
+            let u = ((p - lo) / scale).clamp(DVec3::ZERO, DVec3::ONE);
+            x[0][l] = quantize(u.x);
+            x[1][l] = quantize(u.y);
+            x[2][l] = quantize(u.z);
+        }
+        let keys = hilbert_lanes(x);
+        for l in 0..chunk.len() {
+            let i = c * LANES + l;
+            let slot = &mut start[round[i] as usize];
+            keyed[*slot] = (keys[l], i as u32);
+            *slot += 1;
+        }
+    }
     for w in ends.windows(2) {
-        // stable: equal keys keep their shuffled order
+        // stable: equal keys (one Hilbert cell) keep their input order
         keyed[w[0]..w[1]].sort_by_key(|e| e.0);
     }
     keyed.into_iter().map(|e| e.1).collect()
@@ -127,39 +158,57 @@ pub fn brio_order(points: &[DVec3], seed: u64) -> Vec<u32> {
 
 /// Index of p ∈ [0,1]^3 along a 3D Hilbert curve (21 bits per axis). Unlike Morton's,
 /// consecutive Hilbert cells always touch, so the walk between consecutive points stays
-/// short. Skilling's transpose form ("Programming the Hilbert curve", 2004): undo the
-/// excess rotations/reflections, Gray-encode, then interleave the bits.
+/// short.
+#[cfg(test)]
 fn hilbert(p: DVec3) -> u64 {
-    const BITS: u32 = 21;
-    let q = |x: f64| ((x * ((1u32 << BITS) - 1) as f64) as u32).min((1 << BITS) - 1);
-    let mut x = [q(p.x), q(p.y), q(p.z)];
-    let top = 1u32 << (BITS - 1);
+    hilbert_lanes::<1>([[quantize(p.x)], [quantize(p.y)], [quantize(p.z)]])[0]
+}
+
+const HILBERT_BITS: u32 = 21;
+
+/// x ∈ [0, 1] to the Hilbert grid's cell coordinate.
+#[inline]
+fn quantize(x: f64) -> u32 {
+    let top = (1u32 << HILBERT_BITS) - 1;
+    ((x * top as f64) as u32).min(top)
+}
+
+/// Hilbert indices of L cells at once (`x[axis][lane]`): Skilling's transpose form
+/// ("Programming the Hilbert curve", 2004): undo the excess rotations/reflections,
+/// Gray-encode, then interleave the bits. The steps are branch-free bit operations, the
+/// same for every lane, so the compiler runs the lanes in SIMD registers (a lone key
+/// is a chain of ~200 dependent operations).
+#[inline]
+fn hilbert_lanes<const L: usize>(mut x: [[u32; L]; 3]) -> [u64; L] {
+    let top = 1u32 << (HILBERT_BITS - 1);
     let mut bit = top;
     while bit > 1 {
         let low = bit - 1;
-        // branch-free (the bits are random: a branch here mispredicts half the time)
         for i in 0..3 {
-            let set = 0u32.wrapping_sub((x[i] & bit != 0) as u32);
-            x[0] ^= low & set;
-            let t = (x[0] ^ x[i]) & low & !set;
-            x[0] ^= t;
-            x[i] ^= t;
+            for l in 0..L {
+                let set = 0u32.wrapping_sub((x[i][l] & bit != 0) as u32);
+                x[0][l] ^= low & set;
+                let t = (x[0][l] ^ x[i][l]) & low & !set;
+                x[0][l] ^= t;
+                x[i][l] ^= t;
+            }
         }
         bit >>= 1;
     }
-    x[1] ^= x[0];
-    x[2] ^= x[1];
-    let mut t = 0;
-    let mut bit = top;
-    while bit > 1 {
-        t ^= (bit - 1) & 0u32.wrapping_sub((x[2] & bit != 0) as u32);
-        bit >>= 1;
+    let mut key = [0u64; L];
+    for l in 0..L {
+        x[1][l] ^= x[0][l];
+        x[2][l] ^= x[1][l];
+        let mut t = 0;
+        let mut bit = top;
+        while bit > 1 {
+            t ^= (bit - 1) & 0u32.wrapping_sub((x[2][l] & bit != 0) as u32);
+            bit >>= 1;
+        }
+        // interleave: bit b of x[0] goes to bit 3b + 2, of x[1] to 3b + 1, of x[2] to 3b
+        key[l] = spread3(x[0][l] ^ t) << 2 | spread3(x[1][l] ^ t) << 1 | spread3(x[2][l] ^ t);
     }
-    for v in x.iter_mut() {
-        *v ^= t;
-    }
-    // interleave: bit b of x[0] goes to bit 3b + 2, of x[1] to 3b + 1, of x[2] to 3b
-    spread3(x[0]) << 2 | spread3(x[1]) << 1 | spread3(x[2])
+    key
 }
 
 /// The 21 low bits of v moved to every third bit (bit b to bit 3b).
@@ -175,8 +224,74 @@ fn spread3(v: u32) -> u64 {
 
 #[cfg(test)]
 mod tests {
-    use super::{hilbert, spread3};
+    use super::{hilbert, spread3, Delaunay};
+    use crate::geometry::Rng;
     use glam::DVec3;
+
+    /// The hashed gluing (cavities with more boundary vertices than the dense table
+    /// holds) must give exactly the dense table's triangulation.
+    fn same_with_tables(points: &[DVec3], small: usize, large: usize) -> (usize, usize) {
+        let (a, ha) = Delaunay::build_with_table(points, 3, small);
+        let (b, hb) = Delaunay::build_with_table(points, 3, large);
+        assert!(!a.tets.is_empty());
+        assert_eq!(a.tets, b.tets);
+        assert_eq!(a.neighbors, b.neighbors);
+        assert_eq!(a.representative, b.representative);
+        (ha, hb)
+    }
+
+    #[test]
+    fn hashed_gluing_matches_dense_table() {
+        let mut rng = Rng::new(11);
+        let pts: Vec<DVec3> = (0..3000)
+            .map(|_| DVec3::new(rng.f64(), rng.f64(), rng.f64()))
+            .collect();
+        // side 0: every insertion hashed; 8: a mix of both paths
+        let (h0, h_dense) = same_with_tables(&pts, 0, 256);
+        assert_eq!(h_dense, 0);
+        assert!(h0 > 2900, "{h0}");
+        let (h8, _) = same_with_tables(&pts, 8, 256);
+        assert!(h8 > 0 && h8 < h0, "{h8}");
+        let grid: Vec<DVec3> = (0..512)
+            .map(|i| DVec3::new((i % 8) as f64, (i / 8 % 8) as f64, (i / 64) as f64))
+            .collect();
+        same_with_tables(&grid, 0, 256);
+    }
+
+    #[test]
+    fn large_cospherical_cavity_takes_hashed_path() {
+        // the 192 integer points with x² + y² + z² = 146 and one point strictly inside:
+        // once it comes, every tet's circumsphere is that sphere, so its cavity is the
+        // whole triangulation and the boundary holds every sphere point inserted so far
+        let mut sphere = Vec::new();
+        for x in -13i32..=13 {
+            for y in -13i32..=13 {
+                for z in -13i32..=13 {
+                    if x * x + y * y + z * z == 146 {
+                        sphere.push(DVec3::new(x as f64, y as f64, z as f64));
+                    }
+                }
+            }
+        }
+        assert_eq!(sphere.len(), 192);
+        // the inner point inserted last (the order depends on where it lies)
+        let with = |c: DVec3| [vec![c], sphere.clone()].concat();
+        let inner = (-6..=6)
+            .flat_map(|x| (-6..=6).map(move |y| DVec3::new(x as f64, y as f64, 0.5)))
+            .max_by_key(|&c| {
+                let order = super::brio_order(&with(c), 3);
+                order.iter().position(|&i| i == 0)
+            })
+            .unwrap();
+        let pts = with(inner);
+        let (h64, h256) = same_with_tables(&pts, super::TABLE_SIDE, 256);
+        assert!(
+            h64 > 0,
+            "the inner point's cavity must overflow the dense table"
+        );
+        assert_eq!(h256, 0);
+    }
+
     #[test]
     fn spread3_matches_bit_loop() {
         let mut v = 0x9e37_79b9u32;
@@ -227,6 +342,12 @@ struct Tet {
 /// Cavity-search marks: the tet was tested, and it is in conflict.
 const VISITED: u8 = 1;
 const CONFLICT: u8 = 2;
+
+/// Local id of a vertex not on the current cavity boundary.
+const NO_LOCAL: u32 = u32::MAX;
+/// Cavity-boundary vertices the dense gluing table holds (64² links, 16 KiB); larger
+/// boundaries (rare: cospherical input) take the hashed path.
+const TABLE_SIDE: usize = 64;
 
 /// `v[0]` of a tet slot on the free list.
 const DEAD: u32 = u32::MAX - 1;
@@ -283,8 +404,18 @@ fn link(t: u32, face: usize) -> u32 {
     t << 2 | face as u32
 }
 
-struct Builder<'a> {
-    pts: &'a [DVec3],
+/// A point of the builder, padded to 32 bytes so that it never straddles two cache
+/// lines; the padding holds the point's local id on the current cavity boundary
+/// ([`NO_LOCAL`] when not on it), read when the point is hot in cache anyway.
+#[derive(Clone, Copy)]
+#[repr(C, align(32))]
+struct Pt {
+    p: DVec3,
+    local: u32,
+}
+
+struct Builder {
+    pts: Vec<Pt>,
     t: Vec<Tet>,
     /// Per tet slot: the cavity search's [`VISITED`] / [`CONFLICT`] bits, apart from the
     /// records (so they stay 32 bytes) and one byte each (so the array mostly stays in
@@ -296,50 +427,70 @@ struct Builder<'a> {
     walk_rng: u32,
     // scratch, reused between insertions
     cavity: Vec<u32>,
-    /// Cavity boundary faces (as seen from inside) with the link to the outer tet.
-    boundary: Vec<([u32; 3], u32)>,
+    /// Cavity boundary faces (as seen from inside) with the link to the outer tet and
+    /// their vertices' local ids.
+    boundary: Vec<([u32; 3], u32, [u8; 3])>,
+    /// GHOST's local id on the current cavity boundary (the points' are in [`Pt`]).
+    ghost_local: u32,
+    /// The vertices given a local id during this insertion (reset after it).
+    local_verts: Vec<u32>,
+    /// More boundary vertices than `table_side`: glue through `pending_edges` instead.
+    local_overflow: bool,
+    table_side: usize,
+    hashed_insertions: usize,
+    /// `table_side`² links of new tet faces by the local ids of their directed edge.
+    edge_table: Vec<u32>,
+    new_tets: Vec<u32>,
     /// Open-addressing table: edge key, link of the new tet face waiting for its twin.
     pending_edges: Vec<(u64, u32)>,
 }
 
-impl<'a> Builder<'a> {
-    fn new(pts: &'a [DVec3]) -> Self {
+impl Builder {
+    fn new(pts: Vec<Pt>, table_side: usize) -> Self {
+        // local ids are stored as u8
+        let table_side = table_side.min(256);
         let cap = pts.len() * 7 + 16;
         let t = Vec::with_capacity(cap);
         let mark = Vec::with_capacity(cap);
         advise_huge_pages(&t);
         advise_huge_pages(&mark);
         Builder {
+            representative: (0..pts.len() as u32).collect(),
             pts,
             t,
             mark,
             free: Vec::new(),
             last: 0,
-            representative: (0..pts.len() as u32).collect(),
             walk_rng: 0x9e37_79b9,
             cavity: Vec::new(),
             boundary: Vec::new(),
+            ghost_local: NO_LOCAL,
+            local_verts: Vec::new(),
+            local_overflow: false,
+            table_side,
+            hashed_insertions: 0,
+            edge_table: vec![NONE; table_side * table_side],
+            new_tets: Vec::new(),
             pending_edges: Vec::new(),
         }
     }
 
     #[inline]
     fn p(&self, v: u32) -> DVec3 {
-        self.pts[v as usize]
+        self.pts[v as usize].p
     }
 
-    /// The first four affinely independent points of the order, as a positive tet with
-    /// its four ghost tets; None when all points are coplanar.
-    fn initial_simplex(&mut self, order: &[u32]) -> Option<[u32; 4]> {
-        let a = *order.first()?;
+    /// The first four affinely independent points (in insertion order), as a positive
+    /// tet with its four ghost tets; None when all points are coplanar.
+    fn initial_simplex(&mut self) -> Option<[u32; 4]> {
+        let mut order = 0..self.pts.len() as u32;
+        let a = order.next()?;
         let pa = self.p(a);
-        let b = *order.iter().find(|&&i| self.p(i) != pa)?;
+        let b = order.clone().find(|&i| self.p(i) != pa)?;
         let pb = self.p(b);
-        let c = *order.iter().find(|&&i| !collinear(pa, pb, self.p(i)))?;
+        let c = order.clone().find(|&i| !collinear(pa, pb, self.p(i)))?;
         let pc = self.p(c);
-        let d = *order
-            .iter()
-            .find(|&&i| orient(pa, pb, pc, self.p(i)) != 0.0)?;
+        let d = order.find(|&i| orient(pa, pb, pc, self.p(i)) != 0.0)?;
         let tet = if orient(pa, pb, pc, self.p(d)) > 0.0 {
             [a, b, c, d]
         } else {
@@ -373,13 +524,18 @@ impl<'a> Builder<'a> {
     }
 
     fn alloc(&mut self, v: [u32; 4]) -> u32 {
+        self.alloc_rec(Tet { v, n: [NONE; 4] })
+    }
+
+    #[inline(always)]
+    fn alloc_rec(&mut self, rec: Tet) -> u32 {
         if let Some(t) = self.free.pop() {
-            self.t[t as usize] = Tet { v, n: [NONE; 4] };
+            self.t[t as usize] = rec;
             t
         } else {
             // links keep the tet index in 30 bits
             assert!(self.t.len() < 1 << 30, "too many tets");
-            self.t.push(Tet { v, n: [NONE; 4] });
+            self.t.push(rec);
             self.mark.push(0);
             (self.t.len() - 1) as u32
         }
@@ -390,11 +546,13 @@ impl<'a> Builder<'a> {
         v.iter().position(|&x| x == GHOST)
     }
 
+    #[inline(always)]
     fn finite_in_sphere(&self, t: u32, p: DVec3) -> bool {
         let v = self.t[t as usize].v;
         in_sphere(self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3]), p) > 0.0
     }
 
+    #[inline(always)]
     fn in_conflict(&self, t: u32, p: DVec3) -> bool {
         let v = self.t[t as usize].v;
         match Self::ghost_index(&v) {
@@ -413,6 +571,35 @@ impl<'a> Builder<'a> {
         }
     }
 
+    /// [`Builder::in_conflict`] for the neighbour across face i of a cavity tet (its
+    /// points `cp`, its ghost vertex `cg`), through link `outer`. The shared face F, wound out of
+    /// `rec`, followed by the neighbour's far vertex o is a positive ordering of the
+    /// neighbour, an even permutation of its own: the same insphere determinant with
+    /// one point load instead of four. When o is GHOST, F is a hull face seen from
+    /// inside: p conflicts when beyond F, or on its plane and inside the circumsphere
+    /// of the finite tet on F, which is `rec` itself, in conflict.
+    #[inline(always)]
+    fn neighbour_in_conflict(
+        &self,
+        cp: &[DVec3; 4],
+        cg: Option<usize>,
+        i: usize,
+        outer: u32,
+        p: DVec3,
+    ) -> bool {
+        let n = outer >> 2;
+        if cg.is_some_and(|g| g != i) {
+            // F holds GHOST: n is a ghost tet too
+            return self.in_conflict(n, p);
+        }
+        let o = self.t[n as usize].v[(outer & 3) as usize];
+        let f = FACES_OUT[i];
+        match self.pts.get(o as usize) {
+            Some(q) => in_sphere(cp[f[0]], cp[f[1]], cp[f[2]], q.p, p) > 0.0,
+            None => orient(cp[f[0]], cp[f[1]], cp[f[2]], p) >= 0.0,
+        }
+    }
+
     /// A tet containing p (closed), or a ghost tet whose hull face p sees strictly.
     fn locate(&mut self, p: DVec3) -> u32 {
         let mut t = self.last;
@@ -420,6 +607,8 @@ impl<'a> Builder<'a> {
             t = self.t[t as usize].n[j] >> 2;
         }
         let limit = 4 * self.t.len() + 64;
+        // the face of t the walk came through: p lies behind it, no need to test it
+        let mut from = 4;
         'walk: for _ in 0..limit {
             let v = self.t[t as usize].v;
             // a varying first face breaks the (theoretical) cycles of a fixed order
@@ -427,15 +616,24 @@ impl<'a> Builder<'a> {
             self.walk_rng ^= self.walk_rng >> 17;
             self.walk_rng ^= self.walk_rng << 5;
             let off = (self.walk_rng >> 7) as usize;
+            // (arrays written out: `map` closures are not always inlined here)
+            let q = [self.p(v[0]), self.p(v[1]), self.p(v[2]), self.p(v[3])];
+            let dq = [q[0] - p, q[1] - p, q[2] - p, q[3] - p];
             for r in 0..4 {
                 let i = (r + off) & 3;
+                if i == from {
+                    continue;
+                }
                 let f = FACES_OUT[i];
-                if orient(self.p(v[f[0]]), self.p(v[f[1]]), self.p(v[f[2]]), p) > 0.0 {
-                    let n = self.t[t as usize].n[i] >> 2;
+                let o = orient_diffs(dq[f[0]], dq[f[1]], dq[f[2]], [q[f[0]], q[f[1]], q[f[2]], p]);
+                if o > 0.0 {
+                    let l = self.t[t as usize].n[i];
+                    let n = l >> 2;
                     if Self::ghost_index(&self.t[n as usize].v).is_some() {
                         return n;
                     }
                     t = n;
+                    from = (l & 3) as usize;
                     continue 'walk;
                 }
             }
@@ -470,6 +668,10 @@ impl<'a> Builder<'a> {
             let c = self.cavity[next];
             next += 1;
             let rec = self.t[c as usize];
+            // c's points, loaded once for the tests of its four neighbours
+            let cg = Self::ghost_index(&rec.v);
+            let ld = |x: u32| self.pts.get(x as usize).map_or(DVec3::ZERO, |q| q.p);
+            let cp = [ld(rec.v[0]), ld(rec.v[1]), ld(rec.v[2]), ld(rec.v[3])];
             for i in 0..4 {
                 let outer = rec.n[i];
                 let n = outer >> 2;
@@ -477,7 +679,7 @@ impl<'a> Builder<'a> {
                 let inside = if m != 0 {
                     m & CONFLICT != 0
                 } else {
-                    let k = self.in_conflict(n, p);
+                    let k = self.neighbour_in_conflict(&cp, cg, i, outer, p);
                     self.mark[n as usize] = if k { VISITED | CONFLICT } else { VISITED };
                     if k {
                         self.cavity.push(n);
@@ -491,31 +693,114 @@ impl<'a> Builder<'a> {
                 };
                 if !inside {
                     let f = FACES_OUT[i];
-                    self.boundary
-                        .push(([rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]], outer));
+                    let face = [rec.v[f[0]], rec.v[f[1]], rec.v[f[2]]];
+                    let ids = [
+                        self.local_id(face[0]),
+                        self.local_id(face[1]),
+                        self.local_id(face[2]),
+                    ];
+                    self.boundary.push((face, outer, ids));
                 }
             }
         }
         for k in 0..self.cavity.len() {
-            let c = self.cavity[k];
-            self.t[c as usize].v[0] = DEAD;
-            self.mark[c as usize] = 0;
-            self.free.push(c);
+            self.mark[self.cavity[k] as usize] = 0;
         }
-        // the new tets' faces through p pair up by their edge on the cavity boundary: an
-        // open-addressing table keyed by that edge (a linear list was quadratic in the
-        // cavity size, which dominated on coplanar / cospherical input)
+        if self.local_overflow {
+            self.hashed_insertions += 1;
+            self.glue_hashed(pi);
+        } else {
+            self.glue_dense(pi);
+        }
+        for &v in &self.local_verts {
+            match self.pts.get_mut(v as usize) {
+                Some(pt) => pt.local = NO_LOCAL,
+                None => self.ghost_local = NO_LOCAL,
+            }
+        }
+        self.local_verts.clear();
+        self.local_overflow = false;
+    }
+
+    /// The local id of cavity-boundary vertex `v` (GHOST included), assigned on first
+    /// sight; sets `local_overflow` once more than `table_side` vertices were seen.
+    #[inline]
+    fn local_id(&mut self, v: u32) -> u8 {
+        let id = match self.pts.get(v as usize) {
+            Some(pt) => pt.local,
+            None => self.ghost_local,
+        };
+        if id != NO_LOCAL {
+            return id as u8;
+        }
+        let next = self.local_verts.len();
+        if next >= self.table_side {
+            self.local_overflow = true;
+            return 0;
+        }
+        match self.pts.get_mut(v as usize) {
+            Some(pt) => pt.local = next as u32,
+            None => self.ghost_local = next as u32,
+        }
+        self.local_verts.push(v);
+        next as u8
+    }
+
+    /// Create the new tets on the boundary faces; their faces through p pair up by the
+    /// boundary edge they hold: each directed boundary edge x→y occurs in exactly one
+    /// boundary face (the boundary is a closed oriented surface), its twin y→x in the
+    /// neighbour's. A dense table indexed by the edge's local vertex ids holds the link
+    /// of each directed edge's face; every entry read was written in this insertion, so
+    /// the table is never cleared.
+    fn glue_dense(&mut self, pi: u32) {
+        let side = self.table_side;
+        for k in 0..self.boundary.len() {
+            let ([f0, f1, f2], outer, [l0, l1, l2]) = self.boundary[k];
+            let nt = self.alloc_new(
+                k,
+                Tet {
+                    v: [f0, f2, f1, pi],
+                    n: [NONE, NONE, NONE, outer],
+                },
+            );
+            self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
+            self.mark[(outer >> 2) as usize] = 0;
+            // faces through p: opposite vertex 0 holds f1→f2, 1 f0→f1, 2 f2→f0
+            let (l0, l1, l2) = (l0 as usize, l1 as usize, l2 as usize);
+            self.edge_table[l1 * side + l2] = link(nt, 0);
+            self.edge_table[l0 * side + l1] = link(nt, 1);
+            self.edge_table[l2 * side + l0] = link(nt, 2);
+            self.new_tets.push(nt);
+        }
+        for k in 0..self.boundary.len() {
+            let (_, _, [l0, l1, l2]) = self.boundary[k];
+            let (l0, l1, l2) = (l0 as usize, l1 as usize, l2 as usize);
+            let nt = self.new_tets[k] as usize;
+            self.t[nt].n[0] = self.edge_table[l2 * side + l1];
+            self.t[nt].n[1] = self.edge_table[l1 * side + l0];
+            self.t[nt].n[2] = self.edge_table[l0 * side + l2];
+        }
+        self.finish_insert();
+    }
+
+    /// The same gluing for cavities with more boundary vertices than the dense table
+    /// holds: an open-addressing table keyed by the undirected edge.
+    fn glue_hashed(&mut self, pi: u32) {
         let slots = (self.boundary.len() * 4).next_power_of_two().max(16);
         self.pending_edges.clear();
         self.pending_edges.resize(slots, (u64::MAX, 0));
         let mask = slots - 1;
         for k in 0..self.boundary.len() {
-            let ([f0, f1, f2], outer) = self.boundary[k];
-            let nt = self.alloc([f0, f2, f1, pi]);
-            self.t[nt as usize].n[3] = outer;
+            let ([f0, f1, f2], outer, _) = self.boundary[k];
+            let nt = self.alloc_new(
+                k,
+                Tet {
+                    v: [f0, f2, f1, pi],
+                    n: [NONE, NONE, NONE, outer],
+                },
+            );
             self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
             self.mark[(outer >> 2) as usize] = 0;
-            // faces through p: opposite vertex 0 holds edge {f1, f2}, 1 {f0, f1}, 2 {f0, f2}
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {
                     (x as u64) << 32 | y as u64
@@ -540,8 +825,37 @@ impl<'a> Builder<'a> {
                     h = (h + 1) & mask;
                 }
             }
+            self.new_tets.push(nt);
+        }
+        self.finish_insert();
+    }
+
+    /// The slot for the k-th new tet: the cavity's own slots first (their records are
+    /// hot in cache), then the free list, then fresh ones. Always inlined: through a
+    /// call the record went by the stack, written in 4-byte and reloaded in 16-byte
+    /// pieces, a store-forwarding stall per new tet (5 % of the build).
+    #[inline(always)]
+    fn alloc_new(&mut self, k: usize, rec: Tet) -> u32 {
+        if let Some(&t) = self.cavity.get(k) {
+            self.t[t as usize] = rec;
+            t
+        } else {
+            self.alloc_rec(rec)
+        }
+    }
+
+    /// Cavity slots left unused go to the free list; the walk starts next time from the
+    /// last new tet.
+    fn finish_insert(&mut self) {
+        for k in self.boundary.len()..self.cavity.len() {
+            let c = self.cavity[k];
+            self.t[c as usize].v[0] = DEAD;
+            self.free.push(c);
+        }
+        if let Some(&nt) = self.new_tets.last() {
             self.last = nt;
         }
+        self.new_tets.clear();
     }
 
     fn finish(self) -> Delaunay {
@@ -559,21 +873,35 @@ impl<'a> Builder<'a> {
             start[k + 1] += start[k];
         }
         let count = start[self.pts.len()] as usize;
+        // the new numbering, and its inverse: the outputs are then written in order
+        // (a scattered write per tet costs more than a scattered, prefetched read)
         let mut new_id = vec![NONE; self.t.len()];
-        let mut tets = vec![[0u32; 4]; count];
+        let mut slot_of = vec![0u32; count];
         for (t, rec) in self.t.iter().enumerate() {
             if finite(rec) {
                 let slot = &mut start[key(rec)];
                 new_id[t] = *slot;
-                tets[*slot as usize] = rec.v;
+                slot_of[*slot as usize] = t as u32;
                 *slot += 1;
             }
         }
-        let mut neighbors = vec![[NONE; 4]; count];
-        for (t, rec) in self.t.iter().enumerate() {
-            if new_id[t] != NONE {
-                neighbors[new_id[t] as usize] = rec.n.map(|n| new_id[(n >> 2) as usize]);
+        let mut tets = Vec::with_capacity(count);
+        let mut neighbors = Vec::with_capacity(count);
+        // two-stage prefetch: the record AHEAD tets on, and the new ids of the neighbours
+        // of the one half as far (its record has arrived by then)
+        const AHEAD: usize = 32;
+        for (k, &t) in slot_of.iter().enumerate() {
+            if let Some(&ahead) = slot_of.get(k + AHEAD) {
+                prefetch(&self.t, ahead as usize);
             }
+            if let Some(&half) = slot_of.get(k + AHEAD / 2) {
+                for l in self.t[half as usize].n {
+                    prefetch(&new_id, (l >> 2) as usize);
+                }
+            }
+            let rec = &self.t[t as usize];
+            tets.push(rec.v);
+            neighbors.push(rec.n.map(|n| new_id[(n >> 2) as usize]));
         }
         Delaunay {
             // the caller puts back the points in input order

@@ -29,7 +29,15 @@ const INSPHERE_BOUND: f64 = (16.0 + 224.0 * HALF_EPS) * HALF_EPS;
 /// call and the `Coord3D` conversion on the hot path of the Delaunay.
 #[inline]
 pub fn orient(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
-    let (ad, bd, cd) = (a - d, b - d, c - d);
+    orient_diffs(a - d, b - d, c - d, [a, b, c, d])
+}
+
+/// [`orient`] from the differences a − d, b − d, c − d already at hand (the Delaunay
+/// walk tests the four faces of a tet against one point and shares them); `pts` are
+/// a, b, c, d themselves, for the exact stages.
+#[inline]
+pub(crate) fn orient_diffs(ad: DVec3, bd: DVec3, cd: DVec3, pts: [DVec3; 4]) -> f64 {
+    let [a, b, c, d] = pts;
     let bdx_cdy = bd.x * cd.y;
     let cdx_bdy = cd.x * bd.y;
     let cdx_ady = cd.x * ad.y;
@@ -49,6 +57,13 @@ pub fn orient(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
         // every product is zero (e.g. four points on one axis-aligned plane): exactly 0
         return 0.0;
     }
+    orient_exact(a, b, c, d)
+}
+
+/// The exact stages of [`orient`], out of line so that the filter inlines small.
+#[cold]
+#[inline(never)]
+fn orient_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
     if let Some(det) = exact_orient_det(a, b, c, d) {
         return -det;
     }
@@ -56,9 +71,9 @@ pub fn orient(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
 }
 
 /// Positive when e lies strictly inside the sphere through a, b, c, d, for a positively
-/// oriented (orient(a, b, c, d) > 0) tetrahedron; zero when cospherical. Exact, with
-/// the same inline float filter as [`orient`].
-#[inline]
+/// oriented (orient(a, b, c, d) > 0) tetrahedron; zero when cospherical. Exact: an
+/// inline float filter like [`orient`]'s (with a cheaper bound), then exact stages.
+#[inline(always)]
 pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     let (ae, be, ce, de) = (a - e, b - e, c - e, d - e);
     let aex_bey = ae.x * be.y;
@@ -88,19 +103,44 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
     let clift = ce.length_squared();
     let dlift = de.length_squared();
     let det = (dlift * abc - clift * dab) + (blift * cda - alift * bcd);
-    let (az, bz, cz, dz) = (ae.z.abs(), be.z.abs(), ce.z.abs(), de.z.abs());
-    let p_ab = aex_bey.abs() + bex_aey.abs();
-    let p_bc = bex_cey.abs() + cex_bey.abs();
-    let p_cd = cex_dey.abs() + dex_cey.abs();
-    let p_da = dex_aey.abs() + aex_dey.abs();
-    let p_ac = aex_cey.abs() + cex_aey.abs();
-    let p_bd = bex_dey.abs() + dex_bey.abs();
-    let permanent = (p_cd * bz + p_bd * cz + p_bc * dz) * alift
-        + (p_da * cz + p_ac * dz + p_cd * az) * blift
-        + (p_ab * dz + p_bd * az + p_da * bz) * clift
-        + (p_bc * az + p_ac * bz + p_ab * cz) * dlift;
-    let bound = INSPHERE_BOUND * permanent;
-    if det > bound || -det > bound {
+    // Shewchuk's bound is INSPHERE_BOUND times the permanent (the determinant's
+    // expansion with every product replaced by its absolute value), computed from the
+    // float differences. Instead of that permanent (~45 more operations) a cheap upper
+    // bound of it: with L the largest of the four lifts (squared lengths), every
+    // coordinate is at most √L in magnitude, so each 2×2 pair term
+    // |x.x·y.y| + |y.x·x.y| ≤ |x|·|y| ≤ L (Cauchy–Schwarz), each z factor ≤ √L and each
+    // lift ≤ L: each of the 4 groups of 3 terms is at most 3·L·√L·L, the permanent at
+    // most 12·L^2.5. The factor 13 covers the roundings of L, √L and the products (a
+    // relative 1e-15 each). Looser, but for non-degenerate input |det| is still far
+    // above it (the exact stages run about as rarely as before). L below 1e-100 could
+    // make the products underflow: those go to the exact path.
+    let lmax = alift.max(blift).max(clift.max(dlift));
+    let bound = INSPHERE_BOUND * 13.0 * (lmax * lmax) * lmax.sqrt();
+    if det.abs() > bound && lmax > 1e-100 {
+        return -det;
+    }
+    in_sphere_exact(a, b, c, d, e, det, lmax)
+}
+
+/// The exact stages of [`in_sphere`], out of line so that the filter inlines small;
+/// `det` and `lmax` are the filter's determinant and largest lift.
+#[cold]
+#[inline(never)]
+fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3, det: f64, lmax: f64) -> f64 {
+    // Integer coordinates below 2^52 (voxel grids; cospherical, so they come here
+    // often): the differences are exact integers, and so is every product and sum of
+    // the evaluation, none above the permanent ≤ 12·L^2.5 (see `in_sphere`). Below
+    // 2^53 each is representable, so the float determinant is the exact one.
+    // (through i64: `trunc` is a libm call on baseline x86-64)
+    let int1 = |x: f64| x.abs() < (1u64 << 52) as f64 && (x as i64) as f64 == x;
+    let int = |p: DVec3| int1(p.x) && int1(p.y) && int1(p.z);
+    if int(a)
+        && int(b)
+        && int(c)
+        && int(d)
+        && int(e)
+        && 13.0 * (lmax * lmax) * lmax.sqrt() < (1u64 << 53) as f64
+    {
         return -det;
     }
     if let Some(det) = exact_insphere_det(a, b, c, d, e) {
@@ -110,8 +150,8 @@ pub fn in_sphere(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3) -> f64 {
 }
 
 /// Floating-point arithmetic that records whether every operation was exact, through
-/// error-free transformations: Knuth's TwoSum recovers a sum's rounding error, one fused
-/// multiply-add a product's. When all were exact the float result *is* the exact value.
+/// error-free transformations: Knuth's TwoSum recovers a sum's rounding error, Dekker's
+/// TwoProduct a product's. When all were exact the float result *is* the exact value.
 /// Points with few significant bits (grids: cospherical corners whose determinants are
 /// exactly zero) are then decided at about twice the cost of the float filter, instead
 /// of by `robust`'s exact expansion stage.
@@ -138,8 +178,18 @@ impl Tracked {
         let p = a * b;
         // below ~1e-290 the residual itself could underflow and hide an inexact product
         let safe = p.abs() > 1e-290 || a == 0.0 || b == 0.0;
-        self.exact
-            .set(self.exact.get() && safe && a.mul_add(b, -p) == 0.0);
+        // Dekker's exact product error (Veltkamp split) rather than `mul_add`, which on
+        // the baseline x86-64 target is a libm call (7 % of the grid's build). An
+        // overflowing split gives NaN, read as inexact.
+        let split = |x: f64| {
+            let c = 134_217_729.0 * x; // 2^27 + 1
+            let hi = c - (c - x);
+            (hi, x - hi)
+        };
+        let (ah, al) = split(a);
+        let (bh, bl) = split(b);
+        let err = al * bl - (((p - ah * bh) - al * bh) - ah * bl);
+        self.exact.set(self.exact.get() && safe && err == 0.0);
         p
     }
 }

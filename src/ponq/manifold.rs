@@ -237,12 +237,15 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
     for v in 0..nv {
         start[v + 1] += start[v];
     }
+    // per vertex, its faces' far edges (the link) with the face's tet, stored in place so
+    // that each vertex's pass reads one contiguous run
     let mut fill = start.clone();
-    let mut vf = vec![0u32; faces.len() * 3];
-    for (fi, (f, _)) in faces.iter().enumerate() {
-        for &v in f {
-            vf[fill[v as usize] as usize] = fi as u32;
-            fill[v as usize] += 1;
+    let mut link_of = vec![[0u32; 3]; faces.len() * 3];
+    for (f, t) in &faces {
+        for k in 0..3 {
+            let v = f[k] as usize;
+            link_of[fill[v] as usize] = [f[(k + 1) % 3], f[(k + 2) % 3], *t];
+            fill[v] += 1;
         }
     }
     let mut edges = Vec::new();
@@ -257,7 +260,7 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
         x
     }
     for v in 0..nv as u32 {
-        let star = &vf[start[v as usize] as usize..start[v as usize + 1] as usize];
+        let star = &link_of[start[v as usize] as usize..start[v as usize + 1] as usize];
         if star.is_empty() {
             continue;
         }
@@ -265,11 +268,9 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
         par.clear();
         seen.clear();
         tet.clear();
-        for &fi in star {
-            let (f, t) = faces[fi as usize];
-            let k = f.iter().position(|&x| x == v).expect("face of the star");
+        for &[w0, w1, t] in star {
             let mut link = [0u32; 2];
-            for (slot, w) in [f[(k + 1) % 3], f[(k + 2) % 3]].into_iter().enumerate() {
+            for (slot, w) in [w0, w1].into_iter().enumerate() {
                 let id = match ids.iter().position(|&y| y == w) {
                     Some(p) => p,
                     None => {

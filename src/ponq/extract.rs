@@ -506,39 +506,58 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
 }
 
 /// Face-connected components of the tets with `inside[t] == side`: per tet its component
-/// id, per component (boundary face count, touches the hull or a corner tet).
+/// id (numbered by their first tet), per component (boundary face count, touches the hull
+/// or a corner tet). Union–find over the faces in tet order: sequential reads, where a
+/// flood fill jumped around the whole triangulation twice per shape.
 fn components(
     del: &Delaunay,
     inside: &[bool],
     side: bool,
     fixed: &[bool],
 ) -> (Vec<u32>, Vec<(usize, bool)>) {
+    fn find(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            parent[x as usize] = parent[parent[x as usize] as usize];
+            x = parent[x as usize];
+        }
+        x
+    }
     let nt = del.tets.len();
-    let mut comp = vec![u32::MAX; nt];
-    let mut info: Vec<(usize, bool)> = Vec::new();
-    let mut stack = Vec::new();
-    for s in 0..nt {
-        if inside[s] != side || comp[s] != u32::MAX {
+    let mut parent: Vec<u32> = (0..nt as u32).collect();
+    for t in 0..nt {
+        if inside[t] != side {
             continue;
         }
-        let id = info.len() as u32;
-        let (mut faces, mut exterior) = (0usize, false);
-        comp[s] = id;
-        stack.push(s);
-        while let Some(t) = stack.pop() {
-            exterior |= fixed[t];
-            for &n in &del.neighbors[t] {
-                if n == NONE {
-                    exterior = true;
-                } else if inside[n as usize] != side {
-                    faces += 1;
-                } else if comp[n as usize] == u32::MAX {
-                    comp[n as usize] = id;
-                    stack.push(n as usize);
-                }
+        for &n in &del.neighbors[t] {
+            if n != NONE && (n as usize) < t && inside[n as usize] == side {
+                let (a, b) = (find(&mut parent, t as u32), find(&mut parent, n));
+                // the smaller index stays the root, so a root is its component's first tet
+                parent[a.max(b) as usize] = a.min(b);
             }
         }
-        info.push((faces, exterior));
+    }
+    let mut comp = vec![u32::MAX; nt];
+    let mut info: Vec<(usize, bool)> = Vec::new();
+    for t in 0..nt {
+        if inside[t] != side {
+            continue;
+        }
+        let root = find(&mut parent, t as u32) as usize;
+        if root == t {
+            comp[t] = info.len() as u32;
+            info.push((0, false));
+        } else {
+            comp[t] = comp[root];
+        }
+        let c = &mut info[comp[t] as usize];
+        c.1 |= fixed[t];
+        for &n in &del.neighbors[t] {
+            if n == NONE {
+                c.1 = true;
+            } else if inside[n as usize] != side {
+                c.0 += 1;
+            }
+        }
     }
     (comp, info)
 }
@@ -616,6 +635,54 @@ impl VertexTets {
 mod tests {
     use super::*;
     use crate::geometry::Rng;
+
+    #[test]
+    fn union_find_components_match_a_flood_fill() {
+        let mut rng = Rng::new(3);
+        let pts: Vec<DVec3> = (0..300)
+            .map(|_| DVec3::new(rng.f64(), rng.f64(), rng.f64()))
+            .collect();
+        let del = Delaunay::build(&pts, 1);
+        let nt = del.tets.len();
+        let mut multi = 0;
+        for density in [0.2, 0.5, 0.8] {
+            let inside: Vec<bool> = (0..nt).map(|_| rng.f64() < density).collect();
+            let fixed: Vec<bool> = (0..nt).map(|_| rng.f64() < 0.01).collect();
+            for side in [true, false] {
+                let (comp, info) = components(&del, &inside, side, &fixed);
+                // flood fill from each unlabelled tet, in tet order
+                let mut want = vec![u32::MAX; nt];
+                let mut want_info = Vec::new();
+                for s in 0..nt {
+                    if inside[s] != side || want[s] != u32::MAX {
+                        continue;
+                    }
+                    let id = want_info.len() as u32;
+                    let (mut faces, mut exterior) = (0, false);
+                    let mut stack = vec![s];
+                    want[s] = id;
+                    while let Some(t) = stack.pop() {
+                        exterior |= fixed[t];
+                        for &n in &del.neighbors[t] {
+                            if n == NONE {
+                                exterior = true;
+                            } else if inside[n as usize] != side {
+                                faces += 1;
+                            } else if want[n as usize] == u32::MAX {
+                                want[n as usize] = id;
+                                stack.push(n as usize);
+                            }
+                        }
+                    }
+                    want_info.push((faces, exterior));
+                }
+                assert_eq!(comp, want, "density {density} side {side}");
+                assert_eq!(info, want_info, "density {density} side {side}");
+                multi += (info.len() > 1) as usize;
+            }
+        }
+        assert!(multi > 3, "random sets must split into several components");
+    }
 
     #[test]
     fn fast_acos_matches_libm() {

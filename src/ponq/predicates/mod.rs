@@ -64,8 +64,10 @@ pub(crate) fn orient_diffs(ad: DVec3, bd: DVec3, cd: DVec3, pts: [DVec3; 4]) -> 
 #[cold]
 #[inline(never)]
 fn orient_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3) -> f64 {
-    if let Some(det) = exact_orient_det(a, b, c, d) {
-        return -det;
+    if short_differences(&[a, b, c], d) {
+        if let Some(det) = exact_orient_det(a, b, c, d) {
+            return -det;
+        }
     }
     -robust::orient3d(c3(a), c3(b), c3(c), c3(d))
 }
@@ -143,10 +145,29 @@ fn in_sphere_exact(a: DVec3, b: DVec3, c: DVec3, d: DVec3, e: DVec3, det: f64, l
     {
         return -det;
     }
-    if let Some(det) = exact_insphere_det(a, b, c, d, e) {
-        return -det;
+    // the tracked evaluation can only be exact when the differences have few bits (its
+    // products are of three to five of them); surface points with full mantissas on
+    // axis-aligned planes (a table top) come here often and would fail it every time
+    if short_differences(&[a, b, c, d], e) {
+        if let Some(det) = exact_insphere_det(a, b, c, d, e) {
+            return -det;
+        }
     }
     -robust::insphere(c3(a), c3(b), c3(c), c3(d), c3(e))
+}
+
+/// Do all coordinate differences p − q have at most 17 significant bits? A product of
+/// three such numbers fits a double's 53, so the tracked evaluation may be exact; with
+/// longer ones it almost never is, and trying costs more than `robust` itself. Only a
+/// shortcut: either way the sign returned is exact.
+#[inline]
+fn short_differences(ps: &[DVec3], q: DVec3) -> bool {
+    // 52 − 17 + 1 low mantissa bits must be zero (zero itself passes)
+    const LOW: u64 = (1u64 << 36) - 1;
+    ps.iter().all(|&p| {
+        let d = p - q;
+        [d.x, d.y, d.z].iter().all(|x| x.to_bits() & LOW == 0)
+    })
 }
 
 /// Floating-point arithmetic that records whether every operation was exact, through

@@ -210,3 +210,88 @@ fn non_finite_and_empty_inputs_do_not_panic() {
     let (m, _) = extract_input(&input, &ExtractOptions::default());
     assert!(check_mesh(&m).is_valid_solid());
 }
+
+/// Two boxes stacked along z with a slit of `gap` between them (in the [-1, 1] frame): the
+/// lower box's top at z = 0, the upper box's bottom at z = gap, the upper footprint
+/// smaller, so both facing walls have a covered middle.
+fn stacked_boxes(gap: f64) -> Mesh {
+    let mut m = cuboid(DVec3::new(0.0, 0.0, -0.3), DVec3::new(0.6, 0.5, 0.3));
+    m.append(&cuboid(
+        DVec3::new(0.1, 0.0, gap + 0.25),
+        DVec3::new(0.4, 0.3, 0.25),
+    ));
+    m
+}
+
+/// Samples on a facing wall of the slit, above or below the upper box's footprint.
+fn on_covered_wall(p: DVec3, gap: f64) -> bool {
+    let covered = (p.x - 0.1).abs() < 0.4 - 1e-3 && p.y.abs() < 0.3 - 1e-3;
+    covered && (p.z.abs() < 1e-9 || (p.z - gap).abs() < 1e-9)
+}
+
+#[test]
+fn outer_surface_filter_closes_slits_below_the_contact_gap() {
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    for (gap, closed) in [(3e-4, true), (0.5 * CONTACT_GAP, true), (0.05, false)] {
+        let m = stacked_boxes(gap);
+        let s = sample_surface(&m, 40_000, &mut Rng::new(9));
+        let walls = s
+            .points
+            .iter()
+            .filter(|p| on_covered_wall(**p, gap))
+            .count();
+        assert!(walls > 1000, "gap {gap}: only {walls} wall samples");
+        let kept = outer_surface_samples(&m, s.clone());
+        let kept_walls = kept
+            .points
+            .iter()
+            .filter(|p| on_covered_wall(**p, gap))
+            .count();
+        if closed {
+            assert_eq!(kept_walls, 0, "gap {gap}: slit walls kept");
+        } else {
+            assert_eq!(kept_walls, walls, "gap {gap}: open gap walls dropped");
+        }
+        // the exposed faces stay: everything but the walls (and, when closed, the strip
+        // of the lower top face right next to the upper box) is kept
+        let others = s.points.len() - walls;
+        let kept_others = kept.points.len() - kept_walls;
+        assert!(
+            kept_others as f64 >= 0.99 * others as f64,
+            "gap {gap}: {kept_others} of {others} exposed samples kept"
+        );
+    }
+}
+
+#[test]
+fn slit_between_parts_is_remeshed_as_contact() {
+    use qemesh::ponq::metrics::{metrics_against, points_chamfer};
+    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
+    // the failure seen on ShapeNet-like unions: walls 3e-4 apart, far below a cell
+    let m = stacked_boxes(3e-4);
+    for n in [32, 64] {
+        let r = remesh_normalized(
+            &m,
+            &RemeshOptions {
+                grid_n: n,
+                ..Default::default()
+            },
+        );
+        let c = check_mesh(&r.mesh);
+        assert!(c.faces > 0 && c.is_valid_solid(), "n={n}: {c:?}");
+        assert_eq!(c.components, 1, "n={n}: the slit must read as contact");
+        let refs = r.reference(100_000);
+        let met = metrics_against(&refs, &r.mesh, &MetricOptions::default(), 5);
+        let own = points_chamfer(&r.ponq.points, &refs);
+        println!(
+            "slit n={n}: CD {:.3e} (PoNQ points {own:.3e}) F {:.3} R {:.3}",
+            met.chamfer, met.f_score, met.recall
+        );
+        assert!(
+            met.chamfer <= 2.0 * own && met.recall > 0.99,
+            "n={n}: CD {:.3e} vs PoNQ points {own:.3e}, recall {:.3}",
+            met.chamfer,
+            met.recall
+        );
+    }
+}

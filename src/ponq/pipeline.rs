@@ -15,8 +15,8 @@ pub struct RemeshOptions {
     /// Surface samples for the fit; None = ponq.md's default 100k·(N/32)².
     pub samples: Option<usize>,
     pub seed: u64,
-    /// Keep only samples on the outer surface of the union (winding number < 0.5 just in
-    /// front of the sample). Inputs made of overlapping closed parts (ShapeNet-like)
+    /// Keep only samples on the outer surface of the union (winding number < 0.5 at
+    /// `CONTACT_GAP` in front of the sample). Inputs made of overlapping closed parts (ShapeNet-like)
     /// otherwise feed the fit with part faces buried inside the solid.
     pub outer_surface_only: bool,
     pub fit: FitOptions,
@@ -103,15 +103,30 @@ pub fn remesh_normalized(mesh: &Mesh, opts: &RemeshOptions) -> Remeshed {
     }
 }
 
-/// Offset (in the [-1, 1] frame) of the winding-number probe in front of a sample: far
-/// below any cell size, far above the winding number's rounding near the surface.
-const PROBE_OFFSET: f64 = 1e-4;
+/// Contact tolerance of the outer-surface filter, in the [-1, 1] frame: a sample is not on
+/// the outer surface when the solid lies within this distance in front of it. Parts of
+/// ShapeNet-like unions often face each other across slits far below a cell (measured:
+/// 1e-4 to 3e-4 between convex parts of the shared meshes, a wedge opening to 3.3e-3
+/// under a synthetic car's cabin; a 64³ cell is 3.1e-2). No solid at these resolutions
+/// separates such walls and the fit sees two sheets with opposite normals in one cell, so
+/// the slit counts as closed, like parts that touch; the filter then only loses strips
+/// of this width at concave contacts. Also far above the winding number's rounding.
+pub const CONTACT_GAP: f64 = 4e-3;
 const PROBE_BETA: f64 = 1.0;
 
 /// The samples whose front side is outside the solid (generalized winding number of the
-/// whole mesh < 0.5 at s + ε n): drops faces of one part buried inside another and
-/// back-to-back walls where parts touch.
+/// whole mesh < 0.5 at s + CONTACT_GAP · n): drops faces of one part buried inside another
+/// and the walls where parts touch or nearly touch (see [`CONTACT_GAP`]).
 pub fn outer_surface_samples(mesh: &Mesh, samples: SurfaceSamples) -> SurfaceSamples {
+    outer_surface_samples_within(mesh, samples, CONTACT_GAP)
+}
+
+/// [`outer_surface_samples`] with a given contact tolerance `gap` (> 0).
+pub fn outer_surface_samples_within(
+    mesh: &Mesh,
+    samples: SurfaceSamples,
+    gap: f64,
+) -> SurfaceSamples {
     use crate::geometry::bvh::Bvh;
     use crate::geometry::winding::winding_fast;
     let bvh = Bvh::new(mesh);
@@ -123,7 +138,7 @@ pub fn outer_surface_samples(mesh: &Mesh, samples: SurfaceSamples) -> SurfaceSam
             .map(|i| {
                 winding_fast(
                     &bvh,
-                    samples.points[i] + samples.normals[i] * PROBE_OFFSET,
+                    samples.points[i] + samples.normals[i] * gap,
                     PROBE_BETA,
                 ) < 0.5
             })

@@ -119,6 +119,11 @@ fn main() {
         let cat = Category::ALL[s % Category::ALL.len()];
         shapes.push((format!("synth-{}-{s}", cat.name()), generate(cat, s as u64)));
     }
+    // `--only a,b` keeps the named shapes of the sweep (e.g. to re-check failures)
+    if let Some(only) = value("--only") {
+        let names: Vec<&str> = only.split(',').collect();
+        shapes.retain(|(name, _)| names.contains(&name.as_str()));
+    }
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
     println!("| mesh | res | points | faces | comps | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
     println!("(delaunay … output: the extracting thread's CPU ms per stage)");

@@ -85,8 +85,8 @@ fn every_shared_mesh_at_32() {
             far.push(format!("{} ({cd:.2e} vs {own:.2e})", f.display()));
         }
     }
-    // the extraction must not lose what the representation holds; known exception:
-    // coplanar back-to-back part contacts (see the report), so a few may miss
+    // the extraction must not lose what the representation holds; known exception at 32³:
+    // parts thinner than a tenth of a cell (random_037's plates), so a few may miss
     println!(
         "CD above 2x the PoNQ points' own: {} of {}: {far:?}",
         far.len(),
@@ -111,6 +111,9 @@ fn a_few_shared_meshes_at_64_and_128() {
         ("duck_vhacd", 64),
         ("table", 64),
         ("random_007", 64),
+        // parts facing each other across sub-cell slits (the contact tolerance)
+        ("random_008", 64),
+        ("random_012", 64),
         ("torus", 128),
     ] {
         match pick(name) {

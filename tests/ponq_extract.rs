@@ -295,3 +295,23 @@ fn slit_between_parts_is_remeshed_as_contact() {
         );
     }
 }
+
+#[test]
+fn outer_surface_filter_drops_faces_buried_under_a_thin_part() {
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    // a plate thinner than the contact gap sunk halfway into a box's top face (z = 0):
+    // the covered part of the top face is buried even though the solid ends within the gap
+    let t = 0.25 * CONTACT_GAP;
+    let mut m = cuboid(DVec3::new(0.0, 0.0, -0.3), DVec3::new(0.6, 0.5, 0.3));
+    m.append(&cuboid(
+        DVec3::new(0.1, 0.0, 0.0),
+        DVec3::new(0.3, 0.3, 0.5 * t),
+    ));
+    let s = sample_surface(&m, 40_000, &mut Rng::new(4));
+    let under = |p: &DVec3| p.z.abs() < 1e-12 && (p.x - 0.1).abs() < 0.3 && p.y.abs() < 0.3;
+    let buried = s.points.iter().filter(|p| under(p)).count();
+    assert!(buried > 1000, "only {buried} samples under the plate");
+    let kept = outer_surface_samples(&m, s);
+    let left = kept.points.iter().filter(|p| under(p)).count();
+    assert_eq!(left, 0, "{left} of {buried} buried samples kept");
+}

@@ -112,11 +112,15 @@ pub fn remesh_normalized(mesh: &Mesh, opts: &RemeshOptions) -> Remeshed {
 /// the slit counts as closed, like parts that touch; the filter then only loses strips
 /// of this width at concave contacts. Also far above the winding number's rounding.
 pub const CONTACT_GAP: f64 = 4e-3;
+/// The near probe, just in front of the sample: catches the faces buried under a part
+/// thinner than the gap, which the far probe alone would pass through.
+const NEAR_PROBE: f64 = 1e-4;
 const PROBE_BETA: f64 = 1.0;
 
 /// The samples whose front side is outside the solid (generalized winding number of the
-/// whole mesh < 0.5 at s + CONTACT_GAP · n): drops faces of one part buried inside another
-/// and the walls where parts touch or nearly touch (see [`CONTACT_GAP`]).
+/// whole mesh < 0.5 both just in front of the sample and at s + CONTACT_GAP · n): drops
+/// faces of one part buried inside another and the walls where parts touch or nearly
+/// touch (see [`CONTACT_GAP`]).
 pub fn outer_surface_samples(mesh: &Mesh, samples: SurfaceSamples) -> SurfaceSamples {
     outer_surface_samples_within(mesh, samples, CONTACT_GAP)
 }
@@ -136,11 +140,11 @@ pub fn outer_surface_samples_within(
     let keep_of = |range: std::ops::Range<usize>| -> Vec<bool> {
         range
             .map(|i| {
-                winding_fast(
-                    &bvh,
-                    samples.points[i] + samples.normals[i] * gap,
-                    PROBE_BETA,
-                ) < 0.5
+                let (p, n) = (samples.points[i], samples.normals[i]);
+                // near probe first: it settles most buried samples
+                [NEAR_PROBE.min(gap), gap]
+                    .iter()
+                    .all(|&d| winding_fast(&bvh, p + n * d, PROBE_BETA) < 0.5)
             })
             .collect()
     };

@@ -141,10 +141,15 @@ pub fn outer_surface_samples_within(
         range
             .map(|i| {
                 let (p, n) = (samples.points[i], samples.normals[i]);
-                // near probe first: it settles most buried samples
-                [NEAR_PROBE.min(gap), gap]
-                    .iter()
-                    .all(|&d| winding_fast(&bvh, p + n * d, PROBE_BETA) < 0.5)
+                if winding_fast(&bvh, p + n * gap, PROBE_BETA) >= 0.5 {
+                    return false;
+                }
+                // the winding number only jumps across the surface: when none comes near
+                // the segment between the probes, the near one reads like the far one
+                let near = NEAR_PROBE.min(gap);
+                let r = 0.5 * (gap - near);
+                let mid = p + n * (0.5 * (gap + near));
+                bvh.distance(mid, r) >= r || winding_fast(&bvh, p + n * near, PROBE_BETA) < 0.5
             })
             .collect()
     };

@@ -315,3 +315,35 @@ fn outer_surface_filter_drops_faces_buried_under_a_thin_part() {
     let left = kept.points.iter().filter(|p| under(p)).count();
     assert_eq!(left, 0, "{left} of {buried} buried samples kept");
 }
+
+#[test]
+fn plate_far_thinner_than_a_cell_keeps_both_sides() {
+    use qemesh::ponq::metrics::{metrics_against, points_chamfer};
+    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
+    // 0.01 thick (a sixth of a cell at 32³), inside one layer of cells (z in [0, h)),
+    // slightly tilted so it also crosses cell layers elsewhere
+    let mut m = cuboid(DVec3::ZERO, DVec3::new(0.7, 0.5, 0.005));
+    m.map_positions(|p| DVec3::new(p.x, p.y, p.z + 0.03 + 0.02 * p.x));
+    let r = remesh_normalized(
+        &m,
+        &RemeshOptions {
+            grid_n: 32,
+            ..Default::default()
+        },
+    );
+    let c = check_mesh(&r.mesh);
+    assert!(c.faces > 0 && c.is_valid_solid(), "{c:?}");
+    let refs = r.reference(100_000);
+    let met = metrics_against(&refs, &r.mesh, &MetricOptions::default(), 5);
+    let own = points_chamfer(&r.ponq.points, &refs);
+    println!(
+        "thin plate: CD {:.3e} (PoNQ points {own:.3e}) F {:.3} R {:.3} comps {}",
+        met.chamfer, met.f_score, met.recall, c.components
+    );
+    assert!(
+        met.chamfer <= 2.0 * own && met.recall > 0.99,
+        "CD {:.3e} vs PoNQ points {own:.3e}, recall {:.3}",
+        met.chamfer,
+        met.recall
+    );
+}

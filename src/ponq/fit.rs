@@ -1,7 +1,8 @@
 //! Ground-truth ("direct") PoNQ fit from surface samples (ponq.md, "Ground truth from a
 //! mesh"): seed K points per active cell, a few Lloyd iterations within the cell, a
-//! Voronoi assignment of the cell's samples to its K points, then per point the mean
-//! normal, the mean quadric and the truncated-SVD optimal vertex.
+//! Voronoi assignment of the cell's samples to its K points (ours: samples avoid points
+//! whose normal faces away, see `FitOptions::split_opposite_normals`), then per point the
+//! mean normal, the mean quadric and the truncated-SVD optimal vertex.
 use super::qem::{optimal_vertex, QuadricSum};
 use super::Ponq;
 use crate::geometry::sample::SurfaceSamples;
@@ -21,6 +22,11 @@ pub struct FitOptions {
     /// Relative size (in cell sides) of the perturbation given to duplicated seeds when a
     /// cell holds fewer than K samples.
     pub duplicate_jitter_cells: f64,
+    /// (ours) A sample joins a seed whose normal faces away from its own (cosine below
+    /// -0.5) only when every seed of the cell does, so the two sides of a part thinner
+    /// than a cell get their own points (plain Voronoi averages them onto the mid-plane,
+    /// where no solid can be built).
+    pub split_opposite_normals: bool,
 }
 
 impl Default for FitOptions {
@@ -30,6 +36,7 @@ impl Default for FitOptions {
             lloyd_iterations: 3,
             clamp_margin_cells: 0.5,
             duplicate_jitter_cells: 1e-3,
+            split_opposite_normals: true,
         }
     }
 }
@@ -65,24 +72,61 @@ pub fn bin_samples(points: &[DVec3], grid: Grid) -> CellBins {
     }
 }
 
-fn nearest(seeds: &[DVec3], p: DVec3) -> usize {
-    let mut best = 0;
-    let mut best_d = f64::INFINITY;
-    for (j, s) in seeds.iter().enumerate() {
-        let d = s.distance_squared(p);
-        if d < best_d {
-            best_d = d;
-            best = j;
-        }
-    }
-    best
+/// Seeds of one cell: positions, normals, and the penalty added to the squared distance
+/// of a sample whose normal faces away from a seed's (0 = plain Voronoi).
+struct Seeds {
+    pos: Vec<DVec3>,
+    normal: Vec<DVec3>,
+    penalty: f64,
 }
 
-/// Farthest-point seeds from a random first sample, then Lloyd iterations. With fewer
-/// samples than `k`, the samples are repeated with a tiny random offset.
-fn seed_cell(pts: &[DVec3], k: usize, h: f64, opts: &FitOptions, rng: &mut Rng) -> Vec<DVec3> {
+impl Seeds {
+    fn cost(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
+        let d = self.pos[j].distance_squared(p);
+        if self.penalty > 0.0 && n.dot(self.normal[j]) < -0.5 {
+            d + self.penalty
+        } else {
+            d
+        }
+    }
+
+    fn nearest(&self, p: DVec3, n: DVec3) -> usize {
+        let mut best = 0;
+        let mut best_d = f64::INFINITY;
+        for j in 0..self.pos.len() {
+            let d = self.cost(j, p, n);
+            if d < best_d {
+                best_d = d;
+                best = j;
+            }
+        }
+        best
+    }
+}
+
+/// Farthest-point seeds from a random first sample, then Lloyd iterations, both under the
+/// seeds' cost (distance plus the opposite-normal penalty). With fewer samples than `k`,
+/// the samples are repeated with a tiny random offset.
+fn seed_cell(
+    pts: &[DVec3],
+    nrm: &[DVec3],
+    k: usize,
+    h: f64,
+    opts: &FitOptions,
+    rng: &mut Rng,
+) -> Seeds {
     let m = pts.len();
-    let mut seeds = Vec::with_capacity(k);
+    // above any squared distance within a cell (3 h²): a same-side seed always wins
+    let penalty = if opts.split_opposite_normals {
+        4.0 * h * h
+    } else {
+        0.0
+    };
+    let mut seeds = Seeds {
+        pos: Vec::with_capacity(k),
+        normal: Vec::with_capacity(k),
+        penalty,
+    };
     if m <= k {
         for j in 0..k {
             let mut p = pts[j % m];
@@ -90,37 +134,49 @@ fn seed_cell(pts: &[DVec3], k: usize, h: f64, opts: &FitOptions, rng: &mut Rng) 
                 let jitter = DVec3::new(rng.normal(), rng.normal(), rng.normal());
                 p += jitter * (opts.duplicate_jitter_cells * h);
             }
-            seeds.push(p);
+            seeds.pos.push(p);
+            seeds.normal.push(nrm[j % m]);
         }
         return seeds;
     }
-    seeds.push(pts[rng.below(m)]);
-    let mut dist: Vec<f64> = pts.iter().map(|p| p.distance_squared(seeds[0])).collect();
-    while seeds.len() < k {
+    let first = rng.below(m);
+    seeds.pos.push(pts[first]);
+    seeds.normal.push(nrm[first]);
+    let mut dist: Vec<f64> = (0..m).map(|i| seeds.cost(0, pts[i], nrm[i])).collect();
+    while seeds.pos.len() < k {
         let (far, _) =
             dist.iter().enumerate().fold(
                 (0, -1.0),
                 |best, (i, &d)| if d > best.1 { (i, d) } else { best },
             );
-        let s = pts[far];
-        seeds.push(s);
-        for (d, p) in dist.iter_mut().zip(pts) {
-            *d = d.min(p.distance_squared(s));
+        seeds.pos.push(pts[far]);
+        seeds.normal.push(nrm[far]);
+        let j = seeds.pos.len() - 1;
+        for (i, d) in dist.iter_mut().enumerate() {
+            *d = d.min(seeds.cost(j, pts[i], nrm[i]));
         }
     }
     let mut sum = vec![DVec3::ZERO; k];
+    let mut nsum = vec![DVec3::ZERO; k];
     let mut cnt = vec![0usize; k];
     for _ in 0..opts.lloyd_iterations {
         sum.iter_mut().for_each(|s| *s = DVec3::ZERO);
+        nsum.iter_mut().for_each(|s| *s = DVec3::ZERO);
         cnt.iter_mut().for_each(|c| *c = 0);
-        for &p in pts {
-            let j = nearest(&seeds, p);
+        for (&p, &n) in pts.iter().zip(nrm) {
+            let j = seeds.nearest(p, n);
             sum[j] += p;
+            nsum[j] += n;
             cnt[j] += 1;
         }
         for j in 0..k {
             if cnt[j] > 0 {
-                seeds[j] = sum[j] / cnt[j] as f64;
+                seeds.pos[j] = sum[j] / cnt[j] as f64;
+                // a cancelled mean keeps the previous side
+                let n = nsum[j].normalize_or_zero();
+                if n != DVec3::ZERO {
+                    seeds.normal[j] = n;
+                }
             }
         }
     }
@@ -162,13 +218,13 @@ pub fn fit_ground_truth(
             pts.push(samples.points[i as usize]);
             nrm.push(samples.normals[i as usize]);
         }
-        let seeds = seed_cell(&pts, k, h, opts, rng);
+        let seeds = seed_cell(&pts, &nrm, k, h, opts, rng);
         let mut quad = vec![QuadricSum::default(); k];
         let mut nsum = vec![DVec3::ZERO; k];
         let mut cell_quad = QuadricSum::default();
         let mut cell_n = DVec3::ZERO;
         for (&p, &n) in pts.iter().zip(&nrm) {
-            let j = nearest(&seeds, p);
+            let j = seeds.nearest(p, n);
             quad[j].add_plane(p, n);
             nsum[j] += n;
             cell_quad.add_plane(p, n);
@@ -185,7 +241,7 @@ pub fn fit_ground_truth(
                 (&cell_quad, cell_n)
             };
             let (a, b, _) = q.mean();
-            let v = optimal_vertex(&a, b, seeds[j], opts.svd_threshold).clamp(lo, hi);
+            let v = optimal_vertex(&a, b, seeds.pos[j], opts.svd_threshold).clamp(lo, hi);
             let len = n.length();
             // normals that cancel out (two sheets back to back) are stored as zero
             ponq.normals.push(if len > 1e-9 * q.count as f64 {
@@ -239,6 +295,41 @@ mod tests {
         }
         let again = fit_ground_truth(&s, 8, 4, &FitOptions::default(), &mut Rng::new(1));
         assert_eq!(p, again);
+    }
+
+    #[test]
+    fn both_sides_of_a_thin_plate_get_their_own_points() {
+        // a plate 0.15 cells thick inside one layer of cells at 8³ (h = 0.25)
+        let (z0, z1) = (0.05, 0.05 + 0.15 * 0.25);
+        let mut rng = Rng::new(8);
+        let mut s = SurfaceSamples::default();
+        for i in 0..4000 {
+            let top = i % 2 == 0;
+            let (x, y) = (rng.range(0.01, 0.49), rng.range(0.01, 0.49));
+            s.points.push(DVec3::new(x, y, if top { z1 } else { z0 }));
+            s.normals.push(if top { DVec3::Z } else { -DVec3::Z });
+            s.faces.push(i);
+        }
+        for split in [true, false] {
+            let opts = FitOptions {
+                split_opposite_normals: split,
+                ..Default::default()
+            };
+            let p = fit_ground_truth(&s, 8, 4, &opts, &mut Rng::new(1));
+            assert_eq!(p.cells.len(), 4);
+            let on_a_side = |j: usize| {
+                let (v, n) = (p.points[j], p.normals[j]);
+                ((v.z - z1).abs() < 1e-9 && n == DVec3::Z)
+                    || ((v.z - z0).abs() < 1e-9 && n == -DVec3::Z)
+            };
+            for c in 0..4 {
+                let both = (c * 4..c * 4 + 4).any(|j| p.normals[j] == DVec3::Z)
+                    && (c * 4..c * 4 + 4).any(|j| p.normals[j] == -DVec3::Z);
+                let sided = (c * 4..c * 4 + 4).all(on_a_side);
+                // plain Voronoi mixes the sides: points between the planes
+                assert_eq!(both && sided, split, "cell {c}, split {split}");
+            }
+        }
     }
 
     #[test]

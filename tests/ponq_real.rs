@@ -85,16 +85,13 @@ fn every_shared_mesh_at_32() {
             far.push(format!("{} ({cd:.2e} vs {own:.2e})", f.display()));
         }
     }
-    // the extraction must not lose what the representation holds; known exception at 32³:
-    // parts thinner than a tenth of a cell (random_037's plates), so a few may miss
-    println!(
+    // the extraction must not lose what the representation holds (sweep at 32³: the worst
+    // shape is at 0.85x the PoNQ points' own)
+    assert!(
+        far.is_empty(),
         "CD above 2x the PoNQ points' own: {} of {}: {far:?}",
         far.len(),
         files.len()
-    );
-    assert!(
-        far.len() * 10 <= files.len(),
-        "too many meshes lose accuracy: {far:?}"
     );
 }
 

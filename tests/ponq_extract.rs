@@ -347,3 +347,34 @@ fn plate_far_thinner_than_a_cell_keeps_both_sides() {
         met.recall
     );
 }
+
+#[test]
+fn outer_surface_filter_agrees_with_exact_winding_numbers() {
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::geometry::winding::winding_exact;
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    // synthetic shapes are overlapping parts in one mesh with large faces, where a coarse
+    // far field misjudges buried samples (table 44: errors up to 0.74)
+    for (cat, seed) in [(Category::Table, 44), (Category::Chair, 7)] {
+        let mut m = generate(cat, seed);
+        normalize_mesh(&mut m, 0.9);
+        let tris: Vec<[DVec3; 3]> = (0..m.num_triangles()).map(|t| m.triangle(t)).collect();
+        let mut s = sample_surface(&m, 8_000, &mut Rng::new(2));
+        // tag each sample by its index in the face field to find the kept ones
+        s.faces = (0..s.points.len() as u32).collect();
+        let kept = outer_surface_samples(&m, s.clone());
+        let mut is_kept = vec![false; s.points.len()];
+        for &i in &kept.faces {
+            is_kept[i as usize] = true;
+        }
+        let mut wrong = 0;
+        for i in 0..s.points.len() {
+            let (p, n) = (s.points[i], s.normals[i]);
+            let outside = [1e-4, CONTACT_GAP]
+                .iter()
+                .all(|&d| winding_exact(&tris, p + n * d) < 0.5);
+            wrong += (outside != is_kept[i]) as usize;
+        }
+        assert_eq!(wrong, 0, "{} {seed}: {wrong} samples misjudged", cat.name());
+    }
+}

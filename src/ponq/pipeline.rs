@@ -5,6 +5,7 @@ use super::fit::{fit_ground_truth, FitOptions};
 use super::Ponq;
 use crate::geometry::sample::{sample_surface, SurfaceSamples};
 use crate::geometry::{Mesh, Rng};
+use glam::DVec3;
 use std::time::Instant;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -115,7 +116,23 @@ pub const CONTACT_GAP: f64 = 4e-3;
 /// The near probe, just in front of the sample: catches the faces buried under a part
 /// thinner than the gap, which the far probe alone would pass through.
 const NEAR_PROBE: f64 = 1e-4;
+/// The probes' winding numbers use a coarse far field (beta 1: a third of the cost of
+/// beta 2), whose error reaches 0.74 next to large faces (synthetic tables); a value that
+/// far from 0 and 1 is recomputed with a fine one (beta 4, error below 0.01).
 const PROBE_BETA: f64 = 1.0;
+const REFINE_BETA: f64 = 4.0;
+const AMBIGUOUS: std::ops::Range<f64> = 0.05..0.95;
+
+/// Whether `q` is inside the solid (winding number above 0.5).
+fn probe_inside(bvh: &crate::geometry::bvh::Bvh, q: DVec3) -> bool {
+    use crate::geometry::winding::winding_fast;
+    let w = winding_fast(bvh, q, PROBE_BETA);
+    if AMBIGUOUS.contains(&w) {
+        winding_fast(bvh, q, REFINE_BETA) > 0.5
+    } else {
+        w > 0.5
+    }
+}
 
 /// The samples whose front side is outside the solid (generalized winding number of the
 /// whole mesh < 0.5 both just in front of the sample and at s + CONTACT_GAP · n): drops
@@ -132,16 +149,13 @@ pub fn outer_surface_samples_within(
     gap: f64,
 ) -> SurfaceSamples {
     use crate::geometry::bvh::Bvh;
-    use crate::geometry::winding::winding_fast;
     let bvh = Bvh::new(mesh);
     let n = samples.points.len();
-    // the winding number only has to tell ~0 from >= 1 away from the surface, so a
-    // coarse far field (beta 1) is enough; the near field stays exact
     let keep_of = |range: std::ops::Range<usize>| -> Vec<bool> {
         range
             .map(|i| {
                 let (p, n) = (samples.points[i], samples.normals[i]);
-                if winding_fast(&bvh, p + n * gap, PROBE_BETA) >= 0.5 {
+                if probe_inside(&bvh, p + n * gap) {
                     return false;
                 }
                 // the winding number only jumps across the surface: when none comes near
@@ -149,7 +163,7 @@ pub fn outer_surface_samples_within(
                 let near = NEAR_PROBE.min(gap);
                 let r = 0.5 * (gap - near);
                 let mid = p + n * (0.5 * (gap + near));
-                bvh.distance(mid, r) >= r || winding_fast(&bvh, p + n * near, PROBE_BETA) < 0.5
+                bvh.distance(mid, r) >= r || !probe_inside(&bvh, p + n * near)
             })
             .collect()
     };

@@ -210,3 +210,171 @@ fn non_finite_and_empty_inputs_do_not_panic() {
     let (m, _) = extract_input(&input, &ExtractOptions::default());
     assert!(check_mesh(&m).is_valid_solid());
 }
+
+/// Two boxes stacked along z with a slit of `gap` between them (in the [-1, 1] frame): the
+/// lower box's top at z = 0, the upper box's bottom at z = gap, the upper footprint
+/// smaller, so both facing walls have a covered middle.
+fn stacked_boxes(gap: f64) -> Mesh {
+    let mut m = cuboid(DVec3::new(0.0, 0.0, -0.3), DVec3::new(0.6, 0.5, 0.3));
+    m.append(&cuboid(
+        DVec3::new(0.1, 0.0, gap + 0.25),
+        DVec3::new(0.4, 0.3, 0.25),
+    ));
+    m
+}
+
+/// Samples on a facing wall of the slit, above or below the upper box's footprint.
+fn on_covered_wall(p: DVec3, gap: f64) -> bool {
+    let covered = (p.x - 0.1).abs() < 0.4 - 1e-3 && p.y.abs() < 0.3 - 1e-3;
+    covered && (p.z.abs() < 1e-9 || (p.z - gap).abs() < 1e-9)
+}
+
+#[test]
+fn outer_surface_filter_closes_slits_below_the_contact_gap() {
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    for (gap, closed) in [(3e-4, true), (0.5 * CONTACT_GAP, true), (0.05, false)] {
+        let m = stacked_boxes(gap);
+        let s = sample_surface(&m, 40_000, &mut Rng::new(9));
+        let walls = s
+            .points
+            .iter()
+            .filter(|p| on_covered_wall(**p, gap))
+            .count();
+        assert!(walls > 1000, "gap {gap}: only {walls} wall samples");
+        let kept = outer_surface_samples(&m, s.clone());
+        let kept_walls = kept
+            .points
+            .iter()
+            .filter(|p| on_covered_wall(**p, gap))
+            .count();
+        if closed {
+            assert_eq!(kept_walls, 0, "gap {gap}: slit walls kept");
+        } else {
+            assert_eq!(kept_walls, walls, "gap {gap}: open gap walls dropped");
+        }
+        // the exposed faces stay: everything but the walls (and, when closed, the strip
+        // of the lower top face right next to the upper box) is kept
+        let others = s.points.len() - walls;
+        let kept_others = kept.points.len() - kept_walls;
+        assert!(
+            kept_others as f64 >= 0.99 * others as f64,
+            "gap {gap}: {kept_others} of {others} exposed samples kept"
+        );
+    }
+}
+
+#[test]
+fn slit_between_parts_is_remeshed_as_contact() {
+    use qemesh::ponq::metrics::{metrics_against, points_chamfer};
+    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
+    // the failure seen on ShapeNet-like unions: walls 3e-4 apart, far below a cell
+    let m = stacked_boxes(3e-4);
+    for n in [32, 64] {
+        let r = remesh_normalized(
+            &m,
+            &RemeshOptions {
+                grid_n: n,
+                ..Default::default()
+            },
+        );
+        let c = check_mesh(&r.mesh);
+        assert!(c.faces > 0 && c.is_valid_solid(), "n={n}: {c:?}");
+        assert_eq!(c.components, 1, "n={n}: the slit must read as contact");
+        let refs = r.reference(100_000);
+        let met = metrics_against(&refs, &r.mesh, &MetricOptions::default(), 5);
+        let own = points_chamfer(&r.ponq.points, &refs);
+        println!(
+            "slit n={n}: CD {:.3e} (PoNQ points {own:.3e}) F {:.3} R {:.3}",
+            met.chamfer, met.f_score, met.recall
+        );
+        assert!(
+            met.chamfer <= 2.0 * own && met.recall > 0.99,
+            "n={n}: CD {:.3e} vs PoNQ points {own:.3e}, recall {:.3}",
+            met.chamfer,
+            met.recall
+        );
+    }
+}
+
+#[test]
+fn outer_surface_filter_drops_faces_buried_under_a_thin_part() {
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    // a plate thinner than the contact gap sunk halfway into a box's top face (z = 0):
+    // the covered part of the top face is buried even though the solid ends within the gap
+    let t = 0.25 * CONTACT_GAP;
+    let mut m = cuboid(DVec3::new(0.0, 0.0, -0.3), DVec3::new(0.6, 0.5, 0.3));
+    m.append(&cuboid(
+        DVec3::new(0.1, 0.0, 0.0),
+        DVec3::new(0.3, 0.3, 0.5 * t),
+    ));
+    let s = sample_surface(&m, 40_000, &mut Rng::new(4));
+    let under = |p: &DVec3| p.z.abs() < 1e-12 && (p.x - 0.1).abs() < 0.3 && p.y.abs() < 0.3;
+    let buried = s.points.iter().filter(|p| under(p)).count();
+    assert!(buried > 1000, "only {buried} samples under the plate");
+    let kept = outer_surface_samples(&m, s);
+    let left = kept.points.iter().filter(|p| under(p)).count();
+    assert_eq!(left, 0, "{left} of {buried} buried samples kept");
+}
+
+#[test]
+fn plate_far_thinner_than_a_cell_keeps_both_sides() {
+    use qemesh::ponq::metrics::{metrics_against, points_chamfer};
+    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
+    // 0.01 thick (a sixth of a cell at 32³), inside one layer of cells (z in [0, h)),
+    // slightly tilted so it also crosses cell layers elsewhere
+    let mut m = cuboid(DVec3::ZERO, DVec3::new(0.7, 0.5, 0.005));
+    m.map_positions(|p| DVec3::new(p.x, p.y, p.z + 0.03 + 0.02 * p.x));
+    let r = remesh_normalized(
+        &m,
+        &RemeshOptions {
+            grid_n: 32,
+            ..Default::default()
+        },
+    );
+    let c = check_mesh(&r.mesh);
+    assert!(c.faces > 0 && c.is_valid_solid(), "{c:?}");
+    let refs = r.reference(100_000);
+    let met = metrics_against(&refs, &r.mesh, &MetricOptions::default(), 5);
+    let own = points_chamfer(&r.ponq.points, &refs);
+    println!(
+        "thin plate: CD {:.3e} (PoNQ points {own:.3e}) F {:.3} R {:.3} comps {}",
+        met.chamfer, met.f_score, met.recall, c.components
+    );
+    assert!(
+        met.chamfer <= 2.0 * own && met.recall > 0.99,
+        "CD {:.3e} vs PoNQ points {own:.3e}, recall {:.3}",
+        met.chamfer,
+        met.recall
+    );
+}
+
+#[test]
+fn outer_surface_filter_agrees_with_exact_winding_numbers() {
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::geometry::winding::winding_exact;
+    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    // synthetic shapes are overlapping parts in one mesh with large faces, where a coarse
+    // far field misjudges buried samples (table 44: errors up to 0.74)
+    for (cat, seed) in [(Category::Table, 44), (Category::Chair, 7)] {
+        let mut m = generate(cat, seed);
+        normalize_mesh(&mut m, 0.9);
+        let tris: Vec<[DVec3; 3]> = (0..m.num_triangles()).map(|t| m.triangle(t)).collect();
+        let mut s = sample_surface(&m, 8_000, &mut Rng::new(2));
+        // tag each sample by its index in the face field to find the kept ones
+        s.faces = (0..s.points.len() as u32).collect();
+        let kept = outer_surface_samples(&m, s.clone());
+        let mut is_kept = vec![false; s.points.len()];
+        for &i in &kept.faces {
+            is_kept[i as usize] = true;
+        }
+        let mut wrong = 0;
+        for i in 0..s.points.len() {
+            let (p, n) = (s.points[i], s.normals[i]);
+            let outside = [1e-4, CONTACT_GAP]
+                .iter()
+                .all(|&d| winding_exact(&tris, p + n * d) < 0.5);
+            wrong += (outside != is_kept[i]) as usize;
+        }
+        assert_eq!(wrong, 0, "{} {seed}: {wrong} samples misjudged", cat.name());
+    }
+}

@@ -5,6 +5,7 @@ use super::fit::{fit_ground_truth, FitOptions};
 use super::Ponq;
 use crate::geometry::sample::{sample_surface, SurfaceSamples};
 use crate::geometry::{Mesh, Rng};
+use glam::DVec3;
 use std::time::Instant;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -15,8 +16,8 @@ pub struct RemeshOptions {
     /// Surface samples for the fit; None = ponq.md's default 100k·(N/32)².
     pub samples: Option<usize>,
     pub seed: u64,
-    /// Keep only samples on the outer surface of the union (winding number < 0.5 just in
-    /// front of the sample). Inputs made of overlapping closed parts (ShapeNet-like)
+    /// Keep only samples on the outer surface of the union (winding number < 0.5 at
+    /// `CONTACT_GAP` in front of the sample). Inputs made of overlapping closed parts (ShapeNet-like)
     /// otherwise feed the fit with part faces buried inside the solid.
     pub outer_surface_only: bool,
     pub fit: FitOptions,
@@ -103,29 +104,66 @@ pub fn remesh_normalized(mesh: &Mesh, opts: &RemeshOptions) -> Remeshed {
     }
 }
 
-/// Offset (in the [-1, 1] frame) of the winding-number probe in front of a sample: far
-/// below any cell size, far above the winding number's rounding near the surface.
-const PROBE_OFFSET: f64 = 1e-4;
+/// Contact tolerance of the outer-surface filter, in the [-1, 1] frame: a sample is not on
+/// the outer surface when the solid lies within this distance in front of it. Parts of
+/// ShapeNet-like unions often face each other across slits far below a cell (measured:
+/// 1e-4 to 3e-4 between convex parts of the shared meshes, a wedge opening to 3.3e-3
+/// under a synthetic car's cabin; a 64³ cell is 3.1e-2). No solid at these resolutions
+/// separates such walls and the fit sees two sheets with opposite normals in one cell, so
+/// the slit counts as closed, like parts that touch; the filter then only loses strips
+/// of this width at concave contacts. Also far above the winding number's rounding.
+pub const CONTACT_GAP: f64 = 4e-3;
+/// The near probe, just in front of the sample: catches the faces buried under a part
+/// thinner than the gap, which the far probe alone would pass through.
+const NEAR_PROBE: f64 = 1e-4;
+/// The probes' winding numbers use a coarse far field (beta 1: a third of the cost of
+/// beta 2), whose error reaches 0.74 next to large faces (synthetic tables); a value that
+/// far from 0 and 1 is recomputed with a fine one (beta 4, error below 0.01).
 const PROBE_BETA: f64 = 1.0;
+const REFINE_BETA: f64 = 4.0;
+const AMBIGUOUS: std::ops::Range<f64> = 0.05..0.95;
+
+/// Whether `q` is inside the solid (winding number above 0.5).
+fn probe_inside(bvh: &crate::geometry::bvh::Bvh, q: DVec3) -> bool {
+    use crate::geometry::winding::winding_fast;
+    let w = winding_fast(bvh, q, PROBE_BETA);
+    if AMBIGUOUS.contains(&w) {
+        winding_fast(bvh, q, REFINE_BETA) > 0.5
+    } else {
+        w > 0.5
+    }
+}
 
 /// The samples whose front side is outside the solid (generalized winding number of the
-/// whole mesh < 0.5 at s + ε n): drops faces of one part buried inside another and
-/// back-to-back walls where parts touch.
+/// whole mesh < 0.5 both just in front of the sample and at s + CONTACT_GAP · n): drops
+/// faces of one part buried inside another and the walls where parts touch or nearly
+/// touch (see [`CONTACT_GAP`]).
 pub fn outer_surface_samples(mesh: &Mesh, samples: SurfaceSamples) -> SurfaceSamples {
+    outer_surface_samples_within(mesh, samples, CONTACT_GAP)
+}
+
+/// [`outer_surface_samples`] with a given contact tolerance `gap` (> 0).
+pub fn outer_surface_samples_within(
+    mesh: &Mesh,
+    samples: SurfaceSamples,
+    gap: f64,
+) -> SurfaceSamples {
     use crate::geometry::bvh::Bvh;
-    use crate::geometry::winding::winding_fast;
     let bvh = Bvh::new(mesh);
     let n = samples.points.len();
-    // the winding number only has to tell ~0 from >= 1 away from the surface, so a
-    // coarse far field (beta 1) is enough; the near field stays exact
     let keep_of = |range: std::ops::Range<usize>| -> Vec<bool> {
         range
             .map(|i| {
-                winding_fast(
-                    &bvh,
-                    samples.points[i] + samples.normals[i] * PROBE_OFFSET,
-                    PROBE_BETA,
-                ) < 0.5
+                let (p, n) = (samples.points[i], samples.normals[i]);
+                if probe_inside(&bvh, p + n * gap) {
+                    return false;
+                }
+                // the winding number only jumps across the surface: when none comes near
+                // the segment between the probes, the near one reads like the far one
+                let near = NEAR_PROBE.min(gap);
+                let r = 0.5 * (gap - near);
+                let mid = p + n * (0.5 * (gap + near));
+                bvh.distance(mid, r) >= r || !probe_inside(&bvh, p + n * near)
             })
             .collect()
     };

@@ -212,7 +212,7 @@ fn prepared_reference_uses_the_split_sources() {
         })
         .collect();
     let manifest = Manifest {
-        format_version: 1,
+        format_version: qemesh::data::dataset::FORMAT_VERSION,
         resolution: 32,
         truncation_cells: 3.0,
         k: 4,

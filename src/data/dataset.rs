@@ -29,7 +29,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
 
-pub const FORMAT_VERSION: u32 = 1;
+/// Bumped whenever the targets of the same input change, so that a resumed `prepare`
+/// redoes stale files instead of mixing them in. 2: the fit gives each side of a plate
+/// thinner than a cell its own points (opposite normals no longer share a seed).
+pub const FORMAT_VERSION: u32 = 2;
 pub const META_KEY: &str = "qemesh";
 
 /// Tensor names, in file order, for `inspect` and the docs above.

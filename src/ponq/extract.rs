@@ -55,6 +55,9 @@ pub struct ExtractStats {
     pub ms_maxflow: f64,
     pub ms_repair: f64,
     pub ms_output: f64,
+    /// The min-cut's value: the cost of the cut faces next to free tets. Faces between an
+    /// inside-labelled and an outside-labelled tet are cut whatever the solve does, so
+    /// their costs are not evaluated (on a box-like shape they are most of the surface).
     pub cut_cost: f64,
     pub repair: RepairStats,
     pub dropped_components: usize,
@@ -430,7 +433,6 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     }
     stats.free_tets = free;
     let mut g = MaxFlow::new(free);
-    let mut constant = 0.0;
     for a in 0..nt {
         for i in 0..4 {
             let b = del.neighbors[a][i];
@@ -450,7 +452,6 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
                 (Label::Free, Label::Outside) => {
                     g.add_terminal(node[b] as usize, 0.0, costs.get(a, i))
                 }
-                (Label::Inside, Label::Outside) => constant += costs.get(a, i),
                 _ => {}
             }
         }
@@ -459,7 +460,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     stats.cpu_ms_stages[1] = cpu_since(c1);
     let t3 = Instant::now();
     let c3 = thread_cpu_ns();
-    stats.cut_cost = g.solve() + constant;
+    stats.cut_cost = g.solve();
     let mut inside: Vec<bool> = (0..nt)
         .map(|t| match label[t] {
             Label::Inside => true,

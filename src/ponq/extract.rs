@@ -506,16 +506,16 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     (mesh, stats)
 }
 
-/// Face-connected components of the tets with `inside[t] == side`: per tet its component
-/// id (numbered by their first tet), per component (boundary face count, touches the hull
-/// or a corner tet). Union–find over the faces in tet order: sequential reads, where a
-/// flood fill jumped around the whole triangulation twice per shape.
+/// Face-connected components of the inside tets and of the outside tets, in one pass:
+/// per tet its component id (numbered by their first tet), per component (boundary face
+/// count, touches the hull or a corner tet, is inside). Union–find over the faces in tet
+/// order: sequential reads, where a flood fill per side jumped around the whole
+/// triangulation twice per shape.
 fn components(
     del: &Delaunay,
     inside: &[bool],
-    side: bool,
     fixed: &[bool],
-) -> (Vec<u32>, Vec<(usize, bool)>) {
+) -> (Vec<u32>, Vec<(usize, bool, bool)>) {
     fn find(parent: &mut [u32], mut x: u32) -> u32 {
         while parent[x as usize] != x {
             parent[x as usize] = parent[parent[x as usize] as usize];
@@ -526,11 +526,8 @@ fn components(
     let nt = del.tets.len();
     let mut parent: Vec<u32> = (0..nt as u32).collect();
     for t in 0..nt {
-        if inside[t] != side {
-            continue;
-        }
         for &n in &del.neighbors[t] {
-            if n != NONE && (n as usize) < t && inside[n as usize] == side {
+            if n != NONE && (n as usize) < t && inside[n as usize] == inside[t] {
                 let (a, b) = (find(&mut parent, t as u32), find(&mut parent, n));
                 // the smaller index stays the root, so a root is its component's first tet
                 parent[a.max(b) as usize] = a.min(b);
@@ -538,15 +535,12 @@ fn components(
         }
     }
     let mut comp = vec![u32::MAX; nt];
-    let mut info: Vec<(usize, bool)> = Vec::new();
+    let mut info: Vec<(usize, bool, bool)> = Vec::new();
     for t in 0..nt {
-        if inside[t] != side {
-            continue;
-        }
         let root = find(&mut parent, t as u32) as usize;
         if root == t {
             comp[t] = info.len() as u32;
-            info.push((0, false));
+            info.push((0, false, inside[t]));
         } else {
             comp[t] = comp[root];
         }
@@ -555,7 +549,7 @@ fn components(
         for &n in &del.neighbors[t] {
             if n == NONE {
                 c.1 = true;
-            } else if inside[n as usize] != side {
+            } else if inside[n as usize] != inside[t] {
                 c.0 += 1;
             }
         }
@@ -573,22 +567,28 @@ fn drop_small_components(
     min_faces: usize,
 ) -> usize {
     let mut changed = 0;
-    let (comp, info) = components(del, inside, true, fixed);
-    let largest = info.iter().map(|c| c.0).max().unwrap_or(0);
+    let (comp, info) = components(del, inside, fixed);
+    let largest = info.iter().filter(|c| c.2).map(|c| c.0).max().unwrap_or(0);
     let drop: Vec<bool> = info
         .iter()
-        .map(|&(f, _)| f < min_faces && f * 20 < largest)
+        .map(|&(f, _, is_inside)| is_inside && f < min_faces && f * 20 < largest)
         .collect();
-    changed += drop.iter().filter(|&&d| d).count();
+    let dropped = drop.iter().filter(|&&d| d).count();
+    changed += dropped;
     for t in 0..inside.len() {
         if inside[t] && drop[comp[t] as usize] {
             inside[t] = false;
         }
     }
-    let (comp, info) = components(del, inside, false, fixed);
+    // a dropped piece merges with the outside around it: only then recount
+    let (comp, info) = if dropped > 0 {
+        components(del, inside, fixed)
+    } else {
+        (comp, info)
+    };
     let fill: Vec<bool> = info
         .iter()
-        .map(|&(f, exterior)| !exterior && f < min_faces)
+        .map(|&(f, exterior, is_inside)| !is_inside && !exterior && f < min_faces)
         .collect();
     changed += fill.iter().filter(|&&d| d).count();
     for t in 0..inside.len() {
@@ -649,38 +649,38 @@ mod tests {
         for density in [0.2, 0.5, 0.8] {
             let inside: Vec<bool> = (0..nt).map(|_| rng.f64() < density).collect();
             let fixed: Vec<bool> = (0..nt).map(|_| rng.f64() < 0.01).collect();
-            for side in [true, false] {
-                let (comp, info) = components(&del, &inside, side, &fixed);
-                // flood fill from each unlabelled tet, in tet order
-                let mut want = vec![u32::MAX; nt];
-                let mut want_info = Vec::new();
-                for s in 0..nt {
-                    if inside[s] != side || want[s] != u32::MAX {
-                        continue;
-                    }
-                    let id = want_info.len() as u32;
-                    let (mut faces, mut exterior) = (0, false);
-                    let mut stack = vec![s];
-                    want[s] = id;
-                    while let Some(t) = stack.pop() {
-                        exterior |= fixed[t];
-                        for &n in &del.neighbors[t] {
-                            if n == NONE {
-                                exterior = true;
-                            } else if inside[n as usize] != side {
-                                faces += 1;
-                            } else if want[n as usize] == u32::MAX {
-                                want[n as usize] = id;
-                                stack.push(n as usize);
-                            }
+            let (comp, info) = components(&del, &inside, &fixed);
+            // flood fill from each unlabelled tet, in tet order, within its side
+            let mut want = vec![u32::MAX; nt];
+            let mut want_info = Vec::new();
+            for s in 0..nt {
+                if want[s] != u32::MAX {
+                    continue;
+                }
+                let side = inside[s];
+                let id = want_info.len() as u32;
+                let (mut faces, mut exterior) = (0, false);
+                let mut stack = vec![s];
+                want[s] = id;
+                while let Some(t) = stack.pop() {
+                    exterior |= fixed[t];
+                    for &n in &del.neighbors[t] {
+                        if n == NONE {
+                            exterior = true;
+                        } else if inside[n as usize] != side {
+                            faces += 1;
+                        } else if want[n as usize] == u32::MAX {
+                            want[n as usize] = id;
+                            stack.push(n as usize);
                         }
                     }
-                    want_info.push((faces, exterior));
                 }
-                assert_eq!(comp, want, "density {density} side {side}");
-                assert_eq!(info, want_info, "density {density} side {side}");
-                multi += (info.len() > 1) as usize;
+                want_info.push((faces, exterior, side));
             }
+            assert_eq!(comp, want, "density {density}");
+            assert_eq!(info, want_info, "density {density}");
+            multi += (info.iter().filter(|c| c.2).count() > 1) as usize;
+            multi += (info.iter().filter(|c| !c.2).count() > 1) as usize;
         }
         assert!(multi > 3, "random sets must split into several components");
     }

@@ -89,8 +89,25 @@ pub fn sym3_eigen(a: &Sym3) -> ([f64; 3], [DVec3; 3]) {
 }
 
 /// Largest eigenvalue (= largest singular value, A is PSD) of A.
+///
+/// Closed form (the trigonometric solution of the characteristic cubic), not Jacobi
+/// sweeps: the extraction normalizes one quadric per point, and the sweeps with their
+/// eigenvectors were a tenth of its time. The largest root is well conditioned.
 pub fn sigma1(a: &Sym3) -> f64 {
-    sym3_eigen(a).0[0].max(0.0)
+    let [xx, xy, xz, yy, yz, zz] = *a;
+    let off = xy * xy + xz * xz + yz * yz;
+    let q = (xx + yy + zz) / 3.0;
+    let (dx, dy, dz) = (xx - q, yy - q, zz - q);
+    let p2 = dx * dx + dy * dy + dz * dz + 2.0 * off;
+    if !(p2 > 1e-30 * q * q) {
+        // a multiple of the identity (or NaN, which max() turns into 0 below)
+        return q.max(0.0);
+    }
+    let p = (p2 / 6.0).sqrt();
+    // det((A − qI) / p) / 2 ∈ [−1, 1]; the largest eigenvalue is q + 2p·cos(acos(r)/3)
+    let det = dx * (dy * dz - yz * yz) - xy * (xy * dz - yz * xz) + xz * (xy * yz - dy * xz);
+    let r = (det / (2.0 * p * p * p)).clamp(-1.0, 1.0);
+    (q + 2.0 * p * (r.acos() / 3.0).cos()).max(0.0)
 }
 
 /// Accumulated plane quadric of a patch: A = Σ n nᵀ, b = Σ n (n·s), c = Σ (n·s)², with
@@ -203,6 +220,38 @@ impl Quadric4 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn closed_form_sigma1_matches_jacobi() {
+        let mut rng = crate::geometry::Rng::new(8);
+        for k in 0..20_000 {
+            // general, rank-deficient (plane quadrics: n nᵀ sums) and near-identity
+            let a: Sym3 = match k % 3 {
+                0 => std::array::from_fn(|_| rng.normal()),
+                1 => {
+                    let mut a = [0.0; 6];
+                    for _ in 0..1 + k % 4 {
+                        let n =
+                            glam::DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                        for (x, o) in a.iter_mut().zip(sym3_outer(n)) {
+                            *x += o;
+                        }
+                    }
+                    a
+                }
+                _ => {
+                    let e = 1e-9 * rng.normal();
+                    [2.0 + e, e, 0.0, 2.0, -e, 2.0 - e]
+                }
+            };
+            let want = sym3_eigen(&a).0[0].max(0.0);
+            let got = sigma1(&a);
+            let scale = a.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            assert!((got - want).abs() <= 1e-9 * scale, "{a:?}: {got} vs {want}");
+        }
+        assert_eq!(sigma1(&[0.0; 6]), 0.0);
+        assert_eq!(sigma1(&[f64::NAN; 6]), 0.0);
+    }
 
     #[test]
     fn eigen_reconstructs_and_sorts() {

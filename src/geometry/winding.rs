@@ -19,11 +19,25 @@ const INV_4PI: f64 = 1.0 / (4.0 * std::f64::consts::PI);
 /// Signed solid angle of triangle (a, b, c) seen from q, divided by 4 pi (Van Oosterom and
 /// Strackee 1983). Positive when q sees the triangle's back (q on the inner side).
 pub fn triangle_winding(q: DVec3, a: DVec3, b: DVec3, c: DVec3) -> f64 {
+    let (det, denom) = solid_angle_terms(q, a, b, c);
+    2.0 * det.atan2(denom) * INV_4PI
+}
+
+/// [`triangle_winding`] through [`fast_atan2`] (within 2e-8 rad / 2π): the near field of
+/// [`winding_fast`], which only has to be decided against 0.5.
+fn triangle_winding_approx(q: DVec3, a: DVec3, b: DVec3, c: DVec3) -> f64 {
+    let (det, denom) = solid_angle_terms(q, a, b, c);
+    2.0 * fast_atan2(det, denom) * INV_4PI
+}
+
+/// Van Oosterom–Strackee: tan(Ω/2) = det / denom.
+#[inline]
+fn solid_angle_terms(q: DVec3, a: DVec3, b: DVec3, c: DVec3) -> (f64, f64) {
     let (a, b, c) = (a - q, b - q, c - q);
     let (la, lb, lc) = (a.length(), b.length(), c.length());
     let det = a.dot(b.cross(c));
     let denom = la * lb * lc + a.dot(b) * lc + b.dot(c) * la + c.dot(a) * lb;
-    2.0 * fast_atan2(det, denom) * INV_4PI
+    (det, denom)
 }
 
 /// atan2(y, x) within 2e-8 rad (Abramowitz & Stegun 4.4.49 on the octant-reduced ratio),
@@ -89,7 +103,7 @@ pub fn winding_fast(bvh: &Bvh, q: DVec3, beta: f64) -> f64 {
                 * INV_4PI;
         } else if node.is_leaf() {
             for &[a, b, c] in &bvh.tris[node.start..node.end] {
-                w += triangle_winding(q, a, b, c);
+                w += triangle_winding_approx(q, a, b, c);
             }
         } else {
             stack.push(node.left);

@@ -4,7 +4,8 @@
 //! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--delaunay-case uniform|grid]
 //!     [--delaunay-points FILE.npy]   (only that Delaunay; see benches/cgal_delaunay.py)
 //!     [--res 32,64,128]
-//!     [--synthetic N] [--real-limit N] [--k 4] [--lite] [--no-outside-seeding] [--lloyd 3]
+//!     [--synthetic N] [--real-limit N] [--only NAME[,NAME]] [--k 4] [--lite]
+//!     [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
 use qemesh::geometry::io::load_mesh;

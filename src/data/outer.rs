@@ -17,6 +17,7 @@
 //! samples right next to the cut get their own winding number.
 use crate::geometry::bvh::Bvh;
 use crate::geometry::sample::SurfaceSamples;
+use crate::geometry::union_find::find_root as find;
 use crate::geometry::winding::winding_fast;
 use crate::geometry::Mesh;
 use glam::DVec3;
@@ -46,14 +47,6 @@ struct Occluder {
     tris: Vec<[DVec3; 3]>,
     lo: DVec3,
     hi: DVec3,
-}
-
-fn find(parent: &mut [u32], mut x: u32) -> u32 {
-    while parent[x as usize] != x {
-        parent[x as usize] = parent[parent[x as usize] as usize];
-        x = parent[x as usize];
-    }
-    x
 }
 
 /// Inside test of a point near a closed, outward part: when the closest surface point lies

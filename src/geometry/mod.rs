@@ -18,6 +18,7 @@ pub mod primitives;
 pub mod rng;
 pub mod sample;
 pub mod sdf;
+pub mod union_find;
 pub mod winding;
 
 pub use grid::Grid;

@@ -2,6 +2,7 @@
 //! vertex manifold, self-intersection free (AABB tree + exact triangle–triangle tests
 //! that let faces sharing a vertex or an edge touch only there), orientation, genus.
 use super::predicates::orient;
+use crate::geometry::union_find::find_root as find;
 use crate::geometry::Mesh;
 use glam::DVec3;
 use serde::Serialize;
@@ -54,14 +55,6 @@ impl MeshCheck {
             && self.outward
             && self.degenerate_faces == 0
     }
-}
-
-fn find(parent: &mut [u32], mut x: u32) -> u32 {
-    while parent[x as usize] != x {
-        parent[x as usize] = parent[parent[x as usize] as usize];
-        x = parent[x as usize];
-    }
-    x
 }
 
 /// Vertices whose faces form more than one fan (the link edges of the vertex, one per

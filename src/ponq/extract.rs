@@ -516,13 +516,7 @@ fn components(
     inside: &[bool],
     fixed: &[bool],
 ) -> (Vec<u32>, Vec<(usize, bool, bool)>) {
-    fn find(parent: &mut [u32], mut x: u32) -> u32 {
-        while parent[x as usize] != x {
-            parent[x as usize] = parent[parent[x as usize] as usize];
-            x = parent[x as usize];
-        }
-        x
-    }
+    use crate::geometry::union_find::find_root as find;
     let nt = del.tets.len();
     let mut parent: Vec<u32> = (0..nt as u32).collect();
     for t in 0..nt {

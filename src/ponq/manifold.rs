@@ -252,13 +252,7 @@ fn singularities(del: &Delaunay, inside: &[bool]) -> (Vec<(u64, u32)>, Vec<u32>)
     let mut verts = Vec::new();
     // per link vertex: id, union-find parent, faces seen, a tet of one of them
     let (mut ids, mut par, mut seen, mut tet) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    fn find(par: &mut [u32], mut x: u32) -> u32 {
-        while par[x as usize] != x {
-            par[x as usize] = par[par[x as usize] as usize];
-            x = par[x as usize];
-        }
-        x
-    }
+    use crate::geometry::union_find::find_root as find;
     for v in 0..nv as u32 {
         let star = &link_of[start[v as usize] as usize..start[v as usize + 1] as usize];
         if star.is_empty() {

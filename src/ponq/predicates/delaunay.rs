@@ -755,16 +755,8 @@ impl Builder {
     fn glue_dense(&mut self, pi: u32) {
         let side = self.table_side;
         for k in 0..self.boundary.len() {
-            let ([f0, f1, f2], outer, [l0, l1, l2]) = self.boundary[k];
-            let nt = self.alloc_new(
-                k,
-                Tet {
-                    v: [f0, f2, f1, pi],
-                    n: [NONE, NONE, NONE, outer],
-                },
-            );
-            self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
-            self.mark[(outer >> 2) as usize] = 0;
+            let (_, _, [l0, l1, l2]) = self.boundary[k];
+            let nt = self.boundary_tet(k, pi);
             // faces through p: opposite vertex 0 holds f1→f2, 1 f0→f1, 2 f2→f0
             let (l0, l1, l2) = (l0 as usize, l1 as usize, l2 as usize);
             self.edge_table[l1 * side + l2] = link(nt, 0);
@@ -783,6 +775,23 @@ impl Builder {
         self.finish_insert();
     }
 
+    /// The new tet on cavity boundary face `k` with apex `pi`, glued to the tet outside
+    /// that face (whose cavity mark is cleared); its faces through `pi` are the caller's.
+    #[inline]
+    fn boundary_tet(&mut self, k: usize, pi: u32) -> u32 {
+        let ([f0, f1, f2], outer, _) = self.boundary[k];
+        let nt = self.alloc_new(
+            k,
+            Tet {
+                v: [f0, f2, f1, pi],
+                n: [NONE, NONE, NONE, outer],
+            },
+        );
+        self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
+        self.mark[(outer >> 2) as usize] = 0;
+        nt
+    }
+
     /// The same gluing for cavities with more boundary vertices than the dense table
     /// holds: an open-addressing table keyed by the undirected edge.
     fn glue_hashed(&mut self, pi: u32) {
@@ -791,16 +800,8 @@ impl Builder {
         self.pending_edges.resize(slots, (u64::MAX, 0));
         let mask = slots - 1;
         for k in 0..self.boundary.len() {
-            let ([f0, f1, f2], outer, _) = self.boundary[k];
-            let nt = self.alloc_new(
-                k,
-                Tet {
-                    v: [f0, f2, f1, pi],
-                    n: [NONE, NONE, NONE, outer],
-                },
-            );
-            self.t[(outer >> 2) as usize].n[(outer & 3) as usize] = link(nt, 3);
-            self.mark[(outer >> 2) as usize] = 0;
+            let ([f0, f1, f2], _, _) = self.boundary[k];
+            let nt = self.boundary_tet(k, pi);
             for (i, (x, y)) in [(f1, f2), (f0, f1), (f0, f2)].into_iter().enumerate() {
                 let key = if x < y {
                     (x as u64) << 32 | y as u64

@@ -203,16 +203,34 @@ fn gradients_match_finite_differences() {
 
 #[test]
 fn float_atomic_shader_keeps_the_same_corner_code() {
-    // trilinear_scatter_f32.wgsl copies the corner code of trilinear.wgsl (it must be a
-    // separate module); a drift between them would scatter to other cells than sampled.
-    let base = include_str!("../shaders/trilinear.wgsl");
-    let f32_variant = include_str!("../shaders/trilinear_scatter_f32.wgsl");
-    let common = |s: &'static str| {
-        let start = s.find("struct TrilinearParams").expect("params struct");
-        let end = s.find("// ---- ").expect("first entry-point section");
-        &s[start..end]
-    };
-    assert_eq!(common(base), common(f32_variant));
+    // the float-atomic scatter must be a separate module; a drift between its corner code
+    // and the sampler's would scatter to other cells than sampled, so both kernels are
+    // built on the one prelude and neither file defines the corner code itself
+    use qemesh::ops::trilinear::{KERNEL, SCATTER_F32_KERNEL};
+    let prelude = include_str!("../shaders/trilinear_corners.wgsl");
+    for (name, kernel, own) in [
+        (
+            "trilinear",
+            &KERNEL,
+            include_str!("../shaders/trilinear.wgsl"),
+        ),
+        (
+            "trilinear_scatter_f32",
+            &SCATTER_F32_KERNEL,
+            include_str!("../shaders/trilinear_scatter_f32.wgsl"),
+        ),
+    ] {
+        assert_eq!(kernel.source, format!("{prelude}{own}"), "{name}");
+        for def in [
+            "struct TrilinearParams",
+            "fn corners(",
+            "fn weights(",
+            "fn axis(",
+        ] {
+            assert!(!own.contains(def), "{name}.wgsl defines {def} again");
+        }
+    }
+    assert!(prelude.contains("fn corners(") && prelude.contains("struct TrilinearParams"));
 }
 
 #[test]

@@ -1,5 +1,7 @@
 //! Every shaders/*.wgsl parses and validates with naga (the directory is read at test time,
-//! so new kernel families are covered without touching this test).
+//! so new kernel families are covered without touching this test). A file whose first
+//! line is `// prelude: NAME.wgsl` is validated after that file, as its kernel prepends
+//! it (shared code of two modules that must stay separate).
 use std::path::Path;
 
 #[test]
@@ -14,8 +16,18 @@ fn every_shader_parses_and_validates() {
     assert!(!files.is_empty(), "no .wgsl files in {}", dir.display());
     let mut failures = Vec::new();
     for path in &files {
-        let source =
-            std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let read = |p: &Path| {
+            std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        };
+        let own = read(path);
+        let source = match own
+            .lines()
+            .next()
+            .and_then(|l| l.strip_prefix("// prelude: "))
+        {
+            Some(prelude) => read(&dir.join(prelude.trim())) + &own,
+            None => own,
+        };
         let module = match naga::front::wgsl::parse_str(&source) {
             Ok(m) => m,
             Err(e) => {

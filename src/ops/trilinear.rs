@@ -32,13 +32,19 @@ use crate::{Error, Result};
 
 pub static KERNEL: Kernel = Kernel {
     family: "trilinear",
-    source: include_str!("../../shaders/trilinear.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/trilinear_corners.wgsl"),
+        include_str!("../../shaders/trilinear.wgsl")
+    ),
 };
 
 /// Needs `SHADER_FLOAT32_ATOMIC`; its own module so that [`KERNEL`] builds everywhere.
 pub static SCATTER_F32_KERNEL: Kernel = Kernel {
     family: "trilinear_scatter_f32",
-    source: include_str!("../../shaders/trilinear_scatter_f32.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/trilinear_corners.wgsl"),
+        include_str!("../../shaders/trilinear_scatter_f32.wgsl")
+    ),
 };
 
 const WG: usize = 64;

@@ -569,18 +569,7 @@ impl Gpu {
         encoder.resolve_query_set(&timing.query_set, 0..2 * passes, &resolve, 0);
         encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
         self.0.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.0
-            .device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
-        self.check_fault()?;
-        rx.recv()
-            .map_err(|_| Error::gpu("timestamp readback callback never ran"))?
-            .map_err(|e| Error::gpu(format!("mapping the timestamp buffer: {e}")))?;
+        self.map_for_reading(&staging, 0..bytes, "timestamp")?;
         let ticks: u64 = {
             let view = staging
                 .get_mapped_range(..)
@@ -594,6 +583,28 @@ impl Gpu {
         staging.unmap();
         let seconds = ticks as f64 * self.0.queue.get_timestamp_period() as f64 * 1e-9;
         Ok((seconds > 0.0).then_some(seconds))
+    }
+
+    /// Map `range` of a (submitted) staging buffer for reading and wait for it; `what`
+    /// names the buffer in errors. A device fault seen while waiting is reported first.
+    fn map_for_reading(
+        &self,
+        buffer: &wgpu::Buffer,
+        range: std::ops::Range<u64>,
+        what: &str,
+    ) -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        buffer.map_async(wgpu::MapMode::Read, range, move |r| {
+            let _ = tx.send(r);
+        });
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
+        self.check_fault()?;
+        rx.recv()
+            .map_err(|_| Error::gpu(format!("{what} callback never ran")))?
+            .map_err(|e| Error::gpu(format!("mapping the {what} buffer: {e}")))
     }
 
     /// Copy the first `bytes` bytes of `storage` back to the CPU (flushes and waits).
@@ -611,20 +622,7 @@ impl Gpu {
             rec.encoder = Some(encoder);
             self.submit_locked(&mut rec);
         }
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging
-            .buffer()
-            .map_async(wgpu::MapMode::Read, 0..padded, move |r| {
-                let _ = tx.send(r);
-            });
-        self.0
-            .device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
-        self.check_fault()?;
-        rx.recv()
-            .map_err(|_| Error::gpu("readback callback never ran"))?
-            .map_err(|e| Error::gpu(format!("mapping the readback buffer: {e}")))?;
+        self.map_for_reading(staging.buffer(), 0..padded, "readback")?;
         let out = {
             let view = staging
                 .buffer()

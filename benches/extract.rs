@@ -4,7 +4,7 @@
 //! cargo bench --bench extract -- [--delaunay-only | --sweep-only] [--delaunay-case uniform|grid]
 //!     [--delaunay-points FILE.npy]   (only that Delaunay; see benches/cgal_delaunay.py)
 //!     [--res 32,64,128]
-//!     [--synthetic N] [--real-limit N] [--only NAME[,NAME]] [--k 4] [--lite]
+//!     [--synthetic N] [--real-limit N] [--only NAME[,NAME]] [--repeat N] [--k 4] [--lite]
 //!     [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
@@ -12,7 +12,7 @@ use qemesh::geometry::io::load_mesh;
 use qemesh::geometry::normalize::normalize_mesh;
 use qemesh::geometry::{Mesh, Rng};
 use qemesh::ponq::check::check_mesh;
-use qemesh::ponq::extract::thread_cpu_ns;
+use qemesh::ponq::extract::{extract, extract_lite, thread_cpu_ns};
 use qemesh::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
 use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
 use qemesh::ponq::predicates::delaunay::Delaunay;
@@ -127,6 +127,9 @@ fn main() {
         .unwrap_or(usize::MAX);
     let lloyd: usize = value("--lloyd").and_then(|s| s.parse().ok()).unwrap_or(3);
     let k: usize = value("--k").and_then(|s| s.parse().ok()).unwrap_or(4);
+    // `--repeat N`: extract each shape's PoNQ N more times and print the best wall ms per
+    // stage (steadier than one run on a shared machine; the CPU clock ticks in 4 ms)
+    let repeat: usize = value("--repeat").and_then(|s| s.parse().ok()).unwrap_or(0);
 
     let mut shapes: Vec<(String, Mesh)> = Vec::new();
     match shared_meshes_dir() {
@@ -197,6 +200,32 @@ fn main() {
                 "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
                 s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.cpu_ms_stages[0], s.cpu_ms_stages[1], s.cpu_ms_stages[2], s.cpu_ms_stages[3], s.cpu_ms_stages[4], s.cpu_ms_stages[5], s.ms_total(), cpu_ms
             );
+            if repeat > 0 {
+                let mut best = [f64::INFINITY; 7];
+                for _ in 0..repeat {
+                    let (_, t) = if opts.lite {
+                        extract_lite(&r.ponq, &opts.extract)
+                    } else {
+                        extract(&r.ponq, &opts.extract)
+                    };
+                    let stages = [
+                        t.ms_delaunay,
+                        t.ms_costs,
+                        t.ms_labels,
+                        t.ms_maxflow,
+                        t.ms_repair,
+                        t.ms_output,
+                        t.ms_total(),
+                    ];
+                    for (b, x) in best.iter_mut().zip(stages) {
+                        *b = b.min(x);
+                    }
+                }
+                println!(
+                    "<!-- {name} {n}: best of {repeat} wall ms: delaunay {:.1}, costs {:.1}, labels {:.1}, maxflow {:.1}, repair {:.1}, output {:.1}, total {:.1} -->",
+                    best[0], best[1], best[2], best[3], best[4], best[5], best[6]
+                );
+            }
             count += 1;
             ok += valid as usize;
             within2x += (met.chamfer <= 2.0 * cdp) as usize;

@@ -1,6 +1,7 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod attention;
+mod chain;
 pub mod chamfer;
 pub mod conv3d;
 pub mod elementwise;

@@ -1,0 +1,215 @@
+//! Layer structs over the parameter store: each is built by `new(path, ..)` with the
+//! field names of the PyTorch reference (so `conv.weight`, `norm1.bias`, ...) and run by
+//! `forward`. Blocks of shared/design/model.md: Conv3d, GroupNorm, Linear, Down, Up,
+//! ResBlock, Head.
+use std::sync::Arc;
+
+use super::context::Ctx;
+use super::store::{Init, Var, VarPath};
+use crate::ops;
+use crate::tensor::Tensor;
+use crate::Result;
+
+/// `Conv3d(c_in → c_out, kernel, stride, padding)` with bias, PyTorch's default init.
+#[derive(Debug)]
+pub struct Conv3d {
+    pub weight: Arc<Var>,
+    pub bias: Option<Arc<Var>>,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl Conv3d {
+    pub fn new(
+        p: &VarPath,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Result<Conv3d> {
+        let fan_in = c_in * kernel * kernel * kernel;
+        let init = Init::KaimingUniform { fan_in };
+        Ok(Conv3d {
+            weight: p.var("weight", &[c_out, c_in, kernel, kernel, kernel], init)?,
+            bias: Some(p.var("bias", &[c_out], init)?),
+            stride,
+            padding,
+        })
+    }
+    /// The same layer with weight and bias zero-initialised (the last conv of a residual
+    /// branch, so a fresh block is the identity).
+    pub fn zeros(
+        p: &VarPath,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Result<Conv3d> {
+        Ok(Conv3d {
+            weight: p.var("weight", &[c_out, c_in, kernel, kernel, kernel], Init::ZEROS)?,
+            bias: Some(p.var("bias", &[c_out], Init::ZEROS)?),
+            stride,
+            padding,
+        })
+    }
+    pub fn c_out(&self) -> usize {
+        self.weight.shape()[0]
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let b = self.bias.as_ref().map(|b| b.tensor());
+        ops::conv3d(x, &self.weight.tensor(), b.as_ref(), self.stride, self.padding)
+    }
+}
+
+/// GroupNorm with affine weight (ones) and bias (zeros), eps 1e-5 (PyTorch's defaults).
+#[derive(Debug)]
+pub struct GroupNorm {
+    pub weight: Arc<Var>,
+    pub bias: Arc<Var>,
+    pub groups: usize,
+    pub eps: f32,
+}
+
+/// model.md: C/4 groups, at most 32, at least 1.
+pub fn groups_for(channels: usize) -> usize {
+    (channels / 4).clamp(1, 32)
+}
+
+impl GroupNorm {
+    pub fn new(p: &VarPath, groups: usize, channels: usize) -> Result<GroupNorm> {
+        if groups == 0 || channels % groups != 0 {
+            return Err(crate::Error::config(format!(
+                "{}: GroupNorm of {channels} channels in {groups} groups",
+                p.prefix()
+            )));
+        }
+        Ok(GroupNorm {
+            weight: p.var("weight", &[channels], Init::ONES)?,
+            bias: p.var("bias", &[channels], Init::ZEROS)?,
+            groups,
+            eps: 1e-5,
+        })
+    }
+    /// The model's default grouping ([`groups_for`]).
+    pub fn for_channels(p: &VarPath, channels: usize) -> Result<GroupNorm> {
+        GroupNorm::new(p, groups_for(channels), channels)
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::group_norm(
+            x,
+            self.groups,
+            Some(&self.weight.tensor()),
+            Some(&self.bias.tensor()),
+            self.eps,
+        )
+    }
+    /// SiLU(GroupNorm(x)), the pre-activation of every block.
+    pub fn forward_silu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward(x)?.silu()
+    }
+}
+
+/// `Linear(in → out)`, weight `[out, in]`, PyTorch's default init.
+#[derive(Debug)]
+pub struct Linear {
+    pub weight: Arc<Var>,
+    pub bias: Option<Arc<Var>>,
+}
+
+impl Linear {
+    pub fn new(p: &VarPath, in_f: usize, out_f: usize) -> Result<Linear> {
+        let init = Init::KaimingUniform { fan_in: in_f };
+        Ok(Linear {
+            weight: p.var("weight", &[out_f, in_f], init)?,
+            bias: Some(p.var("bias", &[out_f], init)?),
+        })
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let b = self.bias.as_ref().map(|b| b.tensor());
+        ops::linear(x, &self.weight.tensor(), b.as_ref())
+    }
+}
+
+/// `Down(ci → co)`: Conv3d k3, stride 2, pad 1 (halves each side).
+#[derive(Debug)]
+pub struct Down {
+    pub conv: Conv3d,
+}
+
+impl Down {
+    pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Down> {
+        Ok(Down {
+            conv: Conv3d::new(&p.pp("conv"), c_in, c_out, 3, 2, 1)?,
+        })
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv.forward(x)
+    }
+}
+
+/// `Up(ci → co)`: nearest ×2, then Conv3d k3 pad 1.
+#[derive(Debug)]
+pub struct Up {
+    pub conv: Conv3d,
+}
+
+impl Up {
+    pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Up> {
+        Ok(Up {
+            conv: Conv3d::new(&p.pp("conv"), c_in, c_out, 3, 1, 1)?,
+        })
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv.forward(&ops::upsample_nearest2(x)?)
+    }
+}
+
+/// `ResBlock(C)`: h = Conv3(SiLU(GN(x))); h = Conv3(SiLU(GN(h))); x + h, the second conv
+/// zero-initialised.
+#[derive(Debug)]
+pub struct ResBlock {
+    pub norm1: GroupNorm,
+    pub conv1: Conv3d,
+    pub norm2: GroupNorm,
+    pub conv2: Conv3d,
+}
+
+impl ResBlock {
+    pub fn new(p: &VarPath, channels: usize) -> Result<ResBlock> {
+        Ok(ResBlock {
+            norm1: GroupNorm::for_channels(&p.pp("norm1"), channels)?,
+            conv1: Conv3d::new(&p.pp("conv1"), channels, channels, 3, 1, 1)?,
+            norm2: GroupNorm::for_channels(&p.pp("norm2"), channels)?,
+            conv2: Conv3d::zeros(&p.pp("conv2"), channels, channels, 3, 1, 1)?,
+        })
+    }
+    pub fn forward(&self, x: &Tensor, _ctx: &Ctx) -> Result<Tensor> {
+        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
+        x.add(&h)
+    }
+}
+
+/// `Head(ci → co)` at every cell: GN, SiLU, Conv1(ci → 2ci), SiLU, Conv1(2ci → co).
+#[derive(Debug)]
+pub struct Head {
+    pub norm: GroupNorm,
+    pub conv1: Conv3d,
+    pub conv2: Conv3d,
+}
+
+impl Head {
+    pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Head> {
+        Ok(Head {
+            norm: GroupNorm::for_channels(&p.pp("norm"), c_in)?,
+            conv1: Conv3d::new(&p.pp("conv1"), c_in, 2 * c_in, 1, 1, 0)?,
+            conv2: Conv3d::new(&p.pp("conv2"), 2 * c_in, c_out, 1, 1, 0)?,
+        })
+    }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.conv1.forward(&self.norm.forward_silu(x)?)?.silu()?;
+        self.conv2.forward(&h)
+    }
+}

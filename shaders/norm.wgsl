@@ -7,6 +7,10 @@
 // coalesced on GPUs) and one invocation per row for short rows (many rows, e.g. [N, C]
 // features of an MLP). The statistics are two-pass (mean, then the mean of squared
 // deviations from it), so a large common offset costs no precision.
+//
+// SILU fuses y = silu(GroupNorm(x)): the forward applies it as it writes, and the
+// backward recomputes the pre-activation a = x̂·w + b from x and the statistics, so the
+// chain factor silu'(a) costs no extra tensor and no extra pass.
 
 struct NormParams {
     rows: u32,      // rows reduced by row_reduce
@@ -32,11 +36,37 @@ override C: u32 = 1u;   // channels
 override CPG: u32 = 1u; // channels per group
 // param_grad: 0 = d weight (Σ g·x̂), 1 = d bias (Σ g).
 override WHICH: u32 = 0u;
+// Fused SiLU after the affine GroupNorm (group_norm_silu).
+override SILU: bool = false;
 
 @group(0) @binding(0) var<uniform> params: NormParams;
 
 fn linear_wg(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y;
+}
+
+fn sigmoid(a: f32) -> f32 {
+    // exp of a non-positive argument only: no overflow for large |a|.
+    let e = exp(-abs(a));
+    return select(e / (1.0 + e), 1.0 / (1.0 + e), a >= 0.0);
+}
+
+fn silu(a: f32) -> f32 {
+    return a * sigmoid(a);
+}
+
+// d silu(a) / da
+fn silu_grad(a: f32) -> f32 {
+    let s = sigmoid(a);
+    return s * (1.0 + a * (1.0 - s));
+}
+
+fn silu4(a: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(silu(a.x), silu(a.y), silu(a.z), silu(a.w));
+}
+
+fn silu_grad4(a: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(silu_grad(a.x), silu_grad(a.y), silu_grad(a.z), silu_grad(a.w));
 }
 
 // ---- row_reduce: MODE 0 -> out[row] = (mean, rstd) of x's row (row = n·G + g, length
@@ -45,6 +75,9 @@ fn linear_wg(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 @group(0) @binding(2) var<storage, read> rr_x: array<f32>;
 @group(0) @binding(3) var<storage, read> rr_g: array<f32>;
 @group(0) @binding(4) var<storage, read> rr_stats: array<vec2<f32>>;
+// SILU only: the affine weight and bias (any buffer when not AFFINE).
+@group(0) @binding(5) var<storage, read> rr_w: array<f32>;
+@group(0) @binding(6) var<storage, read> rr_b: array<f32>;
 
 var<workgroup> partial: array<vec2<f32>, 256>;
 
@@ -86,24 +119,40 @@ fn row_sq_dev(start: u32, first: u32, step: u32, len: u32, mean: f32) -> f32 {
     return (a.x + a.y) + (a.z + a.w);
 }
 
-// (Σ g, Σ g·(x − mean)) of the share; the caller scales the second by rstd.
-fn row_grad_sums(start: u32, first: u32, step: u32, len: u32, mean: f32) -> vec2<f32> {
+// (Σ g, Σ g·(x − mean)) of the share; the caller scales the second by rstd. With SILU, g
+// is first multiplied by silu'(a) of the pre-activation a = (x − mean)·rstd·w + b (st is
+// (mean, rstd), wc / bc the channel's affine parameters).
+fn row_grad_sums(start: u32, first: u32, step: u32, len: u32, st: vec2<f32>, wc: f32,
+                 bc: f32) -> vec2<f32> {
+    let mean = st.x;
     var sg = vec4<f32>(0.0);
     var sgx = vec4<f32>(0.0);
     var i = first;
     for (; i + 3u * step < len; i += 4u * step) {
         let j = start + i;
-        let g = vec4<f32>(rr_g[j], rr_g[j + step], rr_g[j + 2u * step], rr_g[j + 3u * step]);
-        let x = vec4<f32>(rr_x[j], rr_x[j + step], rr_x[j + 2u * step], rr_x[j + 3u * step]);
+        var g = vec4<f32>(rr_g[j], rr_g[j + step], rr_g[j + 2u * step], rr_g[j + 3u * step]);
+        let d = vec4<f32>(rr_x[j], rr_x[j + step], rr_x[j + 2u * step], rr_x[j + 3u * step]) - mean;
+        if (SILU) { g *= silu_grad4(d * (st.y * wc) + bc); }
         sg += g;
-        sgx += g * (x - mean);
+        sgx += g * d;
     }
     for (; i < len; i += step) {
-        let g = rr_g[start + i];
+        var g = rr_g[start + i];
+        let d = rr_x[start + i] - mean;
+        if (SILU) { g *= silu_grad(d * (st.y * wc) + bc); }
         sg.x += g;
-        sgx.x += g * (rr_x[start + i] - mean);
+        sgx.x += g * d;
     }
     return vec2<f32>((sg.x + sg.y) + (sg.z + sg.w), (sgx.x + sgx.y) + (sgx.z + sgx.w));
+}
+
+// The affine parameters of channel row n·C + c for the SILU chain factor (1, 0 without).
+fn channel_affine(row: u32) -> vec2<f32> {
+    if (SILU && AFFINE) {
+        let c = row % C;
+        return vec2<f32>(rr_w[c], rr_b[c]);
+    }
+    return vec2<f32>(1.0, 0.0);
 }
 
 @compute @workgroup_size(WG)
@@ -121,7 +170,8 @@ fn row_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
             if (lid == 0u) { rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps)); }
         } else {
             let st = rr_stats[row / CPG];
-            let s = tree_sum(lid, row_grad_sums(start, lid, WG, len, st.x));
+            let wb = channel_affine(row);
+            let s = tree_sum(lid, row_grad_sums(start, lid, WG, len, st, wb.x, wb.y));
             if (lid == 0u) { rr_out[row] = vec2<f32>(s.x, s.y * st.y); }
         }
     } else {
@@ -134,13 +184,14 @@ fn row_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
             rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps));
         } else {
             let st = rr_stats[row / CPG];
-            let s = row_grad_sums(start, 0u, 1u, len, st.x);
+            let wb = channel_affine(row);
+            let s = row_grad_sums(start, 0u, 1u, len, st, wb.x, wb.y);
             rr_out[row] = vec2<f32>(s.x, s.y * st.y);
         }
     }
 }
 
-// ---- normalize: y = (x − mean) · rstd · w[c] + b[c]
+// ---- normalize: y = (x − mean) · rstd · w[c] + b[c], then silu(y) with SILU
 @group(0) @binding(1) var<storage, read_write> nz_y: array<f32>;
 @group(0) @binding(2) var<storage, read> nz_x: array<f32>;
 @group(0) @binding(3) var<storage, read> nz_stats: array<vec2<f32>>;
@@ -161,6 +212,7 @@ fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             let c = nc % C;
             y = y * nz_w[c] + nz_b[c];
         }
+        if (SILU) { y = silu(y); }
         nz_y[i] = y;
     }
 }
@@ -202,13 +254,15 @@ fn group_coeffs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     gc_out[row] = acc * params.inv_group;
 }
 
-// ---- input_grad: dx = rstd · (w·g − mean(w·g) − x̂ · mean(w·g·x̂))
+// ---- input_grad: dx = rstd · (w·g − mean(w·g) − x̂ · mean(w·g·x̂)); with SILU, g is
+// first multiplied by silu'(x̂·w + b)
 @group(0) @binding(1) var<storage, read_write> ig_dx: array<f32>;
 @group(0) @binding(2) var<storage, read> ig_x: array<f32>;
 @group(0) @binding(3) var<storage, read> ig_g: array<f32>;
 @group(0) @binding(4) var<storage, read> ig_stats: array<vec2<f32>>;
 @group(0) @binding(5) var<storage, read> ig_w: array<f32>;
 @group(0) @binding(6) var<storage, read> ig_coeffs: array<vec2<f32>>;
+@group(0) @binding(7) var<storage, read> ig_b: array<f32>;
 
 @compute @workgroup_size(WG)
 fn input_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -221,9 +275,16 @@ fn input_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
         let row = nc / CPG;
         let st = ig_stats[row];
         let co = ig_coeffs[row];
-        var wg = ig_g[i];
-        if (AFFINE) { wg *= ig_w[nc % C]; }
         let xhat = (ig_x[i] - st.x) * st.y;
+        var wg = ig_g[i];
+        var wc = 1.0;
+        var bc = 0.0;
+        if (AFFINE) {
+            wc = ig_w[nc % C];
+            bc = ig_b[nc % C];
+        }
+        if (SILU) { wg *= silu_grad(xhat * wc + bc); }
+        wg *= wc;
         ig_dx[i] = st.y * (wg - co.x - xhat * co.y);
     }
 }

@@ -1,7 +1,8 @@
 //! GroupNorm: forward and backward vs f64 CPU references on odd shapes, on both row
 //! reductions (a workgroup per long row, an invocation per short row), stability under a
-//! large common offset, and gradients vs finite differences.
-use qemesh::ops::norm::group_norm;
+//! large common offset, and gradients vs finite differences; the same for the fused
+//! group_norm_silu.
+use qemesh::ops::norm::{group_norm, group_norm_silu};
 use qemesh::tensor::Tensor;
 use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
 
@@ -65,7 +66,51 @@ fn cpu_group_norm(
     r
 }
 
+fn silu(a: f64) -> f64 {
+    a / (1.0 + (-a).exp())
+}
+
+fn silu_grad(a: f64) -> f64 {
+    let s = 1.0 / (1.0 + (-a).exp());
+    s * (1.0 + a * (1.0 - s))
+}
+
+/// f64 silu(GroupNorm) forward and backward: the GroupNorm reference with the upstream
+/// gradient multiplied by silu' of its output.
+fn cpu_group_norm_silu(
+    x: &[f32],
+    shape: &[usize],
+    groups: usize,
+    w: &[f32],
+    b: &[f32],
+    g: &[f32],
+    eps: f64,
+) -> Reference {
+    let plain = cpu_group_norm(x, shape, groups, w, b, g, eps);
+    let chained: Vec<f32> = plain
+        .y
+        .iter()
+        .zip(g)
+        .map(|(&a, &gi)| (gi as f64 * silu_grad(a as f64)) as f32)
+        .collect();
+    let mut r = cpu_group_norm(x, shape, groups, w, b, &chained, eps);
+    r.y = plain.y.iter().map(|&a| silu(a as f64) as f32).collect();
+    r
+}
+
 fn check_against_cpu(shape: &[usize], groups: usize, offset: f32, spread: f32, seed: u64) {
+    check_variant(shape, groups, offset, spread, seed, false);
+    check_variant(shape, groups, offset, spread, seed, true);
+}
+
+fn check_variant(
+    shape: &[usize],
+    groups: usize,
+    offset: f32,
+    spread: f32,
+    seed: u64,
+    fused_silu: bool,
+) {
     let g = gpu();
     let n: usize = shape.iter().product();
     let c = shape[1];
@@ -77,7 +122,12 @@ fn check_against_cpu(shape: &[usize], groups: usize, offset: f32, spread: f32, s
     let b = random_vec(seed + 2, c, -0.5, 0.5);
     let up = random_vec(seed + 3, n, -1.0, 1.0);
     let eps = 1e-5;
-    let want = cpu_group_norm(&x, shape, groups, &w, &b, &up, eps as f64);
+    let reference = if fused_silu {
+        cpu_group_norm_silu
+    } else {
+        cpu_group_norm
+    };
+    let want = reference(&x, shape, groups, &w, &b, &up, eps as f64);
 
     let tx = Tensor::from_slice(g, shape, &x)
         .unwrap()
@@ -89,8 +139,18 @@ fn check_against_cpu(shape: &[usize], groups: usize, offset: f32, spread: f32, s
         .unwrap()
         .requires_grad_leaf();
     let tup = Tensor::from_slice(g, shape, &up).unwrap();
-    let y = group_norm(&tx, groups, Some(&tw), Some(&tb), eps).unwrap();
-    let what = format!("group_norm {shape:?} / {groups} groups, offset {offset}");
+    let op = if fused_silu {
+        group_norm_silu
+    } else {
+        group_norm
+    };
+    let y = op(&tx, groups, Some(&tw), Some(&tb), eps).unwrap();
+    let name = if fused_silu {
+        "group_norm_silu"
+    } else {
+        "group_norm"
+    };
+    let what = format!("{name} {shape:?} / {groups} groups, offset {offset}");
     assert_close(
         &y.to_vec().unwrap(),
         &want.y,
@@ -165,6 +225,79 @@ fn without_affine_is_plain_normalization() {
 }
 
 #[test]
+fn fused_silu_without_affine_matches_cpu_reference() {
+    // No weight and bias: the chain factor uses the plain normalized value. Both row
+    // reductions: short rows (30) and long rows (2·693 = 1386).
+    let g = gpu();
+    for (shape, groups, seed) in [
+        ([2usize, 6, 5, 3, 2], 3usize, 21u64),
+        ([2, 4, 7, 9, 11], 2, 22),
+    ] {
+        let n: usize = shape.iter().product();
+        let c = shape[1];
+        let x = random_vec(seed, n, -3.0, 3.0);
+        let up = random_vec(seed + 1, n, -1.0, 1.0);
+        let (ones, zeros) = (vec![1.0; c], vec![0.0; c]);
+        let want = cpu_group_norm_silu(&x, &shape, groups, &ones, &zeros, &up, 1e-5);
+        let tx = Tensor::from_slice(g, &shape, &x)
+            .unwrap()
+            .requires_grad_leaf();
+        let y = group_norm_silu(&tx, groups, None, None, 1e-5).unwrap();
+        let what = format!("group_norm_silu {shape:?} no affine");
+        assert_close(&y.to_vec().unwrap(), &want.y, 1e-4, 1e-4, &what);
+        let tup = Tensor::from_slice(g, &shape, &up).unwrap();
+        let loss = qemesh::ops::sum_all(&qemesh::ops::mul(&y, &tup).unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        let dx_scale = want.dx.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert_close(
+            &grads.get(&tx).unwrap().to_vec().unwrap(),
+            &want.dx,
+            1e-3,
+            1e-3 * dx_scale,
+            &format!("{what}: dx"),
+        );
+    }
+}
+
+#[test]
+fn fused_silu_equals_silu_of_group_norm_on_the_gpu() {
+    // The fused op and the two-op composition it replaces, forward and all gradients.
+    let g = gpu();
+    let shape = [3usize, 10, 4, 5, 3];
+    let n: usize = shape.iter().product();
+    let x = random_vec(31, n, -2.0, 2.0);
+    let w = random_vec(32, 10, 0.5, 1.5);
+    let b = random_vec(33, 10, -0.5, 0.5);
+    let up = random_vec(34, n, -1.0, 1.0);
+    let tup = Tensor::from_slice(g, &shape, &up).unwrap();
+    let mut results = Vec::new();
+    for fused in [false, true] {
+        let tx = Tensor::from_slice(g, &shape, &x)
+            .unwrap()
+            .requires_grad_leaf();
+        let tw = Tensor::from_slice(g, &[10], &w)
+            .unwrap()
+            .requires_grad_leaf();
+        let tb = Tensor::from_slice(g, &[10], &b)
+            .unwrap()
+            .requires_grad_leaf();
+        let y = if fused {
+            group_norm_silu(&tx, 5, Some(&tw), Some(&tb), 1e-5).unwrap()
+        } else {
+            let a = group_norm(&tx, 5, Some(&tw), Some(&tb), 1e-5).unwrap();
+            qemesh::ops::elementwise::silu(&a).unwrap()
+        };
+        let loss = qemesh::ops::sum_all(&qemesh::ops::mul(&y, &tup).unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        let get = |t: &Tensor| grads.get(t).unwrap().to_vec().unwrap();
+        results.push([y.to_vec().unwrap(), get(&tx), get(&tw), get(&tb)]);
+    }
+    for (i, name) in ["y", "dx", "dw", "db"].iter().enumerate() {
+        assert_close(&results[1][i], &results[0][i], 1e-4, 1e-4, name);
+    }
+}
+
+#[test]
 fn gradients_match_finite_differences() {
     let x = random_vec(11, 2 * 4 * 3, -2.0, 2.0);
     let w = random_vec(12, 4, 0.5, 1.5);
@@ -182,6 +315,15 @@ fn gradients_match_finite_differences() {
     let x2 = random_vec(14, 5 * 6, -2.0, 2.0);
     grad_check(&[(&[5, 6], &x2)], opts, "group_norm [N, C]", |t| {
         group_norm(&t[0], 3, None, None, 1e-5)
+    });
+    grad_check(
+        &[(&[2, 4, 3], &x), (&[4], &w), (&[4], &b)],
+        opts,
+        "group_norm_silu affine",
+        |t| group_norm_silu(&t[0], 2, Some(&t[1]), Some(&t[2]), 1e-5),
+    );
+    grad_check(&[(&[5, 6], &x2)], opts, "group_norm_silu [N, C]", |t| {
+        group_norm_silu(&t[0], 3, None, None, 1e-5)
     });
 }
 
@@ -204,4 +346,9 @@ fn bad_arguments_are_errors() {
     let flat = Tensor::zeros(g, &[6]).unwrap();
     assert!(group_norm(&flat, 3, None, None, 1e-5).is_err());
     assert!(group_norm(&x, 3, None, None, 0.0).is_err());
+    let e = group_norm_silu(&x, 4, None, None, 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("4 groups") && e.contains("6 channels"), "{e}");
+    assert!(group_norm_silu(&x, 3, Some(&w), None, 1e-5).is_err());
 }

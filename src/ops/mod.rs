@@ -22,6 +22,7 @@ pub use elementwise::{add, div, mul, sub};
 pub use loss::{bce_with_logits, kl_normal, l1, mse, weighted_loss, Loss};
 pub use matmul::{linear, matmul};
 pub use norm::group_norm;
+pub use norm::group_norm_silu;
 pub use reduce::{mean, mean_all, sum, sum_all};
 pub use shape::{concat, expand, narrow, permute, reshape};
 pub use trilinear::trilinear;

@@ -6,6 +6,10 @@
 //! run over the `C / G` channels of group g and all spatial positions of sample n. The
 //! statistics are two-pass (mean first, then squared deviations from it), so data with a
 //! large common offset normalizes as accurately as centred data.
+//!
+//! [`group_norm_silu`] is `silu(group_norm(..))` in the same kernels: the forward applies
+//! SiLU as it writes, the backward recomputes the pre-activation from x and the kept
+//! statistics, so the layer reads and writes one tensor fewer each way.
 use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{workgroups_for, Arg, Kernel, Launch, Workgroups};
@@ -48,6 +52,8 @@ struct Layout {
     spatial: usize,
     affine: bool,
     eps: f32,
+    /// SiLU after the (affine) normalization.
+    silu: bool,
 }
 
 impl Layout {
@@ -72,6 +78,7 @@ impl Layout {
             ("C", self.channels as f64),
             ("CPG", self.cpg() as f64),
             ("AFFINE", if self.affine { 1.0 } else { 0.0 }),
+            ("SILU", if self.silu { 1.0 } else { 0.0 }),
         ]
     }
 }
@@ -85,16 +92,43 @@ pub fn group_norm(
     bias: Option<&Tensor>,
     eps: f32,
 ) -> Result<Tensor> {
-    let layout = check(x, num_groups, weight, bias, eps)?;
+    group_norm_impl(x, num_groups, weight, bias, eps, false)
+}
+
+/// `silu(group_norm(x, num_groups, weight, bias, eps))` fused: one normalize pass writes
+/// the activation, and the backward needs neither the normalized tensor nor a SiLU pass.
+pub fn group_norm_silu(
+    x: &Tensor,
+    num_groups: usize,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f32,
+) -> Result<Tensor> {
+    group_norm_impl(x, num_groups, weight, bias, eps, true)
+}
+
+fn group_norm_impl(
+    x: &Tensor,
+    num_groups: usize,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f32,
+    silu: bool,
+) -> Result<Tensor> {
+    let mut layout = check(x, num_groups, weight, bias, eps)?;
+    layout.silu = silu;
+    let name = if silu {
+        "group_norm_silu"
+    } else {
+        "group_norm"
+    };
     let gpu = x.gpu();
     let stats = row_reduce(
         &layout,
         0,
         layout.batch * layout.groups,
         layout.cpg() * layout.spatial,
-        x,
-        x,
-        x,
+        &[x, x, x, x, x],
     )?;
     let out = Tensor::empty(gpu, x.shape())?;
     let p = layout.params(0, 0);
@@ -120,12 +154,17 @@ pub fn group_norm(
     }
     // The closure keeps the statistics (not the output), so the backward needs no second
     // pass over x for them.
-    Ok(Tensor::from_op(
-        out,
-        "group_norm",
-        &inputs,
-        move |inputs, _, g| backward(&layout, &inputs[0], inputs.get(1), &stats, g, inputs),
-    ))
+    Ok(Tensor::from_op(out, name, &inputs, move |inputs, _, g| {
+        backward(
+            &layout,
+            &inputs[0],
+            inputs.get(1),
+            inputs.get(2),
+            &stats,
+            g,
+            inputs,
+        )
+    }))
 }
 
 fn check(
@@ -184,19 +223,21 @@ fn check(
         spatial,
         affine: weight.is_some(),
         eps,
+        silu: false,
     })
 }
 
-/// MODE 0: `(mean, rstd)` per group row of `x`; MODE 1: `(Σ g, Σ g·x̂)` per channel row.
+/// MODE 0: `(mean, rstd)` per group row of `x`; MODE 1: `(Σ g, Σ g·x̂)` per channel row
+/// (g times silu' of the pre-activation with SILU). `bufs`: x, g, stats, weight, bias
+/// (any tensor in the slots the mode does not read).
 fn row_reduce(
     layout: &Layout,
     mode: u32,
     rows: usize,
     row_len: usize,
-    x: &Tensor,
-    g: &Tensor,
-    stats: &Tensor,
+    bufs: &[&Tensor; 5],
 ) -> Result<Tensor> {
+    let x = bufs[0];
     let gpu = x.gpu();
     let out = Tensor::empty(gpu, &[rows, 2])?;
     let cooperative = row_len >= COOPERATIVE_ROW_LEN;
@@ -219,9 +260,11 @@ fn row_reduce(
         params: bytemuck::bytes_of(&p),
         args: &[
             Arg::write(out.storage()),
-            Arg::read(x.storage()),
-            Arg::read(g.storage()),
-            Arg::read(stats.storage()),
+            Arg::read(bufs[0].storage()),
+            Arg::read(bufs[1].storage()),
+            Arg::read(bufs[2].storage()),
+            Arg::read(bufs[3].storage()),
+            Arg::read(bufs[4].storage()),
         ],
         workgroups,
     })?;
@@ -232,13 +275,15 @@ fn backward(
     layout: &Layout,
     x: &Tensor,
     weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
     stats: &Tensor,
     g: &Tensor,
     inputs: &[Tensor],
 ) -> Result<Vec<Option<Tensor>>> {
     let gpu = x.gpu();
     let l = layout;
-    let sums = row_reduce(l, 1, l.batch * l.channels, l.spatial, x, g, stats)?;
+    let (w, b) = (weight.unwrap_or(x), bias.unwrap_or(x));
+    let sums = row_reduce(l, 1, l.batch * l.channels, l.spatial, &[x, g, stats, w, b])?;
     let mut consts = l.constants();
     consts.push(("WG", WG as f64));
     let p = l.params(0, 0);
@@ -270,8 +315,9 @@ fn backward(
                 Arg::read(x.storage()),
                 Arg::read(g.storage()),
                 Arg::read(stats.storage()),
-                Arg::read(weight.unwrap_or(x).storage()),
+                Arg::read(w.storage()),
                 Arg::read(coeffs.storage()),
+                Arg::read(b.storage()),
             ],
             workgroups: workgroups_for(x.numel(), WG * ITEMS),
         })?;

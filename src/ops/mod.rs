@@ -9,6 +9,7 @@ pub mod loss;
 pub mod matmul;
 pub mod norm;
 pub mod optim;
+pub mod ponq_head;
 pub mod random;
 pub mod reduce;
 pub mod reference;

@@ -8,6 +8,7 @@
 //! - [`ops`]: one file per WGSL kernel family (forward + backward launchers).
 //! - [`tensor`]: GPU tensors and reverse-mode autograd.
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).
+//! - [`render`]: PNG previews of meshes (a wgpu render pipeline) and loss-curve charts.
 //! - [`geometry`] and [`ponq`]: CPU geometry; they need no GPU and depend on nothing above.
 pub mod cli;
 pub mod data;
@@ -18,6 +19,7 @@ pub mod gpu;
 pub mod nn;
 pub mod ops;
 pub mod ponq;
+pub mod render;
 pub mod tensor;
 pub mod testing;
 

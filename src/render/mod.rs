@@ -1,0 +1,8 @@
+//! Pictures: PNG images, line charts of training logs ([`plot`]) and shaded previews of
+//! meshes. Everything here is presentation: no model math.
+pub mod font;
+mod image;
+pub mod plot;
+
+pub use image::{stroke_segment, Image, Rect};
+pub use plot::{line_chart, plot_log_csv, ChartOptions, Series};

@@ -125,7 +125,10 @@ fn log_csv_columns_can_be_picked_and_unknown_ones_are_named() {
 
 #[test]
 fn line_chart_handles_empty_and_non_finite_series() {
-    let png = scratch("edge.png");
+    // a folder of its own, for the check that no temporary file is left (tests run in
+    // parallel and write their own temporaries elsewhere)
+    let png = scratch("edge").join("edge.png");
+    std::fs::create_dir_all(png.parent().unwrap()).unwrap();
     let opts = ChartOptions {
         width: 320,
         height: 200,

@@ -94,7 +94,7 @@ pub(crate) fn check_grid(
     if k == 0 {
         return Err(Error::shape(format!("{what}: K = 0 points per cell")));
     }
-    if s[1] % per_point != 0 {
+    if !s[1].is_multiple_of(per_point) {
         return Err(Error::shape(format!(
             "{what}: {role} {s:?} has {} channels, not a multiple of {per_point} ({layout})",
             s[1]

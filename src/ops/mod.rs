@@ -10,6 +10,7 @@ pub mod matmul;
 pub mod norm;
 pub mod optim;
 pub mod ponq_head;
+pub mod qem_loss;
 pub mod random;
 pub mod reduce;
 pub mod reference;

@@ -1,10 +1,10 @@
-//! Throughput of the model kernels of src/ops/{norm, trilinear, attention, loss} on the
+//! Throughput of the model kernels of src/ops/{norm, trilinear, attention, loss, qem_loss} on the
 //! current adapter: `cargo bench --bench ops`. One line per case: time per call and the
 //! rate (GB/s of compulsory traffic, or GFLOP/s of the matmul-like work).
 use std::time::Instant;
 
 use qemesh::gpu::Gpu;
-use qemesh::ops::{self, attention, loss, norm, trilinear};
+use qemesh::ops::{self, attention, loss, norm, ponq_head, qem_loss, trilinear};
 use qemesh::tensor::{no_grad, Tensor};
 use qemesh::testing::random_vec;
 
@@ -158,6 +158,103 @@ fn main() {
         "trilinear fwd+bwd (grid grad, auto scatter): {:.2} ms",
         s * 1e3
     );
+
+    // QEM loss at the training size: B = 8, N = 32, K = 2, 8192 samples per shape on a
+    // sphere of radius 0.6 (about 1500 active cells per shape, like a ShapeNet shape).
+    {
+        let (b, n, kk, per_shape) = (8, 32, 2, 8192);
+        let h = 2.0 / n as f64;
+        let mut rng = qemesh::geometry::rng::Rng::new(14);
+        let (mut cells, mut pts, mut nrm) = (Vec::new(), Vec::new(), Vec::new());
+        for bi in 0..b {
+            let centre: [f64; 3] = std::array::from_fn(|_| rng.range(-0.2, 0.2));
+            let mut shape: Vec<(u32, [f32; 3], [f32; 3])> = (0..per_shape)
+                .map(|_| {
+                    let d: [f64; 3] = std::array::from_fn(|_| rng.normal());
+                    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    let u = d.map(|x| x / len);
+                    let p: [f64; 3] = std::array::from_fn(|a| centre[a] + 0.6 * u[a]);
+                    let ijk = p.map(|x| (((x + 1.0) / h) as usize).min(n - 1));
+                    let cell = ((ijk[0] * n + ijk[1]) * n + ijk[2]) as u32;
+                    (cell, p.map(|x| x as f32), u.map(|x| x as f32))
+                })
+                .collect();
+            shape.sort_by_key(|s| s.0);
+            let mut start = 0;
+            while start < shape.len() {
+                let end = start
+                    + shape[start..]
+                        .iter()
+                        .take_while(|s| s.0 == shape[start].0)
+                        .count();
+                cells.push([
+                    bi as u32,
+                    shape[start].0,
+                    pts.len() as u32,
+                    (end - start) as u32,
+                ]);
+                for s in &shape[start..end] {
+                    pts.push(s.1);
+                    nrm.push(s.2);
+                }
+                start = end;
+            }
+        }
+        let samples = qem_loss::QemSamples::upload(&gpu, b, n, &cells, &pts, &nrm).unwrap();
+        let (v, nv, a) = {
+            let _g = no_grad();
+            (
+                ponq_head::cell_points(&tensor(&gpu, &[b, 3 * kk, n, n, n], 15, -2.0, 2.0), kk)
+                    .unwrap(),
+                ponq_head::unit_normals(&tensor(&gpu, &[b, 3 * kk, n, n, n], 16, -1.0, 1.0), kk)
+                    .unwrap(),
+                ponq_head::cholesky_quadric(
+                    &tensor(&gpu, &[b, 6 * kk, n, n, n], 17, -1.0, 1.0),
+                    kk,
+                )
+                .unwrap(),
+            )
+        };
+        let what = format!(
+            "qem_loss B{b} N{n} K{kk}, {} cells, {} samples",
+            samples.num_cells(),
+            samples.num_samples()
+        );
+        {
+            let _g = no_grad();
+            let s = time(&gpu, reps, || {
+                qem_loss::qem_loss(&v, &nv, &a, kk, &samples).unwrap();
+            });
+            println!("{what} fwd: {:.2} ms", s * 1e3);
+        }
+        let (vg, ng, ag) = (
+            v.requires_grad_leaf(),
+            nv.requires_grad_leaf(),
+            a.requires_grad_leaf(),
+        );
+        let wl = Tensor::from_slice(&gpu, &[4], &[100.0, 0.1, 0.1, 100.0]).unwrap();
+        let s = time(&gpu, reps, || {
+            let l = qem_loss::qem_loss(&vg, &ng, &ag, kk, &samples).unwrap();
+            ops::sum_all(&ops::mul(&l, &wl).unwrap())
+                .unwrap()
+                .backward()
+                .unwrap();
+        });
+        println!(
+            "{what} fwd+bwd (incl. zero-filling the three dense gradients and the weighted sum): {:.2} ms",
+            s * 1e3
+        );
+        // The share of the three zero-filled dense gradients the op's contract asks for.
+        let s = time(&gpu, reps, || {
+            for t in [&v, &nv, &a] {
+                Tensor::zeros(&gpu, t.shape()).unwrap();
+            }
+        });
+        println!(
+            "{what}: zero-filling the three gradients alone: {:.2} ms",
+            s * 1e3
+        );
+    }
 
     // Losses over 4M elements.
     let m = 1 << 22;

@@ -23,5 +23,6 @@ pub mod ponq;
 pub mod render;
 pub mod tensor;
 pub mod testing;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -6,9 +6,12 @@ pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
 pub mod inspect;
+pub mod model_info;
 pub mod prepare;
+pub mod reconstruct;
 pub mod remesh;
 pub mod synth;
+pub mod train;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -49,6 +52,15 @@ pub enum Command {
     /// no self-intersection, no degenerate face, outward), 2 when it is not, 1 on an error
     /// (unreadable or malformed file).
     Check(check::CheckArgs),
+    /// Train a network: `train vae` (the PoNQ VAE).
+    Train {
+        #[command(subcommand)]
+        command: train::TrainCommand,
+    },
+    /// Reconstruct a mesh through a trained VAE into a watertight mesh (learned repair).
+    Reconstruct(reconstruct::ReconstructArgs),
+    /// Parameter count and forward GFLOP per shape of each network of a config.
+    ModelInfo(model_info::ModelInfoArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -80,6 +92,9 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Inspect(args) => inspect::run(args),
         Command::CheckpointInfo(args) => checkpoint_info::run(&args),
         Command::Remesh(args) => remesh::run(args),
+        Command::Train { command } => train::run(command),
+        Command::Reconstruct(args) => reconstruct::run(args),
+        Command::ModelInfo(args) => model_info::run(&args),
         Command::Check(args) => {
             if !check::run(args)? {
                 // the report is already on stdout; the status tells scripts the verdict

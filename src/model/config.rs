@@ -101,9 +101,8 @@ impl VaeConfig {
     /// A built-in config by name (`tiny`, `paper`, `high`) or a JSON file by path.
     pub fn resolve(name_or_path: &str) -> Result<VaeConfig> {
         if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return VaeConfig::from_json(text).map_err(|e| {
-                Error::config(format!("built-in config {name_or_path}: {e}"))
-            });
+            return VaeConfig::from_json(text)
+                .map_err(|e| Error::config(format!("built-in config {name_or_path}: {e}")));
         }
         let path = Path::new(name_or_path);
         if !path.exists() {
@@ -161,7 +160,9 @@ impl VaeConfig {
             .chain(self.decoder.channels.iter().copied());
         for c in chans {
             if c == 0 || (c >= 4 && c % crate::nn::layers::groups_for(c) != 0) {
-                return bad(format!("channel count {c} does not split into GroupNorm groups"));
+                return bad(format!(
+                    "channel count {c} does not split into GroupNorm groups"
+                ));
             }
         }
         if self.occupancy.hidden == 0 || self.occupancy.layers == 0 {
@@ -169,7 +170,9 @@ impl VaeConfig {
         }
         let t = &self.train;
         if t.batch == 0 || t.surface_samples == 0 || t.occupancy_points == 0 {
-            return bad("train.batch, surface_samples and occupancy_points must be positive".into());
+            return bad(
+                "train.batch, surface_samples and occupancy_points must be positive".into(),
+            );
         }
         if !(t.lr > 0.0 && t.min_lr >= 0.0 && t.min_lr <= t.lr && t.clip > 0.0) {
             return bad("train: need lr > 0, 0 <= min_lr <= lr, clip > 0".into());
@@ -215,9 +218,13 @@ mod tests {
         c.latent_n = 4;
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("grid_n 32 must be latent_n 4"), "{e}");
-        let e = VaeConfig::resolve("no-such-config").unwrap_err().to_string();
+        let e = VaeConfig::resolve("no-such-config")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("neither a built-in"), "{e}");
-        let e = VaeConfig::from_json("{\"name\": 3}").unwrap_err().to_string();
+        let e = VaeConfig::from_json("{\"name\": 3}")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a VAE config"), "{e}");
     }
 }

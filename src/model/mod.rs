@@ -1,6 +1,11 @@
 //! The networks: the PoNQ VAE (encoder, field decoders, occupancy decoder), its configs and
 //! losses, and the bridge from dense network outputs to a sparse [`crate::ponq::Ponq`].
+pub mod bridge;
 pub mod config;
+pub mod info;
+pub mod losses;
 pub mod occupancy;
+pub mod vae;
 
 pub use config::VaeConfig;
+pub use vae::Vae;

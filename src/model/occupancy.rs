@@ -66,7 +66,9 @@ impl OccupancyQuery {
             )));
         }
         if let Some(v) = points.iter().find(|v| !v.is_finite()) {
-            return Err(Error::input(format!("occupancy query point coordinate {v}")));
+            return Err(Error::input(format!(
+                "occupancy query point coordinate {v}"
+            )));
         }
         let p = points.len() / (3 * batch);
         Ok(OccupancyQuery {

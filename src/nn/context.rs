@@ -32,6 +32,8 @@ impl Ctx {
     }
     /// The Philox offset of random stream `stream` in this pass.
     pub fn stream(&self, stream: u64) -> u64 {
-        self.step.wrapping_mul(Ctx::STREAMS).wrapping_add(stream % Ctx::STREAMS)
+        self.step
+            .wrapping_mul(Ctx::STREAMS)
+            .wrapping_add(stream % Ctx::STREAMS)
     }
 }

@@ -48,7 +48,11 @@ impl Conv3d {
         padding: usize,
     ) -> Result<Conv3d> {
         Ok(Conv3d {
-            weight: p.var("weight", &[c_out, c_in, kernel, kernel, kernel], Init::ZEROS)?,
+            weight: p.var(
+                "weight",
+                &[c_out, c_in, kernel, kernel, kernel],
+                Init::ZEROS,
+            )?,
             bias: Some(p.var("bias", &[c_out], Init::ZEROS)?),
             stride,
             padding,
@@ -59,7 +63,13 @@ impl Conv3d {
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let b = self.bias.as_ref().map(|b| b.tensor());
-        ops::conv3d(x, &self.weight.tensor(), b.as_ref(), self.stride, self.padding)
+        ops::conv3d(
+            x,
+            &self.weight.tensor(),
+            b.as_ref(),
+            self.stride,
+            self.padding,
+        )
     }
 }
 
@@ -107,7 +117,13 @@ impl GroupNorm {
     }
     /// SiLU(GroupNorm(x)), the pre-activation of every block.
     pub fn forward_silu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward(x)?.silu()
+        ops::group_norm_silu(
+            x,
+            self.groups,
+            Some(&self.weight.tensor()),
+            Some(&self.bias.tensor()),
+            self.eps,
+        )
     }
 }
 

@@ -24,8 +24,13 @@ use crate::{Error, Result};
 pub enum Init {
     /// PyTorch's default for Conv and Linear weights and biases
     /// (`kaiming_uniform_(a = √5)` and the bias rule): uniform in ±1/√fan_in.
-    KaimingUniform { fan_in: usize },
-    Uniform { lo: f32, hi: f32 },
+    KaimingUniform {
+        fan_in: usize,
+    },
+    Uniform {
+        lo: f32,
+        hi: f32,
+    },
     Const(f32),
 }
 

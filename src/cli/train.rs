@@ -1,0 +1,118 @@
+//! `qemesh train vae`: train the PoNQ VAE on a prepared dataset (see `train::vae`).
+use std::path::PathBuf;
+
+use crate::gpu::Gpu;
+use crate::model::VaeConfig;
+use crate::train::vae::{train_vae, TrainVaeOptions};
+use crate::Result;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum TrainCommand {
+    /// Train the VAE (encoder, PoNQ decoders, occupancy decoder) on `prepare`d data.
+    Vae(TrainVaeArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainVaeArgs {
+    /// Prepared dataset folder (manifest.json, train.txt, test.txt, shapes/).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Config: tiny, paper, high, or a JSON file of the same schema.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Run folder: log.csv, val.csv, loss.png, checkpoints/, vae.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many optimizer steps (default: the config's train.max_steps). The
+    /// cosine schedule spans this many steps.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Shapes per batch (default: the config's).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Peak learning rate (default: the config's).
+    #[arg(long)]
+    pub lr: Option<f32>,
+    /// Continue the run in --out from its last checkpoint, exactly.
+    #[arg(long)]
+    pub resume: bool,
+    /// Seed of the initialisation, the data order and the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Validate every N steps (default: at the end of every epoch).
+    #[arg(long)]
+    pub val_every: Option<u64>,
+    /// Save a checkpoint every N steps (default: the config's).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// The config with the command line's overrides applied.
+pub fn config_with_overrides(args: &TrainVaeArgs) -> Result<VaeConfig> {
+    let mut cfg = VaeConfig::resolve(&args.config)?;
+    if let Some(n) = args.max_steps {
+        cfg.train.max_steps = n;
+    }
+    if let Some(b) = args.batch {
+        cfg.train.batch = b;
+    }
+    if let Some(lr) = args.lr {
+        cfg.train.lr = lr;
+        cfg.train.min_lr = cfg.train.min_lr.min(lr);
+    }
+    if let Some(c) = args.checkpoint_every {
+        cfg.train.checkpoint_every = c.max(1);
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+pub fn run(cmd: TrainCommand) -> Result<()> {
+    match cmd {
+        TrainCommand::Vae(args) => {
+            let cfg = config_with_overrides(&args)?;
+            let gpu = Gpu::new()?;
+            let opts = TrainVaeOptions {
+                data: args.data.clone(),
+                config: cfg,
+                out: args.out.clone(),
+                resume: args.resume,
+                seed: args.seed,
+                val_every: args.val_every,
+                progress: !args.no_progress,
+                prefetch: 2,
+            };
+            let s = train_vae(&gpu, &opts)?;
+            let first = s.losses.first().copied().unwrap_or(f32::NAN);
+            let last = s.losses.last().copied().unwrap_or(f32::NAN);
+            println!(
+                "trained steps {}..{} in {:.1} s ({:.2} shapes/s); loss {first:.4} -> {last:.4}; \
+                 run folder {}",
+                s.first_step,
+                s.steps,
+                s.wall_seconds,
+                s.shapes_per_second,
+                args.out.display()
+            );
+            if let Some(v) = s.last_val {
+                println!(
+                    "last validation (step {}): occupancy accuracy {:.4}, Chamfer median {:.3e} \
+                     ({:.2}x the ground-truth PoNQ's {:.3e}), valid solids {:.0} %",
+                    v.step,
+                    v.occupancy_accuracy,
+                    v.chamfer_median,
+                    v.chamfer_median / v.gt_chamfer_median,
+                    v.gt_chamfer_median,
+                    100.0 * v.valid_fraction
+                );
+            }
+            if s.stopped_by_user {
+                println!("stopped by Ctrl-C; continue with the same command and --resume");
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,572 @@
+//! `qemesh train vae`: AdamW with warm-up + cosine LR and gradient clipping on prepared
+//! data; log.csv (one row per step), val.csv (one row per validation), loss.png, atomic
+//! rotating checkpoints with `last` and `best`, exact `--resume` (parameters, optimizer
+//! moments and steps, loader position; the noise of step s is keyed by (seed, s)), a NaN
+//! guard that stops before the bad update, and Ctrl-C that saves and exits 0.
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Instant;
+
+use super::{check_finite, fmt_f, meta_value, CsvLog, LrSchedule, RunDir};
+use crate::data::batch::{BatchOptions, HostBatch, Loader, LoaderPosition, SplitData};
+use crate::geometry::sample::SurfaceSamples;
+use crate::gpu::Gpu;
+use crate::model::bridge;
+use crate::model::losses::{vae_loss, VaeBatch, TERM_NAMES};
+use crate::model::{Vae, VaeConfig};
+use crate::nn::store::AdamWConfig;
+use crate::nn::{Checkpoint, Ctx};
+use crate::ponq::check::check_mesh;
+use crate::ponq::extract::{extract, ExtractOptions};
+use crate::ponq::metrics::{metrics_against, MetricOptions};
+use crate::tensor::no_grad;
+use crate::{Error, Result};
+
+/// Metadata keys of a VAE training checkpoint.
+pub const KIND_KEY: &str = "kind";
+pub const KIND_VAE_TRAIN: &str = "vae-train";
+/// The weights-only file `train vae` writes beside its checkpoints.
+pub const KIND_VAE: &str = "vae";
+
+#[derive(Clone, Debug)]
+pub struct TrainVaeOptions {
+    pub data: PathBuf,
+    pub config: VaeConfig,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub seed: u64,
+    /// Validate every this many steps (None: at the end of every epoch).
+    pub val_every: Option<u64>,
+    /// Print the progress line (off in tests).
+    pub progress: bool,
+    /// Batches collated ahead on the loader thread (0: inline).
+    pub prefetch: usize,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ValReport {
+    pub step: u64,
+    pub shapes: usize,
+    /// Cell-occupancy accuracy at every cell centre.
+    pub occupancy_accuracy: f64,
+    /// Median squared Chamfer (both ways summed, [-1,1] frame) of the reconstructions and
+    /// of the ground-truth PoNQ's own extraction, against the prepared samples.
+    pub chamfer_median: f64,
+    pub gt_chamfer_median: f64,
+    /// Closed meshes, and valid solids (closed, manifold, no self-intersection, outward).
+    pub watertight_fraction: f64,
+    pub valid_fraction: f64,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct TrainSummary {
+    pub first_step: u64,
+    pub steps: u64,
+    /// The total loss of every step run by this call, in order.
+    pub losses: Vec<f32>,
+    pub stopped_by_user: bool,
+    pub wall_seconds: f64,
+    pub shapes_per_second: f64,
+    pub last_val: Option<ValReport>,
+}
+
+const LOG_EXTRA: [&str; 5] = ["epoch", "lr", "grad_norm", "shapes_per_s", "gpu_mb"];
+const VAL_HEADER: [&str; 8] = [
+    "step",
+    "shapes",
+    "occupancy_accuracy",
+    "chamfer_median",
+    "gt_chamfer_median",
+    "chamfer_ratio",
+    "watertight_pct",
+    "valid_pct",
+];
+/// Reference samples per shape for the validation Chamfer.
+const VAL_SAMPLES: usize = 20_000;
+
+fn log_header() -> Vec<&'static str> {
+    let mut h = vec!["step"];
+    h.extend(TERM_NAMES);
+    h.extend(LOG_EXTRA);
+    h
+}
+
+fn batch_options(cfg: &VaeConfig, seed: u64, train: bool) -> BatchOptions {
+    BatchOptions {
+        batch: cfg.train.batch,
+        surface_samples: cfg.train.surface_samples,
+        occupancy_points: cfg.train.occupancy_points,
+        seed,
+        shuffle: train,
+        drop_last: train,
+    }
+}
+
+/// The architecture part of a config (what must match to load weights).
+fn architecture(cfg: &VaeConfig) -> serde_json::Value {
+    let mut v = serde_json::to_value(cfg).expect("plain JSON");
+    if let Some(o) = v.as_object_mut() {
+        o.remove("train");
+        o.remove("loss");
+        o.remove("name");
+    }
+    v
+}
+
+/// Check that a checkpoint's config has this config's architecture.
+pub fn check_same_architecture(ck: &Checkpoint, cfg: &VaeConfig) -> Result<VaeConfig> {
+    let text = ck
+        .config
+        .as_deref()
+        .ok_or_else(|| Error::bad_file(&ck.path, "no config in the checkpoint metadata"))?;
+    let theirs =
+        VaeConfig::from_json(text).map_err(|e| Error::bad_file(&ck.path, e.to_string()))?;
+    if architecture(&theirs) != architecture(cfg) {
+        return Err(Error::bad_file(
+            &ck.path,
+            format!(
+                "its network (config {}) differs from the requested config {}: \
+                 grid {} vs {}, K {} vs {}, latent {}×{}³ vs {}×{}³ or layer widths",
+                theirs.name,
+                cfg.name,
+                theirs.grid_n,
+                cfg.grid_n,
+                theirs.k,
+                cfg.k,
+                theirs.latent_channels,
+                theirs.latent_n,
+                cfg.latent_channels,
+                cfg.latent_n
+            ),
+        ));
+    }
+    Ok(theirs)
+}
+
+/// Load a VAE from a weights file or checkpoint (the config comes from the file).
+pub fn load_vae(gpu: &Gpu, path: &Path) -> Result<Vae> {
+    let ck = Checkpoint::read(path)?;
+    let text = ck
+        .config
+        .as_deref()
+        .ok_or_else(|| Error::bad_file(path, "no config in the metadata: not a qemesh VAE file"))?;
+    let cfg = VaeConfig::from_json(text).map_err(|e| Error::bad_file(path, e.to_string()))?;
+    let vae = Vae::new(gpu, &cfg, 0)?;
+    vae.store.load_from(&ck, false)?;
+    Ok(vae)
+}
+
+/// Strided subset of a record's samples (they are sorted by cell, so a prefix would not do).
+pub fn reference_samples(rec: &crate::data::dataset::ShapeRecord, count: usize) -> SurfaceSamples {
+    let n = rec.sample_points.len();
+    let stride = n.div_ceil(count.max(1)).max(1);
+    let w = |p: &[f32; 3]| glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    let idx: Vec<usize> = (0..n).step_by(stride).collect();
+    SurfaceSamples {
+        points: idx.iter().map(|&i| w(&rec.sample_points[i])).collect(),
+        normals: idx.iter().map(|&i| w(&rec.sample_normals[i])).collect(),
+        faces: vec![0; idx.len()],
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Reconstruct up to `limit` shapes of `data` (μ of z, D_occ at every cell centre, the
+/// extraction) and measure them. `gt_cache` keeps the ground-truth Chamfer per shape id.
+pub fn validate(
+    vae: &Vae,
+    data: &SplitData,
+    limit: usize,
+    step: u64,
+    gt_cache: &mut HashMap<String, f64>,
+) -> Result<ValReport> {
+    let _g = no_grad();
+    let cfg = &vae.config;
+    let gpu = vae.store.gpu().clone();
+    let mut opts = batch_options(cfg, 0, false);
+    opts.batch = opts.batch.min(4);
+    let total = limit.min(data.len());
+    let metric = MetricOptions {
+        samples: VAL_SAMPLES,
+        ..Default::default()
+    };
+    let (mut acc, mut cells) = (0usize, 0usize);
+    let (mut ch, mut gt) = (Vec::new(), Vec::new());
+    let (mut closed, mut valid) = (0usize, 0usize);
+    let mut done = 0;
+    let mut pos = LoaderPosition::default();
+    while done < total {
+        let host = data.collate(&opts, pos)?;
+        pos.batch_in_epoch += 1;
+        let b = host.batch.min(total - done);
+        let m = cfg.grid_n + 1;
+        let sdf = crate::tensor::Tensor::from_slice(&gpu, &[host.batch, 1, m, m, m], &host.sdf)?;
+        let (mu, _) = vae.encode(&sdf, &Ctx::eval())?;
+        let decoded = bridge::decode(vae, &mu)?;
+        let n3 = cfg.grid_n.pow(3);
+        for (i, d) in decoded.iter().enumerate().take(b) {
+            let target = &host.occupancy[i * n3..(i + 1) * n3];
+            acc += d
+                .cell_logits
+                .iter()
+                .zip(target)
+                .filter(|(l, t)| (**l > 0.0) == (**t > 0.5))
+                .count();
+            cells += n3;
+            let rec = data
+                .records()
+                .iter()
+                .find(|r| r.meta.shape_id == host.shape_ids[i])
+                .ok_or_else(|| Error::input("validation batch names an unknown shape"))?;
+            let reference = reference_samples(rec, VAL_SAMPLES);
+            if d.ponq.cells.is_empty() {
+                ch.push(f64::INFINITY);
+            } else {
+                let (mesh, _) = extract(&d.ponq, &ExtractOptions::default());
+                let c = check_mesh(&mesh);
+                closed += c.closed as usize;
+                valid += c.is_valid_solid() as usize;
+                ch.push(if mesh.num_triangles() == 0 {
+                    f64::INFINITY
+                } else {
+                    metrics_against(&reference, &mesh, &metric, 0).chamfer
+                });
+            }
+            let id = rec.meta.shape_id.clone();
+            let g = match gt_cache.get(&id) {
+                Some(&g) => g,
+                None => {
+                    let (mesh, _) = extract(&rec.ponq(), &ExtractOptions::default());
+                    let g = metrics_against(&reference, &mesh, &metric, 0).chamfer;
+                    gt_cache.insert(id, g);
+                    g
+                }
+            };
+            gt.push(g);
+        }
+        done += b;
+        if host.batch == 0 {
+            break;
+        }
+    }
+    let n = done.max(1) as f64;
+    Ok(ValReport {
+        step,
+        shapes: done,
+        occupancy_accuracy: acc as f64 / cells.max(1) as f64,
+        chamfer_median: median(&mut ch),
+        gt_chamfer_median: median(&mut gt),
+        watertight_fraction: closed as f64 / n,
+        valid_fraction: valid as f64 / n,
+    })
+}
+
+/// Everything a training checkpoint holds besides the config.
+fn checkpoint_state(
+    vae: &Vae,
+    opt: &crate::nn::store::StoreAdamW,
+    step: u64,
+    next: LoaderPosition,
+    seed: u64,
+    best: f64,
+) -> (
+    Vec<(String, crate::tensor::Tensor)>,
+    BTreeMap<String, String>,
+) {
+    let mut tensors = vae.store.named_tensors();
+    let (moments, steps) = opt.state();
+    tensors.extend(moments);
+    let mut meta = BTreeMap::new();
+    meta.insert(KIND_KEY.into(), KIND_VAE_TRAIN.into());
+    meta.insert("step".into(), step.to_string());
+    meta.insert("seed".into(), seed.to_string());
+    meta.insert(
+        "loader_position".into(),
+        serde_json::to_string(&next).expect("plain JSON"),
+    );
+    meta.insert("adamw_steps".into(), steps);
+    meta.insert("best_chamfer".into(), best.to_string());
+    (tensors, meta)
+}
+
+/// Write the weights-only file (`RUN_DIR/vae.safetensors`): what `reconstruct`, the
+/// latent cache and `bundle` read.
+pub fn save_weights(vae: &Vae, path: &Path, step: u64) -> Result<()> {
+    let mut meta = BTreeMap::new();
+    meta.insert(KIND_KEY.into(), KIND_VAE.into());
+    meta.insert("step".into(), step.to_string());
+    vae.store.save(path, &vae.config.to_json(), &meta)
+}
+
+fn val_row(v: &ValReport) -> Vec<String> {
+    vec![
+        v.step.to_string(),
+        v.shapes.to_string(),
+        fmt_f(v.occupancy_accuracy),
+        fmt_f(v.chamfer_median),
+        fmt_f(v.gt_chamfer_median),
+        fmt_f(v.chamfer_median / v.gt_chamfer_median),
+        format!("{:.1}", 100.0 * v.watertight_fraction),
+        format!("{:.1}", 100.0 * v.valid_fraction),
+    ]
+}
+
+fn print_val(v: &ValReport) {
+    eprintln!(
+        "validation at step {}: {} shapes, occupancy accuracy {:.4}, Chamfer median {:.3e} \
+         (ground-truth PoNQ {:.3e}, ratio {:.2}), watertight {:.0} %, valid solids {:.0} %",
+        v.step,
+        v.shapes,
+        v.occupancy_accuracy,
+        v.chamfer_median,
+        v.gt_chamfer_median,
+        v.chamfer_median / v.gt_chamfer_median,
+        100.0 * v.watertight_fraction,
+        100.0 * v.valid_fraction
+    );
+}
+
+/// Train (or resume training) a VAE. See the module doc.
+pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
+    super::install_ctrlc();
+    let stop = super::stop_requested();
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let train = Arc::new(SplitData::open(&opts.data, "train")?);
+    if train.grid_n() != cfg.grid_n || train.k() != cfg.k {
+        return Err(Error::config(format!(
+            "{}: the data is prepared at {}³ with K = {}, config {} needs {}³ with K = {} \
+             (prepare again with --resolution {} --k {}, or pick another config)",
+            opts.data.display(),
+            train.grid_n(),
+            train.k(),
+            cfg.name,
+            cfg.grid_n,
+            cfg.k,
+            cfg.grid_n,
+            cfg.k
+        )));
+    }
+    let test = match SplitData::open(&opts.data, "test") {
+        Ok(t) => Some(t),
+        Err(e) => {
+            eprintln!("note: no validation ({e})");
+            None
+        }
+    };
+    let bopts = batch_options(cfg, opts.seed, true);
+    let bpe = train.batches_per_epoch(&bopts);
+    if bpe == 0 {
+        return Err(Error::config(format!(
+            "{}: the train split has {} shapes, fewer than one batch of {} (use --batch)",
+            opts.data.display(),
+            train.len(),
+            cfg.train.batch
+        )));
+    }
+    let run = RunDir::create(&opts.out, cfg.train.keep_checkpoints)?;
+    let vae = Vae::new(gpu, cfg, opts.seed)?;
+    let t = &cfg.train;
+    let mut opt = vae.store.adamw(&AdamWConfig {
+        lr: t.lr,
+        weight_decay: t.weight_decay,
+        max_grad_norm: Some(t.clip),
+        ..Default::default()
+    })?;
+    let (mut step, mut position, mut best) = (0u64, LoaderPosition::default(), f64::INFINITY);
+    if opts.resume {
+        let ck = run.resume_checkpoint()?;
+        check_same_architecture(&ck, cfg)?;
+        if ck.metadata.get(KIND_KEY).map(String::as_str) != Some(KIND_VAE_TRAIN) {
+            return Err(Error::bad_file(&ck.path, "not a VAE training checkpoint"));
+        }
+        vae.store.load_from(&ck, false)?;
+        let steps = ck
+            .metadata
+            .get("adamw_steps")
+            .ok_or_else(|| Error::bad_file(&ck.path, "no optimizer state"))?;
+        opt.load_state(&ck, steps)?;
+        step = meta_value(&ck, "step")?;
+        let seed: u64 = meta_value(&ck, "seed")?;
+        if seed != opts.seed {
+            return Err(Error::config(format!(
+                "--resume: {} was trained with --seed {seed}, not {}",
+                ck.path.display(),
+                opts.seed
+            )));
+        }
+        position = serde_json::from_str(
+            ck.metadata
+                .get("loader_position")
+                .ok_or_else(|| Error::bad_file(&ck.path, "no loader position"))?,
+        )
+        .map_err(|e| Error::bad_file(&ck.path, format!("loader position: {e}")))?;
+        best = meta_value(&ck, "best_chamfer")?;
+        eprintln!("resuming {} at step {step}", run.dir.display());
+    } else if run.last().exists() {
+        return Err(Error::config(format!(
+            "{} already holds a run (checkpoints/last.safetensors): pass --resume to continue \
+             it, or choose another --out",
+            run.dir.display()
+        )));
+    }
+    let header = log_header();
+    let mut log = CsvLog::open(&run.log_csv(), &header, Some(step))?;
+    let mut val_log = CsvLog::open(&run.val_csv(), &VAL_HEADER, Some(step))?;
+    let sched = LrSchedule {
+        lr: t.lr,
+        min_lr: t.min_lr,
+        warmup: t.warmup_steps,
+        total: t.max_steps,
+    };
+    let mut loader = Loader::new(train.clone(), bopts, position, opts.prefetch);
+    let mut summary = TrainSummary {
+        first_step: step,
+        ..Default::default()
+    };
+    let mut gt_cache = HashMap::new();
+    let started = Instant::now();
+    let mut shapes_done = 0usize;
+    let bar = opts.progress.then(|| {
+        let b = indicatif::ProgressBar::new(t.max_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] step {pos}/{len} {msg} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b.set_position(step);
+        b
+    });
+    let save = |vae: &Vae, opt: &crate::nn::store::StoreAdamW, step, next, best| -> Result<()> {
+        let (tensors, meta) = checkpoint_state(vae, opt, step, next, opts.seed, best);
+        run.save_checkpoint(step, &tensors, &vae.config.to_json(), &meta)?;
+        save_weights(vae, &run.dir.join("vae.safetensors"), step)
+    };
+    let plot = || {
+        if let Err(e) =
+            crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true)
+        {
+            eprintln!("note: loss curve not written: {e}");
+        }
+    };
+    while step < t.max_steps {
+        if stop.load(Ordering::SeqCst) {
+            summary.stopped_by_user = true;
+            break;
+        }
+        let host: HostBatch = loader.next()?;
+        let batch = VaeBatch::upload(gpu, &host, cfg)?;
+        let lr = sched.at(step);
+        opt.set_lr(lr);
+        let t0 = Instant::now();
+        let loss = vae_loss(&vae, &batch, &Ctx::train(opts.seed, step))?;
+        let grads = loss.total.backward()?;
+        let terms = loss.terms.to_vec()?;
+        let named: Vec<(&str, f32)> = TERM_NAMES
+            .iter()
+            .copied()
+            .zip(terms.iter().copied())
+            .collect();
+        check_finite(step + 1, &named)?;
+        vae.store.accumulate_grads(&grads)?;
+        drop(grads);
+        drop(loss);
+        opt.step()?;
+        opt.zero_grad();
+        let grad_norm = opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
+        step += 1;
+        shapes_done += host.batch;
+        let rate = host.batch as f64 / t0.elapsed().as_secs_f64();
+        let stats = gpu.pool_stats();
+        let mut row = vec![step.to_string()];
+        row.extend(terms.iter().map(|&v| fmt_f(v as f64)));
+        row.extend([
+            host.position.epoch.to_string(),
+            fmt_f(lr as f64),
+            fmt_f(grad_norm as f64),
+            format!("{rate:.3}"),
+            format!("{:.1}", stats.bytes_in_use as f64 / 1048576.0),
+        ]);
+        log.row(&row)?;
+        summary.losses.push(terms[0]);
+        if let Some(b) = &bar {
+            b.set_position(step);
+            b.set_message(format!(
+                "loss {:.4} (pp {:.2e} n {:.3} q {:.3} cd {:.2e} occ {:.3} kl {:.2}) {rate:.2} shapes/s",
+                terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6]
+            ));
+        }
+        let end_of_epoch = host.position.batch_in_epoch + 1 == bpe;
+        let next = loader.position();
+        let validate_now = match opts.val_every {
+            Some(n) => step % n == 0,
+            None => end_of_epoch,
+        } || step == t.max_steps;
+        let mut saved = false;
+        if step % t.checkpoint_every == 0 || step == t.max_steps {
+            save(&vae, &opt, step, next, best)?;
+            saved = true;
+        }
+        if end_of_epoch {
+            let msg = format!(
+                "epoch {} done at step {step}: GPU memory in use {:.1} MB ({} buffers created)",
+                host.position.epoch,
+                stats.bytes_in_use as f64 / 1048576.0,
+                stats.allocations
+            );
+            match &bar {
+                Some(b) => b.println(msg),
+                None => eprintln!("{msg}"),
+            }
+            plot();
+        }
+        if validate_now {
+            if let Some(test) = &test {
+                let v = validate(&vae, test, t.validate_shapes, step, &mut gt_cache)?;
+                val_log.row(&val_row(&v))?;
+                match &bar {
+                    Some(b) => b.suspend(|| print_val(&v)),
+                    None => print_val(&v),
+                }
+                if v.chamfer_median < best {
+                    best = v.chamfer_median;
+                    save(&vae, &opt, step, next, best)?;
+                    run.mark_best()?;
+                    saved = true;
+                }
+                summary.last_val = Some(v);
+            }
+        }
+        let _ = saved;
+    }
+    if summary.stopped_by_user {
+        save(&vae, &opt, step, loader.position(), best)?;
+        eprintln!(
+            "stopped at step {step}; checkpoint saved to {} (continue with --resume)",
+            run.last().display()
+        );
+    }
+    plot();
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    summary.steps = step;
+    summary.wall_seconds = started.elapsed().as_secs_f64();
+    summary.shapes_per_second = shapes_done as f64 / summary.wall_seconds.max(1e-9);
+    Ok(summary)
+}

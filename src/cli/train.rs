@@ -45,6 +45,10 @@ pub struct TrainVaeArgs {
     /// Save a checkpoint every N steps (default: the config's).
     #[arg(long)]
     pub checkpoint_every: Option<u64>,
+    /// Stop at this step with a checkpoint (the LR schedule still spans --max-steps), to
+    /// continue later with --resume.
+    #[arg(long)]
+    pub stop_at: Option<u64>,
     /// No progress bar (log lines only).
     #[arg(long)]
     pub no_progress: bool,
@@ -84,6 +88,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
                 val_every: args.val_every,
                 progress: !args.no_progress,
                 prefetch: 2,
+                stop_at: args.stop_at,
             };
             let s = train_vae(&gpu, &opts)?;
             let first = s.losses.first().copied().unwrap_or(f32::NAN);

@@ -43,6 +43,9 @@ pub struct TrainVaeOptions {
     pub progress: bool,
     /// Batches collated ahead on the loader thread (0: inline).
     pub prefetch: usize,
+    /// Stop at this step with a checkpoint (the schedule still spans `max_steps`), to go
+    /// on later with `resume`: how a long run is split across sessions.
+    pub stop_at: Option<u64>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -464,7 +467,8 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             eprintln!("note: loss curve not written: {e}");
         }
     };
-    while step < t.max_steps {
+    let end = opts.stop_at.map_or(t.max_steps, |s| s.min(t.max_steps));
+    while step < end {
         if stop.load(Ordering::SeqCst) {
             summary.stopped_by_user = true;
             break;
@@ -518,7 +522,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             None => end_of_epoch,
         } || step == t.max_steps;
         let mut saved = false;
-        if step % t.checkpoint_every == 0 || step == t.max_steps {
+        if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
             save(&vae, &opt, step, next, best)?;
             saved = true;
         }

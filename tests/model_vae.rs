@@ -1,0 +1,317 @@
+//! The VAE at CI scale: gradients of every network against finite differences, save →
+//! load, exact resume, the error paths, and an overfitting run whose reconstructions are
+//! valid solids. A micro config (16³ cells, 4 × 4³ latent) keeps each test to seconds.
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use qemesh::data::batch::{BatchOptions, LoaderPosition, SplitData};
+use qemesh::data::prepare::{run, PrepareOptions, RunOptions};
+use qemesh::data::synth::Category;
+use qemesh::data::targets::TargetOptions;
+use qemesh::model::bridge;
+use qemesh::model::losses::{vae_loss, VaeBatch};
+use qemesh::model::{Vae, VaeConfig};
+use qemesh::nn::Ctx;
+use qemesh::tensor::no_grad;
+use qemesh::testing::{gpu, temp_dir, write_synth_meshes};
+use qemesh::train::vae::{load_vae, save_weights, train_vae, TrainVaeOptions};
+
+const MICRO: &str = r#"{
+  "name": "micro", "grid_n": 16, "k": 2, "latent_channels": 4, "latent_n": 4,
+  "encoder": { "stem": 4, "levels": [[8, 1], [8, 1]] },
+  "decoder": { "shared_trunk": true, "channels": [8, 8, 4], "res_blocks": [1, 1, 0] },
+  "occupancy": { "hidden": 32, "layers": 2, "slope": 0.02 },
+  "loss": { "point_plane": 100.0, "chamfer": 100.0, "normal": 0.1, "quadric": 0.1, "occupancy": 1.0, "kl": 1e-6 },
+  "train": { "batch": 2, "lr": 3e-3, "min_lr": 3e-4, "weight_decay": 0.0, "warmup_steps": 5,
+    "max_steps": 6, "clip": 1.0, "surface_samples": 1500, "occupancy_points": 400,
+    "checkpoint_every": 3, "keep_checkpoints": 2, "validate_shapes": 2 }
+}"#;
+
+fn micro() -> VaeConfig {
+    VaeConfig::from_json(MICRO).unwrap()
+}
+
+/// Four chairs and a table at 16³ with K = 2: three in train, two in test; made once.
+fn dataset() -> &'static PathBuf {
+    static DATA: OnceLock<PathBuf> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let input = temp_dir("model-vae-shapes");
+        write_synth_meshes(&input, Category::Chair, "chair_", 0..4);
+        write_synth_meshes(&input, Category::Table, "table_", 0..1);
+        let lists = temp_dir("model-vae-lists");
+        std::fs::write(lists.join("train.txt"), "chair_0\nchair_1\nchair_2\n").unwrap();
+        std::fs::write(lists.join("test.txt"), "chair_3\ntable_0\n").unwrap();
+        let out = temp_dir("model-vae-ds16");
+        let s = run(&RunOptions {
+            input,
+            out: out.clone(),
+            category: None,
+            shard: (0, 1),
+            jobs: 2,
+            prepare: PrepareOptions {
+                resolution: 16,
+                samples: Some(4000),
+                targets: TargetOptions {
+                    k: 2,
+                    occupancy_points: 800,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            split_lists: Some(lists),
+            progress: false,
+        })
+        .unwrap();
+        assert_eq!(s.prepared, 5, "{:?}", s.failures);
+        out
+    })
+}
+
+fn train_split() -> Arc<SplitData> {
+    Arc::new(SplitData::open(dataset(), "train").unwrap())
+}
+
+fn batch_opts(cfg: &VaeConfig) -> BatchOptions {
+    BatchOptions {
+        batch: cfg.train.batch,
+        surface_samples: cfg.train.surface_samples,
+        occupancy_points: cfg.train.occupancy_points,
+        seed: 3,
+        shuffle: false,
+        drop_last: true,
+    }
+}
+
+fn options(out: &Path, cfg: VaeConfig) -> TrainVaeOptions {
+    TrainVaeOptions {
+        data: dataset().clone(),
+        config: cfg,
+        out: out.to_path_buf(),
+        resume: false,
+        seed: 5,
+        val_every: Some(1000),
+        progress: false,
+        prefetch: 0,
+        stop_at: None,
+    }
+}
+
+/// Central differences of the total loss at the entry of `name` with the largest gradient
+/// (among its first 64), against autograd; the failures as messages.
+fn check_parameters(cfg: &VaeConfig, names: &[&str]) -> Vec<String> {
+    let vae = Vae::new(gpu(), cfg, 11).unwrap();
+    let data = train_split();
+    let host = data
+        .collate(&batch_opts(cfg), LoaderPosition::default())
+        .unwrap();
+    let batch = VaeBatch::upload(gpu(), &host, cfg).unwrap();
+    let ctx = Ctx::train(7, 0);
+    let loss_at = || -> f64 {
+        let _g = no_grad();
+        vae_loss(&vae, &batch, &ctx).unwrap().total.item().unwrap() as f64
+    };
+    let loss = vae_loss(&vae, &batch, &ctx).unwrap();
+    let grads = loss.total.backward().unwrap();
+    let mut failures = Vec::new();
+    for name in names {
+        let var = vae
+            .store
+            .get(name)
+            .unwrap_or_else(|| panic!("no parameter {name}"));
+        let p = var.parameter();
+        let g = grads
+            .get(&p.tensor())
+            .unwrap_or_else(|| panic!("{name}: no gradient"))
+            .to_vec()
+            .unwrap();
+        let (i, &gi) = g
+            .iter()
+            .take(64)
+            .enumerate()
+            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .unwrap();
+        assert!(gi.abs() > 1e-5, "{name}: gradient {gi} too small to check");
+        let mut w = p.tensor().to_vec().unwrap();
+        let w0 = w[i];
+        let eps = 2e-3f32;
+        w[i] = w0 + eps;
+        p.load(&w).unwrap();
+        let up = loss_at();
+        w[i] = w0 - eps;
+        p.load(&w).unwrap();
+        let down = loss_at();
+        w[i] = w0;
+        p.load(&w).unwrap();
+        let numeric = (up - down) / (2.0 * eps as f64);
+        if (numeric - gi as f64).abs() > 0.05 * gi.abs() as f64 + 1e-4 {
+            failures.push(format!(
+                "{name}[{i}]: autograd {gi:e}, finite differences {numeric:e}"
+            ));
+        }
+    }
+    failures
+}
+
+#[test]
+fn gradients_of_every_network_match_finite_differences() {
+    // The point-to-plane, normal and quadric terms jump where a sample's nearest point
+    // changes (the assigned point's normal and quadric switch), and a perturbation of a
+    // weight that moves the points moves every cell's points, so central differences of
+    // the full loss cross such jumps. The Chamfer term (a min of distances), the BCE and
+    // the KL are continuous: check the encoder, the trunk, the point head and D_occ
+    // through those. The normal and quadric heads do not move the points, so they are
+    // checked on the full loss. (tests/ops_qem_loss.rs checks the QEM kernel's own
+    // gradients away from assignment changes.)
+    let mut smooth = micro();
+    smooth.loss.point_plane = 0.0;
+    smooth.loss.normal = 0.0;
+    smooth.loss.quadric = 0.0;
+    smooth.loss.kl = 0.5;
+    let mut failures = check_parameters(
+        &smooth,
+        &[
+            "encoder.stem.weight",
+            "encoder.levels.0.down.conv.weight",
+            "encoder.levels.1.res.0.conv2.weight",
+            "encoder.conv_out.weight",
+            "decoder.trunk.conv_in.weight",
+            "decoder.trunk.stages.1.up.conv.bias",
+            "decoder.head_points.conv2.weight",
+            "occupancy.layers.0.weight",
+            "occupancy.layers.2.bias",
+        ],
+    );
+    failures.extend(check_parameters(
+        &micro(),
+        &[
+            "decoder.head_normals.conv1.weight",
+            "decoder.head_normals.conv2.bias",
+            "decoder.head_quadrics.conv1.bias",
+            "decoder.head_quadrics.conv2.weight",
+        ],
+    ));
+    assert!(failures.is_empty(), "{}", failures.join("; "));
+}
+
+#[test]
+fn save_then_load_gives_the_same_outputs() {
+    let cfg = micro();
+    let vae = Vae::new(gpu(), &cfg, 21).unwrap();
+    let dir = temp_dir("model-vae-save");
+    let path = dir.join("vae.safetensors");
+    save_weights(&vae, &path, 0).unwrap();
+    let loaded = load_vae(gpu(), &path).unwrap();
+    assert_eq!(loaded.config, cfg);
+    let data = train_split();
+    let host = data
+        .collate(&batch_opts(&cfg), LoaderPosition::default())
+        .unwrap();
+    let batch = VaeBatch::upload(gpu(), &host, &cfg).unwrap();
+    let _g = no_grad();
+    let a = vae_loss(&vae, &batch, &Ctx::eval()).unwrap();
+    let b = vae_loss(&loaded, &batch, &Ctx::eval()).unwrap();
+    assert_eq!(a.terms.to_vec().unwrap(), b.terms.to_vec().unwrap());
+    let da = bridge::decode(&vae, &a.mu).unwrap();
+    let db = bridge::decode(&loaded, &b.mu).unwrap();
+    assert_eq!(da[0].cell_logits, db[0].cell_logits);
+    assert_eq!(da[1].ponq, db[1].ponq);
+    // a different seed gives different weights: the comparison above can fail
+    let other = Vae::new(gpu(), &cfg, 22).unwrap();
+    let c = vae_loss(&other, &batch, &Ctx::eval()).unwrap();
+    assert_ne!(a.terms.to_vec().unwrap(), c.terms.to_vec().unwrap());
+}
+
+#[test]
+fn resume_reproduces_the_uninterrupted_loss_sequence() {
+    let cfg = micro();
+    let straight = temp_dir("model-vae-straight");
+    let s = train_vae(gpu(), &options(&straight, cfg.clone())).unwrap();
+    assert_eq!(s.losses.len(), 6);
+    let split = temp_dir("model-vae-split");
+    let mut o = options(&split, cfg.clone());
+    o.stop_at = Some(4);
+    let first = train_vae(gpu(), &o).unwrap();
+    assert_eq!(first.steps, 4);
+    o.stop_at = None;
+    o.resume = true;
+    let second = train_vae(gpu(), &o).unwrap();
+    assert_eq!(second.first_step, 4);
+    let joined: Vec<f32> = first.losses.iter().chain(&second.losses).copied().collect();
+    assert_eq!(
+        joined, s.losses,
+        "resumed run diverged from the uninterrupted one"
+    );
+    // the log has each step once
+    let log = std::fs::read_to_string(split.join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 7, "{log}");
+    // a run folder with a run in it is not silently overwritten
+    let e = train_vae(gpu(), &options(&split, cfg))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--resume"), "{e}");
+}
+
+#[test]
+fn truncated_checkpoint_and_mismatched_config_give_named_errors() {
+    let cfg = micro();
+    let dir = temp_dir("model-vae-errors");
+    let mut o = options(&dir, cfg.clone());
+    o.stop_at = Some(1);
+    train_vae(gpu(), &o).unwrap();
+    let last = dir.join("checkpoints").join("last.safetensors");
+    let bytes = std::fs::read(&last).unwrap();
+    // another architecture: wider occupancy decoder
+    let mut wide = cfg.clone();
+    wide.occupancy.hidden = 48;
+    let mut ow = options(&dir, wide);
+    ow.resume = true;
+    let e = train_vae(gpu(), &ow).unwrap_err().to_string();
+    assert!(
+        e.contains("last.safetensors") && e.contains("differs"),
+        "{e}"
+    );
+    // a config at another resolution than the data
+    let mut big = cfg.clone();
+    big.grid_n = 32;
+    big.latent_n = 8;
+    let e = train_vae(gpu(), &options(&temp_dir("model-vae-res"), big))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("16³") && e.contains("32³"), "{e}");
+    // truncated
+    std::fs::write(&last, &bytes[..bytes.len() / 2]).unwrap();
+    let mut o = options(&dir, cfg);
+    o.resume = true;
+    let e = train_vae(gpu(), &o).unwrap_err().to_string();
+    assert!(e.contains("last.safetensors"), "{e}");
+    let e = load_vae(gpu(), &last).unwrap_err().to_string();
+    assert!(e.contains("last.safetensors"), "{e}");
+}
+
+#[test]
+fn overfitting_a_few_shapes_drops_the_loss_and_reconstructs_valid_solids() {
+    let mut cfg = micro();
+    cfg.train.max_steps = 250;
+    cfg.train.lr = 1e-2;
+    cfg.train.min_lr = 1e-3;
+    cfg.train.warmup_steps = 10;
+    cfg.train.checkpoint_every = 1000;
+    let dir = temp_dir("model-vae-overfit");
+    let mut o = options(&dir, cfg);
+    o.val_every = Some(250);
+    let s = train_vae(gpu(), &o).unwrap();
+    let head: f32 = s.losses[..5].iter().sum::<f32>() / 5.0;
+    let tail: f32 = s.losses[s.losses.len() - 5..].iter().sum::<f32>() / 5.0;
+    assert!(
+        tail < head / 2.0,
+        "loss fell only from {head} to {tail} in 250 steps"
+    );
+    let v = s.last_val.expect("validated at the last step");
+    assert_eq!(v.shapes, 2);
+    assert!(v.occupancy_accuracy > 0.9, "{v:?}");
+    assert_eq!(
+        v.valid_fraction, 1.0,
+        "reconstructions not all valid solids: {v:?}"
+    );
+    assert!(dir.join("loss.png").exists() && dir.join("val.csv").exists());
+}

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod inspect;
 pub mod prepare;
 pub mod remesh;
+pub mod render;
 pub mod synth;
 
 #[derive(Parser, Debug)]
@@ -49,6 +50,9 @@ pub enum Command {
     /// no self-intersection, no degenerate face, outward), 2 when it is not, 1 on an error
     /// (unreadable or malformed file).
     Check(check::CheckArgs),
+    /// Render a shaded preview PNG of a mesh (views around it in a grid, ground shadow),
+    /// headless on the GPU.
+    Render(render::RenderArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -87,5 +91,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
             }
             Ok(())
         }
+        Command::Render(args) => render::run(args),
     }
 }

@@ -26,6 +26,16 @@ pub fn text_width(text: &str, scale: u32) -> u32 {
     (n * ADVANCE as u32).saturating_sub(1) * scale.max(1)
 }
 
+/// `text` cut (ending in "..") to at most `max_width` pixels at `scale`.
+pub fn fit_text(text: &str, max_width: u32, scale: u32) -> String {
+    if text_width(text, scale) <= max_width {
+        return text.to_string();
+    }
+    let fits = (max_width / scale.max(1) + 1) as usize / ADVANCE;
+    let keep = fits.saturating_sub(2);
+    text.chars().take(keep).collect::<String>() + ".."
+}
+
 /// The rows of `ch`; characters outside printable ASCII get a hollow box.
 pub fn glyph(ch: char) -> &'static [u8; HEIGHT] {
     const BOX: [u8; HEIGHT] = [

@@ -2,7 +2,7 @@
 //! trainers write every few hundred steps (RUN_DIR/loss.png from log.csv) and any other
 //! x/y series. Axes with tick labels, optional log-y, a legend; NaN/inf points (and, on a
 //! log axis, values <= 0) are skipped and the line joins its neighbours across them.
-use super::font::{self, text_width};
+use super::font::{fit_text, text_width};
 use super::image::{stroke_segment, Image, Rect};
 use crate::{Error, Result};
 use std::path::Path;
@@ -274,16 +274,6 @@ fn vline(x: i32, y0: i32, y1: i32) -> Rect {
         x1: x + 1,
         y1,
     }
-}
-
-/// `text` cut (with "..") to at most `max_width` pixels at `scale`.
-fn fit_text(text: &str, max_width: u32, scale: u32) -> String {
-    if text_width(text, scale) <= max_width {
-        return text.to_string();
-    }
-    let fits = (max_width / scale.max(1) + 1) as usize / font::ADVANCE;
-    let keep = fits.saturating_sub(2);
-    text.chars().take(keep).collect::<String>() + ".."
 }
 
 /// One axis: the shown range (in log10 units on a log axis) and how values map onto it.

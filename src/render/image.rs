@@ -280,7 +280,13 @@ impl Image {
 /// Coverage of a round-capped line of half-width `radius` from `a` to `b` (pixel units,
 /// pixel centres at +0.5) over the pixels of `clip`, max-accumulated into `mask` (row-major
 /// over `clip`), so overlapping segments of one polyline never darken their joints.
-pub fn stroke_segment(mask: &mut [f32], clip: Rect, a: (f64, f64), b: (f64, f64), radius: f64) {
+pub(crate) fn stroke_segment(
+    mask: &mut [f32],
+    clip: Rect,
+    a: (f64, f64),
+    b: (f64, f64),
+    radius: f64,
+) {
     let reach = radius + 1.0;
     let x0 = ((a.0.min(b.0) - reach).floor() as i32).max(clip.x0);
     let x1 = ((a.0.max(b.0) + reach).ceil() as i32).min(clip.x1);

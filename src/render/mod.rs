@@ -5,6 +5,6 @@ mod image;
 pub mod mesh;
 pub mod plot;
 
-pub use image::{stroke_segment, Image, Rect};
+pub use image::{Image, Rect};
 pub use mesh::{contact_sheet, fit_view, render_views, View};
 pub use plot::{line_chart, plot_log_csv, ChartOptions, Series};

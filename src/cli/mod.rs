@@ -10,6 +10,7 @@ pub mod model_info;
 pub mod prepare;
 pub mod reconstruct;
 pub mod remesh;
+pub mod render;
 pub mod synth;
 pub mod train;
 
@@ -61,6 +62,9 @@ pub enum Command {
     Reconstruct(reconstruct::ReconstructArgs),
     /// Parameter count and forward GFLOP per shape of each network of a config.
     ModelInfo(model_info::ModelInfoArgs),
+    /// Render a shaded preview PNG of a mesh (views around it in a grid, ground shadow),
+    /// headless on the GPU.
+    Render(render::RenderArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -102,5 +106,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
             }
             Ok(())
         }
+        Command::Render(args) => render::run(args),
     }
 }

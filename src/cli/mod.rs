@@ -5,6 +5,7 @@ pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
+pub mod extract;
 pub mod inspect;
 pub mod prepare;
 pub mod remesh;
@@ -49,6 +50,10 @@ pub enum Command {
     /// no self-intersection, no degenerate face, outward), 2 when it is not, 1 on an error
     /// (unreadable or malformed file).
     Check(check::CheckArgs),
+    /// Extract the watertight mesh of a PoNQ file: the published PoNQ code's tensors
+    /// (safetensors or .npz: vstars, normals, quadrics, grid_scale) or a qemesh prepared
+    /// shape; written float32-exact and checked on the written coordinates.
+    Extract(extract::ExtractArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -87,5 +92,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
             }
             Ok(())
         }
+        Command::Extract(args) => extract::run(args),
     }
 }

@@ -77,7 +77,8 @@ fn has_extension(path: &Path, ext: &str) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case(ext))
 }
 
-/// OBJ text: `v x y z` lines (shortest round-trip formatting, so f64 values survive), `vn`
+/// OBJ text: `v x y z` lines (shortest round-trip formatting, so f64 values survive and a
+/// float32 value parses to itself as float32 and as float64), `vn`
 /// lines when the mesh has normals, 1-based `f` lines.
 pub fn obj_bytes(mesh: &Mesh) -> String {
     use std::fmt::Write;
@@ -107,27 +108,45 @@ pub fn obj_bytes(mesh: &Mesh) -> String {
     s
 }
 
+/// Whether every value is a float32 value (so it can be written as one, losslessly).
+fn all_f32(values: &[DVec3]) -> bool {
+    values.iter().all(|p| p.as_vec3().as_dvec3() == *p)
+}
+
+/// Binary PLY; coordinates as `float` when every one is a float32 value (what
+/// `ponq::snap` writes), else as `double`.
 fn ply_bytes(mesh: &Mesh) -> Vec<u8> {
+    let single = all_f32(&mesh.positions) && mesh.normals.as_deref().is_none_or(all_f32);
+    let ty = if single { "float" } else { "double" };
     let mut header =
         String::from("ply\nformat binary_little_endian 1.0\ncomment written by qemesh\n");
     header.push_str(&format!("element vertex {}\n", mesh.positions.len()));
-    header.push_str("property double x\nproperty double y\nproperty double z\n");
+    header.push_str(&format!(
+        "property {ty} x\nproperty {ty} y\nproperty {ty} z\n"
+    ));
     if mesh.normals.is_some() {
-        header.push_str("property double nx\nproperty double ny\nproperty double nz\n");
+        header.push_str(&format!(
+            "property {ty} nx\nproperty {ty} ny\nproperty {ty} nz\n"
+        ));
     }
     header.push_str(&format!(
         "element face {}\nproperty list uchar uint vertex_indices\nend_header\n",
         mesh.triangles.len()
     ));
     let mut out = header.into_bytes();
-    for (i, p) in mesh.positions.iter().enumerate() {
+    let push = |out: &mut Vec<u8>, p: DVec3| {
         for c in p.to_array() {
-            out.extend_from_slice(&c.to_le_bytes());
-        }
-        if let Some(normals) = &mesh.normals {
-            for c in normals[i].to_array() {
+            if single {
+                out.extend_from_slice(&(c as f32).to_le_bytes());
+            } else {
                 out.extend_from_slice(&c.to_le_bytes());
             }
+        }
+    };
+    for (i, p) in mesh.positions.iter().enumerate() {
+        push(&mut out, *p);
+        if let Some(normals) = &mesh.normals {
+            push(&mut out, normals[i]);
         }
     }
     for t in &mesh.triangles {

@@ -13,6 +13,7 @@ pub mod io;
 pub mod kdtree;
 pub mod mesh;
 pub mod normalize;
+pub mod npy;
 pub mod orient;
 pub mod primitives;
 pub mod rng;

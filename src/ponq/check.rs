@@ -354,7 +354,8 @@ pub fn triangles_intersect(ta: [u32; 3], pa: [DVec3; 3], tb: [u32; 3], pb: [DVec
     }
 }
 
-fn is_degenerate(p: [DVec3; 3]) -> bool {
+/// Whether a face's three corners are collinear (or repeated), exactly.
+pub fn is_degenerate(p: [DVec3; 3]) -> bool {
     super::predicates::collinear(p[0], p[1], p[2])
 }
 
@@ -413,43 +414,99 @@ fn build(
     id
 }
 
+fn overlap(alo: DVec3, ahi: DVec3, blo: DVec3, bhi: DVec3) -> bool {
+    alo.cmple(bhi).all() && blo.cmple(ahi).all()
+}
+
+/// An AABB tree over a set of faces (their boxes grown by `margin` on every side, so the
+/// tree stays valid while vertices move by less than that).
+pub struct FaceTree {
+    lo: Vec<DVec3>,
+    hi: Vec<DVec3>,
+    nodes: Vec<Node>,
+    order: Vec<u32>,
+}
+
+impl FaceTree {
+    pub fn new(mesh: &Mesh, faces: Vec<u32>, margin: f64) -> FaceTree {
+        let nf = mesh.triangles.len();
+        let (mut lo, mut hi) = (Vec::with_capacity(nf), Vec::with_capacity(nf));
+        for t in 0..nf {
+            let p = mesh.triangle(t);
+            lo.push(p[0].min(p[1]).min(p[2]) - DVec3::splat(margin));
+            hi.push(p[0].max(p[1]).max(p[2]) + DVec3::splat(margin));
+        }
+        let mut nodes = Vec::new();
+        let mut order = faces;
+        if !order.is_empty() {
+            build(&lo, &hi, &mut order, 0, &mut nodes);
+        }
+        FaceTree {
+            lo,
+            hi,
+            nodes,
+            order,
+        }
+    }
+
+    /// Every face of the tree whose (grown) box overlaps [lo, hi].
+    pub fn query(&self, lo: DVec3, hi: DVec3, mut f: impl FnMut(u32)) {
+        if self.nodes.is_empty() {
+            return;
+        }
+        let mut stack = vec![0u32];
+        while let Some(n) = stack.pop() {
+            let node = &self.nodes[n as usize];
+            if !overlap(node.lo, node.hi, lo, hi) {
+                continue;
+            }
+            if node.left == u32::MAX {
+                for &t in &self.order[node.start as usize..node.end as usize] {
+                    if overlap(self.lo[t as usize], self.hi[t as usize], lo, hi) {
+                        f(t);
+                    }
+                }
+            } else {
+                stack.push(node.left);
+                stack.push(node.right);
+            }
+        }
+    }
+}
+
+/// The degenerate faces (collinear or repeated corners), ascending.
+pub fn degenerate_faces(mesh: &Mesh) -> Vec<u32> {
+    (0..mesh.triangles.len() as u32)
+        .filter(|&t| is_degenerate(mesh.triangle(t as usize)))
+        .collect()
+}
+
 /// Number of intersecting face pairs (non-degenerate faces only) and of degenerate faces.
 pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
+    let (pairs, degenerate) = intersecting_face_pairs(mesh);
+    (pairs.len(), degenerate.len())
+}
+
+/// The intersecting pairs of non-degenerate faces (a < b, in no particular order) and the
+/// degenerate faces, which the pair test skips.
+pub fn intersecting_face_pairs(mesh: &Mesh) -> (Vec<(u32, u32)>, Vec<u32>) {
     let nf = mesh.triangles.len();
     let mut keep = Vec::with_capacity(nf);
-    let mut degenerate = 0;
+    let mut degenerate = Vec::new();
     for t in 0..nf {
         if is_degenerate(mesh.triangle(t)) {
-            degenerate += 1;
+            degenerate.push(t as u32);
         } else {
             keep.push(t as u32);
         }
     }
+    let mut pairs = Vec::new();
     if keep.len() < 2 {
-        return (0, degenerate);
+        return (pairs, degenerate);
     }
-    let lo_t: Vec<DVec3> = (0..nf)
-        .map(|t| {
-            mesh.triangle(t)
-                .iter()
-                .fold(DVec3::splat(f64::INFINITY), |a, &p| a.min(p))
-        })
-        .collect();
-    let hi_t: Vec<DVec3> = (0..nf)
-        .map(|t| {
-            mesh.triangle(t)
-                .iter()
-                .fold(DVec3::splat(f64::NEG_INFINITY), |a, &p| a.max(p))
-        })
-        .collect();
-    let mut nodes = Vec::new();
-    let mut order = keep;
-    build(&lo_t, &hi_t, &mut order, 0, &mut nodes);
-    let overlap = |alo: DVec3, ahi: DVec3, blo: DVec3, bhi: DVec3| {
-        alo.cmple(bhi).all() && blo.cmple(ahi).all()
-    };
-    let mut count = 0usize;
-    let test = |a: u32, b: u32, count: &mut usize| {
+    let tree = FaceTree::new(mesh, keep, 0.0);
+    let (lo_t, hi_t, nodes, order) = (&tree.lo, &tree.hi, &tree.nodes, &tree.order);
+    let test = |a: u32, b: u32, pairs: &mut Vec<(u32, u32)>| {
         let (a, b) = (a as usize, b as usize);
         if overlap(lo_t[a], hi_t[a], lo_t[b], hi_t[b])
             && triangles_intersect(
@@ -459,7 +516,7 @@ pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
                 mesh.triangle(b),
             )
         {
-            *count += 1;
+            pairs.push((a.min(b) as u32, a.max(b) as u32));
         }
     };
     let mut stack: Vec<(u32, u32)> = vec![(0, 0)];
@@ -474,7 +531,7 @@ pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
                 let s = &order[na.start as usize..na.end as usize];
                 for i in 0..s.len() {
                     for j in i + 1..s.len() {
-                        test(s[i], s[j], &mut count);
+                        test(s[i], s[j], &mut pairs);
                     }
                 }
             } else {
@@ -485,7 +542,7 @@ pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
         } else if la && lb {
             for &x in &order[na.start as usize..na.end as usize] {
                 for &y in &order[nb.start as usize..nb.end as usize] {
-                    test(x, y, &mut count);
+                    test(x, y, &mut pairs);
                 }
             }
         } else if lb || (!la && na.end - na.start >= nb.end - nb.start) {
@@ -496,7 +553,7 @@ pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
             stack.push((a, nb.right));
         }
     }
-    (count, degenerate)
+    (pairs, degenerate)
 }
 
 #[cfg(test)]

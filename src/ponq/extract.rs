@@ -83,6 +83,7 @@ impl ExtractStats {
 
 /// Extraction input: points with unit (or zero) normals and their full quadrics, and the
 /// grid scale g of the face cost.
+#[derive(Clone, Debug)]
 pub struct ExtractInput {
     pub points: Vec<DVec3>,
     pub normals: Vec<DVec3>,

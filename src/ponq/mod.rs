@@ -3,14 +3,17 @@
 use glam::DVec3;
 
 pub mod check;
+pub mod diagnose;
 pub mod extract;
 pub mod fit;
+pub mod io;
 pub mod manifold;
 pub mod maxflow;
 pub mod metrics;
 pub mod pipeline;
 pub mod predicates;
 pub mod qem;
+pub mod snap;
 
 /// A PoNQ on a grid of `grid_n`^3 cells over [-1, 1]^3 (see `geometry::grid` for the cell
 /// convention): exactly `k` points per active cell, stored cell-major, so point `c * k + j`

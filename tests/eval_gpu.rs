@@ -1,13 +1,13 @@
 //! The GPU distance matrices (shaders/chamfer.wgsl, shaders/emd.wgsl) against the CPU
 //! references of src/eval/distance.rs, and `qemesh eval --device gpu` against `--device cpu`.
 use qemesh::data::synth::{generate, Category};
+use qemesh::eval::chamfer::{chamfer_pairs, GpuClouds};
 use qemesh::eval::distance::{approx_emd, chamfer, Cloud};
+use qemesh::eval::emd::approx_emd_pairs;
 use qemesh::eval::matrix::{
     cloud_matrix, cloud_matrix_gpu, DistMatrix, DistanceBackend, PointDistance,
 };
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
-use qemesh::ops::chamfer::{chamfer_pairs, GpuClouds};
-use qemesh::ops::emd::approx_emd_pairs;
 use qemesh::testing::{gpu, random_vec, temp_dir, write_synth_meshes};
 use std::process::Command;
 

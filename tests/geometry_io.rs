@@ -88,7 +88,7 @@ fn bad_inputs_name_the_file_and_the_problem() {
         ("blank.obj", b"  \n\n\t\n", "empty"),
         ("nofaces.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
         ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
-        ("inf.obj", b"v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+        ("inf.obj", b"v 0 0 0\nv 1e309 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
         ("range.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "OBJ parse error"),
         ("degenerate.obj", b"v 0 0 0\nv 1 0 0\nv 2 0 0\nv 0 0 0\nf 1 2 3\nf 1 4 2\n", "degenerate"),
         ("junk.obj", b"\xff\xfe\x00garbage\x80\x81", "UTF-8"),
@@ -96,7 +96,8 @@ fn bad_inputs_name_the_file_and_the_problem() {
         ("empty.ply", b"", "empty"),
         ("trunc.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n\x00\x00", "ends early"),
         ("huge.ply", b"ply\nformat ascii 1.0\nelement vertex 99999999999\nproperty float x\nproperty float y\nproperty float z\nend_header\n", "claims"),
-        ("bigendian.ply", b"ply\nformat binary_big_endian 1.0\nelement vertex 0\nend_header\n", "not supported"),
+        ("bigendian.ply", b"ply\nformat binary_big_endian 1.0\nelement vertex 0\nend_header\n", "lacks x, y or z"),
+        ("middle.ply", b"ply\nformat binary_middle_endian 1.0\nelement vertex 0\nend_header\n", "not supported"),
         ("plyrange.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", "references vertex"),
     ];
     for (name, bytes, needle) in cases {
@@ -207,4 +208,44 @@ fn fuzz_loader() {
         "fuzzed {iters} inputs, {crashes} panics kept in {}",
         corpus.display()
     );
+}
+
+#[test]
+fn big_endian_ply_meshes_and_float64_obj_coordinates_load_exactly() {
+    let mut bin = b"ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\nelement face 4\nproperty list uchar int vertex_indices\nend_header\n".to_vec();
+    let p = [
+        [0.0f64, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.1 + 1e-12],
+    ];
+    for v in p {
+        for c in v {
+            bin.extend_from_slice(&c.to_be_bytes());
+        }
+    }
+    for f in [[0i32, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]] {
+        bin.push(3);
+        for i in f {
+            bin.extend_from_slice(&i.to_be_bytes());
+        }
+    }
+    let m = load_mesh(&write("be.ply", &bin)).unwrap();
+    assert_eq!(m.triangles.len(), 4);
+    assert!(m.positions.contains(&qemesh_dvec(p[3])));
+    // OBJ text is parsed as float64: 0.1 + 1e-12 is not rounded to float32
+    let obj = format!(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 {}\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 1 4 3\n",
+        p[3][2]
+    );
+    let m = load_mesh(&write("f64.obj", obj.as_bytes())).unwrap();
+    assert!(
+        m.positions.contains(&qemesh_dvec(p[3])),
+        "{:?}",
+        m.positions
+    );
+}
+
+fn qemesh_dvec(p: [f64; 3]) -> glam::DVec3 {
+    glam::DVec3::from_array(p)
 }

@@ -155,16 +155,8 @@ pub fn discover(input: &Path, category: Option<Category>) -> Result<Vec<ShapeSou
     Ok(shapes)
 }
 
-/// FNV-1a 64-bit: a stable hash (std's hasher is randomized per process) for splits and
-/// per-shape seeds.
-pub fn fnv1a64(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in s.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
-}
+/// The one FNV-1a 64 (splits and per-shape seeds), defined in `geometry::rng`.
+pub use crate::geometry::rng::fnv1a64;
 
 #[cfg(test)]
 mod tests {

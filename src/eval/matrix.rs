@@ -1,9 +1,9 @@
 //! Pairwise distance matrices between two sets of shapes, multi-threaded over pairs.
 //! The backend is one switch so that the GPU kernels slot in without touching the metrics.
+use super::chamfer::{chamfer_pairs, GpuClouds};
 use super::distance::{approx_emd_with, chamfer, exact_emd, ApproxScratch, Cloud};
+use super::emd::approx_emd_pairs;
 use crate::gpu::Gpu;
-use crate::ops::chamfer::{chamfer_pairs, GpuClouds};
-use crate::ops::emd::approx_emd_pairs;
 use crate::{Error, Result};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;

@@ -7,7 +7,9 @@
 //! - [`lfd`]: the light field descriptor (silhouette features and the rotation-min distance).
 //! - [`metrics`]: MMD, COV, 1-NNA, JSD; [`report`]: the paper-style table and the JSON.
 pub mod assignment;
+pub mod chamfer;
 pub mod distance;
+pub mod emd;
 pub mod lfd;
 pub mod matrix;
 pub mod metrics;

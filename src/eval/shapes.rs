@@ -4,6 +4,7 @@ use super::npy;
 use super::ply_points::{read_ply_points, PlyContent};
 use crate::geometry::io::load_mesh;
 use crate::geometry::normalize::Normalization;
+use crate::geometry::rng::fnv1a64;
 use crate::geometry::sample::sample_surface;
 use crate::geometry::{Mesh, Rng};
 use crate::{Error, Result};
@@ -87,16 +88,6 @@ pub struct LoadFailure {
     pub error: String,
 }
 
-/// Stable 64-bit FNV-1a (the per-shape seed and cache keys must not change between builds).
-pub fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
-
 fn extension(path: &Path) -> Option<String> {
     path.extension()
         .and_then(|e| e.to_str())
@@ -160,7 +151,7 @@ pub fn sample_mesh(mesh: &Mesh, name: &str, params: &CloudParams) -> Result<Vec<
         Some(half) => Normalization::fit(mesh, half),
         None => Normalization::identity(),
     };
-    let mut rng = Rng::derive(params.seed, fnv1a(name.as_bytes()));
+    let mut rng = Rng::derive(params.seed, fnv1a64(name));
     let samples = sample_surface(mesh, params.points, &mut rng);
     if samples.points.len() != params.points {
         return Err(Error::input(
@@ -196,7 +187,7 @@ fn cache_path(path: &Path, name: &str, params: &CloudParams) -> Option<PathBuf> 
         params.mesh_normalize.name()
     );
     let dir = path.parent()?.join(".qemesh-eval-cache");
-    Some(dir.join(format!("{name}.{:016x}.npy", fnv1a(key.as_bytes()))))
+    Some(dir.join(format!("{name}.{:016x}.npy", fnv1a64(&key))))
 }
 
 /// Load one shape file. Meshes are sampled (reading the cache when `use_cache` and the mesh

@@ -1,5 +1,6 @@
-//! Mesh files: OBJ (read with tobj, written as text) and PLY (ASCII and binary little
-//! endian read; binary little endian written).
+//! Mesh files: OBJ (read with tobj as float64, written as text) and PLY (ASCII and binary
+//! little or big endian read, also for point clouds: [`parse_ply_data`]; binary little
+//! endian written).
 //!
 //! Import rules, the same for both formats:
 //! - every object / group of an OBJ is kept and merged into one mesh (a ShapeNet model is
@@ -298,7 +299,13 @@ impl Scalar {
             Scalar::F64 => 8,
         }
     }
-    fn read_le(self, b: &[u8]) -> f64 {
+    fn read(self, b: &[u8], big: bool) -> f64 {
+        let mut le = [0u8; 8];
+        le[..b.len()].copy_from_slice(b);
+        if big {
+            le[..b.len()].reverse();
+        }
+        let b = &le;
         match self {
             Scalar::I8 => b[0] as i8 as f64,
             Scalar::U8 => b[0] as f64,
@@ -333,10 +340,14 @@ struct Element {
 }
 
 /// A reader over the PLY body that yields scalars, either from whitespace-separated ASCII
-/// tokens or from little-endian binary.
+/// tokens or from little- or big-endian binary.
 enum Body<'a> {
     Ascii(std::str::SplitAsciiWhitespace<'a>),
-    Binary { data: &'a [u8], pos: usize },
+    Binary {
+        data: &'a [u8],
+        pos: usize,
+        big: bool,
+    },
 }
 
 impl Body<'_> {
@@ -345,16 +356,16 @@ impl Body<'_> {
             Body::Ascii(tokens) => {
                 let tok = tokens
                     .next()
-                    .ok_or_else(|| Error::input("PLY body ends early"))?;
+                    .ok_or_else(|| Error::input("PLY body ends early (truncated)"))?;
                 tok.parse::<f64>()
                     .map_err(|_| Error::input(format!("PLY body: '{tok}' is not a number")))
             }
-            Body::Binary { data, pos } => {
+            Body::Binary { data, pos, big } => {
                 let end = *pos + ty.size();
                 if end > data.len() {
-                    return Err(Error::input("PLY body ends early"));
+                    return Err(Error::input("PLY body ends early (truncated)"));
                 }
-                let v = ty.read_le(&data[*pos..end]);
+                let v = ty.read(&data[*pos..end], *big);
                 *pos = end;
                 Ok(v)
             }
@@ -362,7 +373,26 @@ impl Body<'_> {
     }
 }
 
+/// The vertex positions and the (fan-triangulated) faces of a PLY file, and how many
+/// face entries it declares: the one PLY reader behind meshes and point clouds.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlyData {
+    pub positions: Vec<DVec3>,
+    pub triangles: Vec<[u32; 3]>,
+    pub face_entries: usize,
+}
+
+/// A PLY mesh (raw: not welded or validated; see [`load_mesh`]).
 fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
+    let d = parse_ply_data(bytes)?;
+    if d.triangles.is_empty() {
+        return Err(Error::input("no faces"));
+    }
+    Ok(Mesh::new(d.positions, d.triangles))
+}
+
+/// Parse a PLY file (ASCII, binary little or big endian) into its vertices and faces.
+pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
         return Err(Error::input("empty file"));
     }
@@ -438,7 +468,16 @@ fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
                 .map_err(|_| Error::input("PLY ascii body is not text"))?
                 .split_ascii_whitespace(),
         ),
-        Some("binary_little_endian") => Body::Binary { data, pos: 0 },
+        Some("binary_little_endian") => Body::Binary {
+            data,
+            pos: 0,
+            big: false,
+        },
+        Some("binary_big_endian") => Body::Binary {
+            data,
+            pos: 0,
+            big: true,
+        },
         Some(other) => {
             return Err(Error::input(format!(
                 "PLY format '{other}' is not supported"
@@ -506,10 +545,16 @@ fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
             }
         }
     }
-    if triangles.is_empty() {
-        return Err(Error::input("no faces"));
-    }
-    Ok(Mesh::new(positions, triangles))
+    let face_entries = elements
+        .iter()
+        .filter(|e| e.name == "face")
+        .map(|e| e.count)
+        .sum();
+    Ok(PlyData {
+        positions,
+        triangles,
+        face_entries,
+    })
 }
 
 #[cfg(test)]

@@ -78,8 +78,26 @@ impl Rng {
     }
 }
 
+/// FNV-1a 64-bit: a stable hash (std's hasher is randomized per process) for splits,
+/// per-shape seeds and cache keys, which must not change between builds.
+pub fn fnv1a64(bytes: impl AsRef<[u8]>) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes.as_ref() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn fnv1a64_published_test_vectors() {
+        assert_eq!(super::fnv1a64(""), 0xcbf29ce484222325);
+        assert_eq!(super::fnv1a64("a"), 0xaf63dc4c8601ec8c);
+        assert_eq!(super::fnv1a64(b"foobar"), 0x85944171f73967e8);
+    }
+
     use super::*;
     #[test]
     fn same_seed_same_numbers_and_uniform_mean() {

@@ -1,10 +1,8 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod attention;
-pub mod chamfer;
 pub mod conv3d;
 pub mod elementwise;
-pub mod emd;
 pub mod loss;
 pub mod matmul;
 pub mod norm;

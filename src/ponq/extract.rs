@@ -7,6 +7,7 @@ use super::manifold::{repair_manifold, RepairStats};
 use super::maxflow::{MaxFlow, Segment};
 use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
 use super::qem::{optimal_vertex, sym3_mul_vec, Quadric4, Sym3};
+use super::tet_graph::{FaceCosts, VertexTets};
 use super::Ponq;
 use crate::geometry::Mesh;
 use glam::DVec3;
@@ -170,60 +171,6 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Angle between two unit vectors, safe against rounding outside [-1, 1].
-/// Angle between unit vectors, by [`fast_acos`]: the cost loop takes three per face of
-/// the Delaunay (about 1.5 M per shape at 64³), and libm's acos was a quarter of it.
-fn angle(a: DVec3, b: DVec3) -> f64 {
-    fast_acos(a.dot(b))
-}
-
-/// acos(x) within 3e-8 rad on [-1, 1] (x clamped): Abramowitz & Stegun 4.4.46,
-/// acos(x) ≈ √(1 − x)·P₇(x) on [0, 1], and acos(−x) = π − acos(x). The energy only needs
-/// a few digits; the min-cut is unchanged unless two cuts tie to 1e-7.
-fn fast_acos(x: f64) -> f64 {
-    let x = x.clamp(-1.0, 1.0);
-    let a = x.abs();
-    let p = 1.570_796_305_0
-        + a * (-0.214_598_801_6
-            + a * (0.088_978_987_4
-                + a * (-0.050_174_304_6
-                    + a * (0.030_891_881_0
-                        + a * (-0.017_088_125_6 + a * (0.006_670_090_1 - a * 0.001_262_491_1))))));
-    let r = (1.0 - a).sqrt() * p;
-    if x < 0.0 {
-        std::f64::consts::PI - r
-    } else {
-        r
-    }
-}
-
-/// E_Q of a face: Σ over the 6 ordered pairs i ≠ j of Q̂_i(v_j). Each Q_i is summed over
-/// the two other vertices at once, Σ_j Q_i(v_j) = tr(A_i M_i) − 2 b_i·s_i + 2 c_i with
-/// M_i = Σ_j v_j v_jᵀ and s_i = Σ_j v_j, about half the work of six evaluations.
-fn face_quadric_cost(q: &[&Quadric4; 3], p: &[DVec3; 3]) -> f64 {
-    let mut e = 0.0;
-    for i in 0..3 {
-        let (x, y) = (p[(i + 1) % 3], p[(i + 2) % 3]);
-        let a = &q[i].a;
-        let s = x + y;
-        // M = x xᵀ + y yᵀ in the [xx, xy, xz, yy, yz, zz] layout of Sym3
-        let m = [
-            x.x * x.x + y.x * y.x,
-            x.x * x.y + y.x * y.y,
-            x.x * x.z + y.x * y.z,
-            x.y * x.y + y.y * y.y,
-            x.y * x.z + y.y * y.z,
-            x.z * x.z + y.z * y.z,
-        ];
-        let trace = a[0] * m[0]
-            + a[3] * m[3]
-            + a[5] * m[5]
-            + 2.0 * (a[1] * m[1] + a[2] * m[2] + a[4] * m[4]);
-        e += trace - 2.0 * q[i].b.dot(s) + 2.0 * q[i].c;
-    }
-    e
-}
-
 /// Circumcentre of a tet, or None when it is too flat for a stable one.
 fn circumcentre(p: [DVec3; 4]) -> Option<DVec3> {
     let (a, b, c) = (p[1] - p[0], p[2] - p[0], p[3] - p[0]);
@@ -239,48 +186,6 @@ fn circumcentre(p: [DVec3; 4]) -> Option<DVec3> {
     Some(p[0] + x)
 }
 
-/// Steps 4–5 on demand: the cost of a (tet, face) record, g²E_Q + (E_n/1.5)² with the
-/// face normal pointing into the tet (quadric-only where a normal cancelled out). The
-/// min-cut needs the faces next to free tets and the repair a few around singular
-/// edges, so evaluating every face of the Delaunay up front was mostly wasted.
-pub struct FaceCosts<'a> {
-    del: &'a Delaunay,
-    pos: &'a [DVec3],
-    normals: &'a [DVec3],
-    quad: &'a [Quadric4],
-    g2: f64,
-}
-
-impl FaceCosts<'_> {
-    /// Cost of record (t, i) and of its twin (the same face seen from the neighbour):
-    /// E_Q is symmetric and the angles to the opposite normal are π − angle.
-    pub fn pair(&self, t: usize, i: usize) -> (f64, f64) {
-        let tv = self.del.tets[t];
-        let f = FACES_OUT[i];
-        let vs = [tv[f[0]], tv[f[1]], tv[f[2]]].map(|v| v as usize);
-        let p = vs.map(|v| self.pos[v]);
-        let e_q = face_quadric_cost(&vs.map(|v| &self.quad[v]), &p);
-        let inward = -(p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
-        let (mut w_in, mut w_out) = (self.g2 * e_q, self.g2 * e_q);
-        let n = vs.map(|v| self.normals[v]);
-        if n.iter().all(|&m| m != DVec3::ZERO) && inward != DVec3::ZERO {
-            let e_n: f64 = n.iter().map(|&m| angle(inward, m)).sum();
-            let e_n_opposite = 3.0 * std::f64::consts::PI - e_n;
-            w_in += (e_n / 1.5) * (e_n / 1.5);
-            w_out += (e_n_opposite / 1.5) * (e_n_opposite / 1.5);
-        }
-        let finite = |w: f64| if w.is_finite() { w.max(0.0) } else { 0.0 };
-        (finite(w_in), finite(w_out))
-    }
-
-    /// Cost of record (t, i): the cut weight when t is outside and its neighbour across
-    /// face i inside.
-    #[inline]
-    pub fn get(&self, t: usize, i: usize) -> f64 {
-        self.pair(t, i).0
-    }
-}
-
 /// Tet labels of the min-cut problem.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Label {
@@ -289,13 +194,85 @@ enum Label {
     Free,
 }
 
+/// Watertight extraction of any [`ExtractInput`] (any number of points per cell), in the
+/// [-1, 1] frame: the steps below, timed per stage.
 pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, ExtractStats) {
     let mut stats = ExtractStats::default();
     let cpu0 = thread_cpu_ns();
-    // step 1–2: vertices (clamped into the domain) + corners; normalized quadrics
     let t0 = Instant::now();
     let c0 = thread_cpu_ns();
-    // non-finite points (a network can emit them) cannot enter exact predicates: skip
+    let pts = domain_points(input);
+    stats.zero_normal_points = pts.normals[..pts.n_in]
+        .iter()
+        .filter(|n| **n == DVec3::ZERO)
+        .count();
+    stats.points = pts.n_in;
+    // step 3
+    let del = Delaunay::build(&pts.pos, opts.delaunay_seed);
+    stats.ms_delaunay = ms(t0);
+    stats.cpu_ms_stages[0] = cpu_since(c0);
+    stats.tets = del.tets.len();
+
+    // steps 4–5 (face costs) are evaluated on demand: the cut needs only the faces next
+    // to free tets, a few percent of them
+    let costs = FaceCosts::new(
+        &del,
+        &pts.pos,
+        &pts.normals,
+        &pts.quad,
+        input.grid_scale * input.grid_scale,
+    );
+
+    let t2 = Instant::now();
+    let c2 = thread_cpu_ns();
+    let mut labels = vote_labels(&del, &pts.normals, pts.n_in);
+    let inc = VertexTets::new(&del.tets, pts.pos.len());
+    let limit = 3.0 * (2.0 / input.grid_scale).powi(2);
+    seed_labels(&mut labels, &inc, pts.n_in, Label::Inside, limit);
+    if opts.seed_outside {
+        seed_labels(&mut labels, &inc, pts.n_in, Label::Outside, limit);
+    }
+    stats.ms_labels = ms(t2);
+    stats.cpu_ms_stages[2] = cpu_since(c2);
+
+    let (mut inside, free) = min_cut(&del, &costs, &labels.label, &mut stats);
+    stats.free_tets = free;
+
+    // (ours) manifold repair and spurious components
+    let t4 = Instant::now();
+    let c4 = thread_cpu_ns();
+    if opts.repair_manifold {
+        stats.repair = repair_manifold(&del, &inc, &costs, &labels.fixed, &mut inside);
+    }
+    stats.dropped_components =
+        drop_small_components(&del, &mut inside, &labels.fixed, opts.min_component_faces);
+    stats.ms_repair = ms(t4);
+    stats.cpu_ms_stages[4] = cpu_since(c4);
+
+    let t5 = Instant::now();
+    let c5 = thread_cpu_ns();
+    let mesh = boundary_mesh(&del, pts.pos, &inside);
+    stats.ms_output = ms(t5);
+    stats.cpu_ms_stages[5] = cpu_since(c5);
+    stats.cpu_ms =
+        cpu0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6));
+    (mesh, stats)
+}
+
+/// The Delaunay's input: the finite points (clamped into the domain) with their normals
+/// and normalized quadrics, then the 8 domain corners.
+struct DomainPoints {
+    pos: Vec<DVec3>,
+    normals: Vec<DVec3>,
+    quad: Vec<Quadric4>,
+    /// Points before the corners.
+    n_in: usize,
+}
+
+/// Steps 1–2: vertices clamped into the domain, corners added, quadrics normalized.
+/// Non-finite points (a network can emit them) cannot enter exact predicates and are
+/// skipped; a non-finite or short normal counts as cancelled (zero).
+fn domain_points(input: &ExtractInput) -> DomainPoints {
     let keep: Vec<usize> = (0..input.points.len())
         .filter(|&i| input.points[i].is_finite())
         .collect();
@@ -329,49 +306,43 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         normals.push(-c.normalize());
         quad.push(Quadric4::identity());
     }
-    // a NaN normal (from a network) is treated like a cancelled one
     for n in normals.iter_mut() {
         if !n.is_finite() || n.length_squared() < 0.25 {
             *n = DVec3::ZERO;
         }
     }
-    stats.zero_normal_points = normals[..n_in]
-        .iter()
-        .filter(|n| **n == DVec3::ZERO)
-        .count();
-    stats.points = n_in;
-    // step 3
-    let del = Delaunay::build(&pos, opts.delaunay_seed);
-    stats.ms_delaunay = ms(t0);
-    stats.cpu_ms_stages[0] = cpu_since(c0);
+    DomainPoints {
+        pos,
+        normals,
+        quad,
+        n_in,
+    }
+}
+
+/// Per tet: its label, whether it is fixed (a corner tet) and its compactness (mean
+/// squared distance of its vertices to its barycentre).
+struct TetLabels {
+    label: Vec<Label>,
+    fixed: Vec<bool>,
+    compact: Vec<f64>,
+}
+
+/// Step 6: circumcentre vote with the barycentre correction; corner tets outside.
+fn vote_labels(del: &Delaunay, normals: &[DVec3], n_in: usize) -> TetLabels {
     let nt = del.tets.len();
-    stats.tets = nt;
-    let is_corner = |v: u32| v as usize >= n_in;
-
-    // steps 4–5 (face costs) are evaluated on demand, below: the cut needs only the
-    // faces next to free tets, a few percent of them
-    let costs = FaceCosts {
-        del: &del,
-        pos: &pos,
-        normals: &normals,
-        quad: &quad,
-        g2: input.grid_scale * input.grid_scale,
+    let mut out = TetLabels {
+        label: vec![Label::Free; nt],
+        fixed: vec![false; nt],
+        compact: vec![0.0f64; nt],
     };
-
-    // step 6: circumcentre vote, barycentre correction, corner tets outside
-    let t2 = Instant::now();
-    let c2 = thread_cpu_ns();
-    let mut label = vec![Label::Free; nt];
-    let mut fixed = vec![false; nt];
-    let mut compact = vec![0.0f64; nt];
     for t in 0..nt {
         let tv = del.tets[t];
         let p = del.tet_points(t);
         let bary = (p[0] + p[1] + p[2] + p[3]) * 0.25;
-        compact[t] = p.iter().map(|&q| q.distance_squared(bary)).sum::<f64>() * 0.25;
-        if tv.iter().any(|&v| is_corner(v)) {
-            label[t] = Label::Outside;
-            fixed[t] = true;
+        out.compact[t] = p.iter().map(|&q| q.distance_squared(bary)).sum::<f64>() * 0.25;
+        if tv.iter().any(|&v| v as usize >= n_in) {
+            out.label[t] = Label::Outside;
+            out.fixed[t] = true;
             continue;
         }
         let cc = circumcentre(p).unwrap_or(bary);
@@ -382,48 +353,58 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
             .map(|k| (bary - p[k]).dot(normals[tv[k] as usize]))
             .sum::<f64>()
             * 0.25;
-        label[t] = match votes {
+        out.label[t] = match votes {
             4 if !(m > 0.0) => Label::Inside,
             0 if !(m < 0.0) => Label::Outside,
             _ => Label::Free,
         };
     }
-    // step 7: seeding through the vertex → tet incidence
-    let inc = VertexTets::new(&del.tets, pos.len());
-    let limit = 3.0 * (2.0 / input.grid_scale).powi(2);
-    let seed = |want: Label, label: &mut Vec<Label>| {
-        for v in 0..n_in {
-            let star = inc.star(v);
-            if star.is_empty() || star.iter().any(|&t| label[t as usize] == want) {
-                continue;
-            }
-            // outside seeding never undoes an inside label; corner tets stay outside
-            let best = star
-                .iter()
-                .copied()
-                .filter(|&t| {
-                    !fixed[t as usize]
-                        && !(want == Label::Outside && label[t as usize] == Label::Inside)
-                })
-                .min_by(|&a, &b| compact[a as usize].total_cmp(&compact[b as usize]));
-            if let Some(t) = best {
-                if compact[t as usize] < limit {
-                    label[t as usize] = want;
-                }
+    out
+}
+
+/// Step 7: a vertex with no incident `want` tet gets its most compact incident tet set
+/// to `want`, when that tet is compact enough (`limit`). Outside seeding never undoes an
+/// inside label; corner tets stay outside.
+fn seed_labels(labels: &mut TetLabels, inc: &VertexTets, n_in: usize, want: Label, limit: f64) {
+    let TetLabels {
+        label,
+        fixed,
+        compact,
+    } = labels;
+    for v in 0..n_in {
+        let star = inc.star(v);
+        if star.is_empty() || star.iter().any(|&t| label[t as usize] == want) {
+            continue;
+        }
+        let best = star
+            .iter()
+            .copied()
+            .filter(|&t| {
+                !fixed[t as usize]
+                    && !(want == Label::Outside && label[t as usize] == Label::Inside)
+            })
+            .min_by(|&a, &b| compact[a as usize].total_cmp(&compact[b as usize]));
+        if let Some(t) = best {
+            if compact[t as usize] < limit {
+                label[t as usize] = want;
             }
         }
-    };
-    seed(Label::Inside, &mut label);
-    if opts.seed_outside {
-        seed(Label::Outside, &mut label);
     }
-    stats.ms_labels = ms(t2);
-    stats.cpu_ms_stages[2] = cpu_since(c2);
+}
 
-    // step 8: min-cut; arc b→a with the cost of a's face record. The costs stage is the
-    // evaluation of the costs the graph needs and the graph's construction.
+/// Step 8: the min-cut over the free tets (arc b→a with the cost of a's face record);
+/// returns per tet whether it is inside, and the number of free tets. Records the costs
+/// stage (the evaluation of the costs the graph needs and its construction) and the
+/// max-flow stage in `stats`.
+fn min_cut(
+    del: &Delaunay,
+    costs: &FaceCosts,
+    label: &[Label],
+    stats: &mut ExtractStats,
+) -> (Vec<bool>, usize) {
     let t1 = Instant::now();
     let c1 = thread_cpu_ns();
+    let nt = del.tets.len();
     let mut node = vec![u32::MAX; nt];
     let mut free = 0usize;
     for t in 0..nt {
@@ -432,7 +413,6 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
             free += 1;
         }
     }
-    stats.free_tets = free;
     let mut g = MaxFlow::new(free);
     for a in 0..nt {
         for i in 0..4 {
@@ -462,7 +442,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
     let t3 = Instant::now();
     let c3 = thread_cpu_ns();
     stats.cut_cost = g.solve();
-    let mut inside: Vec<bool> = (0..nt)
+    let inside: Vec<bool> = (0..nt)
         .map(|t| match label[t] {
             Label::Inside => true,
             Label::Outside => false,
@@ -471,23 +451,14 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         .collect();
     stats.ms_maxflow = ms(t3);
     stats.cpu_ms_stages[3] = cpu_since(c3);
+    (inside, free)
+}
 
-    // (ours) manifold repair and spurious components
-    let t4 = Instant::now();
-    let c4 = thread_cpu_ns();
-    if opts.repair_manifold {
-        stats.repair = repair_manifold(&del, &inc, &costs, &fixed, &mut inside);
-    }
-    stats.dropped_components =
-        drop_small_components(&del, &mut inside, &fixed, opts.min_component_faces);
-    stats.ms_repair = ms(t4);
-    stats.cpu_ms_stages[4] = cpu_since(c4);
-
-    // step 9: faces of inside tets facing outside tets, outward; unused vertices dropped
-    let t5 = Instant::now();
-    let c5 = thread_cpu_ns();
+/// Step 9: the faces of inside tets that face outside tets (or the hull), outward;
+/// unused vertices dropped.
+fn boundary_mesh(del: &Delaunay, pos: Vec<DVec3>, inside: &[bool]) -> Mesh {
     let mut mesh = Mesh::new(pos, Vec::new());
-    for t in 0..nt {
+    for t in 0..del.tets.len() {
         if !inside[t] {
             continue;
         }
@@ -500,11 +471,7 @@ pub fn extract_input(input: &ExtractInput, opts: &ExtractOptions) -> (Mesh, Extr
         }
     }
     mesh.remove_unused_vertices();
-    stats.ms_output = ms(t5);
-    stats.cpu_ms_stages[5] = cpu_since(c5);
-    stats.cpu_ms =
-        cpu0.and_then(|c0| thread_cpu_ns().map(|c1| c1.saturating_sub(c0) as f64 * 1e-6));
-    (mesh, stats)
+    mesh
 }
 
 /// Face-connected components of the inside tets and of the outside tets, in one pass:
@@ -594,39 +561,6 @@ fn drop_small_components(
     changed
 }
 
-/// Vertex → incident tets, in CSR form.
-pub struct VertexTets {
-    start: Vec<u32>,
-    tets: Vec<u32>,
-}
-
-impl VertexTets {
-    pub fn new(tets: &[[u32; 4]], num_vertices: usize) -> Self {
-        let mut start = vec![0u32; num_vertices + 1];
-        for t in tets {
-            for &v in t {
-                start[v as usize + 1] += 1;
-            }
-        }
-        for i in 0..num_vertices {
-            start[i + 1] += start[i];
-        }
-        let mut fill = start.clone();
-        let mut out = vec![0u32; tets.len() * 4];
-        for (ti, t) in tets.iter().enumerate() {
-            for &v in t {
-                out[fill[v as usize] as usize] = ti as u32;
-                fill[v as usize] += 1;
-            }
-        }
-        VertexTets { start, tets: out }
-    }
-
-    pub fn star(&self, v: usize) -> &[u32] {
-        &self.tets[self.start[v] as usize..self.start[v + 1] as usize]
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -678,50 +612,5 @@ mod tests {
             multi += (info.iter().filter(|c| !c.2).count() > 1) as usize;
         }
         assert!(multi > 3, "random sets must split into several components");
-    }
-
-    #[test]
-    fn fast_acos_matches_libm() {
-        let mut worst = 0.0f64;
-        for i in 0..=200_000 {
-            let x = -1.0 + i as f64 * 1e-5;
-            worst = worst.max((super::fast_acos(x) - x.clamp(-1.0, 1.0).acos()).abs());
-        }
-        assert!(worst < 3e-8, "max error {worst}");
-        // rounding can push a dot product of unit vectors just past ±1
-        assert_eq!(super::fast_acos(1.0 + 1e-15), 0.0);
-        assert!((super::fast_acos(-1.0 - 1e-15) - std::f64::consts::PI).abs() < 3e-8);
-    }
-
-    #[test]
-    fn face_quadric_cost_matches_six_evaluations() {
-        let mut rng = Rng::new(3);
-        let mut v = || DVec3::new(rng.f64(), rng.f64(), rng.f64()) * 2.0 - DVec3::ONE;
-        for _ in 0..100 {
-            let q: Vec<Quadric4> = (0..3)
-                .map(|_| {
-                    let (a, b, c) = (v(), v(), v());
-                    Quadric4 {
-                        a: [a.x, a.y, a.z, b.x, b.y, b.z],
-                        b: c,
-                        c: a.x * a.x + 0.5,
-                    }
-                })
-                .collect();
-            let p = [v(), v(), v()];
-            let mut direct = 0.0;
-            for i in 0..3 {
-                for j in 0..3 {
-                    if i != j {
-                        direct += q[i].eval(p[j]);
-                    }
-                }
-            }
-            let fast = face_quadric_cost(&[&q[0], &q[1], &q[2]], &p);
-            assert!(
-                (fast - direct).abs() <= 1e-12 * (1.0 + direct.abs()),
-                "{fast} vs {direct}"
-            );
-        }
     }
 }

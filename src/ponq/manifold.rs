@@ -4,8 +4,8 @@
 //! form several fans). Around each singular edge or vertex we flip one whole run /
 //! component of tets (fill an outside one or empty an inside one), choosing the flip
 //! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
-use super::extract::{FaceCosts, VertexTets};
 use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
+use super::tet_graph::{FaceCosts, VertexTets};
 use serde::Serialize;
 
 #[derive(Clone, Debug, Default, Serialize)]

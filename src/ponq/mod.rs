@@ -14,6 +14,7 @@ pub mod pipeline;
 pub mod predicates;
 pub mod qem;
 pub mod snap;
+pub mod tet_graph;
 
 /// A PoNQ on a grid of `grid_n`^3 cells over [-1, 1]^3 (see `geometry::grid` for the cell
 /// convention): exactly `k` points per active cell, stored cell-major, so point `c * k + j`

@@ -189,7 +189,11 @@ fn local_problems(
             continue;
         }
         let o = mesh.triangles[f as usize].map(|u| original[u as usize]);
-        if (p[1] - p[0]).cross(p[2] - p[0]).dot((o[1] - o[0]).cross(o[2] - o[0])) <= 0.0 {
+        if (p[1] - p[0])
+            .cross(p[2] - p[0])
+            .dot((o[1] - o[0]).cross(o[2] - o[0]))
+            <= 0.0
+        {
             bad += 1;
         }
         let (lo, hi) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
@@ -219,7 +223,10 @@ fn best_position(
     base: DVec3,
 ) -> DVec3 {
     let current = mesh.positions[v];
-    let mut best = (local_problems(mesh, &original_mesh.positions, vf, tree, v, current), current);
+    let mut best = (
+        local_problems(mesh, &original_mesh.positions, vf, tree, v, current),
+        current,
+    );
     if best.0 == 0 {
         return current;
     }

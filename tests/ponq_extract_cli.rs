@@ -55,8 +55,8 @@ fn published_tensors(ponq: &Ponq) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
             let a = q.a;
             let b = -q.b;
             [
-                a[0], a[1], a[2], b.x, a[1], a[3], a[4], b.y, a[2], a[4], a[5], b.z, b.x, b.y,
-                b.z, q.c,
+                a[0], a[1], a[2], b.x, a[1], a[3], a[4], b.y, a[2], a[4], a[5], b.z, b.x, b.y, b.z,
+                q.c,
             ]
             .map(|x| x as f32)
         })
@@ -112,24 +112,41 @@ fn published_npz_and_safetensors_extract_like_the_library() {
     let out_obj = tmp("from_npz.obj");
     let (code, stdout, stderr) = run_extract(&path_npz, &out_obj, &[]);
     assert_eq!(code, 0, "{stdout}\n{stderr}");
-    assert!(stdout.contains("PoNQ tensors") && stdout.contains("valid solid: true"), "{stdout}");
+    assert!(
+        stdout.contains("PoNQ tensors") && stdout.contains("valid solid: true"),
+        "{stdout}"
+    );
     let got = load_mesh(&out_obj).unwrap();
     assert_eq!(got.triangles.len(), want.triangles.len());
     assert!(check_mesh(&got).is_valid_solid());
     assert!(got.positions.iter().all(|p| p.as_vec3().as_dvec3() == *p));
 
     // safetensors, float64 values, grid_scale in the metadata
-    let widen = |x: &[f32]| -> Vec<u8> { x.iter().flat_map(|&v| (v as f64).to_le_bytes()).collect() };
+    let widen =
+        |x: &[f32]| -> Vec<u8> { x.iter().flat_map(|&v| (v as f64).to_le_bytes()).collect() };
     let (vb, nb, qb) = (widen(&v), widen(&n), widen(&q));
     use safetensors::tensor::{Dtype, TensorView};
     let tensors = vec![
-        ("vstars", TensorView::new(Dtype::F64, vec![m, 3], &vb).unwrap()),
-        ("normals", TensorView::new(Dtype::F64, vec![m, 3], &nb).unwrap()),
-        ("quadrics", TensorView::new(Dtype::F64, vec![m, 4, 4], &qb).unwrap()),
+        (
+            "vstars",
+            TensorView::new(Dtype::F64, vec![m, 3], &vb).unwrap(),
+        ),
+        (
+            "normals",
+            TensorView::new(Dtype::F64, vec![m, 3], &nb).unwrap(),
+        ),
+        (
+            "quadrics",
+            TensorView::new(Dtype::F64, vec![m, 4, 4], &qb).unwrap(),
+        ),
     ];
     let meta = std::collections::HashMap::from([("grid_scale".to_string(), N.to_string())]);
     let path_st = tmp("ponq.safetensors");
-    std::fs::write(&path_st, safetensors::serialize(tensors, Some(meta)).unwrap()).unwrap();
+    std::fs::write(
+        &path_st,
+        safetensors::serialize(tensors, Some(meta)).unwrap(),
+    )
+    .unwrap();
     let out_ply = tmp("from_st.ply");
     let (code, stdout, stderr) = run_extract(&path_st, &out_ply, &[]);
     assert_eq!(code, 0, "{stdout}\n{stderr}");
@@ -160,7 +177,10 @@ fn qemesh_prepared_files_extract_in_the_source_frame() {
     assert!(stdout.contains("qemesh prepared shape 'box'"), "{stdout}");
     let got = load_mesh(&out).unwrap();
     let (lo, hi) = got.bounds().unwrap();
-    assert!((lo.x - 15.0).abs() < 0.3 && (hi.x - 25.0).abs() < 0.3, "{lo} {hi}");
+    assert!(
+        (lo.x - 15.0).abs() < 0.3 && (hi.x - 25.0).abs() < 0.3,
+        "{lo} {hi}"
+    );
     assert!(check_mesh(&got).is_valid_solid());
     let (code, _, stderr) = run_extract(&path, &tmp("box_lite.obj"), &["--lite", "--normalized"]);
     assert_eq!(code, 0, "{stderr}");
@@ -216,7 +236,10 @@ fn bad_ponq_files_get_clear_errors() {
         let path = tmp(&format!("bad{i}.npz"));
         std::fs::write(&path, npz_bytes(&entries)).unwrap();
         let err = read_ponq_tensors(&path, None).unwrap_err().to_string();
-        assert!(err.contains(&format!("bad{i}.npz")) && err.contains(want), "{want}: {err}");
+        assert!(
+            err.contains(&format!("bad{i}.npz")) && err.contains(want),
+            "{want}: {err}"
+        );
     }
     // a compressed archive (np.savez_compressed): method 8 in the central directory
     let mut z = npz_bytes(&[("vstars", npy_bytes_f32(&[4, 3], &v))]);
@@ -270,7 +293,10 @@ fn empty_results_say_why() {
     };
     let tri = Mesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::Y], vec![[0, 1, 2]]);
     let why = empty_remesh_reason(&tri, &norm(&tri));
-    assert!(why.contains("encloses no volume") && why.contains("one plane"), "{why}");
+    assert!(
+        why.contains("encloses no volume") && why.contains("one plane"),
+        "{why}"
+    );
     let sheet = Mesh::new(
         vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::new(1.0, 1.0, 0.0)],
         vec![[0, 1, 2], [1, 3, 2]],
@@ -281,5 +307,8 @@ fn empty_results_say_why() {
     huge.positions.push(DVec3::new(1e30, 0.0, 0.0));
     huge.triangles.push([0, 1, far]);
     let why = empty_remesh_reason(&huge, &norm(&huge));
-    assert!(why.contains("collapses under normalisation") && why.contains("1e30"), "{why}");
+    assert!(
+        why.contains("collapses under normalisation") && why.contains("1e30"),
+        "{why}"
+    );
 }

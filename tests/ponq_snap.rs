@@ -63,7 +63,11 @@ fn snapping_separates_vertices_that_float32_merges() {
     assert!(plain.self_intersecting, "{plain:?}");
     let s = snap_to_f32(&m).unwrap();
     assert!(s.check.is_valid_solid(), "{:?} {:?}", s.check, s.snap);
-    assert_eq!(s.check, check_mesh(&s.mesh), "the check is of the snapped mesh");
+    assert_eq!(
+        s.check,
+        check_mesh(&s.mesh),
+        "the check is of the snapped mesh"
+    );
     assert!(s.mesh.positions.iter().all(|&p| is_f32(p)));
     assert_eq!(s.snap.vertices_moved, 1, "{:?}", s.snap);
     assert!(s.snap.max_displacement < 3e-7, "{:?}", s.snap);
@@ -188,7 +192,10 @@ fn check_judges_both_readings_and_says_which() {
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["coordinates"], "float64");
     assert_eq!(v["valid_solid"], false);
-    assert_eq!(v["self_intersecting"], false, "top level: the float64 reading");
+    assert_eq!(
+        v["self_intersecting"], false,
+        "top level: the float64 reading"
+    );
     assert_eq!(v["float32"]["self_intersecting"], true);
     // the snapped file reads the same both ways and is valid
     let snapped = tmp("apexes32.obj");

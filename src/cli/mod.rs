@@ -5,6 +5,7 @@ pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
 pub mod eval;
+pub mod extract;
 pub mod inspect;
 pub mod model_info;
 pub mod prepare;
@@ -65,6 +66,10 @@ pub enum Command {
     /// Render a shaded preview PNG of a mesh (views around it in a grid, ground shadow),
     /// headless on the GPU.
     Render(render::RenderArgs),
+    /// Extract the watertight mesh of a PoNQ file: the published PoNQ code's tensors
+    /// (safetensors or .npz: vstars, normals, quadrics, grid_scale) or a qemesh prepared
+    /// shape; written float32-exact and checked on the written coordinates.
+    Extract(extract::ExtractArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -107,5 +112,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
             Ok(())
         }
         Command::Render(args) => render::run(args),
+        Command::Extract(args) => extract::run(args),
     }
 }

@@ -2,10 +2,8 @@
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod attention;
 mod chain;
-pub mod chamfer;
 pub mod conv3d;
 pub mod elementwise;
-pub mod emd;
 pub mod loss;
 pub mod matmul;
 pub mod norm;

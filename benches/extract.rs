@@ -8,13 +8,13 @@
 //!     [--no-outside-seeding] [--lloyd 3]
 //! Timings: wall ms per stage (the machine may be shared) and the extraction thread's CPU ms.
 use glam::DVec3;
+use qemesh::data::remesh::{remesh_normalized, RemeshOptions};
 use qemesh::geometry::io::load_mesh;
 use qemesh::geometry::normalize::normalize_mesh;
 use qemesh::geometry::{Mesh, Rng};
 use qemesh::ponq::check::check_mesh;
 use qemesh::ponq::extract::{extract, extract_lite, thread_cpu_ns};
 use qemesh::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
-use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
 use qemesh::ponq::predicates::delaunay::Delaunay;
 use std::path::PathBuf;
 use std::time::Instant;

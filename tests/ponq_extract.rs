@@ -231,7 +231,7 @@ fn on_covered_wall(p: DVec3, gap: f64) -> bool {
 
 #[test]
 fn outer_surface_filter_closes_slits_below_the_contact_gap() {
-    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    use qemesh::data::ground_truth::{outer_surface_samples, CONTACT_GAP};
     for (gap, closed) in [(3e-4, true), (0.5 * CONTACT_GAP, true), (0.05, false)] {
         let m = stacked_boxes(gap);
         let s = sample_surface(&m, 40_000, &mut Rng::new(9));
@@ -265,8 +265,8 @@ fn outer_surface_filter_closes_slits_below_the_contact_gap() {
 
 #[test]
 fn slit_between_parts_is_remeshed_as_contact() {
+    use qemesh::data::remesh::{remesh_normalized, RemeshOptions};
     use qemesh::ponq::metrics::{metrics_against, points_chamfer};
-    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
     // the failure seen on ShapeNet-like unions: walls 3e-4 apart, far below a cell
     let m = stacked_boxes(3e-4);
     for n in [32, 64] {
@@ -298,7 +298,7 @@ fn slit_between_parts_is_remeshed_as_contact() {
 
 #[test]
 fn outer_surface_filter_drops_faces_buried_under_a_thin_part() {
-    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
+    use qemesh::data::ground_truth::{outer_surface_samples, CONTACT_GAP};
     // a plate thinner than the contact gap sunk halfway into a box's top face (z = 0):
     // the covered part of the top face is buried even though the solid ends within the gap
     let t = 0.25 * CONTACT_GAP;
@@ -318,8 +318,8 @@ fn outer_surface_filter_drops_faces_buried_under_a_thin_part() {
 
 #[test]
 fn plate_far_thinner_than_a_cell_keeps_both_sides() {
+    use qemesh::data::remesh::{remesh_normalized, RemeshOptions};
     use qemesh::ponq::metrics::{metrics_against, points_chamfer};
-    use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
     // 0.01 thick (a sixth of a cell at 32³), inside one layer of cells (z in [0, h)),
     // slightly tilted so it also crosses cell layers elsewhere
     let mut m = cuboid(DVec3::ZERO, DVec3::new(0.7, 0.5, 0.005));
@@ -350,9 +350,9 @@ fn plate_far_thinner_than_a_cell_keeps_both_sides() {
 
 #[test]
 fn outer_surface_filter_agrees_with_exact_winding_numbers() {
+    use qemesh::data::ground_truth::{outer_surface_samples, CONTACT_GAP};
     use qemesh::data::synth::{generate, Category};
     use qemesh::geometry::winding::winding_exact;
-    use qemesh::ponq::pipeline::{outer_surface_samples, CONTACT_GAP};
     // synthetic shapes are overlapping parts in one mesh with large faces, where a coarse
     // far field misjudges buried samples (table 44: errors up to 0.74)
     for (cat, seed) in [(Category::Table, 44), (Category::Chair, 7)] {

@@ -1,11 +1,11 @@
 //! Remesh the shared real meshes (unions of overlapping convex parts) and check every
 //! output: closed, manifold, self-intersection free, outward. All meshes at 32³, a few
 //! at 64³ and 128³. Skips with a message when the shared folder is absent.
+use qemesh::data::remesh::{remesh_normalized, RemeshOptions};
 use qemesh::geometry::io::{load_mesh, save_mesh};
 use qemesh::geometry::normalize::normalize_mesh;
 use qemesh::ponq::check::check_mesh;
 use qemesh::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
-use qemesh::ponq::pipeline::{remesh_normalized, RemeshOptions};
 use std::path::PathBuf;
 
 fn shared_meshes() -> Option<Vec<PathBuf>> {

@@ -50,8 +50,9 @@ pub struct PrepareArgs {
     /// and outward before the winding-number sign).
     #[arg(long)]
     pub no_orient: bool,
-    /// Keep samples on faces buried inside other closed parts (by default they are
-    /// dropped so the targets describe the solid's outer surface).
+    /// Keep samples on faces buried inside other parts and on walls where parts touch (by
+    /// default the outer-surface filter that `remesh` uses drops them, so the targets
+    /// describe the solid's outer surface).
     #[arg(long)]
     pub keep_inner_samples: bool,
     /// Merge the shard manifests in this dataset folder and write the splits.

@@ -1,12 +1,12 @@
 //! `qemesh remesh`: import → normalize → samples → ground-truth PoNQ → watertight
 //! extraction → write, with the mesh check's summary (and quality figures on --report).
+use crate::data::remesh::{reference_samples, remesh_normalized, RemeshOptions};
 use crate::geometry::io::{load_mesh, save_mesh};
 use crate::geometry::normalize::normalize_mesh;
 use crate::ponq::check::{check_mesh, MeshCheck};
 use crate::ponq::extract::ExtractOptions;
 use crate::ponq::fit::FitOptions;
 use crate::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
-use crate::ponq::pipeline::{reference_samples, remesh_normalized, RemeshOptions};
 use crate::{Error, Result};
 use std::path::PathBuf;
 use std::time::Instant;

@@ -32,7 +32,12 @@ use std::path::Path;
 /// Bumped whenever the targets of the same input change, so that a resumed `prepare`
 /// redoes stale files instead of mixing them in. 2: the fit gives each side of a plate
 /// thinner than a cell its own points (opposite normals no longer share a seed).
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: one ground-truth path with `remesh` (`data::ground_truth`): the outer-surface filter
+/// is now the whole mesh's winding number at 1e-4 and at CONTACT_GAP (4e-3) in front of
+/// each sample, so walls where parts touch or face each other across a slit below the gap
+/// are dropped too (`data::outer` probed each closed part at 1e-5 and kept them); the
+/// VAE is trained on the PoNQ that `remesh` extracts.
+pub const FORMAT_VERSION: u32 = 3;
 pub const META_KEY: &str = "qemesh";
 
 /// Tensor names, in file order, for `inspect` and the docs above.
@@ -83,7 +88,8 @@ pub struct ShapeMeta {
     pub k: usize,
     /// Whether face orientation was repaired before the SDF.
     pub oriented: bool,
-    /// Whether samples buried inside other closed parts were dropped.
+    /// Whether the outer-surface filter of `data::ground_truth` was applied (samples
+    /// buried inside other parts or on walls in contact dropped).
     pub outer_surface_only: bool,
     pub counts: Counts,
 }

@@ -2,14 +2,13 @@
 //! targets), and the runner over a whole source (parallel, resumable, sharded) that
 //! writes the per-shape files, a manifest and the train/test/val splits.
 use super::dataset::{read_meta_checked, to_f32x3, Counts, ShapeMeta, ShapeRecord, FORMAT_VERSION};
-use super::outer::{filter_samples, outer_surface_mask};
+use super::ground_truth::{default_sample_count, ground_truth, GroundTruthOptions};
 use super::source::{discover, fnv1a64, ShapeSource};
 use super::synth::Category;
 use super::targets::{compute_targets, TargetOptions};
 use crate::geometry::bvh::Bvh;
 use crate::geometry::normalize::{normalize_mesh, DEFAULT_MARGIN};
 use crate::geometry::orient::{orient_consistently, OrientReport};
-use crate::geometry::sample::sample_surface;
 use crate::geometry::sdf::{signed_distance_grid, SdfOptions};
 use crate::geometry::{Grid, Mesh, Rng};
 use crate::{Error, Result};
@@ -29,12 +28,15 @@ pub struct PrepareOptions {
     pub seed: u64,
     pub targets: TargetOptions,
     pub beta: f64,
-    /// Drop samples buried inside another closed part (see `data::outer`), so the targets
-    /// describe the solid's outer surface.
+    /// Keep only samples on the solid's outer surface (the filter of `data::ground_truth`,
+    /// the same as `remesh`'s), so the targets describe the solid's boundary.
     pub outer_surface_only: bool,
     /// Repair face orientation first (see `geometry::orient`); on by default because a
     /// flipped face corrupts the winding-number sign.
     pub orient: bool,
+    /// Threads of one shape's outer-surface filter (0 = every core); does not change the
+    /// result. `run` gives each job its share of the cores.
+    pub filter_threads: usize,
 }
 
 impl Default for PrepareOptions {
@@ -49,16 +51,26 @@ impl Default for PrepareOptions {
             beta: SdfOptions::default().beta,
             orient: true,
             outer_surface_only: true,
+            filter_threads: 0,
         }
     }
 }
 
 impl PrepareOptions {
     pub fn sample_count(&self) -> usize {
-        self.samples.unwrap_or_else(|| {
-            let r = self.resolution as f64 / 32.0;
-            (100_000.0 * r * r).round() as usize
-        })
+        self.samples
+            .unwrap_or_else(|| default_sample_count(self.resolution))
+    }
+    /// The ground-truth path's settings (shared with `remesh`).
+    pub fn ground_truth_options(&self) -> GroundTruthOptions {
+        GroundTruthOptions {
+            grid_n: self.resolution,
+            k: self.targets.k,
+            samples: Some(self.sample_count()),
+            outer_surface_only: self.outer_surface_only,
+            fit: self.targets.fit.clone(),
+            threads: self.filter_threads,
+        }
     }
     /// Whether an existing file was made with these settings (so resuming may skip it).
     fn matches(&self, meta: &ShapeMeta) -> bool {
@@ -143,26 +155,22 @@ pub fn prepare_mesh(
     times.distance = stats.distance_time;
     times.winding = stats.winding_time;
     let mut rng = Rng::derive(opts.seed, fnv1a64(shape_id));
-    let t = Instant::now();
-    let mut samples = sample_surface(&mesh, opts.sample_count(), &mut rng);
-    times.sampling = t.elapsed();
-    let t = Instant::now();
-    let mut inner_removed = 0;
-    if opts.outer_surface_only {
-        let (keep, st) = outer_surface_mask(&mesh, &samples);
-        // a shape whose every sample is covered is malformed; keep them rather than fail
-        if st.removed < samples.points.len() {
-            inner_removed = st.removed;
-            samples = filter_samples(&samples, &keep);
-        }
-    }
-    times.outer = t.elapsed();
-    if samples.points.is_empty() {
+    let gt = ground_truth(&mesh, &opts.ground_truth_options(), &mut rng);
+    times.sampling = gt.times.sample;
+    times.outer = gt.times.filter;
+    if gt.samples.points.is_empty() {
         return Err(Error::input("mesh has zero surface area"));
     }
     let t = Instant::now();
-    let targets = compute_targets(&samples, grid, &opts.targets, &mut rng);
-    times.targets = t.elapsed();
+    let targets = compute_targets(
+        &gt.samples,
+        gt.ponq,
+        grid,
+        opts.targets.occupancy_points,
+        &mut rng,
+    );
+    // the PoNQ fit is part of the targets' time, as before the shared path
+    times.targets = t.elapsed() + gt.times.fit;
     let meta = ShapeMeta {
         format_version: FORMAT_VERSION,
         shape_id: shape_id.to_string(),
@@ -180,8 +188,8 @@ pub fn prepare_mesh(
             vertices: mesh.num_vertices(),
             faces: mesh.num_triangles(),
             samples: targets.buckets.points.len(),
-            samples_requested: opts.sample_count(),
-            inner_samples_removed: inner_removed,
+            samples_requested: gt.requested,
+            inner_samples_removed: gt.removed,
             active_cells: targets.buckets.cells.len(),
             occupancy_points: targets.occ_points.len(),
             faces_flipped: oriented.faces_flipped,
@@ -384,6 +392,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<ShapeOutcome>> = Mutex::new(Vec::new());
     let jobs = opts.jobs.max(1).min(mine.len().max(1));
+    // shapes run in parallel already: each shape's filter gets its share of the cores
+    let mut per_shape = opts.prepare.clone();
+    if per_shape.filter_threads == 0 {
+        let cores = std::thread::available_parallelism().map_or(1, |t| t.get());
+        per_shape.filter_threads = (cores / jobs).max(1);
+    }
+    let per_shape = &per_shape;
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| loop {
@@ -397,7 +412,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
                 let outcome = match existing {
                     Some(meta) => Ok((meta, true)),
                     None => match guarded(src, || {
-                        let (rec, t) = prepare_source(src, &opts.prepare)?;
+                        let (rec, t) = prepare_source(src, per_shape)?;
                         rec.save(&out_path)?;
                         Ok((rec.meta, t))
                     }) {

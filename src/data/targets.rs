@@ -1,19 +1,20 @@
 //! Training targets of one normalized shape (model.md, ponq.md): surface samples bucketed
-//! by cell, the cell occupancy mask, the ground-truth PoNQ, and occupancy query points
-//! with their cell-occupancy labels.
+//! by cell, the cell occupancy mask, and occupancy query points with their
+//! cell-occupancy labels, all beside the ground-truth PoNQ of `data::ground_truth`.
 use crate::geometry::sample::SurfaceSamples;
 use crate::geometry::{Grid, Rng};
-use crate::ponq::fit::{bin_samples, fit_ground_truth, FitOptions};
+use crate::ponq::fit::{bin_samples, FitOptions};
 use crate::ponq::Ponq;
 use glam::DVec3;
 
 #[derive(Clone, Debug)]
 pub struct TargetOptions {
-    /// PoNQ points per active cell.
+    /// PoNQ points per active cell (of the ground truth).
     pub k: usize,
     /// Occupancy query points: near the surface at sigma = h, at sigma = 4h, and uniform
     /// in the cube, in the ratio 3 : 3 : 2.
     pub occupancy_points: usize,
+    /// The ground truth's fit.
     pub fit: FitOptions,
 }
 
@@ -108,18 +109,19 @@ pub fn occupancy_points(
     (points, labels)
 }
 
-/// All targets from the surface samples of a normalized shape.
+/// All targets from the surface samples of a normalized shape and its ground-truth PoNQ
+/// (both from `data::ground_truth`, which consumed `rng` before).
 pub fn compute_targets(
     samples: &SurfaceSamples,
+    ponq: Ponq,
     grid: Grid,
-    opts: &TargetOptions,
+    occupancy_points_count: usize,
     rng: &mut Rng,
 ) -> Targets {
     let buckets = bucket_samples(samples, grid);
     let occupancy = occupancy_mask(&buckets, grid);
-    let ponq = fit_ground_truth(samples, grid.n, opts.k, &opts.fit, rng);
     let (occ_points, occ_labels) =
-        occupancy_points(samples, &occupancy, grid, opts.occupancy_points, rng);
+        occupancy_points(samples, &occupancy, grid, occupancy_points_count, rng);
     Targets {
         buckets,
         occupancy,

@@ -66,7 +66,7 @@ pub fn surface_metrics(
 }
 
 /// Compare an output surface against given reference samples (e.g. the input's outer
-/// surface, see `pipeline::reference_samples`).
+/// surface, see `data::remesh::reference_samples`).
 pub fn metrics_against(
     reference: &SurfaceSamples,
     output: &Mesh,

@@ -8,7 +8,6 @@ pub mod fit;
 pub mod manifold;
 pub mod maxflow;
 pub mod metrics;
-pub mod pipeline;
 pub mod predicates;
 pub mod qem;
 

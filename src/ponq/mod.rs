@@ -10,7 +10,6 @@ pub mod io;
 pub mod manifold;
 pub mod maxflow;
 pub mod metrics;
-pub mod pipeline;
 pub mod predicates;
 pub mod qem;
 pub mod snap;

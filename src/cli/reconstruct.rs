@@ -6,12 +6,11 @@ use std::time::Instant;
 use super::remesh::{print_lines, summary_line};
 use crate::data::batch::SDF_INPUT_BAND_CELLS;
 use crate::data::prepare::{prepare_mesh, PrepareOptions};
-use crate::geometry::io::{load_mesh, save_mesh};
+use crate::geometry::io::load_mesh;
 use crate::geometry::Grid;
 use crate::gpu::Gpu;
 use crate::model::bridge;
 use crate::nn::Ctx;
-use crate::ponq::check::check_mesh;
 use crate::ponq::extract::{extract, ExtractOptions};
 use crate::ponq::metrics::{metrics_against, MetricOptions};
 use crate::tensor::{no_grad, Tensor};
@@ -90,8 +89,8 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     if !args.normalized {
         record.meta.normalization.invert_mesh(&mut out);
     }
-    save_mesh(&args.output, &out)?;
-    let check = check_mesh(&out);
+    // float32-exact as written, checked on exactly the written coordinates
+    let check = crate::ponq::snap::write_solid(&args.output, &out)?.check;
     print_lines(&[
         format!(
             "{} -> {} ({} active cells of {}³, K = {})",

@@ -1,9 +1,9 @@
 //! `qemesh remesh`: import → normalize → samples → ground-truth PoNQ → watertight
 //! extraction → write, with the mesh check's summary (and quality figures on --report).
 use crate::data::remesh::{reference_samples, remesh_normalized, RemeshOptions};
-use crate::geometry::io::{load_mesh, save_mesh};
+use crate::geometry::io::load_mesh;
 use crate::geometry::normalize::normalize_mesh;
-use crate::ponq::check::{check_mesh, MeshCheck};
+use crate::ponq::check::MeshCheck;
 use crate::ponq::extract::ExtractOptions;
 use crate::ponq::fit::FitOptions;
 use crate::ponq::metrics::{metrics_against, points_chamfer, MetricOptions};
@@ -159,8 +159,9 @@ pub fn run(args: RemeshArgs) -> Result<()> {
     let r = remesh_normalized(&normalized_input, &opts);
     if r.mesh.triangles.is_empty() {
         return Err(Error::input(format!(
-            "{}: the extraction produced no faces (no surface samples?)",
-            input_name
+            "{}: {}",
+            input_name,
+            crate::ponq::diagnose::empty_remesh_reason(&input, &normalized_input)
         )));
     }
     let mut out = r.mesh.clone();
@@ -168,12 +169,11 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         norm.invert_mesh(&mut out);
     }
     let t = Instant::now();
-    save_mesh(&args.output, &out)?;
+    // snapped to float32, repaired where snapping broke it, checked on exactly the
+    // coordinates written (the check's time is part of the save)
+    let written = crate::ponq::snap::write_solid(&args.output, &out)?;
+    let check = written.check;
     let ms_save = t.elapsed().as_secs_f64() * 1e3;
-    // the check runs on exactly the coordinates written
-    let t = Instant::now();
-    let check = check_mesh(&out);
-    let ms_check = t.elapsed().as_secs_f64() * 1e3;
     let s = &r.stats;
     let mut lines = vec![format!(
         "{}: {}",
@@ -196,8 +196,8 @@ pub fn run(args: RemeshArgs) -> Result<()> {
         s.dropped_components
     ));
     lines.push(format!(
-        "time ms: load {:.0}, sample {:.0}, outer-surface filter {:.0} ({} samples removed), fit {:.0}, delaunay {:.0}, costs {:.0}, labels {:.0}, maxflow {:.0}, repair {:.0}, output {:.0} (extraction {:.0}), save {:.0}, check {:.0}",
-        ms_load, r.ms_sample, r.ms_filter, r.removed_inner_samples, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), ms_save, ms_check
+        "time ms: load {:.0}, sample {:.0}, outer-surface filter {:.0} ({} samples removed), fit {:.0}, delaunay {:.0}, costs {:.0}, labels {:.0}, maxflow {:.0}, repair {:.0}, output {:.0} (extraction {:.0}), float32 snap + check + save {:.0}",
+        ms_load, r.ms_sample, r.ms_filter, r.removed_inner_samples, r.ms_fit, s.ms_delaunay, s.ms_costs, s.ms_labels, s.ms_maxflow, s.ms_repair, s.ms_output, s.ms_total(), ms_save
     ));
     if args.report {
         let t = Instant::now();

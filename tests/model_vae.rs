@@ -314,4 +314,38 @@ fn overfitting_a_few_shapes_drops_the_loss_and_reconstructs_valid_solids() {
         "reconstructions not all valid solids: {v:?}"
     );
     assert!(dir.join("loss.png").exists() && dir.join("val.csv").exists());
+
+    // `reconstruct` on a real mesh nobody here made, through the CLI, with these weights
+    let Some(shared) = shared_meshes() else {
+        println!("skipped reconstruct: shared meshes not found (set QEMESH_SHARED_DATA)");
+        return;
+    };
+    let out = dir.join("recon.obj");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_qemesh"))
+        .args(["reconstruct", "--weights"])
+        .arg(dir.join("vae.safetensors"))
+        .arg("--input")
+        .arg(shared.join("table.obj"))
+        .arg("--output")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{text}{}", String::from_utf8_lossy(&run.stderr));
+    assert!(text.contains("valid solid: yes"), "{text}");
+    let check = std::process::Command::new(env!("CARGO_BIN_EXE_qemesh"))
+        .arg("check")
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert_eq!(check.code(), Some(0), "qemesh check rejects the reconstruction");
+}
+
+/// The shared real meshes: QEMESH_SHARED_DATA, else ../shared/data/meshes beside the crate.
+fn shared_meshes() -> Option<PathBuf> {
+    let candidates = [
+        std::env::var_os("QEMESH_SHARED_DATA").map(PathBuf::from),
+        Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")),
+    ];
+    candidates.into_iter().flatten().find(|p| p.is_dir())
 }

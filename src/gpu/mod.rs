@@ -6,9 +6,11 @@
 //! order in which threads take the recording lock.
 mod device;
 mod pool;
+mod profile;
 
 pub use device::{adapter_summary, list_adapters, no_adapter_message, AdapterSummary};
 pub use pool::{PoolStats, Storage};
+pub use profile::{FamilyTime, KernelTime, Profile, ProfileMethod};
 
 use std::collections::HashMap;
 use std::num::NonZeroU64;
@@ -16,6 +18,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::{Error, Result};
 use pool::Pool;
+use profile::ProfileState;
 
 /// Dispatches queued in one command encoder before it is submitted automatically.
 pub const DISPATCHES_PER_SUBMIT: usize = 64;
@@ -114,6 +117,8 @@ struct Recording {
     params_bytes: Vec<u8>,
     // While `Gpu::gpu_seconds` runs: timestamps at the start and end of every pass.
     timing: Option<PassTiming>,
+    // While `Gpu::profile` runs: per-dispatch timestamps or wall times.
+    profile: Option<ProfileState>,
 }
 
 /// Timestamp pairs of the passes recorded inside one [`Gpu::gpu_seconds`] call.
@@ -216,6 +221,7 @@ impl Gpu {
                 params_slots: Vec::new(),
                 params_bytes: Vec::new(),
                 timing: None,
+                profile: None,
             }),
             pool: Arc::new(Mutex::new(Pool::default())),
             fault,
@@ -314,6 +320,15 @@ impl Gpu {
         let pipeline = self.pipeline(launch, &read_only)?;
         let (wx, wy, wz) = self.fold(launch)?;
         let mut rec = lock(&self.0.recording);
+        let wall_profile = matches!(
+            rec.profile.as_ref().map(|p| p.method),
+            Some(ProfileMethod::WallClock)
+        );
+        if wall_profile {
+            // Start from an idle queue, so the wait below times this dispatch alone.
+            self.submit_locked(&mut rec);
+            self.wait_idle()?;
+        }
         let slot = rec.queued;
         if slot == rec.params_slots.len() {
             let buffer = self.0.device.create_buffer(&wgpu::BufferDescriptor {
@@ -374,13 +389,35 @@ impl Gpu {
                 .forget_lifetime();
             rec.pass = Some(pass);
         }
+        let rec = &mut *rec;
         let pass = rec.pass.as_mut().expect("pass opened above");
         pass.set_pipeline(&pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
-        pass.dispatch_workgroups(wx, wy, wz);
+        match rec.profile.as_mut() {
+            None => pass.dispatch_workgroups(wx, wy, wz),
+            Some(p) => {
+                let key = p.key(launch.kernel.family, launch.entry);
+                if wall_profile {
+                    pass.dispatch_workgroups(wx, wy, wz);
+                    rec.queued += 1;
+                    let started = std::time::Instant::now();
+                    self.submit_locked(rec);
+                    self.wait_idle()?;
+                    let seconds = started.elapsed().as_secs_f64();
+                    if let Some(p) = rec.profile.as_mut() {
+                        p.add_wall(key, seconds);
+                    }
+                    return Ok(());
+                }
+                let (set, q) = p.next_queries(&self.0.device, key);
+                pass.write_timestamp(set, q);
+                pass.dispatch_workgroups(wx, wy, wz);
+                pass.write_timestamp(set, q + 1);
+            }
+        }
         rec.queued += 1;
         if rec.queued >= DISPATCHES_PER_SUBMIT {
-            self.submit_locked(&mut rec);
+            self.submit_locked(rec);
         }
         Ok(())
     }
@@ -510,11 +547,111 @@ impl Gpu {
     /// Wait until the GPU has finished all submitted work.
     pub fn sync(&self) -> Result<()> {
         self.flush()?;
+        self.wait_idle()?;
+        self.check_fault()
+    }
+
+    fn wait_idle(&self) -> Result<()> {
         self.0
             .device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
-        self.check_fault()
+            .map(|_| ())
+            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))
+    }
+
+    /// How [`Gpu::profile`] measures on this device: timestamps inside passes where the
+    /// device has `TIMESTAMP_QUERY` and `TIMESTAMP_QUERY_INSIDE_PASSES`, else wall clock.
+    pub fn profile_method(&self) -> ProfileMethod {
+        let needed =
+            wgpu::Features::TIMESTAMP_QUERY.union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
+        if self.has(needed) {
+            ProfileMethod::Timestamps
+        } else {
+            ProfileMethod::WallClock
+        }
+    }
+
+    /// Run `work` and attribute the GPU time of every dispatch recorded meanwhile (by any
+    /// thread using this `Gpu`) to its `(family, entry)`, by [`Gpu::profile_method`].
+    /// Waits for the work to finish. The sum is dispatch time only: pass starts, barriers
+    /// between passes, uploads and readbacks are not in it. Profiles do not nest.
+    pub fn profile<T>(&self, work: impl FnOnce() -> Result<T>) -> Result<(T, Profile)> {
+        self.profile_with(self.profile_method(), work)
+    }
+
+    /// [`Gpu::profile`] with an explicit method (`Timestamps` needs the two timestamp
+    /// features; `WallClock` works everywhere and adds a submit + wait per dispatch).
+    pub fn profile_with<T>(
+        &self,
+        method: ProfileMethod,
+        work: impl FnOnce() -> Result<T>,
+    ) -> Result<(T, Profile)> {
+        if method == ProfileMethod::Timestamps && self.profile_method() != method {
+            return Err(Error::gpu(format!(
+                "profiling with timestamps needs TIMESTAMP_QUERY and \
+                 TIMESTAMP_QUERY_INSIDE_PASSES, which {} lacks; use ProfileMethod::WallClock",
+                self.0.info.name
+            )));
+        }
+        self.flush()?;
+        {
+            let mut rec = lock(&self.0.recording);
+            if rec.profile.is_some() {
+                return Err(Error::gpu("Gpu::profile: a profile is already running"));
+            }
+            rec.profile = Some(ProfileState::new(method));
+        }
+        let result = work();
+        let flushed = self.flush();
+        let state = lock(&self.0.recording)
+            .profile
+            .take()
+            .expect("set above; only this call clears it");
+        let value = result?;
+        flushed?;
+        let profile = self.resolve_profile(state)?;
+        Ok((value, profile))
+    }
+
+    /// Read back a finished profile's timestamps and build its table.
+    fn resolve_profile(&self, state: ProfileState) -> Result<Profile> {
+        if state.method == ProfileMethod::WallClock || state.order.is_empty() {
+            self.sync()?;
+            return Ok(state.finish(&[], 0.0));
+        }
+        let queries = 2 * state.order.len() as u64;
+        let per_set = profile::QUERIES_PER_SET as u64;
+        let bytes = state.sets.len() as u64 * per_set * 8;
+        let resolve = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile resolve"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile staging"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.0.device.create_command_encoder(&Default::default());
+        for (i, set) in state.sets.iter().enumerate() {
+            let first = i as u64 * per_set;
+            let used = (queries - first).min(per_set) as u32;
+            encoder.resolve_query_set(set, 0..used, &resolve, first * 8);
+        }
+        encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
+        self.0.queue.submit([encoder.finish()]);
+        self.map_for_reading(&staging, 0..bytes, "profile timestamp")?;
+        let stamps: Vec<u64> = {
+            let view = staging
+                .get_mapped_range(..)
+                .map_err(|e| Error::gpu(format!("reading the profile timestamps: {e}")))?;
+            bytemuck::cast_slice::<u8, u64>(&view)[..queries as usize].to_vec()
+        };
+        staging.unmap();
+        let period = self.0.queue.get_timestamp_period() as f64;
+        Ok(state.finish(&stamps, period))
     }
 
     /// GPU seconds spent in the compute passes that `work` records, from timestamps

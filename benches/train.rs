@@ -1,0 +1,726 @@
+//! The VAE training step, as `qemesh train vae` runs it: `cargo bench --bench train`.
+//!
+//! On a small dataset it prepares itself (synthetic shapes at the config's resolution and
+//! K, in a temp dir reused across runs), it runs warm-up steps, then `--steps` timed steps
+//! of exactly the trainer's step (collate → upload → vae_loss → backward + loss readback →
+//! accumulate_grads → AdamW step → zero_grad → grad-norm readback), and prints:
+//! - shapes/s and ms per step of plain steps (no extra syncs, no profiler), with the
+//!   process CPU seconds per step (user + system, all threads: on lavapipe the "GPU" is
+//!   this process's threads, so this figure holds when other processes load the machine);
+//! - the same number of profiled steps, each phase run to completion on its own
+//!   (`Gpu::profile` per phase): wall ms and GPU ms per phase (host collation, upload,
+//!   forward, backward, optimizer);
+//! - one line per kernel family (ms per step, % of the profiled step's wall time, % of its
+//!   GPU time, GFLOP/s where the bench knows the family's FLOPs), then the slowest entry
+//!   points;
+//! - GPU bytes in use after every step (`Gpu::pool_stats`), to show memory is flat.
+//!
+//! `-- --twin` then runs benches/vae_twin.py (the same network and step in PyTorch, CPU,
+//! 2 threads) with the same batch and step counts right after, and prints the ratio
+//! qemesh / PyTorch of shapes/s and of shapes per CPU-second. `-- --check` exports this
+//! VAE's weights and one batch with qemesh's eval-mode outputs, and the twin loads them
+//! and compares its own forward pass (implies `--twin`).
+//!
+//! Flags: --steps N (5), --warmup N (2), --batch B (the config's), --config NAME|FILE
+//! (tiny), --shapes N (prepared shapes, default max(B, 8) + 2), --twin, --check,
+//! --python PATH (python3).
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use qemesh::data::batch::{BatchOptions, HostBatch, Loader, LoaderPosition, SplitData};
+use qemesh::data::prepare::{run, PrepareOptions, RunOptions};
+use qemesh::data::synth::{generate, Category};
+use qemesh::data::targets::TargetOptions;
+use qemesh::geometry::io::save_mesh;
+use qemesh::gpu::{Gpu, Profile};
+use qemesh::model::losses::{vae_loss, VaeBatch, TERM_NAMES};
+use qemesh::model::{Vae, VaeConfig};
+use qemesh::nn::store::{AdamWConfig, StoreAdamW};
+use qemesh::nn::Ctx;
+use qemesh::tensor::{no_grad, Tensor};
+use qemesh::{Error, Result};
+
+struct Args {
+    steps: usize,
+    warmup: usize,
+    batch: Option<usize>,
+    config: String,
+    shapes: Option<usize>,
+    twin: bool,
+    check: bool,
+    python: String,
+}
+
+fn parse_args() -> Args {
+    let mut a = Args {
+        steps: 5,
+        warmup: 2,
+        batch: None,
+        config: "tiny".into(),
+        shapes: None,
+        twin: false,
+        check: false,
+        python: "python3".into(),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = |name: &str| {
+            it.next()
+                .unwrap_or_else(|| panic!("{name} needs a value (see benches/train.rs)"))
+        };
+        let num = |name: &str, v: String| -> usize {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name} {v:?}: not a number"))
+        };
+        match flag.as_str() {
+            "--steps" => a.steps = num("--steps", value("--steps")).max(1),
+            "--warmup" => a.warmup = num("--warmup", value("--warmup")),
+            "--batch" => a.batch = Some(num("--batch", value("--batch")).max(1)),
+            "--config" => a.config = value("--config"),
+            "--shapes" => a.shapes = Some(num("--shapes", value("--shapes"))),
+            "--python" => a.python = value("--python"),
+            "--twin" => a.twin = true,
+            "--check" => {
+                a.check = true;
+                a.twin = true;
+            }
+            // cargo bench passes --bench to harness = false targets
+            "--bench" => {}
+            other => panic!("unknown flag {other:?} (see benches/train.rs)"),
+        }
+    }
+    a
+}
+
+/// utime + stime of this process from /proc/self/stat (Linux; clock ticks of 1/100 s).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// `count` synthetic shapes (all five categories in turn), prepared at the config's
+/// resolution and K, all in the train split. Reused when the folder already holds them
+/// (prepare skips files made with the same settings).
+fn dataset(cfg: &VaeConfig, count: usize) -> Result<PathBuf> {
+    let root = std::env::temp_dir().join(format!(
+        "qemesh-bench-train-{}-k{}-{count}",
+        cfg.grid_n, cfg.k
+    ));
+    let (input, lists, out) = (root.join("shapes"), root.join("lists"), root.join("data"));
+    for d in [&input, &lists] {
+        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+    }
+    let cats = [
+        Category::Chair,
+        Category::Table,
+        Category::Car,
+        Category::Airplane,
+        Category::Rifle,
+    ];
+    let mut ids = Vec::new();
+    for s in 0..count {
+        let cat = cats[s % cats.len()];
+        let id = format!("{cat}_{s}");
+        let path = input.join(format!("{id}.obj"));
+        if !path.exists() {
+            save_mesh(&path, &generate(cat, s as u64))?;
+        }
+        ids.push(id);
+    }
+    let train = lists.join("train.txt");
+    std::fs::write(&train, ids.join("\n")).map_err(|e| Error::io(&train, e))?;
+    for split in ["test.txt", "val.txt"] {
+        let p = lists.join(split);
+        std::fs::write(&p, "").map_err(|e| Error::io(&p, e))?;
+    }
+    let t = Instant::now();
+    let summary = run(&RunOptions {
+        input,
+        out: out.clone(),
+        category: None,
+        shard: (0, 1),
+        jobs: 2,
+        prepare: PrepareOptions {
+            resolution: cfg.grid_n,
+            // enough samples that every step draws a fresh subset
+            samples: Some((4 * cfg.train.surface_samples).max(20_000)),
+            targets: TargetOptions {
+                k: cfg.k,
+                occupancy_points: 2 * cfg.train.occupancy_points,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        split_lists: Some(lists),
+        progress: false,
+    })?;
+    if summary.prepared + summary.skipped < count {
+        return Err(Error::input(format!(
+            "bench dataset: {} of {count} shapes prepared: {:?}",
+            summary.prepared + summary.skipped,
+            summary.failures
+        )));
+    }
+    eprintln!(
+        "dataset: {count} synthetic shapes at {}³, K = {} in {} ({} prepared now, {:.1} s)",
+        cfg.grid_n,
+        cfg.k,
+        out.display(),
+        summary.prepared,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(out)
+}
+
+/// Forward FLOPs of one batch split by the kernel family that runs them, and the FLOPs of
+/// the backward pass per conv3d entry point. Mirrors the network of `model::vae` for the
+/// config (as `model::info` does); 1×1×1 convs run on the matmul kernel
+/// (`ops::conv3d::POINTWISE_VIA_MATMUL`), as do D_occ's Linear layers.
+#[derive(Default, Debug)]
+struct Flops {
+    conv_forward: f64,
+    conv_backward_input: f64,
+    conv_backward_weight: f64,
+    matmul: f64,
+}
+
+impl Flops {
+    fn conv(
+        &mut self,
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        side: usize,
+        batch: usize,
+        grad_in: bool,
+    ) {
+        let f = 2.0 * (c_in * c_out * k * k * k) as f64 * (side as f64).powi(3) * batch as f64;
+        if k == 1 && qemesh::ops::conv3d::POINTWISE_VIA_MATMUL {
+            self.matmul += f * if grad_in { 3.0 } else { 2.0 };
+            return;
+        }
+        self.conv_forward += f;
+        self.conv_backward_weight += f;
+        if grad_in {
+            self.conv_backward_input += f;
+        }
+    }
+
+    fn of(cfg: &VaeConfig, batch: usize) -> Flops {
+        let mut fl = Flops::default();
+        let mut side = cfg.grid_n;
+        // the stem's input is the SDF: no input gradient
+        fl.conv(1, cfg.encoder.stem, 2, side, batch, false);
+        let mut ch = cfg.encoder.stem;
+        for &[co, blocks] in &cfg.encoder.levels {
+            side /= 2;
+            fl.conv(ch, co, 3, side, batch, true);
+            for _ in 0..2 * blocks {
+                fl.conv(co, co, 3, side, batch, true);
+            }
+            ch = co;
+        }
+        fl.conv(ch, 2 * cfg.latent_channels, 1, side, batch, true);
+        let d = &cfg.decoder;
+        let trunks = if d.shared_trunk { 1 } else { 3 };
+        for _ in 0..trunks {
+            let mut side = cfg.latent_n;
+            fl.conv(cfg.latent_channels, d.channels[0], 3, side, batch, true);
+            for (i, (&c, &blocks)) in d.channels.iter().zip(&d.res_blocks).enumerate() {
+                if i > 0 {
+                    side *= 2;
+                    fl.conv(d.channels[i - 1], c, 3, side, batch, true);
+                }
+                for _ in 0..2 * blocks {
+                    fl.conv(c, c, 3, side, batch, true);
+                }
+            }
+        }
+        let last = *d.channels.last().expect("validated");
+        for co in [3 * cfg.k, 3 * cfg.k, 6 * cfg.k] {
+            fl.conv(last, 2 * last, 1, cfg.grid_n, batch, true);
+            fl.conv(2 * last, co, 1, cfg.grid_n, batch, true);
+        }
+        let o = &cfg.occupancy;
+        let rows = (batch * cfg.train.occupancy_points) as f64;
+        let mut width = cfg.occupancy_inputs();
+        for _ in 0..o.layers {
+            fl.matmul += 3.0 * 2.0 * rows * (width * o.hidden) as f64;
+            width = o.hidden;
+        }
+        fl.matmul += 3.0 * 2.0 * rows * width as f64;
+        fl
+    }
+
+    fn conv_total(&self) -> f64 {
+        self.conv_forward + self.conv_backward_input + self.conv_backward_weight
+    }
+
+    /// FLOPs a family (or, with `Some(entry)`, one entry point) does per step, if known.
+    fn for_family(&self, family: &str) -> Option<f64> {
+        match family {
+            "conv3d" => Some(self.conv_total()),
+            "matmul" => Some(self.matmul),
+            _ => None,
+        }
+    }
+
+    fn for_entry(&self, family: &str, entry: &str) -> Option<f64> {
+        match (family, entry) {
+            ("conv3d", "conv3d_forward") => Some(self.conv_forward),
+            ("conv3d", "conv3d_backward_input") => Some(self.conv_backward_input),
+            ("conv3d", "conv3d_backward_weight") => Some(self.conv_backward_weight),
+            _ => None,
+        }
+    }
+}
+
+/// Seconds of each phase of one step.
+#[derive(Clone, Copy, Default)]
+struct Phases {
+    collate: f64,
+    upload: f64,
+    forward: f64,
+    backward: f64,
+    optimizer: f64,
+}
+
+impl Phases {
+    fn total(&self) -> f64 {
+        self.collate + self.upload + self.forward + self.backward + self.optimizer
+    }
+    fn add(&mut self, o: &Phases) {
+        self.collate += o.collate;
+        self.upload += o.upload;
+        self.forward += o.forward;
+        self.backward += o.backward;
+        self.optimizer += o.optimizer;
+    }
+    fn rows(&self) -> [(&'static str, f64); 5] {
+        [
+            ("host collation", self.collate),
+            ("upload", self.upload),
+            ("forward (vae_loss)", self.forward),
+            ("backward + loss readback", self.backward),
+            ("optimizer (accumulate, AdamW, zero, norm)", self.optimizer),
+        ]
+    }
+}
+
+struct Trainer {
+    gpu: Gpu,
+    cfg: VaeConfig,
+    vae: Vae,
+    opt: StoreAdamW,
+    loader: Loader,
+    split: Arc<SplitData>,
+    bopts: BatchOptions,
+    step: u64,
+    /// Pool bytes in use and bytes allocated from wgpu after each step.
+    memory: Vec<(u64, u64)>,
+    /// GPU time per family in each profiled phase (upload, forward, backward, optimizer).
+    by_phase: [Profile; 4],
+}
+
+/// Profile `work` when `profile` holds a table to add to, else run it plainly.
+fn phase<T>(
+    gpu: &Gpu,
+    profile: &mut Option<Profile>,
+    seconds: &mut f64,
+    work: impl FnOnce() -> Result<T>,
+) -> Result<T> {
+    let t = Instant::now();
+    let out = match profile {
+        Some(p) => {
+            let (v, q) = gpu.profile(work)?;
+            p.merge(&q);
+            v
+        }
+        None => work()?,
+    };
+    *seconds = t.elapsed().as_secs_f64();
+    Ok(out)
+}
+
+impl Trainer {
+    /// One training step, exactly as `train::vae::train_vae` runs it. With `profile`,
+    /// each phase runs to completion under `Gpu::profile` and its table is merged in.
+    fn step(&mut self, mut profile: Option<&mut Profile>) -> Result<Phases> {
+        let mut ph = Phases::default();
+        let method = profile.as_deref().map(|p| p.method);
+        let mut tables: [Option<Profile>; 4] = std::array::from_fn(|_| method.map(Profile::empty));
+        let gpu = self.gpu.clone();
+        let host: HostBatch = phase(&gpu, &mut None, &mut ph.collate, || self.loader.next())?;
+        let [t_up, t_fw, t_bw, t_opt] = &mut tables;
+        let batch = phase(&gpu, t_up, &mut ph.upload, || {
+            VaeBatch::upload(&gpu, &host, &self.cfg)
+        })?;
+        let ctx = Ctx::train(0, self.step);
+        let loss = phase(&gpu, t_fw, &mut ph.forward, || {
+            vae_loss(&self.vae, &batch, &ctx)
+        })?;
+        let (grads, terms) = phase(&gpu, t_bw, &mut ph.backward, || {
+            let grads = loss.total.backward()?;
+            let terms = loss.terms.to_vec()?;
+            Ok((grads, terms))
+        })?;
+        if let Some((name, v)) = TERM_NAMES.iter().zip(&terms).find(|(_, v)| !v.is_finite()) {
+            return Err(Error::input(format!(
+                "bench step {}: loss term {name} is {v}",
+                self.step + 1
+            )));
+        }
+        let opt = &mut self.opt;
+        let store = &self.vae.store;
+        phase(&gpu, t_opt, &mut ph.optimizer, || {
+            store.accumulate_grads(&grads)?;
+            drop(grads);
+            drop(loss);
+            opt.step()?;
+            opt.zero_grad();
+            opt.inner.last_grad_norm()?;
+            Ok(())
+        })?;
+        drop(batch);
+        self.step += 1;
+        let stats = gpu.pool_stats();
+        self.memory
+            .push((stats.bytes_in_use, stats.bytes_allocated));
+        if let Some(p) = profile.as_deref_mut() {
+            for (i, t) in tables.iter().enumerate() {
+                if let Some(t) = t {
+                    p.merge(t);
+                    self.by_phase[i].merge(t);
+                }
+            }
+        }
+        Ok(ph)
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// What benches/vae_twin.py reports on its last line (`twin: {json}`).
+#[derive(serde::Deserialize, Debug)]
+struct TwinReport {
+    shapes_per_s: f64,
+    ms_per_step: f64,
+    cpu_s_per_step: f64,
+    threads: usize,
+    torch: String,
+    check: Option<String>,
+}
+
+fn run_twin(args: &Args, batch: usize, cfg_name: &str, check: Option<&Path>) -> Result<TwinReport> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/vae_twin.py");
+    let mut cmd = std::process::Command::new(&args.python);
+    cmd.arg(&script)
+        .args(["--steps", &args.steps.to_string()])
+        .args(["--warmup", &args.warmup.to_string()])
+        .args(["--batch", &batch.to_string()])
+        .args(["--config", cfg_name]);
+    if let Some(dir) = check {
+        cmd.arg("--check").arg(dir);
+    }
+    eprintln!("running the PyTorch twin: {cmd:?}");
+    let out = cmd
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(|e| Error::io(&script, e))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    print!("{text}");
+    if !out.status.success() {
+        return Err(Error::input(format!(
+            "{}: exited with {}",
+            script.display(),
+            out.status
+        )));
+    }
+    let line = text
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("twin: "))
+        .ok_or_else(|| Error::input(format!("{}: no `twin:` line", script.display())))?;
+    serde_json::from_str(line).map_err(|e| Error::input(format!("twin report {line:?}: {e}")))
+}
+
+/// The weights, one eval-mode batch and qemesh's outputs on it, for the twin's check:
+/// `weights.safetensors` (the state dict) and `batch.safetensors` (inputs, `mu`,
+/// `logvar`, the raw head outputs, the occupancy logits and the seven loss terms).
+fn export_check(t: &Trainer, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    t.vae.store.save(
+        dir.join("weights.safetensors"),
+        &t.cfg.to_json(),
+        &BTreeMap::new(),
+    )?;
+    let _g = no_grad();
+    let host = t.loader_peek()?;
+    let gpu = &t.gpu;
+    let batch = VaeBatch::upload(gpu, &host, &t.cfg)?;
+    let ctx = Ctx::eval();
+    let loss = vae_loss(&t.vae, &batch, &ctx)?;
+    let (mu, logvar) = t.vae.encode(&batch.sdf, &ctx)?;
+    let raw = t.vae.decode_fields(&mu, &ctx)?;
+    let logits = t.vae.occupancy.forward(&mu, &batch.occupancy)?;
+    let cells: Vec<f32> = host.cells.iter().flatten().map(|&v| v as f32).collect();
+    let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+    let b = host.batch;
+    let p = host.occ_per_shape;
+    let m = t.cfg.grid_n + 1;
+    let mk = |shape: &[usize], v: Vec<f32>| Tensor::from_vec(gpu, shape, v);
+    let named: Vec<(String, Tensor)> = vec![
+        ("sdf".into(), mk(&[b, 1, m, m, m], host.sdf.clone())?),
+        ("cells".into(), mk(&[host.cells.len(), 4], cells)?),
+        (
+            "sample_points".into(),
+            mk(&[host.sample_points.len(), 3], flat(&host.sample_points))?,
+        ),
+        (
+            "sample_normals".into(),
+            mk(&[host.sample_normals.len(), 3], flat(&host.sample_normals))?,
+        ),
+        (
+            "occ_points".into(),
+            mk(&[b, p, 3], host.occ_points.clone())?,
+        ),
+        ("occ_targets".into(), mk(&[b, p], host.occ_targets.clone())?),
+        ("mu".into(), mu),
+        ("logvar".into(), logvar),
+        ("raw_points".into(), raw.points),
+        ("raw_normals".into(), raw.normals),
+        ("raw_quadrics".into(), raw.quadrics),
+        ("logits".into(), logits),
+        ("terms".into(), loss.terms),
+    ];
+    let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    qemesh::nn::checkpoint::save(dir.join("batch.safetensors"), &refs, "{}", &BTreeMap::new())?;
+    Ok(())
+}
+
+impl Trainer {
+    /// The next batch without advancing the loader (a fresh collation at its position).
+    fn loader_peek(&self) -> Result<HostBatch> {
+        self.split.collate(&self.bopts, self.loader.position())
+    }
+}
+
+fn main() -> Result<()> {
+    let args = parse_args();
+    let mut cfg = VaeConfig::resolve(&args.config)?;
+    if let Some(b) = args.batch {
+        cfg.train.batch = b;
+    }
+    let batch = cfg.train.batch;
+    let gpu = Gpu::new()?;
+    let info = gpu.info();
+    println!(
+        "adapter: {} ({:?}, {}); per-kernel times: {}",
+        info.name,
+        info.backend,
+        info.driver_info,
+        gpu.profile_method().describe()
+    );
+    if info.backend != wgpu::Backend::Vulkan {
+        eprintln!(
+            "note: this is not the Vulkan backend; CI and users run Vulkan (WGPU_BACKEND=vulkan)"
+        );
+    }
+    let shapes = args.shapes.unwrap_or(batch.max(8) + 2).max(batch);
+    let dir = dataset(&cfg, shapes)?;
+    let split = Arc::new(SplitData::open(&dir, "train")?);
+    let bopts = BatchOptions {
+        batch,
+        surface_samples: cfg.train.surface_samples,
+        occupancy_points: cfg.train.occupancy_points,
+        seed: 0,
+        shuffle: true,
+        drop_last: true,
+    };
+    let loader = Loader::new(split.clone(), bopts.clone(), LoaderPosition::default(), 0);
+    let vae = Vae::new(&gpu, &cfg, 0)?;
+    let opt = vae.store.adamw(&AdamWConfig {
+        lr: cfg.train.lr,
+        weight_decay: cfg.train.weight_decay,
+        max_grad_norm: Some(cfg.train.clip),
+        ..Default::default()
+    })?;
+    let flops = Flops::of(&cfg, batch);
+    println!(
+        "config {}: batch {batch}, {} surface samples and {} occupancy points per shape, \
+         {} parameters; {:.2} GFLOP per step in conv3d (k > 1), {:.2} in matmul \
+         (1×1×1 convs, D_occ), forward + backward",
+        cfg.name,
+        cfg.train.surface_samples,
+        cfg.train.occupancy_points,
+        vae.store.num_values(),
+        flops.conv_total() * 1e-9,
+        flops.matmul * 1e-9
+    );
+    let mut t = Trainer {
+        gpu: gpu.clone(),
+        cfg: cfg.clone(),
+        vae,
+        opt,
+        loader,
+        split,
+        bopts,
+        step: 0,
+        memory: Vec::new(),
+        by_phase: std::array::from_fn(|_| Profile::empty(gpu.profile_method())),
+    };
+    let warm = Instant::now();
+    for _ in 0..args.warmup {
+        t.step(None)?;
+    }
+    gpu.sync()?;
+    println!(
+        "warm-up: {} steps in {:.1} s (pipeline compilation included)",
+        args.warmup,
+        warm.elapsed().as_secs_f64()
+    );
+
+    // Plain steps: the trainer's loop as it runs.
+    let mut walls = Vec::new();
+    let mut plain = Phases::default();
+    let cpu0 = process_cpu_seconds();
+    let started = Instant::now();
+    for _ in 0..args.steps {
+        let s = Instant::now();
+        plain.add(&t.step(None)?);
+        walls.push(s.elapsed().as_secs_f64());
+    }
+    gpu.sync()?;
+    let wall = started.elapsed().as_secs_f64();
+    let cpu = cpu0
+        .zip(process_cpu_seconds())
+        .map(|(a, b)| (b - a) / args.steps as f64);
+    let ours_rate = (args.steps * batch) as f64 / wall;
+    let cpu_text = cpu.map_or("n/a".into(), |c| format!("{c:.2}"));
+    println!(
+        "qemesh train step (batch {batch}, {} steps): {ours_rate:.2} shapes/s, {:.0} ms per \
+         step (median {:.0}), {cpu_text} CPU-s per step",
+        args.steps,
+        1e3 * wall / args.steps as f64,
+        1e3 * median(walls)
+    );
+
+    // Profiled steps: every phase to completion, every dispatch timed.
+    let mut profile = Profile::empty(gpu.profile_method());
+    let mut phases = Phases::default();
+    for _ in 0..args.steps {
+        phases.add(&t.step(Some(&mut profile))?);
+    }
+    let n = args.steps as f64;
+    let step_wall = phases.total() / n;
+    let per_step = profile.scaled(args.steps);
+    let gpu_total = per_step.total_seconds();
+    println!(
+        "profiled step: {:.0} ms wall, {:.0} ms of it in dispatches ({} dispatches per step)",
+        1e3 * step_wall,
+        1e3 * gpu_total,
+        per_step.dispatches()
+    );
+    println!("phase | wall ms per step | % of step");
+    for (name, s) in phases.rows() {
+        println!(
+            "  {name}: {:.1} ms | {:.1} %",
+            1e3 * s / n,
+            100.0 * s / n / step_wall
+        );
+    }
+    println!(
+        "kernel family | dispatches per step | ms per step | % of step wall | % of GPU | GFLOP/s \
+         | ms in upload / forward / backward / optimizer"
+    );
+    let phase_tables: Vec<Profile> = t.by_phase.iter().map(|p| p.scaled(args.steps)).collect();
+    for f in per_step.families() {
+        let gf = flops
+            .for_family(f.family)
+            .map_or("-".into(), |fl| format!("{:.2}", fl / f.seconds * 1e-9));
+        let split: Vec<String> = phase_tables
+            .iter()
+            .map(|p| format!("{:.1}", 1e3 * p.family_seconds(f.family)))
+            .collect();
+        println!(
+            "  {}: {} | {:.1} ms | {:.1} % | {:.1} % | {gf} | {}",
+            f.family,
+            f.dispatches,
+            1e3 * f.seconds,
+            100.0 * f.seconds / step_wall,
+            100.0 * f.seconds / gpu_total,
+            split.join(" / ")
+        );
+    }
+    println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
+    for k in per_step.kernels.iter().take(15) {
+        let gf = flops
+            .for_entry(k.family, k.entry)
+            .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));
+        println!(
+            "  {}::{}: {} | {:.1} ms | {:.1} % | {gf}",
+            k.family,
+            k.entry,
+            k.dispatches,
+            1e3 * k.seconds,
+            100.0 * k.seconds / gpu_total
+        );
+    }
+    let mib = |b: u64| format!("{:.1}", b as f64 / 1048576.0);
+    let in_use: Vec<String> = t.memory.iter().map(|m| mib(m.0)).collect();
+    let pooled: Vec<String> = t.memory.iter().map(|m| mib(m.1)).collect();
+    let after_warm = &t.memory[args.warmup.min(t.memory.len().saturating_sub(1))..];
+    let flat = |f: fn(&(u64, u64)) -> u64| {
+        after_warm.iter().map(f).min() == after_warm.iter().map(f).max()
+    };
+    println!(
+        "GPU MiB in use after each step (live tensors: parameters, AdamW moments): {} ({})",
+        in_use.join(" "),
+        if flat(|m| m.0) { "flat" } else { "NOT flat" }
+    );
+    println!(
+        "GPU MiB allocated from wgpu (the pool, incl. a step's peak) after each step: {} ({} \
+         after warm-up; {} buffers created in all)",
+        pooled.join(" "),
+        if flat(|m| m.1) { "flat" } else { "NOT flat" },
+        gpu.pool_stats().allocations
+    );
+
+    if args.twin {
+        let check_dir = args.check.then(|| {
+            std::env::temp_dir().join(format!("qemesh-bench-train-check-{}", std::process::id()))
+        });
+        if let Some(d) = &check_dir {
+            export_check(&t, d)?;
+        }
+        let twin = run_twin(&args, batch, &cfg.name, check_dir.as_deref())?;
+        if let Some(d) = &check_dir {
+            let _ = std::fs::remove_dir_all(d);
+        }
+        let cpu_ratio = cpu.map(|c| twin.cpu_s_per_step / c);
+        println!(
+            "ratio qemesh / PyTorch {} ({} threads): {:.3}x shapes/s ({ours_rate:.2} vs {:.2}; \
+             {:.0} vs {:.0} ms per step), {} shapes per CPU-second ({cpu_text} vs {:.2} CPU-s \
+             per step); issue 9's floor 0.1x, issue 12's target 0.3x{}",
+            twin.torch,
+            twin.threads,
+            ours_rate / twin.shapes_per_s,
+            twin.shapes_per_s,
+            1e3 * wall / n,
+            twin.ms_per_step,
+            cpu_ratio.map_or("n/a".into(), |r| format!("{r:.3}x")),
+            twin.cpu_s_per_step,
+            twin.check
+                .map_or(String::new(), |c| format!("; forward check: {c}"))
+        );
+    }
+    Ok(())
+}

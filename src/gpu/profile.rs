@@ -64,7 +64,7 @@ impl Profile {
 
     /// Sum of every dispatch's time.
     pub fn total_seconds(&self) -> f64 {
-        self.kernels.iter().map(|k| k.seconds).sum()
+        self.kernels.iter().fold(0.0, |s, k| s + k.seconds)
     }
 
     pub fn dispatches(&self) -> u64 {
@@ -76,8 +76,7 @@ impl Profile {
         self.kernels
             .iter()
             .filter(|k| k.family == family)
-            .map(|k| k.seconds)
-            .sum()
+            .fold(0.0, |s, k| s + k.seconds)
     }
 
     /// The time of one entry point (0 when it did not run).
@@ -85,8 +84,7 @@ impl Profile {
         self.kernels
             .iter()
             .filter(|k| k.family == family && k.entry == entry)
-            .map(|k| k.seconds)
-            .sum()
+            .fold(0.0, |s, k| s + k.seconds)
     }
 
     /// Per family, the slowest first.

@@ -10,7 +10,9 @@
 //!
 //! Options: QEMESH_BENCH_REPS (repetitions, default 3), QEMESH_BENCH_PAPER_BATCH (batch of
 //! the paper-config conv cases; default 1 on CPU adapters to keep the run under ~3
-//! minutes, 4 elsewhere, lowered to fit the storage-binding cap).
+//! minutes, 4 elsewhere, lowered to fit the storage-binding cap), QEMESH_BENCH_ONLY
+//! (comma-separated substrings: only the cases whose line contains one of them run; the
+//! FMA ceiling always runs).
 use std::time::Instant;
 
 use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
@@ -35,6 +37,7 @@ struct Bench {
     gpu: Gpu,
     reps: usize,
     ceiling: f64,
+    only: Vec<String>,
 }
 
 /// utime + stime of this process from /proc/self/stat (Linux; clock ticks of 1/100 s).
@@ -74,6 +77,11 @@ impl Bench {
             seconds: times[times.len() / 2],
             cpu_seconds: cpu,
         })
+    }
+
+    /// Whether the case labelled `what` runs under QEMESH_BENCH_ONLY.
+    fn selected(&self, what: &str) -> bool {
+        self.only.is_empty() || self.only.iter().any(|o| what.contains(o.as_str()))
     }
 
     fn report(&self, what: &str, flops: f64, m: &Measured) {
@@ -125,6 +133,9 @@ impl Bench {
 
     /// Forward, backward-input and backward-weight of one conv shape on the conv kernels.
     fn conv(&self, s: Conv3dShape, label: &str) -> Result<()> {
+        if !self.selected(&format!("conv3d forward {label}")) {
+            return Ok(());
+        }
         let o = s.out_dims();
         let x = self.random(
             1,
@@ -164,6 +175,9 @@ impl Bench {
 
     /// The 1x1x1 conv's three passes on the matmul kernel (the path `conv3d` may route to).
     fn pointwise_on_matmul(&self, s: Conv3dShape, label: &str) -> Result<()> {
+        if !self.selected(&format!("conv3d forward {label}")) {
+            return Ok(());
+        }
         let variant = MatmulVariant::for_gpu(&self.gpu);
         let dims = [s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]];
         let x = self.random(1, &dims)?;
@@ -187,6 +201,9 @@ impl Bench {
     }
 
     fn matmul(&self, label: &str, g: Gemm, with_bias: bool) -> Result<()> {
+        if !self.selected(&format!("matmul {label} [{:?}]", g.variant)) {
+            return Ok(());
+        }
         let a_len = g.m * g.k * if g.a_broadcast { 1 } else { g.batch };
         let b_len = g.k * g.n * if g.b_broadcast { 1 } else { g.batch };
         let a = self.random(7, &[a_len])?;
@@ -269,6 +286,14 @@ fn main() -> Result<()> {
         gpu: gpu.clone(),
         reps,
         ceiling: 1.0,
+        only: std::env::var("QEMESH_BENCH_ONLY")
+            .map(|v| {
+                v.split(',')
+                    .filter(|o| !o.is_empty())
+                    .map(str::to_string)
+                    .collect()
+            })
+            .unwrap_or_default(),
     };
     // 8 independent chains per invocation either way; vec4 chains give the compiler 4-wide
     // SIMD inside an invocation, scalar chains only across invocations.
@@ -300,6 +325,19 @@ fn main() -> Result<()> {
         (conv_shape(8, 16, 16, 16, 1), " (tiny ResBlock)"),
         (conv_shape(8, 32, 32, 8, 1), " (tiny ResBlock)"),
         (conv_shape(8, 32, 16, 16, 1), " (tiny up-conv)"),
+        // the rest of the tiny config's k3 / k2 layers: the first conv Conv3d(1->8, k2)
+        // on 33^3 corners, Down(16->32), the decoder's Conv3(8->32) and Up(16->8)
+        (
+            Conv3dShape {
+                kernel: 2,
+                pad: 0,
+                ..conv_shape(8, 1, 8, 33, 1)
+            },
+            " (tiny first conv)",
+        ),
+        (conv_shape(8, 16, 32, 16, 2), " (tiny Down)"),
+        (conv_shape(8, 8, 32, 8, 1), " (tiny decoder Conv3)"),
+        (conv_shape(8, 16, 8, 32, 1), " (tiny up-conv)"),
     ];
     let paper_note = if env_usize("QEMESH_BENCH_PAPER_BATCH").is_none() && cpu_adapter {
         " (paper ResBlock; b4: QEMESH_BENCH_PAPER_BATCH=4)"
@@ -330,6 +368,22 @@ fn main() -> Result<()> {
     };
     bench.conv(head, &label(&head, " (head Conv1) on conv"))?;
     bench.pointwise_on_matmul(head, &label(&head, " (head Conv1) on matmul"))?;
+    // The tiny config's other 1x1x1 convs: the encoder's Conv1(32->16) at 8^3 and the
+    // heads' Conv1(8->16), Conv1(16->12) at 32^3.
+    for (c_in, c_out, n, note) in [
+        (32, 16, 8, " (tiny encoder Conv1)"),
+        (8, 16, 32, " (tiny head Conv1)"),
+        (16, 12, 32, " (tiny head Conv1)"),
+    ] {
+        let s = Conv3dShape {
+            c_in,
+            c_out,
+            in_dims: [n; 3],
+            ..head
+        };
+        bench.conv(s, &label(&s, &format!("{note} on conv")))?;
+        bench.pointwise_on_matmul(s, &label(&s, &format!("{note} on matmul")))?;
+    }
 
     let variant = MatmulVariant::for_gpu(&gpu);
     let linear = |rows, inf, outf| Gemm {

@@ -95,6 +95,11 @@ fn multi_block_shapes_with_z_tails_match_the_reference() {
         (1, 2, 19, [3, 3, 19], 2, 1, 0),
         (2, 4, 3, [4, 5, 18], 4, 2, 1),
         (2, 20, 18, [3, 2, 13], 1, 1, 0),
+        // Odd channel counts and odd extents on the tiny config's layer kinds: a stride-2
+        // Down (phases with a missing last position), the 1-channel k2 first conv, k3 pad 1.
+        (3, 5, 13, [9, 7, 17], 3, 2, 1),
+        (2, 1, 8, [9, 8, 11], 2, 1, 0),
+        (1, 13, 3, [5, 9, 7], 3, 1, 1),
     ];
     for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad)) in shapes.into_iter().enumerate() {
         let s = Conv3dShape {

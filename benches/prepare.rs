@@ -1,7 +1,9 @@
 //! `cargo bench --bench prepare`: time per stage of `prepare` on ~10k-face meshes
 //! (a subdivided procedural airplane, and the largest shared mesh subdivided once) at
 //! 32^3, 64^3 and 128^3, one core. Prints a plain table (no criterion: one run of a
-//! second-long pipeline needs no statistics beyond a few repetitions).
+//! second-long pipeline needs no statistics beyond a few repetitions). Then the
+//! outer-surface filter with shared probes against one winding number per probe, side by
+//! side (alternating runs, best of 3, one thread); `-- --filter-only` prints only that.
 use qemesh::data::prepare::{prepare_mesh, PrepareOptions, StageTimes};
 use qemesh::data::synth::{generate, Category};
 use qemesh::geometry::primitives::subdivide;
@@ -60,7 +62,43 @@ fn row(label: &str, mesh: &Mesh, n: usize, reps: usize) {
     );
 }
 
+fn filter_rows(shapes: &[(String, Mesh)]) {
+    use qemesh::data::ground_truth::{
+        outer_surface_mask, outer_surface_mask_per_probe, CONTACT_GAP,
+    };
+    println!("\n| outer-surface filter, one thread | faces | samples | per probe ms | shared ms | ratio | same |");
+    println!("|---|---|---|---|---|---|---|");
+    for (label, mesh) in shapes {
+        let mut m = mesh.clone();
+        qemesh::geometry::normalize::normalize_mesh(&mut m, 0.9);
+        for count in [100_000, 400_000] {
+            let s = qemesh::geometry::sample::sample_surface(
+                &m,
+                count,
+                &mut qemesh::geometry::Rng::new(1),
+            );
+            let (mut best_a, mut best_b) = (f64::INFINITY, f64::INFINITY);
+            let mut same = true;
+            for _ in 0..3 {
+                let t = std::time::Instant::now();
+                let a = outer_surface_mask_per_probe(&m, &s, CONTACT_GAP);
+                best_a = best_a.min(t.elapsed().as_secs_f64() * 1e3);
+                let t = std::time::Instant::now();
+                let b = outer_surface_mask(&m, &s, CONTACT_GAP, 1);
+                best_b = best_b.min(t.elapsed().as_secs_f64() * 1e3);
+                same &= a == b;
+            }
+            println!(
+                "| {label} | {} | {count} | {best_a:.0} | {best_b:.0} | {:.2} | {same} |",
+                m.num_triangles(),
+                best_a / best_b
+            );
+        }
+    }
+}
+
 fn main() {
+    let filter_only = std::env::args().any(|a| a == "--filter-only");
     // 2 subdivisions of a 600-700 face airplane give ~10k faces
     let base = (0..200)
         .map(|s| generate(Category::Airplane, s))
@@ -68,39 +106,52 @@ fn main() {
     let synthetic = subdivide(&subdivide(
         &base.unwrap_or_else(|| generate(Category::Airplane, 0)),
     ));
-    println!("prepare, one core, ms per shape (mean of the repetitions); samples 100k*(N/32)^2, K = 4, 16384 occupancy points");
-    println!("stage columns are wall time; 'cpu' is this thread's on-CPU time for the whole shape (robust to other load)");
-    println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | outer    | targets  | total    | cpu      |");
-    println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|----------|----------|");
-    for (n, reps) in [(32, 3), (64, 3), (128, 1)] {
-        row("synthetic airplane, subdiv 2", &synthetic, n, reps);
-    }
-    match shared_mesh("teddy_vhacd.obj") {
-        Some(m) => {
-            let m = subdivide(&m);
-            let mut normalized = m.clone();
-            qemesh::geometry::normalize::normalize_mesh(&mut normalized, 0.9);
-            let bvh = qemesh::geometry::bvh::Bvh::new(&normalized);
-            for n in [64, 128] {
-                let grid = qemesh::geometry::Grid::new(n);
-                let (_, st) =
-                    qemesh::geometry::sdf::signed_distance_grid(&bvh, grid, &Default::default());
-                println!(
-                    "teddy_vhacd subdiv 1 at {n}^3: {} corners in {} certified components signed with {} winding numbers; \
-                     {} corners with their own ({} ambiguous components); {} of {} distance blocks skipped",
-                    grid.num_corners(),
-                    st.components,
-                    st.component_samples,
-                    st.individual_corners,
-                    st.ambiguous_components,
-                    st.skipped_blocks,
-                    (n / 4 + 1).pow(3)
-                );
-            }
-            for (n, reps) in [(64, 3), (128, 1)] {
-                row("teddy_vhacd, subdiv 1", &m, n, reps);
-            }
+    if !filter_only {
+        println!("prepare, one core, ms per shape (mean of the repetitions); samples 100k*(N/32)^2, K = 4, 16384 occupancy points");
+        println!("stage columns are wall time; 'cpu' is this thread's on-CPU time for the whole shape (robust to other load)");
+        println!("| mesh                         |  faces |   grid |  bvh     | distance | winding  | sampling | outer    | targets  | total    | cpu      |");
+        println!("|------------------------------|--------|--------|----------|----------|----------|----------|----------|----------|----------|----------|");
+        for (n, reps) in [(32, 3), (64, 3), (128, 1)] {
+            row("synthetic airplane, subdiv 2", &synthetic, n, reps);
         }
-        None => println!("(shared meshes not found: teddy_vhacd row skipped)"),
+        match shared_mesh("teddy_vhacd.obj") {
+            Some(m) => {
+                let m = subdivide(&m);
+                let mut normalized = m.clone();
+                qemesh::geometry::normalize::normalize_mesh(&mut normalized, 0.9);
+                let bvh = qemesh::geometry::bvh::Bvh::new(&normalized);
+                for n in [64, 128] {
+                    let grid = qemesh::geometry::Grid::new(n);
+                    let (_, st) = qemesh::geometry::sdf::signed_distance_grid(
+                        &bvh,
+                        grid,
+                        &Default::default(),
+                    );
+                    println!(
+                        "teddy_vhacd subdiv 1 at {n}^3: {} corners in {} certified components signed with {} winding numbers; \
+                         {} corners with their own ({} ambiguous components); {} of {} distance blocks skipped",
+                        grid.num_corners(),
+                        st.components,
+                        st.component_samples,
+                        st.individual_corners,
+                        st.ambiguous_components,
+                        st.skipped_blocks,
+                        (n / 4 + 1).pow(3)
+                    );
+                }
+                for (n, reps) in [(64, 3), (128, 1)] {
+                    row("teddy_vhacd, subdiv 1", &m, n, reps);
+                }
+            }
+            None => println!("(shared meshes not found: teddy_vhacd row skipped)"),
+        }
     }
+    let mut shapes = vec![("synthetic airplane, subdiv 2".to_string(), synthetic)];
+    for (cat, seed) in [(Category::Chair, 0), (Category::Table, 44)] {
+        shapes.push((format!("synthetic {cat} {seed}"), generate(cat, seed)));
+    }
+    if let Some(m) = shared_mesh("teddy_vhacd.obj") {
+        shapes.push(("teddy_vhacd (shared)".to_string(), m));
+    }
+    filter_rows(&shapes);
 }

@@ -1,7 +1,9 @@
 //! The one ground-truth path (samples → outer-surface filter → fit) that `prepare` and
 //! `remesh` share: the filter itself, and `prepare`'s targets being exactly that path's.
 use glam::DVec3;
-use qemesh::data::ground_truth::{ground_truth, outer_surface_mask, CONTACT_GAP};
+use qemesh::data::ground_truth::{
+    ground_truth, outer_surface_mask, outer_surface_mask_per_probe, CONTACT_GAP,
+};
 use qemesh::data::prepare::{prepare_mesh, PrepareOptions};
 use qemesh::data::remesh::RemeshOptions;
 use qemesh::data::source::fnv1a64;
@@ -34,6 +36,52 @@ fn buried_faces_of_overlapping_boxes_are_dropped() {
         let removed = keep.iter().filter(|k| !**k).count();
         let share = removed as f64 / s.points.len() as f64;
         assert!((share - 1.0 / 6.0).abs() < 0.02, "{share}");
+    }
+}
+
+/// The shared probes decide exactly as one winding number per probe does, on unions of
+/// overlapping parts of every category, on slits below and above the gap, whatever the
+/// thread count, and with samples carrying no useful face index.
+#[test]
+fn shared_probes_decide_like_one_winding_number_per_probe() {
+    let mut shapes: Vec<(String, Mesh)> = Vec::new();
+    for (i, cat) in Category::ALL.into_iter().enumerate() {
+        for seed in [i as u64, 40 + i as u64] {
+            let mut m = generate(cat, seed);
+            normalize_mesh(&mut m, 0.9);
+            shapes.push((format!("{cat} {seed}"), m));
+        }
+    }
+    for gap in [3e-4, 0.05] {
+        let mut m = cuboid(DVec3::new(0.0, 0.0, -0.3), DVec3::new(0.6, 0.5, 0.3));
+        m.append(&cuboid(
+            DVec3::new(0.1, 0.0, gap + 0.25),
+            DVec3::new(0.4, 0.3, 0.25),
+        ));
+        shapes.push((format!("slit {gap}"), m));
+    }
+    for (name, m) in &shapes {
+        let mut s = sample_surface(m, 12_000, &mut Rng::new(5));
+        let want = outer_surface_mask_per_probe(m, &s, CONTACT_GAP);
+        let removed = want.iter().filter(|k| !**k).count();
+        assert_eq!(
+            removed > 0,
+            name != "slit 0.05",
+            "{name}: {removed} dropped"
+        );
+        for threads in [1, 3] {
+            let got = outer_surface_mask(m, &s, CONTACT_GAP, threads);
+            let wrong = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                wrong, 0,
+                "{name}, {threads} threads: {wrong} of {removed} differ"
+            );
+        }
+        s.faces = (0..s.points.len() as u32).collect();
+        assert!(
+            outer_surface_mask(m, &s, CONTACT_GAP, 2) == want,
+            "{name}, no face runs"
+        );
     }
 }
 

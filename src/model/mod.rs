@@ -2,9 +2,12 @@
 //! losses, and the bridge from dense network outputs to a sparse [`crate::ponq::Ponq`].
 pub mod bridge;
 pub mod config;
+pub mod diffusion;
 pub mod info;
+pub mod latents;
 pub mod losses;
 pub mod occupancy;
+pub mod unet;
 pub mod vae;
 
 pub use config::VaeConfig;

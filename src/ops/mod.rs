@@ -3,6 +3,7 @@
 pub mod attention;
 mod chain;
 pub mod conv3d;
+pub mod diffusion;
 pub mod elementwise;
 pub mod loss;
 pub mod matmul;

@@ -1,0 +1,287 @@
+//! The diffusion process on normalised latents: the linear β schedule and its ᾱ_t, the
+//! forward noising q(x_t | x_0), and the DDPM and DDIM samplers for an ε-prediction
+//! network.
+//!
+//! Every sampler step is `x_prev = a·x_t + b·ε̂ + σ·z` with scalars `(a, b, σ)` from the
+//! schedule ([`StepCoefs`], computed in f64 on the host: constants of the schedule, not
+//! model math) and GPU tensors for everything else. Timesteps are 0-based: step t uses
+//! β_t, ᾱ_t = Π_{s ≤ t} (1 - β_s), and t = 0 is the last denoising step.
+//!
+//! Noise is keyed per sample, not per batch: sample j of a run with seed S starts from
+//! `normal(S, j·STREAM_STRIDE)` and step k adds `normal(S, j·STREAM_STRIDE + 1 + k)`, so a
+//! sample's result does not depend on the batch it was drawn in.
+use crate::model::unet::{DiffusionConfig, Unet};
+use crate::nn::Ctx;
+use crate::ops;
+use crate::tensor::{no_grad, Tensor};
+use crate::{Error, Result};
+
+/// Philox offsets reserved per sample (initial noise + one per step).
+pub const STREAM_STRIDE: u64 = 1 << 20;
+
+/// β_t and ᾱ_t for t in 0..T.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Schedule {
+    pub betas: Vec<f64>,
+    pub alphas_cumprod: Vec<f64>,
+}
+
+impl Schedule {
+    /// Linear β from `beta_start` (t = 0) to `beta_end` (t = T - 1).
+    pub fn linear(timesteps: usize, beta_start: f64, beta_end: f64) -> Schedule {
+        let betas: Vec<f64> = (0..timesteps)
+            .map(|t| {
+                beta_start + (beta_end - beta_start) * t as f64 / (timesteps.max(2) - 1) as f64
+            })
+            .collect();
+        let mut prod = 1.0;
+        let alphas_cumprod = betas
+            .iter()
+            .map(|b| {
+                prod *= 1.0 - b;
+                prod
+            })
+            .collect();
+        Schedule {
+            betas,
+            alphas_cumprod,
+        }
+    }
+
+    pub fn from_config(c: &DiffusionConfig) -> Schedule {
+        Schedule::linear(c.timesteps, c.beta_start, c.beta_end)
+    }
+
+    pub fn timesteps(&self) -> usize {
+        self.betas.len()
+    }
+
+    /// ᾱ_t, with ᾱ_{-1} = 1 (`None`: before the first step).
+    pub fn alpha_bar(&self, t: Option<usize>) -> f64 {
+        t.map_or(1.0, |t| self.alphas_cumprod[t])
+    }
+
+    /// Variance of the posterior q(x_{t-1} | x_t, x_0): β̃_t = (1 - ᾱ_{t-1}) / (1 - ᾱ_t) β_t.
+    pub fn posterior_variance(&self, t: usize) -> f64 {
+        let prev = self.alpha_bar(t.checked_sub(1));
+        (1.0 - prev) / (1.0 - self.alphas_cumprod[t]) * self.betas[t]
+    }
+}
+
+/// One sampler step `x_prev = a·x_t + b·ε̂ + σ·z`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepCoefs {
+    pub t: usize,
+    pub a: f64,
+    pub b: f64,
+    pub sigma: f64,
+}
+
+/// DDPM (Ho et al.): mean `(x_t - β_t / √(1 - ᾱ_t) ε̂) / √α_t`, σ² = β̃_t (0 at t = 0).
+pub fn ddpm_coefs(s: &Schedule, t: usize) -> StepCoefs {
+    let alpha = 1.0 - s.betas[t];
+    let ab = s.alphas_cumprod[t];
+    StepCoefs {
+        t,
+        a: 1.0 / alpha.sqrt(),
+        b: -s.betas[t] / (alpha.sqrt() * (1.0 - ab).sqrt()),
+        sigma: if t == 0 {
+            0.0
+        } else {
+            s.posterior_variance(t).sqrt()
+        },
+    }
+}
+
+/// DDIM (Song et al.) from t to `t_prev` (`None`: to x_0) with stochasticity η:
+/// x̂_0 = (x_t - √(1 - ᾱ_t) ε̂) / √ᾱ_t, σ = η √((1 - ᾱ_p)/(1 - ᾱ_t)) √(1 - ᾱ_t/ᾱ_p),
+/// x_prev = √ᾱ_p x̂_0 + √(1 - ᾱ_p - σ²) ε̂ + σ z.
+pub fn ddim_coefs(s: &Schedule, t: usize, t_prev: Option<usize>, eta: f64) -> StepCoefs {
+    let ab = s.alphas_cumprod[t];
+    let ap = s.alpha_bar(t_prev);
+    let sigma = eta * ((1.0 - ap) / (1.0 - ab)).sqrt() * (1.0 - ab / ap).max(0.0).sqrt();
+    let dir = (1.0 - ap - sigma * sigma).max(0.0).sqrt();
+    StepCoefs {
+        t,
+        a: (ap / ab).sqrt(),
+        b: dir - (ap * (1.0 - ab) / ab).sqrt(),
+        sigma,
+    }
+}
+
+/// The S timesteps DDIM visits, descending, evenly spaced over 0..T and ending at 0.
+pub fn ddim_timesteps(timesteps: usize, steps: usize) -> Result<Vec<usize>> {
+    if steps == 0 || steps > timesteps {
+        return Err(Error::input(format!(
+            "DDIM steps {steps} must be in 1..={timesteps} (the schedule's T)"
+        )));
+    }
+    let mut ts: Vec<usize> = (0..steps).map(|i| i * timesteps / steps).collect();
+    ts.dedup();
+    ts.reverse();
+    Ok(ts)
+}
+
+/// Which sampler, with its options.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sampler {
+    /// All T steps.
+    Ddpm,
+    /// `steps` of the T, with η.
+    Ddim { steps: usize, eta: f64 },
+}
+
+impl Sampler {
+    /// The step coefficients in order (first step first).
+    pub fn plan(&self, s: &Schedule) -> Result<Vec<StepCoefs>> {
+        match *self {
+            Sampler::Ddpm => Ok((0..s.timesteps()).rev().map(|t| ddpm_coefs(s, t)).collect()),
+            Sampler::Ddim { steps, eta } => {
+                if !(eta >= 0.0 && eta.is_finite()) {
+                    return Err(Error::input(format!("DDIM eta {eta} must be >= 0")));
+                }
+                let ts = ddim_timesteps(s.timesteps(), steps)?;
+                Ok(ts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &t)| ddim_coefs(s, t, ts.get(i + 1).copied(), eta))
+                    .collect())
+            }
+        }
+    }
+    pub fn name(&self) -> String {
+        match self {
+            Sampler::Ddpm => "ddpm".into(),
+            Sampler::Ddim { steps, eta } => format!("ddim-{steps} eta {eta}"),
+        }
+    }
+}
+
+/// The per-sample noise of samples `ids` (each a `[1, c, n, n, n]` draw) stacked to a batch:
+/// offset `id·STREAM_STRIDE + stream`.
+pub fn sample_noise(
+    gpu: &crate::gpu::Gpu,
+    shape: &[usize],
+    seed: u64,
+    ids: &[u64],
+    stream: u64,
+) -> Result<Tensor> {
+    let mut one = shape.to_vec();
+    one[0] = 1;
+    let parts = ids
+        .iter()
+        .map(|&id| ops::random::normal(gpu, &one, seed, id * STREAM_STRIDE + stream))
+        .collect::<Result<Vec<_>>>()?;
+    if parts.len() == 1 {
+        return Ok(parts.into_iter().next().expect("one part"));
+    }
+    let refs: Vec<&Tensor> = parts.iter().collect();
+    ops::concat(&refs, 0)
+}
+
+/// `x_t = √ᾱ_t x_0 + √(1 - ᾱ_t) ε` with one t per row (differentiable in x_0 and ε).
+pub fn q_sample(s: &Schedule, x0: &Tensor, eps: &Tensor, t: &[usize]) -> Result<Tensor> {
+    let b = x0.shape()[0];
+    if t.len() != b || eps.shape() != x0.shape() {
+        return Err(Error::shape(format!(
+            "q_sample: x0 {:?}, eps {:?}, {} timesteps",
+            x0.shape(),
+            eps.shape(),
+            t.len()
+        )));
+    }
+    let coef = |f: &dyn Fn(f64) -> f64| -> Result<Tensor> {
+        let v: Vec<f32> = t.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect();
+        Tensor::from_vec(x0.gpu(), &[b, 1, 1, 1, 1], v)
+    };
+    let ca = coef(&|ab| ab.sqrt())?;
+    let cb = coef(&|ab| (1.0 - ab).sqrt())?;
+    x0.mul(&ca)?.add(&eps.mul(&cb)?)
+}
+
+/// One sampler step on the GPU: `a·x + b·ε̂ + σ·z` (`z` drawn only where σ > 0).
+pub fn apply_step(x: &Tensor, eps: &Tensor, c: &StepCoefs, z: Option<&Tensor>) -> Result<Tensor> {
+    let mut y = x.scale(c.a as f32)?.add(&eps.scale(c.b as f32)?)?;
+    if c.sigma > 0.0 {
+        let z = z.ok_or_else(|| Error::input("sampler step with σ > 0 needs noise"))?;
+        y = y.add(&z.scale(c.sigma as f32)?)?;
+    }
+    Ok(y)
+}
+
+/// Run a sampler from `x_T` for the samples `ids` of a run with `seed`; returns x_0 (in the
+/// normalised latent space). `on_step(i, total)` reports progress.
+pub fn sample_from(
+    unet: &Unet,
+    sampler: &Sampler,
+    x_t: Tensor,
+    labels: Option<&[usize]>,
+    seed: u64,
+    ids: &[u64],
+    mut on_step: impl FnMut(usize, usize),
+) -> Result<Tensor> {
+    let _g = no_grad();
+    let sched = Schedule::from_config(&unet.config.diffusion);
+    let plan = sampler.plan(&sched)?;
+    let b = x_t.shape()[0];
+    if ids.len() != b {
+        return Err(Error::shape(format!(
+            "sampler: {} sample ids for a batch of {b}",
+            ids.len()
+        )));
+    }
+    let mut x = x_t;
+    for (k, c) in plan.iter().enumerate() {
+        let eps = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        let z = if c.sigma > 0.0 {
+            Some(sample_noise(x.gpu(), x.shape(), seed, ids, 1 + k as u64)?)
+        } else {
+            None
+        };
+        x = apply_step(&x, &eps, c, z.as_ref())?;
+        on_step(k + 1, plan.len());
+    }
+    Ok(x)
+}
+
+/// Sample the latents `ids` of a run with `seed` (initial noise from each id's stream).
+pub fn sample(
+    unet: &Unet,
+    sampler: &Sampler,
+    labels: Option<&[usize]>,
+    seed: u64,
+    ids: &[u64],
+    on_step: impl FnMut(usize, usize),
+) -> Result<Tensor> {
+    let (c, n) = (unet.latent_channels, unet.latent_n);
+    let x_t = sample_noise(unet.store.gpu(), &[ids.len(), c, n, n, n], seed, ids, 0)?;
+    sample_from(unet, sampler, x_t, labels, seed, ids, on_step)
+}
+
+/// Spherical interpolation between two noise tensors `[1, ...]` at weights `w` (one row
+/// per weight): `sin((1-w)θ)/sin θ · a + sin(wθ)/sin θ · b`, θ the angle between them
+/// (linear where they are parallel).
+pub fn slerp(a: &Tensor, b: &Tensor, w: &[f64]) -> Result<Tensor> {
+    let _g = no_grad();
+    let dot = a.mul(b)?.sum_all()?.item()? as f64;
+    let na = a.square()?.sum_all()?.item()?.sqrt() as f64;
+    let nb = b.square()?.sum_all()?.item()?.sqrt() as f64;
+    let cos = (dot / (na * nb).max(1e-30)).clamp(-1.0, 1.0);
+    let theta = cos.acos();
+    let rows = w
+        .iter()
+        .map(|&w| {
+            let (ca, cb) = if theta.sin().abs() < 1e-6 {
+                (1.0 - w, w)
+            } else {
+                (
+                    ((1.0 - w) * theta).sin() / theta.sin(),
+                    (w * theta).sin() / theta.sin(),
+                )
+            };
+            a.scale(ca as f32)?.add(&b.scale(cb as f32)?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let refs: Vec<&Tensor> = rows.iter().collect();
+    ops::concat(&refs, 0)
+}

@@ -1,0 +1,558 @@
+//! The latent-diffusion 3D U-Net of shared/design/model.md (LAS-Diffusion style): ε(z_t, t
+//! [, label]) on the VAE's latent grid `[B, c, n, n, n]`.
+//!
+//! `conv_in` → per level: a [`TimeResBlock`] (+ [`AttentionBlock`] at sides ≤
+//! `attention_max_side`), a skip, a stride-2 `Down` except at the last level → middle:
+//! ResBlock, attention, ResBlock → per level back up: concat the skip, a ResBlock (+
+//! attention), nearest `Up` + conv except at the top → GroupNorm, SiLU, zero-initialised
+//! `conv_out`. The time embedding is sinusoidal → Linear → SiLU → Linear (`time_embed_mult`
+//! × base); a label embedding (one row per category plus a last, null row) is added to it.
+//!
+//! Parameter names follow the module tree: `time_embed.0.weight`, `label_emb.weight`,
+//! `down.0.res.conv1.weight`, `down.0.attn.qkv.weight`, `mid.res1.time_emb_proj.bias`,
+//! `up.1.res.skip.weight`, `conv_out.bias`, ...
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde::{Deserialize, Serialize};
+
+use crate::gpu::Gpu;
+use crate::nn::layers::{Conv3d, Down, GroupNorm, Linear, Up};
+use crate::nn::{Ctx, Init, VarPath, VarStore};
+use crate::ops;
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+/// The built-in U-Net configs, by name (`unet_tiny` pairs with the VAE's `tiny`, ...).
+pub const BUILTIN: [(&str, &str); 3] = [
+    ("unet_tiny", include_str!("configs/unet_tiny.json")),
+    ("unet_paper", include_str!("configs/unet_paper.json")),
+    ("unet_high", include_str!("configs/unet_high.json")),
+];
+
+/// The noise schedule: linear β from `beta_start` to `beta_end` over `timesteps`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    pub timesteps: usize,
+    pub beta_start: f64,
+    pub beta_end: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetTrainConfig {
+    pub batch: usize,
+    pub lr: f32,
+    pub weight_decay: f32,
+    pub warmup_steps: u64,
+    pub max_steps: u64,
+    pub clip: f32,
+    pub ema_decay: f32,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    /// Every this many steps, sample `sample_count` latents (DDIM, `sample_steps` steps,
+    /// EMA weights), decode and extract them, and log the fraction of valid solids
+    /// (0: never).
+    pub sample_every: u64,
+    pub sample_count: usize,
+    pub sample_steps: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetConfig {
+    pub name: String,
+    pub base_channels: usize,
+    /// Channels of level i = base × channel_mult[i]; each level after the first halves the
+    /// side.
+    pub channel_mult: Vec<usize>,
+    /// ResBlocks per level on the way down (the way up has one per level plus the skip).
+    pub res_blocks: usize,
+    /// Self-attention at levels whose side is at most this, and in the middle.
+    pub attention_max_side: usize,
+    pub heads: usize,
+    pub dropout: f32,
+    /// The time embedding is `time_embed_mult × base_channels` wide.
+    pub time_embed_mult: usize,
+    pub diffusion: DiffusionConfig,
+    pub train: UnetTrainConfig,
+}
+
+impl UnetConfig {
+    /// A built-in config by name (`unet_tiny`, `unet_paper`, `unet_high`; `tiny`, `paper`,
+    /// `high` are accepted for them) or a JSON file by path.
+    pub fn resolve(name_or_path: &str) -> Result<UnetConfig> {
+        let builtin = |n: &str| BUILTIN.iter().find(|(b, _)| *b == n).map(|(_, t)| *t);
+        if let Some(text) =
+            builtin(name_or_path).or_else(|| builtin(&format!("unet_{name_or_path}")))
+        {
+            return UnetConfig::from_json(text)
+                .map_err(|e| Error::config(format!("built-in config {name_or_path}: {e}")));
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() {
+            let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
+            return Err(Error::config(format!(
+                "U-Net config {name_or_path:?} is neither a built-in ({}) nor an existing file",
+                names.join(", ")
+            )));
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        UnetConfig::from_json(&text).map_err(|e| Error::bad_file(path, e.to_string()))
+    }
+
+    pub fn from_json(text: &str) -> Result<UnetConfig> {
+        let c: UnetConfig = serde_json::from_str(text)
+            .map_err(|e| Error::config(format!("not a U-Net config: {e}")))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("plain JSON")
+    }
+
+    pub fn time_embed_dim(&self) -> usize {
+        self.time_embed_mult * self.base_channels
+    }
+
+    pub fn level_channels(&self) -> Vec<usize> {
+        self.channel_mult
+            .iter()
+            .map(|m| m * self.base_channels)
+            .collect()
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::config(format!("U-Net config {}: {m}", self.name)));
+        if self.channel_mult.is_empty() || self.channel_mult.contains(&0) {
+            return bad("channel_mult needs one positive entry per level".into());
+        }
+        if self.base_channels < 2 || self.base_channels % 2 != 0 {
+            return bad(format!(
+                "base_channels {} must be even (the sinusoidal embedding has base_channels entries)",
+                self.base_channels
+            ));
+        }
+        if self.res_blocks == 0 || self.heads == 0 || self.time_embed_mult == 0 {
+            return bad("res_blocks, heads and time_embed_mult must be positive".into());
+        }
+        for c in self.level_channels() {
+            if c % crate::nn::layers::groups_for(c) != 0 {
+                return bad(format!("{c} channels do not split into GroupNorm groups"));
+            }
+            if c % self.heads != 0 || c / self.heads > ops::attention::MAX_HEAD_DIM {
+                return bad(format!(
+                    "{c} channels in {} heads: the heads must divide the channels with at most {} each",
+                    self.heads,
+                    ops::attention::MAX_HEAD_DIM
+                ));
+            }
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
+        }
+        let d = &self.diffusion;
+        if d.timesteps < 2
+            || !(0.0 < d.beta_start && d.beta_start <= d.beta_end && d.beta_end < 1.0)
+        {
+            return bad("diffusion: need timesteps >= 2 and 0 < beta_start <= beta_end < 1".into());
+        }
+        let t = &self.train;
+        if t.batch == 0 || !(t.lr > 0.0) || !(t.clip > 0.0) || !(0.0..1.0).contains(&t.ema_decay) {
+            return bad("train: need batch > 0, lr > 0, clip > 0, 0 <= ema_decay < 1".into());
+        }
+        if t.sample_every > 0 && (t.sample_count == 0 || t.sample_steps == 0) {
+            return bad("train: sample_every needs sample_count and sample_steps > 0".into());
+        }
+        Ok(())
+    }
+
+    /// Check that a latent grid `channels × side³` fits this U-Net (one halving per level).
+    pub fn check_latent(&self, channels: usize, side: usize) -> Result<()> {
+        let halvings = self.channel_mult.len() - 1;
+        if channels == 0 || side == 0 || side % (1 << halvings) != 0 {
+            return Err(Error::config(format!(
+                "U-Net config {}: a {channels} × {side}³ latent does not halve {halvings} times \
+                 (pick a config with fewer levels)",
+                self.name
+            )));
+        }
+        Ok(())
+    }
+
+    /// The architecture part (what must match to load weights).
+    pub fn architecture(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("plain JSON");
+        if let Some(o) = v.as_object_mut() {
+            o.remove("train");
+            o.remove("name");
+            o.remove("diffusion");
+        }
+        v
+    }
+}
+
+/// A `Linear` whose weight and bias start at zero (the output projection of attention, so
+/// a fresh block is the identity).
+fn zero_linear(p: &VarPath, in_f: usize, out_f: usize) -> Result<Linear> {
+    Ok(Linear {
+        weight: p.var("weight", &[out_f, in_f], Init::ZEROS)?,
+        bias: Some(p.var("bias", &[out_f], Init::ZEROS)?),
+    })
+}
+
+/// ResBlock with time embedding: `h = Conv3(SiLU(GN(x))) + Linear(SiLU(temb))`,
+/// `h = Conv3(Dropout(SiLU(GN(h))))` (zero-initialised), `skip(x) + h` (skip: a 1×1 conv
+/// where the channels change).
+#[derive(Debug)]
+pub struct TimeResBlock {
+    pub norm1: GroupNorm,
+    pub conv1: Conv3d,
+    pub time_emb_proj: Linear,
+    pub norm2: GroupNorm,
+    pub conv2: Conv3d,
+    pub skip: Option<Conv3d>,
+    pub dropout: f32,
+    /// This block's random stream in a pass ([`Ctx::stream`]).
+    pub stream: u64,
+}
+
+impl TimeResBlock {
+    pub fn new(
+        p: &VarPath,
+        c_in: usize,
+        c_out: usize,
+        temb: usize,
+        dropout: f32,
+        stream: u64,
+    ) -> Result<TimeResBlock> {
+        Ok(TimeResBlock {
+            norm1: GroupNorm::for_channels(&p.pp("norm1"), c_in)?,
+            conv1: Conv3d::new(&p.pp("conv1"), c_in, c_out, 3, 1, 1)?,
+            time_emb_proj: Linear::new(&p.pp("time_emb_proj"), temb, c_out)?,
+            norm2: GroupNorm::for_channels(&p.pp("norm2"), c_out)?,
+            conv2: Conv3d::zeros(&p.pp("conv2"), c_out, c_out, 3, 1, 1)?,
+            skip: if c_in == c_out {
+                None
+            } else {
+                Some(Conv3d::new(&p.pp("skip"), c_in, c_out, 1, 1, 0)?)
+            },
+            dropout,
+            stream,
+        })
+    }
+
+    /// `temb_act` is SiLU(temb) `[B, temb]`, computed once per pass.
+    pub fn forward(&self, x: &Tensor, temb_act: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+        let b = x.shape()[0];
+        let co = self.conv1.c_out();
+        let t = self
+            .time_emb_proj
+            .forward(temb_act)?
+            .reshape(&[b, co, 1, 1, 1])?;
+        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?.add(&t)?;
+        let mut h = self.norm2.forward_silu(&h)?;
+        if ctx.train && self.dropout > 0.0 {
+            h = ops::diffusion::dropout(&h, self.dropout, ctx.seed, ctx.stream(self.stream))?;
+        }
+        let h = self.conv2.forward(&h)?;
+        match &self.skip {
+            Some(s) => s.forward(x)?.add(&h),
+            None => x.add(&h),
+        }
+    }
+}
+
+/// Self-attention over the voxels of a `[B, C, X, Y, Z]` tensor, channels-first in and
+/// out (the permutes are this block's): `x + proj_out(attn(qkv(GN(x))))`, `proj_out`
+/// zero-initialised.
+#[derive(Debug)]
+pub struct AttentionBlock {
+    pub norm: GroupNorm,
+    pub qkv: Linear,
+    pub proj_out: Linear,
+    pub heads: usize,
+}
+
+impl AttentionBlock {
+    pub fn new(p: &VarPath, channels: usize, heads: usize) -> Result<AttentionBlock> {
+        Ok(AttentionBlock {
+            norm: GroupNorm::for_channels(&p.pp("norm"), channels)?,
+            qkv: Linear::new(&p.pp("qkv"), channels, 3 * channels)?,
+            proj_out: zero_linear(&p.pp("proj_out"), channels, channels)?,
+            heads,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let s = x.shape().to_vec();
+        let (b, c) = (s[0], s[1]);
+        let n: usize = s[2..].iter().product();
+        let tokens = self
+            .norm
+            .forward(x)?
+            .reshape(&[b, c, n])?
+            .permute(&[0, 2, 1])?;
+        let qkv = self.qkv.forward(&tokens)?;
+        let (q, k, v) = (
+            qkv.narrow(2, 0, c)?,
+            qkv.narrow(2, c, c)?,
+            qkv.narrow(2, 2 * c, c)?,
+        );
+        let a = ops::attention(&q, &k, &v, self.heads)?;
+        let h = self
+            .proj_out
+            .forward(&a)?
+            .permute(&[0, 2, 1])?
+            .reshape(&s)?;
+        x.add(&h)
+    }
+}
+
+/// One level on the way down.
+#[derive(Debug)]
+pub struct DownLevel {
+    pub res: Vec<TimeResBlock>,
+    pub attn: Option<AttentionBlock>,
+    pub down: Option<Down>,
+}
+
+/// One level on the way up.
+#[derive(Debug)]
+pub struct UpLevel {
+    pub res: TimeResBlock,
+    pub attn: Option<AttentionBlock>,
+    pub up: Option<Up>,
+}
+
+#[derive(Debug)]
+pub struct Middle {
+    pub res1: TimeResBlock,
+    pub attn: AttentionBlock,
+    pub res2: TimeResBlock,
+}
+
+/// The ε-prediction network on one parameter store.
+#[derive(Debug)]
+pub struct Unet {
+    pub config: UnetConfig,
+    pub store: VarStore,
+    pub latent_channels: usize,
+    pub latent_n: usize,
+    /// Categories of the label embedding (0: unconditional, no label embedding).
+    pub classes: usize,
+    pub time_embed: (Linear, Linear),
+    pub label_emb: Option<std::sync::Arc<crate::nn::Var>>,
+    pub conv_in: Conv3d,
+    pub down: Vec<DownLevel>,
+    pub mid: Middle,
+    /// In forward order (deepest level first); `up[i]` is level `levels - 1 - i`.
+    pub up: Vec<UpLevel>,
+    pub norm_out: GroupNorm,
+    pub conv_out: Conv3d,
+}
+
+impl Unet {
+    /// A freshly initialised U-Net for `latent_channels × latent_n³` latents with `classes`
+    /// categories (0: unconditional).
+    pub fn new(
+        gpu: &Gpu,
+        config: &UnetConfig,
+        latent_channels: usize,
+        latent_n: usize,
+        classes: usize,
+        seed: u64,
+    ) -> Result<Unet> {
+        config.validate()?;
+        config.check_latent(latent_channels, latent_n)?;
+        let store = VarStore::new(gpu, seed);
+        let root = store.root();
+        let base = config.base_channels;
+        let temb = config.time_embed_dim();
+        let chans = config.level_channels();
+        let levels = chans.len();
+        let streams = AtomicU64::new(0);
+        let stream = || streams.fetch_add(1, Ordering::Relaxed);
+        let te = root.pp("time_embed");
+        let time_embed = (
+            Linear::new(&te.pp(0), base, temb)?,
+            Linear::new(&te.pp(2), temb, temb)?,
+        );
+        let label_emb = if classes > 0 {
+            Some(root.pp("label_emb").var(
+                "weight",
+                &[classes + 1, temb],
+                Init::Uniform { lo: -1.0, hi: 1.0 },
+            )?)
+        } else {
+            None
+        };
+        let conv_in = Conv3d::new(&root.pp("conv_in"), latent_channels, base, 3, 1, 1)?;
+        let attn_at = |level: usize| (latent_n >> level) <= config.attention_max_side;
+        let mut down = Vec::new();
+        let mut ch = base;
+        for (i, &co) in chans.iter().enumerate() {
+            let p = root.pp("down").pp(i);
+            let res = (0..config.res_blocks)
+                .map(|j| {
+                    let ci = if j == 0 { ch } else { co };
+                    TimeResBlock::new(&p.pp("res").pp(j), ci, co, temb, config.dropout, stream())
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let attn = if attn_at(i) {
+                Some(AttentionBlock::new(&p.pp("attn"), co, config.heads)?)
+            } else {
+                None
+            };
+            let dn = if i + 1 < levels {
+                Some(Down::new(&p.pp("down"), co, co)?)
+            } else {
+                None
+            };
+            down.push(DownLevel {
+                res,
+                attn,
+                down: dn,
+            });
+            ch = co;
+        }
+        let mp = root.pp("mid");
+        let mid = Middle {
+            res1: TimeResBlock::new(&mp.pp("res1"), ch, ch, temb, config.dropout, stream())?,
+            attn: AttentionBlock::new(&mp.pp("attn"), ch, config.heads)?,
+            res2: TimeResBlock::new(&mp.pp("res2"), ch, ch, temb, config.dropout, stream())?,
+        };
+        let mut up = Vec::new();
+        for i in (0..levels).rev() {
+            let p = root.pp("up").pp(i);
+            let co = chans[i];
+            let res = TimeResBlock::new(&p.pp("res"), ch + co, co, temb, config.dropout, stream())?;
+            let attn = if attn_at(i) {
+                Some(AttentionBlock::new(&p.pp("attn"), co, config.heads)?)
+            } else {
+                None
+            };
+            let (upl, next) = if i > 0 {
+                (Some(Up::new(&p.pp("up"), co, chans[i - 1])?), chans[i - 1])
+            } else {
+                (None, co)
+            };
+            up.push(UpLevel { res, attn, up: upl });
+            ch = next;
+        }
+        let norm_out = GroupNorm::for_channels(&root.pp("norm_out"), ch)?;
+        let conv_out = Conv3d::zeros(&root.pp("conv_out"), ch, latent_channels, 3, 1, 1)?;
+        Ok(Unet {
+            config: config.clone(),
+            store,
+            latent_channels,
+            latent_n,
+            classes,
+            time_embed,
+            label_emb,
+            conv_in,
+            down,
+            mid,
+            up,
+            norm_out,
+            conv_out,
+        })
+    }
+
+    /// The index of the null label (unconditional) of a conditional model.
+    pub fn null_label(&self) -> usize {
+        self.classes
+    }
+
+    /// ε̂ for `x [B, c, n, n, n]` at integer timesteps `t` (one per row); `labels` (one per
+    /// row, `classes` = the null label) for a conditional model, `None` for an
+    /// unconditional one (a conditional model then uses the null label).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        t: &[usize],
+        labels: Option<&[usize]>,
+        ctx: &Ctx,
+    ) -> Result<Tensor> {
+        let (c, n) = (self.latent_channels, self.latent_n);
+        let s = x.shape();
+        if s.len() != 5 || s[1] != c || s[2..] != [n, n, n] || s[0] != t.len() {
+            return Err(Error::shape(format!(
+                "U-Net {}: input {s:?} with {} timesteps, expected [{}, {c}, {n}, {n}, {n}]",
+                self.config.name,
+                t.len(),
+                t.len()
+            )));
+        }
+        let b = s[0];
+        let steps = self.config.diffusion.timesteps;
+        if let Some(&bad) = t.iter().find(|&&v| v >= steps) {
+            return Err(Error::input(format!(
+                "U-Net {}: timestep {bad} is outside 0..{steps}",
+                self.config.name
+            )));
+        }
+        let gpu = x.gpu();
+        let tf: Vec<f32> = t.iter().map(|&v| v as f32).collect();
+        let tt = Tensor::from_vec(gpu, &[b], tf)?;
+        let emb = ops::diffusion::timestep_embedding(&tt, self.config.base_channels)?;
+        let mut temb = self
+            .time_embed
+            .1
+            .forward(&self.time_embed.0.forward(&emb)?.silu()?)?;
+        if let Some(w) = &self.label_emb {
+            let rows = self.classes + 1;
+            let mut onehot = vec![0.0f32; b * rows];
+            for i in 0..b {
+                let l = labels.map_or(self.null_label(), |l| l.get(i).copied().unwrap_or(rows));
+                if l >= rows {
+                    return Err(Error::input(format!(
+                        "U-Net {}: label {l} of row {i} is outside 0..={} (the last is the null label)",
+                        self.config.name, self.classes
+                    )));
+                }
+                onehot[i * rows + l] = 1.0;
+            }
+            let oh = Tensor::from_vec(gpu, &[b, rows], onehot)?;
+            temb = temb.add(&ops::matmul(&oh, &w.tensor())?)?;
+        } else if labels.is_some() {
+            return Err(Error::input(format!(
+                "U-Net {}: labels given to an unconditional model",
+                self.config.name
+            )));
+        }
+        let temb = temb.silu()?;
+        let mut h = self.conv_in.forward(x)?;
+        let mut skips = Vec::with_capacity(self.down.len());
+        for level in &self.down {
+            for r in &level.res {
+                h = r.forward(&h, &temb, ctx)?;
+            }
+            if let Some(a) = &level.attn {
+                h = a.forward(&h)?;
+            }
+            skips.push(h.clone());
+            if let Some(d) = &level.down {
+                h = d.forward(&h)?;
+            }
+        }
+        h = self.mid.res1.forward(&h, &temb, ctx)?;
+        h = self.mid.attn.forward(&h)?;
+        h = self.mid.res2.forward(&h, &temb, ctx)?;
+        for level in &self.up {
+            let skip = skips.pop().expect("one skip per level");
+            h = level
+                .res
+                .forward(&ops::concat(&[&h, &skip], 1)?, &temb, ctx)?;
+            if let Some(a) = &level.attn {
+                h = a.forward(&h)?;
+            }
+            if let Some(u) = &level.up {
+                h = u.forward(&h)?;
+            }
+        }
+        self.conv_out.forward(&self.norm_out.forward_silu(&h)?)
+    }
+}

@@ -1,0 +1,348 @@
+//! The latent-diffusion side: the U-Net's kernels (timestep embedding, dropout) against CPU
+//! references, the schedule against closed-form values, DDIM (S = T, η = 1) against DDPM
+//! step for step, the U-Net's gradients by finite differences on a micro instance, and
+//! sampling determinism.
+use qemesh::model::diffusion::{
+    apply_step, ddim_coefs, ddim_timesteps, ddpm_coefs, q_sample, sample, Sampler, Schedule,
+};
+use qemesh::model::unet::{Unet, UnetConfig};
+use qemesh::nn::Ctx;
+use qemesh::ops::{self, diffusion as dops, random};
+use qemesh::tensor::{no_grad, Tensor};
+use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
+
+/// 8 and 16 channels at 4³ and 2³ (attention at both and in the middle), 4 heads.
+const MICRO_UNET: &str = r#"{
+  "name": "unet_micro", "base_channels": 8, "channel_mult": [1, 2], "res_blocks": 1,
+  "attention_max_side": 4, "heads": 4, "dropout": 0.1, "time_embed_mult": 2,
+  "diffusion": { "timesteps": 1000, "beta_start": 1e-4, "beta_end": 2e-2 },
+  "train": { "batch": 3, "lr": 2e-3, "weight_decay": 0.0, "warmup_steps": 5, "max_steps": 6,
+    "clip": 1.0, "ema_decay": 0.9, "checkpoint_every": 3, "keep_checkpoints": 2,
+    "sample_every": 0, "sample_count": 2, "sample_steps": 10 }
+}"#;
+
+fn micro() -> UnetConfig {
+    UnetConfig::from_json(MICRO_UNET).unwrap()
+}
+
+#[test]
+fn timestep_embedding_matches_the_reference() {
+    // 5 rows (not a multiple of the workgroup), width 22 (odd half), t up to 999
+    let t = [0.0f32, 1.0, 17.0, 500.0, 999.0];
+    let tt = Tensor::from_slice(gpu(), &[5], &t).unwrap();
+    let got = dops::timestep_embedding(&tt, 22).unwrap();
+    assert_eq!(got.shape(), [5, 22]);
+    let want = dops::timestep_embedding_cpu(&t, 22);
+    assert_close(
+        &got.to_vec().unwrap(),
+        &want,
+        0.0,
+        3e-4,
+        "timestep embedding",
+    );
+    // row 0 (t = 0) is [1.., 0..]
+    assert_eq!(want[0], 1.0);
+    assert_eq!(want[11], 0.0);
+    let e = dops::timestep_embedding(&tt, 7).unwrap_err().to_string();
+    assert!(e.contains("even"), "{e}");
+}
+
+#[test]
+fn dropout_mask_matches_the_reference_and_keeps_the_mean() {
+    let n = 10_007;
+    let x = Tensor::from_vec(gpu(), &[n], vec![1.0; n]).unwrap();
+    let y = dops::dropout(&x, 0.25, 9, 3).unwrap().to_vec().unwrap();
+    let want = dops::dropout_mask_cpu(n, 0.25, 9, 3);
+    assert_eq!(y, want, "mask differs from the CPU reference");
+    let kept = y.iter().filter(|&&v| v > 0.0).count() as f64 / n as f64;
+    assert!((kept - 0.75).abs() < 0.02, "kept fraction {kept}");
+    let mean = y.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+    assert!((mean - 1.0).abs() < 0.03, "mean {mean}");
+    // another offset, another mask; p = 0 is the identity
+    let z = dops::dropout(&x, 0.25, 9, 4).unwrap().to_vec().unwrap();
+    assert_ne!(y, z);
+    assert_eq!(
+        dops::dropout(&x, 0.0, 9, 3).unwrap().to_vec().unwrap(),
+        vec![1.0; n]
+    );
+    assert!(dops::dropout(&x, 1.0, 9, 3).is_err());
+}
+
+#[test]
+fn dropout_gradient_matches_finite_differences() {
+    let x = random_vec(4, 37, -1.0, 1.0);
+    grad_check(&[(&[37], &x)], GradCheck::default(), "dropout", |t| {
+        dops::dropout(&t[0], 0.3, 5, 1)
+    });
+}
+
+#[test]
+fn schedule_matches_closed_form_values() {
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    assert!((s.betas[0] - 1e-4).abs() < 1e-15 && (s.betas[999] - 2e-2).abs() < 1e-15);
+    // ᾱ_t = exp(Σ ln(1 - β_s)), β_s = β_0 + s·Δ: against the product, in closed form for
+    // small t (1 - β_0)(1 - β_0 - Δ), and DDPM's well-known ᾱ_T ≈ 4.04e-5.
+    let delta = (2e-2 - 1e-4) / 999.0;
+    assert!((s.alphas_cumprod[0] - (1.0 - 1e-4)).abs() < 1e-15);
+    assert!((s.alphas_cumprod[1] - (1.0 - 1e-4) * (1.0 - 1e-4 - delta)).abs() < 1e-15);
+    for t in [10usize, 250, 500, 999] {
+        let log: f64 = (0..=t)
+            .map(|k| (1.0 - (1e-4 + k as f64 * delta)).ln())
+            .sum();
+        assert!((s.alphas_cumprod[t] - log.exp()).abs() < 1e-12 * log.exp().max(1e-3));
+    }
+    let last = s.alphas_cumprod[999];
+    assert!((last - 4.0358e-5).abs() < 2e-8, "alpha_bar_T {last:e}");
+    // second-order expansion: ln ᾱ_t ≈ -Σβ - Σβ²/2
+    let t = 100usize;
+    let sum: f64 = (0..=t).map(|k| 1e-4 + k as f64 * delta).sum();
+    let sum2: f64 = (0..=t).map(|k| (1e-4 + k as f64 * delta).powi(2)).sum();
+    assert!((s.alphas_cumprod[t].ln() + sum + sum2 / 2.0).abs() < 1e-6);
+}
+
+#[test]
+fn ddim_with_all_steps_and_eta_one_is_ddpm() {
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    let ts = ddim_timesteps(1000, 1000).unwrap();
+    assert_eq!(ts.len(), 1000);
+    for (i, &t) in ts.iter().enumerate() {
+        assert_eq!(t, 999 - i);
+        let a = ddpm_coefs(&s, t);
+        let b = ddim_coefs(&s, t, ts.get(i + 1).copied(), 1.0);
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * (1.0 + x.abs());
+        assert!(
+            close(a.a, b.a) && close(a.b, b.b) && close(a.sigma, b.sigma),
+            "t {t}: DDPM {a:?} vs DDIM {b:?}"
+        );
+    }
+    // and the per-step mean and variance of the GPU step: x_t, ε̂ fixed, many z draws
+    let n = 20_000;
+    let x = Tensor::from_vec(gpu(), &[n], vec![0.7; n]).unwrap();
+    let eps = Tensor::from_vec(gpu(), &[n], vec![-0.3; n]).unwrap();
+    let z = random::normal(gpu(), &[n], 1, 0).unwrap();
+    let c = ddim_coefs(&s, 500, Some(499), 1.0);
+    let y = apply_step(&x, &eps, &c, Some(&z))
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let mean = y.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+    let var = y.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+    let alpha = 1.0 - s.betas[500];
+    let ab = s.alphas_cumprod[500];
+    let want_mean = (0.7 - s.betas[500] / (1.0 - ab).sqrt() * -0.3) / alpha.sqrt();
+    let want_var = s.posterior_variance(500);
+    assert!((mean - want_mean).abs() < 4.0 * want_var.sqrt() / (n as f64).sqrt());
+    assert!(
+        (var / want_var - 1.0).abs() < 0.05,
+        "variance {var} vs {want_var}"
+    );
+    // fewer steps end at t = 0 with no noise
+    let plan = Sampler::Ddim {
+        steps: 50,
+        eta: 0.0,
+    }
+    .plan(&s)
+    .unwrap();
+    assert_eq!((plan.len(), plan[0].t, plan[49].t), (50, 980, 0));
+    assert!(plan.iter().all(|c| c.sigma == 0.0));
+    assert!(ddim_timesteps(1000, 1001).is_err());
+}
+
+#[test]
+fn q_sample_mixes_signal_and_noise_by_the_schedule() {
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    let x0 = Tensor::from_vec(gpu(), &[2, 1, 1, 1, 3], vec![1.0; 6]).unwrap();
+    let e = Tensor::from_vec(gpu(), &[2, 1, 1, 1, 3], vec![2.0; 6]).unwrap();
+    let y = q_sample(&s, &x0, &e, &[0, 999]).unwrap().to_vec().unwrap();
+    let f = |t: usize| {
+        let ab = s.alphas_cumprod[t];
+        (ab.sqrt() + 2.0 * (1.0 - ab).sqrt()) as f32
+    };
+    assert_close(
+        &y,
+        &[f(0), f(0), f(0), f(999), f(999), f(999)],
+        1e-6,
+        1e-6,
+        "q_sample",
+    );
+}
+
+#[test]
+fn unet_gradients_match_finite_differences() {
+    let mut cfg = micro();
+    cfg.dropout = 0.0;
+    for classes in [0usize, 2] {
+        let unet = Unet::new(gpu(), &cfg, 3, 4, classes, 5).unwrap();
+        // zero-initialised output layers would hide every other gradient: give them values
+        for name in ["conv_out.weight", "conv_out.bias"] {
+            let p = unet.store.get(name).unwrap();
+            let n = p.parameter().tensor().numel();
+            p.parameter().load(&random_vec(8, n, -0.2, 0.2)).unwrap();
+        }
+        for v in unet.store.vars() {
+            if v.name().ends_with("conv2.weight") || v.name().contains("proj_out") {
+                let n = v.parameter().tensor().numel();
+                v.parameter().load(&random_vec(9, n, -0.1, 0.1)).unwrap();
+            }
+        }
+        let x = random_vec(1, 2 * 3 * 64, -1.0, 1.0);
+        let xt = Tensor::from_slice(gpu(), &[2, 3, 4, 4, 4], &x).unwrap();
+        let target =
+            Tensor::from_vec(gpu(), &[2, 3, 4, 4, 4], random_vec(2, 384, -1.0, 1.0)).unwrap();
+        let labels = [1usize, 2];
+        let lab = (classes > 0).then_some(&labels[..]);
+        let loss_of = || ops::mse(&unet.forward(&xt, &[3, 700], lab, &Ctx::eval())?, &target);
+        let loss = loss_of().unwrap();
+        let grads = loss.backward().unwrap();
+        let mut names = vec![
+            "time_embed.0.weight",
+            "conv_in.weight",
+            "down.0.res.0.conv1.weight",
+            "down.0.res.0.time_emb_proj.bias",
+            "down.0.attn.qkv.weight",
+            "down.1.res.0.skip.weight",
+            "mid.attn.proj_out.weight",
+            "mid.res2.norm2.weight",
+            "up.1.res.skip.bias",
+            "up.1.up.conv.weight",
+            "up.0.attn.norm.bias",
+            "conv_out.weight",
+        ];
+        if classes > 0 {
+            names.push("label_emb.weight");
+        }
+        let mut failures = Vec::new();
+        for name in names {
+            let var = unet
+                .store
+                .get(name)
+                .unwrap_or_else(|| panic!("no parameter {name}"));
+            let p = var.parameter();
+            let g = grads
+                .get(&p.tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"))
+                .to_vec()
+                .unwrap();
+            let (i, &gi) = g
+                .iter()
+                .take(64)
+                .enumerate()
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                .unwrap();
+            assert!(gi.abs() > 1e-6, "{name}: gradient {gi} too small to check");
+            let mut w = p.tensor().to_vec().unwrap();
+            let w0 = w[i];
+            let eps = 1e-2f32;
+            let mut at = |v: f32| {
+                w[i] = v;
+                p.load(&w).unwrap();
+                let _g = no_grad();
+                loss_of().unwrap().item().unwrap() as f64
+            };
+            let numeric = (at(w0 + eps) - at(w0 - eps)) / (2.0 * eps as f64);
+            at(w0);
+            if (numeric - gi as f64).abs() > 0.03 * gi.abs() as f64 + 2e-5 {
+                failures.push(format!(
+                    "classes {classes} {name}[{i}]: autograd {gi:e}, finite differences {numeric:e}"
+                ));
+            }
+        }
+        assert!(failures.is_empty(), "{}", failures.join("; "));
+    }
+}
+
+#[test]
+fn fresh_unet_predicts_zero_and_dropout_only_acts_in_training() {
+    let cfg = micro();
+    let unet = Unet::new(gpu(), &cfg, 3, 4, 0, 1).unwrap();
+    let x = Tensor::from_vec(gpu(), &[1, 3, 4, 4, 4], random_vec(3, 192, -1.0, 1.0)).unwrap();
+    let _g = no_grad();
+    // zero-initialised conv_out: ε̂ = 0 before training
+    let y = unet
+        .forward(&x, &[10], None, &Ctx::eval())
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert!(y.iter().all(|&v| v == 0.0));
+    for v in unet.store.vars() {
+        if v.name().starts_with("conv_out") || v.name().ends_with("conv2.weight") {
+            let n = v.parameter().tensor().numel();
+            v.parameter().load(&random_vec(4, n, -0.2, 0.2)).unwrap();
+        }
+    }
+    let e1 = unet
+        .forward(&x, &[10], None, &Ctx::eval())
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let e2 = unet
+        .forward(&x, &[10], None, &Ctx::eval())
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(e1, e2);
+    let t1 = unet
+        .forward(&x, &[10], None, &Ctx::train(1, 0))
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let t2 = unet
+        .forward(&x, &[10], None, &Ctx::train(1, 0))
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let t3 = unet
+        .forward(&x, &[10], None, &Ctx::train(1, 1))
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(t1, t2, "the same (seed, step) must redraw the same masks");
+    assert_ne!(t1, e1);
+    assert_ne!(t1, t3);
+    // errors name the problem
+    let e = unet
+        .forward(&x, &[1000], None, &Ctx::eval())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("timestep 1000"), "{e}");
+    let e = unet
+        .forward(&x, &[1], Some(&[0]), &Ctx::eval())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unconditional"), "{e}");
+    let e = Unet::new(gpu(), &cfg, 3, 5, 0, 1).unwrap_err().to_string();
+    assert!(e.contains("does not halve"), "{e}");
+}
+
+#[test]
+fn sampling_is_deterministic_and_independent_of_the_batch() {
+    let cfg = micro();
+    let unet = Unet::new(gpu(), &cfg, 3, 4, 0, 2).unwrap();
+    for v in unet.store.vars() {
+        if v.name().starts_with("conv_out") {
+            let n = v.parameter().tensor().numel();
+            v.parameter().load(&random_vec(5, n, -0.1, 0.1)).unwrap();
+        }
+    }
+    let s = Sampler::Ddim { steps: 5, eta: 1.0 };
+    let a = sample(&unet, &s, None, 7, &[0, 1, 2], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let b = sample(&unet, &s, None, 7, &[0, 1, 2], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(a, b);
+    // sample 1 alone is sample 1 of the batch
+    let one = sample(&unet, &s, None, 7, &[1], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(&a[192..384], &one[..]);
+    let other = sample(&unet, &s, None, 8, &[1], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_ne!(one, other);
+}

@@ -17,7 +17,13 @@ pub fn run(args: &ModelInfoArgs) -> Result<()> {
     let cfg = VaeConfig::resolve(&args.config)?;
     let gpu = Gpu::new()?;
     let vae = Vae::new(&gpu, &cfg, 0)?;
-    let rows = vae_costs(&vae);
+    let mut rows = vae_costs(&vae);
+    // the diffusion U-Net paired with this VAE config (`unet_<name>`), where one ships
+    if let Ok(ucfg) = crate::model::unet::UnetConfig::resolve(&format!("unet_{}", cfg.name)) {
+        let unet =
+            crate::model::unet::Unet::new(&gpu, &ucfg, cfg.latent_channels, cfg.latent_n, 0, 0)?;
+        rows.push(crate::model::info::unet_cost(&unet));
+    }
     if args.json {
         println!(
             "{}",

@@ -82,3 +82,60 @@ pub fn vae_costs(vae: &Vae) -> Vec<NetworkCost> {
         },
     ]
 }
+
+/// Self-attention over `side³` tokens of `c` channels: qkv and output projections plus
+/// the two `T × T` products.
+fn attention_block(c: usize, side: usize) -> f64 {
+    let t = (side as f64).powi(3);
+    2.0 * t * (4 * c * c) as f64 + 4.0 * t * t * c as f64
+}
+
+/// The diffusion U-Net: parameters and GFLOP of one denoising step per latent.
+pub fn unet_cost(unet: &super::unet::Unet) -> NetworkCost {
+    let c = &unet.config;
+    let chans = c.level_channels();
+    let n = unet.latent_n;
+    let res = |ci: usize, co: usize, side: usize| {
+        conv(ci, co, 3, side)
+            + conv(co, co, 3, side)
+            + if ci != co { conv(ci, co, 1, side) } else { 0.0 }
+    };
+    let attn_at = |level: usize| (n >> level) <= c.attention_max_side;
+    let mut f = conv(unet.latent_channels, c.base_channels, 3, n);
+    let mut ch = c.base_channels;
+    for (i, &co) in chans.iter().enumerate() {
+        let side = n >> i;
+        f += res(ch, co, side) + (c.res_blocks - 1) as f64 * res(co, co, side);
+        if attn_at(i) {
+            f += attention_block(co, side);
+        }
+        if i + 1 < chans.len() {
+            f += conv(co, co, 3, side / 2);
+        }
+        ch = co;
+    }
+    let deep = n >> (chans.len() - 1);
+    f += 2.0 * res(ch, ch, deep) + attention_block(ch, deep);
+    for i in (0..chans.len()).rev() {
+        let side = n >> i;
+        f += res(ch + chans[i], chans[i], side);
+        if attn_at(i) {
+            f += attention_block(chans[i], side);
+        }
+        if i > 0 {
+            f += conv(chans[i], chans[i - 1], 3, 2 * side);
+            ch = chans[i - 1];
+        } else {
+            ch = chans[i];
+        }
+    }
+    f += conv(ch, unet.latent_channels, 3, n);
+    NetworkCost {
+        network: format!(
+            "U-Net {} ({}×{}³ latent), per step",
+            c.name, unet.latent_channels, n
+        ),
+        parameters: unet.store.num_values(),
+        gflop_per_shape: f * 1e-9,
+    }
+}

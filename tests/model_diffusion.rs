@@ -346,3 +346,212 @@ fn sampling_is_deterministic_and_independent_of_the_batch() {
         .unwrap();
     assert_ne!(one, other);
 }
+
+mod training {
+    use std::path::{Path, PathBuf};
+    use std::sync::OnceLock;
+
+    use qemesh::data::prepare::{run, PrepareOptions, RunOptions};
+    use qemesh::data::synth::Category;
+    use qemesh::data::targets::TargetOptions;
+    use qemesh::model::latents::LatentCache;
+    use qemesh::model::unet::UnetConfig;
+    use qemesh::model::{Vae, VaeConfig};
+    use qemesh::testing::{gpu, temp_dir, write_synth_meshes};
+    use qemesh::train::diffusion::{
+        load_diffusion, train_diffusion, LatentSource, TrainDiffusionOptions,
+    };
+    use qemesh::train::vae::save_weights;
+
+    /// tests/model_vae.rs's micro VAE (16³ cells, 4 × 4³ latent), untrained.
+    const MICRO_VAE: &str = r#"{
+      "name": "micro", "grid_n": 16, "k": 2, "latent_channels": 4, "latent_n": 4,
+      "encoder": { "stem": 4, "levels": [[8, 1], [8, 1]] },
+      "decoder": { "shared_trunk": true, "channels": [8, 8, 4], "res_blocks": [1, 1, 0] },
+      "occupancy": { "hidden": 32, "layers": 2, "slope": 0.02 },
+      "loss": { "point_plane": 100.0, "chamfer": 100.0, "normal": 0.1, "quadric": 0.1, "occupancy": 1.0, "kl": 1e-6 },
+      "train": { "batch": 2, "lr": 3e-3, "min_lr": 3e-4, "weight_decay": 0.0, "warmup_steps": 5,
+        "max_steps": 6, "clip": 1.0, "surface_samples": 1500, "occupancy_points": 400,
+        "checkpoint_every": 3, "keep_checkpoints": 2, "validate_shapes": 2 }
+    }"#;
+
+    /// Three chairs and a table in train at 16³, and a micro VAE file; made once.
+    fn fixture() -> &'static (PathBuf, PathBuf) {
+        static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+        F.get_or_init(|| {
+            let input = temp_dir("model-diff-shapes");
+            write_synth_meshes(&input, Category::Chair, "chair_", 0..3);
+            write_synth_meshes(&input, Category::Table, "table_", 0..1);
+            let lists = temp_dir("model-diff-lists");
+            std::fs::write(
+                lists.join("train.txt"),
+                "chair_0\nchair_1\nchair_2\ntable_0\n",
+            )
+            .unwrap();
+            std::fs::write(lists.join("test.txt"), "").unwrap();
+            let out = temp_dir("model-diff-ds16");
+            let s = run(&RunOptions {
+                input,
+                out: out.clone(),
+                category: None,
+                shard: (0, 1),
+                jobs: 2,
+                prepare: PrepareOptions {
+                    resolution: 16,
+                    samples: Some(3000),
+                    targets: TargetOptions {
+                        k: 2,
+                        occupancy_points: 200,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
+                split_lists: Some(lists),
+                progress: false,
+            })
+            .unwrap();
+            assert_eq!(s.prepared, 4, "{:?}", s.failures);
+            let vae = Vae::new(gpu(), &VaeConfig::from_json(MICRO_VAE).unwrap(), 3).unwrap();
+            let path = temp_dir("model-diff-vae").join("vae.safetensors");
+            save_weights(&vae, &path, 0).unwrap();
+            (out, path)
+        })
+    }
+
+    fn options(out: &Path) -> TrainDiffusionOptions {
+        let (data, vae) = fixture().clone();
+        let mut cfg = UnetConfig::from_json(super::MICRO_UNET).unwrap();
+        cfg.train.batch = 2;
+        TrainDiffusionOptions {
+            latents: LatentSource::Encode { data, vae },
+            vae: None,
+            config: cfg,
+            out: out.to_path_buf(),
+            resume: false,
+            seed: 4,
+            conditional: false,
+            progress: false,
+            stop_at: None,
+        }
+    }
+
+    #[test]
+    fn latents_are_cached_with_statistics_and_reloaded() {
+        let dir = temp_dir("model-diff-cache");
+        let mut o = options(&dir);
+        o.config.train.max_steps = 1;
+        train_diffusion(gpu(), &o).unwrap();
+        let cache = LatentCache::load(&dir.join("latents")).unwrap();
+        assert_eq!((cache.len(), cache.channels, cache.side), (4, 4, 4));
+        assert_eq!(cache.labels(), ["chair", "table"]);
+        for ch in 0..4 {
+            let vals: Vec<f32> = (0..4)
+                .flat_map(|r| cache.data[r * 256 + ch * 64..r * 256 + ch * 64 + 64].to_vec())
+                .collect();
+            let lo = vals.iter().copied().fold(f32::INFINITY, f32::min);
+            let hi = vals.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            assert_eq!((cache.stats.min[ch], cache.stats.max[ch]), (lo, hi));
+        }
+        let norm = cache.stats.normalize_host(&cache.data, 64);
+        assert!(norm.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)));
+        // denormalising on the GPU inverts the host normalisation
+        let x = qemesh::tensor::Tensor::from_slice(gpu(), &[4, 4, 4, 4, 4], &norm).unwrap();
+        let back = cache.stats.denormalize(&x).unwrap().to_vec().unwrap();
+        qemesh::testing::assert_close(&back, &cache.data, 1e-5, 1e-5, "denormalize");
+    }
+
+    #[test]
+    fn resume_reproduces_the_uninterrupted_run_and_the_ema_file_loads() {
+        let straight = temp_dir("model-diff-straight");
+        let s = train_diffusion(gpu(), &options(&straight)).unwrap();
+        assert_eq!(s.losses.len(), 6);
+        assert!(s.losses.iter().all(|l| l.is_finite() && *l > 0.0));
+        let split = temp_dir("model-diff-split");
+        let mut o = options(&split);
+        o.stop_at = Some(4);
+        let first = train_diffusion(gpu(), &o).unwrap();
+        o.stop_at = None;
+        o.resume = true;
+        let second = train_diffusion(gpu(), &o).unwrap();
+        assert_eq!(second.first_step, 4);
+        let joined: Vec<f32> = first.losses.iter().chain(&second.losses).copied().collect();
+        assert_eq!(joined, s.losses, "resumed run diverged");
+        let a = qemesh::nn::Checkpoint::read(straight.join("diffusion.safetensors")).unwrap();
+        let b = qemesh::nn::Checkpoint::read(split.join("diffusion.safetensors")).unwrap();
+        assert_eq!(a.tensors.len(), b.tensors.len());
+        for (name, t) in &a.tensors {
+            assert!(
+                t.data == b.tensors[name].data,
+                "EMA tensor {name} differs after resume"
+            );
+        }
+        let (unet, stats, labels) =
+            load_diffusion(gpu(), &straight.join("diffusion.safetensors")).unwrap();
+        assert_eq!(
+            (unet.latent_channels, unet.latent_n, labels.len()),
+            (4, 4, 0)
+        );
+        assert_eq!(stats.min.len(), 4);
+        // the EMA differs from the training weights (decay 0.9 over 6 steps)
+        let ck =
+            qemesh::nn::Checkpoint::read(straight.join("checkpoints/last.safetensors")).unwrap();
+        let w = ck
+            .get(
+                "conv_out.weight",
+                unet.store.get("conv_out.weight").unwrap().shape(),
+            )
+            .unwrap();
+        let e = unet
+            .store
+            .get("conv_out.weight")
+            .unwrap()
+            .parameter()
+            .tensor()
+            .to_vec()
+            .unwrap();
+        assert_ne!(w, &e[..]);
+        // a run folder is not overwritten, and another architecture is named
+        let e = train_diffusion(gpu(), &options(&split))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--resume"), "{e}");
+        let mut wide = options(&split);
+        wide.config.base_channels = 16;
+        wide.resume = true;
+        let e = train_diffusion(gpu(), &wide).unwrap_err().to_string();
+        assert!(
+            e.contains("last.safetensors") && e.contains("differs"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_conditional_model_trains_on_the_categories() {
+        let dir = temp_dir("model-diff-cond");
+        let mut o = options(&dir);
+        o.config.train.max_steps = 2;
+        o.conditional = true;
+        let s = train_diffusion(gpu(), &o).unwrap();
+        assert_eq!(s.losses.len(), 2);
+        let (unet, _, labels) = load_diffusion(gpu(), &dir.join("diffusion.safetensors")).unwrap();
+        assert_eq!(labels, ["chair", "table"]);
+        assert_eq!(unet.classes, 2);
+        assert!(unet.store.get("label_emb.weight").is_some());
+    }
+
+    #[test]
+    fn the_sample_check_decodes_and_extracts_during_training() {
+        let dir = temp_dir("model-diff-sample");
+        let mut o = options(&dir);
+        o.config.train.max_steps = 2;
+        o.config.train.sample_every = 2;
+        o.config.train.sample_count = 2;
+        o.config.train.sample_steps = 3;
+        let s = train_diffusion(gpu(), &o).unwrap();
+        let f = s.last_valid_fraction.expect("sampled at step 2");
+        assert!((0.0..=1.0).contains(&f));
+        let val = std::fs::read_to_string(dir.join("val.csv")).unwrap();
+        assert_eq!(val.lines().count(), 2, "{val}");
+        assert!(dir.join("loss.png").exists());
+    }
+}

@@ -10,6 +10,116 @@ use crate::Result;
 pub enum TrainCommand {
     /// Train the VAE (encoder, PoNQ decoders, occupancy decoder) on `prepare`d data.
     Vae(TrainVaeArgs),
+    /// Train the latent-diffusion U-Net on a VAE's latents (`--latents DIR`, or `--data DIR
+    /// --vae VAE` to encode the train split once into RUN_DIR/latents).
+    Diffusion(TrainDiffusionArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainDiffusionArgs {
+    /// A latent cache folder (latents.safetensors), e.g. RUN_DIR/latents of an earlier run.
+    #[arg(long, conflicts_with = "data")]
+    pub latents: Option<PathBuf>,
+    /// Prepared dataset folder whose train split is encoded with --vae.
+    #[arg(long, requires = "vae")]
+    pub data: Option<PathBuf>,
+    /// VAE weights (RUN_DIR/vae.safetensors of `train vae`): encodes --data, and decodes
+    /// the samples of the periodic validity check.
+    #[arg(long)]
+    pub vae: Option<PathBuf>,
+    /// U-Net config: tiny, paper, high (unet_*), or a JSON file of the same schema.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Run folder: log.csv, val.csv, loss.png, checkpoints/, diffusion.safetensors, latents/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimizer steps (default: the config's train.max_steps).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f32>,
+    /// Sample, decode and check this many steps (default: the config's; 0: never).
+    #[arg(long)]
+    pub sample_every: Option<u64>,
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Condition on the dataset's categories (one model for several categories).
+    #[arg(long)]
+    pub conditional: bool,
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub stop_at: Option<u64>,
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
+    use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
+    let mut cfg = crate::model::unet::UnetConfig::resolve(&args.config)?;
+    if let Some(n) = args.max_steps {
+        cfg.train.max_steps = n;
+    }
+    if let Some(b) = args.batch {
+        cfg.train.batch = b;
+    }
+    if let Some(lr) = args.lr {
+        cfg.train.lr = lr;
+    }
+    if let Some(s) = args.sample_every {
+        cfg.train.sample_every = s;
+    }
+    if let Some(c) = args.checkpoint_every {
+        cfg.train.checkpoint_every = c.max(1);
+    }
+    cfg.validate()?;
+    let latents = match (&args.latents, &args.data, &args.vae) {
+        (Some(dir), _, _) => LatentSource::Cache(dir.clone()),
+        (None, Some(data), Some(vae)) => LatentSource::Encode {
+            data: data.clone(),
+            vae: vae.clone(),
+        },
+        _ => {
+            return Err(crate::Error::config(
+                "train diffusion needs --latents DIR, or --data DIR with --vae VAE",
+            ))
+        }
+    };
+    let gpu = Gpu::new()?;
+    let opts = TrainDiffusionOptions {
+        latents,
+        vae: args.vae.clone(),
+        config: cfg,
+        out: args.out.clone(),
+        resume: args.resume,
+        seed: args.seed,
+        conditional: args.conditional,
+        progress: !args.no_progress,
+        stop_at: args.stop_at,
+    };
+    let s = train_diffusion(&gpu, &opts)?;
+    let first = s.losses.first().copied().unwrap_or(f32::NAN);
+    let last = s.losses.last().copied().unwrap_or(f32::NAN);
+    println!(
+        "trained steps {}..{} in {:.1} s ({:.2} latents/s); L1 {first:.4} -> {last:.4}; run \
+         folder {}",
+        s.first_step,
+        s.steps,
+        s.wall_seconds,
+        s.latents_per_second,
+        args.out.display()
+    );
+    if let Some(f) = s.last_valid_fraction {
+        println!("last sample check: {:.0} % valid solids", 100.0 * f);
+    }
+    if s.stopped_by_user {
+        println!("stopped by Ctrl-C; continue with the same command and --resume");
+    }
+    Ok(())
 }
 
 #[derive(clap::Args, Debug)]
@@ -76,6 +186,7 @@ pub fn config_with_overrides(args: &TrainVaeArgs) -> Result<VaeConfig> {
 
 pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
+        TrainCommand::Diffusion(args) => run_diffusion(args),
         TrainCommand::Vae(args) => {
             let cfg = config_with_overrides(&args)?;
             let gpu = Gpu::new()?;

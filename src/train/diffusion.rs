@@ -1,0 +1,555 @@
+//! `qemesh train diffusion`: ε-prediction with the L1 loss on normalised latents, AdamW
+//! with warm-up + cosine LR and clipping, an EMA of the weights (kept beside the training
+//! weights, never over them), and the services of `train vae`: log.csv, loss.png, atomic
+//! rotating checkpoints, exact `--resume` (parameters, moments, EMA, data position; the
+//! timesteps, noise and dropout of step s are keyed by (seed, s)), the NaN guard and Ctrl-C.
+//! Every `sample_every` steps a few latents are sampled with the EMA weights, decoded and
+//! extracted, and the fraction of valid solids goes to val.csv.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use super::{check_finite, fmt_f, meta_value, CsvLog, LrSchedule, RunDir};
+use crate::data::batch::{LoaderPosition, SplitData};
+use crate::geometry::rng::Rng;
+use crate::gpu::Gpu;
+use crate::model::diffusion::{q_sample, sample, Sampler, Schedule};
+use crate::model::latents::{file_hash, LatentCache, LatentStats};
+use crate::model::unet::{Unet, UnetConfig};
+use crate::model::{bridge, Vae};
+use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
+use crate::nn::{Checkpoint, Ctx};
+use crate::ops;
+use crate::ponq::check::check_mesh;
+use crate::ponq::extract::{extract, ExtractOptions};
+use crate::tensor::{no_grad, Tensor};
+use crate::{Error, Result};
+
+pub const KIND_DIFFUSION_TRAIN: &str = "diffusion-train";
+/// The EMA-weights file `train diffusion` writes beside its checkpoints (what `bundle` reads).
+pub const KIND_DIFFUSION: &str = "diffusion";
+/// Random stream of the training noise ε in a pass (dropout uses the blocks' streams 0..).
+const NOISE_STREAM: u64 = 60_000;
+/// Fraction of conditional training rows given the null label (so it means "any category").
+const NULL_LABEL_RATE: f32 = 0.1;
+
+/// Where the latents come from.
+#[derive(Clone, Debug)]
+pub enum LatentSource {
+    /// An existing cache (`DIR/latents.safetensors`).
+    Cache(PathBuf),
+    /// Encode the train split of a prepared dataset with a VAE once, into `RUN_DIR/latents`.
+    Encode { data: PathBuf, vae: PathBuf },
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainDiffusionOptions {
+    pub latents: LatentSource,
+    /// The VAE that decodes samples during training (from `Encode`, or given with a cache;
+    /// `None`: no sample check).
+    pub vae: Option<PathBuf>,
+    pub config: UnetConfig,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub seed: u64,
+    /// Condition on the dataset's categories (a label embedding), when it has them.
+    pub conditional: bool,
+    pub progress: bool,
+    pub stop_at: Option<u64>,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct DiffusionSummary {
+    pub first_step: u64,
+    pub steps: u64,
+    pub losses: Vec<f32>,
+    pub stopped_by_user: bool,
+    pub wall_seconds: f64,
+    pub latents_per_second: f64,
+    /// Valid-solid fraction of the last sample check.
+    pub last_valid_fraction: Option<f64>,
+}
+
+/// The training latents, normalised, with what every later file carries.
+pub struct TrainingLatents {
+    pub cache: LatentCache,
+    /// `[N, c, n³]` in [-1, 1].
+    pub normalized: Vec<f32>,
+    /// Label per row (indices into `labels`), when conditional.
+    pub rows_labels: Option<Vec<usize>>,
+    pub labels: Vec<String>,
+}
+
+fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result<TrainingLatents> {
+    let cache = match &opts.latents {
+        LatentSource::Cache(dir) => LatentCache::load(dir)?,
+        LatentSource::Encode { data, vae } => {
+            let dir = run.dir.join("latents");
+            let hash = file_hash(vae)?;
+            let cached = dir.join(crate::model::latents::CACHE_FILE);
+            match LatentCache::load(&cached) {
+                Ok(c) if c.vae_hash == hash => c,
+                _ => {
+                    let v = super::vae::load_vae(gpu, vae)?;
+                    let split = SplitData::open(data, "train")?;
+                    eprintln!(
+                        "encoding {} training shapes with {} into {}",
+                        split.len(),
+                        vae.display(),
+                        dir.display()
+                    );
+                    let mut c = LatentCache::encode(&v, &split, &hash, 8)?;
+                    c.save(&dir)?;
+                    c
+                }
+            }
+        }
+    };
+    let plane = cache.side.pow(3);
+    let normalized = cache.stats.normalize_host(&cache.data, plane);
+    let labels = if opts.conditional {
+        cache.labels()
+    } else {
+        Vec::new()
+    };
+    if opts.conditional && labels.is_empty() {
+        return Err(Error::config(format!(
+            "{}: --conditional needs a category for every shape (the manifest has none for some)",
+            cache.path.display()
+        )));
+    }
+    let rows_labels = (!labels.is_empty()).then(|| {
+        cache
+            .categories
+            .iter()
+            .map(|c| {
+                labels
+                    .iter()
+                    .position(|l| Some(l) == c.as_ref())
+                    .expect("from the same list")
+            })
+            .collect()
+    });
+    Ok(TrainingLatents {
+        cache,
+        normalized,
+        rows_labels,
+        labels,
+    })
+}
+
+/// Metadata every diffusion file carries: latent shape, statistics, labels.
+pub fn latent_metadata(
+    unet: &Unet,
+    stats: &LatentStats,
+    labels: &[String],
+) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    m.insert("latent_channels".into(), unet.latent_channels.to_string());
+    m.insert("latent_n".into(), unet.latent_n.to_string());
+    m.insert("latent_stats".into(), stats.to_json());
+    m.insert(
+        "labels".into(),
+        serde_json::to_string(labels).expect("plain JSON"),
+    );
+    m
+}
+
+/// A U-Net as a diffusion file describes it (config, latent shape, labels), and the
+/// statistics; its parameters are not loaded.
+pub fn unet_from_file(gpu: &Gpu, ck: &Checkpoint) -> Result<(Unet, LatentStats, Vec<String>)> {
+    let text = ck
+        .config
+        .as_deref()
+        .ok_or_else(|| Error::bad_file(&ck.path, "no config: not a qemesh diffusion file"))?;
+    let cfg = UnetConfig::from_json(text).map_err(|e| Error::bad_file(&ck.path, e.to_string()))?;
+    let c: usize = meta_value(ck, "latent_channels")?;
+    let n: usize = meta_value(ck, "latent_n")?;
+    let stats = LatentStats::from_json(
+        ck.metadata
+            .get("latent_stats")
+            .ok_or_else(|| Error::bad_file(&ck.path, "no latent statistics"))?,
+        &ck.path,
+    )?;
+    let labels: Vec<String> = serde_json::from_str(
+        ck.metadata
+            .get("labels")
+            .ok_or_else(|| Error::bad_file(&ck.path, "no labels"))?,
+    )
+    .map_err(|e| Error::bad_file(&ck.path, format!("labels: {e}")))?;
+    if stats.min.len() != c {
+        return Err(Error::bad_file(
+            &ck.path,
+            format!(
+                "statistics of {} channels for a {c}-channel latent",
+                stats.min.len()
+            ),
+        ));
+    }
+    Ok((Unet::new(gpu, &cfg, c, n, labels.len(), 0)?, stats, labels))
+}
+
+/// Load the EMA-weights file `RUN_DIR/diffusion.safetensors` (or a training checkpoint's
+/// EMA shadows).
+pub fn load_diffusion(gpu: &Gpu, path: &Path) -> Result<(Unet, LatentStats, Vec<String>)> {
+    let ck = Checkpoint::read(path)?;
+    let (unet, stats, labels) = unet_from_file(gpu, &ck)?;
+    match ck.metadata.get("kind").map(String::as_str) {
+        Some(KIND_DIFFUSION) => {
+            unet.store.load_from(&ck, false)?;
+        }
+        Some(KIND_DIFFUSION_TRAIN) => {
+            let named: Vec<(String, Tensor)> = unet
+                .store
+                .named_tensors()
+                .into_iter()
+                .map(|(n, t)| (format!("ema.{n}"), t))
+                .collect();
+            let targets: Vec<(&str, &Tensor)> =
+                named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+            ck.load_tensors(&targets, false)?;
+        }
+        _ => return Err(Error::bad_file(path, "not a qemesh diffusion file")),
+    }
+    Ok((unet, stats, labels))
+}
+
+/// Copy the EMA shadows into `net` (a second U-Net of the same architecture).
+fn ema_into(ema: &StoreEma, net: &Unet) -> Result<()> {
+    for (name, t) in ema.named_tensors() {
+        let v = net
+            .store
+            .get(&name)
+            .ok_or_else(|| Error::config(format!("EMA tensor {name} has no parameter")))?;
+        ops::optim::copy_into(&v.parameter().tensor(), &t)?;
+    }
+    Ok(())
+}
+
+/// Sample `count` latents with `unet` (DDIM, `steps`), decode them with `vae` and count the
+/// valid solids.
+pub fn sample_check(
+    unet: &Unet,
+    vae: &Vae,
+    stats: &LatentStats,
+    count: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<f64> {
+    let _g = no_grad();
+    let ids: Vec<u64> = (0..count as u64).collect();
+    let labels = (unet.classes > 0).then(|| vec![unet.null_label(); count]);
+    let x = sample(
+        unet,
+        &Sampler::Ddim { steps, eta: 0.0 },
+        labels.as_deref(),
+        seed,
+        &ids,
+        |_, _| {},
+    )?;
+    let z = stats.denormalize(&x)?;
+    let mut valid = 0usize;
+    for d in bridge::decode(vae, &z)? {
+        if !d.ponq.cells.is_empty() {
+            let (mesh, _) = extract(&d.ponq, &ExtractOptions::default());
+            valid += (mesh.num_triangles() > 0 && check_mesh(&mesh).is_valid_solid()) as usize;
+        }
+    }
+    Ok(valid as f64 / count.max(1) as f64)
+}
+
+/// The rows of batch `position` in the epoch's seeded order (full batches only).
+fn batch_rows(n: usize, batch: usize, seed: u64, pos: LoaderPosition) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = Rng::derive(seed, pos.epoch);
+    for i in (1..n).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    let first = pos.batch_in_epoch as usize * batch;
+    order[first..first + batch].to_vec()
+}
+
+/// Train (or resume) the diffusion U-Net. See the module doc.
+pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<DiffusionSummary> {
+    super::install_ctrlc();
+    let stop = super::stop_requested();
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let t = &cfg.train;
+    let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
+    let data = load_latents(opts, &run, gpu)?;
+    let (c, n) = (data.cache.channels, data.cache.side);
+    let rows = data.cache.len();
+    if rows < t.batch {
+        return Err(Error::config(format!(
+            "{}: {rows} latents, fewer than one batch of {}",
+            data.cache.path.display(),
+            t.batch
+        )));
+    }
+    let bpe = (rows / t.batch) as u64;
+    let unet = Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?;
+    let sched = Schedule::from_config(&cfg.diffusion);
+    let mut opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
+        lr: t.lr,
+        weight_decay: t.weight_decay,
+        max_grad_norm: Some(t.clip),
+        ..Default::default()
+    })?;
+    let mut ema = unet.store.ema(t.ema_decay)?;
+    let (mut step, mut position) = (0u64, LoaderPosition::default());
+    if opts.resume {
+        let ck = run.resume_checkpoint()?;
+        if ck.metadata.get("kind").map(String::as_str) != Some(KIND_DIFFUSION_TRAIN) {
+            return Err(Error::bad_file(
+                &ck.path,
+                "not a diffusion training checkpoint",
+            ));
+        }
+        let (theirs, stats, labels) = unet_from_file(gpu, &ck)?;
+        if theirs.config.architecture() != cfg.architecture()
+            || (theirs.latent_channels, theirs.latent_n) != (c, n)
+            || labels != data.labels
+        {
+            return Err(Error::bad_file(
+                &ck.path,
+                format!(
+                    "its network (config {}, {}×{}³ latent, {} labels) differs from the requested \
+                     config {} on {c}×{n}³ latents with {} labels",
+                    theirs.config.name,
+                    theirs.latent_channels,
+                    theirs.latent_n,
+                    labels.len(),
+                    cfg.name,
+                    data.labels.len()
+                ),
+            ));
+        }
+        if stats != data.cache.stats {
+            return Err(Error::bad_file(
+                &ck.path,
+                "its latent statistics differ from these latents' (another VAE or dataset?)",
+            ));
+        }
+        unet.store.load_from(&ck, false)?;
+        let steps = ck
+            .metadata
+            .get("adamw_steps")
+            .ok_or_else(|| Error::bad_file(&ck.path, "no optimizer state"))?;
+        opt.load_state(&ck, steps)?;
+        ema.load_state(&ck)?;
+        step = meta_value(&ck, "step")?;
+        let seed: u64 = meta_value(&ck, "seed")?;
+        if seed != opts.seed {
+            return Err(Error::config(format!(
+                "--resume: {} was trained with --seed {seed}, not {}",
+                ck.path.display(),
+                opts.seed
+            )));
+        }
+        position = serde_json::from_str(
+            ck.metadata
+                .get("loader_position")
+                .ok_or_else(|| Error::bad_file(&ck.path, "no data position"))?,
+        )
+        .map_err(|e| Error::bad_file(&ck.path, format!("data position: {e}")))?;
+        eprintln!("resuming {} at step {step}", run.dir.display());
+    } else if run.last().exists() {
+        return Err(Error::config(format!(
+            "{} already holds a run (checkpoints/last.safetensors): pass --resume to continue \
+             it, or choose another --out",
+            run.dir.display()
+        )));
+    }
+    let vae_path = opts.vae.clone().or(match &opts.latents {
+        LatentSource::Encode { vae, .. } => Some(vae.clone()),
+        LatentSource::Cache(_) => None,
+    });
+    let vae = match (&vae_path, t.sample_every) {
+        (Some(p), s) if s > 0 => Some(super::vae::load_vae(gpu, p)?),
+        _ => None,
+    };
+    let ema_net = match vae {
+        Some(_) => Some(Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?),
+        None => None,
+    };
+    let mut log = CsvLog::open(
+        &run.log_csv(),
+        &["step", "loss", "epoch", "lr", "grad_norm", "latents_per_s"],
+        Some(step),
+    )?;
+    let mut val_log = CsvLog::open(
+        &run.val_csv(),
+        &["step", "samples", "valid_pct"],
+        Some(step),
+    )?;
+    let lr_sched = LrSchedule {
+        lr: t.lr,
+        min_lr: t.lr * 0.1,
+        warmup: t.warmup_steps,
+        total: t.max_steps,
+    };
+    let meta_base = latent_metadata(&unet, &data.cache.stats, &data.labels);
+    let save = |opt: &StoreAdamW, ema: &StoreEma, step: u64, next: LoaderPosition| -> Result<()> {
+        let mut tensors = unet.store.named_tensors();
+        let (moments, steps) = opt.state();
+        tensors.extend(moments);
+        tensors.extend(ema.state());
+        let mut meta = meta_base.clone();
+        meta.insert("kind".into(), KIND_DIFFUSION_TRAIN.into());
+        meta.insert("step".into(), step.to_string());
+        meta.insert("seed".into(), opts.seed.to_string());
+        meta.insert("adamw_steps".into(), steps);
+        meta.insert(
+            "loader_position".into(),
+            serde_json::to_string(&next).expect("plain JSON"),
+        );
+        run.save_checkpoint(step, &tensors, &cfg.to_json(), &meta)?;
+        let mut wmeta = meta_base.clone();
+        wmeta.insert("kind".into(), KIND_DIFFUSION.into());
+        wmeta.insert("step".into(), step.to_string());
+        let ema_t = ema.named_tensors();
+        let named: Vec<(&str, &Tensor)> = ema_t.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        crate::nn::checkpoint::save(
+            run.dir.join("diffusion.safetensors"),
+            &named,
+            &cfg.to_json(),
+            &wmeta,
+        )
+    };
+    let bar = opts.progress.then(|| {
+        let b = indicatif::ProgressBar::new(t.max_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] step {pos}/{len} {msg} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b.set_position(step);
+        b
+    });
+    let mut summary = DiffusionSummary {
+        first_step: step,
+        ..Default::default()
+    };
+    let started = Instant::now();
+    let per = c * n.pow(3);
+    let end = opts.stop_at.map_or(t.max_steps, |s| s.min(t.max_steps));
+    let steps_t = cfg.diffusion.timesteps;
+    while step < end {
+        if stop.load(Ordering::SeqCst) {
+            summary.stopped_by_user = true;
+            break;
+        }
+        let batch_rows = batch_rows(rows, t.batch, opts.seed, position);
+        let b = batch_rows.len();
+        let mut x0 = Vec::with_capacity(b * per);
+        for &r in &batch_rows {
+            x0.extend_from_slice(&data.normalized[r * per..(r + 1) * per]);
+        }
+        let x0 = Tensor::from_vec(gpu, &[b, c, n, n, n], x0)?;
+        // timesteps and null labels of step s: the CPU twin of Philox keyed by (seed, s)
+        let u = ops::random::uniform_cpu(2 * b, opts.seed ^ 0x7469_6d65, step);
+        let ts: Vec<usize> = u[..b]
+            .iter()
+            .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))
+            .collect();
+        let labels: Option<Vec<usize>> = data.rows_labels.as_ref().map(|l| {
+            batch_rows
+                .iter()
+                .zip(&u[b..])
+                .map(|(&r, &u)| {
+                    if u < NULL_LABEL_RATE {
+                        unet.null_label()
+                    } else {
+                        l[r]
+                    }
+                })
+                .collect()
+        });
+        let ctx = Ctx::train(opts.seed, step);
+        let eps = ops::random::normal(gpu, x0.shape(), opts.seed, ctx.stream(NOISE_STREAM))?;
+        let lr = lr_sched.at(step);
+        opt.set_lr(lr);
+        let t0 = Instant::now();
+        let x_t = q_sample(&sched, &x0, &eps, &ts)?;
+        let pred = unet.forward(&x_t, &ts, labels.as_deref(), &ctx)?;
+        let loss = ops::l1(&pred, &eps)?;
+        let grads = loss.backward()?;
+        let lv = loss.item()?;
+        check_finite(step + 1, &[("l1", lv)])?;
+        unet.store.accumulate_grads(&grads)?;
+        drop(grads);
+        opt.step()?;
+        opt.zero_grad();
+        ema.update()?;
+        let grad_norm = opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
+        step += 1;
+        position = position.next(bpe);
+        let rate = b as f64 / t0.elapsed().as_secs_f64();
+        log.row(&[
+            step.to_string(),
+            fmt_f(lv as f64),
+            position.epoch.to_string(),
+            fmt_f(lr as f64),
+            fmt_f(grad_norm as f64),
+            format!("{rate:.3}"),
+        ])?;
+        summary.losses.push(lv);
+        if let Some(bar) = &bar {
+            bar.set_position(step);
+            bar.set_message(format!("l1 {lv:.4} {rate:.2} latents/s"));
+        }
+        if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
+            save(&opt, &ema, step, position)?;
+        }
+        if let (Some(vae), Some(net)) = (&vae, &ema_net) {
+            if t.sample_every > 0 && (step % t.sample_every == 0 || step == t.max_steps) {
+                ema_into(&ema, net)?;
+                let f = sample_check(
+                    net,
+                    vae,
+                    &data.cache.stats,
+                    t.sample_count,
+                    t.sample_steps,
+                    step,
+                )?;
+                val_log.row(&[
+                    step.to_string(),
+                    t.sample_count.to_string(),
+                    format!("{:.1}", 100.0 * f),
+                ])?;
+                let msg = format!(
+                    "step {step}: {} of {} EMA samples are valid solids",
+                    (f * t.sample_count as f64).round(),
+                    t.sample_count
+                );
+                match &bar {
+                    Some(b) => b.println(msg),
+                    None => eprintln!("{msg}"),
+                }
+                summary.last_valid_fraction = Some(f);
+            }
+        }
+    }
+    if summary.stopped_by_user {
+        save(&opt, &ema, step, position)?;
+        eprintln!(
+            "stopped at step {step}; checkpoint saved to {} (continue with --resume)",
+            run.last().display()
+        );
+    }
+    if let Err(e) = crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true) {
+        eprintln!("note: loss curve not written: {e}");
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    summary.steps = step;
+    summary.wall_seconds = started.elapsed().as_secs_f64();
+    let done = (step - summary.first_step) as f64 * t.batch as f64;
+    summary.latents_per_second = done / summary.wall_seconds.max(1e-9);
+    Ok(summary)
+}

@@ -1,6 +1,7 @@
 //! Command-line interface: one file per subcommand. `main.rs` only parses and dispatches.
 use clap::{Parser, Subcommand};
 
+pub mod bundle;
 pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
@@ -12,6 +13,7 @@ pub mod prepare;
 pub mod reconstruct;
 pub mod remesh;
 pub mod render;
+pub mod sample;
 pub mod synth;
 pub mod train;
 
@@ -70,6 +72,12 @@ pub enum Command {
     /// (safetensors or .npz: vstars, normals, quadrics, grid_scale) or a qemesh prepared
     /// shape; written float32-exact and checked on the written coordinates.
     Extract(extract::ExtractArgs),
+    /// Make a generation bundle: the VAE's decoders and D_occ, the U-Net's EMA weights,
+    /// the latent statistics, both configs and the category labels in one file.
+    Bundle(bundle::BundleArgs),
+    /// Generate meshes with a bundle: noise -> sampler -> decoders -> PoNQ -> extraction;
+    /// one float32-exact, checked OBJ per sample, samples.json and contact_sheet.png.
+    Sample(sample::SampleArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -113,5 +121,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         }
         Command::Render(args) => render::run(args),
         Command::Extract(args) => extract::run(args),
+        Command::Bundle(args) => bundle::run(&args),
+        Command::Sample(args) => sample::run(&args),
     }
 }

@@ -1,6 +1,7 @@
 //! The networks: the PoNQ VAE (encoder, field decoders, occupancy decoder), its configs and
 //! losses, and the bridge from dense network outputs to a sparse [`crate::ponq::Ponq`].
 pub mod bridge;
+pub mod bundle;
 pub mod config;
 pub mod diffusion;
 pub mod info;

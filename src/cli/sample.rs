@@ -1,0 +1,274 @@
+//! `qemesh sample`: generate meshes with a bundle (see `model::bundle`): one float32-exact,
+//! checked OBJ per sample, DIR/samples.json with each sample's figures and timings, and
+//! DIR/contact_sheet.png.
+use std::path::PathBuf;
+use std::time::Instant;
+
+use crate::gpu::Gpu;
+use crate::model::bundle::{generate, interpolate, Bundle, GenerateOptions, GeneratedShape};
+use crate::model::diffusion::Sampler;
+use crate::{Error, Result};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum SamplerKind {
+    Ddpm,
+    Ddim,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SampleArgs {
+    /// A generation bundle from `qemesh bundle`.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Samples to generate (ids 0..N of the seed).
+    #[arg(long, default_value_t = 8, conflicts_with = "interpolate")]
+    pub count: usize,
+    /// Seed of the noise: the same seed, weights and adapter give the same meshes.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Category of a conditional model (default: unconditional).
+    #[arg(long)]
+    pub category: Option<String>,
+    #[arg(long, value_enum, default_value_t = SamplerKind::Ddim)]
+    pub sampler: SamplerKind,
+    /// DDIM steps (DDPM runs all of the schedule's steps).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// DDIM stochasticity η (0: deterministic; 1 with all steps: DDPM).
+    #[arg(long)]
+    pub eta: Option<f64>,
+    /// Samples per denoising batch.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Output folder (created): the OBJs, samples.json, contact_sheet.png.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Interpolate between sample 0 of two seeds (spherical interpolation of their noise).
+    #[arg(long, num_args = 2, value_names = ["SEED_A", "SEED_B"])]
+    pub interpolate: Option<Vec<u64>>,
+    /// Frames of an interpolation, both ends included.
+    #[arg(long, default_value_t = 8, requires = "interpolate")]
+    pub frames: usize,
+    /// Tile size of the contact sheet in pixels.
+    #[arg(long, default_value_t = 192)]
+    pub sheet_cell: u32,
+    /// Do not render DIR/contact_sheet.png.
+    #[arg(long)]
+    pub no_contact_sheet: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// DDIM's default step count.
+const DEFAULT_DDIM_STEPS: usize = 50;
+
+/// The sampler the arguments ask for.
+pub fn sampler_of(args: &SampleArgs) -> Result<Sampler> {
+    match args.sampler {
+        SamplerKind::Ddim => Ok(Sampler::Ddim {
+            steps: args.steps.unwrap_or(DEFAULT_DDIM_STEPS),
+            eta: args.eta.unwrap_or(0.0),
+        }),
+        SamplerKind::Ddpm => {
+            if args.steps.is_some() || args.eta.is_some() {
+                return Err(Error::input(
+                    "--steps and --eta are DDIM's: DDPM runs every step of the schedule",
+                ));
+            }
+            Ok(Sampler::Ddpm)
+        }
+    }
+}
+
+/// What a run wrote.
+#[derive(Debug)]
+pub struct SampleRun {
+    pub samples: Vec<GeneratedShape>,
+    /// OBJ per sample (`None` where there is no surface), in `samples` order.
+    pub objs: Vec<Option<PathBuf>>,
+    pub json: PathBuf,
+    pub contact_sheet: Option<PathBuf>,
+}
+
+fn obj_name(args: &SampleArgs, s: &GeneratedShape) -> String {
+    match &args.interpolate {
+        Some(ab) => format!("interp_{}_{}_{:03}.obj", ab[0], ab[1], s.stats.id),
+        None => format!("sample_s{}_{:04}.obj", s.stats.seed, s.stats.id),
+    }
+}
+
+/// Generate and write everything on `gpu` (`run` makes its own device).
+pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
+    let sampler = sampler_of(args)?;
+    if args.interpolate.is_none() && args.count == 0 {
+        return Err(Error::input("--count must be at least 1"));
+    }
+    let bundle = Bundle::load(gpu, &args.weights)?;
+    // checked before any work: a wrong category or step count fails at once
+    bundle.label(args.category.as_deref())?;
+    sampler.plan(&crate::model::diffusion::Schedule::from_config(
+        &bundle.unet.config.diffusion,
+    ))?;
+    std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
+    let opts = GenerateOptions {
+        sampler,
+        seed: args.seed,
+        category: args.category.clone(),
+        batch: args.batch,
+        ..Default::default()
+    };
+    let total = args
+        .interpolate
+        .as_ref()
+        .map_or(args.count, |_| args.frames);
+    let bar = (!args.no_progress).then(|| {
+        let b = indicatif::ProgressBar::new(total as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} samples {msg} ETA {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    });
+    let mut progress = |done: usize, _total: usize, step: usize, steps: usize| {
+        if let Some(b) = &bar {
+            b.set_position(done as u64);
+            if steps > 0 {
+                b.set_message(format!("(denoising step {step}/{steps})"));
+            } else {
+                b.set_message(String::new());
+            }
+        }
+    };
+    let t = Instant::now();
+    let samples = match &args.interpolate {
+        Some(ab) => interpolate(&bundle, ab[0], ab[1], args.frames, &opts, &mut progress)?,
+        None => {
+            let ids: Vec<u64> = (0..args.count as u64).collect();
+            generate(&bundle, &ids, &opts, &mut progress)?
+        }
+    };
+    let wall_s = t.elapsed().as_secs_f64();
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let mut objs = Vec::with_capacity(samples.len());
+    let mut rows = Vec::with_capacity(samples.len());
+    let mut sheet = Vec::new();
+    for s in &samples {
+        let path = match &s.mesh {
+            Some(mesh) => {
+                let path = args.out.join(obj_name(args, s));
+                let written = crate::ponq::snap::write_solid(&path, mesh)?;
+                // the generator's check was of these float32 coordinates already
+                if written.check.is_valid_solid() != s.stats.valid {
+                    return Err(Error::input(format!(
+                        "{}: the written mesh's check differs from the generator's",
+                        path.display()
+                    )));
+                }
+                sheet.push((
+                    path.file_stem()
+                        .map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+                    mesh.clone(),
+                ));
+                Some(path)
+            }
+            None => None,
+        };
+        let mut row = serde_json::to_value(&s.stats).expect("plain JSON");
+        row["obj"] = match &path {
+            Some(p) => serde_json::json!(p.file_name().map(|n| n.to_string_lossy())),
+            None => serde_json::Value::Null,
+        };
+        rows.push(row);
+        objs.push(path);
+    }
+    let n = samples.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&GeneratedShape) -> f64| samples.iter().map(f).sum::<f64>() / n;
+    let valid = samples.iter().filter(|s| s.stats.valid).count();
+    let json = serde_json::json!({
+        "weights": args.weights.display().to_string(),
+        "adapter": gpu.info().name,
+        "sampler": opts.sampler.name(),
+        "seed": args.seed,
+        "category": args.category,
+        "batch": args.batch,
+        "interpolate": args.interpolate.as_ref().map(|ab| serde_json::json!({
+            "seed_a": ab[0], "seed_b": ab[1], "frames": args.frames
+        })),
+        "count": samples.len(),
+        "valid": valid,
+        "wall_seconds": wall_s,
+        "mean_ms": {
+            "denoise": mean(&|s| s.stats.ms_denoise),
+            "decode": mean(&|s| s.stats.ms_decode),
+            "extract": mean(&|s| s.stats.ms_extract),
+        },
+        "samples": rows,
+    });
+    let json_path = args.out.join("samples.json");
+    crate::error::write_atomic(
+        &json_path,
+        serde_json::to_string_pretty(&json)
+            .expect("plain JSON")
+            .as_bytes(),
+    )?;
+    let contact_sheet = if args.no_contact_sheet || sheet.is_empty() {
+        None
+    } else {
+        let p = args.out.join("contact_sheet.png");
+        crate::render::mesh::contact_sheet(gpu, &sheet, args.sheet_cell, &p)?;
+        Some(p)
+    };
+    Ok(SampleRun {
+        samples,
+        objs,
+        json: json_path,
+        contact_sheet,
+    })
+}
+
+fn summary(args: &SampleArgs, r: &SampleRun) -> Vec<String> {
+    let n = r.samples.len();
+    let valid = r.samples.iter().filter(|s| s.stats.valid).count();
+    let empty = r.samples.iter().filter(|s| s.mesh.is_none()).count();
+    let mean =
+        |f: &dyn Fn(&GeneratedShape) -> f64| r.samples.iter().map(f).sum::<f64>() / n.max(1) as f64;
+    let mut lines = vec![format!(
+        "{n} samples in {}: {valid} valid solids, {} meshes not valid, {empty} without a surface",
+        args.out.display(),
+        n - valid - empty
+    )];
+    for s in r.samples.iter().filter(|s| !s.stats.valid) {
+        lines.push(format!(
+            "  sample {}: {}",
+            s.stats.id,
+            s.stats.note.clone().unwrap_or_else(|| format!(
+                "closed {}, manifold {}, self-intersecting {}",
+                s.stats.closed, s.stats.manifold, s.stats.self_intersecting
+            ))
+        ));
+    }
+    lines.push(format!(
+        "mean ms per sample: denoise {:.0}, decode {:.0}, extract {:.0}",
+        mean(&|s| s.stats.ms_denoise),
+        mean(&|s| s.stats.ms_decode),
+        mean(&|s| s.stats.ms_extract)
+    ));
+    let mut wrote = vec![r.json.display().to_string()];
+    if let Some(p) = &r.contact_sheet {
+        wrote.push(p.display().to_string());
+    }
+    lines.push(format!("wrote {}", wrote.join(", ")));
+    lines
+}
+
+pub fn run(args: &SampleArgs) -> Result<()> {
+    let gpu = Gpu::new()?;
+    let r = run_with(&gpu, args)?;
+    super::remesh::print_lines(&summary(args, &r))
+}

@@ -1,0 +1,708 @@
+//! The generation bundle: one safetensors file with everything `sample` needs and nothing
+//! it does not — the VAE's field decoders and D_occ (the encoder is left out), the U-Net's
+//! EMA weights, the latent statistics, both configs and the category labels — and the
+//! generator on top of it: noise → sampler → de-normalise → decoders at every cell →
+//! PoNQ → extraction → float32-exact, checked meshes.
+//!
+//! On disk: tensors `vae.<name>` (every VAE parameter whose name does not start with
+//! `encoder.`) and `unet.<name>`; metadata `kind = "bundle"`, `latent_channels`,
+//! `latent_n`, `latent_stats`, `labels`, and where the parts came from; the config entry
+//! is `{"vae": VaeConfig, "unet": UnetConfig}`. `qemesh checkpoint-info` shows all of it.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::Mesh;
+use crate::gpu::Gpu;
+use crate::model::bridge::{self, DecodedShape};
+use crate::model::diffusion::{sample_from, sample_noise, slerp, Sampler};
+use crate::model::latents::LatentStats;
+use crate::model::unet::{Unet, UnetConfig};
+use crate::model::vae::ENCODER_PREFIX;
+use crate::model::{Vae, VaeConfig};
+use crate::nn::Checkpoint;
+use crate::ponq::check::MeshCheck;
+use crate::ponq::extract::{extract, ExtractOptions};
+use crate::tensor::{no_grad, Tensor};
+use crate::train::diffusion::{latent_metadata, load_diffusion};
+use crate::{Error, Result};
+
+pub const KIND_BUNDLE: &str = "bundle";
+/// Name prefixes of the two networks' tensors in a bundle.
+pub const VAE_PREFIX: &str = "vae.";
+pub const UNET_PREFIX: &str = "unet.";
+/// Missing tensor names listed per part in a load error (the count is always given).
+const LIST_MISSING: usize = 6;
+
+/// The bundle's config entry.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BundleConfig {
+    pub vae: VaeConfig,
+    pub unet: UnetConfig,
+}
+
+/// A loaded generation bundle.
+#[derive(Debug)]
+pub struct Bundle {
+    pub path: PathBuf,
+    /// The VAE with its field decoders and D_occ loaded. A bundle has no encoder: the
+    /// encoder's parameters keep their initial values and must not be used.
+    pub vae: Vae,
+    /// The U-Net with the EMA weights of its training run.
+    pub unet: Unet,
+    pub stats: LatentStats,
+    /// Category labels of a conditional U-Net (label i is row i of its embedding); empty
+    /// for an unconditional one.
+    pub labels: Vec<String>,
+    /// The file's metadata (sources, steps, ...).
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// What `write_bundle` put in the file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BundleSummary {
+    pub vae_config: String,
+    pub unet_config: String,
+    pub vae_tensors: usize,
+    pub vae_values: usize,
+    /// Encoder tensors of the VAE file left out.
+    pub encoder_tensors_dropped: usize,
+    pub unet_tensors: usize,
+    pub unet_values: usize,
+    pub labels: Vec<String>,
+    pub latent: (usize, usize),
+}
+
+/// The file kind in a checkpoint's metadata, described for error messages.
+fn kind_of(ck: &Checkpoint) -> Option<&str> {
+    ck.metadata
+        .get(crate::train::vae::KIND_KEY)
+        .map(String::as_str)
+}
+
+/// Check that `ck` (given as `--vae`) is a VAE weights file or training checkpoint.
+fn check_vae_kind(ck: &Checkpoint) -> Result<()> {
+    use crate::train::diffusion::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
+    use crate::train::vae::{KIND_VAE, KIND_VAE_TRAIN};
+    match kind_of(ck) {
+        Some(KIND_VAE) | Some(KIND_VAE_TRAIN) => Ok(()),
+        Some(KIND_DIFFUSION) | Some(KIND_DIFFUSION_TRAIN) => Err(Error::bad_file(
+            &ck.path,
+            "is a diffusion file, not a VAE: --vae takes RUN_DIR/vae.safetensors of `train vae`",
+        )),
+        Some(KIND_BUNDLE) => Err(Error::bad_file(
+            &ck.path,
+            "is already a generation bundle, not a VAE",
+        )),
+        other => Err(Error::bad_file(
+            &ck.path,
+            format!("not a qemesh VAE file (metadata kind {other:?})"),
+        )),
+    }
+}
+
+/// Check that `ck` (given as `--diffusion`) is a diffusion file.
+fn check_diffusion_kind(ck: &Checkpoint) -> Result<()> {
+    use crate::train::diffusion::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
+    use crate::train::vae::{KIND_VAE, KIND_VAE_TRAIN};
+    match kind_of(ck) {
+        Some(KIND_DIFFUSION) | Some(KIND_DIFFUSION_TRAIN) => Ok(()),
+        Some(KIND_VAE) | Some(KIND_VAE_TRAIN) => Err(Error::bad_file(
+            &ck.path,
+            "is a VAE file, not a diffusion model: --diffusion takes RUN_DIR/diffusion.safetensors \
+             of `train diffusion`",
+        )),
+        Some(KIND_BUNDLE) => Err(Error::bad_file(
+            &ck.path,
+            "is already a generation bundle, not a diffusion model",
+        )),
+        other => Err(Error::bad_file(
+            &ck.path,
+            format!("not a qemesh diffusion file (metadata kind {other:?})"),
+        )),
+    }
+}
+
+/// Build a bundle from a VAE (weights file or training checkpoint) and a diffusion file
+/// (`RUN_DIR/diffusion.safetensors`, or a training checkpoint, whose EMA shadows are
+/// taken), and write it to `out` (atomically; parent folders are created).
+pub fn write_bundle(
+    gpu: &Gpu,
+    vae_path: &Path,
+    diffusion_path: &Path,
+    out: &Path,
+) -> Result<BundleSummary> {
+    let _g = no_grad();
+    let vae_ck = Checkpoint::read(vae_path)?;
+    check_vae_kind(&vae_ck)?;
+    let text = vae_ck
+        .config
+        .as_deref()
+        .ok_or_else(|| Error::bad_file(vae_path, "no config: not a qemesh VAE file"))?;
+    let vcfg = VaeConfig::from_json(text).map_err(|e| Error::bad_file(vae_path, e.to_string()))?;
+    let vae = Vae::new(gpu, &vcfg, 0)?;
+    vae.store.load_from(&vae_ck, false)?;
+    check_diffusion_kind(&Checkpoint::read(diffusion_path)?)?;
+    let (unet, stats, labels) = load_diffusion(gpu, diffusion_path)?;
+    if (vcfg.latent_channels, vcfg.latent_n) != (unet.latent_channels, unet.latent_n) {
+        return Err(Error::config(format!(
+            "{} decodes {}×{}³ latents but {} was trained on {}×{}³ latents: not a pair",
+            vae_path.display(),
+            vcfg.latent_channels,
+            vcfg.latent_n,
+            diffusion_path.display(),
+            unet.latent_channels,
+            unet.latent_n
+        )));
+    }
+    let all = vae.store.named_tensors();
+    let total = all.len();
+    let vae_t: Vec<(String, Tensor)> = all
+        .into_iter()
+        .filter(|(n, _)| !n.starts_with(ENCODER_PREFIX))
+        .map(|(n, t)| (format!("{VAE_PREFIX}{n}"), t))
+        .collect();
+    let unet_t: Vec<(String, Tensor)> = unet
+        .store
+        .named_tensors()
+        .into_iter()
+        .map(|(n, t)| (format!("{UNET_PREFIX}{n}"), t))
+        .collect();
+    let mut meta = latent_metadata(&unet, &stats, &labels);
+    meta.insert("kind".into(), KIND_BUNDLE.into());
+    let source = |p: &Path| p.display().to_string();
+    meta.insert("vae_source".into(), source(vae_path));
+    meta.insert("diffusion_source".into(), source(diffusion_path));
+    if let Some(s) = vae_ck.metadata.get("step") {
+        meta.insert("vae_step".into(), s.clone());
+    }
+    let dck_meta = Checkpoint::read(diffusion_path)?.metadata;
+    if let Some(s) = dck_meta.get("step") {
+        meta.insert("diffusion_step".into(), s.clone());
+    }
+    let config = serde_json::to_string(&BundleConfig {
+        vae: vcfg.clone(),
+        unet: unet.config.clone(),
+    })
+    .expect("plain JSON");
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    let named: Vec<(&str, &Tensor)> = vae_t
+        .iter()
+        .chain(&unet_t)
+        .map(|(n, t)| (n.as_str(), t))
+        .collect();
+    crate::nn::checkpoint::save(out, &named, &config, &meta)?;
+    let values = |v: &[(String, Tensor)]| v.iter().map(|(_, t)| t.numel()).sum();
+    Ok(BundleSummary {
+        vae_config: vcfg.name.clone(),
+        unet_config: unet.config.name.clone(),
+        vae_tensors: vae_t.len(),
+        vae_values: values(&vae_t),
+        encoder_tensors_dropped: total - vae_t.len(),
+        unet_tensors: unet_t.len(),
+        unet_values: values(&unet_t),
+        labels,
+        latent: (unet.latent_channels, unet.latent_n),
+    })
+}
+
+/// "N missing: a, b, c, ..." for one part of a bundle.
+fn describe_missing(part: &str, names: &[String]) -> String {
+    let shown: Vec<&str> = names
+        .iter()
+        .take(LIST_MISSING)
+        .map(String::as_str)
+        .collect();
+    let more = if names.len() > LIST_MISSING {
+        format!(", and {} more", names.len() - LIST_MISSING)
+    } else {
+        String::new()
+    };
+    format!(
+        "{} tensors of {part} are missing ({}{more})",
+        names.len(),
+        shown.join(", ")
+    )
+}
+
+impl Bundle {
+    /// Read a bundle; every tensor, config and statistic it needs is checked, and a load
+    /// error names what is missing (or that the file is a VAE or diffusion file alone).
+    pub fn load(gpu: &Gpu, path: impl AsRef<Path>) -> Result<Bundle> {
+        let path = path.as_ref();
+        let ck = Checkpoint::read(path)?;
+        let make = "make one with `qemesh bundle --vae RUN_DIR/vae.safetensors --diffusion \
+                    RUN_DIR/diffusion.safetensors --out weights/NAME.safetensors`";
+        match kind_of(&ck) {
+            Some(KIND_BUNDLE) => {}
+            Some(k @ ("vae" | "vae-train")) => {
+                return Err(Error::bad_file(
+                    path,
+                    format!("is a VAE file (kind {k}) without a diffusion model, not a generation bundle: {make}"),
+                ))
+            }
+            Some(k @ ("diffusion" | "diffusion-train")) => {
+                return Err(Error::bad_file(
+                    path,
+                    format!("is a diffusion file (kind {k}) without the VAE decoders, not a generation bundle: {make}"),
+                ))
+            }
+            other => {
+                return Err(Error::bad_file(
+                    path,
+                    format!("not a qemesh generation bundle (metadata kind {other:?}): {make}"),
+                ))
+            }
+        }
+        let text = ck
+            .config
+            .as_deref()
+            .ok_or_else(|| Error::bad_file(path, "no config entry (the VAE and U-Net configs)"))?;
+        let cfg: BundleConfig = serde_json::from_str(text)
+            .map_err(|e| Error::bad_file(path, format!("the config entry: {e}")))?;
+        cfg.vae
+            .validate()
+            .and_then(|_| cfg.unet.validate())
+            .map_err(|e| Error::bad_file(path, e.to_string()))?;
+        let meta = |k: &str| -> Result<&String> {
+            ck.metadata
+                .get(k)
+                .ok_or_else(|| Error::bad_file(path, format!("metadata key {k:?} is missing")))
+        };
+        let c: usize = crate::train::meta_value(&ck, "latent_channels")?;
+        let n: usize = crate::train::meta_value(&ck, "latent_n")?;
+        let stats = LatentStats::from_json(meta("latent_stats")?, path)?;
+        let labels: Vec<String> = serde_json::from_str(meta("labels")?)
+            .map_err(|e| Error::bad_file(path, format!("labels: {e}")))?;
+        if stats.min.len() != c || (cfg.vae.latent_channels, cfg.vae.latent_n) != (c, n) {
+            return Err(Error::bad_file(
+                path,
+                format!(
+                    "inconsistent latent shape: metadata {c}×{n}³, statistics of {} channels, \
+                     VAE config {}×{}³",
+                    stats.min.len(),
+                    cfg.vae.latent_channels,
+                    cfg.vae.latent_n
+                ),
+            ));
+        }
+        let vae = Vae::new(gpu, &cfg.vae, 0)?;
+        let unet = Unet::new(gpu, &cfg.unet, c, n, labels.len(), 0)?;
+        let vae_named: Vec<(String, Tensor)> = vae
+            .store
+            .named_tensors()
+            .into_iter()
+            .filter(|(name, _)| !name.starts_with(ENCODER_PREFIX))
+            .map(|(name, t)| (format!("{VAE_PREFIX}{name}"), t))
+            .collect();
+        let unet_named: Vec<(String, Tensor)> = unet
+            .store
+            .named_tensors()
+            .into_iter()
+            .map(|(name, t)| (format!("{UNET_PREFIX}{name}"), t))
+            .collect();
+        let missing = |v: &[(String, Tensor)]| -> Vec<String> {
+            v.iter()
+                .filter(|(name, _)| !ck.tensors.contains_key(name))
+                .map(|(name, _)| name.clone())
+                .collect()
+        };
+        let (mv, mu) = (missing(&vae_named), missing(&unet_named));
+        if !mv.is_empty() || !mu.is_empty() {
+            let mut parts = Vec::new();
+            if !mv.is_empty() {
+                parts.push(describe_missing("the VAE decoders and D_occ", &mv));
+            }
+            if !mu.is_empty() {
+                parts.push(describe_missing("the U-Net", &mu));
+            }
+            return Err(Error::bad_file(path, parts.join("; ")));
+        }
+        let targets: Vec<(&str, &Tensor)> = vae_named
+            .iter()
+            .chain(&unet_named)
+            .map(|(name, t)| (name.as_str(), t))
+            .collect();
+        // strict: a tensor no network has means a mixed-up or foreign file
+        ck.load_tensors(&targets, true)?;
+        Ok(Bundle {
+            path: path.to_path_buf(),
+            vae,
+            unet,
+            stats,
+            labels,
+            metadata: ck.metadata.clone(),
+        })
+    }
+
+    /// The U-Net label of `category` (`None`: unconditional — the null label of a
+    /// conditional model); an error names the known categories.
+    pub fn label(&self, category: Option<&str>) -> Result<Option<usize>> {
+        match (category, self.labels.is_empty()) {
+            (None, true) => Ok(None),
+            (None, false) => Ok(Some(self.unet.null_label())),
+            (Some(c), true) => Err(Error::input(format!(
+                "{}: the model is unconditional (trained without categories); leave out \
+                 --category {c}",
+                self.path.display()
+            ))),
+            (Some(c), false) => self
+                .labels
+                .iter()
+                .position(|l| l == c)
+                .map(Some)
+                .ok_or_else(|| {
+                    Error::input(format!(
+                        "{}: unknown category {c:?}; this model knows {}",
+                        self.path.display(),
+                        self.labels.join(", ")
+                    ))
+                }),
+        }
+    }
+}
+
+/// How to generate.
+#[derive(Clone, Debug)]
+pub struct GenerateOptions {
+    pub sampler: Sampler,
+    pub seed: u64,
+    /// A category of a conditional model (`None`: unconditional).
+    pub category: Option<String>,
+    /// Samples per denoising batch.
+    pub batch: usize,
+    pub extract: ExtractOptions,
+    /// Extract a batch on a second thread while the next batch is denoised and decoded.
+    pub overlap: bool,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        GenerateOptions {
+            sampler: Sampler::Ddim {
+                steps: 50,
+                eta: 0.0,
+            },
+            seed: 0,
+            category: None,
+            batch: 4,
+            extract: ExtractOptions::default(),
+            overlap: true,
+        }
+    }
+}
+
+/// Figures of one generated sample (a row of samples.json). The denoising and decoding
+/// times are the sample's batch's divided by its size; the extraction time is its own
+/// (extraction, float32 snap and the exact check).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SampleStats {
+    pub seed: u64,
+    pub id: u64,
+    /// The slerp weight of an interpolation frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub weight: Option<f64>,
+    pub category: Option<String>,
+    pub active_cells: usize,
+    pub vertices: usize,
+    pub faces: usize,
+    pub closed: bool,
+    pub manifold: bool,
+    pub self_intersecting: bool,
+    pub valid: bool,
+    pub ms_denoise: f64,
+    pub ms_decode: f64,
+    pub ms_extract: f64,
+    /// Why there is no mesh (no active cell, an empty extraction).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+/// One generated sample.
+#[derive(Clone, Debug)]
+pub struct GeneratedShape {
+    pub stats: SampleStats,
+    /// The mesh in the [-1, 1] frame with float32 coordinates (snapped, repaired where
+    /// snapping broke it, see [`crate::ponq::snap`]); `None` when there is no surface.
+    pub mesh: Option<Mesh>,
+    /// The exact check of exactly those coordinates.
+    pub check: Option<MeshCheck>,
+}
+
+/// Progress: `(samples finished, total, denoising step of the current batch, steps)`.
+pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize, usize);
+
+/// One decoded sample waiting for its extraction.
+struct Pending {
+    stats: SampleStats,
+    decoded: DecodedShape,
+}
+
+fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
+    let t = Instant::now();
+    let mut stats = p.stats;
+    stats.active_cells = p.decoded.ponq.cells.len();
+    let mut out = GeneratedShape {
+        stats,
+        mesh: None,
+        check: None,
+    };
+    if p.decoded.ponq.cells.is_empty() {
+        out.stats.note = Some("no active cell: D_occ found no surface".into());
+    } else {
+        let (mesh, _) = extract(&p.decoded.ponq, opts);
+        if mesh.triangles.is_empty() {
+            out.stats.note = Some("the extraction came out empty".into());
+        } else {
+            let s = crate::ponq::snap::snap_to_f32(&mesh)?;
+            let c = &s.check;
+            out.stats.vertices = c.vertices;
+            out.stats.faces = c.faces;
+            out.stats.closed = c.closed;
+            out.stats.manifold = c.edge_manifold && c.vertex_manifold;
+            out.stats.self_intersecting = c.self_intersecting;
+            out.stats.valid = c.is_valid_solid();
+            out.mesh = Some(s.mesh);
+            out.check = Some(s.check);
+        }
+    }
+    out.stats.ms_extract = t.elapsed().as_secs_f64() * 1e3;
+    Ok(out)
+}
+
+fn extract_all(batch: Vec<Pending>, opts: &ExtractOptions) -> Result<Vec<GeneratedShape>> {
+    batch.into_iter().map(|p| extract_one(p, opts)).collect()
+}
+
+/// The denoised, de-normalised latents of one batch: `x_t` → sampler → statistics.
+/// `noise_ids` key the per-step noise of stochastic samplers (see
+/// [`crate::model::diffusion`]).
+pub fn denoise(
+    bundle: &Bundle,
+    sampler: &Sampler,
+    label: Option<usize>,
+    seed: u64,
+    x_t: Tensor,
+    noise_ids: &[u64],
+    on_step: impl FnMut(usize, usize),
+) -> Result<Tensor> {
+    let labels = label.map(|l| vec![l; noise_ids.len()]);
+    let x = sample_from(
+        &bundle.unet,
+        sampler,
+        x_t,
+        labels.as_deref(),
+        seed,
+        noise_ids,
+        on_step,
+    )?;
+    bundle.stats.denormalize(&x)
+}
+
+/// One batch to generate: its starting noise and the stats rows it fills.
+struct BatchPlan {
+    x_t: Tensor,
+    noise_ids: Vec<u64>,
+    rows: Vec<SampleStats>,
+}
+
+fn run_batches(
+    bundle: &Bundle,
+    opts: &GenerateOptions,
+    label: Option<usize>,
+    total: usize,
+    mut next_batch: impl FnMut(usize) -> Result<Option<BatchPlan>>,
+    progress: Progress,
+) -> Result<Vec<GeneratedShape>> {
+    let _g = no_grad();
+    let mut done: Vec<GeneratedShape> = Vec::with_capacity(total);
+    std::thread::scope(|scope| -> Result<()> {
+        let mut pending = None;
+        let mut index = 0usize;
+        while let Some(plan) = next_batch(index)? {
+            index += 1;
+            let b = plan.rows.len();
+            let finished = done.len();
+            let t = Instant::now();
+            let z = denoise(
+                bundle,
+                &opts.sampler,
+                label,
+                opts.seed,
+                plan.x_t,
+                &plan.noise_ids,
+                |k, steps| progress(finished, total, k, steps),
+            )?;
+            let ms_denoise = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+            let t = Instant::now();
+            let decoded = bridge::decode(&bundle.vae, &z)?;
+            let ms_decode = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+            let batch: Vec<Pending> = plan
+                .rows
+                .into_iter()
+                .zip(decoded)
+                .map(|(mut stats, decoded)| {
+                    stats.ms_denoise = ms_denoise;
+                    stats.ms_decode = ms_decode;
+                    Pending { stats, decoded }
+                })
+                .collect();
+            if let Some(h) = pending.take() {
+                done.extend(join(h)?);
+                progress(done.len(), total, 0, 0);
+            }
+            if opts.overlap {
+                let eo = opts.extract.clone();
+                pending = Some(scope.spawn(move || extract_all(batch, &eo)));
+            } else {
+                done.extend(extract_all(batch, &opts.extract)?);
+                progress(done.len(), total, 0, 0);
+            }
+        }
+        if let Some(h) = pending.take() {
+            done.extend(join(h)?);
+            progress(done.len(), total, 0, 0);
+        }
+        Ok(())
+    })?;
+    Ok(done)
+}
+
+fn join(
+    h: std::thread::ScopedJoinHandle<'_, Result<Vec<GeneratedShape>>>,
+) -> Result<Vec<GeneratedShape>> {
+    h.join()
+        .map_err(|_| Error::input("the extraction thread panicked"))?
+}
+
+fn check_batch(opts: &GenerateOptions) -> Result<()> {
+    if opts.batch == 0 {
+        return Err(Error::input("the batch size must be at least 1"));
+    }
+    Ok(())
+}
+
+fn empty_stats(opts: &GenerateOptions, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
+    SampleStats {
+        seed,
+        id,
+        weight,
+        category: opts.category.clone(),
+        active_cells: 0,
+        vertices: 0,
+        faces: 0,
+        closed: false,
+        manifold: false,
+        self_intersecting: false,
+        valid: false,
+        ms_denoise: 0.0,
+        ms_decode: 0.0,
+        ms_extract: 0.0,
+        note: None,
+    }
+}
+
+/// Generate the samples `ids` of the run with `opts.seed`, in batches of `opts.batch`:
+/// sample j starts from its own noise stream, so its mesh does not depend on the batch it
+/// was drawn in, and the same seed, weights and adapter give the same mesh.
+pub fn generate(
+    bundle: &Bundle,
+    ids: &[u64],
+    opts: &GenerateOptions,
+    progress: Progress,
+) -> Result<Vec<GeneratedShape>> {
+    check_batch(opts)?;
+    let label = bundle.label(opts.category.as_deref())?;
+    opts.sampler
+        .plan(&crate::model::diffusion::Schedule::from_config(
+            &bundle.unet.config.diffusion,
+        ))?;
+    let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
+    let gpu = bundle.unet.store.gpu().clone();
+    let chunks: Vec<&[u64]> = ids.chunks(opts.batch).collect();
+    run_batches(
+        bundle,
+        opts,
+        label,
+        ids.len(),
+        |i| {
+            let Some(chunk) = chunks.get(i) else {
+                return Ok(None);
+            };
+            let x_t = sample_noise(&gpu, &[chunk.len(), c, n, n, n], opts.seed, chunk, 0)?;
+            Ok(Some(BatchPlan {
+                x_t,
+                noise_ids: chunk.to_vec(),
+                rows: chunk
+                    .iter()
+                    .map(|&id| empty_stats(opts, opts.seed, id, None))
+                    .collect(),
+            }))
+        },
+        progress,
+    )
+}
+
+/// `frames` samples along the spherical interpolation between the starting noises of
+/// sample 0 of seed `seed_a` and sample 0 of seed `seed_b` (weights i / (frames - 1)).
+/// Every frame draws the per-step noise of a stochastic sampler from the same stream
+/// (`seed_a`, sample 0), so the frames change only through their starting noise; frame 0
+/// is sample 0 of `seed_a`. Row i of the result has `id` i and its weight.
+pub fn interpolate(
+    bundle: &Bundle,
+    seed_a: u64,
+    seed_b: u64,
+    frames: usize,
+    opts: &GenerateOptions,
+    progress: Progress,
+) -> Result<Vec<GeneratedShape>> {
+    check_batch(opts)?;
+    if frames < 2 {
+        return Err(Error::input(format!(
+            "--frames {frames}: an interpolation needs at least 2 frames"
+        )));
+    }
+    let label = bundle.label(opts.category.as_deref())?;
+    let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
+    let gpu = bundle.unet.store.gpu().clone();
+    let one = [1, c, n, n, n];
+    let a = sample_noise(&gpu, &one, seed_a, &[0], 0)?;
+    let b = sample_noise(&gpu, &one, seed_b, &[0], 0)?;
+    let weights: Vec<f64> = (0..frames)
+        .map(|i| i as f64 / (frames - 1) as f64)
+        .collect();
+    let chunks: Vec<Vec<usize>> = (0..frames)
+        .collect::<Vec<_>>()
+        .chunks(opts.batch)
+        .map(<[usize]>::to_vec)
+        .collect();
+    let mut frame_opts = opts.clone();
+    frame_opts.seed = seed_a;
+    let fo = &frame_opts;
+    run_batches(
+        bundle,
+        fo,
+        label,
+        frames,
+        |i| {
+            let Some(chunk) = chunks.get(i) else {
+                return Ok(None);
+            };
+            let w: Vec<f64> = chunk.iter().map(|&f| weights[f]).collect();
+            Ok(Some(BatchPlan {
+                x_t: slerp(&a, &b, &w)?,
+                noise_ids: vec![0; chunk.len()],
+                rows: chunk
+                    .iter()
+                    .map(|&f| empty_stats(fo, seed_a, f as u64, Some(weights[f])))
+                    .collect(),
+            }))
+        },
+        progress,
+    )
+}

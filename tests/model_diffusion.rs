@@ -376,7 +376,7 @@ mod training {
     }"#;
 
     /// Three chairs and a table in train at 16³, and a micro VAE file; made once.
-    fn fixture() -> &'static (PathBuf, PathBuf) {
+    pub(super) fn fixture() -> &'static (PathBuf, PathBuf) {
         static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
         F.get_or_init(|| {
             let input = temp_dir("model-diff-shapes");
@@ -418,7 +418,7 @@ mod training {
         })
     }
 
-    fn options(out: &Path) -> TrainDiffusionOptions {
+    pub(super) fn options(out: &Path) -> TrainDiffusionOptions {
         let (data, vae) = fixture().clone();
         let mut cfg = UnetConfig::from_json(super::MICRO_UNET).unwrap();
         cfg.train.batch = 2;
@@ -553,5 +553,389 @@ mod training {
         let val = std::fs::read_to_string(dir.join("val.csv")).unwrap();
         assert_eq!(val.lines().count(), 2, "{val}");
         assert!(dir.join("loss.png").exists());
+    }
+}
+
+/// Bundles and sampling: a micro VAE (fresh weights: its decoders give active cells
+/// everywhere the latents put them) with a micro U-Net trained for a few steps on its
+/// latents, bundled; sampled through the CLI's own code path.
+mod generation {
+    use std::path::{Path, PathBuf};
+    use std::sync::OnceLock;
+
+    use clap::Parser;
+    use qemesh::cli::{sample, Cli, Command};
+    use qemesh::model::bundle::{write_bundle, Bundle, GenerateOptions, KIND_BUNDLE};
+    use qemesh::model::diffusion::Sampler;
+    use qemesh::nn::Checkpoint;
+    use qemesh::testing::{gpu, temp_dir};
+    use qemesh::train::diffusion::train_diffusion;
+
+    /// (VAE file, diffusion file, bundle), made once.
+    fn bundle_files() -> &'static (PathBuf, PathBuf, PathBuf) {
+        static F: OnceLock<(PathBuf, PathBuf, PathBuf)> = OnceLock::new();
+        F.get_or_init(|| {
+            let (_, vae) = super::training::fixture().clone();
+            let run = temp_dir("model-diff-bundle-run");
+            let mut o = super::training::options(&run);
+            o.config.train.max_steps = 4;
+            train_diffusion(gpu(), &o).unwrap();
+            let diffusion = run.join("diffusion.safetensors");
+            let out = temp_dir("model-diff-bundle").join("weights/micro.safetensors");
+            let s = write_bundle(gpu(), &vae, &diffusion, &out).unwrap();
+            assert!(s.encoder_tensors_dropped > 0 && s.unet_tensors > 0, "{s:?}");
+            (vae, diffusion, out)
+        })
+    }
+
+    fn sample_args(extra: &[&str]) -> sample::SampleArgs {
+        let (_, _, bundle) = bundle_files();
+        let mut argv = vec![
+            "qemesh".to_string(),
+            "sample".into(),
+            "--weights".into(),
+            bundle.display().to_string(),
+            "--no-progress".into(),
+            "--sheet-cell".into(),
+            "64".into(),
+        ];
+        argv.extend(extra.iter().map(|s| s.to_string()));
+        match Cli::try_parse_from(argv).unwrap().command {
+            Command::Sample(a) => a,
+            other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    fn dir_arg(d: &Path) -> String {
+        d.display().to_string()
+    }
+
+    #[test]
+    fn a_bundle_holds_the_decoders_and_the_ema_and_names_what_is_missing() {
+        let (vae, diffusion, path) = bundle_files();
+        let ck = Checkpoint::read(path).unwrap();
+        assert_eq!(ck.metadata["kind"], KIND_BUNDLE);
+        assert!(ck
+            .tensors
+            .keys()
+            .all(|k| k.starts_with("vae.") || k.starts_with("unet.")));
+        assert!(!ck.tensors.keys().any(|k| k.starts_with("vae.encoder.")));
+        assert!(ck.tensors.contains_key("vae.occupancy.layers.0.weight"));
+        assert!(ck
+            .tensors
+            .contains_key("vae.decoder.head_points.conv2.weight"));
+        let cfg = ck.config_json().unwrap();
+        assert_eq!(cfg["vae"]["name"], "micro");
+        assert_eq!(cfg["unet"]["name"], "unet_micro");
+        // the parts are the source files' values: decoders from the VAE, the U-Net's EMA
+        let v = Checkpoint::read(vae).unwrap();
+        let d = Checkpoint::read(diffusion).unwrap();
+        for (name, t) in &v.tensors {
+            if !name.starts_with("encoder.") {
+                assert_eq!(ck.tensors[&format!("vae.{name}")].data, t.data, "{name}");
+            }
+        }
+        let decoders = v
+            .tensors
+            .keys()
+            .filter(|k| !k.starts_with("encoder."))
+            .count();
+        assert_eq!(ck.tensors.len(), decoders + d.tensors.len());
+        for (name, t) in &d.tensors {
+            assert_eq!(ck.tensors[&format!("unet.{name}")].data, t.data, "{name}");
+        }
+        let b = Bundle::load(gpu(), path).unwrap();
+        assert_eq!((b.unet.latent_channels, b.unet.latent_n), (4, 4));
+        assert!(b.labels.is_empty());
+        assert_eq!(
+            b.unet
+                .store
+                .get("conv_out.weight")
+                .unwrap()
+                .parameter()
+                .tensor()
+                .to_vec()
+                .unwrap(),
+            d.tensors["conv_out.weight"].data
+        );
+        assert_eq!(
+            b.vae
+                .store
+                .get("occupancy.layers.0.weight")
+                .unwrap()
+                .parameter()
+                .tensor()
+                .to_vec()
+                .unwrap(),
+            v.tensors["occupancy.layers.0.weight"].data
+        );
+        // checkpoint-info reads it
+        qemesh::cli::checkpoint_info::run(&qemesh::cli::checkpoint_info::CheckpointInfoArgs {
+            file: path.clone(),
+            json: true,
+        })
+        .unwrap();
+        // single-model files are named as such
+        let e = Bundle::load(gpu(), vae).unwrap_err().to_string();
+        assert!(
+            e.contains("vae.safetensors") && e.contains("is a VAE file"),
+            "{e}"
+        );
+        let e = Bundle::load(gpu(), diffusion).unwrap_err().to_string();
+        assert!(
+            e.contains("is a diffusion file") && e.contains("qemesh bundle"),
+            "{e}"
+        );
+        let dir = temp_dir("model-diff-bundle-bad");
+        let e = write_bundle(gpu(), diffusion, vae, &dir.join("x.safetensors"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("is a diffusion file, not a VAE"), "{e}");
+        // missing tensors are listed by part
+        let keep = |drop: &dyn Fn(&str) -> bool| -> PathBuf {
+            let host: Vec<(&str, &[usize], &[f32])> = ck
+                .tensors
+                .iter()
+                .filter(|(n, _)| !drop(n))
+                .map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice()))
+                .collect();
+            let bytes = qemesh::nn::checkpoint::to_bytes(
+                &host,
+                ck.config.as_deref().unwrap(),
+                &ck.metadata,
+            )
+            .unwrap();
+            let p = dir.join("partial.safetensors");
+            std::fs::write(&p, bytes).unwrap();
+            p
+        };
+        let p = keep(&|n| n.starts_with("vae.occupancy.") || n == "unet.mid.attn.qkv.weight");
+        let e = Bundle::load(gpu(), &p).unwrap_err().to_string();
+        assert!(
+            e.contains("partial.safetensors")
+                && e.contains("tensors of the VAE decoders and D_occ are missing")
+                && e.contains("vae.occupancy.layers.0.weight")
+                && e.contains("1 tensors of the U-Net are missing (unet.mid.attn.qkv.weight)"),
+            "{e}"
+        );
+        let p = keep(&|_| false);
+        Bundle::load(gpu(), &p).unwrap();
+        let mut meta = ck.metadata.clone();
+        meta.remove("latent_stats");
+        let host: Vec<(&str, &[usize], &[f32])> = ck
+            .tensors
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice()))
+            .collect();
+        let bytes =
+            qemesh::nn::checkpoint::to_bytes(&host, ck.config.as_deref().unwrap(), &meta).unwrap();
+        std::fs::write(&p, bytes).unwrap();
+        let e = Bundle::load(gpu(), &p).unwrap_err().to_string();
+        assert!(e.contains("latent_stats"), "{e}");
+    }
+
+    #[test]
+    fn sampling_writes_valid_solids_the_same_for_the_same_seed_whatever_the_batch() {
+        let a = temp_dir("model-diff-sample-a");
+        let args = sample_args(&[
+            "--count",
+            "3",
+            "--batch",
+            "2",
+            "--steps",
+            "4",
+            "--seed",
+            "5",
+            "--out",
+            &dir_arg(&a),
+        ]);
+        let r = sample::run_with(gpu(), &args).unwrap();
+        assert_eq!(r.samples.len(), 3);
+        for s in &r.samples {
+            let st = &s.stats;
+            assert!(st.active_cells > 0 && st.faces > 0, "{st:?}");
+            assert!(
+                st.valid && st.closed && st.manifold && !st.self_intersecting,
+                "{st:?}"
+            );
+            assert!(st.ms_denoise > 0.0 && st.ms_decode > 0.0 && st.ms_extract > 0.0);
+        }
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&r.json).unwrap()).unwrap();
+        let rows = json["samples"].as_array().unwrap();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(json["valid"], 3);
+        assert_eq!(rows[2]["id"], 2);
+        assert_eq!(rows[2]["seed"], 5);
+        assert_eq!(rows[2]["obj"], "sample_s5_0002.obj");
+        assert!(r.contact_sheet.as_ref().unwrap().exists());
+        // the written files are valid solids as a float32 reader sees them
+        for p in r.objs.iter().flatten() {
+            let m = qemesh::geometry::io::load_mesh(p).unwrap();
+            assert!(
+                qemesh::ponq::check::check_mesh(&m).is_valid_solid(),
+                "{}",
+                p.display()
+            );
+        }
+        // same seed and weights, another batch size and no overlap of extraction: the same bytes
+        let b = temp_dir("model-diff-sample-b");
+        let args = sample_args(&[
+            "--count",
+            "3",
+            "--batch",
+            "1",
+            "--steps",
+            "4",
+            "--seed",
+            "5",
+            "--out",
+            &dir_arg(&b),
+            "--no-contact-sheet",
+        ]);
+        let r2 = sample::run_with(gpu(), &args).unwrap();
+        assert!(r2.contact_sheet.is_none());
+        for i in 0..3 {
+            let name = format!("sample_s5_{i:04}.obj");
+            let (x, y) = (
+                std::fs::read(a.join(&name)).unwrap(),
+                std::fs::read(b.join(&name)).unwrap(),
+            );
+            assert!(x == y, "{name} differs between runs");
+        }
+        // another seed, another mesh (the comparison above can fail)
+        let c = temp_dir("model-diff-sample-c");
+        let args = sample_args(&[
+            "--count",
+            "1",
+            "--steps",
+            "4",
+            "--seed",
+            "6",
+            "--out",
+            &dir_arg(&c),
+        ]);
+        sample::run_with(gpu(), &args).unwrap();
+        assert_ne!(
+            std::fs::read(a.join("sample_s5_0000.obj")).unwrap(),
+            std::fs::read(c.join("sample_s6_0000.obj")).unwrap()
+        );
+        // clear errors
+        let d = dir_arg(&c);
+        let e = sample::run_with(gpu(), &sample_args(&["--category", "chair", "--out", &d]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unconditional"), "{e}");
+        let e = sample::run_with(
+            gpu(),
+            &sample_args(&["--sampler", "ddpm", "--steps", "5", "--out", &d]),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("DDIM's"), "{e}");
+        let e = sample::run_with(gpu(), &sample_args(&["--steps", "2000", "--out", &d]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("DDIM steps 2000"), "{e}");
+        let e = sample::run_with(gpu(), &sample_args(&["--count", "0", "--out", &d]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--count"), "{e}");
+        let (vae, _, _) = bundle_files();
+        let mut args = sample_args(&["--out", &d]);
+        args.weights = vae.clone();
+        let e = sample::run_with(gpu(), &args).unwrap_err().to_string();
+        assert!(e.contains("is a VAE file"), "{e}");
+    }
+
+    #[test]
+    fn interpolation_writes_every_frame_from_seed_a_to_seed_b() {
+        let dir = temp_dir("model-diff-interp");
+        let args = sample_args(&[
+            "--interpolate",
+            "3",
+            "9",
+            "--frames",
+            "4",
+            "--steps",
+            "3",
+            "--batch",
+            "3",
+            "--out",
+            &dir_arg(&dir),
+        ]);
+        let r = sample::run_with(gpu(), &args).unwrap();
+        assert_eq!(r.samples.len(), 4);
+        let w: Vec<f64> = r.samples.iter().map(|s| s.stats.weight.unwrap()).collect();
+        assert_eq!(w, [0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0]);
+        for (i, p) in r.objs.iter().enumerate() {
+            let p = p.as_ref().expect("a surface in every frame");
+            assert_eq!(
+                p.file_name().unwrap().to_str().unwrap(),
+                format!("interp_3_9_{i:03}.obj")
+            );
+        }
+        assert!(r.samples.iter().all(|s| s.stats.valid));
+        // the ends are the two seeds' sample 0 (DDIM η = 0 has no per-step noise)
+        let ends = temp_dir("model-diff-interp-ends");
+        for seed in ["3", "9"] {
+            let args = sample_args(&[
+                "--count",
+                "1",
+                "--steps",
+                "3",
+                "--seed",
+                seed,
+                "--out",
+                &dir_arg(&ends),
+                "--no-contact-sheet",
+            ]);
+            sample::run_with(gpu(), &args).unwrap();
+        }
+        let read = |p: PathBuf| std::fs::read(p).unwrap();
+        assert!(read(dir.join("interp_3_9_000.obj")) == read(ends.join("sample_s3_0000.obj")));
+        assert!(read(dir.join("interp_3_9_003.obj")) == read(ends.join("sample_s9_0000.obj")));
+        assert!(read(dir.join("interp_3_9_001.obj")) != read(dir.join("interp_3_9_000.obj")));
+        let e = qemesh::model::bundle::interpolate(
+            &Bundle::load(gpu(), &bundle_files().2).unwrap(),
+            3,
+            9,
+            1,
+            &GenerateOptions::default(),
+            &mut |_, _, _, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("at least 2 frames"), "{e}");
+    }
+
+    #[test]
+    fn a_conditional_bundle_samples_a_named_category() {
+        let vae = bundle_files().0.clone();
+        let run = temp_dir("model-diff-cond-bundle");
+        let mut o = super::training::options(&run);
+        o.config.train.max_steps = 1;
+        o.conditional = true;
+        train_diffusion(gpu(), &o).unwrap();
+        let path = run.join("cond.safetensors");
+        let s = write_bundle(gpu(), &vae, &run.join("diffusion.safetensors"), &path).unwrap();
+        assert_eq!(s.labels, ["chair", "table"]);
+        let b = Bundle::load(gpu(), &path).unwrap();
+        assert_eq!(b.label(Some("table")).unwrap(), Some(1));
+        assert_eq!(b.label(None).unwrap(), Some(b.unet.null_label()));
+        let e = b.label(Some("lamp")).unwrap_err().to_string();
+        assert!(
+            e.contains("unknown category \"lamp\"") && e.contains("chair, table"),
+            "{e}"
+        );
+        let opts = GenerateOptions {
+            sampler: Sampler::Ddim { steps: 2, eta: 0.0 },
+            category: Some("chair".into()),
+            overlap: false,
+            ..Default::default()
+        };
+        let g = qemesh::model::bundle::generate(&b, &[0], &opts, &mut |_, _, _, _| {}).unwrap();
+        assert_eq!(g[0].stats.category.as_deref(), Some("chair"));
+        assert!(g[0].stats.valid, "{:?}", g[0].stats);
     }
 }

@@ -778,7 +778,7 @@ mod generation {
                 p.display()
             );
         }
-        // same seed and weights, another batch size and no overlap of extraction: the same bytes
+        // same seed and weights, another batch size: the same bytes
         let b = temp_dir("model-diff-sample-b");
         let args = sample_args(&[
             "--count",

@@ -217,6 +217,68 @@ fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     }
 }
 
+// ---- normalize_rows: the same when S is a multiple of 4, one channel row (n·C + c) per
+// workgroup row (wid.y), so the statistics and affine parameters are one scalar load per
+// workgroup and x / y move as vec4 (lavapipe: per-lane loads are what costs).
+@group(0) @binding(1) var<storage, read_write> nr_y: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> nr_x: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn normalize_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let nc = wid.y;
+    let st = nz_stats[nc / CPG];
+    // (x − mean) first, as in normalize: folding the mean into an offset would cancel
+    // catastrophically for data far from zero.
+    var scale = st.y;
+    var shift = 0.0;
+    if (AFFINE) {
+        let c = nc % C;
+        scale *= nz_w[c];
+        shift = nz_b[c];
+    }
+    let row4 = S / 4u;
+    let base = nc * row4;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = (wid.x * ITEMS + k) * WG + lid;
+        if (i < row4) {
+            var y = (nr_x[base + i] - st.x) * scale + shift;
+            if (SILU) { y = silu4(y); }
+            nr_y[base + i] = y;
+        }
+    }
+}
+
+// ---- input_grad_rows: input_grad's formula for S a multiple of 4, laid out as
+// normalize_rows (row-uniform statistics, coefficients and affine parameters; vec4 data).
+@group(0) @binding(1) var<storage, read_write> igr_dx: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> igr_x: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> igr_g: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn input_grad_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let nc = wid.y;
+    let row = nc / CPG;
+    let st = ig_stats[row];
+    let co = ig_coeffs[row];
+    var wc = 1.0;
+    var bc = 0.0;
+    if (AFFINE) {
+        wc = ig_w[nc % C];
+        bc = ig_b[nc % C];
+    }
+    let row4 = S / 4u;
+    let base = nc * row4;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = (wid.x * ITEMS + k) * WG + lid;
+        if (i < row4) {
+            let xhat = (igr_x[base + i] - st.x) * st.y;
+            var g = igr_g[base + i];
+            if (SILU) { g *= silu_grad4(xhat * wc + bc); }
+            igr_dx[base + i] = st.y * (g * wc - co.x - xhat * co.y);
+        }
+    }
+}
+
 // ---- param_grad: out[c] = Σ_n sums[n·C + c] (component WHICH of the channel sums)
 @group(0) @binding(1) var<storage, read_write> pg_out: array<f32>;
 @group(0) @binding(2) var<storage, read> pg_sums: array<vec2<f32>>;

@@ -203,6 +203,15 @@ fn long_rows_match_cpu_reference() {
 }
 
 #[test]
+fn spatial_multiple_of_four_matches_cpu_reference() {
+    // Spatial sizes divisible by 4 take the per-channel-row vec4 kernels (normalize_rows,
+    // input_grad_rows): short rows (120) and long rows (864), odd channel counts per group.
+    check_against_cpu(&[2, 6, 4, 5, 6], 3, 0.0, 2.0, 41);
+    check_against_cpu(&[3, 10, 8, 9, 12], 2, 0.0, 2.0, 42);
+    check_against_cpu(&[2, 4, 8, 9, 12], 4, 100.0, 0.2, 43);
+}
+
+#[test]
 fn large_common_offset_keeps_precision() {
     // Variance 0.013 under a mean of 100: a one-pass E[x²] − E[x]² in f32 loses every
     // digit here; the two-pass statistics keep them.
@@ -325,6 +334,18 @@ fn gradients_match_finite_differences() {
     grad_check(&[(&[5, 6], &x2)], opts, "group_norm_silu [N, C]", |t| {
         group_norm_silu(&t[0], 3, None, None, 1e-5)
     });
+    // Spatial size 4: the per-channel-row vec4 kernels.
+    let x4 = random_vec(15, 2 * 3 * 4, -2.0, 2.0);
+    let (w3, b3) = (random_vec(16, 3, 0.5, 1.5), random_vec(17, 3, -0.5, 0.5));
+    for fused in [false, true] {
+        let op = if fused { group_norm_silu } else { group_norm };
+        grad_check(
+            &[(&[2, 3, 4], &x4), (&[3], &w3), (&[3], &b3)],
+            opts,
+            &format!("spatial 4, fused silu {fused}"),
+            |t| op(&t[0], 3, Some(&t[1]), Some(&t[2]), 1e-5),
+        );
+    }
 }
 
 #[test]

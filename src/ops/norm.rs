@@ -72,6 +72,16 @@ impl Layout {
             pad0: 0,
         }
     }
+    /// The grid of the per-channel-row kernels (`normalize_rows`, `input_grad_rows`): one
+    /// workgroup row per (n, c), vec4 data; None when the spatial size is not a multiple of
+    /// 4 or there are more rows than one grid dimension takes.
+    fn row_grid(&self, gpu: &crate::gpu::Gpu) -> Option<Workgroups> {
+        let rows = u32::try_from(self.batch * self.channels).ok()?;
+        let max = gpu.limits().max_compute_workgroups_per_dimension;
+        let across = u32::try_from((self.spatial / 4).div_ceil(WG * ITEMS)).ok()?;
+        (self.spatial % 4 == 0 && rows <= max && across <= max)
+            .then_some(Workgroups::Grid([across, rows, 1]))
+    }
     fn constants(&self) -> Vec<(&'static str, f64)> {
         vec![
             ("S", self.spatial as f64),
@@ -134,9 +144,14 @@ fn group_norm_impl(
     let p = layout.params(0, 0);
     let mut consts = layout.constants();
     consts.extend([("WG", WG as f64), ("ITEMS", ITEMS as f64)]);
+    let rows = layout.row_grid(gpu);
     gpu.launch(&Launch {
         kernel: &KERNEL,
-        entry: "normalize",
+        entry: if rows.is_some() {
+            "normalize_rows"
+        } else {
+            "normalize"
+        },
         constants: &consts,
         params: bytemuck::bytes_of(&p),
         args: &[
@@ -146,7 +161,7 @@ fn group_norm_impl(
             Arg::read(weight.unwrap_or(x).storage()),
             Arg::read(bias.unwrap_or(x).storage()),
         ],
-        workgroups: workgroups_for(x.numel(), WG * ITEMS),
+        workgroups: rows.unwrap_or_else(|| workgroups_for(x.numel(), WG * ITEMS)),
     })?;
     let mut inputs = vec![x];
     if let (Some(w), Some(b)) = (weight, bias) {
@@ -305,9 +320,14 @@ fn backward(
         let dx = Tensor::empty(gpu, x.shape())?;
         let mut c = consts.clone();
         c.push(("ITEMS", ITEMS as f64));
+        let rows = l.row_grid(gpu);
         gpu.launch(&Launch {
             kernel: &KERNEL,
-            entry: "input_grad",
+            entry: if rows.is_some() {
+                "input_grad_rows"
+            } else {
+                "input_grad"
+            },
             constants: &c,
             params: bytemuck::bytes_of(&p),
             args: &[
@@ -319,7 +339,7 @@ fn backward(
                 Arg::read(coeffs.storage()),
                 Arg::read(b.storage()),
             ],
-            workgroups: workgroups_for(x.numel(), WG * ITEMS),
+            workgroups: rows.unwrap_or_else(|| workgroups_for(x.numel(), WG * ITEMS)),
         })?;
         grads.push(Some(dx));
     } else {

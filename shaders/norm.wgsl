@@ -191,6 +191,51 @@ fn row_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     }
 }
 
+// ---- row_reduce_vec4: row_reduce's cooperative form (a workgroup per row) for rows whose
+// length and start are multiples of 4 (S % 4 == 0): vec4 loads, a quarter of the loads.
+@group(0) @binding(2) var<storage, read> rv_x: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> rv_g: array<vec4<f32>>;
+
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+@compute @workgroup_size(WG)
+fn row_reduce_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let row = linear_wg(wid, nwg);
+    if (row >= params.rows) { return; }
+    let len4 = params.row_len / 4u;
+    let start = row * len4;
+    let inv_len = 1.0 / f32(params.row_len);
+    if (MODE == 0u) {
+        var a = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) { a += rv_x[start + i]; }
+        let mean = tree_sum(lid, vec2<f32>(hsum(a), 0.0)).x * inv_len;
+        var q = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) {
+            let d = rv_x[start + i] - mean;
+            q += d * d;
+        }
+        let variance = tree_sum(lid, vec2<f32>(hsum(q), 0.0)).x * inv_len;
+        if (lid == 0u) { rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps)); }
+    } else {
+        let st = rr_stats[row / CPG];
+        let wb = channel_affine(row);
+        var sg = vec4<f32>(0.0);
+        var sgx = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) {
+            var g = rv_g[start + i];
+            let d = rv_x[start + i] - st.x;
+            if (SILU) { g *= silu_grad4(d * (st.y * wb.x) + wb.y); }
+            sg += g;
+            sgx += g * d;
+        }
+        let s = tree_sum(lid, vec2<f32>(hsum(sg), hsum(sgx)));
+        if (lid == 0u) { rr_out[row] = vec2<f32>(s.x, s.y * st.y); }
+    }
+}
+
 // ---- normalize: y = (x − mean) · rstd · w[c] + b[c], then silu(y) with SILU
 @group(0) @binding(1) var<storage, read_write> nz_y: array<f32>;
 @group(0) @binding(2) var<storage, read> nz_x: array<f32>;

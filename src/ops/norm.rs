@@ -268,9 +268,15 @@ fn row_reduce(
         ("COOPERATIVE", if cooperative { 1.0 } else { 0.0 }),
     ]);
     let p = layout.params(rows, row_len);
+    // Rows of whole vec4s (every row length here is a multiple of S).
+    let vec4 = cooperative && layout.spatial % 4 == 0;
     gpu.launch(&Launch {
         kernel: &KERNEL,
-        entry: "row_reduce",
+        entry: if vec4 {
+            "row_reduce_vec4"
+        } else {
+            "row_reduce"
+        },
         constants: &consts,
         params: bytemuck::bytes_of(&p),
         args: &[

@@ -1,20 +1,17 @@
-// Conv3d family: zero-halo padding of activations, forward, backward-input (gather
-// form), backward-weight (split-K + reduce), bias gradient and the weight repacks.
+// Conv3d family: forward, backward-input, backward-weight (split-K + reduce), bias
+// gradient, weight repacks, and nearest x2 upsampling forward/backward.
 //
 // Layouts: activations [batch, channels, x, y, z] contiguous, z fastest; weight
-// [c_out, c_in, k, k, k] (PyTorch). Kernel size and stride are specialization constants,
-// so every loop over taps unrolls and all window indices are compile-time.
+// [c_out, c_in, k, k, k] (PyTorch). The GEMM-like entry points read a repacked weight
+// whose innermost axis is a channel block padded to CO_TILE, so 8 channels are two
+// vec4 loads. Kernel size, stride and padding are specialization constants: with them
+// known at pipeline creation every loop over taps unrolls and all window indices are
+// compile-time, which keeps the accumulators and windows in registers.
 //
-// Written for lavapipe, where each invocation is one SIMD lane and what costs is loads
-// whose address differs between lanes (gathers): every channel block and batch index
-// comes from the workgroup id, so weight (forward, backward-input) and output-gradient
-// (backward-weight) loads have one address per workgroup and compile to scalar loads;
-// activations are first copied into a zero halo (conv3d_pad), so the inner loops read
-// without bounds checks, clamps or branches on the position. Each invocation of forward /
-// backward-input owns CO_TILE (8) channels x Z_TILE (8) consecutive z positions (64
-// accumulators; every gathered value feeds up to 8 x KSIZE FMAs); backward-weight owns
-// 16 output channels x KSIZE kw taps for one (ci, kd, kh) and walks the z axis in
-// windows of Z_TILE.
+// Each invocation of forward / backward-input owns CO_TILE (8) channels x Z_TILE (8)
+// consecutive z positions: 64 independent accumulators, and every loaded input value
+// feeds 8 FMAs (lavapipe is bound by storage loads, not arithmetic). Backward-weight
+// owns 16 channels x KSIZE taps.
 
 struct Conv3dParams {
     batch: u32,
@@ -33,24 +30,10 @@ struct Conv3dParams {
     // Weight-grad split-K: output rows (b, x, y) per split and the number of splits.
     rows_per_split: u32,
     splits: u32,
-    // Element (or row) count for the elementwise entry points.
+    // Element count for the elementwise entry points (repacks, upsample, reduce).
     count: u32,
-    // First batch index of the chunk a launch works on (tensors over the binding cap run
-    // in batch chunks; padded copies hold only the chunk).
-    batch_offset: u32,
-    // Zero halo in front of every axis of the padded copy (conv3d_pad).
-    halo: u32,
-    // conv3d_pad: source dims and channels.
-    src_x: u32,
-    src_y: u32,
-    src_z: u32,
-    src_c: u32,
-    // Dims of the padded copy the main kernels read (x, y, z per channel).
-    pad_x: u32,
-    pad_y: u32,
-    pad_z: u32,
-    // backward-weight: first split of this chunk's launch in the partial buffer.
-    split_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 override KSIZE: u32 = 3u;
@@ -66,9 +49,6 @@ const Z_TILE: u32 = 8u;
 // gather window of backward-input must fit (KSIZE <= 4, STRIDE <= 2, small PAD); the host
 // rejects combinations that do not.
 const WIN_MAX: u32 = 20u;
-// The windows are read as vec4 (one load per 4 values): the padded copies put every
-// window start on a multiple of 4 and hold whole vec4s past every window's end.
-const WIN_VEC4: u32 = WIN_MAX / 4u;
 
 @group(0) @binding(0) var<uniform> params: Conv3dParams;
 
@@ -130,43 +110,9 @@ fn conv3d_repack_weight_backward_input(
     repack_dst[idx] = v;
 }
 
-// Zero-halo copy: dst[b, c, u, v, w] = src[batch_offset + b, c, u - halo, v - halo,
-// w - halo], zero outside the source; dst is [chunk, src_c, pad_x, pad_y, pad_z]. One
-// invocation per z row (count = rows), so the index arithmetic is per row, not per value.
-@compute @workgroup_size(WG)
-fn conv3d_pad(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let row = flat_index(wid, nwg, lid);
-    if (row >= params.count) {
-        return;
-    }
-    let v = row % params.pad_y;
-    let u = (row / params.pad_y) % params.pad_x;
-    let bc = row / (params.pad_y * params.pad_x);
-    let su = i32(u) - i32(params.halo);
-    let sv = i32(v) - i32(params.halo);
-    let row_inside = su >= 0 && su < i32(params.src_x) && sv >= 0 && sv < i32(params.src_y);
-    let src_row = ((params.batch_offset * params.src_c + bc) * params.src_x
-        + u32(clamp(su, 0, i32(params.src_x) - 1))) * params.src_y
-        + u32(clamp(sv, 0, i32(params.src_y) - 1));
-    let src_base = src_row * params.src_z;
-    let dst_base = row * params.pad_z;
-    let last = i32(params.src_z) - 1;
-    for (var w = 0u; w < params.pad_z; w++) {
-        let sw = i32(w) - i32(params.halo);
-        let inside = row_inside && sw >= 0 && sw <= last;
-        let value = repack_src[src_base + u32(clamp(sw, 0, last))];
-        repack_dst[dst_base + w] = select(0.0, value, inside);
-    }
-}
-
-// Output gradient to channels-last with the channel axis padded to c_out_padded and z
-// padded with zeros to pad_z (a multiple of Z_TILE): dst[((b * out_x * out_y + row) *
-// pad_z + z) * c_out_padded + c] for the chunk's batches. One invocation per (b, x, y, z)
-// voxel (count = voxels of the chunk, padded z included).
+// Activations to channels-last with the channel axis padded to CO_TILE:
+// dst[(b * voxels + v) * c_padded + c]. Used for the output gradient of backward-weight.
+// Here c_out / c_out_padded / out_* describe the tensor being repacked.
 @compute @workgroup_size(WG)
 fn conv3d_pack_channels_last(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -174,35 +120,28 @@ fn conv3d_pack_channels_last(
     @builtin(local_invocation_index) lid: u32,
 ) {
     let idx = flat_index(wid, nwg, lid);
-    if (idx >= params.count) {
+    let voxels = params.out_x * params.out_y * params.out_z;
+    if (idx >= params.batch * voxels * params.c_out_padded) {
         return;
     }
-    let z = idx % params.pad_z;
-    let row = idx / params.pad_z;
-    let xy = params.out_x * params.out_y;
-    let b = params.batch_offset + row / xy;
-    let voxels = xy * params.out_z;
-    let src = (b * params.c_out * params.out_x * params.out_y + row % xy) * params.out_z
-        + min(z, params.out_z - 1u);
-    let dst = idx * params.c_out_padded;
-    for (var c = 0u; c < params.c_out_padded; c++) {
-        var value = 0.0;
-        if (c < params.c_out && z < params.out_z) {
-            value = repack_src[src + c * voxels];
-        }
-        repack_dst[dst + c] = value;
+    let c = idx % params.c_out_padded;
+    let rest = idx / params.c_out_padded;
+    let v = rest % voxels;
+    let b = rest / voxels;
+    var value = 0.0;
+    if (c < params.c_out) {
+        value = repack_src[(b * params.c_out + c) * voxels + v];
     }
+    repack_dst[idx] = value;
 }
 
 // ---------------------------------------------------------------------------
 // Forward: y[b, co, o] = bias[co] + sum_{ci, tap} x[b, ci, o * STRIDE - PAD + tap] w[co, ci, tap]
-// on the padded copy xp (halo PAD, pad_z covering every z block), so the window of output
-// (ox, oy, z block) at tap (kd, kh) is xp[ox * STRIDE + kd, oy * STRIDE + kh, z0 * STRIDE ..].
-// bindings: 1 xp (the chunk), 2 packed weight (forward repack), 3 bias [c_out], 4 y
-// grid: x over (ox, oy, z block) lanes, y = 8-channel co block, z = batch within the chunk.
+// bindings: 1 x, 2 packed weight (forward repack), 3 bias [c_out], 4 y
+// one invocation per (b, 8-channel co block, ox, oy, block of Z_TILE z)
 // ---------------------------------------------------------------------------
 
-@group(0) @binding(1) var<storage, read> fwd_x: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> fwd_x: array<f32>;
 @group(0) @binding(2) var<storage, read> fwd_w: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> fwd_bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> fwd_y: array<f32>;
@@ -210,24 +149,29 @@ fn conv3d_pack_channels_last(
 @compute @workgroup_size(WG)
 fn conv3d_forward(
     @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    let idx = flat_index(wid, nwg, lid);
     let z_blocks = (params.out_z + Z_TILE - 1u) / Z_TILE;
-    let lanes = params.out_x * params.out_y * z_blocks;
-    let lane = wid.x * WG + lid;
-    // Lanes past the end compute a valid position's values and do not store them.
-    let l = min(lane, lanes - 1u);
-    let zb = l % z_blocks;
-    let oy = (l / z_blocks) % params.out_y;
-    let ox = l / (z_blocks * params.out_y);
-    let cb = wid.y;
-    let bl = wid.z;
+    let co_blocks = params.c_out_padded / CO_TILE;
+    if (idx >= params.batch * co_blocks * params.out_x * params.out_y * z_blocks) {
+        return;
+    }
+    var r = idx;
+    let zb = r % z_blocks;
+    r = r / z_blocks;
+    let oy = r % params.out_y;
+    r = r / params.out_y;
+    let ox = r % params.out_x;
+    r = r / params.out_x;
+    let cb = r % co_blocks;
+    let b = r / co_blocks;
 
-    let py = params.pad_y;
-    let pz = params.pad_z;
-    let chan = params.pad_x * py * pz;
-    let x_base = bl * params.c_in * chan + ((ox * STRIDE) * py + oy * STRIDE) * pz
-        + zb * Z_TILE * STRIDE;
+    let oz0 = zb * Z_TILE;
+    let iz_base = i32(oz0 * STRIDE) - i32(PAD);
+    let in_z = i32(params.in_z);
+    let in_vox = params.in_x * params.in_y * params.in_z;
     let taps = KSIZE * KSIZE * KSIZE;
     // vec4 units per tap row of the packed weight
     let w_tap_stride = params.c_out_padded / 4u;
@@ -236,36 +180,44 @@ fn conv3d_forward(
     for (var i = 0u; i < 2u * Z_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
-    var win: array<vec4<f32>, WIN_VEC4>;
+    var win: array<f32, WIN_MAX>;
 
     for (var ci = 0u; ci < params.c_in; ci++) {
+        let x_chan = (b * params.c_in + ci) * in_vox;
+        let w_ci = ci * taps;
         for (var kd = 0u; kd < KSIZE; kd++) {
+            let ix = i32(ox * STRIDE + kd) - i32(PAD);
+            if (ix < 0 || ix >= i32(params.in_x)) {
+                continue;
+            }
             for (var kh = 0u; kh < KSIZE; kh++) {
-                let row = x_base + ci * chan + (kd * py + kh) * pz;
-                for (var t = 0u; t < ((Z_TILE - 1u) * STRIDE + KSIZE + 3u) / 4u; t++) {
-                    win[t] = fwd_x[row / 4u + t];
+                let iy = i32(oy * STRIDE + kh) - i32(PAD);
+                if (iy < 0 || iy >= i32(params.in_y)) {
+                    continue;
                 }
-                let w_row = ((ci * taps + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
+                let row = x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+                for (var t = 0u; t < (Z_TILE - 1u) * STRIDE + KSIZE; t++) {
+                    let iz = iz_base + i32(t);
+                    let inside = iz >= 0 && iz < in_z;
+                    let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
+                    win[t] = select(0.0, v, inside);
+                }
+                let w_row = ((w_ci + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
                 for (var kw = 0u; kw < KSIZE; kw++) {
                     let w0 = fwd_w[w_row + kw * w_tap_stride];
                     let w1 = fwd_w[w_row + kw * w_tap_stride + 1u];
                     for (var j = 0u; j < Z_TILE; j++) {
-                        let xv = vec4<f32>(win[(j * STRIDE + kw) / 4u][(j * STRIDE + kw) % 4u]);
-                        acc[2u * j] = fma(xv, w0, acc[2u * j]);
-                        acc[2u * j + 1u] = fma(xv, w1, acc[2u * j + 1u]);
+                        let xv = win[j * STRIDE + kw];
+                        acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
+                        acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
                     }
                 }
             }
         }
     }
 
-    if (lane >= lanes) {
-        return;
-    }
-    let b = params.batch_offset + bl;
     let out_vox = params.out_x * params.out_y * params.out_z;
     let out_row = (ox * params.out_y + oy) * params.out_z;
-    let oz0 = zb * Z_TILE;
     for (var j = 0u; j < Z_TILE; j++) {
         let oz = oz0 + j;
         if (oz >= params.out_z) {
@@ -287,17 +239,14 @@ fn conv3d_forward(
 
 // ---------------------------------------------------------------------------
 // Backward-input: gx[b, ci, i] = sum_{co, tap : o * STRIDE - PAD + tap = i} gy[b, co, o] w[co, ci, tap]
-// (the gather form of the transposed conv). The input positions are split by their
-// phase (ix mod STRIDE, iy mod STRIDE), taken from the workgroup id, so which kd / kh taps
-// hit is the same for every lane; Z_TILE is a multiple of STRIDE, so which taps hit which
-// z position is known at compile time. gy is read from a padded copy gyp with halo
-// params.halo and dims covering every window, so nothing is bounds-checked.
-// bindings: 1 gyp (the chunk), 2 packed weight (backward-input repack), 3 gx
-// grid: x over (ix / STRIDE, iy / STRIDE, z block) lanes, y = 8-channel ci block,
-// z = batch within the chunk x STRIDE^2 phases.
+// (the gather form of the transposed conv: for each input position, the output
+// positions whose window covers it). Z_TILE is a multiple of STRIDE, so which taps hit
+// which of the 4 z positions is known at compile time.
+// bindings: 1 gy, 2 packed weight (backward-input repack), 3 gx
+// one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z); c_in_padded sets the blocks.
 // ---------------------------------------------------------------------------
 
-@group(0) @binding(1) var<storage, read> bwi_gy: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> bwi_gy: array<f32>;
 @group(0) @binding(2) var<storage, read> bwi_w: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> bwi_gx: array<f32>;
 
@@ -306,38 +255,46 @@ fn bwi_lo() -> i32 {
     return i32((PAD + STRIDE * KSIZE + 1u - KSIZE) / STRIDE) - i32(KSIZE);
 }
 
+// With STRIDE 2, which kd/kh taps hit depends on the parity of ix/iy; visiting all even
+// positions before all odd ones keeps neighbouring invocations (the SIMD lanes on a CPU)
+// on the same branch instead of executing both halves masked.
+fn parity_major(i: u32, n: u32) -> u32 {
+    if (STRIDE == 1u) {
+        return i;
+    }
+    let evens = (n + 1u) / 2u;
+    return select(2u * (i - evens) + 1u, 2u * i, i < evens);
+}
+
 @compute @workgroup_size(WG)
 fn conv3d_backward_input(
     @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    let idx = flat_index(wid, nwg, lid);
     let z_blocks = (params.in_z + Z_TILE - 1u) / Z_TILE;
-    let hx = (params.in_x + STRIDE - 1u) / STRIDE;
-    let hy = (params.in_y + STRIDE - 1u) / STRIDE;
-    let lanes = hx * hy * z_blocks;
-    let lane = wid.x * WG + lid;
-    let l = min(lane, lanes - 1u);
-    let zb = l % z_blocks;
-    let iyh = (l / z_blocks) % hy;
-    let ixh = l / (z_blocks * hy);
-    let phase = wid.z % (STRIDE * STRIDE);
-    let phase_x = phase / STRIDE;
-    let phase_y = phase % STRIDE;
-    let bl = wid.z / (STRIDE * STRIDE);
-    let cb = wid.y;
-    let ix = ixh * STRIDE + phase_x;
-    let iy = iyh * STRIDE + phase_y;
+    let ci_blocks = params.c_in_padded / CO_TILE;
+    if (idx >= params.batch * ci_blocks * params.in_x * params.in_y * z_blocks) {
+        return;
+    }
+    var r = idx;
+    let zb = r % z_blocks;
+    r = r / z_blocks;
+    let iy = parity_major(r % params.in_y, params.in_y);
+    r = r / params.in_y;
+    let ix = parity_major(r % params.in_x, params.in_x);
+    r = r / params.in_x;
+    let cb = r % ci_blocks;
+    let b = r / ci_blocks;
 
     let iz0 = zb * Z_TILE;
     let lo = bwi_lo();
-    // halo >= -lo, chosen by the host so that every window start is a multiple of 4
-    let halo = params.halo;
     let hi = i32((Z_TILE - 1u + PAD) / STRIDE);
     let win_len = u32(hi - lo + 1);
-    let py = params.pad_y;
-    let pz = params.pad_z;
-    let chan = params.pad_x * py * pz;
-    let z_start = u32(i32(iz0 / STRIDE) + lo + i32(halo));
+    let oz_base = i32(iz0 / STRIDE) + lo;
+    let out_z = i32(params.out_z);
+    let out_vox = params.out_x * params.out_y * params.out_z;
     let taps = KSIZE * KSIZE * KSIZE;
     let w_tap_stride = params.c_in_padded / 4u;
 
@@ -345,26 +302,31 @@ fn conv3d_backward_input(
     for (var i = 0u; i < 2u * Z_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
-    var win: array<vec4<f32>, WIN_VEC4>;
+    var win: array<f32, WIN_MAX>;
 
     for (var co = 0u; co < params.c_out; co++) {
-        let chan_base = (bl * params.c_out + co) * chan;
+        let gy_chan = (b * params.c_out + co) * out_vox;
+        let w_co = co * taps;
         for (var kd = 0u; kd < KSIZE; kd++) {
-            // ix + PAD - kd must be a multiple of STRIDE: the same for every lane (phase).
-            if ((phase_x + PAD + STRIDE * KSIZE - kd) % STRIDE != 0u) {
+            let td = i32(ix + PAD) - i32(kd);
+            if (td < 0 || (u32(td) % STRIDE) != 0u || u32(td) / STRIDE >= params.out_x) {
                 continue;
             }
-            let od = (ix + PAD + STRIDE * halo - kd) / STRIDE;
+            let od = u32(td) / STRIDE;
             for (var kh = 0u; kh < KSIZE; kh++) {
-                if ((phase_y + PAD + STRIDE * KSIZE - kh) % STRIDE != 0u) {
+                let th = i32(iy + PAD) - i32(kh);
+                if (th < 0 || (u32(th) % STRIDE) != 0u || u32(th) / STRIDE >= params.out_y) {
                     continue;
                 }
-                let oh = (iy + PAD + STRIDE * halo - kh) / STRIDE;
-                let row = chan_base + (od * py + oh) * pz + z_start;
-                for (var t = 0u; t < (win_len + 3u) / 4u; t++) {
-                    win[t] = bwi_gy[row / 4u + t];
+                let oh = u32(th) / STRIDE;
+                let row = gy_chan + (od * params.out_y + oh) * params.out_z;
+                for (var t = 0u; t < win_len; t++) {
+                    let oz = oz_base + i32(t);
+                    let inside = oz >= 0 && oz < out_z;
+                    let v = bwi_gy[row + u32(clamp(oz, 0, out_z - 1))];
+                    win[t] = select(0.0, v, inside);
                 }
-                let w_row = ((co * taps + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
+                let w_row = ((w_co + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
                 for (var kw = 0u; kw < KSIZE; kw++) {
                     let w0 = bwi_w[w_row + kw * w_tap_stride];
                     let w1 = bwi_w[w_row + kw * w_tap_stride + 1u];
@@ -372,10 +334,9 @@ fn conv3d_backward_input(
                         // z offset j + PAD - kw must be a multiple of STRIDE (kept non-negative).
                         let shifted = j + PAD + STRIDE * KSIZE - kw;
                         if (shifted % STRIDE == 0u) {
-                            let at = u32(i32(shifted / STRIDE) - i32(KSIZE) - lo);
-                            let xv = vec4<f32>(win[at / 4u][at % 4u]);
-                            acc[2u * j] = fma(xv, w0, acc[2u * j]);
-                            acc[2u * j + 1u] = fma(xv, w1, acc[2u * j + 1u]);
+                            let xv = win[u32(i32(shifted / STRIDE) - i32(KSIZE) - lo)];
+                            acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
+                            acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
                         }
                     }
                 }
@@ -383,10 +344,6 @@ fn conv3d_backward_input(
         }
     }
 
-    if (lane >= lanes || ix >= params.in_x || iy >= params.in_y) {
-        return;
-    }
-    let b = params.batch_offset + bl;
     let in_vox = params.in_x * params.in_y * params.in_z;
     let in_row = (ix * params.in_y + iy) * params.in_z;
     for (var j = 0u; j < Z_TILE; j++) {
@@ -406,87 +363,87 @@ fn conv3d_backward_input(
 
 // ---------------------------------------------------------------------------
 // Backward-weight, split-K: partial[split][co][ci][tap] (co up to c_out_padded)
-// = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] xp[b, ci, o*S+tap]
-// with xp the forward's padded copy of x (halo PAD) and gy packed channels-last with z
-// padded by zeros to pad_z_gy = z_blocks * Z_TILE (conv3d_pack_channels_last).
-// bindings: 1 xp (the chunk), 2 packed gy (the chunk), 3 partial
-// [splits * c_out_padded * c_in * K^3]; here c_out_padded is c_out rounded up to BWW_CO.
-// grid: x over (ci, kd, kh) lanes, y = 16-channel co block, z = split within the chunk.
-// Every lane of a workgroup walks the same output voxels, so the gy loads are scalar.
+// = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] x[b, ci, o*S-P+tap].
+// bindings: 1 x, 2 gy packed channels-last (conv3d_pack_channels_last, padded to c_out_padded),
+// 3 partial [splits * c_out_padded * c_in * K^3]; here c_out_padded is c_out rounded up to BWW_CO.
+// one invocation per (split, 16-channel co block, ci, kd, kh).
 // ---------------------------------------------------------------------------
 
-@group(0) @binding(1) var<storage, read> bww_x: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> bww_x: array<f32>;
 @group(0) @binding(2) var<storage, read> bww_gy: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> bww_partial: array<f32>;
 
 // Channel block of backward-weight: 16 output channels (four vec4 loads of the packed
-// gradient) x KSIZE kw taps per invocation.
+// gradient) x KSIZE kw taps per invocation, so each loaded x value feeds 16 FMAs.
 const BWW_CO: u32 = 16u;
 
 @compute @workgroup_size(WG)
 fn conv3d_backward_weight(
     @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let lanes = params.c_in * KSIZE * KSIZE;
-    let lane = wid.x * WG + lid;
-    let l = min(lane, lanes - 1u);
-    let kh = l % KSIZE;
-    let kd = (l / KSIZE) % KSIZE;
-    let ci = l / (KSIZE * KSIZE);
-    let cb = wid.y;
-    let split = wid.z;
+    let idx = flat_index(wid, nwg, lid);
+    let co_blocks = params.c_out_padded / BWW_CO;
+    let per_split = co_blocks * params.c_in * KSIZE * KSIZE;
+    if (idx >= params.splits * per_split) {
+        return;
+    }
+    var r = idx;
+    let kh = r % KSIZE;
+    r = r / KSIZE;
+    let kd = r % KSIZE;
+    r = r / KSIZE;
+    let ci = r % params.c_in;
+    r = r / params.c_in;
+    let cb = r % co_blocks;
+    let split = r / co_blocks;
 
-    // Rows of this chunk: (b within the chunk, ox, oy).
     let rows = params.batch * params.out_x * params.out_y;
     let row_begin = split * params.rows_per_split;
     let row_end = min(row_begin + params.rows_per_split, rows);
-    let py = params.pad_y;
-    let pz = params.pad_z;
-    let chan = params.pad_x * py * pz;
-    let z_blocks = (params.out_z + Z_TILE - 1u) / Z_TILE;
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let in_z = i32(params.in_z);
     let gy_stride = params.c_out_padded / 4u;
 
     var acc: array<vec4<f32>, 16>;
     for (var i = 0u; i < 16u; i++) {
         acc[i] = vec4<f32>(0.0);
     }
-    var win: array<vec4<f32>, WIN_VEC4>;
 
     for (var row = row_begin; row < row_end; row++) {
         let oy = row % params.out_y;
         let ox = (row / params.out_y) % params.out_x;
-        let bl = row / (params.out_x * params.out_y);
-        let x_row = (bl * params.c_in + ci) * chan + (ox * STRIDE + kd) * py * pz
-            + (oy * STRIDE + kh) * pz;
-        let gy_row = row * z_blocks * Z_TILE * gy_stride + cb * 4u;
-        for (var zb = 0u; zb < z_blocks; zb++) {
-            let x_z = x_row + zb * Z_TILE * STRIDE;
-            for (var t = 0u; t < ((Z_TILE - 1u) * STRIDE + KSIZE + 3u) / 4u; t++) {
-                win[t] = bww_x[x_z / 4u + t];
-            }
-            for (var j = 0u; j < Z_TILE; j++) {
-                let g = gy_row + (zb * Z_TILE + j) * gy_stride;
-                let g0 = bww_gy[g];
-                let g1 = bww_gy[g + 1u];
-                let g2 = bww_gy[g + 2u];
-                let g3 = bww_gy[g + 3u];
-                for (var kw = 0u; kw < KSIZE; kw++) {
-                    let xv = vec4<f32>(win[(j * STRIDE + kw) / 4u][(j * STRIDE + kw) % 4u]);
-                    acc[4u * kw] = fma(xv, g0, acc[4u * kw]);
-                    acc[4u * kw + 1u] = fma(xv, g1, acc[4u * kw + 1u]);
-                    acc[4u * kw + 2u] = fma(xv, g2, acc[4u * kw + 2u]);
-                    acc[4u * kw + 3u] = fma(xv, g3, acc[4u * kw + 3u]);
-                }
+        let b = row / (params.out_x * params.out_y);
+        let ix = i32(ox * STRIDE + kd) - i32(PAD);
+        let iy = i32(oy * STRIDE + kh) - i32(PAD);
+        if (ix < 0 || ix >= i32(params.in_x) || iy < 0 || iy >= i32(params.in_y)) {
+            continue;
+        }
+        let x_row = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 4u;
+        for (var oz = 0u; oz < params.out_z; oz++) {
+            let g = gy_row + oz * gy_stride;
+            let g0 = bww_gy[g];
+            let g1 = bww_gy[g + 1u];
+            let g2 = bww_gy[g + 2u];
+            let g3 = bww_gy[g + 3u];
+            let iz0 = i32(oz * STRIDE) - i32(PAD);
+            for (var kw = 0u; kw < KSIZE; kw++) {
+                let iz = iz0 + i32(kw);
+                let v = bww_x[x_row + u32(clamp(iz, 0, in_z - 1))];
+                let xv = vec4<f32>(select(0.0, v, iz >= 0 && iz < in_z));
+                acc[4u * kw] = fma(xv, g0, acc[4u * kw]);
+                acc[4u * kw + 1u] = fma(xv, g1, acc[4u * kw + 1u]);
+                acc[4u * kw + 2u] = fma(xv, g2, acc[4u * kw + 2u]);
+                acc[4u * kw + 3u] = fma(xv, g3, acc[4u * kw + 3u]);
             }
         }
     }
 
-    if (lane >= lanes) {
-        return;
-    }
     let taps = KSIZE * KSIZE * KSIZE;
-    let split_base = (params.split_offset + split) * params.c_out_padded * params.c_in * taps;
+    let split_base = split * params.c_out_padded * params.c_in * taps;
     for (var kw = 0u; kw < KSIZE; kw++) {
         let tap = (kd * KSIZE + kh) * KSIZE + kw;
         for (var c = 0u; c < BWW_CO; c++) {

@@ -2,15 +2,11 @@
 //! PyTorch-layout weight [c_out, c_in, k, k, k], zero padding, stride 1 or 2, kernel 1-4,
 //! differentiable in the input, the weight and the bias.
 //!
-//! Each pass copies its activation operand into a zero halo (`conv3d_pad`, so the main
-//! kernels read without bounds checks) and repacks the weight (or the output gradient),
-//! then runs a register-blocked kernel whose channel block and batch index come from the
-//! workgroup id (scalar weight loads on lavapipe). The pipelines are specialised by
-//! (kernel, stride, padding) through override constants, so the tap loops unroll. The
-//! weight gradient is split-K over output rows (no atomics) and reduced by a second
-//! kernel. Operands whose padded copy would pass the storage-binding cap run in batch
-//! chunks. A 1x1x1 conv with stride 1 and no padding is a GEMM and may run on the matmul
-//! kernel ([`POINTWISE_VIA_MATMUL`]).
+//! Each pass is a weight (or gradient) repack followed by a register-blocked kernel; the
+//! pipelines are specialised by (kernel, stride, padding) through override constants, so
+//! the tap loops unroll. The weight gradient is split-K over output rows (no atomics)
+//! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
+//! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]).
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
@@ -44,7 +40,7 @@ const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
 /// split-K weight gradient has one tap per invocation there, so it is load-bound).
 pub const POINTWISE_VIA_MATMUL: bool = true;
 
-/// Mirrors `Conv3dParams` in the WGSL (24 u32).
+/// Mirrors `Conv3dParams` in the WGSL (16 u32).
 #[repr(C)]
 #[derive(Clone, Copy, Default, Pod, Zeroable)]
 struct Conv3dParams {
@@ -62,16 +58,7 @@ struct Conv3dParams {
     rows_per_split: u32,
     splits: u32,
     count: u32,
-    batch_offset: u32,
-    halo: u32,
-    src_x: u32,
-    src_y: u32,
-    src_z: u32,
-    src_c: u32,
-    pad_x: u32,
-    pad_y: u32,
-    pad_z: u32,
-    split_offset: u32,
+    pad: [u32; 2],
 }
 
 impl Conv3dParams {
@@ -96,20 +83,15 @@ impl Conv3dParams {
     }
 }
 
-/// floor((pad + 1 - kernel) / stride): the lowest output offset of the backward-input
-/// gather window (`bwi_lo` in the WGSL).
-fn gather_lo(kernel: usize, stride: usize, pad: usize) -> isize {
-    (pad as isize + 1 - kernel as isize).div_euclid(stride as isize)
-}
-
 /// Why the kernels cannot run `kernel` / `stride` / `pad`, or None when they can: kernel
 /// 1-4, stride 1-2, and padding small enough that the private z windows fit.
 pub fn unsupported(kernel: usize, stride: usize, pad: usize) -> Option<String> {
     let ok_ks = (1..=4).contains(&kernel) && (1..=2).contains(&stride);
     if ok_ks && pad < kernel + 4 {
         let forward = (Z_TILE - 1) * stride + kernel;
+        let lo = (pad + stride * kernel + 1 - kernel) as isize / stride as isize - kernel as isize;
         let hi = ((Z_TILE - 1 + pad) / stride) as isize;
-        let backward = (hi - gather_lo(kernel, stride, pad) + 1) as usize;
+        let backward = (hi - lo + 1) as usize;
         if forward <= WIN_MAX && backward <= WIN_MAX {
             return None;
         }
@@ -153,15 +135,11 @@ pub fn conv3d_shape(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Re
 }
 
 fn constants(s: &Conv3dShape) -> Vec<(&'static str, f64)> {
-    constants_wg(s, WG)
-}
-
-fn constants_wg(s: &Conv3dShape, wg: usize) -> Vec<(&'static str, f64)> {
     vec![
         ("KSIZE", s.kernel as f64),
         ("STRIDE", s.stride as f64),
         ("PAD", s.pad as f64),
-        ("WG", wg as f64),
+        ("WG", WG as f64),
     ]
 }
 
@@ -176,11 +154,10 @@ fn is_pointwise(s: &Conv3dShape) -> bool {
 
 /// Compile the family without wgpu's runtime bounds checks.
 fn trust(x: &Tensor) {
-    // SAFETY: every entry point clamps its lane to the last valid position and stores only
-    // for valid ones; the main kernels read the padded copies, whose dims
-    // (forward_padding, gather_padding) cover every window of every lane, and the packed
-    // weights / channels-last gradient, sized here from the same shape; the element-wise
-    // entry points stop at `count` (tests/ops_conv3d.rs, odd sizes and channel counts).
+    // SAFETY: every entry point returns for indices past its element or invocation count,
+    // clamps every activation read to the tensor's extent (the z windows clamp, the x / y
+    // taps skip rows outside), and reads the packed weights / channels-last gradient,
+    // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
 }
 
@@ -202,119 +179,6 @@ fn launch(
     })
 }
 
-/// A zero-halo copy of an activation: `halo` zeros in front of every axis, `dims` per
-/// channel in all (the main kernels read exactly these; anything past the source is zero).
-#[derive(Clone, Copy, Debug)]
-struct Padding {
-    halo: usize,
-    dims: [usize; 3],
-}
-
-impl Padding {
-    fn per_sample(&self, channels: usize) -> usize {
-        channels * self.dims.iter().product::<usize>()
-    }
-}
-
-/// The copy forward and backward-weight read: halo PAD, every window of every z block of
-/// the output inside.
-fn forward_padding(s: &Conv3dShape) -> Padding {
-    let o = s.out_dims();
-    let span = |n: usize| (n - 1) * s.stride + s.kernel;
-    let z_blocks = o[2].div_ceil(Z_TILE);
-    // whole vec4s up to the end of the last z block's window
-    let window = ((Z_TILE - 1) * s.stride + s.kernel).next_multiple_of(4);
-    let z = span(z_blocks * Z_TILE).max((z_blocks - 1) * Z_TILE * s.stride + window);
-    Padding {
-        halo: s.pad,
-        dims: [span(o[0]), span(o[1]), z.next_multiple_of(4)],
-    }
-}
-
-/// The copy of gy backward-input reads: halo -min(lo, 0), up to the last window of the
-/// last lane (lanes cover ceil(in / stride) * stride positions per axis).
-fn gather_padding(s: &Conv3dShape) -> Padding {
-    let (st, p) = (s.stride, s.pad);
-    let lo = gather_lo(s.kernel, st, p);
-    // at least -lo, and lo + halo a multiple of 4 so that every window starts on a vec4
-    let halo = ((lo + (-lo).max(0)) as usize).next_multiple_of(4) as isize - lo;
-    let halo = halo as usize;
-    let i = s.in_dims;
-    // od = (ix + P + S halo - kd) / S at its largest (ix = last lane, kd = 0)
-    let span = |n: usize| (n.div_ceil(st) * st - 1 + p + st * halo) / st + 1;
-    let z_blocks = i[2].div_ceil(Z_TILE);
-    let hi = (Z_TILE - 1 + p) as isize / st as isize;
-    let window = ((hi - lo + 1) as usize).next_multiple_of(4);
-    let last_start = (z_blocks - 1) * Z_TILE / st + (lo + halo as isize) as usize;
-    Padding {
-        halo,
-        dims: [
-            span(i[0]),
-            span(i[1]),
-            (last_start + window).next_multiple_of(4),
-        ],
-    }
-}
-
-/// Samples per chunk so that every per-chunk buffer of `bytes_per_sample` fits the cap.
-fn chunk_batch(x: &Tensor, s: &Conv3dShape, bytes_per_sample: usize, what: &str) -> Result<usize> {
-    let cap = x.gpu().max_tensor_bytes() as usize;
-    let nb = (cap / bytes_per_sample.max(1)).min(s.batch);
-    if nb == 0 {
-        return Err(Error::shape(format!(
-            "conv3d {what}: one sample's padded operand ({bytes_per_sample} bytes) exceeds the \
-             storage-binding limit of {cap} bytes for {s:?}"
-        )));
-    }
-    Ok(nb)
-}
-
-/// `conv3d_pad` of samples [b0, b0 + nb) of `src` ([batch, channels, dims]).
-fn pad_chunk(
-    src: &Tensor,
-    s: &Conv3dShape,
-    channels: usize,
-    dims: [usize; 3],
-    pad: &Padding,
-    b0: usize,
-    nb: usize,
-) -> Result<Tensor> {
-    let padded = Tensor::empty(src.gpu(), &[nb * pad.per_sample(channels)])?;
-    let rows = nb * channels * pad.dims[0] * pad.dims[1];
-    let p = Conv3dParams {
-        count: rows as u32,
-        batch_offset: b0 as u32,
-        halo: pad.halo as u32,
-        src_x: dims[0] as u32,
-        src_y: dims[1] as u32,
-        src_z: dims[2] as u32,
-        src_c: channels as u32,
-        pad_x: pad.dims[0] as u32,
-        pad_y: pad.dims[1] as u32,
-        pad_z: pad.dims[2] as u32,
-        ..Default::default()
-    };
-    launch(
-        src,
-        "conv3d_pad",
-        &constants(s),
-        &p,
-        &[Arg::read(src.storage()), Arg::write(padded.storage())],
-        workgroups_for(rows, WG),
-    )?;
-    Ok(padded)
-}
-
-fn grid(x: usize, y: usize, z: usize, what: &str) -> Result<Workgroups> {
-    let dims = [x, y, z].map(|n| u32::try_from(n.max(1)));
-    match dims {
-        [Ok(a), Ok(b), Ok(c)] => Ok(Workgroups::Grid([a, b, c])),
-        _ => Err(Error::shape(format!(
-            "conv3d {what}: workgroup grid {x}x{y}x{z} is too large"
-        ))),
-    }
-}
-
 /// Forward on the conv kernels: y = conv3d(x, w) (+ bias). No graph.
 pub fn forward_raw(
     x: &Tensor,
@@ -327,7 +191,7 @@ pub fn forward_raw(
     let c = constants(s);
     let mut with_bias = c.clone();
     with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
-    let mut p = Conv3dParams::new(s);
+    let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
     launch(
@@ -340,31 +204,21 @@ pub fn forward_raw(
     )?;
     let y = Tensor::empty(gpu, &out_shape(s))?;
     let o = s.out_dims();
-    let pad = forward_padding(s);
-    let nb = chunk_batch(x, s, 4 * pad.per_sample(s.c_in), "forward")?;
-    p.pad_x = pad.dims[0] as u32;
-    p.pad_y = pad.dims[1] as u32;
-    p.pad_z = pad.dims[2] as u32;
-    let lanes = o[0] * o[1] * o[2].div_ceil(Z_TILE);
-    let co_blocks = p.c_out_padded as usize / CO_TILE;
-    for b0 in (0..s.batch).step_by(nb) {
-        let n = nb.min(s.batch - b0);
-        let xp = pad_chunk(x, s, s.c_in, s.in_dims, &pad, b0, n)?;
-        p.batch_offset = b0 as u32;
-        launch(
-            x,
-            "conv3d_forward",
-            &with_bias,
-            &p,
-            &[
-                Arg::read(xp.storage()),
-                Arg::read(packed.storage()),
-                Arg::read(bias.map_or(w.storage(), |b| b.storage())),
-                Arg::write(y.storage()),
-            ],
-            grid(lanes.div_ceil(WG), co_blocks, n, "forward")?,
-        )?;
-    }
+    // one invocation per (b, 8-channel block, ox, oy, block of Z_TILE z)
+    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
+    launch(
+        x,
+        "conv3d_forward",
+        &with_bias,
+        &p,
+        &[
+            Arg::read(x.storage()),
+            Arg::read(packed.storage()),
+            Arg::read(bias.map_or(w.storage(), |b| b.storage())),
+            Arg::write(y.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
     Ok(y)
 }
 
@@ -373,7 +227,7 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     trust(gy);
     let gpu = gy.gpu();
     let c = constants(s);
-    let mut p = Conv3dParams::new(s);
+    let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_out * taps * p.c_in_padded as usize])?;
     launch(
@@ -386,56 +240,29 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     )?;
     let i = s.in_dims;
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
-    let pad = gather_padding(s);
-    let nb = chunk_batch(gy, s, 4 * pad.per_sample(s.c_out), "backward-input")?;
-    p.pad_x = pad.dims[0] as u32;
-    p.pad_y = pad.dims[1] as u32;
-    p.pad_z = pad.dims[2] as u32;
-    let st = s.stride;
-    let lanes = i[0].div_ceil(st) * i[1].div_ceil(st) * i[2].div_ceil(Z_TILE);
-    let ci_blocks = p.c_in_padded as usize / CO_TILE;
-    for b0 in (0..s.batch).step_by(nb) {
-        let n = nb.min(s.batch - b0);
-        let gyp = pad_chunk(gy, s, s.c_out, s.out_dims(), &pad, b0, n)?;
-        p.batch_offset = b0 as u32;
-        p.halo = pad.halo as u32;
-        launch(
-            gy,
-            "conv3d_backward_input",
-            &c,
-            &p,
-            &[
-                Arg::read(gyp.storage()),
-                Arg::read(packed.storage()),
-                Arg::write(gx.storage()),
-            ],
-            grid(lanes.div_ceil(WG), ci_blocks, n * st * st, "backward-input")?,
-        )?;
-    }
+    // one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z)
+    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
+    launch(
+        gy,
+        "conv3d_backward_input",
+        &c,
+        &p,
+        &[
+            Arg::read(gy.storage()),
+            Arg::read(packed.storage()),
+            Arg::write(gx.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
     Ok(gx)
 }
 
-/// (workgroups, invocations per workgroup) covering `lanes` with little waste: at most 64
-/// per workgroup, a multiple of 8 (lavapipe's SIMD width).
-fn lane_groups(lanes: usize) -> (usize, usize) {
-    let mut best = (lanes.div_ceil(64), 64);
-    for groups in lanes.div_ceil(64)..=lanes.div_ceil(8) {
-        let wg = lanes.div_ceil(groups).next_multiple_of(8);
-        if groups * wg < best.0 * best.1 {
-            best = (groups, wg);
-        }
-    }
-    best
-}
-
-/// (splits, output rows per split) of the split-K weight gradient over `batch` samples
-/// of `s`: about [`WEIGHT_GRAD_INVOCATIONS`] invocations, at most one split per output row
-/// (b, x, y).
+/// (splits, output rows per split) of the split-K weight gradient: about
+/// [`WEIGHT_GRAD_INVOCATIONS`] invocations, at most one split per output row (b, x, y).
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let o = s.out_dims();
     let rows = s.batch * o[0] * o[1];
-    let (groups, wg) = lane_groups(s.c_in * s.kernel * s.kernel);
-    let per_split = s.c_out.div_ceil(BWW_CO) * groups * wg;
+    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel * s.kernel;
     let wanted = WEIGHT_GRAD_INVOCATIONS
         .div_ceil(per_split)
         .clamp(1, rows.max(1));
@@ -443,72 +270,47 @@ pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     (rows.div_ceil(rows_per_split), rows_per_split)
 }
 
-/// Weight gradient [c_out, c_in, k, k, k] on the conv kernels: per batch chunk x padded
-/// and gy to channels-last, the split-K GEMM; then the reduce over all splits.
+/// Weight gradient [c_out, c_in, k, k, k] on the conv kernels: gy to channels-last, the
+/// split-K GEMM, the reduce over splits.
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(x);
     let gpu = x.gpu();
     let c = constants(s);
     let mut p = Conv3dParams::new(s);
+    let (splits, rows_per_split) = weight_grad_splits(s);
+    p.splits = splits as u32;
+    p.rows_per_split = rows_per_split as u32;
     p.count = s.weight_len() as u32;
     p.c_out_padded = s.c_out.next_multiple_of(BWW_CO) as u32;
     let cop = p.c_out_padded as usize;
     let o = s.out_dims();
-    let pad = forward_padding(s);
-    let gy_pad_z = o[2].div_ceil(Z_TILE) * Z_TILE;
-    let gy_per_sample = o[0] * o[1] * gy_pad_z * cop;
-    let per_sample = 4 * pad.per_sample(s.c_in).max(gy_per_sample);
-    let nb = chunk_batch(x, s, per_sample, "backward-weight")?;
-    let chunk = Conv3dShape { batch: nb, ..*s };
-    let (splits_per_chunk, rows_per_split) = weight_grad_splits(&chunk);
-    let chunks = s.batch.div_ceil(nb);
-    let splits = splits_per_chunk * chunks;
-    p.splits = splits as u32;
-    p.rows_per_split = rows_per_split as u32;
-    p.pad_x = pad.dims[0] as u32;
-    p.pad_y = pad.dims[1] as u32;
-    p.pad_z = pad.dims[2] as u32;
+    let packed = Tensor::empty(gpu, &[s.batch * o.iter().product::<usize>() * cop])?;
+    launch(
+        x,
+        "conv3d_pack_channels_last",
+        &c,
+        &p,
+        &[Arg::read(gy.storage()), Arg::write(packed.storage())],
+        workgroups_for(packed.numel(), WG),
+    )?;
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
-    let (groups, wg) = lane_groups(s.c_in * s.kernel * s.kernel);
-    let c_wg = constants_wg(s, wg);
-    for (k, b0) in (0..s.batch).step_by(nb).enumerate() {
-        let n = nb.min(s.batch - b0);
-        let xp = pad_chunk(x, s, s.c_in, s.in_dims, &pad, b0, n)?;
-        let packed = Tensor::empty(gpu, &[n * gy_per_sample])?;
-        let voxels = n * o[0] * o[1] * gy_pad_z;
-        let mut pk = p;
-        pk.batch_offset = b0 as u32;
-        pk.count = voxels as u32;
-        pk.pad_z = gy_pad_z as u32;
-        launch(
-            x,
-            "conv3d_pack_channels_last",
-            &c,
-            &pk,
-            &[Arg::read(gy.storage()), Arg::write(packed.storage())],
-            workgroups_for(voxels, WG),
-        )?;
-        let mut pw = p;
-        pw.batch = n as u32;
-        pw.split_offset = (k * splits_per_chunk) as u32;
-        // The last chunk may have fewer rows: its surplus splits write zeros.
-        launch(
-            x,
-            "conv3d_backward_weight",
-            &c_wg,
-            &pw,
-            &[
-                Arg::read(xp.storage()),
-                Arg::read(packed.storage()),
-                Arg::write(partial.storage()),
-            ],
-            grid(groups, cop / BWW_CO, splits_per_chunk, "backward-weight")?,
-        )?;
-    }
+    // one invocation per (split, 16-channel block, ci, kd, kh)
+    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel * s.kernel;
+    launch(
+        x,
+        "conv3d_backward_weight",
+        &c,
+        &p,
+        &[
+            Arg::read(x.storage()),
+            Arg::read(packed.storage()),
+            Arg::write(partial.storage()),
+        ],
+        workgroups_for(n, WG),
+    )?;
     let k = s.kernel;
     let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
-    p.count = s.weight_len() as u32;
     launch(
         x,
         "conv3d_backward_weight_reduce",

@@ -191,6 +191,51 @@ fn row_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     }
 }
 
+// ---- row_reduce_vec4: row_reduce's cooperative form (a workgroup per row) for rows whose
+// length and start are multiples of 4 (S % 4 == 0): vec4 loads, a quarter of the loads.
+@group(0) @binding(2) var<storage, read> rv_x: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> rv_g: array<vec4<f32>>;
+
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+@compute @workgroup_size(WG)
+fn row_reduce_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let row = linear_wg(wid, nwg);
+    if (row >= params.rows) { return; }
+    let len4 = params.row_len / 4u;
+    let start = row * len4;
+    let inv_len = 1.0 / f32(params.row_len);
+    if (MODE == 0u) {
+        var a = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) { a += rv_x[start + i]; }
+        let mean = tree_sum(lid, vec2<f32>(hsum(a), 0.0)).x * inv_len;
+        var q = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) {
+            let d = rv_x[start + i] - mean;
+            q += d * d;
+        }
+        let variance = tree_sum(lid, vec2<f32>(hsum(q), 0.0)).x * inv_len;
+        if (lid == 0u) { rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps)); }
+    } else {
+        let st = rr_stats[row / CPG];
+        let wb = channel_affine(row);
+        var sg = vec4<f32>(0.0);
+        var sgx = vec4<f32>(0.0);
+        for (var i = lid; i < len4; i += WG) {
+            var g = rv_g[start + i];
+            let d = rv_x[start + i] - st.x;
+            if (SILU) { g *= silu_grad4(d * (st.y * wb.x) + wb.y); }
+            sg += g;
+            sgx += g * d;
+        }
+        let s = tree_sum(lid, vec2<f32>(hsum(sg), hsum(sgx)));
+        if (lid == 0u) { rr_out[row] = vec2<f32>(s.x, s.y * st.y); }
+    }
+}
+
 // ---- normalize: y = (x − mean) · rstd · w[c] + b[c], then silu(y) with SILU
 @group(0) @binding(1) var<storage, read_write> nz_y: array<f32>;
 @group(0) @binding(2) var<storage, read> nz_x: array<f32>;
@@ -214,6 +259,68 @@ fn normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         }
         if (SILU) { y = silu(y); }
         nz_y[i] = y;
+    }
+}
+
+// ---- normalize_rows: the same when S is a multiple of 4, one channel row (n·C + c) per
+// workgroup row (wid.y), so the statistics and affine parameters are one scalar load per
+// workgroup and x / y move as vec4 (lavapipe: per-lane loads are what costs).
+@group(0) @binding(1) var<storage, read_write> nr_y: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> nr_x: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn normalize_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let nc = wid.y;
+    let st = nz_stats[nc / CPG];
+    // (x − mean) first, as in normalize: folding the mean into an offset would cancel
+    // catastrophically for data far from zero.
+    var scale = st.y;
+    var shift = 0.0;
+    if (AFFINE) {
+        let c = nc % C;
+        scale *= nz_w[c];
+        shift = nz_b[c];
+    }
+    let row4 = S / 4u;
+    let base = nc * row4;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = (wid.x * ITEMS + k) * WG + lid;
+        if (i < row4) {
+            var y = (nr_x[base + i] - st.x) * scale + shift;
+            if (SILU) { y = silu4(y); }
+            nr_y[base + i] = y;
+        }
+    }
+}
+
+// ---- input_grad_rows: input_grad's formula for S a multiple of 4, laid out as
+// normalize_rows (row-uniform statistics, coefficients and affine parameters; vec4 data).
+@group(0) @binding(1) var<storage, read_write> igr_dx: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> igr_x: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> igr_g: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn input_grad_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let nc = wid.y;
+    let row = nc / CPG;
+    let st = ig_stats[row];
+    let co = ig_coeffs[row];
+    var wc = 1.0;
+    var bc = 0.0;
+    if (AFFINE) {
+        wc = ig_w[nc % C];
+        bc = ig_b[nc % C];
+    }
+    let row4 = S / 4u;
+    let base = nc * row4;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = (wid.x * ITEMS + k) * WG + lid;
+        if (i < row4) {
+            let xhat = (igr_x[base + i] - st.x) * st.y;
+            var g = igr_g[base + i];
+            if (SILU) { g *= silu_grad4(xhat * wc + bc); }
+            igr_dx[base + i] = st.y * (g * wc - co.x - xhat * co.y);
+        }
     }
 }
 

@@ -331,14 +331,22 @@ fn overfitting_a_few_shapes_drops_the_loss_and_reconstructs_valid_solids() {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&run.stdout);
-    assert!(run.status.success(), "{text}{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     assert!(text.contains("valid solid: yes"), "{text}");
     let check = std::process::Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .arg("check")
         .arg(&out)
         .status()
         .unwrap();
-    assert_eq!(check.code(), Some(0), "qemesh check rejects the reconstruction");
+    assert_eq!(
+        check.code(),
+        Some(0),
+        "qemesh check rejects the reconstruction"
+    );
 }
 
 /// The shared real meshes: QEMESH_SHARED_DATA, else ../shared/data/meshes beside the crate.

@@ -21,8 +21,16 @@
 //! VAE's weights and one batch with qemesh's eval-mode outputs, and the twin loads them
 //! and compares its own forward pass (implies `--twin`).
 //!
+//! `-- --unet` times the U-Net's training step instead (ε-prediction on random latents of
+//! the VAE config's latent shape, as `qemesh train diffusion` steps: q_sample → forward in
+//! train mode → L1 → backward + loss readback → accumulate_grads → AdamW with clipping →
+//! zero_grad → grad-norm readback; `--config tiny` is `unet_tiny` on `tiny`'s 8 × 8³
+//! latents) and prints latents/s; with `--twin` it then runs benches/unet_twin.py (the same
+//! U-Net and step in PyTorch, CPU, 2 threads), checks both count the same parameters, and
+//! prints the ratio.
+//!
 //! Flags: --steps N (5), --warmup N (2), --batch B (the config's), --config NAME|FILE
-//! (tiny), --shapes N (prepared shapes, default max(B, 8) + 2), --twin, --check,
+//! (tiny), --shapes N (prepared shapes, default max(B, 8) + 2), --twin, --check, --unet,
 //! --python PATH (python3).
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -50,6 +58,7 @@ struct Args {
     shapes: Option<usize>,
     twin: bool,
     check: bool,
+    unet: bool,
     python: String,
 }
 
@@ -62,6 +71,7 @@ fn parse_args() -> Args {
         shapes: None,
         twin: false,
         check: false,
+        unet: false,
         python: "python3".into(),
     };
     let mut it = std::env::args().skip(1);
@@ -82,6 +92,7 @@ fn parse_args() -> Args {
             "--shapes" => a.shapes = Some(num("--shapes", value("--shapes"))),
             "--python" => a.python = value("--python"),
             "--twin" => a.twin = true,
+            "--unet" => a.unet = true,
             "--check" => {
                 a.check = true;
                 a.twin = true;
@@ -513,8 +524,161 @@ impl Trainer {
     }
 }
 
+/// What benches/unet_twin.py reports on its last line (`twin: {json}`).
+#[derive(serde::Deserialize, Debug)]
+struct UnetTwinReport {
+    latents_per_s: f64,
+    ms_per_step: f64,
+    cpu_s_per_step: f64,
+    threads: usize,
+    parameters: usize,
+    torch: String,
+}
+
+/// `--unet`: the diffusion trainer's step on the U-Net, then (with `--twin`) the PyTorch twin.
+fn run_unet(args: &Args) -> Result<()> {
+    use qemesh::model::diffusion::{q_sample, Schedule};
+    use qemesh::model::unet::UnetConfig;
+    let name = args.config.strip_prefix("unet_").unwrap_or(&args.config);
+    let mut cfg = UnetConfig::resolve(name)?;
+    if let Some(b) = args.batch {
+        cfg.train.batch = b;
+    }
+    // the latent shape of the paired VAE config (tiny: 8 × 8³)
+    let vae = VaeConfig::resolve(name)?;
+    let (c, n, b) = (vae.latent_channels, vae.latent_n, cfg.train.batch);
+    let gpu = Gpu::new()?;
+    let info = gpu.info();
+    println!(
+        "adapter: {} ({:?}, {})",
+        info.name, info.backend, info.driver_info
+    );
+    let unet = qemesh::model::unet::Unet::new(&gpu, &cfg, c, n, 0, 1)?;
+    let params: usize = unet
+        .store
+        .vars()
+        .iter()
+        .map(|v| v.parameter().tensor().numel())
+        .sum();
+    let sched = Schedule::from_config(&cfg.diffusion);
+    let mut opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
+        lr: cfg.train.lr,
+        weight_decay: cfg.train.weight_decay,
+        max_grad_norm: Some(cfg.train.clip),
+        ..Default::default()
+    })?;
+    let shape = [b, c, n, n, n];
+    let latents = [
+        qemesh::ops::random::normal(&gpu, &shape, 7, 0)?,
+        qemesh::ops::random::normal(&gpu, &shape, 7, 1)?,
+    ];
+    let steps_t = cfg.diffusion.timesteps;
+    let mut step = |i: usize| -> Result<()> {
+        let ts: Vec<usize> = qemesh::testing::random_vec(100 + i as u64, b, 0.0, 1.0)
+            .iter()
+            .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))
+            .collect();
+        let ctx = Ctx::train(3, i as u64);
+        let x0 = &latents[i % 2];
+        let eps = qemesh::ops::random::normal(&gpu, x0.shape(), 3, ctx.stream(1 << 15))?;
+        let x_t = q_sample(&sched, x0, &eps, &ts)?;
+        let pred = unet.forward(&x_t, &ts, None, &ctx)?;
+        let loss = qemesh::ops::l1(&pred, &eps)?;
+        let grads = loss.backward()?;
+        let lv = loss.item()?;
+        if !lv.is_finite() {
+            return Err(Error::input(format!(
+                "U-Net step {i}: non-finite loss {lv}"
+            )));
+        }
+        unet.store.accumulate_grads(&grads)?;
+        drop(grads);
+        opt.step()?;
+        opt.zero_grad();
+        opt.inner.last_grad_norm()?;
+        Ok(())
+    };
+    for i in 0..args.warmup {
+        step(i)?;
+    }
+    let (c0, w0) = (process_cpu_seconds(), Instant::now());
+    for i in 0..args.steps {
+        step(args.warmup + i)?;
+    }
+    let wall = w0.elapsed().as_secs_f64();
+    let cpu = process_cpu_seconds()
+        .zip(c0)
+        .map(|(a, b)| (a - b) / args.steps as f64);
+    let ours = (args.steps * b) as f64 / wall;
+    println!(
+        "qemesh U-Net ({}, {params} parameters, {c}x{n}^3 latents, batch {b}, {} steps): \
+         {ours:.2} latents/s, {:.0} ms per step, {} CPU-s per step",
+        cfg.name,
+        args.steps,
+        1e3 * wall / args.steps as f64,
+        cpu.map_or("?".into(), |v| format!("{v:.2}"))
+    );
+    if !args.twin {
+        return Ok(());
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/unet_twin.py");
+    let mut cmd = std::process::Command::new(&args.python);
+    cmd.arg(&script)
+        .args(["--steps", &args.steps.to_string()])
+        .args(["--warmup", &args.warmup.to_string()])
+        .args(["--batch", &b.to_string()])
+        .args(["--config", &cfg.name])
+        .args(["--latent-channels", &c.to_string()])
+        .args(["--latent-n", &n.to_string()]);
+    eprintln!("running the PyTorch twin: {cmd:?}");
+    let out = cmd
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(|e| Error::io(&script, e))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    print!("{text}");
+    if !out.status.success() {
+        return Err(Error::input(format!(
+            "{}: exited with {}",
+            script.display(),
+            out.status
+        )));
+    }
+    let line = text
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("twin: "))
+        .ok_or_else(|| Error::input(format!("{}: no `twin:` line", script.display())))?;
+    let t: UnetTwinReport = serde_json::from_str(line)
+        .map_err(|e| Error::input(format!("twin report {line:?}: {e}")))?;
+    if t.parameters != params {
+        return Err(Error::input(format!(
+            "the twin has {} parameters, qemesh's U-Net {params}: not the same network",
+            t.parameters
+        )));
+    }
+    println!(
+        "U-Net step, qemesh / PyTorch {} ({} threads): {:.3}x latents/s ({ours:.2} vs {:.2}; \
+         {:.0} vs {:.0} ms per step){}",
+        t.torch,
+        t.threads,
+        ours / t.latents_per_s,
+        t.latents_per_s,
+        1e3 * wall / args.steps as f64,
+        t.ms_per_step,
+        cpu.map_or(String::new(), |v| format!(
+            ", {:.3}x latents per CPU-second",
+            t.cpu_s_per_step / v
+        ))
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let args = parse_args();
+    if args.unet {
+        return run_unet(&args);
+    }
     let mut cfg = VaeConfig::resolve(&args.config)?;
     if let Some(b) = args.batch {
         cfg.train.batch = b;

@@ -1,8 +1,10 @@
-//! CPU point-cloud distances: Chamfer, the approxmatch EMD of Fan et al. (the number the
+//! CPU point-cloud distances: Chamfer (a wrapper of the geometry kd-tree one), the approxmatch EMD of Fan et al. (the number the
 //! field reports) and the exact EMD (an assignment problem). These are the path `eval` uses
 //! without a GPU and the references the GPU kernels are tested against.
 use super::assignment::min_cost_assignment;
+use crate::geometry::kdtree;
 use crate::{Error, Result};
+use glam::DVec3;
 
 /// A point cloud stored as structure-of-arrays so that the inner nearest-neighbour loops
 /// vectorize.
@@ -29,6 +31,12 @@ impl Cloud {
     }
     pub fn point(&self, i: usize) -> [f32; 3] {
         [self.x[i], self.y[i], self.z[i]]
+    }
+    /// The points widened (exactly) to f64.
+    pub fn to_dvec3(&self) -> Vec<DVec3> {
+        (0..self.len())
+            .map(|i| DVec3::new(self.x[i] as f64, self.y[i] as f64, self.z[i] as f64))
+            .collect()
     }
 }
 
@@ -67,43 +75,12 @@ fn sum_lanes(a: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// mean over a of min over b of the squared distance, in float32 like the reference kernels.
-fn mean_nearest_sq(a: &Cloud, b: &Cloud) -> f64 {
-    let mut sum = 0f64;
-    let chunks = b.len() / LANES;
-    for i in 0..a.len() {
-        let (px, py, pz) = (a.x[i], a.y[i], a.z[i]);
-        // 8 running minima so that the loop vectorizes
-        let mut best = [f32::INFINITY; LANES];
-        let coords =
-            b.x.chunks_exact(LANES)
-                .zip(b.y.chunks_exact(LANES))
-                .zip(b.z.chunks_exact(LANES));
-        for ((x, y), z) in coords {
-            for l in 0..LANES {
-                let (dx, dy, dz) = (px - x[l], py - y[l], pz - z[l]);
-                let d = dx * dx + dy * dy + dz * dz;
-                best[l] = if d < best[l] { d } else { best[l] };
-            }
-        }
-        let mut m = best
-            .iter()
-            .fold(f32::INFINITY, |x, &y| if y < x { y } else { x });
-        for j in chunks * LANES..b.len() {
-            let d = (px - b.x[j]).powi(2) + (py - b.y[j]).powi(2) + (pz - b.z[j]).powi(2);
-            m = if d < m { d } else { m };
-        }
-        sum += m as f64;
-    }
-    sum / a.len() as f64
-}
-
-/// CD(X, Y) = mean_x min_y |x-y|² + mean_y min_x |x-y|² (squared, summed, no ½).
+/// CD(X, Y) = mean_x min_y |x-y|² + mean_y min_x |x-y|² (squared, summed, no ½); NaN when a
+/// cloud is empty. The crate's one CPU Chamfer ([`crate::geometry::kdtree::chamfer`], exact
+/// in f64 on the f32 coordinates); the GPU kernel, which takes its minima in f32, is
+/// tested against it to 1e-4 relative.
 pub fn chamfer(a: &Cloud, b: &Cloud) -> f64 {
-    if a.is_empty() || b.is_empty() {
-        return f64::NAN;
-    }
-    mean_nearest_sq(a, b) + mean_nearest_sq(b, a)
+    kdtree::chamfer(&a.to_dvec3(), &b.to_dvec3()).unwrap_or(f64::NAN)
 }
 
 /// The approxmatch levels. The reference CUDA kernel (Fan et al., reused by PointFlow and

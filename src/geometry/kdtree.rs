@@ -69,6 +69,28 @@ impl KdTree {
     }
 }
 
+/// mean over `from` of the squared distance to its nearest point in `to`; None when either
+/// side is empty. The one nearest-distance core behind every CPU Chamfer in the crate
+/// (`ponq::metrics`, `eval::distance`).
+pub fn mean_nearest_sq(from: &[DVec3], to: &KdTree) -> Option<f64> {
+    if from.is_empty() || to.is_empty() {
+        return None;
+    }
+    let sum: f64 = from.iter().map(|&p| to.nearest(p).unwrap().1).sum();
+    Some(sum / from.len() as f64)
+}
+
+/// CD(A, B) = mean_a min_b |a−b|² + mean_b min_a |a−b|² (squared, summed both ways, no ½),
+/// exact in f64 by two kd-trees; None when either set is empty (callers choose what an
+/// empty set means: ∞ for a metric, NaN for an evaluation matrix).
+pub fn chamfer(a: &[DVec3], b: &[DVec3]) -> Option<f64> {
+    if a.is_empty() || b.is_empty() {
+        return None;
+    }
+    let (ta, tb) = (KdTree::new(a), KdTree::new(b));
+    Some(mean_nearest_sq(a, &tb)? + mean_nearest_sq(b, &ta)?)
+}
+
 fn build(points: &[DVec3], order: &mut [u32], axis: &mut [u8], _depth: usize) {
     if order.len() <= 1 {
         return;

@@ -1,6 +1,6 @@
 //! Surface quality figures of a remeshed shape against its input, in the [-1, 1] frame:
 //! Chamfer distance (squared, summed both ways, no ½), normal consistency and F-score.
-use crate::geometry::kdtree::KdTree;
+use crate::geometry::kdtree::{self, KdTree};
 use crate::geometry::sample::{sample_surface, SurfaceSamples};
 use crate::geometry::{Mesh, Rng};
 use glam::DVec3;
@@ -111,23 +111,8 @@ pub fn samples_metrics(
     }
 }
 
-/// Chamfer distance between a point set (e.g. the PoNQ points) and a surface's samples.
+/// Chamfer distance between a point set (e.g. the PoNQ points) and a surface's samples
+/// (∞ when either is empty).
 pub fn points_chamfer(points: &[DVec3], surface: &SurfaceSamples) -> f64 {
-    if points.is_empty() || surface.points.is_empty() {
-        return f64::INFINITY;
-    }
-    let tp = KdTree::new(points);
-    let ts = KdTree::new(&surface.points);
-    let a: f64 = surface
-        .points
-        .iter()
-        .map(|&p| tp.nearest(p).unwrap().1)
-        .sum::<f64>()
-        / surface.points.len() as f64;
-    let b: f64 = points
-        .iter()
-        .map(|&p| ts.nearest(p).unwrap().1)
-        .sum::<f64>()
-        / points.len() as f64;
-    a + b
+    kdtree::chamfer(&surface.points, points).unwrap_or(f64::INFINITY)
 }

@@ -233,3 +233,34 @@ fn fast_exp_is_accurate() {
     assert_eq!(exp_neg(-100.0), 0.0);
     assert_eq!(exp_neg(-1e30), 0.0);
 }
+
+#[test]
+fn chamfer_matches_brute_force_on_random_clouds() {
+    // the kd-tree Chamfer against an all-pairs f64 minimum, on sizes that share no
+    // structure (n != m, one single point)
+    let mut rng = Rng::new(11);
+    for (n, m) in [(37, 53), (1, 200), (301, 7)] {
+        let (a, b) = (random_cloud(&mut rng, n), random_cloud(&mut rng, m));
+        let mean_min = |p: &Cloud, q: &Cloud| -> f64 {
+            (0..p.len())
+                .map(|i| {
+                    (0..q.len())
+                        .map(|j| {
+                            (0..3)
+                                .map(|k| (p.point(i)[k] as f64 - q.point(j)[k] as f64).powi(2))
+                                .sum::<f64>()
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .sum::<f64>()
+                / p.len() as f64
+        };
+        let want = mean_min(&a, &b) + mean_min(&b, &a);
+        let got = chamfer(&a, &b);
+        assert!(
+            (got - want).abs() <= 1e-12 * want,
+            "{n}x{m}: {got} vs {want}"
+        );
+    }
+    assert!(chamfer(&random_cloud(&mut rng, 5), &Cloud::default()).is_nan());
+}

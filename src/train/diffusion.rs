@@ -333,34 +333,11 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
             ));
         }
         unet.store.load_from(&ck, false)?;
-        let steps = ck
-            .metadata
-            .get("adamw_steps")
-            .ok_or_else(|| Error::bad_file(&ck.path, "no optimizer state"))?;
-        opt.load_state(&ck, steps)?;
+        (step, position) = super::resume_optimizer_and_position(&ck, &mut opt, opts.seed)?;
         ema.load_state(&ck)?;
-        step = meta_value(&ck, "step")?;
-        let seed: u64 = meta_value(&ck, "seed")?;
-        if seed != opts.seed {
-            return Err(Error::config(format!(
-                "--resume: {} was trained with --seed {seed}, not {}",
-                ck.path.display(),
-                opts.seed
-            )));
-        }
-        position = serde_json::from_str(
-            ck.metadata
-                .get("loader_position")
-                .ok_or_else(|| Error::bad_file(&ck.path, "no data position"))?,
-        )
-        .map_err(|e| Error::bad_file(&ck.path, format!("data position: {e}")))?;
         eprintln!("resuming {} at step {step}", run.dir.display());
-    } else if run.last().exists() {
-        return Err(Error::config(format!(
-            "{} already holds a run (checkpoints/last.safetensors): pass --resume to continue \
-             it, or choose another --out",
-            run.dir.display()
-        )));
+    } else {
+        super::refuse_existing_run(&run)?;
     }
     let vae_path = opts.vae.clone().or(match &opts.latents {
         LatentSource::Encode { vae, .. } => Some(vae.clone()),

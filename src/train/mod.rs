@@ -224,6 +224,47 @@ impl RunDir {
     }
 }
 
+/// What every resumable trainer restores from its checkpoint: the AdamW state, the step
+/// and the data position, after checking the run's seed. Returns `(step, position)`.
+pub fn resume_optimizer_and_position(
+    ck: &Checkpoint,
+    opt: &mut crate::nn::store::StoreAdamW,
+    seed: u64,
+) -> Result<(u64, crate::data::batch::LoaderPosition)> {
+    let steps = ck
+        .metadata
+        .get("adamw_steps")
+        .ok_or_else(|| Error::bad_file(&ck.path, "no optimizer state"))?;
+    opt.load_state(ck, steps)?;
+    let step = meta_value(ck, "step")?;
+    let theirs: u64 = meta_value(ck, "seed")?;
+    if theirs != seed {
+        return Err(Error::config(format!(
+            "--resume: {} was trained with --seed {theirs}, not {seed}",
+            ck.path.display()
+        )));
+    }
+    let position = serde_json::from_str(
+        ck.metadata
+            .get("loader_position")
+            .ok_or_else(|| Error::bad_file(&ck.path, "no loader position"))?,
+    )
+    .map_err(|e| Error::bad_file(&ck.path, format!("loader position: {e}")))?;
+    Ok((step, position))
+}
+
+/// A fresh run must not overwrite one: an error when `run` already has a checkpoint.
+pub fn refuse_existing_run(run: &RunDir) -> Result<()> {
+    if run.last().exists() {
+        return Err(Error::config(format!(
+            "{} already holds a run (checkpoints/last.safetensors): pass --resume to continue \
+             it, or choose another --out",
+            run.dir.display()
+        )));
+    }
+    Ok(())
+}
+
 /// A metadata value of a checkpoint, parsed, with an error naming the file and key.
 pub fn meta_value<T: std::str::FromStr>(ck: &Checkpoint, key: &str) -> Result<T> {
     ck.metadata

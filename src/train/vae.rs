@@ -397,34 +397,11 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             return Err(Error::bad_file(&ck.path, "not a VAE training checkpoint"));
         }
         vae.store.load_from(&ck, false)?;
-        let steps = ck
-            .metadata
-            .get("adamw_steps")
-            .ok_or_else(|| Error::bad_file(&ck.path, "no optimizer state"))?;
-        opt.load_state(&ck, steps)?;
-        step = meta_value(&ck, "step")?;
-        let seed: u64 = meta_value(&ck, "seed")?;
-        if seed != opts.seed {
-            return Err(Error::config(format!(
-                "--resume: {} was trained with --seed {seed}, not {}",
-                ck.path.display(),
-                opts.seed
-            )));
-        }
-        position = serde_json::from_str(
-            ck.metadata
-                .get("loader_position")
-                .ok_or_else(|| Error::bad_file(&ck.path, "no loader position"))?,
-        )
-        .map_err(|e| Error::bad_file(&ck.path, format!("loader position: {e}")))?;
+        (step, position) = super::resume_optimizer_and_position(&ck, &mut opt, opts.seed)?;
         best = meta_value(&ck, "best_chamfer")?;
         eprintln!("resuming {} at step {step}", run.dir.display());
-    } else if run.last().exists() {
-        return Err(Error::config(format!(
-            "{} already holds a run (checkpoints/last.safetensors): pass --resume to continue \
-             it, or choose another --out",
-            run.dir.display()
-        )));
+    } else {
+        super::refuse_existing_run(&run)?;
     }
     let header = log_header();
     let mut log = CsvLog::open(&run.log_csv(), &header, Some(step))?;

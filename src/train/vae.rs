@@ -498,10 +498,8 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             Some(n) => step % n == 0,
             None => end_of_epoch,
         } || step == t.max_steps;
-        let mut saved = false;
         if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
             save(&vae, &opt, step, next, best)?;
-            saved = true;
         }
         if end_of_epoch {
             let msg = format!(
@@ -528,12 +526,10 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
                     best = v.chamfer_median;
                     save(&vae, &opt, step, next, best)?;
                     run.mark_best()?;
-                    saved = true;
                 }
                 summary.last_val = Some(v);
             }
         }
-        let _ = saved;
     }
     if summary.stopped_by_user {
         save(&vae, &opt, step, loader.position(), best)?;

@@ -190,3 +190,53 @@ pub fn write_synth_meshes(
             .expect("writing a test mesh");
     }
 }
+
+/// A small prepared dataset of procedural shapes for the model tests (K = 2): `shapes` are
+/// `(category, count)`, written as `<category>_<seed>.obj` with seeds `0..count`; `train`
+/// and `test` are the split lists (shape ids). Returns the dataset folder (`qemesh-<tag>-*`).
+pub fn prepare_synth_dataset(
+    tag: &str,
+    shapes: &[(crate::data::synth::Category, u64)],
+    train: &[&str],
+    test: &[&str],
+    resolution: usize,
+    samples: usize,
+    occupancy_points: usize,
+) -> std::path::PathBuf {
+    use crate::data::prepare::{run, PrepareOptions, RunOptions};
+    let input = temp_dir(&format!("{tag}-shapes"));
+    for &(category, count) in shapes {
+        write_synth_meshes(&input, category, &format!("{category}_"), 0..count);
+    }
+    let lists = temp_dir(&format!("{tag}-lists"));
+    std::fs::write(lists.join("train.txt"), train.join("\n")).expect("writing train.txt");
+    std::fs::write(lists.join("test.txt"), test.join("\n")).expect("writing test.txt");
+    let out = temp_dir(&format!("{tag}-ds{resolution}"));
+    let summary = run(&RunOptions {
+        input,
+        out: out.clone(),
+        category: None,
+        shard: (0, 1),
+        jobs: 2,
+        prepare: PrepareOptions {
+            resolution,
+            samples: Some(samples),
+            targets: crate::data::targets::TargetOptions {
+                k: 2,
+                occupancy_points,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        split_lists: Some(lists),
+        progress: false,
+    })
+    .expect("preparing the test dataset");
+    let total: u64 = shapes.iter().map(|s| s.1).sum();
+    assert_eq!(
+        summary.prepared as u64, total,
+        "test dataset: {:?}",
+        summary.failures
+    );
+    out
+}

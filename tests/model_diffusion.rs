@@ -351,13 +351,11 @@ mod training {
     use std::path::{Path, PathBuf};
     use std::sync::OnceLock;
 
-    use qemesh::data::prepare::{run, PrepareOptions, RunOptions};
     use qemesh::data::synth::Category;
-    use qemesh::data::targets::TargetOptions;
     use qemesh::model::latents::LatentCache;
     use qemesh::model::unet::UnetConfig;
     use qemesh::model::{Vae, VaeConfig};
-    use qemesh::testing::{gpu, temp_dir, write_synth_meshes};
+    use qemesh::testing::{gpu, prepare_synth_dataset, temp_dir};
     use qemesh::train::diffusion::{
         load_diffusion, train_diffusion, LatentSource, TrainDiffusionOptions,
     };
@@ -379,38 +377,15 @@ mod training {
     pub(super) fn fixture() -> &'static (PathBuf, PathBuf) {
         static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
         F.get_or_init(|| {
-            let input = temp_dir("model-diff-shapes");
-            write_synth_meshes(&input, Category::Chair, "chair_", 0..3);
-            write_synth_meshes(&input, Category::Table, "table_", 0..1);
-            let lists = temp_dir("model-diff-lists");
-            std::fs::write(
-                lists.join("train.txt"),
-                "chair_0\nchair_1\nchair_2\ntable_0\n",
-            )
-            .unwrap();
-            std::fs::write(lists.join("test.txt"), "").unwrap();
-            let out = temp_dir("model-diff-ds16");
-            let s = run(&RunOptions {
-                input,
-                out: out.clone(),
-                category: None,
-                shard: (0, 1),
-                jobs: 2,
-                prepare: PrepareOptions {
-                    resolution: 16,
-                    samples: Some(3000),
-                    targets: TargetOptions {
-                        k: 2,
-                        occupancy_points: 200,
-                        ..Default::default()
-                    },
-                    ..Default::default()
-                },
-                split_lists: Some(lists),
-                progress: false,
-            })
-            .unwrap();
-            assert_eq!(s.prepared, 4, "{:?}", s.failures);
+            let out = prepare_synth_dataset(
+                "model-diff",
+                &[(Category::Chair, 3), (Category::Table, 1)],
+                &["chair_0", "chair_1", "chair_2", "table_0"],
+                &[],
+                16,
+                3000,
+                200,
+            );
             let vae = Vae::new(gpu(), &VaeConfig::from_json(MICRO_VAE).unwrap(), 3).unwrap();
             let path = temp_dir("model-diff-vae").join("vae.safetensors");
             save_weights(&vae, &path, 0).unwrap();

@@ -5,15 +5,13 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
 use qemesh::data::batch::{BatchOptions, LoaderPosition, SplitData};
-use qemesh::data::prepare::{run, PrepareOptions, RunOptions};
 use qemesh::data::synth::Category;
-use qemesh::data::targets::TargetOptions;
 use qemesh::model::bridge;
 use qemesh::model::losses::{vae_loss, VaeBatch};
 use qemesh::model::{Vae, VaeConfig};
 use qemesh::nn::Ctx;
 use qemesh::tensor::no_grad;
-use qemesh::testing::{gpu, temp_dir, write_synth_meshes};
+use qemesh::testing::{gpu, prepare_synth_dataset, temp_dir};
 use qemesh::train::vae::{load_vae, save_weights, train_vae, TrainVaeOptions};
 
 const MICRO: &str = r#"{
@@ -35,35 +33,15 @@ fn micro() -> VaeConfig {
 fn dataset() -> &'static PathBuf {
     static DATA: OnceLock<PathBuf> = OnceLock::new();
     DATA.get_or_init(|| {
-        let input = temp_dir("model-vae-shapes");
-        write_synth_meshes(&input, Category::Chair, "chair_", 0..4);
-        write_synth_meshes(&input, Category::Table, "table_", 0..1);
-        let lists = temp_dir("model-vae-lists");
-        std::fs::write(lists.join("train.txt"), "chair_0\nchair_1\nchair_2\n").unwrap();
-        std::fs::write(lists.join("test.txt"), "chair_3\ntable_0\n").unwrap();
-        let out = temp_dir("model-vae-ds16");
-        let s = run(&RunOptions {
-            input,
-            out: out.clone(),
-            category: None,
-            shard: (0, 1),
-            jobs: 2,
-            prepare: PrepareOptions {
-                resolution: 16,
-                samples: Some(4000),
-                targets: TargetOptions {
-                    k: 2,
-                    occupancy_points: 800,
-                    ..Default::default()
-                },
-                ..Default::default()
-            },
-            split_lists: Some(lists),
-            progress: false,
-        })
-        .unwrap();
-        assert_eq!(s.prepared, 5, "{:?}", s.failures);
-        out
+        prepare_synth_dataset(
+            "model-vae",
+            &[(Category::Chair, 4), (Category::Table, 1)],
+            &["chair_0", "chair_1", "chair_2"],
+            &["chair_3", "table_0"],
+            16,
+            4000,
+            800,
+        )
     })
 }
 

@@ -71,6 +71,7 @@ fn options(out: &Path, cfg: VaeConfig) -> TrainVaeOptions {
         progress: false,
         prefetch: 0,
         stop_at: None,
+        init: None,
     }
 }
 

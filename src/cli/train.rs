@@ -159,6 +159,10 @@ pub struct TrainVaeArgs {
     /// continue later with --resume.
     #[arg(long)]
     pub stop_at: Option<u64>,
+    /// Start from the weights of this VAE (vae.safetensors or a checkpoint of the same
+    /// architecture) with a fresh optimizer and schedule: fine-tune on other data.
+    #[arg(long, value_name = "VAE")]
+    pub init: Option<PathBuf>,
     /// No progress bar (log lines only).
     #[arg(long)]
     pub no_progress: bool,
@@ -200,6 +204,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
                 progress: !args.no_progress,
                 prefetch: 2,
                 stop_at: args.stop_at,
+                init: args.init.clone(),
             };
             let s = train_vae(&gpu, &opts)?;
             let first = s.losses.first().copied().unwrap_or(f32::NAN);

@@ -46,6 +46,9 @@ pub struct TrainVaeOptions {
     /// Stop at this step with a checkpoint (the schedule still spans `max_steps`), to go
     /// on later with `resume`: how a long run is split across sessions.
     pub stop_at: Option<u64>,
+    /// Start from the weights of this VAE file or checkpoint (same architecture) with a
+    /// fresh optimizer, schedule and step count: fine-tuning on other data.
+    pub init: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -390,6 +393,12 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         ..Default::default()
     })?;
     let (mut step, mut position, mut best) = (0u64, LoaderPosition::default(), f64::INFINITY);
+    if opts.resume && opts.init.is_some() {
+        return Err(Error::config(
+            "--init starts a new run from other weights and --resume continues this one: \
+             give one of them (a resumed run already holds the weights it started from)",
+        ));
+    }
     if opts.resume {
         let ck = run.resume_checkpoint()?;
         check_same_architecture(&ck, cfg)?;
@@ -402,6 +411,12 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         eprintln!("resuming {} at step {step}", run.dir.display());
     } else {
         super::refuse_existing_run(&run)?;
+        if let Some(init) = &opts.init {
+            let ck = Checkpoint::read(init)?;
+            check_same_architecture(&ck, cfg)?;
+            vae.store.load_from(&ck, false)?;
+            eprintln!("starting from the weights of {}", init.display());
+        }
     }
     let header = log_header();
     let mut log = CsvLog::open(&run.log_csv(), &header, Some(step))?;

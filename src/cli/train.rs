@@ -33,27 +33,43 @@ pub struct TrainDiffusionArgs {
     /// Run folder: log.csv, val.csv, loss.png, checkpoints/, diffusion.safetensors, latents/.
     #[arg(long)]
     pub out: PathBuf,
-    /// Optimizer steps (default: the config's train.max_steps).
-    #[arg(long)]
-    pub max_steps: Option<u64>,
-    #[arg(long)]
-    pub batch: Option<usize>,
-    #[arg(long)]
-    pub lr: Option<f32>,
     /// Sample, decode and check this many steps (default: the config's; 0: never).
     #[arg(long)]
     pub sample_every: Option<u64>,
-    #[arg(long)]
-    pub checkpoint_every: Option<u64>,
     /// Condition on the dataset's categories (one model for several categories).
     #[arg(long)]
     pub conditional: bool,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// The options both trainers share.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Stop after this many optimizer steps (default: the config's train.max_steps); the
+    /// learning-rate schedule spans this many steps.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Examples per batch (default: the config's).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Peak learning rate (default: the config's).
+    #[arg(long)]
+    pub lr: Option<f32>,
+    /// Save a checkpoint every N steps (default: the config's).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Continue the run in --out from its last checkpoint, exactly.
     #[arg(long)]
     pub resume: bool,
+    /// Seed of the initialisation, the data order and the noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Stop at this step with a checkpoint (the schedule still spans --max-steps), to
+    /// continue later with --resume.
     #[arg(long)]
     pub stop_at: Option<u64>,
+    /// No progress bar (log lines only).
     #[arg(long)]
     pub no_progress: bool,
 }
@@ -61,19 +77,20 @@ pub struct TrainDiffusionArgs {
 fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
     use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
     let mut cfg = crate::model::unet::UnetConfig::resolve(&args.config)?;
-    if let Some(n) = args.max_steps {
+    let r = &args.run;
+    if let Some(n) = r.max_steps {
         cfg.train.max_steps = n;
     }
-    if let Some(b) = args.batch {
+    if let Some(b) = r.batch {
         cfg.train.batch = b;
     }
-    if let Some(lr) = args.lr {
+    if let Some(lr) = r.lr {
         cfg.train.lr = lr;
     }
     if let Some(s) = args.sample_every {
         cfg.train.sample_every = s;
     }
-    if let Some(c) = args.checkpoint_every {
+    if let Some(c) = r.checkpoint_every {
         cfg.train.checkpoint_every = c.max(1);
     }
     cfg.validate()?;
@@ -95,11 +112,11 @@ fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
         vae: args.vae.clone(),
         config: cfg,
         out: args.out.clone(),
-        resume: args.resume,
-        seed: args.seed,
+        resume: r.resume,
+        seed: r.seed,
         conditional: args.conditional,
-        progress: !args.no_progress,
-        stop_at: args.stop_at,
+        progress: !r.no_progress,
+        stop_at: r.stop_at,
     };
     let s = train_diffusion(&gpu, &opts)?;
     let first = s.losses.first().copied().unwrap_or(f32::NAN);
@@ -133,55 +150,32 @@ pub struct TrainVaeArgs {
     /// Run folder: log.csv, val.csv, loss.png, checkpoints/, vae.safetensors.
     #[arg(long)]
     pub out: PathBuf,
-    /// Stop after this many optimizer steps (default: the config's train.max_steps). The
-    /// cosine schedule spans this many steps.
-    #[arg(long)]
-    pub max_steps: Option<u64>,
-    /// Shapes per batch (default: the config's).
-    #[arg(long)]
-    pub batch: Option<usize>,
-    /// Peak learning rate (default: the config's).
-    #[arg(long)]
-    pub lr: Option<f32>,
-    /// Continue the run in --out from its last checkpoint, exactly.
-    #[arg(long)]
-    pub resume: bool,
-    /// Seed of the initialisation, the data order and the noise.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Validate every N steps (default: at the end of every epoch).
-    #[arg(long)]
-    pub val_every: Option<u64>,
-    /// Save a checkpoint every N steps (default: the config's).
-    #[arg(long)]
-    pub checkpoint_every: Option<u64>,
-    /// Stop at this step with a checkpoint (the LR schedule still spans --max-steps), to
-    /// continue later with --resume.
-    #[arg(long)]
-    pub stop_at: Option<u64>,
     /// Start from the weights of this VAE (vae.safetensors or a checkpoint of the same
     /// architecture) with a fresh optimizer and schedule: fine-tune on other data.
     #[arg(long, value_name = "VAE")]
     pub init: Option<PathBuf>,
-    /// No progress bar (log lines only).
+    /// Validate every N steps (default: at the end of every epoch).
     #[arg(long)]
-    pub no_progress: bool,
+    pub val_every: Option<u64>,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 /// The config with the command line's overrides applied.
 pub fn config_with_overrides(args: &TrainVaeArgs) -> Result<VaeConfig> {
     let mut cfg = VaeConfig::resolve(&args.config)?;
-    if let Some(n) = args.max_steps {
+    let r = &args.run;
+    if let Some(n) = r.max_steps {
         cfg.train.max_steps = n;
     }
-    if let Some(b) = args.batch {
+    if let Some(b) = r.batch {
         cfg.train.batch = b;
     }
-    if let Some(lr) = args.lr {
+    if let Some(lr) = r.lr {
         cfg.train.lr = lr;
         cfg.train.min_lr = cfg.train.min_lr.min(lr);
     }
-    if let Some(c) = args.checkpoint_every {
+    if let Some(c) = r.checkpoint_every {
         cfg.train.checkpoint_every = c.max(1);
     }
     cfg.validate()?;
@@ -198,12 +192,12 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
                 data: args.data.clone(),
                 config: cfg,
                 out: args.out.clone(),
-                resume: args.resume,
-                seed: args.seed,
+                resume: args.run.resume,
+                seed: args.run.seed,
                 val_every: args.val_every,
-                progress: !args.no_progress,
+                progress: !args.run.no_progress,
                 prefetch: 2,
-                stop_at: args.stop_at,
+                stop_at: args.run.stop_at,
                 init: args.init.clone(),
             };
             let s = train_vae(&gpu, &opts)?;

@@ -326,6 +326,34 @@ fn overfitting_a_few_shapes_drops_the_loss_and_reconstructs_valid_solids() {
         Some(0),
         "qemesh check rejects the reconstruction"
     );
+
+    // a folder in one run: the good mesh is written under its relative path, the
+    // malformed one is named and makes the run fail after the others are done
+    let input = dir.join("recon-in");
+    std::fs::create_dir_all(input.join("sub")).unwrap();
+    std::fs::copy(shared.join("table.obj"), input.join("sub/table.obj")).unwrap();
+    std::fs::write(input.join("bad.obj"), "v 0 0 0\nf 1 2 9\n").unwrap();
+    let outdir = dir.join("recon-out");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_qemesh"))
+        .args(["reconstruct", "--weights"])
+        .arg(dir.join("vae.safetensors"))
+        .arg("--input")
+        .arg(&input)
+        .arg("--output")
+        .arg(&outdir)
+        .output()
+        .unwrap();
+    let (text, err) = (
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr),
+    );
+    assert!(!run.status.success(), "{text}{err}");
+    assert!(
+        err.contains("bad.obj") && err.contains("1 of 2 inputs failed"),
+        "{err}"
+    );
+    assert!(text.contains("reconstructed 1 of 2 meshes"), "{text}");
+    assert!(outdir.join("sub/table.obj").exists(), "{text}");
 }
 
 /// The shared real meshes: QEMESH_SHARED_DATA, else ../shared/data/meshes beside the crate.

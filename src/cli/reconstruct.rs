@@ -1,6 +1,6 @@
 //! `qemesh reconstruct`: mesh → SDF → encoder (μ) → decoders → occupancy mask → PoNQ →
 //! watertight mesh, in the input's coordinates. A learned repair of broken or open meshes.
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::remesh::{print_lines, summary_line};
@@ -22,10 +22,12 @@ pub struct ReconstructArgs {
     /// VAE weights: RUN_DIR/vae.safetensors from `train vae`, or one of its checkpoints.
     #[arg(long)]
     pub weights: PathBuf,
-    /// Input mesh (.obj or .ply), in any frame; it need not be closed.
+    /// Input mesh (.obj or .ply), in any frame; it need not be closed. Or a folder: every
+    /// .obj / .ply in it (and its subfolders) in one run, the networks loaded once.
     #[arg(long)]
     pub input: PathBuf,
-    /// Output mesh (.obj or .ply).
+    /// Output mesh (.obj or .ply); for a folder --input, a folder that gets the same
+    /// relative paths with the extension .obj.
     #[arg(long)]
     pub output: PathBuf,
     /// Keep the output in the [-1, 1] frame instead of the input's coordinates.
@@ -38,21 +40,107 @@ pub struct ReconstructArgs {
 
 pub fn run(args: ReconstructArgs) -> Result<()> {
     let _g = no_grad();
-    let t = Instant::now();
     let gpu = Gpu::new()?;
     let vae = load_vae(&gpu, &args.weights)?;
+    if !args.input.is_dir() {
+        return print_lines(&reconstruct_one(
+            &gpu,
+            &vae,
+            &args.input,
+            &args.output,
+            &args,
+        )?);
+    }
+    let mut inputs = Vec::new();
+    mesh_files(&args.input, &mut inputs)?;
+    if inputs.is_empty() {
+        return Err(Error::input(format!(
+            "{}: no .obj or .ply file in this folder",
+            args.input.display()
+        )));
+    }
+    let t = Instant::now();
+    let (mut valid, mut failed) = (0usize, Vec::new());
+    for input in &inputs {
+        let rel = input.strip_prefix(&args.input).unwrap_or(input);
+        let output = args.output.join(rel).with_extension("obj");
+        if let Some(dir) = output.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        match reconstruct_one(&gpu, &vae, input, &output, &args) {
+            Ok(lines) => {
+                valid += lines.iter().any(|l| l == "valid solid: yes") as usize;
+                print_lines(&lines)?;
+            }
+            Err(e) => {
+                eprintln!("{}: {e}", input.display());
+                failed.push(input.display().to_string());
+            }
+        }
+    }
+    println!(
+        "reconstructed {} of {} meshes into {} in {:.1} s; {valid} valid solids",
+        inputs.len() - failed.len(),
+        inputs.len(),
+        args.output.display(),
+        t.elapsed().as_secs_f64()
+    );
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::input(format!(
+            "{} of {} inputs failed (named above): {}",
+            failed.len(),
+            inputs.len(),
+            failed.join(", ")
+        )))
+    }
+}
+
+/// The .obj and .ply files under `dir`, sorted.
+fn mesh_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            mesh_files(&p, out)?;
+        } else if matches!(
+            p.extension()
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase)
+                .as_deref(),
+            Some("obj" | "ply")
+        ) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Reconstruct one mesh; the report lines.
+fn reconstruct_one(
+    gpu: &Gpu,
+    vae: &crate::model::Vae,
+    input: &Path,
+    output: &Path,
+    args: &ReconstructArgs,
+) -> Result<Vec<String>> {
+    let t = Instant::now();
     let cfg = vae.config.clone();
-    let mesh = load_mesh(&args.input)?;
-    mesh.validate().map_err(|e| e.in_file(&args.input))?;
+    let mesh = load_mesh(input)?;
+    mesh.validate().map_err(|e| e.in_file(input))?;
     let mut popts = PrepareOptions {
         resolution: cfg.grid_n,
         seed: args.seed,
         ..Default::default()
     };
     popts.targets.k = cfg.k;
-    let source = args.input.display().to_string();
+    let source = input.display().to_string();
     let (record, _) =
-        prepare_mesh(mesh, "input", &source, None, &popts).map_err(|e| e.in_file(&args.input))?;
+        prepare_mesh(mesh, "input", &source, None, &popts).map_err(|e| e.in_file(input))?;
     let ms_prepare = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let band = (SDF_INPUT_BAND_CELLS * Grid::new(cfg.grid_n).h()) as f32;
@@ -62,9 +150,9 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         .map(|v| v.clamp(-band, band) / band)
         .collect();
     let m = cfg.grid_n + 1;
-    let x = Tensor::from_vec(&gpu, &[1, 1, m, m, m], sdf)?;
+    let x = Tensor::from_vec(gpu, &[1, 1, m, m, m], sdf)?;
     let (mu, _) = vae.encode(&x, &Ctx::eval())?;
-    let decoded = bridge::decode(&vae, &mu)?.remove(0);
+    let decoded = bridge::decode(vae, &mu)?.remove(0);
     let ms_network = t.elapsed().as_secs_f64() * 1e3;
     if decoded.ponq.cells.is_empty() {
         return Err(Error::input(format!(
@@ -90,12 +178,12 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         record.meta.normalization.invert_mesh(&mut out);
     }
     // float32-exact as written, checked on exactly the written coordinates
-    let check = crate::ponq::snap::write_solid(&args.output, &out)?.check;
-    print_lines(&[
+    let check = crate::ponq::snap::write_solid(output, &out)?.check;
+    Ok(vec![
         format!(
             "{} -> {} ({} active cells of {}³, K = {})",
-            args.input.display(),
-            args.output.display(),
+            input.display(),
+            output.display(),
             decoded.ponq.cells.len(),
             cfg.grid_n,
             cfg.k

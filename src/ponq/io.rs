@@ -51,6 +51,55 @@ pub fn parse_ponq_tensors(
     ponq_from_arrays(path, &arrays, meta_scale, grid_scale)
 }
 
+/// Write an extraction input as a float64 safetensors PoNQ file (`vstars`, `normals`,
+/// `quadrics` [M, 4, 4] rebuilt as [[A, -b], [-bᵀ, c]], `grid_scale` in the metadata),
+/// atomically: what [`read_ponq_tensors`] reads back, so a network's decoded PoNQ can be
+/// kept and extracted again on the CPU alone.
+pub fn write_ponq_tensors(path: &Path, input: &ExtractInput) -> Result<()> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let m = input.points.len();
+    if input.normals.len() != m || input.quadrics.len() != m {
+        return Err(Error::input(format!(
+            "{}: {m} points but {} normals and {} quadrics; a PoNQ file needs one of each per point",
+            path.display(),
+            input.normals.len(),
+            input.quadrics.len()
+        )));
+    }
+    let bytes =
+        |v: &mut dyn Iterator<Item = f64>| -> Vec<u8> { v.flat_map(|x| x.to_le_bytes()).collect() };
+    let v = bytes(&mut input.points.iter().flat_map(|p| p.to_array()));
+    let n = bytes(&mut input.normals.iter().flat_map(|p| p.to_array()));
+    let q = bytes(&mut input.quadrics.iter().flat_map(|q| {
+        let (a, b) = (q.a, q.b);
+        [
+            a[0], a[1], a[2], -b.x, a[1], a[3], a[4], -b.y, a[2], a[4], a[5], -b.z, -b.x, -b.y,
+            -b.z, q.c,
+        ]
+    }));
+    let bad = |e: safetensors::SafeTensorError| {
+        Error::input(format!("{}: serializing the PoNQ: {e}", path.display()))
+    };
+    let views = [
+        (
+            "vstars",
+            TensorView::new(Dtype::F64, vec![m, 3], &v).map_err(bad)?,
+        ),
+        (
+            "normals",
+            TensorView::new(Dtype::F64, vec![m, 3], &n).map_err(bad)?,
+        ),
+        (
+            "quadrics",
+            TensorView::new(Dtype::F64, vec![m, 4, 4], &q).map_err(bad)?,
+        ),
+    ];
+    // `{:?}` of an f64 is its shortest round-trip form: the scale reads back exactly
+    let meta = HashMap::from([("grid_scale".to_string(), format!("{:?}", input.grid_scale))]);
+    let out = safetensors::tensor::serialize(views, Some(meta)).map_err(bad)?;
+    crate::error::write_atomic(path, &out)
+}
+
 fn read_safetensors(path: &Path, bytes: &[u8]) -> Result<(HashMap<String, Array>, Option<String>)> {
     use safetensors::tensor::Dtype;
     let bad = |p: String| Error::bad_file(path, p);

@@ -378,3 +378,28 @@ fn outer_surface_filter_agrees_with_exact_winding_numbers() {
         assert_eq!(wrong, 0, "{} {seed}: {wrong} samples misjudged", cat.name());
     }
 }
+
+/// Issue 10: a fresh-weight diffusion sample (tiny VAE + unet_tiny, seed 11, sample 3)
+/// came out with 2 non-manifold vertices. Its decoded PoNQ, reduced to the 18 points that
+/// still show it (tests/data/ponq_repair_stuck.safetensors, float64): the cost-driven
+/// repair flips every run or component around one vertex once and is then left with no
+/// allowed flip there, which used to end the repair with the vertex still pinched.
+#[test]
+fn manifold_repair_that_runs_out_of_flips_still_ends_manifold() {
+    use qemesh::ponq::extract::extract_input;
+    use qemesh::ponq::io::read_ponq_tensors;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/ponq_repair_stuck.safetensors");
+    let input = read_ponq_tensors(&path, None).unwrap();
+    assert_eq!(input.points.len(), 18);
+    let (m, stats) = extract_input(&input, &ExtractOptions::default());
+    let c = check_mesh(&m);
+    assert!(
+        c.is_valid_solid() && c.faces > 0,
+        "{c:?} {:?}",
+        stats.repair
+    );
+    // the fixture is the stuck case: the last resort had to empty tets (if a smarter
+    // cost-driven repair no longer gets stuck here, this fixture no longer tests it)
+    assert!(stats.repair.fallback_removals > 0, "{:?}", stats.repair);
+}

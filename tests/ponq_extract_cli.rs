@@ -154,6 +154,41 @@ fn published_npz_and_safetensors_extract_like_the_library() {
     assert_eq!(got.triangles.len(), want.triangles.len());
 }
 
+/// `write_ponq_tensors` writes what `read_ponq_tensors` reads back, value for value, so a
+/// decoded PoNQ kept on disk extracts to the same mesh.
+#[test]
+fn written_ponq_files_read_back_exactly() {
+    use qemesh::ponq::io::write_ponq_tensors;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/ponq_repair_stuck.safetensors");
+    let input = read_ponq_tensors(&path, None).unwrap();
+    let out = tmp("written.safetensors");
+    write_ponq_tensors(&out, &input).unwrap();
+    let back = read_ponq_tensors(&out, None).unwrap();
+    assert_eq!(back.points, input.points);
+    assert_eq!(back.grid_scale, input.grid_scale);
+    for (a, b) in back.quadrics.iter().zip(&input.quadrics) {
+        assert_eq!((a.a, a.b, a.c), (b.a, b.b, b.c));
+    }
+    // the reader normalizes normals: an already unit normal moves by at most an ulp or so
+    for (a, b) in back.normals.iter().zip(&input.normals) {
+        assert!((*a - *b).length() < 1e-15, "{a} {b}");
+    }
+    let (want, _) = extract_input(&input, &ExtractOptions::default());
+    let (got, _) = extract_input(&back, &ExtractOptions::default());
+    assert_eq!(got.triangles.len(), want.triangles.len());
+    // mismatched lengths are refused with the file named, not written
+    let mut bad = input.clone();
+    bad.normals.pop();
+    let err = write_ponq_tensors(&tmp("bad.safetensors"), &bad)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("bad.safetensors") && err.contains("17 normals"),
+        "{err}"
+    );
+}
+
 #[test]
 fn qemesh_prepared_files_extract_in_the_source_frame() {
     // a box 10 units wide, off the origin: the prepared file normalizes it

@@ -3,7 +3,10 @@
 //! edge, used by 4+ boundary faces) or only at a vertex (a vertex whose boundary faces
 //! form several fans). Around each singular edge or vertex we flip one whole run /
 //! component of tets (fill an outside one or empty an inside one), choosing the flip
-//! that adds the least cut cost, and repeat until the boundary is a 2-manifold.
+//! that adds the least cut cost, and repeat until the boundary is a 2-manifold. Each tet
+//! flips at most once, so a singularity can run out of allowed flips (every run or
+//! component around it already flipped, or a corner tet); whatever is left then goes to
+//! a last resort that only empties tets, which always ends on a 2-manifold.
 use super::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
 use super::tet_graph::{FaceCosts, VertexTets};
 use serde::Serialize;
@@ -15,8 +18,8 @@ pub struct RepairStats {
     pub rounds: usize,
     /// Cut cost added by the flips (can be negative: a flip can also lower it).
     pub extra_cost: f64,
-    /// Tets emptied by the last-resort monotone pass (0 unless the cost-driven flips
-    /// kept creating new singularities).
+    /// Tets emptied by the last-resort monotone pass (0 unless the cost-driven flips ran
+    /// out: a singularity all of whose flips were disallowed, or the rounds used up).
     pub fallback_removals: usize,
 }
 
@@ -124,7 +127,8 @@ impl<'a> Repair<'a> {
         }
     }
 
-    /// Apply the cheapest allowed flip among `groups`; returns whether one was applied.
+    /// Apply the cheapest allowed flip among `groups`; returns whether one was applied
+    /// (false: every group has a frozen or a corner tet to fill).
     fn apply_cheapest(
         &mut self,
         groups: &[Vec<u32>],
@@ -321,6 +325,10 @@ pub fn repair_manifold(
     // vertex only if one of its tets flipped, so later rounds recheck just the edges and
     // vertices of the tets flipped since (a full rescan per round dominated the stage).
     let (mut dirty_edges, mut dirty_verts) = singularities(del, inside);
+    // A singular edge or vertex none of whose flips is allowed stays singular (and leaves
+    // the dirty lists) until the last resort below fixes it.
+    let mut stuck = false;
+    let mut converged = false;
     for round in 0..MAX_ROUNDS {
         stats.rounds = round + 1;
         let mut changed = false;
@@ -332,6 +340,8 @@ pub fn repair_manifold(
                 if r.apply_cheapest(&runs, inside, &mut stats) {
                     stats.singular_edges_fixed += 1;
                     changed = true;
+                } else {
+                    stuck = true;
                 }
             }
         }
@@ -341,12 +351,15 @@ pub fn repair_manifold(
                     if r.apply_cheapest(&groups, inside, &mut stats) {
                         stats.singular_vertices_fixed += 1;
                         changed = true;
+                    } else {
+                        stuck = true;
                     }
                 }
             }
         }
         if !changed {
-            return stats;
+            converged = true;
+            break;
         }
         // vertices not yet tried this round stay dirty; add those of the flipped tets
         let (edges, verts) = r.take_flipped_elements();
@@ -355,47 +368,62 @@ pub fn repair_manifold(
         dirty_verts.sort_unstable();
         dirty_verts.dedup();
     }
-    // last resort: empty every inside tet around what is still singular; the inside set
-    // only shrinks, so this terminates
+    // Every flip put its edges and vertices back on the dirty lists, and the last round
+    // rechecked all of them: unless one was stuck or the rounds ran out, nothing is left.
+    if converged && !stuck {
+        return stats;
+    }
+    // last resort: empty every inside tet around what is still singular (edges first:
+    // emptying a ring also fixes its end vertices' fans there); the inside set only
+    // shrinks, and a singular edge or vertex always has an inside tet to empty, so this
+    // ends, and only when the full rescan finds no singularity
     loop {
         let (singular, verts) = singularities(del, inside);
         let mut removed = 0;
         for &(key, t0) in &singular {
-            {
-                let ring = r.edge_ring((key >> 32) as u32, key as u32, t0);
-                for t in ring {
-                    if inside[t as usize] {
-                        inside[t as usize] = false;
-                        removed += 1;
-                    }
+            let ring = r.edge_ring((key >> 32) as u32, key as u32, t0);
+            for t in ring {
+                if inside[t as usize] {
+                    inside[t as usize] = false;
+                    removed += 1;
                 }
             }
         }
-        if removed == 0 {
-            for v in verts {
+        if singular.is_empty() {
+            let empty_star = |v: u32, inside: &mut [bool]| {
+                let star = inc.star(v as usize);
+                let n = star.iter().filter(|&&t| inside[t as usize]).count();
+                for &t in star {
+                    inside[t as usize] = false;
+                }
+                n
+            };
+            for &v in &verts {
+                // an earlier vertex's star may have covered this one's pinch
                 if r.singular_vertex_components(v, inside).is_some() {
-                    for &t in inc.star(v as usize) {
-                        if inside[t as usize] {
-                            inside[t as usize] = false;
-                            removed += 1;
-                        }
-                    }
+                    removed += empty_star(v, inside);
                 }
             }
+            // the fan count is what the mesh check tests: it has the last word
+            if let (0, Some(&v)) = (removed, verts.first()) {
+                removed += empty_star(v, inside);
+            }
         }
+        stats.fallback_removals += removed;
         if removed == 0 {
             return stats;
         }
-        stats.fallback_removals += removed;
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::singularities;
+    use super::{repair_manifold, singularities};
     use crate::geometry::Rng;
     use crate::ponq::check::non_manifold_vertices;
     use crate::ponq::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
+    use crate::ponq::qem::Quadric4;
+    use crate::ponq::tet_graph::{FaceCosts, VertexTets};
     use glam::DVec3;
 
     /// The definition, directly: every boundary edge counted over a sorted list, and the
@@ -455,5 +483,60 @@ mod tests {
             total_edges > 100 && total_verts > 100,
             "{total_edges} {total_verts}"
         );
+    }
+
+    /// Random inside sets are far more pinched than a min-cut's: the cost-driven flips
+    /// run out around some singularities (every run or component there already flipped
+    /// once, or a corner tet), and whatever is left must still end 2-manifold.
+    #[test]
+    fn repair_leaves_no_singularity_even_when_the_flips_run_out() {
+        let mut rng = Rng::new(5);
+        let mut pts: Vec<DVec3> = (0..300)
+            .map(|_| {
+                DVec3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                )
+            })
+            .collect();
+        let n_in = pts.len();
+        for i in 0..8 {
+            let c = |bit: usize| if i & bit != 0 { 1.05 } else { -1.05 };
+            pts.push(DVec3::new(c(4), c(2), c(1)));
+        }
+        let normals: Vec<DVec3> = (0..pts.len())
+            .map(|_| DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize())
+            .collect();
+        let quad: Vec<Quadric4> = (0..pts.len())
+            .map(|i| Quadric4::from_a_and_vertex(&crate::ponq::qem::sym3_outer(normals[i]), pts[i]))
+            .collect();
+        let del = Delaunay::build(&pts, 1);
+        let inc = VertexTets::new(&del.tets, pts.len());
+        let costs = FaceCosts::new(&del, &pts, &normals, &quad, 16.0 * 16.0);
+        let fixed: Vec<bool> = del
+            .tets
+            .iter()
+            .map(|t| t.iter().any(|&v| v as usize >= n_in))
+            .collect();
+        let (mut fallbacks, mut fixes) = (0, 0);
+        for density in [0.2, 0.4, 0.6, 0.8] {
+            for _ in 0..5 {
+                let mut inside: Vec<bool> =
+                    fixed.iter().map(|&f| !f && rng.f64() < density).collect();
+                let stats = repair_manifold(&del, &inc, &costs, &fixed, &mut inside);
+                let (edges, verts) = singularities(&del, &inside);
+                assert!(
+                    edges.is_empty() && verts.is_empty(),
+                    "density {density}: {} singular edges, vertices {verts:?} left; {stats:?}",
+                    edges.len()
+                );
+                assert!(inside.iter().zip(&fixed).all(|(&i, &f)| !(i && f)));
+                fallbacks += (stats.fallback_removals > 0) as usize;
+                fixes += stats.singular_edges_fixed + stats.singular_vertices_fixed;
+            }
+        }
+        // both the cost-driven flips and the last resort were exercised
+        assert!(fixes > 100 && fallbacks > 0, "{fixes} {fallbacks}");
     }
 }

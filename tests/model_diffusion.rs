@@ -1,7 +1,8 @@
 //! The latent-diffusion side: the U-Net's kernels (timestep embedding, dropout) against CPU
 //! references, the schedule against closed-form values, DDIM (S = T, η = 1) against DDPM
-//! step for step, the U-Net's gradients by finite differences on a micro instance, and
-//! sampling determinism.
+//! step for step, the U-Net's gradients by finite differences on a micro instance,
+//! sampling determinism, and (with the trainer) an overfitting test: a handful of latents
+//! become the samples.
 use qemesh::model::diffusion::{
     apply_step, ddim_coefs, ddim_timesteps, ddpm_coefs, q_sample, sample, Sampler, Schedule,
 };
@@ -408,6 +409,130 @@ mod training {
             progress: false,
             stop_at: None,
         }
+    }
+
+    /// A micro U-Net (one level, 8 channels) on a short schedule: T = 100 with β up to 0.1,
+    /// so ᾱ_T ≈ 0.005 and x_T is noise; no dropout, a high learning rate, a fast EMA.
+    const OVERFIT_UNET: &str = r#"{
+      "name": "unet_overfit", "base_channels": 8, "channel_mult": [1], "res_blocks": 1,
+      "attention_max_side": 0, "heads": 1, "dropout": 0.0, "time_embed_mult": 2,
+      "diffusion": { "timesteps": 100, "beta_start": 1e-3, "beta_end": 0.1 },
+      "train": { "batch": 48, "lr": 3e-2, "weight_decay": 0.0, "warmup_steps": 10,
+        "max_steps": 250, "clip": 1.0, "ema_decay": 0.9, "checkpoint_every": 1000,
+        "keep_checkpoints": 1, "sample_every": 0, "sample_count": 0, "sample_steps": 10 }
+    }"#;
+
+    /// Euclidean distance of two latents.
+    fn distance(a: &[f32], b: &[f32]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    /// Issue 10 item 6. Trained through `train_diffusion` on a cache of three latents, the
+    /// EMA weights sample those latents back: every sample (DDIM-20 from fresh noise,
+    /// de-normalised) lies within a quarter of the latents' smallest spacing of one of
+    /// them (their mean, what a model that learnt only the average would give, is 0.67 of
+    /// it away), and every latent is some sample's nearest (no collapse onto one of them).
+    /// Undertrained (1 or 30 steps, or lr 1e-5) the worst sample is 5–16 spacings away.
+    #[test]
+    fn a_handful_of_latents_become_the_samples() {
+        use qemesh::model::diffusion::{sample, Sampler};
+        use qemesh::model::latents::LatentStats;
+        let dir = temp_dir("model-diff-overfit");
+        // 2 × 2³ latents: a level per channel and a ramp along axis r (channel 1 on its own
+        // scale and offset, so the statistics' normalisation has to be undone)
+        let (c, n, distinct) = (2usize, 2usize, 3usize);
+        let plane = n * n * n;
+        let levels = [[-1.0f32, 1.0], [1.0, 1.0], [0.0, 4.5]];
+        let ramp = [0.6f32, -1.5];
+        let latents: Vec<Vec<f32>> = (0..distinct)
+            .map(|r| {
+                let mut v = Vec::with_capacity(c * plane);
+                for ch in 0..c {
+                    for cell in 0..plane {
+                        let ijk = [cell / (n * n), cell / n % n, cell % n];
+                        let p = ijk[r] as f32 / (n - 1) as f32 * 2.0 - 1.0;
+                        v.push(levels[r][ch] + ramp[ch] * p);
+                    }
+                }
+                v
+            })
+            .collect();
+        // each latent 16 times: a batch of 48 rows is 48 (latent, timestep, noise) draws
+        // per step, which a micro U-Net this small needs to fit in a few hundred steps
+        let copies = 16;
+        let rows = distinct * copies;
+        let data: Vec<f32> = (0..rows)
+            .flat_map(|r| latents[r % distinct].clone())
+            .collect();
+        let mut cache = LatentCache {
+            path: PathBuf::new(),
+            channels: c,
+            side: n,
+            stats: LatentStats::of(&data, rows, c).unwrap(),
+            data,
+            shape_ids: (0..rows)
+                .map(|r| format!("latent_{}_copy_{}", r % distinct, r / distinct))
+                .collect(),
+            categories: vec![None; rows],
+            vae_hash: "none".into(),
+        };
+        cache.save(&dir.join("latents")).unwrap();
+        let run = dir.join("run");
+        let opts = TrainDiffusionOptions {
+            latents: LatentSource::Cache(dir.join("latents")),
+            vae: None,
+            config: UnetConfig::from_json(OVERFIT_UNET).unwrap(),
+            out: run.clone(),
+            resume: false,
+            seed: 1,
+            conditional: false,
+            progress: false,
+            stop_at: None,
+        };
+        train_diffusion(gpu(), &opts).unwrap();
+        let (unet, stats, _) = load_diffusion(gpu(), &run.join("diffusion.safetensors")).unwrap();
+        let ids: Vec<u64> = (0..16).collect();
+        let ddim = Sampler::Ddim {
+            steps: 20,
+            eta: 0.0,
+        };
+        let x = sample(&unet, &ddim, None, 3, &ids, |_, _| {}).unwrap();
+        let z = stats.denormalize(&x).unwrap().to_vec().unwrap();
+        let mut spacing = f64::INFINITY;
+        for a in 0..distinct {
+            for b in a + 1..distinct {
+                spacing = spacing.min(distance(&latents[a], &latents[b]));
+            }
+        }
+        // the bound separates memorising from averaging
+        let mean: Vec<f32> = (0..c * plane)
+            .map(|i| latents.iter().map(|l| l[i]).sum::<f32>() / distinct as f32)
+            .collect();
+        assert!(latents.iter().all(|l| distance(&mean, l) > 0.5 * spacing));
+        let mut nearest_of = vec![0usize; distinct];
+        let mut ratios = Vec::new();
+        for s in z.chunks(c * plane) {
+            let (r, d) = (0..distinct)
+                .map(|r| (r, distance(s, &latents[r])))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap();
+            nearest_of[r] += 1;
+            ratios.push(d / spacing);
+        }
+        let worst = ratios.iter().copied().fold(0.0, f64::max);
+        assert!(
+            worst < 0.25,
+            "a sample lies {worst:.3}× the latents' spacing ({spacing:.3}) from its nearest \
+             latent; all: {ratios:.3?}"
+        );
+        assert!(
+            nearest_of.iter().all(|&k| k > 0),
+            "samples per training latent: {nearest_of:?}"
+        );
     }
 
     #[test]

@@ -373,10 +373,10 @@ pub fn repair_manifold(
     if converged && !stuck {
         return stats;
     }
-    // last resort: empty every inside tet around what is still singular (edges first:
-    // emptying a ring also fixes its end vertices' fans there); the inside set only
-    // shrinks, and a singular edge or vertex always has an inside tet to empty, so this
-    // ends, and only when the full rescan finds no singularity
+    // last resort: empty every inside tet around what is still singular (the edges, then
+    // the vertices once no edge is left); the inside set only shrinks, and a singular edge
+    // or vertex always has an inside tet to empty, so this ends, and only when the full
+    // rescan finds no singularity
     loop {
         let (singular, verts) = singularities(del, inside);
         let mut removed = 0;
@@ -422,7 +422,7 @@ mod tests {
     use crate::geometry::Rng;
     use crate::ponq::check::non_manifold_vertices;
     use crate::ponq::predicates::delaunay::{Delaunay, FACES_OUT, NONE};
-    use crate::ponq::qem::Quadric4;
+    use crate::ponq::qem::{sym3_outer, Quadric4};
     use crate::ponq::tet_graph::{FaceCosts, VertexTets};
     use glam::DVec3;
 
@@ -509,7 +509,7 @@ mod tests {
             .map(|_| DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize())
             .collect();
         let quad: Vec<Quadric4> = (0..pts.len())
-            .map(|i| Quadric4::from_a_and_vertex(&crate::ponq::qem::sym3_outer(normals[i]), pts[i]))
+            .map(|i| Quadric4::from_a_and_vertex(&sym3_outer(normals[i]), pts[i]))
             .collect();
         let del = Delaunay::build(&pts, 1);
         let inc = VertexTets::new(&del.tets, pts.len());

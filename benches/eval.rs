@@ -7,6 +7,11 @@
 //! - on the wgpu adapter (lavapipe in CI): CD and approxmatch EMD matrices of a 20 × 20 block
 //!   at 2048 points, per pair and extrapolated to the 200 vs 200 table's three matrices
 //!   (only these with QEMESH_BENCH_GPU_ONLY=1).
+//!
+//! `-- --emd` prints only the approxmatch rows (per pair over four pairs, one core; the 8 vs 8
+//! CD + EMD matrices); `-- --twin` (implies `--emd`) then runs benches/emd_twin.py, a plain
+//! numpy approxmatch, on the same four pairs with one thread and prints the speed ratio and
+//! the largest relative difference between the two EMD values; `--python PATH` (python3).
 use qemesh::data::synth::{generate, Category};
 use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
 use qemesh::eval::lfd::{lfd_distance, lfd_features};
@@ -16,6 +21,7 @@ use qemesh::eval::matrix::{
 use qemesh::eval::metrics::jsd_sets;
 use qemesh::eval::quality::check_flags;
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
+use std::path::Path;
 use std::time::Instant;
 
 fn per(reps: usize, mut f: impl FnMut()) -> f64 {
@@ -26,7 +32,50 @@ fn per(reps: usize, mut f: impl FnMut()) -> f64 {
     t.elapsed().as_secs_f64() / reps as f64
 }
 
+/// utime + stime of this process from /proc/self/stat (Linux; clock ticks of 1/100 s).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+struct Args {
+    emd_only: bool,
+    twin: bool,
+    python: String,
+}
+
+fn parse_args() -> Args {
+    let mut a = Args {
+        emd_only: false,
+        twin: false,
+        python: "python3".into(),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        match flag.as_str() {
+            "--emd" => a.emd_only = true,
+            "--twin" => {
+                a.emd_only = true;
+                a.twin = true;
+            }
+            "--python" => {
+                a.python = it
+                    .next()
+                    .unwrap_or_else(|| panic!("--python needs a value"))
+            }
+            // cargo bench passes --bench to harness = false targets
+            "--bench" => {}
+            other => panic!("unknown flag {other:?} (see benches/eval.rs)"),
+        }
+    }
+    a
+}
+
 fn main() {
+    let args = parse_args();
     let params = |points| CloudParams {
         points,
         seed: 0,
@@ -63,6 +112,10 @@ fn main() {
     }
     println!("| measurement | value |");
     println!("|---|---|");
+    if args.emd_only {
+        emd_rows(&c2048, &args);
+        return;
+    }
     let cd = per(20, || {
         std::hint::black_box(chamfer(&c2048[0], &c2048[1]));
     });
@@ -160,6 +213,141 @@ fn main() {
         check * 1e3
     );
     gpu_rows(&c2048);
+}
+
+/// The four pairs the approxmatch rows and the numpy twin time.
+const EMD_PAIRS: [(usize, usize); 4] = [(0, 1), (2, 3), (4, 9), (10, 17)];
+
+/// approxmatch per pair on one core (wall and process CPU time), the 8 vs 8 CD + EMD
+/// matrices on all cores, and with `--twin` the numpy twin on the same pairs.
+fn emd_rows(c2048: &[Cloud], args: &Args) {
+    let reps = 5;
+    // mean wall and CPU time per pair, the best wall time of each pair (averaged over the
+    // pairs: the steadier figure on a shared machine) and the values
+    let time_pairs = || -> (f64, f64, f64, Vec<f64>) {
+        let (t, cpu) = (Instant::now(), process_cpu_seconds());
+        let (mut values, mut best) = (Vec::new(), 0.0);
+        for &(i, j) in &EMD_PAIRS {
+            let mut fastest = f64::INFINITY;
+            for _ in 0..reps {
+                let t = Instant::now();
+                values.push(approx_emd(&c2048[i], &c2048[j]).unwrap());
+                fastest = fastest.min(t.elapsed().as_secs_f64());
+            }
+            best += fastest / EMD_PAIRS.len() as f64;
+        }
+        let count = (EMD_PAIRS.len() * reps) as f64;
+        let cpu = process_cpu_seconds()
+            .zip(cpu)
+            .map_or(f64::NAN, |(b, a)| b - a);
+        (t.elapsed().as_secs_f64() / count, cpu / count, best, values)
+    };
+    let (wall, cpu, best, values) = time_pairs();
+    println!(
+        "| approxmatch EMD per pair, 2048 pts, 1 core (4 pairs x {reps}) | {:.1} ms ({:.1} ms CPU, best {:.1} ms) |",
+        wall * 1e3,
+        cpu * 1e3,
+        best * 1e3
+    );
+    let (g, r) = (&c2048[..8], &c2048[8..16]);
+    let none = |_: u64| {};
+    let t = Instant::now();
+    for kind in [PointDistance::Chamfer, PointDistance::ApproxEmd] {
+        cloud_matrix(g, r, false, kind, DistanceBackend::Cpu, &none).unwrap();
+        cloud_matrix(g, g, true, kind, DistanceBackend::Cpu, &none).unwrap();
+        cloud_matrix(r, r, true, kind, DistanceBackend::Cpu, &none).unwrap();
+    }
+    let per_pair = t.elapsed().as_secs_f64() / (8 * 8 + 2 * 28) as f64;
+    let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
+    println!(
+        "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair) -> 200 vs 200: {:.0} min |",
+        worker_count(),
+        t.elapsed().as_secs_f64(),
+        per_pair * 1e3,
+        per_pair * pairs_200 / 60.0
+    );
+    if !args.twin {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("qemesh-emd-twin-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut files = Vec::new();
+    for &(i, j) in &EMD_PAIRS {
+        for k in [i, j] {
+            let c = &c2048[k];
+            let pts: Vec<[f32; 3]> = (0..c.len()).map(|p| c.point(p)).collect();
+            let path = dir.join(format!("cloud{k}.npy"));
+            qemesh::eval::npy::write_points(&path, &pts).unwrap();
+            files.push(path);
+        }
+    }
+    let twin = run_twin(&args.python, &files);
+    std::fs::remove_dir_all(&dir).unwrap();
+    let twin = match twin {
+        Ok(t) => t,
+        Err(e) => {
+            println!("| numpy twin | skipped: {e} |");
+            return;
+        }
+    };
+    // ours again after the twin: the machine is shared, so bracket the twin's run
+    let (wall_after, cpu_after, best_after, _) = time_pairs();
+    let ours_wall = 0.5 * (wall + wall_after);
+    let ours_cpu = 0.5 * (cpu + cpu_after);
+    let worst = EMD_PAIRS
+        .iter()
+        .enumerate()
+        .map(|(k, _)| ((values[k * reps] - twin.emd[k]) / twin.emd[k]).abs())
+        .fold(0.0f64, f64::max);
+    println!(
+        "| approxmatch EMD per pair after the twin, 1 core | {:.1} ms ({:.1} ms CPU, best {:.1} ms) |",
+        wall_after * 1e3,
+        cpu_after * 1e3,
+        best_after * 1e3
+    );
+    println!(
+        "| numpy {} approxmatch (benches/emd_twin.py, {} thread), same 4 pairs | {:.0} ms ({:.0} ms CPU) per pair: qemesh {:.1}x faster ({:.1}x per CPU-second); EMD values within {:.1e} relative |",
+        twin.numpy,
+        twin.threads,
+        twin.ms_per_pair,
+        twin.cpu_ms_per_pair,
+        twin.ms_per_pair / (ours_wall * 1e3),
+        twin.cpu_ms_per_pair / (ours_cpu * 1e3),
+        worst
+    );
+}
+
+/// What benches/emd_twin.py reports on its last line (`twin: {json}`).
+#[derive(serde::Deserialize)]
+struct TwinReport {
+    ms_per_pair: f64,
+    cpu_ms_per_pair: f64,
+    emd: Vec<f64>,
+    numpy: String,
+    threads: usize,
+}
+
+fn run_twin(python: &str, files: &[std::path::PathBuf]) -> Result<TwinReport, String> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/emd_twin.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .args(files)
+        .args(["--threads", "1"])
+        .output()
+        .map_err(|e| format!("{python}: {e}"))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        return Err(format!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ));
+    }
+    let line = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("twin: "))
+        .ok_or_else(|| format!("{}: no `twin:` line", script.display()))?;
+    serde_json::from_str(line).map_err(|e| format!("twin report {line:?}: {e}"))
 }
 
 /// GPU matrices: a 20 × 20 block of 2048-point clouds (the 24 bench clouds, overlapping),

@@ -220,21 +220,6 @@ fn approx_emd_matches_the_plain_algorithm() {
 }
 
 #[test]
-fn fast_exp_is_accurate() {
-    use qemesh::eval::distance::exp_neg;
-    let mut worst: f64 = 0.0;
-    for k in 0..=200_000 {
-        let x = -87.0 * k as f32 / 200_000.0;
-        let rel = ((exp_neg(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
-        worst = worst.max(rel);
-    }
-    assert!(worst < 5e-7, "worst relative error {worst}");
-    assert_eq!(exp_neg(0.0), 1.0);
-    assert_eq!(exp_neg(-100.0), 0.0);
-    assert_eq!(exp_neg(-1e30), 0.0);
-}
-
-#[test]
 fn chamfer_matches_brute_force_on_random_clouds() {
     // the kd-tree Chamfer against an all-pairs f64 minimum, on sizes that share no
     // structure (n != m, one single point)

@@ -2,10 +2,11 @@
 //!
 //! The protocol follows ../shared/design/metrics.md (the PointFlow lineage):
 //! - [`shapes`]: load a folder of meshes (sampled, normalized, cached) or point clouds.
-//! - [`distance`] / [`assignment`]: CPU Chamfer, approxmatch EMD and exact EMD.
+//! - [`distance`] / [`approxmatch`] / [`assignment`]: CPU Chamfer, approxmatch EMD and exact EMD.
 //! - [`matrix`]: multi-threaded pairwise matrices behind a CPU/GPU backend switch.
 //! - [`lfd`]: the light field descriptor (silhouette features and the rotation-min distance).
 //! - [`metrics`]: MMD, COV, 1-NNA, JSD; [`report`]: the paper-style table and the JSON.
+pub mod approxmatch;
 pub mod assignment;
 pub mod chamfer;
 pub mod distance;

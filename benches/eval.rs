@@ -249,22 +249,40 @@ fn emd_rows(c2048: &[Cloud], args: &Args) {
         cpu * 1e3,
         best * 1e3
     );
+    // the three matrices of an 8 vs 8 table, CD then EMD, wall and CPU time (all threads)
     let (g, r) = (&c2048[..8], &c2048[8..16]);
     let none = |_: u64| {};
-    let t = Instant::now();
-    for kind in [PointDistance::Chamfer, PointDistance::ApproxEmd] {
+    let pairs = (8 * 8 + 2 * 28) as f64;
+    let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
+    let mut total = (0.0, 0.0);
+    for (kind, name) in [
+        (PointDistance::Chamfer, "CD"),
+        (PointDistance::ApproxEmd, "EMD"),
+    ] {
+        let (t, cpu) = (Instant::now(), process_cpu_seconds());
         cloud_matrix(g, r, false, kind, DistanceBackend::Cpu, &none).unwrap();
         cloud_matrix(g, g, true, kind, DistanceBackend::Cpu, &none).unwrap();
         cloud_matrix(r, r, true, kind, DistanceBackend::Cpu, &none).unwrap();
+        let wall = t.elapsed().as_secs_f64();
+        let cpu = process_cpu_seconds()
+            .zip(cpu)
+            .map_or(f64::NAN, |(b, a)| b - a);
+        total = (total.0 + wall, total.1 + cpu);
+        println!(
+            "| {name} matrices 8 vs 8 on {} threads | {:.2} s ({:.1} ms CPU per pair) |",
+            worker_count(),
+            wall,
+            cpu / pairs * 1e3
+        );
     }
-    let per_pair = t.elapsed().as_secs_f64() / (8 * 8 + 2 * 28) as f64;
-    let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
     println!(
-        "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair) -> 200 vs 200: {:.0} min |",
+        "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair) -> 200 vs 200: {:.0} min ({:.0} min at the CPU time per pair they took, on {} free cores) |",
         worker_count(),
-        t.elapsed().as_secs_f64(),
-        per_pair * 1e3,
-        per_pair * pairs_200 / 60.0
+        total.0,
+        total.0 / pairs * 1e3,
+        total.0 / pairs * pairs_200 / 60.0,
+        total.1 / pairs * pairs_200 / worker_count() as f64 / 60.0,
+        worker_count()
     );
     if !args.twin {
         return;

@@ -217,16 +217,16 @@ fn bad_input_is_an_error() {
 
 #[test]
 fn fast_exp_error_is_bounded() {
-    // both builds' exp against f64 exp on [-87, 0] (every level·d² the sweeps take), and the
-    // quarter trick exp(x) = exp(x/4)^4 the fused sweeps use for the sharper level
+    // both builds' exp against f64 exp on [-86.5, 0] (every exponent the sweeps take), and
+    // the quarter trick exp(x) = exp(x/4)^4 the fused sweeps use for the sharper level
     let mut rng = Rng::new(7);
     let (mut worst, mut worst_fused, mut worst_quarter) = (0f64, 0f64, 0f64);
     let rel = |got: f32, x: f32| ((got as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
     for k in 0..=400_000 {
         let x = if k % 2 == 0 {
-            -87.0 * (k / 2) as f32 / 200_000.0
+            -86.5 * (k / 2) as f32 / 200_000.0
         } else {
-            -87.0 * rng.f32()
+            -86.5 * rng.f32()
         };
         worst = worst.max(rel(exp_neg(x), x));
         worst_fused = worst_fused.max(rel(exp_neg_fused(x), x));
@@ -236,15 +236,12 @@ fn fast_exp_error_is_bounded() {
     println!(
         "worst relative error: {worst:.2e} (separate multiply-adds), {worst_fused:.2e} (fused), {worst_quarter:.2e} (exp(x/4)^4)"
     );
-    assert!(
-        worst < 2.5e-7 && worst_fused < 2.5e-7,
-        "{worst} {worst_fused}"
-    );
-    assert!(worst_quarter < 1e-6, "{worst_quarter}");
+    assert!(worst < 2e-7 && worst_fused < 2e-7, "{worst} {worst_fused}");
+    assert!(worst_quarter < 8e-7, "{worst_quarter}");
     for f in [exp_neg, exp_neg_fused] {
         assert_eq!(f(0.0), 1.0);
-        assert!(f(-87.0) > 0.0);
-        assert_eq!(f(-87.001), 0.0);
+        assert!(f(-86.5) > 0.0);
+        assert_eq!(f(-86.501), 0.0);
         assert_eq!(f(-1e30), 0.0);
     }
 }

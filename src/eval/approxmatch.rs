@@ -7,14 +7,15 @@
 //! - the cost pass of level L is fused with the row-sum pass of level L+1, and since the levels
 //!   step by 4, exp(L·d²) = exp(L/4·d²)^4 comes from the next level's weight by two squarings:
 //!   one exp per point pair and level;
+//! - the levels are −4^j, so before a sweep both clouds are scaled by 2^j (exactly: a power of
+//!   two) and the exponent is the scaled squared distance itself;
 //! - points whose mass is used up contribute exact zeros and are compacted away between levels;
-//! - both clouds are put in Morton order, so at the sharp levels, where exp(L·d²) underflows to
-//!   0 beyond a short distance, a block of rows skips the column chunks whose bounding boxes
-//!   are all that far away (the terms skipped are exact zeros, so the sums are unchanged);
-//! - the inner loops are element-wise loops over structure-of-arrays columns (padded with
-//!   massless points to a multiple of LANES) that the compiler vectorizes, followed by sums in
-//!   LANES accumulators; on x86-64 with AVX2 + FMA the same code is compiled a second time for
-//!   those features and chosen at run time;
+//! - both clouds are put in Morton order, so at the sharp levels, where the weights underflow
+//!   to 0 beyond a short distance, a block of rows skips the column chunks whose bounding
+//!   boxes are all that far away (the terms skipped are exact zeros, so the sums are unchanged);
+//! - the row kernels come in two builds with the same arithmetic in the same order: AVX2 + FMA
+//!   intrinsics, chosen at run time, and portable element-wise loops that the compiler
+//!   vectorizes (SSE2 on any x86-64, NEON on aarch64), followed by sums in LANES accumulators;
 //! - a worker thread keeps its buffers ([`ApproxScratch`]) from pair to pair.
 use super::distance::Cloud;
 use crate::{Error, Result};
@@ -27,21 +28,32 @@ pub const APPROXMATCH_LEVELS: [f32; 10] = [
     -16384.0, -4096.0, -1024.0, -256.0, -64.0, -16.0, -4.0, -1.0, -0.25, 0.0,
 ];
 
+// The sweeps below rely on that shape: −4^j for j = 7..−1, then 0.
+const _: () = {
+    let mut k = 0;
+    while k < 9 {
+        assert!(APPROXMATCH_LEVELS[k] == -16384.0 / (1u32 << (2 * k)) as f32);
+        k += 1;
+    }
+    assert!(APPROXMATCH_LEVELS[9] == 0.0);
+};
+
 /// Width of the vectorized chunks (one AVX register of f32) and of a column's bounding box.
 const LANES: usize = 8;
 
 /// Rows that share one list of live column ranges.
 const ROW_BLOCK: usize = 16;
 
-/// Columns per piece of a row sweep: the piece's terms go to stack buffers of this size (in
-/// L1) between the element-wise loop and the lane sums.
+/// Columns per piece of a portable row sweep: the piece's terms go to stack buffers of this
+/// size (in L1) between the element-wise loop and the lane sums.
 const PIECE: usize = 256;
 
-/// exp(x) is 0 below this, as the reference's expf underflows there.
-const EXP_FLOOR: f32 = -87.0;
+/// exp(x) is exactly 0 below this (the reference's expf underflows at −87.3; stopping a little
+/// earlier keeps 2^n·p a normal float, so n can simply be added to p's exponent bits).
+const EXP_FLOOR: f32 = -86.5;
 
-/// exp(EXP_FLOOR / 4): a next-level weight below it gives a current weight of 0.
-const QUARTER_FLOOR: f32 = 3.571_284e-10;
+/// The (scaled) squared distance beyond which a weight exp(−d²) is 0.
+const ZERO_BEYOND: f32 = -EXP_FLOOR;
 
 /// e^r ≈ Σ C[k]·r^k on [−ln2/2, ln2/2]: the degree-5 minimax fit of the relative error with
 /// C[0] = 1, so that exp(0) is exactly 1 (9.1e-8 in exact arithmetic).
@@ -54,10 +66,21 @@ const EXP_POLY: [f32; 6] = [
     0.008_290_315,
 ];
 
+/// 1.5·2^23: adding and subtracting it rounds to an integer, which then sits in the low
+/// mantissa bits of the sum.
+const ROUND: f32 = 12_582_912.0;
+
+/// ln 2 in two parts (Cody–Waite), the first short enough that n·LN2_HI is exact: the
+/// reduced argument keeps its accuracy out to the floor.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
 /// a·b + c, fused or as two roundings: the AVX2 + FMA build fuses, the portable one (where a
 /// fused multiply-add may be a slow library call) does not.
 trait Madd {
     fn madd(a: f32, b: f32, c: f32) -> f32;
+    /// −m − n·ln2 for an integer n in [−125, 0]: the reduced argument of exp(−m).
+    fn reduce(n: f32, m: f32) -> f32;
 }
 
 struct Fused;
@@ -68,6 +91,10 @@ impl Madd for Fused {
     fn madd(a: f32, b: f32, c: f32) -> f32 {
         a.mul_add(b, c)
     }
+    #[inline(always)]
+    fn reduce(n: f32, m: f32) -> f32 {
+        n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, -m))
+    }
 }
 
 impl Madd for Separate {
@@ -75,49 +102,49 @@ impl Madd for Separate {
     fn madd(a: f32, b: f32, c: f32) -> f32 {
         a * b + c
     }
+    #[inline(always)]
+    fn reduce(n: f32, m: f32) -> f32 {
+        (-m - n * LN2_HI) - n * LN2_LO
+    }
 }
 
-/// exp(x) for x ≤ 0, branch-free so that it vectorizes: Cody–Waite reduction to
-/// r in [−ln2/2, ln2/2], a degree-5 minimax polynomial for e^r ([`EXP_POLY`]), and 2^n
-/// built from the exponent bits; exactly 0 below −87.
+/// exp(−m) for m ≥ 0, branch-free so that it vectorizes: m·log2e rounded to n, the reduced
+/// r in [−ln2/2, ln2/2], a degree-5 minimax polynomial p(r) ≈ e^r ([`EXP_POLY`]), and 2^n·p
+/// by adding n to p's exponent bits; exactly 0 for m > ZERO_BEYOND.
 #[inline(always)]
-fn exp_neg_in<M: Madd>(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to an integer
-    const C: [f32; 6] = EXP_POLY;
-    let xc = if x < EXP_FLOOR { EXP_FLOOR } else { x };
-    let t = M::madd(xc, LOG2E, ROUND);
+fn exp_minus<M: Madd>(m: f32) -> f32 {
+    let mc = if m > ZERO_BEYOND { ZERO_BEYOND } else { m };
+    let t = M::madd(mc, -std::f32::consts::LOG2_E, ROUND);
     let n = t - ROUND;
-    let r = M::madd(n, -LN2_LO, M::madd(n, -LN2_HI, xc));
-    let mut p = C[5];
-    for &c in C[..5].iter().rev() {
+    let r = M::reduce(n, mc);
+    let mut p = EXP_POLY[5];
+    for &c in EXP_POLY[..5].iter().rev() {
         p = M::madd(p, r, c);
     }
-    // t's low mantissa bits hold n (ROUND's are zero), so shifting them into the exponent
-    // field and adding the bias gives 2^n without a float-to-int conversion.
-    let scale = f32::from_bits((t.to_bits() << 23).wrapping_add(127 << 23));
-    if x < EXP_FLOOR {
+    // n sits in t's low mantissa bits (ROUND's are zero): shifted up it lands on the
+    // exponent field; p in [0.7, 1.5] and n in [−125, 0] keep the sum a normal float
+    let e = f32::from_bits(p.to_bits().wrapping_add(t.to_bits() << 23));
+    if m > ZERO_BEYOND {
         0.0
     } else {
-        p * scale
+        e
     }
 }
 
-/// The fast exp of the approxmatch sweeps (two roundings per multiply-add), for x ≤ 0.
-/// Relative error below 5e-7 on [−87, 0] (tests/eval_distances.rs bounds it against f64 exp);
-/// exactly 1 at 0 and exactly 0 below −87.
+/// The fast exp of the approxmatch sweeps, for x ≤ 0, as the portable build without fused
+/// multiply-adds computes it: relative error below 2e-7 on [−86.5, 0] (tests/
+/// eval_approxmatch.rs bounds it against f64 exp); exactly 1 at 0, exactly 0 below −86.5.
 pub fn exp_neg(x: f32) -> f32 {
-    exp_neg_in::<Separate>(x)
+    exp_minus::<Separate>(-x)
 }
 
-/// [`exp_neg`] with fused multiply-adds, the variant the AVX2 + FMA build runs.
+/// [`exp_neg`] as the fused builds (AVX2 + FMA, aarch64) compute it (the same error bound).
 pub fn exp_neg_fused(x: f32) -> f32 {
-    exp_neg_in::<Fused>(x)
+    exp_minus::<Fused>(-x)
 }
 
-/// The live points of one side (mass not used up), structure-of-arrays, in Morton order.
+/// The live points of one side (mass not used up), structure-of-arrays, in Morton order,
+/// scaled by [`ApproxScratch::scale`].
 #[derive(Default)]
 struct Live {
     x: Vec<f32>,
@@ -190,6 +217,13 @@ impl Live {
         }
     }
 
+    /// Multiply the coordinates by `factor` (a power of two: exact).
+    fn rescale(&mut self, factor: f32) {
+        for v in [&mut self.x, &mut self.y, &mut self.z] {
+            v.iter_mut().for_each(|c| *c *= factor);
+        }
+    }
+
     /// Bounding box of points `start..end` (padding included: it only grows the box).
     fn bounds(&self, start: usize, end: usize) -> Bounds {
         let mut b = Bounds::EMPTY;
@@ -215,16 +249,6 @@ impl Bounds {
         lo: [f32::INFINITY; 3],
         hi: [f32::NEG_INFINITY; 3],
     };
-
-    /// A lower bound of |p − q|² for p in `self` and q in `o`.
-    fn gap_sq(&self, o: &Bounds) -> f32 {
-        (0..3)
-            .map(|a| {
-                let g = (self.lo[a] - o.hi[a]).max(o.lo[a] - self.hi[a]).max(0.0);
-                g * g
-            })
-            .sum()
-    }
 }
 
 /// Buffers one worker thread reuses across pairs: once they have grown to a pair's size, a
@@ -233,13 +257,17 @@ impl Bounds {
 pub struct ApproxScratch {
     rows: Live,
     cols: Live,
+    /// the factor both clouds' coordinates are multiplied by now
+    scale: f32,
     /// one row's next-level weights, kept for the column sums once the row's ratio is known
     e_row: Vec<f32>,
     /// Morton keys and point indices, for the ordering
     keys: Vec<(u32, u32)>,
     order: Vec<u32>,
-    /// bounding box of each LANES-wide column chunk
-    chunk_bounds: Vec<Bounds>,
+    /// bounding boxes of the LANES-wide column chunks, structure-of-arrays: lo x y z, hi x y z
+    chunk_bounds: [Vec<f32>; 6],
+    /// per chunk, the lower bound of its squared distance to the current row block
+    chunk_gap: Vec<f32>,
     /// column index ranges to sweep; row block b's are `ranges[s..e]`, (s, e) = block_ranges[b]
     ranges: Vec<(u32, u32)>,
     block_ranges: Vec<(u32, u32)>,
@@ -286,13 +314,13 @@ pub fn approx_emd_using(
             "EMD needs clouds of equal size, got {n} and {m} points"
         )));
     }
+    let avx2 = Avx2::detect();
     let sweeps = match sweeps {
-        Sweeps::Auto if Avx2::detect().is_some() => Sweeps::Avx2Fma,
+        Sweeps::Auto if avx2.is_some() => Sweeps::Avx2Fma,
         Sweeps::Auto if cfg!(target_arch = "aarch64") => Sweeps::PortableFused,
         Sweeps::Auto => Sweeps::Portable,
         other => other,
     };
-    let avx2 = Avx2::detect();
     if sweeps == Sweeps::Avx2Fma && avx2.is_none() {
         return Err(Error::input(
             "approxmatch EMD: the AVX2 + FMA sweeps need an x86-64 CPU with AVX2 and FMA",
@@ -324,6 +352,7 @@ pub fn approx_emd_using(
     s.rows.fill(a, &s.order, 1);
     morton_order(b, &bounds, &mut s.keys, &mut s.order);
     s.cols.fill(b, &s.order, LANES);
+    s.scale = 1.0;
     s.e_row.clear();
     s.e_row.resize(s.cols.len(), 0.0);
     let diameter_sq: f32 = (0..3).map(|a| (bounds.hi[a] - bounds.lo[a]).powi(2)).sum();
@@ -368,7 +397,7 @@ fn lane_sum(v: [f32; LANES]) -> f32 {
     (h[0] + h[2]) + (h[1] + h[3])
 }
 
-/// A sweep's weights from d²: (this level's, the next level's).
+/// A sweep's weights from the scaled squared distance: (this level's, the next level's).
 trait Weights {
     fn at<M: Madd>(&self, d2: f32) -> (f32, f32);
     /// The same on 8 lanes with AVX2 + FMA, in the same operations as `at::<Fused>`.
@@ -382,23 +411,21 @@ trait Weights {
     ) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256);
 }
 
-/// Level 4L then L: exp(4L·d²) = exp(L·d²)^4, one exp for both (field: L).
-struct Quarter(f32);
-/// Any two levels: two exps.
-struct Both(f32, f32);
-/// A level followed by level 0 (every next weight 1).
-struct ThenUniform(f32);
-/// The last level (no next weights).
-struct Last(f32);
+/// Level 4L then L, clouds scaled by √|L|: the next weight is exp(−d²), this level's its 4th
+/// power (0 where 4d² passes ZERO_BEYOND, as exp itself would give).
+struct Quarter;
+/// A level followed by level 0, clouds scaled by √|level|: exp(−d²), and next weights of 1
+/// (the caller handles those without storing them).
+struct ThenUniform;
 /// Level 0 as the last level: every weight 1.
 struct LastUniform;
 
 impl Weights for Quarter {
     #[inline(always)]
     fn at<M: Madd>(&self, d2: f32) -> (f32, f32) {
-        let e_next = exp_neg_in::<M>(self.0 * d2);
+        let e_next = exp_minus::<M>(d2);
         // mask first: squaring a tiny weight would make subnormals, which are slow
-        let e = if e_next < QUARTER_FLOOR { 0.0 } else { e_next };
+        let e = if d2 > ZERO_BEYOND / 4.0 { 0.0 } else { e_next };
         let e2 = e * e;
         (e2 * e2, e_next)
     }
@@ -406,58 +433,23 @@ impl Weights for Quarter {
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn at_avx2(&self, d2: avx2::V) -> (avx2::V, avx2::V) {
-        let e_next = avx2::exp_neg(avx2::mul(avx2::splat(self.0), d2));
-        let e = avx2::zero_below(e_next, QUARTER_FLOOR);
+        let e_next = avx2::exp_minus(d2);
+        let e = avx2::zero_beyond(d2, ZERO_BEYOND / 4.0, e_next);
         let e2 = avx2::mul(e, e);
         (avx2::mul(e2, e2), e_next)
-    }
-}
-
-impl Weights for Both {
-    #[inline(always)]
-    fn at<M: Madd>(&self, d2: f32) -> (f32, f32) {
-        (exp_neg_in::<M>(self.0 * d2), exp_neg_in::<M>(self.1 * d2))
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn at_avx2(&self, d2: avx2::V) -> (avx2::V, avx2::V) {
-        (
-            avx2::exp_neg(avx2::mul(avx2::splat(self.0), d2)),
-            avx2::exp_neg(avx2::mul(avx2::splat(self.1), d2)),
-        )
     }
 }
 
 impl Weights for ThenUniform {
     #[inline(always)]
     fn at<M: Madd>(&self, d2: f32) -> (f32, f32) {
-        (exp_neg_in::<M>(self.0 * d2), 1.0)
+        (exp_minus::<M>(d2), 1.0)
     }
     #[cfg(target_arch = "x86_64")]
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn at_avx2(&self, d2: avx2::V) -> (avx2::V, avx2::V) {
-        (
-            avx2::exp_neg(avx2::mul(avx2::splat(self.0), d2)),
-            avx2::splat(1.0),
-        )
-    }
-}
-
-impl Weights for Last {
-    #[inline(always)]
-    fn at<M: Madd>(&self, d2: f32) -> (f32, f32) {
-        (exp_neg_in::<M>(self.0 * d2), 0.0)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn at_avx2(&self, d2: avx2::V) -> (avx2::V, avx2::V) {
-        (
-            avx2::exp_neg(avx2::mul(avx2::splat(self.0), d2)),
-            avx2::splat(0.0),
-        )
+        (avx2::exp_minus(d2), avx2::splat(1.0))
     }
 }
 
@@ -478,17 +470,16 @@ impl Weights for LastUniform {
 /// accumulators, lane = column index mod LANES, column chunks in order, so that the builds
 /// differ only in how a multiply-add rounds.
 trait Kernel {
-    /// e_row = exp(level·|p − col|²) over `ranges`; returns the lanes of Σ e·remain.
+    /// e_row = exp(−|p − col|²) over `ranges`; returns the lanes of Σ e·remain.
     fn first_row(
         &self,
-        level: f32,
         p: [f32; 3],
         cols: &Live,
         e_row: &mut [f32],
         ranges: &[(u32, u32)],
     ) -> [f32; LANES];
     /// Over `ranges`, with (w, w_next) = weights(|p − col|²) and t = w·(column ratio): the
-    /// lanes of Σ t, Σ t·|p − col| and (when `NEXT`, which also stores w_next in e_row)
+    /// lanes of Σ t, Σ t·|p − col| and, when `NEXT` (which also stores w_next in e_row),
     /// Σ w_next·remain.
     fn sweep_row<W: Weights, const NEXT: bool>(
         &self,
@@ -537,7 +528,6 @@ fn madd_lanes<M: Madd>(acc: &mut [f32; LANES], a: &[f32], b: &[f32]) {
 impl<M: Madd> Kernel for Portable<M> {
     fn first_row(
         &self,
-        level: f32,
         p: [f32; 3],
         cols: &Live,
         e_row: &mut [f32],
@@ -551,7 +541,7 @@ impl<M: Madd> Kernel for Portable<M> {
                 .zip(&cols.y[c0..c1])
                 .zip(&cols.z[c0..c1]);
             for (((x, y), z), e) in coords.zip(e_row[c0..c1].iter_mut()) {
-                *e = exp_neg_in::<M>(level * sq_dist::<M>(p, *x, *y, *z));
+                *e = exp_minus::<M>(sq_dist::<M>(p, *x, *y, *z));
             }
             madd_lanes::<M>(&mut total, &e_row[c0..c1], &cols.remain[c0..c1]);
         }
@@ -568,7 +558,7 @@ impl<M: Madd> Kernel for Portable<M> {
     ) -> [[f32; LANES]; 3] {
         let (mut used, mut row_cost, mut next_total) =
             ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
-        let (mut terms, mut costs) = ([0f32; PIECE], [0f32; PIECE]);
+        let (mut terms, mut dists) = ([0f32; PIECE], [0f32; PIECE]);
         for &(c0, c1) in ranges {
             for start in (c0 as usize..c1 as usize).step_by(PIECE) {
                 let end = (start + PIECE).min(c1 as usize);
@@ -577,22 +567,21 @@ impl<M: Madd> Kernel for Portable<M> {
                     .iter()
                     .zip(&cols.y[start..end])
                     .zip(&cols.z[start..end]);
-                let outs = terms[..len].iter_mut().zip(costs[..len].iter_mut());
-                for ((((x, y), z), col_ratio), ((term, c), e)) in coords
+                let outs = terms[..len].iter_mut().zip(dists[..len].iter_mut());
+                for ((((x, y), z), col_ratio), ((term, dist), e)) in coords
                     .zip(&cols.ratio[start..end])
                     .zip(outs.zip(e_row[start..end].iter_mut()))
                 {
                     let d2 = sq_dist::<M>(p, *x, *y, *z);
                     let (w, w_next) = weights.at::<M>(d2);
-                    let t = w * col_ratio;
-                    *term = t;
-                    *c = t * d2.sqrt();
+                    *term = w * col_ratio;
+                    *dist = d2.sqrt();
                     if NEXT {
                         *e = w_next;
                     }
                 }
                 add_lanes(&mut used, &terms[..len]);
-                add_lanes(&mut row_cost, &costs[..len]);
+                madd_lanes::<M>(&mut row_cost, &terms[..len], &dists[..len]);
                 if NEXT {
                     madd_lanes::<M>(
                         &mut next_total,
@@ -634,14 +623,13 @@ impl Avx2 {
 impl Kernel for Avx2 {
     fn first_row(
         &self,
-        level: f32,
         p: [f32; 3],
         cols: &Live,
         e_row: &mut [f32],
         ranges: &[(u32, u32)],
     ) -> [f32; LANES] {
         // SAFETY: an Avx2 exists only where the CPU has AVX2 and FMA (Avx2::detect).
-        unsafe { avx2::first_row(level, p, cols, e_row, ranges) }
+        unsafe { avx2::first_row(p, cols, e_row, ranges) }
     }
 
     fn sweep_row<W: Weights, const NEXT: bool>(
@@ -664,14 +652,7 @@ impl Kernel for Avx2 {
 
 #[cfg(not(target_arch = "x86_64"))]
 impl Kernel for Avx2 {
-    fn first_row(
-        &self,
-        _: f32,
-        _: [f32; 3],
-        _: &Live,
-        _: &mut [f32],
-        _: &[(u32, u32)],
-    ) -> [f32; LANES] {
+    fn first_row(&self, _: [f32; 3], _: &Live, _: &mut [f32], _: &[(u32, u32)]) -> [f32; LANES] {
         unreachable!("Avx2::detect is None off x86-64")
     }
     fn sweep_row<W: Weights, const NEXT: bool>(
@@ -689,19 +670,34 @@ impl Kernel for Avx2 {
     }
 }
 
-/// Beyond this squared distance every weight of a sweep over levels `levels` is an exact 0
-/// (exp underflows), or None where no distance is that far (a level 0 weight is never 0).
-fn zero_beyond(levels: &[f32]) -> Option<f32> {
-    let mildest = levels.iter().map(|l| l.abs()).fold(f32::INFINITY, f32::min);
-    // the margin covers the rounding of d² and of level·d² against the bound
-    (mildest > 0.0).then(|| -EXP_FLOOR / mildest * 1.001)
+/// Scale both clouds by `scale` (from whatever they are scaled by now; both powers of two).
+fn rescale(s: &mut ApproxScratch, scale: f32) {
+    let factor = scale / s.scale;
+    if factor != 1.0 {
+        s.rows.rescale(factor);
+        s.cols.rescale(factor);
+    }
+    s.scale = scale;
+}
+
+/// What a sweep does for the next level.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Next {
+    /// the next level's row ratios and column sums from its weights
+    Weights,
+    /// the next level is 0: every weight 1, so the row sums are Σ remain and every column's
+    /// sum is Σ of the row ratios
+    Uniform,
+    /// this is the last level
+    None,
 }
 
 /// The whole matching; returns Σ match·distance (not yet divided by n).
 fn approxmatch(s: &mut ApproxScratch, k: &impl Kernel, diameter_sq: f32) -> f64 {
     let levels = APPROXMATCH_LEVELS;
-    plan_ranges(s, zero_beyond(&levels[..1]), diameter_sq);
-    first_row_ratios(s, k, levels[0]);
+    rescale(s, (-levels[0]).sqrt());
+    plan_ranges(s, true, diameter_sq);
+    first_row_ratios(s, k);
     let mut cost = 0f64;
     for (step, &level) in levels.iter().enumerate() {
         if step > 0 {
@@ -714,49 +710,76 @@ fn approxmatch(s: &mut ApproxScratch, k: &impl Kernel, diameter_sq: f32) -> f64 
         }
         update_columns(&mut s.cols);
         let next = levels.get(step + 1).copied();
-        let swept = match next {
-            Some(next) => zero_beyond(&[level, next]),
-            None => zero_beyond(&[level]),
-        };
-        plan_ranges(s, swept, diameter_sq);
         cost += match next {
-            Some(next) if next == 0.0 => sweep_rows::<_, _, true>(s, k, &ThenUniform(level)),
-            Some(next) if level == 4.0 * next => sweep_rows::<_, _, true>(s, k, &Quarter(next)),
-            Some(next) => sweep_rows::<_, _, true>(s, k, &Both(level, next)),
-            None if level == 0.0 => sweep_rows::<_, _, false>(s, k, &LastUniform),
-            None => sweep_rows::<_, _, false>(s, k, &Last(level)),
+            Some(next) if next != 0.0 => {
+                // the exp is the next level's: scale by √|next|
+                rescale(s, (-next).sqrt());
+                plan_ranges(s, true, diameter_sq);
+                sweep_rows(s, k, &Quarter, Next::Weights)
+            }
+            Some(_) => {
+                rescale(s, (-level).sqrt());
+                plan_ranges(s, false, diameter_sq);
+                sweep_rows(s, k, &ThenUniform, Next::Uniform)
+            }
+            None => {
+                plan_ranges(s, false, diameter_sq);
+                sweep_rows(s, k, &LastUniform, Next::None)
+            }
         };
     }
     cost
 }
 
 /// For each block of ROW_BLOCK rows, the column ranges (whole LANES-wide chunks) it must
-/// sweep: the chunks whose bounding box comes within `zero_beyond` (a squared distance) of
-/// the block's; all columns when there is no such distance or it exceeds the diameter.
-fn plan_ranges(s: &mut ApproxScratch, zero_beyond: Option<f32>, diameter_sq: f32) {
-    let (rows, cols) = (&s.rows, &s.cols);
-    let blocks = rows.len().div_ceil(ROW_BLOCK);
+/// sweep: with `skip`, the chunks whose bounding box comes within ZERO_BEYOND (a scaled
+/// squared distance) of the block's; else, or when nothing is that far, all columns.
+fn plan_ranges(s: &mut ApproxScratch, skip: bool, diameter_sq: f32) {
+    let blocks = s.rows.len().div_ceil(ROW_BLOCK);
     s.ranges.clear();
     s.block_ranges.clear();
-    let limit = match zero_beyond {
-        Some(d) if d < diameter_sq => d,
-        _ => {
-            // every block shares the one range
-            s.ranges.push((0, cols.len() as u32));
-            s.block_ranges.resize(blocks, (0, 1));
-            return;
+    // the margin covers the rounding of the scaled d² against the bound
+    let limit = ZERO_BEYOND * 1.001;
+    if !skip || limit >= diameter_sq * s.scale * s.scale {
+        // every block shares the one range
+        s.ranges.push((0, s.cols.len() as u32));
+        s.block_ranges.resize(blocks, (0, 1));
+        return;
+    }
+    let chunks = s.cols.len() / LANES;
+    for v in s.chunk_bounds.iter_mut() {
+        v.clear();
+    }
+    for c in 0..chunks {
+        let b = s.cols.bounds(c * LANES, (c + 1) * LANES);
+        for a in 0..3 {
+            s.chunk_bounds[a].push(b.lo[a]);
+            s.chunk_bounds[3 + a].push(b.hi[a]);
         }
-    };
-    s.chunk_bounds.clear();
-    s.chunk_bounds
-        .extend((0..cols.len() / LANES).map(|c| cols.bounds(c * LANES, (c + 1) * LANES)));
+    }
+    s.chunk_gap.resize(chunks, 0.0);
+    let [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z] = &s.chunk_bounds;
     for b in 0..blocks {
         let first = s.ranges.len() as u32;
-        let block = rows.bounds(b * ROW_BLOCK, ((b + 1) * ROW_BLOCK).min(rows.len()));
+        let block = s
+            .rows
+            .bounds(b * ROW_BLOCK, ((b + 1) * ROW_BLOCK).min(s.rows.len()));
+        // the gaps along each axis between the block's box and each chunk's, element-wise
+        let gap = |lo: f32, hi: f32, c_lo: f32, c_hi: f32| (lo - c_hi).max(c_lo - hi).max(0.0);
+        let boxes = lo_x
+            .iter()
+            .zip(hi_x)
+            .zip(lo_y.iter().zip(hi_y))
+            .zip(lo_z.iter().zip(hi_z));
+        for (g, (((lx, hx), (ly, hy)), (lz, hz))) in s.chunk_gap.iter_mut().zip(boxes) {
+            let gx = gap(block.lo[0], block.hi[0], *lx, *hx);
+            let gy = gap(block.lo[1], block.hi[1], *ly, *hy);
+            let gz = gap(block.lo[2], block.hi[2], *lz, *hz);
+            *g = gx * gx + gy * gy + gz * gz;
+        }
         let mut open: Option<u32> = None;
-        for (c, chunk) in s.chunk_bounds.iter().enumerate() {
-            let near = block.gap_sq(chunk) <= limit;
-            match (near, open) {
+        for (c, &g) in s.chunk_gap.iter().enumerate() {
+            match (g <= limit, open) {
                 (true, None) => open = Some((c * LANES) as u32),
                 (false, Some(start)) => {
                     s.ranges.push((start, (c * LANES) as u32));
@@ -766,7 +789,7 @@ fn plan_ranges(s: &mut ApproxScratch, zero_beyond: Option<f32>, diameter_sq: f32
             }
         }
         if let Some(start) = open {
-            s.ranges.push((start, cols.len() as u32));
+            s.ranges.push((start, s.cols.len() as u32));
         }
         s.block_ranges.push((first, s.ranges.len() as u32));
     }
@@ -774,7 +797,7 @@ fn plan_ranges(s: &mut ApproxScratch, zero_beyond: Option<f32>, diameter_sq: f32
 
 /// The first level's row pass: each row's ratio remain / Σ_cols weight·remain, and the
 /// columns' Σ_rows weight·ratio.
-fn first_row_ratios(s: &mut ApproxScratch, k: &impl Kernel, level: f32) {
+fn first_row_ratios(s: &mut ApproxScratch, k: &impl Kernel) {
     let ApproxScratch {
         rows,
         cols,
@@ -787,7 +810,7 @@ fn first_row_ratios(s: &mut ApproxScratch, k: &impl Kernel, level: f32) {
         let (first, end) = block_ranges[i / ROW_BLOCK];
         let block = &ranges[first as usize..end as usize];
         let p = [rows.x[i], rows.y[i], rows.z[i]];
-        let total = k.first_row(level, p, cols, e_row, block);
+        let total = k.first_row(p, cols, e_row, block);
         let ratio = rows.remain[i] / (1e-9 + lane_sum(total));
         rows.ratio[i] = ratio;
         k.add_scaled(&mut cols.sum, e_row, block, ratio);
@@ -811,43 +834,61 @@ fn update_columns(cols: &mut Live) {
 }
 
 /// One sweep over the live rows: the matched mass and cost of this level (weight = the first
-/// of `weights.at(d²)`, times the row's and the column's ratios) and, when `NEXT`, the next
-/// level's row ratios from the second weight and the updated masses, and the next level's
-/// column sums. Returns this level's cost.
-fn sweep_rows<K: Kernel, W: Weights, const NEXT: bool>(
-    s: &mut ApproxScratch,
-    k: &K,
-    weights: &W,
-) -> f64 {
+/// of `weights.at(d²)`, times the row's and the column's ratios) and, as `next` says, the
+/// next level's row ratios and column sums. Returns this level's cost.
+fn sweep_rows<K: Kernel, W: Weights>(s: &mut ApproxScratch, k: &K, weights: &W, next: Next) -> f64 {
     let ApproxScratch {
         rows,
         cols,
+        scale,
         e_row,
         ranges,
         block_ranges,
         ..
     } = s;
+    // with next weights of 1: Σ remain is every row's sum, in the lanes as the kernels sum
+    let uniform_total = {
+        let mut lanes = [0f32; LANES];
+        add_lanes(&mut lanes, &cols.remain);
+        lane_sum(lanes)
+    };
+    let mut uniform_sum = 0f32;
     let mut cost = 0f64;
     for i in 0..rows.len() {
         let (first, end) = block_ranges[i / ROW_BLOCK];
         let block = &ranges[first as usize..end as usize];
         let ratio = rows.ratio[i];
         let p = [rows.x[i], rows.y[i], rows.z[i]];
-        let [used, row_cost, next_total] = k.sweep_row::<W, NEXT>(weights, p, cols, e_row, block);
+        let [used, row_cost, next_total] = if next == Next::Weights {
+            k.sweep_row::<W, true>(weights, p, cols, e_row, block)
+        } else {
+            k.sweep_row::<W, false>(weights, p, cols, e_row, block)
+        };
         let remain = (rows.remain[i] - ratio * lane_sum(used)).max(0.0);
         rows.remain[i] = remain;
-        cost += ratio as f64 * lane_sum(row_cost) as f64;
-        if NEXT {
-            let next_ratio = if remain > 0.0 {
-                remain / (1e-9 + lane_sum(next_total))
-            } else {
-                0.0
-            };
-            rows.ratio[i] = next_ratio;
-            if next_ratio != 0.0 {
-                k.add_scaled(&mut cols.sum, e_row, block, next_ratio);
-            }
+        // the distances were of the scaled clouds
+        cost += ratio as f64 * lane_sum(row_cost) as f64 / *scale as f64;
+        if next == Next::None {
+            continue;
         }
+        let total = if next == Next::Weights {
+            lane_sum(next_total)
+        } else {
+            uniform_total
+        };
+        let next_ratio = if remain > 0.0 {
+            remain / (1e-9 + total)
+        } else {
+            0.0
+        };
+        rows.ratio[i] = next_ratio;
+        if next == Next::Weights && next_ratio != 0.0 {
+            k.add_scaled(&mut cols.sum, e_row, block, next_ratio);
+        }
+        uniform_sum += next_ratio;
+    }
+    if next == Next::Uniform {
+        cols.sum.fill(uniform_sum);
     }
     cost
 }
@@ -855,7 +896,7 @@ fn sweep_rows<K: Kernel, W: Weights, const NEXT: bool>(
 /// The AVX2 + FMA row kernels: the portable loops' operations, lane for lane, on __m256.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Live, Weights, EXP_FLOOR, LANES};
+    use super::{Live, Weights, EXP_POLY, LANES, LN2_HI, LN2_LO, ROUND, ZERO_BEYOND};
     use std::arch::x86_64::*;
 
     pub(super) type V = __m256;
@@ -872,11 +913,11 @@ mod avx2 {
         _mm256_mul_ps(a, b)
     }
 
-    /// v where v ≥ floor, else 0.
+    /// v where d2 ≤ limit, else 0.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn zero_below(v: V, floor: f32) -> V {
-        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(v, splat(floor)), v)
+    pub(super) fn zero_beyond(d2: V, limit: f32, v: V) -> V {
+        _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(d2, splat(limit)), v)
     }
 
     #[inline]
@@ -903,28 +944,24 @@ mod avx2 {
         out
     }
 
-    /// super::exp_neg_in::<Fused>, lane for lane.
+    /// super::exp_minus::<Fused>, lane for lane.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn exp_neg(x: V) -> V {
-        let floor = splat(EXP_FLOOR);
-        let round = splat(12_582_912.0);
-        let xc = _mm256_max_ps(x, floor);
-        let t = _mm256_fmadd_ps(xc, splat(std::f32::consts::LOG2_E), round);
+    pub(super) fn exp_minus(m: V) -> V {
+        let round = splat(ROUND);
+        let mc = _mm256_min_ps(m, splat(ZERO_BEYOND));
+        let t = _mm256_fmadd_ps(mc, splat(-std::f32::consts::LOG2_E), round);
         let n = _mm256_sub_ps(t, round);
-        let r = _mm256_fmadd_ps(n, splat(-0.693_359_4), xc);
-        let r = _mm256_fmadd_ps(n, splat(2.121_944_4e-4), r);
-        let c = super::EXP_POLY;
-        let mut p = splat(c[5]);
-        for &c in c[..5].iter().rev() {
+        let r = _mm256_fnmadd_ps(n, splat(LN2_LO), _mm256_fnmsub_ps(n, splat(LN2_HI), mc));
+        let mut p = splat(EXP_POLY[5]);
+        for &c in EXP_POLY[..5].iter().rev() {
             p = _mm256_fmadd_ps(p, r, splat(c));
         }
-        let bits = _mm256_add_epi32(
+        let e = _mm256_add_epi32(
+            _mm256_castps_si256(p),
             _mm256_slli_epi32::<23>(_mm256_castps_si256(t)),
-            _mm256_set1_epi32(127 << 23),
         );
-        let e = _mm256_mul_ps(p, _mm256_castsi256_ps(bits));
-        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(x, floor), e)
+        zero_beyond(m, ZERO_BEYOND, _mm256_castsi256_ps(e))
     }
 
     #[inline]
@@ -940,14 +977,12 @@ mod avx2 {
 
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn first_row(
-        level: f32,
         p: [f32; 3],
         cols: &Live,
         e_row: &mut [f32],
         ranges: &[(u32, u32)],
     ) -> [f32; LANES] {
         let p = [splat(p[0]), splat(p[1]), splat(p[2])];
-        let lv = splat(level);
         let mut total = _mm256_setzero_ps();
         for &(c0, c1) in ranges {
             let (c0, c1) = (c0 as usize, c1 as usize);
@@ -958,7 +993,7 @@ mod avx2 {
                 .zip(cols.remain[c0..c1].chunks_exact(LANES))
                 .zip(e_row[c0..c1].chunks_exact_mut(LANES));
             for ((((x, y), z), rem), e) in chunks {
-                let w = exp_neg(_mm256_mul_ps(lv, sq_dist(p, load(x), load(y), load(z))));
+                let w = exp_minus(sq_dist(p, load(x), load(y), load(z)));
                 store(e, w);
                 total = _mm256_fmadd_ps(w, load(rem), total);
             }
@@ -988,11 +1023,11 @@ mod avx2 {
                 .zip(e_row[c0..c1].chunks_exact_mut(LANES));
             for (((((x, y), z), col_ratio), rem), e) in chunks {
                 let d2 = sq_dist(p, load(x), load(y), load(z));
-                // SAFETY: this function's features are the ones at_avx2 needs.
+                // SAFETY: this function has the features at_avx2 needs.
                 let (w, w_next) = unsafe { weights.at_avx2(d2) };
                 let t = _mm256_mul_ps(w, load(col_ratio));
                 used = _mm256_add_ps(used, t);
-                row_cost = _mm256_add_ps(row_cost, _mm256_mul_ps(t, _mm256_sqrt_ps(d2)));
+                row_cost = _mm256_fmadd_ps(t, _mm256_sqrt_ps(d2), row_cost);
                 if NEXT {
                     store(e, w_next);
                     next_total = _mm256_fmadd_ps(w_next, load(rem), next_total);

@@ -13,7 +13,7 @@ use qemesh::geometry::Rng;
 /// tests/eval_gpu.rs's relative tolerance between two approxmatch EMD implementations.
 const EMD_RTOL: f64 = 1e-3;
 
-/// float32 approxmatch against the f64 one (3e-7 measured on these clouds).
+/// float32 approxmatch against the f64 one (2e-6 measured on these clouds).
 const F64_RTOL: f64 = 1e-5;
 
 fn random_cloud(rng: &mut Rng, n: usize, spread: f32, shift: f32) -> Cloud {
@@ -219,6 +219,9 @@ fn bad_input_is_an_error() {
 fn fast_exp_error_is_bounded() {
     // both builds' exp against f64 exp on [-86.5, 0] (every exponent the sweeps take), and
     // the quarter trick exp(x) = exp(x/4)^4 the fused sweeps use for the sharper level
+    // The bound: 2e-7, plus 7.5e-8·|x| from x·log2e in float32 (its rounding, 2^-24·|x|, and
+    // log2e's, 1.3e-8·|x|); the rounding of x = level·d² itself, which every float32
+    // approxmatch has, is larger.
     let mut rng = Rng::new(7);
     let (mut worst, mut worst_fused, mut worst_quarter) = (0f64, 0f64, 0f64);
     let rel = |got: f32, x: f32| ((got as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
@@ -228,16 +231,21 @@ fn fast_exp_error_is_bounded() {
         } else {
             -86.5 * rng.f32()
         };
-        worst = worst.max(rel(exp_neg(x), x));
-        worst_fused = worst_fused.max(rel(exp_neg_fused(x), x));
+        let bound = 2e-7 + 7.5e-8 * x.abs() as f64;
+        worst = worst.max(rel(exp_neg(x), x) / bound);
+        worst_fused = worst_fused.max(rel(exp_neg_fused(x), x) / bound);
+        // exp(x/4) to the 4th: 4 times the error at x/4, plus two roundings
         let q = exp_neg_fused(x / 4.0);
-        worst_quarter = worst_quarter.max(rel((q * q) * (q * q), x));
+        let quarter_bound = 4.0 * (2e-7 + 7.5e-8 * x.abs() as f64 / 4.0) + 1.2e-7;
+        worst_quarter = worst_quarter.max(rel((q * q) * (q * q), x) / quarter_bound);
     }
     println!(
-        "worst relative error: {worst:.2e} (separate multiply-adds), {worst_fused:.2e} (fused), {worst_quarter:.2e} (exp(x/4)^4)"
+        "worst relative error as a fraction of the bound: {worst:.2} (separate multiply-adds), {worst_fused:.2} (fused), {worst_quarter:.2} (exp(x/4)^4)"
     );
-    assert!(worst < 2e-7 && worst_fused < 2e-7, "{worst} {worst_fused}");
-    assert!(worst_quarter < 8e-7, "{worst_quarter}");
+    assert!(
+        worst <= 1.0 && worst_fused <= 1.0 && worst_quarter <= 1.0,
+        "{worst} {worst_fused} {worst_quarter}"
+    );
     for f in [exp_neg, exp_neg_fused] {
         assert_eq!(f(0.0), 1.0);
         assert!(f(-86.5) > 0.0);

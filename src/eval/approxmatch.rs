@@ -55,32 +55,25 @@ const EXP_FLOOR: f32 = -86.5;
 /// The (scaled) squared distance beyond which a weight exp(−d²) is 0.
 const ZERO_BEYOND: f32 = -EXP_FLOOR;
 
-/// e^r ≈ Σ C[k]·r^k on [−ln2/2, ln2/2]: the degree-5 minimax fit of the relative error with
+/// 2^f ≈ Σ C[k]·f^k on [−1/2, 1/2]: the degree-5 minimax fit of the relative error with
 /// C[0] = 1, so that exp(0) is exactly 1 (9.1e-8 in exact arithmetic).
-const EXP_POLY: [f32; 6] = [
+const EXP2_POLY: [f32; 6] = [
     1.0,
-    0.999_999_7,
-    0.499_991_5,
-    0.166_676_36,
-    0.041_897_93,
-    0.008_290_315,
+    0.693_147,
+    0.240_222_42,
+    0.055_507_336,
+    0.009_671_513,
+    0.001_326_472_7,
 ];
 
 /// 1.5·2^23: adding and subtracting it rounds to an integer, which then sits in the low
 /// mantissa bits of the sum.
 const ROUND: f32 = 12_582_912.0;
 
-/// ln 2 in two parts (Cody–Waite), the first short enough that n·LN2_HI is exact: the
-/// reduced argument keeps its accuracy out to the floor.
-const LN2_HI: f32 = 0.693_359_4;
-const LN2_LO: f32 = -2.121_944_4e-4;
-
 /// a·b + c, fused or as two roundings: the AVX2 + FMA build fuses, the portable one (where a
 /// fused multiply-add may be a slow library call) does not.
 trait Madd {
     fn madd(a: f32, b: f32, c: f32) -> f32;
-    /// −m − n·ln2 for an integer n in [−125, 0]: the reduced argument of exp(−m).
-    fn reduce(n: f32, m: f32) -> f32;
 }
 
 struct Fused;
@@ -91,10 +84,6 @@ impl Madd for Fused {
     fn madd(a: f32, b: f32, c: f32) -> f32 {
         a.mul_add(b, c)
     }
-    #[inline(always)]
-    fn reduce(n: f32, m: f32) -> f32 {
-        n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, -m))
-    }
 }
 
 impl Madd for Separate {
@@ -102,28 +91,25 @@ impl Madd for Separate {
     fn madd(a: f32, b: f32, c: f32) -> f32 {
         a * b + c
     }
-    #[inline(always)]
-    fn reduce(n: f32, m: f32) -> f32 {
-        (-m - n * LN2_HI) - n * LN2_LO
-    }
 }
 
-/// exp(−m) for m ≥ 0, branch-free so that it vectorizes: m·log2e rounded to n, the reduced
-/// r in [−ln2/2, ln2/2], a degree-5 minimax polynomial p(r) ≈ e^r ([`EXP_POLY`]), and 2^n·p
-/// by adding n to p's exponent bits; exactly 0 for m > ZERO_BEYOND.
+/// exp(−m) for m ≥ 0, branch-free so that it vectorizes: y = m·log2e, n = y rounded, then
+/// 2^−y = 2^−n · 2^(n−y) with n − y in [−1/2, 1/2] exact (no ln2 constant to round), a
+/// degree-5 minimax polynomial for 2^(n−y) ([`EXP2_POLY`]) and 2^−n by subtracting n from its
+/// exponent bits; exactly 0 for m > ZERO_BEYOND.
 #[inline(always)]
 fn exp_minus<M: Madd>(m: f32) -> f32 {
     let mc = if m > ZERO_BEYOND { ZERO_BEYOND } else { m };
-    let t = M::madd(mc, -std::f32::consts::LOG2_E, ROUND);
-    let n = t - ROUND;
-    let r = M::reduce(n, mc);
-    let mut p = EXP_POLY[5];
-    for &c in EXP_POLY[..5].iter().rev() {
-        p = M::madd(p, r, c);
+    let y = mc * std::f32::consts::LOG2_E;
+    let t = y + ROUND;
+    let f = (t - ROUND) - y;
+    let mut p = EXP2_POLY[5];
+    for &c in EXP2_POLY[..5].iter().rev() {
+        p = M::madd(p, f, c);
     }
     // n sits in t's low mantissa bits (ROUND's are zero): shifted up it lands on the
-    // exponent field; p in [0.7, 1.5] and n in [−125, 0] keep the sum a normal float
-    let e = f32::from_bits(p.to_bits().wrapping_add(t.to_bits() << 23));
+    // exponent field; p in [0.7, 1.5] and n in [0, 125] keep the difference a normal float
+    let e = f32::from_bits(p.to_bits().wrapping_sub(t.to_bits() << 23));
     if m > ZERO_BEYOND {
         0.0
     } else {
@@ -132,8 +118,10 @@ fn exp_minus<M: Madd>(m: f32) -> f32 {
 }
 
 /// The fast exp of the approxmatch sweeps, for x ≤ 0, as the portable build without fused
-/// multiply-adds computes it: relative error below 2e-7 on [−86.5, 0] (tests/
-/// eval_approxmatch.rs bounds it against f64 exp); exactly 1 at 0, exactly 0 below −86.5.
+/// multiply-adds computes it: relative error below 2e-7 + 7.5e-8·|x| on [−86.5, 0] (the
+/// second term is x·log2e's rounding, less than that of x = level·d² itself in float32;
+/// tests/eval_approxmatch.rs bounds both builds against f64 exp); exactly 1 at 0, exactly 0
+/// below −86.5.
 pub fn exp_neg(x: f32) -> f32 {
     exp_minus::<Separate>(-x)
 }
@@ -896,7 +884,7 @@ fn sweep_rows<K: Kernel, W: Weights>(s: &mut ApproxScratch, k: &K, weights: &W, 
 /// The AVX2 + FMA row kernels: the portable loops' operations, lane for lane, on __m256.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Live, Weights, EXP_POLY, LANES, LN2_HI, LN2_LO, ROUND, ZERO_BEYOND};
+    use super::{Live, Weights, EXP2_POLY, LANES, ROUND, ZERO_BEYOND};
     use std::arch::x86_64::*;
 
     pub(super) type V = __m256;
@@ -950,14 +938,14 @@ mod avx2 {
     pub(super) fn exp_minus(m: V) -> V {
         let round = splat(ROUND);
         let mc = _mm256_min_ps(m, splat(ZERO_BEYOND));
-        let t = _mm256_fmadd_ps(mc, splat(-std::f32::consts::LOG2_E), round);
-        let n = _mm256_sub_ps(t, round);
-        let r = _mm256_fnmadd_ps(n, splat(LN2_LO), _mm256_fnmsub_ps(n, splat(LN2_HI), mc));
-        let mut p = splat(EXP_POLY[5]);
-        for &c in EXP_POLY[..5].iter().rev() {
-            p = _mm256_fmadd_ps(p, r, splat(c));
+        let y = _mm256_mul_ps(mc, splat(std::f32::consts::LOG2_E));
+        let t = _mm256_add_ps(y, round);
+        let f = _mm256_sub_ps(_mm256_sub_ps(t, round), y);
+        let mut p = splat(EXP2_POLY[5]);
+        for &c in EXP2_POLY[..5].iter().rev() {
+            p = _mm256_fmadd_ps(p, f, splat(c));
         }
-        let e = _mm256_add_epi32(
+        let e = _mm256_sub_epi32(
             _mm256_castps_si256(p),
             _mm256_slli_epi32::<23>(_mm256_castps_si256(t)),
         );

@@ -10,8 +10,9 @@
 //!
 //! `-- --emd` prints only the approxmatch rows (per pair over four pairs, one core; the 8 vs 8
 //! CD + EMD matrices); `-- --twin` (implies `--emd`) then runs benches/emd_twin.py, a plain
-//! numpy approxmatch, on the same four pairs with one thread and prints the speed ratio and
-//! the largest relative difference between the two EMD values; `--python PATH` (python3).
+//! numpy approxmatch, on the same four pairs with one thread, three rounds alternating with
+//! qemesh's timing, and prints the ratio of the best times (and of the CPU times) and the
+//! largest relative difference between the two EMD values; `--python PATH` (python3).
 use qemesh::data::synth::{generate, Category};
 use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
 use qemesh::eval::lfd::{lfd_distance, lfd_features};
@@ -299,38 +300,47 @@ fn emd_rows(c2048: &[Cloud], args: &Args) {
             files.push(path);
         }
     }
-    let twin = run_twin(&args.python, &files);
-    std::fs::remove_dir_all(&dir).unwrap();
-    let twin = match twin {
-        Ok(t) => t,
-        Err(e) => {
-            println!("| numpy twin | skipped: {e} |");
-            return;
+    // The machine is shared and its load changes from second to second: alternate qemesh
+    // and the twin for a few rounds and compare the best of each (and the CPU time summed).
+    let rounds = 3;
+    let (mut ours_best, mut ours_cpu) = (best, cpu);
+    let (mut twin_best, mut twin_cpu, mut twin_report) = (f64::INFINITY, 0.0, None);
+    for round in 0..rounds {
+        let twin = match run_twin(&args.python, &files) {
+            Ok(t) => t,
+            Err(e) => {
+                println!("| numpy twin | skipped: {e} |");
+                std::fs::remove_dir_all(&dir).unwrap();
+                return;
+            }
+        };
+        twin_best = twin_best.min(twin.ms_per_pair);
+        twin_cpu += twin.cpu_ms_per_pair / rounds as f64;
+        twin_report = Some(twin);
+        if round + 1 < rounds {
+            let (_, cpu, best, _) = time_pairs();
+            ours_best = ours_best.min(best);
+            ours_cpu += cpu;
         }
-    };
-    // ours again after the twin: the machine is shared, so bracket the twin's run
-    let (wall_after, cpu_after, best_after, _) = time_pairs();
-    let ours_wall = 0.5 * (wall + wall_after);
-    let ours_cpu = 0.5 * (cpu + cpu_after);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    let twin = twin_report.unwrap();
+    let ours_cpu = ours_cpu / rounds as f64;
     let worst = EMD_PAIRS
         .iter()
         .enumerate()
         .map(|(k, _)| ((values[k * reps] - twin.emd[k]) / twin.emd[k]).abs())
         .fold(0.0f64, f64::max);
     println!(
-        "| approxmatch EMD per pair after the twin, 1 core | {:.1} ms ({:.1} ms CPU, best {:.1} ms) |",
-        wall_after * 1e3,
-        cpu_after * 1e3,
-        best_after * 1e3
-    );
-    println!(
-        "| numpy {} approxmatch (benches/emd_twin.py, {} thread), same 4 pairs | {:.0} ms ({:.0} ms CPU) per pair: qemesh {:.1}x faster ({:.1}x per CPU-second); EMD values within {:.1e} relative |",
+        "| numpy {} approxmatch (benches/emd_twin.py, {} thread), same 4 pairs, best of {rounds} rounds alternating with qemesh | {:.0} ms per pair ({:.0} ms CPU) against qemesh's {:.1} ms ({:.1} ms CPU): qemesh {:.1}x faster ({:.1}x per CPU-second); EMD values within {:.1e} relative |",
         twin.numpy,
         twin.threads,
-        twin.ms_per_pair,
-        twin.cpu_ms_per_pair,
-        twin.ms_per_pair / (ours_wall * 1e3),
-        twin.cpu_ms_per_pair / (ours_cpu * 1e3),
+        twin_best,
+        twin_cpu,
+        ours_best * 1e3,
+        ours_cpu * 1e3,
+        twin_best / (ours_best * 1e3),
+        twin_cpu / (ours_cpu * 1e3),
         worst
     );
 }

@@ -10,6 +10,36 @@ use qemesh::eval::distance::{
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
 use qemesh::geometry::Rng;
 
+/// Counts this thread's heap allocations, for the no-allocation-per-pair test.
+struct CountingAlloc;
+
+thread_local! {
+    static ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+// SAFETY: every call is forwarded to the system allocator unchanged.
+unsafe impl std::alloc::GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(
+        &self,
+        ptr: *mut u8,
+        layout: std::alloc::Layout,
+        new_size: usize,
+    ) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
+
 /// tests/eval_gpu.rs's relative tolerance between two approxmatch EMD implementations.
 const EMD_RTOL: f64 = 1e-3;
 
@@ -197,6 +227,23 @@ fn scratch_reuse_across_sizes_changes_nothing() {
         let reused = approx_emd_with(a, b, &mut scratch).unwrap();
         assert_eq!(reused, approx_emd(a, b).unwrap());
     }
+}
+
+#[test]
+fn a_pair_allocates_nothing_once_the_scratch_has_grown() {
+    let a = surface_cloud(Category::Chair, 7, 2048);
+    let b = surface_cloud(Category::Airplane, 8, 2048);
+    let c = surface_cloud(Category::Chair, 9, 2048);
+    let mut scratch = ApproxScratch::default();
+    approx_emd_with(&a, &b, &mut scratch).unwrap();
+    let before = ALLOCATIONS.with(|c| c.get());
+    approx_emd_with(&b, &c, &mut scratch).unwrap();
+    approx_emd_with(&c, &a, &mut scratch).unwrap();
+    let after = ALLOCATIONS.with(|c| c.get());
+    assert_eq!(after - before, 0, "allocations in two pairs");
+    // and the counter does count
+    drop(std::hint::black_box(vec![0u8; 16]));
+    assert_eq!(ALLOCATIONS.with(|c| c.get()), after + 1);
 }
 
 #[test]

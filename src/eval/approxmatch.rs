@@ -343,6 +343,17 @@ pub fn approx_emd_using(
     s.scale = 1.0;
     s.e_row.clear();
     s.e_row.resize(s.cols.len(), 0.0);
+    // the planning buffers at their largest (a block's ranges are runs of chunks, at most
+    // every other one), so that no pair of this size allocates again
+    let (blocks, chunks) = (n.div_ceil(ROW_BLOCK), s.cols.len() / LANES);
+    for v in s.chunk_bounds.iter_mut().chain([&mut s.chunk_gap]) {
+        v.clear();
+        v.reserve(chunks);
+    }
+    s.ranges.clear();
+    s.ranges.reserve(blocks * chunks.div_ceil(2));
+    s.block_ranges.clear();
+    s.block_ranges.reserve(blocks);
     let diameter_sq: f32 = (0..3).map(|a| (bounds.hi[a] - bounds.lo[a]).powi(2)).sum();
     let cost = match (sweeps, avx2) {
         (Sweeps::Avx2Fma, Some(k)) => approxmatch(s, &k, diameter_sq),

@@ -365,6 +365,31 @@ pub fn approx_emd_using(
     Ok(cost / n as f64)
 }
 
+/// The points of `a` and of `b` in Morton order over their joint bounding box, as f64.
+pub(super) fn morton_sorted_dvec3(a: &Cloud, b: &Cloud) -> (Vec<glam::DVec3>, Vec<glam::DVec3>) {
+    let mut bounds = Bounds::EMPTY;
+    for c in [a, b] {
+        for (axis, v) in [&c.x, &c.y, &c.z].into_iter().enumerate() {
+            for &v in v.iter() {
+                bounds.lo[axis] = bounds.lo[axis].min(v);
+                bounds.hi[axis] = bounds.hi[axis].max(v);
+            }
+        }
+    }
+    let (mut keys, mut order) = (Vec::new(), Vec::new());
+    let mut sorted = |c: &Cloud| {
+        morton_order(c, &bounds, &mut keys, &mut order);
+        order
+            .iter()
+            .map(|&i| {
+                let i = i as usize;
+                glam::DVec3::new(c.x[i] as f64, c.y[i] as f64, c.z[i] as f64)
+            })
+            .collect::<Vec<_>>()
+    };
+    (sorted(a), sorted(b))
+}
+
 /// `order` = the indices of `c` sorted by the Morton code of the point in `bounds`
 /// (10 bits per axis), so that consecutive points are near each other.
 fn morton_order(c: &Cloud, bounds: &Bounds, keys: &mut Vec<(u32, u32)>, order: &mut Vec<u32>) {

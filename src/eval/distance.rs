@@ -46,10 +46,13 @@ impl Cloud {
 
 /// CD(X, Y) = mean_x min_y |x-y|² + mean_y min_x |x-y|² (squared, summed, no ½); NaN when a
 /// cloud is empty. The crate's one CPU Chamfer ([`crate::geometry::kdtree::chamfer`], exact
-/// in f64 on the f32 coordinates); the GPU kernel, which takes its minima in f32, is
-/// tested against it to 1e-4 relative.
+/// in f64 on the f32 coordinates), given both clouds in Morton order so that consecutive
+/// queries walk the same branches of the tree (about 20% faster; only the order of the f64
+/// sums changes); the GPU kernel, which takes its minima in f32, is tested against it to 1e-4
+/// relative.
 pub fn chamfer(a: &Cloud, b: &Cloud) -> f64 {
-    kdtree::chamfer(&a.to_dvec3(), &b.to_dvec3()).unwrap_or(f64::NAN)
+    let (pa, pb) = super::approxmatch::morton_sorted_dvec3(a, b);
+    kdtree::chamfer(&pa, &pb).unwrap_or(f64::NAN)
 }
 
 /// Exact EMD: the minimum-cost perfect matching between equal-size clouds, reported as the

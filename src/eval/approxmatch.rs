@@ -56,7 +56,9 @@ const EXP_FLOOR: f32 = -86.5;
 const ZERO_BEYOND: f32 = -EXP_FLOOR;
 
 /// 2^f ≈ Σ C[k]·f^k on [−1/2, 1/2]: the degree-5 minimax fit of the relative error with
-/// C[0] = 1, so that exp(0) is exactly 1 (9.1e-8 in exact arithmetic).
+/// C[0] = 1, so that exp(0) is exactly 1 (9.1e-8 in exact arithmetic). C[1] is the fit's
+/// 0.69314700, not ln 2 (0.69314718).
+#[allow(clippy::approx_constant)]
 const EXP2_POLY: [f32; 6] = [
     1.0,
     0.693_147,
@@ -217,9 +219,9 @@ impl Live {
         let mut b = Bounds::EMPTY;
         for i in start..end {
             let p = [self.x[i], self.y[i], self.z[i]];
-            for a in 0..3 {
-                b.lo[a] = b.lo[a].min(p[a]);
-                b.hi[a] = b.hi[a].max(p[a]);
+            for ((lo, hi), v) in b.lo.iter_mut().zip(b.hi.iter_mut()).zip(p) {
+                *lo = lo.min(v);
+                *hi = hi.max(v);
             }
         }
         b

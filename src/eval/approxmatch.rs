@@ -49,7 +49,7 @@ const ROW_BLOCK: usize = 16;
 const PIECE: usize = 256;
 
 /// exp(x) is exactly 0 below this (the reference's expf underflows at −87.3; stopping a little
-/// earlier keeps 2^n·p a normal float, so n can simply be added to p's exponent bits).
+/// earlier keeps 2^−n·p a normal float, so n can simply be subtracted from p's exponent bits).
 const EXP_FLOOR: f32 = -86.5;
 
 /// The (scaled) squared distance beyond which a weight exp(−d²) is 0.
@@ -97,8 +97,8 @@ impl Madd for Separate {
 
 /// exp(−m) for m ≥ 0, branch-free so that it vectorizes: y = m·log2e, n = y rounded, then
 /// 2^−y = 2^−n · 2^(n−y) with n − y in [−1/2, 1/2] exact (no ln2 constant to round), a
-/// degree-5 minimax polynomial for 2^(n−y) ([`EXP2_POLY`]) and 2^−n by subtracting n from its
-/// exponent bits; exactly 0 for m > ZERO_BEYOND.
+/// degree-5 minimax polynomial p for 2^(n−y) ([`EXP2_POLY`]) and 2^−n by subtracting n from
+/// p's exponent bits; exactly 0 for m > ZERO_BEYOND.
 #[inline(always)]
 fn exp_minus<M: Madd>(m: f32) -> f32 {
     let mc = if m > ZERO_BEYOND { ZERO_BEYOND } else { m };
@@ -134,7 +134,7 @@ pub fn exp_neg_fused(x: f32) -> f32 {
 }
 
 /// The live points of one side (mass not used up), structure-of-arrays, in Morton order,
-/// scaled by [`ApproxScratch::scale`].
+/// coordinates multiplied by the scratch's `scale`.
 #[derive(Default)]
 struct Live {
     x: Vec<f32>,

@@ -234,11 +234,22 @@ impl Bundle {
     /// Read a bundle; every tensor, config and statistic it needs is checked, and a load
     /// error names what is missing (or that the file is a VAE or diffusion file alone).
     pub fn load(gpu: &Gpu, path: impl AsRef<Path>) -> Result<Bundle> {
-        let path = path.as_ref();
-        let ck = Checkpoint::read(path)?;
+        Bundle::from_checkpoint(gpu, &Checkpoint::read(path)?)
+    }
+
+    /// [`Bundle::load`] from the bytes of a bundle file held in memory (the weights built
+    /// into the binary); `name` stands for the file in errors.
+    pub fn from_bytes(gpu: &Gpu, name: impl AsRef<Path>, bytes: &[u8]) -> Result<Bundle> {
+        Bundle::from_checkpoint(gpu, &Checkpoint::from_bytes(name, bytes)?)
+    }
+
+    /// Build a bundle from a parsed file (the one path of [`Bundle::load`] and
+    /// [`Bundle::from_bytes`]).
+    pub fn from_checkpoint(gpu: &Gpu, ck: &Checkpoint) -> Result<Bundle> {
+        let path = ck.path.as_path();
         let make = "make one with `qemesh bundle --vae RUN_DIR/vae.safetensors --diffusion \
                     RUN_DIR/diffusion.safetensors --out weights/NAME.safetensors`";
-        match kind_of(&ck) {
+        match kind_of(ck) {
             Some(KIND_BUNDLE) => {}
             Some(k @ ("vae" | "vae-train")) => {
                 return Err(Error::bad_file(
@@ -274,8 +285,8 @@ impl Bundle {
                 .get(k)
                 .ok_or_else(|| Error::bad_file(path, format!("metadata key {k:?} is missing")))
         };
-        let c: usize = crate::train::meta_value(&ck, "latent_channels")?;
-        let n: usize = crate::train::meta_value(&ck, "latent_n")?;
+        let c: usize = crate::train::meta_value(ck, "latent_channels")?;
+        let n: usize = crate::train::meta_value(ck, "latent_n")?;
         let stats = LatentStats::from_json(meta("latent_stats")?, path)?;
         let labels: Vec<String> = serde_json::from_str(meta("labels")?)
             .map_err(|e| Error::bad_file(path, format!("labels: {e}")))?;
@@ -374,6 +385,10 @@ pub struct GenerateOptions {
     pub seed: u64,
     /// A category of a conditional model (`None`: unconditional).
     pub category: Option<String>,
+    /// Cycle a conditional model's categories over the samples: sample id `i` gets label
+    /// `i mod L` (so a sample's category does not depend on its batch). Needs `category`
+    /// `None` and a conditional model; [`interpolate`] refuses it.
+    pub cycle_categories: bool,
     /// Samples per denoising batch.
     pub batch: usize,
     pub extract: ExtractOptions,
@@ -390,6 +405,7 @@ impl Default for GenerateOptions {
             },
             seed: 0,
             category: None,
+            cycle_categories: false,
             batch: 4,
             extract: ExtractOptions::default(),
             overlap: true,
@@ -482,39 +498,31 @@ fn extract_all(batch: Vec<Pending>, opts: &ExtractOptions) -> Result<Vec<Generat
 /// The denoised, de-normalised latents of one batch: `x_t` → sampler → statistics.
 /// `noise_ids` key the per-step noise of stochastic samplers (see
 /// [`crate::model::diffusion`]).
+/// `labels`: the U-Net label of each row (`None`: an unconditional model).
 pub fn denoise(
     bundle: &Bundle,
     sampler: &Sampler,
-    label: Option<usize>,
+    labels: Option<&[usize]>,
     seed: u64,
     x_t: Tensor,
     noise_ids: &[u64],
     on_step: impl FnMut(usize, usize),
 ) -> Result<Tensor> {
-    let labels = label.map(|l| vec![l; noise_ids.len()]);
-    let x = sample_from(
-        &bundle.unet,
-        sampler,
-        x_t,
-        labels.as_deref(),
-        seed,
-        noise_ids,
-        on_step,
-    )?;
+    let x = sample_from(&bundle.unet, sampler, x_t, labels, seed, noise_ids, on_step)?;
     bundle.stats.denormalize(&x)
 }
 
-/// One batch to generate: its starting noise and the stats rows it fills.
+/// One batch to generate: its starting noise, its rows' labels and the stats rows it fills.
 struct BatchPlan {
     x_t: Tensor,
     noise_ids: Vec<u64>,
+    labels: Option<Vec<usize>>,
     rows: Vec<SampleStats>,
 }
 
 fn run_batches(
     bundle: &Bundle,
     opts: &GenerateOptions,
-    label: Option<usize>,
     total: usize,
     mut next_batch: impl FnMut(usize) -> Result<Option<BatchPlan>>,
     progress: Progress,
@@ -532,7 +540,7 @@ fn run_batches(
             let z = denoise(
                 bundle,
                 &opts.sampler,
-                label,
+                plan.labels.as_deref(),
                 opts.seed,
                 plan.x_t,
                 &plan.noise_ids,
@@ -587,12 +595,12 @@ fn check_batch(opts: &GenerateOptions) -> Result<()> {
     Ok(())
 }
 
-fn empty_stats(opts: &GenerateOptions, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
+fn empty_stats(category: Option<String>, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
     SampleStats {
         seed,
         id,
         weight,
-        category: opts.category.clone(),
+        category,
         active_cells: 0,
         vertices: 0,
         faces: 0,
@@ -607,6 +615,42 @@ fn empty_stats(opts: &GenerateOptions, seed: u64, id: u64, weight: Option<f64>) 
     }
 }
 
+/// The U-Net label and the category name of sample `id` (see
+/// [`GenerateOptions::cycle_categories`]); `fixed` is `bundle.label(opts.category)`.
+fn sample_label(
+    bundle: &Bundle,
+    opts: &GenerateOptions,
+    fixed: Option<usize>,
+    id: u64,
+) -> (Option<usize>, Option<String>) {
+    if opts.cycle_categories && !bundle.labels.is_empty() {
+        let l = (id % bundle.labels.len() as u64) as usize;
+        (Some(l), Some(bundle.labels[l].clone()))
+    } else {
+        (fixed, opts.category.clone())
+    }
+}
+
+/// Check `cycle_categories` against the bundle and the fixed category.
+fn check_cycle(bundle: &Bundle, opts: &GenerateOptions) -> Result<()> {
+    if !opts.cycle_categories {
+        return Ok(());
+    }
+    if let Some(c) = &opts.category {
+        return Err(Error::input(format!(
+            "cycling the categories and the category {c:?} exclude each other"
+        )));
+    }
+    if bundle.labels.is_empty() {
+        return Err(Error::input(format!(
+            "{}: the model is unconditional (trained without categories): it has no \
+             categories to cycle",
+            bundle.path.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Generate the samples `ids` of the run with `opts.seed`, in batches of `opts.batch`:
 /// sample j starts from its own noise stream, so its mesh does not depend on the batch it
 /// was drawn in, and the same seed, weights and adapter give the same mesh.
@@ -617,6 +661,7 @@ pub fn generate(
     progress: Progress,
 ) -> Result<Vec<GeneratedShape>> {
     check_batch(opts)?;
+    check_cycle(bundle, opts)?;
     let label = bundle.label(opts.category.as_deref())?;
     opts.sampler
         .plan(&crate::model::diffusion::Schedule::from_config(
@@ -628,19 +673,24 @@ pub fn generate(
     run_batches(
         bundle,
         opts,
-        label,
         ids.len(),
         |i| {
             let Some(chunk) = chunks.get(i) else {
                 return Ok(None);
             };
             let x_t = sample_noise(&gpu, &[chunk.len(), c, n, n, n], opts.seed, chunk, 0)?;
+            let per_row: Vec<_> = chunk
+                .iter()
+                .map(|&id| sample_label(bundle, opts, label, id))
+                .collect();
             Ok(Some(BatchPlan {
                 x_t,
                 noise_ids: chunk.to_vec(),
+                labels: per_row.iter().map(|(l, _)| *l).collect(),
                 rows: chunk
                     .iter()
-                    .map(|&id| empty_stats(opts, opts.seed, id, None))
+                    .zip(per_row)
+                    .map(|(&id, (_, name))| empty_stats(name, opts.seed, id, None))
                     .collect(),
             }))
         },
@@ -667,6 +717,11 @@ pub fn interpolate(
             "--frames {frames}: an interpolation needs at least 2 frames"
         )));
     }
+    if opts.cycle_categories {
+        return Err(Error::input(
+            "an interpolation cannot cycle the categories: name one category (or none)",
+        ));
+    }
     let label = bundle.label(opts.category.as_deref())?;
     let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
     let gpu = bundle.unet.store.gpu().clone();
@@ -687,7 +742,6 @@ pub fn interpolate(
     run_batches(
         bundle,
         fo,
-        label,
         frames,
         |i| {
             let Some(chunk) = chunks.get(i) else {
@@ -697,9 +751,10 @@ pub fn interpolate(
             Ok(Some(BatchPlan {
                 x_t: slerp(&a, &b, &w)?,
                 noise_ids: vec![0; chunk.len()],
+                labels: label.map(|l| vec![l; chunk.len()]),
                 rows: chunk
                     .iter()
-                    .map(|&f| empty_stats(fo, seed_a, f as u64, Some(weights[f])))
+                    .map(|&f| empty_stats(fo.category.clone(), seed_a, f as u64, Some(weights[f])))
                     .collect(),
             }))
         },

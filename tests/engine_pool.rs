@@ -74,3 +74,29 @@ fn repeated_step_allocates_nothing_and_frees_its_graph() {
         "dropping parameters must release their buffers"
     );
 }
+
+#[test]
+fn release_cached_hands_free_buffers_back_and_the_pool_refills() {
+    // a device of its own: the shared one's counters belong to the test above
+    let g = qemesh::gpu::Gpu::new().unwrap();
+    let keep = Tensor::from_slice(&g, &[100], &random_vec(4, 100, -1.0, 1.0)).unwrap();
+    let in_use = g.pool_stats().bytes_in_use;
+    {
+        let a = Tensor::from_slice(&g, &[5000], &random_vec(5, 5000, -1.0, 1.0)).unwrap();
+        let b = ew::add_scalar(&a, 1.0).unwrap();
+        assert_eq!(b.to_vec().unwrap()[7], a.to_vec().unwrap()[7] + 1.0);
+    }
+    let before = g.pool_stats();
+    assert_eq!(before.bytes_in_use, in_use);
+    assert!(before.bytes_cached >= 2 * 5000 * 4, "{before:?}");
+    let released = g.release_cached().unwrap();
+    let after = g.pool_stats();
+    assert_eq!(released, before.bytes_cached);
+    assert_eq!((after.bytes_cached, after.bytes_in_use), (0, in_use));
+    assert_eq!(after.bytes_released, released);
+    // live tensors keep their buffers, and new work allocates afresh
+    assert_eq!(keep.to_vec().unwrap().len(), 100);
+    let c = ew::mul_scalar(&keep, 2.0).unwrap();
+    assert!(g.pool_stats().allocations > after.allocations);
+    assert_eq!(c.to_vec().unwrap()[3], 2.0 * keep.to_vec().unwrap()[3]);
+}

@@ -260,6 +260,16 @@ impl Gpu {
         lock(&self.0.pool).stats
     }
 
+    /// Hand the pool's free buffers back to wgpu and return their bytes, so that a
+    /// long-running host does not keep the peak memory of its largest batch. Buffers of
+    /// live tensors (the weights) stay; the next work allocates afresh what it needs.
+    /// Recorded work is submitted first; wgpu frees a buffer only once no submitted
+    /// command uses it.
+    pub fn release_cached(&self) -> Result<u64> {
+        self.flush()?;
+        Ok(lock(&self.0.pool).release_free())
+    }
+
     /// Report (once) an uncaptured error or a device loss recorded by the callbacks.
     fn check_fault(&self) -> Result<()> {
         match lock(&self.0.fault).take() {

@@ -17,10 +17,15 @@ use crate::{Error, Result};
 /// Counters of the pool (bytes are size-class bytes, i.e. what wgpu actually holds).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PoolStats {
-    /// Total bytes ever allocated from wgpu (buffers are never freed back to wgpu).
+    /// Total bytes ever allocated from wgpu (buffers go back to wgpu only through
+    /// [`super::Gpu::release_cached`]).
     pub bytes_allocated: u64,
     /// Bytes currently held by live storages.
     pub bytes_in_use: u64,
+    /// Bytes of free buffers the pool keeps for reuse (what `release_cached` would drop).
+    pub bytes_cached: u64,
+    /// Total bytes handed back to wgpu by `release_cached`.
+    pub bytes_released: u64,
     /// Number of `create_buffer` calls made (storage, readback staging, params slots).
     pub allocations: u64,
 }
@@ -41,6 +46,19 @@ impl Pool {
     pub(crate) fn count_fixed(&mut self, bytes: u64) {
         self.stats.allocations += 1;
         self.stats.bytes_allocated += bytes;
+    }
+
+    /// Drop every free buffer (wgpu frees each once no submitted command uses it);
+    /// returns the bytes released. Live storages are untouched.
+    pub(crate) fn release_free(&mut self) -> u64 {
+        let released: u64 = self
+            .free
+            .drain()
+            .map(|((_, class), buffers)| class * buffers.len() as u64)
+            .sum();
+        self.stats.bytes_cached -= released;
+        self.stats.bytes_released += released;
+        released
     }
 }
 
@@ -70,6 +88,7 @@ impl Drop for Storage {
         if let Some(buffer) = self.buffer.take() {
             let mut pool = lock(&self.pool);
             pool.stats.bytes_in_use -= self.class;
+            pool.stats.bytes_cached += self.class;
             pool.free
                 .entry((self.kind, self.class))
                 .or_default()
@@ -99,6 +118,7 @@ fn take_kind(
         let b = p.free.get_mut(&(kind, class)).and_then(|v| v.pop());
         if b.is_some() {
             p.stats.bytes_in_use += class;
+            p.stats.bytes_cached -= class;
         }
         b
     };

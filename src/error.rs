@@ -20,6 +20,9 @@ pub enum Error {
     Gpu(String),
     /// Tensor shape mismatch in an op.
     Shape(String),
+    /// The model produced no surface for this seed (no active cell, an empty
+    /// extraction): not a fault, another seed will do.
+    NoSurface { seed: u64, reason: String },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -67,6 +70,9 @@ impl fmt::Display for Error {
             Error::Config(m) => write!(f, "configuration error: {m}"),
             Error::Gpu(m) => write!(f, "GPU error: {m}"),
             Error::Shape(m) => write!(f, "shape error: {m}"),
+            Error::NoSurface { seed, reason } => {
+                write!(f, "seed {seed}: no surface ({reason}); try another seed")
+            }
         }
     }
 }

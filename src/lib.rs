@@ -1,7 +1,12 @@
 //! qemesh: watertight 3D mesh generation with PoNQ latent diffusion (QEMesh, ICME 2025).
 //!
+//! To embed the generator in a wgpu application, start at [`Generator`] (module
+//! [`generator`]): it loads a generation bundle on the host's device and queue, makes
+//! meshes from seeds and hands back vertex and index buffers. The other modules are the
+//! engine underneath.
+//!
 //! Layers (data flows one way, top to bottom):
-//! - [`cli`]: one file per subcommand; `main.rs` only parses and dispatches.
+//! - `cli` (not part of the API): one file per subcommand; `main.rs` only parses and dispatches.
 //! - [`data`], [`eval`]: dataset preparation, metrics (the model layer, VAE + diffusion,
 //!   will sit beside them).
 //! - [`nn`]: AdamW, EMA, safetensors checkpoints (layers come with the model).
@@ -10,10 +15,12 @@
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).
 //! - [`render`]: PNG previews of meshes (a wgpu render pipeline) and loss-curve charts.
 //! - [`geometry`] and [`ponq`]: CPU geometry; they need no GPU and depend on nothing above.
+#[doc(hidden)]
 pub mod cli;
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod generator;
 pub mod geometry;
 pub mod gpu;
 pub mod model;
@@ -22,7 +29,11 @@ pub mod ops;
 pub mod ponq;
 pub mod render;
 pub mod tensor;
+#[doc(hidden)]
 pub mod testing;
 pub mod train;
 
 pub use error::{Error, Result};
+pub use generator::{
+    ExtractOptions, GenerateOptions, Generator, Mesh, MeshBuffers, Sampler, Vertex, Weights,
+};

@@ -240,3 +240,86 @@ pub fn prepare_synth_dataset(
     );
     out
 }
+
+/// tests/model_vae.rs's micro VAE (16³ cells, K = 2, a 4 × 4³ latent).
+pub const MICRO_VAE_CONFIG: &str = r#"{
+  "name": "micro", "grid_n": 16, "k": 2, "latent_channels": 4, "latent_n": 4,
+  "encoder": { "stem": 4, "levels": [[8, 1], [8, 1]] },
+  "decoder": { "shared_trunk": true, "channels": [8, 8, 4], "res_blocks": [1, 1, 0] },
+  "occupancy": { "hidden": 32, "layers": 2, "slope": 0.02 },
+  "loss": { "point_plane": 100.0, "chamfer": 100.0, "normal": 0.1, "quadric": 0.1, "occupancy": 1.0, "kl": 1e-6 },
+  "train": { "batch": 2, "lr": 3e-3, "min_lr": 3e-4, "weight_decay": 0.0, "warmup_steps": 5,
+    "max_steps": 6, "clip": 1.0, "surface_samples": 1500, "occupancy_points": 400,
+    "checkpoint_every": 3, "keep_checkpoints": 2, "validate_shapes": 2 }
+}"#;
+
+/// tests/model_diffusion.rs's micro U-Net, trained for four steps by [`micro_bundle`].
+pub const MICRO_UNET_CONFIG: &str = r#"{
+  "name": "unet_micro", "base_channels": 8, "channel_mult": [1, 2], "res_blocks": 1,
+  "attention_max_side": 4, "heads": 4, "dropout": 0.1, "time_embed_mult": 2,
+  "diffusion": { "timesteps": 1000, "beta_start": 1e-4, "beta_end": 2e-2 },
+  "train": { "batch": 2, "lr": 2e-3, "weight_decay": 0.0, "warmup_steps": 2, "max_steps": 4,
+    "clip": 1.0, "ema_decay": 0.5, "checkpoint_every": 4, "keep_checkpoints": 1,
+    "sample_every": 0, "sample_count": 2, "sample_steps": 10 }
+}"#;
+
+/// A tiny generation bundle, `qemesh-<tag>-*/micro_bundle.safetensors`, for the tests of
+/// sampling and embedding: the untrained micro VAE (seed 3) and the micro U-Net trained
+/// four steps (the label embedding gets gradients from the second step on, once the
+/// zero-initialised output layer has moved) on a cache of seeded random latents,
+/// conditional on `labels` (the rows cycle through them; empty: unconditional). Made by
+/// the real `write_bundle` path in a few seconds, with no dataset to prepare. Its meshes
+/// are blobs, but every one goes through the decoders, the extraction and the exact check.
+pub fn micro_bundle(tag: &str, labels: &[&str]) -> std::path::PathBuf {
+    use crate::model::latents::{LatentCache, LatentStats};
+    use crate::model::unet::UnetConfig;
+    use crate::model::{Vae, VaeConfig};
+    use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
+    let dir = temp_dir(tag);
+    let g = gpu();
+    let vae_path = dir.join("vae.safetensors");
+    let vae = Vae::new(
+        g,
+        &VaeConfig::from_json(MICRO_VAE_CONFIG).expect("micro VAE"),
+        3,
+    )
+    .expect("the micro VAE");
+    crate::train::vae::save_weights(&vae, &vae_path, 0).expect("writing the micro VAE");
+    let (c, n, rows) = (4usize, 4usize, 6usize);
+    let data = random_vec(17, rows * c * n * n * n, -1.0, 1.0);
+    let mut cache = LatentCache {
+        path: Default::default(),
+        channels: c,
+        side: n,
+        stats: LatentStats::of(&data, rows, c).expect("latent statistics"),
+        data,
+        shape_ids: (0..rows).map(|i| format!("shape_{i}")).collect(),
+        categories: (0..rows)
+            .map(|i| (!labels.is_empty()).then(|| labels[i % labels.len()].to_string()))
+            .collect(),
+        vae_hash: crate::model::latents::file_hash(&vae_path).expect("hashing the VAE"),
+    };
+    cache
+        .save(&dir.join("latents"))
+        .expect("writing the latents");
+    let run = dir.join("run");
+    train_diffusion(
+        g,
+        &TrainDiffusionOptions {
+            latents: LatentSource::Cache(dir.join("latents")),
+            vae: None,
+            config: UnetConfig::from_json(MICRO_UNET_CONFIG).expect("micro U-Net"),
+            out: run.clone(),
+            resume: false,
+            seed: 4,
+            conditional: !labels.is_empty(),
+            progress: false,
+            stop_at: None,
+        },
+    )
+    .expect("training the micro U-Net");
+    let out = dir.join("micro_bundle.safetensors");
+    crate::model::bundle::write_bundle(g, &vae_path, &run.join("diffusion.safetensors"), &out)
+        .expect("writing the micro bundle");
+    out
+}

@@ -818,7 +818,7 @@ mod generation {
         assert!(e.contains("--count"), "{e}");
         let (vae, _, _) = bundle_files();
         let mut args = sample_args(&["--out", &d]);
-        args.weights = vae.clone();
+        args.weights = Some(vae.clone());
         let e = sample::run_with(gpu(), &args).unwrap_err().to_string();
         assert!(e.contains("is a VAE file"), "{e}");
     }

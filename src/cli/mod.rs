@@ -75,8 +75,9 @@ pub enum Command {
     /// Make a generation bundle: the VAE's decoders and D_occ, the U-Net's EMA weights,
     /// the latent statistics, both configs and the category labels in one file.
     Bundle(bundle::BundleArgs),
-    /// Generate meshes with a bundle: noise -> sampler -> decoders -> PoNQ -> extraction;
-    /// one float32-exact, checked OBJ per sample, samples.json and contact_sheet.png.
+    /// Generate meshes with a bundle (default: the shipped weights): noise -> sampler ->
+    /// decoders -> PoNQ -> extraction; one float32-exact, checked OBJ per sample,
+    /// samples.json and contact_sheet.png.
     Sample(sample::SampleArgs),
 }
 

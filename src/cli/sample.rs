@@ -1,6 +1,7 @@
 //! `qemesh sample`: generate meshes with a bundle (see `model::bundle`): one float32-exact,
 //! checked OBJ per sample, DIR/samples.json with each sample's figures and timings, and
-//! DIR/contact_sheet.png.
+//! DIR/contact_sheet.png. Without `--weights` it samples the shipped bundle built into
+//! the binary ([`crate::generator::default_bundle_bytes`]).
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -17,17 +18,21 @@ pub enum SamplerKind {
 
 #[derive(clap::Args, Debug)]
 pub struct SampleArgs {
-    /// A generation bundle from `qemesh bundle`.
+    /// A generation bundle from `qemesh bundle` (default: the shipped weights,
+    /// weights/default.safetensors, built into qemesh).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// Samples to generate (ids 0..N of the seed).
     #[arg(long, default_value_t = 8, conflicts_with = "interpolate")]
     pub count: usize,
     /// Seed of the noise: the same seed, weights and adapter give the same meshes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Category of a conditional model (default: unconditional).
-    #[arg(long)]
+    /// Category of a conditional model; `all`: cycle the model's categories over the
+    /// samples (sample i gets category i mod L, recorded in samples.json); `none`: no
+    /// category (the model's "any category" label). Default: `all` for a conditional
+    /// model (`none` for an interpolation); an unconditional model takes no category.
+    #[arg(long, value_name = "NAME|all|none")]
     pub category: Option<String>,
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddim)]
     pub sampler: SamplerKind,
@@ -81,6 +86,49 @@ pub fn sampler_of(args: &SampleArgs) -> Result<Sampler> {
     }
 }
 
+/// The fixed category and whether to cycle the categories, from `--category` (see its
+/// help) and the bundle.
+fn categories_of(args: &SampleArgs, bundle: &Bundle) -> Result<(Option<String>, bool)> {
+    let conditional = !bundle.labels.is_empty();
+    match args.category.as_deref() {
+        Some("all") => {
+            if args.interpolate.is_some() {
+                return Err(Error::input(
+                    "--category all cycles the categories over samples; an interpolation \
+                     takes one category (or none)",
+                ));
+            }
+            if !conditional {
+                return Err(Error::input(format!(
+                    "{}: the model is unconditional (trained without categories); leave out \
+                     --category all",
+                    bundle.path.display()
+                )));
+            }
+            Ok((None, true))
+        }
+        Some("none") => Ok((None, false)),
+        Some(c) => {
+            bundle.label(Some(c)).map_err(|e| match e {
+                Error::BadInput(m) if conditional => {
+                    Error::BadInput(format!("{m} (or `all`, `none`)"))
+                }
+                other => other,
+            })?;
+            Ok((Some(c.to_string()), false))
+        }
+        None => Ok((None, conditional && args.interpolate.is_none())),
+    }
+}
+
+/// The weights as samples.json names them.
+fn weights_name(args: &SampleArgs) -> String {
+    match &args.weights {
+        Some(p) => p.display().to_string(),
+        None => crate::generator::DEFAULT_BUNDLE_NAME.to_string(),
+    }
+}
+
 /// What a run wrote.
 #[derive(Debug)]
 pub struct SampleRun {
@@ -104,9 +152,17 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     if args.interpolate.is_none() && args.count == 0 {
         return Err(Error::input("--count must be at least 1"));
     }
-    let bundle = Bundle::load(gpu, &args.weights)?;
+    let bundle = match &args.weights {
+        Some(path) => Bundle::load(gpu, path)?,
+        None => Bundle::from_bytes(
+            gpu,
+            crate::generator::DEFAULT_BUNDLE_NAME,
+            crate::generator::default_bundle_bytes(),
+        )?,
+    };
     // checked before any work: a wrong category or step count fails at once
-    bundle.label(args.category.as_deref())?;
+    let (category, cycle_categories) = categories_of(args, &bundle)?;
+    bundle.label(category.as_deref())?;
     sampler.plan(&crate::model::diffusion::Schedule::from_config(
         &bundle.unet.config.diffusion,
     ))?;
@@ -114,7 +170,8 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let opts = GenerateOptions {
         sampler,
         seed: args.seed,
-        category: args.category.clone(),
+        category,
+        cycle_categories,
         batch: args.batch,
         ..Default::default()
     };
@@ -191,11 +248,12 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let mean = |f: &dyn Fn(&GeneratedShape) -> f64| samples.iter().map(f).sum::<f64>() / n;
     let valid = samples.iter().filter(|s| s.stats.valid).count();
     let json = serde_json::json!({
-        "weights": args.weights.display().to_string(),
+        "weights": weights_name(args),
         "adapter": gpu.info().name,
         "sampler": opts.sampler.name(),
         "seed": args.seed,
-        "category": args.category,
+        "category": opts.category,
+        "cycle_categories": opts.cycle_categories,
         "batch": args.batch,
         "interpolate": args.interpolate.as_ref().map(|ab| serde_json::json!({
             "seed_a": ab[0], "seed_b": ab[1], "frames": args.frames

@@ -241,7 +241,7 @@ pub fn prepare_synth_dataset(
     out
 }
 
-/// tests/model_vae.rs's micro VAE (16³ cells, K = 2, a 4 × 4³ latent).
+/// The micro VAE of the model tests and [`micro_bundle`] (16³ cells, K = 2, a 4 × 4³ latent).
 pub const MICRO_VAE_CONFIG: &str = r#"{
   "name": "micro", "grid_n": 16, "k": 2, "latent_channels": 4, "latent_n": 4,
   "encoder": { "stem": 4, "levels": [[8, 1], [8, 1]] },

@@ -363,16 +363,7 @@ mod training {
     use qemesh::train::vae::save_weights;
 
     /// tests/model_vae.rs's micro VAE (16³ cells, 4 × 4³ latent), untrained.
-    const MICRO_VAE: &str = r#"{
-      "name": "micro", "grid_n": 16, "k": 2, "latent_channels": 4, "latent_n": 4,
-      "encoder": { "stem": 4, "levels": [[8, 1], [8, 1]] },
-      "decoder": { "shared_trunk": true, "channels": [8, 8, 4], "res_blocks": [1, 1, 0] },
-      "occupancy": { "hidden": 32, "layers": 2, "slope": 0.02 },
-      "loss": { "point_plane": 100.0, "chamfer": 100.0, "normal": 0.1, "quadric": 0.1, "occupancy": 1.0, "kl": 1e-6 },
-      "train": { "batch": 2, "lr": 3e-3, "min_lr": 3e-4, "weight_decay": 0.0, "warmup_steps": 5,
-        "max_steps": 6, "clip": 1.0, "surface_samples": 1500, "occupancy_points": 400,
-        "checkpoint_every": 3, "keep_checkpoints": 2, "validate_shapes": 2 }
-    }"#;
+    const MICRO_VAE: &str = qemesh::testing::MICRO_VAE_CONFIG;
 
     /// Three chairs and a table in train at 16³, and a micro VAE file; made once.
     pub(super) fn fixture() -> &'static (PathBuf, PathBuf) {

@@ -43,13 +43,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let gpu = Gpu::new()?;
     let vae = load_vae(&gpu, &args.weights)?;
     if !args.input.is_dir() {
-        return print_lines(&reconstruct_one(
-            &gpu,
-            &vae,
-            &args.input,
-            &args.output,
-            &args,
-        )?);
+        return print_lines(&reconstruct_one(&gpu, &vae, &args.input, &args.output, &args)?.0);
     }
     let mut inputs = Vec::new();
     mesh_files(&args.input, &mut inputs)?;
@@ -68,8 +62,8 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
         match reconstruct_one(&gpu, &vae, input, &output, &args) {
-            Ok(lines) => {
-                valid += lines.iter().any(|l| l == "valid solid: yes") as usize;
+            Ok((lines, is_valid)) => {
+                valid += is_valid as usize;
                 print_lines(&lines)?;
             }
             Err(e) => {
@@ -120,14 +114,14 @@ fn mesh_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-/// Reconstruct one mesh; the report lines.
+/// Reconstruct one mesh; the report lines, and whether the written mesh is a valid solid.
 fn reconstruct_one(
     gpu: &Gpu,
     vae: &crate::model::Vae,
     input: &Path,
     output: &Path,
     args: &ReconstructArgs,
-) -> Result<Vec<String>> {
+) -> Result<(Vec<String>, bool)> {
     let t = Instant::now();
     let cfg = vae.config.clone();
     let mesh = load_mesh(input)?;
@@ -179,7 +173,7 @@ fn reconstruct_one(
     }
     // float32-exact as written, checked on exactly the written coordinates
     let check = crate::ponq::snap::write_solid(output, &out)?.check;
-    Ok(vec![
+    let lines = vec![
         format!(
             "{} -> {} ({} active cells of {}³, K = {})",
             input.display(),
@@ -201,5 +195,6 @@ fn reconstruct_one(
         format!(
             "time ms: prepare {ms_prepare:.0}, networks {ms_network:.0}, extraction {ms_extract:.0}"
         ),
-    ])
+    ];
+    Ok((lines, check.is_valid_solid()))
 }

@@ -488,8 +488,24 @@ pub fn self_intersections(mesh: &Mesh) -> (usize, usize) {
 }
 
 /// The intersecting pairs of non-degenerate faces (a < b, in no particular order) and the
-/// degenerate faces, which the pair test skips.
+/// degenerate faces, which the pair test skips. Runs on every core (see
+/// [`intersecting_face_pairs_on`]).
 pub fn intersecting_face_pairs(mesh: &Mesh) -> (Vec<(u32, u32)>, Vec<u32>) {
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    intersecting_face_pairs_on(mesh, threads)
+}
+
+/// Node pairs the traversal is split into before `threads` > 1 workers take over.
+const PAIR_TASKS: usize = 64;
+
+/// [`intersecting_face_pairs`] on up to `threads` threads; the result (the order of the
+/// pairs included) does not depend on the thread count. The tree-against-itself traversal
+/// is a depth-first walk of node pairs on a stack, whose output is each stacked pair's own
+/// walk, top first; a pair of interior nodes has no output of its own, so replacing it on
+/// the stack by its children keeps the output. Pairs are split so until PAIR_TASKS are
+/// stacked; then workers walk them (taking the next from a shared counter) and the
+/// outputs are joined in stack order.
+pub fn intersecting_face_pairs_on(mesh: &Mesh, threads: usize) -> (Vec<(u32, u32)>, Vec<u32>) {
     let nf = mesh.triangles.len();
     let mut keep = Vec::with_capacity(nf);
     let mut degenerate = Vec::new();
@@ -505,8 +521,76 @@ pub fn intersecting_face_pairs(mesh: &Mesh) -> (Vec<(u32, u32)>, Vec<u32>) {
         return (pairs, degenerate);
     }
     let tree = FaceTree::new(mesh, keep, 0.0);
-    let (lo_t, hi_t, nodes, order) = (&tree.lo, &tree.hi, &tree.nodes, &tree.order);
-    let test = |a: u32, b: u32, pairs: &mut Vec<(u32, u32)>| {
+    let walk = PairWalk { mesh, tree: &tree };
+    let mut stack: Vec<(u32, u32)> = vec![(0, 0)];
+    if threads <= 1 {
+        walk.run(&mut stack, &mut pairs);
+        return (pairs, degenerate);
+    }
+    loop {
+        let mut split = Vec::with_capacity(3 * stack.len());
+        let mut changed = false;
+        for &task in &stack {
+            match walk.step(task) {
+                Step::Pruned => changed = true,
+                Step::Leaves => split.push(task),
+                Step::Split(children, k) => {
+                    split.extend_from_slice(&children[..k]);
+                    changed = true;
+                }
+            }
+        }
+        stack = split;
+        if !changed || stack.len() >= PAIR_TASKS {
+            break;
+        }
+    }
+    let tasks: Vec<(u32, u32)> = stack.into_iter().rev().collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Vec<(u32, u32)>>> = tasks
+        .iter()
+        .map(|_| std::sync::Mutex::new(Vec::new()))
+        .collect();
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(tasks.len()) {
+            s.spawn(|| {
+                let mut stack = Vec::new();
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&task) = tasks.get(k) else { break };
+                    let mut found = Vec::new();
+                    stack.push(task);
+                    walk.run(&mut stack, &mut found);
+                    *slots[k].lock().unwrap_or_else(|e| e.into_inner()) = found;
+                }
+            });
+        }
+    });
+    for slot in slots {
+        pairs.extend(slot.into_inner().unwrap_or_else(|e| e.into_inner()));
+    }
+    (pairs, degenerate)
+}
+
+/// The tree-against-itself traversal of [`intersecting_face_pairs_on`].
+struct PairWalk<'a> {
+    mesh: &'a Mesh,
+    tree: &'a FaceTree,
+}
+
+/// What the traversal does with one node pair.
+enum Step {
+    /// The boxes do not overlap.
+    Pruned,
+    /// Two leaves (or a leaf with itself): test their faces.
+    Leaves,
+    /// Interior: these children go on the stack, in this order.
+    Split([(u32, u32); 3], usize),
+}
+
+impl PairWalk<'_> {
+    fn test(&self, a: u32, b: u32, pairs: &mut Vec<(u32, u32)>) {
+        let (lo_t, hi_t, mesh) = (&self.tree.lo, &self.tree.hi, self.mesh);
         let (a, b) = (a as usize, b as usize);
         if overlap(lo_t[a], hi_t[a], lo_t[b], hi_t[b])
             && triangles_intersect(
@@ -518,42 +602,64 @@ pub fn intersecting_face_pairs(mesh: &Mesh) -> (Vec<(u32, u32)>, Vec<u32>) {
         {
             pairs.push((a.min(b) as u32, a.max(b) as u32));
         }
-    };
-    let mut stack: Vec<(u32, u32)> = vec![(0, 0)];
-    while let Some((a, b)) = stack.pop() {
+    }
+
+    fn step(&self, (a, b): (u32, u32)) -> Step {
+        let nodes = &self.tree.nodes;
         let (na, nb) = (&nodes[a as usize], &nodes[b as usize]);
         if !overlap(na.lo, na.hi, nb.lo, nb.hi) {
-            continue;
+            return Step::Pruned;
         }
         let (la, lb) = (na.left == u32::MAX, nb.left == u32::MAX);
         if a == b {
             if la {
-                let s = &order[na.start as usize..na.end as usize];
-                for i in 0..s.len() {
-                    for j in i + 1..s.len() {
-                        test(s[i], s[j], &mut pairs);
-                    }
-                }
+                Step::Leaves
             } else {
-                stack.push((na.left, na.left));
-                stack.push((na.right, na.right));
-                stack.push((na.left, na.right));
+                Step::Split(
+                    [
+                        (na.left, na.left),
+                        (na.right, na.right),
+                        (na.left, na.right),
+                    ],
+                    3,
+                )
             }
         } else if la && lb {
-            for &x in &order[na.start as usize..na.end as usize] {
-                for &y in &order[nb.start as usize..nb.end as usize] {
-                    test(x, y, &mut pairs);
-                }
-            }
+            Step::Leaves
         } else if lb || (!la && na.end - na.start >= nb.end - nb.start) {
-            stack.push((na.left, b));
-            stack.push((na.right, b));
+            Step::Split([(na.left, b), (na.right, b), (0, 0)], 2)
         } else {
-            stack.push((a, nb.left));
-            stack.push((a, nb.right));
+            Step::Split([(a, nb.left), (a, nb.right), (0, 0)], 2)
         }
     }
-    (pairs, degenerate)
+
+    /// Walk the node pairs on `stack` depth-first until it is empty.
+    fn run(&self, stack: &mut Vec<(u32, u32)>, pairs: &mut Vec<(u32, u32)>) {
+        let (nodes, order) = (&self.tree.nodes, &self.tree.order);
+        while let Some((a, b)) = stack.pop() {
+            match self.step((a, b)) {
+                Step::Pruned => {}
+                Step::Split(children, k) => stack.extend_from_slice(&children[..k]),
+                Step::Leaves => {
+                    let (na, nb) = (&nodes[a as usize], &nodes[b as usize]);
+                    let sa = &order[na.start as usize..na.end as usize];
+                    if a == b {
+                        for i in 0..sa.len() {
+                            for j in i + 1..sa.len() {
+                                self.test(sa[i], sa[j], pairs);
+                            }
+                        }
+                    } else {
+                        for &x in sa {
+                            for &y in &order[nb.start as usize..nb.end as usize] {
+                                self.test(x, y, pairs);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -657,5 +763,50 @@ mod tests {
         flipped.triangles.iter_mut().for_each(|t| t.swap(1, 2));
         let cf = check_mesh(&flipped);
         assert!(cf.closed && !cf.outward);
+    }
+
+    /// The parallel pair search gives the serial one's pairs, in the same order, at any
+    /// thread count; and they are the pairs a brute-force test of every pair finds.
+    #[test]
+    fn pair_search_is_the_same_on_any_thread_count() {
+        use crate::geometry::primitives::ellipsoid;
+        let mut m = ellipsoid(DVec3::ZERO, DVec3::new(0.5, 0.4, 0.3), 10, 20);
+        m.append(&ellipsoid(
+            DVec3::new(0.3, 0.1, 0.0),
+            DVec3::splat(0.35),
+            9,
+            18,
+        ));
+        m.append(&ellipsoid(
+            DVec3::new(-0.2, 0.2, 0.1),
+            DVec3::splat(0.25),
+            8,
+            16,
+        ));
+        let (serial, degenerate) = intersecting_face_pairs_on(&m, 1);
+        assert!(
+            serial.len() > 100 && degenerate.is_empty(),
+            "{}",
+            serial.len()
+        );
+        for threads in [2, 3, 8] {
+            assert_eq!(
+                intersecting_face_pairs_on(&m, threads),
+                (serial.clone(), vec![])
+            );
+        }
+        let nf = m.triangles.len();
+        let mut brute = Vec::new();
+        for a in 0..nf {
+            for b in a + 1..nf {
+                if triangles_intersect(m.triangles[a], m.triangle(a), m.triangles[b], m.triangle(b))
+                {
+                    brute.push((a as u32, b as u32));
+                }
+            }
+        }
+        let mut sorted = serial;
+        sorted.sort_unstable();
+        assert_eq!(sorted, brute);
     }
 }

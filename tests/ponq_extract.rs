@@ -403,3 +403,70 @@ fn manifold_repair_that_runs_out_of_flips_still_ends_manifold() {
     // cost-driven repair no longer gets stuck here, this fixture no longer tests it)
     assert!(stats.repair.fallback_removals > 0, "{:?}", stats.repair);
 }
+
+/// `remesh` writes consistently outward-wound solids by construction (each face is a face
+/// of an inside tet, wound away from it; the repair and the float32 snap keep every face's
+/// winding), so `geometry::orient::orient_consistently` would change nothing: checked on
+/// the written (snapped) meshes of unions of parts and a genus-one shape, per component.
+#[test]
+fn remesh_outputs_are_wound_outward_by_construction() {
+    use qemesh::data::remesh::{remesh_normalized, RemeshOptions};
+    use qemesh::data::synth::{generate, Category};
+    use qemesh::geometry::orient::orient_consistently;
+    use qemesh::ponq::snap::snap_to_f32;
+    let mut shapes: Vec<(String, Mesh)> = Category::ALL
+        .into_iter()
+        .map(|c| (c.to_string(), generate(c, 1)))
+        .collect();
+    shapes.push(("torus".into(), torus(0.6, 0.25, 40, 20)));
+    shapes.push(("stacked boxes".into(), stacked_boxes(3e-4)));
+    for (name, mut m) in shapes {
+        normalize_mesh(&mut m, 0.9);
+        let opts = RemeshOptions {
+            grid_n: 32,
+            samples: Some(60_000),
+            ..Default::default()
+        };
+        let written = snap_to_f32(&remesh_normalized(&m, &opts).mesh)
+            .unwrap()
+            .mesh;
+        let c = check_mesh(&written);
+        assert!(
+            c.is_valid_solid() && c.misoriented_edges == 0,
+            "{name}: {c:?}"
+        );
+        // every component encloses positive volume (no component is wound inward)
+        let mut parent: Vec<usize> = (0..written.positions.len()).collect();
+        fn root(p: &mut [usize], mut v: usize) -> usize {
+            while p[v] != v {
+                p[v] = p[p[v]];
+                v = p[v];
+            }
+            v
+        }
+        for t in &written.triangles {
+            for &v in &t[1..] {
+                let (a, b) = (
+                    root(&mut parent, t[0] as usize),
+                    root(&mut parent, v as usize),
+                );
+                parent[a] = b;
+            }
+        }
+        let mut volume = std::collections::HashMap::<usize, f64>::new();
+        for t in &written.triangles {
+            let [a, b, c] = t.map(|v| written.positions[v as usize]);
+            *volume.entry(root(&mut parent, t[0] as usize)).or_default() += a.dot(b.cross(c)) / 6.0;
+        }
+        assert_eq!(volume.len(), c.components, "{name}");
+        assert!(volume.values().all(|&v| v > 0.0), "{name}: {volume:?}");
+        let mut oriented = written.clone();
+        let report = orient_consistently(&mut oriented);
+        assert_eq!(
+            (report.faces_flipped, report.duplicates_removed),
+            (0, 0),
+            "{name}: orient_consistently would change the output"
+        );
+        assert_eq!(oriented.triangles, written.triangles, "{name}");
+    }
+}

@@ -414,6 +414,28 @@ impl Trainer {
     }
 }
 
+/// The first step's cost: its wall time and the pipelines it compiled (what a cache saves).
+/// The process CPU seconds of that step are the steadier figure on a loaded machine: compare
+/// them with the CPU-s per step of the timed steps below.
+fn print_startup(gpu: &Gpu, first_step_s: f64, first_step_cpu: Option<f64>) {
+    let p = gpu.pipeline_stats();
+    println!(
+        "startup: first step {first_step_s:.2} s wall, {} CPU-s; {} pipelines compiled in {:.2} s \
+         wall; pipeline cache {}",
+        first_step_cpu.map_or("?".into(), |c| format!("{c:.2}")),
+        p.pipelines,
+        p.compile_seconds,
+        match &p.disk_cache {
+            Some(path) => format!(
+                "{} ({} KiB read)",
+                path.display(),
+                p.disk_cache_loaded_bytes.div_ceil(1024)
+            ),
+            None => "off".into(),
+        }
+    );
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -598,8 +620,14 @@ fn run_unet(args: &Args) -> Result<()> {
         opt.inner.last_grad_norm()?;
         Ok(())
     };
+    let (warm, warm_cpu) = (Instant::now(), process_cpu_seconds());
     for i in 0..args.warmup {
         step(i)?;
+        if i == 0 {
+            gpu.sync()?;
+            let cpu = process_cpu_seconds().zip(warm_cpu).map(|(a, b)| a - b);
+            print_startup(&gpu, warm.elapsed().as_secs_f64(), cpu);
+        }
     }
     let (c0, w0) = (process_cpu_seconds(), Instant::now());
     for i in 0..args.steps {
@@ -741,9 +769,14 @@ fn main() -> Result<()> {
         memory: Vec::new(),
         by_phase: std::array::from_fn(|_| Profile::empty(gpu.profile_method())),
     };
-    let warm = Instant::now();
-    for _ in 0..args.warmup {
+    let (warm, warm_cpu) = (Instant::now(), process_cpu_seconds());
+    for i in 0..args.warmup {
         t.step(None)?;
+        if i == 0 {
+            gpu.sync()?;
+            let cpu = process_cpu_seconds().zip(warm_cpu).map(|(a, b)| a - b);
+            print_startup(&gpu, warm.elapsed().as_secs_f64(), cpu);
+        }
     }
     gpu.sync()?;
     println!(

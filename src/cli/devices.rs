@@ -72,6 +72,20 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                 used.join(", ")
             }
         );
+        match crate::gpu::pipeline_cache_location(info, a.features) {
+            Ok(path) => {
+                let size = std::fs::metadata(&path).map(|m| m.len()).ok();
+                println!(
+                    "    pipeline cache on disk: {} ({})",
+                    path.display(),
+                    size.map_or("not written yet".to_string(), |b| format!(
+                        "{} KiB",
+                        b.div_ceil(1024)
+                    ))
+                );
+            }
+            Err(why) => println!("    pipeline cache on disk: {why}"),
+        }
         if args.all_features {
             let all: Vec<String> = a
                 .features

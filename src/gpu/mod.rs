@@ -5,10 +5,12 @@
 //! state sits behind mutexes, so test threads may share one `Gpu`. Recording order is the
 //! order in which threads take the recording lock.
 mod device;
+mod pipeline_cache;
 mod pool;
 mod profile;
 
 pub use device::{adapter_summary, list_adapters, no_adapter_message, AdapterSummary};
+pub use pipeline_cache::location as pipeline_cache_location;
 pub use pool::{PoolStats, Storage};
 pub use profile::{FamilyTime, KernelTime, Profile, ProfileMethod};
 
@@ -142,10 +144,37 @@ pub(crate) struct Shared {
     trusted: Mutex<std::collections::HashSet<&'static str>>,
     layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+    // Pipelines compiled by this device and the wall seconds they took.
+    compiled: Mutex<(usize, f64)>,
+    // wgpu's pipeline cache backed by a file (devices qemesh created itself only).
+    disk_cache: Option<pipeline_cache::DiskCache>,
     recording: Mutex<Recording>,
     pool: Arc<Mutex<Pool>>,
     // Uncaptured errors and device loss, reported as Error::Gpu at the next flush/readback.
     fault: Arc<Mutex<Option<String>>>,
+}
+
+impl Drop for Shared {
+    fn drop(&mut self) {
+        // Best effort: a cache that cannot be written only costs the next start-up time.
+        if let Some(c) = &self.disk_cache {
+            let _ = c.save();
+        }
+    }
+}
+
+/// Compile counters of [`Gpu::pipeline_stats`].
+#[derive(Debug, Clone)]
+pub struct PipelineStats {
+    /// Compute pipelines created by this device.
+    pub pipelines: usize,
+    /// Wall seconds spent creating them (WGSL → SPIR-V, the driver's compile or cache hit;
+    /// lavapipe compiles on its own threads, so on a loaded machine this waits for them).
+    pub compile_seconds: f64,
+    /// The pipeline cache file, when one is used.
+    pub disk_cache: Option<std::path::PathBuf>,
+    /// Bytes read from it at start (0 when absent or rejected).
+    pub disk_cache_loaded_bytes: usize,
 }
 
 /// The GPU handle. Cheap to clone; `Send + Sync`.
@@ -204,6 +233,11 @@ impl Gpu {
         }
         let features = device.features();
         let limits = device.limits();
+        let disk_cache = if own_device {
+            pipeline_cache::DiskCache::open(&device, &info)
+        } else {
+            None
+        };
         Gpu(Arc::new(Shared {
             device,
             queue,
@@ -214,6 +248,8 @@ impl Gpu {
             trusted: Mutex::new(Default::default()),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
+            compiled: Mutex::new((0, 0.0)),
+            disk_cache,
             recording: Mutex::new(Recording {
                 encoder: None,
                 pass: None,
@@ -255,6 +291,26 @@ impl Gpu {
             .max_storage_buffer_binding_size
             .min(self.0.limits.max_buffer_size)
     }
+    /// Pipelines compiled so far and the time they took, and the disk cache in use.
+    pub fn pipeline_stats(&self) -> PipelineStats {
+        let (pipelines, compile_seconds) = *lock(&self.0.compiled);
+        PipelineStats {
+            pipelines,
+            compile_seconds,
+            disk_cache: self.0.disk_cache.as_ref().map(|c| c.path().to_path_buf()),
+            disk_cache_loaded_bytes: self.0.disk_cache.as_ref().map_or(0, |c| c.loaded_bytes),
+        }
+    }
+
+    /// Write the pipeline cache file now if pipelines were compiled since it was read (it is
+    /// also written when the last handle is dropped). Ok(false): nothing new, or no cache.
+    pub fn save_pipeline_cache(&self) -> Result<bool> {
+        match &self.0.disk_cache {
+            Some(c) => c.save(),
+            None => Ok(false),
+        }
+    }
+
     /// Buffer-pool counters.
     pub fn pool_stats(&self) -> PoolStats {
         lock(&self.0.pool).stats
@@ -505,6 +561,7 @@ impl Gpu {
                 .1
                 .clone()
         };
+        let started = std::time::Instant::now();
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(launch.entry),
             layout: Some(&pipeline_layout),
@@ -514,7 +571,7 @@ impl Gpu {
                 constants: launch.constants,
                 zero_initialize_workgroup_memory: false,
             },
-            cache: None,
+            cache: self.0.disk_cache.as_ref().map(|c| &c.cache),
         });
         if let Some(err) = pollster::block_on(scope.pop()) {
             // Forget the module too: a broken source must not stay cached.
@@ -523,6 +580,14 @@ impl Gpu {
                 "pipeline {}::{} failed: {err}",
                 launch.kernel.family, launch.entry
             )));
+        }
+        {
+            let mut c = lock(&self.0.compiled);
+            c.0 += 1;
+            c.1 += started.elapsed().as_secs_f64();
+        }
+        if let Some(c) = &self.0.disk_cache {
+            c.mark_dirty();
         }
         lock(&self.0.pipelines).insert(key, pipeline.clone());
         Ok(pipeline)

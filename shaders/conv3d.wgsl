@@ -8,10 +8,12 @@
 // known at pipeline creation every loop over taps unrolls and all window indices are
 // compile-time, which keeps the accumulators and windows in registers.
 //
-// Each invocation of forward / backward-input owns CO_TILE (8) channels x Z_TILE (8)
-// consecutive z positions: 64 independent accumulators, and every loaded input value
-// feeds 8 FMAs (lavapipe is bound by storage loads, not arithmetic). Backward-weight
-// owns 16 channels x KSIZE taps.
+// Each invocation of forward / backward-input owns CO_TILE (8) channels x Y_TILE (2) y
+// rows x Z_TILE (8) consecutive z positions: 128 independent accumulators; every loaded
+// input value feeds 8 FMAs and every loaded weight 16. Backward-weight owns 16 channels x
+// KSIZE^2 taps. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
+// storage value whose index is not a constant lane by lane (a branch and a bounds check
+// per lane), so loads per FMA, not arithmetic or register spills, set the speed.
 
 struct Conv3dParams {
     batch: u32,
@@ -45,6 +47,11 @@ override HAS_BIAS: bool = true;
 
 const CO_TILE: u32 = 8u;
 const Z_TILE: u32 = 8u;
+// Output (forward) / input (backward-input) y rows per invocation: the weights loaded for
+// one (channel, kd, kh) feed both rows, which halves the weight loads per FMA.
+const Y_TILE: u32 = 2u;
+// Largest KSIZE (sizes the private weight row).
+const KMAX: u32 = 4u;
 // Capacity of the private z window: (Z_TILE - 1) * STRIDE + KSIZE for forward and the
 // gather window of backward-input must fit (KSIZE <= 4, STRIDE <= 2, small PAD); the host
 // rejects combinations that do not.
@@ -154,15 +161,16 @@ fn conv3d_forward(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let z_blocks = (params.out_z + Z_TILE - 1u) / Z_TILE;
+    let y_pairs = (params.out_y + Y_TILE - 1u) / Y_TILE;
     let co_blocks = params.c_out_padded / CO_TILE;
-    if (idx >= params.batch * co_blocks * params.out_x * params.out_y * z_blocks) {
+    if (idx >= params.batch * co_blocks * params.out_x * y_pairs * z_blocks) {
         return;
     }
     var r = idx;
     let zb = r % z_blocks;
     r = r / z_blocks;
-    let oy = r % params.out_y;
-    r = r / params.out_y;
+    let oy0 = (r % y_pairs) * Y_TILE;
+    r = r / y_pairs;
     let ox = r % params.out_x;
     r = r / params.out_x;
     let cb = r % co_blocks;
@@ -176,11 +184,13 @@ fn conv3d_forward(
     // vec4 units per tap row of the packed weight
     let w_tap_stride = params.c_out_padded / 4u;
 
-    var acc: array<vec4<f32>, 2u * Z_TILE>;
-    for (var i = 0u; i < 2u * Z_TILE; i++) {
+    // acc[(q * Z_TILE + j) * 2 + h]: output row oy0 + q, z oz0 + j, channels 4h..4h+3
+    var acc: array<vec4<f32>, 2u * Z_TILE * Y_TILE>;
+    for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
     var win: array<f32, WIN_MAX>;
+    var w: array<vec4<f32>, 2u * KMAX>;
 
     for (var ci = 0u; ci < params.c_in; ci++) {
         let x_chan = (b * params.c_in + ci) * in_vox;
@@ -191,25 +201,31 @@ fn conv3d_forward(
                 continue;
             }
             for (var kh = 0u; kh < KSIZE; kh++) {
-                let iy = i32(oy * STRIDE + kh) - i32(PAD);
-                if (iy < 0 || iy >= i32(params.in_y)) {
-                    continue;
-                }
-                let row = x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
-                for (var t = 0u; t < (Z_TILE - 1u) * STRIDE + KSIZE; t++) {
-                    let iz = iz_base + i32(t);
-                    let inside = iz >= 0 && iz < in_z;
-                    let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
-                    win[t] = select(0.0, v, inside);
-                }
+                // The weights of this (ci, kd, kh) serve both output rows: loaded once.
                 let w_row = ((w_ci + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
                 for (var kw = 0u; kw < KSIZE; kw++) {
-                    let w0 = fwd_w[w_row + kw * w_tap_stride];
-                    let w1 = fwd_w[w_row + kw * w_tap_stride + 1u];
-                    for (var j = 0u; j < Z_TILE; j++) {
-                        let xv = win[j * STRIDE + kw];
-                        acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
-                        acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
+                    w[2u * kw] = fwd_w[w_row + kw * w_tap_stride];
+                    w[2u * kw + 1u] = fwd_w[w_row + kw * w_tap_stride + 1u];
+                }
+                for (var q = 0u; q < Y_TILE; q++) {
+                    let iy = i32((oy0 + q) * STRIDE + kh) - i32(PAD);
+                    if (oy0 + q >= params.out_y || iy < 0 || iy >= i32(params.in_y)) {
+                        continue;
+                    }
+                    let row = x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+                    for (var t = 0u; t < (Z_TILE - 1u) * STRIDE + KSIZE; t++) {
+                        let iz = iz_base + i32(t);
+                        let inside = iz >= 0 && iz < in_z;
+                        let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
+                        win[t] = select(0.0, v, inside);
+                    }
+                    for (var kw = 0u; kw < KSIZE; kw++) {
+                        for (var j = 0u; j < Z_TILE; j++) {
+                            let xv = vec4<f32>(win[j * STRIDE + kw]);
+                            let a = (q * Z_TILE + j) * 2u;
+                            acc[a] = fma(xv, w[2u * kw], acc[a]);
+                            acc[a + 1u] = fma(xv, w[2u * kw + 1u], acc[a + 1u]);
+                        }
                     }
                 }
             }
@@ -217,21 +233,27 @@ fn conv3d_forward(
     }
 
     let out_vox = params.out_x * params.out_y * params.out_z;
-    let out_row = (ox * params.out_y + oy) * params.out_z;
-    for (var j = 0u; j < Z_TILE; j++) {
-        let oz = oz0 + j;
-        if (oz >= params.out_z) {
+    for (var q = 0u; q < Y_TILE; q++) {
+        let oy = oy0 + q;
+        if (oy >= params.out_y) {
             break;
         }
-        for (var c = 0u; c < CO_TILE; c++) {
-            let co = cb * CO_TILE + c;
-            if (co < params.c_out) {
-                let a = acc[2u * j + c / 4u];
-                var v = a[c % 4u];
-                if (HAS_BIAS) {
-                    v += fwd_bias[co];
+        let out_row = (ox * params.out_y + oy) * params.out_z;
+        for (var j = 0u; j < Z_TILE; j++) {
+            let oz = oz0 + j;
+            if (oz >= params.out_z) {
+                break;
+            }
+            for (var c = 0u; c < CO_TILE; c++) {
+                let co = cb * CO_TILE + c;
+                if (co < params.c_out) {
+                    let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
+                    var v = a[c % 4u];
+                    if (HAS_BIAS) {
+                        v += fwd_bias[co];
+                    }
+                    fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = v;
                 }
-                fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = v;
             }
         }
     }
@@ -274,19 +296,26 @@ fn conv3d_backward_input(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let z_blocks = (params.in_z + Z_TILE - 1u) / Z_TILE;
+    let y_pairs = (params.in_y + Y_TILE - 1u) / Y_TILE;
     let ci_blocks = params.c_in_padded / CO_TILE;
-    if (idx >= params.batch * ci_blocks * params.in_x * params.in_y * z_blocks) {
+    if (idx >= params.batch * ci_blocks * params.in_x * y_pairs * z_blocks) {
         return;
     }
     var r = idx;
     let zb = r % z_blocks;
     r = r / z_blocks;
-    let iy = parity_major(r % params.in_y, params.in_y);
-    r = r / params.in_y;
+    // Rows Y_TILE * pair + q in parity-major order: with STRIDE 2 both rows of a pair
+    // usually share a parity, so they use the same kh taps and the same loaded weights.
+    let y_first = (r % y_pairs) * Y_TILE;
+    r = r / y_pairs;
     let ix = parity_major(r % params.in_x, params.in_x);
     r = r / params.in_x;
     let cb = r % ci_blocks;
     let b = r / ci_blocks;
+    var iy: array<u32, Y_TILE>;
+    for (var q = 0u; q < Y_TILE; q++) {
+        iy[q] = parity_major(min(y_first + q, params.in_y - 1u), params.in_y);
+    }
 
     let iz0 = zb * Z_TILE;
     let lo = bwi_lo();
@@ -298,11 +327,13 @@ fn conv3d_backward_input(
     let taps = KSIZE * KSIZE * KSIZE;
     let w_tap_stride = params.c_in_padded / 4u;
 
-    var acc: array<vec4<f32>, 2u * Z_TILE>;
-    for (var i = 0u; i < 2u * Z_TILE; i++) {
+    // acc[(q * Z_TILE + j) * 2 + h]: input row iy[q], z iz0 + j, channels 4h..4h+3
+    var acc: array<vec4<f32>, 2u * Z_TILE * Y_TILE>;
+    for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
     var win: array<f32, WIN_MAX>;
+    var w: array<vec4<f32>, 2u * KMAX>;
 
     for (var co = 0u; co < params.c_out; co++) {
         let gy_chan = (b * params.c_out + co) * out_vox;
@@ -314,29 +345,35 @@ fn conv3d_backward_input(
             }
             let od = u32(td) / STRIDE;
             for (var kh = 0u; kh < KSIZE; kh++) {
-                let th = i32(iy + PAD) - i32(kh);
-                if (th < 0 || (u32(th) % STRIDE) != 0u || u32(th) / STRIDE >= params.out_y) {
-                    continue;
-                }
-                let oh = u32(th) / STRIDE;
-                let row = gy_chan + (od * params.out_y + oh) * params.out_z;
-                for (var t = 0u; t < win_len; t++) {
-                    let oz = oz_base + i32(t);
-                    let inside = oz >= 0 && oz < out_z;
-                    let v = bwi_gy[row + u32(clamp(oz, 0, out_z - 1))];
-                    win[t] = select(0.0, v, inside);
-                }
                 let w_row = ((w_co + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
                 for (var kw = 0u; kw < KSIZE; kw++) {
-                    let w0 = bwi_w[w_row + kw * w_tap_stride];
-                    let w1 = bwi_w[w_row + kw * w_tap_stride + 1u];
-                    for (var j = 0u; j < Z_TILE; j++) {
-                        // z offset j + PAD - kw must be a multiple of STRIDE (kept non-negative).
-                        let shifted = j + PAD + STRIDE * KSIZE - kw;
-                        if (shifted % STRIDE == 0u) {
-                            let xv = win[u32(i32(shifted / STRIDE) - i32(KSIZE) - lo)];
-                            acc[2u * j] = fma(vec4<f32>(xv), w0, acc[2u * j]);
-                            acc[2u * j + 1u] = fma(vec4<f32>(xv), w1, acc[2u * j + 1u]);
+                    w[2u * kw] = bwi_w[w_row + kw * w_tap_stride];
+                    w[2u * kw + 1u] = bwi_w[w_row + kw * w_tap_stride + 1u];
+                }
+                for (var q = 0u; q < Y_TILE; q++) {
+                    let th = i32(iy[q] + PAD) - i32(kh);
+                    if (y_first + q >= params.in_y || th < 0 || (u32(th) % STRIDE) != 0u
+                        || u32(th) / STRIDE >= params.out_y) {
+                        continue;
+                    }
+                    let oh = u32(th) / STRIDE;
+                    let row = gy_chan + (od * params.out_y + oh) * params.out_z;
+                    for (var t = 0u; t < win_len; t++) {
+                        let oz = oz_base + i32(t);
+                        let inside = oz >= 0 && oz < out_z;
+                        let v = bwi_gy[row + u32(clamp(oz, 0, out_z - 1))];
+                        win[t] = select(0.0, v, inside);
+                    }
+                    for (var kw = 0u; kw < KSIZE; kw++) {
+                        for (var j = 0u; j < Z_TILE; j++) {
+                            // z offset j + PAD - kw must be a multiple of STRIDE (kept non-negative).
+                            let shifted = j + PAD + STRIDE * KSIZE - kw;
+                            if (shifted % STRIDE == 0u) {
+                                let xv = vec4<f32>(win[u32(i32(shifted / STRIDE) - i32(KSIZE) - lo)]);
+                                let a = (q * Z_TILE + j) * 2u;
+                                acc[a] = fma(xv, w[2u * kw], acc[a]);
+                                acc[a + 1u] = fma(xv, w[2u * kw + 1u], acc[a + 1u]);
+                            }
                         }
                     }
                 }
@@ -345,17 +382,22 @@ fn conv3d_backward_input(
     }
 
     let in_vox = params.in_x * params.in_y * params.in_z;
-    let in_row = (ix * params.in_y + iy) * params.in_z;
-    for (var j = 0u; j < Z_TILE; j++) {
-        let iz = iz0 + j;
-        if (iz >= params.in_z) {
+    for (var q = 0u; q < Y_TILE; q++) {
+        if (y_first + q >= params.in_y) {
             break;
         }
-        for (var c = 0u; c < CO_TILE; c++) {
-            let ci = cb * CO_TILE + c;
-            if (ci < params.c_in) {
-                let a = acc[2u * j + c / 4u];
-                bwi_gx[(b * params.c_in + ci) * in_vox + in_row + iz] = a[c % 4u];
+        let in_row = (ix * params.in_y + iy[q]) * params.in_z;
+        for (var j = 0u; j < Z_TILE; j++) {
+            let iz = iz0 + j;
+            if (iz >= params.in_z) {
+                break;
+            }
+            for (var c = 0u; c < CO_TILE; c++) {
+                let ci = cb * CO_TILE + c;
+                if (ci < params.c_in) {
+                    let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
+                    bwi_gx[(b * params.c_in + ci) * in_vox + in_row + iz] = a[c % 4u];
+                }
             }
         }
     }
@@ -366,7 +408,7 @@ fn conv3d_backward_input(
 // = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] x[b, ci, o*S-P+tap].
 // bindings: 1 x, 2 gy packed channels-last (conv3d_pack_channels_last, padded to c_out_padded),
 // 3 partial [splits * c_out_padded * c_in * K^3]; here c_out_padded is c_out rounded up to BWW_CO.
-// one invocation per (split, 16-channel co block, ci, kd, kh).
+// one invocation per (split, 16-channel co block, ci, kd).
 // ---------------------------------------------------------------------------
 
 @group(0) @binding(1) var<storage, read> bww_x: array<f32>;
@@ -374,7 +416,8 @@ fn conv3d_backward_input(
 @group(0) @binding(3) var<storage, read_write> bww_partial: array<f32>;
 
 // Channel block of backward-weight: 16 output channels (four vec4 loads of the packed
-// gradient) x KSIZE kw taps per invocation, so each loaded x value feeds 16 FMAs.
+// gradient) x KSIZE^2 (kh, kw) taps per invocation, so each loaded x value feeds 16 FMAs
+// and each loaded gradient vec4 feeds KSIZE^2.
 const BWW_CO: u32 = 16u;
 
 @compute @workgroup_size(WG)
@@ -385,13 +428,11 @@ fn conv3d_backward_weight(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let co_blocks = params.c_out_padded / BWW_CO;
-    let per_split = co_blocks * params.c_in * KSIZE * KSIZE;
+    let per_split = co_blocks * params.c_in * KSIZE;
     if (idx >= params.splits * per_split) {
         return;
     }
     var r = idx;
-    let kh = r % KSIZE;
-    r = r / KSIZE;
     let kd = r % KSIZE;
     r = r / KSIZE;
     let ci = r % params.c_in;
@@ -407,49 +448,63 @@ fn conv3d_backward_weight(
     let in_z = i32(params.in_z);
     let gy_stride = params.c_out_padded / 4u;
 
-    var acc: array<vec4<f32>, 16>;
-    for (var i = 0u; i < 16u; i++) {
+    // acc[(kh * KSIZE + kw) * 4 + h]: tap (kd, kh, kw), channels 4h..4h+3 of the block
+    var acc: array<vec4<f32>, 4u * KMAX * KMAX>;
+    for (var i = 0u; i < 4u * KSIZE * KSIZE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
+    var x_row: array<u32, KMAX>;
+    var row_ok: array<bool, KMAX>;
 
     for (var row = row_begin; row < row_end; row++) {
         let oy = row % params.out_y;
         let ox = (row / params.out_y) % params.out_x;
         let b = row / (params.out_x * params.out_y);
         let ix = i32(ox * STRIDE + kd) - i32(PAD);
-        let iy = i32(oy * STRIDE + kh) - i32(PAD);
-        if (ix < 0 || ix >= i32(params.in_x) || iy < 0 || iy >= i32(params.in_y)) {
+        if (ix < 0 || ix >= i32(params.in_x)) {
             continue;
         }
-        let x_row = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+        // The kh rows of x; a row outside the input reads a clamped row and adds zeros.
+        for (var kh = 0u; kh < KSIZE; kh++) {
+            let iy = i32(oy * STRIDE + kh) - i32(PAD);
+            row_ok[kh] = iy >= 0 && iy < i32(params.in_y);
+            let iy_c = u32(clamp(iy, 0, i32(params.in_y) - 1));
+            x_row[kh] = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + iy_c) * params.in_z;
+        }
         let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 4u;
         for (var oz = 0u; oz < params.out_z; oz++) {
+            // The 16 channels of gy at this voxel feed all KSIZE^2 (kh, kw) taps.
             let g = gy_row + oz * gy_stride;
             let g0 = bww_gy[g];
             let g1 = bww_gy[g + 1u];
             let g2 = bww_gy[g + 2u];
             let g3 = bww_gy[g + 3u];
             let iz0 = i32(oz * STRIDE) - i32(PAD);
-            for (var kw = 0u; kw < KSIZE; kw++) {
-                let iz = iz0 + i32(kw);
-                let v = bww_x[x_row + u32(clamp(iz, 0, in_z - 1))];
-                let xv = vec4<f32>(select(0.0, v, iz >= 0 && iz < in_z));
-                acc[4u * kw] = fma(xv, g0, acc[4u * kw]);
-                acc[4u * kw + 1u] = fma(xv, g1, acc[4u * kw + 1u]);
-                acc[4u * kw + 2u] = fma(xv, g2, acc[4u * kw + 2u]);
-                acc[4u * kw + 3u] = fma(xv, g3, acc[4u * kw + 3u]);
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    let iz = iz0 + i32(kw);
+                    let v = bww_x[x_row[kh] + u32(clamp(iz, 0, in_z - 1))];
+                    let xv = vec4<f32>(select(0.0, v, row_ok[kh] && iz >= 0 && iz < in_z));
+                    let a = (kh * KSIZE + kw) * 4u;
+                    acc[a] = fma(xv, g0, acc[a]);
+                    acc[a + 1u] = fma(xv, g1, acc[a + 1u]);
+                    acc[a + 2u] = fma(xv, g2, acc[a + 2u]);
+                    acc[a + 3u] = fma(xv, g3, acc[a + 3u]);
+                }
             }
         }
     }
 
     let taps = KSIZE * KSIZE * KSIZE;
     let split_base = split * params.c_out_padded * params.c_in * taps;
-    for (var kw = 0u; kw < KSIZE; kw++) {
-        let tap = (kd * KSIZE + kh) * KSIZE + kw;
-        for (var c = 0u; c < BWW_CO; c++) {
-            let co = cb * BWW_CO + c;
-            let a = acc[4u * kw + c / 4u];
-            bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
+    for (var kh = 0u; kh < KSIZE; kh++) {
+        for (var kw = 0u; kw < KSIZE; kw++) {
+            let tap = (kd * KSIZE + kh) * KSIZE + kw;
+            for (var c = 0u; c < BWW_CO; c++) {
+                let co = cb * BWW_CO + c;
+                let a = acc[(kh * KSIZE + kw) * 4u + c / 4u];
+                bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
+            }
         }
     }
 }

@@ -27,6 +27,8 @@ const WG: usize = 64;
 const CO_TILE: usize = 8;
 /// z positions per invocation of forward / backward-input (Z_TILE).
 const Z_TILE: usize = 8;
+/// y rows per invocation of forward / backward-input (Y_TILE).
+const Y_TILE: usize = 2;
 /// Output-channel block of backward-weight (BWW_CO).
 const BWW_CO: usize = 16;
 /// Private z-window capacity (WIN_MAX).
@@ -204,8 +206,12 @@ pub fn forward_raw(
     )?;
     let y = Tensor::empty(gpu, &out_shape(s))?;
     let o = s.out_dims();
-    // one invocation per (b, 8-channel block, ox, oy, block of Z_TILE z)
-    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
+    // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
+    let n = s.batch
+        * (p.c_out_padded as usize / CO_TILE)
+        * o[0]
+        * o[1].div_ceil(Y_TILE)
+        * o[2].div_ceil(Z_TILE);
     launch(
         x,
         "conv3d_forward",
@@ -240,8 +246,12 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     )?;
     let i = s.in_dims;
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
-    // one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z)
-    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
+    // one invocation per (b, 8-channel ci block, ix, pair of iy, block of Z_TILE z)
+    let n = s.batch
+        * (p.c_in_padded as usize / CO_TILE)
+        * i[0]
+        * i[1].div_ceil(Y_TILE)
+        * i[2].div_ceil(Z_TILE);
     launch(
         gy,
         "conv3d_backward_input",
@@ -262,7 +272,7 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let o = s.out_dims();
     let rows = s.batch * o[0] * o[1];
-    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel * s.kernel;
+    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel;
     let wanted = WEIGHT_GRAD_INVOCATIONS
         .div_ceil(per_split)
         .clamp(1, rows.max(1));
@@ -295,8 +305,8 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
     )?;
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
-    // one invocation per (split, 16-channel block, ci, kd, kh)
-    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel * s.kernel;
+    // one invocation per (split, 16-channel block, ci, kd)
+    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel;
     launch(
         x,
         "conv3d_backward_weight",

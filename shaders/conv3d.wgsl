@@ -117,9 +117,11 @@ fn conv3d_repack_weight_backward_input(
     repack_dst[idx] = v;
 }
 
-// Activations to channels-last with the channel axis padded to CO_TILE:
+// Activations to channels-last with the channel axis padded:
 // dst[(b * voxels + v) * c_padded + c]. Used for the output gradient of backward-weight.
-// Here c_out / c_out_padded / out_* describe the tensor being repacked.
+// Here c_out / c_out_padded / out_* describe the tensor being repacked. One invocation
+// per (b, v) writes all c_padded channels: integer division by a runtime value runs lane
+// by lane on a CPU adapter, so it is done once per voxel, not once per element.
 @compute @workgroup_size(WG)
 fn conv3d_pack_channels_last(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -128,18 +130,18 @@ fn conv3d_pack_channels_last(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let voxels = params.out_x * params.out_y * params.out_z;
-    if (idx >= params.batch * voxels * params.c_out_padded) {
+    if (idx >= params.batch * voxels) {
         return;
     }
-    let c = idx % params.c_out_padded;
-    let rest = idx / params.c_out_padded;
-    let v = rest % voxels;
-    let b = rest / voxels;
-    var value = 0.0;
-    if (c < params.c_out) {
-        value = repack_src[(b * params.c_out + c) * voxels + v];
+    let v = idx % voxels;
+    let b = idx / voxels;
+    let src = b * params.c_out * voxels + v;
+    let dst = idx * params.c_out_padded;
+    for (var c = 0u; c < params.c_out_padded; c++) {
+        // padding channels read channel c_out - 1 and store zero
+        let value = repack_src[src + min(c, params.c_out - 1u) * voxels];
+        repack_dst[dst + c] = select(0.0, value, c < params.c_out);
     }
-    repack_dst[idx] = value;
 }
 
 // ---------------------------------------------------------------------------

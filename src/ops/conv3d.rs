@@ -301,7 +301,8 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
         &c,
         &p,
         &[Arg::read(gy.storage()), Arg::write(packed.storage())],
-        workgroups_for(packed.numel(), WG),
+        // one invocation per (b, voxel)
+        workgroups_for(packed.numel() / cop, WG),
     )?;
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;

@@ -10,7 +10,7 @@
 //
 // Each invocation of forward / backward-input owns CO_TILE (8) channels x Y_TILE (2) y
 // rows x Z_TILE (8) consecutive z positions: 128 independent accumulators; every loaded
-// input value feeds 8 FMAs and every loaded weight 16. Backward-weight owns 16 channels x
+// input value feeds 8 FMAs and every loaded weight 16. Backward-weight owns BWW_CO channels x
 // KSIZE^2 taps. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
 // storage value whose index is not a constant lane by lane (a branch and a bounds check
 // per lane), so loads per FMA, not arithmetic or register spills, set the speed.
@@ -410,7 +410,7 @@ fn conv3d_backward_input(
 // = sum over the split's output rows (b, ox, oy) and all oz of gy[b, co, o] x[b, ci, o*S-P+tap].
 // bindings: 1 x, 2 gy packed channels-last (conv3d_pack_channels_last, padded to c_out_padded),
 // 3 partial [splits * c_out_padded * c_in * K^3]; here c_out_padded is c_out rounded up to BWW_CO.
-// one invocation per (split, 16-channel co block, ci, kd).
+// one invocation per (split, BWW_CO-channel co block, ci, kd).
 // ---------------------------------------------------------------------------
 
 @group(0) @binding(1) var<storage, read> bww_x: array<f32>;
@@ -418,9 +418,10 @@ fn conv3d_backward_input(
 @group(0) @binding(3) var<storage, read_write> bww_partial: array<f32>;
 
 // Channel block of backward-weight: 16 output channels (four vec4 loads of the packed
-// gradient) x KSIZE^2 (kh, kw) taps per invocation, so each loaded x value feeds 16 FMAs
-// and each loaded gradient vec4 feeds KSIZE^2.
-const BWW_CO: u32 = 16u;
+// gradient), or 8 when c_out <= 8 (no padding channels computed), x KSIZE^2 (kh, kw) taps
+// per invocation, so each loaded x value feeds BWW_CO FMAs and each loaded gradient vec4
+// feeds KSIZE^2. Only 8 or 16.
+override BWW_CO: u32 = 16u;
 
 @compute @workgroup_size(WG)
 fn conv3d_backward_weight(
@@ -450,9 +451,9 @@ fn conv3d_backward_weight(
     let in_z = i32(params.in_z);
     let gy_stride = params.c_out_padded / 4u;
 
-    // acc[(kh * KSIZE + kw) * 4 + h]: tap (kd, kh, kw), channels 4h..4h+3 of the block
+    // acc[(kh * KSIZE + kw) * BWW_CO / 4 + h]: tap (kd, kh, kw), channels 4h..4h+3 of the block
     var acc: array<vec4<f32>, 4u * KMAX * KMAX>;
-    for (var i = 0u; i < 4u * KSIZE * KSIZE; i++) {
+    for (var i = 0u; i < (BWW_CO / 4u) * KSIZE * KSIZE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
     var x_row: array<u32, KMAX>;
@@ -473,25 +474,32 @@ fn conv3d_backward_weight(
             let iy_c = u32(clamp(iy, 0, i32(params.in_y) - 1));
             x_row[kh] = (b * params.c_in + ci) * in_vox + (u32(ix) * params.in_y + iy_c) * params.in_z;
         }
-        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride + cb * 4u;
+        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride
+            + cb * (BWW_CO / 4u);
         for (var oz = 0u; oz < params.out_z; oz++) {
-            // The 16 channels of gy at this voxel feed all KSIZE^2 (kh, kw) taps.
+            // The BWW_CO channels of gy at this voxel feed all KSIZE^2 (kh, kw) taps.
             let g = gy_row + oz * gy_stride;
             let g0 = bww_gy[g];
             let g1 = bww_gy[g + 1u];
-            let g2 = bww_gy[g + 2u];
-            let g3 = bww_gy[g + 3u];
+            var g2 = vec4<f32>(0.0);
+            var g3 = vec4<f32>(0.0);
+            if (BWW_CO == 16u) {
+                g2 = bww_gy[g + 2u];
+                g3 = bww_gy[g + 3u];
+            }
             let iz0 = i32(oz * STRIDE) - i32(PAD);
             for (var kh = 0u; kh < KSIZE; kh++) {
                 for (var kw = 0u; kw < KSIZE; kw++) {
                     let iz = iz0 + i32(kw);
                     let v = bww_x[x_row[kh] + u32(clamp(iz, 0, in_z - 1))];
                     let xv = vec4<f32>(select(0.0, v, row_ok[kh] && iz >= 0 && iz < in_z));
-                    let a = (kh * KSIZE + kw) * 4u;
+                    let a = (kh * KSIZE + kw) * (BWW_CO / 4u);
                     acc[a] = fma(xv, g0, acc[a]);
                     acc[a + 1u] = fma(xv, g1, acc[a + 1u]);
-                    acc[a + 2u] = fma(xv, g2, acc[a + 2u]);
-                    acc[a + 3u] = fma(xv, g3, acc[a + 3u]);
+                    if (BWW_CO == 16u) {
+                        acc[a + 2u] = fma(xv, g2, acc[a + 2u]);
+                        acc[a + 3u] = fma(xv, g3, acc[a + 3u]);
+                    }
                 }
             }
         }
@@ -504,7 +512,7 @@ fn conv3d_backward_weight(
             let tap = (kd * KSIZE + kh) * KSIZE + kw;
             for (var c = 0u; c < BWW_CO; c++) {
                 let co = cb * BWW_CO + c;
-                let a = acc[(kh * KSIZE + kw) * 4u + c / 4u];
+                let a = acc[(kh * KSIZE + kw) * (BWW_CO / 4u) + c / 4u];
                 bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
             }
         }

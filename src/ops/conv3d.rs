@@ -29,12 +29,22 @@ const CO_TILE: usize = 8;
 const Z_TILE: usize = 8;
 /// y rows per invocation of forward / backward-input (Y_TILE).
 const Y_TILE: usize = 2;
-/// Output-channel block of backward-weight (BWW_CO).
-const BWW_CO: usize = 16;
+/// Output-channel block of backward-weight (the BWW_CO override): 16, or 8 for
+/// c_out <= 8, where a 16-block would compute as many padding channels as real ones.
+fn bww_co(s: &Conv3dShape) -> usize {
+    if s.c_out <= 8 {
+        8
+    } else {
+        16
+    }
+}
 /// Private z-window capacity (WIN_MAX).
 const WIN_MAX: usize = 20;
 /// Invocations the split-K weight gradient aims for (enough to fill the device).
 const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
+/// At most this many splits: the reduce sums the splits serially per weight, and a conv
+/// with few invocations per split (c_in 1) would otherwise get thousands of them.
+const MAX_WEIGHT_GRAD_SPLITS: usize = 512;
 
 /// Route k=1, stride 1, pad 0 convs to the matmul kernel. `cargo bench --bench kernels`,
 /// llvmpipe (Mesa 25.0.7), 16->32 32^3 b8, GFLOP per CPU-second conv kernel vs matmul:
@@ -272,10 +282,10 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let o = s.out_dims();
     let rows = s.batch * o[0] * o[1];
-    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel;
+    let per_split = s.c_out.div_ceil(bww_co(s)) * s.c_in * s.kernel;
     let wanted = WEIGHT_GRAD_INVOCATIONS
         .div_ceil(per_split)
-        .clamp(1, rows.max(1));
+        .clamp(1, rows.clamp(1, MAX_WEIGHT_GRAD_SPLITS));
     let rows_per_split = rows.div_ceil(wanted).max(1);
     (rows.div_ceil(rows_per_split), rows_per_split)
 }
@@ -285,13 +295,14 @@ pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(x);
     let gpu = x.gpu();
-    let c = constants(s);
+    let mut c = constants(s);
+    c.push(("BWW_CO", bww_co(s) as f64));
     let mut p = Conv3dParams::new(s);
     let (splits, rows_per_split) = weight_grad_splits(s);
     p.splits = splits as u32;
     p.rows_per_split = rows_per_split as u32;
     p.count = s.weight_len() as u32;
-    p.c_out_padded = s.c_out.next_multiple_of(BWW_CO) as u32;
+    p.c_out_padded = s.c_out.next_multiple_of(bww_co(s)) as u32;
     let cop = p.c_out_padded as usize;
     let o = s.out_dims();
     let packed = Tensor::empty(gpu, &[s.batch * o.iter().product::<usize>() * cop])?;
@@ -306,8 +317,8 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
     )?;
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
-    // one invocation per (split, 16-channel block, ci, kd)
-    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel;
+    // one invocation per (split, BWW_CO-channel block, ci, kd)
+    let n = splits * (cop / bww_co(s)) * s.c_in * s.kernel;
     launch(
         x,
         "conv3d_backward_weight",

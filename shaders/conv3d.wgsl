@@ -9,8 +9,8 @@
 // compile-time, which keeps the accumulators and windows in registers.
 //
 // Each invocation of forward / backward-input owns CO_TILE (8) channels x Y_TILE (2) y
-// rows x Z_TILE (8) consecutive z positions: 128 independent accumulators; every loaded
-// input value feeds 8 FMAs and every loaded weight 16. Backward-weight owns BWW_CO channels x
+// rows x Z_TILE (16, or 8 for extents <= 8) consecutive z positions: up to 256 independent
+// accumulators; every loaded input value feeds 8 FMAs and every loaded weight 2 * Z_TILE. Backward-weight owns BWW_CO channels x
 // KSIZE^2 taps. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
 // storage value whose index is not a constant lane by lane (a branch and a bounds check
 // per lane), so loads per FMA, not arithmetic or register spills, set the speed.
@@ -46,7 +46,11 @@ override WG: u32 = 64u;
 override HAS_BIAS: bool = true;
 
 const CO_TILE: u32 = 8u;
-const Z_TILE: u32 = 8u;
+// z positions per invocation of forward / backward-input: 8 or 16 (the host picks 16 for
+// extents above 8; a 16-block on an 8-extent would compute as many idle positions as real).
+override Z_TILE: u32 = 16u;
+// Largest Z_TILE (sizes the private accumulators).
+const Z_MAX: u32 = 16u;
 // Output (forward) / input (backward-input) y rows per invocation: the weights loaded for
 // one (channel, kd, kh) feed both rows, which halves the weight loads per FMA.
 const Y_TILE: u32 = 2u;
@@ -55,7 +59,7 @@ const KMAX: u32 = 4u;
 // Capacity of the private z window: (Z_TILE - 1) * STRIDE + KSIZE for forward and the
 // gather window of backward-input must fit (KSIZE <= 4, STRIDE <= 2, small PAD); the host
 // rejects combinations that do not.
-const WIN_MAX: u32 = 20u;
+const WIN_MAX: u32 = 34u;
 
 @group(0) @binding(0) var<uniform> params: Conv3dParams;
 
@@ -187,7 +191,7 @@ fn conv3d_forward(
     let w_tap_stride = params.c_out_padded / 4u;
 
     // acc[(q * Z_TILE + j) * 2 + h]: output row oy0 + q, z oz0 + j, channels 4h..4h+3
-    var acc: array<vec4<f32>, 2u * Z_TILE * Y_TILE>;
+    var acc: array<vec4<f32>, 2u * Z_MAX * Y_TILE>;
     for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }
@@ -330,7 +334,7 @@ fn conv3d_backward_input(
     let w_tap_stride = params.c_in_padded / 4u;
 
     // acc[(q * Z_TILE + j) * 2 + h]: input row iy[q], z iz0 + j, channels 4h..4h+3
-    var acc: array<vec4<f32>, 2u * Z_TILE * Y_TILE>;
+    var acc: array<vec4<f32>, 2u * Z_MAX * Y_TILE>;
     for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
         acc[i] = vec4<f32>(0.0);
     }

@@ -88,7 +88,7 @@ fn every_configuration_matches_the_reference() {
 #[test]
 fn multi_block_shapes_with_z_tails_match_the_reference() {
     // More than one channel block each way, and z extents spanning several z blocks of
-    // the kernels (8 z per invocation) with a partial last block.
+    // the kernels (8 or 16 z per invocation) with a partial last block.
     let shapes = [
         (1, 11, 17, [5, 4, 11], 3, 1, 1),
         (3, 9, 10, [6, 5, 21], 3, 2, 1),

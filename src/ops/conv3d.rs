@@ -25,8 +25,20 @@ pub static KERNEL: Kernel = Kernel {
 const WG: usize = 64;
 /// Channel block of forward / backward-input (CO_TILE in the WGSL).
 const CO_TILE: usize = 8;
-/// z positions per invocation of forward / backward-input (Z_TILE).
-const Z_TILE: usize = 8;
+/// Largest z block per invocation of forward / backward-input (Z_MAX in the WGSL).
+const Z_MAX: usize = 16;
+
+/// z positions per invocation of forward / backward-input (the Z_TILE override) for a z
+/// extent: 16 (each loaded weight feeds twice the FMAs of 8), or 8 when the extent is at
+/// most 8. `cargo bench --bench kernels` (llvmpipe, Mesa 25.0.7), forward GFLOP per
+/// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5.
+fn z_tile(extent: usize) -> usize {
+    if extent > 8 {
+        16
+    } else {
+        8
+    }
+}
 /// y rows per invocation of forward / backward-input (Y_TILE).
 const Y_TILE: usize = 2;
 /// Output-channel block of backward-weight (the BWW_CO override): 16, or 8 for
@@ -39,7 +51,7 @@ fn bww_co(s: &Conv3dShape) -> usize {
     }
 }
 /// Private z-window capacity (WIN_MAX).
-const WIN_MAX: usize = 20;
+const WIN_MAX: usize = 34;
 /// Invocations the split-K weight gradient aims for (enough to fill the device).
 const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
 /// At most this many splits: the reduce sums the splits serially per weight, and a conv
@@ -100,9 +112,9 @@ impl Conv3dParams {
 pub fn unsupported(kernel: usize, stride: usize, pad: usize) -> Option<String> {
     let ok_ks = (1..=4).contains(&kernel) && (1..=2).contains(&stride);
     if ok_ks && pad < kernel + 4 {
-        let forward = (Z_TILE - 1) * stride + kernel;
+        let forward = (Z_MAX - 1) * stride + kernel;
         let lo = (pad + stride * kernel + 1 - kernel) as isize / stride as isize - kernel as isize;
-        let hi = ((Z_TILE - 1 + pad) / stride) as isize;
+        let hi = ((Z_MAX - 1 + pad) / stride) as isize;
         let backward = (hi - lo + 1) as usize;
         if forward <= WIN_MAX && backward <= WIN_MAX {
             return None;
@@ -203,6 +215,7 @@ pub fn forward_raw(
     let c = constants(s);
     let mut with_bias = c.clone();
     with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
+    with_bias.push(("Z_TILE", z_tile(s.out_dims()[2]) as f64));
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
@@ -221,7 +234,7 @@ pub fn forward_raw(
         * (p.c_out_padded as usize / CO_TILE)
         * o[0]
         * o[1].div_ceil(Y_TILE)
-        * o[2].div_ceil(Z_TILE);
+        * o[2].div_ceil(z_tile(o[2]));
     launch(
         x,
         "conv3d_forward",
@@ -261,11 +274,16 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
         * (p.c_in_padded as usize / CO_TILE)
         * i[0]
         * i[1].div_ceil(Y_TILE)
-        * i[2].div_ceil(Z_TILE);
+        * i[2].div_ceil(if s.stride == 1 { z_tile(i[2]) } else { 8 });
+    // With stride 2 the 16-block's tap loops do not unroll (its window is then indexed at
+    // run time, lane by lane: 3x slower, GALLIVM_DEBUG=asm); it keeps 8.
+    let z = if s.stride == 1 { z_tile(i[2]) } else { 8 };
+    let mut with_z = c.clone();
+    with_z.push(("Z_TILE", z as f64));
     launch(
         gy,
         "conv3d_backward_input",
-        &c,
+        &with_z,
         &p,
         &[
             Arg::read(gy.storage()),

@@ -29,11 +29,14 @@ const CO_TILE: usize = 8;
 const Z_MAX: usize = 16;
 
 /// z positions per invocation of forward / backward-input (the Z_TILE override) for a z
-/// extent: 16 (each loaded weight feeds twice the FMAs of 8), or 8 when the extent is at
-/// most 8. `cargo bench --bench kernels` (llvmpipe, Mesa 25.0.7), forward GFLOP per
-/// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5.
-fn z_tile(extent: usize) -> usize {
-    if extent > 8 {
+/// extent: 16 (each loaded weight feeds twice the FMAs of 8) for kernel 3 on extents above
+/// 8, else 8. `cargo bench --bench kernels` (llvmpipe, Mesa 25.0.7), forward GFLOP per
+/// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5. Only where
+/// lavapipe's compiler unrolls the 16-block's tap loops (GALLIVM_DEBUG=asm): with kernel
+/// 2 or 4, and in backward-input with stride 2, it does not, and the window is then
+/// indexed at run time lane by lane (3x slower than 8).
+fn z_tile(extent: usize, s: &Conv3dShape, backward_input: bool) -> usize {
+    if extent > 8 && s.kernel == 3 && (!backward_input || s.stride == 1) {
         16
     } else {
         8
@@ -52,8 +55,9 @@ fn bww_co(s: &Conv3dShape) -> usize {
 }
 /// Private z-window capacity (WIN_MAX).
 const WIN_MAX: usize = 34;
-/// Invocations the split-K weight gradient aims for (enough to fill the device).
-const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
+/// Invocations the split-K weight gradient aims for (enough to fill the device; more
+/// splits cost partial sums written and reduced).
+const WEIGHT_GRAD_INVOCATIONS: usize = 4096;
 /// At most this many splits: the reduce sums the splits serially per weight, and a conv
 /// with few invocations per split (c_in 1) would otherwise get thousands of them.
 const MAX_WEIGHT_GRAD_SPLITS: usize = 512;
@@ -180,7 +184,8 @@ fn is_pointwise(s: &Conv3dShape) -> bool {
 fn trust(x: &Tensor) {
     // SAFETY: every entry point returns for indices past its element or invocation count,
     // clamps every activation read to the tensor's extent (the z windows clamp, the x / y
-    // taps skip rows outside), and reads the packed weights / channels-last gradient,
+    // taps skip or clamp rows outside; the channels-last pack clamps its padding
+    // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
 }
@@ -215,7 +220,8 @@ pub fn forward_raw(
     let c = constants(s);
     let mut with_bias = c.clone();
     with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
-    with_bias.push(("Z_TILE", z_tile(s.out_dims()[2]) as f64));
+    let z = z_tile(s.out_dims()[2], s, false);
+    with_bias.push(("Z_TILE", z as f64));
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
@@ -234,7 +240,7 @@ pub fn forward_raw(
         * (p.c_out_padded as usize / CO_TILE)
         * o[0]
         * o[1].div_ceil(Y_TILE)
-        * o[2].div_ceil(z_tile(o[2]));
+        * o[2].div_ceil(z);
     launch(
         x,
         "conv3d_forward",
@@ -269,15 +275,13 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     )?;
     let i = s.in_dims;
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
+    let z = z_tile(i[2], s, true);
     // one invocation per (b, 8-channel ci block, ix, pair of iy, block of Z_TILE z)
     let n = s.batch
         * (p.c_in_padded as usize / CO_TILE)
         * i[0]
         * i[1].div_ceil(Y_TILE)
-        * i[2].div_ceil(if s.stride == 1 { z_tile(i[2]) } else { 8 });
-    // With stride 2 the 16-block's tap loops do not unroll (its window is then indexed at
-    // run time, lane by lane: 3x slower, GALLIVM_DEBUG=asm); it keeps 8.
-    let z = if s.stride == 1 { z_tile(i[2]) } else { 8 };
+        * i[2].div_ceil(z);
     let mut with_z = c.clone();
     with_z.push(("Z_TILE", z as f64));
     launch(

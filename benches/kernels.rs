@@ -145,14 +145,15 @@ impl Bench {
         let w = self.random(2, &[s.c_out, s.c_in, k, k, k])?;
         let b = self.random(3, &[s.c_out])?;
         let gy = self.random(4, &[s.batch, s.c_out, o[0], o[1], o[2]])?;
-        // Warm-up shape: the same pipelines (constants), little data.
+        // Warm-up shape: the same pipelines (constants, and the z extent, which picks the
+        // z block), little data.
         let small = Conv3dShape {
             batch: 1,
-            in_dims: [8, 8, 8],
+            in_dims: [8, 8, s.in_dims[2]],
             ..s
         };
         let so = small.out_dims();
-        let xs = self.random(5, &[1, s.c_in, 8, 8, 8])?;
+        let xs = self.random(5, &[1, s.c_in, 8, 8, s.in_dims[2]])?;
         let gys = self.random(6, &[1, s.c_out, so[0], so[1], so[2]])?;
         let flops = 2.0 * s.macs() as f64;
         let m = self.measure(

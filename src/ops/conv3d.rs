@@ -25,14 +25,42 @@ pub static KERNEL: Kernel = Kernel {
 const WG: usize = 64;
 /// Channel block of forward / backward-input (CO_TILE in the WGSL).
 const CO_TILE: usize = 8;
-/// z positions per invocation of forward / backward-input (Z_TILE).
-const Z_TILE: usize = 8;
-/// Output-channel block of backward-weight (BWW_CO).
-const BWW_CO: usize = 16;
+/// Largest z block per invocation of forward / backward-input (Z_MAX in the WGSL).
+const Z_MAX: usize = 16;
+
+/// z positions per invocation of forward / backward-input (the Z_TILE override) for a z
+/// extent: 16 (each loaded weight feeds twice the FMAs of 8) for kernel 3 on extents above
+/// 8, else 8. `cargo bench --bench kernels` (llvmpipe, Mesa 25.0.7), forward GFLOP per
+/// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5. Only where
+/// lavapipe's compiler unrolls the 16-block's tap loops (GALLIVM_DEBUG=asm): with kernel
+/// 2 or 4, and in backward-input with stride 2, it does not, and the window is then
+/// indexed at run time lane by lane (3x slower than 8).
+fn z_tile(extent: usize, s: &Conv3dShape, backward_input: bool) -> usize {
+    if extent > 8 && s.kernel == 3 && (!backward_input || s.stride == 1) {
+        16
+    } else {
+        8
+    }
+}
+/// y rows per invocation of forward / backward-input (Y_TILE).
+const Y_TILE: usize = 2;
+/// Output-channel block of backward-weight (the BWW_CO override): 16, or 8 for
+/// c_out <= 8, where a 16-block would compute as many padding channels as real ones.
+fn bww_co(s: &Conv3dShape) -> usize {
+    if s.c_out <= 8 {
+        8
+    } else {
+        16
+    }
+}
 /// Private z-window capacity (WIN_MAX).
-const WIN_MAX: usize = 20;
-/// Invocations the split-K weight gradient aims for (enough to fill the device).
-const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
+const WIN_MAX: usize = 34;
+/// Invocations the split-K weight gradient aims for (enough to fill the device; more
+/// splits cost partial sums written and reduced).
+const WEIGHT_GRAD_INVOCATIONS: usize = 4096;
+/// At most this many splits: the reduce sums the splits serially per weight, and a conv
+/// with few invocations per split (c_in 1) would otherwise get thousands of them.
+const MAX_WEIGHT_GRAD_SPLITS: usize = 512;
 
 /// Route k=1, stride 1, pad 0 convs to the matmul kernel. `cargo bench --bench kernels`,
 /// llvmpipe (Mesa 25.0.7), 16->32 32^3 b8, GFLOP per CPU-second conv kernel vs matmul:
@@ -88,9 +116,9 @@ impl Conv3dParams {
 pub fn unsupported(kernel: usize, stride: usize, pad: usize) -> Option<String> {
     let ok_ks = (1..=4).contains(&kernel) && (1..=2).contains(&stride);
     if ok_ks && pad < kernel + 4 {
-        let forward = (Z_TILE - 1) * stride + kernel;
+        let forward = (Z_MAX - 1) * stride + kernel;
         let lo = (pad + stride * kernel + 1 - kernel) as isize / stride as isize - kernel as isize;
-        let hi = ((Z_TILE - 1 + pad) / stride) as isize;
+        let hi = ((Z_MAX - 1 + pad) / stride) as isize;
         let backward = (hi - lo + 1) as usize;
         if forward <= WIN_MAX && backward <= WIN_MAX {
             return None;
@@ -156,7 +184,8 @@ fn is_pointwise(s: &Conv3dShape) -> bool {
 fn trust(x: &Tensor) {
     // SAFETY: every entry point returns for indices past its element or invocation count,
     // clamps every activation read to the tensor's extent (the z windows clamp, the x / y
-    // taps skip rows outside), and reads the packed weights / channels-last gradient,
+    // taps skip or clamp rows outside; the channels-last pack clamps its padding
+    // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
 }
@@ -191,6 +220,8 @@ pub fn forward_raw(
     let c = constants(s);
     let mut with_bias = c.clone();
     with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
+    let z = z_tile(s.out_dims()[2], s, false);
+    with_bias.push(("Z_TILE", z as f64));
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
@@ -204,8 +235,12 @@ pub fn forward_raw(
     )?;
     let y = Tensor::empty(gpu, &out_shape(s))?;
     let o = s.out_dims();
-    // one invocation per (b, 8-channel block, ox, oy, block of Z_TILE z)
-    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * o[0] * o[1] * o[2].div_ceil(Z_TILE);
+    // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
+    let n = s.batch
+        * (p.c_out_padded as usize / CO_TILE)
+        * o[0]
+        * o[1].div_ceil(Y_TILE)
+        * o[2].div_ceil(z);
     launch(
         x,
         "conv3d_forward",
@@ -240,12 +275,19 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     )?;
     let i = s.in_dims;
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
-    // one invocation per (b, 8-channel ci block, ix, iy, block of Z_TILE z)
-    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * i[0] * i[1] * i[2].div_ceil(Z_TILE);
+    let z = z_tile(i[2], s, true);
+    // one invocation per (b, 8-channel ci block, ix, pair of iy, block of Z_TILE z)
+    let n = s.batch
+        * (p.c_in_padded as usize / CO_TILE)
+        * i[0]
+        * i[1].div_ceil(Y_TILE)
+        * i[2].div_ceil(z);
+    let mut with_z = c.clone();
+    with_z.push(("Z_TILE", z as f64));
     launch(
         gy,
         "conv3d_backward_input",
-        &c,
+        &with_z,
         &p,
         &[
             Arg::read(gy.storage()),
@@ -262,10 +304,10 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let o = s.out_dims();
     let rows = s.batch * o[0] * o[1];
-    let per_split = s.c_out.div_ceil(BWW_CO) * s.c_in * s.kernel * s.kernel;
+    let per_split = s.c_out.div_ceil(bww_co(s)) * s.c_in * s.kernel;
     let wanted = WEIGHT_GRAD_INVOCATIONS
         .div_ceil(per_split)
-        .clamp(1, rows.max(1));
+        .clamp(1, rows.clamp(1, MAX_WEIGHT_GRAD_SPLITS));
     let rows_per_split = rows.div_ceil(wanted).max(1);
     (rows.div_ceil(rows_per_split), rows_per_split)
 }
@@ -275,13 +317,14 @@ pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(x);
     let gpu = x.gpu();
-    let c = constants(s);
+    let mut c = constants(s);
+    c.push(("BWW_CO", bww_co(s) as f64));
     let mut p = Conv3dParams::new(s);
     let (splits, rows_per_split) = weight_grad_splits(s);
     p.splits = splits as u32;
     p.rows_per_split = rows_per_split as u32;
     p.count = s.weight_len() as u32;
-    p.c_out_padded = s.c_out.next_multiple_of(BWW_CO) as u32;
+    p.c_out_padded = s.c_out.next_multiple_of(bww_co(s)) as u32;
     let cop = p.c_out_padded as usize;
     let o = s.out_dims();
     let packed = Tensor::empty(gpu, &[s.batch * o.iter().product::<usize>() * cop])?;
@@ -291,12 +334,13 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
         &c,
         &p,
         &[Arg::read(gy.storage()), Arg::write(packed.storage())],
-        workgroups_for(packed.numel(), WG),
+        // one invocation per (b, voxel)
+        workgroups_for(packed.numel() / cop, WG),
     )?;
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
-    // one invocation per (split, 16-channel block, ci, kd, kh)
-    let n = splits * (cop / BWW_CO) * s.c_in * s.kernel * s.kernel;
+    // one invocation per (split, BWW_CO-channel block, ci, kd)
+    let n = splits * (cop / bww_co(s)) * s.c_in * s.kernel;
     launch(
         x,
         "conv3d_backward_weight",

@@ -97,6 +97,60 @@ impl Default for GradCheck {
     }
 }
 
+/// Finite-difference check of a network's parameter gradients: for each named parameter
+/// of `store`, the entry with the largest autograd gradient among its first 64 (which must
+/// exceed `min_grad`, or the check would compare noise) is moved by ±`eps` and
+/// `(loss(+) - loss(-)) / 2 eps` (from `loss`, run under no-grad) is compared with the
+/// gradient in `grads` to `rtol · |g| + atol`. Returns one line per mismatch (empty: all
+/// agree); panics on a missing parameter or gradient, as a test should.
+pub fn check_parameter_gradients(
+    store: &crate::nn::store::VarStore,
+    grads: &crate::tensor::Grads,
+    names: &[&str],
+    (eps, min_grad): (f32, f32),
+    (rtol, atol): (f64, f64),
+    mut loss: impl FnMut() -> f64,
+) -> Vec<String> {
+    let mut failures = Vec::new();
+    for name in names {
+        let var = store
+            .get(name)
+            .unwrap_or_else(|| panic!("no parameter {name}"));
+        let p = var.parameter();
+        let g = grads
+            .get(&p.tensor())
+            .unwrap_or_else(|| panic!("{name}: no gradient"))
+            .to_vec()
+            .unwrap();
+        let (i, &gi) = g
+            .iter()
+            .take(64)
+            .enumerate()
+            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .unwrap();
+        assert!(
+            gi.abs() > min_grad,
+            "{name}: gradient {gi} too small to check"
+        );
+        let mut w = p.tensor().to_vec().unwrap();
+        let w0 = w[i];
+        let mut at = |v: f32| {
+            w[i] = v;
+            p.load(&w).unwrap();
+            let _g = no_grad();
+            loss()
+        };
+        let numeric = (at(w0 + eps) - at(w0 - eps)) / (2.0 * eps as f64);
+        at(w0);
+        if (numeric - gi as f64).abs() > rtol * gi.abs() as f64 + atol {
+            failures.push(format!(
+                "{name}[{i}]: autograd {gi:e}, finite differences {numeric:e}"
+            ));
+        }
+    }
+    failures
+}
+
 /// Compare autograd gradients of `f` against central finite differences.
 ///
 /// `inputs` are `(shape, values)`; `f` builds the op's output from GPU tensors (any shape).
@@ -253,7 +307,8 @@ pub const MICRO_VAE_CONFIG: &str = r#"{
     "checkpoint_every": 3, "keep_checkpoints": 2, "validate_shapes": 2 }
 }"#;
 
-/// tests/model_diffusion.rs's micro U-Net, trained for four steps by [`micro_bundle`].
+/// The micro U-Net of the model tests (tests/model_diffusion.rs sets its own training
+/// steps), trained for four steps by [`micro_bundle`].
 pub const MICRO_UNET_CONFIG: &str = r#"{
   "name": "unet_micro", "base_channels": 8, "channel_mult": [1, 2], "res_blocks": 1,
   "attention_max_side": 4, "heads": 4, "dropout": 0.1, "time_embed_mult": 2,

@@ -12,18 +12,15 @@ use qemesh::ops::{self, diffusion as dops, random};
 use qemesh::tensor::{no_grad, Tensor};
 use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
 
-/// 8 and 16 channels at 4³ and 2³ (attention at both and in the middle), 4 heads.
-const MICRO_UNET: &str = r#"{
-  "name": "unet_micro", "base_channels": 8, "channel_mult": [1, 2], "res_blocks": 1,
-  "attention_max_side": 4, "heads": 4, "dropout": 0.1, "time_embed_mult": 2,
-  "diffusion": { "timesteps": 1000, "beta_start": 1e-4, "beta_end": 2e-2 },
-  "train": { "batch": 3, "lr": 2e-3, "weight_decay": 0.0, "warmup_steps": 5, "max_steps": 6,
-    "clip": 1.0, "ema_decay": 0.9, "checkpoint_every": 3, "keep_checkpoints": 2,
-    "sample_every": 0, "sample_count": 2, "sample_steps": 10 }
-}"#;
-
+/// The micro U-Net of `testing::MICRO_UNET_CONFIG` (8 and 16 channels at 4³ and 2³,
+/// attention at both and in the middle, 4 heads) with this file's training settings: six
+/// steps, a checkpoint every three, EMA decay 0.9.
 fn micro() -> UnetConfig {
-    UnetConfig::from_json(MICRO_UNET).unwrap()
+    let mut cfg = UnetConfig::from_json(qemesh::testing::MICRO_UNET_CONFIG).unwrap();
+    let t = &mut cfg.train;
+    (t.batch, t.warmup_steps, t.max_steps) = (3, 5, 6);
+    (t.ema_decay, t.checkpoint_every, t.keep_checkpoints) = (0.9, 3, 2);
+    cfg
 }
 
 #[test]
@@ -212,43 +209,19 @@ fn unet_gradients_match_finite_differences() {
         if classes > 0 {
             names.push("label_emb.weight");
         }
-        let mut failures = Vec::new();
-        for name in names {
-            let var = unet
-                .store
-                .get(name)
-                .unwrap_or_else(|| panic!("no parameter {name}"));
-            let p = var.parameter();
-            let g = grads
-                .get(&p.tensor())
-                .unwrap_or_else(|| panic!("{name}: no gradient"))
-                .to_vec()
-                .unwrap();
-            let (i, &gi) = g
-                .iter()
-                .take(64)
-                .enumerate()
-                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-                .unwrap();
-            assert!(gi.abs() > 1e-6, "{name}: gradient {gi} too small to check");
-            let mut w = p.tensor().to_vec().unwrap();
-            let w0 = w[i];
-            let eps = 1e-2f32;
-            let mut at = |v: f32| {
-                w[i] = v;
-                p.load(&w).unwrap();
-                let _g = no_grad();
-                loss_of().unwrap().item().unwrap() as f64
-            };
-            let numeric = (at(w0 + eps) - at(w0 - eps)) / (2.0 * eps as f64);
-            at(w0);
-            if (numeric - gi as f64).abs() > 0.03 * gi.abs() as f64 + 2e-5 {
-                failures.push(format!(
-                    "classes {classes} {name}[{i}]: autograd {gi:e}, finite differences {numeric:e}"
-                ));
-            }
-        }
-        assert!(failures.is_empty(), "{}", failures.join("; "));
+        let failures = qemesh::testing::check_parameter_gradients(
+            &unet.store,
+            &grads,
+            &names,
+            (1e-2, 1e-6),
+            (0.03, 2e-5),
+            || loss_of().unwrap().item().unwrap() as f64,
+        );
+        assert!(
+            failures.is_empty(),
+            "classes {classes}: {}",
+            failures.join("; ")
+        );
     }
 }
 
@@ -387,7 +360,7 @@ mod training {
 
     pub(super) fn options(out: &Path) -> TrainDiffusionOptions {
         let (data, vae) = fixture().clone();
-        let mut cfg = UnetConfig::from_json(super::MICRO_UNET).unwrap();
+        let mut cfg = super::micro();
         cfg.train.batch = 2;
         TrainDiffusionOptions {
             latents: LatentSource::Encode { data, vae },

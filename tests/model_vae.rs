@@ -76,50 +76,17 @@ fn check_parameters(cfg: &VaeConfig, names: &[&str]) -> Vec<String> {
         .unwrap();
     let batch = VaeBatch::upload(gpu(), &host, cfg).unwrap();
     let ctx = Ctx::train(7, 0);
-    let loss_at = || -> f64 {
-        let _g = no_grad();
-        vae_loss(&vae, &batch, &ctx).unwrap().total.item().unwrap() as f64
-    };
+    let loss_at = || vae_loss(&vae, &batch, &ctx).unwrap().total.item().unwrap() as f64;
     let loss = vae_loss(&vae, &batch, &ctx).unwrap();
     let grads = loss.total.backward().unwrap();
-    let mut failures = Vec::new();
-    for name in names {
-        let var = vae
-            .store
-            .get(name)
-            .unwrap_or_else(|| panic!("no parameter {name}"));
-        let p = var.parameter();
-        let g = grads
-            .get(&p.tensor())
-            .unwrap_or_else(|| panic!("{name}: no gradient"))
-            .to_vec()
-            .unwrap();
-        let (i, &gi) = g
-            .iter()
-            .take(64)
-            .enumerate()
-            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-            .unwrap();
-        assert!(gi.abs() > 1e-5, "{name}: gradient {gi} too small to check");
-        let mut w = p.tensor().to_vec().unwrap();
-        let w0 = w[i];
-        let eps = 2e-3f32;
-        w[i] = w0 + eps;
-        p.load(&w).unwrap();
-        let up = loss_at();
-        w[i] = w0 - eps;
-        p.load(&w).unwrap();
-        let down = loss_at();
-        w[i] = w0;
-        p.load(&w).unwrap();
-        let numeric = (up - down) / (2.0 * eps as f64);
-        if (numeric - gi as f64).abs() > 0.05 * gi.abs() as f64 + 1e-4 {
-            failures.push(format!(
-                "{name}[{i}]: autograd {gi:e}, finite differences {numeric:e}"
-            ));
-        }
-    }
-    failures
+    qemesh::testing::check_parameter_gradients(
+        &vae.store,
+        &grads,
+        names,
+        (2e-3, 1e-5),
+        (0.05, 1e-4),
+        loss_at,
+    )
 }
 
 #[test]

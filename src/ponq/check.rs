@@ -311,12 +311,29 @@ fn in_wedge(v: DVec3, a: DVec3, b: DVec3, w: DVec3, x: DVec3) -> bool {
 /// Do two non-degenerate triangles intersect anywhere but in the vertices they share
 /// (given by index)? `ta`, `tb` are the vertex indices, `pa`, `pb` the positions.
 pub fn triangles_intersect(ta: [u32; 3], pa: [DVec3; 3], tb: [u32; 3], pb: [DVec3; 3]) -> bool {
-    let shared: Vec<(usize, usize)> = (0..3)
-        .flat_map(|i| (0..3).map(move |j| (i, j)))
-        .filter(|&(i, j)| ta[i] == tb[j])
-        .collect();
-    match shared.len() {
+    // the shared corners (i in a, j in b), ascending in i: no allocation, this runs on
+    // every box-overlapping pair of the self-intersection search
+    let mut shared = [(0usize, 0usize); 3];
+    let mut n = 0;
+    for i in 0..3 {
+        for j in 0..3 {
+            if ta[i] == tb[j] && n < 3 {
+                shared[n] = (i, j);
+                n += 1;
+            }
+        }
+    }
+    match n {
         0 => {
+            // b strictly on one side of a's plane (or a of b's) touches nothing of a:
+            // the exact signs decide, so this only skips edge tests that would fail
+            let side = |p: [DVec3; 3], q: [DVec3; 3]| {
+                let s = q.map(|x| sign(orient(p[0], p[1], p[2], x)));
+                (s[0] == s[1] && s[1] == s[2]) && s[0] != 0
+            };
+            if side(pa, pb) || side(pb, pa) {
+                return false;
+            }
             (0..3).any(|k| seg_tri(pa[k], pa[(k + 1) % 3], pb[0], pb[1], pb[2]))
                 || (0..3).any(|k| seg_tri(pb[k], pb[(k + 1) % 3], pa[0], pa[1], pa[2]))
         }
@@ -325,25 +342,28 @@ pub fn triangles_intersect(ta: [u32; 3], pa: [DVec3; 3], tb: [u32; 3], pb: [DVec
             let v = pa[i];
             let (a, b) = (pa[(i + 1) % 3], pa[(i + 2) % 3]);
             let (c, d) = (pb[(j + 1) % 3], pb[(j + 2) % 3]);
-            if orient(v, a, b, c) == 0.0 && orient(v, a, b, d) == 0.0 {
+            let (oc, od) = (sign(orient(v, a, b, c)), sign(orient(v, a, b, d)));
+            if oc == 0 && od == 0 {
                 let x = off_plane(v, a, b);
                 in_wedge(v, a, b, c, x)
                     || in_wedge(v, a, b, d, x)
                     || in_wedge(v, c, d, a, x)
                     || in_wedge(v, c, d, b, x)
+            } else if oc * od > 0 {
+                // c, d strictly on one side of the plane of a: b meets it at v only
+                false
             } else {
                 seg_tri(a, b, v, c, d) || seg_tri(c, d, v, a, b)
             }
         }
         2 => {
-            let (i0, j0) = shared[0];
+            let (i0, _) = shared[0];
             let (i1, _) = shared[1];
             let ia = 3 - i0 - i1;
             let jb = (0..3)
                 .find(|&j| tb[j] != ta[i0] && tb[j] != ta[i1])
                 .unwrap();
             let (v, w, a, b) = (pa[i0], pa[i1], pa[ia], pb[jb]);
-            let _ = j0;
             if orient(v, w, a, b) != 0.0 {
                 return false;
             }
@@ -368,49 +388,95 @@ struct Node {
     end: u32,
 }
 
+/// Spread the low 21 bits of `x` to every third bit (the Morton interleave of one axis).
+fn spread3(x: u64) -> u64 {
+    let mut x = x & 0x1f_ffff;
+    x = (x | x << 32) & 0x001f_0000_0000_ffff;
+    x = (x | x << 16) & 0x001f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    x = (x | x << 2) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// Sort `order` (face ids) along the Morton curve of their box centres (ties by id), so
+/// that a contiguous range is a compact region: the tree is cut at the curve's highest
+/// differing bit instead of a median search per node, and the faces of a leaf lie next
+/// to each other in memory order.
+fn morton_sort(lo_t: &[DVec3], hi_t: &[DVec3], order: &mut [u32]) -> Vec<u64> {
+    let centre = |t: u32| lo_t[t as usize] + hi_t[t as usize];
+    let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+    for &t in order.iter() {
+        lo = lo.min(centre(t));
+        hi = hi.max(centre(t));
+    }
+    let scale = DVec3::splat((1u64 << 21) as f64 - 1.0) / (hi - lo).max(DVec3::splat(1e-300));
+    let mut keyed: Vec<(u64, u32)> = order
+        .iter()
+        .map(|&t| {
+            let q = ((centre(t) - lo) * scale).clamp(DVec3::ZERO, DVec3::splat(2097151.0));
+            let code = spread3(q.x as u64) << 2 | spread3(q.y as u64) << 1 | spread3(q.z as u64);
+            (code, t)
+        })
+        .collect();
+    keyed.sort_unstable();
+    for (o, &(_, t)) in order.iter_mut().zip(&keyed) {
+        *o = t;
+    }
+    keyed.into_iter().map(|(c, _)| c).collect()
+}
+
+/// The subtree of `order[..]` (Morton-sorted, `codes` alike) in preorder: a node is split
+/// where the highest bit that differs between its first and last code turns on (at the
+/// middle when the codes are all equal); leaves hold at most 4 faces.
 fn build(
     lo_t: &[DVec3],
     hi_t: &[DVec3],
-    order: &mut [u32],
+    order: &[u32],
+    codes: &[u64],
     base: u32,
     nodes: &mut Vec<Node>,
 ) -> u32 {
-    let mut lo = DVec3::splat(f64::INFINITY);
-    let mut hi = DVec3::splat(f64::NEG_INFINITY);
-    for &t in order.iter() {
-        lo = lo.min(lo_t[t as usize]);
-        hi = hi.max(hi_t[t as usize]);
-    }
     let id = nodes.len() as u32;
     nodes.push(Node {
-        lo,
-        hi,
+        lo: DVec3::ZERO,
+        hi: DVec3::ZERO,
         left: u32::MAX,
         right: u32::MAX,
         start: base,
         end: base + order.len() as u32,
     });
-    if order.len() > 4 {
-        let ext = hi - lo;
-        let axis = if ext.x >= ext.y && ext.x >= ext.z {
-            0
-        } else if ext.y >= ext.z {
-            1
+    let (lo, hi) = if order.len() > 4 {
+        let (first, last) = (codes[0], codes[codes.len() - 1]);
+        let mid = if first == last {
+            order.len() / 2
         } else {
-            2
+            let bit = 63 - (first ^ last).leading_zeros();
+            let prefix = last >> bit << bit;
+            codes.partition_point(|&c| c < prefix)
         };
-        let mid = order.len() / 2;
-        order.select_nth_unstable_by(mid, |&a, &b| {
-            let ca = lo_t[a as usize][axis] + hi_t[a as usize][axis];
-            let cb = lo_t[b as usize][axis] + hi_t[b as usize][axis];
-            ca.total_cmp(&cb)
-        });
-        let (l, r) = order.split_at_mut(mid);
-        let left = build(lo_t, hi_t, l, base, nodes);
-        let right = build(lo_t, hi_t, r, base + mid as u32, nodes);
+        let left = build(lo_t, hi_t, &order[..mid], &codes[..mid], base, nodes);
+        let right = build(
+            lo_t,
+            hi_t,
+            &order[mid..],
+            &codes[mid..],
+            base + mid as u32,
+            nodes,
+        );
+        let (l, r) = (&nodes[left as usize], &nodes[right as usize]);
+        let bounds = (l.lo.min(r.lo), l.hi.max(r.hi));
         nodes[id as usize].left = left;
         nodes[id as usize].right = right;
-    }
+        bounds
+    } else {
+        order.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(lo, hi), &t| (lo.min(lo_t[t as usize]), hi.max(hi_t[t as usize])),
+        )
+    };
+    nodes[id as usize].lo = lo;
+    nodes[id as usize].hi = hi;
     id
 }
 
@@ -439,7 +505,8 @@ impl FaceTree {
         let mut nodes = Vec::new();
         let mut order = faces;
         if !order.is_empty() {
-            build(&lo, &hi, &mut order, 0, &mut nodes);
+            let codes = morton_sort(&lo, &hi, &mut order);
+            build(&lo, &hi, &order, &codes, 0, &mut nodes);
         }
         FaceTree {
             lo,
@@ -521,7 +588,7 @@ pub fn intersecting_face_pairs_on(mesh: &Mesh, threads: usize) -> (Vec<(u32, u32
         return (pairs, degenerate);
     }
     let tree = FaceTree::new(mesh, keep, 0.0);
-    let walk = PairWalk { mesh, tree: &tree };
+    let walk = PairWalk::new(mesh, &tree);
     let mut stack: Vec<(u32, u32)> = vec![(0, 0)];
     if threads <= 1 {
         walk.run(&mut stack, &mut pairs);
@@ -574,8 +641,18 @@ pub fn intersecting_face_pairs_on(mesh: &Mesh, threads: usize) -> (Vec<(u32, u32
 
 /// The tree-against-itself traversal of [`intersecting_face_pairs_on`].
 struct PairWalk<'a> {
-    mesh: &'a Mesh,
     tree: &'a FaceTree,
+    /// The faces in the tree's leaf order (a leaf's faces are contiguous), with what the
+    /// pair test reads, so the leaf loops read memory in order.
+    faces: Vec<PackedFace>,
+}
+
+struct PackedFace {
+    lo: DVec3,
+    hi: DVec3,
+    corners: [DVec3; 3],
+    vertices: [u32; 3],
+    id: u32,
 }
 
 /// What the traversal does with one node pair.
@@ -588,19 +665,27 @@ enum Step {
     Split([(u32, u32); 3], usize),
 }
 
-impl PairWalk<'_> {
-    fn test(&self, a: u32, b: u32, pairs: &mut Vec<(u32, u32)>) {
-        let (lo_t, hi_t, mesh) = (&self.tree.lo, &self.tree.hi, self.mesh);
-        let (a, b) = (a as usize, b as usize);
-        if overlap(lo_t[a], hi_t[a], lo_t[b], hi_t[b])
-            && triangles_intersect(
-                mesh.triangles[a],
-                mesh.triangle(a),
-                mesh.triangles[b],
-                mesh.triangle(b),
-            )
+impl<'a> PairWalk<'a> {
+    fn new(mesh: &Mesh, tree: &'a FaceTree) -> PairWalk<'a> {
+        let faces = tree
+            .order
+            .iter()
+            .map(|&t| PackedFace {
+                lo: tree.lo[t as usize],
+                hi: tree.hi[t as usize],
+                corners: mesh.triangle(t as usize),
+                vertices: mesh.triangles[t as usize],
+                id: t,
+            })
+            .collect();
+        PairWalk { tree, faces }
+    }
+
+    fn test(a: &PackedFace, b: &PackedFace, pairs: &mut Vec<(u32, u32)>) {
+        if overlap(a.lo, a.hi, b.lo, b.hi)
+            && triangles_intersect(a.vertices, a.corners, b.vertices, b.corners)
         {
-            pairs.push((a.min(b) as u32, a.max(b) as u32));
+            pairs.push((a.id.min(b.id), a.id.max(b.id)));
         }
     }
 
@@ -635,24 +720,24 @@ impl PairWalk<'_> {
 
     /// Walk the node pairs on `stack` depth-first until it is empty.
     fn run(&self, stack: &mut Vec<(u32, u32)>, pairs: &mut Vec<(u32, u32)>) {
-        let (nodes, order) = (&self.tree.nodes, &self.tree.order);
+        let nodes = &self.tree.nodes;
         while let Some((a, b)) = stack.pop() {
             match self.step((a, b)) {
                 Step::Pruned => {}
                 Step::Split(children, k) => stack.extend_from_slice(&children[..k]),
                 Step::Leaves => {
                     let (na, nb) = (&nodes[a as usize], &nodes[b as usize]);
-                    let sa = &order[na.start as usize..na.end as usize];
+                    let sa = &self.faces[na.start as usize..na.end as usize];
                     if a == b {
-                        for i in 0..sa.len() {
-                            for j in i + 1..sa.len() {
-                                self.test(sa[i], sa[j], pairs);
+                        for (i, x) in sa.iter().enumerate() {
+                            for y in &sa[i + 1..] {
+                                Self::test(x, y, pairs);
                             }
                         }
                     } else {
-                        for &x in sa {
-                            for &y in &order[nb.start as usize..nb.end as usize] {
-                                self.test(x, y, pairs);
+                        for x in sa {
+                            for y in &self.faces[nb.start as usize..nb.end as usize] {
+                                Self::test(x, y, pairs);
                             }
                         }
                     }
@@ -700,6 +785,87 @@ mod tests {
         assert!(triangles_intersect([0, 1, 2], t1, [0, 7, 8], p1));
         let p2 = tri([0., 0., 0.], [-0.3, -0.3, 1.], [-0.3, 0.1, 1.]);
         assert!(!triangles_intersect([0, 1, 2], t1, [0, 7, 8], p2));
+    }
+
+    /// The pair test without its early outs (every case decided by the edge/triangle
+    /// tests), as the reference of the early outs.
+    fn triangles_intersect_by_edges(
+        ta: [u32; 3],
+        pa: [DVec3; 3],
+        tb: [u32; 3],
+        pb: [DVec3; 3],
+    ) -> bool {
+        let shared: Vec<(usize, usize)> = (0..3)
+            .flat_map(|i| (0..3).map(move |j| (i, j)))
+            .filter(|&(i, j)| ta[i] == tb[j])
+            .collect();
+        match shared.len() {
+            0 => {
+                (0..3).any(|k| seg_tri(pa[k], pa[(k + 1) % 3], pb[0], pb[1], pb[2]))
+                    || (0..3).any(|k| seg_tri(pb[k], pb[(k + 1) % 3], pa[0], pa[1], pa[2]))
+            }
+            1 => {
+                let (i, j) = shared[0];
+                let v = pa[i];
+                let (a, b) = (pa[(i + 1) % 3], pa[(i + 2) % 3]);
+                let (c, d) = (pb[(j + 1) % 3], pb[(j + 2) % 3]);
+                if orient(v, a, b, c) == 0.0 && orient(v, a, b, d) == 0.0 {
+                    let x = off_plane(v, a, b);
+                    in_wedge(v, a, b, c, x)
+                        || in_wedge(v, a, b, d, x)
+                        || in_wedge(v, c, d, a, x)
+                        || in_wedge(v, c, d, b, x)
+                } else {
+                    seg_tri(a, b, v, c, d) || seg_tri(c, d, v, a, b)
+                }
+            }
+            _ => triangles_intersect(ta, pa, tb, pb),
+        }
+    }
+
+    /// The early outs (one triangle strictly on one side of the other's plane, or the two
+    /// far corners of a vertex-sharing pair on one side) agree with the edge tests on
+    /// lattice triangles, where coplanar, touching and crossing cases are common.
+    #[test]
+    fn early_outs_agree_with_the_edge_tests() {
+        let mut rng = crate::geometry::Rng::new(11);
+        let mut point = || {
+            DVec3::new(
+                rng.below(4) as f64,
+                rng.below(4) as f64,
+                rng.below(3) as f64,
+            )
+        };
+        let (mut hits, mut cases) = ([0usize; 2], [0usize; 2]);
+        for k in 0..40_000 {
+            let pa = [point(), point(), point()];
+            let mut pb = [point(), point(), point()];
+            let (ta, mut tb) = ([0u32, 1, 2], [3u32, 4, 5]);
+            let shared = k % 2;
+            if shared == 1 {
+                let (i, j) = (k / 2 % 3, k / 6 % 3);
+                tb[j] = ta[i];
+                pb[j] = pa[i];
+            }
+            if is_degenerate(pa) || is_degenerate(pb) {
+                continue;
+            }
+            let fast = triangles_intersect(ta, pa, tb, pb);
+            assert_eq!(
+                fast,
+                triangles_intersect_by_edges(ta, pa, tb, pb),
+                "{pa:?} {pb:?} {ta:?} {tb:?}"
+            );
+            cases[shared] += 1;
+            hits[shared] += fast as usize;
+        }
+        // both answers are common in both kinds of pair
+        for s in 0..2 {
+            assert!(
+                hits[s] > cases[s] / 10 && hits[s] < cases[s] * 9 / 10,
+                "{hits:?} of {cases:?}"
+            );
+        }
     }
 
     #[test]

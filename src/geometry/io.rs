@@ -82,31 +82,105 @@ fn has_extension(path: &Path, ext: &str) -> bool {
 /// float32 value parses to itself as float32 and as float64), `vn`
 /// lines when the mesh has normals, 1-based `f` lines.
 pub fn obj_bytes(mesh: &Mesh) -> String {
+    obj_bytes_on(
+        mesh,
+        std::thread::available_parallelism().map_or(1, |t| t.get()),
+    )
+}
+
+/// Lines per thread below which [`obj_bytes_on`] formats on the calling thread only.
+const OBJ_LINES_PER_THREAD: usize = 8192;
+
+/// [`obj_bytes`] formatted on up to `threads` threads: each formats a contiguous range of
+/// lines into its own buffer and the buffers are joined in order, so the text does not
+/// depend on the thread count.
+pub fn obj_bytes_on(mesh: &Mesh, threads: usize) -> String {
     use std::fmt::Write;
     let mut s = String::with_capacity(mesh.positions.len() * 40 + mesh.triangles.len() * 24);
     s.push_str("# written by qemesh\n");
-    for p in &mesh.positions {
-        let _ = writeln!(s, "v {} {} {}", p.x, p.y, p.z);
-    }
+    let p = &mesh.positions;
+    format_lines(&mut s, p.len(), threads, 40, |i, s| {
+        let _ = writeln!(s, "v {} {} {}", p[i].x, p[i].y, p[i].z);
+    });
+    let t = &mesh.triangles;
     if let Some(normals) = &mesh.normals {
-        for n in normals {
+        format_lines(&mut s, normals.len(), threads, 40, |i, s| {
+            let n = normals[i];
             let _ = writeln!(s, "vn {} {} {}", n.x, n.y, n.z);
-        }
-        for t in &mesh.triangles {
-            let _ = writeln!(
-                s,
-                "f {0}//{0} {1}//{1} {2}//{2}",
-                t[0] + 1,
-                t[1] + 1,
-                t[2] + 1
-            );
-        }
+        });
+        format_lines(&mut s, t.len(), threads, 40, |i, s| {
+            s.push('f');
+            for v in t[i] {
+                s.push(' ');
+                push_decimal(s, v as u64 + 1);
+                s.push_str("//");
+                push_decimal(s, v as u64 + 1);
+            }
+            s.push('\n');
+        });
     } else {
-        for t in &mesh.triangles {
-            let _ = writeln!(s, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
-        }
+        format_lines(&mut s, t.len(), threads, 24, |i, s| {
+            s.push('f');
+            for v in t[i] {
+                s.push(' ');
+                push_decimal(s, v as u64 + 1);
+            }
+            s.push('\n');
+        });
     }
     s
+}
+
+/// Append `line(i, ..)` for i in 0..n to `out`, in order, the ranges split over up to
+/// `threads` scoped threads (`bytes` per line is the buffers' capacity hint).
+fn format_lines(
+    out: &mut String,
+    n: usize,
+    threads: usize,
+    bytes: usize,
+    line: impl Fn(usize, &mut String) + Sync,
+) {
+    let threads = threads.clamp(1, n.div_ceil(OBJ_LINES_PER_THREAD).max(1));
+    if threads == 1 {
+        (0..n).for_each(|i| line(i, out));
+        return;
+    }
+    let chunk = n.div_ceil(threads);
+    let line = &line;
+    let parts: Vec<String> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (1..threads)
+            .map(|k| {
+                scope.spawn(move || {
+                    let range = k * chunk..((k + 1) * chunk).min(n);
+                    let mut s = String::with_capacity(range.len() * bytes);
+                    range.for_each(|i| line(i, &mut s));
+                    s
+                })
+            })
+            .collect();
+        (0..chunk.min(n)).for_each(|i| line(i, out));
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    parts.iter().for_each(|p| out.push_str(p));
+}
+
+/// Append the decimal digits of `x` (what `{}` writes, without the formatting machinery).
+fn push_decimal(s: &mut String, mut x: u64) {
+    let mut digits = [0u8; 20];
+    let mut k = digits.len();
+    loop {
+        k -= 1;
+        digits[k] = b'0' + (x % 10) as u8;
+        x /= 10;
+        if x == 0 {
+            break;
+        }
+    }
+    // ASCII digits only
+    s.push_str(std::str::from_utf8(&digits[k..]).unwrap_or_default());
 }
 
 /// Whether every value is a float32 value (so it can be written as one, losslessly).
@@ -560,6 +634,56 @@ pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The OBJ text is the same on any thread count (ranges joined in order) and is what
+    /// plain `{}` formatting of every value gives, with and without normals.
+    #[test]
+    fn obj_text_is_the_same_on_any_thread_count() {
+        let mut rng = crate::geometry::Rng::new(7);
+        let n = 3 * OBJ_LINES_PER_THREAD + 17;
+        let positions: Vec<DVec3> = (0..n)
+            .map(|i| {
+                let v = DVec3::new(rng.normal(), rng.normal(), rng.normal())
+                    * 10f64.powi(i as i32 % 9 - 4);
+                if i % 3 == 0 {
+                    v.as_vec3().as_dvec3()
+                } else {
+                    v
+                }
+            })
+            .collect();
+        let triangles: Vec<[u32; 3]> = (0..n as u32 - 2).map(|i| [i, i + 1, i + 2]).collect();
+        let mut mesh = Mesh::new(positions, triangles);
+        for with_normals in [false, true] {
+            if with_normals {
+                mesh.normals = Some(mesh.positions.iter().map(|p| p.normalize()).collect());
+            }
+            let mut plain = String::from("# written by qemesh\n");
+            for p in &mesh.positions {
+                plain.push_str(&format!("v {} {} {}\n", p.x, p.y, p.z));
+            }
+            for q in mesh.normals.iter().flatten() {
+                plain.push_str(&format!("vn {} {} {}\n", q.x, q.y, q.z));
+            }
+            for t in &mesh.triangles {
+                let [a, b, c] = t.map(|v| v + 1);
+                plain.push_str(&if with_normals {
+                    format!("f {a}//{a} {b}//{b} {c}//{c}\n")
+                } else {
+                    format!("f {a} {b} {c}\n")
+                });
+            }
+            for threads in [1, 2, 3, 8] {
+                assert!(obj_bytes_on(&mesh, threads) == plain, "{threads} threads");
+            }
+        }
+        let mut s = String::new();
+        for x in [0u64, 9, 10, 4294967296, u64::MAX] {
+            s.clear();
+            push_decimal(&mut s, x);
+            assert_eq!(s, x.to_string());
+        }
+    }
 
     #[test]
     fn ply_round_trip_and_ascii() {

@@ -132,32 +132,76 @@ pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
         ..Default::default()
     };
 
-    // edges: (min, max, forward?) sorted
-    let mut half: Vec<(u32, u32, bool)> = Vec::with_capacity(nf * 3);
-    for t in &mesh.triangles {
+    // the pair search (most of the time) runs beside the topology checks
+    std::thread::scope(|scope| {
+        let intersections = scope.spawn(|| self_intersections(mesh));
+        topology(mesh, &mut out);
+        let (pairs, degenerate) = intersections
+            .join()
+            .unwrap_or_else(|e| std::panic::resume_unwind(e));
+        out.intersecting_pairs = pairs;
+        out.degenerate_faces = degenerate;
+        out.self_intersecting = pairs > 0;
+    });
+    out
+}
+
+/// The edges of `triangles` ascending by (min, max) vertex, each with how many faces use
+/// it and how many of them run it from min to max. A counting sort by the min vertex,
+/// then the few edges of each vertex sorted by the max one.
+fn edge_uses(nv: usize, triangles: &[[u32; 3]]) -> Vec<(u32, u32, u32, u32)> {
+    let mut start = vec![0u32; nv + 1];
+    for t in triangles {
         for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            half.push((a.min(b), a.max(b), a < b));
+            start[t[k].min(t[(k + 1) % 3]) as usize + 1] += 1;
         }
     }
-    half.sort_unstable();
-    let mut num_edges = 0usize;
-    let mut i = 0;
-    while i < half.len() {
-        let mut j = i;
-        while j < half.len() && half[j].0 == half[i].0 && half[j].1 == half[i].1 {
-            j += 1;
+    for v in 0..nv {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    // (max vertex, forward?) of each half-edge, bucketed by its min vertex
+    let mut half = vec![(0u32, false); triangles.len() * 3];
+    for t in triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            let slot = &mut fill[a.min(b) as usize];
+            half[*slot as usize] = (a.max(b), a < b);
+            *slot += 1;
         }
-        num_edges += 1;
-        let uses = j - i;
-        let forward = half[i..j].iter().filter(|h| h.2).count();
+    }
+    let mut edges = Vec::with_capacity(triangles.len() * 3 / 2 + 1);
+    for v in 0..nv {
+        let bucket = &mut half[start[v] as usize..start[v + 1] as usize];
+        bucket.sort_unstable();
+        let mut i = 0;
+        while i < bucket.len() {
+            let mut j = i;
+            let mut forward = 0;
+            while j < bucket.len() && bucket[j].0 == bucket[i].0 {
+                forward += bucket[j].1 as u32;
+                j += 1;
+            }
+            edges.push((v as u32, bucket[i].0, (j - i) as u32, forward));
+            i = j;
+        }
+    }
+    edges
+}
+
+/// The checks of [`check_mesh`] that depend on the triangles only (and the volume).
+fn topology(mesh: &Mesh, out: &mut MeshCheck) {
+    let nv = mesh.positions.len();
+    let nf = mesh.triangles.len();
+    let edges = edge_uses(nv, &mesh.triangles);
+    let num_edges = edges.len();
+    for &(_, _, uses, forward) in &edges {
         match uses {
             1 => out.boundary_edges += 1,
             2 if forward != 1 => out.misoriented_edges += 1,
             2 => {}
             _ => out.non_manifold_edges += 1,
         }
-        i = j;
     }
     out.closed =
         out.boundary_edges == 0 && out.misoriented_edges == 0 && out.non_manifold_edges == 0;
@@ -197,18 +241,12 @@ pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
             }
         }
     }
-    let mut i = 0;
-    while i < half.len() {
-        let mut j = i;
-        while j < half.len() && half[j].0 == half[i].0 && half[j].1 == half[i].1 {
-            j += 1;
-        }
-        let c = comp_of(half[i].0, &mut parent, &mut comps);
+    for &(min, _, uses, _) in &edges {
+        let c = comp_of(min, &mut parent, &mut comps);
         comps[c].1 += 1;
-        if j - i != 2 {
+        if uses != 2 {
             comps[c].3 += 1;
         }
-        i = j;
     }
     out.components = comps.len();
     out.per_component = comps
@@ -228,12 +266,6 @@ pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
 
     out.signed_volume = mesh.signed_volume();
     out.outward = out.signed_volume > 0.0;
-
-    let (pairs, degenerate) = self_intersections(mesh);
-    out.intersecting_pairs = pairs;
-    out.degenerate_faces = degenerate;
-    out.self_intersecting = pairs > 0;
-    out
 }
 
 // ---------------------------------------------------------------------------------------
@@ -866,6 +898,29 @@ mod tests {
                 "{hits:?} of {cases:?}"
             );
         }
+    }
+
+    /// The bucketed edge list is the sorted half-edge list grouped, on faces with
+    /// repeated, boundary, non-manifold and misoriented edges.
+    #[test]
+    fn edge_uses_group_the_sorted_half_edges() {
+        let mut rng = crate::geometry::Rng::new(3);
+        let nv = 40;
+        let triangles: Vec<[u32; 3]> = (0..300)
+            .map(|_| [0; 3].map(|_| rng.below(nv) as u32))
+            .collect();
+        let mut half: Vec<(u32, u32, bool)> = triangles
+            .iter()
+            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
+            .map(|(a, b)| (a.min(b), a.max(b), a < b))
+            .collect();
+        half.sort_unstable();
+        let mut want = Vec::new();
+        for h in half.chunk_by(|x, y| (x.0, x.1) == (y.0, y.1)) {
+            let forward = h.iter().filter(|e| e.2).count() as u32;
+            want.push((h[0].0, h[0].1, h.len() as u32, forward));
+        }
+        assert_eq!(edge_uses(nv + 3, &triangles), want);
     }
 
     #[test]

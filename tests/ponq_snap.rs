@@ -1,7 +1,7 @@
 //! Meshes valid as written: float32 snapping, its repair, the written files read back
 //! bit-exactly as float64 and as float32, `qemesh check --precision`.
 use glam::DVec3;
-use qemesh::geometry::io::load_mesh;
+use qemesh::geometry::io::{load_mesh, mesh_bytes};
 use qemesh::geometry::Mesh;
 use qemesh::ponq::check::check_mesh;
 use qemesh::ponq::snap::{snap_to_f32, solid_f32, write_solid};
@@ -122,6 +122,24 @@ fn a_mesh_valid_after_rounding_is_rounded_to_nearest_and_unmoved() {
     assert!(err.contains("float32"), "{err}");
 }
 
+/// A mesh valid as rounded is written as formatted beside the check: the bytes of the
+/// rounded mesh.
+#[test]
+fn a_mesh_valid_after_rounding_is_written_rounded() {
+    let m = tet(
+        DVec3::new(0.1, 0.2, 0.3),
+        DVec3::new(1.0 / 3.0, 0.0, 0.0),
+        DVec3::new(0.0, 2.0 / 3.0, 0.0),
+        DVec3::new(0.1, 0.1, std::f64::consts::PI),
+    );
+    for name in ["r.obj", "r.ply"] {
+        let path = tmp(name);
+        let s = write_solid(&path, &m).unwrap();
+        assert_eq!(s.snap.vertices_moved, 0);
+        assert!(std::fs::read(&path).unwrap() == mesh_bytes(&path, &rounded(&m)).unwrap());
+    }
+}
+
 #[test]
 fn written_files_read_back_exactly_as_float64_and_float32() {
     let m = touching_apexes();
@@ -129,6 +147,15 @@ fn written_files_read_back_exactly_as_float64_and_float32() {
         let path = tmp(name);
         let s = write_solid(&path, &m).unwrap();
         assert!(s.check.is_valid_solid());
+        // the bytes formatted beside the check were of the rounded mesh; the repair moved
+        // a vertex, so the file holds those of the repaired one
+        assert_eq!(s.snap.vertices_moved, 1, "{:?}", s.snap);
+        let written = std::fs::read(&path).unwrap();
+        assert!(written == mesh_bytes(&path, &s.mesh).unwrap(), "{name}");
+        assert!(
+            written != mesh_bytes(&path, &rounded(&m)).unwrap(),
+            "{name}"
+        );
         let back = load_mesh(&path).unwrap();
         // f64 parse: bit-identical to the snapped values (no further rounding); the OBJ
         // loader may renumber vertices, so faces are compared by their corners

@@ -58,18 +58,23 @@ pub fn load_obj_parts(path: &Path) -> Result<Vec<Mesh>> {
 
 /// Save a mesh as OBJ (`.obj`) or binary little-endian PLY (`.ply`), atomically.
 pub fn save_mesh(path: &Path, mesh: &Mesh) -> Result<()> {
+    let bytes = mesh_bytes(path, mesh)?;
+    crate::error::write_atomic(path, &bytes)
+}
+
+/// The bytes [`save_mesh`] writes to `path` (the format by its extension).
+pub fn mesh_bytes(path: &Path, mesh: &Mesh) -> Result<Vec<u8>> {
     mesh.validate().map_err(|e| e.in_file(path))?;
-    let bytes = if has_extension(path, "ply") {
-        ply_bytes(mesh)
+    if has_extension(path, "ply") {
+        Ok(ply_bytes(mesh))
     } else if has_extension(path, "obj") {
-        obj_bytes(mesh).into_bytes()
+        Ok(obj_bytes(mesh).into_bytes())
     } else {
-        return Err(Error::config(format!(
+        Err(Error::config(format!(
             "{}: unknown mesh extension (use .obj or .ply)",
             path.display()
-        )));
-    };
-    crate::error::write_atomic(path, &bytes)
+        )))
+    }
 }
 
 fn has_extension(path: &Path, ext: &str) -> bool {

@@ -82,6 +82,13 @@ fn step_f32(x: f64, steps: i32) -> f64 {
 /// check of the float32 coordinates (see the module docs). Topology is never changed:
 /// the repair only moves vertices, by at most [`MAX_STEPS`] float32 steps per axis.
 pub fn snap_to_f32(mesh: &Mesh) -> Result<SolidF32> {
+    let out = nearest_mesh(mesh)?;
+    let check = check_mesh(&out);
+    Ok(repair(mesh, out, check))
+}
+
+/// `mesh` with every coordinate (and normal) rounded to the nearest float32.
+fn nearest_mesh(mesh: &Mesh) -> Result<Mesh> {
     mesh.validate()?;
     let mut out = mesh.clone();
     for (v, p) in out.positions.iter_mut().enumerate() {
@@ -90,8 +97,13 @@ pub fn snap_to_f32(mesh: &Mesh) -> Result<SolidF32> {
     if let Some(n) = &mut out.normals {
         n.iter_mut().for_each(|x| *x = x.as_vec3().as_dvec3());
     }
+    Ok(out)
+}
+
+/// The repair of [`snap_to_f32`]: `out` is `mesh` rounded to float32 and `check` its
+/// exact check; problem vertices move to nearby float32 lattice points.
+fn repair(mesh: &Mesh, mut out: Mesh, mut check: MeshCheck) -> SolidF32 {
     let mut snap = SnapStats::default();
-    let mut check = check_mesh(&out);
     if check.intersecting_pairs > 0 || check.degenerate_faces > 0 {
         let base = out.positions.clone();
         let mut moved = vec![false; base.len()];
@@ -130,11 +142,11 @@ pub fn snap_to_f32(mesh: &Mesh) -> Result<SolidF32> {
         .zip(&mesh.positions)
         .map(|(a, b)| a.distance(*b))
         .fold(0.0, f64::max);
-    Ok(SolidF32 {
+    SolidF32 {
         mesh: out,
         check,
         snap,
-    })
+    }
 }
 
 /// The vertices of degenerate faces and of intersecting face pairs, ascending.
@@ -295,8 +307,25 @@ pub fn to_mesh_f32(mesh: &Mesh) -> MeshF32 {
 
 /// Snap, repair, check and write `mesh` (in the frame it is written in) to `path` (.obj
 /// or .ply, atomically). The returned check is of exactly the written coordinates.
+///
+/// The file's bytes are formatted beside the check, from the rounded coordinates; in the
+/// rare case that the repair then moves a vertex they are formatted again.
 pub fn write_solid(path: &Path, mesh: &Mesh) -> Result<SolidF32> {
-    let s = snap_to_f32(mesh).map_err(|e| e.in_file(path))?;
-    crate::geometry::io::save_mesh(path, &s.mesh)?;
+    let rounded = nearest_mesh(mesh).map_err(|e| e.in_file(path))?;
+    let (check, bytes) = std::thread::scope(|scope| {
+        let bytes = scope.spawn(|| crate::geometry::io::mesh_bytes(path, &rounded));
+        let check = check_mesh(&rounded);
+        let bytes = bytes
+            .join()
+            .unwrap_or_else(|e| std::panic::resume_unwind(e));
+        (check, bytes)
+    });
+    let s = repair(mesh, rounded, check);
+    let bytes = if s.snap.vertices_moved == 0 {
+        bytes?
+    } else {
+        crate::geometry::io::mesh_bytes(path, &s.mesh)?
+    };
+    crate::error::write_atomic(path, &bytes)?;
     Ok(s)
 }

@@ -104,6 +104,29 @@ impl Seeds {
     }
 }
 
+/// The random draws of one cell's seeding: the first farthest-point seed (with more
+/// samples than `k`), or the offsets of the repeated samples (with `m` <= `k`). Drawn for
+/// every cell in cell order before the cells are fitted (in parallel), so the generator
+/// is read in the same order as a serial fit that draws as it goes.
+enum CellDraws {
+    First(usize),
+    Jitter(Vec<DVec3>),
+}
+
+impl CellDraws {
+    fn draw(m: usize, k: usize, rng: &mut Rng) -> CellDraws {
+        if m <= k {
+            CellDraws::Jitter(
+                (m..k)
+                    .map(|_| DVec3::new(rng.normal(), rng.normal(), rng.normal()))
+                    .collect(),
+            )
+        } else {
+            CellDraws::First(rng.below(m))
+        }
+    }
+}
+
 /// Farthest-point seeds from a random first sample, then Lloyd iterations, both under the
 /// seeds' cost (distance plus the opposite-normal penalty). With fewer samples than `k`,
 /// the samples are repeated with a tiny random offset.
@@ -113,7 +136,7 @@ fn seed_cell(
     k: usize,
     h: f64,
     opts: &FitOptions,
-    rng: &mut Rng,
+    draws: &CellDraws,
 ) -> Seeds {
     let m = pts.len();
     // above any squared distance within a cell (3 h²): a same-side seed always wins
@@ -127,19 +150,20 @@ fn seed_cell(
         normal: Vec::with_capacity(k),
         penalty,
     };
-    if m <= k {
-        for j in 0..k {
-            let mut p = pts[j % m];
-            if j >= m {
-                let jitter = DVec3::new(rng.normal(), rng.normal(), rng.normal());
-                p += jitter * (opts.duplicate_jitter_cells * h);
+    let first = match draws {
+        CellDraws::Jitter(jitter) => {
+            for j in 0..k {
+                let mut p = pts[j % m];
+                if j >= m {
+                    p += jitter[j - m] * (opts.duplicate_jitter_cells * h);
+                }
+                seeds.pos.push(p);
+                seeds.normal.push(nrm[j % m]);
             }
-            seeds.pos.push(p);
-            seeds.normal.push(nrm[j % m]);
+            return seeds;
         }
-        return seeds;
-    }
-    let first = rng.below(m);
+        &CellDraws::First(first) => first,
+    };
     seeds.pos.push(pts[first]);
     seeds.normal.push(nrm[first]);
     let mut dist: Vec<f64> = (0..m).map(|i| seeds.cost(0, pts[i], nrm[i])).collect();
@@ -185,7 +209,8 @@ fn seed_cell(
 
 /// The ground-truth PoNQ of a sampled surface on a `grid_n`^3 grid with `k` points per
 /// active cell (a cell holding at least one sample). Samples must be in the [-1, 1]
-/// frame; non-finite samples are ignored. Deterministic for a given `rng` state.
+/// frame; non-finite samples are ignored. Deterministic for a given `rng` state; the cells
+/// are fitted on every core (see [`fit_ground_truth_on`]).
 pub fn fit_ground_truth(
     samples: &SurfaceSamples,
     grid_n: usize,
@@ -193,14 +218,58 @@ pub fn fit_ground_truth(
     opts: &FitOptions,
     rng: &mut Rng,
 ) -> Ponq {
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    fit_ground_truth_on(samples, grid_n, k, opts, rng, threads)
+}
+
+/// Active cells per thread below which [`fit_ground_truth_on`] fits on one thread.
+const FIT_CELLS_PER_THREAD: usize = 512;
+
+/// [`fit_ground_truth`] on up to `threads` threads. The random draws of every cell are
+/// made first, in cell order ([`CellDraws`]), then contiguous ranges of cells are fitted
+/// on scoped threads and joined in order: the result and the generator's final state do
+/// not depend on the thread count.
+pub fn fit_ground_truth_on(
+    samples: &SurfaceSamples,
+    grid_n: usize,
+    k: usize,
+    opts: &FitOptions,
+    rng: &mut Rng,
+    threads: usize,
+) -> Ponq {
     assert!(
         grid_n > 0 && k > 0,
         "fit_ground_truth needs grid_n > 0 and k > 0"
     );
     let grid = Grid::new(grid_n);
-    let h = grid.h();
     let bins = bin_samples(&samples.points, grid);
     let nc = bins.cells.len();
+    let draws: Vec<CellDraws> = (0..nc)
+        .map(|c| CellDraws::draw(bins.start[c + 1] - bins.start[c], k, rng))
+        .collect();
+    let threads = threads.clamp(1, nc.div_ceil(FIT_CELLS_PER_THREAD).max(1));
+    let chunk = nc.div_ceil(threads).max(1);
+    let fit =
+        |cells: std::ops::Range<usize>| fit_cells(samples, grid, k, opts, &bins, &draws, cells);
+    let parts: Vec<FittedCells> = if threads == 1 {
+        vec![fit(0..nc)]
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (1..threads)
+                .map(|t| {
+                    let fit = &fit;
+                    scope.spawn(move || fit(t * chunk..((t + 1) * chunk).min(nc)))
+                })
+                .collect();
+            let mut parts = vec![fit(0..chunk.min(nc))];
+            parts.extend(
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+            );
+            parts
+        })
+    };
     let mut ponq = Ponq {
         grid_n,
         k,
@@ -209,16 +278,47 @@ pub fn fit_ground_truth(
         normals: Vec::with_capacity(nc * k),
         quadric_a: Vec::with_capacity(nc * k),
     };
+    for part in parts {
+        ponq.points.extend(part.points);
+        ponq.normals.extend(part.normals);
+        ponq.quadric_a.extend(part.quadric_a);
+    }
+    ponq
+}
+
+/// The K points, normals and quadrics of a range of cells, in cell order.
+#[derive(Default)]
+struct FittedCells {
+    points: Vec<DVec3>,
+    normals: Vec<DVec3>,
+    quadric_a: Vec<[f64; 6]>,
+}
+
+fn fit_cells(
+    samples: &SurfaceSamples,
+    grid: Grid,
+    k: usize,
+    opts: &FitOptions,
+    bins: &CellBins,
+    draws: &[CellDraws],
+    cells: std::ops::Range<usize>,
+) -> FittedCells {
+    let h = grid.h();
+    let mut out = FittedCells {
+        points: Vec::with_capacity(cells.len() * k),
+        normals: Vec::with_capacity(cells.len() * k),
+        quadric_a: Vec::with_capacity(cells.len() * k),
+    };
     let mut pts = Vec::new();
     let mut nrm = Vec::new();
-    for c in 0..nc {
+    for c in cells {
         pts.clear();
         nrm.clear();
         for &i in &bins.order[bins.start[c]..bins.start[c + 1]] {
             pts.push(samples.points[i as usize]);
             nrm.push(samples.normals[i as usize]);
         }
-        let seeds = seed_cell(&pts, &nrm, k, h, opts, rng);
+        let seeds = seed_cell(&pts, &nrm, k, h, opts, &draws[c]);
         let mut quad = vec![QuadricSum::default(); k];
         let mut nsum = vec![DVec3::ZERO; k];
         let mut cell_quad = QuadricSum::default();
@@ -244,21 +344,55 @@ pub fn fit_ground_truth(
             let v = optimal_vertex(&a, b, seeds.pos[j], opts.svd_threshold).clamp(lo, hi);
             let len = n.length();
             // normals that cancel out (two sheets back to back) are stored as zero
-            ponq.normals.push(if len > 1e-9 * q.count as f64 {
+            out.normals.push(if len > 1e-9 * q.count as f64 {
                 n / len
             } else {
                 DVec3::ZERO
             });
-            ponq.points.push(v);
-            ponq.quadric_a.push(a);
+            out.points.push(v);
+            out.quadric_a.push(a);
         }
     }
-    ponq
+    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fit on several threads is the serial one, and leaves the generator in the same
+    /// state: on a sphere at 32³ (thousands of active cells, enough to split), with sparse
+    /// cells that take the duplication path.
+    #[test]
+    fn the_fit_is_the_same_on_any_thread_count() {
+        let mut rng = Rng::new(5);
+        let mut s = SurfaceSamples::default();
+        for i in 0..40_000 {
+            let n = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+            // every 7th sample on a far, sparse shell
+            let r = if i % 7 == 0 { 0.95 } else { 0.6 };
+            s.points.push(n * r);
+            s.normals.push(n);
+            s.faces.push(i);
+        }
+        let fit = |threads| {
+            let mut rng = Rng::new(9);
+            let p = fit_ground_truth_on(&s, 32, 4, &FitOptions::default(), &mut rng, threads);
+            (p, rng.next_u64())
+        };
+        let serial = fit(1);
+        assert!(
+            serial.0.cells.len() > 3 * FIT_CELLS_PER_THREAD,
+            "{}",
+            serial.0.cells.len()
+        );
+        let bins = bin_samples(&s.points, Grid::new(32));
+        let sparse = (0..bins.cells.len()).filter(|&c| bins.start[c + 1] - bins.start[c] <= 4);
+        assert!(sparse.count() > 50);
+        for threads in [2, 3, 5] {
+            assert!(fit(threads) == serial, "{threads} threads");
+        }
+    }
 
     #[test]
     fn every_active_cell_gets_k_points_on_a_plane() {

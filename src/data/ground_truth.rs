@@ -241,9 +241,7 @@ pub fn outer_surface_mask(
             morton_sort(idx, samples);
             let out = &mut out[local];
             match face.map(|f| &plans[f]) {
-                Some(Plan::Walk(Some(candidates))) => {
-                    ctx.walk(idx, out, |p, q| segment_crosses_any(candidates, p, q))
-                }
+                Some(Plan::Walk(Some(candidates))) => ctx.walk_candidates(idx, out, candidates),
                 _ => ctx.walk(idx, out, |p, q| segment_may_cross(&bvh, p, q)),
             }
         }
@@ -312,6 +310,9 @@ enum Plan {
 /// Triangles a face's prism query may return before the face falls back to testing its
 /// segments through the BVH (a face passing through a dense region of small triangles).
 const MAX_CANDIDATES: usize = 64;
+
+/// Samples per run of a face's walk against its candidates ([`FilterContext::walk_candidates`]).
+const SUB_CELL: usize = 16;
 
 /// A triangle that may meet a face's probe prism, with its bounding box.
 #[derive(Clone, Copy)]
@@ -445,6 +446,43 @@ impl FilterContext<'_> {
             }
         }
         found
+    }
+
+    /// [`Self::walk`] against a face's candidates, in runs of [`SUB_CELL`] consecutive
+    /// samples (Morton order: a compact patch of the face): a run's segments test only the
+    /// candidates whose box meets the box of the run's probes, which are all those their
+    /// own box test could pass, so every answer is the same as against all candidates.
+    /// The segment into a run, from the previous run's last probe, tests all of them.
+    fn walk_candidates(&self, idx: &[u32], out: &mut [bool], candidates: &[Candidate]) {
+        let mut local: Vec<Candidate> = Vec::with_capacity(candidates.len());
+        let mut known: Option<(DVec3, bool)> = None;
+        for (run, out) in idx.chunks(SUB_CELL).zip(out.chunks_mut(SUB_CELL)) {
+            let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+            for &i in run {
+                let (far, close) = self.probes(i as usize);
+                lo = lo.min(far).min(close);
+                hi = hi.max(far).max(close);
+            }
+            // the same slack and comparisons as segment_crosses_any's box test
+            let (lo, hi) = (lo - CROSS_EPS, hi + CROSS_EPS);
+            local.clear();
+            local.extend(
+                candidates
+                    .iter()
+                    .filter(|c| c.lo.cmple(hi).all() && c.hi.cmpge(lo).all()),
+            );
+            for (k, &i) in run.iter().enumerate() {
+                let (far, close) = self.probes(i as usize);
+                let into = if k == 0 { candidates } else { &local };
+                let far_inside = match known {
+                    Some((q, inside)) if !segment_crosses_any(into, q, far) => inside,
+                    _ => probe_inside(self.bvh, far),
+                };
+                known = Some((far, far_inside));
+                out[k] = !far_inside
+                    && (!segment_crosses_any(&local, close, far) || !probe_inside(self.bvh, close));
+            }
+        }
     }
 
     /// One group's samples in the given order: far probes shared along the walk, near
@@ -770,6 +808,61 @@ mod tests {
             let wrong = got.iter().zip(&want).filter(|(a, b)| a != b).count();
             assert_eq!(wrong, 0, "{threads} threads: {wrong} of {removed} differ");
         }
+    }
+
+    /// The walk in runs against the candidates near each run gives the plain walk's
+    /// decisions (against all candidates) on every walked face, and the runs do drop
+    /// candidates (the box top's samples in runs far from the resting box).
+    #[test]
+    fn walking_in_runs_decides_like_the_plain_walk() {
+        let m = every_path_mesh();
+        let s = sample_surface(&m, 30_000, &mut Rng::new(3));
+        let bvh = Bvh::new(&m);
+        let ctx = FilterContext {
+            bvh: &bvh,
+            samples: &s,
+            gap: CONTACT_GAP,
+            near: NEAR_PROBE,
+            faces: m.triangles.len(),
+        };
+        let plans = ctx.face_plans(&m, 1);
+        let (mut long_groups, mut dropping_runs) = (0, 0);
+        for (f, plan) in plans.iter().enumerate() {
+            let Plan::Walk(Some(candidates)) = plan else {
+                continue;
+            };
+            let mut idx: Vec<u32> = (0..s.points.len() as u32)
+                .filter(|&i| ctx.face_of(i as usize) == Some(f))
+                .collect();
+            morton_sort(&mut idx, &s);
+            let mut plain = vec![false; idx.len()];
+            ctx.walk(&idx, &mut plain, |p, q| {
+                segment_crosses_any(candidates, p, q)
+            });
+            let mut runs = vec![true; idx.len()];
+            ctx.walk_candidates(&idx, &mut runs, candidates);
+            assert!(runs == plain, "face {f}");
+            long_groups += (idx.len() > SUB_CELL) as usize;
+            for run in idx.chunks(SUB_CELL) {
+                let (lo, hi) = run.iter().fold(
+                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                    |(lo, hi), &i| {
+                        let (a, b) = ctx.probes(i as usize);
+                        (lo.min(a).min(b), hi.max(a).max(b))
+                    },
+                );
+                let (lo, hi) = (lo - CROSS_EPS, hi + CROSS_EPS);
+                let near = candidates
+                    .iter()
+                    .filter(|c| c.lo.cmple(hi).all() && c.hi.cmpge(lo).all())
+                    .count();
+                dropping_runs += (near < candidates.len()) as usize;
+            }
+        }
+        assert!(
+            long_groups > 2 && dropping_runs > 10,
+            "{long_groups} {dropping_runs}"
+        );
     }
 
     /// Samples naming no face, a face out of range, or the wrong face (its prism then comes

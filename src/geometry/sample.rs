@@ -12,8 +12,26 @@ pub struct SurfaceSamples {
 }
 
 /// Sample `count` points uniformly by area. Degenerate faces (zero area) are never picked;
-/// a mesh with zero total area yields no samples.
+/// a mesh with zero total area yields no samples. Runs on every core (see
+/// [`sample_surface_on`]).
 pub fn sample_surface(mesh: &Mesh, count: usize, rng: &mut Rng) -> SurfaceSamples {
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    sample_surface_on(mesh, count, rng, threads)
+}
+
+/// Samples per thread below which [`sample_surface_on`] samples on one thread.
+const SAMPLES_PER_THREAD: usize = 16384;
+
+/// [`sample_surface`] on up to `threads` threads. Each sample reads three draws of `rng`
+/// in turn; the generator is stepped over each range's draws once (cheap) to give every
+/// thread its range's starting state, so the samples and the generator's final state do
+/// not depend on the thread count.
+pub fn sample_surface_on(
+    mesh: &Mesh,
+    count: usize,
+    rng: &mut Rng,
+    threads: usize,
+) -> SurfaceSamples {
     let mut cdf = Vec::with_capacity(mesh.triangles.len());
     let mut total = 0.0;
     for t in 0..mesh.triangles.len() {
@@ -21,25 +39,72 @@ pub fn sample_surface(mesh: &Mesh, count: usize, rng: &mut Rng) -> SurfaceSample
         total += if a.is_finite() { a } else { 0.0 };
         cdf.push(total);
     }
-    let mut out = SurfaceSamples::default();
     if !(total > 0.0) {
-        return out;
+        return SurfaceSamples::default();
     }
+    let sample = |range: std::ops::Range<usize>, rng: &mut Rng| {
+        let mut out = SurfaceSamples::default();
+        out.points.reserve(range.len());
+        out.normals.reserve(range.len());
+        out.faces.reserve(range.len());
+        for _ in range {
+            let r = rng.f64() * total;
+            let t = cdf.partition_point(|&c| c <= r).min(cdf.len() - 1);
+            let [a, b, c] = mesh.triangle(t);
+            let (mut u, mut v) = (rng.f64(), rng.f64());
+            if u + v > 1.0 {
+                u = 1.0 - u;
+                v = 1.0 - v;
+            }
+            out.points.push(a + (b - a) * u + (c - a) * v);
+            out.normals.push((b - a).cross(c - a).normalize_or_zero());
+            out.faces.push(t as u32);
+        }
+        out
+    };
+    let threads = threads.clamp(1, count.div_ceil(SAMPLES_PER_THREAD).max(1));
+    if threads == 1 {
+        return sample(0..count, rng);
+    }
+    let chunk = count.div_ceil(threads);
+    let ranges: Vec<std::ops::Range<usize>> = (0..threads)
+        .map(|k| k * chunk..((k + 1) * chunk).min(count))
+        .collect();
+    let mut starts = Vec::with_capacity(threads);
+    for r in &ranges {
+        starts.push(rng.clone());
+        for _ in 0..3 * r.len() {
+            rng.next_u64();
+        }
+    }
+    let mut starts = starts.into_iter();
+    let mut first = starts.next().unwrap_or_else(|| rng.clone());
+    let parts: Vec<SurfaceSamples> = std::thread::scope(|scope| {
+        let sample = &sample;
+        let handles: Vec<_> = ranges[1..]
+            .iter()
+            .zip(starts)
+            .map(|(r, mut start)| {
+                let r = r.clone();
+                scope.spawn(move || sample(r, &mut start))
+            })
+            .collect();
+        let mut parts = vec![sample(ranges[0].clone(), &mut first)];
+        parts.extend(
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+        );
+        parts
+    });
+    let mut out = SurfaceSamples::default();
     out.points.reserve(count);
     out.normals.reserve(count);
     out.faces.reserve(count);
-    for _ in 0..count {
-        let r = rng.f64() * total;
-        let t = cdf.partition_point(|&c| c <= r).min(cdf.len() - 1);
-        let [a, b, c] = mesh.triangle(t);
-        let (mut u, mut v) = (rng.f64(), rng.f64());
-        if u + v > 1.0 {
-            u = 1.0 - u;
-            v = 1.0 - v;
-        }
-        out.points.push(a + (b - a) * u + (c - a) * v);
-        out.normals.push((b - a).cross(c - a).normalize_or_zero());
-        out.faces.push(t as u32);
+    for p in parts {
+        out.points.extend(p.points);
+        out.normals.extend(p.normals);
+        out.faces.extend(p.faces);
     }
     out
 }
@@ -67,5 +132,23 @@ mod tests {
         assert!(s.normals.iter().all(|n| (*n - DVec3::Z).length() < 1e-12));
         let s2 = sample_surface(&m, 4000, &mut Rng::new(1));
         assert_eq!(s.points, s2.points);
+    }
+
+    /// The samples and the generator's final state are the same on any thread count.
+    #[test]
+    fn sampling_is_the_same_on_any_thread_count() {
+        let m =
+            crate::geometry::primitives::ellipsoid(DVec3::ZERO, DVec3::new(0.5, 0.4, 0.3), 10, 20);
+        let count = 3 * SAMPLES_PER_THREAD + 101;
+        let run = |threads| {
+            let mut rng = Rng::new(2);
+            let s = sample_surface_on(&m, count, &mut rng, threads);
+            (s.points, s.normals, s.faces, rng.next_u64())
+        };
+        let serial = run(1);
+        assert_eq!(serial.0.len(), count);
+        for threads in [2, 3, 5] {
+            assert!(run(threads) == serial, "{threads} threads");
+        }
     }
 }

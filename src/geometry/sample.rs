@@ -42,12 +42,14 @@ pub fn sample_surface_on(
     if !(total > 0.0) {
         return SurfaceSamples::default();
     }
-    let sample = |range: std::ops::Range<usize>, rng: &mut Rng| {
-        let mut out = SurfaceSamples::default();
-        out.points.reserve(range.len());
-        out.normals.reserve(range.len());
-        out.faces.reserve(range.len());
-        for _ in range {
+    // every thread fills its own range of the output (no per-thread buffers to join)
+    let mut out = SurfaceSamples {
+        points: vec![DVec3::ZERO; count],
+        normals: vec![DVec3::ZERO; count],
+        faces: vec![0; count],
+    };
+    let sample = |points: &mut [DVec3], normals: &mut [DVec3], faces: &mut [u32], rng: &mut Rng| {
+        for ((point, normal), face) in points.iter_mut().zip(normals).zip(faces) {
             let r = rng.f64() * total;
             let t = cdf.partition_point(|&c| c <= r).min(cdf.len() - 1);
             let [a, b, c] = mesh.triangle(t);
@@ -56,56 +58,40 @@ pub fn sample_surface_on(
                 u = 1.0 - u;
                 v = 1.0 - v;
             }
-            out.points.push(a + (b - a) * u + (c - a) * v);
-            out.normals.push((b - a).cross(c - a).normalize_or_zero());
-            out.faces.push(t as u32);
+            *point = a + (b - a) * u + (c - a) * v;
+            *normal = (b - a).cross(c - a).normalize_or_zero();
+            *face = t as u32;
         }
-        out
     };
     let threads = threads.clamp(1, count.div_ceil(SAMPLES_PER_THREAD).max(1));
     if threads == 1 {
-        return sample(0..count, rng);
+        sample(&mut out.points, &mut out.normals, &mut out.faces, rng);
+        return out;
     }
     let chunk = count.div_ceil(threads);
-    let ranges: Vec<std::ops::Range<usize>> = (0..threads)
-        .map(|k| k * chunk..((k + 1) * chunk).min(count))
-        .collect();
     let mut starts = Vec::with_capacity(threads);
-    for r in &ranges {
+    for k in 0..threads {
         starts.push(rng.clone());
-        for _ in 0..3 * r.len() {
+        for _ in 0..3 * (((k + 1) * chunk).min(count) - k * chunk) {
             rng.next_u64();
         }
     }
-    let mut starts = starts.into_iter();
-    let mut first = starts.next().unwrap_or_else(|| rng.clone());
-    let parts: Vec<SurfaceSamples> = std::thread::scope(|scope| {
+    std::thread::scope(|scope| {
         let sample = &sample;
-        let handles: Vec<_> = ranges[1..]
-            .iter()
-            .zip(starts)
-            .map(|(r, mut start)| {
-                let r = r.clone();
-                scope.spawn(move || sample(r, &mut start))
-            })
-            .collect();
-        let mut parts = vec![sample(ranges[0].clone(), &mut first)];
-        parts.extend(
-            handles
-                .into_iter()
-                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
-        );
-        parts
+        let mut parts = out
+            .points
+            .chunks_mut(chunk)
+            .zip(out.normals.chunks_mut(chunk))
+            .zip(out.faces.chunks_mut(chunk))
+            .zip(starts);
+        let first = parts.next();
+        for (((p, n), f), mut start) in parts {
+            scope.spawn(move || sample(p, n, f, &mut start));
+        }
+        if let Some((((p, n), f), mut start)) = first {
+            sample(p, n, f, &mut start);
+        }
     });
-    let mut out = SurfaceSamples::default();
-    out.points.reserve(count);
-    out.normals.reserve(count);
-    out.faces.reserve(count);
-    for p in parts {
-        out.points.extend(p.points);
-        out.normals.extend(p.normals);
-        out.faces.extend(p.faces);
-    }
     out
 }
 

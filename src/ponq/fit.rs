@@ -227,8 +227,8 @@ const FIT_CELLS_PER_THREAD: usize = 512;
 
 /// [`fit_ground_truth`] on up to `threads` threads. The random draws of every cell are
 /// made first, in cell order ([`CellDraws`]), then contiguous ranges of cells are fitted
-/// on scoped threads and joined in order: the result and the generator's final state do
-/// not depend on the thread count.
+/// on scoped threads, each into its own range of the output: the result and the
+/// generator's final state do not depend on the thread count.
 pub fn fit_ground_truth_on(
     samples: &SurfaceSamples,
     grid_n: usize,
@@ -249,51 +249,55 @@ pub fn fit_ground_truth_on(
         .collect();
     let threads = threads.clamp(1, nc.div_ceil(FIT_CELLS_PER_THREAD).max(1));
     let chunk = nc.div_ceil(threads).max(1);
-    let fit =
-        |cells: std::ops::Range<usize>| fit_cells(samples, grid, k, opts, &bins, &draws, cells);
-    let parts: Vec<FittedCells> = if threads == 1 {
-        vec![fit(0..nc)]
-    } else {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = (1..threads)
-                .map(|t| {
-                    let fit = &fit;
-                    scope.spawn(move || fit(t * chunk..((t + 1) * chunk).min(nc)))
-                })
-                .collect();
-            let mut parts = vec![fit(0..chunk.min(nc))];
-            parts.extend(
-                handles
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
-            );
-            parts
-        })
-    };
+    // every thread fills its own range of cells' outputs (no per-thread buffers to join)
     let mut ponq = Ponq {
         grid_n,
         k,
         cells: bins.cells.clone(),
-        points: Vec::with_capacity(nc * k),
-        normals: Vec::with_capacity(nc * k),
-        quadric_a: Vec::with_capacity(nc * k),
+        points: vec![DVec3::ZERO; nc * k],
+        normals: vec![DVec3::ZERO; nc * k],
+        quadric_a: vec![[0.0; 6]; nc * k],
     };
-    for part in parts {
-        ponq.points.extend(part.points);
-        ponq.normals.extend(part.normals);
-        ponq.quadric_a.extend(part.quadric_a);
-    }
+    let fit =
+        |c0: usize, out: FittedCells| fit_cells(samples, grid, k, opts, &bins, &draws, c0, out);
+    std::thread::scope(|scope| {
+        let fit = &fit;
+        let mut parts = ponq
+            .points
+            .chunks_mut(chunk * k)
+            .zip(ponq.normals.chunks_mut(chunk * k))
+            .zip(ponq.quadric_a.chunks_mut(chunk * k))
+            .enumerate()
+            .map(|(t, ((points, normals), quadric_a))| {
+                (
+                    t * chunk,
+                    FittedCells {
+                        points,
+                        normals,
+                        quadric_a,
+                    },
+                )
+            });
+        let first = parts.next();
+        for (c0, out) in parts {
+            scope.spawn(move || fit(c0, out));
+        }
+        if let Some((c0, out)) = first {
+            fit(c0, out);
+        }
+    });
     ponq
 }
 
 /// The K points, normals and quadrics of a range of cells, in cell order.
-#[derive(Default)]
-struct FittedCells {
-    points: Vec<DVec3>,
-    normals: Vec<DVec3>,
-    quadric_a: Vec<[f64; 6]>,
+struct FittedCells<'a> {
+    points: &'a mut [DVec3],
+    normals: &'a mut [DVec3],
+    quadric_a: &'a mut [[f64; 6]],
 }
 
+/// Fit the cells from `c0` on, as many as `out` holds (K outputs each).
+#[allow(clippy::too_many_arguments)]
 fn fit_cells(
     samples: &SurfaceSamples,
     grid: Grid,
@@ -301,17 +305,20 @@ fn fit_cells(
     opts: &FitOptions,
     bins: &CellBins,
     draws: &[CellDraws],
-    cells: std::ops::Range<usize>,
-) -> FittedCells {
+    c0: usize,
+    out: FittedCells,
+) {
     let h = grid.h();
-    let mut out = FittedCells {
-        points: Vec::with_capacity(cells.len() * k),
-        normals: Vec::with_capacity(cells.len() * k),
-        quadric_a: Vec::with_capacity(cells.len() * k),
-    };
     let mut pts = Vec::new();
     let mut nrm = Vec::new();
-    for c in cells {
+    let mut quad = vec![QuadricSum::default(); k];
+    let mut nsum = vec![DVec3::ZERO; k];
+    for (c, ((points, normals), quadric_a)) in (c0..).zip(
+        out.points
+            .chunks_mut(k)
+            .zip(out.normals.chunks_mut(k))
+            .zip(out.quadric_a.chunks_mut(k)),
+    ) {
         pts.clear();
         nrm.clear();
         for &i in &bins.order[bins.start[c]..bins.start[c + 1]] {
@@ -319,8 +326,8 @@ fn fit_cells(
             nrm.push(samples.normals[i as usize]);
         }
         let seeds = seed_cell(&pts, &nrm, k, h, opts, &draws[c]);
-        let mut quad = vec![QuadricSum::default(); k];
-        let mut nsum = vec![DVec3::ZERO; k];
+        quad.iter_mut().for_each(|q| *q = QuadricSum::default());
+        nsum.iter_mut().for_each(|n| *n = DVec3::ZERO);
         let mut cell_quad = QuadricSum::default();
         let mut cell_n = DVec3::ZERO;
         for (&p, &n) in pts.iter().zip(&nrm) {
@@ -344,16 +351,15 @@ fn fit_cells(
             let v = optimal_vertex(&a, b, seeds.pos[j], opts.svd_threshold).clamp(lo, hi);
             let len = n.length();
             // normals that cancel out (two sheets back to back) are stored as zero
-            out.normals.push(if len > 1e-9 * q.count as f64 {
+            normals[j] = if len > 1e-9 * q.count as f64 {
                 n / len
             } else {
                 DVec3::ZERO
-            });
-            out.points.push(v);
-            out.quadric_a.push(a);
+            };
+            points[j] = v;
+            quadric_a[j] = a;
         }
     }
-    out
 }
 
 #[cfg(test)]

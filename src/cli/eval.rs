@@ -130,7 +130,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             }
             Err(e) => {
                 eprintln!(
-                    "warning: --device gpu: {e}\nwarning: computing the CD / EMD matrices on the CPU instead (slow: hours for 200 vs 200 EMD)"
+                    "warning: --device gpu: {e}\nwarning: computing the CD / EMD matrices on the CPU instead (on 2 cores, about 16 CPU-minutes for 200 vs 200)"
                 );
                 DistanceBackend::Cpu
             }

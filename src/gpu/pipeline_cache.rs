@@ -155,7 +155,7 @@ mod tests {
             label: None,
             source: wgpu::ShaderSource::Wgsl(SHADER.into()),
         });
-        device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        let _pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: None,
             layout: None,
             module: &module,

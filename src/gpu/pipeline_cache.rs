@@ -1,9 +1,11 @@
 //! The on-disk pipeline cache: wgpu's `PipelineCache` (a `VkPipelineCache` on Vulkan),
 //! loaded when a device is created and written back when new pipelines were compiled.
 //!
-//! Why: a training step needs some hundred compute pipelines, and on lavapipe each costs
-//! SPIR-V → NIR translation and optimisation before Mesa's own shader cache (which keeps
-//! only the LLVM output) can answer. With the cache file, a later process skips that part.
+//! Why: a training step needs some hundred compute pipelines. Drivers that keep compiled
+//! pipelines in a `VkPipelineCache` (NVIDIA's, Mesa's RADV) can skip their compile in a
+//! later process. lavapipe keeps nothing in it (the file holds only the headers); there,
+//! Mesa's own shader cache on disk is what makes a warm start cheap (docs/benchmarks.md,
+//! "Start-up").
 //!
 //! Where: `QEMESH_PIPELINE_CACHE=DIR` picks the folder, `QEMESH_PIPELINE_CACHE=off` turns it
 //! off; the default is `$XDG_CACHE_HOME/qemesh`, else `$HOME/.cache/qemesh`. The file is

@@ -55,7 +55,10 @@ fn binary_op(a: f32, b: f32) -> f32 {
         case 0u: { return a + b; }
         case 1u: { return a - b; }
         case 2u: { return a * b; }
-        default: { return a / b; }
+        case 3u: { return a / b; }
+        case 4u: { return max(a, b); }
+        case 5u: { return min(a, b); }
+        default: { return select(0.0, 1.0, a >= b); }   // the mask max / min backward use
     }
 }
 

@@ -89,6 +89,10 @@ pub struct GenerateOptions {
     pub extract: ExtractOptions,
     /// Samples denoised together by [`Generator::generate_many`] (more use more memory).
     pub batch: usize,
+    /// Clip the sampler's estimate of the clean latent to the training latents' range at
+    /// every step (on by default: without it a weakly trained model drifts far outside
+    /// what the decoders know).
+    pub clip_x0: bool,
 }
 
 impl Default for GenerateOptions {
@@ -101,6 +105,7 @@ impl Default for GenerateOptions {
             },
             extract: ExtractOptions::default(),
             batch: 4,
+            clip_x0: true,
         }
     }
 }
@@ -330,6 +335,7 @@ fn bundle_options(
         batch,
         extract: o.extract.clone(),
         overlap,
+        clip_x0: o.clip_x0,
     }
 }
 

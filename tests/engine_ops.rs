@@ -58,11 +58,16 @@ fn binary_broadcast_matches_cpu() {
         let b = random_vec(100 + k as u64, sb.iter().product(), 0.5, 2.0);
         let ta = Tensor::from_slice(gpu(), sa, &a).unwrap();
         let tb = Tensor::from_slice(gpu(), sb, &b).unwrap();
-        let ops: [(&str, BinaryFn, CpuFn); 4] = [
+        let ops: [(&str, BinaryFn, CpuFn); 7] = [
             ("add", ops::add, |x, y| x + y),
             ("sub", ops::sub, |x, y| x - y),
             ("mul", ops::mul, |x, y| x * y),
             ("div", ops::div, |x, y| x / y),
+            ("maximum", ops::maximum, f32::max),
+            ("minimum", ops::minimum, f32::min),
+            ("greater_equal", ops::greater_equal, |x, y| {
+                (x >= y) as u8 as f32
+            }),
         ];
         for (name, op, f) in ops {
             let got = op(&ta, &tb).unwrap();
@@ -85,6 +90,30 @@ fn binary_broadcast_matches_cpu() {
 }
 
 #[test]
+fn clamp_between_selects_and_routes_the_gradient() {
+    // per-channel bounds [1, 3, 1] over [2, 3, 4]: values below, inside and above
+    let x: Vec<f32> = (0..24).map(|i| i as f32 * 0.37 - 4.1).collect();
+    let lo = [-1.0f32, 0.0, -3.0];
+    let hi = [1.0f32, 2.5, -2.0];
+    let tx = Tensor::from_slice(gpu(), &[2, 3, 4], &x)
+        .unwrap()
+        .requires_grad_leaf();
+    let tlo = Tensor::from_slice(gpu(), &[1, 3, 1], &lo).unwrap();
+    let thi = Tensor::from_slice(gpu(), &[1, 3, 1], &hi).unwrap();
+    let y = tx.clamp_between(&tlo, &thi).unwrap();
+    let want: Vec<f32> = (0..24)
+        .map(|i| x[i].max(lo[(i / 4) % 3]).min(hi[(i / 4) % 3]))
+        .collect();
+    assert_close(&y.to_vec().unwrap(), &want, 0.0, 0.0, "clamp_between");
+    let grads = y.sum_all().unwrap().backward().unwrap();
+    let gx = grads.get(&tx).unwrap().to_vec().unwrap();
+    for i in 0..24 {
+        let inside = x[i] > lo[(i / 4) % 3] && x[i] < hi[(i / 4) % 3];
+        assert_eq!(gx[i], inside as u8 as f32, "gradient of element {i}");
+    }
+}
+
+#[test]
 fn binary_backward_reduces_broadcast_dims() {
     let a = random_vec(1, 3 * 5, -1.0, 1.0);
     let b = random_vec(2, 5, 0.5, 1.5);
@@ -95,6 +124,10 @@ fn binary_backward_reduces_broadcast_dims() {
         ("sub", ops::sub),
         ("mul", ops::mul),
         ("div", ops::div),
+        // a in [-1, 1] against b in [0.5, 1.5] and the reverse: both operands win somewhere
+        // (the random values are ties with probability 0, where the gradient jumps).
+        ("maximum", ops::maximum),
+        ("minimum", ops::minimum),
     ] {
         grad_check(
             &[(&[3, 5], &a), (&[1, 5], &b)],

@@ -1,11 +1,13 @@
 //! The latent-diffusion side: the U-Net's kernels (timestep embedding, dropout) against CPU
 //! references, the schedule against closed-form values, DDIM (S = T, η = 1) against DDPM
 //! step for step, the U-Net's gradients by finite differences on a micro instance,
-//! sampling determinism, and (with the trainer) an overfitting test: a handful of latents
-//! become the samples.
+//! sampling determinism, clipped sampling, the latent normalisations, and (with the
+//! trainer) an overfitting test: a handful of latents become the samples.
 use qemesh::model::diffusion::{
-    apply_step, ddim_coefs, ddim_timesteps, ddpm_coefs, q_sample, sample, Sampler, Schedule,
+    apply_step, clipped_eps, ddim_coefs, ddim_timesteps, ddpm_coefs, q_sample, sample, ClipRange,
+    Sampler, Schedule,
 };
+use qemesh::model::latents::{LatentNorm, LatentStats};
 use qemesh::model::unet::{Unet, UnetConfig};
 use qemesh::nn::Ctx;
 use qemesh::ops::{self, diffusion as dops, random};
@@ -290,35 +292,180 @@ fn fresh_unet_predicts_zero_and_dropout_only_acts_in_training() {
 
 #[test]
 fn sampling_is_deterministic_and_independent_of_the_batch() {
-    let cfg = micro();
-    let unet = Unet::new(gpu(), &cfg, 3, 4, 0, 2).unwrap();
+    let unet = random_output_unet();
+    let s = Sampler::Ddim { steps: 5, eta: 1.0 };
+    let a = sample(&unet, &s, None, None, 7, &[0, 1, 2], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let b = sample(&unet, &s, None, None, 7, &[0, 1, 2], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(a, b);
+    // sample 1 alone is sample 1 of the batch
+    let one = sample(&unet, &s, None, None, 7, &[1], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(&a[192..384], &one[..]);
+    let other = sample(&unet, &s, None, None, 8, &[1], |_, _| {})
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_ne!(one, other);
+}
+
+/// A micro U-Net whose output layer has random weights (a fresh one predicts ε̂ = 0).
+fn random_output_unet() -> Unet {
+    let unet = Unet::new(gpu(), &micro(), 3, 4, 0, 2).unwrap();
     for v in unet.store.vars() {
         if v.name().starts_with("conv_out") {
             let n = v.parameter().tensor().numel();
             v.parameter().load(&random_vec(5, n, -0.1, 0.1)).unwrap();
         }
     }
-    let s = Sampler::Ddim { steps: 5, eta: 1.0 };
-    let a = sample(&unet, &s, None, 7, &[0, 1, 2], |_, _| {})
+    unet
+}
+
+#[test]
+fn clipped_eps_is_the_noise_of_the_clipped_x0() {
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    let shape = [2usize, 3, 2, 2, 2];
+    let n: usize = shape.iter().product();
+    let x = random_vec(1, n, -2.0, 2.0);
+    let e = random_vec(2, n, -1.5, 1.5);
+    let (tx, te) = (
+        Tensor::from_slice(gpu(), &shape, &x).unwrap(),
+        Tensor::from_slice(gpu(), &shape, &e).unwrap(),
+    );
+    let (lo, hi) = ([-0.5f32, -1.0, 0.2], [0.5f32, 0.0, 0.3]);
+    let clip = ClipRange::new(gpu(), &lo, &hi).unwrap();
+    let wide = ClipRange::new(gpu(), &[-1e6; 3], &[1e6; 3]).unwrap();
+    for t in [0usize, 37, 500, 999] {
+        let ab = s.alphas_cumprod[t];
+        let got = clipped_eps(&s, t, &tx, &te, &clip)
+            .unwrap()
+            .to_vec()
+            .unwrap();
+        let want: Vec<f32> = (0..n)
+            .map(|i| {
+                let ch = (i / 8) % 3;
+                let x0 = ((x[i] as f64 - (1.0 - ab).sqrt() * e[i] as f64) / ab.sqrt())
+                    .clamp(lo[ch] as f64, hi[ch] as f64);
+                ((x[i] as f64 - ab.sqrt() * x0) / (1.0 - ab).sqrt()) as f32
+            })
+            .collect();
+        assert_close(&got, &want, 2e-3, 2e-4, &format!("clipped ε at t = {t}"));
+        // a range that clips nothing leaves ε̂ as it is
+        let same = clipped_eps(&s, t, &tx, &te, &wide)
+            .unwrap()
+            .to_vec()
+            .unwrap();
+        assert_close(&same, &e, 2e-3, 2e-4, &format!("unclipped ε at t = {t}"));
+    }
+    assert!(ClipRange::new(gpu(), &[1.0], &[0.0]).is_err());
+    assert!(ClipRange::new(gpu(), &[0.0, 0.0], &[1.0]).is_err());
+}
+
+#[test]
+fn clipped_sampling_ends_inside_the_range() {
+    let unet = random_output_unet();
+    let s = Sampler::Ddim { steps: 5, eta: 0.0 };
+    let ids = [0u64, 1];
+    let free = sample(&unet, &s, None, None, 7, &ids, |_, _| {})
         .unwrap()
         .to_vec()
         .unwrap();
-    let b = sample(&unet, &s, None, 7, &[0, 1, 2], |_, _| {})
+    let (lo, hi) = ([-0.1f32, -0.2, 0.0], [0.1f32, 0.0, 0.05]);
+    let clip = ClipRange::new(gpu(), &lo, &hi).unwrap();
+    let clipped = sample(&unet, &s, None, Some(&clip), 7, &ids, |_, _| {})
         .unwrap()
         .to_vec()
         .unwrap();
-    assert_eq!(a, b);
-    // sample 1 alone is sample 1 of the batch
-    let one = sample(&unet, &s, None, 7, &[1], |_, _| {})
-        .unwrap()
-        .to_vec()
-        .unwrap();
-    assert_eq!(&a[192..384], &one[..]);
-    let other = sample(&unet, &s, None, 8, &[1], |_, _| {})
-        .unwrap()
-        .to_vec()
-        .unwrap();
-    assert_ne!(one, other);
+    // DDIM's last step returns x̂_0 itself, so every value is inside its channel's range
+    let plane = 64;
+    for (i, v) in clipped.iter().enumerate() {
+        let ch = (i / plane) % 3;
+        assert!(
+            *v >= lo[ch] - 1e-5 && *v <= hi[ch] + 1e-5,
+            "value {i} = {v} outside [{}, {}]",
+            lo[ch],
+            hi[ch]
+        );
+    }
+    assert!(
+        free.iter().any(|v| v.abs() > 0.2),
+        "the unclipped sampler stays inside the range too: the test shows nothing"
+    );
+}
+
+#[test]
+fn latent_normalisations_round_trip_and_keep_old_files_readable() {
+    // 5 rows of 3 channels × 7 values, each channel on its own offset and scale
+    let (rows, c, per) = (5usize, 3usize, 7usize);
+    let raw = random_vec(9, rows * c * per, -1.0, 1.0);
+    let data: Vec<f32> = raw
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let ch = (i / per) % c;
+            [0.0f32, 4.0, -2.0][ch] + [1.0f32, 6.0, 0.1][ch] * v * v.abs()
+        })
+        .collect();
+    let channel = |v: &[f32], ch: usize| -> Vec<f64> {
+        v.iter()
+            .enumerate()
+            .filter(|(i, _)| (i / per) % c == ch)
+            .map(|(_, x)| *x as f64)
+            .collect()
+    };
+    for norm in [LatentNorm::MinMax, LatentNorm::Standard] {
+        let st = LatentStats::of_with(&data, rows, c, norm).unwrap();
+        let x = st.normalize_host(&data, per);
+        let (lo, hi) = st.normalized_range();
+        for ch in 0..c {
+            let v = channel(&x, ch);
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let var = v.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / v.len() as f64;
+            let (mn, mx) = v
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(a, b), &y| (a.min(y), b.max(y)));
+            match norm {
+                LatentNorm::MinMax => {
+                    assert!(
+                        (mn + 1.0).abs() < 1e-5 && (mx - 1.0).abs() < 1e-5,
+                        "{norm:?} {ch}"
+                    );
+                }
+                LatentNorm::Standard => {
+                    assert!(
+                        mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-4,
+                        "{norm:?} {ch}: {mean} {var}"
+                    );
+                }
+            }
+            assert!((lo[ch] as f64 - mn).abs() < 1e-5 && (hi[ch] as f64 - mx).abs() < 1e-5);
+        }
+        let t = Tensor::from_slice(gpu(), &[rows, c, per], &x).unwrap();
+        let back = st.denormalize(&t).unwrap().to_vec().unwrap();
+        assert_close(&back, &data, 1e-5, 1e-5, &format!("{norm:?} round trip"));
+        let file = std::path::Path::new("stats.json");
+        assert_eq!(LatentStats::from_json(&st.to_json(), file).unwrap(), st);
+    }
+    // a file written before the normalisation field: min / max, and it serialises back
+    // without the new fields, so older checkpoints still resume
+    let old = r#"{"min":[-1.0,0.5],"max":[3.0,2.5]}"#;
+    let st = LatentStats::from_json(old, std::path::Path::new("old.json")).unwrap();
+    assert_eq!(st.norm, LatentNorm::MinMax);
+    assert_eq!(st.to_json(), old);
+    let err = LatentStats::from_json(
+        r#"{"min":[0.0],"max":[1.0],"norm":"standard","mean":[0.5]}"#,
+        std::path::Path::new("bad.json"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("bad.json") && err.contains("std"), "{err}");
 }
 
 mod training {
@@ -404,7 +551,6 @@ mod training {
     #[test]
     fn a_handful_of_latents_become_the_samples() {
         use qemesh::model::diffusion::{sample, Sampler};
-        use qemesh::model::latents::LatentStats;
         let dir = temp_dir("model-diff-overfit");
         // 2 × 2³ latents: a level per channel and a ramp along axis r (channel 1 on its own
         // scale and offset, so the statistics' normalisation has to be undone)
@@ -436,7 +582,7 @@ mod training {
             path: PathBuf::new(),
             channels: c,
             side: n,
-            stats: LatentStats::of(&data, rows, c).unwrap(),
+            stats: super::LatentStats::of(&data, rows, c).unwrap(),
             data,
             shape_ids: (0..rows)
                 .map(|r| format!("latent_{}_copy_{}", r % distinct, r / distinct))
@@ -464,7 +610,7 @@ mod training {
             steps: 20,
             eta: 0.0,
         };
-        let x = sample(&unet, &ddim, None, 3, &ids, |_, _| {}).unwrap();
+        let x = sample(&unet, &ddim, None, None, 3, &ids, |_, _| {}).unwrap();
         let z = stats.denormalize(&x).unwrap().to_vec().unwrap();
         let mut spacing = f64::INFINITY;
         for a in 0..distinct {

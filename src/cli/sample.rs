@@ -45,6 +45,10 @@ pub struct SampleArgs {
     /// Samples per denoising batch.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
+    /// Do not clip the sampler's estimate of the clean latent to the training latents'
+    /// range at each step (the plain DDPM / DDIM update).
+    #[arg(long)]
+    pub no_clip: bool,
     /// Output folder (created): the OBJs, samples.json, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -173,6 +177,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         category,
         cycle_categories,
         batch: args.batch,
+        clip_x0: !args.no_clip,
         ..Default::default()
     };
     let total = args
@@ -251,6 +256,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         "weights": weights_name(args),
         "adapter": gpu.info().name,
         "sampler": opts.sampler.name(),
+        "clip_x0": opts.clip_x0,
         "seed": args.seed,
         "category": opts.category,
         "cycle_categories": opts.cycle_categories,

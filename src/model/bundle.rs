@@ -394,6 +394,9 @@ pub struct GenerateOptions {
     pub extract: ExtractOptions,
     /// Extract a batch on a second thread while the next batch is denoised and decoded.
     pub overlap: bool,
+    /// Clip the sampler's estimate of x_0 to the training latents' range at every step
+    /// ([`crate::model::diffusion::ClipRange`]).
+    pub clip_x0: bool,
 }
 
 impl Default for GenerateOptions {
@@ -409,6 +412,7 @@ impl Default for GenerateOptions {
             batch: 4,
             extract: ExtractOptions::default(),
             overlap: true,
+            clip_x0: true,
         }
     }
 }
@@ -498,17 +502,33 @@ fn extract_all(batch: Vec<Pending>, opts: &ExtractOptions) -> Result<Vec<Generat
 /// The denoised, de-normalised latents of one batch: `x_t` → sampler → statistics.
 /// `noise_ids` key the per-step noise of stochastic samplers (see
 /// [`crate::model::diffusion`]).
-/// `labels`: the U-Net label of each row (`None`: an unconditional model).
+/// `labels`: the U-Net label of each row (`None`: an unconditional model). `clip_x0`: clip
+/// the sampler's x̂_0 to the training latents' range at every step.
+#[allow(clippy::too_many_arguments)]
 pub fn denoise(
     bundle: &Bundle,
     sampler: &Sampler,
     labels: Option<&[usize]>,
+    clip_x0: bool,
     seed: u64,
     x_t: Tensor,
     noise_ids: &[u64],
     on_step: impl FnMut(usize, usize),
 ) -> Result<Tensor> {
-    let x = sample_from(&bundle.unet, sampler, x_t, labels, seed, noise_ids, on_step)?;
+    let clip = match clip_x0 {
+        true => Some(bundle.stats.clip_range(x_t.gpu())?),
+        false => None,
+    };
+    let x = sample_from(
+        &bundle.unet,
+        sampler,
+        x_t,
+        labels,
+        clip.as_ref(),
+        seed,
+        noise_ids,
+        on_step,
+    )?;
     bundle.stats.denormalize(&x)
 }
 
@@ -541,6 +561,7 @@ fn run_batches(
                 bundle,
                 &opts.sampler,
                 plan.labels.as_deref(),
+                opts.clip_x0,
                 opts.seed,
                 plan.x_t,
                 &plan.noise_ids,

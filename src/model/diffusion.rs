@@ -209,13 +209,65 @@ pub fn apply_step(x: &Tensor, eps: &Tensor, c: &StepCoefs, z: Option<&Tensor>) -
     Ok(y)
 }
 
+/// Per-channel bounds `[1, c, 1, 1, 1]` that a sampler clips its estimate of x_0 to at
+/// every step (Ho et al.'s "clipped" sampling): the training latents' range in the
+/// normalised space ([`crate::model::latents::LatentStats::normalized_range`]). An
+/// ε-network's x̂_0 = (x_t - √(1 - ᾱ_t) ε̂) / √ᾱ_t multiplies the error of ε̂ by up to
+/// 1/√ᾱ_t (166 at t = 999 of the default schedule); unclipped, a weak network's early
+/// errors carry into latents far outside anything the decoders saw.
+#[derive(Clone, Debug)]
+pub struct ClipRange {
+    lo: Tensor,
+    hi: Tensor,
+}
+
+impl ClipRange {
+    pub fn new(gpu: &crate::gpu::Gpu, lo: &[f32], hi: &[f32]) -> Result<ClipRange> {
+        if lo.len() != hi.len() || lo.is_empty() || lo.iter().zip(hi).any(|(l, h)| !(l <= h)) {
+            return Err(Error::input(format!(
+                "x_0 clip range: {} lower and {} upper bounds, each lower at most its upper",
+                lo.len(),
+                hi.len()
+            )));
+        }
+        let shape = [1, lo.len(), 1, 1, 1];
+        Ok(ClipRange {
+            lo: Tensor::from_slice(gpu, &shape, lo)?,
+            hi: Tensor::from_slice(gpu, &shape, hi)?,
+        })
+    }
+}
+
+/// ε̂ replaced by the noise consistent with the clipped x̂_0:
+/// x̂_0 = clip((x_t - √(1 - ᾱ) ε̂) / √ᾱ), ε' = (x_t - √ᾱ x̂_0) / √(1 - ᾱ). Every step
+/// coefficient set is exact in (x_t, ε̂), so stepping with ε' is stepping from the clipped
+/// x̂_0.
+pub fn clipped_eps(
+    s: &Schedule,
+    t: usize,
+    x: &Tensor,
+    eps: &Tensor,
+    clip: &ClipRange,
+) -> Result<Tensor> {
+    let ab = s.alphas_cumprod[t];
+    let x0 = x
+        .sub(&eps.scale((1.0 - ab).sqrt() as f32)?)?
+        .scale((1.0 / ab.sqrt()) as f32)?
+        .clamp_between(&clip.lo, &clip.hi)?;
+    x.sub(&x0.scale(ab.sqrt() as f32)?)?
+        .scale((1.0 / (1.0 - ab).sqrt()) as f32)
+}
+
 /// Run a sampler from `x_T` for the samples `ids` of a run with `seed`; returns x_0 (in the
-/// normalised latent space). `on_step(i, total)` reports progress.
+/// normalised latent space). `clip`: clip x̂_0 at every step ([`ClipRange`]; `None`: the
+/// plain sampler). `on_step(i, total)` reports progress.
+#[allow(clippy::too_many_arguments)]
 pub fn sample_from(
     unet: &Unet,
     sampler: &Sampler,
     x_t: Tensor,
     labels: Option<&[usize]>,
+    clip: Option<&ClipRange>,
     seed: u64,
     ids: &[u64],
     mut on_step: impl FnMut(usize, usize),
@@ -232,7 +284,10 @@ pub fn sample_from(
     }
     let mut x = x_t;
     for (k, c) in plan.iter().enumerate() {
-        let eps = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        let mut eps = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        if let Some(clip) = clip {
+            eps = clipped_eps(&sched, c.t, &x, &eps, clip)?;
+        }
         let z = if c.sigma > 0.0 {
             Some(sample_noise(x.gpu(), x.shape(), seed, ids, 1 + k as u64)?)
         } else {
@@ -249,13 +304,14 @@ pub fn sample(
     unet: &Unet,
     sampler: &Sampler,
     labels: Option<&[usize]>,
+    clip: Option<&ClipRange>,
     seed: u64,
     ids: &[u64],
     on_step: impl FnMut(usize, usize),
 ) -> Result<Tensor> {
     let (c, n) = (unet.latent_channels, unet.latent_n);
     let x_t = sample_noise(unet.store.gpu(), &[ids.len(), c, n, n, n], seed, ids, 0)?;
-    sample_from(unet, sampler, x_t, labels, seed, ids, on_step)
+    sample_from(unet, sampler, x_t, labels, clip, seed, ids, on_step)
 }
 
 /// Spherical interpolation between two noise tensors `[1, ...]` at weights `w` (one row

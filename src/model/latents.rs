@@ -20,15 +20,46 @@ use crate::{Error, Result};
 pub const CACHE_FILE: &str = "latents.safetensors";
 pub const KIND_LATENTS: &str = "latents";
 
-/// Per-channel min / max of the training latents.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// How latents are mapped to the space the diffusion model works in (a field of the U-Net
+/// config's `diffusion` section, `latent_norm`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatentNorm {
+    /// The paper's: each channel's training min / max to [-1, 1].
+    #[default]
+    MinMax,
+    /// Each channel to zero mean and unit standard deviation over the training latents
+    /// (as latent-diffusion models scale theirs). Min / max squeezes latents with long
+    /// tails into a small standard deviation (0.26 on the shipped VAE's), which the
+    /// linear β schedule drowns by t ≈ 100 of 1000; unit variance is what the schedule
+    /// was made for.
+    Standard,
+}
+
+impl LatentNorm {
+    pub fn is_min_max(&self) -> bool {
+        *self == LatentNorm::MinMax
+    }
+}
+
+/// Per-channel statistics of the training latents and the normalisation they define.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatentStats {
     pub min: Vec<f32>,
     pub max: Vec<f32>,
+    /// Files written before the field existed are min / max (and min / max files are
+    /// written as they were).
+    #[serde(default, skip_serializing_if = "LatentNorm::is_min_max")]
+    pub norm: LatentNorm,
+    /// Per-channel mean and standard deviation (only with [`LatentNorm::Standard`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mean: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub std: Vec<f32>,
 }
 
 impl LatentStats {
-    /// Over `data [N, c, rest]` (flat, channel-major per row).
+    /// Min / max over `data [N, c, rest]` (flat, channel-major per row).
     pub fn of(data: &[f32], rows: usize, channels: usize) -> Result<LatentStats> {
         if rows == 0 || channels == 0 || data.len() % (rows * channels) != 0 {
             return Err(Error::input(
@@ -43,34 +74,114 @@ impl LatentStats {
             min[ch] = min[ch].min(*v);
             max[ch] = max[ch].max(*v);
         }
-        Ok(LatentStats { min, max })
+        Ok(LatentStats {
+            min,
+            max,
+            norm: LatentNorm::MinMax,
+            mean: Vec::new(),
+            std: Vec::new(),
+        })
     }
 
-    /// The scale 2 / (max - min) of each channel (a constant channel gets 1, so it maps to
-    /// -1 and back).
-    fn scale(&self) -> Vec<f32> {
-        self.min
-            .iter()
-            .zip(&self.max)
-            .map(|(lo, hi)| if hi > lo { 2.0 / (hi - lo) } else { 1.0 })
-            .collect()
+    /// The statistics of `data` for normalisation `norm` (mean and standard deviation in
+    /// f64, only for [`LatentNorm::Standard`]).
+    pub fn of_with(
+        data: &[f32],
+        rows: usize,
+        channels: usize,
+        norm: LatentNorm,
+    ) -> Result<LatentStats> {
+        let mut s = LatentStats::of(data, rows, channels)?;
+        s.norm = norm;
+        if norm == LatentNorm::Standard {
+            let per = data.len() / (rows * channels);
+            let mut sum = vec![0f64; channels];
+            let mut sq = vec![0f64; channels];
+            for (i, &v) in data.iter().enumerate() {
+                let ch = (i / per) % channels;
+                sum[ch] += v as f64;
+                sq[ch] += v as f64 * v as f64;
+            }
+            let count = (rows * per) as f64;
+            s.mean = sum.iter().map(|t| (t / count) as f32).collect();
+            s.std = sum
+                .iter()
+                .zip(&sq)
+                .map(|(t, q)| {
+                    let m = t / count;
+                    ((q / count - m * m).max(0.0).sqrt()) as f32
+                })
+                .collect();
+        }
+        Ok(s)
     }
 
-    /// Host rows `[.., c, plane]` → [-1, 1]: `(z - min) · scale - 1` (the training data,
-    /// prepared once like the VAE's SDF band).
+    /// Per channel `(offset, scale)`: normalised = (z - offset) · scale. Min / max:
+    /// scale 2 / (max - min), offset the midpoint (a constant channel gets scale 1 and
+    /// offset min + 1, so it maps to -1 and back); standard: offset the mean, scale
+    /// 1 / std (1 for a constant channel).
+    fn affine(&self) -> (Vec<f32>, Vec<f32>) {
+        match self.norm {
+            LatentNorm::MinMax => {
+                let scale: Vec<f32> = self
+                    .min
+                    .iter()
+                    .zip(&self.max)
+                    .map(|(lo, hi)| if hi > lo { 2.0 / (hi - lo) } else { 1.0 })
+                    .collect();
+                let offset = self
+                    .min
+                    .iter()
+                    .zip(&scale)
+                    .map(|(lo, s)| lo + 1.0 / s)
+                    .collect();
+                (offset, scale)
+            }
+            LatentNorm::Standard => {
+                let scale = self
+                    .std
+                    .iter()
+                    .map(|&s| if s > 0.0 { 1.0 / s } else { 1.0 })
+                    .collect();
+                (self.mean.clone(), scale)
+            }
+        }
+    }
+
+    /// The per-channel range of the training latents in the normalised space (`[-1, 1]`
+    /// for min / max): what a sampler may clip its estimate of x_0 to.
+    pub fn normalized_range(&self) -> (Vec<f32>, Vec<f32>) {
+        let (offset, scale) = self.affine();
+        let lo = (0..self.min.len())
+            .map(|c| (self.min[c] - offset[c]) * scale[c])
+            .collect();
+        let hi = (0..self.min.len())
+            .map(|c| (self.max[c] - offset[c]) * scale[c])
+            .collect();
+        (lo, hi)
+    }
+
+    /// [`Self::normalized_range`] on the GPU, for the sampler.
+    pub fn clip_range(&self, gpu: &crate::gpu::Gpu) -> Result<crate::model::diffusion::ClipRange> {
+        let (lo, hi) = self.normalized_range();
+        crate::model::diffusion::ClipRange::new(gpu, &lo, &hi)
+    }
+
+    /// Host rows `[.., c, plane]` → the normalised space (the training data, prepared
+    /// once like the VAE's SDF band).
     pub fn normalize_host(&self, data: &[f32], plane: usize) -> Vec<f32> {
         let c = self.min.len();
-        let scale = self.scale();
+        let (offset, scale) = self.affine();
         data.iter()
             .enumerate()
             .map(|(i, &v)| {
                 let ch = (i / plane.max(1)) % c;
-                (v - self.min[ch]) * scale[ch] - 1.0
+                (v - offset[ch]) * scale[ch]
             })
             .collect()
     }
 
-    /// GPU `[B, c, ...]` in [-1, 1] → latents: `(x + 1) / scale + min`.
+    /// GPU `[B, c, ...]` in the normalised space → latents: `x / scale + offset`.
     pub fn denormalize(&self, x: &Tensor) -> Result<Tensor> {
         let c = self.min.len();
         if x.rank() < 2 || x.shape()[1] != c {
@@ -81,10 +192,11 @@ impl LatentStats {
         }
         let mut bshape = vec![1usize; x.rank()];
         bshape[1] = c;
-        let inv: Vec<f32> = self.scale().iter().map(|s| 1.0 / s).collect();
+        let (offset, scale) = self.affine();
+        let inv: Vec<f32> = scale.iter().map(|s| 1.0 / s).collect();
         let inv = Tensor::from_vec(x.gpu(), &bshape, inv)?;
-        let min = Tensor::from_vec(x.gpu(), &bshape, self.min.clone())?;
-        x.shift(1.0)?.mul(&inv)?.add(&min)
+        let offset = Tensor::from_vec(x.gpu(), &bshape, offset)?;
+        x.mul(&inv)?.add(&offset)
     }
 
     pub fn to_json(&self) -> String {
@@ -94,7 +206,15 @@ impl LatentStats {
     pub fn from_json(text: &str, file: &Path) -> Result<LatentStats> {
         let s: LatentStats = serde_json::from_str(text)
             .map_err(|e| Error::bad_file(file, format!("latent statistics: {e}")))?;
-        if s.min.len() != s.max.len() || s.min.is_empty() {
+        let c = s.min.len();
+        let standard_ok = s.mean.len() == c && s.std.len() == c;
+        if s.norm == LatentNorm::Standard && !standard_ok {
+            return Err(Error::bad_file(
+                file,
+                "standard latent normalisation without a mean and std per channel",
+            ));
+        }
+        if s.max.len() != c || c == 0 {
             return Err(Error::bad_file(
                 file,
                 "latent statistics of mismatched length",
@@ -178,10 +298,7 @@ impl LatentCache {
             data: Vec::new(),
             shape_ids: Vec::new(),
             categories: Vec::new(),
-            stats: LatentStats {
-                min: vec![],
-                max: vec![],
-            },
+            stats: LatentStats::default(),
             vae_hash: vae_hash.to_string(),
         };
         let batches = data.batches_per_epoch(&opts);
@@ -292,6 +409,7 @@ impl LatentCache {
         let stats = LatentStats {
             min: ck.get("stats.min", &[c])?.to_vec(),
             max: ck.get("stats.max", &[c])?.to_vec(),
+            ..Default::default()
         };
         Ok(LatentCache {
             path: path.clone(),

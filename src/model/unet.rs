@@ -37,6 +37,10 @@ pub struct DiffusionConfig {
     pub timesteps: usize,
     pub beta_start: f64,
     pub beta_end: f64,
+    /// How the latents are normalised before diffusion (`"min_max"`, the paper's and the
+    /// default, or `"standard"`).
+    #[serde(default)]
+    pub latent_norm: crate::model::latents::LatentNorm,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

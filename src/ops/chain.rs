@@ -17,6 +17,16 @@ impl Tensor {
     pub fn div(&self, other: &Tensor) -> Result<Tensor> {
         ops::div(self, other)
     }
+    pub fn maximum(&self, other: &Tensor) -> Result<Tensor> {
+        ops::maximum(self, other)
+    }
+    pub fn minimum(&self, other: &Tensor) -> Result<Tensor> {
+        ops::minimum(self, other)
+    }
+    /// `min(max(self, lo), hi)` with broadcasting bounds (`lo <= hi` is the caller's).
+    pub fn clamp_between(&self, lo: &Tensor, hi: &Tensor) -> Result<Tensor> {
+        ops::minimum(&ops::maximum(self, lo)?, hi)
+    }
     pub fn silu(&self) -> Result<Tensor> {
         ew::silu(self)
     }

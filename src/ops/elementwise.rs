@@ -126,6 +126,11 @@ pub enum BinaryOp {
     Sub = 1,
     Mul = 2,
     Div = 3,
+    Maximum = 4,
+    Minimum = 5,
+    /// `1.0` where `a >= b`, else `0.0` (not differentiable: the selection mask of
+    /// `Maximum` and `Minimum`'s backward).
+    GreaterEqual = 6,
 }
 
 /// Forward only (no node): `op(a, b)` with broadcasting.
@@ -190,6 +195,19 @@ pub fn binary(op: BinaryOp, a: &Tensor, b: &Tensor) -> Result<Tensor> {
                     let gb = neg(&mul(&g_over_b, output)?)?;
                     (to_a(g_over_b)?, to_b(gb)?)
                 }
+                // The gradient goes to the operand selected (to a on a tie).
+                BinaryOp::Maximum | BinaryOp::Minimum => {
+                    let picks_a = if op == BinaryOp::Maximum {
+                        binary_raw(BinaryOp::GreaterEqual, a, b)?
+                    } else {
+                        binary_raw(BinaryOp::GreaterEqual, b, a)?
+                    };
+                    let ga = mul(g, &picks_a)?;
+                    (to_a(ga.clone())?, to_b(sub(g, &ga)?)?)
+                }
+                BinaryOp::GreaterEqual => {
+                    return Err(Error::input("greater_equal is a mask: it has no gradient"))
+                }
             };
             Ok(vec![
                 a.requires_grad().then_some(ga),
@@ -205,6 +223,9 @@ fn binary_name(op: BinaryOp) -> &'static str {
         BinaryOp::Sub => "sub",
         BinaryOp::Mul => "mul",
         BinaryOp::Div => "div",
+        BinaryOp::Maximum => "maximum",
+        BinaryOp::Minimum => "minimum",
+        BinaryOp::GreaterEqual => "greater_equal",
     }
 }
 
@@ -216,6 +237,20 @@ pub fn sub(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 pub fn mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     binary(BinaryOp::Mul, a, b)
+}
+/// The larger of `a` and `b` elementwise (broadcasting); the gradient goes to the larger
+/// (to `a` on a tie).
+pub fn maximum(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Maximum, a, b)
+}
+/// The smaller of `a` and `b` elementwise (broadcasting); the gradient goes to the smaller
+/// (to `a` on a tie).
+pub fn minimum(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(BinaryOp::Minimum, a, b)
+}
+/// `1.0` where `a >= b`, else `0.0` (broadcasting; no gradient).
+pub fn greater_equal(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary_raw(BinaryOp::GreaterEqual, a, b)
 }
 pub fn div(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     binary(BinaryOp::Div, a, b)

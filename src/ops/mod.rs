@@ -20,7 +20,7 @@ pub mod upsample;
 
 pub use attention::attention;
 pub use conv3d::conv3d;
-pub use elementwise::{add, div, mul, sub};
+pub use elementwise::{add, div, greater_equal, maximum, minimum, mul, sub};
 pub use loss::{bce_with_logits, kl_normal, l1, mse, weighted_loss, Loss};
 pub use matmul::{linear, matmul};
 pub use norm::group_norm;

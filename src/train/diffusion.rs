@@ -74,7 +74,9 @@ pub struct DiffusionSummary {
 /// The training latents, normalised, with what every later file carries.
 pub struct TrainingLatents {
     pub cache: LatentCache,
-    /// `[N, c, n³]` in [-1, 1].
+    /// The statistics of the config's normalisation (what the files carry).
+    pub stats: LatentStats,
+    /// `[N, c, n³]`, normalised by `stats`.
     pub normalized: Vec<f32>,
     /// Label per row (indices into `labels`), when conditional.
     pub rows_labels: Option<Vec<usize>>,
@@ -82,6 +84,7 @@ pub struct TrainingLatents {
 }
 
 fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result<TrainingLatents> {
+    let norm = opts.config.diffusion.latent_norm;
     let cache = match &opts.latents {
         LatentSource::Cache(dir) => LatentCache::load(dir)?,
         LatentSource::Encode { data, vae } => {
@@ -107,7 +110,8 @@ fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result
         }
     };
     let plane = cache.side.pow(3);
-    let normalized = cache.stats.normalize_host(&cache.data, plane);
+    let stats = LatentStats::of_with(&cache.data, cache.len(), cache.channels, norm)?;
+    let normalized = stats.normalize_host(&cache.data, plane);
     let labels = if opts.conditional {
         cache.labels()
     } else {
@@ -133,6 +137,7 @@ fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result
     });
     Ok(TrainingLatents {
         cache,
+        stats,
         normalized,
         rows_labels,
         labels,
@@ -240,10 +245,12 @@ pub fn sample_check(
     let _g = no_grad();
     let ids: Vec<u64> = (0..count as u64).collect();
     let labels = (unet.classes > 0).then(|| vec![unet.null_label(); count]);
+    let clip = stats.clip_range(unet.store.gpu())?;
     let x = sample(
         unet,
         &Sampler::Ddim { steps, eta: 0.0 },
         labels.as_deref(),
+        Some(&clip),
         seed,
         &ids,
         |_, _| {},
@@ -326,7 +333,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
                 ),
             ));
         }
-        if stats != data.cache.stats {
+        if stats != data.stats {
             return Err(Error::bad_file(
                 &ck.path,
                 "its latent statistics differ from these latents' (another VAE or dataset?)",
@@ -367,7 +374,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         warmup: t.warmup_steps,
         total: t.max_steps,
     };
-    let meta_base = latent_metadata(&unet, &data.cache.stats, &data.labels);
+    let meta_base = latent_metadata(&unet, &data.stats, &data.labels);
     let save = |opt: &StoreAdamW, ema: &StoreEma, step: u64, next: LoaderPosition| -> Result<()> {
         let mut tensors = unet.store.named_tensors();
         let (moments, steps) = opt.state();
@@ -485,14 +492,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         if let (Some(vae), Some(net)) = (&vae, &ema_net) {
             if t.sample_every > 0 && (step % t.sample_every == 0 || step == t.max_steps) {
                 ema_into(&ema, net)?;
-                let f = sample_check(
-                    net,
-                    vae,
-                    &data.cache.stats,
-                    t.sample_count,
-                    t.sample_steps,
-                    step,
-                )?;
+                let f = sample_check(net, vae, &data.stats, t.sample_count, t.sample_steps, step)?;
                 val_log.row(&[
                     step.to_string(),
                     t.sample_count.to_string(),

@@ -1,8 +1,9 @@
 //! Compute-bound kernel throughput through the engine: `cargo bench --bench kernels`.
 //!
 //! Line 1 names the adapter and the timing method, line 2 the FMA ceiling measured in the
-//! same run, then one line per case: `<op> <shape>: X GFLOP/s (P% of ceiling) | Y GFLOP per
-//! CPU-s`. Times are GPU timestamps around the compute passes where the adapter has
+//! same run, line 3 the bandwidth ceiling (a vec4 axpy), then one line per case: `<op>
+//! <shape>: X GFLOP/s (P% of ceiling) | Y GFLOP per CPU-s`, or for the memory-bound cases
+//! `memory <op>: X GB/s (P% of the axpy) | Y GB per CPU-s`. Times are GPU timestamps around the compute passes where the adapter has
 //! TIMESTAMP_QUERY (else wall clock around a sync), median of several repetitions after a
 //! warm-up. GFLOP per CPU-second divides by this process's CPU time (user + system, all
 //! threads: on a CPU adapter such as lavapipe the "GPU" is this process's threads), so it
@@ -27,6 +28,11 @@ static FMA: Kernel = Kernel {
     source: include_str!("../shaders/fma_ceiling.wgsl"),
 };
 
+static BANDWIDTH: Kernel = Kernel {
+    family: "bandwidth_ceiling",
+    source: include_str!("../shaders/bandwidth_ceiling.wgsl"),
+};
+
 /// One measured case: seconds per run (median) and CPU seconds per run (mean).
 struct Measured {
     seconds: f64,
@@ -37,6 +43,8 @@ struct Bench {
     gpu: Gpu,
     reps: usize,
     ceiling: f64,
+    /// GB/s of the vec4 axpy in the same run (the memory-bound cases' reference).
+    bandwidth: f64,
     only: Vec<String>,
 }
 
@@ -93,6 +101,128 @@ impl Bench {
             "{what}: {gflops:.1} GFLOP/s ({:.0}% of ceiling) | {cpu} GFLOP per CPU-s",
             100.0 * gflops / self.ceiling
         );
+    }
+
+    fn report_bytes(&self, what: &str, bytes: f64, m: &Measured) {
+        let gbs = bytes / m.seconds * 1e-9;
+        let cpu = m
+            .cpu_seconds
+            .map_or("n/a".to_string(), |c| format!("{:.2}", bytes / c * 1e-9));
+        println!(
+            "{what}: {gbs:.2} GB/s ({:.0}% of the axpy's) | {cpu} GB per CPU-s",
+            100.0 * gbs / self.bandwidth
+        );
+    }
+
+    /// The vec4 axpy over `n` floats: (bytes moved, time).
+    fn axpy(&self, n: usize) -> Result<(f64, Measured)> {
+        #[repr(C)]
+        #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+        struct AxpyParams {
+            n4: u32,
+            a: f32,
+            pad: [u32; 2],
+        }
+        let y = self.random(11, &[n])?;
+        let x = self.random(12, &[n])?;
+        let launch = |n4: usize| {
+            let p = AxpyParams {
+                n4: n4 as u32,
+                a: 1e-3,
+                pad: [0; 2],
+            };
+            self.gpu.launch(&Launch {
+                kernel: &BANDWIDTH,
+                entry: "axpy_vec4",
+                constants: &[("WG", 256.0)],
+                params: bytemuck::bytes_of(&p),
+                args: &[Arg::write(y.storage()), Arg::read(x.storage())],
+                workgroups: workgroups_for(n4, 256),
+            })
+        };
+        let m = self.measure(|| launch(1024), || launch(n / 4))?;
+        Ok((12.0 * n as f64, m))
+    }
+
+    /// The memory-bound kernels of a training step on one tiny-config activation
+    /// (`[8, 16, 32³]`, 4 Mi floats): bytes are what each op must read and write at least.
+    fn memory_bound(&self) -> Result<()> {
+        use qemesh::ops::{self, elementwise as ew, norm, optim};
+        let shape = [8usize, 16, 32, 32, 32];
+        let n: usize = shape.iter().product();
+        let f = 4.0 * n as f64;
+        let x = self.random(21, &shape)?;
+        let y = self.random(22, &shape)?;
+        let bias = self.random(23, &[1, 16, 1, 1, 1])?;
+        let act = ew::silu(&x)?;
+        let cases: Vec<(&str, f64, Box<dyn Fn() -> Result<()> + '_>)> = vec![
+            (
+                "add [8,16,32^3] + same",
+                3.0 * f,
+                Box::new(|| ops::add(&x, &y).map(drop)),
+            ),
+            (
+                "add [8,16,32^3] + bias [1,16,1,1,1]",
+                2.0 * f,
+                Box::new(|| ops::add(&x, &bias).map(drop)),
+            ),
+            (
+                "mul_scalar [8,16,32^3]",
+                2.0 * f,
+                Box::new(|| x.scale(0.5).map(drop)),
+            ),
+            (
+                "silu forward [8,16,32^3]",
+                2.0 * f,
+                Box::new(|| ew::silu(&x).map(drop)),
+            ),
+            (
+                "silu backward [8,16,32^3]",
+                3.0 * f,
+                Box::new(|| ew::unary_backward(ew::Unary::Silu, &x, &act, &y).map(drop)),
+            ),
+            (
+                "group_norm+silu forward [8,16,32^3] 4 groups",
+                2.0 * f,
+                Box::new(|| norm::group_norm_silu(&x, 4, None, None, 1e-5).map(drop)),
+            ),
+            (
+                "sum over 32^3 [8,16,32^3]",
+                f,
+                Box::new(|| ops::reduce::sum(&x, &[2, 3, 4], false).map(drop)),
+            ),
+        ];
+        for (what, bytes, run) in cases {
+            let what = format!("memory {what}");
+            if !self.selected(&what) {
+                continue;
+            }
+            let m = self.measure(&run, &run)?;
+            self.report_bytes(&what, bytes, &m);
+        }
+        let what = "memory adamw update 4Mi parameters";
+        if self.selected(what) {
+            let (p, m1, m2) = (
+                self.random(24, &[n])?,
+                self.random(25, &[n])?,
+                self.random(26, &[n])?,
+            );
+            let m2 = ew::abs(&m2)?;
+            let clip = Tensor::from_slice(&self.gpu, &[2], &[0.0, 1.0])?;
+            let step = optim::AdamWStep {
+                lr: 1e-4,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+                weight_decay: 0.0,
+                step: 10,
+            };
+            let run = || optim::adamw_update(&p, &m1, &m2, &y.reshape(&[n])?, &clip, &step);
+            let m = self.measure(run, run)?;
+            // reads p, m, v, g; writes p, m, v
+            self.report_bytes(what, 7.0 * f, &m);
+        }
+        Ok(())
     }
 
     fn fma(&self, entry: &'static str, flops_per_iteration: f64) -> Result<(f64, Measured)> {
@@ -287,6 +417,7 @@ fn main() -> Result<()> {
         gpu: gpu.clone(),
         reps,
         ceiling: 1.0,
+        bandwidth: 1.0,
         only: std::env::var("QEMESH_BENCH_ONLY")
             .map(|v| {
                 v.split(',')
@@ -312,6 +443,16 @@ fn main() -> Result<()> {
         per_cpu(vf, &vm),
         per_cpu(sf, &sm)
     );
+
+    let (bytes, m) = bench.axpy(1 << 24)?;
+    bench.bandwidth = bytes / m.seconds * 1e-9;
+    println!(
+        "bandwidth ceiling: axpy on vec4, 16 Mi floats: {:.2} GB/s | {} GB per CPU-s",
+        bench.bandwidth,
+        m.cpu_seconds
+            .map_or("n/a".to_string(), |c| format!("{:.2}", bytes / c * 1e-9))
+    );
+    bench.memory_bound()?;
 
     let cpu_adapter = info.device_type == wgpu::DeviceType::Cpu;
     let paper_batch = env_usize("QEMESH_BENCH_PAPER_BATCH")

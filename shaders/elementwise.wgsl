@@ -2,6 +2,9 @@
 // derivatives, fill. The op is an override constant, so each op is its own specialized
 // pipeline. Each invocation handles ITEMS elements spaced WG apart (neighbouring invocations
 // touch neighbouring elements: coalesced on GPUs, vectorized across lanes on lavapipe).
+// The *_vec4 entries do the same on vec4 elements where the sizes allow (elementwise.rs
+// decides): lavapipe loads storage one lane at a time, with a bounds check per load, so a
+// vec4 load costs about a third of four scalar ones per element.
 
 struct ElementwiseParams {
     n: u32,
@@ -19,6 +22,10 @@ override BROADCAST: bool = true;
 // Output dims as override constants, innermost first (E0 is the last axis): the compiler
 // turns `/` and `%` into multiply-shifts; integer division dominates on CPU adapters.
 override RANK: u32 = 0u;
+// vec4 binary with broadcasting: an operand whose innermost stride is 0 is read as one
+// scalar splat over the 4 lanes (its innermost stride is 1 otherwise).
+override A_SPLAT: bool = false;
+override B_SPLAT: bool = false;
 override E0: u32 = 1u;
 override E1: u32 = 1u;
 override E2: u32 = 1u;
@@ -172,5 +179,99 @@ fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let i = base + k * WG;
         if (i >= params.n) { return; }
         out0[i] = params.alpha;
+    }
+}
+
+// ---- vec4 variants: params.n counts vec4 elements -------------------------------------
+
+@group(0) @binding(1) var<storage, read_write> out4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> in4_0: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> in4_1: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> grad4: array<vec4<f32>>;
+
+fn binary_op4(a: vec4<f32>, b: vec4<f32>) -> vec4<f32> {
+    switch OP {
+        case 0u: { return a + b; }
+        case 1u: { return a - b; }
+        case 2u: { return a * b; }
+        case 3u: { return a / b; }
+        case 4u: { return max(a, b); }
+        case 5u: { return min(a, b); }
+        default: { return select(vec4<f32>(0.0), vec4<f32>(1.0), a >= b); }
+    }
+}
+
+// The 4 lanes at element index e (a multiple of 4) of a flat operand, or its scalar at e
+// splatted.
+fn load_a(e: u32, splat: bool) -> vec4<f32> {
+    if (splat) { return vec4<f32>(in4_0[e / 4u][e % 4u]); }
+    return in4_0[e / 4u];
+}
+fn load_b(e: u32, splat: bool) -> vec4<f32> {
+    if (splat) { return vec4<f32>(in4_1[e / 4u][e % 4u]); }
+    return in4_1[e / 4u];
+}
+
+@compute @workgroup_size(WG)
+fn binary_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        if (!BROADCAST) {
+            out4[i] = binary_op4(in4_0[i], in4_1[i]);
+            continue;
+        }
+        var ia = 0u;
+        var ib = 0u;
+        var rest = i * 4u;
+        if (RANK > 0u) { split(&rest, E0, 0u, &ia, &ib); }
+        if (RANK > 1u) { split(&rest, E1, 1u, &ia, &ib); }
+        if (RANK > 2u) { split(&rest, E2, 2u, &ia, &ib); }
+        if (RANK > 3u) { split(&rest, E3, 3u, &ia, &ib); }
+        if (RANK > 4u) { split(&rest, E4, 4u, &ia, &ib); }
+        if (RANK > 5u) { split(&rest, E5, 5u, &ia, &ib); }
+        if (RANK > 6u) { split(&rest, E6, 6u, &ia, &ib); }
+        if (RANK > 7u) { split(&rest, E7, 7u, &ia, &ib); }
+        out4[i] = binary_op4(load_a(ia, A_SPLAT), load_b(ib, B_SPLAT));
+    }
+}
+
+fn unary_op4(x: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(unary_op(x.x), unary_op(x.y), unary_op(x.z), unary_op(x.w));
+}
+
+// Whether the derivative reads y = op(x) (sigmoid, tanh, exp, sqrt); the others skip the
+// load.
+override NEEDS_Y: bool = OP == 2u || OP == 3u || OP == 5u || OP == 7u;
+
+fn derivative4(x: vec4<f32>, y: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(unary_derivative(x.x, y.x), unary_derivative(x.y, y.y),
+                     unary_derivative(x.z, y.z), unary_derivative(x.w, y.w));
+}
+
+@compute @workgroup_size(WG)
+fn unary_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        out4[i] = unary_op4(in4_0[i]);
+    }
+}
+
+// out4 = grad_x, in4_0 = x, in4_1 = y, grad4 = grad_y.
+@compute @workgroup_size(WG)
+fn unary_backward_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                       @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        var y = vec4<f32>(0.0);
+        if (NEEDS_Y) { y = in4_1[i]; }
+        out4[i] = grad4[i] * derivative4(in4_0[i], y);
     }
 }

@@ -47,11 +47,19 @@ type CpuFn = fn(f32, f32) -> f32;
 
 #[test]
 fn binary_broadcast_matches_cpu() {
-    let cases: [(&[usize], &[usize]); 4] = [
+    // the first four take the scalar kernels, the rest the vec4 ones (sizes of whole
+    // vec4s): flat, b splat along the inner dim, b contiguous along it, a splat, and both
+    // broadcast along different outer dims
+    let cases: [(&[usize], &[usize]); 9] = [
         (&[1037], &[1037]),
         (&[3, 5, 7], &[5, 1]),
         (&[1, 9], &[11, 1]),
         (&[2, 1, 3], &[]),
+        (&[1036], &[1036]),
+        (&[3, 4, 8], &[4, 1]),
+        (&[2, 3, 8], &[8]),
+        (&[4, 1], &[3, 4, 8]),
+        (&[6, 1, 4], &[1, 5, 4]),
     ];
     for (k, (sa, sb)) in cases.iter().enumerate() {
         let a = random_vec(k as u64, sa.iter().product(), -2.0, 2.0);
@@ -115,32 +123,34 @@ fn clamp_between_selects_and_routes_the_gradient() {
 
 #[test]
 fn binary_backward_reduces_broadcast_dims() {
-    let a = random_vec(1, 3 * 5, -1.0, 1.0);
-    let b = random_vec(2, 5, 0.5, 1.5);
-    // Denominators kept away from 0, where differences of a/b are meaningless.
-    let a_pos = random_vec(3, 3 * 5, 0.5, 1.5);
-    for (name, op) in [
-        ("add", ops::add as fn(&Tensor, &Tensor) -> _),
-        ("sub", ops::sub),
-        ("mul", ops::mul),
-        ("div", ops::div),
-        // a in [-1, 1] against b in [0.5, 1.5] and the reverse: both operands win somewhere
-        // (the random values are ties with probability 0, where the gradient jumps).
-        ("maximum", ops::maximum),
-        ("minimum", ops::minimum),
-    ] {
-        grad_check(
-            &[(&[3, 5], &a), (&[1, 5], &b)],
-            GradCheck::default(),
-            name,
-            |x| op(&x[0], &x[1]),
-        );
-        grad_check(
-            &[(&[5], &b), (&[3, 5], &a_pos)],
-            GradCheck::default(),
-            name,
-            |x| op(&x[0], &x[1]),
-        );
+    // [3, 5] with [1, 5]: the scalar kernels; [3, 8] with [1, 8] and with [3, 1]: the vec4
+    // ones, b contiguous along the inner dim and b splat
+    let shapes: [(&[usize], &[usize]); 3] =
+        [(&[3, 5], &[1, 5]), (&[3, 8], &[1, 8]), (&[3, 8], &[3, 1])];
+    for (k, (sa, sb)) in shapes.into_iter().enumerate() {
+        let (na, nb) = (sa.iter().product(), sb.iter().product());
+        let a = random_vec(1 + 10 * k as u64, na, -1.0, 1.0);
+        let b = random_vec(2 + 10 * k as u64, nb, 0.5, 1.5);
+        // Denominators kept away from 0, where differences of a/b are meaningless.
+        let a_pos = random_vec(3 + 10 * k as u64, na, 0.5, 1.5);
+        for (name, op) in [
+            ("add", ops::add as fn(&Tensor, &Tensor) -> _),
+            ("sub", ops::sub),
+            ("mul", ops::mul),
+            ("div", ops::div),
+            // a in [-1, 1] against b in [0.5, 1.5] and the reverse: both operands win
+            // somewhere (the random values are ties with probability 0, where the gradient
+            // jumps).
+            ("maximum", ops::maximum),
+            ("minimum", ops::minimum),
+        ] {
+            grad_check(&[(sa, &a), (sb, &b)], GradCheck::default(), name, |x| {
+                op(&x[0], &x[1])
+            });
+            grad_check(&[(sb, &b), (sa, &a_pos)], GradCheck::default(), name, |x| {
+                op(&x[0], &x[1])
+            });
+        }
     }
 }
 
@@ -200,13 +210,16 @@ fn unary_cases() -> Vec<UnaryCase> {
 #[test]
 fn unary_matches_cpu() {
     for (i, (name, op, f, lo, hi)) in unary_cases().into_iter().enumerate() {
-        let x = random_vec(i as u64, 3001, lo, hi);
-        let got = op(&Tensor::from_slice(gpu(), &[3001], &x).unwrap())
-            .unwrap()
-            .to_vec()
-            .unwrap();
-        let want: Vec<f32> = x.iter().map(|&v| f(v)).collect();
-        assert_close(&got, &want, 2e-5, 2e-6, name);
+        // 3001: the scalar kernel; 3000: the vec4 one
+        for n in [3001, 3000] {
+            let x = random_vec(i as u64, n, lo, hi);
+            let got = op(&Tensor::from_slice(gpu(), &[n], &x).unwrap())
+                .unwrap()
+                .to_vec()
+                .unwrap();
+            let want: Vec<f32> = x.iter().map(|&v| f(v)).collect();
+            assert_close(&got, &want, 2e-5, 2e-6, &format!("{name} x{n}"));
+        }
     }
     // Stability at large |x| (no inf/inf).
     let big = Tensor::from_slice(gpu(), &[4], &[-100.0, 100.0, -30.0, 30.0]).unwrap();
@@ -237,11 +250,14 @@ fn unary_matches_cpu() {
 fn unary_gradients() {
     for (i, (name, op, _, lo, hi)) in unary_cases().into_iter().enumerate() {
         // Keep clear of the kinks of leaky_relu and abs, where differences are meaningless.
-        let x: Vec<f32> = random_vec(50 + i as u64, 23, lo, hi)
-            .into_iter()
-            .map(|v| if v.abs() < 0.05 { v + 0.1 } else { v })
-            .collect();
-        grad_check(&[(&[23], &x)], GradCheck::default(), name, |t| op(&t[0]));
+        // 23 elements: the scalar backward kernel; 24: the vec4 one.
+        for n in [23usize, 24] {
+            let x: Vec<f32> = random_vec(50 + i as u64, n, lo, hi)
+                .into_iter()
+                .map(|v| if v.abs() < 0.05 { v + 0.1 } else { v })
+                .collect();
+            grad_check(&[(&[n], &x)], GradCheck::default(), name, |t| op(&t[0]));
+        }
     }
 }
 

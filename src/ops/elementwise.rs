@@ -39,12 +39,14 @@ impl ElementwiseParams {
     }
 }
 
-/// `dims`: the output dims, only for a broadcasting binary op (shape-specialized pipeline).
+/// `dims`: the output dims, only for a broadcasting binary op (shape-specialized pipeline);
+/// `extra`: more override constants (the vec4 entries' splat flags).
 fn run(
     gpu: &Gpu,
     entry: &'static str,
     op: u32,
     dims: Option<&[usize]>,
+    extra: &[(&'static str, f64)],
     params: &ElementwiseParams,
     args: &[Arg<'_>],
 ) -> Result<()> {
@@ -57,6 +59,7 @@ fn run(
     if let Some(dims) = dims {
         constants.extend(super::dim_constants(dims));
     }
+    constants.extend_from_slice(extra);
     gpu.launch(&Launch {
         kernel: &KERNEL,
         entry,
@@ -67,13 +70,27 @@ fn run(
     })
 }
 
+/// Whether every tensor of an op can be read as vec4 elements: sizes a multiple of 4 (so
+/// that each binding is whole vec4s).
+fn all_vec4(tensors: &[&Tensor]) -> bool {
+    tensors.iter().all(|t| t.numel() % 4 == 0)
+}
+
 /// Write `value` into every element of `t` (in place; used by `Tensor::full`).
 pub fn fill_into(t: &Tensor, value: f32) -> Result<()> {
     if t.numel() == 0 {
         return Ok(());
     }
     let p = ElementwiseParams::flat(t.numel(), value);
-    run(t.gpu(), "fill", 0, None, &p, &[Arg::write(t.storage())])
+    run(
+        t.gpu(),
+        "fill",
+        0,
+        None,
+        &[],
+        &p,
+        &[Arg::write(t.storage())],
+    )
 }
 
 /// numpy broadcasting: align shapes on the right; each pair of dims must be equal or 1.
@@ -150,19 +167,38 @@ pub fn binary_raw(op: BinaryOp, a: &Tensor, b: &Tensor) -> Result<Tensor> {
     ];
     let (dims, strides) = super::collapse_dims(&shape, &operands);
     let broadcast = strides[1] != strides[0] || strides[2] != strides[0];
+    // vec4 when whole vec4s line up: the innermost collapsed dim a multiple of 4 and each
+    // operand either contiguous along it (stride 1; its other strides are then multiples
+    // of that dim) or constant along it (stride 0, read as a splat).
+    let inner = dims.len().checked_sub(1);
+    let vec4 = all_vec4(&[&out, a, b])
+        && match inner {
+            None => true,
+            Some(d) => !broadcast || (dims[d] % 4 == 0 && strides[1][d] <= 1 && strides[2][d] <= 1),
+        };
+    let splat = |k: usize| inner.is_some_and(|d| strides[k][d] == 0);
     let p = ElementwiseParams {
-        n: out.numel() as u32,
+        n: if vec4 { out.numel() / 4 } else { out.numel() } as u32,
         rank: dims.len() as u32,
         alpha: 0.0,
         beta: 0.0,
         a_strides: super::pack_reversed(&strides[1], &what)?,
         b_strides: super::pack_reversed(&strides[2], &what)?,
     };
+    let extra: &[(&'static str, f64)] = if vec4 && broadcast {
+        &[
+            ("A_SPLAT", splat(1) as u8 as f64),
+            ("B_SPLAT", splat(2) as u8 as f64),
+        ]
+    } else {
+        &[]
+    };
     run(
         gpu,
-        "binary",
+        if vec4 { "binary_vec4" } else { "binary" },
         op as u32,
         broadcast.then_some(dims.as_slice()),
+        extra,
         &p,
         &[
             Arg::write(out.storage()),
@@ -319,12 +355,14 @@ pub fn unary_raw(f: Unary, x: &Tensor) -> Result<Tensor> {
         return Ok(out);
     }
     let (code, alpha) = f.code_and_alpha();
-    let p = ElementwiseParams::flat(x.numel(), alpha);
+    let vec4 = all_vec4(&[x]);
+    let p = ElementwiseParams::flat(if vec4 { x.numel() / 4 } else { x.numel() }, alpha);
     run(
         x.gpu(),
-        "unary",
+        if vec4 { "unary_vec4" } else { "unary" },
         code,
         None,
+        &[],
         &p,
         &[Arg::write(out.storage()), Arg::read(x.storage())],
     )?;
@@ -338,12 +376,27 @@ pub fn unary_backward(f: Unary, x: &Tensor, y: &Tensor, grad_y: &Tensor) -> Resu
         return Ok(out);
     }
     let (code, alpha) = f.code_and_alpha();
-    let p = ElementwiseParams::flat(x.numel(), alpha);
+    if y.numel() != x.numel() || grad_y.numel() != x.numel() {
+        return Err(Error::shape(format!(
+            "{} backward: x {:?}, y {:?}, grad {:?}",
+            f.name(),
+            x.shape(),
+            y.shape(),
+            grad_y.shape()
+        )));
+    }
+    let vec4 = all_vec4(&[x]);
+    let p = ElementwiseParams::flat(if vec4 { x.numel() / 4 } else { x.numel() }, alpha);
     run(
         x.gpu(),
-        "unary_backward",
+        if vec4 {
+            "unary_backward_vec4"
+        } else {
+            "unary_backward"
+        },
         code,
         None,
+        &[],
         &p,
         &[
             Arg::write(out.storage()),

@@ -4,11 +4,11 @@
 //! sampling determinism, clipped sampling, the latent normalisations, and (with the
 //! trainer) an overfitting test: a handful of latents become the samples.
 use qemesh::model::diffusion::{
-    apply_step, clipped_eps, ddim_coefs, ddim_timesteps, ddpm_coefs, q_sample, sample, ClipRange,
-    Sampler, Schedule,
+    apply_step, clipped_eps, ddim_coefs, ddim_timesteps, ddpm_coefs, predicted_eps, q_sample,
+    sample, target, ClipRange, Sampler, Schedule,
 };
 use qemesh::model::latents::{LatentNorm, LatentStats};
-use qemesh::model::unet::{Unet, UnetConfig};
+use qemesh::model::unet::{Prediction, Unet, UnetConfig};
 use qemesh::nn::Ctx;
 use qemesh::ops::{self, diffusion as dops, random};
 use qemesh::tensor::{no_grad, Tensor};
@@ -329,6 +329,43 @@ fn random_output_unet() -> Unet {
 }
 
 #[test]
+fn v_targets_give_back_the_noise() {
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    let shape = [3usize, 2, 2, 2, 2];
+    let n: usize = shape.iter().product();
+    let x0 = Tensor::from_slice(gpu(), &shape, &random_vec(3, n, -2.0, 2.0)).unwrap();
+    let e = Tensor::from_slice(gpu(), &shape, &random_vec(4, n, -2.0, 2.0)).unwrap();
+    let t = [0usize, 400, 999];
+    let eps_target = target(&s, Prediction::Epsilon, &x0, &e, &t).unwrap();
+    assert_eq!(eps_target.to_vec().unwrap(), e.to_vec().unwrap());
+    let v = target(&s, Prediction::V, &x0, &e, &t)
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    let (xv, ev) = (x0.to_vec().unwrap(), e.to_vec().unwrap());
+    let per = n / 3;
+    for (i, got) in v.iter().enumerate() {
+        let ab = s.alphas_cumprod[t[i / per]];
+        let want = ab.sqrt() * ev[i] as f64 - (1.0 - ab).sqrt() * xv[i] as f64;
+        assert!((*got as f64 - want).abs() < 1e-5, "v[{i}] {got} vs {want}");
+    }
+    // a perfect v̂ at x_t gives back ε, row by row (each row at its own t)
+    let x_t = q_sample(&s, &x0, &e, &t).unwrap();
+    for (r, &tr) in t.iter().enumerate() {
+        let row = |x: &Tensor| x.narrow(0, r, 1).unwrap();
+        let vt = Tensor::from_slice(gpu(), &[1, 2, 2, 2, 2], &v[r * per..(r + 1) * per]).unwrap();
+        let got = predicted_eps(&s, Prediction::V, tr, &row(&x_t), &vt).unwrap();
+        assert_close(
+            &got.to_vec().unwrap(),
+            &ev[r * per..(r + 1) * per],
+            1e-4,
+            1e-4,
+            &format!("ε from v at t = {tr}"),
+        );
+    }
+}
+
+#[test]
 fn clipped_eps_is_the_noise_of_the_clipped_x0() {
     let s = Schedule::linear(1000, 1e-4, 2e-2);
     let shape = [2usize, 3, 2, 2, 2];
@@ -469,6 +506,7 @@ fn latent_normalisations_round_trip_and_keep_old_files_readable() {
 }
 
 mod training {
+    use super::{LatentNorm, LatentStats, Prediction};
     use std::path::{Path, PathBuf};
     use std::sync::OnceLock;
 
@@ -550,8 +588,21 @@ mod training {
     /// Undertrained (1 or 30 steps, or lr 1e-5) the worst sample is 5–16 spacings away.
     #[test]
     fn a_handful_of_latents_become_the_samples() {
+        overfit("model-diff-overfit", |_| {});
+    }
+
+    /// The same with v-prediction on standard-normalised latents.
+    #[test]
+    fn a_handful_of_latents_become_the_samples_with_v_prediction() {
+        overfit("model-diff-overfit-v", |c| {
+            c.diffusion.prediction = Prediction::V;
+            c.diffusion.latent_norm = LatentNorm::Standard;
+        });
+    }
+
+    fn overfit(name: &str, configure: fn(&mut UnetConfig)) {
         use qemesh::model::diffusion::{sample, Sampler};
-        let dir = temp_dir("model-diff-overfit");
+        let dir = temp_dir(name);
         // 2 × 2³ latents: a level per channel and a ramp along axis r (channel 1 on its own
         // scale and offset, so the statistics' normalisation has to be undone)
         let (c, n, distinct) = (2usize, 2usize, 3usize);
@@ -582,7 +633,7 @@ mod training {
             path: PathBuf::new(),
             channels: c,
             side: n,
-            stats: super::LatentStats::of(&data, rows, c).unwrap(),
+            stats: LatentStats::of(&data, rows, c).unwrap(),
             data,
             shape_ids: (0..rows)
                 .map(|r| format!("latent_{}_copy_{}", r % distinct, r / distinct))
@@ -595,7 +646,11 @@ mod training {
         let opts = TrainDiffusionOptions {
             latents: LatentSource::Cache(dir.join("latents")),
             vae: None,
-            config: UnetConfig::from_json(OVERFIT_UNET).unwrap(),
+            config: {
+                let mut c = UnetConfig::from_json(OVERFIT_UNET).unwrap();
+                configure(&mut c);
+                c
+            },
             out: run.clone(),
             resume: false,
             seed: 1,
@@ -733,6 +788,35 @@ mod training {
             e.contains("last.safetensors") && e.contains("differs"),
             "{e}"
         );
+        // so is another target or normalisation
+        let mut v = options(&split);
+        v.config.diffusion.prediction = Prediction::V;
+        v.resume = true;
+        let e = train_diffusion(gpu(), &v).unwrap_err().to_string();
+        assert!(
+            e.contains("last.safetensors") && e.contains("\"prediction\":\"v\""),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_v_prediction_model_on_standard_latents_trains_and_samples() {
+        let dir = temp_dir("model-diff-v");
+        let mut o = options(&dir);
+        o.config.train.max_steps = 2;
+        o.config.train.sample_every = 2;
+        o.config.train.sample_count = 2;
+        o.config.train.sample_steps = 3;
+        o.config.diffusion.prediction = Prediction::V;
+        o.config.diffusion.latent_norm = LatentNorm::Standard;
+        o.vae = Some(fixture().1.clone());
+        let s = train_diffusion(gpu(), &o).unwrap();
+        assert!(s.losses.iter().all(|l| l.is_finite()));
+        assert!(s.last_valid_fraction.is_some());
+        let (unet, stats, _) = load_diffusion(gpu(), &dir.join("diffusion.safetensors")).unwrap();
+        assert_eq!(unet.config.diffusion.prediction, Prediction::V);
+        assert_eq!(stats.norm, LatentNorm::Standard);
+        assert_eq!((stats.mean.len(), stats.std.len()), (4, 4));
     }
 
     #[test]

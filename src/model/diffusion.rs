@@ -10,7 +10,7 @@
 //! Noise is keyed per sample, not per batch: sample j of a run with seed S starts from
 //! `normal(S, j·STREAM_STRIDE)` and step k adds `normal(S, j·STREAM_STRIDE + 1 + k)`, so a
 //! sample's result does not depend on the batch it was drawn in.
-use crate::model::unet::{DiffusionConfig, Unet};
+use crate::model::unet::{DiffusionConfig, Prediction, Unet};
 use crate::nn::Ctx;
 use crate::ops;
 use crate::tensor::{no_grad, Tensor};
@@ -181,22 +181,66 @@ pub fn sample_noise(
 
 /// `x_t = √ᾱ_t x_0 + √(1 - ᾱ_t) ε` with one t per row (differentiable in x_0 and ε).
 pub fn q_sample(s: &Schedule, x0: &Tensor, eps: &Tensor, t: &[usize]) -> Result<Tensor> {
-    let b = x0.shape()[0];
-    if t.len() != b || eps.shape() != x0.shape() {
+    mix_rows(s, x0, eps, t, |ab| ab.sqrt(), |ab| (1.0 - ab).sqrt())
+}
+
+/// `ca(ᾱ_t)·a + cb(ᾱ_t)·b` with one t per row.
+fn mix_rows(
+    s: &Schedule,
+    a: &Tensor,
+    b: &Tensor,
+    t: &[usize],
+    ca: impl Fn(f64) -> f64,
+    cb: impl Fn(f64) -> f64,
+) -> Result<Tensor> {
+    let rows = a.shape()[0];
+    if t.len() != rows || b.shape() != a.shape() {
         return Err(Error::shape(format!(
-            "q_sample: x0 {:?}, eps {:?}, {} timesteps",
-            x0.shape(),
-            eps.shape(),
+            "diffusion: {:?} and {:?} with {} timesteps",
+            a.shape(),
+            b.shape(),
             t.len()
         )));
     }
     let coef = |f: &dyn Fn(f64) -> f64| -> Result<Tensor> {
         let v: Vec<f32> = t.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect();
-        Tensor::from_vec(x0.gpu(), &[b, 1, 1, 1, 1], v)
+        Tensor::from_vec(a.gpu(), &[rows, 1, 1, 1, 1], v)
     };
-    let ca = coef(&|ab| ab.sqrt())?;
-    let cb = coef(&|ab| (1.0 - ab).sqrt())?;
-    x0.mul(&ca)?.add(&eps.mul(&cb)?)
+    a.mul(&coef(&ca)?)?.add(&b.mul(&coef(&cb)?)?)
+}
+
+/// The training target of `prediction` for clean latents `x0` and noise `eps` at `t` (one
+/// per row): ε itself, or v = √ᾱ ε - √(1 - ᾱ) x_0.
+pub fn target(
+    s: &Schedule,
+    prediction: Prediction,
+    x0: &Tensor,
+    eps: &Tensor,
+    t: &[usize],
+) -> Result<Tensor> {
+    match prediction {
+        Prediction::Epsilon => Ok(eps.clone()),
+        Prediction::V => mix_rows(s, eps, x0, t, |ab| ab.sqrt(), |ab| -(1.0 - ab).sqrt()),
+    }
+}
+
+/// The noise estimate ε̂ implied by the network output `out` at `x_t` (every row at step
+/// t): `out` itself for ε-prediction, √(1 - ᾱ) x_t + √ᾱ v̂ for v.
+pub fn predicted_eps(
+    s: &Schedule,
+    prediction: Prediction,
+    t: usize,
+    x: &Tensor,
+    out: &Tensor,
+) -> Result<Tensor> {
+    match prediction {
+        Prediction::Epsilon => Ok(out.clone()),
+        Prediction::V => {
+            let ab = s.alphas_cumprod[t];
+            x.scale((1.0 - ab).sqrt() as f32)?
+                .add(&out.scale(ab.sqrt() as f32)?)
+        }
+    }
 }
 
 /// One sampler step on the GPU: `a·x + b·ε̂ + σ·z` (`z` drawn only where σ > 0).
@@ -284,7 +328,8 @@ pub fn sample_from(
     }
     let mut x = x_t;
     for (k, c) in plan.iter().enumerate() {
-        let mut eps = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        let out = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        let mut eps = predicted_eps(&sched, unet.config.diffusion.prediction, c.t, &x, &out)?;
         if let Some(clip) = clip {
             eps = clipped_eps(&sched, c.t, &x, &eps, clip)?;
         }

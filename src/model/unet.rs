@@ -41,6 +41,22 @@ pub struct DiffusionConfig {
     /// default, or `"standard"`).
     #[serde(default)]
     pub latent_norm: crate::model::latents::LatentNorm,
+    /// What the U-Net predicts (`"epsilon"`, the paper's and the default, or `"v"`).
+    #[serde(default)]
+    pub prediction: Prediction,
+}
+
+/// The U-Net's target. ε: the noise (the paper's). v = √ᾱ ε - √(1 - ᾱ) x_0 (Salimans &
+/// Ho's v-prediction): x̂_0 = √ᾱ x_t - √(1 - ᾱ) v̂ has the error of v̂ times at most 1 at
+/// every t, where ε-prediction's x̂_0 multiplies the error of ε̂ by √(1 - ᾱ)/√ᾱ (165 at
+/// t = 999 of the default schedule); a network that has seen few steps gets the
+/// noisiest steps of sampling far more right with v.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    #[default]
+    Epsilon,
+    V,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -14,7 +14,7 @@ use super::{check_finite, fmt_f, meta_value, CsvLog, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
-use crate::model::diffusion::{q_sample, sample, Sampler, Schedule};
+use crate::model::diffusion::{q_sample, sample, target, Sampler, Schedule};
 use crate::model::latents::{file_hash, LatentCache, LatentStats};
 use crate::model::unet::{Unet, UnetConfig};
 use crate::model::{bridge, Vae};
@@ -333,6 +333,16 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
                 ),
             ));
         }
+        if theirs.config.diffusion != cfg.diffusion {
+            return Err(Error::bad_file(
+                &ck.path,
+                format!(
+                    "it was trained with the diffusion settings {}, the config asks for {}",
+                    serde_json::to_string(&theirs.config.diffusion).expect("plain JSON"),
+                    serde_json::to_string(&cfg.diffusion).expect("plain JSON")
+                ),
+            ));
+        }
         if stats != data.stats {
             return Err(Error::bad_file(
                 &ck.path,
@@ -460,7 +470,8 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         let t0 = Instant::now();
         let x_t = q_sample(&sched, &x0, &eps, &ts)?;
         let pred = unet.forward(&x_t, &ts, labels.as_deref(), &ctx)?;
-        let loss = ops::l1(&pred, &eps)?;
+        let goal = target(&sched, cfg.diffusion.prediction, &x0, &eps, &ts)?;
+        let loss = ops::l1(&pred, &goal)?;
         let grads = loss.backward()?;
         let lv = loss.item()?;
         check_finite(step + 1, &[("l1", lv)])?;

@@ -21,11 +21,13 @@
 //! VAE's weights and one batch with qemesh's eval-mode outputs, and the twin loads them
 //! and compares its own forward pass (implies `--twin`).
 //!
-//! `-- --unet` times the U-Net's training step instead (ε-prediction on random latents of
+//! `-- --unet` times the U-Net's training step instead (the config's target on random latents of
 //! the VAE config's latent shape, as `qemesh train diffusion` steps: q_sample → forward in
 //! train mode → L1 → backward + loss readback → accumulate_grads → AdamW with clipping →
 //! zero_grad → grad-norm readback; `--config tiny` is `unet_tiny` on `tiny`'s 8 × 8³
-//! latents) and prints latents/s; with `--twin` it then runs benches/unet_twin.py (the same
+//! latents) and prints latents/s, then the same number of profiled steps as a table by
+//! kernel family and the slowest entry points; with `--twin` it then runs
+//! benches/unet_twin.py (the same
 //! U-Net and step in PyTorch, CPU, 2 threads), checks both count the same parameters, and
 //! prints the ratio.
 //!
@@ -559,7 +561,7 @@ struct UnetTwinReport {
 
 /// `--unet`: the diffusion trainer's step on the U-Net, then (with `--twin`) the PyTorch twin.
 fn run_unet(args: &Args) -> Result<()> {
-    use qemesh::model::diffusion::{q_sample, Schedule};
+    use qemesh::model::diffusion::{q_sample, target, Schedule};
     use qemesh::model::unet::UnetConfig;
     let name = args.config.strip_prefix("unet_").unwrap_or(&args.config);
     let mut cfg = UnetConfig::resolve(name)?;
@@ -605,7 +607,8 @@ fn run_unet(args: &Args) -> Result<()> {
         let eps = qemesh::ops::random::normal(&gpu, x0.shape(), 3, ctx.stream(1 << 15))?;
         let x_t = q_sample(&sched, x0, &eps, &ts)?;
         let pred = unet.forward(&x_t, &ts, None, &ctx)?;
-        let loss = qemesh::ops::l1(&pred, &eps)?;
+        let goal = target(&sched, cfg.diffusion.prediction, x0, &eps, &ts)?;
+        let loss = qemesh::ops::l1(&pred, &goal)?;
         let grads = loss.backward()?;
         let lv = loss.item()?;
         if !lv.is_finite() {
@@ -646,6 +649,46 @@ fn run_unet(args: &Args) -> Result<()> {
         1e3 * wall / args.steps as f64,
         cpu.map_or("?".into(), |v| format!("{v:.2}"))
     );
+    // The same number of steps again under the profiler: every dispatch timed.
+    let mut profile = qemesh::gpu::Profile::empty(gpu.profile_method());
+    let w1 = Instant::now();
+    for i in 0..args.steps {
+        let ((), p) = gpu.profile(|| step(args.warmup + args.steps + i))?;
+        profile.merge(&p);
+    }
+    let step_wall = w1.elapsed().as_secs_f64() / args.steps as f64;
+    let per_step = profile.scaled(args.steps);
+    let gpu_total = per_step.total_seconds();
+    println!(
+        "profiled U-Net step ({}): {:.0} ms wall, {:.0} ms of it in dispatches ({} dispatches \
+         per step)",
+        gpu.profile_method().describe(),
+        1e3 * step_wall,
+        1e3 * gpu_total,
+        per_step.dispatches()
+    );
+    println!("kernel family | dispatches per step | ms per step | % of step wall | % of GPU");
+    for f in per_step.families() {
+        println!(
+            "  {}: {} | {:.1} ms | {:.1} % | {:.1} %",
+            f.family,
+            f.dispatches,
+            1e3 * f.seconds,
+            100.0 * f.seconds / step_wall,
+            100.0 * f.seconds / gpu_total
+        );
+    }
+    println!("slowest entry points | dispatches per step | ms per step | % of GPU");
+    for k in per_step.kernels.iter().take(12) {
+        println!(
+            "  {}::{}: {} | {:.1} ms | {:.1} %",
+            k.family,
+            k.entry,
+            k.dispatches,
+            1e3 * k.seconds,
+            100.0 * k.seconds / gpu_total
+        );
+    }
     if !args.twin {
         return Ok(());
     }

@@ -1,7 +1,7 @@
 //! Set metrics on tiny hand-checked cases.
 use qemesh::eval::distance::Cloud;
 use qemesh::eval::matrix::{cloud_matrix, DistMatrix, DistanceBackend, PointDistance};
-use qemesh::eval::metrics::{jsd_histograms, jsd_sets, mmd_cov, one_nna};
+use qemesh::eval::metrics::{jsd_histograms, jsd_sets, mmd_cov, nna_ideal, one_nna};
 use qemesh::geometry::Rng;
 
 fn blob(rng: &mut Rng, centre: [f32; 3], n: usize, spread: f32) -> Vec<[f32; 3]> {
@@ -82,6 +82,38 @@ fn disjoint_clusters_give_full_1nna() {
     assert_eq!(acc, 1.0);
     // and COV: every generated shape picks some reference; 4 generated cover at most 4 of 6
     assert!(mmd_cov(&m(&gen, &refs, false)).unwrap().cov <= 4.0 / 6.0);
+}
+
+#[test]
+fn nna_ideal_is_what_two_samples_of_one_distribution_score() {
+    assert!((nna_ideal(40, 40).unwrap() - (0.5 - 1.0 / 158.0)).abs() < 1e-12);
+    assert!((nna_ideal(100, 40).unwrap() - 11460.0 / 19460.0).abs() < 1e-12);
+    assert_eq!(nna_ideal(1, 0), None);
+    // Monte Carlo: 10 "generated" and 4 "reference" points drawn from one uniform
+    // distribution on a line, 3000 draws; the mean 1-NNA is the closed form (0.5604)
+    let (g, r, trials) = (10usize, 4usize, 3000);
+    let mut rng = Rng::new(11);
+    let dist = |a: &[f64], b: &[f64]| -> DistMatrix {
+        let v = a
+            .iter()
+            .flat_map(|x| b.iter().map(move |y| (x - y).abs()))
+            .collect();
+        DistMatrix::new(a.len(), b.len(), v)
+    };
+    let mut total = 0.0;
+    for _ in 0..trials {
+        let gs: Vec<f64> = (0..g).map(|_| rng.f32() as f64).collect();
+        let rs: Vec<f64> = (0..r).map(|_| rng.f32() as f64).collect();
+        total += one_nna(&dist(&gs, &gs), &dist(&rs, &rs), &dist(&gs, &rs)).unwrap();
+    }
+    let mean = total / trials as f64;
+    let ideal = nna_ideal(g, r).unwrap();
+    assert!(
+        (mean - ideal).abs() < 0.01,
+        "mean 1-NNA {mean} vs closed form {ideal}"
+    );
+    // and it is not 0.5 at these sizes: the bound above tells them apart
+    assert!(ideal - 0.5 > 0.05);
 }
 
 #[test]

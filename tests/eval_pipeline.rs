@@ -74,6 +74,13 @@ fn full_table_on_two_folders_with_a_bad_file() {
     expected.sort();
     assert_eq!(keys, expected);
     assert_eq!(json["protocol"]["generated"]["count"], 4);
+    // the perfect generator's 1-NNA at the loaded set sizes, in closed form
+    let (g, r) = (
+        json["protocol"]["generated"]["count"].as_u64().unwrap() as usize,
+        json["protocol"]["reference"]["count"].as_u64().unwrap() as usize,
+    );
+    let ideal = qemesh::eval::metrics::nna_ideal(g, r).unwrap();
+    assert_eq!(json["protocol"]["nna_ideal"].as_f64().unwrap(), ideal);
     assert_eq!(json["protocol"]["generated"]["failed"], 1);
     assert!(json["protocol"]["generated"]["failures"][0]["file"]
         .as_str()

@@ -42,6 +42,20 @@ pub fn mmd_cov(gen_ref: &DistMatrix) -> Result<MmdCov> {
     })
 }
 
+/// The 1-NNA a perfect generator scores on average with `g` generated and `r` reference
+/// shapes: when both sets come from one distribution, a shape's nearest neighbour in the
+/// pooled set (itself left out) is one of its own set with probability (own - 1) /
+/// (g + r - 1), so the expected accuracy is (g(g-1) + r(r-1)) / ((g+r)(g+r-1)). It is
+/// 0.5 - 1/(2(2n-1)), just under 0.5, for equal sets of n, and above 0.5 for unequal ones
+/// (100 vs 40: 58.9 %).
+pub fn nna_ideal(g: usize, r: usize) -> Option<f64> {
+    let n = g + r;
+    (n >= 2).then(|| {
+        let same = g * g.saturating_sub(1) + r * r.saturating_sub(1);
+        same as f64 / (n * (n - 1)) as f64
+    })
+}
+
 /// 1-NNA: leave-one-out 1-nearest-neighbour accuracy of telling generated from reference on
 /// the pooled set. 0.5 is ideal; 1.0 means the two sets are perfectly separable.
 pub fn one_nna(gen_gen: &DistMatrix, ref_ref: &DistMatrix, gen_ref: &DistMatrix) -> Result<f64> {

@@ -257,7 +257,10 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
             }
         }
     };
-    let mut report = EvalReport::default();
+    let mut report = EvalReport {
+        nna_ideal: super::metrics::nna_ideal(generated.len(), reference.len()),
+        ..Default::default()
+    };
     let mut notes = Vec::new();
     if config.metrics.cd {
         let t = Instant::now();

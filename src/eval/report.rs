@@ -28,6 +28,9 @@ pub struct EvalReport {
     pub lfd: Option<SetScores>,
     pub jsd: Option<f64>,
     pub mesh: Option<MeshRates>,
+    /// What a perfect generator's 1-NNA is on average at these set sizes
+    /// ([`super::metrics::nna_ideal`]).
+    pub nna_ideal: Option<f64>,
     /// Point count, normalization, EMD variant, seed, set sizes, failures, timings...
     pub protocol: serde_json::Value,
 }
@@ -37,6 +40,9 @@ impl EvalReport {
     pub fn to_json(&self) -> serde_json::Value {
         let f = |s: &Option<SetScores>, g: fn(&SetScores) -> f64| s.as_ref().map(g);
         let mut protocol = self.protocol.clone();
+        if let (Some(v), Some(obj)) = (self.nna_ideal, protocol.as_object_mut()) {
+            obj.insert("nna_ideal".into(), v.into());
+        }
         if let (Some(m), Some(obj)) = (&self.mesh, protocol.as_object_mut()) {
             obj.insert(
                 "mesh_stats".into(),
@@ -88,6 +94,12 @@ impl EvalReport {
                 cell(self.cd.as_ref().map(get), scales[0], decimals[0]),
                 cell(self.emd.as_ref().map(get), scales[1], decimals[1]),
                 cell(self.lfd.as_ref().map(get), scales[2], decimals[2]),
+            ));
+        }
+        if let Some(ideal) = self.nna_ideal {
+            out.push_str(&format!(
+                "  (1-NNA of a perfect generator at these set sizes: {} %)\n",
+                cell(Some(ideal), 100.0, 2)
             ));
         }
         out.push_str(&format!(

@@ -421,34 +421,16 @@ fn upload(device: &wgpu::Device, queue: &wgpu::Queue, mesh: &Mesh) -> Result<Mes
     let vertices = mesh.vertices();
     let vertex_bytes: &[u8] = bytemuck::cast_slice(&vertices);
     let index_bytes: &[u8] = bytemuck::cast_slice(&mesh.indices);
-    let max = device.limits().max_buffer_size;
-    if vertex_bytes.len() as u64 > max || index_bytes.len() as u64 > max {
-        return Err(Error::gpu(format!(
-            "a mesh of {} vertices and {} triangles needs buffers over the device's \
-             {max}-byte limit",
-            mesh.vertex_count(),
-            mesh.triangle_count()
-        )));
-    }
-    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
-    let buffer = |label, bytes: &[u8], usage| {
-        let b = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(label),
-            size: bytes.len() as u64,
-            usage: usage | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        queue.write_buffer(&b, 0, bytes);
-        b
-    };
-    let vertex = buffer("qemesh vertices", vertex_bytes, wgpu::BufferUsages::VERTEX);
-    let index = buffer("qemesh indices", index_bytes, wgpu::BufferUsages::INDEX);
-    let invalid = pollster::block_on(validation.pop());
-    let out_of_memory = pollster::block_on(oom.pop());
-    if let Some(e) = invalid.or(out_of_memory) {
-        return Err(Error::gpu(format!("uploading the mesh buffers: {e}")));
-    }
+    let (vertex, index) = crate::render::mesh::upload_mesh_buffers(
+        device,
+        queue,
+        "qemesh",
+        vertex_bytes,
+        index_bytes,
+        wgpu::BufferUsages::COPY_SRC,
+        mesh.vertex_count(),
+        mesh.triangle_count(),
+    )?;
     Ok(MeshBuffers {
         vertex,
         index,

@@ -288,6 +288,48 @@ fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result
     }
 }
 
+/// A vertex and an index buffer on `device` holding `vertex_bytes` and `index_bytes`
+/// (usages VERTEX / INDEX, COPY_DST and `extra`), named `label vertices` / `label
+/// indices`. A size over the device's buffer limit, an allocation or a validation error
+/// is an [`Error::Gpu`] that names the mesh by `vertices` and `triangles`. The
+/// generator's [`crate::generator::Generator::upload`] and the renderer both upload
+/// through it.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn upload_mesh_buffers(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    label: &str,
+    vertex_bytes: &[u8],
+    index_bytes: &[u8],
+    extra: wgpu::BufferUsages,
+    vertices: usize,
+    triangles: usize,
+) -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+    let max = device.limits().max_buffer_size;
+    if vertex_bytes.len() as u64 > max || index_bytes.len() as u64 > max {
+        return Err(Error::gpu(format!(
+            "a mesh of {vertices} vertices and {triangles} triangles needs buffers over the \
+             device's {max}-byte limit"
+        )));
+    }
+    scoped(device, "uploading the mesh buffers", || {
+        let buffer = |what: &str, bytes: &[u8], usage| {
+            let b = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(&format!("{label} {what}")),
+                size: bytes.len() as u64,
+                usage: usage | wgpu::BufferUsages::COPY_DST | extra,
+                mapped_at_creation: false,
+            });
+            queue.write_buffer(&b, 0, bytes);
+            b
+        };
+        (
+            buffer("vertices", vertex_bytes, wgpu::BufferUsages::VERTEX),
+            buffer("indices", index_bytes, wgpu::BufferUsages::INDEX),
+        )
+    })
+}
+
 fn texture(
     device: &wgpu::Device,
     label: &str,
@@ -567,40 +609,16 @@ impl<'g> MeshRenderer<'g> {
         let indices: Vec<u32> = mesh.triangles.iter().flatten().copied().collect();
         let vertex_bytes: &[u8] = bytemuck::cast_slice(&vertices);
         let index_bytes: &[u8] = bytemuck::cast_slice(&indices);
-        let max = self.gpu.limits().max_buffer_size;
-        if vertex_bytes.len() as u64 > max || index_bytes.len() as u64 > max {
-            return Err(Error::gpu(format!(
-                "a mesh of {} vertices and {} faces needs buffers over the device's \
-                 {max}-byte limit",
-                mesh.num_vertices(),
-                mesh.num_triangles()
-            )));
-        }
-        let device = self.gpu.device();
-        let (vertices, indices) = scoped(device, "uploading the mesh", || {
-            let buffer = |label, bytes: &[u8], usage| {
-                let b = device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(label),
-                    size: bytes.len() as u64,
-                    usage: usage | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                });
-                self.gpu.queue().write_buffer(&b, 0, bytes);
-                b
-            };
-            (
-                buffer(
-                    "render_mesh vertices",
-                    vertex_bytes,
-                    wgpu::BufferUsages::VERTEX,
-                ),
-                buffer(
-                    "render_mesh indices",
-                    index_bytes,
-                    wgpu::BufferUsages::INDEX,
-                ),
-            )
-        })?;
+        let (vertices, indices) = upload_mesh_buffers(
+            self.gpu.device(),
+            self.gpu.queue(),
+            "render_mesh",
+            vertex_bytes,
+            index_bytes,
+            wgpu::BufferUsages::empty(),
+            mesh.num_vertices(),
+            mesh.num_triangles(),
+        )?;
         Ok(Uploaded {
             vertices,
             indices,

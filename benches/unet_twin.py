@@ -197,7 +197,9 @@ def main():
         eps = torch.randn_like(x0)
         ab = alpha_bar[ts][:, None, None, None, None]
         x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps
-        loss = F.l1_loss(model(x_t, ts), eps)
+        # the config's target, as qemesh's trainer: ε or v = √ᾱ ε - √(1-ᾱ) x_0
+        goal = eps if d.get("prediction", "epsilon") == "epsilon" else ab.sqrt() * eps - (1 - ab).sqrt() * x0
+        loss = F.l1_loss(model(x_t, ts), goal)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         lv = loss.item()  # the trainer reads the loss back every step

@@ -167,8 +167,12 @@ fn dispatches_beyond_one_query_set_keep_their_order() {
     let a = p.entry_seconds("test_profile_spin", "spin_a") / light as f64;
     let b = p.entry_seconds("test_profile_spin", "spin_b") / 3.0;
     assert_eq!(p.dispatches(), light as u64 + 3);
+    // Misattributed by one query set, spin_b would read light times (b ≈ a). The heavy
+    // kernel does 2·LIGHT times the work; a fixed per-dispatch cost inflates the light
+    // ones under load (15.8× was measured with other processes on both cores), so the
+    // bound is 5×, far from both 1× and the ideal.
     assert!(
-        a > 0.0 && b > 20.0 * a,
+        a > 0.0 && b > 5.0 * a,
         "mean light {a:.2e} s, mean heavy {b:.2e} s: the heavy dispatches after the first \
          query set must stay the heavy ones"
     );

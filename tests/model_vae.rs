@@ -174,10 +174,19 @@ fn resume_reproduces_the_uninterrupted_loss_sequence() {
     let second = train_vae(gpu(), &o).unwrap();
     assert_eq!(second.first_step, 4);
     let joined: Vec<f32> = first.losses.iter().chain(&second.losses).copied().collect();
-    assert_eq!(
-        joined, s.losses,
-        "resumed run diverged from the uninterrupted one"
-    );
+    // Equal to float-atomic noise: D_occ's gradient wrt the latent grid is an atomicAdd
+    // scatter whose summation order lavapipe's threads may change from run to run (a clean
+    // CI run saw step 2 differ by 3e-7 between two uninterrupted legs). A resume that lost
+    // the optimizer state or the data position is off by orders of magnitude more.
+    assert_eq!(joined.len(), s.losses.len());
+    for (i, (a, b)) in joined.iter().zip(&s.losses).enumerate() {
+        assert!(
+            (a - b).abs() <= 2e-5 * b.abs(),
+            "resumed run diverged from the uninterrupted one at step {}: {joined:?} vs {:?}",
+            i + 1,
+            s.losses
+        );
+    }
     // the log has each step once
     let log = std::fs::read_to_string(split.join("log.csv")).unwrap();
     assert_eq!(log.lines().count(), 7, "{log}");

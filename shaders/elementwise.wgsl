@@ -42,6 +42,22 @@ fn split(rest: ptr<function, u32>, size: u32, d: u32, ia: ptr<function, u32>, ib
     *ib += c * dim(params.b_strides, d);
 }
 
+// The element offsets (a, b) of output element i of a broadcasting binary op.
+fn operand_offsets(i: u32) -> vec2<u32> {
+    var ia = 0u;
+    var ib = 0u;
+    var rest = i;
+    if (RANK > 0u) { split(&rest, E0, 0u, &ia, &ib); }
+    if (RANK > 1u) { split(&rest, E1, 1u, &ia, &ib); }
+    if (RANK > 2u) { split(&rest, E2, 2u, &ia, &ib); }
+    if (RANK > 3u) { split(&rest, E3, 3u, &ia, &ib); }
+    if (RANK > 4u) { split(&rest, E4, 4u, &ia, &ib); }
+    if (RANK > 5u) { split(&rest, E5, 5u, &ia, &ib); }
+    if (RANK > 6u) { split(&rest, E6, 6u, &ia, &ib); }
+    if (RANK > 7u) { split(&rest, E7, 7u, &ia, &ib); }
+    return vec2<u32>(ia, ib);
+}
+
 @group(0) @binding(0) var<uniform> params: ElementwiseParams;
 // The output comes first so that every entry point uses bindings 1..n without gaps.
 @group(0) @binding(1) var<storage, read_write> out0: array<f32>;
@@ -79,17 +95,9 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         var ia = i;
         var ib = i;
         if (BROADCAST) {
-            ia = 0u;
-            ib = 0u;
-            var rest = i;
-            if (RANK > 0u) { split(&rest, E0, 0u, &ia, &ib); }
-            if (RANK > 1u) { split(&rest, E1, 1u, &ia, &ib); }
-            if (RANK > 2u) { split(&rest, E2, 2u, &ia, &ib); }
-            if (RANK > 3u) { split(&rest, E3, 3u, &ia, &ib); }
-            if (RANK > 4u) { split(&rest, E4, 4u, &ia, &ib); }
-            if (RANK > 5u) { split(&rest, E5, 5u, &ia, &ib); }
-            if (RANK > 6u) { split(&rest, E6, 6u, &ia, &ib); }
-            if (RANK > 7u) { split(&rest, E7, 7u, &ia, &ib); }
+            let o = operand_offsets(i);
+            ia = o.x;
+            ib = o.y;
         }
         out0[i] = binary_op(in0[ia], in1[ib]);
     }
@@ -223,18 +231,8 @@ fn binary_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
             out4[i] = binary_op4(in4_0[i], in4_1[i]);
             continue;
         }
-        var ia = 0u;
-        var ib = 0u;
-        var rest = i * 4u;
-        if (RANK > 0u) { split(&rest, E0, 0u, &ia, &ib); }
-        if (RANK > 1u) { split(&rest, E1, 1u, &ia, &ib); }
-        if (RANK > 2u) { split(&rest, E2, 2u, &ia, &ib); }
-        if (RANK > 3u) { split(&rest, E3, 3u, &ia, &ib); }
-        if (RANK > 4u) { split(&rest, E4, 4u, &ia, &ib); }
-        if (RANK > 5u) { split(&rest, E5, 5u, &ia, &ib); }
-        if (RANK > 6u) { split(&rest, E6, 6u, &ia, &ib); }
-        if (RANK > 7u) { split(&rest, E7, 7u, &ia, &ib); }
-        out4[i] = binary_op4(load_a(ia, A_SPLAT), load_b(ib, B_SPLAT));
+        let o = operand_offsets(i * 4u);
+        out4[i] = binary_op4(load_a(o.x, A_SPLAT), load_b(o.y, B_SPLAT));
     }
 }
 

@@ -1,6 +1,8 @@
 //! Throughput of the model kernels of src/ops/{norm, trilinear, attention, loss, qem_loss} on the
 //! current adapter: `cargo bench --bench ops`. One line per case: time per call and the
 //! rate (GB/s of compulsory traffic, or GFLOP/s of the matmul-like work).
+//! Options: QEMESH_BENCH_REPS (repetitions, default 5), QEMESH_BENCH_ONLY (comma-separated
+//! section names, e.g. `attention`: group_norm, attention, trilinear, qem_loss, losses).
 use std::time::Instant;
 
 use qemesh::gpu::Gpu;
@@ -63,105 +65,124 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(5);
+    let only: Vec<String> = std::env::var("QEMESH_BENCH_ONLY")
+        .map(|s| s.split(',').map(|x| x.trim().to_string()).collect())
+        .unwrap_or_default();
+    let run = |section: &str| only.is_empty() || only.iter().any(|o| section.contains(o.as_str()));
 
     // GroupNorm [8, 32, 32³], 8 groups, affine.
-    let shape = [8, 32, 32, 32, 32];
-    let n: usize = shape.iter().product();
-    let x = tensor(&gpu, &shape, 1, -1.0, 1.0);
-    let w = tensor(&gpu, &[32], 2, 0.5, 1.5);
-    let b = tensor(&gpu, &[32], 3, -0.5, 0.5);
-    {
-        let _g = no_grad();
+    if run("group_norm") {
+        let shape = [8, 32, 32, 32, 32];
+        let n: usize = shape.iter().product();
+        let x = tensor(&gpu, &shape, 1, -1.0, 1.0);
+        let w = tensor(&gpu, &[32], 2, 0.5, 1.5);
+        let b = tensor(&gpu, &[32], 3, -0.5, 0.5);
+        {
+            let _g = no_grad();
+            let s = time(&gpu, reps, || {
+                norm::group_norm(&x, 8, Some(&w), Some(&b), 1e-5).unwrap();
+            });
+            // compulsory: read x twice for the two-pass statistics, once to normalize, write y
+            report(
+                "group_norm fwd [8,32,32^3]",
+                s,
+                (4 * n * 4) as f64,
+                "GB/s (4 passes)",
+            );
+        }
+        let xg = x.requires_grad_leaf();
+        let wg = w.requires_grad_leaf();
+        let bg = b.requires_grad_leaf();
+        let up = tensor(&gpu, &shape, 4, -1.0, 1.0);
         let s = time(&gpu, reps, || {
-            norm::group_norm(&x, 8, Some(&w), Some(&b), 1e-5).unwrap();
+            let y = norm::group_norm(&xg, 8, Some(&wg), Some(&bg), 1e-5).unwrap();
+            let l = ops::sum_all(&ops::mul(&y, &up).unwrap()).unwrap();
+            l.backward().unwrap();
         });
-        // compulsory: read x twice for the two-pass statistics, once to normalize, write y
-        report(
-            "group_norm fwd [8,32,32^3]",
-            s,
-            (4 * n * 4) as f64,
-            "GB/s (4 passes)",
+        println!(
+            "group_norm fwd+bwd [8,32,32^3] (incl. the mul + sum_all of the test loss): {:.2} ms",
+            s * 1e3
         );
     }
-    let xg = x.requires_grad_leaf();
-    let wg = w.requires_grad_leaf();
-    let bg = b.requires_grad_leaf();
-    let up = tensor(&gpu, &shape, 4, -1.0, 1.0);
-    let s = time(&gpu, reps, || {
-        let y = norm::group_norm(&xg, 8, Some(&wg), Some(&bg), 1e-5).unwrap();
-        let l = ops::sum_all(&ops::mul(&y, &up).unwrap()).unwrap();
-        l.backward().unwrap();
-    });
-    println!(
-        "group_norm fwd+bwd [8,32,32^3] (incl. the mul + sum_all of the test loss): {:.2} ms",
-        s * 1e3
-    );
 
-    // Attention T = 512, E = 32, 4 heads, B = 8.
-    let (bt, t, e, h) = (8, 512, 32, 4);
-    let q = tensor(&gpu, &[bt, t, e], 5, -1.0, 1.0);
-    let k = tensor(&gpu, &[bt, t, e], 6, -1.0, 1.0);
-    let v = tensor(&gpu, &[bt, t, e], 7, -1.0, 1.0);
-    // QKᵀ and PV: 2 · 2 · B · H · T² · Dh flops
-    let fwd_flops = 4.0 * (bt * t * t * e) as f64;
-    {
-        let _g = no_grad();
+    // Attention at the U-Net's shapes: T = 512 (8³ latents) and 64 (4³), E = 32–128 with 4
+    // heads; B8 T512 E32 is the line earlier logs report, B16 T512 E64 unet_tiny's middle
+    // at the bench's batch 16.
+    let shapes = [
+        (8, 512, 32, 4),
+        (16, 512, 64, 4),
+        (8, 512, 128, 4),
+        (8, 64, 128, 4),
+    ];
+    for (i, &(bt, t, e, h)) in shapes.iter().enumerate().filter(|_| run("attention")) {
+        let seed = 5 + 4 * i as u64;
+        let q = tensor(&gpu, &[bt, t, e], seed, -1.0, 1.0);
+        let k = tensor(&gpu, &[bt, t, e], seed + 1, -1.0, 1.0);
+        let v = tensor(&gpu, &[bt, t, e], seed + 2, -1.0, 1.0);
+        let name = format!("B{bt} T{t} E{e} H{h}");
+        // QKᵀ and PV: 2 · 2 · B · H · T² · Dh flops
+        let fwd_flops = 4.0 * (bt * t * t * e) as f64;
+        {
+            let _g = no_grad();
+            let s = time(&gpu, reps, || {
+                attention::attention(&q, &k, &v, h).unwrap();
+            });
+            report(&format!("attention fwd {name}"), s, fwd_flops, "GFLOP/s");
+        }
+        let (qg, kg, vg) = (
+            q.requires_grad_leaf(),
+            k.requires_grad_leaf(),
+            v.requires_grad_leaf(),
+        );
+        let go = tensor(&gpu, &[bt, t, e], seed + 3, -1.0, 1.0);
         let s = time(&gpu, reps, || {
-            attention::attention(&q, &k, &v, h).unwrap();
+            let o = attention::attention(&qg, &kg, &vg, h).unwrap();
+            let l = ops::sum_all(&ops::mul(&o, &go).unwrap()).unwrap();
+            l.backward().unwrap();
         });
-        report("attention fwd B8 T512 E32 H4", s, fwd_flops, "GFLOP/s");
+        // backward recompute: QKᵀ twice, dO·Vᵀ twice, dq, dk, dv: 7 T²·Dh products vs 2
+        report(
+            &format!("attention fwd+bwd {name}"),
+            s,
+            fwd_flops * (2.0 + 7.0) / 2.0,
+            "GFLOP/s",
+        );
     }
-    let (qg, kg, vg) = (
-        q.requires_grad_leaf(),
-        k.requires_grad_leaf(),
-        v.requires_grad_leaf(),
-    );
-    let go = tensor(&gpu, &[bt, t, e], 8, -1.0, 1.0);
-    let s = time(&gpu, reps, || {
-        let o = attention::attention(&qg, &kg, &vg, h).unwrap();
-        let l = ops::sum_all(&ops::mul(&o, &go).unwrap()).unwrap();
-        l.backward().unwrap();
-    });
-    // backward recompute: QKᵀ twice, dO·Vᵀ twice, dq, dk, dv: 7 T²·Dh products vs 2
-    report(
-        "attention fwd+bwd B8 T512 E32 H4",
-        s,
-        fwd_flops * (2.0 + 7.0) / 2.0,
-        "GFLOP/s",
-    );
 
     // Trilinear: latent [4, 8, 32³] sampled at 4 · 28672 points (the occupancy decoder's 7
     // taps of 4096 points).
-    let grid = tensor(&gpu, &[4, 8, 32, 32, 32], 9, -1.0, 1.0);
-    let p = 7 * 4096;
-    let pts = tensor(&gpu, &[4, p, 3], 10, -1.0, 1.0);
-    {
-        let _g = no_grad();
+    if run("trilinear") {
+        let grid = tensor(&gpu, &[4, 8, 32, 32, 32], 9, -1.0, 1.0);
+        let p = 7 * 4096;
+        let pts = tensor(&gpu, &[4, p, 3], 10, -1.0, 1.0);
+        {
+            let _g = no_grad();
+            let s = time(&gpu, reps, || {
+                trilinear::trilinear(&grid, &pts).unwrap();
+            });
+            let samples = (4 * p * 8) as f64;
+            println!(
+                "trilinear fwd 4x{p} points, C8, 32^3: {:.2} ms, {:.1} M samples/s",
+                s * 1e3,
+                samples / s / 1e6
+            );
+        }
+        let gg = grid.requires_grad_leaf();
+        let gup = tensor(&gpu, &[4, p, 8], 11, -1.0, 1.0);
         let s = time(&gpu, reps, || {
-            trilinear::trilinear(&grid, &pts).unwrap();
+            let y = trilinear::trilinear(&gg, &pts).unwrap();
+            let l = ops::sum_all(&ops::mul(&y, &gup).unwrap()).unwrap();
+            l.backward().unwrap();
         });
-        let samples = (4 * p * 8) as f64;
         println!(
-            "trilinear fwd 4x{p} points, C8, 32^3: {:.2} ms, {:.1} M samples/s",
-            s * 1e3,
-            samples / s / 1e6
+            "trilinear fwd+bwd (grid grad, auto scatter): {:.2} ms",
+            s * 1e3
         );
     }
-    let gg = grid.requires_grad_leaf();
-    let gup = tensor(&gpu, &[4, p, 8], 11, -1.0, 1.0);
-    let s = time(&gpu, reps, || {
-        let y = trilinear::trilinear(&gg, &pts).unwrap();
-        let l = ops::sum_all(&ops::mul(&y, &gup).unwrap()).unwrap();
-        l.backward().unwrap();
-    });
-    println!(
-        "trilinear fwd+bwd (grid grad, auto scatter): {:.2} ms",
-        s * 1e3
-    );
 
     // QEM loss at the training size: B = 8, N = 32, K = 2, 8192 samples per shape on a
     // sphere of radius 0.6 (about 1500 active cells per shape, like a ShapeNet shape).
-    {
+    if run("qem_loss") {
         let (b, n, kk, per_shape) = (8, 32, 2, 8192);
         let h = 2.0 / n as f64;
         let mut rng = qemesh::geometry::rng::Rng::new(14);
@@ -257,6 +278,9 @@ fn main() {
     }
 
     // Losses over 4M elements.
+    if !run("losses") {
+        return;
+    }
     let m = 1 << 22;
     let a = tensor(&gpu, &[m], 12, -1.0, 1.0);
     let bb = tensor(&gpu, &[m], 13, 0.0, 1.0);

@@ -3,6 +3,10 @@
 // Forward: online (flash-style) softmax, one invocation per QB consecutive queries of one
 // (b, h), its q rows and output accumulators in registers, one pass over the keys with
 // running max m and running sum l; it also stores the row's log-sum-exp L = m + log l.
+// Every workgroup serves one (b, h): the rows all its invocations stream (k and v in the
+// forward and dq, q and dO in dk/dv) are staged in workgroup tiles by all of them together,
+// so each global row is loaded once per workgroup instead of once per invocation (on
+// lavapipe a storage load costs a bounds-checked gather per lane; a tile read does not).
 // Backward (the standard recompute): P_ij = exp(s_ij − L_i) is recomputed from q, k and L;
 //   D_i = Σ_d dO_i · O_i,  dS_ij = P_ij (dO_i · v_j − D_i),
 //   dq_i = scale Σ_j dS_ij k_j  (per query, attn_grad_q, which also stores D),
@@ -15,7 +19,7 @@ struct AttentionParams {
     heads: u32,   // H
     blocks: u32,  // ceil(T / QB): row blocks per (b, h)
     scale: f32,
-    pad0: u32,
+    groups: u32,  // ceil(blocks / WG): workgroups per (b, h)
     pad1: u32,
     pad2: u32,
 }
@@ -30,35 +34,51 @@ const D4MAX: u32 = 16u; // 64 channels
 const RMAX: u32 = 4u;
 // Finite stand-in for −∞: exp(LOWEST − s) is 0 without inf − inf = NaN on the first key.
 const LOWEST: f32 = -3.0e38;
+// Workgroup tiles: two of TILE4 vec4 chunks and two of TILE4 scalars, 15 KiB in all (under
+// WebGPU's guaranteed 16 KiB, so a host's default-limits device runs them too). A tile
+// holds TK rows of the streamed tensors.
+const TILE4: u32 = 384u;
+override TK: u32 = TILE4 / DH4;
+
+var<workgroup> tile_a: array<vec4<f32>, TILE4>;
+var<workgroup> tile_b: array<vec4<f32>, TILE4>;
+var<workgroup> tile_s: array<f32, TILE4>;
+var<workgroup> tile_t: array<f32, TILE4>;
 
 @group(0) @binding(0) var<uniform> params: AttentionParams;
 
 struct Block {
     bh_row0: u32, // row index (b·T + t) of token 0 of this batch, times E, plus h·DH
-    first: u32,   // first token of the block
-    count: u32,   // valid rows in the block (≤ QB)
+    first: u32,   // first token of the block (clamped to the last block, see `valid`)
+    count: u32,   // rows of the block to store (0 for an invocation past the last block)
     lse_row0: u32, // (b·H + h)·T: index of token 0 of this (b, h) in lse and D
 }
 
-// Element (b, t, h, d) is at ((b·T + t)·E + h·DH + d); a block's base is (b·T)·E + h·DH.
+// Workgroup w serves (b, h) = w / groups and its row blocks [(w % groups)·WG, +WG). An
+// invocation past the last block computes the last block again and stores nothing: every
+// invocation must reach the barriers. `ok` is false for whole workgroups past the grid
+// (a 2-D dispatch rounds up), a uniform condition.
 fn block_of(wid: vec3<u32>, nwg: vec3<u32>, lid: u32, ok: ptr<function, bool>) -> Block {
-    let inv = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG + lid;
-    let total = params.batch * params.heads * params.blocks;
-    *ok = inv < total;
-    let blk = inv % params.blocks;
-    let bh = inv / params.blocks;
+    let w = wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y;
+    let bh = w / params.groups;
+    *ok = bh < params.batch * params.heads;
+    let blk = (w % params.groups) * WG + lid;
     let b = bh / params.heads;
     let h = bh % params.heads;
     var out: Block;
     out.bh_row0 = b * params.tokens * params.heads * DH + h * DH;
-    out.first = blk * QB;
-    out.count = min(QB, params.tokens - min(out.first, params.tokens));
+    out.first = min(blk, params.blocks - 1u) * QB;
+    out.count = select(0u, min(QB, params.tokens - out.first), blk < params.blocks);
     out.lse_row0 = bh * params.tokens;
     return out;
 }
 
 fn row_base(blk: Block, t: u32) -> u32 {
     return blk.bh_row0 + t * params.heads * DH;
+}
+// Rows of the block past its end repeat its last row; they are computed, never stored.
+fn block_row(blk: Block, r: u32) -> u32 {
+    return blk.first + min(r, min(QB, params.tokens - blk.first) - 1u);
 }
 
 // Element indices of chunk c of the row at `base`, clamped into the row (so every load is
@@ -75,6 +95,11 @@ fn lse_index(blk: Block, t: u32) -> u32 {
 
 fn chunk_lanes(c: u32) -> u32 {
     return min(4u, DH - 4u * c);
+}
+
+// Rows of the tile starting at token j0.
+fn tile_rows(j0: u32) -> u32 {
+    return min(TK, params.tokens - j0);
 }
 
 // ---- forward: out O [B, T, E], lse [B, H, T]
@@ -108,8 +133,7 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var m: array<f32, RMAX>;
     var l: array<f32, RMAX>;
     for (var r = 0u; r < QB; r++) {
-        // Rows past the end repeat the last valid row; they are computed, never stored.
-        let base = row_base(blk, blk.first + min(r, blk.count - 1u));
+        let base = row_base(blk, block_row(blk, r));
         for (var c = 0u; c < DH4; c++) {
             q[r][c] = fw_q4(base, c) * params.scale;
             acc[r][c] = vec4<f32>(0.0);
@@ -121,22 +145,33 @@ fn attn_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var kr: array<vec4<f32>, D4MAX>;
     var p: array<f32, RMAX>;
     var corr: array<f32, RMAX>;
-    for (var j = 0u; j < params.tokens; j++) {
-        let kb = row_base(blk, j);
-        for (var c = 0u; c < DH4; c++) { kr[c] = fw_k4(kb, c); }
-        for (var r = 0u; r < QB; r++) {
-            var s = 0.0;
-            for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); }
-            let m_new = max(m[r], s);
-            corr[r] = exp(m[r] - m_new);
-            p[r] = exp(s - m_new);
-            l[r] = l[r] * corr[r] + p[r];
-            m[r] = m_new;
+    for (var j0 = 0u; j0 < params.tokens; j0 += TK) {
+        let n = tile_rows(j0);
+        workgroupBarrier(); // the previous tile is consumed
+        for (var i = lid; i < n * DH4; i += WG) {
+            let kb = row_base(blk, j0 + i / DH4);
+            tile_a[i] = fw_k4(kb, i % DH4);
+            tile_b[i] = fw_v4(kb, i % DH4);
         }
-        for (var c = 0u; c < DH4; c++) {
-            let vc = fw_v4(kb, c);
+        workgroupBarrier();
+        for (var j = 0u; j < n; j++) {
+            for (var c = 0u; c < DH4; c++) { kr[c] = tile_a[j * DH4 + c]; }
             for (var r = 0u; r < QB; r++) {
-                acc[r][c] = acc[r][c] * corr[r] + p[r] * vc;
+                var s = 0.0;
+                for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); }
+                // One exp instead of two: the factor of whichever of m and s is smaller.
+                let d = s - m[r];
+                let e = exp(-abs(d));
+                corr[r] = select(1.0, e, d > 0.0);
+                p[r] = select(e, 1.0, d > 0.0);
+                l[r] = l[r] * corr[r] + p[r];
+                m[r] = max(m[r], s);
+            }
+            for (var c = 0u; c < DH4; c++) {
+                let vc = tile_b[j * DH4 + c];
+                for (var r = 0u; r < QB; r++) {
+                    acc[r][c] = acc[r][c] * corr[r] + p[r] * vc;
+                }
             }
         }
     }
@@ -195,7 +230,7 @@ fn attn_grad_q(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     var lse: array<f32, RMAX>;
     var delta: array<f32, RMAX>;
     for (var r = 0u; r < QB; r++) {
-        let t = blk.first + min(r, blk.count - 1u);
+        let t = block_row(blk, r);
         let base = row_base(blk, t);
         var dd = 0.0;
         for (var c = 0u; c < DH4; c++) {
@@ -209,15 +244,27 @@ fn attn_grad_q(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     }
     var kr: array<vec4<f32>, D4MAX>;
     var vr: array<vec4<f32>, D4MAX>;
-    for (var j = 0u; j < params.tokens; j++) {
-        let kb = row_base(blk, j);
-        for (var c = 0u; c < DH4; c++) { kr[c] = gq_k4(kb, c); vr[c] = gq_v4(kb, c); }
-        for (var r = 0u; r < QB; r++) {
-            var s = 0.0;
-            var dp = 0.0;
-            for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); dp += dot(g[r][c], vr[c]); }
-            let ds = exp(s - lse[r]) * (dp - delta[r]);
-            for (var c = 0u; c < DH4; c++) { dq[r][c] += ds * kr[c]; }
+    for (var j0 = 0u; j0 < params.tokens; j0 += TK) {
+        let n = tile_rows(j0);
+        workgroupBarrier();
+        for (var i = lid; i < n * DH4; i += WG) {
+            let kb = row_base(blk, j0 + i / DH4);
+            tile_a[i] = gq_k4(kb, i % DH4);
+            tile_b[i] = gq_v4(kb, i % DH4);
+        }
+        workgroupBarrier();
+        for (var j = 0u; j < n; j++) {
+            for (var c = 0u; c < DH4; c++) {
+                kr[c] = tile_a[j * DH4 + c];
+                vr[c] = tile_b[j * DH4 + c];
+            }
+            for (var r = 0u; r < QB; r++) {
+                var s = 0.0;
+                var dp = 0.0;
+                for (var c = 0u; c < DH4; c++) { s += dot(q[r][c], kr[c]); dp += dot(g[r][c], vr[c]); }
+                let ds = exp(s - lse[r]) * (dp - delta[r]);
+                for (var c = 0u; c < DH4; c++) { dq[r][c] += ds * kr[c]; }
+            }
         }
     }
     for (var r = 0u; r < blk.count; r++) {
@@ -269,7 +316,7 @@ fn attn_grad_kv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var dk: array<array<vec4<f32>, D4MAX>, RMAX>;
     var dv: array<array<vec4<f32>, D4MAX>, RMAX>;
     for (var r = 0u; r < QB; r++) {
-        let base = row_base(blk, blk.first + min(r, blk.count - 1u));
+        let base = row_base(blk, block_row(blk, r));
         for (var c = 0u; c < DH4; c++) {
             k[r][c] = gk_k4(base, c) * params.scale;
             v[r][c] = gk_v4(base, c);
@@ -279,21 +326,37 @@ fn attn_grad_kv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     }
     var qr: array<vec4<f32>, D4MAX>;
     var gr: array<vec4<f32>, D4MAX>;
-    for (var i = 0u; i < params.tokens; i++) {
-        let qb = row_base(blk, i);
-        for (var c = 0u; c < DH4; c++) { qr[c] = gk_q4(qb, c); gr[c] = gk_do4(qb, c); }
-        let li = lse_index(blk, i);
-        let lse = gk_lse[li];
-        let delta = gk_delta[li];
-        for (var r = 0u; r < QB; r++) {
-            var s = 0.0;
-            var dp = 0.0;
-            for (var c = 0u; c < DH4; c++) { s += dot(qr[c], k[r][c]); dp += dot(gr[c], v[r][c]); }
-            let p = exp(s - lse);
-            let ds = p * (dp - delta);
+    for (var i0 = 0u; i0 < params.tokens; i0 += TK) {
+        let n = tile_rows(i0);
+        workgroupBarrier();
+        for (var x = lid; x < n * DH4; x += WG) {
+            let qb = row_base(blk, i0 + x / DH4);
+            tile_a[x] = gk_q4(qb, x % DH4);
+            tile_b[x] = gk_do4(qb, x % DH4);
+        }
+        for (var x = lid; x < n; x += WG) {
+            let li = lse_index(blk, i0 + x);
+            tile_s[x] = gk_lse[li];
+            tile_t[x] = gk_delta[li];
+        }
+        workgroupBarrier();
+        for (var i = 0u; i < n; i++) {
             for (var c = 0u; c < DH4; c++) {
-                dv[r][c] += p * gr[c];
-                dk[r][c] += ds * qr[c];
+                qr[c] = tile_a[i * DH4 + c];
+                gr[c] = tile_b[i * DH4 + c];
+            }
+            let lse = tile_s[i];
+            let delta = tile_t[i];
+            for (var r = 0u; r < QB; r++) {
+                var s = 0.0;
+                var dp = 0.0;
+                for (var c = 0u; c < DH4; c++) { s += dot(qr[c], k[r][c]); dp += dot(gr[c], v[r][c]); }
+                let p = exp(s - lse);
+                let ds = p * (dp - delta);
+                for (var c = 0u; c < DH4; c++) {
+                    dv[r][c] += p * gr[c];
+                    dk[r][c] += ds * qr[c];
+                }
             }
         }
     }

@@ -137,11 +137,20 @@ fn check(b: usize, t: usize, e: usize, h: usize, logit_gain: f32, seed: u64) {
 #[test]
 fn matches_cpu_reference_on_odd_sizes() {
     // Head dims 4 (4 rows per invocation; T = 37 leaves a ragged block), 5 (a partial vec4
-    // chunk) and 20 (one row per invocation, five chunks). Few distinct head dims: each is
+    // chunk) and 20 (3, 2 and 1 rows per invocation in the forward, dq and dk/dv kernels,
+    // five chunks). Few distinct head dims: each is
     // its own set of pipelines, and lavapipe compiles each for seconds on a cold cache.
     check(2, 37, 12, 3, 1.0, 1);
     check(2, 7, 15, 3, 1.0, 2);
     check(3, 19, 40, 2, 1.0, 3);
+}
+
+#[test]
+fn many_workgroups_and_tiles_per_head() {
+    // Head dim 20: 76 rows per workgroup tile, so T = 203 spans three tiles (the last with
+    // 51 rows), and 68 / 102 / 203 row blocks of 3 / 2 / 1 rows (forward, dq, dk/dv) span
+    // two to four workgroups of 64, the last ones partly idle.
+    check(1, 203, 40, 2, 1.0, 4);
 }
 
 #[test]

@@ -12,7 +12,7 @@
 //! probabilities from it (no T×T matrix is ever stored).
 use bytemuck::{Pod, Zeroable};
 
-use crate::gpu::{workgroups_for, Arg, Kernel, Launch};
+use crate::gpu::{Arg, Kernel, Launch, Workgroups};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
@@ -21,7 +21,8 @@ pub static KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/attention.wgsl"),
 };
 
-const WG: usize = 64;
+/// Largest workgroup: one (b, h)'s row blocks per workgroup, fewer where T is small.
+const MAX_WG: usize = 64;
 /// Largest head dim (the WGSL `DMAX`).
 pub const MAX_HEAD_DIM: usize = 64;
 /// Largest rows per invocation (the WGSL `RMAX`).
@@ -36,7 +37,7 @@ struct AttentionParams {
     heads: u32,
     blocks: u32,
     scale: f32,
-    pad0: u32,
+    groups: u32,
     pad1: u32,
     pad2: u32,
 }
@@ -46,19 +47,41 @@ struct Plan {
     params: AttentionParams,
     head_dim: usize,
     rows: usize,
+    workgroup: usize,
 }
 
 impl Plan {
+    /// The same attention blocked for a kernel that keeps `arrays` row arrays (q, outputs,
+    /// ...) per row in registers: as many rows per invocation as fit about 128 floats, so
+    /// each row read from a tile feeds several rows' FMAs without spilling. Measured here:
+    /// the forward (2 arrays) runs 1.6–1.8× faster at 4 rows than at 2 for Dh = 16–32, the
+    /// backward kernels (3 and 4 arrays) slow down at 4.
+    fn blocked(&self, arrays: usize) -> Plan {
+        let mut plan = *self;
+        let tokens = self.params.tokens as usize;
+        let rows = (128 / (arrays * self.head_dim)).clamp(1, MAX_ROWS).min(tokens);
+        let blocks = tokens.div_ceil(rows);
+        // A power of two of at least 8 lanes (lavapipe's SIMD width), no wider than the
+        // blocks need: idle lanes of a workgroup still run the loop.
+        plan.workgroup = blocks.next_power_of_two().clamp(8, MAX_WG);
+        plan.rows = rows;
+        plan.params.blocks = blocks as u32;
+        plan.params.groups = blocks.div_ceil(plan.workgroup) as u32;
+        plan
+    }
+
     fn constants(&self) -> [(&'static str, f64); 3] {
         [
-            ("WG", WG as f64),
+            ("WG", self.workgroup as f64),
             ("DH", self.head_dim as f64),
             ("QB", self.rows as f64),
         ]
     }
-    fn invocations(&self) -> usize {
+    /// Every workgroup serves one (b, h): the k/v (or q/dO) tiles it stages are shared by
+    /// all of its invocations.
+    fn workgroups(&self) -> Workgroups {
         let p = &self.params;
-        (p.batch * p.heads * p.blocks) as usize
+        Workgroups::Linear(p.batch * p.heads * p.groups)
     }
 }
 
@@ -78,8 +101,9 @@ pub fn attention_scaled(
     scale: f32,
 ) -> Result<Tensor> {
     let plan = plan(q, k, v, heads, scale)?;
+    let fw = plan.blocked(2); // q and the output accumulators
     let gpu = q.gpu();
-    let p = &plan.params;
+    let p = &fw.params;
     let out = Tensor::empty(gpu, q.shape())?;
     let lse = Tensor::empty(
         gpu,
@@ -88,7 +112,7 @@ pub fn attention_scaled(
     gpu.launch(&Launch {
         kernel: &KERNEL,
         entry: "attn_forward",
-        constants: &plan.constants(),
+        constants: &fw.constants(),
         params: bytemuck::bytes_of(p),
         args: &[
             Arg::write(out.storage()),
@@ -97,7 +121,7 @@ pub fn attention_scaled(
             Arg::read(k.storage()),
             Arg::read(v.storage()),
         ],
-        workgroups: workgroups_for(plan.invocations(), WG),
+        workgroups: fw.workgroups(),
     })?;
     // The closure keeps the log-sum-exp (not the output, which it is given).
     Ok(Tensor::from_op(
@@ -141,22 +165,25 @@ fn plan(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, scale: f32) -> Result<
             "attention: scale {scale} is not finite"
         )));
     }
-    // Several rows per invocation reuse each loaded k/v row; keep their registers ≤ ~32
-    // floats per array.
-    let rows = (32 / head_dim).clamp(1, MAX_ROWS).min(tokens);
+    // At most one row per invocation, one workgroup per (b, h) row: the most workgroups
+    // any blocking asks for.
+    if u32::try_from(batch * heads * tokens).is_err() {
+        return Err(Error::shape(format!("attention: {s:?} is too large")));
+    }
     Ok(Plan {
         params: AttentionParams {
             batch: batch as u32,
             tokens: tokens as u32,
             heads: heads as u32,
-            blocks: tokens.div_ceil(rows) as u32,
+            blocks: 0,
             scale,
-            pad0: 0,
+            groups: 0,
             pad1: 0,
             pad2: 0,
         },
         head_dim,
-        rows,
+        rows: 0,
+        workgroup: 0,
     })
 }
 
@@ -169,15 +196,15 @@ fn backward(
 ) -> Result<Vec<Option<Tensor>>> {
     let (q, k, v) = (&inputs[0], &inputs[1], &inputs[2]);
     let gpu = q.gpu();
-    let p = &plan.params;
+    let gq = plan.blocked(3); // q, dO and dq
     let dq = Tensor::empty(gpu, q.shape())?;
     let delta = Tensor::empty(gpu, lse.shape())?;
     // dq's kernel also produces D = rowsum(dO ∘ O), which dk/dv need, so it always runs.
     gpu.launch(&Launch {
         kernel: &KERNEL,
         entry: "attn_grad_q",
-        constants: &plan.constants(),
-        params: bytemuck::bytes_of(p),
+        constants: &gq.constants(),
+        params: bytemuck::bytes_of(&gq.params),
         args: &[
             Arg::write(dq.storage()),
             Arg::write(delta.storage()),
@@ -188,16 +215,17 @@ fn backward(
             Arg::read(lse.storage()),
             Arg::read(output.storage()),
         ],
-        workgroups: workgroups_for(plan.invocations(), WG),
+        workgroups: gq.workgroups(),
     })?;
     let (dk, dv) = if k.requires_grad() || v.requires_grad() {
         let dk = Tensor::empty(gpu, k.shape())?;
         let dv = Tensor::empty(gpu, v.shape())?;
+        let gkv = plan.blocked(4); // k, v, dk and dv
         gpu.launch(&Launch {
             kernel: &KERNEL,
             entry: "attn_grad_kv",
-            constants: &plan.constants(),
-            params: bytemuck::bytes_of(p),
+            constants: &gkv.constants(),
+            params: bytemuck::bytes_of(&gkv.params),
             args: &[
                 Arg::write(dk.storage()),
                 Arg::write(dv.storage()),
@@ -208,7 +236,7 @@ fn backward(
                 Arg::read(lse.storage()),
                 Arg::read(delta.storage()),
             ],
-            workgroups: workgroups_for(plan.invocations(), WG),
+            workgroups: gkv.workgroups(),
         })?;
         (Some(dk), Some(dv))
     } else {

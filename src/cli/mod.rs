@@ -123,6 +123,11 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Render(args) => render::run(args),
         Command::Extract(args) => extract::run(args),
         Command::Bundle(args) => bundle::run(&args),
-        Command::Sample(args) => sample::run(&args),
+        Command::Sample(args) => {
+            if !sample::run(&args)? {
+                std::process::exit(check::EXIT_NOT_A_VALID_SOLID);
+            }
+            Ok(())
+        }
     }
 }

@@ -331,8 +331,21 @@ fn summary(args: &SampleArgs, r: &SampleRun) -> Vec<String> {
     lines
 }
 
-pub fn run(args: &SampleArgs) -> Result<()> {
+/// Sample, write and print the summary; returns whether every sample is a valid solid (the
+/// caller turns `false` into exit status [`super::check::EXIT_NOT_A_VALID_SOLID`], after
+/// everything was written, so a script notices an empty or broken sample).
+pub fn run(args: &SampleArgs) -> Result<bool> {
     let gpu = Gpu::new()?;
     let r = run_with(&gpu, args)?;
-    super::remesh::print_lines(&summary(args, &r))
+    super::remesh::print_lines(&summary(args, &r))?;
+    let bad = r.samples.iter().filter(|s| !s.stats.valid).count();
+    if bad > 0 {
+        eprintln!(
+            "qemesh sample: {bad} of {} samples are not valid solids or have no surface \
+             (listed above; the others are written); exit status {}",
+            r.samples.len(),
+            super::check::EXIT_NOT_A_VALID_SOLID
+        );
+    }
+    Ok(bad == 0)
 }

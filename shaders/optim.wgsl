@@ -2,6 +2,9 @@
 // then one workgroup that reduces them and writes the clip scale), the fused AdamW update
 // that reads that scale from the buffer (no CPU round trip), and the EMA of the weights.
 // Every sum runs in a fixed order, so a step gives the same bits on every run.
+// Each kernel has a vec4 form for tensors whose length is a multiple of 4 (the host picks
+// it): the same arithmetic per element, a quarter of the loads (lavapipe loads storage
+// lane by lane with a bounds check each, so one vec4 costs about a third of four scalars).
 
 struct OptimParams {
     n: u32,
@@ -53,6 +56,25 @@ fn sumsq_partial(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
     }
     for (; i < stop; i++) {
         acc.x += grad_in[i] * grad_in[i];
+    }
+    partials[params.out_offset + t] = (acc.x + acc.y) + (acc.z + acc.w);
+}
+
+// sumsq_partial for n % 4 == 0 (chunk is a multiple of 4): the same sums, vec4 loads.
+@group(0) @binding(2) var<storage, read> grad_in4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn sumsq_partial_vec4(@builtin(workgroup_id) wid: vec3<u32>,
+                      @builtin(num_workgroups) nwg: vec3<u32>,
+                      @builtin(local_invocation_index) lid: u32) {
+    let t = linear_id(wid, nwg, lid);
+    let start = t * params.chunk;
+    if (start >= params.n) { return; }
+    let stop = min(params.n, start + params.chunk) / 4u;
+    var acc = vec4<f32>(0.0);
+    for (var i = start / 4u; i < stop; i++) {
+        let g = grad_in4[i];
+        acc += g * g;
     }
     partials[params.out_offset + t] = (acc.x + acc.y) + (acc.z + acc.w);
 }
@@ -128,6 +150,31 @@ fn adamw(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     }
 }
 
+// adamw for n % 4 == 0; params.n counts vec4s here.
+@group(0) @binding(1) var<storage, read_write> param4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> exp_avg4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> exp_avg_sq4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> grad4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn adamw_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let scale = clip[1];
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        let g = grad4[i] * scale;
+        let m0 = exp_avg4[i];
+        let m = m0 + (1.0 - params.beta1) * (g - m0);
+        let v = params.beta2 * exp_avg_sq4[i] + (1.0 - params.beta2) * g * g;
+        exp_avg4[i] = m;
+        exp_avg_sq4[i] = v;
+        let denom = sqrt(v) / params.bias_correction2_sqrt + params.eps;
+        param4[i] = param4[i] * params.decay_factor - params.step_size * (m / denom);
+    }
+}
+
 // ---- EMA and copies -------------------------------------------------------------------
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<storage, read> src: array<f32>;
@@ -152,5 +199,32 @@ fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let i = base + k * WG;
         if (i >= params.n) { return; }
         dst[i] = src[i];
+    }
+}
+
+// ema and copy for n % 4 == 0; params.n counts vec4s here.
+@group(0) @binding(1) var<storage, read_write> dst4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> src4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn ema_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_index) lid: u32) {
+    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        let d = dst4[i];
+        dst4[i] = d + (1.0 - params.value) * (src4[i] - d);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn copy_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        dst4[i] = src4[i];
     }
 }

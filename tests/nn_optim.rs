@@ -5,8 +5,10 @@ use qemesh::ops;
 use qemesh::tensor::{Parameter, Tensor};
 use qemesh::testing::{assert_close, gpu, random_vec};
 
-/// Odd sizes; 1031 spans several norm partials, [1] is a lone scalar.
-const SHAPES: [&[usize]; 5] = [&[7, 13], &[1], &[300], &[3, 5, 17], &[1031]];
+/// Odd sizes; 1031 spans several norm partials, [1] is a lone scalar. 300 and 4 × 1030
+/// take the vec4 kernels (the latter over two workgroups and 17 norm partials, the last
+/// ragged), the others the scalar ones.
+const SHAPES: [&[usize]; 6] = [&[7, 13], &[1], &[300], &[3, 5, 17], &[1031], &[4, 1030]];
 
 struct Hyper {
     lr: f64,
@@ -259,8 +261,8 @@ fn adamw_rejects_a_different_parameter_list() {
     let refs: Vec<&Parameter> = params.iter().collect();
     let mut opt = AdamW::new(&refs).unwrap();
     let err = opt.step(&refs[1..]).unwrap_err().to_string();
-    assert!(err.contains("given 4 parameters, built for 5"), "{err}");
-    let swapped = [refs[1], refs[0], refs[2], refs[3], refs[4]];
+    assert!(err.contains("given 5 parameters, built for 6"), "{err}");
+    let swapped = [refs[1], refs[0], refs[2], refs[3], refs[4], refs[5]];
     let err = opt.step(&swapped).unwrap_err().to_string();
     assert!(
         err.contains("layer1.weight") && err.contains("layer0.weight"),

@@ -77,7 +77,7 @@ pub fn sumsq_partial(partials: &Tensor, offset: usize, grad: &Tensor) -> Result<
     };
     grad.gpu().launch(&Launch {
         kernel: &KERNEL,
-        entry: "sumsq_partial",
+        entry: if vec4(grad) { "sumsq_partial_vec4" } else { "sumsq_partial" },
         constants: &[("WG", WG as f64)],
         params: bytemuck::bytes_of(&p),
         args: &[Arg::write(partials.storage()), Arg::read(grad.storage())],
@@ -175,8 +175,9 @@ pub fn adamw_update(
     let t = h.step.min(i32::MAX as u64) as i32;
     let bc1 = 1.0 - f64::from(h.beta1).powi(t);
     let bc2 = 1.0 - f64::from(h.beta2).powi(t);
+    let v4 = vec4(param);
     let p = OptimParams {
-        n: count(param.numel(), "adamw")?,
+        n: count(param.numel() / if v4 { 4 } else { 1 }, "adamw")?,
         lr: h.lr,
         beta1: h.beta1,
         beta2: h.beta2,
@@ -188,7 +189,7 @@ pub fn adamw_update(
     };
     param.gpu().launch(&Launch {
         kernel: &KERNEL,
-        entry: "adamw",
+        entry: if v4 { "adamw_vec4" } else { "adamw" },
         constants: &[("WG", WG as f64), ("ITEMS", ITEMS as f64)],
         params: bytemuck::bytes_of(&p),
         args: &[
@@ -198,7 +199,7 @@ pub fn adamw_update(
             Arg::read(grad.storage()),
             Arg::read(clip.storage()),
         ],
-        workgroups: workgroups_for(param.numel(), WG * ITEMS),
+        workgroups: workgroups_for(p.n as usize, WG * ITEMS),
     })
 }
 
@@ -209,11 +210,10 @@ pub fn ema_update(shadow: &Tensor, value: &Tensor, decay: f32) -> Result<()> {
         return Ok(());
     }
     let p = OptimParams {
-        n: count(shadow.numel(), "ema")?,
         value: decay,
         ..Default::default()
     };
-    run_pair("ema", &p, shadow, value)
+    run_pair(["ema", "ema_vec4"], p, shadow, value)
 }
 
 /// `dst = src` elementwise, in place (no new buffer).
@@ -222,20 +222,31 @@ pub fn copy_into(dst: &Tensor, src: &Tensor) -> Result<()> {
     if dst.numel() == 0 {
         return Ok(());
     }
-    let p = OptimParams {
-        n: count(dst.numel(), "copy")?,
-        ..Default::default()
-    };
-    run_pair("copy", &p, dst, src)
+    run_pair(["copy", "copy_vec4"], OptimParams::default(), dst, src)
 }
 
-fn run_pair(entry: &'static str, p: &OptimParams, dst: &Tensor, src: &Tensor) -> Result<()> {
+/// An elementwise dst/src kernel: its scalar entry, or its vec4 entry when the length is a
+/// multiple of 4 (`p.n` is set here, in elements or vec4s).
+fn run_pair(
+    entries: [&'static str; 2],
+    mut p: OptimParams,
+    dst: &Tensor,
+    src: &Tensor,
+) -> Result<()> {
+    let v4 = vec4(dst);
+    p.n = count(dst.numel() / if v4 { 4 } else { 1 }, entries[0])?;
     dst.gpu().launch(&Launch {
         kernel: &KERNEL,
-        entry,
+        entry: entries[usize::from(v4)],
         constants: &[("WG", WG as f64), ("ITEMS", ITEMS as f64)],
-        params: bytemuck::bytes_of(p),
+        params: bytemuck::bytes_of(&p),
         args: &[Arg::write(dst.storage()), Arg::read(src.storage())],
-        workgroups: workgroups_for(dst.numel(), WG * ITEMS),
+        workgroups: workgroups_for(p.n as usize, WG * ITEMS),
     })
+}
+
+/// Whether a tensor (and the others of the same length its kernel binds) is read as whole
+/// vec4s: its length a multiple of 4.
+fn vec4(t: &Tensor) -> bool {
+    t.numel() % 4 == 0
 }

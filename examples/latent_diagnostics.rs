@@ -166,9 +166,11 @@ fn main() -> qemesh::Result<()> {
         let ab = sched.alphas_cumprod[t];
         let eps = diffusion::sample_noise(&gpu, &shape, 7, &ids, 0)?;
         let xt = diffusion::q_sample(&sched, &x0, &eps, &vec![t; b])?;
-        let e = bundle
+        let out = bundle
             .unet
             .forward(&xt, &vec![t; b], labels, &Ctx::eval())?;
+        // A v-model's output is v̂, not ε̂: compare the ε̂ it implies.
+        let e = diffusion::predicted_eps(&sched, prediction, t, &xt, &out)?;
         let mean_abs = |a: &Tensor, b: &Tensor| -> qemesh::Result<f64> {
             Ok(qemesh::ops::elementwise::abs(&a.sub(b)?)?
                 .sum_all()?

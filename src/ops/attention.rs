@@ -59,7 +59,9 @@ impl Plan {
     fn blocked(&self, arrays: usize) -> Plan {
         let mut plan = *self;
         let tokens = self.params.tokens as usize;
-        let rows = (128 / (arrays * self.head_dim)).clamp(1, MAX_ROWS).min(tokens);
+        let rows = (128 / (arrays * self.head_dim))
+            .clamp(1, MAX_ROWS)
+            .min(tokens);
         let blocks = tokens.div_ceil(rows);
         // A power of two of at least 8 lanes (lavapipe's SIMD width), no wider than the
         // blocks need: idle lanes of a workgroup still run the loop.
@@ -165,8 +167,8 @@ fn plan(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, scale: f32) -> Result<
             "attention: scale {scale} is not finite"
         )));
     }
-    // At most one row per invocation, one workgroup per (b, h) row: the most workgroups
-    // any blocking asks for.
+    // Any blocking dispatches fewer than batch · heads · tokens workgroups (one row per
+    // invocation, at least 8 invocations per workgroup), so their count fits in 32 bits.
     if u32::try_from(batch * heads * tokens).is_err() {
         return Err(Error::shape(format!("attention: {s:?} is too large")));
     }

@@ -77,7 +77,11 @@ pub fn sumsq_partial(partials: &Tensor, offset: usize, grad: &Tensor) -> Result<
     };
     grad.gpu().launch(&Launch {
         kernel: &KERNEL,
-        entry: if vec4(grad) { "sumsq_partial_vec4" } else { "sumsq_partial" },
+        entry: if vec4(grad) {
+            "sumsq_partial_vec4"
+        } else {
+            "sumsq_partial"
+        },
         constants: &[("WG", WG as f64)],
         params: bytemuck::bytes_of(&p),
         args: &[Arg::write(partials.storage()), Arg::read(grad.storage())],

@@ -36,6 +36,11 @@ fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG + lid;
 }
 
+// First element of an elementwise kernel's invocation: it handles base + k·WG, k < ITEMS.
+fn items_base(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+}
+
 // ---- global gradient norm -------------------------------------------------------------
 @group(0) @binding(1) var<storage, read_write> partials: array<f32>;
 @group(0) @binding(2) var<storage, read> grad_in: array<f32>;
@@ -132,21 +137,37 @@ fn clip_scale(@builtin(local_invocation_index) lid: u32) {
 @group(0) @binding(4) var<storage, read> grad: array<f32>;
 @group(0) @binding(5) var<storage, read> clip: array<f32>;
 
+// The update of four elements (the scalar kernel runs it on splats and keeps lane x, so both
+// kernels share one formula and give the same bits).
+struct AdamWState {
+    p: vec4<f32>,
+    m: vec4<f32>,
+    v: vec4<f32>,
+}
+
+fn adamw_step(p: vec4<f32>, m0: vec4<f32>, v0: vec4<f32>, grad_in: vec4<f32>, scale: f32) -> AdamWState {
+    let g = grad_in * scale;
+    var s: AdamWState;
+    s.m = m0 + (1.0 - params.beta1) * (g - m0);
+    s.v = params.beta2 * v0 + (1.0 - params.beta2) * g * g;
+    let denom = sqrt(s.v) / params.bias_correction2_sqrt + params.eps;
+    s.p = p * params.decay_factor - params.step_size * (s.m / denom);
+    return s;
+}
+
 @compute @workgroup_size(WG)
 fn adamw(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     let scale = clip[1];
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }
-        let g = grad[i] * scale;
-        let m = exp_avg[i] + (1.0 - params.beta1) * (g - exp_avg[i]);
-        let v = params.beta2 * exp_avg_sq[i] + (1.0 - params.beta2) * g * g;
-        exp_avg[i] = m;
-        exp_avg_sq[i] = v;
-        let denom = sqrt(v) / params.bias_correction2_sqrt + params.eps;
-        param[i] = param[i] * params.decay_factor - params.step_size * (m / denom);
+        let s = adamw_step(vec4<f32>(param[i]), vec4<f32>(exp_avg[i]), vec4<f32>(exp_avg_sq[i]),
+                           vec4<f32>(grad[i]), scale);
+        exp_avg[i] = s.m.x;
+        exp_avg_sq[i] = s.v.x;
+        param[i] = s.p.x;
     }
 }
 
@@ -159,19 +180,15 @@ fn adamw(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
 @compute @workgroup_size(WG)
 fn adamw_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     let scale = clip[1];
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }
-        let g = grad4[i] * scale;
-        let m0 = exp_avg4[i];
-        let m = m0 + (1.0 - params.beta1) * (g - m0);
-        let v = params.beta2 * exp_avg_sq4[i] + (1.0 - params.beta2) * g * g;
-        exp_avg4[i] = m;
-        exp_avg_sq4[i] = v;
-        let denom = sqrt(v) / params.bias_correction2_sqrt + params.eps;
-        param4[i] = param4[i] * params.decay_factor - params.step_size * (m / denom);
+        let s = adamw_step(param4[i], exp_avg4[i], exp_avg_sq4[i], grad4[i], scale);
+        exp_avg4[i] = s.m;
+        exp_avg_sq4[i] = s.v;
+        param4[i] = s.p;
     }
 }
 
@@ -183,7 +200,7 @@ fn adamw_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
 @compute @workgroup_size(WG)
 fn ema(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
        @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }
@@ -194,7 +211,7 @@ fn ema(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3
 @compute @workgroup_size(WG)
 fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }
@@ -209,7 +226,7 @@ fn copy(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 @compute @workgroup_size(WG)
 fn ema_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }
@@ -221,7 +238,7 @@ fn ema_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
 @compute @workgroup_size(WG)
 fn copy_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
-    let base = (wid.x + wid.y * nwg.x + wid.z * nwg.x * nwg.y) * WG * ITEMS + lid;
+    let base = items_base(wid, nwg, lid);
     for (var k = 0u; k < ITEMS; k++) {
         let i = base + k * WG;
         if (i >= params.n) { return; }

@@ -5,8 +5,8 @@
 // running max m and running sum l; it also stores the row's log-sum-exp L = m + log l.
 // Every workgroup serves one (b, h): the rows all its invocations stream (k and v in the
 // forward and dq, q and dO in dk/dv) are staged in workgroup tiles by all of them together,
-// so each global row is loaded once per workgroup instead of once per invocation (on
-// lavapipe a storage load costs a bounds-checked gather per lane; a tile read does not).
+// so each global row is loaded, clamped and masked once per workgroup instead of once per
+// invocation (docs/benchmarks.md: 1.75–2.7× faster forwards on lavapipe).
 // Backward (the standard recompute): P_ij = exp(s_ij − L_i) is recomputed from q, k and L;
 //   D_i = Σ_d dO_i · O_i,  dS_ij = P_ij (dO_i · v_j − D_i),
 //   dq_i = scale Σ_j dS_ij k_j  (per query, attn_grad_q, which also stores D),
@@ -49,7 +49,7 @@ var<workgroup> tile_t: array<f32, TILE4>;
 
 struct Block {
     bh_row0: u32, // row index (b·T + t) of token 0 of this batch, times E, plus h·DH
-    first: u32,   // first token of the block (clamped to the last block, see `valid`)
+    first: u32,   // first token of the block (of the last block past the end, see `count`)
     count: u32,   // rows of the block to store (0 for an invocation past the last block)
     lse_row0: u32, // (b·H + h)·T: index of token 0 of this (b, h) in lse and D
 }

@@ -108,49 +108,52 @@ fn main() {
     // Attention at the U-Net's shapes: T = 512 (8³ latents) and 64 (4³), E = 32–128 with 4
     // heads; B8 T512 E32 is the line earlier logs report, B16 T512 E64 unet_tiny's middle
     // at the bench's batch 16.
-    let shapes = [
-        (8, 512, 32, 4),
-        (16, 512, 64, 4),
-        (8, 512, 128, 4),
-        (8, 64, 128, 4),
-    ];
-    for (i, &(bt, t, e, h)) in shapes.iter().enumerate().filter(|_| run("attention")) {
-        let seed = 5 + 4 * i as u64;
-        let q = tensor(&gpu, &[bt, t, e], seed, -1.0, 1.0);
-        let k = tensor(&gpu, &[bt, t, e], seed + 1, -1.0, 1.0);
-        let v = tensor(&gpu, &[bt, t, e], seed + 2, -1.0, 1.0);
-        let name = format!("B{bt} T{t} E{e} H{h}");
-        // QKᵀ and PV: 2 · 2 · B · H · T² · Dh flops
-        let fwd_flops = 4.0 * (bt * t * t * e) as f64;
-        {
-            let _g = no_grad();
+    if run("attention") {
+        let shapes = [
+            (8, 512, 32, 4),
+            (16, 512, 64, 4),
+            (8, 512, 128, 4),
+            (8, 64, 128, 4),
+        ];
+        for (i, &(bt, t, e, h)) in shapes.iter().enumerate() {
+            let seed = 5 + 4 * i as u64;
+            let q = tensor(&gpu, &[bt, t, e], seed, -1.0, 1.0);
+            let k = tensor(&gpu, &[bt, t, e], seed + 1, -1.0, 1.0);
+            let v = tensor(&gpu, &[bt, t, e], seed + 2, -1.0, 1.0);
+            let name = format!("B{bt} T{t} E{e} H{h}");
+            // QKᵀ and PV: 2 · 2 · B · H · T² · Dh flops
+            let fwd_flops = 4.0 * (bt * t * t * e) as f64;
+            {
+                let _g = no_grad();
+                let s = time(&gpu, reps, || {
+                    attention::attention(&q, &k, &v, h).unwrap();
+                });
+                report(&format!("attention fwd {name}"), s, fwd_flops, "GFLOP/s");
+            }
+            let (qg, kg, vg) = (
+                q.requires_grad_leaf(),
+                k.requires_grad_leaf(),
+                v.requires_grad_leaf(),
+            );
+            let go = tensor(&gpu, &[bt, t, e], seed + 3, -1.0, 1.0);
             let s = time(&gpu, reps, || {
-                attention::attention(&q, &k, &v, h).unwrap();
+                let o = attention::attention(&qg, &kg, &vg, h).unwrap();
+                let l = ops::sum_all(&ops::mul(&o, &go).unwrap()).unwrap();
+                l.backward().unwrap();
             });
-            report(&format!("attention fwd {name}"), s, fwd_flops, "GFLOP/s");
+            // backward recompute: QKᵀ twice, dO·Vᵀ twice, dq, dk, dv: 7 T²·Dh products vs 2
+            report(
+                &format!("attention fwd+bwd {name}"),
+                s,
+                fwd_flops * (2.0 + 7.0) / 2.0,
+                "GFLOP/s",
+            );
         }
-        let (qg, kg, vg) = (
-            q.requires_grad_leaf(),
-            k.requires_grad_leaf(),
-            v.requires_grad_leaf(),
-        );
-        let go = tensor(&gpu, &[bt, t, e], seed + 3, -1.0, 1.0);
-        let s = time(&gpu, reps, || {
-            let o = attention::attention(&qg, &kg, &vg, h).unwrap();
-            let l = ops::sum_all(&ops::mul(&o, &go).unwrap()).unwrap();
-            l.backward().unwrap();
-        });
-        // backward recompute: QKᵀ twice, dO·Vᵀ twice, dq, dk, dv: 7 T²·Dh products vs 2
-        report(
-            &format!("attention fwd+bwd {name}"),
-            s,
-            fwd_flops * (2.0 + 7.0) / 2.0,
-            "GFLOP/s",
-        );
+
+        // Trilinear: latent [4, 8, 32³] sampled at 4 · 28672 points (the occupancy decoder's 7
+        // taps of 4096 points).
     }
 
-    // Trilinear: latent [4, 8, 32³] sampled at 4 · 28672 points (the occupancy decoder's 7
-    // taps of 4096 points).
     if run("trilinear") {
         let grid = tensor(&gpu, &[4, 8, 32, 32, 32], 9, -1.0, 1.0);
         let p = 7 * 4096;

@@ -17,7 +17,8 @@
 use std::time::Instant;
 
 use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
-use qemesh::ops::conv3d::{self, Conv3dShape};
+use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
+use qemesh::ops::conv3d_tiled;
 use qemesh::ops::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
 use qemesh::tensor::{no_grad, Tensor};
 use qemesh::testing::random_vec;
@@ -261,11 +262,41 @@ impl Bench {
         Tensor::from_slice(&self.gpu, shape, &random_vec(seed, n, -1.0, 1.0))
     }
 
-    /// Forward, backward-input and backward-weight of one conv shape on the conv kernels.
-    fn conv(&self, s: Conv3dShape, label: &str) -> Result<()> {
+    /// Forward, backward-input and backward-weight of one conv shape on the conv kernels of
+    /// `variant` (the tiled lines say "on tiled").
+    fn conv(&self, s: Conv3dShape, label: &str, variant: Conv3dVariant) -> Result<()> {
+        let label = match variant {
+            Conv3dVariant::Register => label.to_string(),
+            Conv3dVariant::Tiled => format!("{label} on tiled"),
+        };
         if !self.selected(&format!("conv3d forward {label}")) {
             return Ok(());
         }
+        let tiled = variant == Conv3dVariant::Tiled;
+        let forward = |x: &Tensor, w: &Tensor, b: &Tensor, s: &Conv3dShape| {
+            if tiled {
+                conv3d_tiled::forward_raw(x, w, Some(b), s)
+            } else {
+                conv3d::forward_raw(x, w, Some(b), s)
+            }
+            .map(drop)
+        };
+        let backward_input = |gy: &Tensor, w: &Tensor, s: &Conv3dShape| {
+            if tiled {
+                conv3d_tiled::backward_input_raw(gy, w, s)
+            } else {
+                conv3d::backward_input_raw(gy, w, s)
+            }
+            .map(drop)
+        };
+        let backward_weight = |x: &Tensor, gy: &Tensor, s: &Conv3dShape| {
+            if tiled {
+                conv3d_tiled::backward_weight_raw(x, gy, s)
+            } else {
+                conv3d::backward_weight_raw(x, gy, s)
+            }
+            .map(drop)
+        };
         let o = s.out_dims();
         let x = self.random(
             1,
@@ -286,19 +317,16 @@ impl Bench {
         let xs = self.random(5, &[1, s.c_in, 8, 8, s.in_dims[2]])?;
         let gys = self.random(6, &[1, s.c_out, so[0], so[1], so[2]])?;
         let flops = 2.0 * s.macs() as f64;
-        let m = self.measure(
-            || conv3d::forward_raw(&xs, &w, Some(&b), &small).map(drop),
-            || conv3d::forward_raw(&x, &w, Some(&b), &s).map(drop),
-        )?;
+        let m = self.measure(|| forward(&xs, &w, &b, &small), || forward(&x, &w, &b, &s))?;
         self.report(&format!("conv3d forward {label}"), flops, &m);
         let m = self.measure(
-            || conv3d::backward_input_raw(&gys, &w, &small).map(drop),
-            || conv3d::backward_input_raw(&gy, &w, &s).map(drop),
+            || backward_input(&gys, &w, &small),
+            || backward_input(&gy, &w, &s),
         )?;
         self.report(&format!("conv3d backward-input {label}"), flops, &m);
         let m = self.measure(
-            || conv3d::backward_weight_raw(&xs, &gys, &small).map(drop),
-            || conv3d::backward_weight_raw(&x, &gy, &s).map(drop),
+            || backward_weight(&xs, &gys, &small),
+            || backward_weight(&x, &gy, &s),
         )?;
         self.report(&format!("conv3d backward-weight {label}"), flops, &m);
         Ok(())
@@ -489,14 +517,26 @@ fn main() -> Result<()> {
     for (c, n) in [(32, 64), (64, 32), (128, 16)] {
         cases.push((conv_shape(paper_batch, c, c, n, 1), paper_note));
     }
-    for (s, note) in cases {
+    // The adapter's variant on every case, then the other one: on every case on a GPU
+    // (the register kernels for comparison), on the representative case only on a CPU
+    // adapter, where the tiled GEMMs are not what runs and would double the bench's time.
+    let own = Conv3dVariant::for_gpu(&gpu);
+    let other = match own {
+        Conv3dVariant::Register => Conv3dVariant::Tiled,
+        Conv3dVariant::Tiled => Conv3dVariant::Register,
+    };
+    for (i, (s, note)) in cases.into_iter().enumerate() {
         let fitted = fit_batch(&gpu, s);
         let note = if fitted.batch != s.batch {
             format!("{note} (b{} exceeds the binding cap)", s.batch)
         } else {
             note.to_string()
         };
-        bench.conv(fitted, &label(&fitted, &note))?;
+        let label = label(&fitted, &note);
+        bench.conv(fitted, &label, own)?;
+        if !cpu_adapter || i == 0 {
+            bench.conv(fitted, &label, other)?;
+        }
     }
     // The 1x1x1 conv (the heads' Conv1, tiny: 16->32 over 32^3) on both kernels.
     let head = Conv3dShape {
@@ -508,7 +548,11 @@ fn main() -> Result<()> {
         stride: 1,
         pad: 0,
     };
-    bench.conv(head, &label(&head, " (head Conv1) on conv"))?;
+    bench.conv(
+        head,
+        &label(&head, " (head Conv1) on conv"),
+        Conv3dVariant::Register,
+    )?;
     bench.pointwise_on_matmul(head, &label(&head, " (head Conv1) on matmul"))?;
     // The tiny config's other 1x1x1 convs: the encoder's Conv1(32->16) at 8^3 and the
     // heads' Conv1(8->16), Conv1(16->12) at 32^3.
@@ -523,7 +567,11 @@ fn main() -> Result<()> {
             in_dims: [n; 3],
             ..head
         };
-        bench.conv(s, &label(&s, &format!("{note} on conv")))?;
+        bench.conv(
+            s,
+            &label(&s, &format!("{note} on conv")),
+            Conv3dVariant::Register,
+        )?;
         bench.pointwise_on_matmul(s, &label(&s, &format!("{note} on matmul")))?;
     }
 

@@ -22,6 +22,7 @@ fn devices_lists_adapters() {
         "driver:",
         "storage binding",
         "kernel features:",
+        "kernel variants: conv3d ",
     ] {
         assert!(text.contains(key), "missing {key:?} in:\n{text}");
     }

@@ -1,8 +1,9 @@
 //! conv3d through the engine: every (kernel, stride, padding) the kernels take against the
 //! CPU reference on odd sizes (forward and the three gradients via autograd), multi-block
 //! shapes with z tails, both paths of the 1x1x1 conv, finite-difference gradient checks,
-//! and the errors for unsupported input.
-use qemesh::ops::conv3d::{self, Conv3dShape};
+//! and the errors for unsupported input. Both variants run everywhere: the register
+//! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick.
+use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::matmul::MatmulVariant;
 use qemesh::ops::{self, reference};
 use qemesh::tensor::Tensor;
@@ -23,9 +24,18 @@ fn w_shape(s: &Conv3dShape) -> Vec<usize> {
     vec![s.c_out, s.c_in, s.kernel, s.kernel, s.kernel]
 }
 
-/// Forward with bias, then backward of <y, gy>: every output and gradient vs the reference.
+const VARIANTS: [Conv3dVariant; 2] = [Conv3dVariant::Register, Conv3dVariant::Tiled];
+
+/// Forward with bias, then backward of <y, gy>: every output and gradient vs the
+/// reference, on each variant.
 fn check_op(s: Conv3dShape, seed: u64) {
-    let what = format!("{s:?}");
+    for variant in VARIANTS {
+        check_op_on(s, seed, variant);
+    }
+}
+
+fn check_op_on(s: Conv3dShape, seed: u64, variant: Conv3dVariant) {
+    let what = format!("{s:?} {variant:?}");
     let x = random_vec(seed, s.input_len(), -1.0, 1.0);
     let w = random_vec(seed + 1, s.weight_len(), -1.0, 1.0);
     let b = random_vec(seed + 2, s.c_out, -1.0, 1.0);
@@ -33,7 +43,7 @@ fn check_op(s: Conv3dShape, seed: u64) {
     let xt = upload(&x_shape(&s), &x).requires_grad_leaf();
     let wt = upload(&w_shape(&s), &w).requires_grad_leaf();
     let bt = upload(&[s.c_out], &b).requires_grad_leaf();
-    let y = ops::conv3d(&xt, &wt, Some(&bt), s.stride, s.pad).expect("conv3d");
+    let y = conv3d::conv3d_with(&xt, &wt, Some(&bt), s.stride, s.pad, variant).expect("conv3d");
     let o = s.out_dims();
     assert_eq!(y.shape(), [s.batch, s.c_out, o[0], o[1], o[2]], "{what}");
     let want = reference::conv3d_forward(&s, &x, &w, Some(&b));
@@ -100,6 +110,10 @@ fn multi_block_shapes_with_z_tails_match_the_reference() {
         (3, 5, 13, [9, 7, 17], 3, 2, 1),
         (2, 1, 8, [9, 8, 11], 2, 1, 0),
         (1, 13, 3, [5, 9, 7], 3, 1, 1),
+        // More than one 64-row workgroup tile of the tiled variant: in the forward and
+        // weight gradient (c_out 70), in the input gradient (c_in 70).
+        (1, 3, 70, [4, 3, 5], 3, 1, 1),
+        (1, 70, 2, [3, 4, 5], 3, 2, 1),
     ];
     for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad)) in shapes.into_iter().enumerate() {
         let s = Conv3dShape {
@@ -194,12 +208,14 @@ fn conv3d_gradients_match_finite_differences() {
         let x = random_vec(10 + i as u64, xs.iter().product(), -1.0, 1.0);
         let w = random_vec(20 + i as u64, ws.iter().product(), -1.0, 1.0);
         let b = random_vec(30 + i as u64, 2, -1.0, 1.0);
-        grad_check(
-            &[(&xs, &x), (&ws, &w), (&[2], &b)],
-            opts,
-            &format!("conv3d k{kernel} s{stride} p{pad}"),
-            |t| ops::conv3d(&t[0], &t[1], Some(&t[2]), stride, pad),
-        );
+        for variant in VARIANTS {
+            grad_check(
+                &[(&xs, &x), (&ws, &w), (&[2], &b)],
+                opts,
+                &format!("conv3d k{kernel} s{stride} p{pad} {variant:?}"),
+                |t| conv3d::conv3d_with(&t[0], &t[1], Some(&t[2]), stride, pad, variant),
+            );
+        }
     }
 }
 

@@ -72,6 +72,20 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                 used.join(", ")
             }
         );
+        // Which kernel variants the GEMM-like ops run on this adapter.
+        let conv = crate::ops::conv3d::Conv3dVariant::for_device_type(info.device_type);
+        let matmul = crate::ops::matmul::MatmulVariant::for_device_type(info.device_type);
+        println!(
+            "    kernel variants: conv3d {}, matmul {}",
+            match conv {
+                crate::ops::conv3d::Conv3dVariant::Register => "register-blocked",
+                crate::ops::conv3d::Conv3dVariant::Tiled => "workgroup-tiled implicit GEMM",
+            },
+            match matmul {
+                crate::ops::matmul::MatmulVariant::Register => "register-blocked",
+                crate::ops::matmul::MatmulVariant::Tiled => "workgroup-tiled",
+            }
+        );
         match crate::gpu::pipeline_cache_location(info, a.features) {
             Ok(path) => {
                 let size = std::fs::metadata(&path).map(|m| m.len()).ok();

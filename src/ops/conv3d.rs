@@ -6,9 +6,11 @@
 //! pipelines are specialised by (kernel, stride, padding) through override constants, so
 //! the tap loops unroll. The weight gradient is split-K over output rows (no atomics)
 //! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
-//! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]).
+//! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]). On GPUs the three passes
+//! run as workgroup-tiled implicit GEMMs instead ([`Conv3dVariant`], conv3d_tiled.rs).
 use bytemuck::{Pod, Zeroable};
 
+use super::conv3d_tiled;
 use super::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
 pub use super::reference::Conv3dShape;
 use crate::gpu::{workgroups_for, Arg, Kernel, Launch, Workgroups};
@@ -67,6 +69,31 @@ const MAX_WEIGHT_GRAD_SPLITS: usize = 512;
 /// forward 3.7 vs 4.0, backward-input 5.0 vs 5.8, backward-weight 1.2 vs 6.2 (the
 /// split-K weight gradient has one tap per invocation there, so it is load-bound).
 pub const POINTWISE_VIA_MATMUL: bool = true;
+
+/// Which kernels run the k > 1 convs (the 1x1x1 ones go to the matmul kernel's variant).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Conv3dVariant {
+    /// conv3d.wgsl: register blocks over channels, y rows and z runs, no workgroup memory;
+    /// the fast one on CPU adapters (lavapipe).
+    Register,
+    /// conv3d_tiled.wgsl: implicit GEMMs on 16 TM x 64 workgroup tiles (real GPUs).
+    Tiled,
+}
+
+impl Conv3dVariant {
+    /// The variant for this adapter type, as for the matmul kernel.
+    pub fn for_gpu(gpu: &crate::gpu::Gpu) -> Conv3dVariant {
+        Conv3dVariant::for_device_type(gpu.info().device_type)
+    }
+
+    /// The variant for an adapter of this type (`qemesh devices` prints it).
+    pub fn for_device_type(device_type: wgpu::DeviceType) -> Conv3dVariant {
+        match MatmulVariant::for_device_type(device_type) {
+            MatmulVariant::Register => Conv3dVariant::Register,
+            MatmulVariant::Tiled => Conv3dVariant::Tiled,
+        }
+    }
+}
 
 /// Mirrors `Conv3dParams` in the WGSL (16 u32).
 #[repr(C)]
@@ -465,13 +492,26 @@ pub fn pointwise_backward_weight_raw(
 
 /// `conv3d(x [B, c_in, X, Y, Z], w [c_out, c_in, k, k, k], bias [c_out])` with zero
 /// `padding` on every side and `stride` (1 or 2) on every axis; kernel 1-4. Output
-/// [B, c_out, (X + 2 padding - k) / stride + 1, ..]. Differentiable in x, w and bias.
+/// [B, c_out, (X + 2 padding - k) / stride + 1, ..]. Differentiable in x, w and bias. Runs
+/// the adapter's variant ([`Conv3dVariant::for_gpu`]).
 pub fn conv3d(
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
     stride: usize,
     padding: usize,
+) -> Result<Tensor> {
+    conv3d_with(x, w, bias, stride, padding, Conv3dVariant::for_gpu(x.gpu()))
+}
+
+/// [`conv3d`] on an explicit variant (the tests run both on every adapter).
+pub fn conv3d_with(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    conv_variant: Conv3dVariant,
 ) -> Result<Tensor> {
     let s = conv3d_shape(x, w, stride, padding)?;
     if let Some(b) = bias {
@@ -484,9 +524,15 @@ pub fn conv3d(
         }
     }
     let via_matmul = POINTWISE_VIA_MATMUL && is_pointwise(&s);
-    let variant = MatmulVariant::for_gpu(x.gpu());
+    let variant = match conv_variant {
+        Conv3dVariant::Register => MatmulVariant::Register,
+        Conv3dVariant::Tiled => MatmulVariant::Tiled,
+    };
+    let tiled = conv_variant == Conv3dVariant::Tiled;
     let y = if via_matmul {
         pointwise_forward_raw(x, w, bias, &s, variant)?
+    } else if tiled {
+        conv3d_tiled::forward_raw(x, w, bias, &s)?
     } else {
         forward_raw(x, w, bias, &s)?
     };
@@ -503,6 +549,8 @@ pub fn conv3d(
                 .then(|| {
                     if via_matmul {
                         pointwise_backward_input_raw(gy, w, &s, variant)
+                    } else if tiled {
+                        conv3d_tiled::backward_input_raw(gy, w, &s)
                     } else {
                         backward_input_raw(gy, w, &s)
                     }
@@ -513,6 +561,8 @@ pub fn conv3d(
                 .then(|| {
                     if via_matmul {
                         pointwise_backward_weight_raw(x, gy, &s, variant)
+                    } else if tiled {
+                        conv3d_tiled::backward_weight_raw(x, gy, &s)
                     } else {
                         backward_weight_raw(x, gy, &s)
                     }

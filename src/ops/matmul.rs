@@ -47,7 +47,12 @@ pub enum MatmulVariant {
 impl MatmulVariant {
     /// The variant for this adapter type.
     pub fn for_gpu(gpu: &Gpu) -> MatmulVariant {
-        match gpu.info().device_type {
+        MatmulVariant::for_device_type(gpu.info().device_type)
+    }
+
+    /// The variant for an adapter of this type (`qemesh devices` prints it).
+    pub fn for_device_type(device_type: wgpu::DeviceType) -> MatmulVariant {
+        match device_type {
             wgpu::DeviceType::Cpu => MatmulVariant::Register,
             _ => MatmulVariant::Tiled,
         }

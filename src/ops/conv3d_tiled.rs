@@ -1,0 +1,261 @@
+//! The GPU variant of conv3d (shaders/conv3d_tiled.wgsl): each pass as an implicit GEMM
+//! whose workgroups stage 16-deep slices of the operands in workgroup memory, the layout
+//! real GPUs are built for. [`super::conv3d::Conv3dVariant::for_gpu`] picks it on every
+//! adapter that is not a CPU; lavapipe runs the register-blocked kernels of conv3d.rs,
+//! and the tests run both there against the same CPU reference.
+use bytemuck::{Pod, Zeroable};
+
+use super::reference::Conv3dShape;
+use crate::gpu::{Arg, Kernel, Launch, Workgroups};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+pub static KERNEL: Kernel = Kernel {
+    family: "conv3d_tiled",
+    source: include_str!("../../shaders/conv3d_tiled.wgsl"),
+};
+
+/// Columns (N) per workgroup tile (BN in the WGSL).
+const BN: usize = 64;
+/// K slice staged per step (BK).
+const BK: usize = 16;
+/// Workgroups the split-K weight gradient aims for: a few per streaming multiprocessor of
+/// a large GPU (132 on an H100), so that K = batch x voxels is spread over the device.
+const WEIGHT_GRAD_WORKGROUPS: usize = 1024;
+/// The per-dimension workgroup limit WebGPU guarantees.
+const MAX_GRID: usize = 65535;
+
+/// Mirrors `TiledParams` in the WGSL (16 u32).
+#[repr(C)]
+#[derive(Clone, Copy, Default, Pod, Zeroable)]
+struct TiledParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    k_per_split: u32,
+    batch: u32,
+    c_in: u32,
+    c_out: u32,
+    pad0: u32,
+    in_x: u32,
+    in_y: u32,
+    in_z: u32,
+    pad1: u32,
+    out_x: u32,
+    out_y: u32,
+    out_z: u32,
+    pad2: u32,
+}
+
+/// Which GEMM a launch computes (the MODE override).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    Forward = 0,
+    BackwardInput = 1,
+    BackwardWeight = 2,
+}
+
+fn to_u32(v: usize, what: &str) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(format!("{what}: {v} does not fit in 32 bits")))
+}
+
+impl TiledParams {
+    /// The GEMM dimensions (m, n, k) of `mode` on `s`, with the conv's extents.
+    fn new(s: &Conv3dShape, mode: Mode) -> Result<Self> {
+        let o = s.out_dims();
+        let taps = s.kernel.pow(3);
+        let out_vox: usize = o.iter().product();
+        let in_vox: usize = s.in_dims.iter().product();
+        let (m, n, k) = match mode {
+            Mode::Forward => (s.c_out, s.batch * out_vox, s.c_in * taps),
+            Mode::BackwardInput => (s.c_in, s.batch * in_vox, s.c_out * taps),
+            Mode::BackwardWeight => (s.c_out, s.c_in * taps, s.batch * out_vox),
+        };
+        let what = "conv3d (tiled)";
+        Ok(TiledParams {
+            m: to_u32(m, what)?,
+            n: to_u32(n, what)?,
+            k: to_u32(k, what)?,
+            k_per_split: to_u32(k, what)?,
+            batch: to_u32(s.batch, what)?,
+            c_in: to_u32(s.c_in, what)?,
+            c_out: to_u32(s.c_out, what)?,
+            in_x: s.in_dims[0] as u32,
+            in_y: s.in_dims[1] as u32,
+            in_z: s.in_dims[2] as u32,
+            out_x: o[0] as u32,
+            out_y: o[1] as u32,
+            out_z: o[2] as u32,
+            ..Default::default()
+        })
+    }
+}
+
+/// Rows per invocation (TM): the workgroup tile is 16 TM rows high, so small channel
+/// counts (the tiny config's 8 and 16) do not fill a 64-row tile with padding.
+fn rows_per_invocation(m: usize) -> usize {
+    match m {
+        0..=16 => 1,
+        17..=32 => 2,
+        _ => 4,
+    }
+}
+
+/// Row tiles, column tiles and the grid that covers them for MODE 0 / 1 (column tiles
+/// folded over x and z when they exceed the per-dimension limit).
+fn grid(p: &TiledParams) -> Result<Workgroups> {
+    let rows = (p.m as usize).div_ceil(16 * rows_per_invocation(p.m as usize));
+    let cols = (p.n as usize).div_ceil(BN);
+    let x = cols.min(MAX_GRID);
+    let z = cols.div_ceil(x);
+    if rows > MAX_GRID || z > MAX_GRID {
+        return Err(Error::shape(format!(
+            "conv3d (tiled): a {} x {} GEMM needs more workgroups than a grid holds",
+            p.m, p.n
+        )));
+    }
+    Ok(Workgroups::Grid([x as u32, rows as u32, z as u32]))
+}
+
+fn launch(
+    x: &Tensor,
+    s: &Conv3dShape,
+    mode: Mode,
+    has_bias: bool,
+    p: &TiledParams,
+    args: &[Arg<'_>],
+    workgroups: Workgroups,
+) -> Result<()> {
+    // SAFETY: every load is guarded by its GEMM bounds (k < the split's end, m < M,
+    // n < N) and by the conv's extents (read_x / read_gy_gather return zero outside), the
+    // stores by m < M and n < N, and the workgroup tiles are indexed below BK x 65 by
+    // construction; tests/ops_conv3d.rs runs every (kernel, stride, padding) on odd
+    // sizes and odd channel counts through all three modes.
+    unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
+    let flag = |on: bool| if on { 1.0 } else { 0.0 };
+    let tm = rows_per_invocation(p.m as usize);
+    let constants = [
+        ("MODE", mode as u32 as f64),
+        ("KSIZE", s.kernel as f64),
+        ("STRIDE", s.stride as f64),
+        ("PAD", s.pad as f64),
+        ("TM", tm as f64),
+        ("HAS_BIAS", flag(has_bias)),
+    ];
+    x.gpu().launch(&Launch {
+        kernel: &KERNEL,
+        entry: "conv3d_tiled",
+        constants: &constants,
+        params: bytemuck::bytes_of(p),
+        args,
+        workgroups,
+    })
+}
+
+/// y = conv3d(x, w) (+ bias) on the tiled kernel. No graph.
+pub fn forward_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    s: &Conv3dShape,
+) -> Result<Tensor> {
+    let o = s.out_dims();
+    let y = Tensor::empty(x.gpu(), &[s.batch, s.c_out, o[0], o[1], o[2]])?;
+    if y.numel() == 0 {
+        return Ok(y);
+    }
+    let p = TiledParams::new(s, Mode::Forward)?;
+    launch(
+        x,
+        s,
+        Mode::Forward,
+        bias.is_some(),
+        &p,
+        &[
+            Arg::read(w.storage()),
+            Arg::read(x.storage()),
+            // Unused without a bias: any read-only buffer.
+            Arg::read(bias.map_or(w.storage(), |b| b.storage())),
+            Arg::write(y.storage()),
+        ],
+        grid(&p)?,
+    )?;
+    Ok(y)
+}
+
+/// The input gradient on the tiled kernel (the gather form of the transposed conv).
+pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let i = s.in_dims;
+    let gx = Tensor::empty(gy.gpu(), &[s.batch, s.c_in, i[0], i[1], i[2]])?;
+    if gx.numel() == 0 {
+        return Ok(gx);
+    }
+    let p = TiledParams::new(s, Mode::BackwardInput)?;
+    launch(
+        gy,
+        s,
+        Mode::BackwardInput,
+        false,
+        &p,
+        &[
+            Arg::read(w.storage()),
+            Arg::read(gy.storage()),
+            Arg::read(w.storage()),
+            Arg::write(gx.storage()),
+        ],
+        grid(&p)?,
+    )?;
+    Ok(gx)
+}
+
+/// (splits, K elements per split) of the tiled weight gradient: about
+/// [`WEIGHT_GRAD_WORKGROUPS`] workgroups, each split a multiple of the K slice.
+pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
+    let k = s.batch * s.out_dims().iter().product::<usize>();
+    let tiles = s.c_out.div_ceil(16 * rows_per_invocation(s.c_out))
+        * (s.c_in * s.kernel.pow(3)).div_ceil(BN);
+    let wanted = WEIGHT_GRAD_WORKGROUPS
+        .div_ceil(tiles)
+        .clamp(1, k.div_ceil(BK).clamp(1, MAX_GRID));
+    let per_split = k.div_ceil(wanted).next_multiple_of(BK);
+    (k.div_ceil(per_split).max(1), per_split)
+}
+
+/// The weight gradient [c_out, c_in, k, k, k] on the tiled kernel: split-K partial GEMMs
+/// over (batch, voxels), then their sum.
+pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let k = s.kernel;
+    let gpu = x.gpu();
+    let mut p = TiledParams::new(s, Mode::BackwardWeight)?;
+    if p.k == 0 {
+        return Tensor::zeros(gpu, &[s.c_out, s.c_in, k, k, k]);
+    }
+    let (splits, per_split) = weight_grad_splits(s);
+    p.k_per_split = per_split as u32;
+    let rows = s.c_out.div_ceil(16 * rows_per_invocation(s.c_out));
+    let cols = (p.n as usize).div_ceil(BN);
+    if rows > MAX_GRID || cols > MAX_GRID {
+        return Err(Error::shape(format!(
+            "conv3d (tiled) weight gradient of {s:?} needs more workgroups than a grid holds"
+        )));
+    }
+    let partial = Tensor::empty(gpu, &[splits, s.c_out, s.c_in, k, k, k])?;
+    launch(
+        x,
+        s,
+        Mode::BackwardWeight,
+        false,
+        &p,
+        &[
+            Arg::read(gy.storage()),
+            Arg::read(x.storage()),
+            Arg::read(gy.storage()),
+            Arg::write(partial.storage()),
+        ],
+        Workgroups::Grid([cols as u32, rows as u32, splits as u32]),
+    )?;
+    if splits == 1 {
+        return super::reshape(&partial, &[s.c_out, s.c_in, k, k, k]);
+    }
+    super::sum(&partial, &[0], false)
+}

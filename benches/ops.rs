@@ -82,12 +82,13 @@ fn main() {
             let s = time(&gpu, reps, || {
                 norm::group_norm(&x, 8, Some(&w), Some(&b), 1e-5).unwrap();
             });
-            // compulsory: read x twice for the two-pass statistics, once to normalize, write y
+            // what the kernels move: read x once for the one-pass statistics, once to
+            // normalize, write y (the minimum is 2 passes: x read once, y written)
             report(
                 "group_norm fwd [8,32,32^3]",
                 s,
-                (4 * n * 4) as f64,
-                "GB/s (4 passes)",
+                (3 * n * 4) as f64,
+                "GB/s (3 passes)",
             );
         }
         let xg = x.requires_grad_leaf();

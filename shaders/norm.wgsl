@@ -6,7 +6,8 @@
 // (neighbouring invocations read neighbouring elements: vector loads on lavapipe,
 // coalesced on GPUs) and one invocation per row for short rows (many rows, e.g. [N, C]
 // features of an MLP). The statistics are two-pass (mean, then the mean of squared
-// deviations from it), so a large common offset costs no precision.
+// deviations from it), so a large common offset costs no precision; the vec4 form of the
+// long rows (the common case) gets the same from one pass of Welford updates.
 //
 // SILU fuses y = silu(GroupNorm(x)): the forward applies it as it writes, and the
 // backward recomputes the pre-activation a = x̂·w + b from x and the statistics, so the
@@ -200,6 +201,29 @@ fn hsum(v: vec4<f32>) -> f32 {
     return (v.x + v.y) + (v.z + v.w);
 }
 
+var<workgroup> welford_partial: array<vec3<f32>, 256>;
+
+// (count, mean, M2) of two disjoint sets merged (Chan et al.).
+fn welford_merge(a: vec3<f32>, b: vec3<f32>) -> vec3<f32> {
+    let n = a.x + b.x;
+    if (n == 0.0) { return a; }
+    let delta = b.y - a.y;
+    let fb = b.x / n;
+    return vec3<f32>(n, a.y + delta * fb, a.z + b.z + delta * delta * a.x * fb);
+}
+
+fn welford_tree(lid: u32, v: vec3<f32>) -> vec3<f32> {
+    welford_partial[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (lid < s) {
+            welford_partial[lid] = welford_merge(welford_partial[lid], welford_partial[lid + s]);
+        }
+        workgroupBarrier();
+    }
+    return welford_partial[0];
+}
+
 @compute @workgroup_size(WG)
 fn row_reduce_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                    @builtin(local_invocation_index) lid: u32) {
@@ -209,16 +233,26 @@ fn row_reduce_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     let start = row * len4;
     let inv_len = 1.0 / f32(params.row_len);
     if (MODE == 0u) {
-        var a = vec4<f32>(0.0);
-        for (var i = lid; i < len4; i += WG) { a += rv_x[start + i]; }
-        let mean = tree_sum(lid, vec2<f32>(hsum(a), 0.0)).x * inv_len;
-        var q = vec4<f32>(0.0);
+        // One pass (Welford per vec4 lane, merged with Chan's formula): x is read once,
+        // not twice, and a large common offset still costs no precision.
+        var mean = vec4<f32>(0.0);
+        var m2 = vec4<f32>(0.0);
+        var count = 0.0;
         for (var i = lid; i < len4; i += WG) {
-            let d = rv_x[start + i] - mean;
-            q += d * d;
+            let v = rv_x[start + i];
+            count += 1.0;
+            let d = v - mean;
+            mean += d * (1.0 / count);
+            m2 += d * (v - mean);
         }
-        let variance = tree_sum(lid, vec2<f32>(hsum(q), 0.0)).x * inv_len;
-        if (lid == 0u) { rr_out[row] = vec2<f32>(mean, inverseSqrt(variance + params.eps)); }
+        // The four lanes share the count: their mean, and M2 plus the spread of the means.
+        let lane_mean = hsum(mean) * 0.25;
+        let spread = mean - lane_mean;
+        let own = vec3<f32>(4.0 * count, lane_mean, hsum(m2) + count * dot(spread, spread));
+        let total = welford_tree(lid, own);
+        if (lid == 0u) {
+            rr_out[row] = vec2<f32>(total.y, inverseSqrt(total.z * inv_len + params.eps));
+        }
     } else {
         let st = rr_stats[row / CPG];
         let wb = channel_affine(row);

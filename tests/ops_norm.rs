@@ -214,9 +214,11 @@ fn spatial_multiple_of_four_matches_cpu_reference() {
 #[test]
 fn large_common_offset_keeps_precision() {
     // Variance 0.013 under a mean of 100: a one-pass E[x²] − E[x]² in f32 loses every
-    // digit here; the two-pass statistics keep them.
+    // digit here; the two-pass statistics keep them, and so do the Welford updates of the
+    // vec4 rows (spatial size a multiple of 4, rows of 2304).
     check_against_cpu(&[2, 4, 9, 11, 13], 4, 100.0, 0.2, 4);
     check_against_cpu(&[3, 6, 5, 7, 3], 2, 100.0, 0.2, 5);
+    check_against_cpu(&[2, 4, 8, 9, 16], 2, 100.0, 0.2, 6);
 }
 
 #[test]

@@ -4,8 +4,9 @@
 //!
 //! `y = (x − μ_ng) / sqrt(σ²_ng + eps) · w_c + b_c`, where μ and σ² (biased, as in PyTorch)
 //! run over the `C / G` channels of group g and all spatial positions of sample n. The
-//! statistics are two-pass (mean first, then squared deviations from it), so data with a
-//! large common offset normalizes as accurately as centred data.
+//! statistics are two-pass (mean first, then squared deviations from it) or, on the vec4
+//! rows of the 3D layers, one pass of Welford updates, so data with a large common offset
+//! normalizes as accurately as centred data.
 //!
 //! [`group_norm_silu`] is `silu(group_norm(..))` in the same kernels: the forward applies
 //! SiLU as it writes, the backward recomputes the pre-activation from x and the kept

@@ -609,6 +609,54 @@ fn main() -> Result<()> {
         },
         true,
     )?;
+    // Every GEMM of one tiny VAE training step (QEMESH_LOG_GEMM lists them as the step
+    // runs), with how many times it runs per step: the 1x1x1 convs' three passes and D_occ.
+    for (count, batch, m, n, k, trans_a, trans_b, a_broadcast) in [
+        (3, 8, 16, 32768, 8, false, false, true),
+        (3, 8, 8, 32768, 16, true, false, true),
+        (3, 8, 16, 8, 32768, false, true, false),
+        (2, 8, 6, 32768, 16, false, false, true),
+        (2, 8, 16, 32768, 6, true, false, true),
+        (2, 8, 6, 16, 32768, false, true, false),
+        (1, 8, 12, 32768, 16, false, false, true),
+        (1, 8, 16, 32768, 12, true, false, true),
+        (1, 8, 12, 16, 32768, false, true, false),
+        (1, 8, 16, 512, 32, false, false, true),
+        (1, 8, 32, 512, 16, true, false, true),
+        (1, 8, 16, 32, 512, false, true, false),
+        (1, 1, 16384, 128, 59, false, true, false),
+        (2, 1, 16384, 128, 128, false, true, false),
+        (1, 1, 16384, 1, 128, false, true, false),
+        (1, 1, 16384, 59, 128, false, false, false),
+        (2, 1, 16384, 128, 128, false, false, false),
+        (1, 1, 16384, 128, 1, false, false, false),
+        (1, 1, 128, 59, 16384, true, false, false),
+        (2, 1, 128, 128, 16384, true, false, false),
+        (1, 1, 1, 128, 16384, true, false, false),
+    ] {
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a,
+            trans_b,
+            a_broadcast,
+            b_broadcast: false,
+            variant,
+        };
+        let t = |on: bool| if on { "T" } else { "" };
+        bench.matmul(
+            &format!(
+                "VAE step b{batch} m{m} n{n} k{k} A{}{} B{} x{count}",
+                t(trans_a),
+                if a_broadcast { " shared" } else { "" },
+                t(trans_b)
+            ),
+            g,
+            false,
+        )?;
+    }
     let heads = 4;
     // scores Q K^T: [512, 64] x [512, 64]^T per head
     bench.matmul(

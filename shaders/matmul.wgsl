@@ -19,7 +19,10 @@ struct MatmulParams {
     a_batch_stride: u32,
     b_batch_stride: u32,
     c_batch_stride: u32,
-    _pad0: u32,
+    // `matmul` only: K per split. A product with few output blocks and a long K (a 1x1x1
+    // conv's weight gradient: 16 x 8 outputs over 32768 voxels) splits K so that enough
+    // invocations run; split s writes batch entry s * batch + b and the host sums them.
+    k_per_split: u32,
 }
 
 override TRANS_A: bool = false;
@@ -65,12 +68,16 @@ fn matmul(
     let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
     let col_blocks = (params.n + RN - 1u) / RN;
     let row_blocks = (params.m + RM - 1u) / RM;
-    if (idx >= params.batch * row_blocks * col_blocks) {
+    let splits = max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
         return;
     }
     let cbk = idx % col_blocks;
     let rbk = (idx / col_blocks) % row_blocks;
-    let bt = idx / (col_blocks * row_blocks);
+    let entry = idx / (col_blocks * row_blocks);
+    let bt = entry % params.batch;
+    let k_begin = (entry / params.batch) * params.k_per_split;
+    let k_end = min(k_begin + params.k_per_split, params.k);
     let row0 = rbk * RM;
     let col0 = cbk * RN;
     let a0 = bt * params.a_batch_stride;
@@ -92,7 +99,7 @@ fn matmul(
         acc0[i] = vec4<f32>(0.0);
         acc1[i] = vec4<f32>(0.0);
     }
-    for (var kk = 0u; kk < params.k; kk++) {
+    for (var kk = k_begin; kk < k_end; kk++) {
         let bl = vec4<f32>(load_b(b0, kk, cols[0]), load_b(b0, kk, cols[1]), load_b(b0, kk, cols[2]), load_b(b0, kk, cols[3]));
         let bh = vec4<f32>(load_b(b0, kk, cols[4]), load_b(b0, kk, cols[5]), load_b(b0, kk, cols[6]), load_b(b0, kk, cols[7]));
         for (var i = 0u; i < RM; i++) {
@@ -102,7 +109,7 @@ fn matmul(
         }
     }
 
-    let c0 = bt * params.c_batch_stride;
+    let c0 = entry * params.c_batch_stride;
     for (var i = 0u; i < RM; i++) {
         let row = row0 + i;
         if (row >= params.m) {
@@ -113,7 +120,7 @@ fn matmul(
             if (col < params.n) {
                 let pair = select(acc1[i], acc0[i], j < 4u);
                 var v = pair[j % 4u];
-                if (HAS_BIAS) {
+                if (HAS_BIAS && entry < params.batch) {
                     if (BIAS_ROWS) {
                         v += bias[row];
                     } else {

@@ -62,6 +62,54 @@ fn gemm_variants_match_the_reference() {
 }
 
 #[test]
+fn long_k_with_few_outputs_splits_and_matches_the_reference() {
+    // 2 x 1 x 1 output blocks over K = 3001 (the 1x1x1 conv's weight-gradient form, and a
+    // 1-row product): the register kernel splits K into slices that do not divide it,
+    // and the sum of the splits must match, bias (added once) included.
+    let mut seed = 500;
+    for (batch, m, n, k, trans_a, trans_b) in [
+        (2, 11, 7, 3001, false, true),
+        (1, 1, 13, 2900, true, false),
+        (3, 5, 9, 777, true, true),
+    ] {
+        seed += 1;
+        let shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
+        let a = random_vec(seed, batch * m * k, -1.0, 1.0);
+        let b = random_vec(seed + 1, batch * k * n, -1.0, 1.0);
+        let bias = random_vec(seed + 2, n, -1.0, 1.0);
+        let want = reference::matmul(&shape, &a, &b, Some(&bias[..]));
+        for variant in VARIANTS {
+            let g = Gemm {
+                batch,
+                m,
+                n,
+                k,
+                trans_a,
+                trans_b,
+                a_broadcast: false,
+                b_broadcast: false,
+                variant,
+            };
+            let (at, bt, biast) = (
+                upload(&[a.len()], &a),
+                upload(&[b.len()], &b),
+                upload(&[n], &bias),
+            );
+            let c = matmul::gemm(
+                &at,
+                &bt,
+                Some((&biast, BiasAxis::Columns)),
+                &g,
+                &[batch, m, n],
+            )
+            .unwrap();
+            assert_eq!(c.shape(), [batch, m, n]);
+            assert_close(&c.to_vec().unwrap(), &want, 1e-4, 1e-3, &format!("{g:?}"));
+        }
+    }
+}
+
+#[test]
 fn gemm_row_bias_and_broadcast_a() {
     // The 1x1x1-conv form: one A for the whole batch, one bias per row.
     let (batch, m, n, k) = (3, 9, 70, 13);

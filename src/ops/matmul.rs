@@ -1,7 +1,8 @@
 //! Matrix products (shaders/matmul.wgsl): batched `matmul` with a broadcast batch, the
 //! PyTorch-layout `linear`, and the raw [`gemm`] launcher the 1x1x1 conv path shares.
 //! Every backward is again a GEMM, using the kernel's TRANS_A / TRANS_B variants instead
-//! of explicit transposes.
+//! of explicit transposes. Products with few outputs and a long K (weight gradients)
+//! split K over more invocations and sum the splits.
 use bytemuck::{Pod, Zeroable};
 
 use super::elementwise::broadcast_shapes;
@@ -31,8 +32,15 @@ struct MatmulParams {
     a_batch_stride: u32,
     b_batch_stride: u32,
     c_batch_stride: u32,
-    pad: u32,
+    k_per_split: u32,
 }
+
+/// Invocations of `matmul` below which a long K is split: 2 cores x 8 SIMD lanes x a few
+/// dozen to keep every core busy. A 1x1x1 conv's weight gradient (16 x 8 outputs per batch
+/// entry over 32768 voxels) has 16 invocations without splits, each 32768 steps long.
+const SPLIT_BELOW_INVOCATIONS: usize = 512;
+/// Shortest K slice worth a split of its own (each split writes and sums m x n partials).
+const MIN_K_PER_SPLIT: usize = 256;
 
 /// Which of the two entry points runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -128,9 +136,11 @@ pub fn gemm(
         }
     }
     let gpu = a.gpu();
-    let out = Tensor::empty(gpu, out_shape)?;
+    let (splits, k_per_split) = k_splits(g);
+    // Split products write [splits, batch, m, n] partials, summed below.
+    let out = Tensor::empty(gpu, &[splits * g.batch * g.m * g.n])?;
     if out.numel() == 0 {
-        return Ok(out);
+        return super::reshape(&out, out_shape);
     }
     let what = "matmul";
     let params = MatmulParams {
@@ -149,7 +159,7 @@ pub fn gemm(
             to_u32(g.k * g.n, what)?
         },
         c_batch_stride: to_u32(g.m * g.n, what)?,
-        pad: 0,
+        k_per_split: to_u32(k_per_split, what)?,
     };
     let flag = |on: bool| if on { 1.0 } else { 0.0 };
     let constants = [
@@ -162,7 +172,10 @@ pub fn gemm(
     let (entry, workgroups) = match g.variant {
         MatmulVariant::Register => (
             "matmul",
-            workgroups_for(g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK), WG),
+            workgroups_for(
+                splits * g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK),
+                WG,
+            ),
         ),
         MatmulVariant::Tiled => (
             "matmul_tiled",
@@ -188,7 +201,28 @@ pub fn gemm(
         ],
         workgroups,
     })?;
-    Ok(out)
+    if splits == 1 {
+        return super::reshape(&out, out_shape);
+    }
+    let partials = super::reshape(&out, &[splits, g.batch * g.m * g.n])?;
+    super::reshape(&super::sum(&partials, &[0], false)?, out_shape)
+}
+
+/// (splits, K per split) of a product on `matmul`: one split unless the output blocks
+/// give fewer than [`SPLIT_BELOW_INVOCATIONS`] invocations and K is long enough to share
+/// out in slices of at least [`MIN_K_PER_SPLIT`]. The tiled variant never splits.
+fn k_splits(g: &Gemm) -> (usize, usize) {
+    let k = g.k.max(1);
+    let blocks = g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK);
+    if g.variant != MatmulVariant::Register || blocks >= SPLIT_BELOW_INVOCATIONS {
+        return (1, k);
+    }
+    let wanted = SPLIT_BELOW_INVOCATIONS
+        .div_ceil(blocks.max(1))
+        .min(k / MIN_K_PER_SPLIT)
+        .max(1);
+    let per_split = k.div_ceil(wanted);
+    (k.div_ceil(per_split), per_split)
 }
 
 /// `a @ b` over the last two axes (`[.., m, k] @ [.., k, n]`, both of rank 2 or more) with

@@ -156,6 +156,7 @@ impl Bench {
         let y = self.random(22, &shape)?;
         let bias = self.random(23, &[1, 16, 1, 1, 1])?;
         let act = ew::silu(&x)?;
+        let coarse = self.random(27, &[8, 16, 16, 16, 16])?;
         let cases: Vec<(&str, f64, Box<dyn Fn() -> Result<()> + '_>)> = vec![
             (
                 "add [8,16,32^3] + same",
@@ -186,6 +187,19 @@ impl Bench {
                 "group_norm+silu forward [8,16,32^3] 4 groups",
                 2.0 * f,
                 Box::new(|| norm::group_norm_silu(&x, 4, None, None, 1e-5).map(drop)),
+            ),
+            (
+                "upsample2 forward [8,16,16^3] -> 32^3",
+                f + f / 8.0,
+                Box::new(|| ops::upsample_nearest2(&coarse).map(drop)),
+            ),
+            (
+                "upsample2 backward [8,16,32^3] -> 16^3",
+                f + f / 8.0,
+                Box::new(|| {
+                    qemesh::ops::upsample::upsample2_backward_raw(&x, &[8, 16, 16, 16, 16])
+                        .map(drop)
+                }),
             ),
             (
                 "sum over 32^3 [8,16,32^3]",

@@ -21,7 +21,11 @@ fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
 }
 
-// one invocation per fine voxel: dst [planes, 2x, 2y, 2z] from src [planes, x, y, z]
+// one invocation per coarse voxel: its 8 children in dst [planes, 2x, 2y, 2z] as four
+// vec2 stores (fine z pairs start at even indices). Per fine voxel this is an eighth of
+// the index divisions, which lavapipe does lane by lane, and a quarter of the stores.
+@group(0) @binding(2) var<storage, read_write> dst2: array<vec2<f32>>;
+
 @compute @workgroup_size(WG)
 fn upsample2_forward(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -29,17 +33,22 @@ fn upsample2_forward(
     @builtin(local_invocation_index) lid: u32,
 ) {
     let idx = flat_index(wid, nwg, lid);
-    let fx = 2u * params.in_x;
-    let fy = 2u * params.in_y;
-    let fz = 2u * params.in_z;
-    if (idx >= params.planes * fx * fy * fz) {
+    if (idx >= params.planes * params.in_x * params.in_y * params.in_z) {
         return;
     }
-    let z = idx % fz;
-    let y = (idx / fz) % fy;
-    let x = (idx / (fz * fy)) % fx;
-    let plane = idx / (fz * fy * fx);
-    dst[idx] = src[((plane * params.in_x + x / 2u) * params.in_y + y / 2u) * params.in_z + z / 2u];
+    let z = idx % params.in_z;
+    let y = (idx / params.in_z) % params.in_y;
+    let x = (idx / (params.in_z * params.in_y)) % params.in_x;
+    let plane = idx / (params.in_z * params.in_y * params.in_x);
+    let v = vec2<f32>(src[idx]);
+    let fy = 2u * params.in_y;
+    // vec2 units per fine z row
+    let row2 = params.in_z;
+    for (var dx = 0u; dx < 2u; dx++) {
+        for (var dy = 0u; dy < 2u; dy++) {
+            dst2[((plane * 2u * params.in_x + 2u * x + dx) * fy + 2u * y + dy) * row2 + z] = v;
+        }
+    }
 }
 
 // one invocation per coarse voxel: dst [planes, x, y, z] = sum of the 8 children in src

@@ -6,26 +6,43 @@ use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
 
 #[test]
 fn upsample_matches_the_reference_both_ways() {
-    let (shape, dims) = ([2, 3, 3, 5, 2], [3, 5, 2]);
-    let planes = 6;
-    let n = planes * 30;
-    let x = random_vec(1, n, -1.0, 1.0);
-    let gy = random_vec(2, n * 8, -1.0, 1.0);
-    let xt = Tensor::from_slice(gpu(), &shape, &x)
-        .unwrap()
-        .requires_grad_leaf();
-    let y = ops::upsample_nearest2(&xt).unwrap();
-    assert_eq!(y.shape(), [2, 3, 6, 10, 4]);
-    let want = reference::upsample2_forward(&x, planes, dims);
-    assert_close(&y.to_vec().unwrap(), &want, 0.0, 0.0, "forward");
-    let gyt = Tensor::from_slice(gpu(), y.shape(), &gy).unwrap();
-    let grads = ops::sum_all(&ops::mul(&y, &gyt).unwrap())
-        .unwrap()
-        .backward()
-        .unwrap();
-    let want = reference::upsample2_backward(&gy, planes, dims);
-    let got = grads.get(&xt).unwrap().to_vec().unwrap();
-    assert_close(&got, &want, 1e-6, 1e-6, "backward");
+    // One invocation per coarse voxel writes its children as vec2 pairs: even and odd
+    // extents on every axis.
+    for (seed, shape) in [
+        (1, [2, 3, 3, 5, 2]),
+        (3, [1, 2, 4, 3, 5]),
+        (5, [3, 1, 1, 1, 7]),
+    ] {
+        let dims = [shape[2], shape[3], shape[4]];
+        let planes = shape[0] * shape[1];
+        let n = planes * dims.iter().product::<usize>();
+        let x = random_vec(seed, n, -1.0, 1.0);
+        let gy = random_vec(seed + 1, n * 8, -1.0, 1.0);
+        let xt = Tensor::from_slice(gpu(), &shape, &x)
+            .unwrap()
+            .requires_grad_leaf();
+        let y = ops::upsample_nearest2(&xt).unwrap();
+        assert_eq!(
+            y.shape(),
+            [shape[0], shape[1], 2 * dims[0], 2 * dims[1], 2 * dims[2]]
+        );
+        let want = reference::upsample2_forward(&x, planes, dims);
+        assert_close(
+            &y.to_vec().unwrap(),
+            &want,
+            0.0,
+            0.0,
+            &format!("forward {shape:?}"),
+        );
+        let gyt = Tensor::from_slice(gpu(), y.shape(), &gy).unwrap();
+        let grads = ops::sum_all(&ops::mul(&y, &gyt).unwrap())
+            .unwrap()
+            .backward()
+            .unwrap();
+        let want = reference::upsample2_backward(&gy, planes, dims);
+        let got = grads.get(&xt).unwrap().to_vec().unwrap();
+        assert_close(&got, &want, 1e-6, 1e-6, &format!("backward {shape:?}"));
+    }
 }
 
 #[test]

@@ -31,14 +31,14 @@ fn run(entry: &'static str, src: &Tensor, dst: &Tensor, coarse: &[usize]) -> Res
         in_y: coarse[3] as u32,
         in_z: coarse[4] as u32,
     };
-    // one invocation per destination element
+    // one invocation per coarse element, both ways
     src.gpu().launch(&Launch {
         kernel: &KERNEL,
         entry,
         constants: &[("WG", WG as f64)],
         params: bytemuck::bytes_of(&p),
         args: &[Arg::read(src.storage()), Arg::write(dst.storage())],
-        workgroups: workgroups_for(dst.numel(), WG),
+        workgroups: workgroups_for(coarse.iter().product(), WG),
     })
 }
 
@@ -59,12 +59,27 @@ pub fn upsample_nearest2(x: &Tensor) -> Result<Tensor> {
         y,
         "upsample_nearest2",
         &[x],
-        move |_, _, gy| {
-            let gx = Tensor::empty(gy.gpu(), &s)?;
-            if gx.numel() > 0 {
-                run("upsample2_backward", gy, &gx, &s)?;
-            }
-            Ok(vec![Some(gx)])
-        },
+        move |_, _, gy| Ok(vec![Some(upsample2_backward_raw(gy, &s)?)]),
     ))
+}
+
+/// The adjoint of [`upsample_nearest2`]: `gy [B, C, 2X, 2Y, 2Z]` summed over each coarse
+/// cell's 8 children into `coarse` = `[B, C, X, Y, Z]`. No graph.
+pub fn upsample2_backward_raw(gy: &Tensor, coarse: &[usize]) -> Result<Tensor> {
+    let fine: Vec<usize> = coarse
+        .iter()
+        .enumerate()
+        .map(|(i, &d)| if i < 2 { d } else { 2 * d })
+        .collect();
+    if coarse.len() != 5 || gy.shape() != fine {
+        return Err(Error::shape(format!(
+            "upsample2 backward: gradient {:?} is not the x2 upsampling of {coarse:?}",
+            gy.shape()
+        )));
+    }
+    let gx = Tensor::empty(gy.gpu(), coarse)?;
+    if gx.numel() > 0 {
+        run("upsample2_backward", gy, &gx, coarse)?;
+    }
+    Ok(gx)
 }

@@ -18,9 +18,18 @@ fn gemm_variants_match_the_reference() {
     for variant in VARIANTS {
         for trans_a in [false, true] {
             for trans_b in [false, true] {
-                for (with_bias, b_broadcast) in [(false, false), (true, true), (false, true)] {
+                // n = 28: rows of C are whole vec4s (the vec4-store entry), the last
+                // 8-column block half full.
+                for (with_bias, b_broadcast, n) in [
+                    (false, false, 29),
+                    (true, true, 29),
+                    (false, true, 29),
+                    (false, false, 28),
+                    (true, true, 28),
+                    (true, false, 28),
+                ] {
                     seed += 1;
-                    let (batch, m, n, k) = (2, 37, 29, 71);
+                    let (batch, m, k) = (2, 37, 71);
                     let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
                     if b_broadcast {
                         shape.b_batch_stride = 0;

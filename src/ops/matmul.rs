@@ -42,11 +42,14 @@ const SPLIT_BELOW_INVOCATIONS: usize = 512;
 /// Shortest K slice worth a split of its own (each split writes and sums m x n partials).
 const MIN_K_PER_SPLIT: usize = 256;
 
-/// Which of the two entry points runs.
+/// Which kernel family runs (the register one has a scalar-store and a vec4-store entry).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MatmulVariant {
     /// `matmul`: an 8x8 register block per invocation, no workgroup memory. The fast one
-    /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower.
+    /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower. Where n
+    /// is a multiple of 4 it runs as `matmul_store4`, which writes C as vec4s: lavapipe
+    /// stores lane by lane, and products with a short K (the 1x1x1 convs) are bound by
+    /// their stores (1.4-2.1x faster there, docs/benchmarks.md).
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,
@@ -169,9 +172,11 @@ pub fn gemm(
         ("BIAS_ROWS", flag(matches!(bias, Some((_, BiasAxis::Rows))))),
         ("WG", WG as f64),
     ];
+    // Rows of C whole vec4s: the register kernel stores vec4s.
+    let store4 = g.n % 4 == 0;
     let (entry, workgroups) = match g.variant {
         MatmulVariant::Register => (
-            "matmul",
+            if store4 { "matmul_store4" } else { "matmul" },
             workgroups_for(
                 splits * g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK),
                 WG,

@@ -522,6 +522,12 @@ fn main() -> Result<()> {
         (conv_shape(8, 16, 32, 16, 2), " (tiny Down)"),
         (conv_shape(8, 8, 32, 8, 1), " (tiny decoder Conv3)"),
         (conv_shape(8, 16, 8, 32, 1), " (tiny up-conv)"),
+        // unet_tiny at batch 16 on tiny's 8 x 8^3 latents: its 4^3 level (64 channels; six
+        // of these per step), the 8^3 level, and the Down between them
+        (conv_shape(16, 64, 64, 4, 1), " (unet_tiny ResBlock)"),
+        (conv_shape(16, 128, 64, 4, 1), " (unet_tiny up ResBlock)"),
+        (conv_shape(16, 32, 32, 8, 1), " (unet_tiny ResBlock)"),
+        (conv_shape(16, 32, 32, 8, 2), " (unet_tiny Down)"),
     ];
     let paper_note = if env_usize("QEMESH_BENCH_PAPER_BATCH").is_none() && cpu_adapter {
         " (paper ResBlock; b4: QEMESH_BENCH_PAPER_BATCH=4)"

@@ -9,7 +9,7 @@
 // compile-time, which keeps the accumulators and windows in registers.
 //
 // Each invocation of forward / backward-input owns CO_TILE (8) channels x Y_TILE (2) y
-// rows x Z_TILE (16, or 8 for extents <= 8) consecutive z positions: up to 256 independent
+// rows x Z_TILE (16; 8 for extents <= 8; 4 for <= 4) consecutive z positions: up to 256 independent
 // accumulators; every loaded input value feeds 8 FMAs and every loaded weight 2 * Z_TILE. Backward-weight owns BWW_CO channels x
 // KSIZE^2 taps. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
 // storage value whose index is not a constant lane by lane (a branch and a bounds check
@@ -46,8 +46,9 @@ override WG: u32 = 64u;
 override HAS_BIAS: bool = true;
 
 const CO_TILE: u32 = 8u;
-// z positions per invocation of forward / backward-input: 8 or 16 (the host picks 16 for
-// extents above 8; a 16-block on an 8-extent would compute as many idle positions as real).
+// z positions per invocation of forward / backward-input: 4, 8 or 16 (the host picks 16
+// for extents above 8 and 4 for extents up to 4; a block twice the extent would compute as
+// many idle positions as real).
 override Z_TILE: u32 = 16u;
 // Largest Z_TILE (sizes the private accumulators).
 const Z_MAX: u32 = 16u;

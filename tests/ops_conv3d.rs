@@ -110,6 +110,10 @@ fn multi_block_shapes_with_z_tails_match_the_reference() {
         (3, 5, 13, [9, 7, 17], 3, 2, 1),
         (2, 1, 8, [9, 8, 11], 2, 1, 0),
         (1, 13, 3, [5, 9, 7], 3, 1, 1),
+        // z extents of 4 and less (4 z per invocation): the U-Net's 4^3 level, and an
+        // output z extent of 1.
+        (2, 5, 9, [5, 4, 4], 3, 1, 1),
+        (2, 4, 6, [3, 5, 3], 3, 1, 0),
         // More than one 64-row workgroup tile of the tiled variant: in the forward and
         // weight gradient (c_out 70), in the input gradient (c_in 70).
         (1, 3, 70, [4, 3, 5], 3, 1, 1),

@@ -36,10 +36,14 @@ const Z_MAX: usize = 16;
 /// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5. Only where
 /// lavapipe's compiler unrolls the 16-block's tap loops (GALLIVM_DEBUG=asm): with kernel
 /// 2 or 4, and in backward-input with stride 2, it does not, and the window is then
-/// indexed at run time lane by lane (3x slower than 8).
+/// indexed at run time lane by lane (3x slower than 8). Extents of 4 or less get 4 (the
+/// U-Net's 4^3 level computed half its z block as padding with 8): forward and
+/// backward-input 2.2x there, side by side (docs/benchmarks.md).
 fn z_tile(extent: usize, s: &Conv3dShape, backward_input: bool) -> usize {
     if extent > 8 && s.kernel == 3 && (!backward_input || s.stride == 1) {
         16
+    } else if extent <= 4 {
+        4
     } else {
         8
     }

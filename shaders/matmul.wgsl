@@ -58,65 +58,7 @@ fn load_b(b0: u32, kk: u32, col: u32) -> f32 {
 const RM: u32 = 8u;
 const RN: u32 = 8u;
 
-// The register kernels' output block: an 8 x 8 block of C in registers (64 independent
-// accumulators), so each loaded A or B value feeds 8 FMAs.
-struct Block {
-    acc0: array<vec4<f32>, RM>, // columns col0 .. col0 + 3 of rows row0 + i
-    acc1: array<vec4<f32>, RM>, // columns col0 + 4 .. col0 + 7
-    row0: u32,
-    col0: u32,
-    // batch entry of C written: split * batch + b
-    entry: u32,
-}
-
-// Invocations of the register kernels: (split, batch, 8-row block, 8-column block),
-// column blocks fastest.
-fn block_count() -> u32 {
-    let splits = max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
-    return splits * params.batch * ((params.m + RM - 1u) / RM) * ((params.n + RN - 1u) / RN);
-}
-
-fn matmul_block(idx: u32) -> Block {
-    var blk: Block;
-    let col_blocks = (params.n + RN - 1u) / RN;
-    let row_blocks = (params.m + RM - 1u) / RM;
-    let cbk = idx % col_blocks;
-    let rbk = (idx / col_blocks) % row_blocks;
-    blk.entry = idx / (col_blocks * row_blocks);
-    let bt = blk.entry % params.batch;
-    let k_begin = (blk.entry / params.batch) * params.k_per_split;
-    let k_end = min(k_begin + params.k_per_split, params.k);
-    blk.row0 = rbk * RM;
-    blk.col0 = cbk * RN;
-    let a0 = bt * params.a_batch_stride;
-    let b0 = bt * params.b_batch_stride;
-
-    // Clamped rows/columns compute duplicates that are never stored: no branches inside.
-    var rows: array<u32, RM>;
-    for (var i = 0u; i < RM; i++) {
-        rows[i] = min(blk.row0 + i, params.m - 1u);
-    }
-    var cols: array<u32, 8>;
-    for (var j = 0u; j < RN; j++) {
-        cols[j] = min(blk.col0 + j, params.n - 1u);
-    }
-
-    for (var i = 0u; i < RM; i++) {
-        blk.acc0[i] = vec4<f32>(0.0);
-        blk.acc1[i] = vec4<f32>(0.0);
-    }
-    for (var kk = k_begin; kk < k_end; kk++) {
-        let bl = vec4<f32>(load_b(b0, kk, cols[0]), load_b(b0, kk, cols[1]), load_b(b0, kk, cols[2]), load_b(b0, kk, cols[3]));
-        let bh = vec4<f32>(load_b(b0, kk, cols[4]), load_b(b0, kk, cols[5]), load_b(b0, kk, cols[6]), load_b(b0, kk, cols[7]));
-        for (var i = 0u; i < RM; i++) {
-            let av = vec4<f32>(load_a(a0, rows[i], kk));
-            blk.acc0[i] = fma(av, bl, blk.acc0[i]);
-            blk.acc1[i] = fma(av, bh, blk.acc1[i]);
-        }
-    }
-    return blk;
-}
-
+// one invocation per (split, batch, 8-row block, 8-column block), column blocks fastest
 @compute @workgroup_size(WG)
 fn matmul(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -125,22 +67,61 @@ fn matmul(
 ) {
     // The engine folds large linear dispatches into y and z (Workgroups::Linear).
     let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
-    if (idx >= block_count()) {
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + RM - 1u) / RM;
+    let splits = max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
         return;
     }
-    let blk = matmul_block(idx);
-    let c0 = blk.entry * params.c_batch_stride;
+    let cbk = idx % col_blocks;
+    let rbk = (idx / col_blocks) % row_blocks;
+    let entry = idx / (col_blocks * row_blocks);
+    let bt = entry % params.batch;
+    let k_begin = (entry / params.batch) * params.k_per_split;
+    let k_end = min(k_begin + params.k_per_split, params.k);
+    let row0 = rbk * RM;
+    let col0 = cbk * RN;
+    let a0 = bt * params.a_batch_stride;
+    let b0 = bt * params.b_batch_stride;
+
+    // Clamped rows/columns compute duplicates that are never stored: no branches inside.
+    var rows: array<u32, RM>;
     for (var i = 0u; i < RM; i++) {
-        let row = blk.row0 + i;
+        rows[i] = min(row0 + i, params.m - 1u);
+    }
+    var cols: array<u32, 8>;
+    for (var j = 0u; j < RN; j++) {
+        cols[j] = min(col0 + j, params.n - 1u);
+    }
+
+    var acc0: array<vec4<f32>, RM>;
+    var acc1: array<vec4<f32>, RM>;
+    for (var i = 0u; i < RM; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = k_begin; kk < k_end; kk++) {
+        let bl = vec4<f32>(load_b(b0, kk, cols[0]), load_b(b0, kk, cols[1]), load_b(b0, kk, cols[2]), load_b(b0, kk, cols[3]));
+        let bh = vec4<f32>(load_b(b0, kk, cols[4]), load_b(b0, kk, cols[5]), load_b(b0, kk, cols[6]), load_b(b0, kk, cols[7]));
+        for (var i = 0u; i < RM; i++) {
+            let av = vec4<f32>(load_a(a0, rows[i], kk));
+            acc0[i] = fma(av, bl, acc0[i]);
+            acc1[i] = fma(av, bh, acc1[i]);
+        }
+    }
+
+    let c0 = entry * params.c_batch_stride;
+    for (var i = 0u; i < RM; i++) {
+        let row = row0 + i;
         if (row >= params.m) {
             break;
         }
         for (var j = 0u; j < RN; j++) {
-            let col = blk.col0 + j;
+            let col = col0 + j;
             if (col < params.n) {
-                let pair = select(blk.acc1[i], blk.acc0[i], j < 4u);
+                let pair = select(acc1[i], acc0[i], j < 4u);
                 var v = pair[j % 4u];
-                if (HAS_BIAS && blk.entry < params.batch) {
+                if (HAS_BIAS && entry < params.batch) {
                     if (BIAS_ROWS) {
                         v += bias[row];
                     } else {
@@ -153,32 +134,76 @@ fn matmul(
     }
 }
 
-// `matmul` for n a multiple of 4: C is written as vec4s (a quarter of the per-lane
-// stores, which is what a product with a short K, such as a 1x1x1 conv, is bound by).
+// `matmul_store4`: `matmul` for n a multiple of 4, C written as vec4s (a quarter of the
+// per-lane stores). Its accumulation loop is `matmul`'s, written out again on purpose:
+// shared through a function (returning the block as a struct, or filling private
+// variables) it ran 1.1-2x slower on lavapipe than either entry written out
+// (docs/benchmarks.md, "vec4 stores in the register matmul"). Change both together.
 @group(0) @binding(4) var<storage, read_write> mat_c4: array<vec4<f32>>;
 
+// one invocation per (split, batch, 8-row block, 8-column block), column blocks fastest
 @compute @workgroup_size(WG)
 fn matmul_store4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    // The engine folds large linear dispatches into y and z (Workgroups::Linear).
     let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
-    if (idx >= block_count()) {
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + RM - 1u) / RM;
+    let splits = max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
         return;
     }
-    let blk = matmul_block(idx);
-    let c0 = blk.entry * params.c_batch_stride;
+    let cbk = idx % col_blocks;
+    let rbk = (idx / col_blocks) % row_blocks;
+    let entry = idx / (col_blocks * row_blocks);
+    let bt = entry % params.batch;
+    let k_begin = (entry / params.batch) * params.k_per_split;
+    let k_end = min(k_begin + params.k_per_split, params.k);
+    let row0 = rbk * RM;
+    let col0 = cbk * RN;
+    let a0 = bt * params.a_batch_stride;
+    let b0 = bt * params.b_batch_stride;
+
+    // Clamped rows/columns compute duplicates that are never stored: no branches inside.
+    var rows: array<u32, RM>;
     for (var i = 0u; i < RM; i++) {
-        let row = blk.row0 + i;
+        rows[i] = min(row0 + i, params.m - 1u);
+    }
+    var cols: array<u32, 8>;
+    for (var j = 0u; j < RN; j++) {
+        cols[j] = min(col0 + j, params.n - 1u);
+    }
+
+    var acc0: array<vec4<f32>, RM>;
+    var acc1: array<vec4<f32>, RM>;
+    for (var i = 0u; i < RM; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = k_begin; kk < k_end; kk++) {
+        let bl = vec4<f32>(load_b(b0, kk, cols[0]), load_b(b0, kk, cols[1]), load_b(b0, kk, cols[2]), load_b(b0, kk, cols[3]));
+        let bh = vec4<f32>(load_b(b0, kk, cols[4]), load_b(b0, kk, cols[5]), load_b(b0, kk, cols[6]), load_b(b0, kk, cols[7]));
+        for (var i = 0u; i < RM; i++) {
+            let av = vec4<f32>(load_a(a0, rows[i], kk));
+            acc0[i] = fma(av, bl, acc0[i]);
+            acc1[i] = fma(av, bh, acc1[i]);
+        }
+    }
+
+    let c0 = entry * params.c_batch_stride;
+    for (var i = 0u; i < RM; i++) {
+        let row = row0 + i;
         if (row >= params.m) {
             break;
         }
         for (var h = 0u; h < 2u; h++) {
-            let col = blk.col0 + 4u * h;
+            let col = col0 + 4u * h;
             if (col < params.n) {
-                var v = select(blk.acc1[i], blk.acc0[i], h == 0u);
-                if (HAS_BIAS && blk.entry < params.batch) {
+                var v = select(acc1[i], acc0[i], h == 0u);
+                if (HAS_BIAS && entry < params.batch) {
                     if (BIAS_ROWS) {
                         v += vec4<f32>(bias[row]);
                     } else {

@@ -48,8 +48,8 @@ pub enum MatmulVariant {
     /// `matmul`: an 8x8 register block per invocation, no workgroup memory. The fast one
     /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower. Where n
     /// is a multiple of 4 it runs as `matmul_store4`, which writes C as vec4s: lavapipe
-    /// stores lane by lane, and products with a short K (the 1x1x1 convs) are bound by
-    /// their stores (1.4-2.1x faster there, docs/benchmarks.md).
+    /// stores lane by lane (D_occ's layers and attention's products 16-35 % faster,
+    /// docs/benchmarks.md).
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,

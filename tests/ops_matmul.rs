@@ -80,6 +80,8 @@ fn long_k_with_few_outputs_splits_and_matches_the_reference() {
         (2, 11, 7, 3001, false, true),
         (1, 1, 13, 2900, true, false),
         (3, 5, 9, 777, true, true),
+        // n a multiple of 4: the vec4-store entry, split the same way
+        (2, 11, 8, 3001, false, true),
     ] {
         seed += 1;
         let shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);

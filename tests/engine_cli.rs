@@ -22,7 +22,7 @@ fn devices_lists_adapters() {
         "driver:",
         "storage binding",
         "kernel features:",
-        "kernel variants: conv3d ",
+        "kernel variants: ",
     ] {
         assert!(text.contains(key), "missing {key:?} in:\n{text}");
     }
@@ -43,6 +43,32 @@ fn devices_without_adapters_names_the_driver_package() {
     assert!(!out.status.success());
     assert!(
         err.contains("mesa-vulkan-drivers") && err.contains("WGPU_BACKEND"),
+        "{err}"
+    );
+}
+
+#[test]
+fn kernel_variant_override_is_shown_and_checked() {
+    let run = |value: &str| {
+        Command::new(env!("CARGO_BIN_EXE_qemesh"))
+            .arg("devices")
+            .env("QEMESH_KERNELS", value)
+            .output()
+            .unwrap()
+    };
+    let out = run("tiled");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("kernel variants: workgroup-tiled")
+            && text.contains("forced by QEMESH_KERNELS"),
+        "{text}"
+    );
+    let out = run("fast");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("QEMESH_KERNELS") && err.contains("auto, register or tiled"),
         "{err}"
     );
 }

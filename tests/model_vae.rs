@@ -130,6 +130,49 @@ fn gradients_of_every_network_match_finite_differences() {
     assert!(failures.is_empty(), "{}", failures.join("; "));
 }
 
+/// The GPU code path on lavapipe: a second device forced onto the workgroup-tiled conv3d
+/// and matmul kernels (what discrete GPUs run) gives the register kernels' loss terms and
+/// every parameter gradient of a training step.
+#[test]
+fn tiled_gpu_kernels_give_the_same_training_step() {
+    use qemesh::gpu::{Gpu, KernelVariants};
+    let cfg = micro();
+    let tiled = Gpu::new().unwrap();
+    tiled.set_kernel_variants(KernelVariants::Tiled);
+    assert!(tiled.tiled_kernels() && !gpu().tiled_kernels());
+    let data = train_split();
+    let host = data
+        .collate(&batch_opts(&cfg), LoaderPosition::default())
+        .unwrap();
+    let step = |g: &Gpu| {
+        let vae = Vae::new(g, &cfg, 31).unwrap();
+        let batch = VaeBatch::upload(g, &host, &cfg).unwrap();
+        let loss = vae_loss(&vae, &batch, &Ctx::train(7, 0)).unwrap();
+        let terms = loss.terms.to_vec().unwrap();
+        let grads = loss.total.backward().unwrap();
+        let per_var: Vec<(String, Vec<f32>)> = vae
+            .store
+            .trainable()
+            .iter()
+            .map(|v| {
+                let g = grads.get(&v.tensor()).map(|t| t.to_vec().unwrap());
+                (v.name().to_string(), g.unwrap_or_default())
+            })
+            .collect();
+        (terms, per_var)
+    };
+    let (want_terms, want_grads) = step(gpu());
+    let (terms, grads) = step(&tiled);
+    qemesh::testing::assert_close(&terms, &want_terms, 1e-3, 1e-5, "loss terms");
+    assert_eq!(grads.len(), want_grads.len());
+    for ((name, g), (_, want)) in grads.iter().zip(&want_grads) {
+        assert_eq!(g.len(), want.len(), "{name}");
+        // relative to the gradient's own scale: summation orders differ between variants
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        qemesh::testing::assert_close(g, want, 2e-3, 2e-3 * scale, name);
+    }
+}
+
 #[test]
 fn save_then_load_gives_the_same_outputs() {
     let cfg = micro();

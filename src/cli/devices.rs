@@ -1,5 +1,5 @@
 //! `qemesh devices`: every adapter wgpu sees, with the limits and features kernels care about.
-use crate::gpu::{list_adapters, WANTED_FEATURES};
+use crate::gpu::{list_adapters, KernelVariants, WANTED_FEATURES};
 use crate::{Error, Result};
 
 #[derive(clap::Args, Debug)]
@@ -17,6 +17,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
             .err()
             .unwrap_or_else(|| Error::gpu("no GPU adapter found")));
     }
+    let variants = KernelVariants::from_env()?;
     let chosen = std::env::var("QEMESH_ADAPTER")
         .ok()
         .filter(|s| !s.is_empty());
@@ -72,18 +73,18 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                 used.join(", ")
             }
         );
-        // Which kernel variants the GEMM-like ops run on this adapter.
-        let conv = crate::ops::conv3d::Conv3dVariant::for_device_type(info.device_type);
-        let matmul = crate::ops::matmul::MatmulVariant::for_device_type(info.device_type);
+        // Which kernel variants conv3d and matmul run on this adapter.
         println!(
-            "    kernel variants: conv3d {}, matmul {}",
-            match conv {
-                crate::ops::conv3d::Conv3dVariant::Register => "register-blocked",
-                crate::ops::conv3d::Conv3dVariant::Tiled => "workgroup-tiled implicit GEMM",
+            "    kernel variants: {}{}",
+            if variants.tiled_on(info.device_type) {
+                "workgroup-tiled (conv3d implicit GEMM, matmul_tiled)"
+            } else {
+                "register-blocked (conv3d, matmul)"
             },
-            match matmul {
-                crate::ops::matmul::MatmulVariant::Register => "register-blocked",
-                crate::ops::matmul::MatmulVariant::Tiled => "workgroup-tiled",
+            if variants == KernelVariants::Auto {
+                ""
+            } else {
+                "  (forced by QEMESH_KERNELS)"
             }
         );
         match crate::gpu::pipeline_cache_location(info, a.features) {

@@ -70,6 +70,40 @@ pub enum Workgroups {
     Grid([u32; 3]),
 }
 
+/// Which kernel variants conv3d and matmul run: `Auto` picks by adapter type (the
+/// register-blocked kernels on CPU adapters such as lavapipe, the workgroup-tiled ones on
+/// GPUs); the others force one family everywhere, to compare them on one device or to run
+/// the GPU code path in CPU-only CI. `Gpu::new` reads `QEMESH_KERNELS=auto|register|tiled`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelVariants {
+    Auto,
+    Register,
+    Tiled,
+}
+
+impl KernelVariants {
+    /// The value of `QEMESH_KERNELS` (unset or empty: Auto).
+    pub fn from_env() -> Result<KernelVariants> {
+        match std::env::var("QEMESH_KERNELS").ok().as_deref() {
+            None | Some("") | Some("auto") => Ok(KernelVariants::Auto),
+            Some("register") => Ok(KernelVariants::Register),
+            Some("tiled") => Ok(KernelVariants::Tiled),
+            Some(other) => Err(Error::input(format!(
+                "QEMESH_KERNELS={other:?}: expected auto, register or tiled"
+            ))),
+        }
+    }
+
+    /// Whether the workgroup-tiled variants run on an adapter of `device_type`.
+    pub fn tiled_on(self, device_type: wgpu::DeviceType) -> bool {
+        match self {
+            KernelVariants::Auto => device_type != wgpu::DeviceType::Cpu,
+            KernelVariants::Register => false,
+            KernelVariants::Tiled => true,
+        }
+    }
+}
+
 /// Workgroups for `items` work items when each workgroup covers `per_workgroup` of them.
 pub fn workgroups_for(items: usize, per_workgroup: usize) -> Workgroups {
     Workgroups::Linear(items.div_ceil(per_workgroup.max(1)).max(1) as u32)
@@ -142,6 +176,8 @@ pub(crate) struct Shared {
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
     // Families compiled without bounds checks (see `Gpu::trust_kernel_family`).
     trusted: Mutex<std::collections::HashSet<&'static str>>,
+    // Which kernel variants the GEMM-like ops pick (`Gpu::set_kernel_variants`).
+    variants: Mutex<KernelVariants>,
     layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
     // Pipelines compiled by this device and the wall seconds they took.
@@ -190,12 +226,16 @@ impl std::fmt::Debug for Gpu {
 impl Gpu {
     /// Create a device on the adapter chosen by `QEMESH_ADAPTER` (case-insensitive substring of
     /// the adapter name; the first adapter when unset) among those `WGPU_BACKEND` allows,
-    /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has.
+    /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has;
+    /// the kernel variants from `QEMESH_KERNELS` ([`KernelVariants`]).
     pub fn new() -> Result<Gpu> {
         let filter = std::env::var("QEMESH_ADAPTER")
             .ok()
             .filter(|s| !s.is_empty());
-        device::create(filter.as_deref())
+        let variants = KernelVariants::from_env()?;
+        let gpu = device::create(filter.as_deref())?;
+        gpu.set_kernel_variants(variants);
+        Ok(gpu)
     }
 
     /// Like [`Gpu::new`] with an explicit adapter-name filter (None: first adapter).
@@ -246,6 +286,7 @@ impl Gpu {
             limits,
             modules: Mutex::new(HashMap::new()),
             trusted: Mutex::new(Default::default()),
+            variants: Mutex::new(KernelVariants::Auto),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             compiled: Mutex::new((0, 0.0)),
@@ -266,6 +307,18 @@ impl Gpu {
 
     pub fn device(&self) -> &wgpu::Device {
         &self.0.device
+    }
+    /// The kernel variants conv3d and matmul pick from now on (Auto by default; `Gpu::new`
+    /// starts from `QEMESH_KERNELS`).
+    pub fn set_kernel_variants(&self, variants: KernelVariants) {
+        *lock(&self.0.variants) = variants;
+    }
+    pub fn kernel_variants(&self) -> KernelVariants {
+        *lock(&self.0.variants)
+    }
+    /// Whether conv3d and matmul run their workgroup-tiled variants on this device.
+    pub fn tiled_kernels(&self) -> bool {
+        self.kernel_variants().tiled_on(self.0.info.device_type)
     }
     pub fn queue(&self) -> &wgpu::Queue {
         &self.0.queue

@@ -85,16 +85,13 @@ pub enum Conv3dVariant {
 }
 
 impl Conv3dVariant {
-    /// The variant for this adapter type, as for the matmul kernel.
+    /// The variant for this device, as for the matmul kernel: by adapter type, or as
+    /// forced by [`crate::gpu::Gpu::set_kernel_variants`] / `QEMESH_KERNELS`.
     pub fn for_gpu(gpu: &crate::gpu::Gpu) -> Conv3dVariant {
-        Conv3dVariant::for_device_type(gpu.info().device_type)
-    }
-
-    /// The variant for an adapter of this type (`qemesh devices` prints it).
-    pub fn for_device_type(device_type: wgpu::DeviceType) -> Conv3dVariant {
-        match MatmulVariant::for_device_type(device_type) {
-            MatmulVariant::Register => Conv3dVariant::Register,
-            MatmulVariant::Tiled => Conv3dVariant::Tiled,
+        if gpu.tiled_kernels() {
+            Conv3dVariant::Tiled
+        } else {
+            Conv3dVariant::Register
         }
     }
 }

@@ -57,15 +57,13 @@ pub enum MatmulVariant {
 
 impl MatmulVariant {
     /// The variant for this adapter type.
+    /// The variant for this device: by adapter type, or as forced by
+    /// [`Gpu::set_kernel_variants`] / `QEMESH_KERNELS`.
     pub fn for_gpu(gpu: &Gpu) -> MatmulVariant {
-        MatmulVariant::for_device_type(gpu.info().device_type)
-    }
-
-    /// The variant for an adapter of this type (`qemesh devices` prints it).
-    pub fn for_device_type(device_type: wgpu::DeviceType) -> MatmulVariant {
-        match device_type {
-            wgpu::DeviceType::Cpu => MatmulVariant::Register,
-            _ => MatmulVariant::Tiled,
+        if gpu.tiled_kernels() {
+            MatmulVariant::Tiled
+        } else {
+            MatmulVariant::Register
         }
     }
 }

@@ -227,6 +227,54 @@ fn unet_gradients_match_finite_differences() {
     }
 }
 
+/// The U-Net on a second device forced onto the workgroup-tiled conv3d and matmul kernels
+/// (what discrete GPUs run): the register kernels' output and every parameter gradient.
+#[test]
+fn tiled_gpu_kernels_give_the_same_unet_gradients() {
+    use qemesh::gpu::{Gpu, KernelVariants};
+    let mut cfg = micro();
+    cfg.dropout = 0.0;
+    let tiled = Gpu::new().unwrap();
+    tiled.set_kernel_variants(KernelVariants::Tiled);
+    let x = random_vec(11, 2 * 3 * 64, -1.0, 1.0);
+    let run = |g: &Gpu| {
+        let unet = Unet::new(g, &cfg, 3, 4, 0, 5).unwrap();
+        // non-zero output layers, so every gradient is non-zero
+        for v in unet.store.vars() {
+            if v.name().starts_with("conv_out") || v.name().contains("proj_out") {
+                let n = v.parameter().tensor().numel();
+                v.parameter().load(&random_vec(12, n, -0.2, 0.2)).unwrap();
+            }
+        }
+        let xt = Tensor::from_slice(g, &[2, 3, 4, 4, 4], &x).unwrap();
+        let y = unet.forward(&xt, &[3, 700], None, &Ctx::eval()).unwrap();
+        let out = y.to_vec().unwrap();
+        let grads = ops::sum_all(&ops::mul(&y, &y).unwrap())
+            .unwrap()
+            .backward()
+            .unwrap();
+        let per_var: Vec<(String, Vec<f32>)> = unet
+            .store
+            .trainable()
+            .iter()
+            .map(|v| {
+                let g = grads.get(&v.tensor()).map(|t| t.to_vec().unwrap());
+                (v.name().to_string(), g.unwrap_or_default())
+            })
+            .collect();
+        (out, per_var)
+    };
+    let (want_out, want_grads) = run(gpu());
+    let (out, grads) = run(&tiled);
+    assert_close(&out, &want_out, 1e-3, 1e-5, "output");
+    assert_eq!(grads.len(), want_grads.len());
+    for ((name, g), (_, want)) in grads.iter().zip(&want_grads) {
+        assert_eq!(g.len(), want.len(), "{name}");
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        assert_close(g, want, 2e-3, 2e-3 * scale, name);
+    }
+}
+
 #[test]
 fn fresh_unet_predicts_zero_and_dropout_only_acts_in_training() {
     let cfg = micro();

@@ -171,7 +171,7 @@ pub fn gemm(
         ("WG", WG as f64),
     ];
     // Rows of C whole vec4s: the register kernel stores vec4s.
-    let store4 = g.n % 4 == 0;
+    let store4 = g.n.is_multiple_of(4);
     let (entry, workgroups) = match g.variant {
         MatmulVariant::Register => (
             if store4 { "matmul_store4" } else { "matmul" },

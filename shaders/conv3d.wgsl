@@ -428,6 +428,13 @@ fn conv3d_backward_input(
 // feeds KSIZE^2. Only 8 or 16.
 override BWW_CO: u32 = 16u;
 
+// x at z index iz of the row starting at `row` (zero outside the row or when the row
+// itself is outside the input).
+fn bww_x_at(row: u32, row_ok: bool, iz: i32, in_z: i32) -> f32 {
+    let v = bww_x[row + u32(clamp(iz, 0, in_z - 1))];
+    return select(0.0, v, row_ok && iz >= 0 && iz < in_z);
+}
+
 @compute @workgroup_size(WG)
 fn conv3d_backward_weight(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -481,6 +488,15 @@ fn conv3d_backward_weight(
         }
         let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride
             + cb * (BWW_CO / 4u);
+        // The x window of each kh row, x[iz0 + kw], slides along z with oz: each step keeps
+        // the KSIZE - STRIDE values it shares with the last one and loads STRIDE new ones
+        // (a third of the loads for kernel 3, stride 1).
+        var win: array<array<f32, KMAX>, KMAX>;
+        for (var kh = 0u; kh < KSIZE; kh++) {
+            for (var kw = 0u; kw < KSIZE; kw++) {
+                win[kh][kw] = bww_x_at(x_row[kh], row_ok[kh], i32(kw) - i32(PAD), in_z);
+            }
+        }
         for (var oz = 0u; oz < params.out_z; oz++) {
             // The BWW_CO channels of gy at this voxel feed all KSIZE^2 (kh, kw) taps.
             let g = gy_row + oz * gy_stride;
@@ -492,18 +508,26 @@ fn conv3d_backward_weight(
                 g2 = bww_gy[g + 2u];
                 g3 = bww_gy[g + 3u];
             }
-            let iz0 = i32(oz * STRIDE) - i32(PAD);
             for (var kh = 0u; kh < KSIZE; kh++) {
                 for (var kw = 0u; kw < KSIZE; kw++) {
-                    let iz = iz0 + i32(kw);
-                    let v = bww_x[x_row[kh] + u32(clamp(iz, 0, in_z - 1))];
-                    let xv = vec4<f32>(select(0.0, v, row_ok[kh] && iz >= 0 && iz < in_z));
+                    let xv = vec4<f32>(win[kh][kw]);
                     let a = (kh * KSIZE + kw) * (BWW_CO / 4u);
                     acc[a] = fma(xv, g0, acc[a]);
                     acc[a + 1u] = fma(xv, g1, acc[a + 1u]);
                     if (BWW_CO == 16u) {
                         acc[a + 2u] = fma(xv, g2, acc[a + 2u]);
                         acc[a + 3u] = fma(xv, g3, acc[a + 3u]);
+                    }
+                }
+            }
+            // Slide to oz + 1 (after the last oz this reads clamped, unused values).
+            let iz_next = i32((oz + 1u) * STRIDE) - i32(PAD);
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    if (kw + STRIDE < KSIZE) {
+                        win[kh][kw] = win[kh][kw + STRIDE];
+                    } else {
+                        win[kh][kw] = bww_x_at(x_row[kh], row_ok[kh], iz_next + i32(kw), in_z);
                     }
                 }
             }

@@ -200,6 +200,41 @@ fn pointwise_conv_on_both_kernels_matches_the_reference() {
     assert_close(&gb.to_vec().unwrap(), &want_gb, RTOL, 1e-3, "bias grad");
 }
 
+/// More than 65535 column tiles of 64 (4.3 M voxels): the tiled variant folds them over
+/// the grid's x and z, forward and backward-input.
+#[test]
+fn tiled_variant_folds_a_grid_wider_than_the_dimension_limit() {
+    use qemesh::ops::conv3d_tiled;
+    let s = Conv3dShape {
+        batch: 1,
+        c_in: 1,
+        c_out: 1,
+        in_dims: [163, 163, 163],
+        kernel: 2,
+        stride: 1,
+        pad: 0,
+    };
+    assert!(s.output_len() / 64 > 65535 && s.input_len() / 64 > 65535);
+    let x = random_vec(61, s.input_len(), -1.0, 1.0);
+    let w = random_vec(62, s.weight_len(), -1.0, 1.0);
+    let gy = random_vec(63, s.output_len(), -1.0, 1.0);
+    let (xt, wt) = (upload(&x_shape(&s), &x), upload(&w_shape(&s), &w));
+    let o = s.out_dims();
+    let gyt = upload(&[1, 1, o[0], o[1], o[2]], &gy);
+    let y = conv3d_tiled::forward_raw(&xt, &wt, None, &s).unwrap();
+    let want = reference::conv3d_forward(&s, &x, &w, None);
+    assert_close(&y.to_vec().unwrap(), &want, RTOL, ATOL, "folded forward");
+    let gx = conv3d_tiled::backward_input_raw(&gyt, &wt, &s).unwrap();
+    let want = reference::conv3d_backward_input(&s, &gy, &w);
+    assert_close(
+        &gx.to_vec().unwrap(),
+        &want,
+        RTOL,
+        ATOL,
+        "folded input grad",
+    );
+}
+
 #[test]
 fn conv3d_gradients_match_finite_differences() {
     let opts = GradCheck::default();

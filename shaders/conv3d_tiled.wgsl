@@ -81,16 +81,18 @@ fn in_voxels() -> u32 {
 }
 
 // x[b, ci] at output voxel `o` shifted by tap `tap`; zero in the padding.
+// (x, y, z) of flat index `i` in a grid of `dims` (z fastest); the kernel offsets of a tap
+// are the same with dims (KSIZE, KSIZE, KSIZE).
+fn unflatten(i: u32, dims: vec3<u32>) -> vec3<u32> {
+    return vec3<u32>(i / (dims.z * dims.y), (i / dims.z) % dims.y, i % dims.z);
+}
+
 fn read_x(b: u32, ci: u32, o: u32, tap: u32) -> f32 {
-    let kz = tap % KSIZE;
-    let ky = (tap / KSIZE) % KSIZE;
-    let kx = tap / (KSIZE * KSIZE);
-    let oz = o % params.out_z;
-    let oy = (o / params.out_z) % params.out_y;
-    let ox = o / (params.out_z * params.out_y);
-    let ix = i32(ox * STRIDE + kx) - i32(PAD);
-    let iy = i32(oy * STRIDE + ky) - i32(PAD);
-    let iz = i32(oz * STRIDE + kz) - i32(PAD);
+    let k = unflatten(tap, vec3<u32>(KSIZE));
+    let ov = unflatten(o, vec3<u32>(params.out_x, params.out_y, params.out_z));
+    let ix = i32(ov.x * STRIDE + k.x) - i32(PAD);
+    let iy = i32(ov.y * STRIDE + k.y) - i32(PAD);
+    let iz = i32(ov.z * STRIDE + k.z) - i32(PAD);
     if (ix < 0 || iy < 0 || iz < 0 || ix >= i32(params.in_x) || iy >= i32(params.in_y)
         || iz >= i32(params.in_z)) {
         return 0.0;
@@ -116,15 +118,11 @@ fn gather_axis(i: u32, kk: u32, out_extent: u32) -> i32 {
 // gy[b, co] read back through tap `tap` from input voxel `i` (MODE 1's B); zero where
 // no output voxel does.
 fn read_gy_gather(b: u32, co: u32, i: u32, tap: u32) -> f32 {
-    let kz = tap % KSIZE;
-    let ky = (tap / KSIZE) % KSIZE;
-    let kx = tap / (KSIZE * KSIZE);
-    let iz = i % params.in_z;
-    let iy = (i / params.in_z) % params.in_y;
-    let ix = i / (params.in_z * params.in_y);
-    let ox = gather_axis(ix, kx, params.out_x);
-    let oy = gather_axis(iy, ky, params.out_y);
-    let oz = gather_axis(iz, kz, params.out_z);
+    let k = unflatten(tap, vec3<u32>(KSIZE));
+    let iv = unflatten(i, vec3<u32>(params.in_x, params.in_y, params.in_z));
+    let ox = gather_axis(iv.x, k.x, params.out_x);
+    let oy = gather_axis(iv.y, k.y, params.out_y);
+    let oz = gather_axis(iv.z, k.z, params.out_z);
     if (ox < 0 || oy < 0 || oz < 0) {
         return 0.0;
     }

@@ -378,3 +378,32 @@ pub fn micro_bundle(tag: &str, labels: &[&str]) -> std::path::PathBuf {
         .expect("writing the micro bundle");
     out
 }
+
+/// Every trainable parameter's gradient in `grads` as (name, values), in the store's
+/// order (empty for one without a gradient): for comparing two runs of a model.
+pub fn gradients_by_name(
+    store: &crate::nn::store::VarStore,
+    grads: &crate::tensor::Grads,
+) -> Vec<(String, Vec<f32>)> {
+    store
+        .trainable()
+        .iter()
+        .map(|v| {
+            let g = grads.get(&v.tensor()).map(|t| t.to_vec().unwrap());
+            (v.name().to_string(), g.unwrap_or_default())
+        })
+        .collect()
+}
+
+/// Two [`gradients_by_name`] lists agree parameter by parameter within `rtol`, and within
+/// `rtol` times each parameter's largest gradient absolutely (summation orders differ
+/// between kernel variants, so small entries are compared against their tensor's scale).
+pub fn assert_same_gradients(got: &[(String, Vec<f32>)], want: &[(String, Vec<f32>)], rtol: f32) {
+    assert_eq!(got.len(), want.len(), "parameter count");
+    for ((name, g), (want_name, w)) in got.iter().zip(want) {
+        assert_eq!(name, want_name);
+        assert_eq!(g.len(), w.len(), "{name}");
+        let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        assert_close(g, w, rtol, rtol * scale, name);
+    }
+}

@@ -253,26 +253,13 @@ fn tiled_gpu_kernels_give_the_same_unet_gradients() {
             .unwrap()
             .backward()
             .unwrap();
-        let per_var: Vec<(String, Vec<f32>)> = unet
-            .store
-            .trainable()
-            .iter()
-            .map(|v| {
-                let g = grads.get(&v.tensor()).map(|t| t.to_vec().unwrap());
-                (v.name().to_string(), g.unwrap_or_default())
-            })
-            .collect();
+        let per_var = qemesh::testing::gradients_by_name(&unet.store, &grads);
         (out, per_var)
     };
     let (want_out, want_grads) = run(gpu());
     let (out, grads) = run(&tiled);
     assert_close(&out, &want_out, 1e-3, 1e-5, "output");
-    assert_eq!(grads.len(), want_grads.len());
-    for ((name, g), (_, want)) in grads.iter().zip(&want_grads) {
-        assert_eq!(g.len(), want.len(), "{name}");
-        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-        assert_close(g, want, 2e-3, 2e-3 * scale, name);
-    }
+    qemesh::testing::assert_same_gradients(&grads, &want_grads, 2e-3);
 }
 
 #[test]

@@ -150,27 +150,13 @@ fn tiled_gpu_kernels_give_the_same_training_step() {
         let loss = vae_loss(&vae, &batch, &Ctx::train(7, 0)).unwrap();
         let terms = loss.terms.to_vec().unwrap();
         let grads = loss.total.backward().unwrap();
-        let per_var: Vec<(String, Vec<f32>)> = vae
-            .store
-            .trainable()
-            .iter()
-            .map(|v| {
-                let g = grads.get(&v.tensor()).map(|t| t.to_vec().unwrap());
-                (v.name().to_string(), g.unwrap_or_default())
-            })
-            .collect();
+        let per_var = qemesh::testing::gradients_by_name(&vae.store, &grads);
         (terms, per_var)
     };
     let (want_terms, want_grads) = step(gpu());
     let (terms, grads) = step(&tiled);
     qemesh::testing::assert_close(&terms, &want_terms, 1e-3, 1e-5, "loss terms");
-    assert_eq!(grads.len(), want_grads.len());
-    for ((name, g), (_, want)) in grads.iter().zip(&want_grads) {
-        assert_eq!(g.len(), want.len(), "{name}");
-        // relative to the gradient's own scale: summation orders differ between variants
-        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-        qemesh::testing::assert_close(g, want, 2e-3, 2e-3 * scale, name);
-    }
+    qemesh::testing::assert_same_gradients(&grads, &want_grads, 2e-3);
 }
 
 #[test]

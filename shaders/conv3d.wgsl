@@ -9,9 +9,10 @@
 // compile-time, which keeps the accumulators and windows in registers.
 //
 // Each invocation of forward / backward-input owns CO_TILE (8) channels x Y_TILE (2) y
-// rows x Z_TILE (16; 8 for extents <= 8; 4 for <= 4) consecutive z positions: up to 256 independent
-// accumulators; every loaded input value feeds 8 FMAs and every loaded weight 2 * Z_TILE. Backward-weight owns BWW_CO channels x
-// KSIZE^2 taps. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
+// rows x Z_TILE (16; 8 for extents <= 8; 4 for <= 4) consecutive z positions: up to 256
+// independent accumulators; every loaded input value feeds 8 FMAs and every loaded weight
+// 2 * Z_TILE. Backward-weight owns BWW_CO channels x KSIZE^2 taps and slides an x window
+// along z. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
 // storage value whose index is not a constant lane by lane (a branch and a bounds check
 // per lane), so loads per FMA, not arithmetic or register spills, set the speed.
 
@@ -424,8 +425,9 @@ fn conv3d_backward_input(
 
 // Channel block of backward-weight: 16 output channels (four vec4 loads of the packed
 // gradient), or 8 when c_out <= 8 (no padding channels computed), x KSIZE^2 (kh, kw) taps
-// per invocation, so each loaded x value feeds BWW_CO FMAs and each loaded gradient vec4
-// feeds KSIZE^2. Only 8 or 16.
+// per invocation, so each loaded x value feeds BWW_CO FMAs per tap it meets (KSIZE /
+// STRIDE of them as the window slides) and each loaded gradient vec4 feeds KSIZE^2. Only
+// 8 or 16.
 override BWW_CO: u32 = 16u;
 
 // x at z index iz of the row starting at `row` (zero outside the row or when the row

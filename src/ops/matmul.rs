@@ -56,7 +56,6 @@ pub enum MatmulVariant {
 }
 
 impl MatmulVariant {
-    /// The variant for this adapter type.
     /// The variant for this device: by adapter type, or as forced by
     /// [`Gpu::set_kernel_variants`] / `QEMESH_KERNELS`.
     pub fn for_gpu(gpu: &Gpu) -> MatmulVariant {

@@ -13,10 +13,16 @@
 //! the paper-config conv cases; default 1 on CPU adapters to keep the run under ~3
 //! minutes, 4 elsewhere, lowered to fit the storage-binding cap), QEMESH_BENCH_ONLY
 //! (comma-separated substrings: only the cases whose line contains one of them run; the
-//! FMA ceiling always runs).
+//! FMA ceiling always runs), QEMESH_BENCH_AB=VAR=a|b[|c...] (interleaved comparison: every
+//! repetition of every case runs once per value, with the environment variable VAR set to
+//! it, and each case prints one line per value, `<case> [VAR=a]: ...`: for the device's
+//! switches `QEMESH_SUBGROUPS=on|off` and `QEMESH_KERNELS=register|tiled`, or for a knob a
+//! change under test reads at launch time while it is being measured. Alternating within the repetitions, rather than whole runs, keeps this
+//! machine's drift out of the comparison).
+use std::cell::RefCell;
 use std::time::Instant;
 
-use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
+use qemesh::gpu::{subgroups_from_env, workgroups_for, Arg, Gpu, Kernel, KernelVariants, Launch};
 use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::conv3d_tiled;
 use qemesh::ops::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
@@ -43,6 +49,9 @@ struct Measured {
 struct Bench {
     gpu: Gpu,
     reps: usize,
+    /// QEMESH_BENCH_AB: the variable and its values, and the last case's result per value.
+    ab: Option<(String, Vec<String>)>,
+    ab_results: RefCell<Vec<(String, Measured)>>,
     ceiling: f64,
     /// GB/s of the vec4 axpy in the same run (the memory-bound cases' reference).
     bandwidth: f64,
@@ -69,6 +78,9 @@ impl Bench {
     ) -> Result<Measured> {
         warm()?;
         self.gpu.sync()?;
+        if let Some((var, values)) = &self.ab {
+            return self.measure_interleaved(var, values, run);
+        }
         let mut times = Vec::with_capacity(self.reps);
         let cpu_start = process_cpu_seconds();
         for _ in 0..self.reps {
@@ -88,12 +100,101 @@ impl Bench {
         })
     }
 
+    /// `measure` without QEMESH_BENCH_AB (the ceilings are measured once).
+    fn measure_plain(
+        &self,
+        warm: impl FnOnce() -> Result<()>,
+        run: impl FnMut() -> Result<()>,
+    ) -> Result<Measured> {
+        let plain = Bench {
+            gpu: self.gpu.clone(),
+            reps: self.reps,
+            ab: None,
+            ab_results: RefCell::new(Vec::new()),
+            ceiling: self.ceiling,
+            bandwidth: self.bandwidth,
+            only: Vec::new(),
+        };
+        plain.measure(warm, run)
+    }
+
+    /// QEMESH_BENCH_AB: `reps` rounds, each running `run` once per value of `var`; the
+    /// per-value medians go to `ab_results`, the first value's is returned.
+    fn measure_interleaved(
+        &self,
+        var: &str,
+        values: &[String],
+        mut run: impl FnMut() -> Result<()>,
+    ) -> Result<Measured> {
+        let mut times = vec![Vec::with_capacity(self.reps); values.len()];
+        let mut cpu = vec![0.0; values.len()];
+        // One untimed run per value compiles its pipelines.
+        for v in values {
+            self.set_knob(var, v)?;
+            run()?;
+            self.gpu.sync()?;
+        }
+        for _ in 0..self.reps {
+            for (i, v) in values.iter().enumerate() {
+                self.set_knob(var, v)?;
+                let cpu_start = process_cpu_seconds();
+                let wall = Instant::now();
+                let gpu_time = self.gpu.gpu_seconds(&mut run)?;
+                self.gpu.sync()?;
+                times[i].push(gpu_time.unwrap_or_else(|| wall.elapsed().as_secs_f64()));
+                if let Some((a, b)) = cpu_start.zip(process_cpu_seconds()) {
+                    cpu[i] += b - a;
+                }
+            }
+        }
+        std::env::remove_var(var);
+        self.gpu.set_kernel_variants(KernelVariants::from_env()?);
+        self.gpu.set_subgroup_kernels(subgroups_from_env()?);
+        let mut results: Vec<(String, Measured)> = values
+            .iter()
+            .zip(times.iter_mut().zip(cpu))
+            .map(|(v, (t, c))| {
+                t.sort_by(f64::total_cmp);
+                let m = Measured {
+                    seconds: t[t.len() / 2],
+                    cpu_seconds: Some(c / self.reps as f64).filter(|&c| c > 0.0),
+                };
+                (format!("{var}={v}"), m)
+            })
+            .collect();
+        let first = Measured {
+            seconds: results[0].1.seconds,
+            cpu_seconds: results[0].1.cpu_seconds,
+        };
+        *self.ab_results.borrow_mut() = std::mem::take(&mut results);
+        Ok(first)
+    }
+
+    /// Sets `var` to `value` for QEMESH_BENCH_AB; the device's own switches,
+    /// QEMESH_KERNELS and QEMESH_SUBGROUPS (read once by `Gpu::new`), are applied to it.
+    fn set_knob(&self, var: &str, value: &str) -> Result<()> {
+        std::env::set_var(var, value);
+        match var {
+            "QEMESH_KERNELS" => self.gpu.set_kernel_variants(KernelVariants::from_env()?),
+            "QEMESH_SUBGROUPS" => self.gpu.set_subgroup_kernels(subgroups_from_env()?),
+            _ => {}
+        }
+        Ok(())
+    }
+
     /// Whether the case labelled `what` runs under QEMESH_BENCH_ONLY.
     fn selected(&self, what: &str) -> bool {
         self.only.is_empty() || self.only.iter().any(|o| what.contains(o.as_str()))
     }
 
     fn report(&self, what: &str, flops: f64, m: &Measured) {
+        let ab = std::mem::take(&mut *self.ab_results.borrow_mut());
+        if !ab.is_empty() {
+            for (label, m) in &ab {
+                self.report(&format!("{what} [{label}]"), flops, m);
+            }
+            return;
+        }
         let gflops = flops / m.seconds * 1e-9;
         let cpu = m
             .cpu_seconds
@@ -105,6 +206,13 @@ impl Bench {
     }
 
     fn report_bytes(&self, what: &str, bytes: f64, m: &Measured) {
+        let ab = std::mem::take(&mut *self.ab_results.borrow_mut());
+        if !ab.is_empty() {
+            for (label, m) in &ab {
+                self.report_bytes(&format!("{what} [{label}]"), bytes, m);
+            }
+            return;
+        }
         let gbs = bytes / m.seconds * 1e-9;
         let cpu = m
             .cpu_seconds
@@ -141,7 +249,7 @@ impl Bench {
                 workgroups: workgroups_for(n4, 256),
             })
         };
-        let m = self.measure(|| launch(1024), || launch(n / 4))?;
+        let m = self.measure_plain(|| launch(1024), || launch(n / 4))?;
         Ok((12.0 * n as f64, m))
     }
 
@@ -266,7 +374,7 @@ impl Bench {
                 workgroups: workgroups_for(invocations, 64),
             })
         };
-        let m = self.measure(|| launch(16), || launch(iterations))?;
+        let m = self.measure_plain(|| launch(16), || launch(iterations))?;
         let flops = flops_per_iteration * iterations as f64 * invocations as f64;
         Ok((flops, m))
     }
@@ -458,6 +566,14 @@ fn main() -> Result<()> {
     let mut bench = Bench {
         gpu: gpu.clone(),
         reps,
+        ab: std::env::var("QEMESH_BENCH_AB").ok().map(|spec| {
+            let (var, values) = spec.split_once('=').unwrap_or((spec.as_str(), ""));
+            (
+                var.to_string(),
+                values.split('|').map(str::to_string).collect(),
+            )
+        }),
+        ab_results: RefCell::new(Vec::new()),
         ceiling: 1.0,
         bandwidth: 1.0,
         only: std::env::var("QEMESH_BENCH_ONLY")

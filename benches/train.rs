@@ -882,10 +882,28 @@ fn main() -> Result<()> {
          | ms in upload / forward / backward / optimizer"
     );
     let phase_tables: Vec<Profile> = t.by_phase.iter().map(|p| p.scaled(args.steps)).collect();
+    // The matmul FLOPs run on two families where the device has subgroups: the GFLOP/s on
+    // matmul's line is over both.
+    let matmul_seconds: f64 = per_step
+        .families()
+        .iter()
+        .filter(|f| f.family == "matmul" || f.family == "matmul_subgroup")
+        .map(|f| f.seconds)
+        .sum();
     for f in per_step.families() {
-        let gf = flops
-            .for_family(f.family)
-            .map_or("-".into(), |fl| format!("{:.2}", fl / f.seconds * 1e-9));
+        let seconds = if f.family == "matmul" {
+            matmul_seconds
+        } else {
+            f.seconds
+        };
+        let gf = flops.for_family(f.family).map_or("-".into(), |fl| {
+            let both = if matmul_seconds > f.seconds && f.family == "matmul" {
+                " (with matmul_subgroup)"
+            } else {
+                ""
+            };
+            format!("{:.2}{both}", fl / seconds * 1e-9)
+        });
         let split: Vec<String> = phase_tables
             .iter()
             .map(|p| format!("{:.1}", 1e3 * p.family_seconds(f.family)))

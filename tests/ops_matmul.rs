@@ -1,6 +1,7 @@
 //! matmul / linear through the engine: both kernel variants with every transpose and
 //! bias combination against the CPU reference, batch broadcasting, the backward via
 //! finite differences, and shape errors.
+use qemesh::gpu::Gpu;
 use qemesh::ops::matmul::{self, BiasAxis, Gemm, MatmulVariant};
 use qemesh::ops::reference::{self, MatmulShape};
 use qemesh::tensor::Tensor;
@@ -219,11 +220,15 @@ fn matmul_broadcasts_the_batch_and_matches_the_reference() {
 
 #[test]
 fn matmul_gradients_match_finite_differences() {
-    let cases: [(&[usize], &[usize]); 4] = [
+    // The last two: 64 columns in the forward (and dB), or in dA: on lavapipe those
+    // products run on `matmul_subgroup`.
+    let cases: [(&[usize], &[usize]); 6] = [
         (&[2, 3, 4], &[4, 5]),
         (&[3, 4], &[2, 4, 5]),
         (&[2, 3, 4], &[2, 4, 5]),
         (&[2, 1, 3, 2], &[1, 2, 2, 3]),
+        (&[2, 3, 4], &[4, 64]),
+        (&[3, 64], &[64, 2]),
     ];
     for variant in VARIANTS {
         for (i, (sa, sb)) in cases.iter().enumerate() {
@@ -236,6 +241,106 @@ fn matmul_gradients_match_finite_differences() {
                 |t| matmul::matmul_with(&t[0], &t[1], variant),
             );
         }
+    }
+}
+
+/// Runs `gemm` on `gpu` (operands uploaded there), returns C and whether it ran on
+/// `matmul_subgroup`.
+fn gemm_on(
+    gpu: &Gpu,
+    g: &Gemm,
+    a: &[f32],
+    b: &[f32],
+    bias: Option<(&[f32], BiasAxis)>,
+) -> (Vec<f32>, bool) {
+    let put = |d: &[f32]| Tensor::from_slice(gpu, &[d.len()], d).unwrap();
+    let (at, bt) = (put(a), put(b));
+    let biast = bias.map(|(d, axis)| (put(d), axis));
+    let (c, profile) = gpu
+        .profile(|| {
+            let bias_arg = biast.as_ref().map(|(t, axis)| (t, *axis));
+            matmul::gemm(&at, &bt, bias_arg, g, &[g.batch, g.m, g.n])
+        })
+        .unwrap();
+    let subgroup = profile.kernels.iter().any(|k| k.entry == "matmul_subgroup");
+    (c.to_vec().unwrap(), subgroup)
+}
+
+#[test]
+fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
+    // `matmul_subgroup` shares each A value across the lanes of a subgroup. It runs where n
+    // is a multiple of 4 and the column-block count (n / 8) a multiple of the subgroup size:
+    // on lavapipe (8 lanes), n in 60..64 or 128. Odd m (lanes loading clamped rows), m
+    // under 8, a half-full last column block (n = 60), both transposes, both bias axes, a
+    // broadcast A and a split K; then a shape it must leave to the plain kernel (n = 24).
+    let on = gpu();
+    let info = on.info();
+    if info.device_type == wgpu::DeviceType::Cpu && info.backend == wgpu::Backend::Vulkan {
+        assert_eq!(
+            on.subgroup_lanes(),
+            Some(8),
+            "lavapipe has fixed 8-lane subgroups"
+        );
+    }
+    let off = Gpu::new().unwrap();
+    off.set_subgroup_kernels(false);
+    assert_eq!(off.subgroup_lanes(), None);
+    let mut seed = 900;
+    for (batch, m, n, k, trans_a, trans_b, bias_axis, a_broadcast) in [
+        (2, 37, 64, 71, false, true, Some(BiasAxis::Columns), false),
+        (1, 5, 128, 33, true, false, None, false),
+        (3, 19, 60, 40, true, true, Some(BiasAxis::Rows), true),
+        (2, 21, 64, 45, false, false, None, true),
+        // 8 x 1 output blocks per batch entry over K = 3001: splits (bias added once)
+        (1, 8, 64, 3001, false, false, Some(BiasAxis::Columns), false),
+        (2, 16, 24, 50, false, true, Some(BiasAxis::Columns), false),
+    ] {
+        seed += 1;
+        let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
+        let a_len = if a_broadcast { m * k } else { batch * m * k };
+        if a_broadcast {
+            shape.a_batch_stride = 0;
+        }
+        let a = random_vec(seed, a_len, -1.0, 1.0);
+        let b = random_vec(seed + 1, batch * k * n, -1.0, 1.0);
+        let bias_len = if bias_axis == Some(BiasAxis::Rows) {
+            m
+        } else {
+            n
+        };
+        let bias = random_vec(seed + 2, bias_len, -1.0, 1.0);
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a,
+            trans_b,
+            a_broadcast,
+            b_broadcast: false,
+            variant: MatmulVariant::Register,
+        };
+        let bias_arg = bias_axis.map(|axis| (&bias[..], axis));
+        let (c_on, ran_subgroup) = gemm_on(on, &g, &a, &b, bias_arg);
+        let (c_off, ran_off) = gemm_on(&off, &g, &a, &b, bias_arg);
+        let expected = on
+            .subgroup_lanes()
+            .is_some_and(|s| n % 4 == 0 && n.div_ceil(8) % s as usize == 0);
+        assert_eq!(ran_subgroup, expected, "{g:?}: matmul_subgroup chosen");
+        assert!(!ran_off, "{g:?}: subgroup kernels switched off");
+        // The same K order and FMAs: the same bits.
+        assert_eq!(c_on, c_off, "{g:?}: subgroup and plain kernels differ");
+        let want = match bias_axis {
+            Some(BiasAxis::Rows) => {
+                let mut w = reference::matmul(&shape, &a, &b, None);
+                for (i, v) in w.iter_mut().enumerate() {
+                    *v += bias[(i / n) % m];
+                }
+                w
+            }
+            _ => reference::matmul(&shape, &a, &b, bias_axis.map(|_| &bias[..])),
+        };
+        assert_close(&c_on, &want, 1e-4, 1e-3, &format!("{g:?}"));
     }
 }
 

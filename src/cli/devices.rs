@@ -1,5 +1,7 @@
 //! `qemesh devices`: every adapter wgpu sees, with the limits and features kernels care about.
-use crate::gpu::{list_adapters, KernelVariants, WANTED_FEATURES};
+use crate::gpu::{
+    list_adapters, subgroup_lanes_for, subgroups_from_env, KernelVariants, WANTED_FEATURES,
+};
 use crate::{Error, Result};
 
 #[derive(clap::Args, Debug)]
@@ -18,6 +20,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
             .unwrap_or_else(|| Error::gpu("no GPU adapter found")));
     }
     let variants = KernelVariants::from_env()?;
+    let subgroups = subgroups_from_env()?;
     let chosen = std::env::var("QEMESH_ADAPTER")
         .ok()
         .filter(|s| !s.is_empty());
@@ -87,6 +90,20 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                 "  (forced by QEMESH_KERNELS)"
             }
         );
+        // Whether the register matmul shares its A loads across subgroups here.
+        if !variants.tiled_on(info.device_type) {
+            println!(
+                "    subgroup kernels: {}",
+                match (
+                    subgroups,
+                    subgroup_lanes_for(info, a.features & WANTED_FEATURES)
+                ) {
+                    (false, _) => "off (QEMESH_SUBGROUPS=off)".to_string(),
+                    (true, Some(s)) => format!("on, {s} lanes (matmul_subgroup)"),
+                    (true, None) => "not available (needs SUBGROUP with one fixed size)".into(),
+                }
+            );
+        }
         match crate::gpu::pipeline_cache_location(info, a.features) {
             Ok(path) => {
                 let size = std::fs::metadata(&path).map(|m| m.len()).ok();

@@ -104,6 +104,32 @@ impl KernelVariants {
     }
 }
 
+/// `QEMESH_SUBGROUPS=on|off` (unset or empty: on): whether kernels that share loads
+/// across a subgroup may run (`Gpu::subgroup_lanes`); off falls back to the plain register
+/// kernels, to compare them or to rule out a driver's subgroup support.
+pub fn subgroups_from_env() -> Result<bool> {
+    match std::env::var("QEMESH_SUBGROUPS").ok().as_deref() {
+        None | Some("") | Some("on") => Ok(true),
+        Some("off") => Ok(false),
+        Some(other) => Err(Error::input(format!(
+            "QEMESH_SUBGROUPS={other:?}: expected on or off"
+        ))),
+    }
+}
+
+/// Lanes per subgroup on an adapter, for the kernels that share loads across a subgroup:
+/// Some(S) where it has SUBGROUP and one fixed subgroup size S that divides the 64-wide
+/// workgroups (lavapipe on 256-bit SIMD: 8); None elsewhere (the GL backend has no
+/// subgroups; GPUs that vary the size, such as Intel's, do not say which one runs).
+pub fn subgroup_lanes_for(info: &wgpu::AdapterInfo, features: wgpu::Features) -> Option<u32> {
+    let s = info.subgroup_max_size;
+    (features.contains(wgpu::Features::SUBGROUP)
+        && s == info.subgroup_min_size
+        && (8..=64).contains(&s)
+        && 64 % s == 0)
+        .then_some(s)
+}
+
 /// Workgroups for `items` work items when each workgroup covers `per_workgroup` of them.
 pub fn workgroups_for(items: usize, per_workgroup: usize) -> Workgroups {
     Workgroups::Linear(items.div_ceil(per_workgroup.max(1)).max(1) as u32)
@@ -178,6 +204,8 @@ pub(crate) struct Shared {
     trusted: Mutex<std::collections::HashSet<&'static str>>,
     // Which kernel variants the GEMM-like ops pick (`Gpu::set_kernel_variants`).
     variants: Mutex<KernelVariants>,
+    // Whether subgroup kernels may run (`Gpu::set_subgroup_kernels`).
+    subgroups: std::sync::atomic::AtomicBool,
     layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
     // Pipelines compiled by this device and the wall seconds they took.
@@ -227,14 +255,17 @@ impl Gpu {
     /// Create a device on the adapter chosen by `QEMESH_ADAPTER` (case-insensitive substring of
     /// the adapter name; the first adapter when unset) among those `WGPU_BACKEND` allows,
     /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has;
-    /// the kernel variants from `QEMESH_KERNELS` ([`KernelVariants`]).
+    /// the kernel variants from `QEMESH_KERNELS` ([`KernelVariants`]) and `QEMESH_SUBGROUPS`
+    /// ([`subgroups_from_env`]).
     pub fn new() -> Result<Gpu> {
         let filter = std::env::var("QEMESH_ADAPTER")
             .ok()
             .filter(|s| !s.is_empty());
         let variants = KernelVariants::from_env()?;
+        let subgroups = subgroups_from_env()?;
         let gpu = device::create(filter.as_deref())?;
         gpu.set_kernel_variants(variants);
+        gpu.set_subgroup_kernels(subgroups);
         Ok(gpu)
     }
 
@@ -287,6 +318,7 @@ impl Gpu {
             modules: Mutex::new(HashMap::new()),
             trusted: Mutex::new(Default::default()),
             variants: Mutex::new(KernelVariants::Auto),
+            subgroups: std::sync::atomic::AtomicBool::new(true),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             compiled: Mutex::new((0, 0.0)),
@@ -319,6 +351,21 @@ impl Gpu {
     /// Whether conv3d and matmul run their workgroup-tiled variants on this device.
     pub fn tiled_kernels(&self) -> bool {
         self.kernel_variants().tiled_on(self.0.info.device_type)
+    }
+    /// Allow or forbid the kernels that share loads across a subgroup (allowed by default;
+    /// `Gpu::new` starts from `QEMESH_SUBGROUPS`).
+    pub fn set_subgroup_kernels(&self, on: bool) {
+        self.0
+            .subgroups
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+    /// Lanes per subgroup when the subgroup kernels may run here ([`subgroup_lanes_for`] and
+    /// not switched off), else None.
+    pub fn subgroup_lanes(&self) -> Option<u32> {
+        if !self.0.subgroups.load(std::sync::atomic::Ordering::Relaxed) {
+            return None;
+        }
+        subgroup_lanes_for(&self.0.info, self.0.features)
     }
     pub fn queue(&self) -> &wgpu::Queue {
         &self.0.queue

@@ -15,6 +15,16 @@ pub static KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/matmul.wgsl"),
 };
 
+/// `matmul_subgroup` (shaders/matmul_subgroup.wgsl, appended to matmul.wgsl): a module of
+/// its own because it needs SUBGROUP, which not every device has.
+pub static KERNEL_SUBGROUP: Kernel = Kernel {
+    family: "matmul_subgroup",
+    source: concat!(
+        include_str!("../../shaders/matmul.wgsl"),
+        include_str!("../../shaders/matmul_subgroup.wgsl")
+    ),
+};
+
 const WG: usize = 64;
 /// Output block of one `matmul` invocation (RM x RN in the WGSL).
 const BLOCK: usize = 8;
@@ -190,9 +200,16 @@ pub fn gemm(
     };
     // Unused bias binding: any read-only buffer (never read with HAS_BIAS off).
     let bias_storage = bias.map_or(a.storage(), |(t, _)| t.storage());
+    // The register kernel with A shared across each subgroup, where whole subgroups share
+    // a row block (their lanes are neighbouring column blocks of one row block).
+    let subgroup = g.variant == MatmulVariant::Register
+        && store4
+        && gpu
+            .subgroup_lanes()
+            .is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s as usize));
     gpu.launch(&Launch {
-        kernel: &KERNEL,
-        entry,
+        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
+        entry: if subgroup { "matmul_subgroup" } else { entry },
         constants: &constants,
         params: bytemuck::bytes_of(&params),
         args: &[

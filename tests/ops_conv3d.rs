@@ -3,6 +3,7 @@
 //! shapes with z tails, both paths of the 1x1x1 conv, finite-difference gradient checks,
 //! and the errors for unsupported input. Both variants run everywhere: the register
 //! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick.
+use qemesh::gpu::Gpu;
 use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::matmul::MatmulVariant;
 use qemesh::ops::{self, reference};
@@ -240,9 +241,17 @@ fn conv3d_gradients_match_finite_differences() {
     let opts = GradCheck::default();
     // The autograd wiring is the same for every kernel size (the kernels themselves are
     // checked against the reference for all of them above); two forwards per element
-    // keep these tiny. (1, 1, 0) runs the matmul path when POINTWISE_VIA_MATMUL is on.
-    for (i, (kernel, stride, pad)) in [(3, 2, 1), (2, 1, 0), (1, 1, 0)].into_iter().enumerate() {
-        let xs = [1, 2, 4, 3, 3];
+    // keep these tiny. (1, 1, 0) runs the matmul path when POINTWISE_VIA_MATMUL is on; the
+    // 4^3 k3 case the subgroup twins of forward and backward-input on lavapipe.
+    for (i, (kernel, stride, pad, xs)) in [
+        (3, 2, 1, [1, 2, 4, 3, 3]),
+        (2, 1, 0, [1, 2, 4, 3, 3]),
+        (1, 1, 0, [1, 2, 4, 3, 3]),
+        (3, 1, 1, [1, 2, 4, 4, 4]),
+    ]
+    .into_iter()
+    .enumerate()
+    {
         let ws = [2, 2, kernel, kernel, kernel];
         let x = random_vec(10 + i as u64, xs.iter().product(), -1.0, 1.0);
         let w = random_vec(20 + i as u64, ws.iter().product(), -1.0, 1.0);
@@ -318,4 +327,89 @@ fn unsupported_conv3d_input_is_a_clear_error() {
     assert!(msg.contains("smaller than the kernel"), "{msg}");
     let flat = upload(&[2, 8, 8, 8], &vec![0.0; 1024]);
     assert!(ops::conv3d(&flat, &w, None, 1, 1).is_err());
+}
+
+/// Forward and backward-input on `gpu` (operands uploaded there), with whether each ran on
+/// its `_subgroup` twin.
+fn conv_on(
+    gpu: &Gpu,
+    s: &Conv3dShape,
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    gy: &[f32],
+) -> [(Vec<f32>, bool); 2] {
+    let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(gpu, shape, d).unwrap();
+    let (xt, wt, bt) = (put(&x_shape(s), x), put(&w_shape(s), w), put(&[s.c_out], b));
+    let o = s.out_dims();
+    let gyt = put(&[s.batch, s.c_out, o[0], o[1], o[2]], gy);
+    let ran = |p: &qemesh::gpu::Profile, entry: &str| p.kernels.iter().any(|k| k.entry == entry);
+    let (y, p) = gpu
+        .profile(|| conv3d::forward_raw(&xt, &wt, Some(&bt), s))
+        .unwrap();
+    let fwd = (y.to_vec().unwrap(), ran(&p, "conv3d_forward_subgroup"));
+    let (gx, p) = gpu
+        .profile(|| conv3d::backward_input_raw(&gyt, &wt, s))
+        .unwrap();
+    let bwi = (
+        gx.to_vec().unwrap(),
+        ran(&p, "conv3d_backward_input_subgroup"),
+    );
+    [fwd, bwi]
+}
+
+#[test]
+fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
+    // The forward and backward-input twins that share each weight load across a subgroup
+    // run where the invocations per (batch, channel block) are a multiple of the subgroup
+    // size. On lavapipe (8 lanes): 4^3 (the 8 lanes of a subgroup span 4 x positions, so
+    // the x taps outside the volume differ between lanes), a 16-z block, stride 2 both
+    // ways, a 1-channel k2 conv whose input gradient is left to the plain kernel, and an
+    // odd shape left to the plain kernels both ways.
+    let on = gpu();
+    let off = Gpu::new().unwrap();
+    off.set_subgroup_kernels(false);
+    let eight = on.subgroup_lanes() == Some(8);
+    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, fwd_sg, bwi_sg)) in [
+        (2, 5, 9, [4, 4, 4], 3, 1, 1, true, true),
+        (1, 3, 10, [8, 6, 16], 3, 1, 1, true, true),
+        (2, 6, 4, [8, 8, 8], 3, 2, 1, true, true),
+        (1, 1, 8, [9, 6, 8], 2, 1, 0, true, false),
+        (1, 3, 5, [5, 3, 7], 3, 1, 1, false, false),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let s = Conv3dShape {
+            batch,
+            c_in,
+            c_out,
+            in_dims,
+            kernel,
+            stride,
+            pad,
+        };
+        let seed = 700 + 10 * i as u64;
+        let x = random_vec(seed, s.input_len(), -1.0, 1.0);
+        let w = random_vec(seed + 1, s.weight_len(), -1.0, 1.0);
+        let b = random_vec(seed + 2, s.c_out, -1.0, 1.0);
+        let gy = random_vec(seed + 3, s.output_len(), -1.0, 1.0);
+        let [(y_on, fwd_ran), (gx_on, bwi_ran)] = conv_on(on, &s, &x, &w, &b, &gy);
+        let [(y_off, fwd_off), (gx_off, bwi_off)] = conv_on(&off, &s, &x, &w, &b, &gy);
+        if eight {
+            assert_eq!(
+                (fwd_ran, bwi_ran),
+                (fwd_sg, bwi_sg),
+                "{s:?}: subgroup twins chosen"
+            );
+        }
+        assert!(!fwd_off && !bwi_off, "{s:?}: subgroup kernels switched off");
+        // The same FMAs in the same order: the same bits.
+        assert_eq!(y_on, y_off, "{s:?}: forward, subgroup vs plain");
+        assert_eq!(gx_on, gx_off, "{s:?}: input grad, subgroup vs plain");
+        let want = reference::conv3d_forward(&s, &x, &w, Some(&b));
+        assert_close(&y_on, &want, RTOL, ATOL, &format!("forward {s:?}"));
+        let want_gx = reference::conv3d_backward_input(&s, &gy, &w);
+        assert_close(&gx_on, &want_gx, RTOL, ATOL, &format!("input grad {s:?}"));
+    }
 }

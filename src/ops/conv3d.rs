@@ -17,6 +17,16 @@ use crate::gpu::{workgroups_for, Arg, Kernel, Launch, Workgroups};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
+/// conv3d.wgsl with shaders/conv3d_subgroup.wgsl appended: forward and backward-input with
+/// the weights shared across each subgroup. A module of its own because it needs SUBGROUP.
+pub static KERNEL_SUBGROUP: Kernel = Kernel {
+    family: "conv3d_subgroup",
+    source: concat!(
+        include_str!("../../shaders/conv3d.wgsl"),
+        include_str!("../../shaders/conv3d_subgroup.wgsl")
+    ),
+};
+
 pub static KERNEL: Kernel = Kernel {
     family: "conv3d",
     source: include_str!("../../shaders/conv3d.wgsl"),
@@ -215,7 +225,20 @@ fn trust(x: &Tensor) {
     // taps skip or clamp rows outside; the channels-last pack clamps its padding
     // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
-    unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
+    // The subgroup family holds the same entry points plus two that differ only in which
+    // lane loads each weight (the same indices).
+    unsafe {
+        x.gpu().trust_kernel_family(KERNEL.family);
+        x.gpu().trust_kernel_family(KERNEL_SUBGROUP.family);
+    }
+}
+
+/// Whether the `_subgroup` twin of forward / backward-input can run: whole subgroups share
+/// (b, channel block) when its `per_block` invocations are a multiple of the subgroup size.
+fn on_subgroups(x: &Tensor, per_block: usize) -> bool {
+    x.gpu()
+        .subgroup_lanes()
+        .is_some_and(|s| per_block.is_multiple_of(s as usize))
 }
 
 fn launch(
@@ -264,24 +287,26 @@ pub fn forward_raw(
     let y = Tensor::empty(gpu, &out_shape(s))?;
     let o = s.out_dims();
     // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
-    let n = s.batch
-        * (p.c_out_padded as usize / CO_TILE)
-        * o[0]
-        * o[1].div_ceil(Y_TILE)
-        * o[2].div_ceil(z);
-    launch(
-        x,
-        "conv3d_forward",
-        &with_bias,
-        &p,
-        &[
+    let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
+    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
+    let subgroup = on_subgroups(x, per_block);
+    gpu.launch(&Launch {
+        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
+        entry: if subgroup {
+            "conv3d_forward_subgroup"
+        } else {
+            "conv3d_forward"
+        },
+        constants: &with_bias,
+        params: bytemuck::bytes_of(&p),
+        args: &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::read(bias.map_or(w.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
-        workgroups_for(n, WG),
-    )?;
+        workgroups: workgroups_for(n, WG),
+    })?;
     Ok(y)
 }
 
@@ -305,25 +330,27 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
     let z = z_tile(i[2], s, true);
     // one invocation per (b, 8-channel ci block, ix, pair of iy, block of Z_TILE z)
-    let n = s.batch
-        * (p.c_in_padded as usize / CO_TILE)
-        * i[0]
-        * i[1].div_ceil(Y_TILE)
-        * i[2].div_ceil(z);
+    let per_block = i[0] * i[1].div_ceil(Y_TILE) * i[2].div_ceil(z);
+    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * per_block;
     let mut with_z = c.clone();
     with_z.push(("Z_TILE", z as f64));
-    launch(
-        gy,
-        "conv3d_backward_input",
-        &with_z,
-        &p,
-        &[
+    let subgroup = on_subgroups(gy, per_block);
+    gpu.launch(&Launch {
+        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
+        entry: if subgroup {
+            "conv3d_backward_input_subgroup"
+        } else {
+            "conv3d_backward_input"
+        },
+        constants: &with_z,
+        params: bytemuck::bytes_of(&p),
+        args: &[
             Arg::read(gy.storage()),
             Arg::read(packed.storage()),
             Arg::write(gx.storage()),
         ],
-        workgroups_for(n, WG),
-    )?;
+        workgroups: workgroups_for(n, WG),
+    })?;
     Ok(gx)
 }
 

@@ -882,28 +882,31 @@ fn main() -> Result<()> {
          | ms in upload / forward / backward / optimizer"
     );
     let phase_tables: Vec<Profile> = t.by_phase.iter().map(|p| p.scaled(args.steps)).collect();
-    // The matmul FLOPs run on two families where the device has subgroups: the GFLOP/s on
-    // matmul's line is over both.
-    let matmul_seconds: f64 = per_step
-        .families()
-        .iter()
-        .filter(|f| f.family == "matmul" || f.family == "matmul_subgroup")
-        .map(|f| f.seconds)
-        .sum();
-    for f in per_step.families() {
-        let seconds = if f.family == "matmul" {
-            matmul_seconds
+    // Where the device has subgroups, conv3d's and matmul's FLOPs run partly on their
+    // `_subgroup` twins: the GFLOP/s on the base family's line is over both.
+    let base = |family: &str| family.trim_end_matches("_subgroup").to_string();
+    let families = per_step.families();
+    let base_seconds = |family: &str| -> f64 {
+        families
+            .iter()
+            .filter(|f| base(f.family) == family)
+            .map(|f| f.seconds)
+            .sum()
+    };
+    for f in &families {
+        let gf = if base(f.family) != f.family {
+            format!("(in {}'s)", base(f.family))
         } else {
-            f.seconds
+            flops.for_family(f.family).map_or("-".into(), |fl| {
+                let seconds = base_seconds(f.family);
+                let both = if seconds > f.seconds {
+                    format!(" (with {}_subgroup)", f.family)
+                } else {
+                    String::new()
+                };
+                format!("{:.2}{both}", fl / seconds * 1e-9)
+            })
         };
-        let gf = flops.for_family(f.family).map_or("-".into(), |fl| {
-            let both = if matmul_seconds > f.seconds && f.family == "matmul" {
-                " (with matmul_subgroup)"
-            } else {
-                ""
-            };
-            format!("{:.2}{both}", fl / seconds * 1e-9)
-        });
         let split: Vec<String> = phase_tables
             .iter()
             .map(|p| format!("{:.1}", 1e3 * p.family_seconds(f.family)))
@@ -920,8 +923,12 @@ fn main() -> Result<()> {
     }
     println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
     for k in per_step.kernels.iter().take(15) {
+        // A `_subgroup` twin does its plain entry's FLOPs.
         let gf = flops
-            .for_entry(k.family, k.entry)
+            .for_entry(
+                k.family.trim_end_matches("_subgroup"),
+                k.entry.trim_end_matches("_subgroup"),
+            )
             .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));
         println!(
             "  {}::{}: {} | {:.1} ms | {:.1} % | {gf}",

@@ -1,20 +1,24 @@
-// conv3d_subgroup: forward and backward-input of conv3d.wgsl with the weights shared across
-// a subgroup. Appended to conv3d.wgsl (its params, bindings and helpers) as a family of its
-// own, compiled only where the device has SUBGROUP.
+// conv3d_subgroup: conv3d.wgsl's forward, backward-input and backward-weight with their
+// lane-uniform loads shared across a subgroup. Appended to conv3d.wgsl (its params,
+// bindings and helpers) as a family of its own, compiled only where the device has
+// SUBGROUP.
 //
-// The lanes of a subgroup are neighbouring (z block, y pair, x) positions of one batch
-// entry and one 8-channel block, so in conv3d_forward / conv3d_backward_input all of them
-// load the same 2 * KSIZE weight vec4s per (channel, kd, kh), each lane by lane on
-// lavapipe. Here lane l loads the l-th and subgroupBroadcast (a register shuffle) hands it
-// to the others: 1 weight load per lane instead of 6 for kernel 3 (docs/benchmarks.md).
-// Since every lane must reach the broadcasts, the kd taps outside the volume are skipped
-// after them, not before.
+// lavapipe loads every storage value lane by lane, even when all 8 lanes of a subgroup read
+// the same address. In forward / backward-input the lanes of a subgroup are neighbouring
+// (z block, y pair, x) positions of one batch entry and one 8-channel block, so all of them
+// load the same 2 * KSIZE weight vec4s per (channel, kd, kh); in backward-weight they are
+// neighbouring (kd, ci) of one split and one channel block, so all of them load the same
+// BWW_CO / 4 output-gradient vec4s per voxel. Here lane l loads the l-th and
+// subgroupBroadcast (a register shuffle) hands it to the others (docs/benchmarks.md).
+// Since every lane must reach the broadcasts, taps outside the volume are skipped after
+// them (forward / backward-input) or computed as zeros (backward-weight), not skipped
+// before.
 //
-// The host launches these only where whole subgroups share (b, channel block): a fixed
-// subgroup size S dividing WG, subgroups of consecutive invocations, and the invocations
-// per (b, channel block) a multiple of S (so whole subgroups also return together). The
-// bodies are conv3d.wgsl's with that change, written out again because shared WGSL
-// functions cost lavapipe up to 2x (docs/benchmarks.md); change them together.
+// The host launches these only where whole subgroups share that block: a fixed subgroup
+// size S dividing WG, subgroups of consecutive invocations, and the invocations per block
+// a multiple of S (so whole subgroups also return together). The bodies are conv3d.wgsl's
+// with that change, written out again because shared WGSL functions cost lavapipe up to
+// 2x (docs/benchmarks.md); change them together.
 
 @compute @workgroup_size(WG)
 fn conv3d_forward_subgroup(
@@ -252,6 +256,123 @@ fn conv3d_backward_input_subgroup(
                     let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
                     bwi_gx[(b * params.c_in + ci) * in_vox + in_row + iz] = a[c % 4u];
                 }
+            }
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight_subgroup(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let co_blocks = params.c_out_padded / BWW_CO;
+    let per_split = co_blocks * params.c_in * KSIZE;
+    if (idx >= params.splits * per_split) {
+        return;
+    }
+    var r = idx;
+    let kd = r % KSIZE;
+    r = r / KSIZE;
+    let ci = r % params.c_in;
+    r = r / params.c_in;
+    let cb = r % co_blocks;
+    let split = r / co_blocks;
+
+    let rows = params.batch * params.out_x * params.out_y;
+    let row_begin = split * params.rows_per_split;
+    let row_end = min(row_begin + params.rows_per_split, rows);
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let in_z = i32(params.in_z);
+    let gy_stride = params.c_out_padded / 4u;
+
+    // acc[(kh * KSIZE + kw) * BWW_CO / 4 + h]: tap (kd, kh, kw), channels 4h..4h+3 of the block
+    var acc: array<vec4<f32>, 4u * KMAX * KMAX>;
+    for (var i = 0u; i < (BWW_CO / 4u) * KSIZE * KSIZE; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    var x_row: array<u32, KMAX>;
+    var row_ok: array<bool, KMAX>;
+
+    for (var row = row_begin; row < row_end; row++) {
+        let oy = row % params.out_y;
+        let ox = (row / params.out_y) % params.out_x;
+        let b = row / (params.out_x * params.out_y);
+        // Lanes of other kd share this row's gradient loads, so a kd tap outside the input
+        // is not skipped: its rows read clamped and add zeros.
+        let ix = i32(ox * STRIDE + kd) - i32(PAD);
+        let ix_inside = ix >= 0 && ix < i32(params.in_x);
+        let ix_c = u32(clamp(ix, 0, i32(params.in_x) - 1));
+        // The kh rows of x; a row outside the input reads a clamped row and adds zeros.
+        for (var kh = 0u; kh < KSIZE; kh++) {
+            let iy = i32(oy * STRIDE + kh) - i32(PAD);
+            row_ok[kh] = ix_inside && iy >= 0 && iy < i32(params.in_y);
+            let iy_c = u32(clamp(iy, 0, i32(params.in_y) - 1));
+            x_row[kh] = (b * params.c_in + ci) * in_vox + (ix_c * params.in_y + iy_c) * params.in_z;
+        }
+        let gy_row = ((b * out_vox) + (ox * params.out_y + oy) * params.out_z) * gy_stride
+            + cb * (BWW_CO / 4u);
+        // The x window of each kh row, x[iz0 + kw], slides along z with oz: each step keeps
+        // the KSIZE - STRIDE values it shares with the last one and loads STRIDE new ones
+        // (a third of the loads for kernel 3, stride 1).
+        var win: array<array<f32, KMAX>, KMAX>;
+        for (var kh = 0u; kh < KSIZE; kh++) {
+            for (var kw = 0u; kw < KSIZE; kw++) {
+                win[kh][kw] = bww_x_at(x_row[kh], row_ok[kh], i32(kw) - i32(PAD), in_z);
+            }
+        }
+        for (var oz = 0u; oz < params.out_z; oz++) {
+            // The BWW_CO channels of gy at this voxel feed all KSIZE^2 (kh, kw) taps.
+            let g = gy_row + oz * gy_stride;
+            // Lane l loads vec4 l of them; the subgroup shares all.
+            let mine = bww_gy[g + min(lane % 4u, BWW_CO / 4u - 1u)];
+            let g0 = subgroupBroadcast(mine, 0u);
+            let g1 = subgroupBroadcast(mine, 1u);
+            var g2 = vec4<f32>(0.0);
+            var g3 = vec4<f32>(0.0);
+            if (BWW_CO == 16u) {
+                g2 = subgroupBroadcast(mine, 2u);
+                g3 = subgroupBroadcast(mine, 3u);
+            }
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    let xv = vec4<f32>(win[kh][kw]);
+                    let a = (kh * KSIZE + kw) * (BWW_CO / 4u);
+                    acc[a] = fma(xv, g0, acc[a]);
+                    acc[a + 1u] = fma(xv, g1, acc[a + 1u]);
+                    if (BWW_CO == 16u) {
+                        acc[a + 2u] = fma(xv, g2, acc[a + 2u]);
+                        acc[a + 3u] = fma(xv, g3, acc[a + 3u]);
+                    }
+                }
+            }
+            // Slide to oz + 1 (after the last oz this reads clamped, unused values).
+            let iz_next = i32((oz + 1u) * STRIDE) - i32(PAD);
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    if (kw + STRIDE < KSIZE) {
+                        win[kh][kw] = win[kh][kw + STRIDE];
+                    } else {
+                        win[kh][kw] = bww_x_at(x_row[kh], row_ok[kh], iz_next + i32(kw), in_z);
+                    }
+                }
+            }
+        }
+    }
+
+    let taps = KSIZE * KSIZE * KSIZE;
+    let split_base = split * params.c_out_padded * params.c_in * taps;
+    for (var kh = 0u; kh < KSIZE; kh++) {
+        for (var kw = 0u; kw < KSIZE; kw++) {
+            let tap = (kd * KSIZE + kh) * KSIZE + kw;
+            for (var c = 0u; c < BWW_CO; c++) {
+                let co = cb * BWW_CO + c;
+                let a = acc[(kh * KSIZE + kw) * (BWW_CO / 4u) + c / 4u];
+                bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
             }
         }
     }

@@ -329,8 +329,8 @@ fn unsupported_conv3d_input_is_a_clear_error() {
     assert!(ops::conv3d(&flat, &w, None, 1, 1).is_err());
 }
 
-/// Forward and backward-input on `gpu` (operands uploaded there), with whether each ran on
-/// its `_subgroup` twin.
+/// Forward, backward-input and backward-weight on `gpu` (operands uploaded there), with
+/// whether each ran on its `_subgroup` twin.
 fn conv_on(
     gpu: &Gpu,
     s: &Conv3dShape,
@@ -338,7 +338,7 @@ fn conv_on(
     w: &[f32],
     b: &[f32],
     gy: &[f32],
-) -> [(Vec<f32>, bool); 2] {
+) -> [(Vec<f32>, bool); 3] {
     let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(gpu, shape, d).unwrap();
     let (xt, wt, bt) = (put(&x_shape(s), x), put(&w_shape(s), w), put(&[s.c_out], b));
     let o = s.out_dims();
@@ -355,27 +355,38 @@ fn conv_on(
         gx.to_vec().unwrap(),
         ran(&p, "conv3d_backward_input_subgroup"),
     );
-    [fwd, bwi]
+    let (gw, p) = gpu
+        .profile(|| conv3d::backward_weight_raw(&xt, &gyt, s))
+        .unwrap();
+    let bww = (
+        gw.to_vec().unwrap(),
+        ran(&p, "conv3d_backward_weight_subgroup"),
+    );
+    [fwd, bwi, bww]
 }
 
 #[test]
 fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
-    // The forward and backward-input twins that share each weight load across a subgroup
-    // run where the invocations per (batch, channel block) are a multiple of the subgroup
-    // size. On lavapipe (8 lanes): 4^3 (the 8 lanes of a subgroup span 4 x positions, so
-    // the x taps outside the volume differ between lanes), a 16-z block, stride 2 both
-    // ways, a 1-channel k2 conv whose input gradient is left to the plain kernel, and an
-    // odd shape left to the plain kernels both ways.
+    // The twins that share each lane-uniform load across a subgroup run where the
+    // invocations per shared block are a multiple of the subgroup size: per (batch, channel
+    // block) in forward / backward-input, per (split, channel block), i.e. c_in * kernel,
+    // in backward-weight. On lavapipe (8 lanes): 4^3 (the 8 lanes of a forward subgroup
+    // span 4 x positions, so the x taps outside the volume differ between lanes; in the
+    // weight gradient kd taps outside it are computed as zeros), a 16-z block, stride 2
+    // both ways, a 1-channel k2 conv whose input gradient is left to the plain kernel, an
+    // odd shape left to the plain kernels, and a k4 s2 shape only the weight gradient
+    // shares.
     let on = gpu();
     let off = Gpu::new().unwrap();
     off.set_subgroup_kernels(false);
     let eight = on.subgroup_lanes() == Some(8);
-    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, fwd_sg, bwi_sg)) in [
-        (2, 5, 9, [4, 4, 4], 3, 1, 1, true, true),
-        (1, 3, 10, [8, 6, 16], 3, 1, 1, true, true),
-        (2, 6, 4, [8, 8, 8], 3, 2, 1, true, true),
-        (1, 1, 8, [9, 6, 8], 2, 1, 0, true, false),
-        (1, 3, 5, [5, 3, 7], 3, 1, 1, false, false),
+    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, chosen)) in [
+        (2, 8, 9, [4, 4, 4], 3, 1, 1, [true, true, true]),
+        (1, 3, 10, [8, 6, 16], 3, 1, 1, [true, true, false]),
+        (2, 8, 4, [8, 8, 8], 3, 2, 1, [true, true, true]),
+        (1, 1, 8, [9, 6, 8], 2, 1, 0, [true, false, false]),
+        (1, 3, 5, [5, 3, 7], 3, 1, 1, [false, false, false]),
+        (1, 2, 3, [5, 6, 7], 4, 2, 1, [false, false, true]),
     ]
     .into_iter()
     .enumerate()
@@ -394,22 +405,26 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
         let w = random_vec(seed + 1, s.weight_len(), -1.0, 1.0);
         let b = random_vec(seed + 2, s.c_out, -1.0, 1.0);
         let gy = random_vec(seed + 3, s.output_len(), -1.0, 1.0);
-        let [(y_on, fwd_ran), (gx_on, bwi_ran)] = conv_on(on, &s, &x, &w, &b, &gy);
-        let [(y_off, fwd_off), (gx_off, bwi_off)] = conv_on(&off, &s, &x, &w, &b, &gy);
-        if eight {
-            assert_eq!(
-                (fwd_ran, bwi_ran),
-                (fwd_sg, bwi_sg),
-                "{s:?}: subgroup twins chosen"
-            );
+        let with = conv_on(on, &s, &x, &w, &b, &gy);
+        let without = conv_on(&off, &s, &x, &w, &b, &gy);
+        let (want_gw, _) = reference::conv3d_backward_weight(&s, &x, &gy);
+        let want = [
+            reference::conv3d_forward(&s, &x, &w, Some(&b)),
+            reference::conv3d_backward_input(&s, &gy, &w),
+            want_gw,
+        ];
+        for (j, pass) in ["forward", "input grad", "weight grad"]
+            .into_iter()
+            .enumerate()
+        {
+            let ((got, ran), (plain, ran_plain)) = (&with[j], &without[j]);
+            if eight {
+                assert_eq!(*ran, chosen[j], "{s:?} {pass}: subgroup twin chosen");
+            }
+            assert!(!ran_plain, "{s:?} {pass}: subgroup kernels switched off");
+            // The same FMAs in the same order: the same bits.
+            assert_eq!(got, plain, "{s:?} {pass}: subgroup vs plain kernel");
+            assert_close(got, &want[j], RTOL, 1e-3, &format!("{pass} {s:?}"));
         }
-        assert!(!fwd_off && !bwi_off, "{s:?}: subgroup kernels switched off");
-        // The same FMAs in the same order: the same bits.
-        assert_eq!(y_on, y_off, "{s:?}: forward, subgroup vs plain");
-        assert_eq!(gx_on, gx_off, "{s:?}: input grad, subgroup vs plain");
-        let want = reference::conv3d_forward(&s, &x, &w, Some(&b));
-        assert_close(&y_on, &want, RTOL, ATOL, &format!("forward {s:?}"));
-        let want_gx = reference::conv3d_backward_input(&s, &gy, &w);
-        assert_close(&gx_on, &want_gx, RTOL, ATOL, &format!("input grad {s:?}"));
     }
 }

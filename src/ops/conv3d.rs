@@ -18,7 +18,7 @@ use crate::tensor::Tensor;
 use crate::{Error, Result};
 
 /// conv3d.wgsl with shaders/conv3d_subgroup.wgsl appended: forward and backward-input with
-/// the weights shared across each subgroup. A module of its own because it needs SUBGROUP.
+/// the weights, backward-weight with the output gradient shared across each subgroup. A module of its own because it needs SUBGROUP.
 pub static KERNEL_SUBGROUP: Kernel = Kernel {
     family: "conv3d_subgroup",
     source: concat!(
@@ -225,16 +225,17 @@ fn trust(x: &Tensor) {
     // taps skip or clamp rows outside; the channels-last pack clamps its padding
     // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
-    // The subgroup family holds the same entry points plus two that differ only in which
-    // lane loads each weight (the same indices).
+    // The subgroup family holds the same entry points plus three that differ only in
+    // which lane loads each shared value (the same indices, x indices clamped).
     unsafe {
         x.gpu().trust_kernel_family(KERNEL.family);
         x.gpu().trust_kernel_family(KERNEL_SUBGROUP.family);
     }
 }
 
-/// Whether the `_subgroup` twin of forward / backward-input can run: whole subgroups share
-/// (b, channel block) when its `per_block` invocations are a multiple of the subgroup size.
+/// Whether the `_subgroup` twin of an entry can run: whole subgroups share (b, channel
+/// block) in forward / backward-input, (split, channel block) in backward-weight, when the
+/// `per_block` invocations of one such block are a multiple of the subgroup size.
 fn on_subgroups(x: &Tensor, per_block: usize) -> bool {
     x.gpu()
         .subgroup_lanes()
@@ -395,19 +396,25 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
     let taps = s.kernel.pow(3);
     let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
     // one invocation per (split, BWW_CO-channel block, ci, kd)
-    let n = splits * (cop / bww_co(s)) * s.c_in * s.kernel;
-    launch(
-        x,
-        "conv3d_backward_weight",
-        &c,
-        &p,
-        &[
+    let per_block = s.c_in * s.kernel;
+    let n = splits * (cop / bww_co(s)) * per_block;
+    let subgroup = on_subgroups(x, per_block);
+    gpu.launch(&Launch {
+        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
+        entry: if subgroup {
+            "conv3d_backward_weight_subgroup"
+        } else {
+            "conv3d_backward_weight"
+        },
+        constants: &c,
+        params: bytemuck::bytes_of(&p),
+        args: &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::write(partial.storage()),
         ],
-        workgroups_for(n, WG),
-    )?;
+        workgroups: workgroups_for(n, WG),
+    })?;
     let k = s.kernel;
     let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
     launch(

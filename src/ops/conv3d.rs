@@ -233,13 +233,25 @@ fn trust(x: &Tensor) {
     }
 }
 
-/// Whether the `_subgroup` twin of an entry can run: whole subgroups share (b, channel
-/// block) in forward / backward-input, (split, channel block) in backward-weight, when the
-/// `per_block` invocations of one such block are a multiple of the subgroup size.
-fn on_subgroups(x: &Tensor, per_block: usize) -> bool {
-    x.gpu()
+/// `entry` on conv3d, or its `_subgroup` twin `twin` on conv3d_subgroup where whole
+/// subgroups share (b, channel block) in forward / backward-input, (split, channel block) in
+/// backward-weight: where the `per_block` invocations of one such block are a multiple of
+/// the subgroup size.
+fn entry_for(
+    x: &Tensor,
+    per_block: usize,
+    entry: &'static str,
+    twin: &'static str,
+) -> (&'static Kernel, &'static str) {
+    let subgroup = x
+        .gpu()
         .subgroup_lanes()
-        .is_some_and(|s| per_block.is_multiple_of(s as usize))
+        .is_some_and(|s| per_block.is_multiple_of(s as usize));
+    if subgroup {
+        (&KERNEL_SUBGROUP, twin)
+    } else {
+        (&KERNEL, entry)
+    }
 }
 
 fn launch(
@@ -250,8 +262,19 @@ fn launch(
     args: &[Arg<'_>],
     workgroups: Workgroups,
 ) -> Result<()> {
+    launch_on((&KERNEL, entry), x, constants, params, args, workgroups)
+}
+
+fn launch_on(
+    (kernel, entry): (&'static Kernel, &'static str),
+    x: &Tensor,
+    constants: &[(&'static str, f64)],
+    params: &Conv3dParams,
+    args: &[Arg<'_>],
+    workgroups: Workgroups,
+) -> Result<()> {
     x.gpu().launch(&Launch {
-        kernel: &KERNEL,
+        kernel,
         entry,
         constants,
         params: bytemuck::bytes_of(params),
@@ -290,24 +313,19 @@ pub fn forward_raw(
     // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
     let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
     let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
-    let subgroup = on_subgroups(x, per_block);
-    gpu.launch(&Launch {
-        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if subgroup {
-            "conv3d_forward_subgroup"
-        } else {
-            "conv3d_forward"
-        },
-        constants: &with_bias,
-        params: bytemuck::bytes_of(&p),
-        args: &[
+    launch_on(
+        entry_for(x, per_block, "conv3d_forward", "conv3d_forward_subgroup"),
+        x,
+        &with_bias,
+        &p,
+        &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::read(bias.map_or(w.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
-        workgroups: workgroups_for(n, WG),
-    })?;
+        workgroups_for(n, WG),
+    )?;
     Ok(y)
 }
 
@@ -335,23 +353,23 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     let n = s.batch * (p.c_in_padded as usize / CO_TILE) * per_block;
     let mut with_z = c.clone();
     with_z.push(("Z_TILE", z as f64));
-    let subgroup = on_subgroups(gy, per_block);
-    gpu.launch(&Launch {
-        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if subgroup {
-            "conv3d_backward_input_subgroup"
-        } else {
-            "conv3d_backward_input"
-        },
-        constants: &with_z,
-        params: bytemuck::bytes_of(&p),
-        args: &[
+    launch_on(
+        entry_for(
+            gy,
+            per_block,
+            "conv3d_backward_input",
+            "conv3d_backward_input_subgroup",
+        ),
+        gy,
+        &with_z,
+        &p,
+        &[
             Arg::read(gy.storage()),
             Arg::read(packed.storage()),
             Arg::write(gx.storage()),
         ],
-        workgroups: workgroups_for(n, WG),
-    })?;
+        workgroups_for(n, WG),
+    )?;
     Ok(gx)
 }
 
@@ -398,23 +416,23 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
     // one invocation per (split, BWW_CO-channel block, ci, kd)
     let per_block = s.c_in * s.kernel;
     let n = splits * (cop / bww_co(s)) * per_block;
-    let subgroup = on_subgroups(x, per_block);
-    gpu.launch(&Launch {
-        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if subgroup {
-            "conv3d_backward_weight_subgroup"
-        } else {
-            "conv3d_backward_weight"
-        },
-        constants: &c,
-        params: bytemuck::bytes_of(&p),
-        args: &[
+    launch_on(
+        entry_for(
+            x,
+            per_block,
+            "conv3d_backward_weight",
+            "conv3d_backward_weight_subgroup",
+        ),
+        x,
+        &c,
+        &p,
+        &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::write(partial.storage()),
         ],
-        workgroups: workgroups_for(n, WG),
-    })?;
+        workgroups_for(n, WG),
+    )?;
     let k = s.kernel;
     let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
     launch(

@@ -72,3 +72,28 @@ fn kernel_variant_override_is_shown_and_checked() {
         "{err}"
     );
 }
+
+#[test]
+fn subgroup_switch_is_shown_and_checked() {
+    let run = |value: &str| {
+        Command::new(env!("CARGO_BIN_EXE_qemesh"))
+            .arg("devices")
+            .env("QEMESH_SUBGROUPS", value)
+            .output()
+            .unwrap()
+    };
+    let out = run("off");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("subgroup kernels: off (QEMESH_SUBGROUPS=off)"),
+        "{text}"
+    );
+    let out = run("yes");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("QEMESH_SUBGROUPS") && err.contains("on or off"),
+        "{err}"
+    );
+}

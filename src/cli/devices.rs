@@ -90,7 +90,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                 "  (forced by QEMESH_KERNELS)"
             }
         );
-        // Whether the register matmul shares its A loads across subgroups here.
+        // Whether the register matmul and conv3d share lane-uniform loads across subgroups.
         if !variants.tiled_on(info.device_type) {
             println!(
                 "    subgroup kernels: {}",
@@ -99,7 +99,9 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
                     subgroup_lanes_for(info, a.features & WANTED_FEATURES)
                 ) {
                     (false, _) => "off (QEMESH_SUBGROUPS=off)".to_string(),
-                    (true, Some(s)) => format!("on, {s} lanes (matmul_subgroup)"),
+                    (true, Some(s)) => {
+                        format!("on, {s} lanes (matmul_subgroup, conv3d_subgroup)")
+                    }
                     (true, None) => "not available (needs SUBGROUP with one fixed size)".into(),
                 }
             );

@@ -1,3 +1,4 @@
+// prelude: conv3d.wgsl
 // conv3d_subgroup: conv3d.wgsl's forward, backward-input and backward-weight with their
 // lane-uniform loads shared across a subgroup. Appended to conv3d.wgsl (its params,
 // bindings and helpers) as a family of its own, compiled only where the device has

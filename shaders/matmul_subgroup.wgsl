@@ -1,3 +1,4 @@
+// prelude: matmul.wgsl
 // `matmul_subgroup`: the register matmul with the A operand shared across a subgroup.
 // Appended to matmul.wgsl (its params, bindings and load helpers) as a family of its own,
 // compiled only where the device has SUBGROUP (the GL backend, for one, has not).

@@ -17,8 +17,9 @@
 //! repetition of every case runs once per value, with the environment variable VAR set to
 //! it, and each case prints one line per value, `<case> [VAR=a]: ...`: for the device's
 //! switches `QEMESH_SUBGROUPS=on|off` and `QEMESH_KERNELS=register|tiled`, or for a knob a
-//! change under test reads at launch time while it is being measured. Alternating within the repetitions, rather than whole runs, keeps this
-//! machine's drift out of the comparison).
+//! change under test reads at launch time while it is being measured. Alternating within
+//! the repetitions, rather than whole runs, keeps this machine's drift out of the
+//! comparison).
 use std::cell::RefCell;
 use std::time::Instant;
 

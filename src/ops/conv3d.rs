@@ -18,7 +18,8 @@ use crate::tensor::Tensor;
 use crate::{Error, Result};
 
 /// conv3d.wgsl with shaders/conv3d_subgroup.wgsl appended: forward and backward-input with
-/// the weights, backward-weight with the output gradient shared across each subgroup. A module of its own because it needs SUBGROUP.
+/// the weights, backward-weight with the output gradient shared across each subgroup. A
+/// module of its own because it needs SUBGROUP, which not every device has.
 pub static KERNEL_SUBGROUP: Kernel = Kernel {
     family: "conv3d_subgroup",
     source: concat!(

@@ -2,7 +2,8 @@
 //! CPU reference on odd sizes (forward and the three gradients via autograd), multi-block
 //! shapes with z tails, both paths of the 1x1x1 conv, finite-difference gradient checks,
 //! and the errors for unsupported input. Both variants run everywhere: the register
-//! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick.
+//! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick; the
+//! register kernels' subgroup twins are checked against the plain ones bit for bit.
 use qemesh::gpu::Gpu;
 use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::matmul::MatmulVariant;

@@ -1,6 +1,7 @@
 //! matmul / linear through the engine: both kernel variants with every transpose and
-//! bias combination against the CPU reference, batch broadcasting, the backward via
-//! finite differences, and shape errors.
+//! bias combination against the CPU reference, batch broadcasting, the subgroup twin of
+//! the register kernel against the plain one, the backward via finite differences, and
+//! shape errors.
 use qemesh::gpu::Gpu;
 use qemesh::ops::matmul::{self, BiasAxis, Gemm, MatmulVariant};
 use qemesh::ops::reference::{self, MatmulShape};

@@ -47,15 +47,18 @@ fn devices_without_adapters_names_the_driver_package() {
     );
 }
 
+/// `qemesh devices` with `var` set to `value`.
+fn devices_with(var: &str, value: &str) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_qemesh"))
+        .arg("devices")
+        .env(var, value)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn kernel_variant_override_is_shown_and_checked() {
-    let run = |value: &str| {
-        Command::new(env!("CARGO_BIN_EXE_qemesh"))
-            .arg("devices")
-            .env("QEMESH_KERNELS", value)
-            .output()
-            .unwrap()
-    };
+    let run = |value: &str| devices_with("QEMESH_KERNELS", value);
     let out = run("tiled");
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}");
@@ -75,13 +78,7 @@ fn kernel_variant_override_is_shown_and_checked() {
 
 #[test]
 fn subgroup_switch_is_shown_and_checked() {
-    let run = |value: &str| {
-        Command::new(env!("CARGO_BIN_EXE_qemesh"))
-            .arg("devices")
-            .env("QEMESH_SUBGROUPS", value)
-            .output()
-            .unwrap()
-    };
+    let run = |value: &str| devices_with("QEMESH_SUBGROUPS", value);
     let out = run("off");
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}");

@@ -42,6 +42,7 @@ static BANDWIDTH: Kernel = Kernel {
 };
 
 /// One measured case: seconds per run (median) and CPU seconds per run (mean).
+#[derive(Clone, Copy)]
 struct Measured {
     seconds: f64,
     cpu_seconds: Option<f64>,
@@ -71,17 +72,30 @@ fn process_cpu_seconds() -> Option<f64> {
 
 impl Bench {
     /// `warm` compiles the pipelines (same override constants as `run`, smaller data);
-    /// then `reps` timed runs of `run`.
+    /// then `reps` timed runs of `run`, interleaved per value under QEMESH_BENCH_AB.
     fn measure(
+        &self,
+        warm: impl FnOnce() -> Result<()>,
+        run: impl FnMut() -> Result<()>,
+    ) -> Result<Measured> {
+        match &self.ab {
+            Some((var, values)) => {
+                warm()?;
+                self.gpu.sync()?;
+                self.measure_interleaved(var, values, run)
+            }
+            None => self.measure_plain(warm, run),
+        }
+    }
+
+    /// `measure` without QEMESH_BENCH_AB (the ceilings are measured once this way).
+    fn measure_plain(
         &self,
         warm: impl FnOnce() -> Result<()>,
         mut run: impl FnMut() -> Result<()>,
     ) -> Result<Measured> {
         warm()?;
         self.gpu.sync()?;
-        if let Some((var, values)) = &self.ab {
-            return self.measure_interleaved(var, values, run);
-        }
         let mut times = Vec::with_capacity(self.reps);
         let cpu_start = process_cpu_seconds();
         for _ in 0..self.reps {
@@ -101,24 +115,6 @@ impl Bench {
         })
     }
 
-    /// `measure` without QEMESH_BENCH_AB (the ceilings are measured once).
-    fn measure_plain(
-        &self,
-        warm: impl FnOnce() -> Result<()>,
-        run: impl FnMut() -> Result<()>,
-    ) -> Result<Measured> {
-        let plain = Bench {
-            gpu: self.gpu.clone(),
-            reps: self.reps,
-            ab: None,
-            ab_results: RefCell::new(Vec::new()),
-            ceiling: self.ceiling,
-            bandwidth: self.bandwidth,
-            only: Vec::new(),
-        };
-        plain.measure(warm, run)
-    }
-
     /// QEMESH_BENCH_AB: `reps` rounds, each running `run` once per value of `var`; the
     /// per-value medians go to `ab_results`, the first value's is returned.
     fn measure_interleaved(
@@ -127,6 +123,7 @@ impl Bench {
         values: &[String],
         mut run: impl FnMut() -> Result<()>,
     ) -> Result<Measured> {
+        let before = std::env::var(var).ok();
         let mut times = vec![Vec::with_capacity(self.reps); values.len()];
         let mut cpu = vec![0.0; values.len()];
         // One untimed run per value compiles its pipelines.
@@ -148,10 +145,15 @@ impl Bench {
                 }
             }
         }
-        std::env::remove_var(var);
-        self.gpu.set_kernel_variants(KernelVariants::from_env()?);
-        self.gpu.set_subgroup_kernels(subgroups_from_env()?);
-        let mut results: Vec<(String, Measured)> = values
+        // Back to the value the run started with (and the device switches with it).
+        match &before {
+            Some(v) => self.set_knob(var, v)?,
+            None => {
+                std::env::remove_var(var);
+                self.set_knob_on_device(var)?;
+            }
+        }
+        let results: Vec<(String, Measured)> = values
             .iter()
             .zip(times.iter_mut().zip(cpu))
             .map(|(v, (t, c))| {
@@ -163,11 +165,8 @@ impl Bench {
                 (format!("{var}={v}"), m)
             })
             .collect();
-        let first = Measured {
-            seconds: results[0].1.seconds,
-            cpu_seconds: results[0].1.cpu_seconds,
-        };
-        *self.ab_results.borrow_mut() = std::mem::take(&mut results);
+        let first = results[0].1;
+        *self.ab_results.borrow_mut() = results;
         Ok(first)
     }
 
@@ -175,6 +174,11 @@ impl Bench {
     /// QEMESH_KERNELS and QEMESH_SUBGROUPS (read once by `Gpu::new`), are applied to it.
     fn set_knob(&self, var: &str, value: &str) -> Result<()> {
         std::env::set_var(var, value);
+        self.set_knob_on_device(var)
+    }
+
+    /// Applies the environment's `var` to the device where it is one of its switches.
+    fn set_knob_on_device(&self, var: &str) -> Result<()> {
         match var {
             "QEMESH_KERNELS" => self.gpu.set_kernel_variants(KernelVariants::from_env()?),
             "QEMESH_SUBGROUPS" => self.gpu.set_subgroup_kernels(subgroups_from_env()?),

@@ -8,7 +8,8 @@
 // - `matmul` (CPUs / lavapipe): no workgroup memory, no barriers; each invocation keeps a
 //   8 x 8 block of C in registers (64 independent accumulators), so each loaded A or B
 //   value feeds 8 FMAs. `matmul_store4` is the same with C written as vec4s (n a
-//   multiple of 4).
+//   multiple of 4); `matmul_k_lanes` the same with its K splits interleaved across
+//   neighbouring lanes (long-K products along k, e.g. 1x1x1 conv weight gradients).
 // - `matmul_tiled` (discrete / integrated GPUs): 64 x 64 block of C per 256-invocation
 //   workgroup, K staged through workgroup memory in 16-deep slices, 4 x 4 per invocation.
 
@@ -211,6 +212,82 @@ fn matmul_store4(
                     }
                 }
                 mat_c4[(c0 + row * params.n + col) / 4u] = v;
+            }
+        }
+    }
+}
+
+// `matmul_k_lanes`: the register block for long-K products with few outputs whose
+// operands both run along k (A stored M x K, B stored N x K: a 1x1x1 conv's weight
+// gradient, gy[b] x[b]^T over 32768 voxels). In `matmul` each lane walks its own 16 rows
+// 128 KiB apart, and the 8 lanes of a SIMD group 128 rows: cache sets thrash. Here
+// splits run fastest and come in groups of K_LANES that share a chunk of k: split
+// s = K_LANES c + l reads k = chunk c's start + l, + K_LANES, ..., so the lanes of a group
+// read neighbouring floats of the same 16 rows. Partials go where `matmul`'s splits put
+// them (entry s * batch + b), summed by the host.
+const K_LANES: u32 = 8u;
+
+// one invocation per (batch, 8-row block, 8-column block, split), splits fastest
+@compute @workgroup_size(WG)
+fn matmul_k_lanes(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    // The engine folds large linear dispatches into y and z (Workgroups::Linear).
+    let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + RM - 1u) / RM;
+    let splits = K_LANES * max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
+        return;
+    }
+    let split = idx % splits;
+    let block = idx / splits;
+    let cbk = block % col_blocks;
+    let rbk = (block / col_blocks) % row_blocks;
+    let bt = block / (col_blocks * row_blocks);
+    let chunk_begin = (split / K_LANES) * params.k_per_split;
+    let k_end = min(chunk_begin + params.k_per_split, params.k);
+    let row0 = rbk * RM;
+    let col0 = cbk * RN;
+    // Row starts of op(A) and op(B) (clamped rows compute duplicates never stored).
+    var a_rows: array<u32, RM>;
+    for (var i = 0u; i < RM; i++) {
+        a_rows[i] = bt * params.a_batch_stride + min(row0 + i, params.m - 1u) * params.k;
+    }
+    var b_cols: array<u32, RN>;
+    for (var j = 0u; j < RN; j++) {
+        b_cols[j] = bt * params.b_batch_stride + min(col0 + j, params.n - 1u) * params.k;
+    }
+
+    var acc0: array<vec4<f32>, RM>;
+    var acc1: array<vec4<f32>, RM>;
+    for (var i = 0u; i < RM; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = chunk_begin + split % K_LANES; kk < k_end; kk += K_LANES) {
+        let bl = vec4<f32>(mat_b[b_cols[0] + kk], mat_b[b_cols[1] + kk], mat_b[b_cols[2] + kk], mat_b[b_cols[3] + kk]);
+        let bh = vec4<f32>(mat_b[b_cols[4] + kk], mat_b[b_cols[5] + kk], mat_b[b_cols[6] + kk], mat_b[b_cols[7] + kk]);
+        for (var i = 0u; i < RM; i++) {
+            let av = vec4<f32>(mat_a[a_rows[i] + kk]);
+            acc0[i] = fma(av, bl, acc0[i]);
+            acc1[i] = fma(av, bh, acc1[i]);
+        }
+    }
+
+    let c0 = (split * params.batch + bt) * params.c_batch_stride;
+    for (var i = 0u; i < RM; i++) {
+        let row = row0 + i;
+        if (row >= params.m) {
+            break;
+        }
+        for (var j = 0u; j < RN; j++) {
+            let col = col0 + j;
+            if (col < params.n) {
+                let pair = select(acc1[i], acc0[i], j < 4u);
+                mat_c[c0 + row * params.n + col] = pair[j % 4u];
             }
         }
     }

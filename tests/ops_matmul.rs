@@ -1,7 +1,7 @@
 //! matmul / linear through the engine: both kernel variants with every transpose and
 //! bias combination against the CPU reference, batch broadcasting, the subgroup twin of
-//! the register kernel against the plain one, the backward via finite differences, and
-//! shape errors.
+//! the register kernel against the plain one, the interleaved long-K entry, the backward
+//! via finite differences, and shape errors.
 use qemesh::gpu::Gpu;
 use qemesh::ops::matmul::{self, BiasAxis, Gemm, MatmulVariant};
 use qemesh::ops::reference::{self, MatmulShape};
@@ -119,6 +119,83 @@ fn long_k_with_few_outputs_splits_and_matches_the_reference() {
             assert_eq!(c.shape(), [batch, m, n]);
             assert_close(&c.to_vec().unwrap(), &want, 1e-4, 1e-3, &format!("{g:?}"));
         }
+    }
+}
+
+/// Runs `gemm` without a bias and returns C and the entry points that ran.
+fn gemm_entries(g: &Gemm, a: &[f32], b: &[f32]) -> (Vec<f32>, Vec<&'static str>) {
+    let (at, bt) = (upload(&[a.len()], a), upload(&[b.len()], b));
+    let (c, profile) = gpu()
+        .profile(|| matmul::gemm(&at, &bt, None, g, &[g.batch, g.m, g.n]))
+        .unwrap();
+    let entries = profile.kernels.iter().map(|k| k.entry).collect();
+    (c.to_vec().unwrap(), entries)
+}
+
+#[test]
+fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
+    // `matmul_k_lanes` takes long-K products with few outputs whose operands both run along
+    // k (A stored M x K, B stored N x K: the 1x1x1 conv's weight gradient) on the register
+    // variant, without a bias: 8 neighbouring splits share a chunk of K. K not a multiple
+    // of 8 or of the chunk (lanes that run out early), m and n that leave partial blocks,
+    // m = 1, several chunks, and the tiny VAE's 16 x 8 over 32768 voxels; then shapes it
+    // must leave to `matmul` / `matmul_store4` (a bias, A stored K x M, a short K).
+    let mut seed = 520;
+    for (batch, m, n, k, trans_a, bias, lanes) in [
+        (2, 11, 7, 3001, false, false, true),
+        (1, 1, 13, 5003, false, false, true),
+        (3, 6, 16, 9001, false, false, true),
+        (1, 16, 8, 32768, false, false, true),
+        (2, 11, 8, 3001, false, true, false),
+        (2, 11, 7, 3001, true, false, false),
+        (2, 11, 7, 300, false, false, false),
+    ] {
+        seed += 1;
+        let shape = MatmulShape::dense(batch, m, n, k, trans_a, true);
+        let a = random_vec(seed, batch * m * k, -1.0, 1.0);
+        let b = random_vec(seed + 1, batch * k * n, -1.0, 1.0);
+        let bias_v = random_vec(seed + 2, n, -1.0, 1.0);
+        let want = reference::matmul(&shape, &a, &b, bias.then_some(&bias_v[..]));
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a,
+            trans_b: true,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant: MatmulVariant::Register,
+        };
+        let (got, entries) = if bias {
+            let (at, bt, biast) = (
+                upload(&[a.len()], &a),
+                upload(&[b.len()], &b),
+                upload(&[n], &bias_v),
+            );
+            let (c, profile) = gpu()
+                .profile(|| {
+                    matmul::gemm(
+                        &at,
+                        &bt,
+                        Some((&biast, BiasAxis::Columns)),
+                        &g,
+                        &[batch, m, n],
+                    )
+                })
+                .unwrap();
+            let entries = profile.kernels.iter().map(|k| k.entry).collect();
+            (c.to_vec().unwrap(), entries)
+        } else {
+            gemm_entries(&g, &a, &b)
+        };
+        assert_eq!(
+            entries.contains(&"matmul_k_lanes"),
+            lanes,
+            "{g:?}: matmul_k_lanes chosen (ran {entries:?})"
+        );
+        // Sums over up to 32768 terms of products of [-1, 1] values.
+        assert_close(&got, &want, 1e-4, 2e-3, &format!("{g:?}"));
     }
 }
 
@@ -243,6 +320,41 @@ fn matmul_gradients_match_finite_differences() {
             );
         }
     }
+}
+
+#[test]
+fn k_lanes_gradient_matches_finite_differences() {
+    // dA = dC B^T of a [2, 3] @ [3, 600] product contracts over C's 600 columns with B
+    // stored along them: on the register variant that runs on `matmul_k_lanes`. B is held
+    // fixed (600 x 3 perturbations would only re-check the forward).
+    let a = random_vec(61, 6, -1.0, 1.0);
+    let bv = random_vec(62, 1800, -1.0, 1.0);
+    let b = upload(&[3, 600], &bv);
+    let gc = upload(&[2, 600], &random_vec(63, 1200, -1.0, 1.0));
+    let g = Gemm {
+        batch: 1,
+        m: 2,
+        n: 3,
+        k: 600,
+        trans_a: false,
+        trans_b: true,
+        a_broadcast: false,
+        b_broadcast: false,
+        variant: MatmulVariant::Register,
+    };
+    let (_, profile) = gpu()
+        .profile(|| matmul::gemm(&gc, &b, None, &g, &[2, 3]))
+        .unwrap();
+    assert!(
+        profile.kernels.iter().any(|k| k.entry == "matmul_k_lanes"),
+        "dA's product runs on matmul_k_lanes"
+    );
+    grad_check(
+        &[(&[2, 3], &a)],
+        GradCheck::default(),
+        "matmul [2, 3] @ [3, 600], dA on matmul_k_lanes",
+        |t| matmul::matmul_with(&t[0], &b, MatmulVariant::Register),
+    );
 }
 
 /// Runs `gemm` on `gpu` (operands uploaded there), returns C and whether it ran on

@@ -59,7 +59,8 @@ pub enum MatmulVariant {
     /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower. Where n
     /// is a multiple of 4 it runs as `matmul_store4`, which writes C as vec4s: lavapipe
     /// stores lane by lane (D_occ's layers and attention's products 16-35 % faster,
-    /// docs/benchmarks.md).
+    /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
+    /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k.
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,
@@ -146,7 +147,17 @@ pub fn gemm(
         }
     }
     let gpu = a.gpu();
-    let (splits, k_per_split) = k_splits(g);
+    // Long-K products with few outputs and both operands along k take `matmul_k_lanes`.
+    let k_lanes = bias.is_none()
+        && g.variant == MatmulVariant::Register
+        && !g.trans_a
+        && g.trans_b
+        && k_splits(g).0 > 1;
+    let (splits, k_per_split) = if k_lanes {
+        k_lane_splits(g)
+    } else {
+        k_splits(g)
+    };
     // Split products write [splits, batch, m, n] partials, summed below.
     let out = Tensor::empty(gpu, &[splits * g.batch * g.m * g.n])?;
     if out.numel() == 0 {
@@ -183,7 +194,13 @@ pub fn gemm(
     let store4 = g.n.is_multiple_of(4);
     let (entry, workgroups) = match g.variant {
         MatmulVariant::Register => (
-            if store4 { "matmul_store4" } else { "matmul" },
+            if k_lanes {
+                "matmul_k_lanes"
+            } else if store4 {
+                "matmul_store4"
+            } else {
+                "matmul"
+            },
             workgroups_for(
                 splits * g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK),
                 WG,
@@ -203,6 +220,7 @@ pub fn gemm(
     // The register kernel with A shared across each subgroup, where whole subgroups share
     // a row block (their lanes are neighbouring column blocks of one row block).
     let subgroup = g.variant == MatmulVariant::Register
+        && !k_lanes
         && store4
         && gpu
             .subgroup_lanes()
@@ -242,6 +260,23 @@ fn k_splits(g: &Gemm) -> (usize, usize) {
         .max(1);
     let per_split = k.div_ceil(wanted);
     (k.div_ceil(per_split), per_split)
+}
+
+/// Lanes of one k chunk in `matmul_k_lanes` (K_LANES in the WGSL).
+const K_LANES: usize = 8;
+
+/// (splits, chunk length) of a product on `matmul_k_lanes`: K in chunks of at least
+/// K_LANES x [`MIN_K_PER_SPLIT`], K_LANES splits per chunk, as many chunks as give
+/// [`SPLIT_BELOW_INVOCATIONS`] invocations.
+fn k_lane_splits(g: &Gemm) -> (usize, usize) {
+    let k = g.k.max(1);
+    let blocks = g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK);
+    let chunks = SPLIT_BELOW_INVOCATIONS
+        .div_ceil(K_LANES * blocks.max(1))
+        .min(k / (K_LANES * MIN_K_PER_SPLIT))
+        .max(1);
+    let chunk = k.div_ceil(chunks);
+    (K_LANES * k.div_ceil(chunk), chunk)
 }
 
 /// `a @ b` over the last two axes (`[.., m, k] @ [.., k, n]`, both of rank 2 or more) with

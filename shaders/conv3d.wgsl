@@ -193,9 +193,19 @@ fn conv3d_forward(
     let w_tap_stride = params.c_out_padded / 4u;
 
     // acc[(q * Z_TILE + j) * 2 + h]: output row oy0 + q, z oz0 + j, channels 4h..4h+3
+    // The accumulators start at the bias: 8 loads, not one per stored value.
+    var bias_lo = vec4<f32>(0.0);
+    var bias_hi = vec4<f32>(0.0);
+    if (HAS_BIAS) {
+        let last = params.c_out - 1u;
+        let c0 = cb * CO_TILE;
+        bias_lo = vec4<f32>(fwd_bias[min(c0, last)], fwd_bias[min(c0 + 1u, last)], fwd_bias[min(c0 + 2u, last)], fwd_bias[min(c0 + 3u, last)]);
+        bias_hi = vec4<f32>(fwd_bias[min(c0 + 4u, last)], fwd_bias[min(c0 + 5u, last)], fwd_bias[min(c0 + 6u, last)], fwd_bias[min(c0 + 7u, last)]);
+    }
     var acc: array<vec4<f32>, 2u * Z_MAX * Y_TILE>;
-    for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
-        acc[i] = vec4<f32>(0.0);
+    for (var i = 0u; i < Z_TILE * Y_TILE; i++) {
+        acc[2u * i] = bias_lo;
+        acc[2u * i + 1u] = bias_hi;
     }
     var win: array<f32, WIN_MAX>;
     var w: array<vec4<f32>, 2u * KMAX>;
@@ -256,11 +266,7 @@ fn conv3d_forward(
                 let co = cb * CO_TILE + c;
                 if (co < params.c_out) {
                     let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
-                    var v = a[c % 4u];
-                    if (HAS_BIAS) {
-                        v += fwd_bias[co];
-                    }
-                    fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = v;
+                    fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = a[c % 4u];
                 }
             }
         }

@@ -21,6 +21,9 @@
 // with that change, written out again because shared WGSL functions cost lavapipe up to
 // 2x (docs/benchmarks.md); change them together.
 
+// The forward twin's output as vec4s (same binding as fwd_y).
+@group(0) @binding(4) var<storage, read_write> fwd_y4: array<vec4<f32>>;
+
 @compute @workgroup_size(WG)
 fn conv3d_forward_subgroup(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -54,9 +57,19 @@ fn conv3d_forward_subgroup(
     let w_tap_stride = params.c_out_padded / 4u;
 
     // acc[(q * Z_TILE + j) * 2 + h]: output row oy0 + q, z oz0 + j, channels 4h..4h+3
+    // The accumulators start at the bias: 8 loads, not one per stored vec4.
+    var bias_lo = vec4<f32>(0.0);
+    var bias_hi = vec4<f32>(0.0);
+    if (HAS_BIAS) {
+        let last = params.c_out - 1u;
+        let c0 = cb * CO_TILE;
+        bias_lo = vec4<f32>(fwd_bias[min(c0, last)], fwd_bias[min(c0 + 1u, last)], fwd_bias[min(c0 + 2u, last)], fwd_bias[min(c0 + 3u, last)]);
+        bias_hi = vec4<f32>(fwd_bias[min(c0 + 4u, last)], fwd_bias[min(c0 + 5u, last)], fwd_bias[min(c0 + 6u, last)], fwd_bias[min(c0 + 7u, last)]);
+    }
     var acc: array<vec4<f32>, 2u * Z_MAX * Y_TILE>;
-    for (var i = 0u; i < 2u * Z_TILE * Y_TILE; i++) {
-        acc[i] = vec4<f32>(0.0);
+    for (var i = 0u; i < Z_TILE * Y_TILE; i++) {
+        acc[2u * i] = bias_lo;
+        acc[2u * i + 1u] = bias_hi;
     }
     var win: array<f32, WIN_MAX>;
     var w: array<vec4<f32>, 2u * KMAX>;
@@ -110,6 +123,9 @@ fn conv3d_forward_subgroup(
         }
     }
 
+    // Stored as vec4s along z (the host runs this entry only where out_z is a multiple
+    // of 4): lavapipe stores lane by lane, and with few FMAs per output (the 1->8 k2
+    // first conv: 8) the stores are most of the work.
     let out_vox = params.out_x * params.out_y * params.out_z;
     for (var q = 0u; q < Y_TILE; q++) {
         let oy = oy0 + q;
@@ -117,20 +133,18 @@ fn conv3d_forward_subgroup(
             break;
         }
         let out_row = (ox * params.out_y + oy) * params.out_z;
-        for (var j = 0u; j < Z_TILE; j++) {
+        for (var j = 0u; j < Z_TILE; j += 4u) {
             let oz = oz0 + j;
             if (oz >= params.out_z) {
                 break;
             }
+            let a = (q * Z_TILE + j) * 2u;
             for (var c = 0u; c < CO_TILE; c++) {
                 let co = cb * CO_TILE + c;
                 if (co < params.c_out) {
-                    let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
-                    var v = a[c % 4u];
-                    if (HAS_BIAS) {
-                        v += fwd_bias[co];
-                    }
-                    fwd_y[(b * params.c_out + co) * out_vox + out_row + oz] = v;
+                    let h = c / 4u;
+                    let v = vec4<f32>(acc[a + h][c % 4u], acc[a + 2u + h][c % 4u], acc[a + 4u + h][c % 4u], acc[a + 6u + h][c % 4u]);
+                    fwd_y4[((b * params.c_out + co) * out_vox + out_row + oz) / 4u] = v;
                 }
             }
         }
@@ -378,4 +392,3 @@ fn conv3d_backward_weight_subgroup(
         }
     }
 }
-

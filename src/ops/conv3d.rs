@@ -237,17 +237,19 @@ fn trust(x: &Tensor) {
 /// `entry` on conv3d, or its `_subgroup` twin `twin` on conv3d_subgroup where whole
 /// subgroups share (b, channel block) in forward / backward-input, (split, channel block) in
 /// backward-weight: where the `per_block` invocations of one such block are a multiple of
-/// the subgroup size.
+/// the subgroup size, and `twin_fits` holds (the forward twin's vec4 stores: out_z a
+/// multiple of 4).
 fn entry_for(
     x: &Tensor,
     per_block: usize,
+    twin_fits: bool,
     entry: &'static str,
     twin: &'static str,
 ) -> (&'static Kernel, &'static str) {
-    let subgroup = x
-        .gpu()
-        .subgroup_lanes()
-        .is_some_and(|s| per_block.is_multiple_of(s as usize));
+    let subgroup = twin_fits
+        && x.gpu()
+            .subgroup_lanes()
+            .is_some_and(|s| per_block.is_multiple_of(s as usize));
     if subgroup {
         (&KERNEL_SUBGROUP, twin)
     } else {
@@ -315,7 +317,13 @@ pub fn forward_raw(
     let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
     let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
     launch_on(
-        entry_for(x, per_block, "conv3d_forward", "conv3d_forward_subgroup"),
+        entry_for(
+            x,
+            per_block,
+            o[2].is_multiple_of(4),
+            "conv3d_forward",
+            "conv3d_forward_subgroup",
+        ),
         x,
         &with_bias,
         &p,
@@ -358,6 +366,7 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
         entry_for(
             gy,
             per_block,
+            true,
             "conv3d_backward_input",
             "conv3d_backward_input_subgroup",
         ),
@@ -421,6 +430,7 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
         entry_for(
             x,
             per_block,
+            true,
             "conv3d_backward_weight",
             "conv3d_backward_weight_subgroup",
         ),

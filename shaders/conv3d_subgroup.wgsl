@@ -151,6 +151,9 @@ fn conv3d_forward_subgroup(
     }
 }
 
+// The input-gradient twin's output as vec4s (same binding as bwi_gx).
+@group(0) @binding(3) var<storage, read_write> bwi_gx4: array<vec4<f32>>;
+
 @compute @workgroup_size(WG)
 fn conv3d_backward_input_subgroup(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -260,16 +263,19 @@ fn conv3d_backward_input_subgroup(
             break;
         }
         let in_row = (ix * params.in_y + iy[q]) * params.in_z;
-        for (var j = 0u; j < Z_TILE; j++) {
+        // vec4 stores along z, as in the forward twin (in_z a multiple of 4).
+        for (var j = 0u; j < Z_TILE; j += 4u) {
             let iz = iz0 + j;
             if (iz >= params.in_z) {
                 break;
             }
+            let a = (q * Z_TILE + j) * 2u;
             for (var c = 0u; c < CO_TILE; c++) {
                 let ci = cb * CO_TILE + c;
                 if (ci < params.c_in) {
-                    let a = acc[(q * Z_TILE + j) * 2u + c / 4u];
-                    bwi_gx[(b * params.c_in + ci) * in_vox + in_row + iz] = a[c % 4u];
+                    let h = c / 4u;
+                    let v = vec4<f32>(acc[a + h][c % 4u], acc[a + 2u + h][c % 4u], acc[a + 4u + h][c % 4u], acc[a + 6u + h][c % 4u]);
+                    bwi_gx4[((b * params.c_in + ci) * in_vox + in_row + iz) / 4u] = v;
                 }
             }
         }

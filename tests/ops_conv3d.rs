@@ -375,7 +375,8 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
     // span 4 x positions, so the x taps outside the volume differ between lanes; in the
     // weight gradient kd taps outside it are computed as zeros), a 16-z block, stride 2
     // both ways, a 1-channel k2 conv whose input gradient is left to the plain kernel, an
-    // output z of 7 that the forward twin (vec4 stores along z) leaves to the plain kernel,
+    // z extent of 7 that the forward and input-gradient twins (vec4 stores along z) leave
+    // to the plain kernels although whole subgroups would share their blocks,
     // an odd shape left to the plain kernels, and a k4 s2 shape only the weight gradient
     // shares.
     let on = gpu();
@@ -387,7 +388,7 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
         (1, 3, 10, [8, 6, 16], 3, 1, 1, [true, true, false]),
         (2, 8, 4, [8, 8, 8], 3, 2, 1, [true, true, true]),
         (1, 1, 8, [9, 6, 9], 2, 1, 0, [true, false, false]),
-        (1, 2, 8, [8, 4, 7], 3, 1, 1, [false, true, false]),
+        (1, 2, 8, [8, 4, 7], 3, 1, 1, [false, false, false]),
         (1, 3, 5, [5, 3, 7], 3, 1, 1, [false, false, false]),
         (1, 2, 3, [5, 6, 7], 4, 2, 1, [false, false, true]),
     ]

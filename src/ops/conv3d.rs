@@ -237,8 +237,8 @@ fn trust(x: &Tensor) {
 /// `entry` on conv3d, or its `_subgroup` twin `twin` on conv3d_subgroup where whole
 /// subgroups share (b, channel block) in forward / backward-input, (split, channel block) in
 /// backward-weight: where the `per_block` invocations of one such block are a multiple of
-/// the subgroup size, and `twin_fits` holds (the forward twin's vec4 stores: out_z a
-/// multiple of 4).
+/// the subgroup size, and `twin_fits` holds (the vec4 stores of the forward and
+/// input-gradient twins: their output's z extent a multiple of 4).
 fn entry_for(
     x: &Tensor,
     per_block: usize,
@@ -366,7 +366,7 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
         entry_for(
             gy,
             per_block,
-            true,
+            i[2].is_multiple_of(4),
             "conv3d_backward_input",
             "conv3d_backward_input_subgroup",
         ),

@@ -12,7 +12,8 @@
 // rows x Z_TILE (16; 8 for extents <= 8; 4 for <= 4) consecutive z positions: up to 256
 // independent accumulators; every loaded input value feeds 8 FMAs and every loaded weight
 // 2 * Z_TILE. Backward-weight owns BWW_CO channels x KSIZE^2 taps and slides an x window
-// along z. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
+// along z; convs with at most 8 (ci, tap) pairs (the 1-channel first conv) take
+// backward_weight_lanes instead, 8 channels x all pairs per invocation. lavapipe (Mesa 25.0) runs each invocation on a SIMD lane and loads a
 // storage value whose index is not a constant lane by lane (a branch and a bounds check
 // per lane), so loads per FMA, not arithmetic or register spills, set the speed.
 
@@ -551,6 +552,119 @@ fn conv3d_backward_weight(
                 let co = cb * BWW_CO + c;
                 let a = acc[(kh * KSIZE + kw) * (BWW_CO / 4u) + c / 4u];
                 bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
+            }
+        }
+    }
+}
+
+// Weight gradient of a conv with at most 8 (ci, tap) pairs (c_in * K^3 <= 8: the
+// 1-channel k2 first conv). conv3d_backward_weight gives such a conv c_in * K invocations
+// per split, too few for a subgroup to share their gradient loads, and reads gy through a
+// channels-last pack that costs as much as the product. Here gy stays channels-first:
+// one invocation per (split, 8-channel block) owns every (ci, tap) pair, and the splits
+// run fastest in groups of BWL_LANES that share a chunk of output rows, lane l taking
+// oz = l, l + BWL_LANES, ... of each row, so neighbouring lanes read neighbouring floats
+// of gy and x. Partials as conv3d_backward_weight's (c_out_padded: c_out to CO_TILE;
+// splits: BWL_LANES per chunk), summed by conv3d_backward_weight_reduce.
+// bindings: 1 x, 2 gy [batch, c_out, out voxels], 3 partial
+@group(0) @binding(2) var<storage, read> bwl_gy: array<f32>;
+
+const BWL_LANES: u32 = 8u;
+// Most (ci, tap) pairs per invocation.
+const BWL_PAIRS: u32 = 8u;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight_lanes(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let co_blocks = params.c_out_padded / CO_TILE;
+    if (idx >= params.splits * co_blocks) {
+        return;
+    }
+    let split = idx % params.splits;
+    let cb = idx / params.splits;
+    let lane = split % BWL_LANES;
+    let rows = params.batch * params.out_x * params.out_y;
+    let row_begin = (split / BWL_LANES) * params.rows_per_split;
+    let row_end = min(row_begin + params.rows_per_split, rows);
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let taps = KSIZE * KSIZE * KSIZE;
+    let pairs = params.c_in * taps;
+    let in_z = i32(params.in_z);
+
+    // gy offsets of the block's channels (clamped: channels past c_out are never stored)
+    var g_chan: array<u32, CO_TILE>;
+    for (var c = 0u; c < CO_TILE; c++) {
+        g_chan[c] = min(cb * CO_TILE + c, params.c_out - 1u) * out_vox;
+    }
+    // acc_lo[t] / acc_hi[t]: pair t, channels 0-3 / 4-7 of the block
+    var acc_lo: array<vec4<f32>, BWL_PAIRS>;
+    var acc_hi: array<vec4<f32>, BWL_PAIRS>;
+    for (var t = 0u; t < BWL_PAIRS; t++) {
+        acc_lo[t] = vec4<f32>(0.0);
+        acc_hi[t] = vec4<f32>(0.0);
+    }
+    var x_row: array<u32, BWL_PAIRS>;
+    var row_ok: array<bool, BWL_PAIRS>;
+    // z offset of each pair's tap (kw - PAD), worked out once: the divisions by the
+    // runtime pair count would otherwise run per voxel.
+    var z_off: array<i32, BWL_PAIRS>;
+    for (var t = 0u; t < BWL_PAIRS; t++) {
+        z_off[t] = i32(min(t, pairs - 1u) % KSIZE) - i32(PAD);
+    }
+
+    for (var row = row_begin; row < row_end; row++) {
+        let oy = row % params.out_y;
+        let ox = (row / params.out_y) % params.out_x;
+        let b = row / (params.out_x * params.out_y);
+        // The x row of each pair (a row outside the input reads row 0 and adds zeros).
+        for (var t = 0u; t < BWL_PAIRS; t++) {
+            let tc = min(t, pairs - 1u);
+            let ci = tc / taps;
+            let kd = (tc / (KSIZE * KSIZE)) % KSIZE;
+            let kh = (tc / KSIZE) % KSIZE;
+            let ix = i32(ox * STRIDE + kd) - i32(PAD);
+            let iy = i32(oy * STRIDE + kh) - i32(PAD);
+            row_ok[t] = t < pairs && ix >= 0 && ix < i32(params.in_x) && iy >= 0
+                && iy < i32(params.in_y);
+            x_row[t] = select(0u, (b * params.c_in + ci) * in_vox
+                + (u32(ix) * params.in_y + u32(iy)) * params.in_z, row_ok[t]);
+        }
+        let gy_row = b * params.c_out * out_vox + (ox * params.out_y + oy) * params.out_z;
+        for (var oz = lane; oz < params.out_z; oz += BWL_LANES) {
+            let g = gy_row + oz;
+            let g_lo = vec4<f32>(bwl_gy[g + g_chan[0]], bwl_gy[g + g_chan[1]], bwl_gy[g + g_chan[2]], bwl_gy[g + g_chan[3]]);
+            let g_hi = vec4<f32>(bwl_gy[g + g_chan[4]], bwl_gy[g + g_chan[5]], bwl_gy[g + g_chan[6]], bwl_gy[g + g_chan[7]]);
+            for (var t = 0u; t < BWL_PAIRS; t++) {
+                let iz = i32(oz * STRIDE) + z_off[t];
+                var xv: vec4<f32>;
+                if (PAD == 0u) {
+                    // Unpadded: every tap of an output voxel lies inside the input.
+                    xv = vec4<f32>(bww_x[x_row[t] + u32(iz)]);
+                } else {
+                    let inside = row_ok[t] && iz >= 0 && iz < in_z;
+                    xv = vec4<f32>(select(0.0, bww_x[x_row[t] + u32(clamp(iz, 0, in_z - 1))], inside));
+                }
+                acc_lo[t] = fma(xv, g_lo, acc_lo[t]);
+                acc_hi[t] = fma(xv, g_hi, acc_hi[t]);
+            }
+        }
+    }
+
+    let split_base = split * params.c_out_padded * pairs;
+    for (var t = 0u; t < BWL_PAIRS; t++) {
+        if (t >= pairs) {
+            break;
+        }
+        for (var c = 0u; c < CO_TILE; c++) {
+            let co = cb * CO_TILE + c;
+            if (co < params.c_out) {
+                let a = select(acc_hi[t], acc_lo[t], c < 4u);
+                bww_partial[split_base + co * pairs + t] = a[c % 4u];
             }
         }
     }

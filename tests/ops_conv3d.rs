@@ -1,6 +1,7 @@
 //! conv3d through the engine: every (kernel, stride, padding) the kernels take against the
 //! CPU reference on odd sizes (forward and the three gradients via autograd), multi-block
-//! shapes with z tails, both paths of the 1x1x1 conv, finite-difference gradient checks,
+//! shapes with z tails, both paths of the 1x1x1 conv, the few-pair weight gradient,
+//! finite-difference gradient checks,
 //! and the errors for unsupported input. Both variants run everywhere: the register
 //! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick; the
 //! register kernels' subgroup twins are checked against the plain ones bit for bit.
@@ -238,22 +239,73 @@ fn tiled_variant_folds_a_grid_wider_than_the_dimension_limit() {
 }
 
 #[test]
+fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
+    // Convs with at most 8 (ci, tap) pairs take `conv3d_backward_weight_lanes` (gy read
+    // channels-first, 8 lanes per chunk of output rows, lane l at oz = l, l + 8, ...). Out
+    // z extents under and not a multiple of 8 (idle and tail lanes), stride 2 and pad 1
+    // (taps outside the input), two channel blocks with a partial last one, k1 with 6 and
+    // 8 channels, the tiny config's first conv itself; then 16 pairs, which must stay on
+    // the sliding-window kernels.
+    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, lanes)) in [
+        (2, 1, 8, [9, 8, 11], 2, 1, 0, true),
+        (1, 1, 10, [7, 6, 9], 2, 2, 1, true),
+        (3, 1, 3, [5, 5, 5], 2, 1, 1, true),
+        (1, 8, 5, [4, 5, 6], 1, 1, 0, true),
+        (1, 6, 4, [5, 4, 7], 1, 2, 0, true),
+        (8, 1, 8, [33, 33, 33], 2, 1, 0, true),
+        (1, 2, 4, [4, 4, 5], 2, 1, 0, false),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let s = Conv3dShape {
+            batch,
+            c_in,
+            c_out,
+            in_dims,
+            kernel,
+            stride,
+            pad,
+        };
+        let seed = 900 + 10 * i as u64;
+        let x = random_vec(seed, s.input_len(), -1.0, 1.0);
+        let gy = random_vec(seed + 1, s.output_len(), -1.0, 1.0);
+        let o = s.out_dims();
+        let xt = upload(&x_shape(&s), &x);
+        let gyt = upload(&[s.batch, s.c_out, o[0], o[1], o[2]], &gy);
+        let (gw, p) = gpu()
+            .profile(|| conv3d::backward_weight_raw(&xt, &gyt, &s))
+            .unwrap();
+        let ran = p
+            .kernels
+            .iter()
+            .any(|k| k.entry == "conv3d_backward_weight_lanes");
+        assert_eq!(ran, lanes, "{s:?}: conv3d_backward_weight_lanes chosen");
+        let (want, _) = reference::conv3d_backward_weight(&s, &x, &gy);
+        // Sums over up to 262144 products of [-1, 1] values.
+        assert_close(&gw.to_vec().unwrap(), &want, RTOL, 1e-2, &format!("{s:?}"));
+    }
+}
+
+#[test]
 fn conv3d_gradients_match_finite_differences() {
     let opts = GradCheck::default();
     // The autograd wiring is the same for every kernel size (the kernels themselves are
     // checked against the reference for all of them above); two forwards per element
     // keep these tiny. (1, 1, 0) runs the matmul path when POINTWISE_VIA_MATMUL is on; the
-    // 4^3 k3 case the subgroup twins of forward and backward-input on lavapipe.
+    // 4^3 k3 case the subgroup twins of forward and backward-input on lavapipe; the
+    // 1-channel k2 case the few-pair weight gradient.
     for (i, (kernel, stride, pad, xs)) in [
         (3, 2, 1, [1, 2, 4, 3, 3]),
         (2, 1, 0, [1, 2, 4, 3, 3]),
         (1, 1, 0, [1, 2, 4, 3, 3]),
         (3, 1, 1, [1, 2, 4, 4, 4]),
+        (2, 1, 1, [2, 1, 3, 4, 3]),
     ]
     .into_iter()
     .enumerate()
     {
-        let ws = [2, 2, kernel, kernel, kernel];
+        let ws = [2, xs[1], kernel, kernel, kernel];
         let x = random_vec(10 + i as u64, xs.iter().product(), -1.0, 1.0);
         let w = random_vec(20 + i as u64, ws.iter().product(), -1.0, 1.0);
         let b = random_vec(30 + i as u64, 2, -1.0, 1.0);

@@ -226,6 +226,8 @@ fn trust(x: &Tensor) {
     // taps skip or clamp rows outside; the channels-last pack clamps its padding
     // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
+    // The few-pair weight gradient reads gy channels-first at clamped channels and x at
+    // clamped z (row 0 for rows outside), both sized from the same shape.
     // The subgroup family holds the same entry points plus three that differ only in
     // which lane loads each shared value (the same indices, x indices clamped).
     unsafe {
@@ -400,6 +402,9 @@ pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
 /// split-K GEMM, the reduce over splits.
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(x);
+    if s.c_in * s.kernel.pow(3) <= BWL_PAIRS {
+        return backward_weight_lanes(x, gy, s);
+    }
     let gpu = x.gpu();
     let mut c = constants(s);
     c.push(("BWW_CO", bww_co(s) as f64));
@@ -443,6 +448,59 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
             Arg::write(partial.storage()),
         ],
         workgroups_for(n, WG),
+    )?;
+    let k = s.kernel;
+    let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
+    launch(
+        x,
+        "conv3d_backward_weight_reduce",
+        &c,
+        &p,
+        &[Arg::read(partial.storage()), Arg::write(gw.storage())],
+        workgroups_for(gw.numel(), WG),
+    )?;
+    Ok(gw)
+}
+
+/// Most (ci, tap) pairs of `conv3d_backward_weight_lanes` (BWL_PAIRS in the WGSL).
+const BWL_PAIRS: usize = 8;
+/// Lanes that share a chunk of output rows there (BWL_LANES in the WGSL).
+const BWL_LANES: usize = 8;
+
+/// Weight gradient of a conv with at most [`BWL_PAIRS`] (ci, tap) pairs (the 1-channel k2
+/// first conv) on `conv3d_backward_weight_lanes`: gy read channels-first, no pack, splits
+/// in groups of [`BWL_LANES`] sharing a chunk of output rows, then the usual reduce.
+fn backward_weight_lanes(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let c = constants(s);
+    let mut p = Conv3dParams::new(s);
+    let o = s.out_dims();
+    let rows = s.batch * o[0] * o[1];
+    let co_blocks = s.c_out.div_ceil(CO_TILE);
+    let chunks = WEIGHT_GRAD_INVOCATIONS
+        .div_ceil(BWL_LANES * co_blocks)
+        .clamp(1, rows.clamp(1, MAX_WEIGHT_GRAD_SPLITS / BWL_LANES));
+    let rows_per_chunk = rows.div_ceil(chunks).max(1);
+    let splits = BWL_LANES * rows.div_ceil(rows_per_chunk);
+    p.splits = splits as u32;
+    p.rows_per_split = rows_per_chunk as u32;
+    p.count = s.weight_len() as u32;
+    p.c_out_padded = (co_blocks * CO_TILE) as u32;
+    let partial = Tensor::empty(
+        gpu,
+        &[splits * co_blocks * CO_TILE * s.c_in * s.kernel.pow(3)],
+    )?;
+    launch(
+        x,
+        "conv3d_backward_weight_lanes",
+        &c,
+        &p,
+        &[
+            Arg::read(x.storage()),
+            Arg::read(gy.storage()),
+            Arg::write(partial.storage()),
+        ],
+        workgroups_for(splits * co_blocks, WG),
     )?;
     let k = s.kernel;
     let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;

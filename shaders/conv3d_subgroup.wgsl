@@ -139,12 +139,27 @@ fn conv3d_forward_subgroup(
                 break;
             }
             let a = (q * Z_TILE + j) * 2u;
-            for (var c = 0u; c < CO_TILE; c++) {
-                let co = cb * CO_TILE + c;
-                if (co < params.c_out) {
-                    let h = c / 4u;
-                    let v = vec4<f32>(acc[a + h][c % 4u], acc[a + 2u + h][c % 4u], acc[a + 4u + h][c % 4u], acc[a + 6u + h][c % 4u]);
-                    fwd_y4[((b * params.c_out + co) * out_vox + out_row + oz) / 4u] = v;
+            // The 4 z positions of 4 channels: a 4 x 4 transpose with constant components.
+            let stride4 = out_vox / 4u;
+            let first = cb * CO_TILE;
+            for (var h = 0u; h < 2u; h++) {
+                let p0 = acc[a + h];
+                let p1 = acc[a + 2u + h];
+                let p2 = acc[a + 4u + h];
+                let p3 = acc[a + 6u + h];
+                let c0 = first + 4u * h;
+                let at = ((b * params.c_out + c0) * out_vox + out_row + oz) / 4u;
+                if (c0 < params.c_out) {
+                    fwd_y4[at] = vec4<f32>(p0.x, p1.x, p2.x, p3.x);
+                }
+                if (c0 + 1u < params.c_out) {
+                    fwd_y4[at + stride4] = vec4<f32>(p0.y, p1.y, p2.y, p3.y);
+                }
+                if (c0 + 2u < params.c_out) {
+                    fwd_y4[at + 2u * stride4] = vec4<f32>(p0.z, p1.z, p2.z, p3.z);
+                }
+                if (c0 + 3u < params.c_out) {
+                    fwd_y4[at + 3u * stride4] = vec4<f32>(p0.w, p1.w, p2.w, p3.w);
                 }
             }
         }

@@ -405,10 +405,15 @@ fn conv3d_backward_weight_subgroup(
     for (var kh = 0u; kh < KSIZE; kh++) {
         for (var kw = 0u; kw < KSIZE; kw++) {
             let tap = (kd * KSIZE + kh) * KSIZE + kw;
-            for (var c = 0u; c < BWW_CO; c++) {
-                let co = cb * BWW_CO + c;
-                let a = acc[(kh * KSIZE + kw) * (BWW_CO / 4u) + c / 4u];
-                bww_partial[split_base + (co * params.c_in + ci) * taps + tap] = a[c % 4u];
+            // Constant components (an indexed one cost the forward twin 16-36 %).
+            let co_stride = params.c_in * taps;
+            for (var h = 0u; h < BWW_CO / 4u; h++) {
+                let a = acc[(kh * KSIZE + kw) * (BWW_CO / 4u) + h];
+                let at = split_base + ((cb * BWW_CO + 4u * h) * params.c_in + ci) * taps + tap;
+                bww_partial[at] = a.x;
+                bww_partial[at + co_stride] = a.y;
+                bww_partial[at + 2u * co_stride] = a.z;
+                bww_partial[at + 3u * co_stride] = a.w;
             }
         }
     }

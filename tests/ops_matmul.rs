@@ -122,11 +122,20 @@ fn long_k_with_few_outputs_splits_and_matches_the_reference() {
     }
 }
 
-/// Runs `gemm` without a bias and returns C and the entry points that ran.
-fn gemm_entries(g: &Gemm, a: &[f32], b: &[f32]) -> (Vec<f32>, Vec<&'static str>) {
+/// Runs `gemm` (with a column bias if given) and returns C and the entry points that ran.
+fn gemm_entries(
+    g: &Gemm,
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+) -> (Vec<f32>, Vec<&'static str>) {
     let (at, bt) = (upload(&[a.len()], a), upload(&[b.len()], b));
+    let biast = bias.map(|v| upload(&[v.len()], v));
     let (c, profile) = gpu()
-        .profile(|| matmul::gemm(&at, &bt, None, g, &[g.batch, g.m, g.n]))
+        .profile(|| {
+            let bias_arg = biast.as_ref().map(|t| (t, BiasAxis::Columns));
+            matmul::gemm(&at, &bt, bias_arg, g, &[g.batch, g.m, g.n])
+        })
         .unwrap();
     let entries = profile.kernels.iter().map(|k| k.entry).collect();
     (c.to_vec().unwrap(), entries)
@@ -167,28 +176,7 @@ fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
             b_broadcast: false,
             variant: MatmulVariant::Register,
         };
-        let (got, entries) = if bias {
-            let (at, bt, biast) = (
-                upload(&[a.len()], &a),
-                upload(&[b.len()], &b),
-                upload(&[n], &bias_v),
-            );
-            let (c, profile) = gpu()
-                .profile(|| {
-                    matmul::gemm(
-                        &at,
-                        &bt,
-                        Some((&biast, BiasAxis::Columns)),
-                        &g,
-                        &[batch, m, n],
-                    )
-                })
-                .unwrap();
-            let entries = profile.kernels.iter().map(|k| k.entry).collect();
-            (c.to_vec().unwrap(), entries)
-        } else {
-            gemm_entries(&g, &a, &b)
-        };
+        let (got, entries) = gemm_entries(&g, &a, &b, bias.then_some(&bias_v[..]));
         assert_eq!(
             entries.contains(&"matmul_k_lanes"),
             lanes,

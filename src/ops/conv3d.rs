@@ -449,13 +449,25 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
         ],
         workgroups_for(n, WG),
     )?;
+    reduce_splits(x, &partial, &c, &p, s)
+}
+
+/// The weight gradient [c_out, c_in, k, k, k]: the split-K `partial`s summed
+/// (`p.splits` of them, `p.c_out_padded` channels each).
+fn reduce_splits(
+    x: &Tensor,
+    partial: &Tensor,
+    c: &[(&'static str, f64)],
+    p: &Conv3dParams,
+    s: &Conv3dShape,
+) -> Result<Tensor> {
     let k = s.kernel;
-    let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
+    let gw = Tensor::empty(x.gpu(), &[s.c_out, s.c_in, k, k, k])?;
     launch(
         x,
         "conv3d_backward_weight_reduce",
-        &c,
-        &p,
+        c,
+        p,
         &[Arg::read(partial.storage()), Arg::write(gw.storage())],
         workgroups_for(gw.numel(), WG),
     )?;
@@ -502,17 +514,7 @@ fn backward_weight_lanes(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Ten
         ],
         workgroups_for(splits * co_blocks, WG),
     )?;
-    let k = s.kernel;
-    let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
-    launch(
-        x,
-        "conv3d_backward_weight_reduce",
-        &c,
-        &p,
-        &[Arg::read(partial.storage()), Arg::write(gw.storage())],
-        workgroups_for(gw.numel(), WG),
-    )?;
-    Ok(gw)
+    reduce_splits(x, &partial, &c, &p, s)
 }
 
 /// Bias gradient [c_out]: gy summed over batch and voxels, one workgroup per channel.

@@ -49,6 +49,7 @@ fn main() {
         stats: LatentStats {
             min: vec![-1.0; c],
             max: vec![1.0; c],
+            ..Default::default()
         },
         labels: Vec::new(),
         metadata: BTreeMap::new(),

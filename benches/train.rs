@@ -197,6 +197,9 @@ fn dataset(cfg: &VaeConfig, count: usize) -> Result<PathBuf> {
 #[derive(Default, Debug)]
 struct Flops {
     conv_forward: f64,
+    /// Input gradients of stride-1 convs: they run on the forward kernel.
+    conv_backward_input_on_forward: f64,
+    /// Input gradients of stride-2 convs (the backward-input kernel).
     conv_backward_input: f64,
     conv_backward_weight: f64,
     matmul: f64,
@@ -208,6 +211,7 @@ impl Flops {
         c_in: usize,
         c_out: usize,
         k: usize,
+        stride: usize,
         side: usize,
         batch: usize,
         grad_in: bool,
@@ -219,7 +223,9 @@ impl Flops {
         }
         self.conv_forward += f;
         self.conv_backward_weight += f;
-        if grad_in {
+        if grad_in && stride == 1 {
+            self.conv_backward_input_on_forward += f;
+        } else if grad_in {
             self.conv_backward_input += f;
         }
     }
@@ -228,36 +234,37 @@ impl Flops {
         let mut fl = Flops::default();
         let mut side = cfg.grid_n;
         // the stem's input is the SDF: no input gradient
-        fl.conv(1, cfg.encoder.stem, 2, side, batch, false);
+        fl.conv(1, cfg.encoder.stem, 2, 1, side, batch, false);
         let mut ch = cfg.encoder.stem;
         for &[co, blocks] in &cfg.encoder.levels {
             side /= 2;
-            fl.conv(ch, co, 3, side, batch, true);
+            // the Down conv
+            fl.conv(ch, co, 3, 2, side, batch, true);
             for _ in 0..2 * blocks {
-                fl.conv(co, co, 3, side, batch, true);
+                fl.conv(co, co, 3, 1, side, batch, true);
             }
             ch = co;
         }
-        fl.conv(ch, 2 * cfg.latent_channels, 1, side, batch, true);
+        fl.conv(ch, 2 * cfg.latent_channels, 1, 1, side, batch, true);
         let d = &cfg.decoder;
         let trunks = if d.shared_trunk { 1 } else { 3 };
         for _ in 0..trunks {
             let mut side = cfg.latent_n;
-            fl.conv(cfg.latent_channels, d.channels[0], 3, side, batch, true);
+            fl.conv(cfg.latent_channels, d.channels[0], 3, 1, side, batch, true);
             for (i, (&c, &blocks)) in d.channels.iter().zip(&d.res_blocks).enumerate() {
                 if i > 0 {
                     side *= 2;
-                    fl.conv(d.channels[i - 1], c, 3, side, batch, true);
+                    fl.conv(d.channels[i - 1], c, 3, 1, side, batch, true);
                 }
                 for _ in 0..2 * blocks {
-                    fl.conv(c, c, 3, side, batch, true);
+                    fl.conv(c, c, 3, 1, side, batch, true);
                 }
             }
         }
         let last = *d.channels.last().expect("validated");
         for co in [3 * cfg.k, 3 * cfg.k, 6 * cfg.k] {
-            fl.conv(last, 2 * last, 1, cfg.grid_n, batch, true);
-            fl.conv(2 * last, co, 1, cfg.grid_n, batch, true);
+            fl.conv(last, 2 * last, 1, 1, cfg.grid_n, batch, true);
+            fl.conv(2 * last, co, 1, 1, cfg.grid_n, batch, true);
         }
         let o = &cfg.occupancy;
         let rows = (batch * cfg.train.occupancy_points) as f64;
@@ -271,7 +278,10 @@ impl Flops {
     }
 
     fn conv_total(&self) -> f64 {
-        self.conv_forward + self.conv_backward_input + self.conv_backward_weight
+        self.conv_forward
+            + self.conv_backward_input_on_forward
+            + self.conv_backward_input
+            + self.conv_backward_weight
     }
 
     /// FLOPs a family (or, with `Some(entry)`, one entry point) does per step, if known.
@@ -285,7 +295,9 @@ impl Flops {
 
     fn for_entry(&self, family: &str, entry: &str) -> Option<f64> {
         match (family, entry) {
-            ("conv3d", "conv3d_forward") => Some(self.conv_forward),
+            ("conv3d", "conv3d_forward") => {
+                Some(self.conv_forward + self.conv_backward_input_on_forward)
+            }
             ("conv3d", "conv3d_backward_input") => Some(self.conv_backward_input),
             ("conv3d", "conv3d_backward_weight") => Some(self.conv_backward_weight),
             _ => None,

@@ -1,5 +1,7 @@
 // Conv3d family: forward, backward-input, backward-weight (split-K + reduce), bias
-// gradient, weight repacks, and nearest x2 upsampling forward/backward.
+// gradient, weight repacks, the channels-last pack. The host runs the input gradient of a
+// stride-1 conv on the forward entry (gy as x, the backward-input repack with FLIP_TAPS as
+// the weight, padding k - 1 - pad), so the backward-input entries run for stride 2 only.
 //
 // Layouts: activations [batch, channels, x, y, z] contiguous, z fastest; weight
 // [c_out, c_in, k, k, k] (PyTorch). The GEMM-like entry points read a repacked weight
@@ -102,6 +104,9 @@ fn conv3d_repack_weight_forward(
     repack_dst[idx] = v;
 }
 
+// Set where the input gradient runs on the forward kernel (conv3d.rs: transposed_forward).
+override FLIP_TAPS: bool = false;
+
 @compute @workgroup_size(WG)
 fn conv3d_repack_weight_backward_input(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -119,7 +124,10 @@ fn conv3d_repack_weight_backward_input(
     let co = rest / taps;
     var v = 0.0;
     if (ci < params.c_in) {
-        v = repack_src[(co * params.c_in + ci) * taps + tap];
+        // Flipped for the stride-1 input gradient run on the forward kernel: reversing
+        // the flat tap index reverses kd, kh and kw.
+        let src_tap = select(tap, taps - 1u - tap, FLIP_TAPS);
+        v = repack_src[(co * params.c_in + ci) * taps + src_tap];
     }
     repack_dst[idx] = v;
 }
@@ -153,7 +161,8 @@ fn conv3d_pack_channels_last(
 
 // ---------------------------------------------------------------------------
 // Forward: y[b, co, o] = bias[co] + sum_{ci, tap} x[b, ci, o * STRIDE - PAD + tap] w[co, ci, tap]
-// bindings: 1 x, 2 packed weight (forward repack), 3 bias [c_out], 4 y
+// bindings: 1 x, 2 packed weight (forward repack, or the flipped backward-input repack), 3 bias
+// [c_out], 4 y
 // one invocation per (b, 8-channel co block, ox, oy, block of Z_TILE z)
 // ---------------------------------------------------------------------------
 

@@ -404,9 +404,10 @@ fn conv_on(
     let (gx, p) = gpu
         .profile(|| conv3d::backward_input_raw(&gyt, &wt, s))
         .unwrap();
+    // Stride 1 runs the input gradient on the forward kernel (flipped weight).
     let bwi = (
         gx.to_vec().unwrap(),
-        ran(&p, "conv3d_backward_input_subgroup"),
+        ran(&p, "conv3d_backward_input_subgroup") || ran(&p, "conv3d_forward_subgroup"),
     );
     let (gw, p) = gpu
         .profile(|| conv3d::backward_weight_raw(&xt, &gyt, s))

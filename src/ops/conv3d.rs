@@ -2,7 +2,8 @@
 //! PyTorch-layout weight [c_out, c_in, k, k, k], zero padding, stride 1 or 2, kernel 1-4,
 //! differentiable in the input, the weight and the bias.
 //!
-//! Each pass is a weight (or gradient) repack followed by a register-blocked kernel; the
+//! Each pass is a weight (or gradient) repack followed by a register-blocked kernel (the
+//! input gradient of a stride-1 conv is the forward kernel on the flipped weight); the
 //! pipelines are specialised by (kernel, stride, padding) through override constants, so
 //! the tap loops unroll. The weight gradient is split-K over output rows (no atomics)
 //! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
@@ -298,10 +299,6 @@ pub fn forward_raw(
     trust(x);
     let gpu = x.gpu();
     let c = constants(s);
-    let mut with_bias = c.clone();
-    with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
-    let z = z_tile(s.out_dims()[2], s, false);
-    with_bias.push(("Z_TILE", z as f64));
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
@@ -313,6 +310,22 @@ pub fn forward_raw(
         &[Arg::read(w.storage()), Arg::write(packed.storage())],
         workgroups_for(packed.numel(), WG),
     )?;
+    forward_packed(x, &packed, bias, s)
+}
+
+/// The forward's kernel on a weight already repacked ([c_in, taps, c_out_padded]).
+fn forward_packed(
+    x: &Tensor,
+    packed: &Tensor,
+    bias: Option<&Tensor>,
+    s: &Conv3dShape,
+) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let mut with_bias = constants(s);
+    with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
+    let z = z_tile(s.out_dims()[2], s, false);
+    with_bias.push(("Z_TILE", z as f64));
+    let p = Conv3dParams::new(s);
     let y = Tensor::empty(gpu, &out_shape(s))?;
     let o = s.out_dims();
     // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
@@ -332,7 +345,7 @@ pub fn forward_raw(
         &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
-            Arg::read(bias.map_or(w.storage(), |b| b.storage())),
+            Arg::read(bias.map_or(packed.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
         workgroups_for(n, WG),
@@ -340,14 +353,38 @@ pub fn forward_raw(
     Ok(y)
 }
 
-/// Input gradient on the conv kernels (the gather form of the transposed conv).
+/// The forward conv that computes the input gradient of a stride-1 conv `s`: gy
+/// convolved with the weight's taps flipped and its channel axes swapped, padded by
+/// k - 1 - pad (None where that is negative, or for stride 2). On lavapipe the
+/// backward-input kernel ran the 16^3 and 32^3 k3 layers at 30-32 % of the FMA ceiling,
+/// the forward kernel runs them at 40-44 %; 8^3 and 4^3 are equal either way
+/// (`cargo bench --bench kernels`, interleaved, docs/benchmarks.md).
+fn transposed_forward(s: &Conv3dShape) -> Option<Conv3dShape> {
+    if s.stride != 1 || s.pad + 1 > s.kernel {
+        return None;
+    }
+    Some(Conv3dShape {
+        batch: s.batch,
+        c_in: s.c_out,
+        c_out: s.c_in,
+        in_dims: s.out_dims(),
+        kernel: s.kernel,
+        stride: 1,
+        pad: s.kernel - 1 - s.pad,
+    })
+}
+
+/// Input gradient on the conv kernels: for stride 1 the forward kernel on the flipped
+/// weight ([`transposed_forward`]), for stride 2 the gather form of the transposed conv.
 pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(gy);
     let gpu = gy.gpu();
-    let c = constants(s);
+    let mut c = constants(s);
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
     let packed = Tensor::empty(gpu, &[s.c_out * taps * p.c_in_padded as usize])?;
+    let transposed = transposed_forward(s);
+    c.push(("FLIP_TAPS", if transposed.is_some() { 1.0 } else { 0.0 }));
     launch(
         gy,
         "conv3d_repack_weight_backward_input",
@@ -356,6 +393,9 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
         &[Arg::read(w.storage()), Arg::write(packed.storage())],
         workgroups_for(packed.numel(), WG),
     )?;
+    if let Some(t) = transposed {
+        return forward_packed(gy, &packed, None, &t);
+    }
     let i = s.in_dims;
     let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
     let z = z_tile(i[2], s, true);

@@ -432,7 +432,9 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
     // to the plain kernels although whole subgroups would share their blocks,
     // an odd shape left to the plain kernels, and a k4 s2 shape only the weight gradient
     // shares.
-    let on = gpu();
+    // A device of its own: a profile records every dispatch on its device, those of tests
+    // running beside this one included.
+    let on = &Gpu::new().unwrap();
     let off = Gpu::new().unwrap();
     off.set_subgroup_kernels(false);
     let eight = on.subgroup_lanes() == Some(8);

@@ -286,15 +286,16 @@ fn matmul_broadcasts_the_batch_and_matches_the_reference() {
 
 #[test]
 fn matmul_gradients_match_finite_differences() {
-    // The last two: 64 columns in the forward (and dB), or in dA: on lavapipe those
-    // products run on `matmul_subgroup`.
-    let cases: [(&[usize], &[usize]); 6] = [
+    // The last three: 64 columns in the forward (and dB), or in dA: on lavapipe those
+    // products run on `matmul_subgroup`, the 9-row forward on `matmul_subgroup_rows16`.
+    let cases: [(&[usize], &[usize]); 7] = [
         (&[2, 3, 4], &[4, 5]),
         (&[3, 4], &[2, 4, 5]),
         (&[2, 3, 4], &[2, 4, 5]),
         (&[2, 1, 3, 2], &[1, 2, 2, 3]),
         (&[2, 3, 4], &[4, 64]),
         (&[3, 64], &[64, 2]),
+        (&[9, 3], &[3, 64]),
     ];
     for variant in VARIANTS {
         for (i, (sa, sb)) in cases.iter().enumerate() {
@@ -345,15 +346,15 @@ fn k_lanes_gradient_matches_finite_differences() {
     );
 }
 
-/// Runs `gemm` on `gpu` (operands uploaded there), returns C and whether it ran on
-/// `matmul_subgroup`.
+/// Runs `gemm` on `gpu` (operands uploaded there), returns C and which subgroup entry it
+/// ran on, if any.
 fn gemm_on(
     gpu: &Gpu,
     g: &Gemm,
     a: &[f32],
     b: &[f32],
     bias: Option<(&[f32], BiasAxis)>,
-) -> (Vec<f32>, bool) {
+) -> (Vec<f32>, Option<String>) {
     let put = |d: &[f32]| Tensor::from_slice(gpu, &[d.len()], d).unwrap();
     let (at, bt) = (put(a), put(b));
     let biast = bias.map(|(d, axis)| (put(d), axis));
@@ -363,7 +364,11 @@ fn gemm_on(
             matmul::gemm(&at, &bt, bias_arg, g, &[g.batch, g.m, g.n])
         })
         .unwrap();
-    let subgroup = profile.kernels.iter().any(|k| k.entry == "matmul_subgroup");
+    let subgroup = profile
+        .kernels
+        .iter()
+        .find(|k| k.family == "matmul_subgroup")
+        .map(|k| k.entry.to_string());
     (c.to_vec().unwrap(), subgroup)
 }
 
@@ -371,10 +376,14 @@ fn gemm_on(
 fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // `matmul_subgroup` shares each A value across the lanes of a subgroup. It runs where n
     // is a multiple of 4 and the column-block count (n / 8) a multiple of the subgroup size:
-    // on lavapipe (8 lanes), n in 60..64 or 128. Odd m (lanes loading clamped rows), m
-    // under 8, a half-full last column block (n = 60), both transposes, both bias axes, a
-    // broadcast A and a split K; then a shape it must leave to the plain kernel (n = 24).
-    let on = gpu();
+    // on lavapipe (8 lanes), n in 60..64 or 128; with more than 8 rows as
+    // `matmul_subgroup_rows16`. Odd m (lanes loading clamped rows; 37 and 19 end in a
+    // partial 16-row block, 21 in one of 5 rows), m under 8, 8 and 16 exactly, a half-full
+    // last column block (n = 60), both transposes, both bias axes, a broadcast A and a split
+    // K; then a shape it must leave to the plain kernel (n = 24).
+    // A device of its own: a profile records every dispatch on its device, those of tests
+    // running beside this one included.
+    let on = &Gpu::new().unwrap();
     let info = on.info();
     if info.device_type == wgpu::DeviceType::Cpu && info.backend == wgpu::Backend::Vulkan {
         assert_eq!(
@@ -394,6 +403,9 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         (2, 21, 64, 45, false, false, None, true),
         // 8 x 1 output blocks per batch entry over K = 3001: splits (bias added once)
         (1, 8, 64, 3001, false, false, Some(BiasAxis::Columns), false),
+        // 2 x 1 16-row blocks over K = 3001: splits on the 16-row entry
+        (1, 32, 64, 3001, true, false, Some(BiasAxis::Rows), false),
+        (2, 16, 128, 20, false, true, None, false),
         (2, 16, 24, 50, false, true, Some(BiasAxis::Columns), false),
     ] {
         seed += 1;
@@ -426,9 +438,20 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         let (c_off, ran_off) = gemm_on(&off, &g, &a, &b, bias_arg);
         let expected = on
             .subgroup_lanes()
-            .is_some_and(|s| n % 4 == 0 && n.div_ceil(8) % s as usize == 0);
-        assert_eq!(ran_subgroup, expected, "{g:?}: matmul_subgroup chosen");
-        assert!(!ran_off, "{g:?}: subgroup kernels switched off");
+            .is_some_and(|s| n % 4 == 0 && n.div_ceil(8) % s as usize == 0)
+            .then(|| {
+                if m > 8 {
+                    "matmul_subgroup_rows16"
+                } else {
+                    "matmul_subgroup"
+                }
+            });
+        assert_eq!(
+            ran_subgroup.as_deref(),
+            expected,
+            "{g:?}: subgroup entry chosen"
+        );
+        assert_eq!(ran_off, None, "{g:?}: subgroup kernels switched off");
         // The same K order and FMAs: the same bits.
         assert_eq!(c_on, c_off, "{g:?}: subgroup and plain kernels differ");
         let want = match bias_axis {

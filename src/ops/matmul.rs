@@ -15,8 +15,9 @@ pub static KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/matmul.wgsl"),
 };
 
-/// `matmul_subgroup` (shaders/matmul_subgroup.wgsl, appended to matmul.wgsl): a module of
-/// its own because it needs SUBGROUP, which not every device has.
+/// `matmul_subgroup` and `matmul_subgroup_rows16` (shaders/matmul_subgroup.wgsl, appended
+/// to matmul.wgsl): a module of its own because it needs SUBGROUP, which not every device
+/// has.
 pub static KERNEL_SUBGROUP: Kernel = Kernel {
     family: "matmul_subgroup",
     source: concat!(
@@ -61,6 +62,8 @@ pub enum MatmulVariant {
     /// stores lane by lane (D_occ's layers and attention's products 16-35 % faster,
     /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
     /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k.
+    /// With subgroups the vec4-store products share A across each subgroup
+    /// (`matmul_subgroup`, or `matmul_subgroup_rows16` with 16-row blocks above 8 rows).
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,
@@ -225,9 +228,25 @@ pub fn gemm(
         && gpu
             .subgroup_lanes()
             .is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s as usize));
+    // More than 8 rows: 16-row blocks, each B value feeding twice the FMAs.
+    let rows16 = subgroup && g.m > BLOCK;
+    let workgroups = if rows16 {
+        workgroups_for(
+            splits * g.batch * g.m.div_ceil(2 * BLOCK) * g.n.div_ceil(BLOCK),
+            WG,
+        )
+    } else {
+        workgroups
+    };
     gpu.launch(&Launch {
         kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if subgroup { "matmul_subgroup" } else { entry },
+        entry: if rows16 {
+            "matmul_subgroup_rows16"
+        } else if subgroup {
+            "matmul_subgroup"
+        } else {
+            entry
+        },
         constants: &constants,
         params: bytemuck::bytes_of(&params),
         args: &[

@@ -346,6 +346,45 @@ fn k_lanes_gradient_matches_finite_differences() {
     );
 }
 
+#[test]
+fn swapped_product_gradient_matches_finite_differences() {
+    // dA = G B^T of a [64, 3] @ [3, 32] product is 64 x 3 over k = 32: on lavapipe it runs
+    // as (B G^T)^T on `matmul_subgroup`, then transposed. B is held fixed.
+    let a = random_vec(71, 192, -1.0, 1.0);
+    let bv = random_vec(72, 96, -1.0, 1.0);
+    if gpu().subgroup_lanes() == Some(8) {
+        let g = Gemm {
+            batch: 1,
+            m: 64,
+            n: 3,
+            k: 32,
+            trans_a: false,
+            trans_b: true,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant: MatmulVariant::Register,
+        };
+        // A device of its own, as in the subgroup test below.
+        let own = Gpu::new().unwrap();
+        let gc = random_vec(73, 2048, -1.0, 1.0);
+        let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
+        let (gct, bt) = (put(&[64, 32], &gc), put(&[3, 32], &bv));
+        let (_, profile) = own
+            .profile(|| matmul::gemm(&gct, &bt, None, &g, &[64, 3]))
+            .unwrap();
+        assert!(
+            profile.kernels.iter().any(|k| k.entry == "matmul_subgroup"),
+            "dA's product runs transposed on matmul_subgroup"
+        );
+    }
+    grad_check(
+        &[(&[64, 3], &a)],
+        GradCheck::default(),
+        "matmul [64, 3] @ [3, 32], dA transposed on matmul_subgroup",
+        |t| matmul::matmul_with(&t[0], &upload(&[3, 32], &bv), MatmulVariant::Register),
+    );
+}
+
 /// Runs `gemm` on `gpu` (operands uploaded there), returns C and which subgroup entry it
 /// ran on, if any.
 fn gemm_on(
@@ -380,7 +419,9 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // `matmul_subgroup_rows16`. Odd m (lanes loading clamped rows; 37 and 19 end in a
     // partial 16-row block, 21 in one of 5 rows), m under 8, 8 and 16 exactly, a half-full
     // last column block (n = 60), both transposes, both bias axes, a broadcast A and a split
-    // K; then a shape it must leave to the plain kernel (n = 24).
+    // K; then a shape it must leave to the plain kernel (n = 24). Where n is not a multiple
+    // of 4 but m fills whole subgroups (64 rows) and k >= 32, C^T = op(B)^T op(A)^T runs on
+    // them and is transposed.
     // A device of its own: a profile records every dispatch on its device, those of tests
     // running beside this one included.
     let on = &Gpu::new().unwrap();
@@ -407,6 +448,11 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         (1, 32, 64, 3001, true, false, Some(BiasAxis::Rows), false),
         (2, 16, 128, 20, false, true, None, false),
         (2, 16, 24, 50, false, true, Some(BiasAxis::Columns), false),
+        // n not a multiple of 4 but m = 64 (8 row blocks): C^T on the subgroup kernels
+        (2, 64, 59, 40, false, false, Some(BiasAxis::Columns), true),
+        (1, 64, 6, 300, true, true, Some(BiasAxis::Rows), false),
+        // the same with K under 32: left to the plain kernel
+        (1, 64, 59, 31, false, true, None, false),
     ] {
         seed += 1;
         let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
@@ -436,16 +482,25 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         let bias_arg = bias_axis.map(|axis| (&bias[..], axis));
         let (c_on, ran_subgroup) = gemm_on(on, &g, &a, &b, bias_arg);
         let (c_off, ran_off) = gemm_on(&off, &g, &a, &b, bias_arg);
-        let expected = on
-            .subgroup_lanes()
-            .is_some_and(|s| n % 4 == 0 && n.div_ceil(8) % s as usize == 0)
-            .then(|| {
-                if m > 8 {
-                    "matmul_subgroup_rows16"
-                } else {
-                    "matmul_subgroup"
-                }
-            });
+        let lanes = on.subgroup_lanes().unwrap_or(0) as usize;
+        let fills = |cols: usize| {
+            lanes > 0 && cols.is_multiple_of(4) && cols.div_ceil(8).is_multiple_of(lanes)
+        };
+        // rows of the product that runs: C's, or C^T's (n) where C is computed transposed
+        let rows = if fills(n) {
+            Some(m)
+        } else if fills(m) && k >= 32 {
+            Some(n)
+        } else {
+            None
+        };
+        let expected = rows.map(|r| {
+            if r > 8 {
+                "matmul_subgroup_rows16"
+            } else {
+                "matmul_subgroup"
+            }
+        });
         assert_eq!(
             ran_subgroup.as_deref(),
             expected,

@@ -156,6 +156,20 @@ pub fn gemm(
         && !g.trans_a
         && g.trans_b
         && k_splits(g).0 > 1;
+    if !k_lanes {
+        if let Some(t) = swapped_for_subgroup(gpu, g) {
+            // C^T = op(B)^T op(A)^T on the subgroup kernel, then each batch entry transposed.
+            let swapped_bias = bias.map(|(t, axis)| {
+                let other = match axis {
+                    BiasAxis::Rows => BiasAxis::Columns,
+                    BiasAxis::Columns => BiasAxis::Rows,
+                };
+                (t, other)
+            });
+            let ct = gemm(b, a, swapped_bias, &t, &[g.batch, g.n, g.m])?;
+            return super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape);
+        }
+    }
     let (splits, k_per_split) = if k_lanes {
         k_lane_splits(g)
     } else {
@@ -262,6 +276,29 @@ pub fn gemm(
     }
     let partials = super::reshape(&out, &[splits, g.batch * g.m * g.n])?;
     super::reshape(&super::sum(&partials, &[0], false)?, out_shape)
+}
+
+/// The product C^T = op(B)^T op(A)^T where C's rows are not whole vec4s (n not a multiple
+/// of 4: D_occ's 59-wide first layer) but C^T's are and they fill whole subgroups, so that
+/// C^T runs on the subgroup kernels and C is its transpose; only where the product has
+/// enough FLOPs per output (k >= 32) to pay for the transpose. None otherwise.
+fn swapped_for_subgroup(gpu: &crate::gpu::Gpu, g: &Gemm) -> Option<Gemm> {
+    let lanes = gpu.subgroup_lanes()? as usize;
+    let fits = g.variant == MatmulVariant::Register
+        && !g.n.is_multiple_of(4)
+        && g.m.is_multiple_of(4)
+        && g.m.div_ceil(BLOCK).is_multiple_of(lanes)
+        && g.k >= 32;
+    fits.then_some(Gemm {
+        m: g.n,
+        n: g.m,
+        // op(B)^T is n x k: stored k x n (B untransposed) is TRANS_A, and so on.
+        trans_a: !g.trans_b,
+        trans_b: !g.trans_a,
+        a_broadcast: g.b_broadcast,
+        b_broadcast: g.a_broadcast,
+        ..*g
+    })
 }
 
 /// (splits, K per split) of a product on `matmul`: one split unless the output blocks

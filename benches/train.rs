@@ -201,6 +201,8 @@ struct Flops {
     conv_backward_input_on_forward: f64,
     /// Input gradients of stride-2 convs (the backward-input kernel).
     conv_backward_input: f64,
+    /// Shapes per step.
+    batch: usize,
     conv_backward_weight: f64,
     matmul: f64,
 }
@@ -213,10 +215,9 @@ impl Flops {
         k: usize,
         stride: usize,
         side: usize,
-        batch: usize,
         grad_in: bool,
     ) {
-        let f = 2.0 * (c_in * c_out * k * k * k) as f64 * (side as f64).powi(3) * batch as f64;
+        let f = 2.0 * (c_in * c_out * k * k * k) as f64 * (side as f64).powi(3) * self.batch as f64;
         if k == 1 && qemesh::ops::conv3d::POINTWISE_VIA_MATMUL {
             self.matmul += f * if grad_in { 3.0 } else { 2.0 };
             return;
@@ -231,40 +232,43 @@ impl Flops {
     }
 
     fn of(cfg: &VaeConfig, batch: usize) -> Flops {
-        let mut fl = Flops::default();
+        let mut fl = Flops {
+            batch,
+            ..Default::default()
+        };
         let mut side = cfg.grid_n;
         // the stem's input is the SDF: no input gradient
-        fl.conv(1, cfg.encoder.stem, 2, 1, side, batch, false);
+        fl.conv(1, cfg.encoder.stem, 2, 1, side, false);
         let mut ch = cfg.encoder.stem;
         for &[co, blocks] in &cfg.encoder.levels {
             side /= 2;
             // the Down conv
-            fl.conv(ch, co, 3, 2, side, batch, true);
+            fl.conv(ch, co, 3, 2, side, true);
             for _ in 0..2 * blocks {
-                fl.conv(co, co, 3, 1, side, batch, true);
+                fl.conv(co, co, 3, 1, side, true);
             }
             ch = co;
         }
-        fl.conv(ch, 2 * cfg.latent_channels, 1, 1, side, batch, true);
+        fl.conv(ch, 2 * cfg.latent_channels, 1, 1, side, true);
         let d = &cfg.decoder;
         let trunks = if d.shared_trunk { 1 } else { 3 };
         for _ in 0..trunks {
             let mut side = cfg.latent_n;
-            fl.conv(cfg.latent_channels, d.channels[0], 3, 1, side, batch, true);
+            fl.conv(cfg.latent_channels, d.channels[0], 3, 1, side, true);
             for (i, (&c, &blocks)) in d.channels.iter().zip(&d.res_blocks).enumerate() {
                 if i > 0 {
                     side *= 2;
-                    fl.conv(d.channels[i - 1], c, 3, 1, side, batch, true);
+                    fl.conv(d.channels[i - 1], c, 3, 1, side, true);
                 }
                 for _ in 0..2 * blocks {
-                    fl.conv(c, c, 3, 1, side, batch, true);
+                    fl.conv(c, c, 3, 1, side, true);
                 }
             }
         }
         let last = *d.channels.last().expect("validated");
         for co in [3 * cfg.k, 3 * cfg.k, 6 * cfg.k] {
-            fl.conv(last, 2 * last, 1, 1, cfg.grid_n, batch, true);
-            fl.conv(2 * last, co, 1, 1, cfg.grid_n, batch, true);
+            fl.conv(last, 2 * last, 1, 1, cfg.grid_n, true);
+            fl.conv(2 * last, co, 1, 1, cfg.grid_n, true);
         }
         let o = &cfg.occupancy;
         let rows = (batch * cfg.train.occupancy_points) as f64;

@@ -12,7 +12,7 @@
 //!   forward, backward, optimizer);
 //! - one line per kernel family (ms per step, % of the profiled step's wall time, % of its
 //!   GPU time, GFLOP/s where the bench knows the family's FLOPs), then the slowest entry
-//!   points;
+//!   points (15, 12 for the U-Net, or QEMESH_BENCH_TOP of them);
 //! - GPU bytes in use after every step (`Gpu::pool_stats`), to show memory is flat.
 //!
 //! `-- --twin` then runs benches/vae_twin.py (the same network and step in PyTorch, CPU,
@@ -307,6 +307,14 @@ impl Flops {
             _ => None,
         }
     }
+}
+
+/// How many of the slowest entry points to list: QEMESH_BENCH_TOP, else `default`.
+fn top_entries(default: usize) -> usize {
+    std::env::var("QEMESH_BENCH_TOP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }
 
 /// Seconds of each phase of one step.
@@ -695,7 +703,7 @@ fn run_unet(args: &Args) -> Result<()> {
         );
     }
     println!("slowest entry points | dispatches per step | ms per step | % of GPU");
-    for k in per_step.kernels.iter().take(12) {
+    for k in per_step.kernels.iter().take(top_entries(12)) {
         println!(
             "  {}::{}: {} | {:.1} ms | {:.1} %",
             k.family,
@@ -938,7 +946,7 @@ fn main() -> Result<()> {
         );
     }
     println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
-    for k in per_step.kernels.iter().take(15) {
+    for k in per_step.kernels.iter().take(top_entries(15)) {
         // A `_subgroup` twin does its plain entry's FLOPs.
         let gf = flops
             .for_entry(

@@ -15,6 +15,9 @@
 // them (forward / backward-input) or computed as zeros (backward-weight), not skipped
 // before.
 //
+// The forward twin comes in two: `conv3d_forward_subgroup_x4` (below it) loads its z
+// windows as vec4s where the input's z extent allows.
+//
 // The host launches these only where whole subgroups share that block: a fixed subgroup
 // size S dividing WG, subgroups of consecutive invocations, and the invocations per block
 // a multiple of S (so whole subgroups also return together). The bodies are conv3d.wgsl's
@@ -109,6 +112,177 @@ fn conv3d_forward_subgroup(
                         let inside = iz >= 0 && iz < in_z;
                         let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
                         win[t] = select(0.0, v, inside);
+                    }
+                    for (var kw = 0u; kw < KSIZE; kw++) {
+                        for (var j = 0u; j < Z_TILE; j++) {
+                            let xv = vec4<f32>(win[j * STRIDE + kw]);
+                            let a = (q * Z_TILE + j) * 2u;
+                            acc[a] = fma(xv, w[2u * kw], acc[a]);
+                            acc[a + 1u] = fma(xv, w[2u * kw + 1u], acc[a + 1u]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    // Stored as vec4s along z (the host runs this entry only where out_z is a multiple
+    // of 4): lavapipe stores lane by lane, and with few FMAs per output (the 1->8 k2
+    // first conv: 8) the stores are most of the work.
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    for (var q = 0u; q < Y_TILE; q++) {
+        let oy = oy0 + q;
+        if (oy >= params.out_y) {
+            break;
+        }
+        let out_row = (ox * params.out_y + oy) * params.out_z;
+        for (var j = 0u; j < Z_TILE; j += 4u) {
+            let oz = oz0 + j;
+            if (oz >= params.out_z) {
+                break;
+            }
+            let a = (q * Z_TILE + j) * 2u;
+            // The 4 z positions of 4 channels: a 4 x 4 transpose with constant components.
+            let stride4 = out_vox / 4u;
+            let first = cb * CO_TILE;
+            for (var h = 0u; h < 2u; h++) {
+                let p0 = acc[a + h];
+                let p1 = acc[a + 2u + h];
+                let p2 = acc[a + 4u + h];
+                let p3 = acc[a + 6u + h];
+                let c0 = first + 4u * h;
+                let at = ((b * params.c_out + c0) * out_vox + out_row + oz) / 4u;
+                if (c0 < params.c_out) {
+                    fwd_y4[at] = vec4<f32>(p0.x, p1.x, p2.x, p3.x);
+                }
+                if (c0 + 1u < params.c_out) {
+                    fwd_y4[at + stride4] = vec4<f32>(p0.y, p1.y, p2.y, p3.y);
+                }
+                if (c0 + 2u < params.c_out) {
+                    fwd_y4[at + 2u * stride4] = vec4<f32>(p0.z, p1.z, p2.z, p3.z);
+                }
+                if (c0 + 3u < params.c_out) {
+                    fwd_y4[at + 3u * stride4] = vec4<f32>(p0.w, p1.w, p2.w, p3.w);
+                }
+            }
+        }
+    }
+}
+
+// `conv3d_forward_subgroup_x4`: the forward twin with its z windows loaded as vec4s, for
+// inputs whose z extent is a multiple of 4 (every layer of the configs but the first conv,
+// whose 33 corners leave rows unaligned). lavapipe loads lane by lane, so a vec4 load
+// costs about what a scalar one does: 6 loads instead of 18 per window of a 16-z block
+// (9 instead of 33 with stride 2). Forward +25-30 % on the k3 layers, the stride-1 input
+// gradients (which run on it) +33 % (docs/benchmarks.md). The rest is
+// `conv3d_forward_subgroup`'s, written out again for the reason given above; change them
+// together.
+@group(0) @binding(1) var<storage, read> fwd_x4: array<vec4<f32>>;
+// The window starts X4_OFF floats into its first vec4 (oz0 * STRIDE is a multiple of 4
+// since Z_TILE is), and spans X4_LOADS vec4s. The last of them may write up to 3 floats
+// past the window: win holds WIN_MAX (34), the longest window + 3 is 21.
+override X4_OFF: u32 = (4u - PAD % 4u) % 4u;
+override X4_LOADS: u32 = ((Z_TILE - 1u) * STRIDE + KSIZE + X4_OFF + 3u) / 4u;
+
+@compute @workgroup_size(WG)
+fn conv3d_forward_subgroup_x4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let z_blocks = (params.out_z + Z_TILE - 1u) / Z_TILE;
+    let y_pairs = (params.out_y + Y_TILE - 1u) / Y_TILE;
+    let co_blocks = params.c_out_padded / CO_TILE;
+    if (idx >= params.batch * co_blocks * params.out_x * y_pairs * z_blocks) {
+        return;
+    }
+    var r = idx;
+    let zb = r % z_blocks;
+    r = r / z_blocks;
+    let oy0 = (r % y_pairs) * Y_TILE;
+    r = r / y_pairs;
+    let ox = r % params.out_x;
+    r = r / params.out_x;
+    let cb = r % co_blocks;
+    let b = r / co_blocks;
+
+    let oz0 = zb * Z_TILE;
+    let iz_base = i32(oz0 * STRIDE) - i32(PAD);
+    let in_z4 = i32(params.in_z / 4u);
+    // The window starts X4_OFF floats into its first vec4 (oz0 * STRIDE is a multiple of 4).
+    let b4 = (iz_base - i32(X4_OFF)) / 4;
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let taps = KSIZE * KSIZE * KSIZE;
+    // vec4 units per tap row of the packed weight
+    let w_tap_stride = params.c_out_padded / 4u;
+
+    // acc[(q * Z_TILE + j) * 2 + h]: output row oy0 + q, z oz0 + j, channels 4h..4h+3
+    // The accumulators start at the bias: 8 loads, not one per stored vec4.
+    var bias_lo = vec4<f32>(0.0);
+    var bias_hi = vec4<f32>(0.0);
+    if (HAS_BIAS) {
+        let last = params.c_out - 1u;
+        let c0 = cb * CO_TILE;
+        bias_lo = vec4<f32>(fwd_bias[min(c0, last)], fwd_bias[min(c0 + 1u, last)], fwd_bias[min(c0 + 2u, last)], fwd_bias[min(c0 + 3u, last)]);
+        bias_hi = vec4<f32>(fwd_bias[min(c0 + 4u, last)], fwd_bias[min(c0 + 5u, last)], fwd_bias[min(c0 + 6u, last)], fwd_bias[min(c0 + 7u, last)]);
+    }
+    var acc: array<vec4<f32>, 2u * Z_MAX * Y_TILE>;
+    for (var i = 0u; i < Z_TILE * Y_TILE; i++) {
+        acc[2u * i] = bias_lo;
+        acc[2u * i + 1u] = bias_hi;
+    }
+    var win: array<f32, WIN_MAX>;
+    var w: array<vec4<f32>, 2u * KMAX>;
+
+    for (var ci = 0u; ci < params.c_in; ci++) {
+        let x_chan = (b * params.c_in + ci) * in_vox;
+        let w_ci = ci * taps;
+        for (var kd = 0u; kd < KSIZE; kd++) {
+            let ix = i32(ox * STRIDE + kd) - i32(PAD);
+            let ix_inside = ix >= 0 && ix < i32(params.in_x);
+            for (var kh = 0u; kh < KSIZE; kh++) {
+                // The 2 * KSIZE weight vec4s of this (ci, kd, kh), one per lane, shared
+                // before any lane skips (every lane must reach the broadcasts).
+                let w_row = ((w_ci + (kd * KSIZE + kh) * KSIZE) * w_tap_stride) + cb * 2u;
+                let mine_t = min(lane % 8u, 2u * KSIZE - 1u);
+                let mine = fwd_w[w_row + (mine_t / 2u) * w_tap_stride + mine_t % 2u];
+                // subgroupBroadcast takes a constant lane: written out (w[6..8] unused for k3)
+                w[0] = subgroupBroadcast(mine, 0u);
+                w[1] = subgroupBroadcast(mine, 1u);
+                w[2] = subgroupBroadcast(mine, 2u);
+                w[3] = subgroupBroadcast(mine, 3u);
+                w[4] = subgroupBroadcast(mine, 4u);
+                w[5] = subgroupBroadcast(mine, 5u);
+                w[6] = subgroupBroadcast(mine, 6u);
+                w[7] = subgroupBroadcast(mine, 7u);
+                if (!ix_inside) {
+                    continue;
+                }
+                for (var q = 0u; q < Y_TILE; q++) {
+                    let iy = i32((oy0 + q) * STRIDE + kh) - i32(PAD);
+                    if (oy0 + q >= params.out_y || iy < 0 || iy >= i32(params.in_y)) {
+                        continue;
+                    }
+                    let row4 = (x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z) / 4u;
+                    for (var i = 0u; i < X4_LOADS; i++) {
+                        // vec4s lie wholly inside or outside the row (in_z a multiple of 4)
+                        let c4 = b4 + i32(i);
+                        let inside = c4 >= 0 && c4 < in_z4;
+                        let v = select(vec4<f32>(0.0), fwd_x4[row4 + u32(clamp(c4, 0, in_z4 - 1))], inside);
+                        // window position of v.x (constant once the loop unrolls)
+                        let t0 = i32(4u * i) - i32(X4_OFF);
+                        if (t0 >= 0) {
+                            win[t0] = v.x;
+                        }
+                        if (t0 + 1 >= 0) {
+                            win[t0 + 1] = v.y;
+                        }
+                        if (t0 + 2 >= 0) {
+                            win[t0 + 2] = v.z;
+                        }
+                        win[t0 + 3] = v.w;
                     }
                     for (var kw = 0u; kw < KSIZE; kw++) {
                         for (var j = 0u; j < Z_TILE; j++) {

@@ -400,14 +400,26 @@ fn conv_on(
     let (y, p) = gpu
         .profile(|| conv3d::forward_raw(&xt, &wt, Some(&bt), s))
         .unwrap();
-    let fwd = (y.to_vec().unwrap(), ran(&p, "conv3d_forward_subgroup"));
+    // The forward twin with vec4 windows where the input's z extent is a multiple of 4.
+    let fwd_twin = if s.in_dims[2].is_multiple_of(4) {
+        "conv3d_forward_subgroup_x4"
+    } else {
+        "conv3d_forward_subgroup"
+    };
+    let fwd = (y.to_vec().unwrap(), ran(&p, fwd_twin));
     let (gx, p) = gpu
         .profile(|| conv3d::backward_input_raw(&gyt, &wt, s))
         .unwrap();
     // Stride 1 runs the input gradient on the forward kernel (flipped weight).
     let bwi = (
         gx.to_vec().unwrap(),
-        ran(&p, "conv3d_backward_input_subgroup") || ran(&p, "conv3d_forward_subgroup"),
+        [
+            "conv3d_backward_input_subgroup",
+            "conv3d_forward_subgroup",
+            "conv3d_forward_subgroup_x4",
+        ]
+        .iter()
+        .any(|e| ran(&p, e)),
     );
     let (gw, p) = gpu
         .profile(|| conv3d::backward_weight_raw(&xt, &gyt, s))

@@ -229,8 +229,10 @@ fn trust(x: &Tensor) {
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     // The few-pair weight gradient reads gy channels-first at clamped channels and x at
     // clamped z (row 0 for rows outside), both sized from the same shape.
-    // The subgroup family holds the same entry points plus three that differ only in
-    // which lane loads each shared value (the same indices, x indices clamped).
+    // The subgroup family holds the same entry points plus four that differ only in
+    // which lane loads each shared value (the same indices, x indices clamped); the
+    // forward's x4 twin reads x as vec4s at clamped vec4 indices of a row whose length is
+    // a multiple of 4, into a window array longer than its last write.
     unsafe {
         x.gpu().trust_kernel_family(KERNEL.family);
         x.gpu().trust_kernel_family(KERNEL_SUBGROUP.family);
@@ -331,14 +333,14 @@ fn forward_packed(
     // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
     let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
     let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
+    // The twin with vec4 z windows where the input's rows are whole vec4s.
+    let twin = if s.in_dims[2].is_multiple_of(4) {
+        "conv3d_forward_subgroup_x4"
+    } else {
+        "conv3d_forward_subgroup"
+    };
     launch_on(
-        entry_for(
-            x,
-            per_block,
-            o[2].is_multiple_of(4),
-            "conv3d_forward",
-            "conv3d_forward_subgroup",
-        ),
+        entry_for(x, per_block, o[2].is_multiple_of(4), "conv3d_forward", twin),
         x,
         &with_bias,
         &p,

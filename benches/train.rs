@@ -196,34 +196,50 @@ fn dataset(cfg: &VaeConfig, count: usize) -> Result<PathBuf> {
 /// (`ops::conv3d::POINTWISE_VIA_MATMUL`), as do D_occ's Linear layers.
 #[derive(Default, Debug)]
 struct Flops {
+    /// Shapes per step.
+    batch: usize,
+    /// Forward passes whose input's z extent is a multiple of 4 (the vec4-window twin).
     conv_forward: f64,
+    /// Forward passes of the other convs (the first conv, on 33 corners).
+    conv_forward_unaligned: f64,
     /// Input gradients of stride-1 convs: they run on the forward kernel.
     conv_backward_input_on_forward: f64,
     /// Input gradients of stride-2 convs (the backward-input kernel).
     conv_backward_input: f64,
-    /// Shapes per step.
-    batch: usize,
     conv_backward_weight: f64,
+    conv_backward_weight_lanes: f64,
     matmul: f64,
 }
 
 impl Flops {
+    /// A conv with padding (k - 1) / 2, as every conv of the VAE has, on an input of
+    /// `in_side`^3 voxels.
     fn conv(
         &mut self,
         c_in: usize,
         c_out: usize,
         k: usize,
         stride: usize,
-        side: usize,
+        in_side: usize,
         grad_in: bool,
     ) {
+        let side = (in_side + 2 * ((k - 1) / 2) - k) / stride + 1;
         let f = 2.0 * (c_in * c_out * k * k * k) as f64 * (side as f64).powi(3) * self.batch as f64;
         if k == 1 && qemesh::ops::conv3d::POINTWISE_VIA_MATMUL {
             self.matmul += f * if grad_in { 3.0 } else { 2.0 };
             return;
         }
-        self.conv_forward += f;
-        self.conv_backward_weight += f;
+        if in_side.is_multiple_of(4) {
+            self.conv_forward += f;
+        } else {
+            self.conv_forward_unaligned += f;
+        }
+        // at most 8 (ci, tap) pairs: the few-pair weight gradient (the first conv)
+        if c_in * k.pow(3) <= 8 {
+            self.conv_backward_weight_lanes += f;
+        } else {
+            self.conv_backward_weight += f;
+        }
         if grad_in && stride == 1 {
             self.conv_backward_input_on_forward += f;
         } else if grad_in {
@@ -236,14 +252,14 @@ impl Flops {
             batch,
             ..Default::default()
         };
+        // the stem's input is the SDF on the grid's corners: no input gradient
+        fl.conv(1, cfg.encoder.stem, 2, 1, cfg.grid_n + 1, false);
         let mut side = cfg.grid_n;
-        // the stem's input is the SDF: no input gradient
-        fl.conv(1, cfg.encoder.stem, 2, 1, side, false);
         let mut ch = cfg.encoder.stem;
         for &[co, blocks] in &cfg.encoder.levels {
-            side /= 2;
             // the Down conv
             fl.conv(ch, co, 3, 2, side, true);
+            side /= 2;
             for _ in 0..2 * blocks {
                 fl.conv(co, co, 3, 1, side, true);
             }
@@ -283,9 +299,11 @@ impl Flops {
 
     fn conv_total(&self) -> f64 {
         self.conv_forward
+            + self.conv_forward_unaligned
             + self.conv_backward_input_on_forward
             + self.conv_backward_input
             + self.conv_backward_weight
+            + self.conv_backward_weight_lanes
     }
 
     /// FLOPs a family (or, with `Some(entry)`, one entry point) does per step, if known.
@@ -297,13 +315,21 @@ impl Flops {
         }
     }
 
-    fn for_entry(&self, family: &str, entry: &str) -> Option<f64> {
-        match (family, entry) {
-            ("conv3d", "conv3d_forward") => {
-                Some(self.conv_forward + self.conv_backward_input_on_forward)
+    /// FLOPs of one entry point per step, if known. A `_subgroup` twin does its plain
+    /// entry's FLOPs; the forward's two twins split them by the input's alignment.
+    fn for_entry(&self, entry: &str) -> Option<f64> {
+        let on_forward = self.conv_backward_input_on_forward;
+        match entry {
+            "conv3d_forward" => Some(self.conv_forward + self.conv_forward_unaligned + on_forward),
+            "conv3d_forward_subgroup_x4" => Some(self.conv_forward + on_forward),
+            "conv3d_forward_subgroup" => Some(self.conv_forward_unaligned),
+            "conv3d_backward_input" | "conv3d_backward_input_subgroup" => {
+                Some(self.conv_backward_input)
             }
-            ("conv3d", "conv3d_backward_input") => Some(self.conv_backward_input),
-            ("conv3d", "conv3d_backward_weight") => Some(self.conv_backward_weight),
+            "conv3d_backward_weight" | "conv3d_backward_weight_subgroup" => {
+                Some(self.conv_backward_weight)
+            }
+            "conv3d_backward_weight_lanes" => Some(self.conv_backward_weight_lanes),
             _ => None,
         }
     }
@@ -949,10 +975,7 @@ fn main() -> Result<()> {
     for k in per_step.kernels.iter().take(top_entries(15)) {
         // A `_subgroup` twin does its plain entry's FLOPs.
         let gf = flops
-            .for_entry(
-                k.family.trim_end_matches("_subgroup"),
-                k.entry.trim_end_matches("_subgroup"),
-            )
+            .for_entry(k.entry)
             .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));
         println!(
             "  {}::{}: {} | {:.1} ms | {:.1} % | {gf}",

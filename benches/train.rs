@@ -973,7 +973,6 @@ fn main() -> Result<()> {
     }
     println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
     for k in per_step.kernels.iter().take(top_entries(15)) {
-        // A `_subgroup` twin does its plain entry's FLOPs.
         let gf = flops
             .for_entry(k.entry)
             .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));

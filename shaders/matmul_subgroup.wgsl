@@ -200,3 +200,103 @@ fn matmul_subgroup_rows16(
         }
     }
 }
+
+// `matmul_subgroup_rows16_b4`: `matmul_subgroup_rows16` for B stored K x N (not TRANS_B),
+// with a row's 8 columns of the block read as 2 vec4s instead of 8 floats: lavapipe loads
+// lane by lane, so a vec4 costs about what a float does. D_occ's dX and attention's PV
+// +29-35 %, the 1x1x1 convs' 16-row forwards +15-20 % (docs/benchmarks.md). The rest is
+// `matmul_subgroup_rows16`'s, written out again; change them together.
+@group(0) @binding(2) var<storage, read> mat_b4: array<vec4<f32>>;
+
+// one invocation per (split, batch, 16-row block, 8-column block), column blocks fastest
+@compute @workgroup_size(WG)
+fn matmul_subgroup_rows16_b4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + SG_ROWS - 1u) / SG_ROWS;
+    let splits = max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
+        return;
+    }
+    let cbk = idx % col_blocks;
+    let rbk = (idx / col_blocks) % row_blocks;
+    let entry = idx / (col_blocks * row_blocks);
+    let bt = entry % params.batch;
+    let k_begin = (entry / params.batch) * params.k_per_split;
+    let k_end = min(k_begin + params.k_per_split, params.k);
+    let row0 = rbk * SG_ROWS;
+    let col0 = cbk * RN;
+    let a0 = bt * params.a_batch_stride;
+    let b0 = bt * params.b_batch_stride;
+
+    // The rows of A this lane loads for its subgroup.
+    let my_row_lo = min(row0 + lane % 8u, params.m - 1u);
+    let my_row_hi = min(row0 + 8u + lane % 8u, params.m - 1u);
+    // B untransposed, n a multiple of 4: a row's 8 columns are 2 vec4s (the second
+    // clamped to the row's last where n ends half-way through the block).
+    let n4 = params.n / 4u;
+
+    var acc0: array<vec4<f32>, SG_ROWS>;
+    var acc1: array<vec4<f32>, SG_ROWS>;
+    for (var i = 0u; i < SG_ROWS; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = k_begin; kk < k_end; kk++) {
+        let b_row = (b0 + kk * params.n) / 4u;
+        let bl = mat_b4[b_row + cbk * 2u];
+        let bh = mat_b4[b_row + min(cbk * 2u + 1u, n4 - 1u)];
+        // subgroupBroadcast takes a constant lane: written out.
+        let lo = load_a(a0, my_row_lo, kk);
+        let hi = load_a(a0, my_row_hi, kk);
+        var av: array<f32, SG_ROWS>;
+        av[0] = subgroupBroadcast(lo, 0u);
+        av[1] = subgroupBroadcast(lo, 1u);
+        av[2] = subgroupBroadcast(lo, 2u);
+        av[3] = subgroupBroadcast(lo, 3u);
+        av[4] = subgroupBroadcast(lo, 4u);
+        av[5] = subgroupBroadcast(lo, 5u);
+        av[6] = subgroupBroadcast(lo, 6u);
+        av[7] = subgroupBroadcast(lo, 7u);
+        av[8] = subgroupBroadcast(hi, 0u);
+        av[9] = subgroupBroadcast(hi, 1u);
+        av[10] = subgroupBroadcast(hi, 2u);
+        av[11] = subgroupBroadcast(hi, 3u);
+        av[12] = subgroupBroadcast(hi, 4u);
+        av[13] = subgroupBroadcast(hi, 5u);
+        av[14] = subgroupBroadcast(hi, 6u);
+        av[15] = subgroupBroadcast(hi, 7u);
+        for (var i = 0u; i < SG_ROWS; i++) {
+            let a = vec4<f32>(av[i]);
+            acc0[i] = fma(a, bl, acc0[i]);
+            acc1[i] = fma(a, bh, acc1[i]);
+        }
+    }
+
+    let c0 = entry * params.c_batch_stride;
+    for (var i = 0u; i < SG_ROWS; i++) {
+        let row = row0 + i;
+        if (row >= params.m) {
+            break;
+        }
+        for (var h = 0u; h < 2u; h++) {
+            let col = col0 + 4u * h;
+            if (col < params.n) {
+                var v = select(acc1[i], acc0[i], h == 0u);
+                if (HAS_BIAS && entry < params.batch) {
+                    if (BIAS_ROWS) {
+                        v += vec4<f32>(bias[row]);
+                    } else {
+                        v += vec4<f32>(bias[col], bias[col + 1u], bias[col + 2u], bias[col + 3u]);
+                    }
+                }
+                mat_c4[(c0 + row * params.n + col) / 4u] = v;
+            }
+        }
+    }
+}

@@ -287,7 +287,7 @@ fn matmul_broadcasts_the_batch_and_matches_the_reference() {
 #[test]
 fn matmul_gradients_match_finite_differences() {
     // The last three: 64 columns in the forward (and dB), or in dA: on lavapipe those
-    // products run on `matmul_subgroup`, the 9-row forward on `matmul_subgroup_rows16`.
+    // products run on `matmul_subgroup`, the 9-row forward on `matmul_subgroup_rows16_b4`.
     let cases: [(&[usize], &[usize]); 7] = [
         (&[2, 3, 4], &[4, 5]),
         (&[3, 4], &[2, 4, 5]),
@@ -416,12 +416,12 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // `matmul_subgroup` shares each A value across the lanes of a subgroup. It runs where n
     // is a multiple of 4 and the column-block count (n / 8) a multiple of the subgroup size:
     // on lavapipe (8 lanes), n in 60..64 or 128; with more than 8 rows as
-    // `matmul_subgroup_rows16`. Odd m (lanes loading clamped rows; 37 and 19 end in a
-    // partial 16-row block, 21 in one of 5 rows), m under 8, 8 and 16 exactly, a half-full
-    // last column block (n = 60), both transposes, both bias axes, a broadcast A and a split
-    // K; then a shape it must leave to the plain kernel (n = 24). Where n is not a multiple
-    // of 4 but m fills whole subgroups (64 rows) and k >= 32, C^T = op(B)^T op(A)^T runs on
-    // them and is transposed.
+    // `matmul_subgroup_rows16`, `_b4` where B is not transposed. Odd m (lanes loading
+    // clamped rows; 37 and 19 end in a partial 16-row block, 21 in one of 5 rows), m under
+    // 8, 8 and 16 exactly, a half-full last column block (n = 60) on both B loads, both
+    // transposes, both bias axes, a broadcast A and a split K; then a shape it must leave to
+    // the plain kernel (n = 24). Where n is not a multiple of 4 but m fills whole subgroups
+    // (64 rows) and k >= 32, C^T = op(B)^T op(A)^T runs on them and is transposed.
     // A device of its own: a profile records every dispatch on its device, those of tests
     // running beside this one included.
     let on = &Gpu::new().unwrap();
@@ -453,6 +453,9 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         (1, 64, 6, 300, true, true, Some(BiasAxis::Rows), false),
         // the same with K under 32: left to the plain kernel
         (1, 64, 59, 31, false, true, None, false),
+        // vec4 B with a half-full last column block, and transposed onto it
+        (1, 12, 60, 20, false, false, Some(BiasAxis::Columns), false),
+        (1, 64, 13, 50, true, false, Some(BiasAxis::Rows), false),
     ] {
         seed += 1;
         let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
@@ -486,20 +489,19 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         let fills = |cols: usize| {
             lanes > 0 && cols.is_multiple_of(4) && cols.div_ceil(8).is_multiple_of(lanes)
         };
-        // rows of the product that runs: C's, or C^T's (n) where C is computed transposed
-        let rows = if fills(n) {
-            Some(m)
+        // (rows, TRANS_B) of the product that runs: C's, or C^T's where C is computed
+        // transposed (n rows; its B is A, so TRANS_B is !trans_a)
+        let runs = if fills(n) {
+            Some((m, trans_b))
         } else if fills(m) && k >= 32 {
-            Some(n)
+            Some((n, !trans_a))
         } else {
             None
         };
-        let expected = rows.map(|r| {
-            if r > 8 {
-                "matmul_subgroup_rows16"
-            } else {
-                "matmul_subgroup"
-            }
+        let expected = runs.map(|(rows, tb)| match (rows > 8, tb) {
+            (true, false) => "matmul_subgroup_rows16_b4",
+            (true, true) => "matmul_subgroup_rows16",
+            (false, _) => "matmul_subgroup",
         });
         assert_eq!(
             ran_subgroup.as_deref(),
@@ -565,6 +567,17 @@ fn linear_matches_the_reference_and_its_gradients() {
             &[(&xs, &x), (&[4, 5], &w)],
             GradCheck::default(),
             &format!("linear without bias {variant:?}"),
+            |t| matmul::linear_with(&t[0], &t[1], None, variant),
+        );
+        // 9 rows into 64 features: on lavapipe the forward (B = w transposed) runs on
+        // `matmul_subgroup_rows16`.
+        grad_check(
+            &[
+                (&[9, 3], &random_vec(7, 27, -1.0, 1.0)),
+                (&[64, 3], &random_vec(8, 192, -1.0, 1.0)),
+            ],
+            GradCheck::default(),
+            &format!("linear 3 -> 64 {variant:?}"),
             |t| matmul::linear_with(&t[0], &t[1], None, variant),
         );
     }

@@ -15,9 +15,9 @@ pub static KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/matmul.wgsl"),
 };
 
-/// `matmul_subgroup` and `matmul_subgroup_rows16` (shaders/matmul_subgroup.wgsl, appended
-/// to matmul.wgsl): a module of its own because it needs SUBGROUP, which not every device
-/// has.
+/// `matmul_subgroup` and `matmul_subgroup_rows16(_b4)` (shaders/matmul_subgroup.wgsl,
+/// appended to matmul.wgsl): a module of its own because it needs SUBGROUP, which not every
+/// device has.
 pub static KERNEL_SUBGROUP: Kernel = Kernel {
     family: "matmul_subgroup",
     source: concat!(
@@ -63,7 +63,8 @@ pub enum MatmulVariant {
     /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
     /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k.
     /// With subgroups the vec4-store products share A across each subgroup
-    /// (`matmul_subgroup`, or `matmul_subgroup_rows16` with 16-row blocks above 8 rows).
+    /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks,
+    /// `_b4` where B is read as vec4s).
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,
@@ -242,7 +243,8 @@ pub fn gemm(
         && gpu
             .subgroup_lanes()
             .is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s as usize));
-    // More than 8 rows: 16-row blocks, each B value feeding twice the FMAs.
+    // More than 8 rows: 16-row blocks, each B value feeding twice the FMAs; B read as
+    // vec4s where its rows run along n (not TRANS_B).
     let rows16 = subgroup && g.m > BLOCK;
     let workgroups = if rows16 {
         workgroups_for(
@@ -254,7 +256,9 @@ pub fn gemm(
     };
     gpu.launch(&Launch {
         kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if rows16 {
+        entry: if rows16 && !g.trans_b {
+            "matmul_subgroup_rows16_b4"
+        } else if rows16 {
             "matmul_subgroup_rows16"
         } else if subgroup {
             "matmul_subgroup"

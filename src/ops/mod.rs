@@ -16,6 +16,7 @@ pub mod random;
 pub mod reduce;
 pub mod reference;
 pub mod shape;
+pub mod softmax;
 pub mod trilinear;
 pub mod upsample;
 
@@ -28,6 +29,7 @@ pub use norm::group_norm;
 pub use norm::group_norm_silu;
 pub use reduce::{mean, mean_all, sum, sum_all};
 pub use shape::{concat, expand, narrow, permute, reshape};
+pub use softmax::softmax;
 pub use trilinear::trilinear;
 pub use upsample::upsample_nearest2;
 

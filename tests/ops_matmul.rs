@@ -348,16 +348,16 @@ fn k_lanes_gradient_matches_finite_differences() {
 
 #[test]
 fn swapped_product_gradient_matches_finite_differences() {
-    // dA = G B^T of a [64, 3] @ [3, 32] product is 64 x 3 over k = 32: on lavapipe it runs
+    // dA = G B^T of a [64, 3] @ [3, 128] product is 64 x 3 over k = 128: on lavapipe it runs
     // as (B G^T)^T on `matmul_subgroup`, then transposed. B is held fixed.
     let a = random_vec(71, 192, -1.0, 1.0);
-    let bv = random_vec(72, 96, -1.0, 1.0);
+    let bv = random_vec(72, 384, -1.0, 1.0);
     if gpu().subgroup_lanes() == Some(8) {
         let g = Gemm {
             batch: 1,
             m: 64,
             n: 3,
-            k: 32,
+            k: 128,
             trans_a: false,
             trans_b: true,
             a_broadcast: false,
@@ -366,9 +366,9 @@ fn swapped_product_gradient_matches_finite_differences() {
         };
         // A device of its own, as in the subgroup test below.
         let own = Gpu::new().unwrap();
-        let gc = random_vec(73, 2048, -1.0, 1.0);
+        let gc = random_vec(73, 8192, -1.0, 1.0);
         let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
-        let (gct, bt) = (put(&[64, 32], &gc), put(&[3, 32], &bv));
+        let (gct, bt) = (put(&[64, 128], &gc), put(&[3, 128], &bv));
         let (_, profile) = own
             .profile(|| matmul::gemm(&gct, &bt, None, &g, &[64, 3]))
             .unwrap();
@@ -380,8 +380,8 @@ fn swapped_product_gradient_matches_finite_differences() {
     grad_check(
         &[(&[64, 3], &a)],
         GradCheck::default(),
-        "matmul [64, 3] @ [3, 32], dA transposed on matmul_subgroup",
-        |t| matmul::matmul_with(&t[0], &upload(&[3, 32], &bv), MatmulVariant::Register),
+        "matmul [64, 3] @ [3, 128], dA transposed on matmul_subgroup",
+        |t| matmul::matmul_with(&t[0], &upload(&[3, 128], &bv), MatmulVariant::Register),
     );
 }
 
@@ -420,8 +420,9 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // clamped rows; 37 and 19 end in a partial 16-row block, 21 in one of 5 rows), m under
     // 8, 8 and 16 exactly, a half-full last column block (n = 60) on both B loads, both
     // transposes, both bias axes, a broadcast A and a split K; then a shape it must leave to
-    // the plain kernel (n = 24). Where n is not a multiple of 4 but m fills whole subgroups
-    // (64 rows) and k >= 32, C^T = op(B)^T op(A)^T runs on them and is transposed.
+    // the plain kernel (n = 24). Where n cannot take them (not a multiple of 4, or too few
+    // column blocks) but m fills whole subgroups (64 rows) and k >= 128, C^T =
+    // op(B)^T op(A)^T runs on them and is transposed.
     // A device of its own: a profile records every dispatch on its device, those of tests
     // running beside this one included.
     let on = &Gpu::new().unwrap();
@@ -449,10 +450,13 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         (2, 16, 128, 20, false, true, None, false),
         (2, 16, 24, 50, false, true, Some(BiasAxis::Columns), false),
         // n not a multiple of 4 but m = 64 (8 row blocks): C^T on the subgroup kernels
-        (2, 64, 59, 40, false, false, Some(BiasAxis::Columns), true),
+        (2, 64, 59, 130, false, false, Some(BiasAxis::Columns), true),
         (1, 64, 6, 300, true, true, Some(BiasAxis::Rows), false),
-        // the same with K under 32: left to the plain kernel
-        (1, 64, 59, 31, false, true, None, false),
+        // n = 32: too few column blocks for a subgroup; transposed
+        (2, 64, 32, 128, false, true, Some(BiasAxis::Columns), false),
+        // the same with K under 128: left to the plain kernel
+        (1, 64, 59, 127, false, true, None, false),
+        (1, 64, 32, 127, false, false, None, false),
         // vec4 B with a half-full last column block, and transposed onto it
         (1, 12, 60, 20, false, false, Some(BiasAxis::Columns), false),
         (1, 64, 13, 50, true, false, Some(BiasAxis::Rows), false),
@@ -493,7 +497,7 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         // transposed (n rows; its B is A, so TRANS_B is !trans_a)
         let runs = if fills(n) {
             Some((m, trans_b))
-        } else if fills(m) && k >= 32 {
+        } else if fills(m) && k >= 128 {
             Some((n, !trans_a))
         } else {
             None

@@ -50,6 +50,11 @@ struct MatmulParams {
 /// dozen to keep every core busy. A 1x1x1 conv's weight gradient (16 x 8 outputs per batch
 /// entry over 32768 voxels) has 16 invocations without splits, each 32768 steps long.
 const SPLIT_BELOW_INVOCATIONS: usize = 512;
+/// Shortest K for which a product runs transposed onto the subgroup kernels
+/// ([`swapped_for_subgroup`]). The U-Net's 32-wide projections (k = 32 and 96) ran slower
+/// that way, transposes included (matmul and shape families 95 -> 101 ms per step); D_occ's
+/// dX (k = 128) and attention's P V (k = 512) 1.9x and more faster.
+const SWAP_MIN_K: usize = 128;
 /// Shortest K slice worth a split of its own (each split writes and sums m x n partials).
 const MIN_K_PER_SPLIT: usize = 256;
 
@@ -282,17 +287,17 @@ pub fn gemm(
     super::reshape(&super::sum(&partials, &[0], false)?, out_shape)
 }
 
-/// The product C^T = op(B)^T op(A)^T where C's rows are not whole vec4s (n not a multiple
-/// of 4: D_occ's 59-wide first layer) but C^T's are and they fill whole subgroups, so that
-/// C^T runs on the subgroup kernels and C is its transpose; only where the product has
-/// enough FLOPs per output (k >= 32) to pay for the transpose. None otherwise.
+/// The product C^T = op(B)^T op(A)^T where C's rows cannot take the subgroup kernels (n
+/// not a multiple of 4, as in D_occ's 59-wide first layer, or too few column blocks for a
+/// subgroup, as in attention's 16-wide P V on CPU adapters) but C^T's can, so that C^T runs
+/// on them and C is its transpose; only where the product has enough FLOPs per output
+/// (k >= [`SWAP_MIN_K`]) to pay for the transpose. None otherwise.
 fn swapped_for_subgroup(gpu: &crate::gpu::Gpu, g: &Gemm) -> Option<Gemm> {
     let lanes = gpu.subgroup_lanes()? as usize;
-    let fits = g.variant == MatmulVariant::Register
-        && !g.n.is_multiple_of(4)
-        && g.m.is_multiple_of(4)
-        && g.m.div_ceil(BLOCK).is_multiple_of(lanes)
-        && g.k >= 32;
+    // Rows of this many columns are whole vec4s in blocks that fill whole subgroups.
+    let fills = |cols: usize| cols.is_multiple_of(4) && cols.div_ceil(BLOCK).is_multiple_of(lanes);
+    let fits =
+        g.variant == MatmulVariant::Register && !fills(g.n) && fills(g.m) && g.k >= SWAP_MIN_K;
     fits.then_some(Gemm {
         m: g.n,
         n: g.m,

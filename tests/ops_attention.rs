@@ -1,6 +1,7 @@
-//! Multi-head self-attention: forward and backward vs f64 CPU references (odd T and head
-//! dims, logits scaled up to prove the softmax stable), gradients vs finite differences.
-use qemesh::ops::attention::{attention, attention_scaled};
+//! Multi-head self-attention, both ways it runs (the fused kernels and the matmuls with a
+//! softmax): forward and backward vs f64 CPU references (odd T and head dims, logits scaled
+//! up to prove the softmax stable), gradients vs finite differences.
+use qemesh::ops::attention::{attention, attention_scaled, attention_with, AttentionImpl};
 use qemesh::tensor::Tensor;
 use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
 
@@ -80,7 +81,23 @@ fn cpu_attention(
     }
 }
 
+const IMPLS: [AttentionImpl; 2] = [AttentionImpl::Fused, AttentionImpl::Matmul];
+
 fn check(b: usize, t: usize, e: usize, h: usize, logit_gain: f32, seed: u64) {
+    for how in IMPLS {
+        check_on(b, t, e, h, logit_gain, seed, how);
+    }
+}
+
+fn check_on(
+    b: usize,
+    t: usize,
+    e: usize,
+    h: usize,
+    logit_gain: f32,
+    seed: u64,
+    how: AttentionImpl,
+) {
     let gpu = gpu();
     let n = b * t * e;
     let q: Vec<f32> = random_vec(seed, n, -1.0, 1.0)
@@ -106,8 +123,8 @@ fn check(b: usize, t: usize, e: usize, h: usize, logit_gain: f32, seed: u64) {
         .unwrap()
         .requires_grad_leaf();
     let tup = Tensor::from_slice(gpu, &shape, &up).unwrap();
-    let out = attention(&tq, &tk, &tv, h).unwrap();
-    let what = format!("attention B{b} T{t} E{e} H{h} gain {logit_gain}");
+    let out = attention_with(&tq, &tk, &tv, h, scale as f32, how).unwrap();
+    let what = format!("attention {how:?} B{b} T{t} E{e} H{h} gain {logit_gain}");
     let got = out.to_vec().unwrap();
     assert!(
         got.iter().all(|x| x.is_finite()),
@@ -169,12 +186,40 @@ fn gradients_match_finite_differences() {
     let q = random_vec(7, n, -1.0, 1.0);
     let k = random_vec(8, n, -1.0, 1.0);
     let v = random_vec(9, n, -1.0, 1.0);
-    grad_check(
-        &[(&shape, &q), (&shape, &k), (&shape, &v)],
-        GradCheck::default(),
-        "attention T7 Dh5 H3 B2",
-        |ts| attention(&ts[0], &ts[1], &ts[2], h),
-    );
+    for how in IMPLS {
+        grad_check(
+            &[(&shape, &q), (&shape, &k), (&shape, &v)],
+            GradCheck::default(),
+            &format!("attention {how:?} T7 Dh5 H3 B2"),
+            |ts| attention_with(&ts[0], &ts[1], &ts[2], h, 1.0 / (dh as f32).sqrt(), how),
+        );
+    }
+}
+
+#[test]
+fn the_matmul_path_on_whole_vec4_rows_matches_the_reference() {
+    // T = 64: the softmax's vec4 rows; T = 128 adds P V (n = Dh = 16, k = 128) computed
+    // transposed on the subgroup matmul.
+    check_on(2, 64, 32, 2, 1.0, 13, AttentionImpl::Matmul);
+    check_on(1, 128, 32, 2, 4.0, 14, AttentionImpl::Matmul);
+}
+
+#[test]
+fn the_default_is_the_matmul_path_on_cpu_adapters() {
+    let g = gpu();
+    let want = if g.tiled_kernels() || std::env::var("QEMESH_ATTENTION").as_deref() == Ok("fused") {
+        AttentionImpl::Fused
+    } else {
+        AttentionImpl::Matmul
+    };
+    assert_eq!(AttentionImpl::for_shape(g, 16, 4, 512).unwrap(), want);
+    // 64 x 4 x 4096^2 logits (16 GiB): fused, whatever the adapter
+    if std::env::var("QEMESH_ATTENTION").is_err() {
+        assert_eq!(
+            AttentionImpl::for_shape(g, 64, 4, 4096).unwrap(),
+            AttentionImpl::Fused
+        );
+    }
 }
 
 #[test]

@@ -6,10 +6,11 @@
 //! is what the caller's q/k/v projections (`[B·T, E] × [E, E]` matmuls) produce, and the
 //! output feeds the output projection directly: no permutes on either side.
 //!
-//! `out_i = Σ_j softmax_j(scale · q_i·k_j) v_j` per head, scale = 1/√Dh by default. The
-//! softmax is computed online (running max and sum, flash-style), so logits of any size are
-//! safe; the forward keeps the per-row log-sum-exp and the backward recomputes the
-//! probabilities from it (no T×T matrix is ever stored).
+//! `out_i = Σ_j softmax_j(scale · q_i·k_j) v_j` per head, scale = 1/√Dh by default, two ways
+//! ([`AttentionImpl`]). The fused kernels compute the softmax online (running max and sum,
+//! flash-style), so logits of any size are safe; the forward keeps the per-row log-sum-exp
+//! and the backward recomputes the probabilities from it (no T×T matrix is ever stored). On
+//! CPU adapters, where the T×T logits fit, it runs as matmuls and a softmax instead.
 use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{Arg, Kernel, Launch, Workgroups};
@@ -87,6 +88,56 @@ impl Plan {
     }
 }
 
+/// How [`attention_scaled`] computes attention.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionImpl {
+    /// shaders/attention.wgsl: flash-style, no T×T matrix stored (GPUs, and wherever the
+    /// logits would not fit a storage binding).
+    Fused,
+    /// S = scale · Q Kᵀ on the matmul kernels, [`super::softmax`], P V, differentiable
+    /// through those ops, which keep the T×T logits and probabilities for the backward
+    /// (134 MB per call at B16 T512 H4). On lavapipe forward + backward 1.3× faster at
+    /// T512 E32 H4 and T64 E128, 2.0× at B16 T512 E64, 3.8× at T512 E128
+    /// (`QEMESH_ATTENTION=fused|matmul cargo bench --bench ops`, docs/benchmarks.md): the
+    /// fused kernels recompute an exp per (query, key) pair in both backward kernels and
+    /// read their tiles lane by lane, while the products run on the subgroup matmuls.
+    Matmul,
+}
+
+/// Largest T×T logits tensor (all batch entries and heads) the matmul path takes: beyond it
+/// the fused kernels, which store none.
+const MATMUL_LOGITS_MAX_BYTES: u64 = 256 << 20;
+
+impl AttentionImpl {
+    /// `QEMESH_ATTENTION=fused|matmul`, else: the matmul path on CPU adapters (the
+    /// register kernel variant) where the logits fit a storage binding and
+    /// [`MATMUL_LOGITS_MAX_BYTES`], the fused kernels otherwise.
+    pub fn for_shape(
+        gpu: &crate::gpu::Gpu,
+        batch: usize,
+        heads: usize,
+        tokens: usize,
+    ) -> Result<Self> {
+        match std::env::var("QEMESH_ATTENTION").ok().as_deref() {
+            Some("fused") => return Ok(AttentionImpl::Fused),
+            Some("matmul") => return Ok(AttentionImpl::Matmul),
+            None | Some("") | Some("auto") => {}
+            Some(other) => {
+                return Err(Error::input(format!(
+                    "QEMESH_ATTENTION={other:?}: expected auto, fused or matmul"
+                )))
+            }
+        }
+        let logits = (batch * heads) as u64 * (tokens as u64).pow(2) * 4;
+        let fits = logits <= MATMUL_LOGITS_MAX_BYTES.min(gpu.max_tensor_bytes());
+        Ok(if !gpu.tiled_kernels() && fits {
+            AttentionImpl::Matmul
+        } else {
+            AttentionImpl::Fused
+        })
+    }
+}
+
 /// Self-attention of `heads` heads with the default scale 1/√Dh.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
     let e = q.shape().last().copied().unwrap_or(0);
@@ -102,7 +153,24 @@ pub fn attention_scaled(
     heads: usize,
     scale: f32,
 ) -> Result<Tensor> {
+    let p = plan(q, k, v, heads, scale)?.params;
+    let how = AttentionImpl::for_shape(q.gpu(), p.batch as usize, heads, p.tokens as usize)?;
+    attention_with(q, k, v, heads, scale, how)
+}
+
+/// Self-attention computed as `how` says.
+pub fn attention_with(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f32,
+    how: AttentionImpl,
+) -> Result<Tensor> {
     let plan = plan(q, k, v, heads, scale)?;
+    if how == AttentionImpl::Matmul {
+        return attention_on_matmuls(q, k, v, &plan);
+    }
     let fw = plan.blocked(2); // q and the output accumulators
     let gpu = q.gpu();
     let p = &fw.params;
@@ -132,6 +200,25 @@ pub fn attention_scaled(
         &[q, k, v],
         move |inputs, output, g| backward(&plan, inputs, output, g, &lse),
     ))
+}
+
+/// [`AttentionImpl::Matmul`]: heads split out to [B·H, T, Dh], S = (scale · Q) Kᵀ,
+/// P = softmax(S), O = P V, heads merged back; the autograd of those ops is the backward.
+fn attention_on_matmuls(q: &Tensor, k: &Tensor, v: &Tensor, plan: &Plan) -> Result<Tensor> {
+    let p = &plan.params;
+    let (b, t, h, dh) = (
+        p.batch as usize,
+        p.tokens as usize,
+        p.heads as usize,
+        plan.head_dim,
+    );
+    // [B, T, E] -> [B, H, T, Dh]
+    let split = |x: &Tensor| super::permute(&super::reshape(x, &[b, t, h, dh])?, &[0, 2, 1, 3]);
+    let qh = super::elementwise::mul_scalar(&split(q)?, p.scale)?;
+    let kt = super::permute(&split(k)?, &[0, 1, 3, 2])?;
+    let probs = super::softmax(&super::matmul(&qh, &kt)?)?;
+    let o = super::matmul(&probs, &split(v)?)?;
+    super::reshape(&super::permute(&o, &[0, 2, 1, 3])?, &[b, t, h * dh])
 }
 
 fn plan(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, scale: f32) -> Result<Plan> {

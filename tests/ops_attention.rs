@@ -205,18 +205,21 @@ fn the_matmul_path_on_whole_vec4_rows_matches_the_reference() {
 }
 
 #[test]
-fn the_default_is_the_matmul_path_on_cpu_adapters() {
+fn the_default_is_the_matmul_path_for_training_on_cpu_adapters() {
+    if std::env::var("QEMESH_ATTENTION").is_ok() {
+        return; // forced either way
+    }
     let g = gpu();
-    let want = if g.tiled_kernels() || std::env::var("QEMESH_ATTENTION").as_deref() == Ok("fused") {
+    let want = if g.tiled_kernels() {
         AttentionImpl::Fused
     } else {
         AttentionImpl::Matmul
     };
-    assert_eq!(AttentionImpl::for_shape(g, 16, 4, 512).unwrap(), want);
-    // 64 x 4 x 4096^2 logits (16 GiB): fused, whatever the adapter
-    if std::env::var("QEMESH_ATTENTION").is_err() {
+    assert_eq!(AttentionImpl::for_shape(g, 16, 4, 512, true).unwrap(), want);
+    // forward only (sampling), or 64 x 4 x 4096^2 logits (16 GiB): fused on any adapter
+    for (batch, tokens, backward) in [(16, 512, false), (64, 4096, true)] {
         assert_eq!(
-            AttentionImpl::for_shape(g, 64, 4, 4096).unwrap(),
+            AttentionImpl::for_shape(g, batch, 4, tokens, backward).unwrap(),
             AttentionImpl::Fused
         );
     }

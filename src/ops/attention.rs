@@ -109,14 +109,18 @@ pub enum AttentionImpl {
 const MATMUL_LOGITS_MAX_BYTES: u64 = 256 << 20;
 
 impl AttentionImpl {
-    /// `QEMESH_ATTENTION=fused|matmul`, else: the matmul path on CPU adapters (the
-    /// register kernel variant) where the logits fit a storage binding and
-    /// [`MATMUL_LOGITS_MAX_BYTES`], the fused kernels otherwise.
+    /// `QEMESH_ATTENTION=fused|matmul`, else: the matmul path where a backward will follow
+    /// (`backward`) on CPU adapters (the register kernel variant) and the logits fit a
+    /// storage binding and [`MATMUL_LOGITS_MAX_BYTES`], the fused kernels otherwise. The
+    /// fused forward alone is as fast or faster at the U-Net's sampling shapes (DDIM-50 at
+    /// batch 1: 3.6-3.7 s of denoising per shape fused, 4.6-4.7 as matmuls) and keeps no
+    /// T×T matrix.
     pub fn for_shape(
         gpu: &crate::gpu::Gpu,
         batch: usize,
         heads: usize,
         tokens: usize,
+        backward: bool,
     ) -> Result<Self> {
         match std::env::var("QEMESH_ATTENTION").ok().as_deref() {
             Some("fused") => return Ok(AttentionImpl::Fused),
@@ -130,7 +134,7 @@ impl AttentionImpl {
         }
         let logits = (batch * heads) as u64 * (tokens as u64).pow(2) * 4;
         let fits = logits <= MATMUL_LOGITS_MAX_BYTES.min(gpu.max_tensor_bytes());
-        Ok(if !gpu.tiled_kernels() && fits {
+        Ok(if backward && !gpu.tiled_kernels() && fits {
             AttentionImpl::Matmul
         } else {
             AttentionImpl::Fused
@@ -154,11 +158,20 @@ pub fn attention_scaled(
     scale: f32,
 ) -> Result<Tensor> {
     let p = plan(q, k, v, heads, scale)?.params;
-    let how = AttentionImpl::for_shape(q.gpu(), p.batch as usize, heads, p.tokens as usize)?;
+    let backward = crate::tensor::grad_enabled()
+        && (q.requires_grad() || k.requires_grad() || v.requires_grad());
+    let how = AttentionImpl::for_shape(
+        q.gpu(),
+        p.batch as usize,
+        heads,
+        p.tokens as usize,
+        backward,
+    )?;
     attention_with(q, k, v, heads, scale, how)
 }
 
-/// Self-attention computed as `how` says.
+/// Self-attention computed as `how` says ([`attention_scaled`] picks with
+/// [`AttentionImpl::for_shape`]).
 pub fn attention_with(
     q: &Tensor,
     k: &Tensor,

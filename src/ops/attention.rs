@@ -225,10 +225,12 @@ fn attention_on_matmuls(q: &Tensor, k: &Tensor, v: &Tensor, plan: &Plan) -> Resu
         p.heads as usize,
         plan.head_dim,
     );
-    // [B, T, E] -> [B, H, T, Dh]
-    let split = |x: &Tensor| super::permute(&super::reshape(x, &[b, t, h, dh])?, &[0, 2, 1, 3]);
+    // [B, T, E] -> [B, H, T, Dh], and for k straight to [B, H, Dh, T] (one gather)
+    let heads_of =
+        |x: &Tensor, perm: &[usize]| super::permute(&super::reshape(x, &[b, t, h, dh])?, perm);
+    let split = |x: &Tensor| heads_of(x, &[0, 2, 1, 3]);
     let qh = super::elementwise::mul_scalar(&split(q)?, p.scale)?;
-    let kt = super::permute(&split(k)?, &[0, 1, 3, 2])?;
+    let kt = heads_of(k, &[0, 2, 3, 1])?;
     let probs = super::softmax(&super::matmul(&qh, &kt)?)?;
     let o = super::matmul(&probs, &split(v)?)?;
     super::reshape(&super::permute(&o, &[0, 2, 1, 3])?, &[b, t, h * dh])

@@ -122,18 +122,23 @@ fn long_k_with_few_outputs_splits_and_matches_the_reference() {
     }
 }
 
-/// Runs `gemm` (with a column bias if given) and returns C and the entry points that ran.
-fn gemm_entries(
+/// Runs `gemm` on `gpu` (operands uploaded there; a bias with its axis if given) and
+/// returns C and the entry points that ran. Tests that check which entry ran pass a device
+/// of their own: a profile records every dispatch on its device, those of tests running
+/// beside them included.
+fn gemm_on(
+    gpu: &Gpu,
     g: &Gemm,
     a: &[f32],
     b: &[f32],
-    bias: Option<&[f32]>,
+    bias: Option<(&[f32], BiasAxis)>,
 ) -> (Vec<f32>, Vec<&'static str>) {
-    let (at, bt) = (upload(&[a.len()], a), upload(&[b.len()], b));
-    let biast = bias.map(|v| upload(&[v.len()], v));
-    let (c, profile) = gpu()
+    let put = |d: &[f32]| Tensor::from_slice(gpu, &[d.len()], d).unwrap();
+    let (at, bt) = (put(a), put(b));
+    let biast = bias.map(|(d, axis)| (put(d), axis));
+    let (c, profile) = gpu
         .profile(|| {
-            let bias_arg = biast.as_ref().map(|t| (t, BiasAxis::Columns));
+            let bias_arg = biast.as_ref().map(|(t, axis)| (t, *axis));
             matmul::gemm(&at, &bt, bias_arg, g, &[g.batch, g.m, g.n])
         })
         .unwrap();
@@ -149,6 +154,8 @@ fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
     // of 8 or of the chunk (lanes that run out early), m and n that leave partial blocks,
     // m = 1, several chunks, and the tiny VAE's 16 x 8 over 32768 voxels; then shapes it
     // must leave to `matmul` / `matmul_store4` (a bias, A stored K x M, a short K).
+    // A device of its own (see gemm_on).
+    let own = Gpu::new().unwrap();
     let mut seed = 520;
     for (batch, m, n, k, trans_a, bias, lanes) in [
         (2, 11, 7, 3001, false, false, true),
@@ -176,7 +183,8 @@ fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
             b_broadcast: false,
             variant: MatmulVariant::Register,
         };
-        let (got, entries) = gemm_entries(&g, &a, &b, bias.then_some(&bias_v[..]));
+        let bias_arg = bias.then_some((&bias_v[..], BiasAxis::Columns));
+        let (got, entries) = gemm_on(&own, &g, &a, &b, bias_arg);
         assert_eq!(
             entries.contains(&"matmul_k_lanes"),
             lanes,
@@ -319,7 +327,7 @@ fn k_lanes_gradient_matches_finite_differences() {
     let a = random_vec(61, 6, -1.0, 1.0);
     let bv = random_vec(62, 1800, -1.0, 1.0);
     let b = upload(&[3, 600], &bv);
-    let gc = upload(&[2, 600], &random_vec(63, 1200, -1.0, 1.0));
+    let gc = random_vec(63, 1200, -1.0, 1.0);
     let g = Gemm {
         batch: 1,
         m: 2,
@@ -331,11 +339,9 @@ fn k_lanes_gradient_matches_finite_differences() {
         b_broadcast: false,
         variant: MatmulVariant::Register,
     };
-    let (_, profile) = gpu()
-        .profile(|| matmul::gemm(&gc, &b, None, &g, &[2, 3]))
-        .unwrap();
+    let (_, entries) = gemm_on(&Gpu::new().unwrap(), &g, &gc, &bv, None);
     assert!(
-        profile.kernels.iter().any(|k| k.entry == "matmul_k_lanes"),
+        entries.contains(&"matmul_k_lanes"),
         "dA's product runs on matmul_k_lanes"
     );
     grad_check(
@@ -364,17 +370,11 @@ fn swapped_product_gradient_matches_finite_differences() {
             b_broadcast: false,
             variant: MatmulVariant::Register,
         };
-        // A device of its own, as in the subgroup test below.
-        let own = Gpu::new().unwrap();
         let gc = random_vec(73, 8192, -1.0, 1.0);
-        let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
-        let (gct, bt) = (put(&[64, 128], &gc), put(&[3, 128], &bv));
-        let (_, profile) = own
-            .profile(|| matmul::gemm(&gct, &bt, None, &g, &[64, 3]))
-            .unwrap();
+        let (_, entries) = gemm_on(&Gpu::new().unwrap(), &g, &gc, &bv, None);
         assert!(
-            profile.kernels.iter().any(|k| k.entry == "matmul_subgroup"),
-            "dA's product runs transposed on matmul_subgroup"
+            entries.contains(&"matmul_subgroup"),
+            "dA's product runs transposed on matmul_subgroup (ran {entries:?})"
         );
     }
     grad_check(
@@ -383,32 +383,6 @@ fn swapped_product_gradient_matches_finite_differences() {
         "matmul [64, 3] @ [3, 128], dA transposed on matmul_subgroup",
         |t| matmul::matmul_with(&t[0], &upload(&[3, 128], &bv), MatmulVariant::Register),
     );
-}
-
-/// Runs `gemm` on `gpu` (operands uploaded there), returns C and which subgroup entry it
-/// ran on, if any.
-fn gemm_on(
-    gpu: &Gpu,
-    g: &Gemm,
-    a: &[f32],
-    b: &[f32],
-    bias: Option<(&[f32], BiasAxis)>,
-) -> (Vec<f32>, Option<String>) {
-    let put = |d: &[f32]| Tensor::from_slice(gpu, &[d.len()], d).unwrap();
-    let (at, bt) = (put(a), put(b));
-    let biast = bias.map(|(d, axis)| (put(d), axis));
-    let (c, profile) = gpu
-        .profile(|| {
-            let bias_arg = biast.as_ref().map(|(t, axis)| (t, *axis));
-            matmul::gemm(&at, &bt, bias_arg, g, &[g.batch, g.m, g.n])
-        })
-        .unwrap();
-    let subgroup = profile
-        .kernels
-        .iter()
-        .find(|k| k.family == "matmul_subgroup")
-        .map(|k| k.entry.to_string());
-    (c.to_vec().unwrap(), subgroup)
 }
 
 #[test]
@@ -423,8 +397,7 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // the plain kernel (n = 24). Where n cannot take them (not a multiple of 4, or too few
     // column blocks) but m fills whole subgroups (64 rows) and k >= 128, C^T =
     // op(B)^T op(A)^T runs on them and is transposed.
-    // A device of its own: a profile records every dispatch on its device, those of tests
-    // running beside this one included.
+    // A device of its own (see gemm_on).
     let on = &Gpu::new().unwrap();
     let info = on.info();
     if info.device_type == wgpu::DeviceType::Cpu && info.backend == wgpu::Backend::Vulkan {
@@ -487,8 +460,14 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
             variant: MatmulVariant::Register,
         };
         let bias_arg = bias_axis.map(|axis| (&bias[..], axis));
-        let (c_on, ran_subgroup) = gemm_on(on, &g, &a, &b, bias_arg);
-        let (c_off, ran_off) = gemm_on(&off, &g, &a, &b, bias_arg);
+        let subgroup_entry = |entries: Vec<&'static str>| {
+            entries
+                .into_iter()
+                .find(|e| e.starts_with("matmul_subgroup"))
+        };
+        let (c_on, entries_on) = gemm_on(on, &g, &a, &b, bias_arg);
+        let (c_off, entries_off) = gemm_on(&off, &g, &a, &b, bias_arg);
+        let (ran_subgroup, ran_off) = (subgroup_entry(entries_on), subgroup_entry(entries_off));
         let lanes = on.subgroup_lanes().unwrap_or(0) as usize;
         let fills = |cols: usize| {
             lanes > 0 && cols.is_multiple_of(4) && cols.div_ceil(8).is_multiple_of(lanes)
@@ -507,11 +486,7 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
             (true, true) => "matmul_subgroup_rows16",
             (false, _) => "matmul_subgroup",
         });
-        assert_eq!(
-            ran_subgroup.as_deref(),
-            expected,
-            "{g:?}: subgroup entry chosen"
-        );
+        assert_eq!(ran_subgroup, expected, "{g:?}: subgroup entry chosen");
         assert_eq!(ran_off, None, "{g:?}: subgroup kernels switched off");
         // The same K order and FMAs: the same bits.
         assert_eq!(c_on, c_off, "{g:?}: subgroup and plain kernels differ");

@@ -246,6 +246,7 @@ fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
     // (taps outside the input), two channel blocks with a partial last one, k1 with 6 and
     // 8 channels, the tiny config's first conv itself; then 16 pairs, which must stay on
     // the sliding-window kernels.
+    let own = Gpu::new().unwrap();
     for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, lanes)) in [
         (2, 1, 8, [9, 8, 11], 2, 1, 0, true),
         (1, 1, 10, [7, 6, 9], 2, 2, 1, true),
@@ -271,9 +272,12 @@ fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
         let x = random_vec(seed, s.input_len(), -1.0, 1.0);
         let gy = random_vec(seed + 1, s.output_len(), -1.0, 1.0);
         let o = s.out_dims();
-        let xt = upload(&x_shape(&s), &x);
-        let gyt = upload(&[s.batch, s.c_out, o[0], o[1], o[2]], &gy);
-        let (gw, p) = gpu()
+        // A device of its own: a profile records every dispatch on its device, those of
+        // tests running beside this one included.
+        let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
+        let xt = put(&x_shape(&s), &x);
+        let gyt = put(&[s.batch, s.c_out, o[0], o[1], o[2]], &gy);
+        let (gw, p) = own
             .profile(|| conv3d::backward_weight_raw(&xt, &gyt, &s))
             .unwrap();
         let ran = p

@@ -359,8 +359,8 @@ fn forward_packed(
 /// convolved with the weight's taps flipped and its channel axes swapped, padded by
 /// k - 1 - pad (None where that is negative, or for stride 2). On lavapipe the
 /// backward-input kernel ran the 16^3 and 32^3 k3 layers at 30-32 % of the FMA ceiling,
-/// the forward kernel runs them at 40-44 %; 8^3 and 4^3 are equal either way
-/// (`cargo bench --bench kernels`, interleaved, docs/benchmarks.md).
+/// the forward kernel 40-44 % (51-57 % since its vec4 windows); 8^3 and 4^3 were equal
+/// either way (`cargo bench --bench kernels`, interleaved, docs/benchmarks.md).
 fn transposed_forward(s: &Conv3dShape) -> Option<Conv3dShape> {
     if s.stride != 1 || s.pad + 1 > s.kernel {
         return None;

@@ -53,7 +53,7 @@ const SPLIT_BELOW_INVOCATIONS: usize = 512;
 /// Shortest K for which a product runs transposed onto the subgroup kernels
 /// ([`swapped_for_subgroup`]). The U-Net's 32-wide projections (k = 32 and 96) ran slower
 /// that way, transposes included (matmul and shape families 95 -> 101 ms per step); D_occ's
-/// dX (k = 128) and attention's P V (k = 512) 1.9x and more faster.
+/// dX (k = 128) ran 1.9x faster, and attention's P V (k = 512) takes the subgroup kernels.
 const SWAP_MIN_K: usize = 128;
 /// Shortest K slice worth a split of its own (each split writes and sums m x n partials).
 const MIN_K_PER_SPLIT: usize = 256;

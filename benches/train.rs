@@ -699,6 +699,15 @@ fn run_unet(args: &Args) -> Result<()> {
         1e3 * wall / args.steps as f64,
         cpu.map_or("?".into(), |v| format!("{v:.2}"))
     );
+    // Attention as matmuls keeps its T x T logits and probabilities for the backward: the
+    // pool shows what a step's peak costs.
+    let pool = gpu.pool_stats();
+    println!(
+        "GPU MiB after the timed steps: {:.1} in use (parameters, AdamW moments), {:.1} \
+         allocated from wgpu (the pool, incl. a step's peak)",
+        pool.bytes_in_use as f64 / (1 << 20) as f64,
+        pool.bytes_allocated as f64 / (1 << 20) as f64
+    );
     // The same number of steps again under the profiler: every dispatch timed.
     let mut profile = qemesh::gpu::Profile::empty(gpu.profile_method());
     let w1 = Instant::now();

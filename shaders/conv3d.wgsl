@@ -679,6 +679,154 @@ fn conv3d_backward_weight_lanes(
     }
 }
 
+// `conv3d_backward_weight_lanes_x4`: the few-pair weight gradient with 4 output z per lane
+// and step, for gy rows that are whole vec4s (host: out_z a multiple of 4, at least
+// 4 * BWL_LANES). lavapipe loads lane by lane, a vec4 for about the price of a float: per
+// 4 voxels this loads the 8 channels' gy as 8 vec4s (32 floats before) and each of the
+// c_in * K * K x rows as one window of 3 * STRIDE + K floats shared by its K taps (8 floats
+// per voxel before). Lane l takes z quads l, l + BWL_LANES, ... of each row. The rest is
+// `conv3d_backward_weight_lanes`'s, written out again (shared WGSL functions cost lavapipe
+// up to 2x); change them together.
+@group(0) @binding(2) var<storage, read> bwl_gy4: array<vec4<f32>>;
+
+// x floats under one quad's taps along z, and the window's capacity (KSIZE <= 2 here since
+// c_in * K^3 <= 8, STRIDE <= 2 for every conv: conv3d::unsupported).
+override BWL_WIN: u32 = 3u * STRIDE + KSIZE;
+const BWL_WIN_MAX: u32 = 8u;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight_lanes_x4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    let co_blocks = params.c_out_padded / CO_TILE;
+    if (idx >= params.splits * co_blocks) {
+        return;
+    }
+    let split = idx % params.splits;
+    let cb = idx / params.splits;
+    let lane = split % BWL_LANES;
+    let rows = params.batch * params.out_x * params.out_y;
+    let row_begin = (split / BWL_LANES) * params.rows_per_split;
+    let row_end = min(row_begin + params.rows_per_split, rows);
+    let in_vox = params.in_x * params.in_y * params.in_z;
+    let out_vox = params.out_x * params.out_y * params.out_z;
+    let taps = KSIZE * KSIZE * KSIZE;
+    let pairs = params.c_in * taps;
+    // x rows per output row: one per (ci, kd, kh), each feeding its K taps along z
+    let row_sets = pairs / KSIZE;
+    let quads = params.out_z / 4u;
+    let in_z = i32(params.in_z);
+
+    // gy offsets (in vec4s) of the block's channels, clamped as in the scalar kernel
+    var g_chan: array<u32, CO_TILE>;
+    for (var c = 0u; c < CO_TILE; c++) {
+        g_chan[c] = min(cb * CO_TILE + c, params.c_out - 1u) * (out_vox / 4u);
+    }
+    // acc_lo[t] / acc_hi[t]: pair t = row set * K + kw, channels 0-3 / 4-7 of the block
+    var acc_lo: array<vec4<f32>, BWL_PAIRS>;
+    var acc_hi: array<vec4<f32>, BWL_PAIRS>;
+    for (var t = 0u; t < BWL_PAIRS; t++) {
+        acc_lo[t] = vec4<f32>(0.0);
+        acc_hi[t] = vec4<f32>(0.0);
+    }
+    var x_row: array<u32, BWL_PAIRS>;
+    var row_ok: array<bool, BWL_PAIRS>;
+    var win: array<f32, BWL_WIN_MAX>;
+
+    // (b, ox, oy) of the chunk's first row, then stepped: lavapipe divides lane by lane, and
+    // with one quad per lane and row the divisions would cost as much as the row's FMAs.
+    var oy = row_begin % params.out_y;
+    var ox = (row_begin / params.out_y) % params.out_x;
+    var b = row_begin / (params.out_x * params.out_y);
+    for (var row = row_begin; row < row_end; row++) {
+        // The x row of each row set (a row outside the input reads row 0 and adds zeros).
+        for (var r = 0u; r < BWL_PAIRS; r++) {
+            let rc = min(r, row_sets - 1u);
+            let ci = rc / (KSIZE * KSIZE);
+            let kd = (rc / KSIZE) % KSIZE;
+            let kh = rc % KSIZE;
+            let ix = i32(ox * STRIDE + kd) - i32(PAD);
+            let iy = i32(oy * STRIDE + kh) - i32(PAD);
+            row_ok[r] = r < row_sets && ix >= 0 && ix < i32(params.in_x) && iy >= 0
+                && iy < i32(params.in_y);
+            x_row[r] = select(0u, (b * params.c_in + ci) * in_vox
+                + (u32(ix) * params.in_y + u32(iy)) * params.in_z, row_ok[r]);
+        }
+        let g_row = (b * params.c_out * out_vox + (ox * params.out_y + oy) * params.out_z) / 4u;
+        for (var qd = lane; qd < quads; qd += BWL_LANES) {
+            let g = g_row + qd;
+            let g0 = bwl_gy4[g + g_chan[0]];
+            let g1 = bwl_gy4[g + g_chan[1]];
+            let g2 = bwl_gy4[g + g_chan[2]];
+            let g3 = bwl_gy4[g + g_chan[3]];
+            let g4 = bwl_gy4[g + g_chan[4]];
+            let g5 = bwl_gy4[g + g_chan[5]];
+            let g6 = bwl_gy4[g + g_chan[6]];
+            let g7 = bwl_gy4[g + g_chan[7]];
+            // The 8 channels at each of the quad's 4 z (constant components: a transpose)
+            let lo0 = vec4<f32>(g0.x, g1.x, g2.x, g3.x);
+            let hi0 = vec4<f32>(g4.x, g5.x, g6.x, g7.x);
+            let lo1 = vec4<f32>(g0.y, g1.y, g2.y, g3.y);
+            let hi1 = vec4<f32>(g4.y, g5.y, g6.y, g7.y);
+            let lo2 = vec4<f32>(g0.z, g1.z, g2.z, g3.z);
+            let hi2 = vec4<f32>(g4.z, g5.z, g6.z, g7.z);
+            let lo3 = vec4<f32>(g0.w, g1.w, g2.w, g3.w);
+            let hi3 = vec4<f32>(g4.w, g5.w, g6.w, g7.w);
+            let iz0 = i32(qd * 4u * STRIDE) - i32(PAD);
+            for (var r = 0u; r < BWL_PAIRS; r++) {
+                if (r >= row_sets) {
+                    break;
+                }
+                for (var w = 0u; w < BWL_WIN; w++) {
+                    let iz = iz0 + i32(w);
+                    if (PAD == 0u) {
+                        // Unpadded: every tap of an output voxel lies inside the input.
+                        win[w] = bww_x[x_row[r] + u32(iz)];
+                    } else {
+                        let inside = row_ok[r] && iz >= 0 && iz < in_z;
+                        win[w] = select(0.0, bww_x[x_row[r] + u32(clamp(iz, 0, in_z - 1))], inside);
+                    }
+                }
+                for (var kw = 0u; kw < KSIZE; kw++) {
+                    let t = r * KSIZE + kw;
+                    let x0 = vec4<f32>(win[kw]);
+                    let x1 = vec4<f32>(win[STRIDE + kw]);
+                    let x2 = vec4<f32>(win[2u * STRIDE + kw]);
+                    let x3 = vec4<f32>(win[3u * STRIDE + kw]);
+                    acc_lo[t] = fma(x3, lo3, fma(x2, lo2, fma(x1, lo1, fma(x0, lo0, acc_lo[t]))));
+                    acc_hi[t] = fma(x3, hi3, fma(x2, hi2, fma(x1, hi1, fma(x0, hi0, acc_hi[t]))));
+                }
+            }
+        }
+        oy += 1u;
+        if (oy == params.out_y) {
+            oy = 0u;
+            ox += 1u;
+            if (ox == params.out_x) {
+                ox = 0u;
+                b += 1u;
+            }
+        }
+    }
+
+    let split_base = split * params.c_out_padded * pairs;
+    for (var t = 0u; t < BWL_PAIRS; t++) {
+        if (t >= pairs) {
+            break;
+        }
+        for (var c = 0u; c < CO_TILE; c++) {
+            let co = cb * CO_TILE + c;
+            if (co < params.c_out) {
+                let a = select(acc_hi[t], acc_lo[t], c < 4u);
+                bww_partial[split_base + co * pairs + t] = a[c % 4u];
+            }
+        }
+    }
+}
+
 // Sums the split-K partials into the PyTorch-layout weight gradient [c_out, c_in, K^3].
 // bindings: 1 partial, 2 gw. count = c_out * c_in * K^3.
 @group(0) @binding(1) var<storage, read> reduce_partial: array<f32>;

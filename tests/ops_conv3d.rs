@@ -241,20 +241,32 @@ fn tiled_variant_folds_a_grid_wider_than_the_dimension_limit() {
 #[test]
 fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
     // Convs with at most 8 (ci, tap) pairs take `conv3d_backward_weight_lanes` (gy read
-    // channels-first, 8 lanes per chunk of output rows, lane l at oz = l, l + 8, ...). Out
-    // z extents under and not a multiple of 8 (idle and tail lanes), stride 2 and pad 1
-    // (taps outside the input), two channel blocks with a partial last one, k1 with 6 and
-    // 8 channels, the tiny config's first conv itself; then 16 pairs, which must stay on
+    // channels-first, 8 lanes per chunk of output rows, lane l at oz = l, l + 8, ...), or
+    // its `_x4` twin (4 z per lane and step) where the out z extent is a multiple of 4 and
+    // at least 32. Chunks of output rows that cross a batch entry; out z extents under and not a multiple of 8 (idle and tail lanes),
+    // stride 2 and pad 1 (taps outside the input), two channel blocks with a partial last
+    // one, k1 with 6 and 8 channels, the tiny config's first conv itself, and on the twin
+    // 9 quads (a lane with two), stride 2, pad 1 and k1; then 16 pairs, which must stay on
     // the sliding-window kernels.
     let own = Gpu::new().unwrap();
-    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, lanes)) in [
-        (2, 1, 8, [9, 8, 11], 2, 1, 0, true),
-        (1, 1, 10, [7, 6, 9], 2, 2, 1, true),
-        (3, 1, 3, [5, 5, 5], 2, 1, 1, true),
-        (1, 8, 5, [4, 5, 6], 1, 1, 0, true),
-        (1, 6, 4, [5, 4, 7], 1, 2, 0, true),
-        (8, 1, 8, [33, 33, 33], 2, 1, 0, true),
-        (1, 2, 4, [4, 4, 5], 2, 1, 0, false),
+    let (lanes, x4, none) = (
+        Some("conv3d_backward_weight_lanes"),
+        Some("conv3d_backward_weight_lanes_x4"),
+        None,
+    );
+    for (i, (batch, c_in, c_out, in_dims, kernel, stride, pad, entry)) in [
+        (2, 1, 8, [9, 8, 11], 2, 1, 0, lanes),
+        (1, 1, 10, [7, 6, 9], 2, 2, 1, lanes),
+        (3, 1, 3, [5, 5, 5], 2, 1, 1, lanes),
+        (1, 8, 5, [4, 5, 6], 1, 1, 0, lanes),
+        (1, 6, 4, [5, 4, 7], 1, 2, 0, lanes),
+        (1, 1, 8, [3, 3, 29], 2, 1, 0, lanes),
+        (8, 1, 8, [33, 33, 33], 2, 1, 0, x4),
+        (3, 1, 10, [4, 6, 35], 2, 1, 1, x4),
+        (1, 1, 6, [5, 4, 63], 2, 2, 1, x4),
+        (1, 8, 5, [3, 2, 40], 1, 1, 0, x4),
+        (2, 6, 4, [3, 3, 64], 1, 2, 0, x4),
+        (1, 2, 4, [4, 4, 5], 2, 1, 0, none),
     ]
     .into_iter()
     .enumerate()
@@ -283,8 +295,9 @@ fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
         let ran = p
             .kernels
             .iter()
-            .any(|k| k.entry == "conv3d_backward_weight_lanes");
-        assert_eq!(ran, lanes, "{s:?}: conv3d_backward_weight_lanes chosen");
+            .map(|k| k.entry)
+            .find(|e| e.starts_with("conv3d_backward_weight_lanes"));
+        assert_eq!(ran, entry, "{s:?}: the few-pair entry chosen");
         let (want, _) = reference::conv3d_backward_weight(&s, &x, &gy);
         // Sums over up to 262144 products of [-1, 1] values.
         assert_close(&gw.to_vec().unwrap(), &want, RTOL, 1e-2, &format!("{s:?}"));

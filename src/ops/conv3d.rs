@@ -523,7 +523,9 @@ const BWL_LANES: usize = 8;
 
 /// Weight gradient of a conv with at most [`BWL_PAIRS`] (ci, tap) pairs (the 1-channel k2
 /// first conv) on `conv3d_backward_weight_lanes`: gy read channels-first, no pack, splits
-/// in groups of [`BWL_LANES`] sharing a chunk of output rows, then the usual reduce.
+/// in groups of [`BWL_LANES`] sharing a chunk of output rows, then the usual reduce. Its
+/// `_x4` twin (4 z per lane and step, gy as vec4s) where every lane gets a quad of each
+/// row: the first conv's weight gradient 1.3-1.7x, interleaved (docs/benchmarks.md).
 fn backward_weight_lanes(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     let gpu = x.gpu();
     let c = constants(s);
@@ -544,9 +546,15 @@ fn backward_weight_lanes(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Ten
         gpu,
         &[splits * co_blocks * CO_TILE * s.c_in * s.kernel.pow(3)],
     )?;
+    // 4 output z per lane and step where gy's rows are whole vec4s and every lane gets a quad
+    let entry = if o[2].is_multiple_of(4) && o[2] / 4 >= BWL_LANES {
+        "conv3d_backward_weight_lanes_x4"
+    } else {
+        "conv3d_backward_weight_lanes"
+    };
     launch(
         x,
-        "conv3d_backward_weight_lanes",
+        entry,
         &c,
         &p,
         &[

@@ -26,6 +26,19 @@
 
 // The forward twin's output as vec4s (same binding as fwd_y).
 @group(0) @binding(4) var<storage, read_write> fwd_y4: array<vec4<f32>>;
+// The input as vec4s (same binding as fwd_x): both twins read their z windows through it.
+@group(0) @binding(1) var<storage, read> fwd_x4: array<vec4<f32>>;
+
+// `conv3d_forward_subgroup` runs where x's z rows are not whole vec4s (the first conv's 33
+// corners). lavapipe loads lane by lane, a vec4 for about the price of a float, so it loads
+// the XA_LOADS aligned vec4s that cover a window and picks the window out of them by its
+// start's offset (three selects per float): 3 loads instead of 9 per 8-z window of the
+// first conv, whose forward this made 4-7 % faster (three interleaved runs; its vec4 stores
+// are about 30 % of its time, docs/benchmarks.md). The host binds x rounded up to whole vec4s (`Storage::vec4_view_covers`), so
+// the view reaches the last float of a tensor whose length is not a multiple of 4.
+override XA_LOADS: u32 = ((Z_TILE - 1u) * STRIDE + KSIZE + 6u) / 4u;
+// Capacity: the longest window (34) plus 3 floats of offset, in whole vec4s.
+const XA_MAX: u32 = 40u;
 
 @compute @workgroup_size(WG)
 fn conv3d_forward_subgroup(
@@ -76,6 +89,8 @@ fn conv3d_forward_subgroup(
     }
     var win: array<f32, WIN_MAX>;
     var w: array<vec4<f32>, 2u * KMAX>;
+    var xa: array<f32, XA_MAX>;
+    let n4 = i32(arrayLength(&fwd_x4));
 
     for (var ci = 0u; ci < params.c_in; ci++) {
         let x_chan = (b * params.c_in + ci) * in_vox;
@@ -107,10 +122,22 @@ fn conv3d_forward_subgroup(
                         continue;
                     }
                     let row = x_chan + (u32(ix) * params.in_y + u32(iy)) * params.in_z;
+                    // The vec4s covering the window, then the window shifted out of them by
+                    // its start's offset into the first (a lane's own: lanes hold other rows).
+                    let first = i32(row) + iz_base;
+                    let a0 = first >> 2u;
+                    let off = u32(first & 3);
+                    for (var k = 0u; k < XA_LOADS; k++) {
+                        let v = fwd_x4[u32(clamp(a0 + i32(k), 0, n4 - 1))];
+                        xa[4u * k] = v.x;
+                        xa[4u * k + 1u] = v.y;
+                        xa[4u * k + 2u] = v.z;
+                        xa[4u * k + 3u] = v.w;
+                    }
                     for (var t = 0u; t < (Z_TILE - 1u) * STRIDE + KSIZE; t++) {
                         let iz = iz_base + i32(t);
                         let inside = iz >= 0 && iz < in_z;
-                        let v = fwd_x[row + u32(clamp(iz, 0, in_z - 1))];
+                        let v = select(select(xa[t], xa[t + 1u], off == 1u), select(xa[t + 2u], xa[t + 3u], off == 3u), off >= 2u);
                         win[t] = select(0.0, v, inside);
                     }
                     for (var kw = 0u; kw < KSIZE; kw++) {
@@ -177,7 +204,6 @@ fn conv3d_forward_subgroup(
 // gradients (which run on it) +33 % (docs/benchmarks.md). The rest is
 // `conv3d_forward_subgroup`'s, written out again for the reason given above; change them
 // together.
-@group(0) @binding(1) var<storage, read> fwd_x4: array<vec4<f32>>;
 // The window starts X4_OFF floats into its first vec4 (oz0 * STRIDE is a multiple of 4
 // since Z_TILE is), and spans X4_LOADS vec4s. The last of them may write up to 3 floats
 // past the window: win holds WIN_MAX (34), the longest window + 3 is 21.

@@ -456,7 +456,9 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
     // in backward-weight. On lavapipe (8 lanes): 4^3 (the 8 lanes of a forward subgroup
     // span 4 x positions, so the x taps outside the volume differ between lanes; in the
     // weight gradient kd taps outside it are computed as zeros), a 16-z block, stride 2
-    // both ways, a 1-channel k2 conv whose input gradient is left to the plain kernel, an
+    // both ways, a 1-channel k2 conv whose input gradient is left to the plain kernel,
+    // unaligned z rows (the forward twin's windows picked out of aligned vec4s) with stride
+    // 2 or pad 1 and an odd input length (the vec4 view's last vec4 partly past it), an
     // z extent of 7 that the forward and input-gradient twins (vec4 stores along z) leave
     // to the plain kernels although whole subgroups would share their blocks,
     // an odd shape left to the plain kernels, and a k4 s2 shape only the weight gradient
@@ -472,6 +474,8 @@ fn subgroup_conv_kernels_match_the_plain_kernels_and_the_reference() {
         (1, 3, 10, [8, 6, 16], 3, 1, 1, [true, true, false]),
         (2, 8, 4, [8, 8, 8], 3, 2, 1, [true, true, true]),
         (1, 1, 8, [9, 6, 9], 2, 1, 0, [true, false, false]),
+        (1, 3, 8, [15, 5, 7], 3, 2, 1, [true, false, false]),
+        (1, 1, 8, [7, 7, 7], 2, 1, 1, [true, false, false]),
         (1, 2, 8, [8, 4, 7], 3, 1, 1, [false, false, false]),
         (1, 3, 5, [5, 3, 7], 3, 1, 1, [false, false, false]),
         (1, 2, 3, [5, 6, 7], 4, 2, 1, [false, false, true]),

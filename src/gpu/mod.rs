@@ -521,7 +521,7 @@ impl Gpu {
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: arg.storage.buffer(),
                     offset: 0,
-                    size: NonZeroU64::new(arg.storage.bytes().max(4).next_multiple_of(4)),
+                    size: NonZeroU64::new(arg.storage.binding_bytes()),
                 }),
             });
         }

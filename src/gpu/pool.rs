@@ -77,9 +77,20 @@ impl Storage {
             .as_ref()
             .expect("a live Storage always holds its buffer")
     }
-    /// Bytes requested (the bound range); the buffer itself may be larger (its size class).
+    /// Bytes requested; the buffer itself may be larger (its size class).
     pub fn bytes(&self) -> u64 {
         self.bytes
+    }
+    /// The range bound to a kernel: the requested bytes rounded up to whole vec4s (16
+    /// bytes) where the buffer has them, which it has below the binding cap (size classes
+    /// are multiples of 16), so that a vec4 view of a tensor whose length is not a multiple
+    /// of 4 still reaches its last floats (conv3d's unaligned z windows).
+    pub fn binding_bytes(&self) -> u64 {
+        self.bytes.max(4).next_multiple_of(16).min(self.class)
+    }
+    /// Whether a vec4 view of the bound range reaches every float of the tensor.
+    pub fn vec4_view_covers(&self) -> bool {
+        self.binding_bytes() >= self.bytes.next_multiple_of(16)
     }
 }
 
@@ -102,7 +113,8 @@ fn size_class(bytes: u64) -> u64 {
     let bytes = bytes.max(16);
     let p = 63 - (bytes - 1).leading_zeros() as u64; // 2^p < bytes <= 2^(p+1)
     let step = (1u64 << p) / 4;
-    bytes.div_ceil(step.max(1)) * step.max(1)
+    // whole vec4s, so that every binding below the cap can be rounded up to them
+    (bytes.div_ceil(step.max(1)) * step.max(1)).next_multiple_of(16)
 }
 
 fn take_kind(
@@ -185,8 +197,9 @@ mod tests {
         for bytes in [1u64, 4, 15, 16, 17, 100, 1000, 4097, 1 << 20, (1 << 20) + 1] {
             let c = size_class(bytes);
             assert!(c >= bytes, "{bytes} -> {c}");
+            assert!(c.is_multiple_of(16), "{bytes} -> {c}");
             assert!(
-                c as f64 <= (bytes.max(16) as f64) * 1.25 + 4.0,
+                c as f64 <= (bytes.max(16) as f64) * 1.25 + 16.0,
                 "{bytes} -> {c}"
             );
         }

@@ -228,11 +228,14 @@ fn trust(x: &Tensor) {
     // channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     // The few-pair weight gradient reads gy channels-first at clamped channels and x at
-    // clamped z (row 0 for rows outside), both sized from the same shape.
+    // clamped z (row 0 for rows outside), both sized from the same shape; its x4 twin reads
+    // gy as the vec4s of whole rows (out_z a multiple of 4, quads below out_z / 4).
     // The subgroup family holds the same entry points plus four that differ only in
     // which lane loads each shared value (the same indices, x indices clamped); the
     // forward's x4 twin reads x as vec4s at clamped vec4 indices of a row whose length is
-    // a multiple of 4, into a window array longer than its last write.
+    // a multiple of 4, into a window array longer than its last write; its scalar-window
+    // twin reads x's vec4 view at indices clamped to the view's length into an array of
+    // XA_MAX floats, at least the longest window's loads (10 vec4s for 34 floats + 3).
     unsafe {
         x.gpu().trust_kernel_family(KERNEL.family);
         x.gpu().trust_kernel_family(KERNEL_SUBGROUP.family);
@@ -333,14 +336,18 @@ fn forward_packed(
     // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
     let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
     let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
-    // The twin with vec4 z windows where the input's rows are whole vec4s.
-    let twin = if s.in_dims[2].is_multiple_of(4) {
+    // The twin with vec4 z windows where the input's rows are whole vec4s, else the one that
+    // picks its windows out of aligned vec4s, which needs the binding to cover x's last vec4
+    // (it does below the binding cap).
+    let aligned = s.in_dims[2].is_multiple_of(4);
+    let twin = if aligned {
         "conv3d_forward_subgroup_x4"
     } else {
         "conv3d_forward_subgroup"
     };
+    let twin_fits = o[2].is_multiple_of(4) && (aligned || x.storage().vec4_view_covers());
     launch_on(
-        entry_for(x, per_block, o[2].is_multiple_of(4), "conv3d_forward", twin),
+        entry_for(x, per_block, twin_fits, "conv3d_forward", twin),
         x,
         &with_bias,
         &p,

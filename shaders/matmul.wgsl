@@ -293,6 +293,97 @@ fn matmul_k_lanes(
     }
 }
 
+// `matmul_k_lanes4`: `matmul_k_lanes` with both operands read as vec4s along k, for K a
+// multiple of 4 (host: k, the chunk length and the batch strides multiples of 4). lavapipe
+// loads lane by lane, a vec4 for about the price of a float: 16 loads per 4 steps of k
+// instead of 64. Split s = K_LANES c + l reads the vec4s l, l + K_LANES, ... of chunk c, so
+// the lanes of a group read neighbouring vec4s of the same rows. The 4 x 4 transposes of B
+// use constant components (an indexed component kept accumulators out of registers in the
+// conv twins). The rest is `matmul_k_lanes`'s, written out again (shared WGSL functions cost
+// lavapipe up to 2x); change them together.
+@group(0) @binding(1) var<storage, read> mat_a4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> mat_b4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn matmul_k_lanes4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
+    let col_blocks = (params.n + RN - 1u) / RN;
+    let row_blocks = (params.m + RM - 1u) / RM;
+    let splits = K_LANES * max(1u, (params.k + params.k_per_split - 1u) / params.k_per_split);
+    if (idx >= splits * params.batch * row_blocks * col_blocks) {
+        return;
+    }
+    let split = idx % splits;
+    let block = idx / splits;
+    let cbk = block % col_blocks;
+    let rbk = (block / col_blocks) % row_blocks;
+    let bt = block / (col_blocks * row_blocks);
+    // in vec4s
+    let chunk_begin = (split / K_LANES) * (params.k_per_split / 4u);
+    let k_end = min(chunk_begin + params.k_per_split / 4u, params.k / 4u);
+    let row0 = rbk * RM;
+    let col0 = cbk * RN;
+    // Row starts of op(A) and op(B) in vec4s (clamped rows compute duplicates never stored).
+    var a_rows: array<u32, RM>;
+    for (var i = 0u; i < RM; i++) {
+        a_rows[i] = (bt * params.a_batch_stride + min(row0 + i, params.m - 1u) * params.k) / 4u;
+    }
+    var b_cols: array<u32, RN>;
+    for (var j = 0u; j < RN; j++) {
+        b_cols[j] = (bt * params.b_batch_stride + min(col0 + j, params.n - 1u) * params.k) / 4u;
+    }
+
+    var acc0: array<vec4<f32>, RM>;
+    var acc1: array<vec4<f32>, RM>;
+    for (var i = 0u; i < RM; i++) {
+        acc0[i] = vec4<f32>(0.0);
+        acc1[i] = vec4<f32>(0.0);
+    }
+    for (var kk = chunk_begin + split % K_LANES; kk < k_end; kk += K_LANES) {
+        let b0 = mat_b4[b_cols[0] + kk];
+        let b1 = mat_b4[b_cols[1] + kk];
+        let b2 = mat_b4[b_cols[2] + kk];
+        let b3 = mat_b4[b_cols[3] + kk];
+        let b4 = mat_b4[b_cols[4] + kk];
+        let b5 = mat_b4[b_cols[5] + kk];
+        let b6 = mat_b4[b_cols[6] + kk];
+        let b7 = mat_b4[b_cols[7] + kk];
+        // columns 0-3 / 4-7 at each of the 4 k
+        let lx = vec4<f32>(b0.x, b1.x, b2.x, b3.x);
+        let hx = vec4<f32>(b4.x, b5.x, b6.x, b7.x);
+        let ly = vec4<f32>(b0.y, b1.y, b2.y, b3.y);
+        let hy = vec4<f32>(b4.y, b5.y, b6.y, b7.y);
+        let lz = vec4<f32>(b0.z, b1.z, b2.z, b3.z);
+        let hz = vec4<f32>(b4.z, b5.z, b6.z, b7.z);
+        let lw = vec4<f32>(b0.w, b1.w, b2.w, b3.w);
+        let hw = vec4<f32>(b4.w, b5.w, b6.w, b7.w);
+        for (var i = 0u; i < RM; i++) {
+            let av = mat_a4[a_rows[i] + kk];
+            acc0[i] = fma(vec4<f32>(av.w), lw, fma(vec4<f32>(av.z), lz, fma(vec4<f32>(av.y), ly, fma(vec4<f32>(av.x), lx, acc0[i]))));
+            acc1[i] = fma(vec4<f32>(av.w), hw, fma(vec4<f32>(av.z), hz, fma(vec4<f32>(av.y), hy, fma(vec4<f32>(av.x), hx, acc1[i]))));
+        }
+    }
+
+    let c0 = (split * params.batch + bt) * params.c_batch_stride;
+    for (var i = 0u; i < RM; i++) {
+        let row = row0 + i;
+        if (row >= params.m) {
+            break;
+        }
+        for (var j = 0u; j < RN; j++) {
+            let col = col0 + j;
+            if (col < params.n) {
+                let pair = select(acc1[i], acc0[i], j < 4u);
+                mat_c[c0 + row * params.n + col] = pair[j % 4u];
+            }
+        }
+    }
+}
+
 const TILE: u32 = 64u;
 const BK: u32 = 16u;
 var<workgroup> tile_a: array<f32, 1024>; // [BK][TILE]

@@ -205,8 +205,8 @@ fn matmul_subgroup_rows16(
 // with a row's 8 columns of the block read as 2 vec4s instead of 8 floats: lavapipe loads
 // lane by lane, so a vec4 costs about what a float does. D_occ's dX and attention's PV
 // +29-35 %, the 1x1x1 convs' 16-row forwards +15-20 % (docs/benchmarks.md). The rest is
-// `matmul_subgroup_rows16`'s, written out again; change them together.
-@group(0) @binding(2) var<storage, read> mat_b4: array<vec4<f32>>;
+// `matmul_subgroup_rows16`'s, written out again; change them together. (B's vec4 view,
+// `mat_b4`, is declared in matmul.wgsl.)
 
 // one invocation per (split, batch, 16-row block, 8-column block), column blocks fastest
 @compute @workgroup_size(WG)

@@ -150,21 +150,27 @@ fn gemm_on(
 fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
     // `matmul_k_lanes` takes long-K products with few outputs whose operands both run along
     // k (A stored M x K, B stored N x K: the 1x1x1 conv's weight gradient) on the register
-    // variant, without a bias: 8 neighbouring splits share a chunk of K. K not a multiple
+    // variant, without a bias: 8 neighbouring splits share a chunk of K; its `_lanes4` twin
+    // (both operands read as vec4s along k) where K is a multiple of 4. K not a multiple
     // of 8 or of the chunk (lanes that run out early), m and n that leave partial blocks,
-    // m = 1, several chunks, and the tiny VAE's 16 x 8 over 32768 voxels; then shapes it
-    // must leave to `matmul` / `matmul_store4` (a bias, A stored K x M, a short K).
+    // m = 1, several chunks with a short last one, and the tiny VAE's 16 x 8 over 32768
+    // voxels; then shapes it must leave to `matmul` / `matmul_store4` (a bias, A stored
+    // K x M, a short K).
     // A device of its own (see gemm_on).
     let own = Gpu::new().unwrap();
     let mut seed = 520;
-    for (batch, m, n, k, trans_a, bias, lanes) in [
-        (2, 11, 7, 3001, false, false, true),
-        (1, 1, 13, 5003, false, false, true),
-        (3, 6, 16, 9001, false, false, true),
-        (1, 16, 8, 32768, false, false, true),
-        (2, 11, 8, 3001, false, true, false),
-        (2, 11, 7, 3001, true, false, false),
-        (2, 11, 7, 300, false, false, false),
+    let (lanes, lanes4, neither) = (Some("matmul_k_lanes"), Some("matmul_k_lanes4"), None);
+    for (batch, m, n, k, trans_a, bias, entry) in [
+        (2, 11, 7, 3001, false, false, lanes),
+        (1, 1, 13, 5003, false, false, lanes),
+        (3, 6, 16, 9001, false, false, lanes),
+        (2, 11, 7, 3004, false, false, lanes4),
+        (1, 1, 13, 5000, false, false, lanes4),
+        (3, 6, 16, 9000, false, false, lanes4),
+        (1, 16, 8, 32768, false, false, lanes4),
+        (2, 11, 8, 3001, false, true, neither),
+        (2, 11, 7, 3001, true, false, neither),
+        (2, 11, 7, 300, false, false, neither),
     ] {
         seed += 1;
         let shape = MatmulShape::dense(batch, m, n, k, trans_a, true);
@@ -185,10 +191,13 @@ fn long_k_products_along_k_interleave_the_splits_and_match_the_reference() {
         };
         let bias_arg = bias.then_some((&bias_v[..], BiasAxis::Columns));
         let (got, entries) = gemm_on(&own, &g, &a, &b, bias_arg);
+        let ran = entries
+            .iter()
+            .copied()
+            .find(|e| e.starts_with("matmul_k_lanes"));
         assert_eq!(
-            entries.contains(&"matmul_k_lanes"),
-            lanes,
-            "{g:?}: matmul_k_lanes chosen (ran {entries:?})"
+            ran, entry,
+            "{g:?}: the k-lanes entry chosen (ran {entries:?})"
         );
         // Sums over up to 32768 terms of products of [-1, 1] values.
         assert_close(&got, &want, 1e-4, 2e-3, &format!("{g:?}"));
@@ -322,7 +331,7 @@ fn matmul_gradients_match_finite_differences() {
 #[test]
 fn k_lanes_gradient_matches_finite_differences() {
     // dA = dC B^T of a [2, 3] @ [3, 600] product contracts over C's 600 columns with B
-    // stored along them: on the register variant that runs on `matmul_k_lanes`. B is held
+    // stored along them: on the register variant that runs on `matmul_k_lanes4`. B is held
     // fixed (600 x 3 perturbations would only re-check the forward).
     let a = random_vec(61, 6, -1.0, 1.0);
     let bv = random_vec(62, 1800, -1.0, 1.0);
@@ -341,13 +350,13 @@ fn k_lanes_gradient_matches_finite_differences() {
     };
     let (_, entries) = gemm_on(&Gpu::new().unwrap(), &g, &gc, &bv, None);
     assert!(
-        entries.contains(&"matmul_k_lanes"),
-        "dA's product runs on matmul_k_lanes"
+        entries.contains(&"matmul_k_lanes4"),
+        "dA's product runs on matmul_k_lanes4"
     );
     grad_check(
         &[(&[2, 3], &a)],
         GradCheck::default(),
-        "matmul [2, 3] @ [3, 600], dA on matmul_k_lanes",
+        "matmul [2, 3] @ [3, 600], dA on matmul_k_lanes4",
         |t| matmul::matmul_with(&t[0], &b, MatmulVariant::Register),
     );
 }

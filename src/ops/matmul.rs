@@ -66,7 +66,9 @@ pub enum MatmulVariant {
     /// is a multiple of 4 it runs as `matmul_store4`, which writes C as vec4s: lavapipe
     /// stores lane by lane (D_occ's layers and attention's products 16-35 % faster,
     /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
-    /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k.
+    /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k,
+    /// or where K is a multiple of 4 as `matmul_k_lanes4`, which reads both as vec4s
+    /// (+7-9 % on the tiny config's 1x1x1 weight gradients, docs/benchmarks.md).
     /// With subgroups the vec4-store products share A across each subgroup
     /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks,
     /// `_b4` where B is read as vec4s).
@@ -215,9 +217,13 @@ pub fn gemm(
     ];
     // Rows of C whole vec4s: the register kernel stores vec4s.
     let store4 = g.n.is_multiple_of(4);
+    // Both operands' rows whole vec4s along k, and chunks of whole vec4s.
+    let lanes4 = g.k.is_multiple_of(4) && k_per_split.is_multiple_of(4);
     let (entry, workgroups) = match g.variant {
         MatmulVariant::Register => (
-            if k_lanes {
+            if k_lanes && lanes4 {
+                "matmul_k_lanes4"
+            } else if k_lanes {
                 "matmul_k_lanes"
             } else if store4 {
                 "matmul_store4"
@@ -340,7 +346,8 @@ fn k_lane_splits(g: &Gemm) -> (usize, usize) {
         .div_ceil(K_LANES * blocks.max(1))
         .min(k / (K_LANES * MIN_K_PER_SPLIT))
         .max(1);
-    let chunk = k.div_ceil(chunks);
+    // whole vec4s, for `matmul_k_lanes4`
+    let chunk = k.div_ceil(chunks).next_multiple_of(4);
     (K_LANES * k.div_ceil(chunk), chunk)
 }
 

@@ -270,6 +270,16 @@ impl Bench {
         let bias = self.random(23, &[1, 16, 1, 1, 1])?;
         let act = ew::silu(&x)?;
         let coarse = self.random(27, &[8, 16, 16, 16, 16])?;
+        // a conv whose output gradient is x (16 -> 16, k3, pad 1 on 32^3)
+        let bias_conv = ops::conv3d::Conv3dShape {
+            batch: 8,
+            c_in: 16,
+            c_out: 16,
+            in_dims: [32; 3],
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+        };
         let cases: Vec<(&str, f64, Box<dyn Fn() -> Result<()> + '_>)> = vec![
             (
                 "add [8,16,32^3] + same",
@@ -318,6 +328,11 @@ impl Bench {
                 "sum over 32^3 [8,16,32^3]",
                 f,
                 Box::new(|| ops::reduce::sum(&x, &[2, 3, 4], false).map(drop)),
+            ),
+            (
+                "conv3d bias gradient [8,16,32^3]",
+                f,
+                Box::new(|| ops::conv3d::backward_bias_raw(&x, &bias_conv).map(drop)),
             ),
         ];
         for (what, bytes, run) in cases {

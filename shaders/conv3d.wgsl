@@ -884,3 +884,36 @@ fn conv3d_backward_bias(
         bias_gb[co] = bias_scratch[0];
     }
 }
+
+// `conv3d_backward_bias_vec4`: the same with gy read as vec4s, where the out voxels are a
+// multiple of 4 (every conv of the configs): lavapipe loads lane by lane, a vec4 for about
+// twice the price of a float, so it reads gy in half the loads. The body is
+// `conv3d_backward_bias`'s, written out again; change them together.
+@group(0) @binding(1) var<storage, read> bias_gy4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_bias_vec4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let co = wid.x;
+    let voxels4 = params.out_x * params.out_y * params.out_z / 4u;
+    var s4 = vec4<f32>(0.0);
+    for (var b = 0u; b < params.batch; b++) {
+        let base = (b * params.c_out + co) * voxels4;
+        for (var v = lid; v < voxels4; v += WG) {
+            s4 += bias_gy4[base + v];
+        }
+    }
+    bias_scratch[lid] = (s4.x + s4.y) + (s4.z + s4.w);
+    workgroupBarrier();
+    for (var half = WG / 2u; half > 0u; half = half / 2u) {
+        if (lid < half) {
+            bias_scratch[lid] += bias_scratch[lid + half];
+        }
+        workgroupBarrier();
+    }
+    if (lid == 0u) {
+        bias_gb[co] = bias_scratch[0];
+    }
+}

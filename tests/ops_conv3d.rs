@@ -203,6 +203,48 @@ fn pointwise_conv_on_both_kernels_matches_the_reference() {
     assert_close(&gb.to_vec().unwrap(), &want_gb, RTOL, 1e-3, "bias grad");
 }
 
+#[test]
+fn bias_gradient_reads_vec4s_where_the_voxels_allow() {
+    // `conv3d_backward_bias_vec4` where each channel's out voxels are whole vec4s (more
+    // of them than one workgroup's 64 lanes take, and fewer), the scalar entry elsewhere.
+    let own = Gpu::new().unwrap();
+    for (i, (batch, c_out, out_dims, vec4)) in [
+        (3, 5, [9, 8, 20], true),
+        (2, 3, [2, 2, 4], true),
+        (2, 4, [5, 3, 11], false),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        // a 1x1x1 conv, so that the out dims are the in dims
+        let s = Conv3dShape {
+            batch,
+            c_in: 1,
+            c_out,
+            in_dims: out_dims,
+            kernel: 1,
+            stride: 1,
+            pad: 0,
+        };
+        let x = vec![0.0; s.input_len()];
+        let gy = random_vec(960 + i as u64, s.output_len(), -1.0, 1.0);
+        let gyt = Tensor::from_slice(
+            &own,
+            &[batch, c_out, out_dims[0], out_dims[1], out_dims[2]],
+            &gy,
+        )
+        .unwrap();
+        let (gb, p) = own.profile(|| conv3d::backward_bias_raw(&gyt, &s)).unwrap();
+        let ran = p
+            .kernels
+            .iter()
+            .any(|k| k.entry == "conv3d_backward_bias_vec4");
+        assert_eq!(ran, vec4, "{s:?}: conv3d_backward_bias_vec4 chosen");
+        let (_, want) = reference::conv3d_backward_weight(&s, &x, &gy);
+        assert_close(&gb.to_vec().unwrap(), &want, RTOL, 1e-3, &format!("{s:?}"));
+    }
+}
+
 /// More than 65535 column tiles of 64 (4.3 M voxels): the tiled variant folds them over
 /// the grid's x and z, forward and backward-input.
 #[test]

@@ -229,7 +229,8 @@ fn trust(x: &Tensor) {
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     // The few-pair weight gradient reads gy channels-first at clamped channels and x at
     // clamped z (row 0 for rows outside), both sized from the same shape; its x4 twin reads
-    // gy as the vec4s of whole rows (out_z a multiple of 4, quads below out_z / 4).
+    // gy as the vec4s of whole rows (out_z a multiple of 4, quads below out_z / 4). The
+    // bias gradient's vec4 twin reads each channel's voxels / 4 vec4s (voxels a multiple of 4).
     // The subgroup family holds the same entry points plus four that differ only in
     // which lane loads each shared value (the same indices, x indices clamped); the
     // forward's x4 twin reads x as vec4s at clamped vec4 indices of a row whose length is
@@ -582,9 +583,15 @@ pub fn backward_bias_raw(gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
         .filter(|&n| n <= gy.gpu().limits().max_compute_workgroups_per_dimension)
         .ok_or_else(|| Error::shape(format!("conv3d bias gradient: {} channels", s.c_out)))?;
     let gb = Tensor::empty(gy.gpu(), &[s.c_out])?;
+    // gy as vec4s where each channel's voxels are whole vec4s
+    let vec4 = s.out_dims().iter().product::<usize>().is_multiple_of(4);
     launch(
         gy,
-        "conv3d_backward_bias",
+        if vec4 {
+            "conv3d_backward_bias_vec4"
+        } else {
+            "conv3d_backward_bias"
+        },
         &constants(s),
         &Conv3dParams::new(s),
         &[Arg::read(gy.storage()), Arg::write(gb.storage())],

@@ -330,6 +330,11 @@ impl Bench {
                 Box::new(|| ops::reduce::sum(&x, &[2, 3, 4], false).map(drop)),
             ),
             (
+                "fill [8,16,32^3]",
+                f,
+                Box::new(|| qemesh::ops::elementwise::fill_into(&y, 0.0)),
+            ),
+            (
                 "conv3d bias gradient [8,16,32^3]",
                 f,
                 Box::new(|| ops::conv3d::backward_bias_raw(&x, &bias_conv).map(drop)),

@@ -260,6 +260,19 @@ fn unary_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     }
 }
 
+// out4 = alpha: `fill` as vec4 stores (lavapipe stores lane by lane, a vec4 for a little
+// more than a float).
+@compute @workgroup_size(WG)
+fn fill_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        out4[i] = vec4<f32>(params.alpha);
+    }
+}
+
 // out4 = grad_x, in4_0 = x, in4_1 = y, grad4 = grad_y.
 @compute @workgroup_size(WG)
 fn unary_backward_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

@@ -247,6 +247,27 @@ fn unary_matches_cpu() {
 }
 
 #[test]
+fn fill_writes_every_element_on_both_kernels() {
+    // 3001 and 5 elements: the scalar kernel; 3000 and 4: the vec4 one. The buffer is
+    // dirtied first (a pooled buffer holds whatever its last tensor left).
+    let own = qemesh::gpu::Gpu::new().unwrap();
+    for (n, entry) in [
+        (3001, "fill"),
+        (3000, "fill_vec4"),
+        (5, "fill"),
+        (4, "fill_vec4"),
+    ] {
+        let t = Tensor::from_slice(&own, &[n], &random_vec(n as u64, n, -1.0, 1.0)).unwrap();
+        let ((), p) = own.profile(|| ew::fill_into(&t, 2.5)).unwrap();
+        assert!(
+            p.kernels.iter().any(|k| k.entry == entry),
+            "{n} elements: {entry} ran"
+        );
+        assert_eq!(t.to_vec().unwrap(), vec![2.5; n], "{n} elements");
+    }
+}
+
+#[test]
 fn unary_gradients() {
     for (i, (name, op, _, lo, hi)) in unary_cases().into_iter().enumerate() {
         // Keep clear of the kinks of leaky_relu and abs, where differences are meaningless.

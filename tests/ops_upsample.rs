@@ -6,22 +6,35 @@ use qemesh::testing::{assert_close, gpu, grad_check, random_vec, GradCheck};
 
 #[test]
 fn upsample_matches_the_reference_both_ways() {
-    // One invocation per coarse voxel writes its children as vec2 pairs: even and odd
-    // extents on every axis.
-    for (seed, shape) in [
-        (1, [2, 3, 3, 5, 2]),
-        (3, [1, 2, 4, 3, 5]),
-        (5, [3, 1, 1, 1, 7]),
+    // One invocation per coarse voxel (odd coarse z), per pair of coarse z (z 2 mod 4) or
+    // per 4 (z a multiple of 4): even and odd extents on every axis.
+    let own = qemesh::gpu::Gpu::new().unwrap();
+    for (seed, shape, entry) in [
+        (1, [2, 3, 3, 5, 2], "pairs"),
+        (3, [1, 2, 4, 3, 5], ""),
+        (5, [3, 1, 1, 1, 7], ""),
+        (7, [1, 2, 3, 3, 6], "pairs"),
+        (9, [2, 2, 3, 5, 4], "quads"),
+        (11, [1, 3, 2, 3, 12], "quads"),
     ] {
         let dims = [shape[2], shape[3], shape[4]];
         let planes = shape[0] * shape[1];
         let n = planes * dims.iter().product::<usize>();
         let x = random_vec(seed, n, -1.0, 1.0);
         let gy = random_vec(seed + 1, n * 8, -1.0, 1.0);
-        let xt = Tensor::from_slice(gpu(), &shape, &x)
+        let xt = Tensor::from_slice(&own, &shape, &x)
             .unwrap()
             .requires_grad_leaf();
-        let y = ops::upsample_nearest2(&xt).unwrap();
+        let (y, p) = own.profile(|| ops::upsample_nearest2(&xt)).unwrap();
+        let forward = if entry.is_empty() {
+            "upsample2_forward".to_string()
+        } else {
+            format!("upsample2_forward_{entry}")
+        };
+        assert!(
+            p.kernels.iter().any(|k| k.entry == forward),
+            "{shape:?}: {forward} ran"
+        );
         assert_eq!(
             y.shape(),
             [shape[0], shape[1], 2 * dims[0], 2 * dims[1], 2 * dims[2]]
@@ -34,7 +47,7 @@ fn upsample_matches_the_reference_both_ways() {
             0.0,
             &format!("forward {shape:?}"),
         );
-        let gyt = Tensor::from_slice(gpu(), y.shape(), &gy).unwrap();
+        let gyt = Tensor::from_slice(&own, y.shape(), &gy).unwrap();
         let grads = ops::sum_all(&ops::mul(&y, &gyt).unwrap())
             .unwrap()
             .backward()

@@ -31,14 +31,23 @@ fn run(entry: &'static str, src: &Tensor, dst: &Tensor, coarse: &[usize]) -> Res
         in_y: coarse[3] as u32,
         in_z: coarse[4] as u32,
     };
-    // one invocation per coarse element, both ways
+    // one invocation per coarse element, both ways, or per 4 or 2 coarse z where the
+    // coarse z extent allows (the `_quads` / `_pairs` entries: vec4 / vec2 loads and stores)
+    let n: usize = coarse.iter().product();
+    let (entry, invocations) = match (coarse[4] % 4, entry) {
+        (0, "upsample2_forward") => ("upsample2_forward_quads", n / 4),
+        (0, "upsample2_backward") => ("upsample2_backward_quads", n / 4),
+        (2, "upsample2_forward") => ("upsample2_forward_pairs", n / 2),
+        (2, "upsample2_backward") => ("upsample2_backward_pairs", n / 2),
+        _ => (entry, n),
+    };
     src.gpu().launch(&Launch {
         kernel: &KERNEL,
         entry,
         constants: &[("WG", WG as f64)],
         params: bytemuck::bytes_of(&p),
         args: &[Arg::read(src.storage()), Arg::write(dst.storage())],
-        workgroups: workgroups_for(coarse.iter().product(), WG),
+        workgroups: workgroups_for(invocations, WG),
     })
 }
 

@@ -270,6 +270,9 @@ impl Bench {
         let bias = self.random(23, &[1, 16, 1, 1, 1])?;
         let act = ew::silu(&x)?;
         let coarse = self.random(27, &[8, 16, 16, 16, 16])?;
+        // unet_tiny's attention at its 8^3 level: batch 16, 512 tokens, 4 heads of 16
+        let heads = self.random(28, &[16, 512, 4, 16])?;
+        let hf = 4.0 * heads.numel() as f64;
         // a conv whose output gradient is x (16 -> 16, k3, pad 1 on 32^3)
         let bias_conv = ops::conv3d::Conv3dShape {
             batch: 8,
@@ -328,6 +331,11 @@ impl Bench {
                 "sum over 32^3 [8,16,32^3]",
                 f,
                 Box::new(|| ops::reduce::sum(&x, &[2, 3, 4], false).map(drop)),
+            ),
+            (
+                "permute [16,512,4,16] -> [16,4,512,16] (attention heads)",
+                2.0 * hf,
+                Box::new(|| ops::permute(&heads, &[0, 2, 1, 3]).map(drop)),
             ),
             (
                 "fill [8,16,32^3]",

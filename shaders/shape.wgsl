@@ -76,3 +76,33 @@ fn scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         dst[strided_index(i)] = src[i];
     }
 }
+
+// The same two on vec4s, where the innermost dim is contiguous on both sides and every
+// stride and the offset are whole vec4s (the host passes the innermost extent, the strides
+// and the offset in vec4 units). lavapipe loads and stores lane by lane, a vec4 for little
+// more than a float, and each vec4 shares one index decomposition. The bodies are the ones
+// above, written out again; change them together.
+@group(0) @binding(1) var<storage, read_write> dst4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> src4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn gather_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        dst4[i] = src4[strided_index(i)];
+    }
+}
+
+@compute @workgroup_size(WG)
+fn scatter_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let base = first_item(wid, nwg, lid);
+    for (var k = 0u; k < ITEMS; k++) {
+        let i = base + k * WG;
+        if (i >= params.n) { return; }
+        dst4[strided_index(i)] = src4[i];
+    }
+}

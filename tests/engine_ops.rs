@@ -444,6 +444,91 @@ fn shape_ops_match_cpu() {
     assert_close(&e.to_vec().unwrap(), &want, 0.0, 0.0, "expand");
 }
 
+/// `x` of `shape` (row-major) read at `offset + Σ c_d strides[d]` for every c of `out`.
+fn cpu_strided(x: &[f32], out: &[usize], strides: &[usize], offset: usize) -> Vec<f32> {
+    let n: usize = out.iter().product();
+    (0..n)
+        .map(|i| {
+            let (mut rest, mut at) = (i, offset);
+            for d in (0..out.len()).rev() {
+                at += (rest % out[d]) * strides[d];
+                rest /= out[d];
+            }
+            x[at]
+        })
+        .collect()
+}
+
+#[test]
+fn shape_ops_move_whole_vec4s_where_the_strides_allow() {
+    // gather / scatter run on vec4s where the innermost dim is contiguous in whole vec4s
+    // and every stride and the offset are whole vec4s: the attention heads' permute, a
+    // narrow at an aligned start, a concat (scatter), an expand (stride 0); and on floats
+    // where they are not: a narrow at an unaligned start, a permute of the last axis.
+    let own = qemesh::gpu::Gpu::new().unwrap();
+    let put = |shape: &[usize], seed: u64| {
+        let v = random_vec(seed, shape.iter().product(), -1.0, 1.0);
+        (Tensor::from_slice(&own, shape, &v).unwrap(), v)
+    };
+    let check = |what: &str, got: &Tensor, want: Vec<f32>, p: &qemesh::gpu::Profile, vec4: bool| {
+        assert_eq!(got.to_vec().unwrap(), want, "{what}");
+        let ran = p.kernels.iter().any(|k| k.entry.ends_with("_vec4"));
+        assert_eq!(ran, vec4, "{what}: vec4 entry chosen");
+    };
+    let (x, xv) = put(&[2, 6, 3, 8], 30);
+    let (y, p) = own.profile(|| ops::permute(&x, &[0, 2, 1, 3])).unwrap();
+    check(
+        "permute heads",
+        &y,
+        cpu_strided(&xv, &[2, 3, 6, 8], &[144, 8, 24, 1], 0),
+        &p,
+        true,
+    );
+    let (y, p) = own.profile(|| ops::narrow(&x, 1, 2, 3)).unwrap();
+    check(
+        "narrow aligned",
+        &y,
+        cpu_strided(&xv, &[2, 3, 3, 8], &[144, 24, 8, 1], 48),
+        &p,
+        true,
+    );
+    let (z, zv) = put(&[3, 5, 6], 31);
+    let (y, p) = own.profile(|| ops::narrow(&z, 2, 1, 4)).unwrap();
+    check(
+        "narrow unaligned",
+        &y,
+        cpu_strided(&zv, &[3, 5, 4], &[30, 6, 1], 1),
+        &p,
+        false,
+    );
+    let (y, p) = own.profile(|| ops::permute(&x, &[0, 1, 3, 2])).unwrap();
+    check(
+        "permute last",
+        &y,
+        cpu_strided(&xv, &[2, 6, 8, 3], &[144, 24, 1, 8], 0),
+        &p,
+        false,
+    );
+    let (e, ev) = put(&[5, 1, 4], 32);
+    let (y, p) = own.profile(|| ops::expand(&e, &[3, 5, 2, 4])).unwrap();
+    check(
+        "expand",
+        &y,
+        cpu_strided(&ev, &[3, 5, 2, 4], &[0, 4, 0, 1], 0),
+        &p,
+        true,
+    );
+    let (a, av) = put(&[2, 3, 8], 33);
+    let (b, bv) = put(&[2, 5, 8], 34);
+    let (c, p) = own.profile(|| ops::concat(&[&a, &b], 1)).unwrap();
+    let mut want = Vec::new();
+    for i in 0..2 {
+        want.extend_from_slice(&av[i * 24..(i + 1) * 24]);
+        want.extend_from_slice(&bv[i * 40..(i + 1) * 40]);
+    }
+    check("concat", &c, want, &p, true);
+}
+
 #[test]
 fn shape_gradients() {
     let x = random_vec(12, 3 * 5 * 2, -1.0, 1.0);

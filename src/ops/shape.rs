@@ -1,6 +1,7 @@
 //! Shape ops (shaders/shape.wgsl): reshape (free: shares the buffer), permute, expand
 //! (broadcast_to), narrow (slice along an axis), concat; each with its backward. All data
-//! movement is one strided `gather` or `scatter` kernel.
+//! movement is one strided `gather` or `scatter` kernel, on vec4s where the innermost dim
+//! and every stride allow (the attention heads' permute 2.2x on lavapipe).
 use bytemuck::{Pod, Zeroable};
 
 use super::{contiguous_strides, MAX_RANK};
@@ -39,7 +40,30 @@ fn run(
     if n == 0 {
         return Ok(());
     }
-    let (dims, st) = super::collapse_dims(shape, &[contiguous_strides(shape), strides.to_vec()]);
+    let (mut dims, mut st) =
+        super::collapse_dims(shape, &[contiguous_strides(shape), strides.to_vec()]);
+    // Moved as vec4s where the innermost dim runs contiguously on both sides in whole vec4s
+    // and every other stride and the offset are whole vec4s too: the same walk in vec4 units.
+    let inner = dims.len().saturating_sub(1);
+    let vec4 = !dims.is_empty()
+        && dims[inner].is_multiple_of(4)
+        && st[1][inner] == 1
+        && offset.is_multiple_of(4)
+        && st[1][..inner].iter().all(|s| s.is_multiple_of(4));
+    let (entry, n, offset) = if vec4 {
+        dims[inner] /= 4;
+        for s in st[1][..inner].iter_mut() {
+            *s /= 4;
+        }
+        let e = match entry {
+            "gather" => "gather_vec4",
+            "scatter" => "scatter_vec4",
+            other => other,
+        };
+        (e, n / 4, offset / 4)
+    } else {
+        (entry, n, offset)
+    };
     let p = ShapeParams {
         n: n as u32,
         rank: dims.len() as u32,

@@ -851,6 +851,31 @@ fn conv3d_backward_weight_reduce(
     reduce_gw[idx] = s;
 }
 
+// `conv3d_backward_weight_reduce_vec4`: the same sum on vec4s of 4 neighbouring weights,
+// where their count is a multiple of 4 (split sizes are, with c_out_padded a multiple of
+// 8): lavapipe loads lane by lane, a vec4 for about twice the price of a float. count is in
+// floats; the body is `conv3d_backward_weight_reduce`'s, written out again.
+@group(0) @binding(1) var<storage, read> reduce_partial4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> reduce_gw4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn conv3d_backward_weight_reduce_vec4(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = flat_index(wid, nwg, lid);
+    if (idx >= params.count / 4u) {
+        return;
+    }
+    let split_size4 = params.c_out_padded * params.c_in * KSIZE * KSIZE * KSIZE / 4u;
+    var s = vec4<f32>(0.0);
+    for (var k = 0u; k < params.splits; k++) {
+        s += reduce_partial4[k * split_size4 + idx];
+    }
+    reduce_gw4[idx] = s;
+}
+
 // Bias gradient gb[co] = sum over batch and voxels of gy[b, co, :]; one workgroup per co
 // (dispatch x = c_out), a tree reduction in workgroup memory (WG must be a power of two).
 // bindings: 1 gy, 2 gb

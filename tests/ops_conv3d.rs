@@ -204,6 +204,42 @@ fn pointwise_conv_on_both_kernels_matches_the_reference() {
 }
 
 #[test]
+fn weight_gradient_splits_are_summed_on_vec4s_where_the_weights_allow() {
+    // `conv3d_backward_weight_reduce_vec4` where c_out * c_in * K^3 is a multiple of 4,
+    // the scalar reduce elsewhere; both against the reference.
+    let own = Gpu::new().unwrap();
+    for (i, (c_in, c_out, vec4)) in [(1, 4, true), (3, 8, true), (1, 5, false), (3, 3, false)]
+        .into_iter()
+        .enumerate()
+    {
+        let s = Conv3dShape {
+            batch: 2,
+            c_in,
+            c_out,
+            in_dims: [6, 5, 7],
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+        };
+        let x = random_vec(980 + i as u64, s.input_len(), -1.0, 1.0);
+        let gy = random_vec(990 + i as u64, s.output_len(), -1.0, 1.0);
+        let o = s.out_dims();
+        let xt = Tensor::from_slice(&own, &x_shape(&s), &x).unwrap();
+        let gyt = Tensor::from_slice(&own, &[s.batch, s.c_out, o[0], o[1], o[2]], &gy).unwrap();
+        let (gw, p) = own
+            .profile(|| conv3d::backward_weight_raw(&xt, &gyt, &s))
+            .unwrap();
+        let ran = p
+            .kernels
+            .iter()
+            .any(|k| k.entry == "conv3d_backward_weight_reduce_vec4");
+        assert_eq!(ran, vec4, "{s:?}: the vec4 reduce chosen");
+        let (want, _) = reference::conv3d_backward_weight(&s, &x, &gy);
+        assert_close(&gw.to_vec().unwrap(), &want, RTOL, 1e-3, &format!("{s:?}"));
+    }
+}
+
+#[test]
 fn bias_gradient_reads_vec4s_where_the_voxels_allow() {
     // `conv3d_backward_bias_vec4` where each channel's out voxels are whole vec4s (more
     // of them than one workgroup's 64 lanes take, and fewer), the scalar entry elsewhere.

@@ -230,7 +230,8 @@ fn trust(x: &Tensor) {
     // The few-pair weight gradient reads gy channels-first at clamped channels and x at
     // clamped z (row 0 for rows outside), both sized from the same shape; its x4 twin reads
     // gy as the vec4s of whole rows (out_z a multiple of 4, quads below out_z / 4). The
-    // bias gradient's vec4 twin reads each channel's voxels / 4 vec4s (voxels a multiple of 4).
+    // bias gradient's vec4 twin reads each channel's voxels / 4 vec4s (voxels a multiple of 4),
+    // the splits' vec4 reduce count / 4 vec4s of each split (split sizes multiples of 8).
     // The subgroup family holds the same entry points plus four that differ only in
     // which lane loads each shared value (the same indices, x indices clamped); the
     // forward's x4 twin reads x as vec4s at clamped vec4 indices of a row whose length is
@@ -513,13 +514,19 @@ fn reduce_splits(
 ) -> Result<Tensor> {
     let k = s.kernel;
     let gw = Tensor::empty(x.gpu(), &[s.c_out, s.c_in, k, k, k])?;
+    // on vec4s of neighbouring weights where their count allows (split sizes always do)
+    let vec4 = gw.numel().is_multiple_of(4);
     launch(
         x,
-        "conv3d_backward_weight_reduce",
+        if vec4 {
+            "conv3d_backward_weight_reduce_vec4"
+        } else {
+            "conv3d_backward_weight_reduce"
+        },
         c,
         p,
         &[Arg::read(partial.storage()), Arg::write(gw.storage())],
-        workgroups_for(gw.numel(), WG),
+        workgroups_for(if vec4 { gw.numel() / 4 } else { gw.numel() }, WG),
     )?;
     Ok(gw)
 }

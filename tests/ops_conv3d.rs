@@ -27,6 +27,11 @@ fn w_shape(s: &Conv3dShape) -> Vec<usize> {
     vec![s.c_out, s.c_in, s.kernel, s.kernel, s.kernel]
 }
 
+/// Whether the profiled work ran `entry`.
+fn ran(p: &qemesh::gpu::Profile, entry: &str) -> bool {
+    p.kernels.iter().any(|k| k.entry == entry)
+}
+
 const VARIANTS: [Conv3dVariant; 2] = [Conv3dVariant::Register, Conv3dVariant::Tiled];
 
 /// Forward with bias, then backward of <y, gy>: every output and gradient vs the
@@ -229,11 +234,8 @@ fn weight_gradient_splits_are_summed_on_vec4s_where_the_weights_allow() {
         let (gw, p) = own
             .profile(|| conv3d::backward_weight_raw(&xt, &gyt, &s))
             .unwrap();
-        let ran = p
-            .kernels
-            .iter()
-            .any(|k| k.entry == "conv3d_backward_weight_reduce_vec4");
-        assert_eq!(ran, vec4, "{s:?}: the vec4 reduce chosen");
+        let chosen = ran(&p, "conv3d_backward_weight_reduce_vec4");
+        assert_eq!(chosen, vec4, "{s:?}: the vec4 reduce chosen");
         let (want, _) = reference::conv3d_backward_weight(&s, &x, &gy);
         assert_close(&gw.to_vec().unwrap(), &want, RTOL, 1e-3, &format!("{s:?}"));
     }
@@ -271,11 +273,8 @@ fn bias_gradient_reads_vec4s_where_the_voxels_allow() {
         )
         .unwrap();
         let (gb, p) = own.profile(|| conv3d::backward_bias_raw(&gyt, &s)).unwrap();
-        let ran = p
-            .kernels
-            .iter()
-            .any(|k| k.entry == "conv3d_backward_bias_vec4");
-        assert_eq!(ran, vec4, "{s:?}: conv3d_backward_bias_vec4 chosen");
+        let chosen = ran(&p, "conv3d_backward_bias_vec4");
+        assert_eq!(chosen, vec4, "{s:?}: conv3d_backward_bias_vec4 chosen");
         let (_, want) = reference::conv3d_backward_weight(&s, &x, &gy);
         assert_close(&gb.to_vec().unwrap(), &want, RTOL, 1e-3, &format!("{s:?}"));
     }
@@ -491,7 +490,6 @@ fn conv_on(
     let (xt, wt, bt) = (put(&x_shape(s), x), put(&w_shape(s), w), put(&[s.c_out], b));
     let o = s.out_dims();
     let gyt = put(&[s.batch, s.c_out, o[0], o[1], o[2]], gy);
-    let ran = |p: &qemesh::gpu::Profile, entry: &str| p.kernels.iter().any(|k| k.entry == entry);
     let (y, p) = gpu
         .profile(|| conv3d::forward_raw(&xt, &wt, Some(&bt), s))
         .unwrap();

@@ -79,7 +79,12 @@ fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
 // backward-input: packed[((co * K^3 + tap) * c_in_padded + ci]  (zero for ci >= c_in)
 // ---------------------------------------------------------------------------
 
+// One invocation per 4 neighbouring packed channels (the padded channel counts are
+// multiples of 8), stored as one vec4: lavapipe stores lane by lane and divides lane by
+// lane, so that is a quarter of the stores and index divisions of one per float.
 @group(0) @binding(1) var<storage, read> repack_src: array<f32>;
+@group(0) @binding(2) var<storage, read_write> repack_dst4: array<vec4<f32>>;
+// (the channels-last pack below writes floats through the same binding)
 @group(0) @binding(2) var<storage, read_write> repack_dst: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -90,18 +95,26 @@ fn conv3d_repack_weight_forward(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let taps = KSIZE * KSIZE * KSIZE;
-    if (idx >= params.c_in * taps * params.c_out_padded) {
+    let quads = params.c_out_padded / 4u;
+    if (idx >= params.c_in * taps * quads) {
         return;
     }
-    let co = idx % params.c_out_padded;
-    let rest = idx / params.c_out_padded;
+    let co = 4u * (idx % quads);
+    let rest = idx / quads;
     let tap = rest % taps;
     let ci = rest / taps;
-    var v = 0.0;
-    if (co < params.c_out) {
-        v = repack_src[(co * params.c_in + ci) * taps + tap];
-    }
-    repack_dst[idx] = v;
+    // channels past c_out read the last one's weight and store zero
+    let last = params.c_out - 1u;
+    let step = params.c_in * taps;
+    let first = ci * taps + tap;
+    let v = vec4<f32>(
+        repack_src[min(co, last) * step + first],
+        repack_src[min(co + 1u, last) * step + first],
+        repack_src[min(co + 2u, last) * step + first],
+        repack_src[min(co + 3u, last) * step + first],
+    );
+    let keep = vec4<u32>(co, co + 1u, co + 2u, co + 3u) < vec4<u32>(params.c_out);
+    repack_dst4[idx] = select(vec4<f32>(0.0), v, keep);
 }
 
 // Set where the input gradient runs on the forward kernel (conv3d.rs: transposed_forward).
@@ -115,21 +128,28 @@ fn conv3d_repack_weight_backward_input(
 ) {
     let idx = flat_index(wid, nwg, lid);
     let taps = KSIZE * KSIZE * KSIZE;
-    if (idx >= params.c_out * taps * params.c_in_padded) {
+    let quads = params.c_in_padded / 4u;
+    if (idx >= params.c_out * taps * quads) {
         return;
     }
-    let ci = idx % params.c_in_padded;
-    let rest = idx / params.c_in_padded;
+    let ci = 4u * (idx % quads);
+    let rest = idx / quads;
     let tap = rest % taps;
     let co = rest / taps;
-    var v = 0.0;
-    if (ci < params.c_in) {
-        // Flipped for the stride-1 input gradient run on the forward kernel: reversing
-        // the flat tap index reverses kd, kh and kw.
-        let src_tap = select(tap, taps - 1u - tap, FLIP_TAPS);
-        v = repack_src[(co * params.c_in + ci) * taps + src_tap];
-    }
-    repack_dst[idx] = v;
+    // Flipped for the stride-1 input gradient run on the forward kernel: reversing the
+    // flat tap index reverses kd, kh and kw.
+    let src_tap = select(tap, taps - 1u - tap, FLIP_TAPS);
+    // channels past c_in read the last one's weight and store zero
+    let last = params.c_in - 1u;
+    let first = co * params.c_in * taps + src_tap;
+    let v = vec4<f32>(
+        repack_src[first + min(ci, last) * taps],
+        repack_src[first + min(ci + 1u, last) * taps],
+        repack_src[first + min(ci + 2u, last) * taps],
+        repack_src[first + min(ci + 3u, last) * taps],
+    );
+    let keep = vec4<u32>(ci, ci + 1u, ci + 2u, ci + 3u) < vec4<u32>(params.c_in);
+    repack_dst4[idx] = select(vec4<f32>(0.0), v, keep);
 }
 
 // Activations to channels-last with the channel axis padded:

@@ -224,8 +224,8 @@ fn is_pointwise(s: &Conv3dShape) -> bool {
 fn trust(x: &Tensor) {
     // SAFETY: every entry point returns for indices past its element or invocation count,
     // clamps every activation read to the tensor's extent (the z windows clamp, the x / y
-    // taps skip or clamp rows outside; the channels-last pack clamps its padding
-    // channels), and reads the packed weights / channels-last gradient,
+    // taps skip or clamp rows outside; the channels-last pack and the weight repacks clamp
+    // their padding channels), and reads the packed weights / channels-last gradient,
     // sized here from the same shape (tests/ops_conv3d.rs: odd sizes and channel counts).
     // The few-pair weight gradient reads gy channels-first at clamped channels and x at
     // clamped z (row 0 for rows outside), both sized from the same shape; its x4 twin reads
@@ -315,7 +315,8 @@ pub fn forward_raw(
         &c,
         &p,
         &[Arg::read(w.storage()), Arg::write(packed.storage())],
-        workgroups_for(packed.numel(), WG),
+        // one invocation per 4 packed channels (c_out_padded is a multiple of 8)
+        workgroups_for(packed.numel() / 4, WG),
     )?;
     forward_packed(x, &packed, bias, s)
 }
@@ -402,7 +403,8 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
         &c,
         &p,
         &[Arg::read(w.storage()), Arg::write(packed.storage())],
-        workgroups_for(packed.numel(), WG),
+        // one invocation per 4 packed channels (c_in_padded is a multiple of 8)
+        workgroups_for(packed.numel() / 4, WG),
     )?;
     if let Some(t) = transposed {
         return forward_packed(gy, &packed, None, &t);

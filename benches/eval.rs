@@ -14,7 +14,7 @@
 //! qemesh's timing, and prints the ratio of the best times (and of the CPU times) and the
 //! largest relative difference between the two EMD values; `--python PATH` (python3).
 use qemesh::data::synth::{generate, Category};
-use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
+use qemesh::eval::distance::{approx_emd, chamfer, chamfer_with, exact_emd, Cloud, NearestSearch};
 use qemesh::eval::lfd::{lfd_distance, lfd_features};
 use qemesh::eval::matrix::{
     cloud_matrix, cloud_matrix_gpu, shared_gpu, worker_count, DistanceBackend, PointDistance,
@@ -120,9 +120,29 @@ fn main() {
     let cd = per(20, || {
         std::hint::black_box(chamfer(&c2048[0], &c2048[1]));
     });
+    let cd_tree = per(20, || {
+        std::hint::black_box(chamfer_with(&c2048[0], &c2048[1], NearestSearch::KdTree));
+    });
     println!(
-        "| Chamfer per pair, 2048 pts, 1 core | {:.2} ms |",
-        cd * 1e3
+        "| Chamfer per pair, 2048 pts, 1 core (brute force; the kd-tree beside it) | {:.2} ms ({:.2} ms, {:.1}x) |",
+        cd * 1e3,
+        cd_tree * 1e3,
+        cd_tree / cd
+    );
+    // Where the brute force stops paying: both at growing sizes (chamfer() switches to the
+    // kd-tree above BRUTE_FORCE_MAX_PAIRS, here forced either way).
+    let big = clouds(8192);
+    let (a8, b8) = (&big[0], &big[1]);
+    let brute_8k = per(2, || {
+        std::hint::black_box(chamfer_with(a8, b8, NearestSearch::BruteForce));
+    });
+    let tree_8k = per(2, || {
+        std::hint::black_box(chamfer_with(a8, b8, NearestSearch::KdTree));
+    });
+    println!(
+        "| Chamfer per pair, 8192 pts, 1 core: brute force / kd-tree | {:.1} / {:.1} ms |",
+        brute_8k * 1e3,
+        tree_8k * 1e3
     );
     let emd = per(3, || {
         std::hint::black_box(approx_emd(&c2048[0], &c2048[1]).unwrap());
@@ -144,19 +164,27 @@ fn main() {
     let (g, r) = (&c2048[..8], &c2048[8..16]);
     let none = |_: u64| {};
     let t = Instant::now();
-    for kind in [PointDistance::Chamfer, PointDistance::ApproxEmd] {
+    let mut split = [0.0; 2];
+    for (i, kind) in [PointDistance::Chamfer, PointDistance::ApproxEmd]
+        .into_iter()
+        .enumerate()
+    {
+        let t_kind = Instant::now();
         cloud_matrix(g, r, false, kind, DistanceBackend::Cpu, &none).unwrap();
         cloud_matrix(g, g, true, kind, DistanceBackend::Cpu, &none).unwrap();
         cloud_matrix(r, r, true, kind, DistanceBackend::Cpu, &none).unwrap();
+        split[i] = t_kind.elapsed().as_secs_f64();
     }
     let pairs = (8 * 8 + 2 * 28) as f64;
     let per_pair = t.elapsed().as_secs_f64() / pairs;
     let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
     println!(
-        "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair) -> 200 vs 200: {:.0} min |",
+        "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair: CD {:.1}, EMD {:.1}) -> 200 vs 200: {:.0} min |",
         worker_count(),
         t.elapsed().as_secs_f64(),
         per_pair * 1e3,
+        split[0] / pairs * 1e3,
+        split[1] / pairs * 1e3,
         per_pair * pairs_200 / 60.0
     );
     let t = Instant::now();

@@ -1,6 +1,10 @@
 //! CPU Chamfer / EMD references on hand-computed cases, and the approxmatch-vs-exact gap.
-use qemesh::eval::distance::{approx_emd, chamfer, exact_emd, Cloud};
+use qemesh::data::synth::{generate, Category};
+use qemesh::eval::distance::{
+    approx_emd, chamfer, chamfer_with, exact_emd, Cloud, NearestSearch, BRUTE_FORCE_MAX_PAIRS,
+};
 use qemesh::eval::matrix::{cloud_matrix, DistanceBackend, PointDistance};
+use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
 use qemesh::geometry::Rng;
 
 fn cloud(points: &[[f32; 3]]) -> Cloud {
@@ -248,4 +252,47 @@ fn chamfer_matches_brute_force_on_random_clouds() {
         );
     }
     assert!(chamfer(&random_cloud(&mut rng, 5), &Cloud::default()).is_nan());
+}
+
+#[test]
+fn brute_force_chamfer_is_the_kd_tree_one_to_the_bit() {
+    // The protocol's 2048-point surface clouds (brute force) and ragged random sizes on
+    // both sides of a chunk of 4, against the kd-tree on the same Morton order: the same
+    // f64 minima summed in the same order, so equal bits.
+    let surface = |category, seed| {
+        let params = CloudParams {
+            points: 2048,
+            seed,
+            mesh_normalize: Normalize::Unit,
+            cloud_normalize: Normalize::None,
+        };
+        let mesh = generate(category, seed);
+        Cloud::from_points(&sample_mesh(&mesh, &format!("shape{seed}"), &params).unwrap())
+    };
+    let chair = surface(Category::Chair, 3);
+    let plane = surface(Category::Airplane, 4);
+    assert!(chair.len() * plane.len() <= BRUTE_FORCE_MAX_PAIRS);
+    let mut pairs = vec![(chair.clone(), plane), (chair.clone(), chair)];
+    let mut rng = Rng::new(5);
+    for (n, m) in [(1, 1), (2, 9), (13, 6), (255, 130), (1001, 97)] {
+        pairs.push((random_cloud(&mut rng, n), random_cloud(&mut rng, m)));
+    }
+    for (a, b) in &pairs {
+        let (fast, tree) = (chamfer(a, b), chamfer_with(a, b, NearestSearch::KdTree));
+        assert!(fast.is_finite());
+        assert_eq!(
+            fast.to_bits(),
+            tree.to_bits(),
+            "{} x {}: brute force {fast} vs kd-tree {tree}",
+            a.len(),
+            b.len()
+        );
+    }
+    // above the brute-force bound the kd-tree runs; the two still agree
+    let big = random_cloud(&mut rng, BRUTE_FORCE_MAX_PAIRS / 3000 + 1);
+    let other = random_cloud(&mut rng, 3000);
+    assert_eq!(
+        chamfer(&big, &other).to_bits(),
+        chamfer_with(&big, &other, NearestSearch::KdTree).to_bits()
+    );
 }

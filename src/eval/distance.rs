@@ -1,4 +1,4 @@
-//! CPU point-cloud distances: Chamfer (a wrapper of the geometry kd-tree one), the approxmatch EMD of Fan et al. (the number the
+//! CPU point-cloud distances: Chamfer (brute force at the protocol's sizes, the geometry kd-tree beyond), the approxmatch EMD of Fan et al. (the number the
 //! field reports; [`super::approxmatch`], re-exported here) and the exact EMD (an assignment problem). These are the path `eval` uses
 //! without a GPU and the references the GPU kernels are tested against.
 pub use super::approxmatch::{
@@ -45,15 +45,52 @@ impl Cloud {
 }
 
 /// CD(X, Y) = mean_x min_y |x-y|² + mean_y min_x |x-y|² (squared, summed, no ½); NaN when a
-/// cloud is empty. The crate's one CPU Chamfer ([`crate::geometry::kdtree::chamfer`], exact
-/// in f64 on the f32 coordinates), given both clouds in Morton order so that consecutive
-/// queries walk the same branches of the tree (about 20% faster; only the order of the f64
-/// sums changes); the GPU kernel, which takes its minima in f32, is tested against it to 1e-4
-/// relative.
+/// cloud is empty. Exact in f64 on the f32 coordinates, both clouds in Morton order (the sums
+/// run in that order). Up to [`BRUTE_FORCE_MAX_PAIRS`] point pairs (32768 points a side) by brute force over all pairs ([`super::nearest`]), beyond that by the
+/// crate's kd-tree ([`crate::geometry::kdtree::chamfer`], where the Morton order makes
+/// consecutive queries walk the same branches). Both take the same minima of the same f64
+/// distances in the same order, so the number does not depend on which one ran (tests check
+/// it to the bit); the GPU kernel, which takes its minima in f32, is tested against it to
+/// 1e-4 relative.
 pub fn chamfer(a: &Cloud, b: &Cloud) -> f64 {
-    let (pa, pb) = super::approxmatch::morton_sorted_dvec3(a, b);
-    kdtree::chamfer(&pa, &pb).unwrap_or(f64::NAN)
+    chamfer_with(a, b, NearestSearch::Auto)
 }
+
+/// How [`chamfer_with`] finds nearest points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NearestSearch {
+    /// Brute force up to [`BRUTE_FORCE_MAX_PAIRS`] pairs, else the kd-tree ([`chamfer`]).
+    Auto,
+    BruteForce,
+    KdTree,
+}
+
+/// [`chamfer`] with the search chosen: the same number either way (the benches time them
+/// side by side).
+pub fn chamfer_with(a: &Cloud, b: &Cloud, search: NearestSearch) -> f64 {
+    let (pa, pb) = super::approxmatch::morton_sorted_dvec3(a, b);
+    if pa.is_empty() || pb.is_empty() {
+        return f64::NAN;
+    }
+    let brute = match search {
+        NearestSearch::Auto => pa.len() * pb.len() <= BRUTE_FORCE_MAX_PAIRS,
+        NearestSearch::BruteForce => true,
+        NearestSearch::KdTree => false,
+    };
+    if !brute {
+        return kdtree::chamfer(&pa, &pb).unwrap_or(f64::NAN);
+    }
+    let (rows, cols) = super::nearest::nearest_sq_both_ways(&pa, &pb);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    mean(&rows) + mean(&cols)
+}
+
+/// Point pairs up to which [`chamfer`] runs by brute force: 32768 × 32768. The brute force
+/// costs n·m distances and the trees about (n + m)·log(m) branchy steps, so the trees win
+/// for large enough clouds, but not below this: `cargo bench --bench eval`, one core, brute
+/// force against the kd-tree, 1.9 against 10.7 ms at 2048 points, 21.7 / 104.5 at 8192,
+/// 103.5 / 363 at 16384, 413 / 1476 at 32768 (docs/evaluation.md).
+pub const BRUTE_FORCE_MAX_PAIRS: usize = 32768 * 32768;
 
 /// Exact EMD: the minimum-cost perfect matching between equal-size clouds, reported as the
 /// mean matched Euclidean distance. O(n³); meant for n up to about a thousand.

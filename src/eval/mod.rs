@@ -2,7 +2,8 @@
 //!
 //! The protocol follows ../shared/design/metrics.md (the PointFlow lineage):
 //! - [`shapes`]: load a folder of meshes (sampled, normalized, cached) or point clouds.
-//! - [`distance`] / [`approxmatch`] / [`assignment`]: CPU Chamfer, approxmatch EMD and exact EMD.
+//! - [`distance`] / [`nearest`] / [`approxmatch`] / [`assignment`]: CPU Chamfer (brute-force
+//!   nearest distances at the protocol's sizes), approxmatch EMD and exact EMD.
 //! - [`matrix`]: multi-threaded pairwise matrices behind a CPU/GPU backend switch.
 //! - [`lfd`]: the light field descriptor (silhouette features and the rotation-min distance).
 //! - [`metrics`]: MMD, COV, 1-NNA, JSD; [`report`]: the paper-style table and the JSON.
@@ -14,6 +15,7 @@ pub mod emd;
 pub mod lfd;
 pub mod matrix;
 pub mod metrics;
+pub mod nearest;
 pub mod npy;
 pub mod pipeline;
 pub mod ply_points;

@@ -778,8 +778,9 @@ fn main() -> Result<()> {
         },
         true,
     )?;
-    // Every GEMM of one tiny VAE training step (QEMESH_LOG_GEMM lists them as the step
-    // runs), with how many times it runs per step: the 1x1x1 convs' three passes and D_occ.
+    // Every GEMM of one tiny VAE training step (QEMESH_LOG_GEMM=1 cargo bench --bench train
+    // prints them as the step runs), with how many times it runs per step: the 1x1x1 convs'
+    // three passes and D_occ.
     for (count, batch, m, n, k, trans_a, trans_b, a_broadcast) in [
         (3, 8, 16, 32768, 8, false, false, true),
         (3, 8, 8, 32768, 16, true, false, true),
@@ -820,6 +821,38 @@ fn main() -> Result<()> {
                 "VAE step b{batch} m{m} n{n} k{k} A{}{} B{} x{count}",
                 t(trans_a),
                 if a_broadcast { " shared" } else { "" },
+                t(trans_b)
+            ),
+            g,
+            false,
+        )?;
+    }
+    // unet_tiny's products at batch 16 that run on the subgroup kernels with few rows or B
+    // transposed: attention at 8^3 (512 tokens, 4 heads of 8: P V and the gradients, as
+    // 8-row products over k = 512) and the 1024-row projections at 4^3 (QEMESH_LOG_GEMM).
+    for (count, batch, m, n, k, trans_a, trans_b) in [
+        (4, 64, 8, 512, 512, true, false),
+        (2, 64, 8, 512, 512, true, true),
+        (2, 64, 8, 512, 512, false, true),
+        (3, 1, 1024, 192, 64, false, true),
+        (3, 1, 1024, 64, 64, false, true),
+    ] {
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a,
+            trans_b,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant,
+        };
+        let t = |on: bool| if on { "T" } else { "" };
+        bench.matmul(
+            &format!(
+                "U-Net step b{batch} m{m} n{n} k{k} A{} B{} x{count}",
+                t(trans_a),
                 t(trans_b)
             ),
             g,

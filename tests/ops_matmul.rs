@@ -364,7 +364,8 @@ fn k_lanes_gradient_matches_finite_differences() {
 #[test]
 fn swapped_product_gradient_matches_finite_differences() {
     // dA = G B^T of a [64, 3] @ [3, 128] product is 64 x 3 over k = 128: on lavapipe it runs
-    // as (B G^T)^T on `matmul_subgroup`, then transposed. B is held fixed.
+    // as (B G^T)^T on `matmul_subgroup_bk4` (B stored N x K, k a multiple of 4), then
+    // transposed. B is held fixed.
     let a = random_vec(71, 192, -1.0, 1.0);
     let bv = random_vec(72, 384, -1.0, 1.0);
     if gpu().subgroup_lanes() == Some(8) {
@@ -382,14 +383,14 @@ fn swapped_product_gradient_matches_finite_differences() {
         let gc = random_vec(73, 8192, -1.0, 1.0);
         let (_, entries) = gemm_on(&Gpu::new().unwrap(), &g, &gc, &bv, None);
         assert!(
-            entries.contains(&"matmul_subgroup"),
-            "dA's product runs transposed on matmul_subgroup (ran {entries:?})"
+            entries.contains(&"matmul_subgroup_bk4"),
+            "dA's product runs transposed on matmul_subgroup_bk4 (ran {entries:?})"
         );
     }
     grad_check(
         &[(&[64, 3], &a)],
         GradCheck::default(),
-        "matmul [64, 3] @ [3, 128], dA transposed on matmul_subgroup",
+        "matmul [64, 3] @ [3, 128], dA transposed on matmul_subgroup_bk4",
         |t| matmul::matmul_with(&t[0], &upload(&[3, 128], &bv), MatmulVariant::Register),
     );
 }
@@ -399,7 +400,8 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
     // `matmul_subgroup` shares each A value across the lanes of a subgroup. It runs where n
     // is a multiple of 4 and the column-block count (n / 8) a multiple of the subgroup size:
     // on lavapipe (8 lanes), n in 60..64 or 128; with more than 8 rows as
-    // `matmul_subgroup_rows16`, `_b4` where B is not transposed. Odd m (lanes loading
+    // `matmul_subgroup_rows16`; `_b4` where B is not transposed, and in 8-row blocks `_bk4`
+    // where it is and k is a multiple of 4. Odd m (lanes loading
     // clamped rows; 37 and 19 end in a partial 16-row block, 21 in one of 5 rows), m under
     // 8, 8 and 16 exactly, a half-full last column block (n = 60) on both B loads, both
     // transposes, both bias axes, a broadcast A and a split K; then a shape it must leave to
@@ -442,6 +444,14 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         // vec4 B with a half-full last column block, and transposed onto it
         (1, 12, 60, 20, false, false, Some(BiasAxis::Columns), false),
         (1, 64, 13, 50, true, false, Some(BiasAxis::Rows), false),
+        // 8-row blocks with B read as vec4s along n, then along k (A along k, then A
+        // stored K x M), and along k with splits of whole vec4s
+        (2, 6, 64, 30, false, false, None, true),
+        (2, 5, 64, 36, false, true, Some(BiasAxis::Columns), false),
+        (1, 7, 128, 44, true, true, Some(BiasAxis::Rows), false),
+        (1, 8, 64, 3000, false, true, Some(BiasAxis::Columns), false),
+        // 16-row blocks with B transposed and k a multiple of 4: still scalar B loads
+        (2, 37, 64, 72, false, true, Some(BiasAxis::Columns), false),
     ] {
         seed += 1;
         let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
@@ -490,10 +500,14 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         } else {
             None
         };
-        let expected = runs.map(|(rows, tb)| match (rows > 8, tb) {
-            (true, false) => "matmul_subgroup_rows16_b4",
-            (true, true) => "matmul_subgroup_rows16",
-            (false, _) => "matmul_subgroup",
+        // B read as vec4s along n where it is not transposed; in 8-row blocks along k where
+        // it is and k is a multiple of 4 (the split lengths are then too)
+        let expected = runs.map(|(rows, tb)| match (rows > 8, tb, k.is_multiple_of(4)) {
+            (true, false, _) => "matmul_subgroup_rows16_b4",
+            (true, true, _) => "matmul_subgroup_rows16",
+            (false, false, _) => "matmul_subgroup_b4",
+            (false, true, true) => "matmul_subgroup_bk4",
+            (false, true, false) => "matmul_subgroup",
         });
         assert_eq!(ran_subgroup, expected, "{g:?}: subgroup entry chosen");
         assert_eq!(ran_off, None, "{g:?}: subgroup kernels switched off");

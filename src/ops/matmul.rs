@@ -70,8 +70,10 @@ pub enum MatmulVariant {
     /// or where K is a multiple of 4 as `matmul_k_lanes4`, which reads both as vec4s
     /// (+7-9 % on the tiny config's 1x1x1 weight gradients, docs/benchmarks.md).
     /// With subgroups the vec4-store products share A across each subgroup
-    /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks,
-    /// `_b4` where B is read as vec4s).
+    /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks;
+    /// `_b4` where B is read as vec4s along n, and in 8-row blocks `_bk4` where B is
+    /// transposed and read as vec4s along k: unet_tiny's 8-wide attention heads +7-28 %;
+    /// a 16-row `_bk4` ran 2x slower, docs/benchmarks.md).
     Register,
     /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
     Tiled,
@@ -265,12 +267,22 @@ pub fn gemm(
     } else {
         workgroups
     };
+    if log_gemm() {
+        eprintln!(
+            "gemm: {g:?}, {splits} split(s){}",
+            if bias.is_some() { ", bias" } else { "" }
+        );
+    }
     gpu.launch(&Launch {
         kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
         entry: if rows16 && !g.trans_b {
             "matmul_subgroup_rows16_b4"
         } else if rows16 {
             "matmul_subgroup_rows16"
+        } else if subgroup && !g.trans_b {
+            "matmul_subgroup_b4"
+        } else if subgroup && lanes4 {
+            "matmul_subgroup_bk4"
         } else if subgroup {
             "matmul_subgroup"
         } else {
@@ -291,6 +303,13 @@ pub fn gemm(
     }
     let partials = super::reshape(&out, &[splits, g.batch * g.m * g.n])?;
     super::reshape(&super::sum(&partials, &[0], false)?, out_shape)
+}
+
+/// Whether QEMESH_LOG_GEMM is set: every product is then printed to stderr as it launches
+/// (what the kernels bench's per-step GEMM lists were taken from).
+fn log_gemm() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var_os("QEMESH_LOG_GEMM").is_some())
 }
 
 /// The product C^T = op(B)^T op(A)^T where C's rows cannot take the subgroup kernels (n
@@ -329,7 +348,11 @@ fn k_splits(g: &Gemm) -> (usize, usize) {
         .div_ceil(blocks.max(1))
         .min(k / MIN_K_PER_SPLIT)
         .max(1);
-    let per_split = k.div_ceil(wanted);
+    // Whole vec4s per split where K is, for the entries that read 4 k at a time.
+    let mut per_split = k.div_ceil(wanted);
+    if k.is_multiple_of(4) {
+        per_split = per_split.next_multiple_of(4);
+    }
     (k.div_ceil(per_split), per_split)
 }
 

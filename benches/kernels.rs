@@ -273,6 +273,9 @@ impl Bench {
         // unet_tiny's attention at its 8^3 level: batch 16, 512 tokens, 4 heads of 16
         let heads = self.random(28, &[16, 512, 4, 16])?;
         let hf = 4.0 * heads.numel() as f64;
+        // its attention logits: 64 (batch, head) pairs x 512 queries, rows of 512 keys
+        let logits = self.random(29, &[64 * 512, 512])?;
+        let lf = 4.0 * logits.numel() as f64;
         // a conv whose output gradient is x (16 -> 16, k3, pad 1 on 32^3)
         let bias_conv = ops::conv3d::Conv3dShape {
             batch: 8,
@@ -336,6 +339,11 @@ impl Bench {
                 "permute [16,512,4,16] -> [16,4,512,16] (attention heads)",
                 2.0 * hf,
                 Box::new(|| ops::permute(&heads, &[0, 2, 1, 3]).map(drop)),
+            ),
+            (
+                "softmax forward [32768, 512] (attention logits)",
+                2.0 * lf,
+                Box::new(|| ops::softmax::softmax(&logits).map(drop)),
             ),
             (
                 "fill [8,16,32^3]",

@@ -452,6 +452,9 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         (1, 8, 64, 3000, false, true, Some(BiasAxis::Columns), false),
         // 16-row blocks with B transposed and k a multiple of 4: still scalar B loads
         (2, 37, 64, 72, false, true, Some(BiasAxis::Columns), false),
+        // 4100 rows with B transposed: B^T stored first, then read as vec4s
+        (1, 4100, 64, 59, false, true, Some(BiasAxis::Columns), false),
+        (2, 4096, 128, 20, true, true, Some(BiasAxis::Rows), true),
     ] {
         seed += 1;
         let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
@@ -502,13 +505,17 @@ fn subgroup_matmul_matches_the_plain_kernel_and_the_reference() {
         };
         // B read as vec4s along n where it is not transposed; in 8-row blocks along k where
         // it is and k is a multiple of 4 (the split lengths are then too)
-        let expected = runs.map(|(rows, tb)| match (rows > 8, tb, k.is_multiple_of(4)) {
-            (true, false, _) => "matmul_subgroup_rows16_b4",
-            (true, true, _) => "matmul_subgroup_rows16",
-            (false, false, _) => "matmul_subgroup_b4",
-            (false, true, true) => "matmul_subgroup_bk4",
-            (false, true, false) => "matmul_subgroup",
-        });
+        // (and from 4096 rows, B^T is stored first so that B is not transposed)
+        let expected =
+            runs.map(
+                |(rows, tb)| match (rows > 8, tb && rows < 4096, k.is_multiple_of(4)) {
+                    (true, false, _) => "matmul_subgroup_rows16_b4",
+                    (true, true, _) => "matmul_subgroup_rows16",
+                    (false, false, _) => "matmul_subgroup_b4",
+                    (false, true, true) => "matmul_subgroup_bk4",
+                    (false, true, false) => "matmul_subgroup",
+                },
+            );
         assert_eq!(ran_subgroup, expected, "{g:?}: subgroup entry chosen");
         assert_eq!(ran_off, None, "{g:?}: subgroup kernels switched off");
         // The same K order and FMAs: the same bits.

@@ -180,6 +180,12 @@ pub fn gemm(
             return super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape);
         }
     }
+    if let Some(t) = untransposed_b_for_subgroup(gpu, g, k_lanes) {
+        // B^T stored once (a small matrix: a weight), so that the product reads B as vec4s.
+        let b_rows = if g.b_broadcast { 1 } else { g.batch };
+        let bt = super::permute(&super::reshape(b, &[b_rows, g.n, g.k])?, &[0, 2, 1])?;
+        return gemm(a, &bt, bias, &t, out_shape);
+    }
     let (splits, k_per_split) = if k_lanes {
         k_lane_splits(g)
     } else {
@@ -311,6 +317,31 @@ fn log_gemm() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ON.get_or_init(|| std::env::var_os("QEMESH_LOG_GEMM").is_some())
 }
+
+/// Products with B transposed (N x K) that would run on `matmul_subgroup_rows16`, with
+/// enough FLOPs per element of B to pay for transposing it (`k * n` floats moved once
+/// against `2 m n k` FLOPs): the same product with B stored K x N, which
+/// `matmul_subgroup_rows16_b4` reads as vec4s (D_occ's Linear forwards, x W^T with W
+/// [out, in]). None otherwise.
+fn untransposed_b_for_subgroup(gpu: &crate::gpu::Gpu, g: &Gemm, k_lanes: bool) -> Option<Gemm> {
+    let lanes = gpu.subgroup_lanes()? as usize;
+    let rows16 = g.variant == MatmulVariant::Register
+        && !k_lanes
+        && g.n.is_multiple_of(4)
+        && g.n.div_ceil(BLOCK).is_multiple_of(lanes)
+        && g.m > BLOCK;
+    let worth = g.m >= TRANSPOSE_B_MIN_ROWS;
+    (rows16 && g.trans_b && worth).then_some(Gemm {
+        trans_b: false,
+        ..*g
+    })
+}
+
+/// Rows of C from which [`untransposed_b_for_subgroup`] transposes B first. Interleaved on
+/// lavapipe (`cargo bench --bench kernels`, QEMESH_BENCH_AB): D_occ's 16384-row forwards
+/// +7-14 %, the U-Net's 1024-row projections -25 % to +8 % (the transpose's dispatch
+/// weighs more there), so only products of many rows take it.
+const TRANSPOSE_B_MIN_ROWS: usize = 4096;
 
 /// The product C^T = op(B)^T op(A)^T where C's rows cannot take the subgroup kernels (n
 /// not a multiple of 4, as in D_occ's 59-wide first layer, or too few column blocks for a

@@ -384,6 +384,57 @@ fn matmul_k_lanes4(
     }
 }
 
+// `matmul_n1`: products with one column (n = 1) and A's rows along k (not TRANS_A), K a
+// multiple of 4: D_occ's last layer, logits = h w^T over 16384 rows of 128. On `matmul`
+// such a product computes 8 x 8 blocks of which one column is real, loading 16 floats per
+// step of k for 8 FMAs. Here each invocation owns 4 rows and reads them and B (k x 1 and
+// 1 x k are the same floats) as vec4s along k: 5 vec4 loads per 16 FMAs, so the product
+// runs at the speed it reads A.
+const N1_ROWS: u32 = 4u;
+
+@compute @workgroup_size(WG)
+fn matmul_n1(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let idx = ((wid.z * nwg.y + wid.y) * nwg.x + wid.x) * WG + lid;
+    let row_blocks = (params.m + N1_ROWS - 1u) / N1_ROWS;
+    if (idx >= params.batch * row_blocks) {
+        return;
+    }
+    let bt = idx / row_blocks;
+    let row0 = (idx % row_blocks) * N1_ROWS;
+    let k4 = params.k / 4u;
+    // Row starts in vec4s (rows past m read the last row and are never stored).
+    var a_rows: array<u32, N1_ROWS>;
+    for (var i = 0u; i < N1_ROWS; i++) {
+        a_rows[i] = (bt * params.a_batch_stride + min(row0 + i, params.m - 1u) * params.k) / 4u;
+    }
+    let b_row = (bt * params.b_batch_stride) / 4u;
+    var acc: array<vec4<f32>, N1_ROWS>;
+    for (var i = 0u; i < N1_ROWS; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    for (var q = 0u; q < k4; q++) {
+        let bv = mat_b4[b_row + q];
+        for (var i = 0u; i < N1_ROWS; i++) {
+            acc[i] = fma(mat_a4[a_rows[i] + q], bv, acc[i]);
+        }
+    }
+    for (var i = 0u; i < N1_ROWS; i++) {
+        let row = row0 + i;
+        if (row >= params.m) {
+            break;
+        }
+        var v = (acc[i].x + acc[i].y) + (acc[i].z + acc[i].w);
+        if (HAS_BIAS) {
+            v += bias[select(0u, row, BIAS_ROWS)];
+        }
+        mat_c[bt * params.c_batch_stride + row] = v;
+    }
+}
+
 const TILE: u32 = 64u;
 const BK: u32 = 16u;
 var<workgroup> tile_a: array<f32, 1024>; // [BK][TILE]

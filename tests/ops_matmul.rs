@@ -649,3 +649,86 @@ fn gpu_seconds_times_the_recorded_work() {
     let got = out.expect("ran").to_vec().unwrap();
     assert_close(&got, &want, 1e-5, 1e-5, "matmul recorded under gpu_seconds");
 }
+
+#[test]
+fn one_column_products_run_on_matmul_n1_and_match_the_reference() {
+    // n = 1 with A's rows along k and K a multiple of 4 (D_occ's logits): `matmul_n1`, 4
+    // rows per invocation. m not a multiple of 4, batches with a shared B, both bias axes;
+    // then shapes it must leave to the other kernels (A stored K x M, K not a multiple of 4).
+    // A device of its own (see gemm_on).
+    let own = Gpu::new().unwrap();
+    let mut seed = 1300;
+    for (batch, m, k, trans_a, trans_b, b_broadcast, bias_axis, expected) in [
+        (
+            1,
+            4099,
+            128,
+            false,
+            true,
+            false,
+            Some(BiasAxis::Columns),
+            true,
+        ),
+        (3, 37, 20, false, false, true, Some(BiasAxis::Rows), true),
+        (2, 6, 4, false, true, false, None, true),
+        (1, 64, 128, true, true, false, None, false),
+        (1, 50, 30, false, true, false, None, false),
+    ] {
+        seed += 3;
+        let n = 1;
+        let mut shape = MatmulShape::dense(batch, m, n, k, trans_a, trans_b);
+        if b_broadcast {
+            shape.b_batch_stride = 0;
+        }
+        let a = random_vec(seed, batch * m * k, -1.0, 1.0);
+        let b = random_vec(seed + 1, if b_broadcast { k } else { batch * k }, -1.0, 1.0);
+        let bias = random_vec(
+            seed + 2,
+            if bias_axis == Some(BiasAxis::Rows) {
+                m
+            } else {
+                1
+            },
+            -1.0,
+            1.0,
+        );
+        let g = Gemm {
+            batch,
+            m,
+            n,
+            k,
+            trans_a,
+            trans_b,
+            a_broadcast: false,
+            b_broadcast,
+            variant: MatmulVariant::Register,
+        };
+        let (c, entries) = gemm_on(&own, &g, &a, &b, bias_axis.map(|axis| (&bias[..], axis)));
+        assert_eq!(
+            entries.contains(&"matmul_n1"),
+            expected,
+            "{g:?}: matmul_n1 chosen (ran {entries:?})"
+        );
+        let mut want = reference::matmul(&shape, &a, &b, None);
+        if let Some(axis) = bias_axis {
+            for (i, v) in want.iter_mut().enumerate() {
+                *v += if axis == BiasAxis::Rows {
+                    bias[i % m]
+                } else {
+                    bias[0]
+                };
+            }
+        }
+        assert_close(&c, &want, 1e-4, 1e-4, &format!("{g:?}"));
+    }
+    // and the gradients of a one-output Linear, whose forward runs there
+    let x = random_vec(1310, 5 * 8, -1.0, 1.0);
+    let w = random_vec(1311, 8, -1.0, 1.0);
+    let bias = random_vec(1312, 1, -1.0, 1.0);
+    grad_check(
+        &[(&[5, 8], &x), (&[1, 8], &w), (&[1], &bias)],
+        GradCheck::default(),
+        "linear 8 -> 1",
+        |t| matmul::linear_with(&t[0], &t[1], Some(&t[2]), MatmulVariant::Register),
+    );
+}

@@ -29,6 +29,8 @@ pub static KERNEL_SUBGROUP: Kernel = Kernel {
 const WG: usize = 64;
 /// Output block of one `matmul` invocation (RM x RN in the WGSL).
 const BLOCK: usize = 8;
+/// Rows per invocation of `matmul_n1` (N1_ROWS in the WGSL).
+const N1_ROWS: usize = 4;
 /// Output tile of one `matmul_tiled` workgroup.
 const TILE: usize = 64;
 
@@ -68,7 +70,8 @@ pub enum MatmulVariant {
     /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
     /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k,
     /// or where K is a multiple of 4 as `matmul_k_lanes4`, which reads both as vec4s
-    /// (+7-9 % on the tiny config's 1x1x1 weight gradients, docs/benchmarks.md).
+    /// (+7-9 % on the tiny config's 1x1x1 weight gradients, docs/benchmarks.md). One-column
+    /// products with A's rows along k (D_occ's logits) run as `matmul_n1`.
     /// With subgroups the vec4-store products share A across each subgroup
     /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks;
     /// `_b4` where B is read as vec4s along n, and in 8-row blocks `_bk4` where B is
@@ -166,7 +169,7 @@ pub fn gemm(
         && !g.trans_a
         && g.trans_b
         && k_splits(g).0 > 1;
-    if !k_lanes {
+    if !k_lanes && !takes_n1(g) {
         if let Some(t) = swapped_for_subgroup(gpu, g) {
             // C^T = op(B)^T op(A)^T on the subgroup kernel, then each batch entry transposed.
             let swapped_bias = bias.map(|(t, axis)| {
@@ -227,7 +230,12 @@ pub fn gemm(
     let store4 = g.n.is_multiple_of(4);
     // Both operands' rows whole vec4s along k, and chunks of whole vec4s.
     let lanes4 = g.k.is_multiple_of(4) && k_per_split.is_multiple_of(4);
+    let n1 = !k_lanes && splits == 1 && takes_n1(g);
     let (entry, workgroups) = match g.variant {
+        MatmulVariant::Register if n1 => (
+            "matmul_n1",
+            workgroups_for(g.batch * g.m.div_ceil(N1_ROWS), WG),
+        ),
         MatmulVariant::Register => (
             if k_lanes && lanes4 {
                 "matmul_k_lanes4"
@@ -316,6 +324,14 @@ pub fn gemm(
 fn log_gemm() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ON.get_or_init(|| std::env::var_os("QEMESH_LOG_GEMM").is_some())
+}
+
+/// Whether `g` has the shape of `matmul_n1`: one column, A's rows and K whole vec4s (it
+/// runs there unless K is split). Such products ran transposed on `matmul_subgroup`, one
+/// real row in 8; on `matmul_n1` D_occ's logits (16384 rows of 128) went 0.7 -> 1.1
+/// GFLOP/s, interleaved (8 rows per invocation: the same).
+fn takes_n1(g: &Gemm) -> bool {
+    g.variant == MatmulVariant::Register && g.n == 1 && !g.trans_a && g.k.is_multiple_of(4)
 }
 
 /// Products with B transposed (N x K) that would run on `matmul_subgroup_rows16`, with

@@ -130,7 +130,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             }
             Err(e) => {
                 eprintln!(
-                    "warning: --device gpu: {e}\nwarning: computing the CD / EMD matrices on the CPU instead (on 2 cores, about 16 CPU-minutes for 200 vs 200)"
+                    "warning: --device gpu: {e}\nwarning: computing the CD / EMD matrices on the CPU instead (about 15 minutes on 2 cores for 200 vs 200)"
                 );
                 DistanceBackend::Cpu
             }

@@ -33,6 +33,10 @@ override HAS_BIAS: bool = false;
 // The bias is per row (m entries; the 1x1x1 conv C = W X) instead of per column (n).
 override BIAS_ROWS: bool = false;
 override WG: u32 = 64u;
+// A leaky ReLU applied to C after the bias, c where c > 0 else LEAKY_SLOPE c (`linear_leaky_relu`:
+// D_occ's hidden layers; only `matmul_subgroup_rows16_b4` reads it, the host checks).
+override LEAKY: bool = false;
+override LEAKY_SLOPE: f32 = 0.0;
 
 @group(0) @binding(0) var<uniform> params: MatmulParams;
 @group(0) @binding(1) var<storage, read> mat_a: array<f32>;

@@ -501,6 +501,9 @@ fn matmul_subgroup_rows16_b4(
                         v += vec4<f32>(bias[col], bias[col + 1u], bias[col + 2u], bias[col + 3u]);
                     }
                 }
+                if (LEAKY) {
+                    v = select(v * LEAKY_SLOPE, v, v > vec4<f32>(0.0));
+                }
                 mat_c4[(c0 + row * params.n + col) / 4u] = v;
             }
         }

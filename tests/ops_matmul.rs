@@ -732,3 +732,94 @@ fn one_column_products_run_on_matmul_n1_and_match_the_reference() {
         |t| matmul::linear_with(&t[0], &t[1], Some(&t[2]), MatmulVariant::Register),
     );
 }
+
+#[test]
+fn linear_leaky_relu_runs_in_the_epilogue_and_matches_the_two_ops() {
+    // 4100 rows into 64 features with B (the weight) transposed: on subgroup devices the
+    // product runs on `matmul_subgroup_rows16_b4` with the leaky ReLU in its epilogue and no
+    // elementwise pass; small products and other devices apply it after the product. Either
+    // way the output and every gradient equal linear + leaky_relu as two ops.
+    // A device of its own (see gemm_on).
+    let own = Gpu::new().unwrap();
+    let slope = 0.2;
+    for (rows, inf, outf, fused) in [(4100, 20, 64, true), (19, 13, 10, false)] {
+        let x = random_vec(1400 + rows as u64, rows * inf, -1.0, 1.0);
+        let w = random_vec(1401, outf * inf, -1.0, 1.0);
+        let b = random_vec(1402, outf, -0.5, 0.5);
+        let leaf = |shape: &[usize], v: &[f32]| {
+            Tensor::from_slice(&own, shape, v)
+                .unwrap()
+                .requires_grad_leaf()
+        };
+        let (tx, tw, tb) = (
+            leaf(&[rows, inf], &x),
+            leaf(&[outf, inf], &w),
+            leaf(&[outf], &b),
+        );
+        let (y, profile) = own
+            .profile(|| {
+                matmul::linear_leaky_relu_with(&tx, &tw, Some(&tb), slope, MatmulVariant::Register)
+            })
+            .unwrap();
+        let entries: Vec<&str> = profile.kernels.iter().map(|k| k.entry).collect();
+        let elementwise = entries.iter().any(|e| e.starts_with("unary"));
+        if own.subgroup_lanes() == Some(8) {
+            assert_eq!(
+                (entries.contains(&"matmul_subgroup_rows16_b4"), elementwise),
+                (fused, !fused),
+                "{rows} rows: the epilogue used (ran {entries:?})"
+            );
+        }
+        // against the reference, and bit for bit against the two ops
+        let mut want = reference::matmul(
+            &MatmulShape::dense(1, rows, outf, inf, false, true),
+            &x,
+            &w,
+            Some(&b),
+        );
+        for v in want.iter_mut() {
+            *v = if *v > 0.0 { *v } else { slope * *v };
+        }
+        let got = y.to_vec().unwrap();
+        assert_close(
+            &got,
+            &want,
+            1e-4,
+            1e-4,
+            &format!("linear_leaky_relu {rows} rows"),
+        );
+        let two = matmul::linear_with(&tx, &tw, Some(&tb), MatmulVariant::Register)
+            .and_then(|z| z.leaky_relu(slope))
+            .unwrap();
+        assert_eq!(got, two.to_vec().unwrap(), "{rows} rows: fused vs two ops");
+        let r = Tensor::from_slice(
+            &own,
+            &[rows, outf],
+            &random_vec(1403, rows * outf, -1.0, 1.0),
+        )
+        .unwrap();
+        let grads_of = |t: &Tensor| {
+            let loss = qemesh::ops::sum_all(&qemesh::ops::mul(t, &r).unwrap()).unwrap();
+            let g = loss.backward().unwrap();
+            [&tx, &tw, &tb].map(|p| g.get(p).unwrap().to_vec().unwrap())
+        };
+        let (fused_grads, two_grads) = (grads_of(&y), grads_of(&two));
+        for (i, (a, b)) in fused_grads.iter().zip(&two_grads).enumerate() {
+            assert_eq!(a, b, "{rows} rows: gradient {i}, fused vs two ops");
+        }
+    }
+    // finite differences on a small one (there the activation runs after the product; on
+    // 4100 rows a step of eps moves enough pre-activations across the kink that differences
+    // do not converge, which is why the fused one is checked against the two ops above)
+    let (xs, ws) = (
+        random_vec(1410, 5 * 4, -1.0, 1.0),
+        random_vec(1411, 3 * 4, -1.0, 1.0),
+    );
+    let bs = random_vec(1412, 3, -1.0, 1.0);
+    grad_check(
+        &[(&[5, 4], &xs), (&[3, 4], &ws), (&[3], &bs)],
+        GradCheck::default(),
+        "linear_leaky_relu 4 -> 3",
+        |t| matmul::linear_leaky_relu_with(&t[0], &t[1], Some(&t[2]), 0.1, MatmulVariant::Register),
+    );
+}

@@ -120,10 +120,11 @@ impl OccupancyDecoder {
         let mut h = ops::concat(&[&taps, &xyz], 1)?;
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
-            if i < last {
-                h = h.leaky_relu(self.slope)?;
-            }
+            h = if i < last {
+                l.forward_leaky_relu(&h, self.slope)?
+            } else {
+                l.forward(&h)?
+            };
         }
         h.reshape(&[b, p])
     }

@@ -146,6 +146,12 @@ impl Linear {
         let b = self.bias.as_ref().map(|b| b.tensor());
         ops::linear(x, &self.weight.tensor(), b.as_ref())
     }
+    /// `forward(x).leaky_relu(slope)` as one op: the activation runs in the product's
+    /// epilogue where the kernel has one (`ops::matmul::linear_leaky_relu`).
+    pub fn forward_leaky_relu(&self, x: &Tensor, slope: f32) -> Result<Tensor> {
+        let b = self.bias.as_ref().map(|b| b.tensor());
+        ops::matmul::linear_leaky_relu(x, &self.weight.tensor(), b.as_ref(), slope)
+    }
 }
 
 /// `Down(ci → co)`: Conv3d k3, stride 2, pad 1 (halves each side).

@@ -139,6 +139,21 @@ pub fn gemm(
     g: &Gemm,
     out_shape: &[usize],
 ) -> Result<Tensor> {
+    gemm_epilogue(a, b, bias, g, out_shape, None).map(|(c, _)| c)
+}
+
+/// [`gemm`] with a leaky ReLU of slope `leaky` asked for in the kernel's epilogue, after the
+/// bias: (C, whether it was applied). Only the entry that runs D_occ's hidden layers on
+/// subgroup devices, `matmul_subgroup_rows16_b4` without K splits, applies it; for any
+/// other product C comes back without it and the caller applies it.
+pub fn gemm_epilogue(
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<(&Tensor, BiasAxis)>,
+    g: &Gemm,
+    out_shape: &[usize],
+    leaky: Option<f32>,
+) -> Result<(Tensor, bool)> {
     let a_len = g.m * g.k * if g.a_broadcast { 1 } else { g.batch };
     let b_len = g.k * g.n * if g.b_broadcast { 1 } else { g.batch };
     if a.numel() != a_len || b.numel() != b_len {
@@ -179,15 +194,17 @@ pub fn gemm(
                 };
                 (t, other)
             });
-            let ct = gemm(b, a, swapped_bias, &t, &[g.batch, g.n, g.m])?;
-            return super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape);
+            // (an elementwise epilogue commutes with the transpose)
+            let (ct, applied) = gemm_epilogue(b, a, swapped_bias, &t, &[g.batch, g.n, g.m], leaky)?;
+            let c = super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape)?;
+            return Ok((c, applied));
         }
     }
     if let Some(t) = untransposed_b_for_subgroup(gpu, g, k_lanes) {
         // B^T stored once (a small matrix: a weight), so that the product reads B as vec4s.
         let b_rows = if g.b_broadcast { 1 } else { g.batch };
         let bt = super::permute(&super::reshape(b, &[b_rows, g.n, g.k])?, &[0, 2, 1])?;
-        return gemm(a, &bt, bias, &t, out_shape);
+        return gemm_epilogue(a, &bt, bias, &t, out_shape, leaky);
     }
     let (splits, k_per_split) = if k_lanes {
         k_lane_splits(g)
@@ -197,7 +214,7 @@ pub fn gemm(
     // Split products write [splits, batch, m, n] partials, summed below.
     let out = Tensor::empty(gpu, &[splits * g.batch * g.m * g.n])?;
     if out.numel() == 0 {
-        return super::reshape(&out, out_shape);
+        return Ok((super::reshape(&out, out_shape)?, false));
     }
     let what = "matmul";
     let params = MatmulParams {
@@ -287,6 +304,13 @@ pub fn gemm(
             if bias.is_some() { ", bias" } else { "" }
         );
     }
+    // The leaky ReLU epilogue, where the entry has it and C is not a sum of splits.
+    let leaky_here = leaky.is_some() && rows16 && !g.trans_b && splits == 1;
+    let mut constants = constants.to_vec();
+    if leaky_here {
+        constants.push(("LEAKY", 1.0));
+        constants.push(("LEAKY_SLOPE", leaky.unwrap_or(0.0) as f64));
+    }
     gpu.launch(&Launch {
         kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
         entry: if rows16 && !g.trans_b {
@@ -313,10 +337,13 @@ pub fn gemm(
         workgroups,
     })?;
     if splits == 1 {
-        return super::reshape(&out, out_shape);
+        return Ok((super::reshape(&out, out_shape)?, leaky_here));
     }
     let partials = super::reshape(&out, &[splits, g.batch * g.m * g.n])?;
-    super::reshape(&super::sum(&partials, &[0], false)?, out_shape)
+    Ok((
+        super::reshape(&super::sum(&partials, &[0], false)?, out_shape)?,
+        false,
+    ))
 }
 
 /// Whether QEMESH_LOG_GEMM is set: every product is then printed to stderr as it launches
@@ -558,6 +585,16 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     linear_with(x, w, bias, MatmulVariant::for_gpu(x.gpu()))
 }
 
+/// `leaky_relu(linear(x, w, bias), slope)` in one op ([`linear_leaky_relu_with`]).
+pub fn linear_leaky_relu(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    slope: f32,
+) -> Result<Tensor> {
+    linear_leaky_relu_with(x, w, bias, slope, MatmulVariant::for_gpu(x.gpu()))
+}
+
 /// [`linear`] with an explicit kernel variant.
 pub fn linear_with(
     x: &Tensor,
@@ -565,94 +602,175 @@ pub fn linear_with(
     bias: Option<&Tensor>,
     variant: MatmulVariant,
 ) -> Result<Tensor> {
-    if x.rank() < 1 || w.rank() != 2 {
-        return Err(Error::shape(format!(
-            "linear needs x [.., in] and w [out, in], got {:?} and {:?}",
-            x.shape(),
-            w.shape()
-        )));
-    }
-    let (out_f, in_f) = (w.shape()[0], w.shape()[1]);
-    if x.shape()[x.rank() - 1] != in_f {
-        return Err(Error::shape(format!(
-            "linear: x {:?} has {} input features, w {:?} takes {in_f}",
-            x.shape(),
-            x.shape()[x.rank() - 1],
-            w.shape()
-        )));
-    }
-    if let Some(b) = bias {
-        if b.shape() != [out_f] {
-            return Err(Error::shape(format!(
-                "linear: bias of shape {:?}, expected [{out_f}]",
-                b.shape()
-            )));
-        }
-    }
-    let rows = x.numel() / in_f.max(1);
-    let g = Gemm {
-        batch: 1,
-        m: rows,
-        n: out_f,
-        k: in_f,
-        trans_a: false,
-        trans_b: true,
-        a_broadcast: false,
-        b_broadcast: false,
-        variant,
-    };
-    let mut out_shape = x.shape().to_vec();
-    *out_shape.last_mut().expect("rank >= 1") = out_f;
-    let out = gemm(x, w, bias.map(|b| (b, BiasAxis::Columns)), &g, &out_shape)?;
+    let lp = LinearProduct::new(x, w, bias, variant)?;
+    let out = gemm(
+        x,
+        w,
+        bias.map(|b| (b, BiasAxis::Columns)),
+        &lp.g,
+        &lp.out_shape,
+    )?;
     let mut inputs = vec![x, w];
     inputs.extend(bias);
     Ok(Tensor::from_op(
         out,
         "linear",
         &inputs,
-        move |inputs, _, grad| {
-            let (x, w) = (&inputs[0], &inputs[1]);
-            // dx = G w: [rows, out] [out, in]
-            let gx = x
-                .requires_grad()
-                .then(|| {
-                    let t = Gemm {
-                        m: rows,
-                        n: in_f,
-                        k: out_f,
-                        trans_b: false,
-                        ..g
-                    };
-                    gemm(grad, w, None, &t, x.shape())
-                })
-                .transpose()?;
-            // dw = G^T x: [out, rows] [rows, in]
-            let gw = w
-                .requires_grad()
-                .then(|| {
-                    let t = Gemm {
-                        m: out_f,
-                        n: in_f,
-                        k: rows,
-                        trans_a: true,
-                        trans_b: false,
-                        ..g
-                    };
-                    gemm(grad, x, None, &t, w.shape())
-                })
-                .transpose()?;
-            let mut grads = vec![gx, gw];
-            if let Some(b) = inputs.get(2) {
-                let gb = b
-                    .requires_grad()
-                    .then(|| {
-                        let flat = super::reshape(grad, &[rows, out_f])?;
-                        super::sum(&flat, &[0], false)
-                    })
-                    .transpose()?;
-                grads.push(gb);
-            }
-            Ok(grads)
+        move |inputs, _, grad| lp.backward(inputs, grad),
+    ))
+}
+
+/// `leaky_relu(linear(x, w, bias), slope)` as one op: on subgroup devices the leaky ReLU
+/// runs in the product's epilogue where its kernel has one ([`gemm_epilogue`]: D_occ's
+/// 16384-row hidden layers), saving a pass that reads and writes the activation; elsewhere
+/// it runs after the product. The backward needs only the output: for a slope >= 0 the
+/// output is positive exactly where the product is (a negative slope runs as the two ops).
+pub fn linear_leaky_relu_with(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    slope: f32,
+    variant: MatmulVariant,
+) -> Result<Tensor> {
+    if !(slope >= 0.0) {
+        return super::elementwise::leaky_relu(&linear_with(x, w, bias, variant)?, slope);
+    }
+    let lp = LinearProduct::new(x, w, bias, variant)?;
+    let (c, applied) = gemm_epilogue(
+        x,
+        w,
+        bias.map(|b| (b, BiasAxis::Columns)),
+        &lp.g,
+        &lp.out_shape,
+        Some(slope),
+    )?;
+    let leaky = super::elementwise::Unary::LeakyRelu(slope);
+    let out = if applied {
+        c
+    } else {
+        super::elementwise::unary_raw(leaky, &c)?
+    };
+    let mut inputs = vec![x, w];
+    inputs.extend(bias);
+    Ok(Tensor::from_op(
+        out,
+        "linear_leaky_relu",
+        &inputs,
+        move |inputs, y, grad| {
+            // d/dz leaky(z) from y: 1 where y > 0, else the slope
+            let g_pre = super::elementwise::unary_backward(leaky, y, y, grad)?;
+            lp.backward(inputs, &g_pre)
         },
     ))
+}
+
+/// A Linear's product `x w^T` on validated shapes, and its backward.
+struct LinearProduct {
+    g: Gemm,
+    rows: usize,
+    in_f: usize,
+    out_f: usize,
+    out_shape: Vec<usize>,
+}
+
+impl LinearProduct {
+    fn new(
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        variant: MatmulVariant,
+    ) -> Result<LinearProduct> {
+        if x.rank() < 1 || w.rank() != 2 {
+            return Err(Error::shape(format!(
+                "linear needs x [.., in] and w [out, in], got {:?} and {:?}",
+                x.shape(),
+                w.shape()
+            )));
+        }
+        let (out_f, in_f) = (w.shape()[0], w.shape()[1]);
+        if x.shape()[x.rank() - 1] != in_f {
+            return Err(Error::shape(format!(
+                "linear: x {:?} has {} input features, w {:?} takes {in_f}",
+                x.shape(),
+                x.shape()[x.rank() - 1],
+                w.shape()
+            )));
+        }
+        if let Some(b) = bias {
+            if b.shape() != [out_f] {
+                return Err(Error::shape(format!(
+                    "linear: bias of shape {:?}, expected [{out_f}]",
+                    b.shape()
+                )));
+            }
+        }
+        let rows = x.numel() / in_f.max(1);
+        let g = Gemm {
+            batch: 1,
+            m: rows,
+            n: out_f,
+            k: in_f,
+            trans_a: false,
+            trans_b: true,
+            a_broadcast: false,
+            b_broadcast: false,
+            variant,
+        };
+        let mut out_shape = x.shape().to_vec();
+        *out_shape.last_mut().expect("rank >= 1") = out_f;
+        Ok(LinearProduct {
+            g,
+            rows,
+            in_f,
+            out_f,
+            out_shape,
+        })
+    }
+
+    /// Gradients of (x, w[, bias]) from the gradient of the product's output.
+    fn backward(&self, inputs: &[Tensor], grad: &Tensor) -> Result<Vec<Option<Tensor>>> {
+        let (x, w) = (&inputs[0], &inputs[1]);
+        let (g, rows, in_f, out_f) = (self.g, self.rows, self.in_f, self.out_f);
+        // dx = G w: [rows, out] [out, in]
+        let gx = x
+            .requires_grad()
+            .then(|| {
+                let t = Gemm {
+                    m: rows,
+                    n: in_f,
+                    k: out_f,
+                    trans_b: false,
+                    ..g
+                };
+                gemm(grad, w, None, &t, x.shape())
+            })
+            .transpose()?;
+        // dw = G^T x: [out, rows] [rows, in]
+        let gw = w
+            .requires_grad()
+            .then(|| {
+                let t = Gemm {
+                    m: out_f,
+                    n: in_f,
+                    k: rows,
+                    trans_a: true,
+                    trans_b: false,
+                    ..g
+                };
+                gemm(grad, x, None, &t, w.shape())
+            })
+            .transpose()?;
+        let mut grads = vec![gx, gw];
+        if let Some(b) = inputs.get(2) {
+            let gb = b
+                .requires_grad()
+                .then(|| {
+                    let flat = super::reshape(grad, &[rows, out_f])?;
+                    super::sum(&flat, &[0], false)
+                })
+                .transpose()?;
+            grads.push(gb);
+        }
+        Ok(grads)
+    }
 }

@@ -632,7 +632,7 @@ pub fn linear_leaky_relu_with(
     slope: f32,
     variant: MatmulVariant,
 ) -> Result<Tensor> {
-    if !(slope >= 0.0) {
+    if slope.is_nan() || slope < 0.0 {
         return super::elementwise::leaky_relu(&linear_with(x, w, bias, variant)?, slope);
     }
     let lp = LinearProduct::new(x, w, bias, variant)?;

@@ -131,7 +131,11 @@ fn main() {
     );
     // Where the brute force stops paying: both at growing sizes (chamfer() switches to the
     // kd-tree above BRUTE_FORCE_MAX_PAIRS, here forced either way).
-    let big = clouds(8192);
+    let big: Vec<Cloud> = meshes[..2]
+        .iter()
+        .enumerate()
+        .map(|(i, m)| Cloud::from_points(&sample_mesh(m, &format!("s{i}"), &params(8192)).unwrap()))
+        .collect();
     let (a8, b8) = (&big[0], &big[1]);
     let brute_8k = per(2, || {
         std::hint::black_box(chamfer_with(a8, b8, NearestSearch::BruteForce));

@@ -74,7 +74,7 @@ fn dist_sq(p: DVec3, x: f64, y: f64, z: f64) -> f64 {
 /// is tested against).
 fn portable_minima(a: &[DVec3], b: &Soa, rows: &mut [f64], cols: &mut [f64]) {
     for (p, row) in a.iter().zip(rows.iter_mut()) {
-        for (j, col) in cols.iter_mut().enumerate().take(b.len) {
+        for (j, col) in cols.iter_mut().enumerate() {
             let d = dist_sq(*p, b.x[j], b.y[j], b.z[j]);
             if d < *row {
                 *row = d;

@@ -685,6 +685,16 @@ fn main() -> Result<()> {
         (conv_shape(16, 128, 64, 4, 1), " (unet_tiny up ResBlock)"),
         (conv_shape(16, 32, 32, 8, 1), " (unet_tiny ResBlock)"),
         (conv_shape(16, 32, 32, 8, 2), " (unet_tiny Down)"),
+        // the same layers at batch 1, as `qemesh sample --batch 1` runs them: a few
+        // workgroups per dispatch
+        (
+            conv_shape(1, 64, 64, 4, 1),
+            " (unet_tiny ResBlock, sampling at batch 1)",
+        ),
+        (
+            conv_shape(1, 32, 32, 8, 1),
+            " (unet_tiny ResBlock, sampling at batch 1)",
+        ),
     ];
     let paper_note = if env_usize("QEMESH_BENCH_PAPER_BATCH").is_none() && cpu_adapter {
         " (paper ResBlock; b4: QEMESH_BENCH_PAPER_BATCH=4)"

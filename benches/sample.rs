@@ -6,14 +6,19 @@
 //! one after the other (no overlap of extraction with the next batch), so each figure is
 //! that stage alone; the machine may be shared, so wall times are noisy.
 //!
-//! cargo bench --bench sample -- [--batches 1,4] [--count N] [--ddpm] [--vae tiny] [--unet tiny]
+//! `--profile` then runs DDIM denoising steps at each batch under the profiler (GPU timestamps
+//! around every dispatch) and prints, per denoising step, the time by kernel family and the
+//! slowest entry points (12, or QEMESH_BENCH_TOP), with the dispatch count: the data to
+//! choose the next optimisation of sampling from.
+//!
+//! cargo bench --bench sample -- [--batches 1,4] [--count N] [--ddpm] [--vae tiny] [--unet tiny] [--profile]
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use qemesh::gpu::Gpu;
-use qemesh::model::bundle::{generate, Bundle, GenerateOptions};
-use qemesh::model::diffusion::Sampler;
+use qemesh::model::bundle::{denoise, generate, Bundle, GenerateOptions};
+use qemesh::model::diffusion::{sample_noise, Sampler};
 use qemesh::model::latents::LatentStats;
 use qemesh::model::unet::{Unet, UnetConfig};
 use qemesh::model::{Vae, VaeConfig};
@@ -135,5 +140,65 @@ fn main() {
                 );
             }
         }
+    }
+    if std::env::args().any(|a| a == "--profile") {
+        for &b in &batches {
+            profile_denoising(&gpu, &bundle, b);
+        }
+    }
+}
+
+/// DDIM steps at batch `b` under the profiler, reported per denoising step.
+fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
+    const STEPS: usize = 10;
+    let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
+    let ids: Vec<u64> = (0..b as u64).collect();
+    let sampler = Sampler::Ddim {
+        steps: STEPS,
+        eta: 0.0,
+    };
+    let x_t = sample_noise(gpu, &[b, c, n, n, n], 5, &ids, 0).unwrap();
+    let t = Instant::now();
+    let (x, p) = gpu
+        .profile(|| denoise(bundle, &sampler, None, true, 5, x_t, &ids, |_, _| {}))
+        .unwrap();
+    x.to_vec().unwrap();
+    let wall = t.elapsed().as_secs_f64() / STEPS as f64;
+    let per_step = p.scaled(STEPS);
+    let gpu_total = per_step.total_seconds();
+    println!(
+        "profiled DDIM step at batch {b} ({}): {:.1} ms wall, {:.1} ms of it in dispatches \
+         ({} dispatches per step, {:.0} us of dispatch time each on average)",
+        gpu.profile_method().describe(),
+        1e3 * wall,
+        1e3 * gpu_total,
+        per_step.dispatches(),
+        1e6 * gpu_total / per_step.dispatches().max(1) as f64
+    );
+    println!("kernel family | dispatches per step | ms per step | % of step wall | % of GPU");
+    for f in per_step.families() {
+        println!(
+            "  {}: {} | {:.2} ms | {:.1} % | {:.1} %",
+            f.family,
+            f.dispatches,
+            1e3 * f.seconds,
+            100.0 * f.seconds / wall,
+            100.0 * f.seconds / gpu_total
+        );
+    }
+    let top = std::env::var("QEMESH_BENCH_TOP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(12);
+    println!("slowest entry points | dispatches per step | ms per step | % of GPU");
+    for k in per_step.kernels.iter().take(top) {
+        println!(
+            "  {}::{}: {} | {:.2} ms | {:.1} %",
+            k.family,
+            k.entry,
+            k.dispatches,
+            1e3 * k.seconds,
+            100.0 * k.seconds / gpu_total
+        );
     }
 }

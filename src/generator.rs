@@ -304,8 +304,14 @@ impl Generator {
 
     /// Hand the buffers the generator keeps for reuse back to wgpu and return their bytes:
     /// its memory goes down to the weights until the next generation allocates its
-    /// working buffers again. Call it when generation is over for a while.
+    /// working buffers again (and repacks the conv weights again, once). Call it when
+    /// generation is over for a while.
     pub fn release_memory(&self) -> Result<u64> {
+        for store in [&self.bundle.vae.store, &self.bundle.unet.store] {
+            for var in store.vars() {
+                var.tensor().storage().clear_derived();
+            }
+        }
         self.gpu.release_cached()
     }
 
@@ -315,7 +321,9 @@ impl Generator {
         self.gpu.pool_stats().bytes_cached
     }
 
-    /// Bytes of buffers in use: the weights, and a generation's tensors while it runs.
+    /// Bytes of buffers in use: the weights, the repacked copies of the conv weights that a
+    /// generation keeps for the next one (until [`Generator::release_memory`]), and a
+    /// generation's tensors while it runs.
     pub fn bytes_in_use(&self) -> u64 {
         self.gpu.pool_stats().bytes_in_use
     }

@@ -144,8 +144,24 @@ fn on_a_host_device_it_uploads_buffers_and_releases_its_memory() {
     let mesh = g.generate(2, &fast(None)).unwrap();
     check_mesh(&mesh);
     assert_eq!(mesh.category, None);
-    // the generation's working buffers went back to the pool, not to wgpu
-    assert_eq!(g.bytes_in_use(), weights_bytes);
+    // the generation's working buffers went back to the pool, not to wgpu; what stays in
+    // use beside the weights is the conv weights' repacks, kept for the next generation,
+    // which allocates nothing more
+    let with_repacks = g.bytes_in_use();
+    assert!(
+        with_repacks > weights_bytes,
+        "the conv weights' repacks are kept"
+    );
+    assert!(
+        with_repacks < 3 * weights_bytes,
+        "{with_repacks} for {weights_bytes} of weights"
+    );
+    assert_eq!(
+        g.generate(2, &fast(None)).unwrap(),
+        mesh,
+        "the kept repacks, the same mesh"
+    );
+    assert_eq!(g.bytes_in_use(), with_repacks);
     let cached = g.cached_bytes();
     assert!(cached > 0, "a generation leaves pooled buffers");
 
@@ -176,7 +192,11 @@ fn on_a_host_device_it_uploads_buffers_and_releases_its_memory() {
     assert_eq!(i, bytemuck::cast_slice::<u32, u8>(&mesh.indices));
 
     let released = g.release_memory().unwrap();
-    assert_eq!(released, cached);
+    assert_eq!(
+        released,
+        cached + with_repacks - weights_bytes,
+        "pooled buffers and repacks"
+    );
     assert_eq!(g.cached_bytes(), 0);
     assert_eq!(g.bytes_in_use(), weights_bytes, "the weights stay");
     assert_eq!(g.release_memory().unwrap(), 0);

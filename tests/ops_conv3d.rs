@@ -1,7 +1,8 @@
 //! conv3d through the engine: every (kernel, stride, padding) the kernels take against the
 //! CPU reference on odd sizes (forward and the three gradients via autograd), multi-block
 //! shapes with z tails, both paths of the 1x1x1 conv, the few-pair weight gradient,
-//! finite-difference gradient checks,
+//! the weight repacks kept between passes until the weight changes, small dispatches in
+//! smaller workgroups, finite-difference gradient checks,
 //! and the errors for unsupported input. Both variants run everywhere: the register
 //! kernels lavapipe picks and the workgroup-tiled implicit GEMMs real GPUs pick; the
 //! register kernels' subgroup twins are checked against the plain ones bit for bit.
@@ -21,6 +22,11 @@ fn upload(shape: &[usize], data: &[f32]) -> Tensor {
 
 fn x_shape(s: &Conv3dShape) -> Vec<usize> {
     vec![s.batch, s.c_in, s.in_dims[0], s.in_dims[1], s.in_dims[2]]
+}
+
+fn out_dims_shape(s: &Conv3dShape) -> Vec<usize> {
+    let o = s.out_dims();
+    vec![s.batch, s.c_out, o[0], o[1], o[2]]
 }
 
 fn w_shape(s: &Conv3dShape) -> Vec<usize> {
@@ -379,6 +385,154 @@ fn few_pair_weight_gradient_runs_on_lanes_and_matches_the_reference() {
         // Sums over up to 262144 products of [-1, 1] values.
         assert_close(&gw.to_vec().unwrap(), &want, RTOL, 1e-2, &format!("{s:?}"));
     }
+}
+
+#[test]
+fn weight_repacks_are_kept_until_the_weight_changes() {
+    // The forward and input-gradient repacks are kept on the weight's buffer: a second
+    // pass on the same weight runs no repack, a write to the weight (a kernel binding it
+    // read-write, as AdamW does, or an upload, as checkpoint loading does) drops them, and
+    // every result matches the reference for the weight it had at the time. A stride-1
+    // conv's input gradient (the forward kernel on the flipped weight) and a stride-2 one
+    // (the gather kernel) keep their repacks apart from the forward's.
+    let own = Gpu::new().unwrap();
+    for (i, (stride, pad)) in [(1, 1), (2, 1)].into_iter().enumerate() {
+        let s = Conv3dShape {
+            batch: 1,
+            c_in: 3,
+            c_out: 10,
+            in_dims: [5, 4, 8],
+            kernel: 3,
+            stride,
+            pad,
+        };
+        let seed = 1500 + 10 * i as u64;
+        let x = random_vec(seed, s.input_len(), -1.0, 1.0);
+        let gy = random_vec(seed + 3, s.output_len(), -1.0, 1.0);
+        let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
+        let (xt, gyt) = (put(&x_shape(&s), &x), put(&out_dims_shape(&s), &gy));
+        let mut w = random_vec(seed + 1, s.weight_len(), -1.0, 1.0);
+        let wt = put(&w_shape(&s), &w);
+        // (forward, input gradient, repack dispatches) on the weight as it is now
+        let run = || {
+            let ((y, gx), p) = own
+                .profile(|| {
+                    let y = conv3d::forward_raw(&xt, &wt, None, &s)?;
+                    let gx = conv3d::backward_input_raw(&gyt, &wt, &s)?;
+                    Ok((y.to_vec()?, gx.to_vec()?))
+                })
+                .unwrap();
+            let repacks: u64 = p
+                .kernels
+                .iter()
+                .filter(|k| k.entry.starts_with("conv3d_repack_weight"))
+                .map(|k| k.dispatches)
+                .sum();
+            (y, gx, repacks)
+        };
+        let check = |w: &[f32], y: &[f32], gx: &[f32], what: &str| {
+            let want_y = reference::conv3d_forward(&s, &x, w, None);
+            let want_gx = reference::conv3d_backward_input(&s, &gy, w);
+            assert_close(y, &want_y, RTOL, ATOL, &format!("forward {what} {s:?}"));
+            assert_close(
+                gx,
+                &want_gx,
+                RTOL,
+                ATOL,
+                &format!("input grad {what} {s:?}"),
+            );
+        };
+        let (y0, gx0, r0) = run();
+        assert_eq!(r0, 2, "{s:?}: the first passes repack the weight twice");
+        check(&w, &y0, &gx0, "first");
+        let (y1, gx1, r1) = run();
+        assert_eq!(r1, 0, "{s:?}: the second passes reuse both repacks");
+        assert_eq!((&y0, &gx0), (&y1, &gx1), "{s:?}: reused repacks, same bits");
+        // A kernel that writes the weight in place (as AdamW does): copy another weight in.
+        let w2 = random_vec(seed + 7, s.weight_len(), -1.0, 1.0);
+        ops::optim::copy_into(&wt, &put(&w_shape(&s), &w2)).unwrap();
+        let before = wt.storage().writes();
+        let (y2, gx2, r2) = run();
+        assert_eq!(r2, 2, "{s:?}: a kernel wrote the weight: repacked");
+        assert_eq!(
+            wt.storage().writes(),
+            before,
+            "{s:?}: reading the weight is no write"
+        );
+        check(&w2, &y2, &gx2, "after an in-place kernel");
+        // An upload into the weight (as checkpoint loading does).
+        w.iter_mut().for_each(|v| *v = -*v);
+        own.write(wt.storage(), bytemuck::cast_slice(&w)).unwrap();
+        let (y3, gx3, r3) = run();
+        assert_eq!(r3, 2, "{s:?}: an upload changed the weight: repacked");
+        check(&w, &y3, &gx3, "after an upload");
+    }
+}
+
+#[test]
+fn small_dispatches_run_in_smaller_workgroups_with_the_same_result() {
+    // At batch 1 the U-Net's 4^3 convs are 64 forward invocations; on a CPU adapter with
+    // more threads than that makes 64-wide workgroups, they run in smaller ones (down to
+    // the subgroup size). The result does not depend on the workgroup size: the same bits
+    // as the batch-2 conv's first half, where the dispatch is large enough for 64.
+    let own = Gpu::new().unwrap();
+    let one = Conv3dShape {
+        batch: 1,
+        c_in: 64,
+        c_out: 64,
+        in_dims: [4, 4, 4],
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    let cpu = own.info().device_type == wgpu::DeviceType::Cpu;
+    let min = own.subgroup_lanes().map_or(8, |l| l as usize);
+    let wg = own.workgroup_size_for(64, 64);
+    if cpu {
+        // the largest power of two that gives every thread a workgroup, or the subgroup size
+        assert!(
+            wg.is_power_of_two() && (min.min(64)..=64).contains(&wg),
+            "{wg}"
+        );
+        assert!(
+            wg == min || 64usize.div_ceil(wg) >= threads,
+            "{wg} for {threads} threads"
+        );
+        assert!(
+            wg == 64 || 64usize.div_ceil(2 * wg) < threads,
+            "{wg} for {threads} threads"
+        );
+    } else {
+        assert_eq!(wg, 64, "GPUs keep the kernel's workgroup size");
+    }
+    assert_eq!(
+        own.workgroup_size_for(64 * 64 * threads, 64),
+        64,
+        "a large dispatch keeps 64"
+    );
+    let x = random_vec(1600, 2 * one.input_len(), -1.0, 1.0);
+    let w = random_vec(1601, one.weight_len(), -1.0, 1.0);
+    let b = random_vec(1602, one.c_out, -1.0, 1.0);
+    let put = |shape: &[usize], d: &[f32]| Tensor::from_slice(&own, shape, d).unwrap();
+    let (wt, bt) = (put(&w_shape(&one), &w), put(&[64], &b));
+    let two = Conv3dShape { batch: 2, ..one };
+    let y1 = conv3d::forward_raw(
+        &put(&x_shape(&one), &x[..one.input_len()]),
+        &wt,
+        Some(&bt),
+        &one,
+    )
+    .unwrap()
+    .to_vec()
+    .unwrap();
+    let y2 = conv3d::forward_raw(&put(&x_shape(&two), &x), &wt, Some(&bt), &two)
+        .unwrap()
+        .to_vec()
+        .unwrap();
+    assert_eq!(y1, y2[..y1.len()], "batch 1 in small workgroups vs batch 2");
+    let want = reference::conv3d_forward(&one, &x[..one.input_len()], &w, Some(&b));
+    assert_close(&y1, &want, RTOL, ATOL, "batch 1 forward");
 }
 
 #[test]

@@ -11,7 +11,7 @@ mod profile;
 
 pub use device::{adapter_summary, list_adapters, no_adapter_message, AdapterSummary};
 pub use pipeline_cache::location as pipeline_cache_location;
-pub use pool::{PoolStats, Storage};
+pub use pool::{DerivedKey, PoolStats, Storage};
 pub use profile::{FamilyTime, KernelTime, Profile, ProfileMethod};
 
 use std::collections::HashMap;
@@ -348,6 +348,25 @@ impl Gpu {
     pub fn kernel_variants(&self) -> KernelVariants {
         *lock(&self.0.variants)
     }
+    /// Invocations per workgroup for a dispatch of `invocations` on a kernel written for
+    /// `max` (a power of two): `max`, halved down to the subgroup size (8 without subgroups)
+    /// while the dispatch would have fewer workgroups than a CPU adapter has threads to run
+    /// them. lavapipe hands whole workgroups to its threads (one per CPU), so at batch 1 the
+    /// U-Net's 4³ convs, 64 invocations, were one workgroup and one thread computed them
+    /// alone (`cargo bench --bench kernels`, the "sampling at batch 1" lines). GPUs keep
+    /// `max`.
+    pub fn workgroup_size_for(&self, invocations: usize, max: usize) -> usize {
+        if self.0.info.device_type != wgpu::DeviceType::Cpu {
+            return max;
+        }
+        let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+        let min = self.subgroup_lanes().map_or(8, |s| s as usize).min(max);
+        let mut wg = max;
+        while wg > min && invocations.div_ceil(wg) < threads {
+            wg /= 2;
+        }
+        wg
+    }
     /// Whether conv3d and matmul run their workgroup-tiled variants on this device.
     pub fn tiled_kernels(&self) -> bool {
         self.kernel_variants().tiled_on(self.0.info.device_type)
@@ -465,6 +484,7 @@ impl Gpu {
         // dispatches still waiting in the encoder. Those may still read this (recycled)
         // buffer's previous contents, so submit them first.
         self.flush()?;
+        storage.mark_written();
         if !data.is_empty() {
             self.0.queue.write_buffer(storage.buffer(), 0, data);
         }
@@ -484,6 +504,10 @@ impl Gpu {
         }
         let read_only: Vec<bool> = launch.args.iter().map(|a| a.read_only).collect();
         let pipeline = self.pipeline(launch, &read_only)?;
+        // Values derived from what this dispatch may write are stale from here on.
+        for arg in launch.args.iter().filter(|a| !a.read_only) {
+            arg.storage.mark_written();
+        }
         let (wx, wy, wz) = self.fold(launch)?;
         let mut rec = lock(&self.0.recording);
         let wall_profile = matches!(

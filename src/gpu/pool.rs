@@ -8,7 +8,9 @@
 //! later submission (submissions execute in order). The one operation that jumps the queue is
 //! `queue.write_buffer`, which runs at the start of the next submit; `Gpu::write` therefore
 //! submits pending work before writing, and params uniforms are never reused within a batch.
+use std::any::Any;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::lock;
@@ -69,7 +71,15 @@ pub struct Storage {
     class: u64,
     kind: Kind,
     pool: Arc<Mutex<Pool>>,
+    /// Values computed from the contents (conv3d's weight repacks), each under its key;
+    /// emptied whenever the contents change ([`Storage::mark_written`]).
+    derived: Mutex<Vec<(DerivedKey, Arc<dyn Any + Send + Sync>)>>,
+    /// How many times the contents were changed: the cache's check in tests.
+    writes: AtomicU64,
 }
+
+/// What a derived value is (a repack's kind and the shape it was made for).
+pub type DerivedKey = (&'static str, [usize; 4]);
 
 impl Storage {
     pub fn buffer(&self) -> &wgpu::Buffer {
@@ -91,6 +101,44 @@ impl Storage {
     /// Whether a vec4 view of the bound range reaches every float of the tensor.
     pub fn vec4_view_covers(&self) -> bool {
         self.binding_bytes() >= self.bytes.next_multiple_of(16)
+    }
+
+    /// Record that the contents change: every dispatch that binds this buffer read-write
+    /// and every `Gpu::write` calls it as it is recorded, before any later dispatch can read
+    /// the new contents, so a derived value is dropped before it could go stale.
+    pub(crate) fn mark_written(&self) {
+        self.writes.fetch_add(1, Ordering::Relaxed);
+        self.clear_derived();
+    }
+
+    /// Drop the derived values (their buffers go back to the pool); they are computed
+    /// again when next needed.
+    pub fn clear_derived(&self) {
+        let derived = std::mem::take(&mut *lock(&self.derived));
+        drop(derived);
+    }
+
+    /// How many recorded dispatches or writes changed the contents so far.
+    pub fn writes(&self) -> u64 {
+        self.writes.load(Ordering::Relaxed)
+    }
+
+    /// The value derived from the current contents under `key`, if one was stored since
+    /// they last changed.
+    pub fn derived<T: Any + Send + Sync + Clone>(&self, key: &DerivedKey) -> Option<T> {
+        lock(&self.derived)
+            .iter()
+            .find(|(k, _)| k == key)
+            .and_then(|(_, v)| v.downcast_ref::<T>().cloned())
+    }
+
+    /// Keep `value`, computed from the current contents, under `key` until they change.
+    /// Only for values computed by dispatches recorded after the contents' last change
+    /// (so that they are what a dispatch recorded now would compute).
+    pub fn set_derived<T: Any + Send + Sync>(&self, key: DerivedKey, value: T) {
+        let mut d = lock(&self.derived);
+        d.retain(|(k, _)| *k != key);
+        d.push((key, Arc::new(value)));
     }
 }
 
@@ -169,6 +217,8 @@ fn take_kind(
         class,
         kind,
         pool: pool.clone(),
+        derived: Mutex::new(Vec::new()),
+        writes: AtomicU64::new(0),
     })
 }
 

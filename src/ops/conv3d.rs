@@ -211,6 +211,13 @@ fn constants(s: &Conv3dShape) -> Vec<(&'static str, f64)> {
     ]
 }
 
+/// Set the override constant `name` (present in `constants`) to `value`.
+fn set_constant(constants: &mut [(&'static str, f64)], name: &str, value: usize) {
+    for c in constants.iter_mut().filter(|c| c.0 == name) {
+        c.1 = value as f64;
+    }
+}
+
 fn out_shape(s: &Conv3dShape) -> Vec<usize> {
     let o = s.out_dims();
     vec![s.batch, s.c_out, o[0], o[1], o[2]]
@@ -304,21 +311,48 @@ pub fn forward_raw(
     s: &Conv3dShape,
 ) -> Result<Tensor> {
     trust(x);
-    let gpu = x.gpu();
     let c = constants(s);
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
-    let packed = Tensor::empty(gpu, &[s.c_in * taps * p.c_out_padded as usize])?;
-    launch(
-        x,
-        "conv3d_repack_weight_forward",
-        &c,
-        &p,
-        &[Arg::read(w.storage()), Arg::write(packed.storage())],
-        // one invocation per 4 packed channels (c_out_padded is a multiple of 8)
-        workgroups_for(packed.numel() / 4, WG),
-    )?;
+    let len = s.c_in * taps * p.c_out_padded as usize;
+    let packed = packed_weight(w, "conv3d_repack_weight_forward", &c, &p, len, s)?;
     forward_packed(x, &packed, bias, s)
+}
+
+/// `w` repacked by the repack entry `entry` (`len` floats), or the repack kept on the
+/// weight's buffer since its contents last changed ([`Storage::derived`]): sampling runs
+/// every conv of the U-Net 50 times per shape on the same weights, and the 16 repacks per
+/// step were 7 % of a DDIM step's GPU time at batch 1 (`cargo bench --bench sample --
+/// --profile`). Training updates the weights every step, so it repacks as before.
+///
+/// [`Storage::derived`]: crate::gpu::Storage::derived
+fn packed_weight(
+    w: &Tensor,
+    entry: &'static str,
+    constants: &[(&'static str, f64)],
+    p: &Conv3dParams,
+    len: usize,
+    s: &Conv3dShape,
+) -> Result<Tensor> {
+    let flip = constants
+        .iter()
+        .any(|&(name, v)| name == "FLIP_TAPS" && v != 0.0);
+    let key = (entry, [s.c_in, s.c_out, s.kernel, usize::from(flip)]);
+    if let Some(packed) = w.storage().derived::<Tensor>(&key) {
+        return Ok(packed);
+    }
+    let packed = Tensor::empty(w.gpu(), &[len])?;
+    launch(
+        w,
+        entry,
+        constants,
+        p,
+        &[Arg::read(w.storage()), Arg::write(packed.storage())],
+        // one invocation per 4 packed channels (the padded channel counts are multiples of 8)
+        workgroups_for(len / 4, WG),
+    )?;
+    w.storage().set_derived(key, packed.clone());
+    Ok(packed)
 }
 
 /// The forward's kernel on a weight already repacked ([c_in, taps, c_out_padded]).
@@ -349,6 +383,11 @@ fn forward_packed(
         "conv3d_forward_subgroup"
     };
     let twin_fits = o[2].is_multiple_of(4) && (aligned || x.storage().vec4_view_covers());
+    // Small dispatches (the U-Net at batch 1) in smaller workgroups, so that every thread
+    // of a CPU adapter gets one: the 4^3 64-channel forward 13.2 -> 19.9 GFLOP/s
+    // (interleaved, docs/benchmarks.md).
+    let wg = gpu.workgroup_size_for(n, WG);
+    set_constant(&mut with_bias, "WG", wg);
     launch_on(
         entry_for(x, per_block, twin_fits, "conv3d_forward", twin),
         x,
@@ -360,7 +399,7 @@ fn forward_packed(
             Arg::read(bias.map_or(packed.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
-        workgroups_for(n, WG),
+        workgroups_for(n, wg),
     )?;
     Ok(y)
 }
@@ -394,18 +433,10 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     let mut c = constants(s);
     let p = Conv3dParams::new(s);
     let taps = s.kernel.pow(3);
-    let packed = Tensor::empty(gpu, &[s.c_out * taps * p.c_in_padded as usize])?;
+    let len = s.c_out * taps * p.c_in_padded as usize;
     let transposed = transposed_forward(s);
     c.push(("FLIP_TAPS", if transposed.is_some() { 1.0 } else { 0.0 }));
-    launch(
-        gy,
-        "conv3d_repack_weight_backward_input",
-        &c,
-        &p,
-        &[Arg::read(w.storage()), Arg::write(packed.storage())],
-        // one invocation per 4 packed channels (c_in_padded is a multiple of 8)
-        workgroups_for(packed.numel() / 4, WG),
-    )?;
+    let packed = packed_weight(w, "conv3d_repack_weight_backward_input", &c, &p, len, s)?;
     if let Some(t) = transposed {
         return forward_packed(gy, &packed, None, &t);
     }

@@ -436,7 +436,17 @@ impl Bench {
             return Ok(());
         }
         let tiled = variant == Conv3dVariant::Tiled;
+        // The register kernels keep a weight's repacks until it is written: sampling's
+        // passes reuse them, training's repack once per step (AdamW writes the weights).
+        // The sampling lines time the first, the others the second.
+        let keep_repacks = label.contains("sampling");
+        let forget = |w: &Tensor| {
+            if !keep_repacks {
+                w.storage().clear_derived();
+            }
+        };
         let forward = |x: &Tensor, w: &Tensor, b: &Tensor, s: &Conv3dShape| {
+            forget(w);
             if tiled {
                 conv3d_tiled::forward_raw(x, w, Some(b), s)
             } else {
@@ -445,6 +455,7 @@ impl Bench {
             .map(drop)
         };
         let backward_input = |gy: &Tensor, w: &Tensor, s: &Conv3dShape| {
+            forget(w);
             if tiled {
                 conv3d_tiled::backward_input_raw(gy, w, s)
             } else {
@@ -686,7 +697,7 @@ fn main() -> Result<()> {
         (conv_shape(16, 32, 32, 8, 1), " (unet_tiny ResBlock)"),
         (conv_shape(16, 32, 32, 8, 2), " (unet_tiny Down)"),
         // the same layers at batch 1, as `qemesh sample --batch 1` runs them: a few
-        // workgroups per dispatch
+        // workgroups per dispatch, and the weights' repacks kept from pass to pass
         (
             conv_shape(1, 64, 64, 4, 1),
             " (unet_tiny ResBlock, sampling at batch 1)",

@@ -108,13 +108,16 @@ fn main() {
 
     // Attention at the U-Net's shapes: T = 512 (8³ latents) and 64 (4³), E = 32–128 with 4
     // heads; B8 T512 E32 is the line earlier logs report, B16 T512 E64 unet_tiny's middle
-    // at the bench's batch 16.
+    // at the bench's batch 16, B1 T512 E32 and B1 T64 E64 its 8³ and 4³ levels at batch 1.
     if run("attention") {
         let shapes = [
             (8, 512, 32, 4),
             (16, 512, 64, 4),
             (8, 512, 128, 4),
             (8, 64, 128, 4),
+            // unet_tiny's attention at 8³ and 4³ as `qemesh sample --batch 1` runs it
+            (1, 512, 32, 4),
+            (1, 64, 64, 4),
         ];
         for (i, &(bt, t, e, h)) in shapes.iter().enumerate() {
             let seed = 5 + 4 * i as u64;

@@ -7,9 +7,9 @@
 //! that stage alone; the machine may be shared, so wall times are noisy.
 //!
 //! `--profile` then runs DDIM denoising steps at each batch under the profiler (GPU timestamps
-//! around every dispatch) and prints, per denoising step, the time by kernel family and the
-//! slowest entry points (12, or QEMESH_BENCH_TOP), with the dispatch count: the data to
-//! choose the next optimisation of sampling from.
+//! around every dispatch) and prints, per denoising step and then for the decoding of the
+//! batch, the time by kernel family and the slowest entry points (12, or QEMESH_BENCH_TOP),
+//! with the dispatch counts: the data to choose the next optimisation of sampling from.
 //!
 //! cargo bench --bench sample -- [--batches 1,4] [--count N] [--ddpm] [--vae tiny] [--unet tiny] [--profile]
 use std::collections::BTreeMap;
@@ -148,7 +148,8 @@ fn main() {
     }
 }
 
-/// DDIM steps at batch `b` under the profiler, reported per denoising step.
+/// DDIM steps at batch `b` under the profiler, reported per denoising step, then the decoding
+/// of their latents.
 fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
     const STEPS: usize = 10;
     let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
@@ -158,24 +159,42 @@ fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
         eta: 0.0,
     };
     let x_t = sample_noise(gpu, &[b, c, n, n, n], 5, &ids, 0).unwrap();
+    let _g = qemesh::tensor::no_grad();
     let t = Instant::now();
     let (x, p) = gpu
         .profile(|| denoise(bundle, &sampler, None, true, 5, x_t, &ids, |_, _| {}))
         .unwrap();
     x.to_vec().unwrap();
     let wall = t.elapsed().as_secs_f64() / STEPS as f64;
-    let per_step = p.scaled(STEPS);
+    print_profile(
+        gpu,
+        &format!("DDIM step at batch {b}"),
+        wall,
+        &p.scaled(STEPS),
+    );
+    // The decoders on the denoised latents, as `generate` runs them after the sampler.
+    let t = Instant::now();
+    let (_, p) = gpu
+        .profile(|| qemesh::model::bridge::decode(&bundle.vae, &x))
+        .unwrap();
+    let wall = t.elapsed().as_secs_f64();
+    print_profile(gpu, &format!("decoding of a batch of {b}"), wall, &p);
+}
+
+/// One profiled stage (`per_step`: its dispatches, already divided by the steps) by kernel
+/// family and by entry point.
+fn print_profile(gpu: &Gpu, what: &str, wall: f64, per_step: &qemesh::gpu::Profile) {
     let gpu_total = per_step.total_seconds();
     println!(
-        "profiled DDIM step at batch {b} ({}): {:.1} ms wall, {:.1} ms of it in dispatches \
-         ({} dispatches per step, {:.0} us of dispatch time each on average)",
+        "profiled {what} ({}): {:.1} ms wall, {:.1} ms of it in dispatches ({} dispatches, \
+         {:.0} us of dispatch time each on average)",
         gpu.profile_method().describe(),
         1e3 * wall,
         1e3 * gpu_total,
         per_step.dispatches(),
         1e6 * gpu_total / per_step.dispatches().max(1) as f64
     );
-    println!("kernel family | dispatches per step | ms per step | % of step wall | % of GPU");
+    println!("kernel family | dispatches | ms | % of wall | % of GPU");
     for f in per_step.families() {
         println!(
             "  {}: {} | {:.2} ms | {:.1} % | {:.1} %",
@@ -190,7 +209,7 @@ fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(12);
-    println!("slowest entry points | dispatches per step | ms per step | % of GPU");
+    println!("slowest entry points | dispatches | ms | % of GPU");
     for k in per_step.kernels.iter().take(top) {
         println!(
             "  {}::{}: {} | {:.2} ms | {:.1} %",

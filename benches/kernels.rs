@@ -481,14 +481,23 @@ impl Bench {
         let b = self.random(3, &[s.c_out])?;
         let gy = self.random(4, &[s.batch, s.c_out, o[0], o[1], o[2]])?;
         // Warm-up shape: the same pipelines (constants, and the z extent, which picks the
-        // z block), little data.
-        let small = Conv3dShape {
-            batch: 1,
-            in_dims: [8, 8, s.in_dims[2]],
-            ..s
+        // z block), little data. Batch-1 shapes warm up on themselves: their dispatches are
+        // small enough to run in smaller workgroups (`Gpu::workgroup_size_for`), a pipeline
+        // of its own that the 8 x 8 warm-up would not compile.
+        let small = if s.batch == 1 {
+            s
+        } else {
+            Conv3dShape {
+                batch: 1,
+                in_dims: [8, 8, s.in_dims[2]],
+                ..s
+            }
         };
         let so = small.out_dims();
-        let xs = self.random(5, &[1, s.c_in, 8, 8, s.in_dims[2]])?;
+        let xs = self.random(
+            5,
+            &[1, s.c_in, small.in_dims[0], small.in_dims[1], s.in_dims[2]],
+        )?;
         let gys = self.random(6, &[1, s.c_out, so[0], so[1], so[2]])?;
         let flops = 2.0 * s.macs() as f64;
         let m = self.measure(|| forward(&xs, &w, &b, &small), || forward(&x, &w, &b, &s))?;

@@ -259,3 +259,43 @@ fn trusted_families_compile_without_runtime_checks_and_still_compute() {
     let want: Vec<f32> = (0..33).map(|i| i as f32).collect();
     assert_close(&out.to_vec().unwrap(), &want, 0.0, 0.0, "trusted kernel");
 }
+
+#[test]
+fn derived_values_live_until_the_buffer_is_written() {
+    // A value derived from a buffer's contents (conv3d's weight repacks) is kept until a
+    // dispatch binds the buffer read-write or an upload writes it, and one computed before
+    // a write that another thread recorded meanwhile is not kept at all.
+    let g = gpu();
+    let t = Tensor::from_slice(g, &[4], &[1.0, 2.0, 3.0, 4.0]).unwrap();
+    let s = t.storage();
+    let key = ("test", [1, 2, 3, 4]);
+    assert_eq!(s.derived::<u32>(&key), None);
+    let before = s.writes();
+    s.set_derived(key, 7u32, before);
+    assert_eq!(s.derived::<u32>(&key), Some(7));
+    assert_eq!(
+        s.derived::<u32>(&("other", [1, 2, 3, 4])),
+        None,
+        "another key"
+    );
+    // Reading the buffer keeps it; an in-place kernel writing it drops it.
+    let _sum = ops::sum_all(&t).unwrap().item().unwrap();
+    assert_eq!(s.derived::<u32>(&key), Some(7), "a read is no write");
+    ops::optim::copy_into(&t, &Tensor::from_slice(g, &[4], &[5.0; 4]).unwrap()).unwrap();
+    assert_eq!(s.writes(), before + 1);
+    assert_eq!(s.derived::<u32>(&key), None, "a kernel wrote the buffer");
+    // A value computed before that write is refused.
+    s.set_derived(key, 8u32, before);
+    assert_eq!(
+        s.derived::<u32>(&key),
+        None,
+        "computed before the last write"
+    );
+    s.set_derived(key, 9u32, s.writes());
+    assert_eq!(s.derived::<u32>(&key), Some(9));
+    g.write(s, bytemuck::cast_slice(&[0.0f32; 4])).unwrap();
+    assert_eq!(s.derived::<u32>(&key), None, "an upload wrote the buffer");
+    s.set_derived(key, 10u32, s.writes());
+    s.clear_derived();
+    assert_eq!(s.derived::<u32>(&key), None, "cleared");
+}

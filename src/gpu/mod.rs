@@ -359,7 +359,10 @@ impl Gpu {
         if self.0.info.device_type != wgpu::DeviceType::Cpu {
             return max;
         }
-        let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+        // Read once: on Linux it reads the affinity mask and the cgroup's CPU quota.
+        static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+        let threads =
+            *THREADS.get_or_init(|| std::thread::available_parallelism().map_or(1, |t| t.get()));
         let min = self.subgroup_lanes().map_or(8, |s| s as usize).min(max);
         let mut wg = max;
         while wg > min && invocations.div_ceil(wg) < threads {

@@ -132,11 +132,15 @@ impl Storage {
             .and_then(|(_, v)| v.downcast_ref::<T>().cloned())
     }
 
-    /// Keep `value`, computed from the current contents, under `key` until they change.
-    /// Only for values computed by dispatches recorded after the contents' last change
-    /// (so that they are what a dispatch recorded now would compute).
-    pub fn set_derived<T: Any + Send + Sync>(&self, key: DerivedKey, value: T) {
+    /// Keep `value` under `key` until the contents change: a value computed by dispatches
+    /// recorded when [`Storage::writes`] was `writes`. If a write was recorded since (by
+    /// another thread), the value may be of the old contents and is not kept.
+    pub fn set_derived<T: Any + Send + Sync>(&self, key: DerivedKey, value: T, writes: u64) {
         let mut d = lock(&self.derived);
+        // Under the lock that `mark_written` clears through, after it counted the write.
+        if self.writes() != writes {
+            return;
+        }
         d.retain(|(k, _)| *k != key);
         d.push((key, Arc::new(value)));
     }

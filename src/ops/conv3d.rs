@@ -338,6 +338,7 @@ fn packed_weight(
         .iter()
         .any(|&(name, v)| name == "FLIP_TAPS" && v != 0.0);
     let key = (entry, [s.c_in, s.c_out, s.kernel, usize::from(flip)]);
+    let writes = w.storage().writes();
     if let Some(packed) = w.storage().derived::<Tensor>(&key) {
         return Ok(packed);
     }
@@ -351,7 +352,7 @@ fn packed_weight(
         // one invocation per 4 packed channels (the padded channel counts are multiples of 8)
         workgroups_for(len / 4, WG),
     )?;
-    w.storage().set_derived(key, packed.clone());
+    w.storage().set_derived(key, packed.clone(), writes);
     Ok(packed)
 }
 

@@ -74,7 +74,8 @@ pub struct Storage {
     /// Values computed from the contents (conv3d's weight repacks), each under its key;
     /// emptied whenever the contents change ([`Storage::mark_written`]).
     derived: Mutex<Vec<(DerivedKey, Arc<dyn Any + Send + Sync>)>>,
-    /// How many times the contents were changed: the cache's check in tests.
+    /// How many times the contents were changed: what `set_derived` checks a value's
+    /// computation against (a write recorded meanwhile makes it stale).
     writes: AtomicU64,
 }
 

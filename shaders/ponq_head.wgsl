@@ -195,3 +195,70 @@ fn cholesky_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num
     out0[base + 4u * s] = d21;
     out0[base + 5u * s] = d22 * softplus_slope(in0[base + 5u * s]);
 }
+
+// ---- square_quadric: raw (s_xx, s_xy, s_xz, s_yy, s_yz, s_zz) of a symmetric S, with
+// 1/sqrt(3) added to its diagonal, A = S S as (xx, xy, xz, yy, yz, zz). Unlike a Cholesky
+// factor, the square root of a PSD matrix is continuous in it: the Cholesky factor of n nᵀ
+// flips the sign of a column where n_x changes sign (axis-aligned faces, cylinders), which
+// a smooth network cannot follow. The offset makes a zero raw A = I / 3, the best constant.
+
+const SQUARE_OFFSET: f32 = 0.57735027;
+
+struct Sym {
+    d: vec3<f32>, // s_xx, s_yy, s_zz (offset included)
+    xy: f32,
+    xz: f32,
+    yz: f32,
+}
+
+fn load_sym(base: u32) -> Sym {
+    let s = params.cells;
+    return Sym(
+        vec3<f32>(in0[base], in0[base + 3u * s], in0[base + 5u * s]) + vec3<f32>(SQUARE_OFFSET),
+        in0[base + s],
+        in0[base + 2u * s],
+        in0[base + 4u * s],
+    );
+}
+
+@compute @workgroup_size(WG)
+fn square_quadric_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                          @builtin(local_invocation_index) lid: u32) {
+    let g = item_index(wid, nwg, lid);
+    if (g >= params.items) { return; }
+    let base = group_base(g, 6u);
+    let s = params.cells;
+    let m = load_sym(base);
+    out0[base] = m.d.x * m.d.x + m.xy * m.xy + m.xz * m.xz;                 // xx
+    out0[base + s] = m.d.x * m.xy + m.xy * m.d.y + m.xz * m.yz;             // xy
+    out0[base + 2u * s] = m.d.x * m.xz + m.xy * m.yz + m.xz * m.d.z;        // xz
+    out0[base + 3u * s] = m.xy * m.xy + m.d.y * m.d.y + m.yz * m.yz;        // yy
+    out0[base + 4u * s] = m.xy * m.xz + m.d.y * m.yz + m.yz * m.d.z;        // yz
+    out0[base + 5u * s] = m.xz * m.xz + m.yz * m.yz + m.d.z * m.d.z;        // zz
+}
+
+@compute @workgroup_size(WG)
+fn square_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                           @builtin(local_invocation_index) lid: u32) {
+    let g = item_index(wid, nwg, lid);
+    if (g >= params.items) { return; }
+    let base = group_base(g, 6u);
+    let s = params.cells;
+    let m = load_sym(base);
+    let gxx = in1[base];
+    let gxy = in1[base + s];
+    let gxz = in1[base + 2u * s];
+    let gyy = in1[base + 3u * s];
+    let gyz = in1[base + 4u * s];
+    let gzz = in1[base + 5u * s];
+    // d (Σ_c g_c A_c) / d s for each of S's six entries.
+    out0[base] = 2.0 * m.d.x * gxx + m.xy * gxy + m.xz * gxz;
+    out0[base + s] = 2.0 * m.xy * gxx + (m.d.x + m.d.y) * gxy + m.yz * gxz + 2.0 * m.xy * gyy
+        + m.xz * gyz;
+    out0[base + 2u * s] = 2.0 * m.xz * gxx + m.yz * gxy + (m.d.x + m.d.z) * gxz + m.xy * gyz
+        + 2.0 * m.xz * gzz;
+    out0[base + 3u * s] = m.xy * gxy + 2.0 * m.d.y * gyy + m.yz * gyz;
+    out0[base + 4u * s] = m.xz * gxy + m.xy * gxz + 2.0 * m.yz * gyy + (m.d.y + m.d.z) * gyz
+        + 2.0 * m.yz * gzz;
+    out0[base + 5u * s] = m.xz * gxz + m.yz * gyz + 2.0 * m.d.z * gzz;
+}

@@ -43,6 +43,18 @@ fn quadric_group(r: &[f64]) -> Vec<f64> {
     vec![a(0, 0), a(0, 1), a(0, 2), a(1, 1), a(1, 2), a(2, 2)]
 }
 
+/// A = S S for S symmetric with (xx, xy, xz, yy, yz, zz) = r + (1/√3, 0, 0, 1/√3, 0, 1/√3).
+fn square_group(r: &[f64]) -> Vec<f64> {
+    let o = 1.0 / 3f64.sqrt();
+    let m = [
+        [r[0] + o, r[1], r[2]],
+        [r[1], r[3] + o, r[4]],
+        [r[2], r[4], r[5] + o],
+    ];
+    let a = |i: usize, j: usize| (0..3).map(|k| m[i][k] * m[k][j]).sum::<f64>();
+    vec![a(0, 0), a(0, 1), a(0, 2), a(1, 1), a(1, 2), a(2, 2)]
+}
+
 /// Apply a per-(b, k, cell) group function to a `[B, per·K, N, N, N]` array.
 fn map_groups(raw: &[f32], per: usize, n: usize, f: &dyn Fn(&[f64]) -> Vec<f64>) -> Vec<f64> {
     let cells = n * n * n;
@@ -317,6 +329,116 @@ fn cholesky_quadric_gradient_matches_finite_differences() {
         "cholesky_quadric",
         |t| ponq_head::cholesky_quadric(&t[0], 2),
     );
+}
+
+#[test]
+fn square_quadric_matches_reference() {
+    let g = gpu();
+    let shape = [B, 6 * K, N, N, N];
+    let raw = random_vec(17, B * 6 * K * CELLS, -2.0, 2.0);
+    let t = Tensor::from_slice(g, &shape, &raw).unwrap();
+    let got = ponq_head::square_quadric(&t, K).unwrap().to_vec().unwrap();
+    let want = map_groups(&raw, 6, N, &square_group);
+    assert_close(&got, &to_f32(&want), 2e-5, 1e-6, "square_quadric");
+    // A = S², S symmetric: PSD (diagonal >= 0, 2x2 minors >= 0).
+    for gi in 0..B * K * CELLS {
+        let (bk, cell) = (gi / CELLS, gi % CELLS);
+        let a = |j: usize| got[(bk * 6 + j) * CELLS + cell] as f64;
+        assert!(a(0) >= 0.0 && a(3) >= 0.0 && a(5) >= 0.0, "group {gi}");
+        assert!(
+            a(0) * a(3) >= a(1) * a(1) * (1.0 - 1e-4) - 1e-9,
+            "group {gi}"
+        );
+        assert!(
+            a(3) * a(5) >= a(4) * a(4) * (1.0 - 1e-4) - 1e-9,
+            "group {gi}"
+        );
+    }
+    let w = random_vec(18, raw.len(), -1.0, 1.0);
+    let auto = autograd(&raw, &shape, &w, |x| {
+        ponq_head::square_quadric(x, K).unwrap()
+    });
+    let want = group_grads(&raw, &w, 6, N, &square_group);
+    assert_close(&auto, &want, 1e-4, 1e-5, "square_quadric gradient");
+}
+
+#[test]
+fn square_quadric_gradient_matches_finite_differences() {
+    let raw = random_vec(19, 2 * 12 * 8, -1.5, 1.5);
+    grad_check(
+        &[(&[2, 12, 2, 2, 2], &raw)],
+        GradCheck::default(),
+        "square_quadric",
+        |t| ponq_head::square_quadric(&t[0], 2),
+    );
+}
+
+#[test]
+fn square_quadric_reaches_rank_one_blocks_continuously() {
+    // The raws that give n nᵀ (S = n nᵀ, the PSD root of a projector) for normals turning
+    // through n_x = 0: A must follow n nᵀ on both sides, with raws that move by O(angle),
+    // where a Cholesky factor's first column would flip sign.
+    let g = gpu();
+    let o = 1.0 / 3f64.sqrt();
+    let angles = [-0.2f64, -0.05, 0.0, 0.05, 0.2];
+    let mut raw = vec![0.0f32; 6 * angles.len()];
+    let cells = angles.len();
+    let mut prev: Option<Vec<f64>> = None;
+    for (c, &t) in angles.iter().enumerate() {
+        let n = [t.sin(), t.cos() * 0.6, t.cos() * 0.8];
+        let s = [
+            n[0] * n[0] - o,
+            n[0] * n[1],
+            n[0] * n[2],
+            n[1] * n[1] - o,
+            n[1] * n[2],
+            n[2] * n[2] - o,
+        ];
+        if let Some(p) = &prev {
+            let step: f64 = s
+                .iter()
+                .zip(p)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                step < 0.2,
+                "raws jump by {step} between neighbouring angles"
+            );
+        }
+        prev = Some(s.to_vec());
+        for j in 0..6 {
+            raw[j * cells + c] = s[j] as f32;
+        }
+    }
+    // one (b, k) group per cell of a 1 x 6 x cells "grid" is not cubic; use K = 1 and put the
+    // five cells into a 2³ grid (three cells left zero).
+    let mut grid = vec![0.0f32; 6 * 8];
+    for j in 0..6 {
+        for c in 0..cells {
+            grid[j * 8 + c] = raw[j * cells + c];
+        }
+    }
+    let t = Tensor::from_slice(g, &[1, 6, 2, 2, 2], &grid).unwrap();
+    let a = ponq_head::square_quadric(&t, 1).unwrap().to_vec().unwrap();
+    for (c, &t) in angles.iter().enumerate() {
+        let n = [t.sin(), t.cos() * 0.6, t.cos() * 0.8];
+        let want = [
+            n[0] * n[0],
+            n[0] * n[1],
+            n[0] * n[2],
+            n[1] * n[1],
+            n[1] * n[2],
+            n[2] * n[2],
+        ];
+        for j in 0..6 {
+            let got = a[j * 8 + c] as f64;
+            assert!(
+                (got - want[j]).abs() < 1e-5,
+                "angle {t}: A[{j}] {got} vs {}",
+                want[j]
+            );
+        }
+    }
 }
 
 #[test]

@@ -39,6 +39,7 @@ enum Head {
     Points,
     Normals,
     Quadric,
+    SquareQuadric,
 }
 
 impl Head {
@@ -47,6 +48,7 @@ impl Head {
             Head::Points => "cell_points",
             Head::Normals => "unit_normals",
             Head::Quadric => "cholesky_quadric",
+            Head::SquareQuadric => "square_quadric",
         }
     }
     fn entries(self) -> (&'static str, &'static str) {
@@ -54,19 +56,20 @@ impl Head {
             Head::Points => ("cell_points_forward", "cell_points_backward"),
             Head::Normals => ("unit_normals_forward", "unit_normals_backward"),
             Head::Quadric => ("cholesky_quadric_forward", "cholesky_quadric_backward"),
+            Head::SquareQuadric => ("square_quadric_forward", "square_quadric_backward"),
         }
     }
     fn per_point(self) -> usize {
         match self {
             Head::Points | Head::Normals => 3,
-            Head::Quadric => 6,
+            Head::Quadric | Head::SquareQuadric => 6,
         }
     }
     /// What one invocation handles: an element (points) or a (b, k, cell) group.
     fn per_item(self) -> usize {
         match self {
             Head::Points => 1,
-            Head::Normals | Head::Quadric => self.per_point(),
+            Head::Normals | Head::Quadric | Head::SquareQuadric => self.per_point(),
         }
     }
 }
@@ -184,4 +187,13 @@ pub fn unit_normals(raw: &Tensor, k: usize) -> Result<Tensor> {
 /// (the order of the dataset's `ponq.quadric_a`). A is symmetric PSD by construction.
 pub fn cholesky_quadric(raw: &Tensor, k: usize) -> Result<Tensor> {
     run_head(Head::Quadric, raw, k)
+}
+
+/// `raw [B, 6K, N, N, N]`, channel `6k + j`, j = (xx, xy, xz, yy, yz, zz) of a symmetric
+/// matrix S with 1/√3 added to its diagonal → `A = S S` (= S Sᵀ, so PSD), same layout as
+/// [`cholesky_quadric`]'s output. The PSD square root is continuous in A, where the
+/// Cholesky factor of a rank-1 `n nᵀ` flips a column's sign as n_x crosses zero; a zero raw
+/// gives `A = I / 3`, the best constant under the quadric loss.
+pub fn square_quadric(raw: &Tensor, k: usize) -> Result<Tensor> {
+    run_head(Head::SquareQuadric, raw, k)
 }

@@ -838,6 +838,7 @@ fn main() -> Result<()> {
         seed: 0,
         shuffle: true,
         drop_last: true,
+        occupancy_at_centres: false,
     };
     let loader = Loader::new(split.clone(), bopts.clone(), LoaderPosition::default(), 0);
     let vae = Vae::new(&gpu, &cfg, 0)?;

@@ -88,6 +88,7 @@ fn opts(batch: usize, shuffle: bool, drop_last: bool) -> BatchOptions {
         seed: 11,
         shuffle,
         drop_last,
+        occupancy_at_centres: false,
     }
 }
 
@@ -235,6 +236,40 @@ fn a_batch_is_the_records_subsampled_and_scaled() {
         );
     }
     check_against_records(&data, &all, &hb);
+}
+
+#[test]
+fn occupancy_queries_can_sit_at_their_cell_centres() {
+    // The same draw as without the option, each point moved to its cell's centre, the
+    // targets untouched (the target is the cell's).
+    let data = open_train();
+    let plain = opts(2, true, false);
+    let centred = BatchOptions {
+        occupancy_at_centres: true,
+        ..plain.clone()
+    };
+    let a = data.collate(&plain, pos(1, 0)).unwrap();
+    let b = data.collate(&centred, pos(1, 0)).unwrap();
+    assert_eq!(a.occ_targets, b.occ_targets);
+    assert_eq!(a.sample_points, b.sample_points);
+    let n = data.grid_n();
+    let h = 2.0 / n as f64;
+    let mut moved = 0;
+    for (p, q) in a.occ_points.chunks(3).zip(b.occ_points.chunks(3)) {
+        for axis in 0..3 {
+            let cell = (((p[axis] as f64 + 1.0) / h).floor().max(0.0) as usize).min(n - 1);
+            let centre = -1.0 + (cell as f64 + 0.5) * h;
+            assert!(
+                (q[axis] as f64 - centre).abs() < 1e-6,
+                "point {p:?} -> {q:?}: axis {axis} is not the centre {centre} of cell {cell}"
+            );
+            moved += (p[axis] != q[axis]) as usize;
+        }
+    }
+    assert!(
+        moved > a.occ_points.len() / 2,
+        "the option moved only {moved} coordinates"
+    );
 }
 
 #[test]

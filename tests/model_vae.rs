@@ -48,6 +48,7 @@ fn batch_opts(cfg: &VaeConfig) -> BatchOptions {
         seed: 3,
         shuffle: false,
         drop_last: true,
+        occupancy_at_centres: cfg.train.occupancy_at_centres,
     }
 }
 
@@ -359,4 +360,72 @@ fn shared_meshes() -> Option<PathBuf> {
         Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")),
     ];
     candidates.into_iter().flatten().find(|p| p.is_dir())
+}
+
+#[test]
+fn diagnose_puts_each_term_against_its_ground_truth_floor() {
+    use qemesh::model::config::QuadricParam;
+    use qemesh::train::diagnose::{diagnose, format_report, DiagnoseOptions};
+    // The square quadric parameterization and centre queries, so that both are routed.
+    let mut cfg = micro();
+    cfg.decoder.quadric = QuadricParam::Square;
+    cfg.train.occupancy_at_centres = true;
+    let vae = Vae::new(gpu(), &cfg, 5).unwrap();
+    let opts = DiagnoseOptions {
+        per_category: 2,
+        gradient_batch: 2,
+        metric_samples: 2000,
+        seed: 0,
+    };
+    let d = diagnose(&vae, dataset(), "test", &opts).unwrap();
+    // The test split holds one chair and one table: one shape of each category.
+    assert_eq!(d.shapes.len(), 2);
+    assert_eq!(d.all.shapes, 2);
+    for s in &d.shapes {
+        // An untrained network sits above the floor of every term; the floors are finite
+        // and the ground truth's point-to-plane error is tiny (its points are QEM optima).
+        for t in 0..4 {
+            assert!(s.gt_terms[t].is_finite() && s.gt_terms[t] >= 0.0, "{s:?}");
+            assert!(s.predicted_terms[t] > s.gt_terms[t], "term {t}: {s:?}");
+        }
+        assert!(s.gt_terms[0] < 1e-4, "{s:?}");
+        assert!(s.gt_chamfer.is_finite() && s.gt_components >= 1, "{s:?}");
+    }
+    for h in [&d.all.predicted_offsets, &d.all.gt_offsets] {
+        let total: f64 = h.iter().sum();
+        assert!((total - 1.0).abs() < 1e-9, "{h:?}");
+    }
+    assert!(d.all.gt_angle[0] < d.all.predicted_angle[0], "{:?}", d.all);
+    // Which parameters each term's gradient reaches.
+    let group = |term: &str, g: &str| {
+        let t = d.gradients.iter().find(|x| x.term == term).unwrap();
+        t.groups.get(g).copied().unwrap_or(0.0)
+    };
+    assert!(group("occupancy", "encoder") > 0.0 && group("occupancy", "occupancy") > 0.0);
+    assert_eq!(group("occupancy", "decoder.trunk"), 0.0);
+    assert!(group("quadric", "decoder.head_quadrics") > 0.0);
+    assert_eq!(group("quadric", "decoder.head_points"), 0.0);
+    assert!(group("point_plane", "decoder.head_points") > 0.0);
+    assert_eq!(group("normal", "occupancy"), 0.0);
+    let text = format_report(&d);
+    let cats: Vec<&str> = d.categories.iter().map(|c| c.category.as_str()).collect();
+    assert_eq!(cats, ["chair", "table"]);
+    for want in [
+        "point_plane",
+        "Chamfer",
+        "degrees",
+        "gradient L2 norm",
+        "table ",
+    ] {
+        assert!(text.contains(want), "{want} missing from:\n{text}");
+    }
+    // A VAE of another resolution is refused, naming both.
+    let mut other = micro();
+    other.grid_n = 32;
+    other.latent_n = 8;
+    let vae = Vae::new(gpu(), &other, 5).unwrap();
+    let e = diagnose(&vae, dataset(), "test", &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("16³") && e.contains("32³"), "{e}");
 }

@@ -5,6 +5,7 @@ pub mod bundle;
 pub mod check;
 pub mod checkpoint_info;
 pub mod devices;
+pub mod diagnose;
 pub mod eval;
 pub mod extract;
 pub mod inspect;
@@ -63,6 +64,10 @@ pub enum Command {
     },
     /// Reconstruct a mesh through a trained VAE into a watertight mesh (learned repair).
     Reconstruct(reconstruct::ReconstructArgs),
+    /// Measure a trained VAE against its representation's ceiling: each loss term at the
+    /// prediction and at the ground-truth PoNQ, point offsets, normal angles, occupancy,
+    /// reconstructions and each term's share of the gradient, per category.
+    Diagnose(diagnose::DiagnoseArgs),
     /// Parameter count and forward GFLOP per shape of each network of a config.
     ModelInfo(model_info::ModelInfoArgs),
     /// Render a shaded preview PNG of a mesh (views around it in a grid, ground shadow),
@@ -112,6 +117,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Remesh(args) => remesh::run(args),
         Command::Train { command } => train::run(command),
         Command::Reconstruct(args) => reconstruct::run(args),
+        Command::Diagnose(args) => diagnose::run(args),
         Command::ModelInfo(args) => model_info::run(&args),
         Command::Check(args) => {
             if !check::run(args)? {

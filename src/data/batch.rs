@@ -40,6 +40,10 @@ pub struct BatchOptions {
     pub shuffle: bool,
     /// Leave out the last, partial batch of an epoch.
     pub drop_last: bool,
+    /// Move every occupancy query point to the centre of its cell (same target). D_occ is
+    /// only ever asked at cell centres; points anywhere in a cell make it learn the
+    /// cell indicator's steps at the cell faces, which costs accuracy at the centres.
+    pub occupancy_at_centres: bool,
 }
 
 impl Default for BatchOptions {
@@ -52,6 +56,7 @@ impl Default for BatchOptions {
             seed: 0,
             shuffle: true,
             drop_last: true,
+            occupancy_at_centres: false,
         }
     }
 }
@@ -386,7 +391,13 @@ impl SplitData {
                 out.sample_normals.push(rec.sample_normals[s as usize]);
             }
             for q in draw_sorted(rec.occ_points.len(), p, &mut rng) {
-                out.occ_points.extend(rec.occ_points[q as usize]);
+                let point = rec.occ_points[q as usize];
+                let point = if opts.occupancy_at_centres {
+                    cell_centre_of(point, grid).unwrap_or(point)
+                } else {
+                    point
+                };
+                out.occ_points.extend(point);
                 out.occ_targets.push(if rec.occ_targets[q as usize] != 0 {
                     1.0
                 } else {
@@ -441,6 +452,13 @@ fn draw_sorted(n: usize, m: usize, rng: &mut Rng) -> Vec<u32> {
     idx.truncate(m);
     idx.sort_unstable();
     idx
+}
+
+/// The centre of the cell holding `p` (None outside the grid).
+fn cell_centre_of(p: [f32; 3], grid: Grid) -> Option<[f32; 3]> {
+    let c = grid.cell_of(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))?;
+    let h = grid.h();
+    Some([0, 1, 2].map(|a| (-1.0 + (c[a] as f64 + 0.5) * h) as f32))
 }
 
 /// The f32 sample moved into its cell: samples were bucketed in f64, and rounding to f32

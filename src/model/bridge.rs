@@ -106,7 +106,7 @@ pub fn decode(vae: &Vae, z: &Tensor) -> Result<Vec<DecodedShape>> {
     let cfg = &vae.config;
     let fields: PonqFields = vae
         .decode_fields(z, &crate::nn::Ctx::eval())?
-        .to_ponq(cfg.k)?;
+        .to_ponq(cfg)?;
     let logits = cell_logits(vae, z)?;
     let (p, n, q) = (
         fields.points.to_vec()?,

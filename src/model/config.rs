@@ -8,8 +8,9 @@ use serde::{Deserialize, Serialize};
 use crate::{Error, Result};
 
 /// The built-in configs, by name.
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("tiny", include_str!("configs/tiny.json")),
+    ("small", include_str!("configs/small.json")),
     ("paper", include_str!("configs/paper.json")),
     ("high", include_str!("configs/high.json")),
 ];
@@ -33,6 +34,28 @@ pub struct DecoderConfig {
     pub channels: Vec<usize>,
     /// ResBlocks after each stage (same length as `channels`).
     pub res_blocks: Vec<usize>,
+    /// How D_Q's six channels per point become the PSD block A (absent: cholesky, the
+    /// parameterization of every config before `square` existed).
+    #[serde(default, skip_serializing_if = "QuadricParam::is_cholesky")]
+    pub quadric: QuadricParam,
+}
+
+/// D_Q's output parameterization (`ops::ponq_head`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QuadricParam {
+    /// A = L Lᵀ, L lower-triangular with a softplus diagonal (model.md).
+    #[default]
+    Cholesky,
+    /// A = S S, S symmetric: continuous in A, where the Cholesky factor of a rank-1 block
+    /// is not (docs/vae-diagnosis.md).
+    Square,
+}
+
+impl QuadricParam {
+    fn is_cholesky(&self) -> bool {
+        *self == QuadricParam::Cholesky
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -77,6 +100,10 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
     /// Test shapes decoded and extracted per validation.
     pub validate_shapes: usize,
+    /// Ask D_occ at the centre of each query point's cell in training, where inference
+    /// asks it (`data::batch::BatchOptions::occupancy_at_centres`). Absent: false.
+    #[serde(default)]
+    pub occupancy_at_centres: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -288,6 +288,7 @@ impl LatentCache {
             seed: 0,
             shuffle: false,
             drop_last: false,
+            occupancy_at_centres: false,
         };
         let gpu = vae.store.gpu();
         let m = cfg.grid_n + 1;

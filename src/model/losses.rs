@@ -86,7 +86,7 @@ pub fn vae_loss(vae: &Vae, batch: &VaeBatch, ctx: &Ctx) -> Result<VaeLoss> {
     let gpu = batch.sdf.gpu();
     let (mu, logvar) = vae.encode(&batch.sdf, ctx)?;
     let z = vae.reparameterize(&mu, &logvar, ctx)?;
-    let fields = vae.decode_fields(&z, ctx)?.to_ponq(cfg.k)?;
+    let fields = vae.decode_fields(&z, ctx)?.to_ponq(cfg)?;
     let qem = ops::qem_loss::qem_loss(
         &fields.points,
         &fields.normals,

@@ -7,7 +7,7 @@
 //! `encoder.stem.weight`, `encoder.levels.0.down.conv.weight`, `encoder.levels.0.res.0.norm1.weight`,
 //! `decoder.trunk.stages.1.up.conv.weight`, `decoder.head_points.conv2.bias`, ...
 //! (with separate decoders: `decoder_points.trunk...`, `decoder_points.head...`).
-use super::config::VaeConfig;
+use super::config::{QuadricParam, VaeConfig};
 use super::occupancy::OccupancyDecoder;
 use crate::gpu::Gpu;
 use crate::nn::layers::{Conv3d, Down, GroupNorm, Head, ResBlock, Up};
@@ -206,12 +206,18 @@ pub struct PonqFields {
 }
 
 impl RawFields {
-    /// model.md's output parameterisation: v̂ = centre + (h/2)·tanh, unit normals, A = L Lᵀ.
-    pub fn to_ponq(&self, k: usize) -> Result<PonqFields> {
+    /// model.md's output parameterisation: v̂ = centre + (h/2)·tanh, unit normals, A = L Lᵀ
+    /// (or A = S S, as the config's `decoder.quadric` says).
+    pub fn to_ponq(&self, cfg: &VaeConfig) -> Result<PonqFields> {
+        let k = cfg.k;
+        let quadrics = match cfg.decoder.quadric {
+            QuadricParam::Cholesky => ops::ponq_head::cholesky_quadric(&self.quadrics, k)?,
+            QuadricParam::Square => ops::ponq_head::square_quadric(&self.quadrics, k)?,
+        };
         Ok(PonqFields {
             points: ops::ponq_head::cell_points(&self.points, k)?,
             normals: ops::ponq_head::unit_normals(&self.normals, k)?,
-            quadrics: ops::ponq_head::cholesky_quadric(&self.quadrics, k)?,
+            quadrics,
         })
     }
 }

@@ -2,6 +2,7 @@
 //! learning-rate schedule, the run folder (log.csv, val.csv, loss-curve PNG, rotating
 //! atomic checkpoints with `last` and `best`), the progress line, the NaN guard and the
 //! Ctrl-C flag.
+pub mod diagnose;
 pub mod diffusion;
 pub mod vae;
 

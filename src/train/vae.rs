@@ -78,7 +78,17 @@ pub struct TrainSummary {
     pub last_val: Option<ValReport>,
 }
 
-const LOG_EXTRA: [&str; 5] = ["epoch", "lr", "grad_norm", "shapes_per_s", "gpu_mb"];
+/// `shapes_per_s` is the step alone (upload, forward, backward, AdamW); `wall_s` is this
+/// leg's wall time so far, loading, validation and checkpoints included, so a leg's mean
+/// throughput is its shapes over its last `wall_s`.
+const LOG_EXTRA: [&str; 6] = [
+    "epoch",
+    "lr",
+    "grad_norm",
+    "shapes_per_s",
+    "gpu_mb",
+    "wall_s",
+];
 const VAL_HEADER: [&str; 8] = [
     "step",
     "shapes",
@@ -107,6 +117,7 @@ fn batch_options(cfg: &VaeConfig, seed: u64, train: bool) -> BatchOptions {
         seed,
         shuffle: train,
         drop_last: train,
+        occupancy_at_centres: cfg.train.occupancy_at_centres,
     }
 }
 
@@ -497,6 +508,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             fmt_f(grad_norm as f64),
             format!("{rate:.3}"),
             format!("{:.1}", stats.bytes_in_use as f64 / 1048576.0),
+            format!("{:.1}", started.elapsed().as_secs_f64()),
         ]);
         log.row(&row)?;
         summary.losses.push(terms[0]);

@@ -82,6 +82,7 @@ fn main() {
         seed: 0,
         mesh_normalize: Normalize::Unit,
         cloud_normalize: Normalize::None,
+        outer_surface: false,
     };
     let meshes: Vec<_> = (0..24u64)
         .map(|s| {

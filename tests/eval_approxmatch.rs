@@ -60,6 +60,7 @@ fn surface_cloud(category: Category, seed: u64, points: usize) -> Cloud {
         seed,
         mesh_normalize: Normalize::Unit,
         cloud_normalize: Normalize::None,
+        outer_surface: false,
     };
     let mesh = generate(category, seed);
     Cloud::from_points(&sample_mesh(&mesh, &format!("shape{seed}"), &params).unwrap())

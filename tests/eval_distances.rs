@@ -113,6 +113,7 @@ fn approxmatch_gap_to_exact_emd() {
         seed: 0,
         mesh_normalize: Normalize::Unit,
         cloud_normalize: Normalize::None,
+        outer_surface: false,
     };
     let a = cloud(&sample_mesh(&generate(Category::Chair, 1), "a", &params).unwrap());
     let b = cloud(&sample_mesh(&generate(Category::Chair, 2), "b", &params).unwrap());
@@ -265,6 +266,7 @@ fn brute_force_chamfer_is_the_kd_tree_one_to_the_bit() {
             seed,
             mesh_normalize: Normalize::Unit,
             cloud_normalize: Normalize::None,
+            outer_surface: false,
         };
         let mesh = generate(category, seed);
         Cloud::from_points(&sample_mesh(&mesh, &format!("shape{seed}"), &params).unwrap())

@@ -23,6 +23,7 @@ fn config(generated: &Path, reference: &Path, metrics: &str) -> EvalConfig {
         emd: EmdVariant::Approx,
         use_cache: false,
         backend: DistanceBackend::Cpu,
+        reference_outer_surface: false,
     }
 }
 
@@ -107,6 +108,44 @@ fn full_table_on_two_folders_with_a_bad_file() {
             && table.contains("1-NNA")
             && table.contains("JSD"),
         "{table}"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn outer_surface_references_drop_buried_faces() {
+    // The reference is a box with a second box buried inside it (a source made of
+    // overlapping parts); the generated shape is the outer box alone, a perfect solid.
+    use glam::DVec3;
+    use qemesh::geometry::io::save_mesh;
+    use qemesh::geometry::primitives::cuboid;
+    let root = temp_dir("outer-surface");
+    let (gen, reference) = (root.join("gen"), root.join("ref"));
+    std::fs::create_dir_all(&gen).unwrap();
+    std::fs::create_dir_all(&reference).unwrap();
+    let outer = cuboid(DVec3::ZERO, DVec3::new(1.0, 0.5, 0.5));
+    let mut parts = outer.clone();
+    parts.append(&cuboid(DVec3::ZERO, DVec3::new(0.3, 0.2, 0.2)));
+    save_mesh(&gen.join("box.obj"), &outer).unwrap();
+    save_mesh(&reference.join("box_with_buried_part.obj"), &parts).unwrap();
+    let score = |outer_only: bool| {
+        let mut c = config(&gen, &reference, "cd");
+        c.points = 1024;
+        c.reference_outer_surface = outer_only;
+        let r = evaluate(&c, &NoProgress).unwrap();
+        let surface = r.protocol["reference"]["surface"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        (r.cd.unwrap().mmd, surface)
+    };
+    let (all, s_all) = score(false);
+    let (outer_only, s_outer) = score(true);
+    assert_eq!((s_all.as_str(), s_outer.as_str()), ("all", "outer"));
+    // 11 % of the reference's area is buried 0.15 deep (unit frame): every face counts it.
+    assert!(
+        outer_only < 0.4 * all,
+        "outer-surface CD {outer_only} against every-face CD {all}"
     );
     std::fs::remove_dir_all(&root).unwrap();
 }

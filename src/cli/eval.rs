@@ -45,6 +45,15 @@ pub struct EvalArgs {
     /// Do not read or write the sampled-cloud cache (<dir>/.qemesh-eval-cache).
     #[arg(long)]
     pub no_cache: bool,
+    /// Where reference meshes are sampled: all (every face, the published protocol and the
+    /// default, so figures compare with the papers') or outer (the outer surface only, with
+    /// the filter `prepare` uses: faces buried inside another closed part and walls in
+    /// contact are dropped). Sources made of overlapping parts, as the procedural shapes
+    /// are, put samples on buried faces that no watertight generator can reach; `outer`
+    /// scores against what a solid's surface can be. Generated shapes are always sampled
+    /// on every face.
+    #[arg(long, default_value = "all")]
+    pub reference_surface: String,
 }
 
 struct Bars {
@@ -156,6 +165,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         emd,
         use_cache: !args.no_cache,
         backend,
+        reference_outer_surface: match args.reference_surface.as_str() {
+            "all" => false,
+            "outer" => true,
+            other => {
+                return Err(Error::config(format!(
+                    "--reference-surface {other}: expected all or outer"
+                )))
+            }
+        },
     };
     let bars = Bars {
         multi: MultiProgress::new(),
@@ -163,8 +181,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let report = evaluate(&config, &bars)?;
     let p = &report.protocol;
     println!(
-        "generated: {} shapes ({} failed), reference: {} shapes ({} failed); {} points, normalization {}, EMD {}",
+        "generated: {} shapes ({} failed), reference: {} shapes ({} failed, surface {}); {} points, normalization {}, EMD {}",
         p["generated"]["count"], p["generated"]["failed"], p["reference"]["count"], p["reference"]["failed"],
+        p["reference"]["surface"],
         p["points"], p["normalize_meshes"], p["emd"]
     );
     print!("{}", report.table());

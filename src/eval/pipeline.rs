@@ -107,6 +107,8 @@ pub struct EvalConfig {
     pub emd: EmdVariant,
     pub use_cache: bool,
     pub backend: DistanceBackend,
+    /// Sample reference meshes on their outer surface only (`CloudParams::outer_surface`).
+    pub reference_outer_surface: bool,
 }
 
 /// Progress reporting for the long phases (the CLI draws bars; tests pass [`NoProgress`]).
@@ -187,6 +189,11 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         seed: config.seed,
         mesh_normalize: config.normalize.unwrap_or(Normalize::Unit),
         cloud_normalize: config.normalize.unwrap_or(Normalize::None),
+        outer_surface: false,
+    };
+    let ref_params = CloudParams {
+        outer_surface: config.reference_outer_surface,
+        ..params
     };
     if config.points == 0 {
         return Err(Error::config("--points must be at least 1"));
@@ -213,14 +220,19 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         (list_shape_files(&config.reference)?, "folder".to_string())
     };
     let keep_gen_mesh = config.metrics.lfd || config.metrics.mesh;
-    let load = |files: &[PathBuf], keep: bool, label: &str| {
+    let load = |files: &[PathBuf], params: &CloudParams, keep: bool, label: &str| {
         let phase = progress.phase(label, files.len() as u64);
-        let r = load_shapes(files, &params, config.use_cache, keep, &|n| phase.inc(n));
+        let r = load_shapes(files, params, config.use_cache, keep, &|n| phase.inc(n));
         phase.finish();
         r
     };
-    let (generated, gen_failures) = load(&gen_files, keep_gen_mesh, "load generated");
-    let (reference, more_ref_failures) = load(&ref_files, config.metrics.lfd, "load reference");
+    let (generated, gen_failures) = load(&gen_files, &params, keep_gen_mesh, "load generated");
+    let (reference, more_ref_failures) = load(
+        &ref_files,
+        &ref_params,
+        config.metrics.lfd,
+        "load reference",
+    );
     ref_failures.extend(more_ref_failures);
     for f in gen_failures.iter().chain(&ref_failures) {
         progress.note(&format!("skipped {}: {}", f.path.display(), f.error));
@@ -388,6 +400,7 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         },
         "reference": {
             "dir": config.reference.display().to_string(), "source": ref_source,
+            "surface": if config.reference_outer_surface { "outer" } else { "all" },
             "count": reference.len(), "kinds": kinds(&reference),
             "failed": ref_failures.len(), "failures": failures_json(&ref_failures),
         },

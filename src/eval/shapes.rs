@@ -2,10 +2,11 @@
 //! or of point clouds (`.npy` N×3, PLY with vertices only), used as given.
 use super::npy;
 use super::ply_points::{read_ply_points, PlyContent};
+use crate::data::ground_truth::outer_surface_samples;
 use crate::geometry::io::load_mesh;
 use crate::geometry::normalize::Normalization;
 use crate::geometry::rng::fnv1a64;
-use crate::geometry::sample::sample_surface;
+use crate::geometry::sample::{sample_surface, SurfaceSamples};
 use crate::geometry::{Mesh, Rng};
 use crate::{Error, Result};
 use glam::DVec3;
@@ -61,6 +62,10 @@ pub struct CloudParams {
     pub mesh_normalize: Normalize,
     /// Normalization of stored point clouds (default `None`: used as given).
     pub cloud_normalize: Normalize,
+    /// Sample meshes on their outer surface only: drop samples on faces buried inside
+    /// another closed part or on walls in contact, with the filter `prepare` uses
+    /// (`data::ground_truth::outer_surface_samples`).
+    pub outer_surface: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -152,7 +157,11 @@ pub fn sample_mesh(mesh: &Mesh, name: &str, params: &CloudParams) -> Result<Vec<
         None => Normalization::identity(),
     };
     let mut rng = Rng::derive(params.seed, fnv1a64(name));
-    let samples = sample_surface(mesh, params.points, &mut rng);
+    let samples = if params.outer_surface {
+        outer_samples(mesh, params.points, &mut rng)?
+    } else {
+        sample_surface(mesh, params.points, &mut rng)
+    };
     if samples.points.len() != params.points {
         return Err(Error::input(
             "mesh has zero surface area, nothing to sample",
@@ -168,6 +177,30 @@ pub fn sample_mesh(mesh: &Mesh, name: &str, params: &CloudParams) -> Result<Vec<
         .collect())
 }
 
+/// `points` area-weighted samples of the mesh's outer surface: draw more than needed,
+/// filter, keep the first `points` (the draw is uniform, so a prefix of the kept samples
+/// is uniform on the outer surface); draw again with 4x as many when too few survive.
+fn outer_samples(mesh: &Mesh, points: usize, rng: &mut Rng) -> Result<SurfaceSamples> {
+    let mut want = 2 * points;
+    for _ in 0..4 {
+        let drawn = sample_surface(mesh, want, rng);
+        if drawn.points.is_empty() {
+            break;
+        }
+        let mut kept = outer_surface_samples(mesh, drawn);
+        if kept.points.len() >= points {
+            kept.points.truncate(points);
+            kept.normals.truncate(points);
+            kept.faces.truncate(points);
+            return Ok(kept);
+        }
+        want *= 4;
+    }
+    Err(Error::input(
+        "no outer surface to sample: the filter dropped (nearly) every sample",
+    ))
+}
+
 /// Cache file of a mesh's samples: keyed by the file's size and mtime and every parameter
 /// that changes the samples.
 fn cache_path(path: &Path, name: &str, params: &CloudParams) -> Option<PathBuf> {
@@ -178,13 +211,14 @@ fn cache_path(path: &Path, name: &str, params: &CloudParams) -> Option<PathBuf> 
         .duration_since(std::time::UNIX_EPOCH)
         .ok()?;
     let key = format!(
-        "v1;size={};mtime={}.{};points={};seed={};normalize={}",
+        "v1;size={};mtime={}.{};points={};seed={};normalize={}{}",
         meta.len(),
         mtime.as_secs(),
         mtime.subsec_nanos(),
         params.points,
         params.seed,
-        params.mesh_normalize.name()
+        params.mesh_normalize.name(),
+        if params.outer_surface { ";outer" } else { "" }
     );
     let dir = path.parent()?.join(".qemesh-eval-cache");
     Some(dir.join(format!("{name}.{:016x}.npy", fnv1a64(&key))))

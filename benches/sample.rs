@@ -70,6 +70,7 @@ fn main() {
     let mut cases = vec![(
         "DDIM-50",
         Sampler::Ddim {
+            spacing: qemesh::model::diffusion::Spacing::Leading,
             steps: 50,
             eta: 0.0,
         },
@@ -80,7 +81,11 @@ fn main() {
     }
     // warm-up: pipelines compiled, buffers pooled
     let warm = GenerateOptions {
-        sampler: Sampler::Ddim { steps: 2, eta: 0.0 },
+        sampler: Sampler::Ddim {
+            steps: 2,
+            eta: 0.0,
+            spacing: qemesh::model::diffusion::Spacing::Leading,
+        },
         batch: *batches.iter().max().unwrap(),
         overlap: false,
         ..Default::default()
@@ -155,6 +160,7 @@ fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
     let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
     let ids: Vec<u64> = (0..b as u64).collect();
     let sampler = Sampler::Ddim {
+        spacing: qemesh::model::diffusion::Spacing::Leading,
         steps: STEPS,
         eta: 0.0,
     };
@@ -162,7 +168,7 @@ fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
     let _g = qemesh::tensor::no_grad();
     let t = Instant::now();
     let (x, p) = gpu
-        .profile(|| denoise(bundle, &sampler, None, true, 5, x_t, &ids, |_, _| {}))
+        .profile(|| denoise(bundle, &sampler, None, true, None, 5, x_t, &ids, |_, _| {}))
         .unwrap();
     x.to_vec().unwrap();
     let wall = t.elapsed().as_secs_f64() / STEPS as f64;

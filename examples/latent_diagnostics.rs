@@ -215,6 +215,7 @@ fn main() -> qemesh::Result<()> {
 
     println!("5. DDIM-50 from noise (seed 0, the rows' labels)");
     let ddim = Sampler::Ddim {
+        spacing: qemesh::model::diffusion::Spacing::Leading,
         steps: 50,
         eta: 0.0,
     };

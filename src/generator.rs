@@ -43,7 +43,7 @@ use glam::DVec3;
 
 use crate::gpu::Gpu;
 use crate::model::bundle::{self, Bundle, GeneratedShape};
-pub use crate::model::diffusion::Sampler;
+pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
 pub use crate::ponq::extract::ExtractOptions;
 use crate::{Error, Result};
 
@@ -93,6 +93,8 @@ pub struct GenerateOptions {
     /// every step (on by default: without it a weakly trained model drifts far outside
     /// what the decoders know).
     pub clip_x0: bool,
+    /// Classifier-free guidance with a conditional bundle and a category (`None`: off).
+    pub guidance: Option<Guidance>,
 }
 
 impl Default for GenerateOptions {
@@ -100,12 +102,14 @@ impl Default for GenerateOptions {
         GenerateOptions {
             category: None,
             sampler: Sampler::Ddim {
+                spacing: Spacing::Leading,
                 steps: 50,
                 eta: 0.0,
             },
             extract: ExtractOptions::default(),
             batch: 4,
             clip_x0: true,
+            guidance: None,
         }
     }
 }
@@ -194,12 +198,12 @@ impl MeshBuffers {
 /// Without a device of your own, [`Generator::new`] makes one:
 ///
 /// ```no_run
-/// use qemesh::{GenerateOptions, Generator, Sampler, Weights};
+/// use qemesh::{GenerateOptions, Generator, Sampler, Spacing, Weights};
 ///
 /// let generator = Generator::new(Weights::Default)?;
 /// let options = GenerateOptions {
 ///     category: Some("chair".into()),
-///     sampler: Sampler::Ddim { steps: 25, eta: 0.0 },
+///     sampler: Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading },
 ///     ..Default::default()
 /// };
 /// for (i, mesh) in generator.generate_many(1, 4, &options)?.into_iter().enumerate() {
@@ -344,6 +348,7 @@ fn bundle_options(
         extract: o.extract.clone(),
         overlap,
         clip_x0: o.clip_x0,
+        guidance: o.guidance,
     }
 }
 

@@ -35,5 +35,6 @@ pub mod train;
 
 pub use error::{Error, Result};
 pub use generator::{
-    ExtractOptions, GenerateOptions, Generator, Mesh, MeshBuffers, Sampler, Vertex, Weights,
+    ExtractOptions, GenerateOptions, Generator, Guidance, Mesh, MeshBuffers, Sampler, Spacing,
+    Vertex, Weights,
 };

@@ -18,7 +18,11 @@ fn bundle() -> &'static PathBuf {
 fn fast(category: Option<&str>) -> GenerateOptions {
     GenerateOptions {
         category: category.map(str::to_string),
-        sampler: Sampler::Ddim { steps: 3, eta: 0.0 },
+        sampler: Sampler::Ddim {
+            steps: 3,
+            eta: 0.0,
+            spacing: qemesh::model::diffusion::Spacing::Leading,
+        },
         batch: 2,
         ..Default::default()
     }
@@ -265,7 +269,11 @@ fn bad_weights_and_options_are_typed_errors_naming_the_file() {
         e => panic!("{e:?}"),
     }
     let mut o = fast(None);
-    o.sampler = Sampler::Ddim { steps: 0, eta: 0.0 };
+    o.sampler = Sampler::Ddim {
+        steps: 0,
+        eta: 0.0,
+        spacing: qemesh::model::diffusion::Spacing::Leading,
+    };
     assert!(g.generate(0, &o).is_err());
     o.batch = 0;
     assert!(g.generate_many(0, 2, &o).is_err());

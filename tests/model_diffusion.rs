@@ -138,6 +138,7 @@ fn ddim_with_all_steps_and_eta_one_is_ddpm() {
     );
     // fewer steps end at t = 0 with no noise
     let plan = Sampler::Ddim {
+        spacing: qemesh::model::diffusion::Spacing::Leading,
         steps: 50,
         eta: 0.0,
     }
@@ -146,6 +147,93 @@ fn ddim_with_all_steps_and_eta_one_is_ddpm() {
     assert_eq!((plan.len(), plan[0].t, plan[49].t), (50, 980, 0));
     assert!(plan.iter().all(|c| c.sigma == 0.0));
     assert!(ddim_timesteps(1000, 1001).is_err());
+}
+
+#[test]
+fn trailing_spacing_starts_at_the_last_timestep() {
+    use qemesh::model::diffusion::{ddim_timesteps_spaced, Spacing};
+    let lead = ddim_timesteps_spaced(1000, 50, Spacing::Leading).unwrap();
+    let trail = ddim_timesteps_spaced(1000, 50, Spacing::Trailing).unwrap();
+    assert_eq!(lead, ddim_timesteps(1000, 50).unwrap());
+    assert_eq!((lead.len(), lead[0], lead[49]), (50, 980, 0));
+    assert_eq!(
+        (trail.len(), trail[0], trail[1], trail[49]),
+        (50, 999, 979, 19)
+    );
+    assert!(trail.windows(2).all(|w| w[0] > w[1]));
+    // all T steps: both are every timestep; S = 3 of T = 10: 9, 6, 3 (uneven T/S)
+    let all: Vec<usize> = (0..10).rev().collect();
+    assert_eq!(
+        ddim_timesteps_spaced(10, 10, Spacing::Trailing).unwrap(),
+        all
+    );
+    assert_eq!(
+        ddim_timesteps_spaced(10, 3, Spacing::Trailing).unwrap(),
+        [9, 6, 3]
+    );
+    assert!(ddim_timesteps_spaced(10, 11, Spacing::Trailing).is_err());
+    // the sampler's plan follows the spacing, and its name says so
+    let s = Schedule::linear(1000, 1e-4, 2e-2);
+    let sampler = Sampler::Ddim {
+        steps: 50,
+        eta: 0.0,
+        spacing: Spacing::Trailing,
+    };
+    let plan = sampler.plan(&s).unwrap();
+    assert_eq!((plan[0].t, plan[49].t), (999, 19));
+    assert_eq!(sampler.name(), "ddim-50 eta 0 trailing");
+}
+
+#[test]
+fn guidance_mixes_the_conditional_and_null_outputs() {
+    use qemesh::model::diffusion::{sample_from, sample_noise, Guidance, Spacing};
+    // Every weight random, so that the label reaches the output.
+    let unet = Unet::new(gpu(), &micro(), 3, 4, 2, 2).unwrap();
+    for (i, v) in unet.store.vars().iter().enumerate() {
+        let n = v.parameter().tensor().numel();
+        v.parameter()
+            .load(&random_vec(100 + i as u64, n, -0.2, 0.2))
+            .unwrap();
+    }
+    let s = Sampler::Ddim {
+        steps: 3,
+        eta: 0.0,
+        spacing: Spacing::Trailing,
+    };
+    let ids = [0u64, 1];
+    let x = || sample_noise(gpu(), &[2, 3, 4, 4, 4], 9, &ids, 0).unwrap();
+    let run = |labels: Option<&[usize]>, g: Option<Guidance>| {
+        sample_from(&unet, &s, x(), labels, None, g, 9, &ids, |_, _| {})
+    };
+    let get =
+        |labels: &[usize], g: Option<Guidance>| run(Some(labels), g).unwrap().to_vec().unwrap();
+    let null = unet.null_label();
+    let cond = get(&[0, 1], None);
+    let uncond = get(&[null, null], None);
+    let w1 = get(&[0, 1], Some(Guidance { weight: 1.0 }));
+    let w0 = get(&[0, 1], Some(Guidance { weight: 0.0 }));
+    let w3 = get(&[0, 1], Some(Guidance { weight: 3.0 }));
+    assert_close(&w1, &cond, 1e-4, 1e-5, "weight 1 is the conditional model");
+    assert_close(&w0, &uncond, 1e-4, 1e-5, "weight 0 is the null label");
+    let diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    assert!(diff(&cond, &uncond) > 1e-3, "the label changes the output");
+    assert!(
+        diff(&w3, &cond) > 1e-3,
+        "weight 3 moves past the conditional output"
+    );
+    let e = run(None, Some(Guidance { weight: 2.0 }))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("conditional U-Net"), "{e}");
+    let e = run(Some(&[0, 1]), Some(Guidance { weight: -1.0 }))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(">= 0"), "{e}");
 }
 
 #[test]
@@ -328,7 +416,11 @@ fn fresh_unet_predicts_zero_and_dropout_only_acts_in_training() {
 #[test]
 fn sampling_is_deterministic_and_independent_of_the_batch() {
     let unet = random_output_unet();
-    let s = Sampler::Ddim { steps: 5, eta: 1.0 };
+    let s = Sampler::Ddim {
+        steps: 5,
+        eta: 1.0,
+        spacing: qemesh::model::diffusion::Spacing::Leading,
+    };
     let a = sample(&unet, &s, None, None, 7, &[0, 1, 2], |_, _| {})
         .unwrap()
         .to_vec()
@@ -443,7 +535,11 @@ fn clipped_eps_is_the_noise_of_the_clipped_x0() {
 #[test]
 fn clipped_sampling_ends_inside_the_range() {
     let unet = random_output_unet();
-    let s = Sampler::Ddim { steps: 5, eta: 0.0 };
+    let s = Sampler::Ddim {
+        steps: 5,
+        eta: 0.0,
+        spacing: qemesh::model::diffusion::Spacing::Leading,
+    };
     let ids = [0u64, 1];
     let free = sample(&unet, &s, None, None, 7, &ids, |_, _| {})
         .unwrap()
@@ -697,6 +793,7 @@ mod training {
         let (unet, stats, _) = load_diffusion(gpu(), &run.join("diffusion.safetensors")).unwrap();
         let ids: Vec<u64> = (0..16).collect();
         let ddim = Sampler::Ddim {
+            spacing: qemesh::model::diffusion::Spacing::Leading,
             steps: 20,
             eta: 0.0,
         };
@@ -1258,7 +1355,11 @@ mod generation {
             "{e}"
         );
         let opts = GenerateOptions {
-            sampler: Sampler::Ddim { steps: 2, eta: 0.0 },
+            sampler: Sampler::Ddim {
+                steps: 2,
+                eta: 0.0,
+                spacing: qemesh::model::diffusion::Spacing::Leading,
+            },
             category: Some("chair".into()),
             overlap: false,
             ..Default::default()

@@ -136,6 +136,7 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
             .clone()
             .or_else(|| generator.categories().first().cloned()),
         sampler: Sampler::Ddim {
+            spacing: qemesh::model::diffusion::Spacing::Leading,
             steps: args.steps,
             eta: 0.0,
         },

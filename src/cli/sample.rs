@@ -7,13 +7,19 @@ use std::time::Instant;
 
 use crate::gpu::Gpu;
 use crate::model::bundle::{generate, interpolate, Bundle, GenerateOptions, GeneratedShape};
-use crate::model::diffusion::Sampler;
+use crate::model::diffusion::{Guidance, Sampler, Spacing};
 use crate::{Error, Result};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
 pub enum SamplerKind {
     Ddpm,
     Ddim,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum SpacingKind {
+    Leading,
+    Trailing,
 }
 
 #[derive(clap::Args, Debug)]
@@ -42,6 +48,17 @@ pub struct SampleArgs {
     /// DDIM stochasticity η (0: deterministic; 1 with all steps: DDPM).
     #[arg(long)]
     pub eta: Option<f64>,
+    /// Where DDIM's S steps sit among the schedule's T: leading (i·T/S, the DDIM paper's;
+    /// its first step is at T − T/S, not at the pure noise it starts from) or trailing
+    /// (T − 1 − i·T/S: the first step is at T − 1).
+    #[arg(long, value_enum, default_value_t = SpacingKind::Leading)]
+    pub spacing: SpacingKind,
+    /// Classifier-free guidance weight W of a conditional bundle: the U-Net's output is
+    /// out(none) + W·(out(category) − out(none)) at every step, at twice the U-Net's cost.
+    /// 1 is the plain conditional model (no guidance, the default); larger pushes samples
+    /// towards their category, at some cost in variety.
+    #[arg(long, value_name = "W")]
+    pub guidance: Option<f64>,
     /// Samples per denoising batch.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
@@ -76,18 +93,46 @@ const DEFAULT_DDIM_STEPS: usize = 50;
 pub fn sampler_of(args: &SampleArgs) -> Result<Sampler> {
     match args.sampler {
         SamplerKind::Ddim => Ok(Sampler::Ddim {
+            spacing: match args.spacing {
+                SpacingKind::Leading => Spacing::Leading,
+                SpacingKind::Trailing => Spacing::Trailing,
+            },
             steps: args.steps.unwrap_or(DEFAULT_DDIM_STEPS),
             eta: args.eta.unwrap_or(0.0),
         }),
         SamplerKind::Ddpm => {
-            if args.steps.is_some() || args.eta.is_some() {
+            if args.steps.is_some() || args.eta.is_some() || args.spacing != SpacingKind::Leading {
                 return Err(Error::input(
-                    "--steps and --eta are DDIM's: DDPM runs every step of the schedule",
+                    "--steps, --eta and --spacing are DDIM's: DDPM runs every step of the schedule",
                 ));
             }
             Ok(Sampler::Ddpm)
         }
     }
+}
+
+/// `--guidance W` checked against the bundle (`None` for W = 1 or no flag).
+fn guidance_of(args: &SampleArgs, bundle: &Bundle) -> Result<Option<Guidance>> {
+    let Some(w) = args.guidance else {
+        return Ok(None);
+    };
+    if !(w.is_finite() && w >= 0.0) {
+        return Err(Error::input(format!(
+            "--guidance {w}: the weight must be finite and >= 0 (1: no guidance)"
+        )));
+    }
+    if bundle.labels.is_empty() {
+        return Err(Error::input(
+            "--guidance needs a conditional bundle (this one has no category labels)",
+        ));
+    }
+    if args.category.as_deref() == Some("none") {
+        return Err(Error::input(
+            "--guidance with --category none: the null label is what guidance steers away from; \
+             give a category or all",
+        ));
+    }
+    Ok((w != 1.0).then_some(Guidance { weight: w }))
 }
 
 /// The fixed category and whether to cycle the categories, from `--category` (see its
@@ -178,6 +223,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         cycle_categories,
         batch: args.batch,
         clip_x0: !args.no_clip,
+        guidance: guidance_of(args, &bundle)?,
         ..Default::default()
     };
     let total = args
@@ -257,6 +303,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         "adapter": gpu.info().name,
         "sampler": opts.sampler.name(),
         "clip_x0": opts.clip_x0,
+        "guidance": opts.guidance.map_or(1.0, |g| g.weight),
         "seed": args.seed,
         "category": opts.category,
         "cycle_categories": opts.cycle_categories,

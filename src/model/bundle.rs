@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::Mesh;
 use crate::gpu::Gpu;
 use crate::model::bridge::{self, DecodedShape};
-use crate::model::diffusion::{sample_from, sample_noise, slerp, Sampler};
+use crate::model::diffusion::{sample_from, sample_noise, slerp, Guidance, Sampler};
 use crate::model::latents::LatentStats;
 use crate::model::unet::{Unet, UnetConfig};
 use crate::model::vae::ENCODER_PREFIX;
@@ -397,12 +397,15 @@ pub struct GenerateOptions {
     /// Clip the sampler's estimate of x_0 to the training latents' range at every step
     /// ([`crate::model::diffusion::ClipRange`]).
     pub clip_x0: bool,
+    /// Classifier-free guidance of a conditional model (`None`: the plain model).
+    pub guidance: Option<Guidance>,
 }
 
 impl Default for GenerateOptions {
     fn default() -> Self {
         GenerateOptions {
             sampler: Sampler::Ddim {
+                spacing: crate::model::diffusion::Spacing::Leading,
                 steps: 50,
                 eta: 0.0,
             },
@@ -413,6 +416,7 @@ impl Default for GenerateOptions {
             extract: ExtractOptions::default(),
             overlap: true,
             clip_x0: true,
+            guidance: None,
         }
     }
 }
@@ -510,6 +514,7 @@ pub fn denoise(
     sampler: &Sampler,
     labels: Option<&[usize]>,
     clip_x0: bool,
+    guidance: Option<Guidance>,
     seed: u64,
     x_t: Tensor,
     noise_ids: &[u64],
@@ -525,6 +530,7 @@ pub fn denoise(
         x_t,
         labels,
         clip.as_ref(),
+        guidance,
         seed,
         noise_ids,
         on_step,
@@ -562,6 +568,7 @@ fn run_batches(
                 &opts.sampler,
                 plan.labels.as_deref(),
                 opts.clip_x0,
+                opts.guidance,
                 opts.seed,
                 plan.x_t,
                 &plan.noise_ids,

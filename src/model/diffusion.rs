@@ -109,14 +109,50 @@ pub fn ddim_coefs(s: &Schedule, t: usize, t_prev: Option<usize>, eta: f64) -> St
     }
 }
 
+/// Where DDIM's S timesteps sit among the T (Lin et al. 2024, "Common diffusion noise
+/// schedules and sample steps are flawed", table 2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Spacing {
+    /// `i·T/S` for i < S: ends at 0, starts at T − T/S (the DDIM paper's; never the last
+    /// timestep, so the first step sees less noise than the pure noise it is given).
+    #[default]
+    Leading,
+    /// `T − 1 − i·T/S`: starts at T − 1, where the input is the noise it was trained on.
+    Trailing,
+}
+
+impl Spacing {
+    pub fn name(self) -> &'static str {
+        match self {
+            Spacing::Leading => "leading",
+            Spacing::Trailing => "trailing",
+        }
+    }
+}
+
 /// The S timesteps DDIM visits, descending, evenly spaced over 0..T and ending at 0.
 pub fn ddim_timesteps(timesteps: usize, steps: usize) -> Result<Vec<usize>> {
+    ddim_timesteps_spaced(timesteps, steps, Spacing::Leading)
+}
+
+/// The S timesteps DDIM visits, descending, placed as `spacing` says.
+pub fn ddim_timesteps_spaced(
+    timesteps: usize,
+    steps: usize,
+    spacing: Spacing,
+) -> Result<Vec<usize>> {
     if steps == 0 || steps > timesteps {
         return Err(Error::input(format!(
             "DDIM steps {steps} must be in 1..={timesteps} (the schedule's T)"
         )));
     }
-    let mut ts: Vec<usize> = (0..steps).map(|i| i * timesteps / steps).collect();
+    let mut ts: Vec<usize> = match spacing {
+        Spacing::Leading => (0..steps).map(|i| i * timesteps / steps).collect(),
+        Spacing::Trailing => (0..steps)
+            .map(|i| timesteps - 1 - i * timesteps / steps)
+            .rev()
+            .collect(),
+    };
     ts.dedup();
     ts.reverse();
     Ok(ts)
@@ -127,8 +163,12 @@ pub fn ddim_timesteps(timesteps: usize, steps: usize) -> Result<Vec<usize>> {
 pub enum Sampler {
     /// All T steps.
     Ddpm,
-    /// `steps` of the T, with η.
-    Ddim { steps: usize, eta: f64 },
+    /// `steps` of the T, with η, placed by `spacing`.
+    Ddim {
+        steps: usize,
+        eta: f64,
+        spacing: Spacing,
+    },
 }
 
 impl Sampler {
@@ -136,11 +176,15 @@ impl Sampler {
     pub fn plan(&self, s: &Schedule) -> Result<Vec<StepCoefs>> {
         match *self {
             Sampler::Ddpm => Ok((0..s.timesteps()).rev().map(|t| ddpm_coefs(s, t)).collect()),
-            Sampler::Ddim { steps, eta } => {
+            Sampler::Ddim {
+                steps,
+                eta,
+                spacing,
+            } => {
                 if !(eta >= 0.0 && eta.is_finite()) {
                     return Err(Error::input(format!("DDIM eta {eta} must be >= 0")));
                 }
-                let ts = ddim_timesteps(s.timesteps(), steps)?;
+                let ts = ddim_timesteps_spaced(s.timesteps(), steps, spacing)?;
                 Ok(ts
                     .iter()
                     .enumerate()
@@ -152,7 +196,16 @@ impl Sampler {
     pub fn name(&self) -> String {
         match self {
             Sampler::Ddpm => "ddpm".into(),
-            Sampler::Ddim { steps, eta } => format!("ddim-{steps} eta {eta}"),
+            Sampler::Ddim {
+                steps,
+                eta,
+                spacing: Spacing::Leading,
+            } => format!("ddim-{steps} eta {eta}"),
+            Sampler::Ddim {
+                steps,
+                eta,
+                spacing,
+            } => format!("ddim-{steps} eta {eta} {}", spacing.name()),
         }
     }
 }
@@ -302,9 +355,47 @@ pub fn clipped_eps(
         .scale((1.0 / (1.0 - ab).sqrt()) as f32)
 }
 
+/// Classifier-free guidance (Ho & Salimans 2022): the network output is
+/// `out(∅) + w·(out(c) − out(∅))`, with ∅ the conditional U-Net's null label (trained on a
+/// tenth of the rows). `weight` 1 is the plain conditional model; above 1 pushes the sample
+/// towards what tells its category apart, at twice the U-Net cost per step. Mixing the
+/// output is mixing ε̂ for v-prediction too: ε̂ is affine in v̂ at a fixed x_t.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Guidance {
+    pub weight: f64,
+}
+
+/// The network output at `x` for `labels`, guided when asked: one forward over the batch
+/// stacked with itself, the second half under the null label.
+fn guided_forward(
+    unet: &Unet,
+    x: &Tensor,
+    t: usize,
+    labels: Option<&[usize]>,
+    guidance: Option<Guidance>,
+) -> Result<Tensor> {
+    let b = x.shape()[0];
+    let (Some(g), Some(labels)) = (guidance, labels) else {
+        return unet.forward(x, &vec![t; b], labels, &Ctx::eval());
+    };
+    let null = unet.null_label();
+    let mut both: Vec<usize> = labels.to_vec();
+    both.extend(std::iter::repeat_n(null, b));
+    let out = unet.forward(
+        &crate::ops::concat(&[x, x], 0)?,
+        &vec![t; 2 * b],
+        Some(&both),
+        &Ctx::eval(),
+    )?;
+    let cond = out.narrow(0, 0, b)?;
+    let uncond = out.narrow(0, b, b)?;
+    uncond.add(&cond.sub(&uncond)?.scale(g.weight as f32)?)
+}
+
 /// Run a sampler from `x_T` for the samples `ids` of a run with `seed`; returns x_0 (in the
 /// normalised latent space). `clip`: clip x̂_0 at every step ([`ClipRange`]; `None`: the
-/// plain sampler). `on_step(i, total)` reports progress.
+/// plain sampler). `guidance`: classifier-free guidance ([`Guidance`]; needs `labels` and a
+/// conditional U-Net). `on_step(i, total)` reports progress.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_from(
     unet: &Unet,
@@ -312,6 +403,7 @@ pub fn sample_from(
     x_t: Tensor,
     labels: Option<&[usize]>,
     clip: Option<&ClipRange>,
+    guidance: Option<Guidance>,
     seed: u64,
     ids: &[u64],
     mut on_step: impl FnMut(usize, usize),
@@ -326,9 +418,22 @@ pub fn sample_from(
             ids.len()
         )));
     }
+    if let Some(g) = guidance {
+        if labels.is_none() || unet.classes == 0 {
+            return Err(Error::input(
+                "classifier-free guidance needs a conditional U-Net and a label per sample",
+            ));
+        }
+        if !(g.weight.is_finite() && g.weight >= 0.0) {
+            return Err(Error::input(format!(
+                "guidance weight {} must be finite and >= 0 (1: no guidance)",
+                g.weight
+            )));
+        }
+    }
     let mut x = x_t;
     for (k, c) in plan.iter().enumerate() {
-        let out = unet.forward(&x, &vec![c.t; b], labels, &Ctx::eval())?;
+        let out = guided_forward(unet, &x, c.t, labels, guidance)?;
         let mut eps = predicted_eps(&sched, unet.config.diffusion.prediction, c.t, &x, &out)?;
         if let Some(clip) = clip {
             eps = clipped_eps(&sched, c.t, &x, &eps, clip)?;
@@ -356,7 +461,7 @@ pub fn sample(
 ) -> Result<Tensor> {
     let (c, n) = (unet.latent_channels, unet.latent_n);
     let x_t = sample_noise(unet.store.gpu(), &[ids.len(), c, n, n, n], seed, ids, 0)?;
-    sample_from(unet, sampler, x_t, labels, clip, seed, ids, on_step)
+    sample_from(unet, sampler, x_t, labels, clip, None, seed, ids, on_step)
 }
 
 /// Spherical interpolation between two noise tensors `[1, ...]` at weights `w` (one row

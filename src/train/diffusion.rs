@@ -248,7 +248,11 @@ pub fn sample_check(
     let clip = stats.clip_range(unet.store.gpu())?;
     let x = sample(
         unet,
-        &Sampler::Ddim { steps, eta: 0.0 },
+        &Sampler::Ddim {
+            steps,
+            eta: 0.0,
+            spacing: crate::model::diffusion::Spacing::Leading,
+        },
         labels.as_deref(),
         Some(&clip),
         seed,

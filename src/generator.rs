@@ -39,8 +39,6 @@
 //! it, and its own render pipeline drawing the buffers into a PNG.
 use std::path::Path;
 
-use glam::DVec3;
-
 use crate::gpu::Gpu;
 use crate::model::bundle::{self, Bundle, GeneratedShape};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
@@ -367,7 +365,7 @@ fn to_mesh(shape: GeneratedShape) -> Result<Mesh> {
             .iter()
             .map(|p| p.as_vec3().to_array())
             .collect(),
-        normals: vertex_normals(&mesh),
+        normals: mesh.vertex_normals_f32(),
         indices: mesh.triangles.iter().flatten().copied().collect(),
         seed: s.seed,
         category: s.category,
@@ -376,36 +374,6 @@ fn to_mesh(shape: GeneratedShape) -> Result<Mesh> {
         self_intersecting: s.self_intersecting,
         valid: s.valid,
     })
-}
-
-/// Area-weighted vertex normals (the sum of the incident faces' cross products, whose
-/// lengths are twice their areas), normalized. A vertex whose sum vanishes (faces that
-/// cancel, which a valid solid does not have) takes its largest face's normal, and +y if
-/// it has no face of positive area.
-pub(crate) fn vertex_normals(mesh: &crate::geometry::Mesh) -> Vec<[f32; 3]> {
-    let n = mesh.positions.len();
-    let mut sum = vec![DVec3::ZERO; n];
-    let mut largest = vec![DVec3::ZERO; n];
-    for t in 0..mesh.triangles.len() {
-        let cross = mesh.face_cross(t);
-        for &v in &mesh.triangles[t] {
-            let v = v as usize;
-            sum[v] += cross;
-            if cross.length_squared() > largest[v].length_squared() {
-                largest[v] = cross;
-            }
-        }
-    }
-    sum.iter()
-        .zip(&largest)
-        .map(|(s, l)| {
-            let unit = s
-                .try_normalize()
-                .or_else(|| l.try_normalize())
-                .unwrap_or(DVec3::Y);
-            unit.as_vec3().to_array()
-        })
-        .collect()
 }
 
 fn upload(device: &wgpu::Device, queue: &wgpu::Queue, mesh: &Mesh) -> Result<MeshBuffers> {

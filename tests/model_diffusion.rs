@@ -1246,6 +1246,49 @@ mod generation {
             std::fs::read(a.join("sample_s5_0000.obj")).unwrap(),
             std::fs::read(c.join("sample_s6_0000.obj")).unwrap()
         );
+        // --format glb: the same float32 positions and faces as the OBJ of the same sample,
+        // read back by an independent reader
+        let g = temp_dir("model-diff-sample-glb");
+        let args = sample_args(&[
+            "--count",
+            "1",
+            "--steps",
+            "4",
+            "--seed",
+            "5",
+            "--format",
+            "glb",
+            "--no-contact-sheet",
+            "--out",
+            &dir_arg(&g),
+        ]);
+        let r = sample::run_with(gpu(), &args).unwrap();
+        let glb = g.join("sample_s5_0000.glb");
+        assert_eq!(r.objs[0].as_deref(), Some(glb.as_path()));
+        let doc = gltf::Gltf::from_slice(&std::fs::read(&glb).unwrap()).unwrap();
+        let blob = doc.blob.clone().unwrap();
+        let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
+        let reader = prim.reader(|_| Some(&blob));
+        let mut from_glb: Vec<[f32; 3]> = reader.read_positions().unwrap().collect();
+        let faces = reader.read_indices().unwrap().into_u32().count() / 3;
+        let obj = qemesh::geometry::io::load_mesh(&a.join("sample_s5_0000.obj")).unwrap();
+        let mut from_obj: Vec<[f32; 3]> = obj
+            .positions
+            .iter()
+            .map(|p| {
+                assert_eq!(
+                    p.as_vec3().as_dvec3(),
+                    *p,
+                    "OBJ coordinates are float32 values"
+                );
+                p.as_vec3().to_array()
+            })
+            .collect();
+        let key = |p: &[f32; 3]| p.map(f32::to_bits);
+        from_glb.sort_by_key(key);
+        from_obj.sort_by_key(key);
+        assert_eq!(from_glb, from_obj);
+        assert_eq!(faces, obj.triangles.len());
         // clear errors
         let d = dir_arg(&c);
         let e = sample::run_with(gpu(), &sample_args(&["--category", "chair", "--out", &d]))

@@ -16,6 +16,33 @@ pub enum SamplerKind {
     Ddim,
 }
 
+/// The mesh file format of `sample`'s outputs.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum MeshFormat {
+    /// Wavefront OBJ text (shortest round-trip decimals).
+    Obj,
+    /// Binary little-endian PLY.
+    Ply,
+    /// Binary glTF 2.0: positions, area-weighted normals, indices.
+    Glb,
+    /// glTF 2.0 JSON with the buffer embedded as base64.
+    Gltf,
+    /// Binary STL.
+    Stl,
+}
+
+impl MeshFormat {
+    pub fn extension(self) -> &'static str {
+        match self {
+            MeshFormat::Obj => "obj",
+            MeshFormat::Ply => "ply",
+            MeshFormat::Glb => "glb",
+            MeshFormat::Gltf => "gltf",
+            MeshFormat::Stl => "stl",
+        }
+    }
+}
+
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
 pub enum SpacingKind {
     Leading,
@@ -66,9 +93,13 @@ pub struct SampleArgs {
     /// range at each step (the plain DDPM / DDIM update).
     #[arg(long)]
     pub no_clip: bool,
-    /// Output folder (created): the OBJs, samples.json, contact_sheet.png.
+    /// Output folder (created): the meshes, samples.json, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
+    /// Mesh file format. Every format holds the same float32 coordinates, the ones the
+    /// validity check judged.
+    #[arg(long, value_enum, default_value_t = MeshFormat::Obj)]
+    pub format: MeshFormat,
     /// Interpolate between sample 0 of two seeds (spherical interpolation of their noise).
     #[arg(long, num_args = 2, value_names = ["SEED_A", "SEED_B"])]
     pub interpolate: Option<Vec<u64>>,
@@ -190,8 +221,19 @@ pub struct SampleRun {
 
 fn obj_name(args: &SampleArgs, s: &GeneratedShape) -> String {
     match &args.interpolate {
-        Some(ab) => format!("interp_{}_{}_{:03}.obj", ab[0], ab[1], s.stats.id),
-        None => format!("sample_s{}_{:04}.obj", s.stats.seed, s.stats.id),
+        Some(ab) => format!(
+            "interp_{}_{}_{:03}.{}",
+            ab[0],
+            ab[1],
+            s.stats.id,
+            args.format.extension()
+        ),
+        None => format!(
+            "sample_s{}_{:04}.{}",
+            s.stats.seed,
+            s.stats.id,
+            args.format.extension()
+        ),
     }
 }
 

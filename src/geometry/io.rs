@@ -56,7 +56,9 @@ pub fn load_obj_parts(path: &Path) -> Result<Vec<Mesh>> {
     Ok(out)
 }
 
-/// Save a mesh as OBJ (`.obj`) or binary little-endian PLY (`.ply`), atomically.
+/// Save a mesh atomically, the format by the extension: OBJ (`.obj`), binary
+/// little-endian PLY (`.ply`), binary glTF (`.glb`), glTF with an embedded buffer
+/// (`.gltf`) or binary STL (`.stl`); see [`super::export`].
 pub fn save_mesh(path: &Path, mesh: &Mesh) -> Result<()> {
     let bytes = mesh_bytes(path, mesh)?;
     crate::error::write_atomic(path, &bytes)
@@ -69,9 +71,15 @@ pub fn mesh_bytes(path: &Path, mesh: &Mesh) -> Result<Vec<u8>> {
         Ok(ply_bytes(mesh))
     } else if has_extension(path, "obj") {
         Ok(obj_bytes(mesh).into_bytes())
+    } else if has_extension(path, "glb") {
+        Ok(super::export::glb_bytes(mesh))
+    } else if has_extension(path, "gltf") {
+        Ok(super::export::gltf_text(mesh).into_bytes())
+    } else if has_extension(path, "stl") {
+        Ok(super::export::stl_bytes(mesh))
     } else {
         Err(Error::config(format!(
-            "{}: unknown mesh extension (use .obj or .ply)",
+            "{}: unknown mesh extension (use .obj, .ply, .glb, .gltf or .stl)",
             path.display()
         )))
     }

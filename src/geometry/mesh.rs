@@ -13,6 +13,37 @@ pub struct Mesh {
 }
 
 impl Mesh {
+    /// Area-weighted vertex normals (the sum of the incident faces' cross products, whose
+    /// lengths are twice their areas), normalized. A vertex whose sum vanishes (faces that
+    /// cancel, which a valid solid does not have) takes its largest face's normal, and +y if
+    /// it has no face of positive area.
+    pub fn vertex_normals_f32(&self) -> Vec<[f32; 3]> {
+        let mesh = self;
+        let n = mesh.positions.len();
+        let mut sum = vec![DVec3::ZERO; n];
+        let mut largest = vec![DVec3::ZERO; n];
+        for t in 0..mesh.triangles.len() {
+            let cross = mesh.face_cross(t);
+            for &v in &mesh.triangles[t] {
+                let v = v as usize;
+                sum[v] += cross;
+                if cross.length_squared() > largest[v].length_squared() {
+                    largest[v] = cross;
+                }
+            }
+        }
+        sum.iter()
+            .zip(&largest)
+            .map(|(s, l)| {
+                let unit = s
+                    .try_normalize()
+                    .or_else(|| l.try_normalize())
+                    .unwrap_or(DVec3::Y);
+                unit.as_vec3().to_array()
+            })
+            .collect()
+    }
+
     pub fn new(positions: Vec<DVec3>, triangles: Vec<[u32; 3]>) -> Self {
         Mesh {
             positions,

@@ -38,11 +38,21 @@ fn check_exit_status_says_whether_the_mesh_is_a_valid_solid() {
     };
     assert_eq!(status(&closed, false), Some(0));
     assert_eq!(status(&closed, true), Some(0));
-    assert_eq!(status(&open, false), Some(2));
-    assert_eq!(status(&open, true), Some(2));
-    assert_eq!(status(&inverted, false), Some(2));
+    assert_eq!(status(&open, false), Some(3));
+    assert_eq!(status(&open, true), Some(3));
+    assert_eq!(status(&inverted, false), Some(3));
     let missing = closed.with_file_name("missing.obj");
     assert_eq!(status(&missing, false), Some(1));
+    // a usage error is clap's 2, apart from "not a valid solid"
+    let usage = qemesh()
+        .arg("check")
+        .arg(&closed)
+        .arg("--no-such-flag")
+        .stderr(Stdio::null())
+        .status()
+        .unwrap()
+        .code();
+    assert_eq!(usage, Some(2));
 }
 
 #[test]
@@ -64,6 +74,6 @@ fn check_into_a_closed_pipe_exits_cleanly() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!stderr.contains("panicked"), "stderr: {stderr}");
         // the verdict still comes through the status
-        assert_eq!(out.status.code(), Some(2), "stderr: {stderr}");
+        assert_eq!(out.status.code(), Some(3), "stderr: {stderr}");
     }
 }

@@ -207,15 +207,15 @@ fn check_judges_both_readings_and_says_which() {
         (out.status.code(), String::from_utf8(out.stdout).unwrap())
     };
     let (code, text) = run(&[]);
-    assert_eq!(code, Some(2), "{text}");
+    assert_eq!(code, Some(3), "{text}");
     assert!(
         text.contains("judged as float64 and float32") && text.contains("(as float32)"),
         "{text}"
     );
     assert_eq!(run(&["--precision", "f64"]).0, Some(0));
-    assert_eq!(run(&["--precision", "f32"]).0, Some(2));
+    assert_eq!(run(&["--precision", "f32"]).0, Some(3));
     let (code, json) = run(&["--json"]);
-    assert_eq!(code, Some(2));
+    assert_eq!(code, Some(3));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["coordinates"], "float64");
     assert_eq!(v["valid_solid"], false);

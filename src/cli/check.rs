@@ -33,10 +33,11 @@ pub struct CheckArgs {
     pub precision: Precision,
 }
 
-/// Exit status of `qemesh check` when the mesh loads but is not a valid solid (closed,
-/// edge- and vertex-manifold, no self-intersection, no degenerate face, outward). 0 means
-/// a valid solid; 1 is any error (unreadable or malformed file).
-pub const EXIT_NOT_A_VALID_SOLID: i32 = 2;
+/// Exit status of `qemesh check` (and `sample`) when the mesh loads but is not a valid
+/// solid (closed, edge- and vertex-manifold, no self-intersection, no degenerate face,
+/// outward). 0 means a valid solid; 1 is any error (unreadable or malformed file); 2 is a
+/// usage error (clap's), so a script can tell a typo from a bad mesh.
+pub const EXIT_NOT_A_VALID_SOLID: i32 = 3;
 
 /// The checks of one file: the float64 reading, the float32 reading, or both.
 #[derive(Serialize)]

@@ -54,8 +54,8 @@ pub enum Command {
     /// Check a mesh: closed, manifold, self-intersections, orientation, genus.
     ///
     /// Exit status: 0 when the mesh is a valid solid (closed, edge- and vertex-manifold,
-    /// no self-intersection, no degenerate face, outward), 2 when it is not, 1 on an error
-    /// (unreadable or malformed file).
+    /// no self-intersection, no degenerate face, outward), 3 when it is not, 1 on an error
+    /// (unreadable or malformed file), 2 on a usage error (a wrong flag or argument).
     Check(check::CheckArgs),
     /// Train a network: `train vae` (the PoNQ VAE).
     Train {
@@ -81,8 +81,11 @@ pub enum Command {
     /// the latent statistics, both configs and the category labels in one file.
     Bundle(bundle::BundleArgs),
     /// Generate meshes with a bundle (default: the shipped weights): noise -> sampler ->
-    /// decoders -> PoNQ -> extraction; one float32-exact, checked OBJ per sample,
+    /// decoders -> PoNQ -> extraction; one float32-exact, checked mesh per sample,
     /// samples.json and contact_sheet.png.
+    ///
+    /// Exit status: 0 when every sample is a valid solid, 3 when one is not or has no
+    /// surface (everything else is written), 1 on an error, 2 on a usage error.
     Sample(sample::SampleArgs),
 }
 

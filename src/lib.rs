@@ -33,6 +33,10 @@ pub mod tensor;
 pub mod testing;
 pub mod train;
 
+/// The wgpu this crate is built against: a host passes its own `wgpu::Device` and `Queue`,
+/// which must come from this version (`qemesh::wgpu::...` names it without guessing).
+pub use wgpu;
+
 pub use error::{Error, Result};
 pub use generator::{
     ExtractOptions, GenerateOptions, Generator, Guidance, Mesh, MeshBuffers, Sampler, Spacing,

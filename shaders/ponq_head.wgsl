@@ -134,6 +134,23 @@ fn softplus_slope(x: f32) -> f32 {
     return e / (1.0 + e);
 }
 
+// d loss / d A of one (b, k, cell) group, the six stored entries of the symmetric block
+// (shared by both quadric parameterizations' backward).
+struct Block {
+    xx: f32,
+    xy: f32,
+    xz: f32,
+    yy: f32,
+    yz: f32,
+    zz: f32,
+}
+
+fn load_block_gradient(base: u32) -> Block {
+    let s = params.cells;
+    return Block(in1[base], in1[base + s], in1[base + 2u * s], in1[base + 3u * s],
+                 in1[base + 4u * s], in1[base + 5u * s]);
+}
+
 struct Factor {
     d: vec3<f32>, // softplus of the diagonal raws: L00, L11, L22
     l10: f32,
@@ -175,12 +192,13 @@ fn cholesky_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num
     let base = group_base(g, 6u);
     let s = params.cells;
     let f = load_factor(base);
-    let gxx = in1[base];
-    let gxy = in1[base + s];
-    let gxz = in1[base + 2u * s];
-    let gyy = in1[base + 3u * s];
-    let gyz = in1[base + 4u * s];
-    let gzz = in1[base + 5u * s];
+    let ga = load_block_gradient(base);
+    let gxx = ga.xx;
+    let gxy = ga.xy;
+    let gxz = ga.xz;
+    let gyy = ga.yy;
+    let gyz = ga.yz;
+    let gzz = ga.zz;
     // d (Σ g_c A_c) / d L, then the softplus slope on the diagonal.
     let d00 = 2.0 * f.d.x * gxx + f.l10 * gxy + f.l20 * gxz;
     let d10 = f.d.x * gxy + 2.0 * f.l10 * gyy + f.l20 * gyz;
@@ -245,12 +263,13 @@ fn square_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     let base = group_base(g, 6u);
     let s = params.cells;
     let m = load_sym(base);
-    let gxx = in1[base];
-    let gxy = in1[base + s];
-    let gxz = in1[base + 2u * s];
-    let gyy = in1[base + 3u * s];
-    let gyz = in1[base + 4u * s];
-    let gzz = in1[base + 5u * s];
+    let ga = load_block_gradient(base);
+    let gxx = ga.xx;
+    let gxy = ga.xy;
+    let gxz = ga.xz;
+    let gyy = ga.yy;
+    let gyz = ga.yz;
+    let gzz = ga.zz;
     // d (Σ_c g_c A_c) / d s for each of S's six entries.
     out0[base] = 2.0 * m.d.x * gxx + m.xy * gxy + m.xz * gxz;
     out0[base + s] = 2.0 * m.xy * gxx + (m.d.x + m.d.y) * gxy + m.yz * gxz + 2.0 * m.xy * gyy

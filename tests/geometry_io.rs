@@ -78,7 +78,7 @@ fn obj_and_ply_writers_round_trip() {
         // (rotated to start at their smallest corner), to f32 precision
         assert_eq!(canonical(&back), canonical(&mesh), "{ext}");
     }
-    assert!(save_mesh(&scratch("x.stl"), &mesh).is_err());
+    assert!(save_mesh(&scratch("x.fbx"), &mesh).is_err());
 }
 
 #[test]

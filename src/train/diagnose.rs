@@ -21,7 +21,7 @@ use serde::Serialize;
 use crate::data::batch::{BatchOptions, HostBatch, LoaderPosition, SplitData};
 use crate::data::dataset::ShapeRecord;
 use crate::model::bridge;
-use crate::model::losses::VaeBatch;
+use crate::model::losses::{VaeBatch, TERM_NAMES};
 use crate::model::Vae;
 use crate::nn::Ctx;
 use crate::ops;
@@ -31,8 +31,6 @@ use crate::ponq::metrics::{metrics_against, MetricOptions};
 use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
 
-/// The four QEM terms in `ops::qem_loss` order.
-pub const QEM_TERMS: [&str; 4] = ["point_plane", "normal", "quadric", "chamfer"];
 /// Edges of the |offset| histogram (units of h/2); the last bin is "outside the cell" (> 1).
 pub const OFFSET_EDGES: [f64; 8] = [0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 0.98, 1.0];
 
@@ -254,14 +252,8 @@ fn gradient_shares(vae: &Vae, batch: &VaeBatch, seed: u64) -> Result<Vec<Gradien
     let ctx = Ctx::train(seed, 0);
     let w = &cfg.loss;
     let weights = [w.point_plane, w.normal, w.quadric, w.chamfer];
-    let names = [
-        "point_plane",
-        "normal",
-        "quadric",
-        "chamfer",
-        "occupancy",
-        "kl",
-    ];
+    // The logged terms after the total: the four QEM terms, occupancy, KL.
+    let names = &TERM_NAMES[1..];
     let mut out = Vec::new();
     for (ti, name) in names.iter().enumerate() {
         // A fresh forward per term, so that each backward walks one term's graph alone.

@@ -202,7 +202,8 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Reconstruct up to `limit` shapes of `data` (μ of z, D_occ at every cell centre, the
-/// extraction) and measure them. `gt_cache` keeps the ground-truth Chamfer per shape id.
+/// extraction) and measure them: the first `limit` of one fixed shuffle of the split, so
+/// that every category of a multi-category split is represented. `gt_cache` keeps the ground-truth Chamfer per shape id.
 pub fn validate(
     vae: &Vae,
     data: &SplitData,
@@ -215,6 +216,9 @@ pub fn validate(
     let gpu = vae.store.gpu().clone();
     let mut opts = batch_options(cfg, 0, false);
     opts.batch = opts.batch.min(4);
+    // A fixed shuffle (seed 0, epoch 0): the first `limit` shapes of a split sorted by name
+    // are all of its first category; shuffled, they are the same mix at every validation.
+    opts.shuffle = true;
     let total = limit.min(data.len());
     let metric = MetricOptions {
         samples: VAL_SAMPLES,

@@ -193,19 +193,13 @@ fn cholesky_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num
     let s = params.cells;
     let f = load_factor(base);
     let ga = load_block_gradient(base);
-    let gxx = ga.xx;
-    let gxy = ga.xy;
-    let gxz = ga.xz;
-    let gyy = ga.yy;
-    let gyz = ga.yz;
-    let gzz = ga.zz;
     // d (Σ g_c A_c) / d L, then the softplus slope on the diagonal.
-    let d00 = 2.0 * f.d.x * gxx + f.l10 * gxy + f.l20 * gxz;
-    let d10 = f.d.x * gxy + 2.0 * f.l10 * gyy + f.l20 * gyz;
-    let d11 = 2.0 * f.d.y * gyy + f.l21 * gyz;
-    let d20 = f.d.x * gxz + f.l10 * gyz + 2.0 * f.l20 * gzz;
-    let d21 = f.d.y * gyz + 2.0 * f.l21 * gzz;
-    let d22 = 2.0 * f.d.z * gzz;
+    let d00 = 2.0 * f.d.x * ga.xx + f.l10 * ga.xy + f.l20 * ga.xz;
+    let d10 = f.d.x * ga.xy + 2.0 * f.l10 * ga.yy + f.l20 * ga.yz;
+    let d11 = 2.0 * f.d.y * ga.yy + f.l21 * ga.yz;
+    let d20 = f.d.x * ga.xz + f.l10 * ga.yz + 2.0 * f.l20 * ga.zz;
+    let d21 = f.d.y * ga.yz + 2.0 * f.l21 * ga.zz;
+    let d22 = 2.0 * f.d.z * ga.zz;
     out0[base] = d00 * softplus_slope(in0[base]);
     out0[base + s] = d10;
     out0[base + 2u * s] = d11 * softplus_slope(in0[base + 2u * s]);
@@ -264,20 +258,14 @@ fn square_quadric_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     let s = params.cells;
     let m = load_sym(base);
     let ga = load_block_gradient(base);
-    let gxx = ga.xx;
-    let gxy = ga.xy;
-    let gxz = ga.xz;
-    let gyy = ga.yy;
-    let gyz = ga.yz;
-    let gzz = ga.zz;
     // d (Σ_c g_c A_c) / d s for each of S's six entries.
-    out0[base] = 2.0 * m.d.x * gxx + m.xy * gxy + m.xz * gxz;
-    out0[base + s] = 2.0 * m.xy * gxx + (m.d.x + m.d.y) * gxy + m.yz * gxz + 2.0 * m.xy * gyy
-        + m.xz * gyz;
-    out0[base + 2u * s] = 2.0 * m.xz * gxx + m.yz * gxy + (m.d.x + m.d.z) * gxz + m.xy * gyz
-        + 2.0 * m.xz * gzz;
-    out0[base + 3u * s] = m.xy * gxy + 2.0 * m.d.y * gyy + m.yz * gyz;
-    out0[base + 4u * s] = m.xz * gxy + m.xy * gxz + 2.0 * m.yz * gyy + (m.d.y + m.d.z) * gyz
-        + 2.0 * m.yz * gzz;
-    out0[base + 5u * s] = m.xz * gxz + m.yz * gyz + 2.0 * m.d.z * gzz;
+    out0[base] = 2.0 * m.d.x * ga.xx + m.xy * ga.xy + m.xz * ga.xz;
+    out0[base + s] = 2.0 * m.xy * ga.xx + (m.d.x + m.d.y) * ga.xy + m.yz * ga.xz + 2.0 * m.xy * ga.yy
+        + m.xz * ga.yz;
+    out0[base + 2u * s] = 2.0 * m.xz * ga.xx + m.yz * ga.xy + (m.d.x + m.d.z) * ga.xz + m.xy * ga.yz
+        + 2.0 * m.xz * ga.zz;
+    out0[base + 3u * s] = m.xy * ga.xy + 2.0 * m.d.y * ga.yy + m.yz * ga.yz;
+    out0[base + 4u * s] = m.xz * ga.xy + m.xy * ga.xz + 2.0 * m.yz * ga.yy + (m.d.y + m.d.z) * ga.yz
+        + 2.0 * m.yz * ga.zz;
+    out0[base + 5u * s] = m.xz * ga.xz + m.yz * ga.yz + 2.0 * m.d.z * ga.zz;
 }

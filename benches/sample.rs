@@ -91,7 +91,7 @@ fn main() {
         ..Default::default()
     };
     let ids: Vec<u64> = (0..warm.batch as u64).collect();
-    generate(&bundle, &ids, &warm, &mut |_, _, _, _| {}).unwrap();
+    generate(&bundle, &ids, &warm, &mut |_| Ok(())).unwrap();
     println!(
         "| sampler | batch | samples | denoise ms/shape | decode ms/shape | extract ms/shape | total s/shape | active cells (mean) | valid |"
     );
@@ -108,7 +108,7 @@ fn main() {
             };
             let ids: Vec<u64> = (0..count as u64).collect();
             let t = Instant::now();
-            let out = generate(&bundle, &ids, &opts, &mut |_, _, _, _| {}).unwrap();
+            let out = generate(&bundle, &ids, &opts, &mut |_| Ok(())).unwrap();
             let wall = t.elapsed().as_secs_f64();
             let k = out.len() as f64;
             let mean = |f: &dyn Fn(&qemesh::model::bundle::SampleStats) -> f64| {
@@ -168,7 +168,11 @@ fn profile_denoising(gpu: &Gpu, bundle: &Bundle, b: usize) {
     let _g = qemesh::tensor::no_grad();
     let t = Instant::now();
     let (x, p) = gpu
-        .profile(|| denoise(bundle, &sampler, None, true, None, 5, x_t, &ids, |_, _| {}))
+        .profile(|| {
+            denoise(bundle, &sampler, None, true, None, 5, x_t, &ids, |_, _| {
+                Ok(())
+            })
+        })
         .unwrap();
     x.to_vec().unwrap();
     let wall = t.elapsed().as_secs_f64() / STEPS as f64;

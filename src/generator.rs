@@ -9,10 +9,7 @@
 //! // the weights built into the library, or a bundle file: `Generator::load(device, queue, "x.safetensors")`
 //! let generator = Generator::load(device, queue, Weights::Default)?;
 //! println!("categories: {:?}", generator.categories());
-//! let options = GenerateOptions {
-//!     category: generator.categories().first().cloned(),
-//!     ..Default::default()
-//! };
+//! let options = GenerateOptions::default().with_category(&generator.categories()[0]);
 //! let mesh = generator.generate(7, &options)?;
 //! assert!(mesh.valid);
 //! let buffers = generator.upload(&mesh)?;
@@ -37,35 +34,48 @@
 //!
 //! `examples/headless_render/` is a complete program: its own device, the generator on
 //! it, and its own render pipeline drawing the buffers into a PNG.
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
 
 use crate::gpu::Gpu;
 use crate::model::bundle::{self, Bundle, GeneratedShape};
+pub use crate::model::bundle::{Progress, Stage};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
 pub use crate::ponq::extract::ExtractOptions;
 use crate::{Error, Result};
 
 /// The shipped generation bundle (class-conditional over the procedural categories; see
-/// weights/README.md), built into the library so an installed binary needs no files.
+/// weights/README.md), built into the library so an installed binary needs no files
+/// (cargo feature `default-weights`, on by default).
+#[cfg(feature = "default-weights")]
 static DEFAULT_BUNDLE: &[u8] = include_bytes!("../weights/default.safetensors");
 
 /// How the built-in bundle is named in errors and reports.
 pub const DEFAULT_BUNDLE_NAME: &str = "weights/default.safetensors (built in)";
 
 /// The bytes of the shipped bundle (a safetensors file; what [`Weights::Default`] loads).
+#[cfg(feature = "default-weights")]
 pub fn default_bundle_bytes() -> &'static [u8] {
     DEFAULT_BUNDLE
 }
 
 /// Which generation bundle to load. A path converts into it: `Generator::load(d, q, "x")`.
 #[derive(Clone, Copy, Debug)]
+#[non_exhaustive]
 pub enum Weights<'a> {
-    /// The bundle built into the library ([`default_bundle_bytes`]).
+    /// The bundle built into the library (`default_bundle_bytes`; a build without the
+    /// cargo feature `default-weights` has none and says so).
     Default,
     /// A bundle file made by `qemesh bundle`.
     Path(&'a Path),
-    /// The bytes of a bundle file held in memory; `name` stands for it in errors.
-    Bytes { name: &'a str, bytes: &'a [u8] },
+    /// The bytes of a bundle file held in memory.
+    Bytes {
+        /// What stands for the bytes in errors and reports.
+        name: &'a str,
+        /// The safetensors file's bytes.
+        bytes: &'a [u8],
+    },
 }
 
 impl<'a, P: AsRef<Path> + ?Sized> From<&'a P> for Weights<'a> {
@@ -74,8 +84,19 @@ impl<'a, P: AsRef<Path> + ?Sized> From<&'a P> for Weights<'a> {
     }
 }
 
-/// How to generate.
+/// How to generate. Start from `GenerateOptions::default()` and change what you need
+/// with the `with_*` methods (or the public fields); new fields may come in minor
+/// versions (`#[non_exhaustive]`).
+///
+/// ```
+/// use qemesh::{GenerateOptions, Sampler, Spacing};
+/// let options = GenerateOptions::default()
+///     .with_category("chair")
+///     .with_sampler(Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading });
+/// assert_eq!(options.category.as_deref(), Some("chair"));
+/// ```
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct GenerateOptions {
     /// A category of a conditional bundle, one of [`Generator::categories`]; `None`: no
     /// category (the unconditional or "any category" model).
@@ -112,25 +133,62 @@ impl Default for GenerateOptions {
     }
 }
 
+impl GenerateOptions {
+    /// Generate shapes of `category` (one of [`Generator::categories`]).
+    pub fn with_category(mut self, category: impl Into<String>) -> Self {
+        self.category = Some(category.into());
+        self
+    }
+    /// Use `sampler`.
+    pub fn with_sampler(mut self, sampler: Sampler) -> Self {
+        self.sampler = sampler;
+        self
+    }
+    /// Denoise `batch` samples together in [`Generator::generate_many`].
+    pub fn with_batch(mut self, batch: usize) -> Self {
+        self.batch = batch;
+        self
+    }
+    /// Classifier-free guidance of weight `weight` (1: none; needs a category).
+    pub fn with_guidance(mut self, weight: f64) -> Self {
+        self.guidance = Some(Guidance { weight });
+        self
+    }
+    /// Clip the sampler's x̂_0 to the training latents' range, or not.
+    pub fn with_clip_x0(mut self, clip: bool) -> Self {
+        self.clip_x0 = clip;
+        self
+    }
+    /// Use these extraction options.
+    pub fn with_extract(mut self, extract: ExtractOptions) -> Self {
+        self.extract = extract;
+        self
+    }
+}
+
 /// A generated mesh, ready to draw: float32 positions in the [-1, 1] frame (y up),
 /// unit area-weighted vertex normals, and triangles wound counter-clockwise seen from
 /// outside (so back-face culling of clockwise faces works). (The engine's own mesh, in
 /// float64, is [`crate::geometry::Mesh`].)
 #[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
 pub struct Mesh {
+    /// Vertex positions, float32, in [-1, 1].
     pub positions: Vec<[f32; 3]>,
     /// Per vertex, unit length: the normalized sum of the incident faces' normals
     /// weighted by their areas.
     pub normals: Vec<[f32; 3]>,
     /// Three per triangle, each `< positions.len()`.
     pub indices: Vec<u32>,
-    /// The seed and the category it was generated with.
+    /// The seed it was generated with.
     pub seed: u64,
+    /// The category it was generated with (`None`: unconditional).
     pub category: Option<String>,
     /// Every edge shared by exactly two faces in opposite directions.
     pub closed: bool,
     /// Edge- and vertex-manifold.
     pub manifold: bool,
+    /// Two faces cross (an exact test); false for every valid solid.
     pub self_intersecting: bool,
     /// Closed, manifold, free of self-intersections and degenerate faces, outward: a
     /// valid solid, checked exactly on these float32 coordinates.
@@ -138,9 +196,11 @@ pub struct Mesh {
 }
 
 impl Mesh {
+    /// Vertices.
     pub fn vertex_count(&self) -> usize {
         self.positions.len()
     }
+    /// Triangles.
     pub fn triangle_count(&self) -> usize {
         self.indices.len() / 3
     }
@@ -158,7 +218,9 @@ impl Mesh {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Vertex {
+    /// Shader location 0.
     pub position: [f32; 3],
+    /// Shader location 1, unit length.
     pub normal: [f32; 3],
 }
 
@@ -167,14 +229,20 @@ pub struct Vertex {
 /// both `vec3<f32>`), `index` with [`MeshBuffers::INDEX_FORMAT`], and draw
 /// `0..index_count`. Both also allow COPY_SRC and COPY_DST.
 #[derive(Debug)]
+#[non_exhaustive]
 pub struct MeshBuffers {
+    /// [`Vertex`] after vertex.
     pub vertex: wgpu::Buffer,
+    /// Three `u32` per triangle.
     pub index: wgpu::Buffer,
+    /// Vertices in `vertex`.
     pub vertex_count: u32,
+    /// Indices in `index` (three per triangle): the count to draw.
     pub index_count: u32,
 }
 
 impl MeshBuffers {
+    /// The format of [`MeshBuffers::index`].
     pub const INDEX_FORMAT: wgpu::IndexFormat = wgpu::IndexFormat::Uint32;
     /// Location 0: position, location 1: normal.
     pub const ATTRIBUTES: [wgpu::VertexAttribute; 2] =
@@ -190,8 +258,28 @@ impl MeshBuffers {
     }
 }
 
-/// A loaded generation bundle on a device. `Send + Sync`: one generator may serve several
-/// threads (their GPU work is serialized).
+/// How [`Generator::load_with`] sets up on a host's device.
+#[derive(Clone, Debug, Default)]
+#[non_exhaustive]
+pub struct LoadOptions {
+    /// A folder for a pipeline cache file (the host's choice; `None`: no cache, qemesh
+    /// writes no files on a host's behalf). It needs a device created with
+    /// `wgpu::Features::PIPELINE_CACHE`; drivers that keep compiled pipelines in it
+    /// (NVIDIA's, RADV) then skip their compile in the next process.
+    pub pipeline_cache: Option<PathBuf>,
+}
+
+impl LoadOptions {
+    /// Keep a pipeline cache file in `dir`.
+    pub fn with_pipeline_cache(mut self, dir: impl Into<PathBuf>) -> Self {
+        self.pipeline_cache = Some(dir.into());
+        self
+    }
+}
+
+/// A loaded generation bundle on a device. Cheap to clone (clones share the weights);
+/// `Send + Sync`: one generator may serve several threads, and their generations run one
+/// at a time, in the order they were started.
 ///
 /// Without a device of your own, [`Generator::new`] makes one:
 ///
@@ -199,11 +287,9 @@ impl MeshBuffers {
 /// use qemesh::{GenerateOptions, Generator, Sampler, Spacing, Weights};
 ///
 /// let generator = Generator::new(Weights::Default)?;
-/// let options = GenerateOptions {
-///     category: Some("chair".into()),
-///     sampler: Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading },
-///     ..Default::default()
-/// };
+/// let options = GenerateOptions::default()
+///     .with_category("chair")
+///     .with_sampler(Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading });
 /// for (i, mesh) in generator.generate_many(1, 4, &options)?.into_iter().enumerate() {
 ///     match mesh {
 ///         Ok(m) => println!("sample {i}: {} triangles, valid {}", m.triangle_count(), m.valid),
@@ -213,17 +299,24 @@ impl MeshBuffers {
 /// }
 /// # Ok::<(), qemesh::Error>(())
 /// ```
+#[derive(Clone)]
 pub struct Generator {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
     gpu: Gpu,
     bundle: Bundle,
+    // Held by the generation that runs; the others wait for it (Stage::Queued).
+    turn: Mutex<()>,
 }
 
 impl std::fmt::Debug for Generator {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Generator")
-            .field("weights", &self.bundle.path)
-            .field("categories", &self.bundle.labels)
-            .field("gpu", &self.gpu)
+            .field("weights", &self.inner.bundle.path)
+            .field("categories", &self.inner.bundle.labels)
+            .field("gpu", &self.inner.gpu)
             .finish()
     }
 }
@@ -238,7 +331,21 @@ impl Generator {
         queue: &wgpu::Queue,
         weights: impl Into<Weights<'a>>,
     ) -> Result<Generator> {
-        let gpu = Gpu::from_device(device.clone(), queue.clone(), device.adapter_info());
+        Generator::load_with(device, queue, weights, &LoadOptions::default())
+    }
+
+    /// [`Generator::load`] with options (a pipeline cache file in a folder of the host's).
+    pub fn load_with<'a>(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        weights: impl Into<Weights<'a>>,
+        options: &LoadOptions,
+    ) -> Result<Generator> {
+        let (device, queue, info) = (device.clone(), queue.clone(), device.adapter_info());
+        let gpu = match &options.pipeline_cache {
+            None => Gpu::from_device(device, queue, info),
+            Some(dir) => Gpu::from_device_with_cache(device, queue, info, dir)?,
+        };
         Generator::on_gpu(gpu, weights.into())
     }
 
@@ -252,56 +359,115 @@ impl Generator {
     /// Load `weights` on an existing [`Gpu`] handle (the crate's own runtime).
     pub fn on_gpu(gpu: Gpu, weights: Weights<'_>) -> Result<Generator> {
         let bundle = match weights {
-            Weights::Default => Bundle::from_bytes(&gpu, DEFAULT_BUNDLE_NAME, DEFAULT_BUNDLE)?,
+            Weights::Default => default_bundle(&gpu)?,
             Weights::Path(path) => Bundle::load(&gpu, path)?,
             Weights::Bytes { name, bytes } => Bundle::from_bytes(&gpu, name, bytes)?,
         };
-        Ok(Generator { gpu, bundle })
+        Ok(Generator {
+            inner: Arc::new(Inner {
+                gpu,
+                bundle,
+                turn: Mutex::new(()),
+            }),
+        })
     }
 
     /// The categories a conditional bundle knows (empty for an unconditional one).
     pub fn categories(&self) -> &[String] {
-        &self.bundle.labels
+        &self.inner.bundle.labels
+    }
+
+    /// The runtime it runs on (the host's device and queue for [`Generator::load`]): its
+    /// pipeline and memory statistics.
+    pub fn gpu(&self) -> &Gpu {
+        &self.inner.gpu
     }
 
     /// Where the weights came from (a file, or a name for in-memory bytes).
     pub fn weights_name(&self) -> &Path {
-        &self.bundle.path
+        &self.inner.bundle.path
     }
 
-    /// Generate one mesh from `seed`. [`Error::NoSurface`] when the model produced no
-    /// surface for this seed (try another one); a mesh that is not a valid solid is
-    /// returned with its flags (`valid` false).
-    pub fn generate(&self, seed: u64, options: &GenerateOptions) -> Result<Mesh> {
+    /// Start generating one mesh from `seed` on a worker thread and return at once: the
+    /// [`GenerationJob`] reports its progress, can be cancelled, and hands the mesh over
+    /// when it is done. The GPU work goes on the generator's queue in submissions of its
+    /// own and waits only for them, so a host's frames keep being drawn meanwhile.
+    ///
+    /// ```no_run
+    /// # fn frame_loop(generator: &qemesh::Generator) -> qemesh::Result<()> {
+    /// let mut job = generator.spawn(7, &qemesh::GenerateOptions::default());
+    /// loop {
+    ///     // ... draw a frame ...
+    ///     println!("{:.0} %", 100.0 * job.progress().fraction());
+    ///     if let Some(mesh) = job.try_take() {
+    ///         let mesh = mesh?; // or Err(Error::Cancelled) after job.cancel()
+    ///         break;
+    ///     }
+    /// }
+    /// # Ok(()) }
+    /// ```
+    pub fn spawn(&self, seed: u64, options: &GenerateOptions) -> GenerationJob<Mesh> {
         let opts = bundle_options(seed, options, 1, false);
-        let mut out = bundle::generate(&self.bundle, &[0], &opts, &mut |_, _, _, _| {})?;
-        let shape = out
-            .pop()
-            .ok_or_else(|| Error::gpu("the generator returned no sample"))?;
-        to_mesh(shape)
+        self.start(opts, vec![0], |mut shapes| {
+            let shape = shapes
+                .pop()
+                .ok_or_else(|| Error::gpu("the generator returned no sample"))?;
+            to_mesh(shape)
+        })
+    }
+
+    /// Start generating `count` meshes (see [`Generator::generate_many`]) on a worker
+    /// thread; the job's [`Progress`] counts them.
+    pub fn spawn_many(
+        &self,
+        seed: u64,
+        count: usize,
+        options: &GenerateOptions,
+    ) -> GenerationJob<Vec<Result<Mesh>>> {
+        let opts = bundle_options(seed, options, options.batch, true);
+        let ids: Vec<u64> = (0..count as u64).collect();
+        self.start(opts, ids, |shapes| {
+            Ok(shapes.into_iter().map(to_mesh).collect())
+        })
+    }
+
+    /// Generate one mesh from `seed`, blocking until it is done ([`Generator::spawn`] and
+    /// wait). [`Error::NoSurface`] when the model produced no surface for this seed (try
+    /// another one); a mesh that is not a valid solid is returned with its flags (`valid`
+    /// false).
+    pub fn generate(&self, seed: u64, options: &GenerateOptions) -> Result<Mesh> {
+        self.spawn(seed, options).wait()
     }
 
     /// Generate `count` meshes: samples `0..count` of `seed` (sample 0 is
     /// [`Generator::generate`]'s), denoised `options.batch` at a time while the previous
     /// batch is extracted on a second thread. The outer error is one that stops the run
     /// (a GPU error, an unknown category); the inner ones are per sample
-    /// ([`Error::NoSurface`]).
+    /// ([`Error::NoSurface`]). Blocks; [`Generator::spawn_many`] does not.
     pub fn generate_many(
         &self,
         seed: u64,
         count: usize,
         options: &GenerateOptions,
     ) -> Result<Vec<Result<Mesh>>> {
-        let opts = bundle_options(seed, options, options.batch, true);
-        let ids: Vec<u64> = (0..count as u64).collect();
-        let out = bundle::generate(&self.bundle, &ids, &opts, &mut |_, _, _, _| {})?;
-        Ok(out.into_iter().map(to_mesh).collect())
+        self.spawn_many(seed, count, options).wait()
+    }
+
+    /// Compile every GPU pipeline that [`Generator::generate`] and
+    /// [`Generator::generate_many`] with `options` need (batch sizes 1 and
+    /// `options.batch`), so that the first generation a user asks for is not the slow one:
+    /// it runs a two-step sampler and the decoders, and keeps the compiled pipelines.
+    /// Blocks; call it on a worker thread, or at load time.
+    pub fn warm_up(&self, options: &GenerateOptions) -> Result<()> {
+        let _turn = crate::gpu::lock(&self.inner.turn);
+        let opts = bundle_options(0, options, options.batch, false);
+        bundle::warm_up(&self.inner.bundle, &opts, &[1, options.batch])
     }
 
     /// Make vertex and index buffers of `mesh` on the generator's device (the host's, for
     /// [`Generator::load`]) and queue their contents for upload.
     pub fn upload(&self, mesh: &Mesh) -> Result<MeshBuffers> {
-        upload(self.gpu.device(), self.gpu.queue(), mesh)
+        upload(self.inner.gpu.device(), self.inner.gpu.queue(), mesh)
     }
 
     /// Hand the buffers the generator keeps for reuse back to wgpu and return their bytes:
@@ -309,25 +475,185 @@ impl Generator {
     /// working buffers again (and repacks the conv weights again, once). Call it when
     /// generation is over for a while.
     pub fn release_memory(&self) -> Result<u64> {
-        for store in [&self.bundle.vae.store, &self.bundle.unet.store] {
+        let _turn = crate::gpu::lock(&self.inner.turn);
+        for store in [&self.inner.bundle.vae.store, &self.inner.bundle.unet.store] {
             for var in store.vars() {
                 var.tensor().storage().clear_derived();
             }
         }
-        self.gpu.release_cached()
+        self.inner.gpu.release_cached()
     }
 
     /// Bytes of free buffers kept for the next generation (0 after
     /// [`Generator::release_memory`]).
     pub fn cached_bytes(&self) -> u64 {
-        self.gpu.pool_stats().bytes_cached
+        self.inner.gpu.pool_stats().bytes_cached
     }
 
     /// Bytes of buffers in use: the weights, the repacked copies of the conv weights that a
     /// generation keeps for the next one (until [`Generator::release_memory`]), and a
     /// generation's tensors while it runs.
     pub fn bytes_in_use(&self) -> u64 {
-        self.gpu.pool_stats().bytes_in_use
+        self.inner.gpu.pool_stats().bytes_in_use
+    }
+
+    /// Run the generation of `ids` on a worker thread and turn its shapes into `T`.
+    fn start<T: Send + 'static>(
+        &self,
+        opts: bundle::GenerateOptions,
+        ids: Vec<u64>,
+        finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
+    ) -> GenerationJob<T> {
+        let steps = opts
+            .sampler
+            .plan(&crate::model::diffusion::Schedule::from_config(
+                &self.inner.bundle.unet.config.diffusion,
+            ))
+            .map_or(0, |p| p.len());
+        let shared = Arc::new(JobShared {
+            progress: Mutex::new(Progress::queued(ids.len(), steps)),
+            cancelled: AtomicBool::new(false),
+            result: Mutex::new(None),
+            finished: Condvar::new(),
+        });
+        let inner = self.inner.clone();
+        let job = shared.clone();
+        let run = move || -> Result<T> {
+            let _turn = crate::gpu::lock(&inner.turn);
+            let mut on_progress = |p: Progress| {
+                *crate::gpu::lock(&job.progress) = p;
+                match job.cancelled.load(Ordering::Relaxed) {
+                    true => Err(Error::Cancelled),
+                    false => Ok(()),
+                }
+            };
+            // a job cancelled while it queued does not start
+            on_progress(Progress::queued(ids.len(), steps))?;
+            let shapes = bundle::generate(&inner.bundle, &ids, &opts, &mut on_progress);
+            // what a stopped run recorded goes to the GPU now, so the buffers it used are
+            // free for the next one
+            let flushed = inner.gpu.flush();
+            let out = finish(shapes?)?;
+            flushed?;
+            Ok(out)
+        };
+        let body = shared.clone();
+        let spawned = std::thread::Builder::new()
+            .name("qemesh-generate".into())
+            .spawn(move || {
+                let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run))
+                    .unwrap_or_else(|_| {
+                        Err(Error::gpu(
+                            "the generation thread panicked (a bug in qemesh; please report it)",
+                        ))
+                    });
+                *crate::gpu::lock(&body.result) = Some(out);
+                body.finished.notify_all();
+            });
+        if let Err(e) = spawned {
+            *crate::gpu::lock(&shared.result) = Some(Err(Error::gpu(format!(
+                "starting the generation thread: {e}"
+            ))));
+        }
+        GenerationJob {
+            shared,
+            taken: false,
+        }
+    }
+}
+
+/// The bundle built into the library (feature `default-weights`).
+#[cfg(feature = "default-weights")]
+fn default_bundle(gpu: &Gpu) -> Result<Bundle> {
+    Bundle::from_bytes(gpu, DEFAULT_BUNDLE_NAME, DEFAULT_BUNDLE)
+}
+
+#[cfg(not(feature = "default-weights"))]
+fn default_bundle(_gpu: &Gpu) -> Result<Bundle> {
+    Err(Error::config(
+        "Weights::Default: this build of qemesh has no built-in weights (it was built without \
+         the cargo feature `default-weights`); load a bundle file with Weights::Path",
+    ))
+}
+
+struct JobShared<T> {
+    progress: Mutex<Progress>,
+    cancelled: AtomicBool,
+    result: Mutex<Option<Result<T>>>,
+    finished: Condvar,
+}
+
+/// A generation running on a worker thread ([`Generator::spawn`]). Poll it from a frame
+/// loop with [`GenerationJob::progress`] and [`GenerationJob::try_take`], or block on
+/// [`GenerationJob::wait`]. Dropping a job that has not finished cancels it.
+pub struct GenerationJob<T> {
+    shared: Arc<JobShared<T>>,
+    taken: bool,
+}
+
+impl<T> std::fmt::Debug for GenerationJob<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GenerationJob")
+            .field("progress", &self.progress())
+            .field("finished", &self.is_finished())
+            .finish()
+    }
+}
+
+impl<T> GenerationJob<T> {
+    /// Where the generation stands now.
+    pub fn progress(&self) -> Progress {
+        *crate::gpu::lock(&self.shared.progress)
+    }
+
+    /// Ask the generation to stop. It stops at its next denoising step or stage change
+    /// (one step of the sampler, or the extraction of one mesh, at most), frees the
+    /// tensors it held and finishes with [`Error::Cancelled`]; the generator stays
+    /// usable. A job that already finished keeps its result.
+    pub fn cancel(&self) {
+        self.shared.cancelled.store(true, Ordering::Relaxed);
+    }
+
+    /// True once the result is ready (or was taken).
+    pub fn is_finished(&self) -> bool {
+        self.taken || crate::gpu::lock(&self.shared.result).is_some()
+    }
+
+    /// The result if the generation has finished, without blocking; `None` while it runs
+    /// and after the result was taken once.
+    pub fn try_take(&mut self) -> Option<Result<T>> {
+        let out = crate::gpu::lock(&self.shared.result).take();
+        self.taken |= out.is_some();
+        out
+    }
+
+    /// Block until the generation has finished and return its result.
+    pub fn wait(mut self) -> Result<T> {
+        if self.taken {
+            return Err(Error::input(
+                "GenerationJob::wait: the result was already taken with try_take",
+            ));
+        }
+        let mut slot = crate::gpu::lock(&self.shared.result);
+        loop {
+            if let Some(out) = slot.take() {
+                self.taken = true;
+                return out;
+            }
+            slot = self
+                .shared
+                .finished
+                .wait(slot)
+                .unwrap_or_else(|p| p.into_inner());
+        }
+    }
+}
+
+impl<T> Drop for GenerationJob<T> {
+    fn drop(&mut self) {
+        if !self.taken {
+            self.cancel();
+        }
     }
 }
 

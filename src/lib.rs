@@ -15,6 +15,8 @@
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).
 //! - [`render`]: PNG previews of meshes (a wgpu render pipeline) and loss-curve charts.
 //! - [`geometry`] and [`ponq`]: CPU geometry; they need no GPU and depend on nothing above.
+mod bar;
+#[cfg(feature = "cli")]
 #[doc(hidden)]
 pub mod cli;
 pub mod data;
@@ -37,8 +39,8 @@ pub mod train;
 /// which must come from this version (`qemesh::wgpu::...` names it without guessing).
 pub use wgpu;
 
-pub use error::{Error, Result};
+pub use error::{Error, GpuError, Result};
 pub use generator::{
-    ExtractOptions, GenerateOptions, Generator, Guidance, Mesh, MeshBuffers, Sampler, Spacing,
-    Vertex, Weights,
+    ExtractOptions, GenerateOptions, GenerationJob, Generator, Guidance, LoadOptions, Mesh,
+    MeshBuffers, Progress, Sampler, Spacing, Stage, Vertex, Weights,
 };

@@ -4,7 +4,7 @@ use qemesh::gpu::{Arg, Gpu, Kernel, Launch, Workgroups};
 use qemesh::ops::{self, elementwise as ew};
 use qemesh::tensor::{self, Parameter, Tensor};
 use qemesh::testing::{assert_close, gpu, random_vec};
-use qemesh::Error;
+use qemesh::{Error, GpuError};
 
 #[test]
 fn oversized_tensor_is_rejected_with_shape_bytes_and_limit() {
@@ -13,7 +13,7 @@ fn oversized_tensor_is_rejected_with_shape_bytes_and_limit() {
     let n = (cap / 4 + 1) as usize;
     let err = Tensor::empty(g, &[n]).unwrap_err();
     let msg = err.to_string();
-    assert!(matches!(err, Error::Gpu(_)), "{msg}");
+    assert!(err.gpu_error() == Some(GpuError::Limit), "{msg}");
     assert!(
         msg.contains(&format!("[{n}]"))
             && msg.contains(&format!("{}", n * 4))
@@ -24,9 +24,9 @@ fn oversized_tensor_is_rejected_with_shape_bytes_and_limit() {
 
 #[test]
 fn unmatched_adapter_filter_names_the_variable() {
-    let err = Gpu::with_adapter_filter(Some("no-such-adapter-qemesh"))
-        .unwrap_err()
-        .to_string();
+    let err = Gpu::with_adapter_filter(Some("no-such-adapter-qemesh")).unwrap_err();
+    assert_eq!(err.gpu_error(), Some(GpuError::Unavailable), "{err}");
+    let err = err.to_string();
     assert!(
         err.contains("QEMESH_ADAPTER") && err.contains("no-such-adapter-qemesh"),
         "{err}"
@@ -99,7 +99,7 @@ fn shader_errors_become_gpu_errors() {
         })
         .unwrap_err();
     assert!(
-        matches!(err, Error::Gpu(_)) && err.to_string().contains("test_broken"),
+        err.gpu_error() == Some(GpuError::Validation) && err.to_string().contains("test_broken"),
         "{err}"
     );
     // The device still works afterwards.

@@ -7,7 +7,9 @@ use std::sync::OnceLock;
 
 use qemesh::generator::{default_bundle_bytes, DEFAULT_BUNDLE_NAME};
 use qemesh::testing::{gpu, micro_bundle, temp_dir};
-use qemesh::{Error, GenerateOptions, Generator, Mesh, MeshBuffers, Sampler, Vertex, Weights};
+use qemesh::{
+    Error, GenerateOptions, Generator, Mesh, MeshBuffers, Progress, Sampler, Stage, Vertex, Weights,
+};
 
 /// A conditional micro bundle over chair and table, made once.
 fn bundle() -> &'static PathBuf {
@@ -16,15 +18,16 @@ fn bundle() -> &'static PathBuf {
 }
 
 fn fast(category: Option<&str>) -> GenerateOptions {
-    GenerateOptions {
-        category: category.map(str::to_string),
-        sampler: Sampler::Ddim {
+    let o = GenerateOptions::default()
+        .with_sampler(Sampler::Ddim {
             steps: 3,
             eta: 0.0,
             spacing: qemesh::model::diffusion::Spacing::Leading,
-        },
-        batch: 2,
-        ..Default::default()
+        })
+        .with_batch(2);
+    match category {
+        Some(c) => o.with_category(c),
+        None => o,
     }
 }
 
@@ -387,4 +390,186 @@ fn sample_category_all_cycles_and_none_is_the_null_label() {
     assert_ne!(table.samples[0].mesh, all.samples[0].mesh);
     let none = run(&["--category", "none"]);
     assert_eq!(cats(&none), [None, None, None]);
+}
+
+fn slow(category: &str) -> GenerateOptions {
+    fast(Some(category)).with_sampler(Sampler::Ddim {
+        steps: 60,
+        eta: 0.0,
+        spacing: qemesh::model::diffusion::Spacing::Leading,
+    })
+}
+
+/// Poll `job` until `done(progress)` or the deadline; the progress seen last.
+fn wait_for<T>(job: &qemesh::GenerationJob<T>, done: impl Fn(&Progress) -> bool) -> Progress {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    loop {
+        let p = job.progress();
+        if done(&p) || std::time::Instant::now() > deadline {
+            return p;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn a_job_reports_its_stages_is_cancelled_midway_and_leaves_the_generator_usable() {
+    let g = Generator::on_gpu(gpu().clone(), Weights::from(bundle())).unwrap();
+    g.warm_up(&slow("chair")).unwrap();
+    let reference = g.generate(3, &fast(Some("chair"))).unwrap();
+    let in_use = g.bytes_in_use();
+
+    // a job runs in the background and hands over the same mesh as the blocking call
+    let mut job = g.spawn(3, &fast(Some("chair")));
+    let mut stages = vec![job.progress().stage];
+    let mesh = loop {
+        let p = job.progress();
+        if stages.last() != Some(&p.stage) {
+            stages.push(p.stage);
+        }
+        assert!(p.step <= p.steps && p.steps == 3, "{p:?}");
+        if let Some(r) = job.try_take() {
+            break r.unwrap();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    };
+    assert_eq!(mesh, reference);
+    assert!(job.is_finished() && job.try_take().is_none(), "taken once");
+    let last = job.progress();
+    assert_eq!((last.stage, last.finished, last.total), (Stage::Done, 1, 1));
+    assert_eq!(last.fraction(), 1.0);
+    assert!(stages.contains(&Stage::Denoising), "{stages:?}");
+    assert!(
+        job.wait().is_err(),
+        "wait after try_take says the result is gone"
+    );
+
+    // cancelled midway: Cancelled, its tensors freed, the generator still usable
+    let job = g.spawn(4, &slow("chair"));
+    let p = wait_for(&job, |p| p.stage == Stage::Denoising && p.step >= 2);
+    assert!(p.step >= 2 && p.step < p.steps, "{p:?}");
+    assert!(p.fraction() > 0.0 && p.fraction() < 1.0);
+    job.cancel();
+    match job.wait() {
+        Err(Error::Cancelled) => {}
+        other => panic!("a cancelled job finished with {other:?}"),
+    }
+    assert_eq!(
+        g.bytes_in_use(),
+        in_use,
+        "the cancelled job's tensors went back"
+    );
+    assert_eq!(g.generate(3, &fast(Some("chair"))).unwrap(), reference);
+
+    // many samples: progress counts them; dropping an unfinished job cancels it, and the
+    // next job does not wait for it to run out
+    let job = g.spawn_many(5, 3, &slow("table"));
+    wait_for(&job, |p| p.step >= 1);
+    drop(job);
+    let many = g.spawn_many(5, 2, &fast(Some("table"))).wait().unwrap();
+    assert_eq!(many.len(), 2);
+    assert_eq!(
+        many[0].as_ref().unwrap(),
+        &g.generate(5, &fast(Some("table"))).unwrap()
+    );
+    // errors of the options come back through the job
+    let e = g.spawn(0, &fast(Some("lamp"))).wait().unwrap_err();
+    assert!(matches!(e, Error::BadInput(_)), "{e:?}");
+}
+
+#[test]
+fn a_host_keeps_submitting_and_waiting_on_its_own_work_while_a_job_runs() {
+    let (device, queue) = host_device();
+    let g = Generator::load(&device, &queue, bundle()).unwrap();
+    g.warm_up(&slow("chair")).unwrap();
+    let frame_target = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("the host's frame"),
+        size: 1 << 16,
+        usage: wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let mut job = g.spawn(1, &slow("chair"));
+    // the host's frames: a submission of its own and a wait for exactly that one
+    let mut frames = 0u32;
+    let mut during = 0u32;
+    let mesh = loop {
+        let mut encoder = device.create_command_encoder(&Default::default());
+        encoder.clear_buffer(&frame_target, 0, None);
+        let index = queue.submit([encoder.finish()]);
+        device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            })
+            .unwrap();
+        frames += 1;
+        if let Some(m) = job.try_take() {
+            break m.unwrap();
+        }
+        during = frames;
+    };
+    check_mesh(&mesh);
+    assert!(during >= 3, "{frames} frames, {during} while the job ran");
+}
+
+#[test]
+fn warm_up_and_a_host_pipeline_cache_file() {
+    // a host device without PIPELINE_CACHE: a typed error that says what to request
+    let (device, queue) = host_device();
+    let dir = temp_dir("generator-pipeline-cache");
+    let e = Generator::load_with(
+        &device,
+        &queue,
+        bundle(),
+        &qemesh::LoadOptions::default().with_pipeline_cache(&dir),
+    )
+    .unwrap_err();
+    assert_eq!(e.gpu_error(), Some(qemesh::GpuError::Unavailable), "{e}");
+    assert!(e.to_string().contains("PIPELINE_CACHE"), "{e}");
+    // with the feature (lavapipe has it): the cache file is written in the host's folder
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapter =
+        pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions::default()))
+            .unwrap();
+    if !adapter.features().contains(wgpu::Features::PIPELINE_CACHE) {
+        eprintln!("skipped: {} has no PIPELINE_CACHE", adapter.get_info().name);
+        return;
+    }
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        required_features: wgpu::Features::PIPELINE_CACHE,
+        ..Default::default()
+    }))
+    .unwrap();
+    {
+        let g = Generator::load_with(
+            &device,
+            &queue,
+            bundle(),
+            &qemesh::LoadOptions::default().with_pipeline_cache(&dir),
+        )
+        .unwrap();
+        g.warm_up(&fast(None)).unwrap();
+        // warm: neither a generation nor a batch of them compiles anything more
+        let compiled = g.gpu().pipeline_stats().pipelines;
+        assert!(compiled > 20, "{compiled} pipelines");
+        check_mesh(&g.generate(2, &fast(None)).unwrap());
+        let many = g.generate_many(2, 3, &fast(None)).unwrap();
+        assert_eq!(many.len(), 3);
+        assert_eq!(
+            g.gpu().pipeline_stats().pipelines,
+            compiled,
+            "warm_up missed some"
+        );
+        assert_eq!(
+            g.gpu()
+                .pipeline_stats()
+                .disk_cache
+                .as_deref()
+                .map(|p| p.parent()),
+            Some(Some(dir.as_path()))
+        );
+    }
+    let files: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+    assert_eq!(files.len(), 1, "one cache file in the host's folder");
 }

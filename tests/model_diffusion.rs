@@ -203,7 +203,7 @@ fn guidance_mixes_the_conditional_and_null_outputs() {
     let ids = [0u64, 1];
     let x = || sample_noise(gpu(), &[2, 3, 4, 4, 4], 9, &ids, 0).unwrap();
     let run = |labels: Option<&[usize]>, g: Option<Guidance>| {
-        sample_from(&unet, &s, x(), labels, None, g, 9, &ids, |_, _| {})
+        sample_from(&unet, &s, x(), labels, None, g, 9, &ids, |_, _| Ok(()))
     };
     let get =
         |labels: &[usize], g: Option<Guidance>| run(Some(labels), g).unwrap().to_vec().unwrap();
@@ -1371,7 +1371,7 @@ mod generation {
             9,
             1,
             &GenerateOptions::default(),
-            &mut |_, _, _, _| {},
+            &mut |_| Ok(()),
         )
         .unwrap_err()
         .to_string();
@@ -1407,7 +1407,7 @@ mod generation {
             overlap: false,
             ..Default::default()
         };
-        let g = qemesh::model::bundle::generate(&b, &[0], &opts, &mut |_, _, _, _| {}).unwrap();
+        let g = qemesh::model::bundle::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
         assert_eq!(g[0].stats.category.as_deref(), Some("chair"));
         assert!(g[0].stats.valid, "{:?}", g[0].stats);
     }

@@ -130,18 +130,15 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
         None => Weights::Default,
     };
     let generator = Generator::load(&device, &queue, weights)?;
-    let options = GenerateOptions {
-        category: args
-            .category
-            .clone()
-            .or_else(|| generator.categories().first().cloned()),
-        sampler: Sampler::Ddim {
-            spacing: qemesh::model::diffusion::Spacing::Leading,
-            steps: args.steps,
-            eta: 0.0,
-        },
-        ..Default::default()
-    };
+    let mut options = GenerateOptions::default().with_sampler(Sampler::Ddim {
+        spacing: qemesh::model::diffusion::Spacing::Leading,
+        steps: args.steps,
+        eta: 0.0,
+    });
+    options.category = args
+        .category
+        .clone()
+        .or_else(|| generator.categories().first().cloned());
     let mesh = generator.generate(args.seed, &options)?;
     let buffers = generator.upload(&mesh)?;
     // generation is over: give its pooled working memory back to wgpu

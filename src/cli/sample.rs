@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use crate::gpu::Gpu;
-use crate::model::bundle::{generate, interpolate, Bundle, GenerateOptions, GeneratedShape};
+use crate::model::bundle::{
+    generate, interpolate, Bundle, GenerateOptions, GeneratedShape, Progress, Stage,
+};
 use crate::model::diffusion::{Guidance, Sampler, Spacing};
 use crate::{Error, Result};
 
@@ -283,15 +285,17 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         );
         b
     });
-    let mut progress = |done: usize, _total: usize, step: usize, steps: usize| {
+    let mut progress = |p: Progress| {
         if let Some(b) = &bar {
-            b.set_position(done as u64);
-            if steps > 0 {
-                b.set_message(format!("(denoising step {step}/{steps})"));
-            } else {
-                b.set_message(String::new());
-            }
+            b.set_position(p.finished as u64);
+            b.set_message(match p.stage {
+                Stage::Denoising => format!("(denoising step {}/{})", p.step, p.steps),
+                Stage::Decoding => "(decoding)".into(),
+                Stage::Extracting => "(extracting)".into(),
+                _ => String::new(),
+            });
         }
+        Ok(())
     };
     let t = Instant::now();
     let samples = match &args.interpolate {

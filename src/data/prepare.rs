@@ -377,17 +377,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
         .collect();
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let start = Instant::now();
-    let bar = if opts.progress {
-        indicatif::ProgressBar::new(mine.len() as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-        .progress_chars("=> "),
+    let bar = crate::bar::Bar::new(
+        opts.progress,
+        mine.len() as u64,
+        "{elapsed_precise} [{bar:40}] {pos}/{len} {per_sec} ETA {eta} {msg}",
     );
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<ShapeOutcome>> = Mutex::new(Vec::new());
@@ -430,7 +423,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary> {
             });
         }
     });
-    bar.finish_and_clear();
+    bar.finish();
     let mut results = results
         .into_inner()
         .map_err(|_| Error::input("a worker thread panicked"))?;

@@ -204,7 +204,7 @@ pub fn shared_gpu() -> Result<Gpu> {
     GPU.get_or_init(|| {
         // keep the bare message: Error::gpu adds the "GPU error" prefix again below
         Gpu::new().map_err(|e| match e {
-            Error::Gpu(message) => message,
+            Error::Gpu { message, .. } => message,
             other => other.to_string(),
         })
     })

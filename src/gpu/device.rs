@@ -1,6 +1,6 @@
 //! Adapter enumeration and device creation.
 use super::{Gpu, WANTED_FEATURES};
-use crate::{Error, Result};
+use crate::{Error, GpuError, Result};
 
 const NO_ADAPTER_HELP: &str = "no GPU adapter found. qemesh needs a Vulkan driver; on a CPU-only \
 Debian/Ubuntu machine install Mesa's lavapipe, package `mesa-vulkan-drivers` version 25 or newer \
@@ -51,7 +51,7 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
     let instance = instance();
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     if adapters.is_empty() {
-        return Err(Error::gpu(no_adapter_message()));
+        return Err(Error::gpu_kind(GpuError::Unavailable, no_adapter_message()));
     }
     let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
     let adapter = match filter {
@@ -61,11 +61,14 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
                 .into_iter()
                 .find(|a| a.get_info().name.to_lowercase().contains(&f_low))
                 .ok_or_else(|| {
-                    Error::gpu(format!(
+                    Error::gpu_kind(
+                        GpuError::Unavailable,
+                        format!(
                         "QEMESH_ADAPTER={f:?} matches none of the adapters found ({}); unset it or \
                          use a substring of one of these names",
                         names.join(", ")
-                    ))
+                    ),
+                    )
                 })?
         }
         // Prefer a real GPU over a CPU implementation, and a native backend over GL.
@@ -98,6 +101,11 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
         memory_hints: wgpu::MemoryHints::Performance,
         trace: wgpu::Trace::Off,
     }))
-    .map_err(|e| Error::gpu(format!("creating a device on {}: {e}", info.name)))?;
-    Ok(Gpu::assemble(device, queue, info, true))
+    .map_err(|e| {
+        Error::gpu_kind(
+            GpuError::Unavailable,
+            format!("creating a device on {}: {e}", info.name),
+        )
+    })?;
+    Ok(Gpu::assemble(device, queue, info, true, None))
 }

@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use std::num::NonZeroU64;
 use std::sync::{Arc, Mutex};
 
-use crate::{Error, Result};
+use crate::{Error, GpuError, Result};
 use pool::Pool;
 use profile::ProfileState;
 
@@ -177,6 +177,10 @@ struct Recording {
     // i.e. after every earlier submitted command), so no dispatch sees another's params.
     params_slots: Vec<wgpu::Buffer>,
     params_bytes: Vec<u8>,
+    // The last command buffer this Gpu submitted: waits are for it, never for the whole
+    // device, so a host's own submissions made later keep flowing (its earlier ones finish
+    // first anyway: a queue runs in order).
+    last_submitted: Option<wgpu::SubmissionIndex>,
     // While `Gpu::gpu_seconds` runs: timestamps at the start and end of every pass.
     timing: Option<PassTiming>,
     // While `Gpu::profile` runs: per-dispatch timestamps or wall times.
@@ -210,12 +214,14 @@ pub(crate) struct Shared {
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
     // Pipelines compiled by this device and the wall seconds they took.
     compiled: Mutex<(usize, f64)>,
+    // What each compiled pipeline was made of (`Gpu::compiled_pipelines`).
+    specs: Mutex<Vec<PipelineSpec>>,
     // wgpu's pipeline cache backed by a file (devices qemesh created itself only).
     disk_cache: Option<pipeline_cache::DiskCache>,
     recording: Mutex<Recording>,
     pool: Arc<Mutex<Pool>>,
     // Uncaptured errors and device loss, reported as Error::Gpu at the next flush/readback.
-    fault: Arc<Mutex<Option<String>>>,
+    fault: Arc<Mutex<Option<(GpuError, String)>>>,
 }
 
 impl Drop for Shared {
@@ -225,6 +231,21 @@ impl Drop for Shared {
             let _ = c.save();
         }
     }
+}
+
+/// One compute pipeline a [`Gpu`] compiled: the module's WGSL, the entry point and the
+/// override constants, exactly as handed to wgpu (what the portability test translates to
+/// MSL and HLSL).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PipelineSpec {
+    /// The kernel family.
+    pub family: &'static str,
+    /// Its WGSL module as compiled.
+    pub source: &'static str,
+    /// The entry point.
+    pub entry: &'static str,
+    /// The override constants set for it.
+    pub constants: Vec<(&'static str, f64)>,
 }
 
 /// Compile counters of [`Gpu::pipeline_stats`].
@@ -278,7 +299,27 @@ impl Gpu {
     /// read from the device. The host's uncaptured-error handler is left alone; allocation
     /// and pipeline errors are still caught with error scopes.
     pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Gpu {
-        Gpu::assemble(device, queue, info, false)
+        Gpu::assemble(device, queue, info, false, None)
+    }
+
+    /// [`Gpu::from_device`] with a pipeline cache file in the folder `dir`, which the host
+    /// chose: loaded now, written back when new pipelines were compiled (on
+    /// [`Gpu::save_pipeline_cache`] and when the last handle drops). Needs a device created
+    /// with `Features::PIPELINE_CACHE` (Vulkan adapters have it); [`GpuError::Unavailable`]
+    /// says so otherwise.
+    pub fn from_device_with_cache(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        info: wgpu::AdapterInfo,
+        dir: &std::path::Path,
+    ) -> Result<Gpu> {
+        let cache = pipeline_cache::DiskCache::open_in(&device, &info, dir).map_err(|why| {
+            Error::gpu_kind(
+                GpuError::Unavailable,
+                format!("pipeline cache in {}: {why}", dir.display()),
+            )
+        })?;
+        Ok(Gpu::assemble(device, queue, info, false, Some(cache)))
     }
 
     pub(crate) fn assemble(
@@ -286,19 +327,25 @@ impl Gpu {
         queue: wgpu::Queue,
         info: wgpu::AdapterInfo,
         own_device: bool,
+        host_cache: Option<pipeline_cache::DiskCache>,
     ) -> Gpu {
-        let fault = Arc::new(Mutex::new(None::<String>));
+        let fault = Arc::new(Mutex::new(None::<(GpuError, String)>));
         if own_device {
             let f = fault.clone();
             device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
                 let mut slot = f.lock().unwrap_or_else(|p| p.into_inner());
-                slot.get_or_insert_with(|| e.to_string());
+                slot.get_or_insert_with(|| (GpuError::of(&e), e.to_string()));
             }));
             let f = fault.clone();
             device.set_device_lost_callback(move |reason, msg| {
                 if reason != wgpu::DeviceLostReason::Destroyed {
                     let mut slot = f.lock().unwrap_or_else(|p| p.into_inner());
-                    slot.get_or_insert_with(|| format!("device lost ({reason:?}): {msg}"));
+                    slot.get_or_insert_with(|| {
+                        (
+                            GpuError::DeviceLost,
+                            format!("device lost ({reason:?}): {msg}"),
+                        )
+                    });
                 }
             });
         }
@@ -307,7 +354,7 @@ impl Gpu {
         let disk_cache = if own_device {
             pipeline_cache::DiskCache::open(&device, &info)
         } else {
-            None
+            host_cache
         };
         Gpu(Arc::new(Shared {
             device,
@@ -322,6 +369,7 @@ impl Gpu {
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             compiled: Mutex::new((0, 0.0)),
+            specs: Mutex::new(Vec::new()),
             disk_cache,
             recording: Mutex::new(Recording {
                 encoder: None,
@@ -329,6 +377,7 @@ impl Gpu {
                 queued: 0,
                 params_slots: Vec::new(),
                 params_bytes: Vec::new(),
+                last_submitted: None,
                 timing: None,
                 profile: None,
             }),
@@ -413,6 +462,12 @@ impl Gpu {
             .max_storage_buffer_binding_size
             .min(self.0.limits.max_buffer_size)
     }
+    /// Every compute pipeline compiled on this handle's device so far, in order (a
+    /// pipeline compiled for two bind layouts appears twice).
+    pub fn compiled_pipelines(&self) -> Vec<PipelineSpec> {
+        lock(&self.0.specs).clone()
+    }
+
     /// Pipelines compiled so far and the time they took, and the disk cache in use.
     pub fn pipeline_stats(&self) -> PipelineStats {
         let (pipelines, compile_seconds) = *lock(&self.0.compiled);
@@ -451,7 +506,7 @@ impl Gpu {
     /// Report (once) an uncaptured error or a device loss recorded by the callbacks.
     fn check_fault(&self) -> Result<()> {
         match lock(&self.0.fault).take() {
-            Some(msg) => Err(Error::gpu(msg)),
+            Some((kind, msg)) => Err(Error::gpu_kind(kind, msg)),
             None => Ok(()),
         }
     }
@@ -472,11 +527,14 @@ impl Gpu {
     pub fn alloc(&self, bytes: u64, what: &str) -> Result<Storage> {
         let cap = self.max_tensor_bytes();
         if bytes > cap {
-            return Err(Error::gpu(format!(
+            return Err(Error::gpu_kind(
+                GpuError::Limit,
+                format!(
                 "{what}: {bytes} bytes exceeds this adapter's storage-binding limit of {cap} bytes \
                  (maxStorageBufferBindingSize on {}); split it into smaller tensors",
                 self.0.info.name
-            )));
+            ),
+            ));
         }
         pool::take(&self.0.pool, &self.0.device, bytes.max(4), cap)
     }
@@ -519,8 +577,8 @@ impl Gpu {
         );
         if wall_profile {
             // Start from an idle queue, so the wait below times this dispatch alone.
-            self.submit_locked(&mut rec);
-            self.wait_idle()?;
+            let own = self.submit_locked(&mut rec);
+            self.wait_for(own)?;
         }
         let slot = rec.queued;
         if slot == rec.params_slots.len() {
@@ -594,8 +652,8 @@ impl Gpu {
                     pass.dispatch_workgroups(wx, wy, wz);
                     rec.queued += 1;
                     let started = std::time::Instant::now();
-                    self.submit_locked(rec);
-                    self.wait_idle()?;
+                    let own = self.submit_locked(rec);
+                    self.wait_for(own)?;
                     let seconds = started.elapsed().as_secs_f64();
                     if let Some(p) = rec.profile.as_mut() {
                         p.add_wall(key, seconds);
@@ -620,10 +678,13 @@ impl Gpu {
         match launch.workgroups {
             Workgroups::Grid([x, y, z]) => {
                 if x > max || y > max || z > max {
-                    return Err(Error::gpu(format!(
-                        "{}::{}: workgroup grid {x}x{y}x{z} exceeds {max} per dimension",
-                        launch.kernel.family, launch.entry
-                    )));
+                    return Err(Error::gpu_kind(
+                        GpuError::Limit,
+                        format!(
+                            "{}::{}: workgroup grid {x}x{y}x{z} exceeds {max} per dimension",
+                            launch.kernel.family, launch.entry
+                        ),
+                    ));
                 }
                 Ok((x, y, z))
             }
@@ -634,10 +695,13 @@ impl Gpu {
                 let y = rest.min(max);
                 let z = rest.div_ceil(y);
                 if z > max {
-                    return Err(Error::gpu(format!(
-                        "{}::{}: {n} workgroups is more than can be dispatched",
-                        launch.kernel.family, launch.entry
-                    )));
+                    return Err(Error::gpu_kind(
+                        GpuError::Limit,
+                        format!(
+                            "{}::{}: {n} workgroups is more than can be dispatched",
+                            launch.kernel.family, launch.entry
+                        ),
+                    ));
                 }
                 Ok((x, y, z))
             }
@@ -703,10 +767,10 @@ impl Gpu {
         if let Some(err) = pollster::block_on(scope.pop()) {
             // Forget the module too: a broken source must not stay cached.
             lock(&self.0.modules).remove(launch.kernel.family);
-            return Err(Error::gpu(format!(
-                "pipeline {}::{} failed: {err}",
-                launch.kernel.family, launch.entry
-            )));
+            return Err(Error::from_wgpu(
+                &format!("pipeline {}::{} failed", launch.kernel.family, launch.entry),
+                &err,
+            ));
         }
         {
             let mut c = lock(&self.0.compiled);
@@ -717,10 +781,18 @@ impl Gpu {
             c.mark_dirty();
         }
         lock(&self.0.pipelines).insert(key, pipeline.clone());
+        lock(&self.0.specs).push(PipelineSpec {
+            family: launch.kernel.family,
+            source: launch.kernel.source,
+            entry: launch.entry,
+            constants: launch.constants.to_vec(),
+        });
         Ok(pipeline)
     }
 
-    fn submit_locked(&self, rec: &mut Recording) {
+    /// Submit the open encoder (if any); returns this Gpu's latest submission, the one a
+    /// wait for "everything recorded so far" waits on.
+    fn submit_locked(&self, rec: &mut Recording) -> Option<wgpu::SubmissionIndex> {
         rec.pass = None; // ends the pass
         if let Some(encoder) = rec.encoder.take() {
             let used = rec.queued * PARAMS_SLOT_BYTES as usize;
@@ -733,9 +805,18 @@ impl Gpu {
                 );
             }
             debug_assert!(used <= rec.params_bytes.len());
-            self.0.queue.submit([encoder.finish()]);
+            rec.last_submitted = Some(self.0.queue.submit([encoder.finish()]));
         }
         rec.queued = 0;
+        rec.last_submitted.clone()
+    }
+
+    /// Submit a command buffer of this Gpu's own outside the recording (readbacks of
+    /// queries), remembered as its latest submission.
+    fn submit_own(&self, command: wgpu::CommandBuffer) -> wgpu::SubmissionIndex {
+        let index = self.0.queue.submit([command]);
+        lock(&self.0.recording).last_submitted = Some(index.clone());
+        index
     }
 
     /// Submit everything recorded so far (does not wait for it).
@@ -746,17 +827,30 @@ impl Gpu {
         self.check_fault()
     }
 
-    /// Wait until the GPU has finished all submitted work.
+    /// Wait until the GPU has finished the work this Gpu submitted. On a host's device this
+    /// waits for qemesh's own submissions (and, the queue being in order, the host's that
+    /// came before them), never for what the host submits meanwhile.
     pub fn sync(&self) -> Result<()> {
-        self.flush()?;
-        self.wait_idle()?;
+        let own = {
+            let mut rec = lock(&self.0.recording);
+            self.submit_locked(&mut rec)
+        };
+        self.check_fault()?;
+        self.wait_for(own)?;
         self.check_fault()
     }
 
-    fn wait_idle(&self) -> Result<()> {
+    /// Block until submission `index` has finished (`None`: nothing was submitted yet).
+    fn wait_for(&self, index: Option<wgpu::SubmissionIndex>) -> Result<()> {
+        let Some(index) = index else {
+            return Ok(());
+        };
         self.0
             .device
-            .poll(wgpu::PollType::wait_indefinitely())
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            })
             .map(|_| ())
             .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))
     }
@@ -843,8 +937,8 @@ impl Gpu {
             encoder.resolve_query_set(set, 0..used, &resolve, first * 8);
         }
         encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
-        self.0.queue.submit([encoder.finish()]);
-        self.map_for_reading(&staging, 0..bytes, "profile timestamp")?;
+        let index = self.submit_own(encoder.finish());
+        self.map_for_reading(&staging, 0..bytes, "profile timestamp", index)?;
         let stamps: Vec<u64> = {
             let view = staging
                 .get_mapped_range(..)
@@ -907,8 +1001,8 @@ impl Gpu {
         let mut encoder = self.0.device.create_command_encoder(&Default::default());
         encoder.resolve_query_set(&timing.query_set, 0..2 * passes, &resolve, 0);
         encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
-        self.0.queue.submit([encoder.finish()]);
-        self.map_for_reading(&staging, 0..bytes, "timestamp")?;
+        let index = self.submit_own(encoder.finish());
+        self.map_for_reading(&staging, 0..bytes, "timestamp", index)?;
         let ticks: u64 = {
             let view = staging
                 .get_mapped_range(..)
@@ -924,22 +1018,21 @@ impl Gpu {
         Ok((seconds > 0.0).then_some(seconds))
     }
 
-    /// Map `range` of a (submitted) staging buffer for reading and wait for it; `what`
-    /// names the buffer in errors. A device fault seen while waiting is reported first.
+    /// Map `range` of a staging buffer filled by submission `filled_by` for reading and
+    /// wait for it; `what` names the buffer in errors. A device fault seen while waiting is
+    /// reported first.
     fn map_for_reading(
         &self,
         buffer: &wgpu::Buffer,
         range: std::ops::Range<u64>,
         what: &str,
+        filled_by: wgpu::SubmissionIndex,
     ) -> Result<()> {
         let (tx, rx) = std::sync::mpsc::channel();
         buffer.map_async(wgpu::MapMode::Read, range, move |r| {
             let _ = tx.send(r);
         });
-        self.0
-            .device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::gpu(format!("waiting for the GPU: {e}")))?;
+        self.wait_for(Some(filled_by))?;
         self.check_fault()?;
         rx.recv()
             .map_err(|_| Error::gpu(format!("{what} callback never ran")))?
@@ -950,7 +1043,7 @@ impl Gpu {
     pub fn read(&self, storage: &Storage, bytes: u64) -> Result<Vec<u8>> {
         let padded = bytes.max(4).next_multiple_of(4);
         let staging = pool::take_staging(&self.0.pool, &self.0.device, padded)?;
-        {
+        let copied_by = {
             let mut rec = lock(&self.0.recording);
             rec.pass = None;
             let mut encoder = rec
@@ -959,9 +1052,10 @@ impl Gpu {
                 .unwrap_or_else(|| self.0.device.create_command_encoder(&Default::default()));
             encoder.copy_buffer_to_buffer(storage.buffer(), 0, staging.buffer(), 0, padded);
             rec.encoder = Some(encoder);
-            self.submit_locked(&mut rec);
-        }
-        self.map_for_reading(staging.buffer(), 0..padded, "readback")?;
+            self.submit_locked(&mut rec)
+                .expect("an encoder with the copy was just submitted")
+        };
+        self.map_for_reading(staging.buffer(), 0..padded, "readback", copied_by)?;
         let out = {
             let view = staging
                 .buffer()

@@ -79,7 +79,7 @@ pub fn location(
     }
 }
 
-pub(super) struct DiskCache {
+pub(crate) struct DiskCache {
     pub(super) cache: wgpu::PipelineCache,
     path: PathBuf,
     /// Bytes read from the file at start (0: none, or rejected).
@@ -93,6 +93,25 @@ impl DiskCache {
     pub(super) fn open(device: &wgpu::Device, info: &wgpu::AdapterInfo) -> Option<DiskCache> {
         let path = location(info, device.features()).ok()?;
         Some(DiskCache::open_at(device, path))
+    }
+
+    /// The cache of a host's device in the folder `dir`, which the host chose (its file is
+    /// named by the adapter's key as for qemesh's own devices); Err says why there is none.
+    pub(super) fn open_in(
+        device: &wgpu::Device,
+        info: &wgpu::AdapterInfo,
+        dir: &Path,
+    ) -> std::result::Result<DiskCache, String> {
+        if !device.features().contains(wgpu::Features::PIPELINE_CACHE) {
+            return Err(
+                "the device was created without Features::PIPELINE_CACHE (request it, where \
+                 the adapter has it, to use a pipeline cache)"
+                    .into(),
+            );
+        }
+        let key = wgpu::util::pipeline_cache_key(info)
+            .ok_or_else(|| format!("not supported on the {:?} backend", info.backend))?;
+        Ok(DiskCache::open_at(device, dir.join(key)))
     }
 
     /// The cache backed by `path` (the device must have `Features::PIPELINE_CACHE`).

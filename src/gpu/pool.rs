@@ -206,9 +206,10 @@ fn take_kind(
                 mapped_at_creation: false,
             });
             if let Some(err) = pollster::block_on(scope.pop()) {
-                return Err(Error::gpu(format!(
-                    "allocating a {class}-byte buffer: {err}"
-                )));
+                return Err(Error::from_wgpu(
+                    &format!("allocating a {class}-byte buffer"),
+                    &err,
+                ));
             }
             let mut p = lock(pool);
             p.count_fixed(class);

@@ -10,6 +10,7 @@
 //! is `{"vae": VaeConfig, "unet": UnetConfig}`. `qemesh checkpoint-info` shows all of it.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -458,8 +459,69 @@ pub struct GeneratedShape {
     pub check: Option<MeshCheck>,
 }
 
-/// Progress: `(samples finished, total, denoising step of the current batch, steps)`.
-pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize, usize);
+/// What a generation is doing (the main thread's stage: with overlapped extraction, the
+/// previous batch is extracted while the next one is denoised).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Stage {
+    /// Not started yet (a job waiting for the GPU).
+    Queued,
+    /// Running the diffusion sampler: [`Progress::step`] of [`Progress::steps`].
+    Denoising,
+    /// Running the VAE's decoders on the denoised latents.
+    Decoding,
+    /// Extracting meshes from the decoded PoNQ (CPU) and checking them.
+    Extracting,
+    /// Every sample is finished.
+    Done,
+}
+
+/// Where a generation stands: reported to the progress callback at every denoising step,
+/// at each stage change and after each extracted batch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub struct Progress {
+    /// The current stage.
+    pub stage: Stage,
+    /// Denoising steps done in the current batch (0 outside [`Stage::Denoising`]).
+    pub step: usize,
+    /// The sampler's steps per batch.
+    pub steps: usize,
+    /// Samples finished (extracted) so far.
+    pub finished: usize,
+    /// Samples asked for.
+    pub total: usize,
+}
+
+impl Progress {
+    /// The progress of a generation of `total` samples that has not started.
+    pub fn queued(total: usize, steps: usize) -> Progress {
+        Progress {
+            stage: Stage::Queued,
+            step: 0,
+            steps,
+            finished: 0,
+            total,
+        }
+    }
+
+    /// The fraction done in [0, 1], counting each sample's denoising as its cost (decoding
+    /// and extraction are counted as done with the sample).
+    pub fn fraction(&self) -> f64 {
+        if self.total == 0 {
+            return 1.0;
+        }
+        let partial = match self.stage {
+            Stage::Denoising if self.steps > 0 => self.step as f64 / self.steps as f64,
+            _ => 0.0,
+        };
+        ((self.finished as f64 + partial) / self.total as f64).min(1.0)
+    }
+}
+
+/// The progress callback. Returning an error (such as [`Error::Cancelled`]) stops the
+/// generation at that point: its tensors are dropped and the error is returned.
+pub type OnProgress<'a> = &'a mut dyn FnMut(Progress) -> Result<()>;
 
 /// One decoded sample waiting for its extraction.
 struct Pending {
@@ -499,8 +561,20 @@ fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
     Ok(out)
 }
 
-fn extract_all(batch: Vec<Pending>, opts: &ExtractOptions) -> Result<Vec<GeneratedShape>> {
-    batch.into_iter().map(|p| extract_one(p, opts)).collect()
+/// Extract a batch; stops before the next sample once `stop` is set (the main thread
+/// failed or was cancelled, so the rest would be thrown away).
+fn extract_all(
+    batch: Vec<Pending>,
+    opts: &ExtractOptions,
+    stop: &AtomicBool,
+) -> Result<Vec<GeneratedShape>> {
+    batch
+        .into_iter()
+        .map(|p| match stop.load(Ordering::Relaxed) {
+            true => Err(Error::Cancelled),
+            false => extract_one(p, opts),
+        })
+        .collect()
 }
 
 /// The denoised, de-normalised latents of one batch: `x_t` → sampler → statistics.
@@ -518,7 +592,7 @@ pub fn denoise(
     seed: u64,
     x_t: Tensor,
     noise_ids: &[u64],
-    on_step: impl FnMut(usize, usize),
+    on_step: impl FnMut(usize, usize) -> Result<()>,
 ) -> Result<Tensor> {
     let clip = match clip_x0 {
         true => Some(bundle.stats.clip_range(x_t.gpu())?),
@@ -551,60 +625,86 @@ fn run_batches(
     opts: &GenerateOptions,
     total: usize,
     mut next_batch: impl FnMut(usize) -> Result<Option<BatchPlan>>,
-    progress: Progress,
+    progress: OnProgress,
 ) -> Result<Vec<GeneratedShape>> {
     let _g = no_grad();
+    let steps = opts
+        .sampler
+        .plan(&crate::model::diffusion::Schedule::from_config(
+            &bundle.unet.config.diffusion,
+        ))?
+        .len();
+    let mut report = |stage: Stage, step: usize, finished: usize| {
+        progress(Progress {
+            stage,
+            step,
+            steps,
+            finished,
+            total,
+        })
+    };
     let mut done: Vec<GeneratedShape> = Vec::with_capacity(total);
+    // Set when the main loop stops early, so the extraction thread does not finish a batch
+    // nobody will read (the scope waits for it before returning).
+    let stop = AtomicBool::new(false);
     std::thread::scope(|scope| -> Result<()> {
         let mut pending = None;
         let mut index = 0usize;
-        while let Some(plan) = next_batch(index)? {
-            index += 1;
-            let b = plan.rows.len();
-            let finished = done.len();
-            let t = Instant::now();
-            let z = denoise(
-                bundle,
-                &opts.sampler,
-                plan.labels.as_deref(),
-                opts.clip_x0,
-                opts.guidance,
-                opts.seed,
-                plan.x_t,
-                &plan.noise_ids,
-                |k, steps| progress(finished, total, k, steps),
-            )?;
-            let ms_denoise = t.elapsed().as_secs_f64() * 1e3 / b as f64;
-            let t = Instant::now();
-            let decoded = bridge::decode(&bundle.vae, &z)?;
-            let ms_decode = t.elapsed().as_secs_f64() * 1e3 / b as f64;
-            let batch: Vec<Pending> = plan
-                .rows
-                .into_iter()
-                .zip(decoded)
-                .map(|(mut stats, decoded)| {
-                    stats.ms_denoise = ms_denoise;
-                    stats.ms_decode = ms_decode;
-                    Pending { stats, decoded }
-                })
-                .collect();
+        let outcome = (|| -> Result<()> {
+            while let Some(plan) = next_batch(index)? {
+                index += 1;
+                let b = plan.rows.len();
+                let finished = done.len();
+                report(Stage::Denoising, 0, finished)?;
+                let t = Instant::now();
+                let z = denoise(
+                    bundle,
+                    &opts.sampler,
+                    plan.labels.as_deref(),
+                    opts.clip_x0,
+                    opts.guidance,
+                    opts.seed,
+                    plan.x_t,
+                    &plan.noise_ids,
+                    |k, _| report(Stage::Denoising, k, finished),
+                )?;
+                let ms_denoise = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+                report(Stage::Decoding, 0, finished)?;
+                let t = Instant::now();
+                let decoded = bridge::decode(&bundle.vae, &z)?;
+                let ms_decode = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+                let batch: Vec<Pending> = plan
+                    .rows
+                    .into_iter()
+                    .zip(decoded)
+                    .map(|(mut stats, decoded)| {
+                        stats.ms_denoise = ms_denoise;
+                        stats.ms_decode = ms_decode;
+                        Pending { stats, decoded }
+                    })
+                    .collect();
+                if let Some(h) = pending.take() {
+                    done.extend(join(h)?);
+                }
+                if opts.overlap {
+                    let eo = opts.extract.clone();
+                    let stop = &stop;
+                    pending = Some(scope.spawn(move || extract_all(batch, &eo, stop)));
+                } else {
+                    report(Stage::Extracting, 0, done.len())?;
+                    done.extend(extract_all(batch, &opts.extract, &stop)?);
+                }
+            }
             if let Some(h) = pending.take() {
+                report(Stage::Extracting, 0, done.len())?;
                 done.extend(join(h)?);
-                progress(done.len(), total, 0, 0);
             }
-            if opts.overlap {
-                let eo = opts.extract.clone();
-                pending = Some(scope.spawn(move || extract_all(batch, &eo)));
-            } else {
-                done.extend(extract_all(batch, &opts.extract)?);
-                progress(done.len(), total, 0, 0);
-            }
+            report(Stage::Done, 0, done.len())
+        })();
+        if outcome.is_err() {
+            stop.store(true, Ordering::Relaxed);
         }
-        if let Some(h) = pending.take() {
-            done.extend(join(h)?);
-            progress(done.len(), total, 0, 0);
-        }
-        Ok(())
+        outcome
     })?;
     Ok(done)
 }
@@ -686,7 +786,7 @@ pub fn generate(
     bundle: &Bundle,
     ids: &[u64],
     opts: &GenerateOptions,
-    progress: Progress,
+    progress: OnProgress,
 ) -> Result<Vec<GeneratedShape>> {
     check_batch(opts)?;
     check_cycle(bundle, opts)?;
@@ -737,7 +837,7 @@ pub fn interpolate(
     seed_b: u64,
     frames: usize,
     opts: &GenerateOptions,
-    progress: Progress,
+    progress: OnProgress,
 ) -> Result<Vec<GeneratedShape>> {
     check_batch(opts)?;
     if frames < 2 {
@@ -788,4 +888,55 @@ pub fn interpolate(
         },
         progress,
     )
+}
+
+/// Compile (and cache) the pipelines that generating with `opts` needs at each batch size
+/// of `batches`, so that the first real generation does not pay for them: a two-step run
+/// of the same kind of sampler (η, guidance and clipping as in `opts`; DDPM warms with
+/// DDIM at η = 1, which runs the same kernels) from seed 0, then the decoders on its
+/// result. Nothing is extracted (extraction is CPU code) and nothing is kept but the
+/// compiled pipelines and the pooled buffers.
+pub fn warm_up(bundle: &Bundle, opts: &GenerateOptions, batches: &[usize]) -> Result<()> {
+    let _g = no_grad();
+    check_batch(opts)?;
+    check_cycle(bundle, opts)?;
+    let label = bundle.label(opts.category.as_deref())?;
+    let sampler = match opts.sampler {
+        Sampler::Ddpm => Sampler::Ddim {
+            steps: 2,
+            eta: 1.0,
+            spacing: crate::model::diffusion::Spacing::Leading,
+        },
+        Sampler::Ddim { eta, spacing, .. } => Sampler::Ddim {
+            steps: 2,
+            eta,
+            spacing,
+        },
+    };
+    let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
+    let gpu = bundle.unet.store.gpu().clone();
+    let mut sizes: Vec<usize> = batches.iter().copied().filter(|&b| b > 0).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    for b in sizes {
+        let ids: Vec<u64> = (0..b as u64).collect();
+        let labels: Option<Vec<usize>> = ids
+            .iter()
+            .map(|&id| sample_label(bundle, opts, label, id).0)
+            .collect();
+        let x_t = sample_noise(&gpu, &[b, c, n, n, n], 0, &ids, 0)?;
+        let z = denoise(
+            bundle,
+            &sampler,
+            labels.as_deref(),
+            opts.clip_x0,
+            opts.guidance,
+            0,
+            x_t,
+            &ids,
+            |_, _| Ok(()),
+        )?;
+        drop(bridge::decode(&bundle.vae, &z)?);
+    }
+    gpu.sync()
 }

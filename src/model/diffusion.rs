@@ -395,7 +395,8 @@ fn guided_forward(
 /// Run a sampler from `x_T` for the samples `ids` of a run with `seed`; returns x_0 (in the
 /// normalised latent space). `clip`: clip x̂_0 at every step ([`ClipRange`]; `None`: the
 /// plain sampler). `guidance`: classifier-free guidance ([`Guidance`]; needs `labels` and a
-/// conditional U-Net). `on_step(i, total)` reports progress.
+/// conditional U-Net). `on_step(i, total)` reports progress after step i; an error it
+/// returns (such as [`Error::Cancelled`]) stops the sampler there and is returned.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_from(
     unet: &Unet,
@@ -406,7 +407,7 @@ pub fn sample_from(
     guidance: Option<Guidance>,
     seed: u64,
     ids: &[u64],
-    mut on_step: impl FnMut(usize, usize),
+    mut on_step: impl FnMut(usize, usize) -> Result<()>,
 ) -> Result<Tensor> {
     let _g = no_grad();
     let sched = Schedule::from_config(&unet.config.diffusion);
@@ -444,7 +445,7 @@ pub fn sample_from(
             None
         };
         x = apply_step(&x, &eps, c, z.as_ref())?;
-        on_step(k + 1, plan.len());
+        on_step(k + 1, plan.len())?;
     }
     Ok(x)
 }
@@ -457,11 +458,14 @@ pub fn sample(
     clip: Option<&ClipRange>,
     seed: u64,
     ids: &[u64],
-    on_step: impl FnMut(usize, usize),
+    mut on_step: impl FnMut(usize, usize),
 ) -> Result<Tensor> {
     let (c, n) = (unet.latent_channels, unet.latent_n);
     let x_t = sample_noise(unet.store.gpu(), &[ids.len(), c, n, n, n], seed, ids, 0)?;
-    sample_from(unet, sampler, x_t, labels, clip, None, seed, ids, on_step)
+    sample_from(unet, sampler, x_t, labels, clip, None, seed, ids, |k, n| {
+        on_step(k, n);
+        Ok(())
+    })
 }
 
 /// Spherical interpolation between two noise tensors `[1, ...]` at weights `w` (one row

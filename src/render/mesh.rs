@@ -12,7 +12,7 @@ use super::font::{fit_text, text_width};
 use super::image::Image;
 use crate::geometry::Mesh;
 use crate::gpu::Gpu;
-use crate::{Error, Result};
+use crate::{Error, GpuError, Result};
 use glam::{DMat4, DVec3};
 use std::path::Path;
 
@@ -283,7 +283,7 @@ fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result
     let invalid = pollster::block_on(validation.pop());
     let out_of_memory = pollster::block_on(oom.pop());
     match invalid.or(out_of_memory) {
-        Some(e) => Err(Error::gpu(format!("{what}: {e}"))),
+        Some(e) => Err(Error::from_wgpu(what, &e)),
         None => Ok(out),
     }
 }
@@ -307,10 +307,13 @@ pub(crate) fn upload_mesh_buffers(
 ) -> Result<(wgpu::Buffer, wgpu::Buffer)> {
     let max = device.limits().max_buffer_size;
     if vertex_bytes.len() as u64 > max || index_bytes.len() as u64 > max {
-        return Err(Error::gpu(format!(
-            "a mesh of {vertices} vertices and {triangles} triangles needs buffers over the \
+        return Err(Error::gpu_kind(
+            GpuError::Limit,
+            format!(
+                "a mesh of {vertices} vertices and {triangles} triangles needs buffers over the \
              device's {max}-byte limit"
-        )));
+            ),
+        ));
     }
     scoped(device, "uploading the mesh buffers", || {
         let buffer = |what: &str, bytes: &[u8], usage| {
@@ -359,10 +362,13 @@ impl<'g> MeshRenderer<'g> {
         let device = gpu.device();
         let max = gpu.limits().max_texture_dimension_2d;
         if size > max || SHADOW_MAP_SIZE > max {
-            return Err(Error::gpu(format!(
-                "a {size}-pixel tile (and a {SHADOW_MAP_SIZE}-pixel shadow map) exceeds the \
+            return Err(Error::gpu_kind(
+                GpuError::Limit,
+                format!(
+                    "a {size}-pixel tile (and a {SHADOW_MAP_SIZE}-pixel shadow map) exceeds the \
                  device's {max}-pixel texture limit"
-            )));
+                ),
+            ));
         }
         scoped(device, "creating the mesh render pipelines", || {
             let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -674,7 +680,7 @@ impl<'g> MeshRenderer<'g> {
         let device = self.gpu.device();
         let queue = self.gpu.queue();
         let scene = self.scene(mesh, view);
-        scoped(device, "rendering the mesh", || {
+        let rendered = scoped(device, "rendering the mesh", || {
             queue.write_buffer(&self.uniform, 0, bytemuck::bytes_of(&scene));
             let mut encoder = device.create_command_encoder(&Default::default());
             {
@@ -748,13 +754,13 @@ impl<'g> MeshRenderer<'g> {
                     depth_or_array_layers: 1,
                 },
             );
-            queue.submit([encoder.finish()]);
+            queue.submit([encoder.finish()])
         })?;
-        self.read_back()
+        self.read_back(rendered)
     }
 
     /// Wait for the submitted frame and copy its rows out of the padded readback buffer.
-    fn read_back(&self) -> Result<Image> {
+    fn read_back(&self, rendered: wgpu::SubmissionIndex) -> Result<Image> {
         let (tx, rx) = std::sync::mpsc::channel();
         self.readback
             .slice(..)
@@ -763,7 +769,10 @@ impl<'g> MeshRenderer<'g> {
             });
         self.gpu
             .device()
-            .poll(wgpu::PollType::wait_indefinitely())
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(rendered),
+                timeout: None,
+            })
             .map_err(|e| Error::gpu(format!("waiting for the mesh render: {e}")))?;
         rx.recv()
             .map_err(|_| Error::gpu("the render readback callback never ran"))?

@@ -416,18 +416,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
             &wmeta,
         )
     };
-    let bar = opts.progress.then(|| {
-        let b = indicatif::ProgressBar::new(t.max_steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] step {pos}/{len} {msg} ETA {eta}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        b.set_position(step);
-        b
-    });
+    let bar = crate::bar::Bar::steps(opts.progress, t.max_steps, step);
     let mut summary = DiffusionSummary {
         first_step: step,
         ..Default::default()
@@ -497,10 +486,8 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
             format!("{rate:.3}"),
         ])?;
         summary.losses.push(lv);
-        if let Some(bar) = &bar {
-            bar.set_position(step);
-            bar.set_message(format!("l1 {lv:.4} {rate:.2} latents/s"));
-        }
+        bar.set_position(step);
+        bar.set_message(|| format!("l1 {lv:.4} {rate:.2} latents/s"));
         if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
             save(&opt, &ema, step, position)?;
         }
@@ -518,10 +505,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
                     (f * t.sample_count as f64).round(),
                     t.sample_count
                 );
-                match &bar {
-                    Some(b) => b.println(msg),
-                    None => eprintln!("{msg}"),
-                }
+                bar.println(msg);
                 summary.last_valid_fraction = Some(f);
             }
         }
@@ -536,9 +520,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
     if let Err(e) = crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true) {
         eprintln!("note: loss curve not written: {e}");
     }
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
+    bar.finish();
     summary.steps = step;
     summary.wall_seconds = started.elapsed().as_secs_f64();
     let done = (step - summary.first_step) as f64 * t.batch as f64;

@@ -9,7 +9,9 @@ pub mod vae;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
+#[cfg(feature = "cli")]
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
 
 use crate::nn::Checkpoint;
@@ -45,7 +47,9 @@ pub fn stop_requested() -> &'static Arc<AtomicBool> {
     FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
 }
 
-/// Install the Ctrl-C handler once per process (a second Ctrl-C exits at once).
+/// Install the Ctrl-C handler once per process (a second Ctrl-C exits at once). Without
+/// the cargo feature `cli` there is none: a library user sets [`stop_requested`] itself.
+#[cfg(feature = "cli")]
 pub fn install_ctrlc() {
     static ONCE: OnceLock<()> = OnceLock::new();
     ONCE.get_or_init(|| {
@@ -59,6 +63,10 @@ pub fn install_ctrlc() {
         });
     });
 }
+
+/// Without the cargo feature `cli`, no handler is installed (see the `cli` build's).
+#[cfg(not(feature = "cli"))]
+pub fn install_ctrlc() {}
 
 /// The first non-finite value among named loss terms, as an error naming the step.
 pub fn check_finite(step: u64, terms: &[(&str, f32)]) -> Result<()> {

@@ -450,18 +450,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
     let mut gt_cache = HashMap::new();
     let started = Instant::now();
     let mut shapes_done = 0usize;
-    let bar = opts.progress.then(|| {
-        let b = indicatif::ProgressBar::new(t.max_steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] step {pos}/{len} {msg} ETA {eta}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        b.set_position(step);
-        b
-    });
+    let bar = crate::bar::Bar::steps(opts.progress, t.max_steps, step);
     let save = |vae: &Vae, opt: &crate::nn::store::StoreAdamW, step, next, best| -> Result<()> {
         let (tensors, meta) = checkpoint_state(vae, opt, step, next, opts.seed, best);
         run.save_checkpoint(step, &tensors, &vae.config.to_json(), &meta)?;
@@ -516,13 +505,13 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         ]);
         log.row(&row)?;
         summary.losses.push(terms[0]);
-        if let Some(b) = &bar {
-            b.set_position(step);
-            b.set_message(format!(
+        bar.set_position(step);
+        bar.set_message(|| {
+            format!(
                 "loss {:.4} (pp {:.2e} n {:.3} q {:.3} cd {:.2e} occ {:.3} kl {:.2}) {rate:.2} shapes/s",
                 terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6]
-            ));
-        }
+            )
+        });
         let end_of_epoch = host.position.batch_in_epoch + 1 == bpe;
         let next = loader.position();
         let validate_now = match opts.val_every {
@@ -539,20 +528,14 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
                 stats.bytes_in_use as f64 / 1048576.0,
                 stats.allocations
             );
-            match &bar {
-                Some(b) => b.println(msg),
-                None => eprintln!("{msg}"),
-            }
+            bar.println(msg);
             plot();
         }
         if validate_now {
             if let Some(test) = &test {
                 let v = validate(&vae, test, t.validate_shapes, step, &mut gt_cache)?;
                 val_log.row(&val_row(&v))?;
-                match &bar {
-                    Some(b) => b.suspend(|| print_val(&v)),
-                    None => print_val(&v),
-                }
+                bar.suspend(|| print_val(&v));
                 if v.chamfer_median < best {
                     best = v.chamfer_median;
                     save(&vae, &opt, step, next, best)?;
@@ -570,9 +553,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         );
     }
     plot();
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
+    bar.finish();
     summary.steps = step;
     summary.wall_seconds = started.elapsed().as_secs_f64();
     summary.shapes_per_second = shapes_done as f64 / summary.wall_seconds.max(1e-9);

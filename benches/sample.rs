@@ -11,7 +11,14 @@
 //! batch, the time by kernel family and the slowest entry points (12, or QEMESH_BENCH_TOP),
 //! with the dispatch counts: the data to choose the next optimisation of sampling from.
 //!
-//! cargo bench --bench sample -- [--batches 1,4] [--count N] [--ddpm] [--vae tiny] [--unet tiny] [--profile]
+//! `--startup` measures instead what a host's first click costs with the shipped bundle
+//! (`Generator`, `Weights::Default`, DDIM-25, one shape): on a fresh device, the first
+//! `generate` cold against `warm_up` and then the first `generate`, alternating twice, each
+//! beside the second generation on the same device. Run it with the disk caches off so
+//! that every device compiles afresh:
+//! `QEMESH_PIPELINE_CACHE=off MESA_SHADER_CACHE_DISABLE=true cargo bench --bench sample -- --startup`.
+//!
+//! cargo bench --bench sample -- [--batches 1,4] [--count N] [--ddpm] [--vae tiny] [--unet tiny] [--profile] [--startup]
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -30,7 +37,57 @@ fn arg(name: &str) -> Option<String> {
         .and_then(|i| args.get(i + 1).cloned())
 }
 
+/// `--startup`: the first generation's time with and without `warm_up`.
+fn startup() {
+    use qemesh::{GenerateOptions, Generator, Spacing, Weights};
+    let options = GenerateOptions::default()
+        .with_category("chair")
+        .with_sampler(Sampler::Ddim {
+            steps: 25,
+            eta: 0.0,
+            spacing: Spacing::Leading,
+        });
+    for env in ["QEMESH_PIPELINE_CACHE", "MESA_SHADER_CACHE_DISABLE"] {
+        println!(
+            "{env}={}",
+            std::env::var(env).unwrap_or_else(|_| "(unset)".into())
+        );
+    }
+    let secs = |t: Instant| t.elapsed().as_secs_f64();
+    for round in 0..2 {
+        for warm in [false, true] {
+            let t = Instant::now();
+            let g = Generator::on_gpu(Gpu::new().unwrap(), Weights::Default).unwrap();
+            let load = secs(t);
+            let t = Instant::now();
+            if warm {
+                g.warm_up(&options).unwrap();
+            }
+            let warm_up = secs(t);
+            let before = g.gpu().pipeline_stats().pipelines;
+            let t = Instant::now();
+            let first = g.generate(1, &options).unwrap();
+            let first_s = secs(t);
+            let compiled = g.gpu().pipeline_stats().pipelines - before;
+            let t = Instant::now();
+            let second = g.generate(1, &options).unwrap();
+            let second_s = secs(t);
+            assert_eq!(first, second);
+            println!(
+                "round {round} {}: load {load:.2} s, warm_up {warm_up:.2} s, first generate \
+                 {first_s:.2} s ({compiled} pipelines compiled in it), second {second_s:.2} s, \
+                 first/second {:.2}",
+                if warm { "warm_up" } else { "cold   " },
+                first_s / second_s
+            );
+        }
+    }
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "--startup") {
+        return startup();
+    }
     let gpu = Gpu::new().unwrap_or_else(|e| panic!("{e}"));
     println!(
         "adapter: {} ({:?}, {:?})",

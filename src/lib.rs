@@ -7,32 +7,53 @@
 //!
 //! Layers (data flows one way, top to bottom):
 //! - `cli` (not part of the API): one file per subcommand; `main.rs` only parses and dispatches.
-//! - [`data`], [`eval`]: dataset preparation, metrics (the model layer, VAE + diffusion,
-//!   will sit beside them).
-//! - [`nn`]: AdamW, EMA, safetensors checkpoints (layers come with the model).
+//! - [`train`]: the VAE and diffusion trainers, `diagnose`.
+//! - [`model`]: the VAE, the occupancy decoder, the U-Net, diffusion sampling, the
+//!   generation pipeline (`model::bundle`).
+//! - [`data`], [`eval`]: dataset preparation, metrics.
+//! - [`nn`]: layers, AdamW, EMA, safetensors checkpoints.
 //! - [`ops`]: one file per WGSL kernel family (forward + backward launchers).
 //! - [`tensor`]: GPU tensors and reverse-mode autograd.
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).
 //! - [`render`]: PNG previews of meshes (a wgpu render pipeline) and loss-curve charts.
 //! - [`geometry`] and [`ponq`]: CPU geometry; they need no GPU and depend on nothing above.
+#![warn(missing_docs)]
+
+// The user's API is the crate root, `generator` and `error`, documented item by item
+// (`missing_docs` holds them to it). The other modules are the engine API: public so that
+// new layers, models, benches and the tests can be written on them, documented module by
+// module, and not covered by the lint (allowed below) nor by semver promises yet.
 mod bar;
 #[cfg(feature = "cli")]
 #[doc(hidden)]
+#[allow(missing_docs)]
 pub mod cli;
+#[allow(missing_docs)]
 pub mod data;
 pub mod error;
+#[allow(missing_docs)]
 pub mod eval;
 pub mod generator;
+#[allow(missing_docs)]
 pub mod geometry;
+#[allow(missing_docs)]
 pub mod gpu;
+#[allow(missing_docs)]
 pub mod model;
+#[allow(missing_docs)]
 pub mod nn;
+#[allow(missing_docs)]
 pub mod ops;
+#[allow(missing_docs)]
 pub mod ponq;
+#[allow(missing_docs)]
 pub mod render;
+#[allow(missing_docs)]
 pub mod tensor;
 #[doc(hidden)]
+#[allow(missing_docs)]
 pub mod testing;
+#[allow(missing_docs)]
 pub mod train;
 
 /// The wgpu this crate is built against: a host passes its own `wgpu::Device` and `Queue`,

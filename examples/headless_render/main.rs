@@ -1,5 +1,5 @@
 //! A headless wgpu program that embeds qemesh the way a graphics application would: it
-//! makes its own Vulkan device, loads the generator on that device, generates a mesh,
+//! makes its own device (any wgpu backend), loads the generator on that device, generates a mesh,
 //! takes the vertex and index buffers qemesh made for it, and draws them with its own
 //! render pipeline (shader.wgsl: Lambert shading, a depth buffer) into an offscreen
 //! texture that it copies back and writes as a PNG.
@@ -76,12 +76,11 @@ struct Scene {
     color: [f32; 4],
 }
 
-/// The application's device: its own instance and adapter, on Vulkan.
+/// The application's device: its own instance and adapter, on whatever backend wgpu
+/// offers (Vulkan, Metal, DX12, GL; `WGPU_BACKEND` narrows it).
 fn device() -> Result<(wgpu::Device, wgpu::Queue, String), BoxError> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
-        backends: wgpu::Backends::VULKAN,
-        ..wgpu::InstanceDescriptor::new_without_display_handle()
-    });
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
         power_preference: wgpu::PowerPreference::HighPerformance,
         ..Default::default()

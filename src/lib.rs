@@ -22,7 +22,9 @@
 // The user's API is the crate root, `generator` and `error`, documented item by item
 // (`missing_docs` holds them to it). The other modules are the engine API: public so that
 // new layers, models, benches and the tests can be written on them, documented module by
-// module, and not covered by the lint (allowed below) nor by semver promises yet.
+// module, and not covered by the lint (allowed below) nor by semver promises yet. `cli`
+// exists only with the feature `cli` (the binary's code, hidden from the docs) and
+// `testing` only with the feature `testing`, which only this crate's tests turn on.
 mod bar;
 #[cfg(feature = "cli")]
 #[doc(hidden)]
@@ -50,6 +52,7 @@ pub mod ponq;
 pub mod render;
 #[allow(missing_docs)]
 pub mod tensor;
+#[cfg(feature = "testing")]
 #[doc(hidden)]
 #[allow(missing_docs)]
 pub mod testing;

@@ -504,12 +504,8 @@ impl Generator {
         ids: Vec<u64>,
         finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
     ) -> GenerationJob<T> {
-        let steps = opts
-            .sampler
-            .plan(&crate::model::diffusion::Schedule::from_config(
-                &self.inner.bundle.unet.config.diffusion,
-            ))
-            .map_or(0, |p| p.len());
+        // a sampler the schedule refuses fails in the job, which reports that error
+        let steps = self.inner.bundle.sampler_steps(&opts.sampler).unwrap_or(0);
         let shared = Arc::new(JobShared {
             progress: Mutex::new(Progress::queued(ids.len(), steps)),
             cancelled: AtomicBool::new(false),

@@ -354,6 +354,13 @@ impl Bundle {
 
     /// The U-Net label of `category` (`None`: unconditional — the null label of a
     /// conditional model); an error names the known categories.
+    /// The U-Net evaluations per sample of `sampler` on this bundle's noise schedule (an
+    /// error for a sampler the schedule does not allow, such as more steps than T).
+    pub fn sampler_steps(&self, sampler: &Sampler) -> Result<usize> {
+        let schedule = crate::model::diffusion::Schedule::from_config(&self.unet.config.diffusion);
+        Ok(sampler.plan(&schedule)?.len())
+    }
+
     pub fn label(&self, category: Option<&str>) -> Result<Option<usize>> {
         match (category, self.labels.is_empty()) {
             (None, true) => Ok(None),
@@ -520,7 +527,8 @@ impl Progress {
 }
 
 /// The progress callback. Returning an error (such as [`Error::Cancelled`]) stops the
-/// generation at that point: its tensors are dropped and the error is returned.
+/// generation at that point: its tensors are dropped and the error is returned (except at
+/// [`Stage::Done`], when there is nothing left to stop).
 pub type OnProgress<'a> = &'a mut dyn FnMut(Progress) -> Result<()>;
 
 /// One decoded sample waiting for its extraction.
@@ -628,12 +636,7 @@ fn run_batches(
     progress: OnProgress,
 ) -> Result<Vec<GeneratedShape>> {
     let _g = no_grad();
-    let steps = opts
-        .sampler
-        .plan(&crate::model::diffusion::Schedule::from_config(
-            &bundle.unet.config.diffusion,
-        ))?
-        .len();
+    let steps = bundle.sampler_steps(&opts.sampler)?;
     let mut report = |stage: Stage, step: usize, finished: usize| {
         progress(Progress {
             stage,
@@ -699,7 +702,9 @@ fn run_batches(
                 report(Stage::Extracting, 0, done.len())?;
                 done.extend(join(h)?);
             }
-            report(Stage::Done, 0, done.len())
+            // the work is finished: a cancel that arrives now does not throw it away
+            let _ = report(Stage::Done, 0, done.len());
+            Ok(())
         })();
         if outcome.is_err() {
             stop.store(true, Ordering::Relaxed);
@@ -791,10 +796,7 @@ pub fn generate(
     check_batch(opts)?;
     check_cycle(bundle, opts)?;
     let label = bundle.label(opts.category.as_deref())?;
-    opts.sampler
-        .plan(&crate::model::diffusion::Schedule::from_config(
-            &bundle.unet.config.diffusion,
-        ))?;
+    bundle.sampler_steps(&opts.sampler)?;
     let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
     let gpu = bundle.unet.store.gpu().clone();
     let chunks: Vec<&[u64]> = ids.chunks(opts.batch).collect();

@@ -227,6 +227,91 @@ fn resume_reproduces_the_uninterrupted_loss_sequence() {
     assert!(e.contains("--resume"), "{e}");
 }
 
+/// Tensor values of a safetensors file by name.
+fn tensors_of(path: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let ck = qemesh::nn::Checkpoint::read(path).unwrap();
+    ck.tensors.into_iter().map(|(n, t)| (n, t.data)).collect()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn the_weight_average_resumes_exactly_and_is_what_the_weights_file_holds() {
+    let plain = micro();
+    let mut cfg = micro();
+    cfg.train.ema_decay = 0.5;
+    // Averaging does not change training: the live weights follow the same losses.
+    let straight = temp_dir("model-vae-ema-straight");
+    let s = train_vae(gpu(), &options(&straight, cfg.clone())).unwrap();
+    let p = train_vae(
+        gpu(),
+        &options(&temp_dir("model-vae-ema-plain"), plain.clone()),
+    )
+    .unwrap();
+    for (a, b) in s.losses.iter().zip(&p.losses) {
+        assert!(
+            (a - b).abs() <= 2e-5 * b.abs(),
+            "{:?} vs {:?}",
+            s.losses,
+            p.losses
+        );
+    }
+    // The weights file holds the average, not the live weights of the last checkpoint.
+    let avg = tensors_of(&straight.join("vae.safetensors"));
+    let last = tensors_of(&straight.join("checkpoints/last.safetensors"));
+    let mut moved = 0.0f32;
+    for (name, v) in &avg {
+        moved = moved.max(max_abs_diff(v, &last[name]));
+        assert!(
+            last.contains_key(&format!("ema.{name}")),
+            "no shadow of {name}"
+        );
+        assert_eq!(
+            v,
+            &last[&format!("ema.{name}")],
+            "{name}: file and shadow differ"
+        );
+    }
+    assert!(
+        moved > 1e-4,
+        "the average equals the live weights ({moved})"
+    );
+    // load_vae on the training checkpoint gives the averaged network
+    let from_ck = load_vae(gpu(), &straight.join("checkpoints/last.safetensors")).unwrap();
+    for (name, t) in from_ck.store.named_tensors() {
+        assert_eq!(t.to_vec().unwrap(), avg[&name], "{name}");
+    }
+    // Stopped and resumed, the average continues where it was.
+    let split = temp_dir("model-vae-ema-split");
+    let mut o = options(&split, cfg.clone());
+    o.stop_at = Some(4);
+    train_vae(gpu(), &o).unwrap();
+    o.stop_at = None;
+    o.resume = true;
+    train_vae(gpu(), &o).unwrap();
+    let resumed = tensors_of(&split.join("vae.safetensors"));
+    for (name, v) in &avg {
+        let d = max_abs_diff(v, &resumed[name]);
+        assert!(d <= 1e-4, "{name}: the resumed average is {d} off");
+    }
+    // A run without an average can turn one on when resumed: it starts from the weights.
+    let late = temp_dir("model-vae-ema-late");
+    let mut o = options(&late, plain);
+    o.stop_at = Some(4);
+    train_vae(gpu(), &o).unwrap();
+    let mut o = options(&late, cfg);
+    o.resume = true;
+    train_vae(gpu(), &o).unwrap();
+    let ck = qemesh::nn::Checkpoint::read(late.join("checkpoints/last.safetensors")).unwrap();
+    assert_eq!(ck.metadata["ema_updates"], "2");
+}
+
 #[test]
 fn truncated_checkpoint_and_mismatched_config_give_named_errors() {
     let cfg = micro();

@@ -104,6 +104,15 @@ pub struct TrainConfig {
     /// asks it (`data::batch::BatchOptions::occupancy_at_centres`). Absent: false.
     #[serde(default)]
     pub occupancy_at_centres: bool,
+    /// Decay of an exponential moving average of the weights, updated after every step;
+    /// validation, `best` and `RUN_DIR/vae.safetensors` then use the averaged weights,
+    /// which do not jump with the last few batches. Absent or 0: no average.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ema_decay: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -203,6 +212,12 @@ impl VaeConfig {
         }
         if !(t.lr > 0.0 && t.min_lr >= 0.0 && t.min_lr <= t.lr && t.clip > 0.0) {
             return bad("train: need lr > 0, 0 <= min_lr <= lr, clip > 0".into());
+        }
+        if !(0.0..1.0).contains(&t.ema_decay) {
+            return bad(format!(
+                "train.ema_decay = {} must lie in [0, 1) (0: no weight average)",
+                t.ema_decay
+            ));
         }
         let w = &self.loss;
         for (n, v) in [

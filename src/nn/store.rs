@@ -392,6 +392,22 @@ impl StoreEma {
         let params: Vec<&Parameter> = self.vars.iter().map(|v| &v.param).collect();
         self.inner.copy_to(&params)
     }
+    /// Write the shadows into the same-named parameters of `store` (a second copy of the
+    /// network, kept for evaluation while training goes on with the live weights).
+    pub fn copy_into(&self, store: &VarStore) -> Result<()> {
+        for (name, t) in self.named_tensors() {
+            let v = store
+                .get(&name)
+                .ok_or_else(|| Error::config(format!("EMA tensor {name} has no parameter")))?;
+            crate::ops::optim::copy_into(&v.parameter().tensor(), &t)?;
+        }
+        Ok(())
+    }
+    /// Whether `ck` holds a shadow for every parameter (a checkpoint of a run without an
+    /// average, or from before it had one, holds none).
+    pub fn in_checkpoint(&self, ck: &Checkpoint) -> bool {
+        self.state().iter().all(|(n, _)| ck.tensors.contains_key(n))
+    }
     /// The shadows under `ema.<name>`, for a training checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         self.inner

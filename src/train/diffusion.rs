@@ -220,18 +220,6 @@ pub fn load_diffusion(gpu: &Gpu, path: &Path) -> Result<(Unet, LatentStats, Vec<
     Ok((unet, stats, labels))
 }
 
-/// Copy the EMA shadows into `net` (a second U-Net of the same architecture).
-fn ema_into(ema: &StoreEma, net: &Unet) -> Result<()> {
-    for (name, t) in ema.named_tensors() {
-        let v = net
-            .store
-            .get(&name)
-            .ok_or_else(|| Error::config(format!("EMA tensor {name} has no parameter")))?;
-        ops::optim::copy_into(&v.parameter().tensor(), &t)?;
-    }
-    Ok(())
-}
-
 /// Sample `count` latents with `unet` (DDIM, `steps`), decode them with `vae` and count the
 /// valid solids.
 pub fn sample_check(
@@ -493,7 +481,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         }
         if let (Some(vae), Some(net)) = (&vae, &ema_net) {
             if t.sample_every > 0 && (step % t.sample_every == 0 || step == t.max_steps) {
-                ema_into(&ema, net)?;
+                ema.copy_into(&net.store)?;
                 let f = sample_check(net, vae, &data.stats, t.sample_count, t.sample_steps, step)?;
                 val_log.row(&[
                     step.to_string(),

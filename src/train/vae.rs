@@ -16,7 +16,7 @@ use crate::gpu::Gpu;
 use crate::model::bridge;
 use crate::model::losses::{vae_loss, VaeBatch, TERM_NAMES};
 use crate::model::{Vae, VaeConfig};
-use crate::nn::store::AdamWConfig;
+use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
 use crate::nn::{Checkpoint, Ctx};
 use crate::ponq::check::check_mesh;
 use crate::ponq::extract::{extract, ExtractOptions};
@@ -162,7 +162,9 @@ pub fn check_same_architecture(ck: &Checkpoint, cfg: &VaeConfig) -> Result<VaeCo
     Ok(theirs)
 }
 
-/// Load a VAE from a weights file or checkpoint (the config comes from the file).
+/// Load a VAE from a weights file or checkpoint (the config comes from the file). A
+/// training checkpoint of a run with a weight average loads the averaged weights, which
+/// are what its validation measured and what `vae.safetensors` holds.
 pub fn load_vae(gpu: &Gpu, path: &Path) -> Result<Vae> {
     let ck = Checkpoint::read(path)?;
     let text = ck
@@ -171,7 +173,21 @@ pub fn load_vae(gpu: &Gpu, path: &Path) -> Result<Vae> {
         .ok_or_else(|| Error::bad_file(path, "no config in the metadata: not a qemesh VAE file"))?;
     let cfg = VaeConfig::from_json(text).map_err(|e| Error::bad_file(path, e.to_string()))?;
     let vae = Vae::new(gpu, &cfg, 0)?;
-    vae.store.load_from(&ck, false)?;
+    let averaged = ck.metadata.get(KIND_KEY).map(String::as_str) == Some(KIND_VAE_TRAIN)
+        && ck.metadata.contains_key(EMA_UPDATES_KEY);
+    if averaged {
+        let named: Vec<(String, crate::tensor::Tensor)> = vae
+            .store
+            .named_tensors()
+            .into_iter()
+            .map(|(n, t)| (format!("ema.{n}"), t))
+            .collect();
+        let targets: Vec<(&str, &crate::tensor::Tensor)> =
+            named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        ck.load_tensors(&targets, false)?;
+    } else {
+        vae.store.load_from(&ck, false)?;
+    }
     Ok(vae)
 }
 
@@ -295,10 +311,15 @@ pub fn validate(
     })
 }
 
+/// Metadata key of a training checkpoint whose `ema.*` tensors are the weight average:
+/// the updates it has had.
+pub const EMA_UPDATES_KEY: &str = "ema_updates";
+
 /// Everything a training checkpoint holds besides the config.
 fn checkpoint_state(
     vae: &Vae,
-    opt: &crate::nn::store::StoreAdamW,
+    opt: &StoreAdamW,
+    ema: Option<&StoreEma>,
     step: u64,
     next: LoaderPosition,
     seed: u64,
@@ -320,6 +341,10 @@ fn checkpoint_state(
     );
     meta.insert("adamw_steps".into(), steps);
     meta.insert("best_chamfer".into(), best.to_string());
+    if let Some(ema) = ema {
+        tensors.extend(ema.state());
+        meta.insert(EMA_UPDATES_KEY.into(), ema.inner.updates.to_string());
+    }
     (tensors, meta)
 }
 
@@ -407,6 +432,16 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         max_grad_norm: Some(t.clip),
         ..Default::default()
     })?;
+    // The weight average and the second network it is evaluated in (validation and the
+    // weights file use it; training goes on with the live weights).
+    let mut ema = match t.ema_decay > 0.0 {
+        true => Some(vae.store.ema(t.ema_decay)?),
+        false => None,
+    };
+    let averaged = match ema {
+        Some(_) => Some(Vae::new(gpu, cfg, opts.seed)?),
+        None => None,
+    };
     let (mut step, mut position, mut best) = (0u64, LoaderPosition::default(), f64::INFINITY);
     if opts.resume && opts.init.is_some() {
         return Err(Error::config(
@@ -423,6 +458,22 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         vae.store.load_from(&ck, false)?;
         (step, position) = super::resume_optimizer_and_position(&ck, &mut opt, opts.seed)?;
         best = meta_value(&ck, "best_chamfer")?;
+        if let Some(ema) = &mut ema {
+            if ema.in_checkpoint(&ck) && ck.metadata.contains_key(EMA_UPDATES_KEY) {
+                ema.load_state(&ck)?;
+                ema.inner.updates = meta_value(&ck, EMA_UPDATES_KEY)?;
+            } else {
+                // A run that turns the average on part-way: it starts from the weights
+                // now, and its validations restart from there (`best` is reset with it,
+                // so the first averaged validation becomes `best`).
+                best = f64::INFINITY;
+                eprintln!(
+                    "note: {} has no weight average; starting one (decay {}) from its weights",
+                    ck.path.display(),
+                    t.ema_decay
+                );
+            }
+        }
         eprintln!("resuming {} at step {step}", run.dir.display());
     } else {
         super::refuse_existing_run(&run)?;
@@ -451,10 +502,22 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
     let started = Instant::now();
     let mut shapes_done = 0usize;
     let bar = crate::bar::Bar::steps(opts.progress, t.max_steps, step);
-    let save = |vae: &Vae, opt: &crate::nn::store::StoreAdamW, step, next, best| -> Result<()> {
-        let (tensors, meta) = checkpoint_state(vae, opt, step, next, opts.seed, best);
+    // The network validation measures and the weights file holds: the average when the
+    // run keeps one (its shadows copied in first), else the live weights.
+    let eval_net = |ema: &Option<StoreEma>| -> Result<&Vae> {
+        match (ema, &averaged) {
+            (Some(e), Some(net)) => {
+                e.copy_into(&net.store)?;
+                Ok(net)
+            }
+            _ => Ok(&vae),
+        }
+    };
+    let save = |ema: &Option<StoreEma>, opt: &StoreAdamW, step, next, best| -> Result<()> {
+        let (tensors, meta) =
+            checkpoint_state(&vae, opt, ema.as_ref(), step, next, opts.seed, best);
         run.save_checkpoint(step, &tensors, &vae.config.to_json(), &meta)?;
-        save_weights(vae, &run.dir.join("vae.safetensors"), step)
+        save_weights(eval_net(ema)?, &run.dir.join("vae.safetensors"), step)
     };
     let plot = || {
         if let Err(e) =
@@ -488,6 +551,9 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         drop(loss);
         opt.step()?;
         opt.zero_grad();
+        if let Some(ema) = &mut ema {
+            ema.update()?;
+        }
         let grad_norm = opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
         step += 1;
         shapes_done += host.batch;
@@ -519,7 +585,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             None => end_of_epoch,
         } || step == t.max_steps;
         if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
-            save(&vae, &opt, step, next, best)?;
+            save(&ema, &opt, step, next, best)?;
         }
         if end_of_epoch {
             let msg = format!(
@@ -533,12 +599,18 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         }
         if validate_now {
             if let Some(test) = &test {
-                let v = validate(&vae, test, t.validate_shapes, step, &mut gt_cache)?;
+                let v = validate(
+                    eval_net(&ema)?,
+                    test,
+                    t.validate_shapes,
+                    step,
+                    &mut gt_cache,
+                )?;
                 val_log.row(&val_row(&v))?;
                 bar.suspend(|| print_val(&v));
                 if v.chamfer_median < best {
                     best = v.chamfer_median;
-                    save(&vae, &opt, step, next, best)?;
+                    save(&ema, &opt, step, next, best)?;
                     run.mark_best()?;
                 }
                 summary.last_val = Some(v);
@@ -546,7 +618,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         }
     }
     if summary.stopped_by_user {
-        save(&vae, &opt, step, loader.position(), best)?;
+        save(&ema, &opt, step, loader.position(), best)?;
         eprintln!(
             "stopped at step {step}; checkpoint saved to {} (continue with --resume)",
             run.last().display()

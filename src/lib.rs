@@ -5,18 +5,20 @@
 //! meshes from seeds and hands back vertex and index buffers. The other modules are the
 //! engine underneath.
 //!
-//! Layers (data flows one way, top to bottom):
+//! Layers, top to bottom (docs/architecture.md describes each and the one-way rule: a
+//! layer imports only from layers below it; the exceptions that remain are listed there):
 //! - `cli` (not part of the API): one file per subcommand; `main.rs` only parses and dispatches.
+//! - [`generator`]: the embedding API over the generation pipeline.
 //! - [`train`]: the VAE and diffusion trainers, `diagnose`.
 //! - [`model`]: the VAE, the occupancy decoder, the U-Net, diffusion sampling, the
 //!   generation pipeline (`model::bundle`).
-//! - [`data`], [`eval`]: dataset preparation, metrics.
+//! - [`data`], [`eval`], [`render`]: dataset preparation, metrics, PNG previews of meshes
+//!   (a wgpu render pipeline) and loss-curve charts.
 //! - [`nn`]: layers, AdamW, EMA, safetensors checkpoints.
 //! - [`ops`]: one file per WGSL kernel family (forward + backward launchers).
 //! - [`tensor`]: GPU tensors and reverse-mode autograd.
 //! - [`gpu`]: wgpu runtime (adapter, pipeline cache, buffer pool, batching).
-//! - [`render`]: PNG previews of meshes (a wgpu render pipeline) and loss-curve charts.
-//! - [`geometry`] and [`ponq`]: CPU geometry; they need no GPU and depend on nothing above.
+//! - [`ponq`] and [`geometry`]: CPU geometry; they need no GPU and depend on nothing above.
 #![warn(missing_docs)]
 
 // The user's API is the crate root, `generator` and `error`, documented item by item

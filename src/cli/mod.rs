@@ -57,7 +57,7 @@ pub enum Command {
     /// no self-intersection, no degenerate face, outward), 3 when it is not, 1 on an error
     /// (unreadable or malformed file), 2 on a usage error (a wrong flag or argument).
     Check(check::CheckArgs),
-    /// Train a network: `train vae` (the PoNQ VAE).
+    /// Train a network: `train vae` (the PoNQ VAE) or `train diffusion` (the latent U-Net).
     Train {
         #[command(subcommand)]
         command: train::TrainCommand,

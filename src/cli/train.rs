@@ -1,4 +1,5 @@
-//! `qemesh train vae`: train the PoNQ VAE on a prepared dataset (see `train::vae`).
+//! `qemesh train vae` and `qemesh train diffusion`: train the PoNQ VAE on a prepared dataset
+//! (see `train::vae`) or the latent-diffusion U-Net on its latents (see `train::diffusion`).
 use std::path::PathBuf;
 
 use crate::gpu::Gpu;

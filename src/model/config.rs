@@ -1,6 +1,6 @@
-//! VAE configs: `tiny`, `paper`, `high` ship as JSON files (src/model/configs/, compiled
-//! in), and any other file of the same schema can be given by path. Every number of
-//! shared/design/model.md is a value here, not a constant in code.
+//! VAE configs: `tiny`, `small`, `paper`, `high` ship as JSON files (src/model/configs/,
+//! compiled in), and any other file of the same schema can be given by path. Every number
+//! of the architecture in docs/model.md is a value here, not a constant in code.
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -125,7 +125,7 @@ pub struct VaeConfig {
 }
 
 impl VaeConfig {
-    /// A built-in config by name (`tiny`, `paper`, `high`) or a JSON file by path.
+    /// A built-in config by name (`tiny`, `small`, `paper`, `high`) or a JSON file by path.
     pub fn resolve(name_or_path: &str) -> Result<VaeConfig> {
         if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
             return VaeConfig::from_json(text)

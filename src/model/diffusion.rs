@@ -1,6 +1,7 @@
 //! The diffusion process on normalised latents: the linear β schedule and its ᾱ_t, the
-//! forward noising q(x_t | x_0), and the DDPM and DDIM samplers for an ε-prediction
-//! network.
+//! forward noising q(x_t | x_0), the training targets (ε or v, [`target`]), and the DDPM
+//! and DDIM samplers, which take the network's ε̂ (a v-network's output is turned into ε̂
+//! by [`predicted_eps`]).
 //!
 //! Every sampler step is `x_prev = a·x_t + b·ε̂ + σ·z` with scalars `(a, b, σ)` from the
 //! schedule ([`StepCoefs`], computed in f64 on the host: constants of the schedule, not

@@ -1,5 +1,8 @@
-//! The networks: the PoNQ VAE (encoder, field decoders, occupancy decoder), its configs and
-//! losses, and the bridge from dense network outputs to a sparse [`crate::ponq::Ponq`].
+//! The networks and the generation pipeline: the PoNQ VAE (encoder, field decoders,
+//! occupancy decoder), its configs and losses, the latent cache and its normalisation, the
+//! latent-diffusion U-Net and its samplers, the bridge from dense network outputs to a
+//! sparse [`crate::ponq::Ponq`], and the generation bundle with the pipeline that samples
+//! meshes from it ([`bundle`]). docs/model.md describes the networks.
 pub mod bridge;
 pub mod bundle;
 pub mod config;

@@ -1,4 +1,5 @@
-//! `qemesh train diffusion`: ε-prediction with the L1 loss on normalised latents, AdamW
+//! `qemesh train diffusion`: ε- or v-prediction (the config's `diffusion.prediction`) with
+//! the L1 loss on normalised latents, AdamW
 //! with warm-up + cosine LR and clipping, an EMA of the weights (kept beside the training
 //! weights, never over them), and the services of `train vae`: log.csv, loss.png, atomic
 //! rotating checkpoints, exact `--resume` (parameters, moments, EMA, data position; the

@@ -1,4 +1,4 @@
-//! The services every trainer shares (the VAE's now, the diffusion model's next): the
+//! The services both trainers (`train vae`, `train diffusion`) share: the
 //! learning-rate schedule, the run folder (log.csv, val.csv, loss-curve PNG, rotating
 //! atomic checkpoints with `last` and `best`), the progress line, the NaN guard and the
 //! Ctrl-C flag.

@@ -680,7 +680,7 @@ fn main() -> Result<()> {
     let mut cases: Vec<(Conv3dShape, &str)> = vec![
         // the representative case
         (conv_shape(4, 32, 32, 32, 1), ""),
-        // tiny config (model.md): Down(8->16), ResBlock(16) at 16^3, ResBlock(32) at 8^3,
+        // tiny config (docs/model.md): Down(8->16), ResBlock(16) at 16^3, ResBlock(32) at 8^3,
         // the conv of Up(32->16) at 16^3
         (conv_shape(8, 8, 16, 32, 2), " (tiny Down)"),
         (conv_shape(8, 16, 16, 16, 1), " (tiny ResBlock)"),

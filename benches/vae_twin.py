@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PyTorch twin of qemesh's tiny VAE training step (shared/design/model.md, "The tiny config,
+"""PyTorch twin of qemesh's tiny VAE training step (docs/model.md, "The VAE": the tiny config,
 exactly"), for side-by-side throughput: `cargo bench --bench train -- --twin` runs it right
 after qemesh's own steps and prints the ratio. On its own:
 
@@ -10,7 +10,7 @@ The network reads qemesh's config JSON (src/model/configs/<name>.json) and build
 module tree, so its state-dict names are qemesh's parameter names (encoder.stem.weight,
 encoder.levels.0.res.0.norm1.weight, decoder.trunk.stages.1.up.conv.weight,
 decoder.head_points.conv2.bias, occupancy.layers.3.weight, ...). The step is the trainer's:
-forward, the same loss (the QEM terms of shared/design/ponq.md as src/ops/qem_loss.rs defines
+forward, the same loss (the QEM terms of docs/representation.md as src/ops/qem_loss.rs defines
 them: each sample assigned to the nearest of its own cell's K points; point-to-plane, normal,
 quadric, bidirectional Chamfer; BCE with logits of D_occ; KL per element; the config's
 weights), backward, gradient clipping and AdamW. Timing data is random but of the right

@@ -1,4 +1,4 @@
-// The PoNQ decoder heads' output parameterization (model.md, "Output parameterization"):
+// The PoNQ decoder heads' output parameterization (docs/model.md, "Output parameterisation"):
 // raw network channels -> cell points, unit normals, PSD quadric blocks, and the backward
 // of each. Tensors are [B, C, N, N, N] channels first, cell flat index (x N + y) N + z.
 //

@@ -1,4 +1,4 @@
-// The QEM losses of a predicted PoNQ against the surface samples of a batch (ponq.md,
+// The QEM losses of a predicted PoNQ against the surface samples of a batch (docs/representation.md,
 // "Losses for a predicted PoNQ"), forward and backward. One invocation per active cell:
 // it loads the cell's K points, normals and quadric blocks once, streams the cell's samples
 // once, assigns each to its nearest point (strict <, so ties go to the lowest k) and

@@ -165,7 +165,7 @@ fn matrices_match_pairwise_calls_and_are_symmetric() {
     assert!((s.get(0, 1) - approx_emd(&a[0], &a[1]).unwrap()).abs() < 1e-12);
 }
 
-/// approxmatch exactly as metrics.md / the reference kernel state it, with libm exp and the
+/// approxmatch exactly as docs/evaluation.md / the reference kernel state it, with libm exp and the
 /// full n×m matrices: the oracle for the optimized implementation.
 fn approx_emd_oracle(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
     let (n, m) = (a.len(), b.len());

@@ -18,7 +18,7 @@ use std::sync::mpsc::{Receiver, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
-/// The model's SDF input band (model.md): corner SDF clamped to ±4h, divided by 4h.
+/// The model's SDF input band (docs/model.md): corner SDF clamped to ±4h, divided by 4h.
 pub const SDF_INPUT_BAND_CELLS: f64 = 4.0;
 
 /// The split names `prepare` writes (`<name>.txt`, one shape id per line).
@@ -47,7 +47,7 @@ pub struct BatchOptions {
 }
 
 impl Default for BatchOptions {
-    /// The tiny config's training batches (model.md).
+    /// The tiny config's training batches (docs/model.md).
     fn default() -> Self {
         BatchOptions {
             batch: 8,
@@ -98,7 +98,7 @@ pub struct HostBatch {
     pub k: usize,
     /// Occupancy query points per shape (P).
     pub occ_per_shape: usize,
-    /// [B, 1, N+1, N+1, N+1] corner SDF clamped to ±4h and divided by 4h (model.md input).
+    /// [B, 1, N+1, N+1, N+1] corner SDF clamped to ±4h and divided by 4h (docs/model.md's input).
     pub sdf: Vec<f32>,
     /// Active cells of the batch: [b, flat cell, first sample, count] into sample_points,
     /// ordered by b then cell; exactly what `ops::qem_loss::QemSamples::upload` takes.

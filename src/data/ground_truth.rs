@@ -36,7 +36,7 @@ const PROBE_BETA: f64 = 1.0;
 const REFINE_BETA: f64 = 4.0;
 const AMBIGUOUS: std::ops::Range<f64> = 0.05..0.95;
 
-/// ponq.md's default sample count: 100k·(N/32)².
+/// The ground truth's default sample count (docs/representation.md): 100k·(N/32)².
 pub fn default_sample_count(grid_n: usize) -> usize {
     let r = grid_n as f64 / 32.0;
     (100_000.0 * r * r).round() as usize

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 pub struct PrepareOptions {
     pub resolution: usize,
     pub truncation_cells: f64,
-    /// Surface samples; None = 100k * (N / 32)^2 (ponq.md).
+    /// Surface samples; None = 100k * (N / 32)^2 (docs/representation.md).
     pub samples: Option<usize>,
     pub margin: f64,
     pub seed: u64,

@@ -14,7 +14,7 @@ pub struct RemeshOptions {
     pub grid_n: usize,
     pub k: usize,
     pub lite: bool,
-    /// Surface samples for the fit; None = ponq.md's default 100k·(N/32)².
+    /// Surface samples for the fit; None = the default 100k·(N/32)² (docs/representation.md).
     pub samples: Option<usize>,
     pub seed: u64,
     /// Keep only samples on the outer surface of the union (see `data::ground_truth`).

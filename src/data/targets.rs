@@ -1,4 +1,4 @@
-//! Training targets of one normalized shape (model.md, ponq.md): surface samples bucketed
+//! Training targets of one normalized shape (docs/model.md, docs/representation.md): surface samples bucketed
 //! by cell, the cell occupancy mask, and occupancy query points with their
 //! cell-occupancy labels, all beside the ground-truth PoNQ of `data::ground_truth`.
 use crate::geometry::sample::SurfaceSamples;

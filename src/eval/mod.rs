@@ -1,6 +1,6 @@
 //! Evaluation: point clouds, CD / EMD / LFD distances, MMD / COV / 1-NNA / JSD, mesh-quality rates, reports.
 //!
-//! The protocol follows ../shared/design/metrics.md (the PointFlow lineage):
+//! The protocol follows docs/evaluation.md (the PointFlow lineage):
 //! - [`shapes`]: load a folder of meshes (sampled, normalized, cached) or point clouds.
 //! - [`distance`] / [`nearest`] / [`approxmatch`] / [`assignment`]: CPU Chamfer (brute-force
 //!   nearest distances at the protocol's sizes), approxmatch EMD and exact EMD.

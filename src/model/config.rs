@@ -44,7 +44,7 @@ pub struct DecoderConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum QuadricParam {
-    /// A = L Lᵀ, L lower-triangular with a softplus diagonal (model.md).
+    /// A = L Lᵀ, L lower-triangular with a softplus diagonal (docs/model.md).
     #[default]
     Cholesky,
     /// A = S S, S symmetric: continuous in A, where the Cholesky factor of a rank-1 block
@@ -69,7 +69,8 @@ pub struct OccupancyConfig {
     pub slope: f32,
 }
 
-/// Loss weights (ponq.md: L_cd 100, L_v̂ 100, L_n 0.1, L_Q 0.1; model.md: KL 1e-6).
+/// Loss weights (docs/representation.md: L_cd 100, L_v̂ 100, L_n 0.1, L_Q 0.1;
+/// docs/model.md: KL 1e-6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossWeights {

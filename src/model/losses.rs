@@ -1,4 +1,4 @@
-//! The VAE's training objective: the QEM terms of shared/design/ponq.md on the cells that
+//! The VAE's training objective: the QEM terms of docs/representation.md on the cells that
 //! hold samples (`ops::qem_loss`), BCE with logits of D_occ on the batch's occupancy
 //! points, and the KL of q(z|x) to N(0, I) per element, weighted by the config.
 use super::config::{LossWeights, VaeConfig};

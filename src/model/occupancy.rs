@@ -1,4 +1,4 @@
-//! D_occ, the point-wise occupancy decoder of shared/design/model.md: for a query point s,
+//! D_occ, the point-wise occupancy decoder of docs/model.md: for a query point s,
 //! trilinear samples of z at s and at s ± d·e_x, s ± d·e_y, s ± d·e_z (d = half a latent
 //! cell), concatenated with s, through an MLP with LeakyReLU → the logit that the *cell*
 //! containing s holds surface.

@@ -1,4 +1,4 @@
-//! The latent-diffusion 3D U-Net of shared/design/model.md (LAS-Diffusion style): ε(z_t, t
+//! The latent-diffusion 3D U-Net of docs/model.md (LAS-Diffusion style): ε(z_t, t
 //! [, label]) on the VAE's latent grid `[B, c, n, n, n]`.
 //!
 //! `conv_in` → per level: a [`TimeResBlock`] (+ [`AttentionBlock`] at sides ≤

@@ -1,4 +1,4 @@
-//! The PoNQ VAE of shared/design/model.md: encoder E (SDF corners → μ, log σ² of the
+//! The PoNQ VAE of docs/model.md: encoder E (SDF corners → μ, log σ² of the
 //! latent grid z), the field decoders D_P, D_N, D_Q (z → per-cell raw head outputs, turned
 //! into points, unit normals and quadrics by `ops::ponq_head`), and the occupancy decoder
 //! D_occ ([`super::occupancy`]).
@@ -206,7 +206,7 @@ pub struct PonqFields {
 }
 
 impl RawFields {
-    /// model.md's output parameterisation: v̂ = centre + (h/2)·tanh, unit normals, A = L Lᵀ
+    /// docs/model.md's output parameterisation: v̂ = centre + (h/2)·tanh, unit normals, A = L Lᵀ
     /// (or A = S S, as the config's `decoder.quadric` says).
     pub fn to_ponq(&self, cfg: &VaeConfig) -> Result<PonqFields> {
         let k = cfg.k;

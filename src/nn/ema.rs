@@ -12,7 +12,7 @@ fn flush_gpu_of(params: &[&Parameter]) -> Result<()> {
     }
 }
 
-/// The model's EMA decay (shared/design/model.md).
+/// The model's EMA decay (docs/model.md).
 pub const DEFAULT_DECAY: f32 = 0.999;
 
 struct Shadow {

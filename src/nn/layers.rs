@@ -1,6 +1,6 @@
 //! Layer structs over the parameter store: each is built by `new(path, ..)` with the
 //! field names of the PyTorch reference (so `conv.weight`, `norm1.bias`, ...) and run by
-//! `forward`. Blocks of shared/design/model.md: Conv3d, GroupNorm, Linear, Down, Up,
+//! `forward`. Blocks of docs/model.md: Conv3d, GroupNorm, Linear, Down, Up,
 //! ResBlock, Head.
 use std::sync::Arc;
 
@@ -82,7 +82,7 @@ pub struct GroupNorm {
     pub eps: f32,
 }
 
-/// model.md: C/4 groups, at most 32, at least 1.
+/// docs/model.md: C/4 groups, at most 32, at least 1.
 pub fn groups_for(channels: usize) -> usize {
     (channels / 4).clamp(1, 32)
 }

@@ -1,6 +1,6 @@
 //! Training machinery and layers on the GPU: the parameter store ([`store`]: named
 //! parameters, GPU initialisation, save/load, freezing, the optimizer and EMA built from
-//! it), the layer structs of shared/design/model.md ([`layers`]), the train/eval
+//! it), the layer structs of docs/model.md ([`layers`]), the train/eval
 //! [`context`], AdamW with gradient-norm clipping, the weight EMA, and safetensors
 //! checkpoints in PyTorch layouts.
 pub mod checkpoint;

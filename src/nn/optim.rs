@@ -66,7 +66,7 @@ impl std::fmt::Debug for AdamW {
 
 impl AdamW {
     /// PyTorch's defaults for betas (0.9, 0.999) and eps (1e-8); the model's lr (1e-4),
-    /// weight decay 0.01 (torch.optim.AdamW's default) and clip 1.0 (shared/design/model.md).
+    /// weight decay 0.01 (torch.optim.AdamW's default) and clip 1.0 (docs/model.md).
     pub fn new(params: &[&Parameter]) -> Result<AdamW> {
         AdamW::with(params, 1e-4, (0.9, 0.999), 1e-8, 0.01, Some(1.0))
     }

@@ -1,7 +1,7 @@
 //! Scalar losses (shaders/loss.wgsl), each a mean over elements and differentiable in both
 //! inputs: MSE, L1, BCE with logits, and the KL divergence of a diagonal Gaussian to N(0, I).
 //!
-//! Reduction: **mean over every element** (for the KL as well: `model.md` states the KL
+//! Reduction: **mean over every element** (for the KL as well: docs/model.md states the KL
 //! weight per element, so `kl_normal` is `0.5 · Σ(μ² + e^logvar − 1 − logvar) / numel`).
 //! The weighted forms ([`weighted_loss`]) compute `Σ w·term / Σ w`, the masked mean the QEM
 //! losses need (w = 1 on active cells, 0 elsewhere); an all-zero weight gives loss 0 and zero

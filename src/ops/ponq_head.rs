@@ -1,5 +1,5 @@
-//! The PoNQ decoder heads' output parameterization (shaders/ponq_head.wgsl; model.md,
-//! "Output parameterization"): raw network channels over the N³ cell grid → per cell and
+//! The PoNQ decoder heads' output parameterization (shaders/ponq_head.wgsl; docs/model.md,
+//! "Output parameterisation"): raw network channels over the N³ cell grid → per cell and
 //! point k a position inside the cell, a unit normal and a PSD quadric block. Each op is
 //! differentiable in its raw input.
 //!

@@ -1,5 +1,5 @@
-//! The QEM losses of a predicted PoNQ (shaders/qem_loss.wgsl; ponq.md, "Losses for a
-//! predicted PoNQ"), differentiable in the predicted points, normals and quadric blocks.
+//! The QEM losses of a predicted PoNQ (shaders/qem_loss.wgsl; docs/representation.md,
+//! "Losses on a predicted PoNQ"), differentiable in the predicted points, normals and quadric blocks.
 //!
 //! With S the batch's surface samples, P = K × (active cells), and a(j) the nearest of the
 //! K points of sample j's own cell (ties → lowest k; not differentiated):

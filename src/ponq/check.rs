@@ -1,4 +1,4 @@
-//! Mesh checks every extraction output must pass (ponq.md "Checks"): closed, edge and
+//! Mesh checks every extraction output must pass (docs/representation.md, "The checks"): closed, edge and
 //! vertex manifold, self-intersection free (AABB tree + exact triangle–triangle tests
 //! that let faces sharing a vertex or an edge touch only there), orientation, genus.
 use super::predicates::orient;

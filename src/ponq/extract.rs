@@ -1,4 +1,4 @@
-//! Watertight mesh extraction from a PoNQ (ponq.md steps 1–9): Delaunay of the points
+//! Watertight mesh extraction from a PoNQ (docs/extraction.md; steps 1–9 of the published method): Delaunay of the points
 //! and the domain corners, QEM + normal face costs, circumcentre votes, seeding, a
 //! min-cut, then (ours) a manifold repair of the inside set and the removal of tiny
 //! spurious components. The output is the boundary of a union of Delaunay tets that
@@ -15,7 +15,7 @@ use serde::Serialize;
 use std::time::Instant;
 
 /// Corners of the extraction domain: slightly outside [-1, 1]^3 so every point is
-/// strictly inside the hull (ponq.md step 1).
+/// strictly inside the hull (step 1).
 pub const CORNER: f64 = 1.05;
 
 #[derive(Clone, Debug, PartialEq)]

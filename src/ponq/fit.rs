@@ -1,5 +1,5 @@
-//! Ground-truth ("direct") PoNQ fit from surface samples (ponq.md, "Ground truth from a
-//! mesh"): seed K points per active cell, a few Lloyd iterations within the cell, a
+//! Ground-truth ("direct") PoNQ fit from surface samples (docs/representation.md,
+//! "The ground truth from a mesh"): seed K points per active cell, a few Lloyd iterations within the cell, a
 //! Voronoi assignment of the cell's samples to its K points (ours: samples avoid points
 //! whose normal faces away, see `FitOptions::split_opposite_normals`), then per point the
 //! mean normal, the mean quadric and the truncated-SVD optimal vertex.

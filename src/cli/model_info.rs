@@ -6,7 +6,7 @@ use crate::Result;
 
 #[derive(clap::Args, Debug)]
 pub struct ModelInfoArgs {
-    /// tiny, paper, high, or a config JSON file.
+    /// tiny, small, paper, high, or a config JSON file.
     pub config: String,
     /// Print JSON instead of a table.
     #[arg(long)]

@@ -145,7 +145,7 @@ pub struct TrainVaeArgs {
     /// Prepared dataset folder (manifest.json, train.txt, test.txt, shapes/).
     #[arg(long)]
     pub data: PathBuf,
-    /// Config: tiny, paper, high, or a JSON file of the same schema.
+    /// Config: tiny, small, paper, high, or a JSON file of the same schema.
     #[arg(long, default_value = "tiny")]
     pub config: String,
     /// Run folder: log.csv, val.csv, loss.png, checkpoints/, vae.safetensors.

@@ -111,7 +111,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 );
                 DistanceBackend::Gpu
             }
-            // measured on 2 cores (README "## Evaluation"): the CPU code is 1.6-1.8x
+            // measured on 2 cores (docs/evaluation.md): the CPU code is 1.6-1.8x
             // faster than the same kernels on lavapipe
             Ok(_) => {
                 eprintln!("distances on the CPU (the adapter runs on the CPU; --device gpu forces the kernels)");
@@ -130,7 +130,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     gpu.info().backend
                 );
                 if gpu.info().device_type == wgpu::DeviceType::Cpu {
-                    // measured on 2 cores (README "## Evaluation"): the CPU code is 1.6-1.8x faster than lavapipe
+                    // measured on 2 cores (docs/evaluation.md): the CPU code is 1.6-1.8x faster than lavapipe
                     eprintln!(
                         "note: this adapter runs on the CPU; --device cpu computes the same CD / EMD matrices faster here"
                     );

@@ -135,7 +135,7 @@ pub fn workgroups_for(items: usize, per_workgroup: usize) -> Workgroups {
     Workgroups::Linear(items.div_ceil(per_workgroup.max(1)).max(1) as u32)
 }
 
-/// Everything one dispatch needs. See README "### Adding a kernel".
+/// Everything one dispatch needs. See docs/architecture.md, "Adding a kernel".
 pub struct Launch<'a> {
     pub kernel: &'a Kernel,
     /// The `@compute` entry point in the kernel's WGSL.

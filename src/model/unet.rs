@@ -1,5 +1,6 @@
-//! The latent-diffusion 3D U-Net of docs/model.md (LAS-Diffusion style): ε(z_t, t
-//! [, label]) on the VAE's latent grid `[B, c, n, n, n]`.
+//! The latent-diffusion 3D U-Net of docs/model.md (LAS-Diffusion style): ε̂ or v̂ (the
+//! config's `diffusion.prediction`) of (z_t, t [, label]) on the VAE's latent grid
+//! `[B, c, n, n, n]`.
 //!
 //! `conv_in` → per level: a [`TimeResBlock`] (+ [`AttentionBlock`] at sides ≤
 //! `attention_max_side`), a skip, a stride-2 `Down` except at the last level → middle:
@@ -354,7 +355,7 @@ pub struct Middle {
     pub res2: TimeResBlock,
 }
 
-/// The ε-prediction network on one parameter store.
+/// The denoising network (ε- or v-prediction, as its config says) on one parameter store.
 #[derive(Debug)]
 pub struct Unet {
     pub config: UnetConfig,

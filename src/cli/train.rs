@@ -1,4 +1,5 @@
-//! `qemesh train vae`: train the PoNQ VAE on a prepared dataset (see `train::vae`).
+//! `qemesh train vae` and `qemesh train diffusion`: train the PoNQ VAE on a prepared dataset
+//! (see `train::vae`) or the latent-diffusion U-Net on its latents (see `train::diffusion`).
 use std::path::PathBuf;
 
 use crate::gpu::Gpu;
@@ -144,7 +145,7 @@ pub struct TrainVaeArgs {
     /// Prepared dataset folder (manifest.json, train.txt, test.txt, shapes/).
     #[arg(long)]
     pub data: PathBuf,
-    /// Config: tiny, paper, high, or a JSON file of the same schema.
+    /// Config: tiny, small, paper, high, or a JSON file of the same schema.
     #[arg(long, default_value = "tiny")]
     pub config: String,
     /// Run folder: log.csv, val.csv, loss.png, checkpoints/, vae.safetensors.

@@ -1,6 +1,6 @@
-//! VAE configs: `tiny`, `paper`, `high` ship as JSON files (src/model/configs/, compiled
-//! in), and any other file of the same schema can be given by path. Every number of
-//! shared/design/model.md is a value here, not a constant in code.
+//! VAE configs: `tiny`, `small`, `paper`, `high` ship as JSON files (src/model/configs/,
+//! compiled in), and any other file of the same schema can be given by path. Every number
+//! of the architecture in docs/model.md is a value here, not a constant in code.
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -44,7 +44,7 @@ pub struct DecoderConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum QuadricParam {
-    /// A = L Lᵀ, L lower-triangular with a softplus diagonal (model.md).
+    /// A = L Lᵀ, L lower-triangular with a softplus diagonal (docs/model.md).
     #[default]
     Cholesky,
     /// A = S S, S symmetric: continuous in A, where the Cholesky factor of a rank-1 block
@@ -69,7 +69,8 @@ pub struct OccupancyConfig {
     pub slope: f32,
 }
 
-/// Loss weights (ponq.md: L_cd 100, L_v̂ 100, L_n 0.1, L_Q 0.1; model.md: KL 1e-6).
+/// Loss weights (docs/representation.md: L_cd 100, L_v̂ 100, L_n 0.1, L_Q 0.1;
+/// docs/model.md: KL 1e-6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossWeights {
@@ -134,7 +135,7 @@ pub struct VaeConfig {
 }
 
 impl VaeConfig {
-    /// A built-in config by name (`tiny`, `paper`, `high`) or a JSON file by path.
+    /// A built-in config by name (`tiny`, `small`, `paper`, `high`) or a JSON file by path.
     pub fn resolve(name_or_path: &str) -> Result<VaeConfig> {
         if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
             return VaeConfig::from_json(text)

@@ -76,15 +76,6 @@ impl Bar {
         eprintln!("{}", msg.as_ref());
     }
 
-    /// Run `f` (which prints) with the bar hidden.
-    pub(crate) fn suspend<R>(&self, f: impl FnOnce() -> R) -> R {
-        #[cfg(feature = "cli")]
-        if let Some(b) = &self.bar {
-            return b.suspend(f);
-        }
-        f()
-    }
-
     /// Remove the bar.
     pub(crate) fn finish(&self) {
         #[cfg(feature = "cli")]

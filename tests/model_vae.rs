@@ -300,9 +300,40 @@ fn the_weight_average_resumes_exactly_and_is_what_the_weights_file_holds() {
         let d = max_abs_diff(v, &resumed[name]);
         assert!(d <= 1e-4, "{name}: the resumed average is {d} off");
     }
-    // A run without an average can turn one on when resumed: it starts from the weights.
+    // The average starts from the weights the run starts from: those of --init, and those
+    // of the checkpoint when a run without an average turns one on at --resume. Weights of
+    // another seed are far from this seed's initialisation, so starting from the latter
+    // (the shadows made before the weights were loaded) would show.
+    let other = temp_dir("model-vae-ema-other");
+    let init = other.join("init.safetensors");
+    save_weights(&Vae::new(gpu(), &plain, 99).unwrap(), &init, 0).unwrap();
+    let fresh = tensors_of(&init);
+    let seed5 = temp_dir("model-vae-ema-seed5").join("w.safetensors");
+    save_weights(&Vae::new(gpu(), &plain, 5).unwrap(), &seed5, 0).unwrap();
+    let seed5 = tensors_of(&seed5);
+    let far = fresh
+        .iter()
+        .map(|(n, v)| max_abs_diff(v, &seed5[n]))
+        .fold(0.0, f32::max);
+    assert!(far > 0.2, "two seeds' initialisations are only {far} apart");
+    let near = |dir: &Path| {
+        let avg = tensors_of(&dir.join("vae.safetensors"));
+        let live = tensors_of(&dir.join("checkpoints/last.safetensors"));
+        avg.iter()
+            .map(|(n, v)| max_abs_diff(v, &live[n]))
+            .fold(0.0, f32::max)
+    };
+    let mut o = options(&temp_dir("model-vae-ema-init"), cfg.clone());
+    o.init = Some(init.clone());
+    train_vae(gpu(), &o).unwrap();
+    let d = near(&o.out);
+    assert!(
+        d < 0.1 * far,
+        "after --init the average is {d} from the weights"
+    );
     let late = temp_dir("model-vae-ema-late");
     let mut o = options(&late, plain);
+    o.init = Some(init);
     o.stop_at = Some(4);
     train_vae(gpu(), &o).unwrap();
     let mut o = options(&late, cfg);
@@ -310,6 +341,11 @@ fn the_weight_average_resumes_exactly_and_is_what_the_weights_file_holds() {
     train_vae(gpu(), &o).unwrap();
     let ck = qemesh::nn::Checkpoint::read(late.join("checkpoints/last.safetensors")).unwrap();
     assert_eq!(ck.metadata["ema_updates"], "2");
+    let d = near(&late);
+    assert!(
+        d < 0.1 * far,
+        "an average begun at --resume is {d} from the weights"
+    );
 }
 
 #[test]

@@ -18,7 +18,7 @@ use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
 
 /// Philox offsets reserved per sample (initial noise + one per step).
-pub const STREAM_STRIDE: u64 = 1 << 20;
+pub const STREAM_STRIDE: u64 = crate::nn::streams::SAMPLE_STRIDE;
 
 /// β_t and ᾱ_t for t in 0..T.
 #[derive(Clone, Debug, PartialEq)]

@@ -395,7 +395,7 @@ impl Unet {
         let chans = config.level_channels();
         let levels = chans.len();
         let streams = AtomicU64::new(0);
-        let stream = || streams.fetch_add(1, Ordering::Relaxed);
+        let stream = || crate::nn::streams::unet_dropout(streams.fetch_add(1, Ordering::Relaxed));
         let te = root.pp("time_embed");
         let time_embed = (
             Linear::new(&te.pp(0), base, temb)?,

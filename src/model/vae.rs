@@ -16,9 +16,6 @@ use crate::ops;
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
-/// Random stream of the reparameterisation noise within a training pass ([`Ctx::stream`]).
-const NOISE_STREAM: u64 = 1;
-
 /// E: SDF `[B, 1, N+1, N+1, N+1]` → `(μ, log σ²)`, each `[B, c, n, n, n]`.
 #[derive(Debug)]
 pub struct Encoder {
@@ -278,7 +275,12 @@ impl Vae {
         if !ctx.train {
             return Ok(mu.clone());
         }
-        let eps = ops::random::normal(mu.gpu(), mu.shape(), ctx.seed, ctx.stream(NOISE_STREAM))?;
+        let eps = ops::random::normal(
+            mu.gpu(),
+            mu.shape(),
+            ctx.seed,
+            ctx.stream(crate::nn::streams::VAE_POSTERIOR_NOISE),
+        )?;
         logvar.scale(0.5)?.exp()?.mul(&eps)?.add(mu)
     }
 

@@ -9,6 +9,7 @@ pub mod ema;
 pub mod layers;
 pub mod optim;
 pub mod store;
+pub mod streams;
 
 pub use checkpoint::Checkpoint;
 pub use context::Ctx;

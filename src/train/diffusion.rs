@@ -8,10 +8,10 @@
 //! extracted, and the fraction of valid solids goes to val.csv.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 use std::time::Instant;
 
-use super::{check_finite, fmt_f, meta_value, CsvLog, LrSchedule, RunDir};
+use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
+use super::{fmt_f, meta_value, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
@@ -20,6 +20,7 @@ use crate::model::latents::{file_hash, LatentCache, LatentStats};
 use crate::model::unet::{Unet, UnetConfig};
 use crate::model::{bridge, Vae};
 use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
+use crate::nn::streams;
 use crate::nn::{Checkpoint, Ctx};
 use crate::ops;
 use crate::ponq::check::check_mesh;
@@ -30,8 +31,6 @@ use crate::{Error, Result};
 pub const KIND_DIFFUSION_TRAIN: &str = "diffusion-train";
 /// The EMA-weights file `train diffusion` writes beside its checkpoints (what `bundle` reads).
 pub const KIND_DIFFUSION: &str = "diffusion";
-/// Random stream of the training noise ε in a pass (dropout uses the blocks' streams 0..).
-const NOISE_STREAM: u64 = 60_000;
 /// Fraction of conditional training rows given the null label (so it means "any category").
 const NULL_LABEL_RATE: f32 = 0.1;
 
@@ -270,156 +269,31 @@ fn batch_rows(n: usize, batch: usize, seed: u64, pos: LoaderPosition) -> Vec<usi
     order[first..first + batch].to_vec()
 }
 
-/// Train (or resume) the diffusion U-Net. See the module doc.
-pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<DiffusionSummary> {
-    super::install_ctrlc();
-    let stop = super::stop_requested();
-    let cfg = &opts.config;
-    cfg.validate()?;
-    let t = &cfg.train;
-    let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
-    let data = load_latents(opts, &run, gpu)?;
-    let (c, n) = (data.cache.channels, data.cache.side);
-    let rows = data.cache.len();
-    if rows < t.batch {
-        return Err(Error::config(format!(
-            "{}: {rows} latents, fewer than one batch of {}",
-            data.cache.path.display(),
-            t.batch
-        )));
-    }
-    let bpe = (rows / t.batch) as u64;
-    let unet = Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?;
-    let sched = Schedule::from_config(&cfg.diffusion);
-    let mut opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
-        lr: t.lr,
-        weight_decay: t.weight_decay,
-        max_grad_norm: Some(t.clip),
-        ..Default::default()
-    })?;
-    let mut ema = unet.store.ema(t.ema_decay)?;
-    let (mut step, mut position) = (0u64, LoaderPosition::default());
-    if opts.resume {
-        let ck = run.resume_checkpoint()?;
-        if ck.metadata.get("kind").map(String::as_str) != Some(KIND_DIFFUSION_TRAIN) {
-            return Err(Error::bad_file(
-                &ck.path,
-                "not a diffusion training checkpoint",
-            ));
-        }
-        let (theirs, stats, labels) = unet_from_file(gpu, &ck)?;
-        if theirs.config.architecture() != cfg.architecture()
-            || (theirs.latent_channels, theirs.latent_n) != (c, n)
-            || labels != data.labels
-        {
-            return Err(Error::bad_file(
-                &ck.path,
-                format!(
-                    "its network (config {}, {}×{}³ latent, {} labels) differs from the requested \
-                     config {} on {c}×{n}³ latents with {} labels",
-                    theirs.config.name,
-                    theirs.latent_channels,
-                    theirs.latent_n,
-                    labels.len(),
-                    cfg.name,
-                    data.labels.len()
-                ),
-            ));
-        }
-        if theirs.config.diffusion != cfg.diffusion {
-            return Err(Error::bad_file(
-                &ck.path,
-                format!(
-                    "it was trained with the diffusion settings {}, the config asks for {}",
-                    serde_json::to_string(&theirs.config.diffusion).expect("plain JSON"),
-                    serde_json::to_string(&cfg.diffusion).expect("plain JSON")
-                ),
-            ));
-        }
-        if stats != data.stats {
-            return Err(Error::bad_file(
-                &ck.path,
-                "its latent statistics differ from these latents' (another VAE or dataset?)",
-            ));
-        }
-        unet.store.load_from(&ck, false)?;
-        (step, position) = super::resume_optimizer_and_position(&ck, &mut opt, opts.seed)?;
-        ema.load_state(&ck)?;
-        eprintln!("resuming {} at step {step}", run.dir.display());
-    } else {
-        super::refuse_existing_run(&run)?;
-    }
-    let vae_path = opts.vae.clone().or(match &opts.latents {
-        LatentSource::Encode { vae, .. } => Some(vae.clone()),
-        LatentSource::Cache(_) => None,
-    });
-    let vae = match (&vae_path, t.sample_every) {
-        (Some(p), s) if s > 0 => Some(super::vae::load_vae(gpu, p)?),
-        _ => None,
-    };
-    let ema_net = match vae {
-        Some(_) => Some(Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?),
-        None => None,
-    };
-    let mut log = CsvLog::open(
-        &run.log_csv(),
-        &["step", "loss", "epoch", "lr", "grad_norm", "latents_per_s"],
-        Some(step),
-    )?;
-    let mut val_log = CsvLog::open(
-        &run.val_csv(),
-        &["step", "samples", "valid_pct"],
-        Some(step),
-    )?;
-    let lr_sched = LrSchedule {
-        lr: t.lr,
-        min_lr: t.lr * 0.1,
-        warmup: t.warmup_steps,
-        total: t.max_steps,
-    };
-    let meta_base = latent_metadata(&unet, &data.stats, &data.labels);
-    let save = |opt: &StoreAdamW, ema: &StoreEma, step: u64, next: LoaderPosition| -> Result<()> {
-        let mut tensors = unet.store.named_tensors();
-        let (moments, steps) = opt.state();
-        tensors.extend(moments);
-        tensors.extend(ema.state());
-        let mut meta = meta_base.clone();
-        meta.insert("kind".into(), KIND_DIFFUSION_TRAIN.into());
-        meta.insert("step".into(), step.to_string());
-        meta.insert("seed".into(), opts.seed.to_string());
-        meta.insert("adamw_steps".into(), steps);
-        meta.insert(
-            "loader_position".into(),
-            serde_json::to_string(&next).expect("plain JSON"),
-        );
-        run.save_checkpoint(step, &tensors, &cfg.to_json(), &meta)?;
-        let mut wmeta = meta_base.clone();
-        wmeta.insert("kind".into(), KIND_DIFFUSION.into());
-        wmeta.insert("step".into(), step.to_string());
-        let ema_t = ema.named_tensors();
-        let named: Vec<(&str, &Tensor)> = ema_t.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        crate::nn::checkpoint::save(
-            run.dir.join("diffusion.safetensors"),
-            &named,
-            &cfg.to_json(),
-            &wmeta,
-        )
-    };
-    let bar = crate::bar::Bar::steps(opts.progress, t.max_steps, step);
-    let mut summary = DiffusionSummary {
-        first_step: step,
-        ..Default::default()
-    };
-    let started = Instant::now();
-    let per = c * n.pow(3);
-    let end = opts.stop_at.map_or(t.max_steps, |s| s.min(t.max_steps));
-    let steps_t = cfg.diffusion.timesteps;
-    while step < end {
-        if stop.load(Ordering::SeqCst) {
-            summary.stopped_by_user = true;
-            break;
-        }
-        let batch_rows = batch_rows(rows, t.batch, opts.seed, position);
+/// The U-Net's part of the training loop.
+struct DiffusionRecipe<'a> {
+    gpu: &'a Gpu,
+    cfg: &'a UnetConfig,
+    seed: u64,
+    data: TrainingLatents,
+    unet: Unet,
+    sched: Schedule,
+    opt: StoreAdamW,
+    ema: StoreEma,
+    /// The VAE and the second U-Net (holding the EMA weights) of the sample check.
+    check: Option<(Vae, Unet)>,
+    position: LoaderPosition,
+    batches_per_epoch: u64,
+    meta_base: BTreeMap<String, String>,
+    pending: Option<(crate::tensor::Grads, f32, usize, Instant)>,
+    last_valid_fraction: Option<f64>,
+}
+
+impl Recipe for DiffusionRecipe<'_> {
+    fn compute(&mut self, step: u64, _lr: f32) -> Result<Vec<(&'static str, f32)>> {
+        let (gpu, cfg, data, unet) = (self.gpu, self.cfg, &self.data, &self.unet);
+        let (c, n) = (data.cache.channels, data.cache.side);
+        let per = c * n.pow(3);
+        let batch_rows = batch_rows(data.cache.len(), cfg.train.batch, self.seed, self.position);
         let b = batch_rows.len();
         let mut x0 = Vec::with_capacity(b * per);
         for &r in &batch_rows {
@@ -427,7 +301,8 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         }
         let x0 = Tensor::from_vec(gpu, &[b, c, n, n, n], x0)?;
         // timesteps and null labels of step s: the CPU twin of Philox keyed by (seed, s)
-        let u = ops::random::uniform_cpu(2 * b, opts.seed ^ 0x7469_6d65, step);
+        let steps_t = cfg.diffusion.timesteps;
+        let u = ops::random::uniform_cpu(2 * b, self.seed ^ streams::DIFFUSION_TIMESTEP_KEY, step);
         let ts: Vec<usize> = u[..b]
             .iter()
             .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))
@@ -445,74 +320,255 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
                 })
                 .collect()
         });
-        let ctx = Ctx::train(opts.seed, step);
-        let eps = ops::random::normal(gpu, x0.shape(), opts.seed, ctx.stream(NOISE_STREAM))?;
-        let lr = lr_sched.at(step);
-        opt.set_lr(lr);
-        let t0 = Instant::now();
-        let x_t = q_sample(&sched, &x0, &eps, &ts)?;
+        let ctx = Ctx::train(self.seed, step);
+        let noise = ctx.stream(streams::DIFFUSION_TRAIN_NOISE);
+        let eps = ops::random::normal(gpu, x0.shape(), self.seed, noise)?;
+        let started = Instant::now();
+        let x_t = q_sample(&self.sched, &x0, &eps, &ts)?;
         let pred = unet.forward(&x_t, &ts, labels.as_deref(), &ctx)?;
-        let goal = target(&sched, cfg.diffusion.prediction, &x0, &eps, &ts)?;
+        let goal = target(&self.sched, cfg.diffusion.prediction, &x0, &eps, &ts)?;
         let loss = ops::l1(&pred, &goal)?;
         let grads = loss.backward()?;
         let lv = loss.item()?;
-        check_finite(step + 1, &[("l1", lv)])?;
-        unet.store.accumulate_grads(&grads)?;
+        self.pending = Some((grads, lv, b, started));
+        Ok(vec![("l1", lv)])
+    }
+
+    fn apply(&mut self, _step: u64, lr: f32) -> Result<StepReport> {
+        let (grads, lv, b, started) = self
+            .pending
+            .take()
+            .ok_or_else(|| Error::config("diffusion step applied before it was computed"))?;
+        self.opt.set_lr(lr);
+        self.unet.store.accumulate_grads(&grads)?;
         drop(grads);
-        opt.step()?;
-        opt.zero_grad();
-        ema.update()?;
-        let grad_norm = opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
-        step += 1;
-        position = position.next(bpe);
-        let rate = b as f64 / t0.elapsed().as_secs_f64();
-        log.row(&[
-            step.to_string(),
-            fmt_f(lv as f64),
-            position.epoch.to_string(),
-            fmt_f(lr as f64),
-            fmt_f(grad_norm as f64),
-            format!("{rate:.3}"),
-        ])?;
-        summary.losses.push(lv);
-        bar.set_position(step);
-        bar.set_message(|| format!("l1 {lv:.4} {rate:.2} latents/s"));
-        if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
-            save(&opt, &ema, step, position)?;
-        }
-        if let (Some(vae), Some(net)) = (&vae, &ema_net) {
-            if t.sample_every > 0 && (step % t.sample_every == 0 || step == t.max_steps) {
-                ema.copy_into(&net.store)?;
-                let f = sample_check(net, vae, &data.stats, t.sample_count, t.sample_steps, step)?;
-                val_log.row(&[
-                    step.to_string(),
-                    t.sample_count.to_string(),
-                    format!("{:.1}", 100.0 * f),
-                ])?;
-                let msg = format!(
-                    "step {step}: {} of {} EMA samples are valid solids",
-                    (f * t.sample_count as f64).round(),
-                    t.sample_count
-                );
-                bar.println(msg);
-                summary.last_valid_fraction = Some(f);
-            }
-        }
+        self.opt.step()?;
+        self.opt.zero_grad();
+        self.ema.update()?;
+        let grad_norm = self.opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
+        self.position = self.position.next(self.batches_per_epoch);
+        let rate = b as f64 / started.elapsed().as_secs_f64();
+        Ok(StepReport {
+            row: vec![
+                fmt_f(lv as f64),
+                self.position.epoch.to_string(),
+                fmt_f(lr as f64),
+                fmt_f(grad_norm as f64),
+                format!("{rate:.3}"),
+            ],
+            examples: b,
+            message: format!("l1 {lv:.4} {rate:.2} latents/s"),
+            epoch_done: None,
+        })
     }
-    if summary.stopped_by_user {
-        save(&opt, &ema, step, position)?;
-        eprintln!(
-            "stopped at step {step}; checkpoint saved to {} (continue with --resume)",
-            run.last().display()
+
+    fn validate(&mut self, step: u64) -> Result<Option<Validation>> {
+        let Some((vae, net)) = &self.check else {
+            return Ok(None);
+        };
+        let t = &self.cfg.train;
+        self.ema.copy_into(&net.store)?;
+        let f = sample_check(
+            net,
+            vae,
+            &self.data.stats,
+            t.sample_count,
+            t.sample_steps,
+            step,
+        )?;
+        self.last_valid_fraction = Some(f);
+        Ok(Some(Validation {
+            row: vec![
+                step.to_string(),
+                t.sample_count.to_string(),
+                format!("{:.1}", 100.0 * f),
+            ],
+            score: None,
+            message: format!(
+                "step {step}: {} of {} EMA samples are valid solids",
+                (f * t.sample_count as f64).round(),
+                t.sample_count
+            ),
+        }))
+    }
+
+    fn save(&mut self, run: &RunDir, step: u64, _best: f64) -> Result<()> {
+        let mut tensors = self.unet.store.named_tensors();
+        let (moments, steps) = self.opt.state();
+        tensors.extend(moments);
+        tensors.extend(self.ema.state());
+        let mut meta = self.meta_base.clone();
+        meta.insert("kind".into(), KIND_DIFFUSION_TRAIN.into());
+        meta.insert("step".into(), step.to_string());
+        meta.insert("seed".into(), self.seed.to_string());
+        meta.insert("adamw_steps".into(), steps);
+        meta.insert(
+            "loader_position".into(),
+            serde_json::to_string(&self.position).expect("plain JSON"),
         );
+        run.save_checkpoint(step, &tensors, &self.cfg.to_json(), &meta)?;
+        let mut wmeta = self.meta_base.clone();
+        wmeta.insert("kind".into(), KIND_DIFFUSION.into());
+        wmeta.insert("step".into(), step.to_string());
+        let ema_t = self.ema.named_tensors();
+        let named: Vec<(&str, &Tensor)> = ema_t.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        crate::nn::checkpoint::save(
+            run.dir.join("diffusion.safetensors"),
+            &named,
+            &self.cfg.to_json(),
+            &wmeta,
+        )
     }
-    if let Err(e) = crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true) {
-        eprintln!("note: loss curve not written: {e}");
+}
+
+/// Restore a run from its last checkpoint after checking that it is this run (network,
+/// latent shape, labels, diffusion settings, latent statistics): weights, optimizer, EMA,
+/// step and data position. Returns `(step, position)`.
+fn resume_diffusion(
+    gpu: &Gpu,
+    run: &RunDir,
+    opts: &TrainDiffusionOptions,
+    data: &TrainingLatents,
+    unet: &Unet,
+    opt: &mut StoreAdamW,
+    ema: &mut StoreEma,
+) -> Result<(u64, LoaderPosition)> {
+    let cfg = &opts.config;
+    let (c, n) = (data.cache.channels, data.cache.side);
+    let ck = run.resume_checkpoint()?;
+    if ck.metadata.get("kind").map(String::as_str) != Some(KIND_DIFFUSION_TRAIN) {
+        return Err(Error::bad_file(
+            &ck.path,
+            "not a diffusion training checkpoint",
+        ));
     }
-    bar.finish();
-    summary.steps = step;
-    summary.wall_seconds = started.elapsed().as_secs_f64();
-    let done = (step - summary.first_step) as f64 * t.batch as f64;
-    summary.latents_per_second = done / summary.wall_seconds.max(1e-9);
-    Ok(summary)
+    let (theirs, stats, labels) = unet_from_file(gpu, &ck)?;
+    if theirs.config.architecture() != cfg.architecture()
+        || (theirs.latent_channels, theirs.latent_n) != (c, n)
+        || labels != data.labels
+    {
+        return Err(Error::bad_file(
+            &ck.path,
+            format!(
+                "its network (config {}, {}×{}³ latent, {} labels) differs from the requested \
+                 config {} on {c}×{n}³ latents with {} labels",
+                theirs.config.name,
+                theirs.latent_channels,
+                theirs.latent_n,
+                labels.len(),
+                cfg.name,
+                data.labels.len()
+            ),
+        ));
+    }
+    if theirs.config.diffusion != cfg.diffusion {
+        return Err(Error::bad_file(
+            &ck.path,
+            format!(
+                "it was trained with the diffusion settings {}, the config asks for {}",
+                serde_json::to_string(&theirs.config.diffusion).expect("plain JSON"),
+                serde_json::to_string(&cfg.diffusion).expect("plain JSON")
+            ),
+        ));
+    }
+    if stats != data.stats {
+        return Err(Error::bad_file(
+            &ck.path,
+            "its latent statistics differ from these latents' (another VAE or dataset?)",
+        ));
+    }
+    unet.store.load_from(&ck, false)?;
+    let (step, position) = super::resume_optimizer_and_position(&ck, opt, opts.seed)?;
+    ema.load_state(&ck)?;
+    eprintln!("resuming {} at step {step}", run.dir.display());
+    Ok((step, position))
+}
+
+/// Train (or resume) the diffusion U-Net. See the module doc.
+pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<DiffusionSummary> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let t = &cfg.train;
+    let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
+    let data = load_latents(opts, &run, gpu)?;
+    let (c, n) = (data.cache.channels, data.cache.side);
+    let rows = data.cache.len();
+    if rows < t.batch {
+        return Err(Error::config(format!(
+            "{}: {rows} latents, fewer than one batch of {}",
+            data.cache.path.display(),
+            t.batch
+        )));
+    }
+    let unet = Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?;
+    let mut opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
+        lr: t.lr,
+        weight_decay: t.weight_decay,
+        max_grad_norm: Some(t.clip),
+        ..Default::default()
+    })?;
+    let mut ema = unet.store.ema(t.ema_decay)?;
+    let (step, position) = if opts.resume {
+        resume_diffusion(gpu, &run, opts, &data, &unet, &mut opt, &mut ema)?
+    } else {
+        super::refuse_existing_run(&run)?;
+        (0, LoaderPosition::default())
+    };
+    let vae_path = opts.vae.clone().or(match &opts.latents {
+        LatentSource::Encode { vae, .. } => Some(vae.clone()),
+        LatentSource::Cache(_) => None,
+    });
+    let check = match (&vae_path, t.sample_every) {
+        (Some(p), s) if s > 0 => Some((
+            super::vae::load_vae(gpu, p)?,
+            Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?,
+        )),
+        _ => None,
+    };
+    let meta_base = latent_metadata(&unet, &data.stats, &data.labels);
+    let mut recipe = DiffusionRecipe {
+        gpu,
+        cfg,
+        seed: opts.seed,
+        sched: Schedule::from_config(&cfg.diffusion),
+        batches_per_epoch: (rows / t.batch) as u64,
+        data,
+        unet,
+        opt,
+        ema,
+        check,
+        position,
+        meta_base,
+        pending: None,
+        last_valid_fraction: None,
+    };
+    let settings = LoopSettings {
+        run: &run,
+        log_header: vec!["step", "loss", "epoch", "lr", "grad_norm", "latents_per_s"],
+        val_header: vec!["step", "samples", "valid_pct"],
+        schedule: LrSchedule {
+            lr: t.lr,
+            min_lr: t.lr * 0.1,
+            warmup: t.warmup_steps,
+            total: t.max_steps,
+        },
+        max_steps: t.max_steps,
+        stop_at: opts.stop_at,
+        checkpoint_every: t.checkpoint_every,
+        validate: match t.sample_every {
+            0 => ValidateWhen::Never,
+            every => ValidateWhen::Every(every),
+        },
+        progress: opts.progress,
+    };
+    let out = run_loop(&mut recipe, &settings, step, f64::INFINITY)?;
+    Ok(DiffusionSummary {
+        first_step: out.first_step,
+        steps: out.steps,
+        losses: out.losses,
+        stopped_by_user: out.stopped_by_user,
+        wall_seconds: out.wall_seconds,
+        latents_per_second: out.examples_per_second,
+        last_valid_fraction: recipe.last_valid_fraction,
+    })
 }

@@ -5,11 +5,11 @@
 //! guard that stops before the bad update, and Ctrl-C that saves and exits 0.
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Instant;
 
-use super::{check_finite, fmt_f, meta_value, CsvLog, LrSchedule, RunDir};
+use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
+use super::{fmt_f, meta_value, LrSchedule, RunDir};
 use crate::data::batch::{BatchOptions, HostBatch, Loader, LoaderPosition, SplitData};
 use crate::geometry::sample::SurfaceSamples;
 use crate::gpu::Gpu;
@@ -370,8 +370,8 @@ fn val_row(v: &ValReport) -> Vec<String> {
     ]
 }
 
-fn print_val(v: &ValReport) {
-    eprintln!(
+fn val_message(v: &ValReport) -> String {
+    format!(
         "validation at step {}: {} shapes, occupancy accuracy {:.4}, Chamfer median {:.3e} \
          (ground-truth PoNQ {:.3e}, ratio {:.2}), watertight {:.0} %, valid solids {:.0} %",
         v.step,
@@ -382,15 +382,165 @@ fn print_val(v: &ValReport) {
         v.chamfer_median / v.gt_chamfer_median,
         100.0 * v.watertight_fraction,
         100.0 * v.valid_fraction
-    );
+    )
 }
 
-/// Train (or resume training) a VAE. See the module doc.
-pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
-    super::install_ctrlc();
-    let stop = super::stop_requested();
+/// The VAE's part of the training loop.
+struct VaeRecipe<'a> {
+    gpu: &'a Gpu,
+    cfg: &'a VaeConfig,
+    seed: u64,
+    vae: Vae,
+    /// The weight average and the second network it is evaluated in (validation and the
+    /// weights file use it; training goes on with the live weights).
+    ema: Option<StoreEma>,
+    averaged: Option<Vae>,
+    opt: StoreAdamW,
+    loader: Loader,
+    batches_per_epoch: u64,
+    test: Option<SplitData>,
+    gt_cache: HashMap<String, f64>,
+    started: Instant,
+    pending: Option<PendingStep>,
+    last_val: Option<ValReport>,
+}
+
+/// A computed step waiting for [`Recipe::apply`].
+struct PendingStep {
+    grads: crate::tensor::Grads,
+    terms: Vec<f32>,
+    host_batch: usize,
+    position: LoaderPosition,
+    started: Instant,
+}
+
+/// The network validation measures and the weights file holds: the average when the run
+/// keeps one (its shadows copied in first), else the live weights.
+fn eval_net<'v>(
+    vae: &'v Vae,
+    ema: &Option<StoreEma>,
+    averaged: &'v Option<Vae>,
+) -> Result<&'v Vae> {
+    match (ema, averaged) {
+        (Some(e), Some(net)) => {
+            e.copy_into(&net.store)?;
+            Ok(net)
+        }
+        _ => Ok(vae),
+    }
+}
+
+impl Recipe for VaeRecipe<'_> {
+    fn compute(&mut self, step: u64, _lr: f32) -> Result<Vec<(&'static str, f32)>> {
+        let host: HostBatch = self.loader.next()?;
+        let batch = VaeBatch::upload(self.gpu, &host, self.cfg)?;
+        let started = Instant::now();
+        let loss = vae_loss(&self.vae, &batch, &Ctx::train(self.seed, step))?;
+        let grads = loss.total.backward()?;
+        let terms = loss.terms.to_vec()?;
+        let named = TERM_NAMES
+            .iter()
+            .copied()
+            .zip(terms.iter().copied())
+            .collect();
+        self.pending = Some(PendingStep {
+            grads,
+            terms,
+            host_batch: host.batch,
+            position: host.position,
+            started,
+        });
+        Ok(named)
+    }
+
+    fn apply(&mut self, step: u64, lr: f32) -> Result<StepReport> {
+        let p = self
+            .pending
+            .take()
+            .ok_or_else(|| Error::config("VAE step applied before it was computed"))?;
+        self.opt.set_lr(lr);
+        self.vae.store.accumulate_grads(&p.grads)?;
+        drop(p.grads);
+        self.opt.step()?;
+        self.opt.zero_grad();
+        if let Some(ema) = &mut self.ema {
+            ema.update()?;
+        }
+        let grad_norm = self.opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
+        let rate = p.host_batch as f64 / p.started.elapsed().as_secs_f64();
+        let stats = self.gpu.pool_stats();
+        let mut row: Vec<String> = p.terms.iter().map(|&v| fmt_f(v as f64)).collect();
+        row.extend([
+            p.position.epoch.to_string(),
+            fmt_f(lr as f64),
+            fmt_f(grad_norm as f64),
+            format!("{rate:.3}"),
+            format!("{:.1}", stats.bytes_in_use as f64 / 1048576.0),
+            format!("{:.1}", self.started.elapsed().as_secs_f64()),
+        ]);
+        let t = &p.terms;
+        let message = format!(
+            "loss {:.4} (pp {:.2e} n {:.3} q {:.3} cd {:.2e} occ {:.3} kl {:.2}) {rate:.2} shapes/s",
+            t[0], t[1], t[2], t[3], t[4], t[5], t[6]
+        );
+        let epoch_done = (p.position.batch_in_epoch + 1 == self.batches_per_epoch).then(|| {
+            format!(
+                "epoch {} done at step {}: GPU memory in use {:.1} MB ({} buffers created)",
+                p.position.epoch,
+                step + 1,
+                stats.bytes_in_use as f64 / 1048576.0,
+                stats.allocations
+            )
+        });
+        Ok(StepReport {
+            row,
+            examples: p.host_batch,
+            message,
+            epoch_done,
+        })
+    }
+
+    fn validate(&mut self, step: u64) -> Result<Option<Validation>> {
+        let Some(test) = &self.test else {
+            return Ok(None);
+        };
+        let net = eval_net(&self.vae, &self.ema, &self.averaged)?;
+        let v = validate(
+            net,
+            test,
+            self.cfg.train.validate_shapes,
+            step,
+            &mut self.gt_cache,
+        )?;
+        let out = Validation {
+            row: val_row(&v),
+            score: Some(v.chamfer_median),
+            message: val_message(&v),
+        };
+        self.last_val = Some(v);
+        Ok(Some(out))
+    }
+
+    fn save(&mut self, run: &RunDir, step: u64, best: f64) -> Result<()> {
+        let next = self.loader.position();
+        let (tensors, meta) = checkpoint_state(
+            &self.vae,
+            &self.opt,
+            self.ema.as_ref(),
+            step,
+            next,
+            self.seed,
+            best,
+        );
+        run.save_checkpoint(step, &tensors, &self.cfg.to_json(), &meta)?;
+        let net = eval_net(&self.vae, &self.ema, &self.averaged)?;
+        save_weights(net, &run.dir.join("vae.safetensors"), step)
+    }
+}
+
+/// The train split, checked against the config (resolution, K, one batch at least).
+fn open_train_split(opts: &TrainVaeOptions) -> Result<Arc<SplitData>> {
     let cfg = &opts.config;
-    cfg.validate()?;
     let train = Arc::new(SplitData::open(&opts.data, "train")?);
     if train.grid_n() != cfg.grid_n || train.k() != cfg.k {
         return Err(Error::config(format!(
@@ -406,6 +556,78 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             cfg.k
         )));
     }
+    if train.batches_per_epoch(&batch_options(cfg, opts.seed, true)) == 0 {
+        return Err(Error::config(format!(
+            "{}: the train split has {} shapes, fewer than one batch of {} (use --batch)",
+            opts.data.display(),
+            train.len(),
+            cfg.train.batch
+        )));
+    }
+    Ok(train)
+}
+
+/// Restore a run from its last checkpoint: weights, optimizer, step, data position and
+/// best score. Returns `(step, position, best, checkpoint)`.
+fn resume_vae(
+    run: &RunDir,
+    cfg: &VaeConfig,
+    seed: u64,
+    vae: &Vae,
+    opt: &mut StoreAdamW,
+) -> Result<(u64, LoaderPosition, f64, Checkpoint)> {
+    let ck = run.resume_checkpoint()?;
+    check_same_architecture(&ck, cfg)?;
+    if ck.metadata.get(KIND_KEY).map(String::as_str) != Some(KIND_VAE_TRAIN) {
+        return Err(Error::bad_file(&ck.path, "not a VAE training checkpoint"));
+    }
+    vae.store.load_from(&ck, false)?;
+    let (step, position) = super::resume_optimizer_and_position(&ck, opt, seed)?;
+    let best = meta_value(&ck, "best_chamfer")?;
+    eprintln!("resuming {} at step {step}", run.dir.display());
+    Ok((step, position, best, ck))
+}
+
+/// The run's weight average, made after the weights are loaded (a fresh one starts from
+/// them), continued from `resumed` when that checkpoint holds one. A run that turns the
+/// average on part-way resets `best` (the first averaged validation becomes `best`).
+fn weight_average(
+    vae: &Vae,
+    cfg: &VaeConfig,
+    resumed: Option<&Checkpoint>,
+    best: &mut f64,
+) -> Result<Option<StoreEma>> {
+    if cfg.train.ema_decay <= 0.0 {
+        return Ok(None);
+    }
+    let mut ema = vae.store.ema(cfg.train.ema_decay)?;
+    if let Some(ck) = resumed {
+        if ema.in_checkpoint(ck) && ck.metadata.contains_key(EMA_UPDATES_KEY) {
+            ema.load_state(ck)?;
+            ema.inner.updates = meta_value(ck, EMA_UPDATES_KEY)?;
+        } else {
+            *best = f64::INFINITY;
+            eprintln!(
+                "note: {} has no weight average; starting one (decay {}) from its weights",
+                ck.path.display(),
+                cfg.train.ema_decay
+            );
+        }
+    }
+    Ok(Some(ema))
+}
+
+/// Train (or resume training) a VAE. See the module doc.
+pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    if opts.resume && opts.init.is_some() {
+        return Err(Error::config(
+            "--init starts a new run from other weights and --resume continues this one: \
+             give one of them (a resumed run already holds the weights it started from)",
+        ));
+    }
+    let train = open_train_split(opts)?;
     let test = match SplitData::open(&opts.data, "test") {
         Ok(t) => Some(t),
         Err(e) => {
@@ -414,67 +636,19 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         }
     };
     let bopts = batch_options(cfg, opts.seed, true);
-    let bpe = train.batches_per_epoch(&bopts);
-    if bpe == 0 {
-        return Err(Error::config(format!(
-            "{}: the train split has {} shapes, fewer than one batch of {} (use --batch)",
-            opts.data.display(),
-            train.len(),
-            cfg.train.batch
-        )));
-    }
-    let run = RunDir::create(&opts.out, cfg.train.keep_checkpoints)?;
-    let vae = Vae::new(gpu, cfg, opts.seed)?;
+    let batches_per_epoch = train.batches_per_epoch(&bopts);
     let t = &cfg.train;
+    let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
+    let vae = Vae::new(gpu, cfg, opts.seed)?;
     let mut opt = vae.store.adamw(&AdamWConfig {
         lr: t.lr,
         weight_decay: t.weight_decay,
         max_grad_norm: Some(t.clip),
         ..Default::default()
     })?;
-    // The weight average and the second network it is evaluated in (validation and the
-    // weights file use it; training goes on with the live weights).
-    let mut ema = match t.ema_decay > 0.0 {
-        true => Some(vae.store.ema(t.ema_decay)?),
-        false => None,
-    };
-    let averaged = match ema {
-        Some(_) => Some(Vae::new(gpu, cfg, opts.seed)?),
-        None => None,
-    };
-    let (mut step, mut position, mut best) = (0u64, LoaderPosition::default(), f64::INFINITY);
-    if opts.resume && opts.init.is_some() {
-        return Err(Error::config(
-            "--init starts a new run from other weights and --resume continues this one: \
-             give one of them (a resumed run already holds the weights it started from)",
-        ));
-    }
-    if opts.resume {
-        let ck = run.resume_checkpoint()?;
-        check_same_architecture(&ck, cfg)?;
-        if ck.metadata.get(KIND_KEY).map(String::as_str) != Some(KIND_VAE_TRAIN) {
-            return Err(Error::bad_file(&ck.path, "not a VAE training checkpoint"));
-        }
-        vae.store.load_from(&ck, false)?;
-        (step, position) = super::resume_optimizer_and_position(&ck, &mut opt, opts.seed)?;
-        best = meta_value(&ck, "best_chamfer")?;
-        if let Some(ema) = &mut ema {
-            if ema.in_checkpoint(&ck) && ck.metadata.contains_key(EMA_UPDATES_KEY) {
-                ema.load_state(&ck)?;
-                ema.inner.updates = meta_value(&ck, EMA_UPDATES_KEY)?;
-            } else {
-                // A run that turns the average on part-way: it starts from the weights
-                // now, and its validations restart from there (`best` is reset with it,
-                // so the first averaged validation becomes `best`).
-                best = f64::INFINITY;
-                eprintln!(
-                    "note: {} has no weight average; starting one (decay {}) from its weights",
-                    ck.path.display(),
-                    t.ema_decay
-                );
-            }
-        }
-        eprintln!("resuming {} at step {step}", run.dir.display());
+    let (step, position, mut best, resumed) = if opts.resume {
+        let (step, position, best, ck) = resume_vae(&run, cfg, opts.seed, &vae, &mut opt)?;
+        (step, position, best, Some(ck))
     } else {
         super::refuse_existing_run(&run)?;
         if let Some(init) = &opts.init {
@@ -483,151 +657,56 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             vae.store.load_from(&ck, false)?;
             eprintln!("starting from the weights of {}", init.display());
         }
-    }
-    let header = log_header();
-    let mut log = CsvLog::open(&run.log_csv(), &header, Some(step))?;
-    let mut val_log = CsvLog::open(&run.val_csv(), &VAL_HEADER, Some(step))?;
-    let sched = LrSchedule {
-        lr: t.lr,
-        min_lr: t.min_lr,
-        warmup: t.warmup_steps,
-        total: t.max_steps,
+        (0, LoaderPosition::default(), f64::INFINITY, None)
     };
-    let mut loader = Loader::new(train.clone(), bopts, position, opts.prefetch);
-    let mut summary = TrainSummary {
-        first_step: step,
-        ..Default::default()
+    let ema = weight_average(&vae, cfg, resumed.as_ref(), &mut best)?;
+    drop(resumed);
+    let averaged = match ema {
+        Some(_) => Some(Vae::new(gpu, cfg, opts.seed)?),
+        None => None,
     };
-    let mut gt_cache = HashMap::new();
-    let started = Instant::now();
-    let mut shapes_done = 0usize;
-    let bar = crate::bar::Bar::steps(opts.progress, t.max_steps, step);
-    // The network validation measures and the weights file holds: the average when the
-    // run keeps one (its shadows copied in first), else the live weights.
-    let eval_net = |ema: &Option<StoreEma>| -> Result<&Vae> {
-        match (ema, &averaged) {
-            (Some(e), Some(net)) => {
-                e.copy_into(&net.store)?;
-                Ok(net)
-            }
-            _ => Ok(&vae),
-        }
+    let mut recipe = VaeRecipe {
+        gpu,
+        cfg,
+        seed: opts.seed,
+        vae,
+        ema,
+        averaged,
+        opt,
+        loader: Loader::new(train, bopts, position, opts.prefetch),
+        batches_per_epoch,
+        test,
+        gt_cache: HashMap::new(),
+        started: Instant::now(),
+        pending: None,
+        last_val: None,
     };
-    let save = |ema: &Option<StoreEma>, opt: &StoreAdamW, step, next, best| -> Result<()> {
-        let (tensors, meta) =
-            checkpoint_state(&vae, opt, ema.as_ref(), step, next, opts.seed, best);
-        run.save_checkpoint(step, &tensors, &vae.config.to_json(), &meta)?;
-        save_weights(eval_net(ema)?, &run.dir.join("vae.safetensors"), step)
+    let settings = LoopSettings {
+        run: &run,
+        log_header: log_header(),
+        val_header: VAL_HEADER.to_vec(),
+        schedule: LrSchedule {
+            lr: t.lr,
+            min_lr: t.min_lr,
+            warmup: t.warmup_steps,
+            total: t.max_steps,
+        },
+        max_steps: t.max_steps,
+        stop_at: opts.stop_at,
+        checkpoint_every: t.checkpoint_every,
+        validate: opts
+            .val_every
+            .map_or(ValidateWhen::EpochEnd, ValidateWhen::Every),
+        progress: opts.progress,
     };
-    let plot = || {
-        if let Err(e) =
-            crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true)
-        {
-            eprintln!("note: loss curve not written: {e}");
-        }
-    };
-    let end = opts.stop_at.map_or(t.max_steps, |s| s.min(t.max_steps));
-    while step < end {
-        if stop.load(Ordering::SeqCst) {
-            summary.stopped_by_user = true;
-            break;
-        }
-        let host: HostBatch = loader.next()?;
-        let batch = VaeBatch::upload(gpu, &host, cfg)?;
-        let lr = sched.at(step);
-        opt.set_lr(lr);
-        let t0 = Instant::now();
-        let loss = vae_loss(&vae, &batch, &Ctx::train(opts.seed, step))?;
-        let grads = loss.total.backward()?;
-        let terms = loss.terms.to_vec()?;
-        let named: Vec<(&str, f32)> = TERM_NAMES
-            .iter()
-            .copied()
-            .zip(terms.iter().copied())
-            .collect();
-        check_finite(step + 1, &named)?;
-        vae.store.accumulate_grads(&grads)?;
-        drop(grads);
-        drop(loss);
-        opt.step()?;
-        opt.zero_grad();
-        if let Some(ema) = &mut ema {
-            ema.update()?;
-        }
-        let grad_norm = opt.inner.last_grad_norm()?.unwrap_or(f32::NAN);
-        step += 1;
-        shapes_done += host.batch;
-        let rate = host.batch as f64 / t0.elapsed().as_secs_f64();
-        let stats = gpu.pool_stats();
-        let mut row = vec![step.to_string()];
-        row.extend(terms.iter().map(|&v| fmt_f(v as f64)));
-        row.extend([
-            host.position.epoch.to_string(),
-            fmt_f(lr as f64),
-            fmt_f(grad_norm as f64),
-            format!("{rate:.3}"),
-            format!("{:.1}", stats.bytes_in_use as f64 / 1048576.0),
-            format!("{:.1}", started.elapsed().as_secs_f64()),
-        ]);
-        log.row(&row)?;
-        summary.losses.push(terms[0]);
-        bar.set_position(step);
-        bar.set_message(|| {
-            format!(
-                "loss {:.4} (pp {:.2e} n {:.3} q {:.3} cd {:.2e} occ {:.3} kl {:.2}) {rate:.2} shapes/s",
-                terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6]
-            )
-        });
-        let end_of_epoch = host.position.batch_in_epoch + 1 == bpe;
-        let next = loader.position();
-        let validate_now = match opts.val_every {
-            Some(n) => step % n == 0,
-            None => end_of_epoch,
-        } || step == t.max_steps;
-        if step % t.checkpoint_every == 0 || step == t.max_steps || step == end {
-            save(&ema, &opt, step, next, best)?;
-        }
-        if end_of_epoch {
-            let msg = format!(
-                "epoch {} done at step {step}: GPU memory in use {:.1} MB ({} buffers created)",
-                host.position.epoch,
-                stats.bytes_in_use as f64 / 1048576.0,
-                stats.allocations
-            );
-            bar.println(msg);
-            plot();
-        }
-        if validate_now {
-            if let Some(test) = &test {
-                let v = validate(
-                    eval_net(&ema)?,
-                    test,
-                    t.validate_shapes,
-                    step,
-                    &mut gt_cache,
-                )?;
-                val_log.row(&val_row(&v))?;
-                bar.suspend(|| print_val(&v));
-                if v.chamfer_median < best {
-                    best = v.chamfer_median;
-                    save(&ema, &opt, step, next, best)?;
-                    run.mark_best()?;
-                }
-                summary.last_val = Some(v);
-            }
-        }
-    }
-    if summary.stopped_by_user {
-        save(&ema, &opt, step, loader.position(), best)?;
-        eprintln!(
-            "stopped at step {step}; checkpoint saved to {} (continue with --resume)",
-            run.last().display()
-        );
-    }
-    plot();
-    bar.finish();
-    summary.steps = step;
-    summary.wall_seconds = started.elapsed().as_secs_f64();
-    summary.shapes_per_second = shapes_done as f64 / summary.wall_seconds.max(1e-9);
-    Ok(summary)
+    let out = run_loop(&mut recipe, &settings, step, best)?;
+    Ok(TrainSummary {
+        first_step: out.first_step,
+        steps: out.steps,
+        losses: out.losses,
+        stopped_by_user: out.stopped_by_user,
+        wall_seconds: out.wall_seconds,
+        shapes_per_second: out.examples_per_second,
+        last_val: recipe.last_val,
+    })
 }

@@ -23,7 +23,8 @@
 use std::cell::RefCell;
 use std::time::Instant;
 
-use qemesh::gpu::{subgroups_from_env, workgroups_for, Arg, Gpu, Kernel, KernelVariants, Launch};
+use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
+use qemesh::ops::policy::{kernel_variants_from_env, subgroups_from_env};
 use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::conv3d_tiled;
 use qemesh::ops::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
@@ -180,7 +181,7 @@ impl Bench {
     /// Applies the environment's `var` to the device where it is one of its switches.
     fn set_knob_on_device(&self, var: &str) -> Result<()> {
         match var {
-            "QEMESH_KERNELS" => self.gpu.set_kernel_variants(KernelVariants::from_env()?),
+            "QEMESH_KERNELS" => self.gpu.set_kernel_variants(kernel_variants_from_env()?),
             "QEMESH_SUBGROUPS" => self.gpu.set_subgroup_kernels(subgroups_from_env()?),
             _ => {}
         }

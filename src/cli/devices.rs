@@ -1,7 +1,6 @@
 //! `qemesh devices`: every adapter wgpu sees, with the limits and features kernels care about.
-use crate::gpu::{
-    list_adapters, subgroup_lanes_for, subgroups_from_env, KernelVariants, WANTED_FEATURES,
-};
+use crate::gpu::{list_adapters, KernelVariants, WANTED_FEATURES};
+use crate::ops::policy::{kernel_variants_from_env, subgroup_lanes_for, subgroups_from_env, tiled_on};
 use crate::{Error, Result};
 
 #[derive(clap::Args, Debug)]
@@ -19,7 +18,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
             .err()
             .unwrap_or_else(|| Error::gpu("no GPU adapter found")));
     }
-    let variants = KernelVariants::from_env()?;
+    let variants = kernel_variants_from_env()?;
     let subgroups = subgroups_from_env()?;
     let chosen = std::env::var("QEMESH_ADAPTER")
         .ok()
@@ -79,7 +78,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
         // Which kernel variants conv3d and matmul run on this adapter.
         println!(
             "    kernel variants: {}{}",
-            if variants.tiled_on(info.device_type) {
+            if tiled_on(variants, info.device_type == wgpu::DeviceType::Cpu) {
                 "workgroup-tiled (conv3d implicit GEMM, matmul_tiled)"
             } else {
                 "register-blocked (conv3d, matmul)"
@@ -91,7 +90,7 @@ pub fn run(args: &DevicesArgs) -> Result<()> {
             }
         );
         // Whether the register matmul and conv3d share lane-uniform loads across subgroups.
-        if !variants.tiled_on(info.device_type) {
+        if !tiled_on(variants, info.device_type == wgpu::DeviceType::Cpu) {
             println!(
                 "    subgroup kernels: {}",
                 match (

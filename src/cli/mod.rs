@@ -105,6 +105,8 @@ pub enum DataCommand {
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> crate::Result<()> {
+    // A bad kernel switch is reported before any work starts.
+    crate::ops::policy::check_env()?;
     match cli.command {
         Command::Devices(args) => devices::run(&args),
         Command::Data { command } => match command {

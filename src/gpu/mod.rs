@@ -59,7 +59,7 @@ impl<'a> Arg<'a> {
 }
 
 /// How many workgroups to run.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Workgroups {
     /// A linear count of workgroups; folded into x, y, z when it exceeds the per-dimension
     /// limit (65535). The kernel must recompute the linear workgroup index as
@@ -70,64 +70,17 @@ pub enum Workgroups {
     Grid([u32; 3]),
 }
 
-/// Which kernel variants conv3d and matmul run: `Auto` picks by adapter type (the
-/// register-blocked kernels on CPU adapters such as lavapipe, the workgroup-tiled ones on
-/// GPUs); the others force one family everywhere, to compare them on one device or to run
-/// the GPU code path in CPU-only CI. `Gpu::new` reads `QEMESH_KERNELS=auto|register|tiled`.
+/// Which kernel variants conv3d and matmul are told to run: `Auto` lets the policy pick
+/// by adapter type (the register-blocked kernels on CPU adapters such as lavapipe, the
+/// workgroup-tiled ones on GPUs); the others force one family everywhere, to compare them
+/// on one device or to run the GPU code path in CPU-only CI. The device only stores the
+/// setting ([`Gpu::set_kernel_variants`]); `crate::ops::policy` reads it, and
+/// `QEMESH_KERNELS` where none was set.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum KernelVariants {
     Auto,
     Register,
     Tiled,
-}
-
-impl KernelVariants {
-    /// The value of `QEMESH_KERNELS` (unset or empty: Auto).
-    pub fn from_env() -> Result<KernelVariants> {
-        match std::env::var("QEMESH_KERNELS").ok().as_deref() {
-            None | Some("") | Some("auto") => Ok(KernelVariants::Auto),
-            Some("register") => Ok(KernelVariants::Register),
-            Some("tiled") => Ok(KernelVariants::Tiled),
-            Some(other) => Err(Error::input(format!(
-                "QEMESH_KERNELS={other:?}: expected auto, register or tiled"
-            ))),
-        }
-    }
-
-    /// Whether the workgroup-tiled variants run on an adapter of `device_type`.
-    pub fn tiled_on(self, device_type: wgpu::DeviceType) -> bool {
-        match self {
-            KernelVariants::Auto => device_type != wgpu::DeviceType::Cpu,
-            KernelVariants::Register => false,
-            KernelVariants::Tiled => true,
-        }
-    }
-}
-
-/// `QEMESH_SUBGROUPS=on|off` (unset or empty: on): whether kernels that share loads
-/// across a subgroup may run (`Gpu::subgroup_lanes`); off falls back to the plain register
-/// kernels, to compare them or to rule out a driver's subgroup support.
-pub fn subgroups_from_env() -> Result<bool> {
-    match std::env::var("QEMESH_SUBGROUPS").ok().as_deref() {
-        None | Some("") | Some("on") => Ok(true),
-        Some("off") => Ok(false),
-        Some(other) => Err(Error::input(format!(
-            "QEMESH_SUBGROUPS={other:?}: expected on or off"
-        ))),
-    }
-}
-
-/// Lanes per subgroup on an adapter, for the kernels that share loads across a subgroup:
-/// Some(S) where it has SUBGROUP and one fixed subgroup size S that divides the 64-wide
-/// workgroups (lavapipe on 256-bit SIMD: 8); None elsewhere (the GL backend has no
-/// subgroups; GPUs that vary the size, such as Intel's, do not say which one runs).
-pub fn subgroup_lanes_for(info: &wgpu::AdapterInfo, features: wgpu::Features) -> Option<u32> {
-    let s = info.subgroup_max_size;
-    (features.contains(wgpu::Features::SUBGROUP)
-        && s == info.subgroup_min_size
-        && (8..=64).contains(&s)
-        && 64 % s == 0)
-        .then_some(s)
 }
 
 /// Workgroups for `items` work items when each workgroup covers `per_workgroup` of them.
@@ -206,10 +159,11 @@ pub(crate) struct Shared {
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
     // Families compiled without bounds checks (see `Gpu::trust_kernel_family`).
     trusted: Mutex<std::collections::HashSet<&'static str>>,
-    // Which kernel variants the GEMM-like ops pick (`Gpu::set_kernel_variants`).
-    variants: Mutex<KernelVariants>,
-    // Whether subgroup kernels may run (`Gpu::set_subgroup_kernels`).
-    subgroups: std::sync::atomic::AtomicBool,
+    // Which kernel variants the GEMM-like ops pick (`Gpu::set_kernel_variants`); None:
+    // not set, the policy reads the environment (a `Gpu::new` device).
+    variants: Mutex<Option<KernelVariants>>,
+    // Whether subgroup kernels may run (`Gpu::set_subgroup_kernels`); None as above.
+    subgroups: Mutex<Option<bool>>,
     layouts: Mutex<HashMap<Vec<bool>, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>>,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
     // Pipelines compiled by this device and the wall seconds they took.
@@ -275,18 +229,16 @@ impl std::fmt::Debug for Gpu {
 impl Gpu {
     /// Create a device on the adapter chosen by `QEMESH_ADAPTER` (case-insensitive substring of
     /// the adapter name; the first adapter when unset) among those `WGPU_BACKEND` allows,
-    /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has;
-    /// the kernel variants from `QEMESH_KERNELS` ([`KernelVariants`]) and `QEMESH_SUBGROUPS`
-    /// ([`subgroups_from_env`]).
+    /// requesting the adapter's own limits and every feature of [`WANTED_FEATURES`] it has.
+    /// Its kernel variants and subgroup switch follow `QEMESH_KERNELS` and
+    /// `QEMESH_SUBGROUPS` (read by `crate::ops::policy` at its first plan) unless set.
     pub fn new() -> Result<Gpu> {
         let filter = std::env::var("QEMESH_ADAPTER")
             .ok()
             .filter(|s| !s.is_empty());
-        let variants = KernelVariants::from_env()?;
-        let subgroups = subgroups_from_env()?;
         let gpu = device::create(filter.as_deref())?;
-        gpu.set_kernel_variants(variants);
-        gpu.set_subgroup_kernels(subgroups);
+        *lock(&gpu.0.variants) = None;
+        *lock(&gpu.0.subgroups) = None;
         Ok(gpu)
     }
 
@@ -364,8 +316,8 @@ impl Gpu {
             limits,
             modules: Mutex::new(HashMap::new()),
             trusted: Mutex::new(Default::default()),
-            variants: Mutex::new(KernelVariants::Auto),
-            subgroups: std::sync::atomic::AtomicBool::new(true),
+            variants: Mutex::new(Some(KernelVariants::Auto)),
+            subgroups: Mutex::new(Some(true)),
             layouts: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             compiled: Mutex::new((0, 0.0)),
@@ -389,54 +341,25 @@ impl Gpu {
     pub fn device(&self) -> &wgpu::Device {
         &self.0.device
     }
-    /// The kernel variants conv3d and matmul pick from now on (Auto by default; `Gpu::new`
-    /// starts from `QEMESH_KERNELS`).
+    /// The kernel variants conv3d and matmul pick from now on (Auto by default; a
+    /// `Gpu::new` device follows `QEMESH_KERNELS` until this is called).
     pub fn set_kernel_variants(&self, variants: KernelVariants) {
-        *lock(&self.0.variants) = variants;
+        *lock(&self.0.variants) = Some(variants);
     }
-    pub fn kernel_variants(&self) -> KernelVariants {
+    /// The variants set on this device; None where the environment decides
+    /// (`Gpu::kernel_variants` in `crate::ops::policy` gives the answer).
+    pub fn kernel_variants_setting(&self) -> Option<KernelVariants> {
         *lock(&self.0.variants)
     }
-    /// Invocations per workgroup for a dispatch of `invocations` on a kernel written for
-    /// `max` (a power of two): `max`, halved down to the subgroup size (8 without subgroups)
-    /// while the dispatch would have fewer workgroups than a CPU adapter has threads to run
-    /// them. lavapipe hands whole workgroups to its threads (one per CPU), so at batch 1 the
-    /// U-Net's 4³ convs, 64 invocations, were one workgroup and one thread computed them
-    /// alone (`cargo bench --bench kernels`, the "sampling at batch 1" lines). GPUs keep
-    /// `max`.
-    pub fn workgroup_size_for(&self, invocations: usize, max: usize) -> usize {
-        if self.0.info.device_type != wgpu::DeviceType::Cpu {
-            return max;
-        }
-        // Read once: on Linux it reads the affinity mask and the cgroup's CPU quota.
-        static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-        let threads =
-            *THREADS.get_or_init(|| std::thread::available_parallelism().map_or(1, |t| t.get()));
-        let min = self.subgroup_lanes().map_or(8, |s| s as usize).min(max);
-        let mut wg = max;
-        while wg > min && invocations.div_ceil(wg) < threads {
-            wg /= 2;
-        }
-        wg
-    }
-    /// Whether conv3d and matmul run their workgroup-tiled variants on this device.
-    pub fn tiled_kernels(&self) -> bool {
-        self.kernel_variants().tiled_on(self.0.info.device_type)
-    }
     /// Allow or forbid the kernels that share loads across a subgroup (allowed by default;
-    /// `Gpu::new` starts from `QEMESH_SUBGROUPS`).
+    /// a `Gpu::new` device follows `QEMESH_SUBGROUPS` until this is called).
     pub fn set_subgroup_kernels(&self, on: bool) {
-        self.0
-            .subgroups
-            .store(on, std::sync::atomic::Ordering::Relaxed);
+        *lock(&self.0.subgroups) = Some(on);
     }
-    /// Lanes per subgroup when the subgroup kernels may run here ([`subgroup_lanes_for`] and
-    /// not switched off), else None.
-    pub fn subgroup_lanes(&self) -> Option<u32> {
-        if !self.0.subgroups.load(std::sync::atomic::Ordering::Relaxed) {
-            return None;
-        }
-        subgroup_lanes_for(&self.0.info, self.0.features)
+    /// The subgroup switch set on this device; None where the environment decides
+    /// (`Gpu::subgroup_lanes` in `crate::ops::policy` gives the answer).
+    pub fn subgroup_setting(&self) -> Option<bool> {
+        *lock(&self.0.subgroups)
     }
     pub fn queue(&self) -> &wgpu::Queue {
         &self.0.queue

@@ -13,6 +13,7 @@
 //! CPU adapters, where the T×T logits fit, it runs as matmuls and a softmax instead.
 use bytemuck::{Pod, Zeroable};
 
+use super::policy::ATTENTION_MATMUL_LOGITS_MAX_BYTES;
 use crate::gpu::{Arg, Kernel, Launch, Workgroups};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
@@ -104,14 +105,10 @@ pub enum AttentionImpl {
     Matmul,
 }
 
-/// Largest T×T logits tensor (all batch entries and heads) the matmul path takes: beyond it
-/// the fused kernels, which store none.
-const MATMUL_LOGITS_MAX_BYTES: u64 = 256 << 20;
-
 impl AttentionImpl {
     /// `QEMESH_ATTENTION=fused|matmul`, else: the matmul path where a backward will follow
     /// (`backward`) on CPU adapters (the register kernel variant) and the logits fit a
-    /// storage binding and [`MATMUL_LOGITS_MAX_BYTES`], the fused kernels otherwise. The
+    /// storage binding and [`ATTENTION_MATMUL_LOGITS_MAX_BYTES`], the fused kernels otherwise. The
     /// fused forward alone is as fast or faster at the U-Net's sampling shapes (DDIM-50 at
     /// batch 1: 3.6-3.7 s of denoising per shape fused, 4.6-4.7 as matmuls) and keeps no
     /// T×T matrix.
@@ -122,18 +119,13 @@ impl AttentionImpl {
         tokens: usize,
         backward: bool,
     ) -> Result<Self> {
-        match std::env::var("QEMESH_ATTENTION").ok().as_deref() {
-            Some("fused") => return Ok(AttentionImpl::Fused),
-            Some("matmul") => return Ok(AttentionImpl::Matmul),
-            None | Some("") | Some("auto") => {}
-            Some(other) => {
-                return Err(Error::input(format!(
-                    "QEMESH_ATTENTION={other:?}: expected auto, fused or matmul"
-                )))
-            }
+        match super::policy::attention_from_env()? {
+            Some(true) => return Ok(AttentionImpl::Fused),
+            Some(false) => return Ok(AttentionImpl::Matmul),
+            None => {}
         }
         let logits = (batch * heads) as u64 * (tokens as u64).pow(2) * 4;
-        let fits = logits <= MATMUL_LOGITS_MAX_BYTES.min(gpu.max_tensor_bytes());
+        let fits = logits <= ATTENTION_MATMUL_LOGITS_MAX_BYTES.min(gpu.max_tensor_bytes());
         Ok(if backward && !gpu.tiled_kernels() && fits {
             AttentionImpl::Matmul
         } else {

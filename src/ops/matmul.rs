@@ -3,10 +3,10 @@
 //! Every backward is again a GEMM, using the kernel's TRANS_A / TRANS_B variants instead
 //! of explicit transposes. Products with few outputs and a long K (weight gradients)
 //! split K over more invocations and sum the splits.
-use bytemuck::{Pod, Zeroable};
-
 use super::elementwise::broadcast_shapes;
-use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch, Workgroups};
+use super::matmul_plan::{plan, MatmulPlan};
+use super::policy::{log_gemm, Capabilities};
+use crate::gpu::{Arg, Gpu, Kernel, Launch};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
@@ -26,65 +26,20 @@ pub static KERNEL_SUBGROUP: Kernel = Kernel {
     ),
 };
 
-const WG: usize = 64;
-/// Output block of one `matmul` invocation (RM x RN in the WGSL).
-const BLOCK: usize = 8;
-/// Rows per invocation of `matmul_n1` (N1_ROWS in the WGSL).
-const N1_ROWS: usize = 4;
-/// Output tile of one `matmul_tiled` workgroup.
-const TILE: usize = 64;
-
-/// Mirrors `MatmulParams` in the WGSL.
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct MatmulParams {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch: u32,
-    a_batch_stride: u32,
-    b_batch_stride: u32,
-    c_batch_stride: u32,
-    k_per_split: u32,
-}
-
-/// Invocations of `matmul` below which a long K is split: 2 cores x 8 SIMD lanes x a few
-/// dozen to keep every core busy. A 1x1x1 conv's weight gradient (16 x 8 outputs per batch
-/// entry over 32768 voxels) has 16 invocations without splits, each 32768 steps long.
-const SPLIT_BELOW_INVOCATIONS: usize = 512;
-/// Shortest K for which a product runs transposed onto the subgroup kernels
-/// ([`swapped_for_subgroup`]). The U-Net's 32-wide projections (k = 32 and 96) ran slower
-/// that way, transposes included (matmul and shape families 95 -> 101 ms per step); D_occ's
-/// dX (k = 128) ran 1.9x faster, and attention's P V (k = 512) takes the subgroup kernels.
-const SWAP_MIN_K: usize = 128;
-/// Shortest K slice worth a split of its own (each split writes and sums m x n partials).
-const MIN_K_PER_SPLIT: usize = 256;
-
-/// Which kernel family runs (the register one has a scalar-store and a vec4-store entry).
+/// Which kernel family runs a product ([`super::matmul_plan`] picks the entry point).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MatmulVariant {
-    /// `matmul`: an 8x8 register block per invocation, no workgroup memory. The fast one
-    /// on CPU adapters (lavapipe), where workgroup-memory tiles run 3-20x slower. Where n
-    /// is a multiple of 4 it runs as `matmul_store4`, which writes C as vec4s: lavapipe
-    /// stores lane by lane (D_occ's layers and attention's products 16-35 % faster,
-    /// docs/benchmarks.md). Long-K products along k without a bias (1x1x1 conv weight
-    /// gradients) run as `matmul_k_lanes`, whose neighbouring lanes read neighbouring k,
-    /// or where K is a multiple of 4 as `matmul_k_lanes4`, which reads both as vec4s
-    /// (+7-9 % on the tiny config's 1x1x1 weight gradients, docs/benchmarks.md). One-column
-    /// products with A's rows along k (D_occ's logits) run as `matmul_n1`.
-    /// With subgroups the vec4-store products share A across each subgroup
-    /// (`matmul_subgroup`, or above 8 rows `matmul_subgroup_rows16` with 16-row blocks;
-    /// `_b4` where B is read as vec4s along n, and in 8-row blocks `_bk4` where B is
-    /// transposed and read as vec4s along k: unet_tiny's 8-wide attention heads +7-28 %;
-    /// a 16-row `_bk4` ran 2x slower, docs/benchmarks.md).
+    /// Register-blocked entries: an 8x8 (or 16x8) block of C per invocation, no workgroup
+    /// memory, with twins by shape (vec4 stores, one column, K along lanes) and by
+    /// capability (A shared across a subgroup). The fast family on CPU adapters.
     Register,
-    /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (real GPUs).
+    /// `matmul_tiled`: 64x64 workgroup tiles staged through workgroup memory (GPUs).
     Tiled,
 }
 
 impl MatmulVariant {
     /// The variant for this device: by adapter type, or as forced by
-    /// [`Gpu::set_kernel_variants`] / `QEMESH_KERNELS`.
+    /// [`Gpu::set_kernel_variants`] / `QEMESH_KERNELS` ([`super::policy`]).
     pub fn for_gpu(gpu: &Gpu) -> MatmulVariant {
         if gpu.tiled_kernels() {
             MatmulVariant::Tiled
@@ -106,7 +61,7 @@ pub enum BiasAxis {
 /// One batched product `C[b] = op(A[b]) op(B[b])` on contiguous operands; op(A) is m x k,
 /// op(B) k x n. `trans_a`: A is stored k x m; `trans_b`: B is stored n x k. A broadcast
 /// operand holds one matrix used for every batch entry.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Gemm {
     pub batch: usize,
     pub m: usize,
@@ -126,10 +81,6 @@ impl Gemm {
     }
 }
 
-fn to_u32(v: usize, what: &str) -> Result<u32> {
-    u32::try_from(v).map_err(|_| Error::shape(format!("{what}: {v} does not fit in 32 bits")))
-}
-
 /// Launch one GEMM into a new tensor of `out_shape` (batch * m * n elements); `bias` with
 /// its axis. Checks the operands' element counts against the description.
 pub fn gemm(
@@ -143,9 +94,10 @@ pub fn gemm(
 }
 
 /// [`gemm`] with a leaky ReLU of slope `leaky` asked for in the kernel's epilogue, after the
-/// bias: (C, whether it was applied). Only the entry that runs D_occ's hidden layers on
-/// subgroup devices, `matmul_subgroup_rows16_b4` without K splits, applies it; for any
-/// other product C comes back without it and the caller applies it.
+/// bias: (C, whether it was applied). Only the entry the plan picks for products with B
+/// not transposed on 16-row subgroup blocks without K splits applies it
+/// ([`super::matmul_plan::MatmulLaunch::leaky_applied`]); for any other product C comes back without it and
+/// the caller applies it.
 pub fn gemm_epilogue(
     a: &Tensor,
     b: &Tensor,
@@ -154,6 +106,79 @@ pub fn gemm_epilogue(
     out_shape: &[usize],
     leaky: Option<f32>,
 ) -> Result<(Tensor, bool)> {
+    check_operands(a, b, bias, g, out_shape)?;
+    let gpu = a.gpu();
+    let caps = Capabilities::of(gpu)?;
+    match plan(g, bias.map(|(_, axis)| axis), leaky, &caps)? {
+        MatmulPlan::Swapped(t) => {
+            // C^T = op(B)^T op(A)^T, then each batch entry transposed; the bias moves to
+            // the other axis (an elementwise epilogue commutes with the transpose).
+            let swapped_bias = bias.map(|(t, axis)| {
+                let other = match axis {
+                    BiasAxis::Rows => BiasAxis::Columns,
+                    BiasAxis::Columns => BiasAxis::Rows,
+                };
+                (t, other)
+            });
+            let (ct, applied) = gemm_epilogue(b, a, swapped_bias, &t, &[g.batch, g.n, g.m], leaky)?;
+            let c = super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape)?;
+            Ok((c, applied))
+        }
+        MatmulPlan::UntransposedB(t) => {
+            // B^T stored once (n x k to k x n), so that the product reads B as vec4s.
+            let b_rows = if g.b_broadcast { 1 } else { g.batch };
+            let bt = super::permute(&super::reshape(b, &[b_rows, g.n, g.k])?, &[0, 2, 1])?;
+            gemm_epilogue(a, &bt, bias, &t, out_shape, leaky)
+        }
+        MatmulPlan::Empty => {
+            let out = Tensor::empty(gpu, &[0])?;
+            Ok((super::reshape(&out, out_shape)?, false))
+        }
+        MatmulPlan::Launch(l) => {
+            if log_gemm() {
+                eprintln!(
+                    "gemm: {g:?}, {} split(s){}",
+                    l.splits,
+                    if bias.is_some() { ", bias" } else { "" }
+                );
+            }
+            // Split products write [splits, batch, m, n] partials, summed below.
+            let out = Tensor::empty(gpu, &[l.splits * g.batch * g.m * g.n])?;
+            // Unused bias binding: any read-only buffer (never read with HAS_BIAS off).
+            let bias_storage = bias.map_or(a.storage(), |(t, _)| t.storage());
+            gpu.launch(&Launch {
+                kernel: l.kernel(),
+                entry: l.entry,
+                constants: &l.constants,
+                params: bytemuck::bytes_of(&l.params),
+                args: &[
+                    Arg::read(a.storage()),
+                    Arg::read(b.storage()),
+                    Arg::read(bias_storage),
+                    Arg::write(out.storage()),
+                ],
+                workgroups: l.workgroups,
+            })?;
+            if l.splits == 1 {
+                return Ok((super::reshape(&out, out_shape)?, l.leaky_applied));
+            }
+            let partials = super::reshape(&out, &[l.splits, g.batch * g.m * g.n])?;
+            Ok((
+                super::reshape(&super::sum(&partials, &[0], false)?, out_shape)?,
+                false,
+            ))
+        }
+    }
+}
+
+/// The operands' element counts, the output's and the bias's against the description.
+fn check_operands(
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<(&Tensor, BiasAxis)>,
+    g: &Gemm,
+    out_shape: &[usize],
+) -> Result<()> {
     let a_len = g.m * g.k * if g.a_broadcast { 1 } else { g.batch };
     let b_len = g.k * g.n * if g.b_broadcast { 1 } else { g.batch };
     if a.numel() != a_len || b.numel() != b_len {
@@ -177,275 +202,7 @@ pub fn gemm_epilogue(
             )));
         }
     }
-    let gpu = a.gpu();
-    // Long-K products with few outputs and both operands along k take `matmul_k_lanes`.
-    let k_lanes = bias.is_none()
-        && g.variant == MatmulVariant::Register
-        && !g.trans_a
-        && g.trans_b
-        && k_splits(g).0 > 1;
-    if !k_lanes && !takes_n1(g) {
-        if let Some(t) = swapped_for_subgroup(gpu, g) {
-            // C^T = op(B)^T op(A)^T on the subgroup kernel, then each batch entry transposed.
-            let swapped_bias = bias.map(|(t, axis)| {
-                let other = match axis {
-                    BiasAxis::Rows => BiasAxis::Columns,
-                    BiasAxis::Columns => BiasAxis::Rows,
-                };
-                (t, other)
-            });
-            // (an elementwise epilogue commutes with the transpose)
-            let (ct, applied) = gemm_epilogue(b, a, swapped_bias, &t, &[g.batch, g.n, g.m], leaky)?;
-            let c = super::reshape(&super::permute(&ct, &[0, 2, 1])?, out_shape)?;
-            return Ok((c, applied));
-        }
-    }
-    if let Some(t) = untransposed_b_for_subgroup(gpu, g, k_lanes) {
-        // B^T stored once (a small matrix: a weight), so that the product reads B as vec4s.
-        let b_rows = if g.b_broadcast { 1 } else { g.batch };
-        let bt = super::permute(&super::reshape(b, &[b_rows, g.n, g.k])?, &[0, 2, 1])?;
-        return gemm_epilogue(a, &bt, bias, &t, out_shape, leaky);
-    }
-    let (splits, k_per_split) = if k_lanes {
-        k_lane_splits(g)
-    } else {
-        k_splits(g)
-    };
-    // Split products write [splits, batch, m, n] partials, summed below.
-    let out = Tensor::empty(gpu, &[splits * g.batch * g.m * g.n])?;
-    if out.numel() == 0 {
-        return Ok((super::reshape(&out, out_shape)?, false));
-    }
-    let what = "matmul";
-    let params = MatmulParams {
-        m: to_u32(g.m, what)?,
-        n: to_u32(g.n, what)?,
-        k: to_u32(g.k, what)?,
-        batch: to_u32(g.batch, what)?,
-        a_batch_stride: if g.a_broadcast {
-            0
-        } else {
-            to_u32(g.m * g.k, what)?
-        },
-        b_batch_stride: if g.b_broadcast {
-            0
-        } else {
-            to_u32(g.k * g.n, what)?
-        },
-        c_batch_stride: to_u32(g.m * g.n, what)?,
-        k_per_split: to_u32(k_per_split, what)?,
-    };
-    let flag = |on: bool| if on { 1.0 } else { 0.0 };
-    let constants = [
-        ("TRANS_A", flag(g.trans_a)),
-        ("TRANS_B", flag(g.trans_b)),
-        ("HAS_BIAS", flag(bias.is_some())),
-        ("BIAS_ROWS", flag(matches!(bias, Some((_, BiasAxis::Rows))))),
-        ("WG", WG as f64),
-    ];
-    // Rows of C whole vec4s: the register kernel stores vec4s.
-    let store4 = g.n.is_multiple_of(4);
-    // Both operands' rows whole vec4s along k, and chunks of whole vec4s.
-    let lanes4 = g.k.is_multiple_of(4) && k_per_split.is_multiple_of(4);
-    let n1 = !k_lanes && splits == 1 && takes_n1(g);
-    let (entry, workgroups) = match g.variant {
-        MatmulVariant::Register if n1 => (
-            "matmul_n1",
-            workgroups_for(g.batch * g.m.div_ceil(N1_ROWS), WG),
-        ),
-        MatmulVariant::Register => (
-            if k_lanes && lanes4 {
-                "matmul_k_lanes4"
-            } else if k_lanes {
-                "matmul_k_lanes"
-            } else if store4 {
-                "matmul_store4"
-            } else {
-                "matmul"
-            },
-            workgroups_for(
-                splits * g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK),
-                WG,
-            ),
-        ),
-        MatmulVariant::Tiled => (
-            "matmul_tiled",
-            Workgroups::Grid([
-                to_u32(g.n.div_ceil(TILE), what)?,
-                to_u32(g.m.div_ceil(TILE), what)?,
-                to_u32(g.batch, what)?,
-            ]),
-        ),
-    };
-    // Unused bias binding: any read-only buffer (never read with HAS_BIAS off).
-    let bias_storage = bias.map_or(a.storage(), |(t, _)| t.storage());
-    // The register kernel with A shared across each subgroup, where whole subgroups share
-    // a row block (their lanes are neighbouring column blocks of one row block).
-    let subgroup = g.variant == MatmulVariant::Register
-        && !k_lanes
-        && store4
-        && gpu
-            .subgroup_lanes()
-            .is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s as usize));
-    // More than 8 rows: 16-row blocks, each B value feeding twice the FMAs; B read as
-    // vec4s where its rows run along n (not TRANS_B).
-    let rows16 = subgroup && g.m > BLOCK;
-    let workgroups = if rows16 {
-        workgroups_for(
-            splits * g.batch * g.m.div_ceil(2 * BLOCK) * g.n.div_ceil(BLOCK),
-            WG,
-        )
-    } else {
-        workgroups
-    };
-    if log_gemm() {
-        eprintln!(
-            "gemm: {g:?}, {splits} split(s){}",
-            if bias.is_some() { ", bias" } else { "" }
-        );
-    }
-    // The leaky ReLU epilogue, where the entry has it and C is not a sum of splits.
-    let leaky_here = leaky.is_some() && rows16 && !g.trans_b && splits == 1;
-    let mut constants = constants.to_vec();
-    if leaky_here {
-        constants.push(("LEAKY", 1.0));
-        constants.push(("LEAKY_SLOPE", leaky.unwrap_or(0.0) as f64));
-    }
-    gpu.launch(&Launch {
-        kernel: if subgroup { &KERNEL_SUBGROUP } else { &KERNEL },
-        entry: if rows16 && !g.trans_b {
-            "matmul_subgroup_rows16_b4"
-        } else if rows16 {
-            "matmul_subgroup_rows16"
-        } else if subgroup && !g.trans_b {
-            "matmul_subgroup_b4"
-        } else if subgroup && lanes4 {
-            "matmul_subgroup_bk4"
-        } else if subgroup {
-            "matmul_subgroup"
-        } else {
-            entry
-        },
-        constants: &constants,
-        params: bytemuck::bytes_of(&params),
-        args: &[
-            Arg::read(a.storage()),
-            Arg::read(b.storage()),
-            Arg::read(bias_storage),
-            Arg::write(out.storage()),
-        ],
-        workgroups,
-    })?;
-    if splits == 1 {
-        return Ok((super::reshape(&out, out_shape)?, leaky_here));
-    }
-    let partials = super::reshape(&out, &[splits, g.batch * g.m * g.n])?;
-    Ok((
-        super::reshape(&super::sum(&partials, &[0], false)?, out_shape)?,
-        false,
-    ))
-}
-
-/// Whether QEMESH_LOG_GEMM is set: every product is then printed to stderr as it launches
-/// (what the kernels bench's per-step GEMM lists were taken from).
-fn log_gemm() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var_os("QEMESH_LOG_GEMM").is_some())
-}
-
-/// Whether `g` has the shape of `matmul_n1`: one column, A's rows and K whole vec4s (it
-/// runs there unless K is split). Such products ran transposed on `matmul_subgroup`, one
-/// real row in 8; on `matmul_n1` D_occ's logits (16384 rows of 128) went 0.7 -> 1.1
-/// GFLOP/s, interleaved (8 rows per invocation: the same).
-fn takes_n1(g: &Gemm) -> bool {
-    g.variant == MatmulVariant::Register && g.n == 1 && !g.trans_a && g.k.is_multiple_of(4)
-}
-
-/// Products with B transposed (N x K) that would run on `matmul_subgroup_rows16`, with
-/// enough FLOPs per element of B to pay for transposing it (`k * n` floats moved once
-/// against `2 m n k` FLOPs): the same product with B stored K x N, which
-/// `matmul_subgroup_rows16_b4` reads as vec4s (D_occ's Linear forwards, x W^T with W
-/// [out, in]). None otherwise.
-fn untransposed_b_for_subgroup(gpu: &crate::gpu::Gpu, g: &Gemm, k_lanes: bool) -> Option<Gemm> {
-    let lanes = gpu.subgroup_lanes()? as usize;
-    let rows16 = g.variant == MatmulVariant::Register
-        && !k_lanes
-        && g.n.is_multiple_of(4)
-        && g.n.div_ceil(BLOCK).is_multiple_of(lanes)
-        && g.m > BLOCK;
-    let worth = g.m >= TRANSPOSE_B_MIN_ROWS;
-    (rows16 && g.trans_b && worth).then_some(Gemm {
-        trans_b: false,
-        ..*g
-    })
-}
-
-/// Rows of C from which [`untransposed_b_for_subgroup`] transposes B first. Interleaved on
-/// lavapipe (`cargo bench --bench kernels`, QEMESH_BENCH_AB): D_occ's 16384-row forwards
-/// +7-14 %, the U-Net's 1024-row projections -25 % to +8 % (the transpose's dispatch
-/// weighs more there), so only products of many rows take it.
-const TRANSPOSE_B_MIN_ROWS: usize = 4096;
-
-/// The product C^T = op(B)^T op(A)^T where C's rows cannot take the subgroup kernels (n
-/// not a multiple of 4, as in D_occ's 59-wide first layer, or too few column blocks for a
-/// subgroup, as in attention's 16-wide P V on CPU adapters) but C^T's can, so that C^T runs
-/// on them and C is its transpose; only where the product has enough FLOPs per output
-/// (k >= [`SWAP_MIN_K`]) to pay for the transpose. None otherwise.
-fn swapped_for_subgroup(gpu: &crate::gpu::Gpu, g: &Gemm) -> Option<Gemm> {
-    let lanes = gpu.subgroup_lanes()? as usize;
-    // Rows of this many columns are whole vec4s in blocks that fill whole subgroups.
-    let fills = |cols: usize| cols.is_multiple_of(4) && cols.div_ceil(BLOCK).is_multiple_of(lanes);
-    let fits =
-        g.variant == MatmulVariant::Register && !fills(g.n) && fills(g.m) && g.k >= SWAP_MIN_K;
-    fits.then_some(Gemm {
-        m: g.n,
-        n: g.m,
-        // op(B)^T is n x k: stored k x n (B untransposed) is TRANS_A, and so on.
-        trans_a: !g.trans_b,
-        trans_b: !g.trans_a,
-        a_broadcast: g.b_broadcast,
-        b_broadcast: g.a_broadcast,
-        ..*g
-    })
-}
-
-/// (splits, K per split) of a product on `matmul`: one split unless the output blocks
-/// give fewer than [`SPLIT_BELOW_INVOCATIONS`] invocations and K is long enough to share
-/// out in slices of at least [`MIN_K_PER_SPLIT`]. The tiled variant never splits.
-fn k_splits(g: &Gemm) -> (usize, usize) {
-    let k = g.k.max(1);
-    let blocks = g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK);
-    if g.variant != MatmulVariant::Register || blocks >= SPLIT_BELOW_INVOCATIONS {
-        return (1, k);
-    }
-    let wanted = SPLIT_BELOW_INVOCATIONS
-        .div_ceil(blocks.max(1))
-        .min(k / MIN_K_PER_SPLIT)
-        .max(1);
-    // Whole vec4s per split where K is, for the entries that read 4 k at a time.
-    let mut per_split = k.div_ceil(wanted);
-    if k.is_multiple_of(4) {
-        per_split = per_split.next_multiple_of(4);
-    }
-    (k.div_ceil(per_split), per_split)
-}
-
-/// Lanes of one k chunk in `matmul_k_lanes` (K_LANES in the WGSL).
-const K_LANES: usize = 8;
-
-/// (splits, chunk length) of a product on `matmul_k_lanes`: K in chunks of at least
-/// K_LANES x [`MIN_K_PER_SPLIT`], K_LANES splits per chunk, as many chunks as give
-/// [`SPLIT_BELOW_INVOCATIONS`] invocations.
-fn k_lane_splits(g: &Gemm) -> (usize, usize) {
-    let k = g.k.max(1);
-    let blocks = g.batch * g.m.div_ceil(BLOCK) * g.n.div_ceil(BLOCK);
-    let chunks = SPLIT_BELOW_INVOCATIONS
-        .div_ceil(K_LANES * blocks.max(1))
-        .min(k / (K_LANES * MIN_K_PER_SPLIT))
-        .max(1);
-    // whole vec4s, for `matmul_k_lanes4`
-    let chunk = k.div_ceil(chunks).next_multiple_of(4);
-    (K_LANES * k.div_ceil(chunk), chunk)
+    Ok(())
 }
 
 /// `a @ b` over the last two axes (`[.., m, k] @ [.., k, n]`, both of rank 2 or more) with
@@ -620,9 +377,8 @@ pub fn linear_with(
     ))
 }
 
-/// `leaky_relu(linear(x, w, bias), slope)` as one op: on subgroup devices the leaky ReLU
-/// runs in the product's epilogue where its kernel has one ([`gemm_epilogue`]: D_occ's
-/// 16384-row hidden layers), saving a pass that reads and writes the activation; elsewhere
+/// `leaky_relu(linear(x, w, bias), slope)` as one op: the leaky ReLU runs in the product's
+/// epilogue where the planned kernel has one ([`gemm_epilogue`]), saving a pass that reads and writes the activation; elsewhere
 /// it runs after the product. The backward needs only the output: for a slope >= 0 the
 /// output is positive exactly where the product is (a negative slope runs as the two ops).
 pub fn linear_leaky_relu_with(

@@ -9,12 +9,17 @@
 //! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
 //! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]). On GPUs the three passes
 //! run as workgroup-tiled implicit GEMMs instead ([`Conv3dVariant`], conv3d_tiled.rs).
-use bytemuck::{Pod, Zeroable};
-
+use super::conv3d_plan::{
+    is_pointwise, plan_backward_bias, plan_backward_input, plan_backward_weight,
+    plan_forward, plan_forward_repack, route, BackwardInputPlan, ConvLaunch, Conv3dRoute,
+    WIN_MAX, Z_MAX,
+};
+pub use super::conv3d_plan::weight_grad_splits;
 use super::conv3d_tiled;
 use super::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
+use super::policy::Capabilities;
 pub use super::reference::Conv3dShape;
-use crate::gpu::{workgroups_for, Arg, Kernel, Launch, Workgroups};
+use crate::gpu::{Arg, Kernel, Launch};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
@@ -34,56 +39,8 @@ pub static KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/conv3d.wgsl"),
 };
 
-/// Invocations per workgroup of the 1-D entry points (also the bias reduction's width,
-/// which must be a power of two <= 256).
-const WG: usize = 64;
-/// Channel block of forward / backward-input (CO_TILE in the WGSL).
-const CO_TILE: usize = 8;
-/// Largest z block per invocation of forward / backward-input (Z_MAX in the WGSL).
-const Z_MAX: usize = 16;
-
-/// z positions per invocation of forward / backward-input (the Z_TILE override) for a z
-/// extent: 16 (each loaded weight feeds twice the FMAs of 8) for kernel 3 on extents above
-/// 8, else 8. `cargo bench --bench kernels` (llvmpipe, Mesa 25.0.7), forward GFLOP per
-/// CPU-second, 8 -> 16: 32->32 32^3 b4 4.5 -> 6.4, 16->16 16^3 b8 5.2 -> 6.5. Only where
-/// lavapipe's compiler unrolls the 16-block's tap loops (GALLIVM_DEBUG=asm): with kernel
-/// 2 or 4, and in backward-input with stride 2, it does not, and the window is then
-/// indexed at run time lane by lane (3x slower than 8). Extents of 4 or less get 4 (the
-/// U-Net's 4^3 level computed half its z block as padding with 8): forward and
-/// backward-input 2.2x there, side by side (docs/benchmarks.md).
-fn z_tile(extent: usize, s: &Conv3dShape, backward_input: bool) -> usize {
-    if extent > 8 && s.kernel == 3 && (!backward_input || s.stride == 1) {
-        16
-    } else if extent <= 4 {
-        4
-    } else {
-        8
-    }
-}
-/// y rows per invocation of forward / backward-input (Y_TILE).
-const Y_TILE: usize = 2;
-/// Output-channel block of backward-weight (the BWW_CO override): 16, or 8 for
-/// c_out <= 8, where a 16-block would compute as many padding channels as real ones.
-fn bww_co(s: &Conv3dShape) -> usize {
-    if s.c_out <= 8 {
-        8
-    } else {
-        16
-    }
-}
-/// Private z-window capacity (WIN_MAX).
-const WIN_MAX: usize = 34;
-/// Invocations the split-K weight gradient aims for (enough to fill the device; more
-/// splits cost partial sums written and reduced).
-const WEIGHT_GRAD_INVOCATIONS: usize = 4096;
-/// At most this many splits: the reduce sums the splits serially per weight, and a conv
-/// with few invocations per split (c_in 1) would otherwise get thousands of them.
-const MAX_WEIGHT_GRAD_SPLITS: usize = 512;
-
-/// Route k=1, stride 1, pad 0 convs to the matmul kernel. `cargo bench --bench kernels`,
-/// llvmpipe (Mesa 25.0.7), 16->32 32^3 b8, GFLOP per CPU-second conv kernel vs matmul:
-/// forward 3.7 vs 4.0, backward-input 5.0 vs 5.8, backward-weight 1.2 vs 6.2 (the
-/// split-K weight gradient has one tap per invocation there, so it is load-bound).
+/// Route k=1, stride 1, pad 0 convs to the matmul kernels (`conv3d_plan::route`): they
+/// run faster there in all three passes (docs/lavapipe.md).
 pub const POINTWISE_VIA_MATMUL: bool = true;
 
 /// Which kernels run the k > 1 convs (the 1x1x1 ones go to the matmul kernel's variant).
@@ -104,49 +61,6 @@ impl Conv3dVariant {
             Conv3dVariant::Tiled
         } else {
             Conv3dVariant::Register
-        }
-    }
-}
-
-/// Mirrors `Conv3dParams` in the WGSL (16 u32).
-#[repr(C)]
-#[derive(Clone, Copy, Default, Pod, Zeroable)]
-struct Conv3dParams {
-    batch: u32,
-    c_in: u32,
-    c_out: u32,
-    c_out_padded: u32,
-    in_x: u32,
-    in_y: u32,
-    in_z: u32,
-    c_in_padded: u32,
-    out_x: u32,
-    out_y: u32,
-    out_z: u32,
-    rows_per_split: u32,
-    splits: u32,
-    count: u32,
-    pad: [u32; 2],
-}
-
-impl Conv3dParams {
-    fn new(s: &Conv3dShape) -> Self {
-        let o = s.out_dims();
-        // Every tensor is under the storage-binding cap (at most 4 GiB), so element counts
-        // and dims fit in u32.
-        Conv3dParams {
-            batch: s.batch as u32,
-            c_in: s.c_in as u32,
-            c_out: s.c_out as u32,
-            c_out_padded: s.c_out.next_multiple_of(CO_TILE) as u32,
-            in_x: s.in_dims[0] as u32,
-            in_y: s.in_dims[1] as u32,
-            in_z: s.in_dims[2] as u32,
-            c_in_padded: s.c_in.next_multiple_of(CO_TILE) as u32,
-            out_x: o[0] as u32,
-            out_y: o[1] as u32,
-            out_z: o[2] as u32,
-            ..Default::default()
         }
     }
 }
@@ -202,29 +116,9 @@ pub fn conv3d_shape(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Re
     Ok(shape)
 }
 
-fn constants(s: &Conv3dShape) -> Vec<(&'static str, f64)> {
-    vec![
-        ("KSIZE", s.kernel as f64),
-        ("STRIDE", s.stride as f64),
-        ("PAD", s.pad as f64),
-        ("WG", WG as f64),
-    ]
-}
-
-/// Set the override constant `name` (present in `constants`) to `value`.
-fn set_constant(constants: &mut [(&'static str, f64)], name: &str, value: usize) {
-    for c in constants.iter_mut().filter(|c| c.0 == name) {
-        c.1 = value as f64;
-    }
-}
-
 fn out_shape(s: &Conv3dShape) -> Vec<usize> {
     let o = s.out_dims();
     vec![s.batch, s.c_out, o[0], o[1], o[2]]
-}
-
-fn is_pointwise(s: &Conv3dShape) -> bool {
-    s.kernel == 1 && s.stride == 1 && s.pad == 0
 }
 
 /// Compile the family without wgpu's runtime bounds checks.
@@ -251,55 +145,15 @@ fn trust(x: &Tensor) {
     }
 }
 
-/// `entry` on conv3d, or its `_subgroup` twin `twin` on conv3d_subgroup where whole
-/// subgroups share (b, channel block) in forward / backward-input, (split, channel block) in
-/// backward-weight: where the `per_block` invocations of one such block are a multiple of
-/// the subgroup size, and `twin_fits` holds (the vec4 stores of the forward and
-/// input-gradient twins: their output's z extent a multiple of 4).
-fn entry_for(
-    x: &Tensor,
-    per_block: usize,
-    twin_fits: bool,
-    entry: &'static str,
-    twin: &'static str,
-) -> (&'static Kernel, &'static str) {
-    let subgroup = twin_fits
-        && x.gpu()
-            .subgroup_lanes()
-            .is_some_and(|s| per_block.is_multiple_of(s as usize));
-    if subgroup {
-        (&KERNEL_SUBGROUP, twin)
-    } else {
-        (&KERNEL, entry)
-    }
-}
-
-fn launch(
-    x: &Tensor,
-    entry: &'static str,
-    constants: &[(&'static str, f64)],
-    params: &Conv3dParams,
-    args: &[Arg<'_>],
-    workgroups: Workgroups,
-) -> Result<()> {
-    launch_on((&KERNEL, entry), x, constants, params, args, workgroups)
-}
-
-fn launch_on(
-    (kernel, entry): (&'static Kernel, &'static str),
-    x: &Tensor,
-    constants: &[(&'static str, f64)],
-    params: &Conv3dParams,
-    args: &[Arg<'_>],
-    workgroups: Workgroups,
-) -> Result<()> {
+/// Record one planned dispatch.
+fn launch(x: &Tensor, l: &ConvLaunch, args: &[Arg<'_>]) -> Result<()> {
     x.gpu().launch(&Launch {
-        kernel,
-        entry,
-        constants,
-        params: bytemuck::bytes_of(params),
+        kernel: l.kernel(),
+        entry: l.entry,
+        constants: &l.constants,
+        params: bytemuck::bytes_of(&l.params),
         args,
-        workgroups,
+        workgroups: l.workgroups,
     })
 }
 
@@ -311,46 +165,32 @@ pub fn forward_raw(
     s: &Conv3dShape,
 ) -> Result<Tensor> {
     trust(x);
-    let c = constants(s);
-    let p = Conv3dParams::new(s);
-    let taps = s.kernel.pow(3);
-    let len = s.c_in * taps * p.c_out_padded as usize;
-    let packed = packed_weight(w, "conv3d_repack_weight_forward", &c, &p, len, s)?;
+    let repack = plan_forward_repack(s);
+    let packed = packed_weight(w, &repack, s)?;
     forward_packed(x, &packed, bias, s)
 }
 
-/// `w` repacked by the repack entry `entry` (`len` floats), or the repack kept on the
-/// weight's buffer since its contents last changed ([`Storage::derived`]): sampling runs
-/// every conv of the U-Net 50 times per shape on the same weights, and the 16 repacks per
-/// step were 7 % of a DDIM step's GPU time at batch 1 (`cargo bench --bench sample --
-/// --profile`). Training updates the weights every step, so it repacks as before.
+/// `w` repacked by the planned `repack` (four floats per invocation), or the repack kept on the weight's buffer since its contents
+/// last changed ([`Storage::derived`]): sampling runs every conv many times on the same
+/// weights, so it repacks each once; training updates the weights every step and repacks
+/// as before.
 ///
 /// [`Storage::derived`]: crate::gpu::Storage::derived
-fn packed_weight(
-    w: &Tensor,
-    entry: &'static str,
-    constants: &[(&'static str, f64)],
-    p: &Conv3dParams,
-    len: usize,
-    s: &Conv3dShape,
-) -> Result<Tensor> {
-    let flip = constants
+fn packed_weight(w: &Tensor, repack: &ConvLaunch, s: &Conv3dShape) -> Result<Tensor> {
+    let flip = repack
+        .constants
         .iter()
         .any(|&(name, v)| name == "FLIP_TAPS" && v != 0.0);
-    let key = (entry, [s.c_in, s.c_out, s.kernel, usize::from(flip)]);
+    let key = (repack.entry, [s.c_in, s.c_out, s.kernel, usize::from(flip)]);
     let writes = w.storage().writes();
     if let Some(packed) = w.storage().derived::<Tensor>(&key) {
         return Ok(packed);
     }
-    let packed = Tensor::empty(w.gpu(), &[len])?;
+    let packed = Tensor::empty(w.gpu(), &[repack.invocations * 4])?;
     launch(
         w,
-        entry,
-        constants,
-        p,
+        repack,
         &[Arg::read(w.storage()), Arg::write(packed.storage())],
-        // one invocation per 4 packed channels (the padded channel counts are multiples of 8)
-        workgroups_for(len / 4, WG),
     )?;
     w.storage().set_derived(key, packed.clone(), writes);
     Ok(packed)
@@ -363,280 +203,100 @@ fn forward_packed(
     bias: Option<&Tensor>,
     s: &Conv3dShape,
 ) -> Result<Tensor> {
-    let gpu = x.gpu();
-    let mut with_bias = constants(s);
-    with_bias.push(("HAS_BIAS", if bias.is_some() { 1.0 } else { 0.0 }));
-    let z = z_tile(s.out_dims()[2], s, false);
-    with_bias.push(("Z_TILE", z as f64));
-    let p = Conv3dParams::new(s);
-    let y = Tensor::empty(gpu, &out_shape(s))?;
-    let o = s.out_dims();
-    // one invocation per (b, 8-channel block, ox, pair of oy, block of Z_TILE z)
-    let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
-    let n = s.batch * (p.c_out_padded as usize / CO_TILE) * per_block;
-    // The twin with vec4 z windows where the input's rows are whole vec4s, else the one that
-    // picks its windows out of aligned vec4s, which needs the binding to cover x's last vec4
-    // (it does below the binding cap).
-    let aligned = s.in_dims[2].is_multiple_of(4);
-    let twin = if aligned {
-        "conv3d_forward_subgroup_x4"
-    } else {
-        "conv3d_forward_subgroup"
-    };
-    let twin_fits = o[2].is_multiple_of(4) && (aligned || x.storage().vec4_view_covers());
-    // Small dispatches (the U-Net at batch 1) in smaller workgroups, so that every thread
-    // of a CPU adapter gets one: the 4^3 64-channel forward 13.2 -> 19.9 GFLOP/s
-    // (interleaved, docs/benchmarks.md).
-    let wg = gpu.workgroup_size_for(n, WG);
-    set_constant(&mut with_bias, "WG", wg);
-    launch_on(
-        entry_for(x, per_block, twin_fits, "conv3d_forward", twin),
+    let caps = Capabilities::of(x.gpu())?;
+    let l = plan_forward(s, bias.is_some(), x.storage().vec4_view_covers(), &caps);
+    let y = Tensor::empty(x.gpu(), &out_shape(s))?;
+    launch(
         x,
-        &with_bias,
-        &p,
+        &l,
         &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::read(bias.map_or(packed.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
-        workgroups_for(n, wg),
     )?;
     Ok(y)
 }
 
-/// The forward conv that computes the input gradient of a stride-1 conv `s`: gy
-/// convolved with the weight's taps flipped and its channel axes swapped, padded by
-/// k - 1 - pad (None where that is negative, or for stride 2). On lavapipe the
-/// backward-input kernel ran the 16^3 and 32^3 k3 layers at 30-32 % of the FMA ceiling,
-/// the forward kernel 40-44 % (51-57 % since its vec4 windows); 8^3 and 4^3 were equal
-/// either way (`cargo bench --bench kernels`, interleaved, docs/benchmarks.md).
-fn transposed_forward(s: &Conv3dShape) -> Option<Conv3dShape> {
-    if s.stride != 1 || s.pad + 1 > s.kernel {
-        return None;
-    }
-    Some(Conv3dShape {
-        batch: s.batch,
-        c_in: s.c_out,
-        c_out: s.c_in,
-        in_dims: s.out_dims(),
-        kernel: s.kernel,
-        stride: 1,
-        pad: s.kernel - 1 - s.pad,
-    })
-}
-
 /// Input gradient on the conv kernels: for stride 1 the forward kernel on the flipped
-/// weight ([`transposed_forward`]), for stride 2 the gather form of the transposed conv.
+/// weight ([`super::conv3d_plan::transposed_forward`]), for stride 2 the gather form of
+/// the transposed conv.
 pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(gy);
-    let gpu = gy.gpu();
-    let mut c = constants(s);
-    let p = Conv3dParams::new(s);
-    let taps = s.kernel.pow(3);
-    let len = s.c_out * taps * p.c_in_padded as usize;
-    let transposed = transposed_forward(s);
-    c.push(("FLIP_TAPS", if transposed.is_some() { 1.0 } else { 0.0 }));
-    let packed = packed_weight(w, "conv3d_repack_weight_backward_input", &c, &p, len, s)?;
-    if let Some(t) = transposed {
-        return forward_packed(gy, &packed, None, &t);
+    let caps = Capabilities::of(gy.gpu())?;
+    match plan_backward_input(s, &caps) {
+        BackwardInputPlan::Transposed { repack, forward } => {
+            let packed = packed_weight(w, &repack, s)?;
+            forward_packed(gy, &packed, None, &forward)
+        }
+        BackwardInputPlan::Gather { repack, gather } => {
+            let packed = packed_weight(w, &repack, s)?;
+            let i = s.in_dims;
+            let gx = Tensor::empty(gy.gpu(), &[s.batch, s.c_in, i[0], i[1], i[2]])?;
+            launch(
+                gy,
+                &gather,
+                &[
+                    Arg::read(gy.storage()),
+                    Arg::read(packed.storage()),
+                    Arg::write(gx.storage()),
+                ],
+            )?;
+            Ok(gx)
+        }
     }
-    let i = s.in_dims;
-    let gx = Tensor::empty(gpu, &[s.batch, s.c_in, i[0], i[1], i[2]])?;
-    let z = z_tile(i[2], s, true);
-    // one invocation per (b, 8-channel ci block, ix, pair of iy, block of Z_TILE z)
-    let per_block = i[0] * i[1].div_ceil(Y_TILE) * i[2].div_ceil(z);
-    let n = s.batch * (p.c_in_padded as usize / CO_TILE) * per_block;
-    let mut with_z = c.clone();
-    with_z.push(("Z_TILE", z as f64));
-    launch_on(
-        entry_for(
-            gy,
-            per_block,
-            i[2].is_multiple_of(4),
-            "conv3d_backward_input",
-            "conv3d_backward_input_subgroup",
-        ),
-        gy,
-        &with_z,
-        &p,
-        &[
-            Arg::read(gy.storage()),
-            Arg::read(packed.storage()),
-            Arg::write(gx.storage()),
-        ],
-        workgroups_for(n, WG),
-    )?;
-    Ok(gx)
-}
-
-/// (splits, output rows per split) of the split-K weight gradient: about
-/// [`WEIGHT_GRAD_INVOCATIONS`] invocations, at most one split per output row (b, x, y).
-pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
-    let o = s.out_dims();
-    let rows = s.batch * o[0] * o[1];
-    let per_split = s.c_out.div_ceil(bww_co(s)) * s.c_in * s.kernel;
-    let wanted = WEIGHT_GRAD_INVOCATIONS
-        .div_ceil(per_split)
-        .clamp(1, rows.clamp(1, MAX_WEIGHT_GRAD_SPLITS));
-    let rows_per_split = rows.div_ceil(wanted).max(1);
-    (rows.div_ceil(rows_per_split), rows_per_split)
 }
 
 /// Weight gradient [c_out, c_in, k, k, k] on the conv kernels: gy to channels-last, the
-/// split-K GEMM, the reduce over splits.
+/// split-K GEMM, the reduce over splits; or, for convs of few (c_in, tap) pairs, the
+/// lanes kernel on gy as it is, then the reduce.
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(x);
-    if s.c_in * s.kernel.pow(3) <= BWL_PAIRS {
-        return backward_weight_lanes(x, gy, s);
-    }
     let gpu = x.gpu();
-    let mut c = constants(s);
-    c.push(("BWW_CO", bww_co(s) as f64));
-    let mut p = Conv3dParams::new(s);
-    let (splits, rows_per_split) = weight_grad_splits(s);
-    p.splits = splits as u32;
-    p.rows_per_split = rows_per_split as u32;
-    p.count = s.weight_len() as u32;
-    p.c_out_padded = s.c_out.next_multiple_of(bww_co(s)) as u32;
-    let cop = p.c_out_padded as usize;
-    let o = s.out_dims();
-    let packed = Tensor::empty(gpu, &[s.batch * o.iter().product::<usize>() * cop])?;
+    let plan = plan_backward_weight(s, &Capabilities::of(gpu)?);
+    // The operand the main kernel reads gy from: packed channels-last, or as it is.
+    let packed = match &plan.pack {
+        Some((pack, len)) => {
+            let packed = Tensor::empty(gpu, &[*len])?;
+            launch(
+                x,
+                pack,
+                &[Arg::read(gy.storage()), Arg::write(packed.storage())],
+            )?;
+            packed
+        }
+        None => gy.clone(),
+    };
+    let partial = Tensor::empty(gpu, &[plan.partial_len])?;
     launch(
         x,
-        "conv3d_pack_channels_last",
-        &c,
-        &p,
-        &[Arg::read(gy.storage()), Arg::write(packed.storage())],
-        // one invocation per (b, voxel)
-        workgroups_for(packed.numel() / cop, WG),
-    )?;
-    let taps = s.kernel.pow(3);
-    let partial = Tensor::empty(gpu, &[splits * cop * s.c_in * taps])?;
-    // one invocation per (split, BWW_CO-channel block, ci, kd)
-    let per_block = s.c_in * s.kernel;
-    let n = splits * (cop / bww_co(s)) * per_block;
-    launch_on(
-        entry_for(
-            x,
-            per_block,
-            true,
-            "conv3d_backward_weight",
-            "conv3d_backward_weight_subgroup",
-        ),
-        x,
-        &c,
-        &p,
+        &plan.main,
         &[
             Arg::read(x.storage()),
             Arg::read(packed.storage()),
             Arg::write(partial.storage()),
         ],
-        workgroups_for(n, WG),
     )?;
-    reduce_splits(x, &partial, &c, &p, s)
-}
-
-/// The weight gradient [c_out, c_in, k, k, k]: the split-K `partial`s summed
-/// (`p.splits` of them, `p.c_out_padded` channels each).
-fn reduce_splits(
-    x: &Tensor,
-    partial: &Tensor,
-    c: &[(&'static str, f64)],
-    p: &Conv3dParams,
-    s: &Conv3dShape,
-) -> Result<Tensor> {
     let k = s.kernel;
-    let gw = Tensor::empty(x.gpu(), &[s.c_out, s.c_in, k, k, k])?;
-    // on vec4s of neighbouring weights where their count allows (split sizes always do)
-    let vec4 = gw.numel().is_multiple_of(4);
+    let gw = Tensor::empty(gpu, &[s.c_out, s.c_in, k, k, k])?;
     launch(
         x,
-        if vec4 {
-            "conv3d_backward_weight_reduce_vec4"
-        } else {
-            "conv3d_backward_weight_reduce"
-        },
-        c,
-        p,
+        &plan.reduce,
         &[Arg::read(partial.storage()), Arg::write(gw.storage())],
-        workgroups_for(if vec4 { gw.numel() / 4 } else { gw.numel() }, WG),
     )?;
     Ok(gw)
-}
-
-/// Most (ci, tap) pairs of `conv3d_backward_weight_lanes` (BWL_PAIRS in the WGSL).
-const BWL_PAIRS: usize = 8;
-/// Lanes that share a chunk of output rows there (BWL_LANES in the WGSL).
-const BWL_LANES: usize = 8;
-
-/// Weight gradient of a conv with at most [`BWL_PAIRS`] (ci, tap) pairs (the 1-channel k2
-/// first conv) on `conv3d_backward_weight_lanes`: gy read channels-first, no pack, splits
-/// in groups of [`BWL_LANES`] sharing a chunk of output rows, then the usual reduce. Its
-/// `_x4` twin (4 z per lane and step, gy as vec4s) where every lane gets a quad of each
-/// row: the first conv's weight gradient 1.3-1.7x, interleaved (docs/benchmarks.md).
-fn backward_weight_lanes(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
-    let gpu = x.gpu();
-    let c = constants(s);
-    let mut p = Conv3dParams::new(s);
-    let o = s.out_dims();
-    let rows = s.batch * o[0] * o[1];
-    let co_blocks = s.c_out.div_ceil(CO_TILE);
-    let chunks = WEIGHT_GRAD_INVOCATIONS
-        .div_ceil(BWL_LANES * co_blocks)
-        .clamp(1, rows.clamp(1, MAX_WEIGHT_GRAD_SPLITS / BWL_LANES));
-    let rows_per_chunk = rows.div_ceil(chunks).max(1);
-    let splits = BWL_LANES * rows.div_ceil(rows_per_chunk);
-    p.splits = splits as u32;
-    p.rows_per_split = rows_per_chunk as u32;
-    p.count = s.weight_len() as u32;
-    p.c_out_padded = (co_blocks * CO_TILE) as u32;
-    let partial = Tensor::empty(
-        gpu,
-        &[splits * co_blocks * CO_TILE * s.c_in * s.kernel.pow(3)],
-    )?;
-    // 4 output z per lane and step where gy's rows are whole vec4s and every lane gets a quad
-    let entry = if o[2].is_multiple_of(4) && o[2] / 4 >= BWL_LANES {
-        "conv3d_backward_weight_lanes_x4"
-    } else {
-        "conv3d_backward_weight_lanes"
-    };
-    launch(
-        x,
-        entry,
-        &c,
-        &p,
-        &[
-            Arg::read(x.storage()),
-            Arg::read(gy.storage()),
-            Arg::write(partial.storage()),
-        ],
-        workgroups_for(splits * co_blocks, WG),
-    )?;
-    reduce_splits(x, &partial, &c, &p, s)
 }
 
 /// Bias gradient [c_out]: gy summed over batch and voxels, one workgroup per channel.
 pub fn backward_bias_raw(gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(gy);
-    let groups = u32::try_from(s.c_out)
-        .ok()
-        .filter(|&n| n <= gy.gpu().limits().max_compute_workgroups_per_dimension)
-        .ok_or_else(|| Error::shape(format!("conv3d bias gradient: {} channels", s.c_out)))?;
+    let l = plan_backward_bias(s, &Capabilities::of(gy.gpu())?)?;
     let gb = Tensor::empty(gy.gpu(), &[s.c_out])?;
-    // gy as vec4s where each channel's voxels are whole vec4s
-    let vec4 = s.out_dims().iter().product::<usize>().is_multiple_of(4);
     launch(
         gy,
-        if vec4 {
-            "conv3d_backward_bias_vec4"
-        } else {
-            "conv3d_backward_bias"
-        },
-        &constants(s),
-        &Conv3dParams::new(s),
+        &l,
         &[Arg::read(gy.storage()), Arg::write(gb.storage())],
-        Workgroups::Grid([groups, 1, 1]),
     )?;
     Ok(gb)
 }
@@ -752,18 +412,11 @@ pub fn conv3d_with(
             )));
         }
     }
-    let via_matmul = POINTWISE_VIA_MATMUL && is_pointwise(&s);
-    let variant = match conv_variant {
-        Conv3dVariant::Register => MatmulVariant::Register,
-        Conv3dVariant::Tiled => MatmulVariant::Tiled,
-    };
-    let tiled = conv_variant == Conv3dVariant::Tiled;
-    let y = if via_matmul {
-        pointwise_forward_raw(x, w, bias, &s, variant)?
-    } else if tiled {
-        conv3d_tiled::forward_raw(x, w, bias, &s)?
-    } else {
-        forward_raw(x, w, bias, &s)?
+    let route = route(&s, conv_variant);
+    let y = match route {
+        Conv3dRoute::Pointwise(variant) => pointwise_forward_raw(x, w, bias, &s, variant)?,
+        Conv3dRoute::Tiled => conv3d_tiled::forward_raw(x, w, bias, &s)?,
+        Conv3dRoute::Register => forward_raw(x, w, bias, &s)?,
     };
     let mut inputs = vec![x, w];
     inputs.extend(bias);
@@ -775,26 +428,22 @@ pub fn conv3d_with(
             let (x, w) = (&inputs[0], &inputs[1]);
             let gx = x
                 .requires_grad()
-                .then(|| {
-                    if via_matmul {
+                .then(|| match route {
+                    Conv3dRoute::Pointwise(variant) => {
                         pointwise_backward_input_raw(gy, w, &s, variant)
-                    } else if tiled {
-                        conv3d_tiled::backward_input_raw(gy, w, &s)
-                    } else {
-                        backward_input_raw(gy, w, &s)
                     }
+                    Conv3dRoute::Tiled => conv3d_tiled::backward_input_raw(gy, w, &s),
+                    Conv3dRoute::Register => backward_input_raw(gy, w, &s),
                 })
                 .transpose()?;
             let gw = w
                 .requires_grad()
-                .then(|| {
-                    if via_matmul {
+                .then(|| match route {
+                    Conv3dRoute::Pointwise(variant) => {
                         pointwise_backward_weight_raw(x, gy, &s, variant)
-                    } else if tiled {
-                        conv3d_tiled::backward_weight_raw(x, gy, &s)
-                    } else {
-                        backward_weight_raw(x, gy, &s)
                     }
+                    Conv3dRoute::Tiled => conv3d_tiled::backward_weight_raw(x, gy, &s),
+                    Conv3dRoute::Register => backward_weight_raw(x, gy, &s),
                 })
                 .transpose()?;
             let mut grads = vec![gx, gw];

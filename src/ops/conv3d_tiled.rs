@@ -5,6 +5,7 @@
 //! and the tests run both there against the same CPU reference.
 use bytemuck::{Pod, Zeroable};
 
+use super::policy::CONV_TILED_WEIGHT_GRAD_WORKGROUPS;
 use super::reference::Conv3dShape;
 use crate::gpu::{Arg, Kernel, Launch, Workgroups};
 use crate::tensor::Tensor;
@@ -19,37 +20,34 @@ pub static KERNEL: Kernel = Kernel {
 const BN: usize = 64;
 /// K slice staged per step (BK).
 const BK: usize = 16;
-/// Workgroups the split-K weight gradient aims for: a few per streaming multiprocessor of
-/// a large GPU (132 on an H100), so that K = batch x voxels is spread over the device.
-const WEIGHT_GRAD_WORKGROUPS: usize = 1024;
 /// The per-dimension workgroup limit WebGPU guarantees.
 const MAX_GRID: usize = 65535;
 
 /// Mirrors `TiledParams` in the WGSL (16 u32).
 #[repr(C)]
-#[derive(Clone, Copy, Default, Pod, Zeroable)]
-struct TiledParams {
-    m: u32,
-    n: u32,
-    k: u32,
-    k_per_split: u32,
-    batch: u32,
-    c_in: u32,
-    c_out: u32,
-    pad0: u32,
-    in_x: u32,
-    in_y: u32,
-    in_z: u32,
-    pad1: u32,
-    out_x: u32,
-    out_y: u32,
-    out_z: u32,
-    pad2: u32,
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable)]
+pub struct TiledParams {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    pub k_per_split: u32,
+    pub batch: u32,
+    pub c_in: u32,
+    pub c_out: u32,
+    pub pad0: u32,
+    pub in_x: u32,
+    pub in_y: u32,
+    pub in_z: u32,
+    pub pad1: u32,
+    pub out_x: u32,
+    pub out_y: u32,
+    pub out_z: u32,
+    pub pad2: u32,
 }
 
 /// Which GEMM a launch computes (the MODE override).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Mode {
+pub enum Mode {
     Forward = 0,
     BackwardInput = 1,
     BackwardWeight = 2,
@@ -117,38 +115,67 @@ fn grid(p: &TiledParams) -> Result<Workgroups> {
     Ok(Workgroups::Grid([x as u32, rows as u32, z as u32]))
 }
 
-fn launch(
-    x: &Tensor,
-    s: &Conv3dShape,
-    mode: Mode,
-    has_bias: bool,
-    p: &TiledParams,
-    args: &[Arg<'_>],
-    workgroups: Workgroups,
-) -> Result<()> {
+/// One dispatch of `conv3d_tiled`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TiledPlan {
+    pub constants: Vec<(&'static str, f64)>,
+    pub params: TiledParams,
+    pub workgroups: Workgroups,
+    /// K splits of the weight gradient (1 for the other modes): the output holds this many
+    /// partial gradients, summed after.
+    pub splits: usize,
+}
+
+/// The launch of `mode` on `s`: TM by the GEMM's rows, the grid over its tiles, and for
+/// the weight gradient the K splits ([`weight_grad_splits`]). Err where the grid would
+/// exceed the per-dimension limit WebGPU guarantees.
+pub fn plan(s: &Conv3dShape, mode: Mode, has_bias: bool) -> Result<TiledPlan> {
+    let mut p = TiledParams::new(s, mode)?;
+    let tm = rows_per_invocation(p.m as usize);
+    let (workgroups, splits) = if mode == Mode::BackwardWeight {
+        let (splits, per_split) = weight_grad_splits(s);
+        p.k_per_split = per_split as u32;
+        let rows = s.c_out.div_ceil(16 * tm);
+        let cols = (p.n as usize).div_ceil(BN);
+        if rows > MAX_GRID || cols > MAX_GRID {
+            return Err(Error::shape(format!(
+                "conv3d (tiled) weight gradient of {s:?} needs more workgroups than a grid holds"
+            )));
+        }
+        (Workgroups::Grid([cols as u32, rows as u32, splits as u32]), splits)
+    } else {
+        (grid(&p)?, 1)
+    };
+    let flag = |on: bool| if on { 1.0 } else { 0.0 };
+    Ok(TiledPlan {
+        constants: vec![
+            ("MODE", mode as u32 as f64),
+            ("KSIZE", s.kernel as f64),
+            ("STRIDE", s.stride as f64),
+            ("PAD", s.pad as f64),
+            ("TM", tm as f64),
+            ("HAS_BIAS", flag(has_bias)),
+        ],
+        params: p,
+        workgroups,
+        splits,
+    })
+}
+
+fn launch(x: &Tensor, plan: &TiledPlan, args: &[Arg<'_>]) -> Result<()> {
     // SAFETY: every load is guarded by its GEMM bounds (k < the split's end, m < M,
     // n < N) and by the conv's extents (read_x / read_gy_gather return zero outside), the
     // stores by m < M and n < N, and the workgroup tiles are indexed below BK x 65 by
     // construction; tests/ops_conv3d.rs runs every (kernel, stride, padding) on odd
     // sizes and odd channel counts through all three modes.
     unsafe { x.gpu().trust_kernel_family(KERNEL.family) };
-    let flag = |on: bool| if on { 1.0 } else { 0.0 };
-    let tm = rows_per_invocation(p.m as usize);
-    let constants = [
-        ("MODE", mode as u32 as f64),
-        ("KSIZE", s.kernel as f64),
-        ("STRIDE", s.stride as f64),
-        ("PAD", s.pad as f64),
-        ("TM", tm as f64),
-        ("HAS_BIAS", flag(has_bias)),
-    ];
     x.gpu().launch(&Launch {
         kernel: &KERNEL,
         entry: "conv3d_tiled",
-        constants: &constants,
-        params: bytemuck::bytes_of(p),
+        constants: &plan.constants,
+        params: bytemuck::bytes_of(&plan.params),
         args,
-        workgroups,
+        workgroups: plan.workgroups,
     })
 }
 
@@ -164,13 +191,9 @@ pub fn forward_raw(
     if y.numel() == 0 {
         return Ok(y);
     }
-    let p = TiledParams::new(s, Mode::Forward)?;
     launch(
         x,
-        s,
-        Mode::Forward,
-        bias.is_some(),
-        &p,
+        &plan(s, Mode::Forward, bias.is_some())?,
         &[
             Arg::read(w.storage()),
             Arg::read(x.storage()),
@@ -178,7 +201,6 @@ pub fn forward_raw(
             Arg::read(bias.map_or(w.storage(), |b| b.storage())),
             Arg::write(y.storage()),
         ],
-        grid(&p)?,
     )?;
     Ok(y)
 }
@@ -190,31 +212,26 @@ pub fn backward_input_raw(gy: &Tensor, w: &Tensor, s: &Conv3dShape) -> Result<Te
     if gx.numel() == 0 {
         return Ok(gx);
     }
-    let p = TiledParams::new(s, Mode::BackwardInput)?;
     launch(
         gy,
-        s,
-        Mode::BackwardInput,
-        false,
-        &p,
+        &plan(s, Mode::BackwardInput, false)?,
         &[
             Arg::read(w.storage()),
             Arg::read(gy.storage()),
             Arg::read(w.storage()),
             Arg::write(gx.storage()),
         ],
-        grid(&p)?,
     )?;
     Ok(gx)
 }
 
 /// (splits, K elements per split) of the tiled weight gradient: about
-/// [`WEIGHT_GRAD_WORKGROUPS`] workgroups, each split a multiple of the K slice.
+/// [`CONV_TILED_WEIGHT_GRAD_WORKGROUPS`] workgroups, each split a multiple of the K slice.
 pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
     let k = s.batch * s.out_dims().iter().product::<usize>();
     let tiles = s.c_out.div_ceil(16 * rows_per_invocation(s.c_out))
         * (s.c_in * s.kernel.pow(3)).div_ceil(BN);
-    let wanted = WEIGHT_GRAD_WORKGROUPS
+    let wanted = CONV_TILED_WEIGHT_GRAD_WORKGROUPS
         .div_ceil(tiles)
         .clamp(1, k.div_ceil(BK).clamp(1, MAX_GRID));
     let per_split = k.div_ceil(wanted).next_multiple_of(BK);
@@ -226,35 +243,22 @@ pub fn weight_grad_splits(s: &Conv3dShape) -> (usize, usize) {
 pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     let k = s.kernel;
     let gpu = x.gpu();
-    let mut p = TiledParams::new(s, Mode::BackwardWeight)?;
-    if p.k == 0 {
+    if s.batch * s.out_dims().iter().product::<usize>() == 0 {
         return Tensor::zeros(gpu, &[s.c_out, s.c_in, k, k, k]);
     }
-    let (splits, per_split) = weight_grad_splits(s);
-    p.k_per_split = per_split as u32;
-    let rows = s.c_out.div_ceil(16 * rows_per_invocation(s.c_out));
-    let cols = (p.n as usize).div_ceil(BN);
-    if rows > MAX_GRID || cols > MAX_GRID {
-        return Err(Error::shape(format!(
-            "conv3d (tiled) weight gradient of {s:?} needs more workgroups than a grid holds"
-        )));
-    }
-    let partial = Tensor::empty(gpu, &[splits, s.c_out, s.c_in, k, k, k])?;
+    let plan = plan(s, Mode::BackwardWeight, false)?;
+    let partial = Tensor::empty(gpu, &[plan.splits, s.c_out, s.c_in, k, k, k])?;
     launch(
         x,
-        s,
-        Mode::BackwardWeight,
-        false,
-        &p,
+        &plan,
         &[
             Arg::read(gy.storage()),
             Arg::read(x.storage()),
             Arg::read(gy.storage()),
             Arg::write(partial.storage()),
         ],
-        Workgroups::Grid([cols as u32, rows as u32, splits as u32]),
     )?;
-    if splits == 1 {
+    if plan.splits == 1 {
         return super::reshape(&partial, &[s.c_out, s.c_in, k, k, k]);
     }
     super::sum(&partial, &[0], false)

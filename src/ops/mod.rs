@@ -3,6 +3,7 @@
 pub mod attention;
 mod chain;
 pub mod conv3d;
+pub mod conv3d_plan;
 pub mod conv3d_tiled;
 pub mod diffusion;
 pub mod elementwise;

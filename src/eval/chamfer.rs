@@ -190,3 +190,12 @@ pub fn chamfer_pairs(
     }
     Ok(out)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, ChamferParams { entry_count, chunks, _pad }),
+    ]
+}

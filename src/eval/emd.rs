@@ -152,3 +152,12 @@ pub fn approx_emd_pairs(
     }
     Ok(out)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, EmdParams { pair_count, chunks, n, level, next_level, _pad }),
+    ]
+}

@@ -23,3 +23,13 @@ pub mod prepared;
 pub mod quality;
 pub mod report;
 pub mod shapes;
+
+/// The params structs of eval's kernels against naga's layout of their WGSL.
+#[test]
+#[cfg(test)]
+fn every_eval_params_struct_matches_its_wgsl() {
+    let mut mirrors = emd::params_mirrors();
+    mirrors.extend(chamfer::params_mirrors());
+    let failures = crate::gpu::params_layout::check(&mirrors);
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}

@@ -5,6 +5,8 @@
 //! state sits behind mutexes, so test threads may share one `Gpu`. Recording order is the
 //! order in which threads take the recording lock.
 mod device;
+#[cfg(test)]
+pub(crate) mod params_layout;
 mod pipeline_cache;
 mod pool;
 mod profile;

@@ -340,3 +340,12 @@ fn backward(
     };
     Ok(vec![q.requires_grad().then_some(dq), dk, dv])
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, AttentionParams { batch, tokens, heads, blocks, scale, groups, pad1, pad2 }),
+    ]
+}

@@ -263,3 +263,12 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
     }
     super::sum(&partial, &[0], false)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, TiledParams { m, n, k, k_per_split, batch, c_in, c_out, pad0, in_x, in_y, in_z, pad1, out_x, out_y, out_z, pad2 }),
+    ]
+}

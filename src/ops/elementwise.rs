@@ -460,3 +460,12 @@ pub fn add_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
 pub fn mul_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
     unary(Unary::MulScalar(s), x)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, ElementwiseParams { n, rank, alpha, beta, a_strides, b_strides }),
+    ]
+}

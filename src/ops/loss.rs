@@ -205,3 +205,12 @@ fn loss_grad(
     })?;
     Ok(out)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, LossParams { n, partials, pad0, pad1 }),
+    ]
+}

@@ -339,6 +339,17 @@ fn k_lane_splits(g: &Gemm) -> (usize, usize) {
     (K_LANES * k.div_ceil(chunk), chunk)
 }
 
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, MatmulParams { m, n, k, batch, a_batch_stride, b_batch_stride, c_batch_stride, k_per_split }),
+        crate::gpu::params_layout::mirror!(KERNEL_SUBGROUP, MatmulParams { m, n, k, batch, a_batch_stride, b_batch_stride, c_batch_stride, k_per_split }),
+    ]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,6 +12,8 @@ pub mod matmul;
 pub mod matmul_plan;
 pub mod norm;
 pub mod optim;
+#[cfg(test)]
+pub(crate) mod params_layout;
 pub mod policy;
 pub mod ponq_head;
 pub mod qem_loss;

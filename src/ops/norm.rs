@@ -373,3 +373,12 @@ fn backward(
     }
     Ok(grads)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, NormParams { rows, row_len, n, batch, groups, eps, inv_group, pad0 }),
+    ]
+}

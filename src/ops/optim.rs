@@ -254,3 +254,12 @@ fn run_pair(
 fn vec4(t: &Tensor) -> bool {
     t.numel() % 4 == 0
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, OptimParams { n, chunk, out_offset, pad0, lr, beta1, beta2, eps, decay_factor, step_size, bias_correction2_sqrt, value }),
+    ]
+}

@@ -197,3 +197,12 @@ pub fn cholesky_quadric(raw: &Tensor, k: usize) -> Result<Tensor> {
 pub fn square_quadric(raw: &Tensor, k: usize) -> Result<Tensor> {
     run_head(Head::SquareQuadric, raw, k)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, HeadParams { items, n, cells, pad0, h, pad1 }),
+    ]
+}

@@ -329,3 +329,12 @@ pub fn qem_loss(
         },
     ))
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, QemParams { cells, grid_cells, partials, pad0, inv_samples, inv_points, pad1 }),
+    ]
+}

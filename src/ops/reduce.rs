@@ -213,3 +213,12 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize]) -> Result<Tensor> {
     let s = sum(g, &axes, true)?;
     super::shape::reshape(&s, shape)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, ReduceParams { outer, reduced, inner, chunks, chunk_len, scale, pad0, pad1 }),
+    ]
+}

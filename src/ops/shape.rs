@@ -241,3 +241,12 @@ pub fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
         },
     ))
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, ShapeParams { n, rank, offset, pad, strides }),
+    ]
+}

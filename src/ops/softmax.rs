@@ -88,3 +88,12 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
         Ok(vec![Some(dx)])
     }))
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, SoftmaxParams { rows, n, pad0, pad1 }),
+    ]
+}

@@ -206,3 +206,12 @@ fn check(grid: &Tensor, points: &Tensor) -> Result<(TrilinearParams, Vec<usize>)
         out_shape,
     ))
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, TrilinearParams { points, per_batch, channels, pad0, dims }),
+    ]
+}

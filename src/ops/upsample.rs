@@ -92,3 +92,12 @@ pub fn upsample2_backward_raw(gy: &Tensor, coarse: &[usize]) -> Result<Tensor> {
     }
     Ok(gx)
 }
+
+/// The params structs of this file and the kernel modules they mirror (checked against
+/// the WGSL by `gpu::params_layout`).
+#[cfg(test)]
+pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
+    vec![
+        crate::gpu::params_layout::mirror!(KERNEL, UpsampleParams { planes, in_x, in_y, in_z }),
+    ]
+}

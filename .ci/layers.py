@@ -35,7 +35,6 @@ ROOT_ITEMS = {"Error": "error", "GpuError": "error", "Result": "error", "wgpu": 
 # Known breaks of the rule (docs/architecture.md lists them); remove an entry once fixed.
 KNOWN = {
     ("model", "train"),   # model/bundle.rs: checkpoint kinds, loaders, meta_value
-    ("tensor", "ops"),    # tensor/mod.rs, tensor/param.rs: elementwise fill / add
 }
 
 

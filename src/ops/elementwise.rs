@@ -4,6 +4,9 @@
 //! `Tensor::from_op` with a backward made of GPU ops.
 use bytemuck::{Pod, Zeroable};
 
+use super::broadcast::broadcast_strides;
+/// numpy broadcasting of two shapes ([`super::broadcast`], also reachable here).
+pub use super::broadcast::broadcast_shapes;
 use super::MAX_RANK;
 use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
 use crate::tensor::Tensor;
@@ -93,50 +96,6 @@ pub fn fill_into(t: &Tensor, value: f32) -> Result<()> {
         &p,
         &[Arg::write(t.storage())],
     )
-}
-
-/// numpy broadcasting: align shapes on the right; each pair of dims must be equal or 1.
-pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<Vec<usize>> {
-    let rank = a.len().max(b.len());
-    let mut out = vec![0; rank];
-    for i in 0..rank {
-        let da = if i < rank - a.len() {
-            1
-        } else {
-            a[i - (rank - a.len())]
-        };
-        let db = if i < rank - b.len() {
-            1
-        } else {
-            b[i - (rank - b.len())]
-        };
-        out[i] = match (da, db) {
-            (x, y) if x == y => x,
-            (1, y) => y,
-            (x, 1) => x,
-            _ => {
-                return Err(Error::shape(format!(
-                    "shapes {a:?} and {b:?} do not broadcast (dim {i}: {da} vs {db})"
-                )))
-            }
-        };
-    }
-    Ok(out)
-}
-
-/// Strides of `shape` read as an operand of `out_shape` (0 on broadcast dims).
-pub(crate) fn broadcast_strides(shape: &[usize], out_shape: &[usize]) -> Vec<usize> {
-    let lead = out_shape.len() - shape.len();
-    let own = super::contiguous_strides(shape);
-    (0..out_shape.len())
-        .map(|d| {
-            if d < lead || shape[d - lead] == 1 {
-                0
-            } else {
-                own[d - lead]
-            }
-        })
-        .collect()
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -3,7 +3,7 @@
 //! Every backward is again a GEMM, using the kernel's TRANS_A / TRANS_B variants instead
 //! of explicit transposes. Products with few outputs and a long K (weight gradients)
 //! split K over more invocations and sum the splits.
-use super::elementwise::broadcast_shapes;
+use super::broadcast::broadcast_shapes;
 use super::matmul_plan::{plan, MatmulPlan};
 use super::policy::{log_gemm, Capabilities};
 use crate::gpu::{Arg, Gpu, Kernel, Launch};

@@ -1,6 +1,8 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod attention;
+mod autograd;
+pub mod broadcast;
 mod chain;
 pub mod conv3d;
 pub mod conv3d_plan;

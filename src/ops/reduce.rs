@@ -1,5 +1,6 @@
 //! Reductions (shaders/reduce.wgsl): sum and mean over axes or over everything, and the
-//! broadcast-undoing `sum_to_shape` used by every broadcasting backward.
+//! broadcast-undoing `sum_to_shape` used by every broadcasting backward (its axes from
+//! [`super::broadcast`]).
 use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{workgroups_for, Arg, Kernel, Launch};
@@ -193,23 +194,7 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize]) -> Result<Tensor> {
     if g.shape() == shape {
         return Ok(g.clone());
     }
-    let lead = g.rank().checked_sub(shape.len()).ok_or_else(|| {
-        Error::shape(format!(
-            "sum_to_shape: {:?} has lower rank than {shape:?}",
-            g.shape()
-        ))
-    })?;
-    let mut axes = Vec::new();
-    for d in 0..g.rank() {
-        if d < lead || (shape[d - lead] == 1 && g.shape()[d] != 1) {
-            axes.push(d);
-        } else if shape[d - lead] != g.shape()[d] {
-            return Err(Error::shape(format!(
-                "sum_to_shape: {:?} is not a broadcast of {shape:?}",
-                g.shape()
-            )));
-        }
-    }
+    let axes = super::broadcast::broadcast_axes(g.shape(), shape)?;
     let s = sum(g, &axes, true)?;
     super::shape::reshape(&s, shape)
 }

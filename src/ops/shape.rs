@@ -147,14 +147,14 @@ pub fn permute(x: &Tensor, perm: &[usize]) -> Result<Tensor> {
 
 /// Broadcast `x` to `shape` (numpy rules), materialized.
 pub fn expand(x: &Tensor, shape: &[usize]) -> Result<Tensor> {
-    let full = super::elementwise::broadcast_shapes(x.shape(), shape)?;
+    let full = super::broadcast::broadcast_shapes(x.shape(), shape)?;
     if full != shape {
         return Err(Error::shape(format!(
             "expand: {:?} does not broadcast to {shape:?}",
             x.shape()
         )));
     }
-    let strides = super::elementwise::broadcast_strides(x.shape(), shape);
+    let strides = super::broadcast::broadcast_strides(x.shape(), shape);
     let out = gather_raw(x, shape, &strides, 0)?;
     Ok(Tensor::from_op(out, "expand", &[x], |inputs, _, g| {
         Ok(vec![Some(super::reduce::sum_to_shape(

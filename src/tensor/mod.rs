@@ -1,14 +1,16 @@
 //! f32 GPU tensors with reverse-mode autograd.
 //!
 //! Tensors are **contiguous only** (row-major, last axis fastest; no strides): every op
-//! writes a fresh contiguous output, except [`crate::ops::shape::reshape`], which shares the
+//! writes a fresh contiguous output, except `ops::shape::reshape`, which shares the
 //! buffer. A [`Tensor`] is an `Arc`, so `clone()` is cheap and never copies data.
 //!
 //! The graph: a tensor made by a differentiable op while grad mode is on and some input
 //! requires grad records a node: its inputs plus a backward closure
 //! `(inputs, output, grad_output) -> one Option<grad> per input`. [`Tensor::backward`] on a
 //! scalar walks the nodes in reverse topological order and returns [`Grads`] for the leaves
-//! that require grad. Backward closures launch GPU ops themselves (no CPU math), run with
+//! that require grad. This layer launches no kernel itself: filling a tensor
+//! (`Tensor::full`, `zeros`, `ones`), the backward pass's seed and its gradient sums
+//! come from the ops layer (ops/autograd.rs). Backward closures launch GPU ops themselves (no CPU math), run with
 //! grad mode off (no higher-order gradients), and must not capture their own output (it is
 //! passed in, which avoids reference cycles).
 mod param;
@@ -22,6 +24,17 @@ use std::sync::Arc;
 
 use crate::gpu::{Gpu, Storage};
 use crate::{Error, Result};
+
+/// The sum of two tensors of one shape, as a kernel computes it.
+pub(crate) type AddFn = fn(&Tensor, &Tensor) -> Result<Tensor>;
+
+/// The two kernels the backward pass needs, which this layer does not hold: a seed
+/// gradient of ones and the sum of two gradients. The ops layer supplies them
+/// (`Tensor::backward` and `Tensor::full` are defined in ops/autograd.rs).
+pub(crate) struct GradKernels {
+    pub ones: fn(&Gpu, &[usize]) -> Result<Tensor>,
+    pub add: AddFn,
+}
 
 /// Unique per tensor value (a reshape gets a new id; clones share it).
 pub type TensorId = u64;
@@ -146,18 +159,6 @@ impl Tensor {
         Tensor::from_slice(gpu, shape, &data)
     }
 
-    /// Filled with `value` by a GPU kernel (no upload, no flush).
-    pub fn full(gpu: &Gpu, shape: &[usize], value: f32) -> Result<Tensor> {
-        let t = Tensor::empty(gpu, shape)?;
-        crate::ops::elementwise::fill_into(&t, value)?;
-        Ok(t)
-    }
-    pub fn zeros(gpu: &Gpu, shape: &[usize]) -> Result<Tensor> {
-        Tensor::full(gpu, shape, 0.0)
-    }
-    pub fn ones(gpu: &Gpu, shape: &[usize]) -> Result<Tensor> {
-        Tensor::full(gpu, shape, 1.0)
-    }
 
     /// Download to the CPU (submits pending work and waits).
     pub fn to_vec(&self) -> Result<Vec<f32>> {
@@ -254,16 +255,9 @@ impl Tensor {
         }))
     }
 
-    /// Reverse-mode autograd from this one-element tensor. Returns the gradients of every
-    /// leaf that requires grad (intermediate gradients are freed as soon as they are used).
-    /// Dropping the returned [`Grads`] and the graph returns all their buffers to the pool.
-    pub fn backward(&self) -> Result<Grads> {
-        if self.numel() != 1 {
-            return Err(Error::shape(format!(
-                "backward() needs a one-element loss, got shape {:?}",
-                self.shape()
-            )));
-        }
+    /// Reverse-mode autograd from this one-element tensor with the seed gradient and the
+    /// gradient sums of `k` (`Tensor::backward`, in ops, supplies the kernels).
+    pub(crate) fn backward_with(&self, k: &GradKernels) -> Result<Grads> {
         let mut grads = Grads::default();
         if !self.requires_grad() {
             return Ok(grads);
@@ -271,13 +265,13 @@ impl Tensor {
         let _guard = no_grad();
         let order = self.topological_order();
         let mut pending: HashMap<TensorId, Tensor> = HashMap::new();
-        pending.insert(self.id(), Tensor::ones(self.gpu(), self.shape())?);
+        pending.insert(self.id(), (k.ones)(self.gpu(), self.shape())?);
         for t in order.iter().rev() {
             let Some(g) = pending.remove(&t.id()) else {
                 continue;
             };
             let Some(node) = &t.0.node else {
-                grads.accumulate(t, g)?;
+                grads.accumulate(t, g, k.add)?;
                 continue;
             };
             let input_grads = (node.backward)(&node.inputs, t, &g)?;
@@ -303,7 +297,7 @@ impl Tensor {
                     )));
                 }
                 let sum = match pending.remove(&input.id()) {
-                    Some(prev) => crate::ops::elementwise::add(&prev, &gi)?,
+                    Some(prev) => (k.add)(&prev, &gi)?,
                     None => gi,
                 };
                 pending.insert(input.id(), sum);
@@ -362,9 +356,9 @@ impl Grads {
     pub fn is_empty(&self) -> bool {
         self.map.is_empty()
     }
-    fn accumulate(&mut self, t: &Tensor, g: Tensor) -> Result<()> {
+    fn accumulate(&mut self, t: &Tensor, g: Tensor, add: AddFn) -> Result<()> {
         let sum = match self.map.remove(&t.id()) {
-            Some(prev) => crate::ops::elementwise::add(&prev, &g)?,
+            Some(prev) => add(&prev, &g)?,
             None => g,
         };
         self.map.insert(t.id(), sum);

@@ -84,16 +84,16 @@ impl Parameter {
         lock(&self.grad).clone()
     }
 
-    /// Add this parameter's gradient from `grads` (if any) to its accumulated gradient, so
-    /// micro-batches accumulate until [`Parameter::zero_grad`].
-    pub fn accumulate_grad(&self, grads: &Grads) -> Result<()> {
+    /// Add this parameter's gradient from `grads` (if any) to its accumulated gradient with
+    /// `add` (`Parameter::accumulate_grad`, in ops, supplies the kernel).
+    pub(crate) fn accumulate_grad_with(&self, grads: &Grads, add: super::AddFn) -> Result<()> {
         let Some(g) = grads.get(&self.value) else {
             return Ok(());
         };
         let _g = super::no_grad();
         let mut slot = lock(&self.grad);
         let sum = match slot.take() {
-            Some(prev) => crate::ops::elementwise::add(&prev, g)?,
+            Some(prev) => add(&prev, g)?,
             None => g.clone(),
         };
         *slot = Some(sum);

@@ -24,10 +24,10 @@ use std::cell::RefCell;
 use std::time::Instant;
 
 use qemesh::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
-use qemesh::ops::policy::{kernel_variants_from_env, subgroups_from_env};
 use qemesh::ops::conv3d::{self, Conv3dShape, Conv3dVariant};
 use qemesh::ops::conv3d_tiled;
 use qemesh::ops::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
+use qemesh::ops::policy::{kernel_variants_from_env, subgroups_from_env};
 use qemesh::tensor::{no_grad, Tensor};
 use qemesh::testing::random_vec;
 use qemesh::Result;

@@ -1,6 +1,8 @@
 //! `qemesh devices`: every adapter wgpu sees, with the limits and features kernels care about.
 use crate::gpu::{list_adapters, KernelVariants, WANTED_FEATURES};
-use crate::ops::policy::{kernel_variants_from_env, subgroup_lanes_for, subgroups_from_env, tiled_on};
+use crate::ops::policy::{
+    kernel_variants_from_env, subgroup_lanes_for, subgroups_from_env, tiled_on,
+};
 use crate::{Error, Result};
 
 #[derive(clap::Args, Debug)]

@@ -195,7 +195,12 @@ pub fn chamfer_pairs(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, ChamferParams { entry_count, chunks, _pad }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        ChamferParams {
+            entry_count,
+            chunks,
+            _pad
+        }
+    )]
 }

@@ -157,7 +157,15 @@ pub fn approx_emd_pairs(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, EmdParams { pair_count, chunks, n, level, next_level, _pad }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        EmdParams {
+            pair_count,
+            chunks,
+            n,
+            level,
+            next_level,
+            _pad
+        }
+    )]
 }

@@ -117,10 +117,17 @@ pub(crate) fn differences(rust: &Layout, wgsl: &Layout) -> Vec<String> {
         out.push(format!("Rust fields end at {end} of {} bytes", rust.size));
     }
     if rust.size != wgsl.size {
-        out.push(format!("size: Rust {} bytes, WGSL {}", rust.size, wgsl.size));
+        out.push(format!(
+            "size: Rust {} bytes, WGSL {}",
+            rust.size, wgsl.size
+        ));
     }
     let named = |l: &Layout| -> Vec<Field> {
-        l.fields.iter().filter(|f| !is_padding(&f.name)).cloned().collect()
+        l.fields
+            .iter()
+            .filter(|f| !is_padding(&f.name))
+            .cloned()
+            .collect()
     };
     let (r, w) = (named(rust), named(wgsl));
     for i in 0..r.len().max(w.len()) {
@@ -140,7 +147,10 @@ pub(crate) fn check(mirrors: &[Mirror]) -> Vec<String> {
             Err(e) => failures.push(format!("{}: {e}", m.kernel.family)),
             Ok((name, wgsl)) => {
                 for d in differences(&m.layout, &wgsl) {
-                    failures.push(format!("{} ({} vs WGSL {name}): {d}", m.kernel.family, m.rust));
+                    failures.push(format!(
+                        "{} ({} vs WGSL {name}): {d}",
+                        m.kernel.family, m.rust
+                    ));
                 }
             }
         }

@@ -345,7 +345,17 @@ fn backward(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, AttentionParams { batch, tokens, heads, blocks, scale, groups, pad1, pad2 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        AttentionParams {
+            batch,
+            tokens,
+            heads,
+            blocks,
+            scale,
+            groups,
+            pad1,
+            pad2
+        }
+    )]
 }

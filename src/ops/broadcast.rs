@@ -77,11 +77,17 @@ mod tests {
 
     #[test]
     fn broadcast_shapes_strides_and_axes_agree() {
-        assert_eq!(broadcast_shapes(&[3, 1, 5], &[4, 1]).unwrap(), vec![3, 4, 5]);
+        assert_eq!(
+            broadcast_shapes(&[3, 1, 5], &[4, 1]).unwrap(),
+            vec![3, 4, 5]
+        );
         assert!(broadcast_shapes(&[3], &[4]).is_err());
         assert_eq!(broadcast_strides(&[4, 1], &[3, 4, 5]), vec![0, 1, 0]);
         assert_eq!(broadcast_axes(&[3, 4, 5], &[4, 1]).unwrap(), vec![0, 2]);
-        assert_eq!(broadcast_axes(&[3, 4], &[3, 4]).unwrap(), Vec::<usize>::new());
+        assert_eq!(
+            broadcast_axes(&[3, 4], &[3, 4]).unwrap(),
+            Vec::<usize>::new()
+        );
         assert!(broadcast_axes(&[3, 4], &[2, 4]).is_err());
         assert!(broadcast_axes(&[4], &[3, 4]).is_err());
     }

@@ -9,12 +9,11 @@
 //! and reduced by a second kernel. A 1x1x1 conv with stride 1 and no padding is a GEMM
 //! and may run on the matmul kernel ([`POINTWISE_VIA_MATMUL`]). On GPUs the three passes
 //! run as workgroup-tiled implicit GEMMs instead ([`Conv3dVariant`], conv3d_tiled.rs).
-use super::conv3d_plan::{
-    is_pointwise, plan_backward_bias, plan_backward_input, plan_backward_weight,
-    plan_forward, plan_forward_repack, route, BackwardInputPlan, ConvLaunch, Conv3dRoute,
-    WIN_MAX, Z_MAX,
-};
 pub use super::conv3d_plan::weight_grad_splits;
+use super::conv3d_plan::{
+    is_pointwise, plan_backward_bias, plan_backward_input, plan_backward_weight, plan_forward,
+    plan_forward_repack, route, BackwardInputPlan, Conv3dRoute, ConvLaunch, WIN_MAX, Z_MAX,
+};
 use super::conv3d_tiled;
 use super::matmul::{gemm, BiasAxis, Gemm, MatmulVariant};
 use super::policy::Capabilities;
@@ -293,11 +292,7 @@ pub fn backward_bias_raw(gy: &Tensor, s: &Conv3dShape) -> Result<Tensor> {
     trust(gy);
     let l = plan_backward_bias(s, &Capabilities::of(gy.gpu())?)?;
     let gb = Tensor::empty(gy.gpu(), &[s.c_out])?;
-    launch(
-        gy,
-        &l,
-        &[Arg::read(gy.storage()), Arg::write(gb.storage())],
-    )?;
+    launch(gy, &l, &[Arg::read(gy.storage()), Arg::write(gb.storage())])?;
     Ok(gb)
 }
 

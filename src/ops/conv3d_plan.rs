@@ -154,7 +154,13 @@ impl ConvLaunch {
 
     /// The twin `twin` in the subgroup module where whole subgroups share a block of
     /// `per_block` invocations and `fits` holds.
-    fn twin_where(mut self, caps: &Capabilities, per_block: usize, fits: bool, twin: &'static str) -> Self {
+    fn twin_where(
+        mut self,
+        caps: &Capabilities,
+        per_block: usize,
+        fits: bool,
+        twin: &'static str,
+    ) -> Self {
         if fits
             && caps
                 .subgroup_lanes
@@ -179,7 +185,12 @@ pub fn constants(s: &Conv3dShape) -> Vec<(&'static str, f64)> {
 
 /// The weight repack `entry` of `s` into `len` floats (one invocation per 4 packed
 /// floats; the padded channel counts are multiples of 8).
-fn repack(entry: &'static str, constants: Vec<(&'static str, f64)>, s: &Conv3dShape, len: usize) -> ConvLaunch {
+fn repack(
+    entry: &'static str,
+    constants: Vec<(&'static str, f64)>,
+    s: &Conv3dShape,
+    len: usize,
+) -> ConvLaunch {
     ConvLaunch::new(entry, constants, Conv3dParams::new(s), len / 4)
 }
 
@@ -250,9 +261,15 @@ pub fn transposed_forward(s: &Conv3dShape) -> Option<Conv3dShape> {
 pub enum BackwardInputPlan {
     /// The repack (taps flipped), then the forward of this shape on it
     /// ([`plan_forward`], no bias).
-    Transposed { repack: ConvLaunch, forward: Conv3dShape },
+    Transposed {
+        repack: ConvLaunch,
+        forward: Conv3dShape,
+    },
     /// The repack, then the gather form of the transposed conv.
-    Gather { repack: ConvLaunch, gather: ConvLaunch },
+    Gather {
+        repack: ConvLaunch,
+        gather: ConvLaunch,
+    },
 }
 
 /// The input gradient of `s`.
@@ -401,14 +418,51 @@ pub fn plan_backward_bias(s: &Conv3dShape, caps: &Capabilities) -> Result<ConvLa
     Ok(l)
 }
 
-
 /// The params structs of this file and the kernel modules they mirror (checked against
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
     vec![
-        crate::gpu::params_layout::mirror!(KERNEL, Conv3dParams { batch, c_in, c_out, c_out_padded, in_x, in_y, in_z, c_in_padded, out_x, out_y, out_z, rows_per_split, splits, count, pad }),
-        crate::gpu::params_layout::mirror!(KERNEL_SUBGROUP, Conv3dParams { batch, c_in, c_out, c_out_padded, in_x, in_y, in_z, c_in_padded, out_x, out_y, out_z, rows_per_split, splits, count, pad }),
+        crate::gpu::params_layout::mirror!(
+            KERNEL,
+            Conv3dParams {
+                batch,
+                c_in,
+                c_out,
+                c_out_padded,
+                in_x,
+                in_y,
+                in_z,
+                c_in_padded,
+                out_x,
+                out_y,
+                out_z,
+                rows_per_split,
+                splits,
+                count,
+                pad
+            }
+        ),
+        crate::gpu::params_layout::mirror!(
+            KERNEL_SUBGROUP,
+            Conv3dParams {
+                batch,
+                c_in,
+                c_out,
+                c_out_padded,
+                in_x,
+                in_y,
+                in_z,
+                c_in_padded,
+                out_x,
+                out_y,
+                out_z,
+                rows_per_split,
+                splits,
+                count,
+                pad
+            }
+        ),
     ]
 }
 
@@ -429,16 +483,27 @@ mod tests {
     }
 
     fn constant(l: &ConvLaunch, name: &str) -> Option<usize> {
-        l.constants.iter().find(|c| c.0 == name).map(|c| c.1 as usize)
+        l.constants
+            .iter()
+            .find(|c| c.0 == name)
+            .map(|c| c.1 as usize)
     }
 
     /// The launch's workgroups hold its invocations, with fewer than one workgroup spare,
     /// within the limit of a linear dispatch.
     fn check_workgroups(l: &ConvLaunch) {
-        let Workgroups::Linear(w) = l.workgroups else { panic!("{l:?}") };
-        assert_eq!(w as usize, l.invocations.div_ceil(l.workgroup_size).max(1), "{l:?}");
+        let Workgroups::Linear(w) = l.workgroups else {
+            panic!("{l:?}")
+        };
+        assert_eq!(
+            w as usize,
+            l.invocations.div_ceil(l.workgroup_size).max(1),
+            "{l:?}"
+        );
         assert!((w as u64) < 65535u64.pow(3));
-        assert!(l.subgroup_module == l.entry.ends_with("subgroup") || l.entry.ends_with("subgroup_x4"));
+        assert!(
+            l.subgroup_module == l.entry.ends_with("subgroup") || l.entry.ends_with("subgroup_x4")
+        );
     }
 
     /// Every supported (kernel, stride, padding) on odd and even extents and channels.
@@ -453,7 +518,15 @@ mod tests {
                     for dims in [[4, 4, 4], [5, 6, 7], [8, 8, 8], [16, 9, 16], [33, 3, 32]] {
                         for (c_in, c_out) in [(1, 1), (1, 8), (3, 9), (8, 16), (16, 16), (33, 64)] {
                             for batch in [1, 2] {
-                                let s = Conv3dShape { batch, c_in, c_out, in_dims: dims, kernel, stride, pad };
+                                let s = Conv3dShape {
+                                    batch,
+                                    c_in,
+                                    c_out,
+                                    in_dims: dims,
+                                    kernel,
+                                    stride,
+                                    pad,
+                                };
                                 if s.problem().is_none() {
                                     out.push(s);
                                 }
@@ -472,7 +545,10 @@ mod tests {
         let z = constant(l, "Z_TILE").unwrap();
         assert!([4, 8, 16].contains(&z) && z <= Z_MAX);
         let per_block = o[0] * o[1].div_ceil(Y_TILE) * o[2].div_ceil(z);
-        assert_eq!(l.invocations, s.batch * s.c_out.div_ceil(CO_TILE) * per_block);
+        assert_eq!(
+            l.invocations,
+            s.batch * s.c_out.div_ceil(CO_TILE) * per_block
+        );
         assert_eq!(constant(l, "WG"), Some(l.workgroup_size));
         let min = c.subgroup_lanes.unwrap_or(8) as usize;
         assert!(WG % l.workgroup_size == 0 && l.workgroup_size >= min.min(WG));
@@ -485,10 +561,18 @@ mod tests {
     #[test]
     fn plan_conv3d_every_pass_covers_its_output_once() {
         let mut n = 0;
-        for c in [caps(None, 2), caps(Some(8), 2), caps(Some(8), 64), caps(Some(32), 4)] {
+        for c in [
+            caps(None, 2),
+            caps(Some(8), 2),
+            caps(Some(8), 64),
+            caps(Some(32), 4),
+        ] {
             for s in shapes() {
                 let repack = plan_forward_repack(&s);
-                assert_eq!(repack.invocations * 4, s.c_in * s.kernel.pow(3) * s.c_out.next_multiple_of(8));
+                assert_eq!(
+                    repack.invocations * 4,
+                    s.c_in * s.kernel.pow(3) * s.c_out.next_multiple_of(8)
+                );
                 check_workgroups(&repack);
                 for covers in [false, true] {
                     check_forward(&s, &plan_forward(&s, true, covers, &c), &c);
@@ -506,19 +590,33 @@ mod tests {
                         let i = s.in_dims;
                         let z = constant(&gather, "Z_TILE").unwrap();
                         let per_block = i[0] * i[1].div_ceil(Y_TILE) * i[2].div_ceil(z);
-                        assert_eq!(gather.invocations, s.batch * s.c_in.div_ceil(CO_TILE) * per_block);
+                        assert_eq!(
+                            gather.invocations,
+                            s.batch * s.c_in.div_ceil(CO_TILE) * per_block
+                        );
                         check_workgroups(&gather);
                     }
                 }
                 let w = plan_backward_weight(&s, &c);
                 let o = s.out_dims();
                 let rows = s.batch * o[0] * o[1];
-                let (splits, per) = (w.main.params.splits as usize, w.main.params.rows_per_split as usize);
-                let chunks = if w.pack.is_none() { splits / BWL_LANES } else { splits };
+                let (splits, per) = (
+                    w.main.params.splits as usize,
+                    w.main.params.rows_per_split as usize,
+                );
+                let chunks = if w.pack.is_none() {
+                    splits / BWL_LANES
+                } else {
+                    splits
+                };
                 assert!(chunks * per >= rows && (chunks - 1) * per < rows, "{s:?}");
                 assert!(splits <= CONV_MAX_WEIGHT_GRAD_SPLITS);
                 assert_eq!(w.reduce.params, w.main.params);
-                let vec4 = if w.reduce.entry.ends_with("vec4") { 4 } else { 1 };
+                let vec4 = if w.reduce.entry.ends_with("vec4") {
+                    4
+                } else {
+                    1
+                };
                 assert_eq!(w.reduce.invocations * vec4, s.weight_len());
                 let cop = w.main.params.c_out_padded as usize;
                 assert_eq!(w.partial_len, splits * cop * s.c_in * s.kernel.pow(3));
@@ -539,19 +637,43 @@ mod tests {
     #[test]
     fn plan_conv3d_picks_the_documented_entries() {
         let shape = |c_in, c_out, d, kernel, stride, pad| Conv3dShape {
-            batch: 1, c_in, c_out, in_dims: [d, d, d], kernel, stride, pad,
+            batch: 1,
+            c_in,
+            c_out,
+            in_dims: [d, d, d],
+            kernel,
+            stride,
+            pad,
         };
         let c = caps(Some(8), 2);
         // routes: 1x1x1 unpadded stride 1 to the matmul kernels
-        assert_eq!(route(&shape(8, 8, 8, 1, 1, 0), Conv3dVariant::Register), Conv3dRoute::Pointwise(MatmulVariant::Register));
-        assert_eq!(route(&shape(8, 8, 8, 1, 1, 0), Conv3dVariant::Tiled), Conv3dRoute::Pointwise(MatmulVariant::Tiled));
-        assert_eq!(route(&shape(8, 8, 8, 1, 2, 0), Conv3dVariant::Register), Conv3dRoute::Register);
-        assert_eq!(route(&shape(8, 8, 8, 3, 1, 1), Conv3dVariant::Tiled), Conv3dRoute::Tiled);
+        assert_eq!(
+            route(&shape(8, 8, 8, 1, 1, 0), Conv3dVariant::Register),
+            Conv3dRoute::Pointwise(MatmulVariant::Register)
+        );
+        assert_eq!(
+            route(&shape(8, 8, 8, 1, 1, 0), Conv3dVariant::Tiled),
+            Conv3dRoute::Pointwise(MatmulVariant::Tiled)
+        );
+        assert_eq!(
+            route(&shape(8, 8, 8, 1, 2, 0), Conv3dVariant::Register),
+            Conv3dRoute::Register
+        );
+        assert_eq!(
+            route(&shape(8, 8, 8, 3, 1, 1), Conv3dVariant::Tiled),
+            Conv3dRoute::Tiled
+        );
         // forward: the subgroup twin on whole-vec4 rows; z blocks by the table
         let f = plan_forward(&shape(32, 32, 32, 3, 1, 1), false, false, &c);
-        assert_eq!((f.entry, constant(&f, "Z_TILE")), ("conv3d_forward_subgroup_x4", Some(16)));
+        assert_eq!(
+            (f.entry, constant(&f, "Z_TILE")),
+            ("conv3d_forward_subgroup_x4", Some(16))
+        );
         let f = plan_forward(&shape(16, 16, 4, 3, 1, 1), false, false, &c);
-        assert_eq!((f.entry, constant(&f, "Z_TILE")), ("conv3d_forward_subgroup_x4", Some(4)));
+        assert_eq!(
+            (f.entry, constant(&f, "Z_TILE")),
+            ("conv3d_forward_subgroup_x4", Some(4))
+        );
         let f = plan_forward(&shape(16, 16, 4, 3, 1, 1), false, false, &caps(None, 2));
         assert_eq!(f.entry, "conv3d_forward");
         // 4^3 output at batch 1 on 2 threads: 8 invocations, workgroups of 8
@@ -560,33 +682,61 @@ mod tests {
         let f = plan_forward(&shape(8, 8, 7, 3, 1, 1), false, true, &c);
         assert_eq!(f.entry, "conv3d_forward");
         // unaligned input rows: the scalar-window twin, where the vec4 view covers x
-        let odd = Conv3dShape { in_dims: [9, 9, 9], ..shape(8, 8, 9, 2, 1, 0) };
+        let odd = Conv3dShape {
+            in_dims: [9, 9, 9],
+            ..shape(8, 8, 9, 2, 1, 0)
+        };
         assert_eq!(odd.out_dims(), [8, 8, 8]);
-        assert_eq!(plan_forward(&odd, false, true, &c).entry, "conv3d_forward_subgroup");
+        assert_eq!(
+            plan_forward(&odd, false, true, &c).entry,
+            "conv3d_forward_subgroup"
+        );
         assert_eq!(plan_forward(&odd, false, false, &c).entry, "conv3d_forward");
         // input gradient: stride 2 gathers
         match plan_backward_input(&shape(16, 32, 16, 3, 2, 1), &c) {
             BackwardInputPlan::Gather { gather, .. } => {
-                assert_eq!((gather.entry, constant(&gather, "Z_TILE")), ("conv3d_backward_input_subgroup", Some(8)));
+                assert_eq!(
+                    (gather.entry, constant(&gather, "Z_TILE")),
+                    ("conv3d_backward_input_subgroup", Some(8))
+                );
             }
             p => panic!("{p:?}"),
         }
         // weight gradient: 8 (c_in, tap) pairs on the lanes kernel, x4 with 32 z
         let w = plan_backward_weight(&shape(1, 16, 33, 2, 1, 0), &c);
-        assert_eq!((w.main.entry, w.pack.is_none()), ("conv3d_backward_weight_lanes_x4", true));
+        assert_eq!(
+            (w.main.entry, w.pack.is_none()),
+            ("conv3d_backward_weight_lanes_x4", true)
+        );
         let w = plan_backward_weight(&shape(1, 16, 9, 2, 1, 0), &c);
         assert_eq!(w.main.entry, "conv3d_backward_weight_lanes");
         let w = plan_backward_weight(&shape(16, 16, 16, 3, 1, 1), &c);
-        assert_eq!((w.main.entry, constant(&w.main, "BWW_CO")), ("conv3d_backward_weight_subgroup", Some(16)));
+        assert_eq!(
+            (w.main.entry, constant(&w.main, "BWW_CO")),
+            ("conv3d_backward_weight_subgroup", Some(16))
+        );
         assert_eq!(w.reduce.entry, "conv3d_backward_weight_reduce_vec4");
         let w = plan_backward_weight(&shape(3, 8, 16, 3, 1, 1), &caps(None, 2));
-        assert_eq!((w.main.entry, constant(&w.main, "BWW_CO")), ("conv3d_backward_weight", Some(8)));
+        assert_eq!(
+            (w.main.entry, constant(&w.main, "BWW_CO")),
+            ("conv3d_backward_weight", Some(8))
+        );
         assert_eq!(w.reduce.entry, "conv3d_backward_weight_reduce_vec4");
         let w = plan_backward_weight(&shape(3, 3, 16, 3, 1, 1), &c);
         assert_eq!(w.reduce.entry, "conv3d_backward_weight_reduce");
         // bias: vec4 where each channel's voxels are
-        assert_eq!(plan_backward_bias(&shape(8, 8, 7, 3, 1, 1), &c).unwrap().entry, "conv3d_backward_bias");
-        assert_eq!(plan_backward_bias(&shape(8, 8, 8, 3, 1, 1), &c).unwrap().entry, "conv3d_backward_bias_vec4");
+        assert_eq!(
+            plan_backward_bias(&shape(8, 8, 7, 3, 1, 1), &c)
+                .unwrap()
+                .entry,
+            "conv3d_backward_bias"
+        );
+        assert_eq!(
+            plan_backward_bias(&shape(8, 8, 8, 3, 1, 1), &c)
+                .unwrap()
+                .entry,
+            "conv3d_backward_bias_vec4"
+        );
         let mut tiny = c;
         tiny.max_workgroups_per_dimension = 4;
         assert!(plan_backward_bias(&shape(8, 8, 8, 3, 1, 1), &tiny).is_err());
@@ -600,7 +750,9 @@ mod tests {
                 let p = plan(&s, mode, false).unwrap();
                 let (m, n) = (p.params.m as usize, p.params.n as usize);
                 let tm = p.constants.iter().find(|c| c.0 == "TM").unwrap().1 as usize;
-                let Workgroups::Grid([x, y, z]) = p.workgroups else { panic!() };
+                let Workgroups::Grid([x, y, z]) = p.workgroups else {
+                    panic!()
+                };
                 assert_eq!(y as usize, m.div_ceil(16 * tm));
                 if mode == Mode::BackwardWeight {
                     assert_eq!(x as usize, n.div_ceil(64));

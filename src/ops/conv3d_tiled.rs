@@ -142,7 +142,10 @@ pub fn plan(s: &Conv3dShape, mode: Mode, has_bias: bool) -> Result<TiledPlan> {
                 "conv3d (tiled) weight gradient of {s:?} needs more workgroups than a grid holds"
             )));
         }
-        (Workgroups::Grid([cols as u32, rows as u32, splits as u32]), splits)
+        (
+            Workgroups::Grid([cols as u32, rows as u32, splits as u32]),
+            splits,
+        )
     } else {
         (grid(&p)?, 1)
     };
@@ -268,7 +271,25 @@ pub fn backward_weight_raw(x: &Tensor, gy: &Tensor, s: &Conv3dShape) -> Result<T
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, TiledParams { m, n, k, k_per_split, batch, c_in, c_out, pad0, in_x, in_y, in_z, pad1, out_x, out_y, out_z, pad2 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        TiledParams {
+            m,
+            n,
+            k,
+            k_per_split,
+            batch,
+            c_in,
+            c_out,
+            pad0,
+            in_x,
+            in_y,
+            in_z,
+            pad1,
+            out_x,
+            out_y,
+            out_z,
+            pad2
+        }
+    )]
 }

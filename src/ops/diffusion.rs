@@ -128,7 +128,8 @@ pub fn dropout(x: &Tensor, p: f32, seed: u64, offset: u64) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, DiffusionParams { rows, half, a, b }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        DiffusionParams { rows, half, a, b }
+    )]
 }

@@ -4,9 +4,9 @@
 //! `Tensor::from_op` with a backward made of GPU ops.
 use bytemuck::{Pod, Zeroable};
 
-use super::broadcast::broadcast_strides;
 /// numpy broadcasting of two shapes ([`super::broadcast`], also reachable here).
 pub use super::broadcast::broadcast_shapes;
+use super::broadcast::broadcast_strides;
 use super::MAX_RANK;
 use crate::gpu::{workgroups_for, Arg, Gpu, Kernel, Launch};
 use crate::tensor::Tensor;
@@ -424,7 +424,15 @@ pub fn mul_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, ElementwiseParams { n, rank, alpha, beta, a_strides, b_strides }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        ElementwiseParams {
+            n,
+            rank,
+            alpha,
+            beta,
+            a_strides,
+            b_strides
+        }
+    )]
 }

@@ -210,7 +210,13 @@ fn loss_grad(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, LossParams { n, partials, pad0, pad1 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        LossParams {
+            n,
+            partials,
+            pad0,
+            pad1
+        }
+    )]
 }

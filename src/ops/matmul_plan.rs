@@ -216,9 +216,8 @@ fn register_entry(
     let store4 = g.n.is_multiple_of(4);
     // A shared across each subgroup where whole subgroups share a row block (their lanes
     // are neighbouring column blocks of one row block).
-    let subgroup = !k_lanes
-        && store4
-        && lanes.is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s));
+    let subgroup =
+        !k_lanes && store4 && lanes.is_some_and(|s| g.n.div_ceil(BLOCK).is_multiple_of(s));
     // More than 8 rows: 16-row blocks, each B value feeding twice the multiply-adds; B
     // read as vec4s where its rows run along n (not TRANS_B).
     let rows16 = subgroup && g.m > BLOCK;
@@ -339,14 +338,37 @@ fn k_lane_splits(g: &Gemm) -> (usize, usize) {
     (K_LANES * k.div_ceil(chunk), chunk)
 }
 
-
 /// The params structs of this file and the kernel modules they mirror (checked against
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
     vec![
-        crate::gpu::params_layout::mirror!(KERNEL, MatmulParams { m, n, k, batch, a_batch_stride, b_batch_stride, c_batch_stride, k_per_split }),
-        crate::gpu::params_layout::mirror!(KERNEL_SUBGROUP, MatmulParams { m, n, k, batch, a_batch_stride, b_batch_stride, c_batch_stride, k_per_split }),
+        crate::gpu::params_layout::mirror!(
+            KERNEL,
+            MatmulParams {
+                m,
+                n,
+                k,
+                batch,
+                a_batch_stride,
+                b_batch_stride,
+                c_batch_stride,
+                k_per_split
+            }
+        ),
+        crate::gpu::params_layout::mirror!(
+            KERNEL_SUBGROUP,
+            MatmulParams {
+                m,
+                n,
+                k,
+                batch,
+                a_batch_stride,
+                b_batch_stride,
+                c_batch_stride,
+                k_per_split
+            }
+        ),
     ]
 }
 
@@ -416,7 +438,11 @@ mod tests {
         match l.workgroups {
             Workgroups::Linear(w) => {
                 let w = w as usize;
-                assert_eq!(w, units.div_ceil(l.units_per_workgroup).max(1), "{g:?} {l:?}");
+                assert_eq!(
+                    w,
+                    units.div_ceil(l.units_per_workgroup).max(1),
+                    "{g:?} {l:?}"
+                );
                 assert!((w as u64) <= (max as u64).pow(3));
             }
             Workgroups::Grid([x, y, z]) => {
@@ -431,7 +457,11 @@ mod tests {
         }
         // every split gets K, and together they hold all of it
         let kps = l.params.k_per_split as usize;
-        assert!(kps >= 1 && l.splits * kps >= g.k, "{g:?}: {} x {kps}", l.splits);
+        assert!(
+            kps >= 1 && l.splits * kps >= g.k,
+            "{g:?}: {} x {kps}",
+            l.splits
+        );
         if l.entry.starts_with("matmul_k_lanes") {
             assert_eq!(l.splits % K_LANES, 0);
             assert!((l.splits / K_LANES - 1) * kps < g.k);
@@ -452,7 +482,11 @@ mod tests {
                 for (&m, &n) in dims.iter().flat_map(|m| dims.iter().map(move |n| (m, n))) {
                     for &k in &ks {
                         for t in 0..4 {
-                            for (batch, bias) in [(1, None), (3, Some(BiasAxis::Rows)), (2, Some(BiasAxis::Columns))] {
+                            for (batch, bias) in [
+                                (1, None),
+                                (3, Some(BiasAxis::Rows)),
+                                (2, Some(BiasAxis::Columns)),
+                            ] {
                                 let g = Gemm {
                                     trans_a: t & 1 == 1,
                                     trans_b: t & 2 == 2,
@@ -494,17 +528,38 @@ mod tests {
         // few outputs and a long K along both operands' rows: K along the lanes
         let wgrad = nt(gemm(1, 16, 8, 32768));
         assert_eq!(entry(&wgrad, None, Some(8)), "matmul_k_lanes4");
-        assert_eq!(entry(&nt(gemm(1, 16, 8, 32767)), None, None), "matmul_k_lanes");
+        assert_eq!(
+            entry(&nt(gemm(1, 16, 8, 32767)), None, None),
+            "matmul_k_lanes"
+        );
         assert_eq!(entry(&wgrad, Some(BiasAxis::Rows), None), "matmul_store4");
         // subgroups of 8: 64 columns are 8 column blocks, one subgroup
-        assert_eq!(entry(&gemm(1, 8, 64, 64), None, Some(8)), "matmul_subgroup_b4");
-        assert_eq!(entry(&nt(gemm(1, 8, 64, 64)), None, Some(8)), "matmul_subgroup_bk4");
-        assert_eq!(entry(&nt(gemm(1, 8, 64, 63)), None, Some(8)), "matmul_subgroup");
-        assert_eq!(entry(&gemm(1, 16, 64, 64), None, Some(8)), "matmul_subgroup_rows16_b4");
-        assert_eq!(entry(&nt(gemm(1, 1024, 64, 64)), None, Some(8)), "matmul_subgroup_rows16");
+        assert_eq!(
+            entry(&gemm(1, 8, 64, 64), None, Some(8)),
+            "matmul_subgroup_b4"
+        );
+        assert_eq!(
+            entry(&nt(gemm(1, 8, 64, 64)), None, Some(8)),
+            "matmul_subgroup_bk4"
+        );
+        assert_eq!(
+            entry(&nt(gemm(1, 8, 64, 63)), None, Some(8)),
+            "matmul_subgroup"
+        );
+        assert_eq!(
+            entry(&gemm(1, 16, 64, 64), None, Some(8)),
+            "matmul_subgroup_rows16_b4"
+        );
+        assert_eq!(
+            entry(&nt(gemm(1, 1024, 64, 64)), None, Some(8)),
+            "matmul_subgroup_rows16"
+        );
         // 32-lane subgroups need 32 column blocks
         assert_eq!(entry(&gemm(1, 16, 64, 64), None, Some(32)), "matmul_store4");
-        assert_eq!(entry(&gemm(1, 16, 256, 64), None, Some(32)), "matmul_subgroup_rows16_b4");
+        assert_eq!(
+            entry(&gemm(1, 16, 256, 64), None, Some(32)),
+            "matmul_subgroup_rows16_b4"
+        );
     }
 
     #[test]
@@ -513,9 +568,14 @@ mod tests {
         let nt = |g: Gemm| Gemm { trans_b: true, ..g };
         // many rows with B transposed: B stored untransposed first
         let fwd = nt(gemm(1, TRANSPOSE_B_MIN_ROWS, 64, 128));
-        assert!(matches!(plan(&fwd, None, None, &c).unwrap(), MatmulPlan::UntransposedB(t) if !t.trans_b));
+        assert!(
+            matches!(plan(&fwd, None, None, &c).unwrap(), MatmulPlan::UntransposedB(t) if !t.trans_b)
+        );
         let few = nt(gemm(1, TRANSPOSE_B_MIN_ROWS - 1, 64, 128));
-        assert!(matches!(plan(&few, None, None, &c).unwrap(), MatmulPlan::Launch(_)));
+        assert!(matches!(
+            plan(&few, None, None, &c).unwrap(),
+            MatmulPlan::Launch(_)
+        ));
         // 59 columns cannot fill subgroups, 64 rows can: C^T on them when K pays for it
         let odd = gemm(2, 64, 59, SWAP_MIN_K);
         match plan(&odd, Some(BiasAxis::Columns), None, &c).unwrap() {
@@ -525,10 +585,18 @@ mod tests {
             p => panic!("{p:?}"),
         }
         let short = gemm(2, 64, 59, SWAP_MIN_K - 1);
-        assert!(matches!(plan(&short, None, None, &c).unwrap(), MatmulPlan::Launch(l) if l.entry == "matmul"));
+        assert!(
+            matches!(plan(&short, None, None, &c).unwrap(), MatmulPlan::Launch(l) if l.entry == "matmul")
+        );
         // nothing is rewritten without subgroups
-        assert!(matches!(plan(&odd, None, None, &caps(None)).unwrap(), MatmulPlan::Launch(_)));
-        assert!(matches!(plan(&fwd, None, None, &caps(None)).unwrap(), MatmulPlan::Launch(_)));
+        assert!(matches!(
+            plan(&odd, None, None, &caps(None)).unwrap(),
+            MatmulPlan::Launch(_)
+        ));
+        assert!(matches!(
+            plan(&fwd, None, None, &caps(None)).unwrap(),
+            MatmulPlan::Launch(_)
+        ));
     }
 
     #[test]
@@ -536,19 +604,39 @@ mod tests {
         let c = caps(Some(8));
         // 16 x 8 outputs: 2 blocks, far below the split threshold; K 4096 in slices of 256
         let g = gemm(1, 16, 8, 4096);
-        let Ok(MatmulPlan::Launch(l)) = plan(&g, None, None, &caps(None)) else { panic!() };
+        let Ok(MatmulPlan::Launch(l)) = plan(&g, None, None, &caps(None)) else {
+            panic!()
+        };
         assert_eq!((l.splits, l.params.k_per_split), (16, 256));
         // enough outputs: one split
-        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 512, 64, 4096), None, None, &c) else { panic!() };
+        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 512, 64, 4096), None, None, &c) else {
+            panic!()
+        };
         assert_eq!(l.splits, 1);
         // the epilogue: rows16_b4 without splits only
-        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 64, 64, 64), None, Some(0.2), &c) else { panic!() };
+        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 64, 64, 64), None, Some(0.2), &c) else {
+            panic!()
+        };
         assert!(l.leaky_applied && l.constants.contains(&("LEAKY", 1.0)));
-        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 8, 64, 64), None, Some(0.2), &c) else { panic!() };
+        let Ok(MatmulPlan::Launch(l)) = plan(&gemm(1, 8, 64, 64), None, Some(0.2), &c) else {
+            panic!()
+        };
         assert!(!l.leaky_applied && !l.constants.iter().any(|c| c.0 == "LEAKY"));
         // params: a broadcast operand has batch stride 0
-        let b = Gemm { a_broadcast: true, ..gemm(4, 16, 32, 8) };
-        let Ok(MatmulPlan::Launch(l)) = plan(&b, None, None, &c) else { panic!() };
-        assert_eq!((l.params.a_batch_stride, l.params.b_batch_stride, l.params.c_batch_stride), (0, 8 * 32, 16 * 32));
+        let b = Gemm {
+            a_broadcast: true,
+            ..gemm(4, 16, 32, 8)
+        };
+        let Ok(MatmulPlan::Launch(l)) = plan(&b, None, None, &c) else {
+            panic!()
+        };
+        assert_eq!(
+            (
+                l.params.a_batch_stride,
+                l.params.b_batch_stride,
+                l.params.c_batch_stride
+            ),
+            (0, 8 * 32, 16 * 32)
+        );
     }
 }

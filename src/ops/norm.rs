@@ -378,7 +378,17 @@ fn backward(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, NormParams { rows, row_len, n, batch, groups, eps, inv_group, pad0 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        NormParams {
+            rows,
+            row_len,
+            n,
+            batch,
+            groups,
+            eps,
+            inv_group,
+            pad0
+        }
+    )]
 }

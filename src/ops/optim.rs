@@ -259,7 +259,21 @@ fn vec4(t: &Tensor) -> bool {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, OptimParams { n, chunk, out_offset, pad0, lr, beta1, beta2, eps, decay_factor, step_size, bias_correction2_sqrt, value }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        OptimParams {
+            n,
+            chunk,
+            out_offset,
+            pad0,
+            lr,
+            beta1,
+            beta2,
+            eps,
+            decay_factor,
+            step_size,
+            bias_correction2_sqrt,
+            value
+        }
+    )]
 }

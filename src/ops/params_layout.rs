@@ -45,7 +45,10 @@ fn a_params_mismatch_is_caught() {
     assert!(!differences(&moved, &wgsl).is_empty());
     // two fields swapped (the same bytes under other names)
     let mut swapped = m.layout.clone();
-    let (a, b) = (swapped.fields[0].name.clone(), swapped.fields[1].name.clone());
+    let (a, b) = (
+        swapped.fields[0].name.clone(),
+        swapped.fields[1].name.clone(),
+    );
     swapped.fields[0].name = b;
     swapped.fields[1].name = a;
     assert!(!differences(&swapped, &wgsl).is_empty());
@@ -66,8 +69,14 @@ fn a_params_mismatch_is_caught() {
     padded.fields[13].name = "pad".into();
     assert!(!differences(&padded, &conv_wgsl).is_empty());
     // the WGSL side: a field inserted in the struct moves every later offset
-    let source = m.kernel.source.replacen("k_per_split: u32", "extra: u32,\n    k_per_split: u32", 1);
-    assert_ne!(source, m.kernel.source, "the WGSL field to change was not found");
+    let source =
+        m.kernel
+            .source
+            .replacen("k_per_split: u32", "extra: u32,\n    k_per_split: u32", 1);
+    assert_ne!(
+        source, m.kernel.source,
+        "the WGSL field to change was not found"
+    );
     let (_, changed) = wgsl_params(&source).unwrap();
     assert!(!differences(&m.layout, &changed).is_empty());
 }

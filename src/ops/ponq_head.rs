@@ -202,7 +202,15 @@ pub fn square_quadric(raw: &Tensor, k: usize) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, HeadParams { items, n, cells, pad0, h, pad1 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        HeadParams {
+            items,
+            n,
+            cells,
+            pad0,
+            h,
+            pad1
+        }
+    )]
 }

@@ -334,7 +334,16 @@ pub fn qem_loss(
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, QemParams { cells, grid_cells, partials, pad0, inv_samples, inv_points, pad1 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        QemParams {
+            cells,
+            grid_cells,
+            partials,
+            pad0,
+            inv_samples,
+            inv_points,
+            pad1
+        }
+    )]
 }

@@ -215,14 +215,23 @@ pub fn normal_cpu(n: usize, seed: u64, offset: u64) -> Vec<f32> {
     out
 }
 
-
 /// The params structs of this file and the kernel modules they mirror (checked against
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, RandomParams { n, key_lo, key_hi, offset_lo, offset_hi, a, b, pad }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        RandomParams {
+            n,
+            key_lo,
+            key_hi,
+            offset_lo,
+            offset_hi,
+            a,
+            b,
+            pad
+        }
+    )]
 }
 
 #[cfg(test)]

@@ -203,7 +203,17 @@ pub fn sum_to_shape(g: &Tensor, shape: &[usize]) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, ReduceParams { outer, reduced, inner, chunks, chunk_len, scale, pad0, pad1 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        ReduceParams {
+            outer,
+            reduced,
+            inner,
+            chunks,
+            chunk_len,
+            scale,
+            pad0,
+            pad1
+        }
+    )]
 }

@@ -246,7 +246,14 @@ pub fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, ShapeParams { n, rank, offset, pad, strides }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        ShapeParams {
+            n,
+            rank,
+            offset,
+            pad,
+            strides
+        }
+    )]
 }

@@ -93,7 +93,13 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, SoftmaxParams { rows, n, pad0, pad1 }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        SoftmaxParams {
+            rows,
+            n,
+            pad0,
+            pad1
+        }
+    )]
 }

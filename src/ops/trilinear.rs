@@ -211,7 +211,14 @@ fn check(grid: &Tensor, points: &Tensor) -> Result<(TrilinearParams, Vec<usize>)
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, TrilinearParams { points, per_batch, channels, pad0, dims }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        TrilinearParams {
+            points,
+            per_batch,
+            channels,
+            pad0,
+            dims
+        }
+    )]
 }

@@ -97,7 +97,13 @@ pub fn upsample2_backward_raw(gy: &Tensor, coarse: &[usize]) -> Result<Tensor> {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(KERNEL, UpsampleParams { planes, in_x, in_y, in_z }),
-    ]
+    vec![crate::gpu::params_layout::mirror!(
+        KERNEL,
+        UpsampleParams {
+            planes,
+            in_x,
+            in_y,
+            in_z
+        }
+    )]
 }

@@ -159,7 +159,6 @@ impl Tensor {
         Tensor::from_slice(gpu, shape, &data)
     }
 
-
     /// Download to the CPU (submits pending work and waits).
     pub fn to_vec(&self) -> Result<Vec<f32>> {
         let bytes = self.gpu().read(self.storage(), self.numel() as u64 * 4)?;

@@ -1,15 +1,22 @@
 //! Kernel launchers: one file per WGSL kernel family (elementwise.rs ↔ shaders/elementwise.wgsl),
 //! each with its forward launchers, the backward of its ops and its CPU-reference tests.
 pub mod attention;
+mod autograd;
+pub mod broadcast;
 mod chain;
 pub mod conv3d;
+pub mod conv3d_plan;
 pub mod conv3d_tiled;
 pub mod diffusion;
 pub mod elementwise;
 pub mod loss;
 pub mod matmul;
+pub mod matmul_plan;
 pub mod norm;
 pub mod optim;
+#[cfg(test)]
+pub(crate) mod params_layout;
+pub mod policy;
 pub mod ponq_head;
 pub mod qem_loss;
 pub mod random;

@@ -64,6 +64,7 @@ fn options(out: &Path, cfg: VaeConfig) -> TrainVaeOptions {
         prefetch: 0,
         stop_at: None,
         init: None,
+        freeze: Vec::new(),
     }
 }
 
@@ -345,6 +346,55 @@ fn the_weight_average_resumes_exactly_and_is_what_the_weights_file_holds() {
     assert!(
         d < 0.1 * far,
         "an average begun at --resume is {d} from the weights"
+    );
+}
+
+#[test]
+fn frozen_parameters_stay_as_they_started_and_a_resume_must_freeze_the_same() {
+    let mut cfg = micro();
+    cfg.train.ema_decay = 0.5;
+    let start = temp_dir("model-vae-freeze-init").join("w.safetensors");
+    save_weights(&Vae::new(gpu(), &cfg, 5).unwrap(), &start, 0).unwrap();
+    let start = tensors_of(&start);
+    let dir = temp_dir("model-vae-freeze");
+    let mut o = options(&dir, cfg.clone());
+    o.freeze = vec!["encoder".into()];
+    o.stop_at = Some(4);
+    train_vae(gpu(), &o).unwrap();
+    // the averaged weights file too: its frozen part is the network's, not a fresh one's
+    for file in ["vae.safetensors", "checkpoints/last.safetensors"] {
+        let after = tensors_of(&dir.join(file));
+        let (mut same, mut moved) = (0, 0);
+        for (name, v) in &start {
+            if name.starts_with("encoder.") {
+                assert_eq!(v, &after[name], "{file}: frozen {name} changed");
+                same += 1;
+            } else if max_abs_diff(v, &after[name]) > 0.0 {
+                moved += 1;
+            }
+        }
+        assert!(
+            same > 0 && moved > 0,
+            "{file}: {same} frozen, {moved} trained"
+        );
+    }
+    // resuming with another set of frozen parameters is refused, naming both
+    let mut r = options(&dir, cfg.clone());
+    r.resume = true;
+    let e = train_vae(gpu(), &r).unwrap_err().to_string();
+    assert!(
+        e.contains("--freeze encoder") && e.contains("nothing frozen"),
+        "{e}"
+    );
+    r.freeze = vec!["encoder".into()];
+    assert_eq!(train_vae(gpu(), &r).unwrap().steps, 6);
+    // a prefix that names no parameter
+    let mut b = options(&temp_dir("model-vae-freeze-bad"), cfg);
+    b.freeze = vec!["encodr".into()];
+    let e = train_vae(gpu(), &b).unwrap_err().to_string();
+    assert!(
+        e.contains("--freeze encodr") && e.contains("encoder"),
+        "{e}"
     );
 }
 

@@ -151,6 +151,7 @@ fn workload(gpu: &Gpu, tag: &str, data: &Path, bundle: &Path) {
             prefetch: 0,
             stop_at: None,
             init: None,
+            freeze: Vec::new(),
         },
     )
     .expect("training the micro VAE");

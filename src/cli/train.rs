@@ -158,6 +158,12 @@ pub struct TrainVaeArgs {
     /// Validate every N steps (default: at the end of every epoch).
     #[arg(long)]
     pub val_every: Option<u64>,
+    /// Hold the parameters whose names start with PREFIX fixed (repeatable): `encoder`,
+    /// `decoder`, `occupancy`, or a finer path such as `decoder.head_quadrics`. With
+    /// `--init` and `--freeze encoder`, the decoders are fine-tuned while the latent space
+    /// (and so a U-Net trained on it) stays valid. A resumed run needs the same set.
+    #[arg(long, value_name = "PREFIX")]
+    pub freeze: Vec<String>,
     #[command(flatten)]
     pub run: RunArgs,
 }
@@ -200,6 +206,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
                 prefetch: 2,
                 stop_at: args.run.stop_at,
                 init: args.init.clone(),
+                freeze: args.freeze.clone(),
             };
             let s = train_vae(&gpu, &opts)?;
             let first = s.losses.first().copied().unwrap_or(f32::NAN);

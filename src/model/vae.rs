@@ -231,7 +231,6 @@ pub struct Vae {
 
 /// Parameter-name prefix of the encoder (left out of generation bundles).
 pub const ENCODER_PREFIX: &str = "encoder.";
-pub const OCCUPANCY_PREFIX: &str = "occupancy.";
 
 impl Vae {
     /// A freshly initialised VAE (initial values from `seed` and each parameter's name).

@@ -243,16 +243,15 @@ impl VarStore {
         ck.load_parameters(&params, strict)
     }
 
-    /// Load only the parameters whose name starts with one of `prefixes` (e.g. the decoders
-    /// from a full VAE checkpoint).
-    pub fn load_prefixed(&self, ck: &Checkpoint, prefixes: &[&str]) -> Result<()> {
-        let vars = self.vars();
-        let params: Vec<&Parameter> = vars
-            .iter()
-            .filter(|v| prefixes.iter().any(|p| v.name().starts_with(p)))
-            .map(|v| &v.param)
-            .collect();
-        ck.load_parameters(&params, false).map(|_| ())
+    /// Copy every parameter of `other` (same names and shapes) into this store's.
+    pub fn copy_from(&self, other: &VarStore) -> Result<()> {
+        for v in self.vars() {
+            let theirs = other.get(v.name()).ok_or_else(|| {
+                Error::config(format!("copying weights: the source has no {}", v.name()))
+            })?;
+            crate::ops::optim::copy_into(&v.param.tensor(), &theirs.param.tensor())?;
+        }
+        Ok(())
     }
 
     /// Add the gradients in `grads` to every trainable parameter's accumulated gradient.
@@ -386,11 +385,6 @@ impl StoreEma {
     pub fn update(&mut self) -> Result<()> {
         let params: Vec<&Parameter> = self.vars.iter().map(|v| &v.param).collect();
         self.inner.update(&params)
-    }
-    /// Overwrite the parameters with the shadows (keep a copy first if training goes on).
-    pub fn copy_to_params(&self) -> Result<()> {
-        let params: Vec<&Parameter> = self.vars.iter().map(|v| &v.param).collect();
-        self.inner.copy_to(&params)
     }
     /// Write the shadows into the same-named parameters of `store` (a second copy of the
     /// network, kept for evaluation while training goes on with the live weights).

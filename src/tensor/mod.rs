@@ -343,9 +343,6 @@ impl Grads {
     pub fn get(&self, t: &Tensor) -> Option<&Tensor> {
         self.map.get(&t.id())
     }
-    pub fn get_id(&self, id: TensorId) -> Option<&Tensor> {
-        self.map.get(&id)
-    }
     pub fn remove(&mut self, t: &Tensor) -> Option<Tensor> {
         self.map.remove(&t.id())
     }

@@ -49,6 +49,10 @@ pub struct TrainVaeOptions {
     /// Start from the weights of this VAE file or checkpoint (same architecture) with a
     /// fresh optimizer, schedule and step count: fine-tuning on other data.
     pub init: Option<PathBuf>,
+    /// Parameter-name prefixes to hold fixed (`encoder`, `decoder.head_points`,
+    /// `occupancy`...): they get no gradient, no optimizer state and no average. Fine-tuning
+    /// the decoders with the encoder frozen keeps the latent space a trained U-Net knows.
+    pub freeze: Vec<String>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -314,12 +318,37 @@ pub fn validate(
 /// Metadata key of a training checkpoint whose `ema.*` tensors are the weight average:
 /// the updates it has had.
 pub const EMA_UPDATES_KEY: &str = "ema_updates";
+/// Metadata key of a training checkpoint: its frozen prefixes, comma-separated.
+pub const FROZEN_KEY: &str = "frozen";
+
+/// Freeze the parameters under each prefix; an error for a prefix that names none.
+fn freeze(vae: &Vae, prefixes: &[String]) -> Result<()> {
+    for p in prefixes {
+        if vae.store.set_frozen(p, true) == 0 {
+            let mut tops: Vec<String> = vae
+                .store
+                .named_tensors()
+                .iter()
+                .filter_map(|(n, _)| n.split('.').next().map(str::to_string))
+                .collect();
+            tops.dedup();
+            return Err(Error::config(format!(
+                "--freeze {p}: no parameter of config {} starts with it (its parameters start \
+                 with {}; `qemesh checkpoint-info` on a VAE file lists every name)",
+                vae.config.name,
+                tops.join(", ")
+            )));
+        }
+    }
+    Ok(())
+}
 
 /// Everything a training checkpoint holds besides the config.
 fn checkpoint_state(
     vae: &Vae,
     opt: &StoreAdamW,
     ema: Option<&StoreEma>,
+    frozen: &[String],
     step: u64,
     next: LoaderPosition,
     seed: u64,
@@ -341,6 +370,7 @@ fn checkpoint_state(
     );
     meta.insert("adamw_steps".into(), steps);
     meta.insert("best_chamfer".into(), best.to_string());
+    meta.insert(FROZEN_KEY.into(), frozen.join(","));
     if let Some(ema) = ema {
         tensors.extend(ema.state());
         meta.insert(EMA_UPDATES_KEY.into(), ema.inner.updates.to_string());
@@ -390,6 +420,7 @@ struct VaeRecipe<'a> {
     gpu: &'a Gpu,
     cfg: &'a VaeConfig,
     seed: u64,
+    frozen: Vec<String>,
     vae: Vae,
     /// The weight average and the second network it is evaluated in (validation and the
     /// weights file use it; training goes on with the live weights).
@@ -527,6 +558,7 @@ impl Recipe for VaeRecipe<'_> {
             &self.vae,
             &self.opt,
             self.ema.as_ref(),
+            &self.frozen,
             step,
             next,
             self.seed,
@@ -573,6 +605,7 @@ fn resume_vae(
     run: &RunDir,
     cfg: &VaeConfig,
     seed: u64,
+    frozen: &[String],
     vae: &Vae,
     opt: &mut StoreAdamW,
 ) -> Result<(u64, LoaderPosition, f64, Checkpoint)> {
@@ -580,6 +613,20 @@ fn resume_vae(
     check_same_architecture(&ck, cfg)?;
     if ck.metadata.get(KIND_KEY).map(String::as_str) != Some(KIND_VAE_TRAIN) {
         return Err(Error::bad_file(&ck.path, "not a VAE training checkpoint"));
+    }
+    let theirs = ck.metadata.get(FROZEN_KEY).map_or("", String::as_str);
+    if theirs != frozen.join(",") {
+        let say = |s: &str| match s {
+            "" => "nothing frozen".to_string(),
+            s => format!("--freeze {}", s.replace(',', " --freeze ")),
+        };
+        return Err(Error::config(format!(
+            "--resume: {} was trained with {}, this command asks for {} (the optimizer state \
+             covers exactly the trained parameters: resume with the same --freeze)",
+            ck.path.display(),
+            say(theirs),
+            say(&frozen.join(","))
+        )));
     }
     vae.store.load_from(&ck, false)?;
     let (step, position) = super::resume_optimizer_and_position(&ck, opt, seed)?;
@@ -640,6 +687,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
     let t = &cfg.train;
     let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
     let vae = Vae::new(gpu, cfg, opts.seed)?;
+    freeze(&vae, &opts.freeze)?;
     let mut opt = vae.store.adamw(&AdamWConfig {
         lr: t.lr,
         weight_decay: t.weight_decay,
@@ -647,7 +695,8 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         ..Default::default()
     })?;
     let (step, position, mut best, resumed) = if opts.resume {
-        let (step, position, best, ck) = resume_vae(&run, cfg, opts.seed, &vae, &mut opt)?;
+        let (step, position, best, ck) =
+            resume_vae(&run, cfg, opts.seed, &opts.freeze, &vae, &mut opt)?;
         (step, position, best, Some(ck))
     } else {
         super::refuse_existing_run(&run)?;
@@ -661,14 +710,21 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
     };
     let ema = weight_average(&vae, cfg, resumed.as_ref(), &mut best)?;
     drop(resumed);
+    // The averaged network holds every weight: the frozen ones are copied once (they
+    // never change), the trained ones come from the average before each use.
     let averaged = match ema {
-        Some(_) => Some(Vae::new(gpu, cfg, opts.seed)?),
+        Some(_) => {
+            let net = Vae::new(gpu, cfg, opts.seed)?;
+            net.store.copy_from(&vae.store)?;
+            Some(net)
+        }
         None => None,
     };
     let mut recipe = VaeRecipe {
         gpu,
         cfg,
         seed: opts.seed,
+        frozen: opts.freeze.clone(),
         vae,
         ema,
         averaged,

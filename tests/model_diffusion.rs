@@ -1009,7 +1009,7 @@ mod generation {
             let diffusion = run.join("diffusion.safetensors");
             let out = temp_dir("model-diff-bundle").join("weights/micro.safetensors");
             let s = write_bundle(gpu(), &vae, &diffusion, &out).unwrap();
-            assert!(s.encoder_tensors_dropped > 0 && s.unet_tensors > 0, "{s:?}");
+            assert!(s.encoder_tensors > 0 && s.unet_tensors > 0, "{s:?}");
             (vae, diffusion, out)
         })
     }
@@ -1045,7 +1045,8 @@ mod generation {
             .tensors
             .keys()
             .all(|k| k.starts_with("vae.") || k.starts_with("unet.")));
-        assert!(!ck.tensors.keys().any(|k| k.starts_with("vae.encoder.")));
+        // the whole VAE is in, the encoder too (`complete`, `edit` and `reconstruct` use it)
+        assert!(ck.tensors.keys().any(|k| k.starts_with("vae.encoder.")));
         assert!(ck.tensors.contains_key("vae.occupancy.layers.0.weight"));
         assert!(ck
             .tensors
@@ -1057,16 +1058,9 @@ mod generation {
         let v = Checkpoint::read(vae).unwrap();
         let d = Checkpoint::read(diffusion).unwrap();
         for (name, t) in &v.tensors {
-            if !name.starts_with("encoder.") {
-                assert_eq!(ck.tensors[&format!("vae.{name}")].data, t.data, "{name}");
-            }
+            assert_eq!(ck.tensors[&format!("vae.{name}")].data, t.data, "{name}");
         }
-        let decoders = v
-            .tensors
-            .keys()
-            .filter(|k| !k.starts_with("encoder."))
-            .count();
-        assert_eq!(ck.tensors.len(), decoders + d.tensors.len());
+        assert_eq!(ck.tensors.len(), v.tensors.len() + d.tensors.len());
         for (name, t) in &d.tensors {
             assert_eq!(ck.tensors[&format!("unet.{name}")].data, t.data, "{name}");
         }

@@ -1,11 +1,13 @@
-//! The generation bundle: one safetensors file with everything `sample` needs and nothing
-//! it does not — the VAE's field decoders and D_occ (the encoder is left out), the U-Net's
-//! EMA weights, the latent statistics, both configs and the category labels — and the
-//! generator on top of it: noise → sampler → de-normalise → decoders at every cell →
-//! PoNQ → extraction → float32-exact, checked meshes.
+//! The generation bundle: one safetensors file with everything `sample`, `complete` and
+//! `edit` need — the VAE (its encoder, field decoders and D_occ), the U-Net's EMA weights,
+//! the latent statistics, both configs and the category labels — and the generator on top
+//! of it: noise → sampler → de-normalise → decoders at every cell → PoNQ → extraction →
+//! float32-exact, checked meshes.
 //!
-//! On disk: tensors `vae.<name>` (every VAE parameter whose name does not start with
-//! `encoder.`) and `unet.<name>`; metadata `kind = "bundle"`, `latent_channels`,
+//! On disk: tensors `vae.<name>` (every VAE parameter) and `unet.<name>`. Bundles written
+//! before the encoder was kept have no `vae.encoder.*` tensors: they still sample, and
+//! what needs the encoder says that it is missing ([`Bundle::require_encoder`];
+//! [`add_encoder`] makes a new file with it). Metadata `kind = "bundle"`, `latent_channels`,
 //! `latent_n`, `latent_stats`, `labels`, and where the parts came from; the config entry
 //! is `{"vae": VaeConfig, "unet": UnetConfig}`. `qemesh checkpoint-info` shows all of it.
 use std::collections::BTreeMap;
@@ -19,6 +21,7 @@ use crate::geometry::Mesh;
 use crate::gpu::Gpu;
 use crate::model::bridge::{self, DecodedShape};
 use crate::model::diffusion::{sample_from, sample_noise, slerp, Guidance, Sampler};
+use crate::model::inpaint::{sample_inpaint, Inpaint, LatentMask, Resample};
 use crate::model::latents::LatentStats;
 use crate::model::unet::{Unet, UnetConfig};
 use crate::model::vae::ENCODER_PREFIX;
@@ -49,9 +52,12 @@ pub struct BundleConfig {
 #[derive(Debug)]
 pub struct Bundle {
     pub path: PathBuf,
-    /// The VAE with its field decoders and D_occ loaded. A bundle has no encoder: the
-    /// encoder's parameters keep their initial values and must not be used.
+    /// The VAE with its field decoders and D_occ loaded, and its encoder where the file
+    /// has one ([`Bundle::has_encoder`]; otherwise the encoder's parameters keep their
+    /// initial values and must not be used).
     pub vae: Vae,
+    /// Whether the file holds the VAE's encoder (bundles made before it was kept do not).
+    pub has_encoder: bool,
     /// The U-Net with the EMA weights of its training run.
     pub unet: Unet,
     pub stats: LatentStats,
@@ -69,8 +75,8 @@ pub struct BundleSummary {
     pub unet_config: String,
     pub vae_tensors: usize,
     pub vae_values: usize,
-    /// Encoder tensors of the VAE file left out.
-    pub encoder_tensors_dropped: usize,
+    /// Of `vae_tensors`, the encoder's (kept so that the bundle can encode meshes).
+    pub encoder_tensors: usize,
     pub unet_tensors: usize,
     pub unet_values: usize,
     pub labels: Vec<String>,
@@ -160,10 +166,12 @@ pub fn write_bundle(
         )));
     }
     let all = vae.store.named_tensors();
-    let total = all.len();
+    let encoder_tensors = all
+        .iter()
+        .filter(|(n, _)| n.starts_with(ENCODER_PREFIX))
+        .count();
     let vae_t: Vec<(String, Tensor)> = all
         .into_iter()
-        .filter(|(n, _)| !n.starts_with(ENCODER_PREFIX))
         .map(|(n, t)| (format!("{VAE_PREFIX}{n}"), t))
         .collect();
     let unet_t: Vec<(String, Tensor)> = unet
@@ -204,7 +212,7 @@ pub fn write_bundle(
         unet_config: unet.config.name.clone(),
         vae_tensors: vae_t.len(),
         vae_values: values(&vae_t),
-        encoder_tensors_dropped: total - vae_t.len(),
+        encoder_tensors,
         unet_tensors: unet_t.len(),
         unet_values: values(&unet_t),
         labels,
@@ -305,13 +313,12 @@ impl Bundle {
         }
         let vae = Vae::new(gpu, &cfg.vae, 0)?;
         let unet = Unet::new(gpu, &cfg.unet, c, n, labels.len(), 0)?;
-        let vae_named: Vec<(String, Tensor)> = vae
+        let (encoder_named, vae_named): (Vec<(String, Tensor)>, Vec<(String, Tensor)>) = vae
             .store
             .named_tensors()
             .into_iter()
-            .filter(|(name, _)| !name.starts_with(ENCODER_PREFIX))
             .map(|(name, t)| (format!("{VAE_PREFIX}{name}"), t))
-            .collect();
+            .partition(|(name, _)| name[VAE_PREFIX.len()..].starts_with(ENCODER_PREFIX));
         let unet_named: Vec<(String, Tensor)> = unet
             .store
             .named_tensors()
@@ -324,8 +331,14 @@ impl Bundle {
                 .map(|(name, _)| name.clone())
                 .collect()
         };
-        let (mv, mu) = (missing(&vae_named), missing(&unet_named));
-        if !mv.is_empty() || !mu.is_empty() {
+        let (mv, mu, me) = (
+            missing(&vae_named),
+            missing(&unet_named),
+            missing(&encoder_named),
+        );
+        // no encoder tensor at all: a bundle from before the encoder was kept
+        let has_encoder = me.len() < encoder_named.len();
+        if !mv.is_empty() || !mu.is_empty() || (has_encoder && !me.is_empty()) {
             let mut parts = Vec::new();
             if !mv.is_empty() {
                 parts.push(describe_missing("the VAE decoders and D_occ", &mv));
@@ -333,10 +346,15 @@ impl Bundle {
             if !mu.is_empty() {
                 parts.push(describe_missing("the U-Net", &mu));
             }
+            if has_encoder && !me.is_empty() {
+                parts.push(describe_missing("the VAE encoder", &me));
+            }
             return Err(Error::bad_file(path, parts.join("; ")));
         }
+        let encoder_part: &[(String, Tensor)] = if has_encoder { &encoder_named } else { &[] };
         let targets: Vec<(&str, &Tensor)> = vae_named
             .iter()
+            .chain(encoder_part)
             .chain(&unet_named)
             .map(|(name, t)| (name.as_str(), t))
             .collect();
@@ -345,6 +363,7 @@ impl Bundle {
         Ok(Bundle {
             path: path.to_path_buf(),
             vae,
+            has_encoder,
             unet,
             stats,
             labels,
@@ -352,8 +371,20 @@ impl Bundle {
         })
     }
 
-    /// The U-Net label of `category` (`None`: unconditional — the null label of a
-    /// conditional model); an error names the known categories.
+    /// An error naming the file when the bundle has no encoder; `what` is what needed it.
+    pub fn require_encoder(&self, what: &str) -> Result<()> {
+        if self.has_encoder {
+            return Ok(());
+        }
+        Err(Error::bad_file(
+            &self.path,
+            format!(
+                "this bundle has no encoder, which {what} needs (it was made before `qemesh                  bundle` kept the encoder; it still samples). Add the encoder of the VAE it                  was made from: `qemesh bundle --from {} --vae RUN_DIR/vae.safetensors --out                  NEW.safetensors`",
+                self.path.display()
+            ),
+        ))
+    }
+
     /// The U-Net evaluations per sample of `sampler` on this bundle's noise schedule (an
     /// error for a sampler the schedule does not allow, such as more steps than T).
     pub fn sampler_steps(&self, sampler: &Sampler) -> Result<usize> {
@@ -361,6 +392,8 @@ impl Bundle {
         Ok(sampler.plan(&schedule)?.len())
     }
 
+    /// The U-Net label of `category` (`None`: unconditional — the null label of a
+    /// conditional model); an error names the known categories.
     pub fn label(&self, category: Option<&str>) -> Result<Option<usize>> {
         match (category, self.labels.is_empty()) {
             (None, true) => Ok(None),
@@ -620,23 +653,81 @@ pub fn denoise(
     bundle.stats.denormalize(&x)
 }
 
-/// One batch to generate: its starting noise, its rows' labels and the stats rows it fills.
-struct BatchPlan {
+/// [`denoise`] with the cells of `mask` held to `known` (de-normalised latents, one row
+/// per batch row) by the masked sampler of [`crate::model::inpaint`].
+#[allow(clippy::too_many_arguments)]
+pub fn denoise_masked(
+    bundle: &Bundle,
+    opts: &GenerateOptions,
+    labels: Option<&[usize]>,
+    known: &Tensor,
+    mask: &LatentMask,
+    resample: Resample,
     x_t: Tensor,
-    noise_ids: Vec<u64>,
-    labels: Option<Vec<usize>>,
-    rows: Vec<SampleStats>,
+    noise_ids: &[u64],
+    on_step: impl FnMut(usize, usize) -> Result<()>,
+) -> Result<Tensor> {
+    let gpu = x_t.gpu().clone();
+    let clip = match opts.clip_x0 {
+        true => Some(bundle.stats.clip_range(&gpu)?),
+        false => None,
+    };
+    let host = known.to_vec()?;
+    let plane = bundle.unet.latent_n.pow(3);
+    let normalized = Tensor::from_vec(
+        &gpu,
+        known.shape(),
+        bundle.stats.normalize_host(&host, plane),
+    )?;
+    let inpaint = Inpaint {
+        known: &normalized,
+        mask,
+        resample,
+    };
+    let x = sample_inpaint(
+        &bundle.unet,
+        &opts.sampler,
+        x_t,
+        &inpaint,
+        labels,
+        clip.as_ref(),
+        opts.guidance,
+        opts.seed,
+        noise_ids,
+        on_step,
+    )?;
+    bundle.stats.denormalize(&x)
 }
 
-fn run_batches(
+/// What a masked batch keeps: the known latents (de-normalised, one row per batch row),
+/// the mask and the resampling.
+pub(crate) struct BatchInpaint {
+    pub known: Tensor,
+    pub mask: LatentMask,
+    pub resample: Resample,
+}
+
+/// One batch to generate: its starting noise, its rows' labels and the stats rows it fills
+/// (and what it keeps, for a masked generation).
+pub(crate) struct BatchPlan {
+    pub x_t: Tensor,
+    pub noise_ids: Vec<u64>,
+    pub labels: Option<Vec<usize>>,
+    pub rows: Vec<SampleStats>,
+    pub inpaint: Option<BatchInpaint>,
+}
+
+/// Denoise, decode and extract the batches `next_batch` hands out (`None`: done), with
+/// `steps` sampler moves per batch (for the progress reports).
+pub(crate) fn run_batches(
     bundle: &Bundle,
     opts: &GenerateOptions,
     total: usize,
+    steps: usize,
     mut next_batch: impl FnMut(usize) -> Result<Option<BatchPlan>>,
     progress: OnProgress,
 ) -> Result<Vec<GeneratedShape>> {
     let _g = no_grad();
-    let steps = bundle.sampler_steps(&opts.sampler)?;
     let mut report = |stage: Stage, step: usize, finished: usize| {
         progress(Progress {
             stage,
@@ -660,17 +751,31 @@ fn run_batches(
                 let finished = done.len();
                 report(Stage::Denoising, 0, finished)?;
                 let t = Instant::now();
-                let z = denoise(
-                    bundle,
-                    &opts.sampler,
-                    plan.labels.as_deref(),
-                    opts.clip_x0,
-                    opts.guidance,
-                    opts.seed,
-                    plan.x_t,
-                    &plan.noise_ids,
-                    |k, _| report(Stage::Denoising, k, finished),
-                )?;
+                let on_step = |k, _| report(Stage::Denoising, k, finished);
+                let z = match &plan.inpaint {
+                    None => denoise(
+                        bundle,
+                        &opts.sampler,
+                        plan.labels.as_deref(),
+                        opts.clip_x0,
+                        opts.guidance,
+                        opts.seed,
+                        plan.x_t,
+                        &plan.noise_ids,
+                        on_step,
+                    )?,
+                    Some(p) => denoise_masked(
+                        bundle,
+                        opts,
+                        plan.labels.as_deref(),
+                        &p.known,
+                        &p.mask,
+                        p.resample,
+                        plan.x_t,
+                        &plan.noise_ids,
+                        on_step,
+                    )?,
+                };
                 let ms_denoise = t.elapsed().as_secs_f64() * 1e3 / b as f64;
                 report(Stage::Decoding, 0, finished)?;
                 let t = Instant::now();
@@ -721,14 +826,14 @@ fn join(
         .map_err(|_| Error::input("the extraction thread panicked"))?
 }
 
-fn check_batch(opts: &GenerateOptions) -> Result<()> {
+pub(crate) fn check_batch(opts: &GenerateOptions) -> Result<()> {
     if opts.batch == 0 {
         return Err(Error::input("the batch size must be at least 1"));
     }
     Ok(())
 }
 
-fn empty_stats(category: Option<String>, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
+pub(crate) fn empty_stats(category: Option<String>, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
     SampleStats {
         seed,
         id,
@@ -750,7 +855,7 @@ fn empty_stats(category: Option<String>, seed: u64, id: u64, weight: Option<f64>
 
 /// The U-Net label and the category name of sample `id` (see
 /// [`GenerateOptions::cycle_categories`]); `fixed` is `bundle.label(opts.category)`.
-fn sample_label(
+pub(crate) fn sample_label(
     bundle: &Bundle,
     opts: &GenerateOptions,
     fixed: Option<usize>,
@@ -765,7 +870,7 @@ fn sample_label(
 }
 
 /// Check `cycle_categories` against the bundle and the fixed category.
-fn check_cycle(bundle: &Bundle, opts: &GenerateOptions) -> Result<()> {
+pub(crate) fn check_cycle(bundle: &Bundle, opts: &GenerateOptions) -> Result<()> {
     if !opts.cycle_categories {
         return Ok(());
     }
@@ -800,10 +905,12 @@ pub fn generate(
     let (c, n) = (bundle.unet.latent_channels, bundle.unet.latent_n);
     let gpu = bundle.unet.store.gpu().clone();
     let chunks: Vec<&[u64]> = ids.chunks(opts.batch).collect();
+    let steps = bundle.sampler_steps(&opts.sampler)?;
     run_batches(
         bundle,
         opts,
         ids.len(),
+        steps,
         |i| {
             let Some(chunk) = chunks.get(i) else {
                 return Ok(None);
@@ -822,6 +929,7 @@ pub fn generate(
                     .zip(per_row)
                     .map(|(&id, (_, name))| empty_stats(name, opts.seed, id, None))
                     .collect(),
+                inpaint: None,
             }))
         },
         progress,
@@ -869,10 +977,12 @@ pub fn interpolate(
     let mut frame_opts = opts.clone();
     frame_opts.seed = seed_a;
     let fo = &frame_opts;
+    let steps = bundle.sampler_steps(&fo.sampler)?;
     run_batches(
         bundle,
         fo,
         frames,
+        steps,
         |i| {
             let Some(chunk) = chunks.get(i) else {
                 return Ok(None);
@@ -886,6 +996,7 @@ pub fn interpolate(
                     .iter()
                     .map(|&f| empty_stats(fo.category.clone(), seed_a, f as u64, Some(weights[f])))
                     .collect(),
+                inpaint: None,
             }))
         },
         progress,

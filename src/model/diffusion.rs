@@ -367,7 +367,7 @@ pub struct Guidance {
 
 /// The network output at `x` for `labels`, guided when asked: one forward over the batch
 /// stacked with itself, the second half under the null label.
-fn guided_forward(
+pub(crate) fn guided_forward(
     unet: &Unet,
     x: &Tensor,
     t: usize,
@@ -392,6 +392,37 @@ fn guided_forward(
     uncond.add(&cond.sub(&uncond)?.scale(g.weight as f32)?)
 }
 
+/// The checks every sampler makes before its first step: one id per row, and guidance only
+/// with a conditional U-Net, labels and a finite weight.
+pub(crate) fn check_sampler_inputs(
+    unet: &Unet,
+    b: usize,
+    ids: &[u64],
+    labels: Option<&[usize]>,
+    guidance: Option<Guidance>,
+) -> Result<()> {
+    if ids.len() != b {
+        return Err(Error::shape(format!(
+            "sampler: {} sample ids for a batch of {b}",
+            ids.len()
+        )));
+    }
+    if let Some(g) = guidance {
+        if labels.is_none() || unet.classes == 0 {
+            return Err(Error::input(
+                "classifier-free guidance needs a conditional U-Net and a label per sample",
+            ));
+        }
+        if !(g.weight.is_finite() && g.weight >= 0.0) {
+            return Err(Error::input(format!(
+                "guidance weight {} must be finite and >= 0 (1: no guidance)",
+                g.weight
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Run a sampler from `x_T` for the samples `ids` of a run with `seed`; returns x_0 (in the
 /// normalised latent space). `clip`: clip x̂_0 at every step ([`ClipRange`]; `None`: the
 /// plain sampler). `guidance`: classifier-free guidance ([`Guidance`]; needs `labels` and a
@@ -412,26 +443,7 @@ pub fn sample_from(
     let _g = no_grad();
     let sched = Schedule::from_config(&unet.config.diffusion);
     let plan = sampler.plan(&sched)?;
-    let b = x_t.shape()[0];
-    if ids.len() != b {
-        return Err(Error::shape(format!(
-            "sampler: {} sample ids for a batch of {b}",
-            ids.len()
-        )));
-    }
-    if let Some(g) = guidance {
-        if labels.is_none() || unet.classes == 0 {
-            return Err(Error::input(
-                "classifier-free guidance needs a conditional U-Net and a label per sample",
-            ));
-        }
-        if !(g.weight.is_finite() && g.weight >= 0.0) {
-            return Err(Error::input(format!(
-                "guidance weight {} must be finite and >= 0 (1: no guidance)",
-                g.weight
-            )));
-        }
-    }
+    check_sampler_inputs(unet, x_t.shape()[0], ids, labels, guidance)?;
     let mut x = x_t;
     for (k, c) in plan.iter().enumerate() {
         let out = guided_forward(unet, &x, c.t, labels, guidance)?;

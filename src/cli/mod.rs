@@ -4,9 +4,11 @@ use clap::{Parser, Subcommand};
 pub mod bundle;
 pub mod check;
 pub mod checkpoint_info;
+pub mod complete;
 pub mod devices;
 pub mod diagnose;
 pub mod eval;
+pub mod eval_completion;
 pub mod extract;
 pub mod inspect;
 pub mod model_info;
@@ -87,6 +89,45 @@ pub enum Command {
     /// Exit status: 0 when every sample is a valid solid, 3 when one is not or has no
     /// surface (everything else is written), 1 on an error, 2 on a usage error.
     Sample(sample::SampleArgs),
+    /// Complete a partial shape with a bundle: keep the latent cells the input gives,
+    /// generate the rest (masked diffusion), N float32-exact, checked meshes in the
+    /// input's frame, completions.json and a contact sheet.
+    ///
+    /// The frame: the networks work in the training frame of `prepare` (the whole shape's
+    /// bounding box centred at the origin, its longest side scaled to 1.8, inside
+    /// [-1, 1]^3). --bounds X0 Y0 Z0 X1 Y1 Z1 gives the whole shape's box in the input's
+    /// units; --normalized says the input is in that frame already; without either, the
+    /// input's own bounding box is taken for the whole shape's, with a warning (a part's
+    /// box is smaller than the shape's). The outputs are written in the input's frame.
+    ///
+    /// The mask, on the latent grid (8^3 cells for the shipped weights, each 2/8 of the
+    /// frame wide; BOX and VALUE are in the normalised frame): --keep BOX keeps the cells
+    /// wholly inside the box; --keep-side AXIS>VALUE (or AXIS<VALUE) the cells wholly on
+    /// that side of the plane; --keep-from-input (the default) the cells the input's
+    /// surface passes through, less every cell within --margin cells of one that its open
+    /// boundary (the cut) passes through, so that the encoding of the cut itself is
+    /// regenerated. Kept cells are the encoded input's; at each reverse step they are
+    /// replaced by it, noised to that step's level (RePaint).
+    ///
+    /// Exit status: 0 when every completion is a valid solid, 3 when one is not or has no
+    /// surface (everything else is written), 1 on an error (nothing is written when the
+    /// input, the mask or the bundle is wrong), 2 on a usage error.
+    Complete(complete::CompleteArgs),
+    /// Regenerate a region of a shape: keep every latent cell outside --region, generate
+    /// N variants of the region (the machinery of `complete`, the other way round).
+    ///
+    /// --region X0 Y0 Z0 X1 Y1 Z1 is in the normalised frame of `prepare` ([-1, 1]^3; the
+    /// input's own bounding box, centred, longest side 1.8, unless --bounds or
+    /// --normalized say otherwise); every latent cell that overlaps it is regenerated.
+    /// The variants are written in the input's frame.
+    ///
+    /// Exit status as for `complete`.
+    Edit(complete::EditArgs),
+    /// Score completions the shape-completion literature's way: test shapes cut by a plane
+    /// at a fixed height (or with an octant removed), completed, and measured by UHD
+    /// (fidelity), TMD (diversity), MMD-CD against the category's test split
+    /// (plausibility) and validity (docs/evaluation.md).
+    EvalCompletion(eval_completion::EvalCompletionArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -138,5 +179,18 @@ pub fn run(cli: Cli) -> crate::Result<()> {
             }
             Ok(())
         }
+        Command::Complete(args) => {
+            if !complete::run_complete(&args)? {
+                std::process::exit(check::EXIT_NOT_A_VALID_SOLID);
+            }
+            Ok(())
+        }
+        Command::Edit(args) => {
+            if !complete::run_edit(&args)? {
+                std::process::exit(check::EXIT_NOT_A_VALID_SOLID);
+            }
+            Ok(())
+        }
+        Command::EvalCompletion(args) => eval_completion::run(&args),
     }
 }

@@ -19,7 +19,9 @@ use crate::{Error, Result};
 
 #[derive(clap::Args, Debug)]
 pub struct ReconstructArgs {
-    /// VAE weights: RUN_DIR/vae.safetensors from `train vae`, or one of its checkpoints.
+    /// VAE weights: RUN_DIR/vae.safetensors from `train vae`, one of its checkpoints, or
+    /// a generation bundle that holds the encoder (what `qemesh bundle` writes; older
+    /// bundles without one are refused, saying so).
     #[arg(long)]
     pub weights: PathBuf,
     /// Input mesh (.obj or .ply), in any frame; it need not be closed. Or a folder: every
@@ -41,7 +43,7 @@ pub struct ReconstructArgs {
 pub fn run(args: ReconstructArgs) -> Result<()> {
     let _g = no_grad();
     let gpu = Gpu::new()?;
-    let vae = load_vae(&gpu, &args.weights)?;
+    let vae = load_reconstruction_vae(&gpu, &args.weights)?;
     if !args.input.is_dir() {
         return print_lines(&reconstruct_one(&gpu, &vae, &args.input, &args.output, &args)?.0);
     }
@@ -89,6 +91,17 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
             failed.join(", ")
         )))
     }
+}
+
+/// The VAE of a VAE file, or of a bundle that has the encoder.
+pub fn load_reconstruction_vae(gpu: &Gpu, path: &Path) -> Result<crate::model::Vae> {
+    let ck = crate::nn::Checkpoint::read(path)?;
+    if ck.metadata.get("kind").map(String::as_str) != Some(crate::model::bundle::KIND_BUNDLE) {
+        return load_vae(gpu, path);
+    }
+    let bundle = crate::model::bundle::Bundle::from_checkpoint(gpu, &ck)?;
+    bundle.require_encoder("`reconstruct`")?;
+    Ok(bundle.vae)
 }
 
 /// The .obj and .ply files under `dir`, sorted.

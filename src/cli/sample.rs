@@ -124,17 +124,28 @@ const DEFAULT_DDIM_STEPS: usize = 50;
 
 /// The sampler the arguments ask for.
 pub fn sampler_of(args: &SampleArgs) -> Result<Sampler> {
-    match args.sampler {
+    sampler_from(args.sampler, args.steps, args.eta, args.spacing)
+}
+
+/// The sampler of `--sampler`, `--steps`, `--eta` and `--spacing` (shared by the commands
+/// that sample).
+pub fn sampler_from(
+    kind: SamplerKind,
+    steps: Option<usize>,
+    eta: Option<f64>,
+    spacing: SpacingKind,
+) -> Result<Sampler> {
+    match kind {
         SamplerKind::Ddim => Ok(Sampler::Ddim {
-            spacing: match args.spacing {
+            spacing: match spacing {
                 SpacingKind::Leading => Spacing::Leading,
                 SpacingKind::Trailing => Spacing::Trailing,
             },
-            steps: args.steps.unwrap_or(DEFAULT_DDIM_STEPS),
-            eta: args.eta.unwrap_or(0.0),
+            steps: steps.unwrap_or(DEFAULT_DDIM_STEPS),
+            eta: eta.unwrap_or(0.0),
         }),
         SamplerKind::Ddpm => {
-            if args.steps.is_some() || args.eta.is_some() || args.spacing != SpacingKind::Leading {
+            if steps.is_some() || eta.is_some() || spacing != SpacingKind::Leading {
                 return Err(Error::input(
                     "--steps, --eta and --spacing are DDIM's: DDPM runs every step of the schedule",
                 ));
@@ -274,27 +285,9 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         .interpolate
         .as_ref()
         .map_or(args.count, |_| args.frames);
-    let bar = (!args.no_progress).then(|| {
-        let b = indicatif::ProgressBar::new(total as u64);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} samples {msg} ETA {eta}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        b
-    });
+    let bar = progress_bar(total, "samples", args.no_progress);
     let mut progress = |p: Progress| {
-        if let Some(b) = &bar {
-            b.set_position(p.finished as u64);
-            b.set_message(match p.stage {
-                Stage::Denoising => format!("(denoising step {}/{})", p.step, p.steps),
-                Stage::Decoding => "(decoding)".into(),
-                Stage::Extracting => "(extracting)".into(),
-                _ => String::new(),
-            });
-        }
+        show_progress(&bar, p);
         Ok(())
     };
     let t = Instant::now();
@@ -387,6 +380,34 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         json: json_path,
         contact_sheet,
     })
+}
+
+/// A progress bar over `total` `unit`s (`None` when `hidden`).
+pub fn progress_bar(total: usize, unit: &str, hidden: bool) -> Option<indicatif::ProgressBar> {
+    (!hidden).then(|| {
+        let b = indicatif::ProgressBar::new(total as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(&format!(
+                "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{msg}} ETA {{eta}}"
+            ))
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    })
+}
+
+/// Show a generation's progress on `bar`.
+pub fn show_progress(bar: &Option<indicatif::ProgressBar>, p: Progress) {
+    if let Some(b) = bar {
+        b.set_position(p.finished as u64);
+        b.set_message(match p.stage {
+            Stage::Denoising => format!("(denoising step {}/{})", p.step, p.steps),
+            Stage::Decoding => "(decoding)".into(),
+            Stage::Extracting => "(extracting)".into(),
+            _ => String::new(),
+        });
+    }
 }
 
 fn summary(args: &SampleArgs, r: &SampleRun) -> Vec<String> {

@@ -7,9 +7,11 @@
 //! - [`matrix`]: multi-threaded pairwise matrices behind a CPU/GPU backend switch.
 //! - [`lfd`]: the light field descriptor (silhouette features and the rotation-min distance).
 //! - [`metrics`]: MMD, COV, 1-NNA, JSD; [`report`]: the paper-style table and the JSON.
+//! - [`completion`]: the shape-completion metrics UHD, TMD and MMD-CD of completions.
 pub mod approxmatch;
 pub mod assignment;
 pub mod chamfer;
+pub mod completion;
 pub mod distance;
 pub mod emd;
 pub mod lfd;

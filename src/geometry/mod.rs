@@ -8,6 +8,7 @@
 //! - Every grid tensor is stored in [x][y][z] order with z fastest:
 //!   flat index = (i * ny + j) * nz + k.
 pub mod bvh;
+pub mod cut;
 pub mod export;
 pub mod grid;
 pub mod io;

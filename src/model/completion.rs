@@ -15,7 +15,7 @@ use crate::model::bundle::{
     GeneratedShape, OnProgress,
 };
 use crate::model::diffusion::sample_noise;
-use crate::model::inpaint::{moves, LatentMask, Resample};
+use crate::model::inpaint::{moves, FrameBox, LatentMask, Resample};
 use crate::nn::Ctx;
 use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
@@ -92,24 +92,6 @@ fn cell_of(p: DVec3, n: usize) -> Option<[usize; 3]> {
     Some([f(p.x)?, f(p.y)?, f(p.z)?])
 }
 
-/// The edges of `mesh` that only one face uses (an open mesh's holes and cuts).
-pub fn boundary_edges(mesh: &Mesh) -> Vec<[u32; 2]> {
-    let mut count: std::collections::HashMap<[u32; 2], u32> = Default::default();
-    for t in &mesh.triangles {
-        for e in 0..3 {
-            let (a, b) = (t[e], t[(e + 1) % 3]);
-            *count.entry([a.min(b), a.max(b)]).or_default() += 1;
-        }
-    }
-    let mut out: Vec<[u32; 2]> = count
-        .into_iter()
-        .filter(|&(_, c)| c == 1)
-        .map(|(e, _)| e)
-        .collect();
-    out.sort_unstable();
-    out
-}
-
 /// `--keep-from-input`: keep the latent cells that the surface of `mesh` (training frame)
 /// passes through, except those within `margin` cells (Chebyshev distance) of a cell its
 /// open boundary passes through: the encoding next to a cut describes the cut, not the
@@ -125,7 +107,7 @@ pub fn mask_from_input(mesh: &Mesh, n: usize, margin: usize, seed: u64) -> Laten
     }
     let mut near_cut = vec![false; n * n * n];
     let step = 0.25 * 2.0 / n as f64;
-    for [a, b] in boundary_edges(mesh) {
+    for [a, b] in crate::geometry::cut::boundary_edges(mesh) {
         let (pa, pb) = (mesh.positions[a as usize], mesh.positions[b as usize]);
         let parts = ((pb - pa).length() / step).ceil().max(1.0) as usize;
         for s in 0..=parts {
@@ -147,6 +129,82 @@ pub fn mask_from_input(mesh: &Mesh, n: usize, margin: usize, seed: u64) -> Laten
     }
     let keep = covered.iter().zip(&near_cut).map(|(&c, &x)| c && !x).collect();
     LatentMask::new(n, keep).expect("one flag per cell")
+}
+
+/// Which latent cells to keep, in the normalised frame (see [`LatentMask`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Keep {
+    /// The cells wholly inside a box (`complete --keep`).
+    Box(FrameBox),
+    /// The cells wholly on one side of the plane `p[axis] = value` (`--keep-side y>0`).
+    Side { axis: usize, above: bool, value: f64 },
+    /// The cells the input's surface passes through, less those within `margin` cells
+    /// of its open boundary ([`mask_from_input`]).
+    FromInput { margin: usize },
+    /// Every cell that does not overlap the box (`edit --region`: the box is redone).
+    AllBut(FrameBox),
+}
+
+impl Keep {
+    /// `AXIS>VALUE` or `AXIS<VALUE` (AXIS x, y or z), the value inside (-1, 1).
+    pub fn parse_side(text: &str) -> Result<Keep> {
+        let bad = || {
+            Error::input(format!(
+                "--keep-side {text:?}: expected AXIS>VALUE or AXIS<VALUE, AXIS x, y or z,                  VALUE in the normalised frame's (-1, 1), e.g. y>0"
+            ))
+        };
+        let t = text.trim();
+        let (axis, rest) = t.split_at(t.char_indices().nth(1).map_or(t.len(), |(i, _)| i));
+        let axis = match axis {
+            "x" | "X" => 0,
+            "y" | "Y" => 1,
+            "z" | "Z" => 2,
+            _ => return Err(bad()),
+        };
+        let above = match rest.chars().next() {
+            Some('>') => true,
+            Some('<') => false,
+            _ => return Err(bad()),
+        };
+        let value: f64 = rest[1..].trim().parse().map_err(|_| bad())?;
+        if !(value > -1.0 && value < 1.0) {
+            return Err(Error::input(format!(
+                "--keep-side {text}: {value} lies outside the normalised frame (-1, 1)"
+            )));
+        }
+        Ok(Keep::Side { axis, above, value })
+    }
+
+    /// The mask on an `n³` latent grid for `mesh` (in the training frame), checked to
+    /// keep some cells and not all of them.
+    pub fn mask(&self, mesh: &Mesh, n: usize, seed: u64) -> Result<LatentMask> {
+        let mask = match *self {
+            Keep::Box(b) => LatentMask::inside(n, &b),
+            Keep::AllBut(b) => LatentMask::outside(n, &b),
+            Keep::Side { axis, above, value } => LatentMask::from_cells(n, |lo, hi| match above {
+                true => lo[axis] >= value,
+                false => hi[axis] <= value,
+            }),
+            Keep::FromInput { margin } => mask_from_input(mesh, n, margin, seed),
+        };
+        mask.check_useful(&self.describe())?;
+        Ok(mask)
+    }
+
+    /// The rule as the command line gives it.
+    pub fn describe(&self) -> String {
+        let b = |b: &FrameBox| format!("{:?} {:?}", b.lo, b.hi);
+        match self {
+            Keep::Box(x) => format!("--keep {}", b(x)),
+            Keep::AllBut(x) => format!("--region {}", b(x)),
+            Keep::Side { axis, above, value } => format!(
+                "--keep-side {}{}{value}",
+                ["x", "y", "z"][*axis],
+                if *above { ">" } else { "<" }
+            ),
+            Keep::FromInput { margin } => format!("--keep-from-input (margin {margin})"),
+        }
+    }
 }
 
 /// How to complete: the generation options (sampler, seed, category, batch, guidance,

@@ -40,6 +40,9 @@ use std::sync::{Arc, Condvar, Mutex};
 
 use crate::gpu::Gpu;
 use crate::model::bundle::{self, Bundle, GeneratedShape};
+use crate::model::completion::{self, CompletionOptions};
+pub use crate::model::completion::{Frame, Keep};
+pub use crate::model::inpaint::{FrameBox, Resample};
 pub use crate::model::bundle::{Progress, Stage};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
 pub use crate::ponq::extract::ExtractOptions;
@@ -506,8 +509,85 @@ impl Generator {
     ) -> GenerationJob<T> {
         // a sampler the schedule refuses fails in the job, which reports that error
         let steps = self.inner.bundle.sampler_steps(&opts.sampler).unwrap_or(0);
+        let total = ids.len();
+        self.start_work(total, steps, move |b, p| bundle::generate(b, &ids, &opts, p), finish)
+    }
+
+    /// Start completing `mesh` on a worker thread: `options.count` completions that keep
+    /// the latent cells `keep` selects and generate the rest (see `qemesh complete`). The
+    /// mesh is put in the training frame by `options.frame`; the results are in that frame
+    /// (like [`Generator::generate`]'s), each checked. Needs a bundle with the encoder.
+    pub fn spawn_complete(
+        &self,
+        mesh: &crate::geometry::Mesh,
+        keep: Keep,
+        options: &CompleteOptions,
+    ) -> GenerationJob<Vec<Result<Mesh>>> {
+        let opts = completion_options(options);
+        let steps = completion::completion_steps(&self.inner.bundle, &opts).unwrap_or(0);
+        let (mesh, frame, count) = (mesh.clone(), options.frame, options.count);
+        let ids: Vec<u64> = (0..count as u64).collect();
+        self.start_work(
+            count,
+            steps,
+            move |b, p| {
+                b.require_encoder("completion")?;
+                if count == 0 {
+                    return Err(Error::input("a completion needs a count of at least 1"));
+                }
+                mesh.validate()?;
+                let mut m = mesh;
+                frame.normalization(&m)?.apply_mesh(&mut m);
+                let mask = keep.mask(&m, b.unet.latent_n, opts.generate.seed)?;
+                let known = completion::encode_mesh(b, &m)?;
+                completion::complete(b, &known, &mask, &ids, &opts, p)
+            },
+            |shapes| Ok(shapes.into_iter().map(to_mesh).collect()),
+        )
+    }
+
+    /// [`Generator::spawn_complete`] and wait.
+    pub fn complete(
+        &self,
+        mesh: &crate::geometry::Mesh,
+        keep: Keep,
+        options: &CompleteOptions,
+    ) -> Result<Vec<Result<Mesh>>> {
+        self.spawn_complete(mesh, keep, options).wait()
+    }
+
+    /// Start regenerating `region` (training frame) of `mesh`: every latent cell that does
+    /// not overlap it is kept, `options.count` variants of the region are generated.
+    pub fn spawn_edit(
+        &self,
+        mesh: &crate::geometry::Mesh,
+        region: FrameBox,
+        options: &CompleteOptions,
+    ) -> GenerationJob<Vec<Result<Mesh>>> {
+        self.spawn_complete(mesh, Keep::AllBut(region), options)
+    }
+
+    /// [`Generator::spawn_edit`] and wait.
+    pub fn edit(
+        &self,
+        mesh: &crate::geometry::Mesh,
+        region: FrameBox,
+        options: &CompleteOptions,
+    ) -> Result<Vec<Result<Mesh>>> {
+        self.spawn_edit(mesh, region, options).wait()
+    }
+
+    /// Run `work` on a worker thread (in its turn, with progress and cancel) and turn its
+    /// shapes into `T`.
+    fn start_work<T: Send + 'static>(
+        &self,
+        total: usize,
+        steps: usize,
+        work: impl FnOnce(&Bundle, bundle::OnProgress) -> Result<Vec<GeneratedShape>> + Send + 'static,
+        finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
+    ) -> GenerationJob<T> {
         let shared = Arc::new(JobShared {
-            progress: Mutex::new(Progress::queued(ids.len(), steps)),
+            progress: Mutex::new(Progress::queued(total, steps)),
             cancelled: AtomicBool::new(false),
             result: Mutex::new(None),
             finished: Condvar::new(),
@@ -524,8 +604,8 @@ impl Generator {
                 }
             };
             // a job cancelled while it queued does not start
-            on_progress(Progress::queued(ids.len(), steps))?;
-            let shapes = bundle::generate(&inner.bundle, &ids, &opts, &mut on_progress);
+            on_progress(Progress::queued(total, steps))?;
+            let shapes = work(&inner.bundle, &mut on_progress);
             // what a stopped run recorded goes to the GPU now, so the buffers it used are
             // free for the next one
             let flushed = inner.gpu.flush();
@@ -669,6 +749,72 @@ fn bundle_options(
         overlap,
         clip_x0: o.clip_x0,
         guidance: o.guidance,
+    }
+}
+
+/// How to complete or edit: the generation options (their `batch` is the completions
+/// denoised together), the seed, how many results, where the input sits relative to the
+/// training frame, and RePaint's resampling.
+#[derive(Clone, Debug)]
+#[non_exhaustive]
+pub struct CompleteOptions {
+    /// Category, sampler, batch, guidance, clipping and extraction.
+    pub generate: GenerateOptions,
+    /// The seed: the same seed, input, options, weights and adapter give the same meshes.
+    pub seed: u64,
+    /// Results to generate (ids 0..count of the seed).
+    pub count: usize,
+    /// The input mesh's frame: [`Frame::OwnBounds`] (the default) is right for a whole
+    /// shape; give [`Frame::Bounds`] or [`Frame::Normalized`] for a partial one.
+    pub frame: Frame,
+    /// RePaint's resampling (none by default).
+    pub resample: Resample,
+}
+
+impl Default for CompleteOptions {
+    fn default() -> Self {
+        CompleteOptions {
+            generate: GenerateOptions::default(),
+            seed: 0,
+            count: 4,
+            frame: Frame::OwnBounds,
+            resample: Resample::default(),
+        }
+    }
+}
+
+impl CompleteOptions {
+    /// `count` results.
+    pub fn with_count(mut self, count: usize) -> Self {
+        self.count = count;
+        self
+    }
+    /// From seed `seed`.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+    /// The input's frame.
+    pub fn with_frame(mut self, frame: Frame) -> Self {
+        self.frame = frame;
+        self
+    }
+    /// These generation options.
+    pub fn with_generate(mut self, generate: GenerateOptions) -> Self {
+        self.generate = generate;
+        self
+    }
+    /// RePaint resampling.
+    pub fn with_resample(mut self, resample: Resample) -> Self {
+        self.resample = resample;
+        self
+    }
+}
+
+fn completion_options(o: &CompleteOptions) -> CompletionOptions {
+    CompletionOptions {
+        generate: bundle_options(o.seed, &o.generate, o.generate.batch, true),
+        resample: o.resample,
     }
 }
 

@@ -65,6 +65,7 @@ pub use wgpu;
 
 pub use error::{Error, GpuError, Result};
 pub use generator::{
-    ExtractOptions, GenerateOptions, GenerationJob, Generator, Guidance, LoadOptions, Mesh,
-    MeshBuffers, Progress, Sampler, Spacing, Stage, Vertex, Weights,
+    CompleteOptions, ExtractOptions, Frame, FrameBox, GenerateOptions, GenerationJob, Generator,
+    Guidance, Keep, LoadOptions, Mesh, MeshBuffers, Progress, Resample, Sampler, Spacing, Stage,
+    Vertex, Weights,
 };

@@ -379,7 +379,10 @@ impl Bundle {
         Err(Error::bad_file(
             &self.path,
             format!(
-                "this bundle has no encoder, which {what} needs (it was made before `qemesh                  bundle` kept the encoder; it still samples). Add the encoder of the VAE it                  was made from: `qemesh bundle --from {} --vae RUN_DIR/vae.safetensors --out                  NEW.safetensors`",
+                "this bundle has no encoder, which {what} needs (it was made before `qemesh \
+                 bundle` kept the encoder; it still samples). Add the encoder of the VAE it \
+                 was made from: `qemesh bundle --from {} --vae RUN_DIR/vae.safetensors --out \
+                 NEW.safetensors`",
                 self.path.display()
             ),
         ))

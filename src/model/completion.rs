@@ -150,7 +150,8 @@ impl Keep {
     pub fn parse_side(text: &str) -> Result<Keep> {
         let bad = || {
             Error::input(format!(
-                "--keep-side {text:?}: expected AXIS>VALUE or AXIS<VALUE, AXIS x, y or z,                  VALUE in the normalised frame's (-1, 1), e.g. y>0"
+                "--keep-side {text:?}: expected AXIS>VALUE or AXIS<VALUE, AXIS x, y or z, \
+                 VALUE in the normalised frame's (-1, 1), e.g. y>0"
             ))
         };
         let t = text.trim();

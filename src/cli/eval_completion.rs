@@ -53,6 +53,12 @@ pub struct EvalCompletionArgs {
     /// The plane's height in the normalised frame (--protocol plane).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub height: f64,
+    /// Complete only shapes whose id ends in a number of at least N (for procedural
+    /// shapes, the synth seed: the shipped weights' data used seeds below 600, so 600
+    /// leaves out every shape any shipped network's training could have seen). The MMD
+    /// references are the whole split's shapes of the category either way.
+    #[arg(long, default_value_t = 0)]
+    pub min_seed: u64,
     /// Reference shapes per category for MMD (the first of the split; 0: all).
     #[arg(long, default_value_t = 0)]
     pub references: usize,
@@ -165,13 +171,28 @@ fn score_category(
         .iter()
         .map(|(id, p)| Ok(cloud(&sample_points(&load_normalized(p)?, POINTS, a.seed, fnv1a64(id)))))
         .collect::<Result<_>>()?;
+    let trailing_number = |id: &str| -> Option<u64> {
+        let digits: String = id.chars().rev().take_while(char::is_ascii_digit).collect();
+        digits.chars().rev().collect::<String>().parse().ok()
+    };
+    let inputs_from: Vec<&(String, PathBuf)> = sources
+        .iter()
+        .filter(|(id, _)| a.min_seed == 0 || trailing_number(id).is_some_and(|n| n >= a.min_seed))
+        .take(a.shapes)
+        .collect();
+    if inputs_from.is_empty() {
+        return Err(Error::input(format!(
+            "no {category} shape of the split has an id number of at least {}",
+            a.min_seed
+        )));
+    }
     let mut opts = opts.clone();
     if a.with_category {
         opts.generate.category = Some(category.to_string());
     }
     let (mut all, mut inputs, mut uhds, mut tmds, mut valid) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0);
     let ids: Vec<u64> = (0..a.count as u64).collect();
-    for (id, path) in sources.iter().take(a.shapes) {
+    for (id, path) in inputs_from {
         let whole = load_normalized(path)?;
         let (part, rule) = cut(&whole, a, id)?;
         part.validate().map_err(|e| e.in_file(path))?;

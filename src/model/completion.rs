@@ -80,7 +80,7 @@ pub fn encode_mesh(bundle: &Bundle, mesh: &Mesh) -> Result<Tensor> {
     Ok(mu)
 }
 
-/// Surface samples per latent cell side used to find the cells a mesh covers.
+/// Surface samples drawn to find the latent cells a mesh covers.
 const COVER_SAMPLES: usize = 40_000;
 
 /// The latent cell of a point of the frame (`None` outside [-1, 1]³).

@@ -95,6 +95,10 @@ pub struct CategoryScores {
     pub valid: usize,
     /// Mean over completions of the UHD from the cut input.
     pub uhd: f64,
+    /// Mean over inputs of the UHD from the cut input to the VAE's reconstruction of the
+    /// whole shape (encoder, decoders, extraction; no diffusion): the floor the VAE sets
+    /// for UHD.
+    pub uhd_reconstruction: f64,
     /// Mean over inputs of the TMD of their completions.
     pub tmd: f64,
     /// Completion-side MMD-CD against the split's shapes of the category.
@@ -157,6 +161,17 @@ fn load_normalized(path: &std::path::Path) -> Result<Mesh> {
     Ok(m)
 }
 
+/// The VAE's reconstruction of a whole shape (training frame); `None` without a surface.
+fn reconstruction(bundle: &Bundle, whole: &Mesh) -> Result<Option<Mesh>> {
+    let z = encode_mesh(bundle, whole)?;
+    let decoded = crate::model::bridge::decode(&bundle.vae, &z)?.remove(0);
+    if decoded.ponq.cells.is_empty() {
+        return Ok(None);
+    }
+    let (mesh, _) = crate::ponq::extract::extract(&decoded.ponq, &Default::default());
+    Ok((!mesh.triangles.is_empty()).then_some(mesh))
+}
+
 /// Evaluate one category.
 fn score_category(
     bundle: &Bundle,
@@ -191,6 +206,7 @@ fn score_category(
         opts.generate.category = Some(category.to_string());
     }
     let (mut all, mut inputs, mut uhds, mut tmds, mut valid) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0);
+    let mut uhd_recon = Vec::new();
     let ids: Vec<u64> = (0..a.count as u64).collect();
     for (id, path) in inputs_from {
         let whole = load_normalized(path)?;
@@ -200,6 +216,10 @@ fn score_category(
         let known = encode_mesh(bundle, &part)?;
         let results = complete(bundle, &known, &mask, &ids, &opts, &mut |_| Ok(()))?;
         let partial = sample_points(&part, POINTS, a.seed, fnv1a64(id) ^ 1);
+        if let Some(recon) = reconstruction(bundle, &whole)? {
+            let pts = sample_points(&recon, POINTS, a.seed, fnv1a64(id) ^ 2);
+            uhd_recon.push(uhd(&partial, &pts));
+        }
         inputs.push(cloud(&partial));
         let mut clouds = Vec::new();
         for (i, r) in results.iter().enumerate() {
@@ -230,6 +250,7 @@ fn score_category(
         completions: inputs.len() * a.count,
         valid,
         uhd: mean(&uhds),
+        uhd_reconstruction: mean(&uhd_recon),
         tmd: mean(&tmds),
         mmd_cd: mmd_to_references(&all, &references)?,
         mmd_cd_inputs: mmd_to_references(&inputs, &references)?,
@@ -266,12 +287,12 @@ pub fn run(a: &EvalCompletionArgs) -> Result<()> {
         }
     }
     let mut rows = Vec::new();
-    println!("category  shapes  completions  valid  UHD      TMD      MMD-CD   MMD-CD(inputs)  refs  s");
+    println!("category  shapes  completions  valid  UHD      UHD(recon)  TMD      MMD-CD   MMD-CD(inputs)  refs  s");
     for c in a.categories.split(',').map(str::trim).filter(|c| !c.is_empty()) {
         let s = score_category(&bundle, a, &opts, c)?;
         println!(
-            "{:<9} {:>6}  {:>11}  {:>5}  {:.4}  {:.5}  {:.5}  {:.5}         {:>4}  {:.0}",
-            s.category, s.shapes, s.completions, s.valid, s.uhd, s.tmd, s.mmd_cd, s.mmd_cd_inputs, s.references, s.seconds
+            "{:<9} {:>6}  {:>11}  {:>5}  {:.4}  {:.4}      {:.5}  {:.5}  {:.5}         {:>4}  {:.0}",
+            s.category, s.shapes, s.completions, s.valid, s.uhd, s.uhd_reconstruction, s.tmd, s.mmd_cd, s.mmd_cd_inputs, s.references, s.seconds
         );
         rows.push(s);
     }

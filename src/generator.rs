@@ -32,6 +32,11 @@
 //! errors are caught with error scopes and returned as [`Error::Gpu`]). Every failure is
 //! an [`Error`], never a panic.
 //!
+//! [`Generator::complete`] and [`Generator::edit`] run the same pipeline from a mesh: it
+//! is encoded by the bundle's encoder, the latent cells a [`Keep`] rule selects are held to
+//! that encoding while the sampler generates the rest (RePaint), and each result is the
+//! same checked [`Mesh`] as a generated one (`qemesh complete` / `qemesh edit`).
+//!
 //! `examples/headless_render/` is a complete program: its own device, the generator on
 //! it, and its own render pipeline drawing the buffers into a PNG.
 use std::path::{Path, PathBuf};

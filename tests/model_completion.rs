@@ -297,6 +297,13 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
     std::fs::write(&old, qemesh::nn::checkpoint::to_bytes(&host, ck.config.as_deref().unwrap(), &ck.metadata).unwrap()).unwrap();
     let b = Bundle::load(gpu(), &old).unwrap();
     assert!(!b.has_encoder);
+    let sample_opts = qemesh::model::bundle::GenerateOptions {
+        sampler: ddim(2),
+        batch: 1,
+        ..Default::default()
+    };
+    let sampled = qemesh::model::bundle::generate(&b, &[0], &sample_opts, &mut |_| Ok(())).unwrap();
+    assert!(sampled[0].mesh.is_some(), "an old bundle still samples");
     let mut argv = vec!["qemesh", "complete", "--weights", old.to_str().unwrap(), "--input", &i, "--out", &o];
     argv.push("--normalized");
     let e = fail(Cli::try_parse_from(argv).unwrap().command);

@@ -45,11 +45,11 @@ use std::sync::{Arc, Condvar, Mutex};
 
 use crate::gpu::Gpu;
 use crate::model::bundle::{self, Bundle, GeneratedShape};
+pub use crate::model::bundle::{Progress, Stage};
 use crate::model::completion::{self, CompletionOptions};
 pub use crate::model::completion::{Frame, Keep};
-pub use crate::model::inpaint::{FrameBox, Resample};
-pub use crate::model::bundle::{Progress, Stage};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
+pub use crate::model::inpaint::{FrameBox, Resample};
 pub use crate::ponq::extract::ExtractOptions;
 use crate::{Error, Result};
 
@@ -515,7 +515,12 @@ impl Generator {
         // a sampler the schedule refuses fails in the job, which reports that error
         let steps = self.inner.bundle.sampler_steps(&opts.sampler).unwrap_or(0);
         let total = ids.len();
-        self.start_work(total, steps, move |b, p| bundle::generate(b, &ids, &opts, p), finish)
+        self.start_work(
+            total,
+            steps,
+            move |b, p| bundle::generate(b, &ids, &opts, p),
+            finish,
+        )
     }
 
     /// Start completing `mesh` on a worker thread: `options.count` completions that keep

@@ -94,14 +94,19 @@ fn kept_cells_are_the_known_latent_at_t0_with_ddim_ddpm_and_resampling() {
         // bit for bit: the last replacement is the known latent itself
         let got = kept_values(&x0, &mask);
         assert!(
-            got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+            got.iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
             "{sampler:?} {resample:?}: a kept cell moved"
         );
         // the regenerated half is the model's, not the known latent
         let inv = LatentMask::new(n, mask.flags().iter().map(|k| !k).collect()).unwrap();
         let free = kept_values(&x0, &inv);
         let free_known = kept_values(&known.to_vec().unwrap(), &inv);
-        assert!(free.iter().zip(&free_known).any(|(a, b)| a != b), "{sampler:?}");
+        assert!(
+            free.iter().zip(&free_known).any(|(a, b)| a != b),
+            "{sampler:?}"
+        );
         let plan = match sampler {
             Sampler::Ddpm => 1000,
             Sampler::Ddim { steps, .. } => steps,
@@ -146,13 +151,25 @@ fn completions_decode_to_what_was_kept_and_are_deterministic_per_seed() {
     one.generate.batch = 1;
     let again = run(&one, &[0, 1, 2]);
     for (x, y) in a.iter().zip(&again) {
-        assert_eq!(x.mesh, y.mesh, "completion {} differs with the batch", x.stats.id);
+        assert_eq!(
+            x.mesh, y.mesh,
+            "completion {} differs with the batch",
+            x.stats.id
+        );
         assert_eq!(x.stats.category.as_deref(), Some("chair"));
     }
-    assert!(a.iter().all(|s| s.mesh.is_some() && s.stats.valid), "{:?}", a.iter().map(|s| &s.stats).collect::<Vec<_>>());
+    assert!(
+        a.iter().all(|s| s.mesh.is_some() && s.stats.valid),
+        "{:?}",
+        a.iter().map(|s| &s.stats).collect::<Vec<_>>()
+    );
     let mut other = opts.clone();
     other.generate.seed = 1;
-    assert_ne!(run(&other, &[0])[0].mesh, a[0].mesh, "another seed, the same completion");
+    assert_ne!(
+        run(&other, &[0])[0].mesh,
+        a[0].mesh,
+        "another seed, the same completion"
+    );
     // up to the decoder: the kept cells decode as the encoded input does (D_occ's
     // logits at the cell centres of kept latent cells, far from the seam, agree)
     let z = qemesh::model::bundle::denoise_masked(
@@ -222,9 +239,22 @@ fn complete_and_edit_write_checked_meshes_in_the_inputs_frame() {
     let input = dir.join("half_chair.obj");
     qemesh::geometry::io::save_mesh(&input, &to_input(&part)).unwrap();
     let (lo, hi) = to_input(&whole).bounds().unwrap();
-    let bounds: Vec<String> = [lo.x, lo.y, lo.z, hi.x, hi.y, hi.z].iter().map(|v| v.to_string()).collect();
+    let bounds: Vec<String> = [lo.x, lo.y, lo.z, hi.x, hi.y, hi.z]
+        .iter()
+        .map(|v| v.to_string())
+        .collect();
     let out = dir.join("out");
-    let mut extra = vec!["--input".to_string(), s(&input), "--out".into(), s(&out), "--count".into(), "2".into(), "--keep-side".into(), "y>0".into(), "--bounds".into()];
+    let mut extra = vec![
+        "--input".to_string(),
+        s(&input),
+        "--out".into(),
+        s(&out),
+        "--count".into(),
+        "2".into(),
+        "--keep-side".into(),
+        "y>0".into(),
+        "--bounds".into(),
+    ];
     extra.extend(bounds.clone());
     let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
     let r = run(args("complete", &extra)).unwrap();
@@ -244,7 +274,10 @@ fn complete_and_edit_write_checked_meshes_in_the_inputs_frame() {
         // its longest side / 1.8 (the outputs of the untrained micro VAE fill the frame)
         let (centre, half) = ((wlo + whi) * 0.5, (whi - wlo).max_element() / 1.8);
         let tol = 1e-3 * half;
-        assert!(mlo.cmpge(centre - half - tol).all() && mhi.cmple(centre + half + tol).all(), "{mlo} {mhi}");
+        assert!(
+            mlo.cmpge(centre - half - tol).all() && mhi.cmple(centre + half + tol).all(),
+            "{mlo} {mhi}"
+        );
         assert!(mlo.x > 80.0, "not in the input's frame: {mlo}");
         assert!(qemesh::ponq::check::check_mesh(&m).is_valid_solid());
     }
@@ -252,7 +285,25 @@ fn complete_and_edit_write_checked_meshes_in_the_inputs_frame() {
     let whole_file = dir.join("chair.obj");
     qemesh::geometry::io::save_mesh(&whole_file, &whole).unwrap();
     let out = dir.join("edit");
-    let r = run(args("edit", &["--input", &s(&whole_file), "--out", &s(&out), "--count", "2", "--region", "-1", "0", "-1", "1", "1", "1"])).unwrap();
+    let r = run(args(
+        "edit",
+        &[
+            "--input",
+            &s(&whole_file),
+            "--out",
+            &s(&out),
+            "--count",
+            "2",
+            "--region",
+            "-1",
+            "0",
+            "-1",
+            "1",
+            "1",
+            "1",
+        ],
+    ))
+    .unwrap();
     assert_eq!(r.mask_kept, 32);
     assert_eq!(r.files.iter().filter(|f| f.0.is_some()).count(), 2);
 }
@@ -272,18 +323,88 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
         e
     };
     let (i, o) = (s(&input), s(&out));
-    let e = fail(args("complete", &["--input", &s(&empty), "--out", &o, "--normalized"]));
+    let e = fail(args(
+        "complete",
+        &["--input", &s(&empty), "--out", &o, "--normalized"],
+    ));
     assert!(e.contains("empty.obj") && e.contains("no faces"), "{e}");
-    let e = fail(args("complete", &["--input", &i, "--out", &o, "--normalized", "--keep", "1.5", "0", "0", "2", "1", "1"]));
+    let e = fail(args(
+        "complete",
+        &[
+            "--input",
+            &i,
+            "--out",
+            &o,
+            "--normalized",
+            "--keep",
+            "1.5",
+            "0",
+            "0",
+            "2",
+            "1",
+            "1",
+        ],
+    ));
     assert!(e.contains("outside the normalised frame"), "{e}");
-    let e = fail(args("edit", &["--input", &i, "--out", &o, "--region", "-3", "-3", "-3", "-2", "-2", "-2"]));
+    let e = fail(args(
+        "edit",
+        &[
+            "--input", &i, "--out", &o, "--region", "-3", "-3", "-3", "-2", "-2", "-2",
+        ],
+    ));
     assert!(e.contains("outside the normalised frame"), "{e}");
     // a box that holds no whole latent cell (cells are 0.5 wide at the micro config)
-    let e = fail(args("complete", &["--input", &i, "--out", &o, "--normalized", "--keep", "0.1", "0.1", "0.1", "0.4", "0.4", "0.4"]));
-    assert!(e.contains("half.obj") && e.contains("keeps no latent cell"), "{e}");
-    let e = fail(args("complete", &["--input", &i, "--out", &o, "--normalized", "--keep", "-1", "-1", "-1", "1", "1", "1"]));
+    let e = fail(args(
+        "complete",
+        &[
+            "--input",
+            &i,
+            "--out",
+            &o,
+            "--normalized",
+            "--keep",
+            "0.1",
+            "0.1",
+            "0.1",
+            "0.4",
+            "0.4",
+            "0.4",
+        ],
+    ));
+    assert!(
+        e.contains("half.obj") && e.contains("keeps no latent cell"),
+        "{e}"
+    );
+    let e = fail(args(
+        "complete",
+        &[
+            "--input",
+            &i,
+            "--out",
+            &o,
+            "--normalized",
+            "--keep",
+            "-1",
+            "-1",
+            "-1",
+            "1",
+            "1",
+            "1",
+        ],
+    ));
     assert!(e.contains("nothing left to generate"), "{e}");
-    let e = fail(args("complete", &["--input", &i, "--out", &o, "--normalized", "--keep-side", "y>1.5"]));
+    let e = fail(args(
+        "complete",
+        &[
+            "--input",
+            &i,
+            "--out",
+            &o,
+            "--normalized",
+            "--keep-side",
+            "y>1.5",
+        ],
+    ));
     assert!(e.contains("outside the normalised frame"), "{e}");
     // a bundle from before the encoder was kept: it samples, but cannot complete
     let ck = Checkpoint::read(bundle_path()).unwrap();
@@ -294,7 +415,12 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
         .map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice()))
         .collect();
     let old = dir.join("old_bundle.safetensors");
-    std::fs::write(&old, qemesh::nn::checkpoint::to_bytes(&host, ck.config.as_deref().unwrap(), &ck.metadata).unwrap()).unwrap();
+    std::fs::write(
+        &old,
+        qemesh::nn::checkpoint::to_bytes(&host, ck.config.as_deref().unwrap(), &ck.metadata)
+            .unwrap(),
+    )
+    .unwrap();
     let b = Bundle::load(gpu(), &old).unwrap();
     assert!(!b.has_encoder);
     let sample_opts = qemesh::model::bundle::GenerateOptions {
@@ -304,14 +430,36 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
     };
     let sampled = qemesh::model::bundle::generate(&b, &[0], &sample_opts, &mut |_| Ok(())).unwrap();
     assert!(sampled[0].mesh.is_some(), "an old bundle still samples");
-    let mut argv = vec!["qemesh", "complete", "--weights", old.to_str().unwrap(), "--input", &i, "--out", &o];
+    let mut argv = vec![
+        "qemesh",
+        "complete",
+        "--weights",
+        old.to_str().unwrap(),
+        "--input",
+        &i,
+        "--out",
+        &o,
+    ];
     argv.push("--normalized");
     let e = fail(Cli::try_parse_from(argv).unwrap().command);
-    assert!(e.contains("old_bundle.safetensors") && e.contains("has no encoder"), "{e}");
-    let e = qemesh::cli::reconstruct::load_reconstruction_vae(gpu(), &old).unwrap_err().to_string();
-    assert!(e.contains("old_bundle.safetensors") && e.contains("has no encoder"), "{e}");
+    assert!(
+        e.contains("old_bundle.safetensors") && e.contains("has no encoder"),
+        "{e}"
+    );
+    let e = qemesh::cli::reconstruct::load_reconstruction_vae(gpu(), &old)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("old_bundle.safetensors") && e.contains("has no encoder"),
+        "{e}"
+    );
     // ... and a bundle with part of an encoder is a broken file, named as such
-    let dropped = ck.tensors.keys().find(|n| n.starts_with("vae.encoder.")).unwrap().clone();
+    let dropped = ck
+        .tensors
+        .keys()
+        .find(|n| n.starts_with("vae.encoder."))
+        .unwrap()
+        .clone();
     let some: Vec<(&str, &[usize], &[f32])> = ck
         .tensors
         .iter()
@@ -319,9 +467,17 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
         .map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice()))
         .collect();
     let p = dir.join("partial.safetensors");
-    std::fs::write(&p, qemesh::nn::checkpoint::to_bytes(&some, ck.config.as_deref().unwrap(), &ck.metadata).unwrap()).unwrap();
+    std::fs::write(
+        &p,
+        qemesh::nn::checkpoint::to_bytes(&some, ck.config.as_deref().unwrap(), &ck.metadata)
+            .unwrap(),
+    )
+    .unwrap();
     let e = Bundle::load(gpu(), &p).unwrap_err().to_string();
-    assert!(e.contains("1 tensors of the VAE encoder are missing") && e.contains(&dropped), "{e}");
+    assert!(
+        e.contains("1 tensors of the VAE encoder are missing") && e.contains(&dropped),
+        "{e}"
+    );
     // `bundle --from` gives the old file its encoder back, the same tensors as the original
     let vae = bundle_path().with_file_name("vae.safetensors");
     let rebuilt = dir.join("rebuilt.safetensors");
@@ -340,10 +496,17 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
     let v = qemesh::model::Vae::new(gpu(), &cfg, 11).unwrap();
     qemesh::train::vae::save_weights(&v, &other, 0).unwrap();
     let never = dir.join("never.safetensors");
-    let e = qemesh::model::rebundle::add_encoder(gpu(), &old, &other, &never).unwrap_err().to_string();
-    assert!(e.contains("other_vae.safetensors") && e.contains("not the VAE the bundle was made from"), "{e}");
+    let e = qemesh::model::rebundle::add_encoder(gpu(), &old, &other, &never)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("other_vae.safetensors") && e.contains("not the VAE the bundle was made from"),
+        "{e}"
+    );
     assert!(!never.exists());
-    let e = qemesh::model::rebundle::add_encoder(gpu(), &rebuilt, &vae, &never).unwrap_err().to_string();
+    let e = qemesh::model::rebundle::add_encoder(gpu(), &rebuilt, &vae, &never)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("already has an encoder"), "{e}");
 }
 
@@ -355,7 +518,11 @@ fn the_generator_completes_and_edits_like_the_pipeline() {
     let opts = CompleteOptions::default()
         .with_count(2)
         .with_frame(Frame::Normalized)
-        .with_generate(GenerateOptions::default().with_sampler(ddim(3)).with_batch(2));
+        .with_generate(
+            GenerateOptions::default()
+                .with_sampler(ddim(3))
+                .with_batch(2),
+        );
     let keep = Keep::Side {
         axis: 1,
         above: true,
@@ -370,10 +537,15 @@ fn the_generator_completes_and_edits_like_the_pipeline() {
         assert_eq!(x.positions, y.positions);
     }
     let region = FrameBox::new(&[-1.0, -1.0, -1.0, 1.0, 0.0, 1.0]).unwrap();
-    let e = g.edit(&whole, region, &opts.clone().with_frame(Frame::OwnBounds)).unwrap();
+    let e = g
+        .edit(&whole, region, &opts.clone().with_frame(Frame::OwnBounds))
+        .unwrap();
     assert!(e.iter().all(|m| m.as_ref().is_ok_and(|m| m.valid)));
     // a mask that keeps everything is a typed error from the job
     let all = FrameBox::new(&[-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]).unwrap();
     let err = g.complete(&part, Keep::Box(all), &opts).unwrap_err();
-    assert!(matches!(err, qemesh::Error::BadInput(ref m) if m.contains("nothing left to generate")), "{err}");
+    assert!(
+        matches!(err, qemesh::Error::BadInput(ref m) if m.contains("nothing left to generate")),
+        "{err}"
+    );
 }

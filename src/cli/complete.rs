@@ -9,7 +9,9 @@ use std::time::Instant;
 
 use glam::DVec3;
 
-use super::sample::{progress_bar, sampler_from, show_progress, MeshFormat, SamplerKind, SpacingKind};
+use super::sample::{
+    progress_bar, sampler_from, show_progress, MeshFormat, SamplerKind, SpacingKind,
+};
 use crate::eval::completion::{sample_points, uhd, POINTS};
 use crate::geometry::io::load_mesh;
 use crate::geometry::Mesh;
@@ -107,7 +109,12 @@ pub struct CompleteArgs {
     #[arg(long, num_args = 6, allow_negative_numbers = true, value_names = ["X0", "Y0", "Z0", "X1", "Y1", "Z1"], group = "keep_rule")]
     pub keep: Option<Vec<f64>>,
     /// Keep the latent cells wholly on one side of a plane, e.g. y>0 (normalised frame).
-    #[arg(long, value_name = "AXIS>VALUE", allow_hyphen_values = true, group = "keep_rule")]
+    #[arg(
+        long,
+        value_name = "AXIS>VALUE",
+        allow_hyphen_values = true,
+        group = "keep_rule"
+    )]
     pub keep_side: Option<String>,
     /// Keep the latent cells the input's surface covers (the default), less a margin
     /// around its open boundary.
@@ -232,7 +239,13 @@ fn load_bundle(gpu: &Gpu, weights: &Option<PathBuf>) -> Result<Bundle> {
 }
 
 /// Check the arguments, read the input, build the mask and encode: no file is written.
-fn prepare(gpu: &Gpu, input: &Path, a: &CompletionArgs, keep: Keep, edit: bool) -> Result<Prepared> {
+fn prepare(
+    gpu: &Gpu,
+    input: &Path,
+    a: &CompletionArgs,
+    keep: Keep,
+    edit: bool,
+) -> Result<Prepared> {
     let bundle = load_bundle(gpu, &a.weights)?;
     bundle.require_encoder(if edit { "`edit`" } else { "`complete`" })?;
     let opts = options_of(a, &bundle)?;
@@ -277,13 +290,23 @@ fn kept_points(points: &[DVec3], mask: &LatentMask) -> Vec<DVec3> {
 }
 
 /// Run `complete` (`edit` false) or `edit` and write everything on `gpu`.
-pub fn run_with(gpu: &Gpu, input: &Path, a: &CompletionArgs, keep: Keep, edit: bool) -> Result<CompletionRun> {
+pub fn run_with(
+    gpu: &Gpu,
+    input: &Path,
+    a: &CompletionArgs,
+    keep: Keep,
+    edit: bool,
+) -> Result<CompletionRun> {
     let p = prepare(gpu, input, a, keep, edit)?;
     for w in &p.warnings {
         eprintln!("{w}");
     }
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let bar = progress_bar(a.count, if edit { "variants" } else { "completions" }, a.no_progress);
+    let bar = progress_bar(
+        a.count,
+        if edit { "variants" } else { "completions" },
+        a.no_progress,
+    );
     let mut progress = |pr| {
         show_progress(&bar, pr);
         Ok(())
@@ -321,7 +344,12 @@ fn write_outputs(
             files.push((None, false));
             continue;
         };
-        let name = format!("{stem}_s{}_{:04}.{}", a.seed, s.stats.id, a.format.extension());
+        let name = format!(
+            "{stem}_s{}_{:04}.{}",
+            a.seed,
+            s.stats.id,
+            a.format.extension()
+        );
         let path = a.out.join(&name);
         let mut out = mesh.clone();
         p.frame.invert_mesh(&mut out);
@@ -364,7 +392,12 @@ fn write_outputs(
         "results": rows,
     });
     let json_path = a.out.join("completions.json");
-    crate::error::write_atomic(&json_path, serde_json::to_string_pretty(&json).expect("plain JSON").as_bytes())?;
+    crate::error::write_atomic(
+        &json_path,
+        serde_json::to_string_pretty(&json)
+            .expect("plain JSON")
+            .as_bytes(),
+    )?;
     let contact_sheet = match a.no_contact_sheet {
         true => None,
         false => {

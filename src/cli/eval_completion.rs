@@ -137,7 +137,11 @@ fn cut(mesh: &Mesh, a: &EvalCompletionArgs, id: &str) -> Result<(Mesh, Keep)> {
 fn category_sources(a: &EvalCompletionArgs, category: &str) -> Result<Vec<(String, PathBuf)>> {
     let list = a.data.join(format!("{}.txt", a.split));
     let text = std::fs::read_to_string(&list).map_err(|e| Error::io(&list, e))?;
-    let ids: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    let ids: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
     let sources = crate::eval::prepared::split_sources(&a.data, &a.split)?;
     let picked: Vec<(String, PathBuf)> = ids
         .iter()
@@ -181,10 +185,21 @@ fn score_category(
 ) -> Result<CategoryScores> {
     let t = Instant::now();
     let sources = category_sources(a, category)?;
-    let n_ref = if a.references == 0 { sources.len() } else { a.references.min(sources.len()) };
+    let n_ref = if a.references == 0 {
+        sources.len()
+    } else {
+        a.references.min(sources.len())
+    };
     let references: Vec<Cloud> = sources[..n_ref]
         .iter()
-        .map(|(id, p)| Ok(cloud(&sample_points(&load_normalized(p)?, POINTS, a.seed, fnv1a64(id)))))
+        .map(|(id, p)| {
+            Ok(cloud(&sample_points(
+                &load_normalized(p)?,
+                POINTS,
+                a.seed,
+                fnv1a64(id),
+            )))
+        })
         .collect::<Result<_>>()?;
     let trailing_number = |id: &str| -> Option<u64> {
         let digits: String = id.chars().rev().take_while(char::is_ascii_digit).collect();
@@ -205,7 +220,8 @@ fn score_category(
     if a.with_category {
         opts.generate.category = Some(category.to_string());
     }
-    let (mut all, mut inputs, mut uhds, mut tmds, mut valid) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0);
+    let (mut all, mut inputs, mut uhds, mut tmds, mut valid) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0);
     let mut uhd_recon = Vec::new();
     let ids: Vec<u64> = (0..a.count as u64).collect();
     for (id, path) in inputs_from {
@@ -234,7 +250,9 @@ fn score_category(
             }
         }
         if let Some(dir) = &a.out {
-            let p = dir.join("inputs").join(format!("{}.obj", id.replace('/', "__")));
+            let p = dir
+                .join("inputs")
+                .join(format!("{}.obj", id.replace('/', "__")));
             crate::geometry::io::save_mesh(&p, &part)?;
         }
         tmds.push(tmd(&clouds));
@@ -279,7 +297,10 @@ pub fn run(a: &EvalCompletionArgs) -> Result<()> {
             seed: a.seed,
             ..Default::default()
         },
-        resample: Resample { resample: a.resample, jump: a.jump },
+        resample: Resample {
+            resample: a.resample,
+            jump: a.jump,
+        },
     };
     if let Some(dir) = &a.out {
         for sub in ["inputs", "completions"] {
@@ -288,7 +309,12 @@ pub fn run(a: &EvalCompletionArgs) -> Result<()> {
     }
     let mut rows = Vec::new();
     println!("category  shapes  completions  valid  UHD      UHD(recon)  TMD      MMD-CD   MMD-CD(inputs)  refs  s");
-    for c in a.categories.split(',').map(str::trim).filter(|c| !c.is_empty()) {
+    for c in a
+        .categories
+        .split(',')
+        .map(str::trim)
+        .filter(|c| !c.is_empty())
+    {
         let s = score_category(&bundle, a, &opts, c)?;
         println!(
             "{:<9} {:>6}  {:>11}  {:>5}  {:.4}  {:.4}      {:.5}  {:.5}  {:.5}         {:>4}  {:.0}",
@@ -310,7 +336,12 @@ pub fn run(a: &EvalCompletionArgs) -> Result<()> {
             "adapter": gpu.info().name,
             "categories": rows,
         });
-        crate::error::write_atomic(path, serde_json::to_string_pretty(&json).expect("plain JSON").as_bytes())?;
+        crate::error::write_atomic(
+            path,
+            serde_json::to_string_pretty(&json)
+                .expect("plain JSON")
+                .as_bytes(),
+        )?;
     }
     Ok(())
 }

@@ -10,7 +10,13 @@ use glam::DVec3;
 /// The part of `mesh` on one side of the plane `p[axis] = value`: above it (`keep_above`)
 /// or below. Triangles that cross the plane are clipped to it.
 pub fn clip_by_plane(mesh: &Mesh, axis: usize, value: f64, keep_above: bool) -> Mesh {
-    let side = |p: DVec3| if keep_above { p[axis] - value } else { value - p[axis] };
+    let side = |p: DVec3| {
+        if keep_above {
+            p[axis] - value
+        } else {
+            value - p[axis]
+        }
+    };
     let mut positions = mesh.positions.clone();
     let mut cut_vertex: HashMap<(u32, u32), u32> = HashMap::new();
     let mut triangles = Vec::new();

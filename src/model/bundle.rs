@@ -836,7 +836,12 @@ pub(crate) fn check_batch(opts: &GenerateOptions) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn empty_stats(category: Option<String>, seed: u64, id: u64, weight: Option<f64>) -> SampleStats {
+pub(crate) fn empty_stats(
+    category: Option<String>,
+    seed: u64,
+    id: u64,
+    weight: Option<f64>,
+) -> SampleStats {
     SampleStats {
         seed,
         id,

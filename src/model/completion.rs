@@ -127,7 +127,11 @@ pub fn mask_from_input(mesh: &Mesh, n: usize, margin: usize, seed: u64) -> Laten
             }
         }
     }
-    let keep = covered.iter().zip(&near_cut).map(|(&c, &x)| c && !x).collect();
+    let keep = covered
+        .iter()
+        .zip(&near_cut)
+        .map(|(&c, &x)| c && !x)
+        .collect();
     LatentMask::new(n, keep).expect("one flag per cell")
 }
 
@@ -137,7 +141,11 @@ pub enum Keep {
     /// The cells wholly inside a box (`complete --keep`).
     Box(FrameBox),
     /// The cells wholly on one side of the plane `p[axis] = value` (`--keep-side y>0`).
-    Side { axis: usize, above: bool, value: f64 },
+    Side {
+        axis: usize,
+        above: bool,
+        value: f64,
+    },
     /// The cells the input's surface passes through, less those within `margin` cells
     /// of its open boundary ([`mask_from_input`]).
     FromInput { margin: usize },

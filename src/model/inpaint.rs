@@ -92,12 +92,16 @@ impl LatentMask {
     /// Keep the cells that lie wholly inside `b` (a cell the box only grazes is
     /// regenerated, so the seam is left to the model).
     pub fn inside(n: usize, b: &FrameBox) -> LatentMask {
-        LatentMask::from_cells(n, |lo, hi| (0..3).all(|a| lo[a] >= b.lo[a] && hi[a] <= b.hi[a]))
+        LatentMask::from_cells(n, |lo, hi| {
+            (0..3).all(|a| lo[a] >= b.lo[a] && hi[a] <= b.hi[a])
+        })
     }
 
     /// Keep every cell that does not overlap `b` (the region to regenerate).
     pub fn outside(n: usize, b: &FrameBox) -> LatentMask {
-        LatentMask::from_cells(n, |lo, hi| (0..3).any(|a| hi[a] <= b.lo[a] || lo[a] >= b.hi[a]))
+        LatentMask::from_cells(n, |lo, hi| {
+            (0..3).any(|a| hi[a] <= b.lo[a] || lo[a] >= b.hi[a])
+        })
     }
 
     pub fn side(&self) -> usize {
@@ -188,7 +192,10 @@ pub fn moves(steps: usize, r: Resample) -> Result<Vec<Move>> {
         k += 1;
         if r.resample > 1 && k % r.jump == 0 && k < steps && again[k] + 1 < r.resample {
             again[k] += 1;
-            out.push(Move::Up { from: k, to: k - r.jump });
+            out.push(Move::Up {
+                from: k,
+                to: k - r.jump,
+            });
             k -= r.jump;
         }
     }
@@ -267,7 +274,8 @@ pub fn sample_inpaint(
             .add(&z.scale((1.0 - ab).sqrt() as f32)?)
     };
     // k·1 + x·0 keeps the known values exactly where the mask is 1
-    let merge = |x: &Tensor, known: &Tensor| -> Result<Tensor> { known.mul(&m)?.add(&x.mul(&inv)?) };
+    let merge =
+        |x: &Tensor, known: &Tensor| -> Result<Tensor> { known.mul(&m)?.add(&x.mul(&inv)?) };
     let all = moves(steps, inpaint.resample)?;
     let mut x = merge(&x_t, &known_at(0, 0)?)?;
     for (i, mv) in all.iter().enumerate() {
@@ -325,9 +333,24 @@ mod tests {
         use Move::*;
         assert_eq!(
             m,
-            vec![Down(0), Down(1), Up { from: 2, to: 0 }, Down(0), Down(1), Down(2), Down(3)]
+            vec![
+                Down(0),
+                Down(1),
+                Up { from: 2, to: 0 },
+                Down(0),
+                Down(1),
+                Down(2),
+                Down(3)
+            ]
         );
-        assert!(moves(4, Resample { resample: 0, jump: 1 }).is_err());
+        assert!(moves(
+            4,
+            Resample {
+                resample: 0,
+                jump: 1
+            }
+        )
+        .is_err());
     }
 
     #[test]
@@ -337,7 +360,11 @@ mod tests {
         let outside = LatentMask::outside(4, &b);
         assert_eq!(inside.kept(), 32);
         assert_eq!(outside.kept(), 32);
-        assert!(inside.flags().iter().zip(outside.flags()).all(|(a, b)| a != b));
+        assert!(inside
+            .flags()
+            .iter()
+            .zip(outside.flags())
+            .all(|(a, b)| a != b));
         // a box that covers part of a cell only keeps none of it
         let thin = FrameBox::new(&[-1.0, 0.1, -1.0, 1.0, 0.4, 1.0]).unwrap();
         assert!(LatentMask::inside(4, &thin).check_useful("--keep").is_err());

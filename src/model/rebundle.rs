@@ -51,7 +51,10 @@ fn check_same_decoders(bundle: &Checkpoint, cfg: &BundleConfig, vae: &Checkpoint
         let same = vae.tensors.get(own).is_some_and(|v| {
             v.shape == t.shape
                 && v.data.len() == t.data.len()
-                && v.data.iter().zip(&t.data).all(|(a, b)| a.to_bits() == b.to_bits())
+                && v.data
+                    .iter()
+                    .zip(&t.data)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
         });
         if !same {
             return Err(Error::bad_file(
@@ -115,13 +118,18 @@ pub fn add_encoder(gpu: &Gpu, from: &Path, vae: &Path, out: &Path) -> Result<Add
     let bytes = crate::nn::checkpoint::to_bytes(&tensors, text, &meta)?;
     let loaded = Bundle::from_bytes(gpu, out, &bytes)?;
     if !loaded.has_encoder {
-        return Err(Error::bad_file(vae, "its encoder tensors are not the config's encoder"));
+        return Err(Error::bad_file(
+            vae,
+            "its encoder tensors are not the config's encoder",
+        ));
     }
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
     crate::error::write_atomic(out, &bytes)?;
-    let bytes_before = std::fs::metadata(from).map_err(|e| Error::io(from, e))?.len();
+    let bytes_before = std::fs::metadata(from)
+        .map_err(|e| Error::io(from, e))?
+        .len();
     Ok(AddEncoderSummary {
         encoder_tensors: encoder.len(),
         encoder_values: encoder.iter().map(|(_, t)| t.data.len()).sum(),

@@ -107,6 +107,7 @@ fn main() {
     let bundle = Bundle {
         path: PathBuf::from("<fresh weights>"),
         vae: Vae::new(&gpu, &vcfg, 1).unwrap(),
+        has_encoder: true,
         unet: Unet::new(&gpu, &ucfg, c, n, 0, 2).unwrap(),
         stats: LatentStats {
             min: vec![-1.0; c],

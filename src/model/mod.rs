@@ -5,12 +5,15 @@
 //! meshes from it ([`bundle`]). docs/model.md describes the networks.
 pub mod bridge;
 pub mod bundle;
+pub mod completion;
 pub mod config;
 pub mod diffusion;
 pub mod info;
+pub mod inpaint;
 pub mod latents;
 pub mod losses;
 pub mod occupancy;
+pub mod rebundle;
 pub mod unet;
 pub mod vae;
 

@@ -33,9 +33,7 @@ ANYWHERE = {"error", "bar", "testing"}
 # Crate-root re-exports and the module they come from.
 ROOT_ITEMS = {"Error": "error", "GpuError": "error", "Result": "error", "wgpu": None}
 # Known breaks of the rule (docs/architecture.md lists them); remove an entry once fixed.
-KNOWN = {
-    ("model", "train"),   # model/bundle.rs: checkpoint kinds, loaders, meta_value
-}
+KNOWN: set = set()
 
 
 def closure():

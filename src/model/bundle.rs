@@ -21,6 +21,7 @@ use crate::geometry::Mesh;
 use crate::gpu::Gpu;
 use crate::model::bridge::{self, DecodedShape};
 use crate::model::diffusion::{sample_from, sample_noise, slerp, Guidance, Sampler};
+use crate::model::files::{latent_metadata, load_diffusion};
 use crate::model::inpaint::{sample_inpaint, Inpaint, LatentMask, Resample};
 use crate::model::latents::LatentStats;
 use crate::model::unet::{Unet, UnetConfig};
@@ -30,7 +31,6 @@ use crate::nn::Checkpoint;
 use crate::ponq::check::MeshCheck;
 use crate::ponq::extract::{extract, ExtractOptions};
 use crate::tensor::{no_grad, Tensor};
-use crate::train::diffusion::{latent_metadata, load_diffusion};
 use crate::{Error, Result};
 
 pub const KIND_BUNDLE: &str = "bundle";
@@ -86,14 +86,14 @@ pub struct BundleSummary {
 /// The file kind in a checkpoint's metadata, described for error messages.
 fn kind_of(ck: &Checkpoint) -> Option<&str> {
     ck.metadata
-        .get(crate::train::vae::KIND_KEY)
+        .get(crate::model::files::KIND_KEY)
         .map(String::as_str)
 }
 
 /// Check that `ck` (given as `--vae`) is a VAE weights file or training checkpoint.
 fn check_vae_kind(ck: &Checkpoint) -> Result<()> {
-    use crate::train::diffusion::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
-    use crate::train::vae::{KIND_VAE, KIND_VAE_TRAIN};
+    use crate::model::files::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
+    use crate::model::files::{KIND_VAE, KIND_VAE_TRAIN};
     match kind_of(ck) {
         Some(KIND_VAE) | Some(KIND_VAE_TRAIN) => Ok(()),
         Some(KIND_DIFFUSION) | Some(KIND_DIFFUSION_TRAIN) => Err(Error::bad_file(
@@ -113,8 +113,8 @@ fn check_vae_kind(ck: &Checkpoint) -> Result<()> {
 
 /// Check that `ck` (given as `--diffusion`) is a diffusion file.
 fn check_diffusion_kind(ck: &Checkpoint) -> Result<()> {
-    use crate::train::diffusion::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
-    use crate::train::vae::{KIND_VAE, KIND_VAE_TRAIN};
+    use crate::model::files::{KIND_DIFFUSION, KIND_DIFFUSION_TRAIN};
+    use crate::model::files::{KIND_VAE, KIND_VAE_TRAIN};
     match kind_of(ck) {
         Some(KIND_DIFFUSION) | Some(KIND_DIFFUSION_TRAIN) => Ok(()),
         Some(KIND_VAE) | Some(KIND_VAE_TRAIN) => Err(Error::bad_file(
@@ -294,8 +294,8 @@ impl Bundle {
                 .get(k)
                 .ok_or_else(|| Error::bad_file(path, format!("metadata key {k:?} is missing")))
         };
-        let c: usize = crate::train::meta_value(ck, "latent_channels")?;
-        let n: usize = crate::train::meta_value(ck, "latent_n")?;
+        let c: usize = crate::model::files::meta_value(ck, "latent_channels")?;
+        let n: usize = crate::model::files::meta_value(ck, "latent_n")?;
         let stats = LatentStats::from_json(meta("latent_stats")?, path)?;
         let labels: Vec<String> = serde_json::from_str(meta("labels")?)
             .map_err(|e| Error::bad_file(path, format!("labels: {e}")))?;

@@ -8,6 +8,7 @@ pub mod bundle;
 pub mod completion;
 pub mod config;
 pub mod diffusion;
+pub mod files;
 pub mod info;
 pub mod inpaint;
 pub mod latents;

@@ -7,30 +7,30 @@
 //! Every `sample_every` steps a few latents are sampled with the EMA weights, decoded and
 //! extracted, and the fraction of valid solids goes to val.csv.
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
-use super::{fmt_f, meta_value, LrSchedule, RunDir};
+use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
 use crate::model::diffusion::{q_sample, sample, target, Sampler, Schedule};
+pub use crate::model::files::{
+    latent_metadata, load_diffusion, unet_from_file, KIND_DIFFUSION, KIND_DIFFUSION_TRAIN,
+};
 use crate::model::latents::{file_hash, LatentCache, LatentStats};
 use crate::model::unet::{Unet, UnetConfig};
 use crate::model::{bridge, Vae};
 use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
 use crate::nn::streams;
-use crate::nn::{Checkpoint, Ctx};
+use crate::nn::Ctx;
 use crate::ops;
 use crate::ponq::check::check_mesh;
 use crate::ponq::extract::{extract, ExtractOptions};
 use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
 
-pub const KIND_DIFFUSION_TRAIN: &str = "diffusion-train";
-/// The EMA-weights file `train diffusion` writes beside its checkpoints (what `bundle` reads).
-pub const KIND_DIFFUSION: &str = "diffusion";
 /// Fraction of conditional training rows given the null label (so it means "any category").
 const NULL_LABEL_RATE: f32 = 0.1;
 
@@ -142,82 +142,6 @@ fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result
         rows_labels,
         labels,
     })
-}
-
-/// Metadata every diffusion file carries: latent shape, statistics, labels.
-pub fn latent_metadata(
-    unet: &Unet,
-    stats: &LatentStats,
-    labels: &[String],
-) -> BTreeMap<String, String> {
-    let mut m = BTreeMap::new();
-    m.insert("latent_channels".into(), unet.latent_channels.to_string());
-    m.insert("latent_n".into(), unet.latent_n.to_string());
-    m.insert("latent_stats".into(), stats.to_json());
-    m.insert(
-        "labels".into(),
-        serde_json::to_string(labels).expect("plain JSON"),
-    );
-    m
-}
-
-/// A U-Net as a diffusion file describes it (config, latent shape, labels), and the
-/// statistics; its parameters are not loaded.
-pub fn unet_from_file(gpu: &Gpu, ck: &Checkpoint) -> Result<(Unet, LatentStats, Vec<String>)> {
-    let text = ck
-        .config
-        .as_deref()
-        .ok_or_else(|| Error::bad_file(&ck.path, "no config: not a qemesh diffusion file"))?;
-    let cfg = UnetConfig::from_json(text).map_err(|e| Error::bad_file(&ck.path, e.to_string()))?;
-    let c: usize = meta_value(ck, "latent_channels")?;
-    let n: usize = meta_value(ck, "latent_n")?;
-    let stats = LatentStats::from_json(
-        ck.metadata
-            .get("latent_stats")
-            .ok_or_else(|| Error::bad_file(&ck.path, "no latent statistics"))?,
-        &ck.path,
-    )?;
-    let labels: Vec<String> = serde_json::from_str(
-        ck.metadata
-            .get("labels")
-            .ok_or_else(|| Error::bad_file(&ck.path, "no labels"))?,
-    )
-    .map_err(|e| Error::bad_file(&ck.path, format!("labels: {e}")))?;
-    if stats.min.len() != c {
-        return Err(Error::bad_file(
-            &ck.path,
-            format!(
-                "statistics of {} channels for a {c}-channel latent",
-                stats.min.len()
-            ),
-        ));
-    }
-    Ok((Unet::new(gpu, &cfg, c, n, labels.len(), 0)?, stats, labels))
-}
-
-/// Load the EMA-weights file `RUN_DIR/diffusion.safetensors` (or a training checkpoint's
-/// EMA shadows).
-pub fn load_diffusion(gpu: &Gpu, path: &Path) -> Result<(Unet, LatentStats, Vec<String>)> {
-    let ck = Checkpoint::read(path)?;
-    let (unet, stats, labels) = unet_from_file(gpu, &ck)?;
-    match ck.metadata.get("kind").map(String::as_str) {
-        Some(KIND_DIFFUSION) => {
-            unet.store.load_from(&ck, false)?;
-        }
-        Some(KIND_DIFFUSION_TRAIN) => {
-            let named: Vec<(String, Tensor)> = unet
-                .store
-                .named_tensors()
-                .into_iter()
-                .map(|(n, t)| (format!("ema.{n}"), t))
-                .collect();
-            let targets: Vec<(&str, &Tensor)> =
-                named.iter().map(|(n, t)| (n.as_str(), t)).collect();
-            ck.load_tensors(&targets, false)?;
-        }
-        _ => return Err(Error::bad_file(path, "not a qemesh diffusion file")),
-    }
-    Ok((unet, stats, labels))
 }
 
 /// Sample `count` latents with `unet` (DDIM, `steps`), decode them with `vae` and count the

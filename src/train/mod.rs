@@ -15,6 +15,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
 
+pub use crate::model::files::meta_value;
 use crate::nn::Checkpoint;
 use crate::tensor::Tensor;
 use crate::{Error, Result};
@@ -273,15 +274,6 @@ pub fn refuse_existing_run(run: &RunDir) -> Result<()> {
         )));
     }
     Ok(())
-}
-
-/// A metadata value of a checkpoint, parsed, with an error naming the file and key.
-pub fn meta_value<T: std::str::FromStr>(ck: &Checkpoint, key: &str) -> Result<T> {
-    ck.metadata
-        .get(key)
-        .ok_or_else(|| Error::bad_file(&ck.path, format!("metadata key {key:?} is missing")))?
-        .parse()
-        .map_err(|_| Error::bad_file(&ck.path, format!("metadata key {key:?} is malformed")))
 }
 
 #[cfg(test)]

@@ -9,11 +9,15 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
-use super::{fmt_f, meta_value, LrSchedule, RunDir};
+use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{BatchOptions, HostBatch, Loader, LoaderPosition, SplitData};
 use crate::geometry::sample::SurfaceSamples;
 use crate::gpu::Gpu;
 use crate::model::bridge;
+pub use crate::model::files::{
+    check_same_architecture, load_vae, meta_value, EMA_UPDATES_KEY, KIND_KEY, KIND_VAE,
+    KIND_VAE_TRAIN,
+};
 use crate::model::losses::{vae_loss, VaeBatch, TERM_NAMES};
 use crate::model::{Vae, VaeConfig};
 use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
@@ -23,12 +27,6 @@ use crate::ponq::extract::{extract, ExtractOptions};
 use crate::ponq::metrics::{metrics_against, MetricOptions};
 use crate::tensor::no_grad;
 use crate::{Error, Result};
-
-/// Metadata keys of a VAE training checkpoint.
-pub const KIND_KEY: &str = "kind";
-pub const KIND_VAE_TRAIN: &str = "vae-train";
-/// The weights-only file `train vae` writes beside its checkpoints.
-pub const KIND_VAE: &str = "vae";
 
 #[derive(Clone, Debug)]
 pub struct TrainVaeOptions {
@@ -123,76 +121,6 @@ fn batch_options(cfg: &VaeConfig, seed: u64, train: bool) -> BatchOptions {
         drop_last: train,
         occupancy_at_centres: cfg.train.occupancy_at_centres,
     }
-}
-
-/// The architecture part of a config (what must match to load weights).
-fn architecture(cfg: &VaeConfig) -> serde_json::Value {
-    let mut v = serde_json::to_value(cfg).expect("plain JSON");
-    if let Some(o) = v.as_object_mut() {
-        o.remove("train");
-        o.remove("loss");
-        o.remove("name");
-    }
-    v
-}
-
-/// Check that a checkpoint's config has this config's architecture.
-pub fn check_same_architecture(ck: &Checkpoint, cfg: &VaeConfig) -> Result<VaeConfig> {
-    let text = ck
-        .config
-        .as_deref()
-        .ok_or_else(|| Error::bad_file(&ck.path, "no config in the checkpoint metadata"))?;
-    let theirs =
-        VaeConfig::from_json(text).map_err(|e| Error::bad_file(&ck.path, e.to_string()))?;
-    if architecture(&theirs) != architecture(cfg) {
-        return Err(Error::bad_file(
-            &ck.path,
-            format!(
-                "its network (config {}) differs from the requested config {}: \
-                 grid {} vs {}, K {} vs {}, latent {}×{}³ vs {}×{}³ or layer widths",
-                theirs.name,
-                cfg.name,
-                theirs.grid_n,
-                cfg.grid_n,
-                theirs.k,
-                cfg.k,
-                theirs.latent_channels,
-                theirs.latent_n,
-                cfg.latent_channels,
-                cfg.latent_n
-            ),
-        ));
-    }
-    Ok(theirs)
-}
-
-/// Load a VAE from a weights file or checkpoint (the config comes from the file). A
-/// training checkpoint of a run with a weight average loads the averaged weights, which
-/// are what its validation measured and what `vae.safetensors` holds.
-pub fn load_vae(gpu: &Gpu, path: &Path) -> Result<Vae> {
-    let ck = Checkpoint::read(path)?;
-    let text = ck
-        .config
-        .as_deref()
-        .ok_or_else(|| Error::bad_file(path, "no config in the metadata: not a qemesh VAE file"))?;
-    let cfg = VaeConfig::from_json(text).map_err(|e| Error::bad_file(path, e.to_string()))?;
-    let vae = Vae::new(gpu, &cfg, 0)?;
-    let averaged = ck.metadata.get(KIND_KEY).map(String::as_str) == Some(KIND_VAE_TRAIN)
-        && ck.metadata.contains_key(EMA_UPDATES_KEY);
-    if averaged {
-        let named: Vec<(String, crate::tensor::Tensor)> = vae
-            .store
-            .named_tensors()
-            .into_iter()
-            .map(|(n, t)| (format!("ema.{n}"), t))
-            .collect();
-        let targets: Vec<(&str, &crate::tensor::Tensor)> =
-            named.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        ck.load_tensors(&targets, false)?;
-    } else {
-        vae.store.load_from(&ck, false)?;
-    }
-    Ok(vae)
 }
 
 /// Strided subset of a record's samples (they are sorted by cell, so a prefix would not do).
@@ -315,9 +243,6 @@ pub fn validate(
     })
 }
 
-/// Metadata key of a training checkpoint whose `ema.*` tensors are the weight average:
-/// the updates it has had.
-pub const EMA_UPDATES_KEY: &str = "ema_updates";
 /// Metadata key of a training checkpoint: its frozen prefixes, comma-separated.
 pub const FROZEN_KEY: &str = "frozen";
 

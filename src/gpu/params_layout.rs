@@ -21,6 +21,7 @@ pub(crate) struct Layout {
 }
 
 /// A Rust params struct and the kernel module whose uniform it mirrors.
+#[derive(Clone)]
 pub(crate) struct Mirror {
     pub kernel: &'static Kernel,
     pub rust: &'static str,
@@ -52,6 +53,17 @@ macro_rules! mirror {
     };
 }
 pub(crate) use mirror;
+
+/// `mirror` checked against each of `kernels` (one struct bound by several modules).
+pub(crate) fn for_kernels(mirror: Mirror, kernels: &[&'static Kernel]) -> Vec<Mirror> {
+    kernels
+        .iter()
+        .map(|&kernel| Mirror {
+            kernel,
+            ..mirror.clone()
+        })
+        .collect()
+}
 
 /// The name and layout of the struct bound as the uniform at `@group(0) @binding(0)` in
 /// `source`, as naga lays it out.

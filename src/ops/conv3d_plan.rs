@@ -422,48 +422,27 @@ pub fn plan_backward_bias(s: &Conv3dShape, caps: &Capabilities) -> Result<ConvLa
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(
-            KERNEL,
-            Conv3dParams {
-                batch,
-                c_in,
-                c_out,
-                c_out_padded,
-                in_x,
-                in_y,
-                in_z,
-                c_in_padded,
-                out_x,
-                out_y,
-                out_z,
-                rows_per_split,
-                splits,
-                count,
-                pad
-            }
-        ),
-        crate::gpu::params_layout::mirror!(
-            KERNEL_SUBGROUP,
-            Conv3dParams {
-                batch,
-                c_in,
-                c_out,
-                c_out_padded,
-                in_x,
-                in_y,
-                in_z,
-                c_in_padded,
-                out_x,
-                out_y,
-                out_z,
-                rows_per_split,
-                splits,
-                count,
-                pad
-            }
-        ),
-    ]
+    let mirror = crate::gpu::params_layout::mirror!(
+        KERNEL,
+        Conv3dParams {
+            batch,
+            c_in,
+            c_out,
+            c_out_padded,
+            in_x,
+            in_y,
+            in_z,
+            c_in_padded,
+            out_x,
+            out_y,
+            out_z,
+            rows_per_split,
+            splits,
+            count,
+            pad
+        }
+    );
+    crate::gpu::params_layout::for_kernels(mirror, &[&KERNEL, &KERNEL_SUBGROUP])
 }
 
 #[cfg(test)]

@@ -342,34 +342,20 @@ fn k_lane_splits(g: &Gemm) -> (usize, usize) {
 /// the WGSL by `gpu::params_layout`).
 #[cfg(test)]
 pub(crate) fn params_mirrors() -> Vec<crate::gpu::params_layout::Mirror> {
-    vec![
-        crate::gpu::params_layout::mirror!(
-            KERNEL,
-            MatmulParams {
-                m,
-                n,
-                k,
-                batch,
-                a_batch_stride,
-                b_batch_stride,
-                c_batch_stride,
-                k_per_split
-            }
-        ),
-        crate::gpu::params_layout::mirror!(
-            KERNEL_SUBGROUP,
-            MatmulParams {
-                m,
-                n,
-                k,
-                batch,
-                a_batch_stride,
-                b_batch_stride,
-                c_batch_stride,
-                k_per_split
-            }
-        ),
-    ]
+    let mirror = crate::gpu::params_layout::mirror!(
+        KERNEL,
+        MatmulParams {
+            m,
+            n,
+            k,
+            batch,
+            a_batch_stride,
+            b_batch_stride,
+            c_batch_stride,
+            k_per_split
+        }
+    );
+    crate::gpu::params_layout::for_kernels(mirror, &[&KERNEL, &KERNEL_SUBGROUP])
 }
 
 #[cfg(test)]

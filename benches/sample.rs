@@ -25,9 +25,10 @@ use std::time::Instant;
 
 use qemesh::gpu::Gpu;
 use qemesh::model::bundle::{denoise, generate, Bundle, GenerateOptions};
+use qemesh::model::config::UnetConfig;
 use qemesh::model::diffusion::{sample_noise, Sampler};
 use qemesh::model::latents::LatentStats;
-use qemesh::model::unet::{Unet, UnetConfig};
+use qemesh::model::unet::Unet;
 use qemesh::model::{Vae, VaeConfig};
 
 fn arg(name: &str) -> Option<String> {

@@ -611,8 +611,8 @@ struct UnetTwinReport {
 
 /// `--unet`: the diffusion trainer's step on the U-Net, then (with `--twin`) the PyTorch twin.
 fn run_unet(args: &Args) -> Result<()> {
+    use qemesh::model::config::UnetConfig;
     use qemesh::model::diffusion::{q_sample, target, Schedule};
-    use qemesh::model::unet::UnetConfig;
     let name = args.config.strip_prefix("unet_").unwrap_or(&args.config);
     let mut cfg = UnetConfig::resolve(name)?;
     if let Some(b) = args.batch {

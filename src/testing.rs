@@ -326,8 +326,8 @@ pub const MICRO_UNET_CONFIG: &str = r#"{
 /// the real `write_bundle` path in a few seconds, with no dataset to prepare. Its meshes
 /// are blobs, but every one goes through the decoders, the extraction and the exact check.
 pub fn micro_bundle(tag: &str, labels: &[&str]) -> std::path::PathBuf {
+    use crate::model::config::UnetConfig;
     use crate::model::latents::{LatentCache, LatentStats};
-    use crate::model::unet::UnetConfig;
     use crate::model::{Vae, VaeConfig};
     use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
     let dir = temp_dir(tag);

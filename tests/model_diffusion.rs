@@ -3,12 +3,14 @@
 //! step for step, the U-Net's gradients by finite differences on a micro instance,
 //! sampling determinism, clipped sampling, the latent normalisations, and (with the
 //! trainer) an overfitting test: a handful of latents become the samples.
+use qemesh::model::config::LatentNorm;
+use qemesh::model::config::{Prediction, UnetConfig};
 use qemesh::model::diffusion::{
     apply_step, clipped_eps, ddim_coefs, ddim_timesteps, ddpm_coefs, predicted_eps, q_sample,
     sample, target, ClipRange, Sampler, Schedule,
 };
-use qemesh::model::latents::{LatentNorm, LatentStats};
-use qemesh::model::unet::{Prediction, Unet, UnetConfig};
+use qemesh::model::latents::LatentStats;
+use qemesh::model::unet::Unet;
 use qemesh::nn::Ctx;
 use qemesh::ops::{self, diffusion as dops, random};
 use qemesh::tensor::{no_grad, Tensor};
@@ -642,8 +644,8 @@ mod training {
     use std::sync::OnceLock;
 
     use qemesh::data::synth::Category;
+    use qemesh::model::config::UnetConfig;
     use qemesh::model::latents::LatentCache;
-    use qemesh::model::unet::UnetConfig;
     use qemesh::model::{Vae, VaeConfig};
     use qemesh::testing::{gpu, prepare_synth_dataset, temp_dir};
     use qemesh::train::diffusion::{

@@ -19,7 +19,7 @@ pub fn run(args: &ModelInfoArgs) -> Result<()> {
     let vae = Vae::new(&gpu, &cfg, 0)?;
     let mut rows = vae_costs(&vae);
     // the diffusion U-Net paired with this VAE config (`unet_<name>`), where one ships
-    if let Ok(ucfg) = crate::model::unet::UnetConfig::resolve(&format!("unet_{}", cfg.name)) {
+    if let Ok(ucfg) = crate::model::config::UnetConfig::resolve(&format!("unet_{}", cfg.name)) {
         let unet =
             crate::model::unet::Unet::new(&gpu, &ucfg, cfg.latent_channels, cfg.latent_n, 0, 0)?;
         rows.push(crate::model::info::unet_cost(&unet));

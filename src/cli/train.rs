@@ -77,7 +77,7 @@ pub struct RunArgs {
 
 fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
     use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
-    let mut cfg = crate::model::unet::UnetConfig::resolve(&args.config)?;
+    let mut cfg = crate::model::config::UnetConfig::resolve(&args.config)?;
     let r = &args.run;
     if let Some(n) = r.max_steps {
         cfg.train.max_steps = n;

@@ -1,14 +1,70 @@
-//! VAE configs: `tiny`, `small`, `paper`, `high` ship as JSON files (src/model/configs/,
-//! compiled in), and any other file of the same schema can be given by path. Every number
-//! of the architecture in docs/model.md is a value here, not a constant in code.
+//! The model configs, in one place: the VAE's (`tiny`, `small`, `paper`, `high`) and the
+//! U-Net's with its diffusion schedule (`unet_tiny`, `unet_paper`, `unet_high`). They ship
+//! as JSON files (src/model/configs/, compiled in), and any other file of the same schema
+//! can be given by path; [`resolve`] reads either for every config type. Every number of
+//! the architecture in docs/model.md is a value here, not a constant in code.
+//!
+//! A config file holds the architecture and the `train` section that the trainers read
+//! (batch, learning rate, schedule): one file per run, so the section's types are declared
+//! here with the rest of the schema, as plain data; what they mean is train/'s business.
 use std::path::Path;
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::ops;
 use crate::{Error, Result};
 
-/// The built-in configs, by name.
-pub const BUILTIN: [(&str, &str); 4] = [
+/// A config type that ships built-ins and parses from JSON.
+pub trait ModelConfig: Sized + DeserializeOwned + Serialize {
+    /// What the config configures, for messages ("VAE", "U-Net").
+    const WHAT: &'static str;
+    /// The built-in configs: (name, JSON text).
+    const BUILTIN: &'static [(&'static str, &'static str)];
+    /// Another spelling accepted for a built-in name (the U-Net's `tiny` for `unet_tiny`).
+    fn alias(name: &str) -> Option<String> {
+        let _ = name;
+        None
+    }
+    /// Every relation the networks rely on, with a message naming the field.
+    fn validate(&self) -> Result<()>;
+}
+
+/// A built-in config by name (or one of its aliases) or a JSON file by path.
+pub fn resolve<C: ModelConfig>(name_or_path: &str) -> Result<C> {
+    let builtin = |n: &str| C::BUILTIN.iter().find(|(b, _)| *b == n).map(|(_, t)| *t);
+    let text = builtin(name_or_path).or_else(|| C::alias(name_or_path).and_then(|a| builtin(&a)));
+    if let Some(text) = text {
+        return from_json::<C>(text)
+            .map_err(|e| Error::config(format!("built-in config {name_or_path}: {e}")));
+    }
+    let path = Path::new(name_or_path);
+    if !path.exists() {
+        let names: Vec<&str> = C::BUILTIN.iter().map(|(n, _)| *n).collect();
+        return Err(Error::config(format!(
+            "{} config {name_or_path:?} is neither a built-in ({}) nor an existing file",
+            C::WHAT,
+            names.join(", ")
+        )));
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    from_json::<C>(&text).map_err(|e| Error::bad_file(path, e.to_string()))
+}
+
+/// Parse and validate.
+pub fn from_json<C: ModelConfig>(text: &str) -> Result<C> {
+    let c: C = serde_json::from_str(text)
+        .map_err(|e| Error::config(format!("not a {} config: {e}", C::WHAT)))?;
+    c.validate()?;
+    Ok(c)
+}
+
+fn to_json<C: ModelConfig>(c: &C) -> String {
+    serde_json::to_string(c).expect("plain JSON")
+}
+
+/// The built-in VAE configs, by name.
+pub const VAE_BUILTIN: [(&str, &str); 4] = [
     ("tiny", include_str!("configs/tiny.json")),
     ("small", include_str!("configs/small.json")),
     ("paper", include_str!("configs/paper.json")),
@@ -137,32 +193,16 @@ pub struct VaeConfig {
 impl VaeConfig {
     /// A built-in config by name (`tiny`, `small`, `paper`, `high`) or a JSON file by path.
     pub fn resolve(name_or_path: &str) -> Result<VaeConfig> {
-        if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return VaeConfig::from_json(text)
-                .map_err(|e| Error::config(format!("built-in config {name_or_path}: {e}")));
-        }
-        let path = Path::new(name_or_path);
-        if !path.exists() {
-            let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
-            return Err(Error::config(format!(
-                "config {name_or_path:?} is neither a built-in ({}) nor an existing file",
-                names.join(", ")
-            )));
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        VaeConfig::from_json(&text).map_err(|e| Error::bad_file(path, e.to_string()))
+        resolve(name_or_path)
     }
 
     /// Parse and validate.
     pub fn from_json(text: &str) -> Result<VaeConfig> {
-        let c: VaeConfig = serde_json::from_str(text)
-            .map_err(|e| Error::config(format!("not a VAE config: {e}")))?;
-        c.validate()?;
-        Ok(c)
+        from_json(text)
     }
 
     pub fn to_json(&self) -> String {
-        serde_json::to_string(self).expect("plain JSON")
+        to_json(self)
     }
 
     /// Every relation the networks rely on, with a message naming the field.
@@ -242,12 +282,225 @@ impl VaeConfig {
     }
 }
 
+impl ModelConfig for VaeConfig {
+    const WHAT: &'static str = "VAE";
+    const BUILTIN: &'static [(&'static str, &'static str)] = &VAE_BUILTIN;
+    fn validate(&self) -> Result<()> {
+        VaeConfig::validate(self)
+    }
+}
+
+/// How latents are mapped to the space the diffusion model works in (a field of the U-Net
+/// config's `diffusion` section, `latent_norm`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatentNorm {
+    /// The paper's: each channel's training min / max to [-1, 1].
+    #[default]
+    MinMax,
+    /// Each channel to zero mean and unit standard deviation over the training latents
+    /// (as latent-diffusion models scale theirs). Min / max squeezes latents with long
+    /// tails into a small standard deviation (0.26 on the shipped VAE's), which the
+    /// linear β schedule drowns by t ≈ 100 of 1000; unit variance is what the schedule
+    /// was made for.
+    Standard,
+}
+
+impl LatentNorm {
+    pub fn is_min_max(&self) -> bool {
+        *self == LatentNorm::MinMax
+    }
+}
+
+/// The built-in U-Net configs, by name (`unet_tiny` pairs with the VAE's `tiny`, ...).
+pub const UNET_BUILTIN: [(&str, &str); 3] = [
+    ("unet_tiny", include_str!("configs/unet_tiny.json")),
+    ("unet_paper", include_str!("configs/unet_paper.json")),
+    ("unet_high", include_str!("configs/unet_high.json")),
+];
+
+/// The noise schedule: linear β from `beta_start` to `beta_end` over `timesteps`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    pub timesteps: usize,
+    pub beta_start: f64,
+    pub beta_end: f64,
+    /// How the latents are normalised before diffusion (`"min_max"`, the paper's and the
+    /// default, or `"standard"`).
+    #[serde(default)]
+    pub latent_norm: LatentNorm,
+    /// What the U-Net predicts (`"epsilon"`, the paper's and the default, or `"v"`).
+    #[serde(default)]
+    pub prediction: Prediction,
+}
+
+/// The U-Net's target. ε: the noise (the paper's). v = √ᾱ ε - √(1 - ᾱ) x_0 (Salimans &
+/// Ho's v-prediction): x̂_0 = √ᾱ x_t - √(1 - ᾱ) v̂ has the error of v̂ times at most 1 at
+/// every t, where ε-prediction's x̂_0 multiplies the error of ε̂ by √(1 - ᾱ)/√ᾱ (165 at
+/// t = 999 of the default schedule); a network that has seen few steps gets the
+/// noisiest steps of sampling far more right with v.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    #[default]
+    Epsilon,
+    V,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetTrainConfig {
+    pub batch: usize,
+    pub lr: f32,
+    pub weight_decay: f32,
+    pub warmup_steps: u64,
+    pub max_steps: u64,
+    pub clip: f32,
+    pub ema_decay: f32,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    /// Every this many steps, sample `sample_count` latents (DDIM, `sample_steps` steps,
+    /// EMA weights), decode and extract them, and log the fraction of valid solids
+    /// (0: never).
+    pub sample_every: u64,
+    pub sample_count: usize,
+    pub sample_steps: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetConfig {
+    pub name: String,
+    pub base_channels: usize,
+    /// Channels of level i = base × channel_mult[i]; each level after the first halves the
+    /// side.
+    pub channel_mult: Vec<usize>,
+    /// ResBlocks per level on the way down (the way up has one per level plus the skip).
+    pub res_blocks: usize,
+    /// Self-attention at levels whose side is at most this, and in the middle.
+    pub attention_max_side: usize,
+    pub heads: usize,
+    pub dropout: f32,
+    /// The time embedding is `time_embed_mult × base_channels` wide.
+    pub time_embed_mult: usize,
+    pub diffusion: DiffusionConfig,
+    pub train: UnetTrainConfig,
+}
+
+impl UnetConfig {
+    /// A built-in config by name (`unet_tiny`, `unet_paper`, `unet_high`; `tiny`, `paper`,
+    /// `high` are accepted for them) or a JSON file by path.
+    pub fn resolve(name_or_path: &str) -> Result<UnetConfig> {
+        resolve(name_or_path)
+    }
+
+    pub fn from_json(text: &str) -> Result<UnetConfig> {
+        from_json(text)
+    }
+
+    pub fn to_json(&self) -> String {
+        to_json(self)
+    }
+
+    pub fn time_embed_dim(&self) -> usize {
+        self.time_embed_mult * self.base_channels
+    }
+
+    pub fn level_channels(&self) -> Vec<usize> {
+        self.channel_mult
+            .iter()
+            .map(|m| m * self.base_channels)
+            .collect()
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::config(format!("U-Net config {}: {m}", self.name)));
+        if self.channel_mult.is_empty() || self.channel_mult.contains(&0) {
+            return bad("channel_mult needs one positive entry per level".into());
+        }
+        if self.base_channels < 2 || self.base_channels % 2 != 0 {
+            return bad(format!(
+                "base_channels {} must be even (the sinusoidal embedding has base_channels entries)",
+                self.base_channels
+            ));
+        }
+        if self.res_blocks == 0 || self.heads == 0 || self.time_embed_mult == 0 {
+            return bad("res_blocks, heads and time_embed_mult must be positive".into());
+        }
+        for c in self.level_channels() {
+            if c % crate::nn::layers::groups_for(c) != 0 {
+                return bad(format!("{c} channels do not split into GroupNorm groups"));
+            }
+            if c % self.heads != 0 || c / self.heads > ops::attention::MAX_HEAD_DIM {
+                return bad(format!(
+                    "{c} channels in {} heads: the heads must divide the channels with at most {} each",
+                    self.heads,
+                    ops::attention::MAX_HEAD_DIM
+                ));
+            }
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
+        }
+        let d = &self.diffusion;
+        if d.timesteps < 2
+            || !(0.0 < d.beta_start && d.beta_start <= d.beta_end && d.beta_end < 1.0)
+        {
+            return bad("diffusion: need timesteps >= 2 and 0 < beta_start <= beta_end < 1".into());
+        }
+        let t = &self.train;
+        if t.batch == 0 || !(t.lr > 0.0) || !(t.clip > 0.0) || !(0.0..1.0).contains(&t.ema_decay) {
+            return bad("train: need batch > 0, lr > 0, clip > 0, 0 <= ema_decay < 1".into());
+        }
+        if t.sample_every > 0 && (t.sample_count == 0 || t.sample_steps == 0) {
+            return bad("train: sample_every needs sample_count and sample_steps > 0".into());
+        }
+        Ok(())
+    }
+
+    /// Check that a latent grid `channels × side³` fits this U-Net (one halving per level).
+    pub fn check_latent(&self, channels: usize, side: usize) -> Result<()> {
+        let halvings = self.channel_mult.len() - 1;
+        if channels == 0 || side == 0 || side % (1 << halvings) != 0 {
+            return Err(Error::config(format!(
+                "U-Net config {}: a {channels} × {side}³ latent does not halve {halvings} times \
+                 (pick a config with fewer levels)",
+                self.name
+            )));
+        }
+        Ok(())
+    }
+
+    /// The architecture part (what must match to load weights).
+    pub fn architecture(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("plain JSON");
+        if let Some(o) = v.as_object_mut() {
+            o.remove("train");
+            o.remove("name");
+            o.remove("diffusion");
+        }
+        v
+    }
+}
+
+impl ModelConfig for UnetConfig {
+    const WHAT: &'static str = "U-Net";
+    const BUILTIN: &'static [(&'static str, &'static str)] = &UNET_BUILTIN;
+    fn alias(name: &str) -> Option<String> {
+        Some(format!("unet_{name}"))
+    }
+    fn validate(&self) -> Result<()> {
+        UnetConfig::validate(self)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     #[test]
     fn builtins_parse_and_validate() {
-        for (name, _) in BUILTIN {
+        for (name, _) in VAE_BUILTIN {
             let c = VaeConfig::resolve(name).unwrap();
             assert_eq!(c.name, name);
         }

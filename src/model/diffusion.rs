@@ -11,7 +11,8 @@
 //! Noise is keyed per sample, not per batch: sample j of a run with seed S starts from
 //! `normal(S, j·STREAM_STRIDE)` and step k adds `normal(S, j·STREAM_STRIDE + 1 + k)`, so a
 //! sample's result does not depend on the batch it was drawn in.
-use crate::model::unet::{DiffusionConfig, Prediction, Unet};
+use crate::model::config::{DiffusionConfig, Prediction};
+use crate::model::unet::Unet;
 use crate::nn::Ctx;
 use crate::ops;
 use crate::tensor::{no_grad, Tensor};

@@ -7,8 +7,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::gpu::Gpu;
+use crate::model::config::UnetConfig;
 use crate::model::latents::LatentStats;
-use crate::model::unet::{Unet, UnetConfig};
+use crate::model::unet::Unet;
 use crate::model::{Vae, VaeConfig};
 use crate::nn::Checkpoint;
 use crate::tensor::Tensor;

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::data::batch::{BatchOptions, LoaderPosition, SplitData};
+use crate::model::config::LatentNorm;
 use crate::model::Vae;
 use crate::nn::{Checkpoint, Ctx};
 use crate::tensor::{no_grad, Tensor};
@@ -19,28 +20,6 @@ use crate::{Error, Result};
 
 pub const CACHE_FILE: &str = "latents.safetensors";
 pub const KIND_LATENTS: &str = "latents";
-
-/// How latents are mapped to the space the diffusion model works in (a field of the U-Net
-/// config's `diffusion` section, `latent_norm`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum LatentNorm {
-    /// The paper's: each channel's training min / max to [-1, 1].
-    #[default]
-    MinMax,
-    /// Each channel to zero mean and unit standard deviation over the training latents
-    /// (as latent-diffusion models scale theirs). Min / max squeezes latents with long
-    /// tails into a small standard deviation (0.26 on the shipped VAE's), which the
-    /// linear β schedule drowns by t ≈ 100 of 1000; unit variance is what the schedule
-    /// was made for.
-    Standard,
-}
-
-impl LatentNorm {
-    pub fn is_min_max(&self) -> bool {
-        *self == LatentNorm::MinMax
-    }
-}
 
 /// Per-channel statistics of the training latents and the normalisation they define.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

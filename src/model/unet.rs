@@ -12,208 +12,15 @@
 //! Parameter names follow the module tree: `time_embed.0.weight`, `label_emb.weight`,
 //! `down.0.res.conv1.weight`, `down.0.attn.qkv.weight`, `mid.res1.time_emb_proj.bias`,
 //! `up.1.res.skip.weight`, `conv_out.bias`, ...
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use serde::{Deserialize, Serialize};
-
 use crate::gpu::Gpu;
-use crate::nn::layers::{Conv3d, Down, GroupNorm, Linear, Up};
+use crate::model::config::UnetConfig;
+use crate::nn::layers::{Conv3d, ConvSpec, Down, GroupNorm, Linear, Up};
 use crate::nn::{Ctx, Init, VarPath, VarStore};
 use crate::ops;
 use crate::tensor::Tensor;
 use crate::{Error, Result};
-
-/// The built-in U-Net configs, by name (`unet_tiny` pairs with the VAE's `tiny`, ...).
-pub const BUILTIN: [(&str, &str); 3] = [
-    ("unet_tiny", include_str!("configs/unet_tiny.json")),
-    ("unet_paper", include_str!("configs/unet_paper.json")),
-    ("unet_high", include_str!("configs/unet_high.json")),
-];
-
-/// The noise schedule: linear β from `beta_start` to `beta_end` over `timesteps`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DiffusionConfig {
-    pub timesteps: usize,
-    pub beta_start: f64,
-    pub beta_end: f64,
-    /// How the latents are normalised before diffusion (`"min_max"`, the paper's and the
-    /// default, or `"standard"`).
-    #[serde(default)]
-    pub latent_norm: crate::model::latents::LatentNorm,
-    /// What the U-Net predicts (`"epsilon"`, the paper's and the default, or `"v"`).
-    #[serde(default)]
-    pub prediction: Prediction,
-}
-
-/// The U-Net's target. ε: the noise (the paper's). v = √ᾱ ε - √(1 - ᾱ) x_0 (Salimans &
-/// Ho's v-prediction): x̂_0 = √ᾱ x_t - √(1 - ᾱ) v̂ has the error of v̂ times at most 1 at
-/// every t, where ε-prediction's x̂_0 multiplies the error of ε̂ by √(1 - ᾱ)/√ᾱ (165 at
-/// t = 999 of the default schedule); a network that has seen few steps gets the
-/// noisiest steps of sampling far more right with v.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Prediction {
-    #[default]
-    Epsilon,
-    V,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct UnetTrainConfig {
-    pub batch: usize,
-    pub lr: f32,
-    pub weight_decay: f32,
-    pub warmup_steps: u64,
-    pub max_steps: u64,
-    pub clip: f32,
-    pub ema_decay: f32,
-    pub checkpoint_every: u64,
-    pub keep_checkpoints: usize,
-    /// Every this many steps, sample `sample_count` latents (DDIM, `sample_steps` steps,
-    /// EMA weights), decode and extract them, and log the fraction of valid solids
-    /// (0: never).
-    pub sample_every: u64,
-    pub sample_count: usize,
-    pub sample_steps: usize,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct UnetConfig {
-    pub name: String,
-    pub base_channels: usize,
-    /// Channels of level i = base × channel_mult[i]; each level after the first halves the
-    /// side.
-    pub channel_mult: Vec<usize>,
-    /// ResBlocks per level on the way down (the way up has one per level plus the skip).
-    pub res_blocks: usize,
-    /// Self-attention at levels whose side is at most this, and in the middle.
-    pub attention_max_side: usize,
-    pub heads: usize,
-    pub dropout: f32,
-    /// The time embedding is `time_embed_mult × base_channels` wide.
-    pub time_embed_mult: usize,
-    pub diffusion: DiffusionConfig,
-    pub train: UnetTrainConfig,
-}
-
-impl UnetConfig {
-    /// A built-in config by name (`unet_tiny`, `unet_paper`, `unet_high`; `tiny`, `paper`,
-    /// `high` are accepted for them) or a JSON file by path.
-    pub fn resolve(name_or_path: &str) -> Result<UnetConfig> {
-        let builtin = |n: &str| BUILTIN.iter().find(|(b, _)| *b == n).map(|(_, t)| *t);
-        if let Some(text) =
-            builtin(name_or_path).or_else(|| builtin(&format!("unet_{name_or_path}")))
-        {
-            return UnetConfig::from_json(text)
-                .map_err(|e| Error::config(format!("built-in config {name_or_path}: {e}")));
-        }
-        let path = Path::new(name_or_path);
-        if !path.exists() {
-            let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
-            return Err(Error::config(format!(
-                "U-Net config {name_or_path:?} is neither a built-in ({}) nor an existing file",
-                names.join(", ")
-            )));
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        UnetConfig::from_json(&text).map_err(|e| Error::bad_file(path, e.to_string()))
-    }
-
-    pub fn from_json(text: &str) -> Result<UnetConfig> {
-        let c: UnetConfig = serde_json::from_str(text)
-            .map_err(|e| Error::config(format!("not a U-Net config: {e}")))?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    pub fn to_json(&self) -> String {
-        serde_json::to_string(self).expect("plain JSON")
-    }
-
-    pub fn time_embed_dim(&self) -> usize {
-        self.time_embed_mult * self.base_channels
-    }
-
-    pub fn level_channels(&self) -> Vec<usize> {
-        self.channel_mult
-            .iter()
-            .map(|m| m * self.base_channels)
-            .collect()
-    }
-
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::config(format!("U-Net config {}: {m}", self.name)));
-        if self.channel_mult.is_empty() || self.channel_mult.contains(&0) {
-            return bad("channel_mult needs one positive entry per level".into());
-        }
-        if self.base_channels < 2 || self.base_channels % 2 != 0 {
-            return bad(format!(
-                "base_channels {} must be even (the sinusoidal embedding has base_channels entries)",
-                self.base_channels
-            ));
-        }
-        if self.res_blocks == 0 || self.heads == 0 || self.time_embed_mult == 0 {
-            return bad("res_blocks, heads and time_embed_mult must be positive".into());
-        }
-        for c in self.level_channels() {
-            if c % crate::nn::layers::groups_for(c) != 0 {
-                return bad(format!("{c} channels do not split into GroupNorm groups"));
-            }
-            if c % self.heads != 0 || c / self.heads > ops::attention::MAX_HEAD_DIM {
-                return bad(format!(
-                    "{c} channels in {} heads: the heads must divide the channels with at most {} each",
-                    self.heads,
-                    ops::attention::MAX_HEAD_DIM
-                ));
-            }
-        }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
-        }
-        let d = &self.diffusion;
-        if d.timesteps < 2
-            || !(0.0 < d.beta_start && d.beta_start <= d.beta_end && d.beta_end < 1.0)
-        {
-            return bad("diffusion: need timesteps >= 2 and 0 < beta_start <= beta_end < 1".into());
-        }
-        let t = &self.train;
-        if t.batch == 0 || !(t.lr > 0.0) || !(t.clip > 0.0) || !(0.0..1.0).contains(&t.ema_decay) {
-            return bad("train: need batch > 0, lr > 0, clip > 0, 0 <= ema_decay < 1".into());
-        }
-        if t.sample_every > 0 && (t.sample_count == 0 || t.sample_steps == 0) {
-            return bad("train: sample_every needs sample_count and sample_steps > 0".into());
-        }
-        Ok(())
-    }
-
-    /// Check that a latent grid `channels × side³` fits this U-Net (one halving per level).
-    pub fn check_latent(&self, channels: usize, side: usize) -> Result<()> {
-        let halvings = self.channel_mult.len() - 1;
-        if channels == 0 || side == 0 || side % (1 << halvings) != 0 {
-            return Err(Error::config(format!(
-                "U-Net config {}: a {channels} × {side}³ latent does not halve {halvings} times \
-                 (pick a config with fewer levels)",
-                self.name
-            )));
-        }
-        Ok(())
-    }
-
-    /// The architecture part (what must match to load weights).
-    pub fn architecture(&self) -> serde_json::Value {
-        let mut v = serde_json::to_value(self).expect("plain JSON");
-        if let Some(o) = v.as_object_mut() {
-            o.remove("train");
-            o.remove("name");
-            o.remove("diffusion");
-        }
-        v
-    }
-}
 
 /// A `Linear` whose weight and bias start at zero (the output projection of attention, so
 /// a fresh block is the identity).
@@ -240,25 +47,39 @@ pub struct TimeResBlock {
     pub stream: u64,
 }
 
+/// A [`TimeResBlock`]'s shape: `c_in → c_out` channels, a `temb`-wide time embedding, the
+/// dropout rate and the block's random stream ([`Ctx::stream`]).
+#[derive(Clone, Copy, Debug)]
+pub struct TimeResSpec {
+    pub c_in: usize,
+    pub c_out: usize,
+    pub temb: usize,
+    pub dropout: f32,
+    pub stream: u64,
+}
+
 impl TimeResBlock {
-    pub fn new(
-        p: &VarPath,
-        c_in: usize,
-        c_out: usize,
-        temb: usize,
-        dropout: f32,
-        stream: u64,
-    ) -> Result<TimeResBlock> {
+    pub fn new(p: &VarPath, spec: TimeResSpec) -> Result<TimeResBlock> {
+        let TimeResSpec {
+            c_in,
+            c_out,
+            temb,
+            dropout,
+            stream,
+        } = spec;
         Ok(TimeResBlock {
             norm1: GroupNorm::for_channels(&p.pp("norm1"), c_in)?,
-            conv1: Conv3d::new(&p.pp("conv1"), c_in, c_out, 3, 1, 1)?,
+            conv1: Conv3d::new(&p.pp("conv1"), ConvSpec::same3(c_in, c_out))?,
             time_emb_proj: Linear::new(&p.pp("time_emb_proj"), temb, c_out)?,
             norm2: GroupNorm::for_channels(&p.pp("norm2"), c_out)?,
-            conv2: Conv3d::zeros(&p.pp("conv2"), c_out, c_out, 3, 1, 1)?,
+            conv2: Conv3d::zeros(&p.pp("conv2"), ConvSpec::same3(c_out, c_out))?,
             skip: if c_in == c_out {
                 None
             } else {
-                Some(Conv3d::new(&p.pp("skip"), c_in, c_out, 1, 1, 0)?)
+                Some(Conv3d::new(
+                    &p.pp("skip"),
+                    ConvSpec::pointwise(c_in, c_out),
+                )?)
             },
             dropout,
             stream,
@@ -396,6 +217,15 @@ impl Unet {
         let levels = chans.len();
         let streams = AtomicU64::new(0);
         let stream = || crate::nn::streams::unet_dropout(streams.fetch_add(1, Ordering::Relaxed));
+        // Every block of this U-Net shares the time embedding and the dropout; each gets
+        // the next random stream, in construction order.
+        let res_spec = |c_in: usize, c_out: usize| TimeResSpec {
+            c_in,
+            c_out,
+            temb,
+            dropout: config.dropout,
+            stream: stream(),
+        };
         let te = root.pp("time_embed");
         let time_embed = (
             Linear::new(&te.pp(0), base, temb)?,
@@ -410,7 +240,7 @@ impl Unet {
         } else {
             None
         };
-        let conv_in = Conv3d::new(&root.pp("conv_in"), latent_channels, base, 3, 1, 1)?;
+        let conv_in = Conv3d::new(&root.pp("conv_in"), ConvSpec::same3(latent_channels, base))?;
         let attn_at = |level: usize| (latent_n >> level) <= config.attention_max_side;
         let mut down = Vec::new();
         let mut ch = base;
@@ -419,7 +249,7 @@ impl Unet {
             let res = (0..config.res_blocks)
                 .map(|j| {
                     let ci = if j == 0 { ch } else { co };
-                    TimeResBlock::new(&p.pp("res").pp(j), ci, co, temb, config.dropout, stream())
+                    TimeResBlock::new(&p.pp("res").pp(j), res_spec(ci, co))
                 })
                 .collect::<Result<Vec<_>>>()?;
             let attn = if attn_at(i) {
@@ -441,15 +271,15 @@ impl Unet {
         }
         let mp = root.pp("mid");
         let mid = Middle {
-            res1: TimeResBlock::new(&mp.pp("res1"), ch, ch, temb, config.dropout, stream())?,
+            res1: TimeResBlock::new(&mp.pp("res1"), res_spec(ch, ch))?,
             attn: AttentionBlock::new(&mp.pp("attn"), ch, config.heads)?,
-            res2: TimeResBlock::new(&mp.pp("res2"), ch, ch, temb, config.dropout, stream())?,
+            res2: TimeResBlock::new(&mp.pp("res2"), res_spec(ch, ch))?,
         };
         let mut up = Vec::new();
         for i in (0..levels).rev() {
             let p = root.pp("up").pp(i);
             let co = chans[i];
-            let res = TimeResBlock::new(&p.pp("res"), ch + co, co, temb, config.dropout, stream())?;
+            let res = TimeResBlock::new(&p.pp("res"), res_spec(ch + co, co))?;
             let attn = if attn_at(i) {
                 Some(AttentionBlock::new(&p.pp("attn"), co, config.heads)?)
             } else {
@@ -464,7 +294,7 @@ impl Unet {
             ch = next;
         }
         let norm_out = GroupNorm::for_channels(&root.pp("norm_out"), ch)?;
-        let conv_out = Conv3d::zeros(&root.pp("conv_out"), ch, latent_channels, 3, 1, 1)?;
+        let conv_out = Conv3d::zeros(&root.pp("conv_out"), ConvSpec::same3(ch, latent_channels))?;
         Ok(Unet {
             config: config.clone(),
             store,

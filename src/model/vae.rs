@@ -10,7 +10,7 @@
 use super::config::{QuadricParam, VaeConfig};
 use super::occupancy::OccupancyDecoder;
 use crate::gpu::Gpu;
-use crate::nn::layers::{Conv3d, Down, GroupNorm, Head, ResBlock, Up};
+use crate::nn::layers::{Conv3d, ConvSpec, Down, GroupNorm, Head, ResBlock, Up};
 use crate::nn::{Ctx, VarPath, VarStore};
 use crate::ops;
 use crate::tensor::Tensor;
@@ -30,7 +30,16 @@ pub struct Encoder {
 impl Encoder {
     pub fn new(p: &VarPath, c: &VaeConfig) -> Result<Encoder> {
         let e = &c.encoder;
-        let stem = Conv3d::new(&p.pp("stem"), 1, e.stem, 2, 1, 0)?;
+        let stem = Conv3d::new(
+            &p.pp("stem"),
+            ConvSpec {
+                c_in: 1,
+                c_out: e.stem,
+                kernel: 2,
+                stride: 1,
+                padding: 0,
+            },
+        )?;
         let stem_norm = GroupNorm::for_channels(&p.pp("stem_norm"), e.stem)?;
         let mut levels = Vec::new();
         let mut ch = e.stem;
@@ -48,7 +57,10 @@ impl Encoder {
             stem_norm,
             levels,
             norm_out: GroupNorm::for_channels(&p.pp("norm_out"), ch)?,
-            conv_out: Conv3d::new(&p.pp("conv_out"), ch, 2 * c.latent_channels, 1, 1, 0)?,
+            conv_out: Conv3d::new(
+                &p.pp("conv_out"),
+                ConvSpec::pointwise(ch, 2 * c.latent_channels),
+            )?,
             latent_channels: c.latent_channels,
         })
     }
@@ -78,7 +90,10 @@ pub struct Trunk {
 impl Trunk {
     pub fn new(p: &VarPath, c: &VaeConfig) -> Result<Trunk> {
         let d = &c.decoder;
-        let conv_in = Conv3d::new(&p.pp("conv_in"), c.latent_channels, d.channels[0], 3, 1, 1)?;
+        let conv_in = Conv3d::new(
+            &p.pp("conv_in"),
+            ConvSpec::same3(c.latent_channels, d.channels[0]),
+        )?;
         let mut stages = Vec::new();
         for (i, (&ch, &blocks)) in d.channels.iter().zip(&d.res_blocks).enumerate() {
             let sp = p.pp("stages").pp(i);

@@ -10,7 +10,55 @@ use crate::ops;
 use crate::tensor::Tensor;
 use crate::Result;
 
-/// `Conv3d(c_in → c_out, kernel, stride, padding)` with bias, PyTorch's default init.
+/// The shape of a 3D convolution: `c_in → c_out` channels, a cubic `kernel`, `stride` and
+/// zero `padding` on every side. The named constructors are the three the networks use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvSpec {
+    pub c_in: usize,
+    pub c_out: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl ConvSpec {
+    /// k3, stride 1, pad 1: keeps the side.
+    pub fn same3(c_in: usize, c_out: usize) -> ConvSpec {
+        ConvSpec {
+            c_in,
+            c_out,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        }
+    }
+    /// k3, stride 2, pad 1: halves the side.
+    pub fn halve3(c_in: usize, c_out: usize) -> ConvSpec {
+        ConvSpec {
+            c_in,
+            c_out,
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+        }
+    }
+    /// k1: a per-voxel linear map of the channels.
+    pub fn pointwise(c_in: usize, c_out: usize) -> ConvSpec {
+        ConvSpec {
+            c_in,
+            c_out,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        }
+    }
+    fn weight_shape(&self) -> [usize; 5] {
+        let k = self.kernel;
+        [self.c_out, self.c_in, k, k, k]
+    }
+}
+
+/// `Conv3d(spec)` with bias, PyTorch's default init.
 #[derive(Debug)]
 pub struct Conv3d {
     pub weight: Arc<Var>,
@@ -20,44 +68,24 @@ pub struct Conv3d {
 }
 
 impl Conv3d {
-    pub fn new(
-        p: &VarPath,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        padding: usize,
-    ) -> Result<Conv3d> {
-        let fan_in = c_in * kernel * kernel * kernel;
-        let init = Init::KaimingUniform { fan_in };
-        Ok(Conv3d {
-            weight: p.var("weight", &[c_out, c_in, kernel, kernel, kernel], init)?,
-            bias: Some(p.var("bias", &[c_out], init)?),
-            stride,
-            padding,
-        })
+    pub fn new(p: &VarPath, spec: ConvSpec) -> Result<Conv3d> {
+        let fan_in = spec.c_in * spec.kernel.pow(3);
+        Conv3d::with_init(p, spec, Init::KaimingUniform { fan_in })
     }
     /// The same layer with weight and bias zero-initialised (the last conv of a residual
     /// branch, so a fresh block is the identity).
-    pub fn zeros(
-        p: &VarPath,
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        padding: usize,
-    ) -> Result<Conv3d> {
+    pub fn zeros(p: &VarPath, spec: ConvSpec) -> Result<Conv3d> {
+        Conv3d::with_init(p, spec, Init::ZEROS)
+    }
+    fn with_init(p: &VarPath, spec: ConvSpec, init: Init) -> Result<Conv3d> {
         Ok(Conv3d {
-            weight: p.var(
-                "weight",
-                &[c_out, c_in, kernel, kernel, kernel],
-                Init::ZEROS,
-            )?,
-            bias: Some(p.var("bias", &[c_out], Init::ZEROS)?),
-            stride,
-            padding,
+            weight: p.var("weight", &spec.weight_shape(), init)?,
+            bias: Some(p.var("bias", &[spec.c_out], init)?),
+            stride: spec.stride,
+            padding: spec.padding,
         })
     }
+
     pub fn c_out(&self) -> usize {
         self.weight.shape()[0]
     }
@@ -163,7 +191,7 @@ pub struct Down {
 impl Down {
     pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Down> {
         Ok(Down {
-            conv: Conv3d::new(&p.pp("conv"), c_in, c_out, 3, 2, 1)?,
+            conv: Conv3d::new(&p.pp("conv"), ConvSpec::halve3(c_in, c_out))?,
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -180,7 +208,7 @@ pub struct Up {
 impl Up {
     pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Up> {
         Ok(Up {
-            conv: Conv3d::new(&p.pp("conv"), c_in, c_out, 3, 1, 1)?,
+            conv: Conv3d::new(&p.pp("conv"), ConvSpec::same3(c_in, c_out))?,
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -202,9 +230,9 @@ impl ResBlock {
     pub fn new(p: &VarPath, channels: usize) -> Result<ResBlock> {
         Ok(ResBlock {
             norm1: GroupNorm::for_channels(&p.pp("norm1"), channels)?,
-            conv1: Conv3d::new(&p.pp("conv1"), channels, channels, 3, 1, 1)?,
+            conv1: Conv3d::new(&p.pp("conv1"), ConvSpec::same3(channels, channels))?,
             norm2: GroupNorm::for_channels(&p.pp("norm2"), channels)?,
-            conv2: Conv3d::zeros(&p.pp("conv2"), channels, channels, 3, 1, 1)?,
+            conv2: Conv3d::zeros(&p.pp("conv2"), ConvSpec::same3(channels, channels))?,
         })
     }
     pub fn forward(&self, x: &Tensor, _ctx: &Ctx) -> Result<Tensor> {
@@ -226,8 +254,8 @@ impl Head {
     pub fn new(p: &VarPath, c_in: usize, c_out: usize) -> Result<Head> {
         Ok(Head {
             norm: GroupNorm::for_channels(&p.pp("norm"), c_in)?,
-            conv1: Conv3d::new(&p.pp("conv1"), c_in, 2 * c_in, 1, 1, 0)?,
-            conv2: Conv3d::new(&p.pp("conv2"), 2 * c_in, c_out, 1, 1, 0)?,
+            conv1: Conv3d::new(&p.pp("conv1"), ConvSpec::pointwise(c_in, 2 * c_in))?,
+            conv2: Conv3d::new(&p.pp("conv2"), ConvSpec::pointwise(2 * c_in, c_out))?,
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -647,6 +647,17 @@ fn main() -> Result<()> {
             })
             .unwrap_or_default(),
     };
+    ceilings(&mut bench)?;
+    let cpu_adapter = info.device_type == wgpu::DeviceType::Cpu;
+    conv_cases(&bench, cpu_adapter)?;
+    pointwise_cases(&bench)?;
+    matmul_cases(&bench)?;
+    Ok(())
+}
+
+/// The FMA and bandwidth ceilings every later figure is a fraction of, then the
+/// memory-bound kernels against the bandwidth.
+fn ceilings(bench: &mut Bench) -> Result<()> {
     // 8 independent chains per invocation either way; vec4 chains give the compiler 4-wide
     // SIMD inside an invocation, scalar chains only across invocations.
     let (vf, vm) = bench.fma("fma_ceiling", 64.0)?;
@@ -674,7 +685,13 @@ fn main() -> Result<()> {
     );
     bench.memory_bound()?;
 
-    let cpu_adapter = info.device_type == wgpu::DeviceType::Cpu;
+    Ok(())
+}
+
+/// The k3 / k2 convolutions of the tiny, unet_tiny and paper configs, on the adapter's
+/// variant and (on a GPU, or the first case on a CPU adapter) the other one.
+fn conv_cases(bench: &Bench, cpu_adapter: bool) -> Result<()> {
+    let gpu = &bench.gpu;
     let paper_batch = env_usize("QEMESH_BENCH_PAPER_BATCH")
         .unwrap_or(if cpu_adapter { 1 } else { 4 })
         .max(1);
@@ -728,13 +745,13 @@ fn main() -> Result<()> {
     // The adapter's variant on every case, then the other one: on every case on a GPU
     // (the register kernels for comparison), on the representative case only on a CPU
     // adapter, where the tiled GEMMs are not what runs and would double the bench's time.
-    let own = Conv3dVariant::for_gpu(&gpu);
+    let own = Conv3dVariant::for_gpu(gpu);
     let other = match own {
         Conv3dVariant::Register => Conv3dVariant::Tiled,
         Conv3dVariant::Tiled => Conv3dVariant::Register,
     };
     for (i, (s, note)) in cases.into_iter().enumerate() {
-        let fitted = fit_batch(&gpu, s);
+        let fitted = fit_batch(gpu, s);
         let note = if fitted.batch != s.batch {
             format!("{note} (b{} exceeds the binding cap)", s.batch)
         } else {
@@ -746,6 +763,11 @@ fn main() -> Result<()> {
             bench.conv(fitted, &label, other)?;
         }
     }
+    Ok(())
+}
+
+/// The 1x1x1 convolutions, on the conv kernel and as a matmul.
+fn pointwise_cases(bench: &Bench) -> Result<()> {
     // The 1x1x1 conv (the heads' Conv1, tiny: 16->32 over 32^3) on both kernels.
     let head = Conv3dShape {
         batch: 8,
@@ -783,7 +805,12 @@ fn main() -> Result<()> {
         bench.pointwise_on_matmul(s, &label(&s, &format!("{note} on matmul")))?;
     }
 
-    let variant = MatmulVariant::for_gpu(&gpu);
+    Ok(())
+}
+
+/// D_occ's Linears, every GEMM of one tiny VAE step and unet_tiny's products, attention's.
+fn matmul_cases(bench: &Bench) -> Result<()> {
+    let variant = MatmulVariant::for_gpu(&bench.gpu);
     let linear = |rows, inf, outf| Gemm {
         batch: 1,
         m: rows,
@@ -898,6 +925,11 @@ fn main() -> Result<()> {
             false,
         )?;
     }
+    attention_cases(bench, variant)
+}
+
+/// Attention's two products at unet_tiny's 8^3 level (512 tokens, 4 heads of 64).
+fn attention_cases(bench: &Bench, variant: MatmulVariant) -> Result<()> {
     let heads = 4;
     // scores Q K^T: [512, 64] x [512, 64]^T per head
     bench.matmul(

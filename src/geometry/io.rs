@@ -483,19 +483,43 @@ pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
         return Err(Error::input("empty file"));
     }
+    let (header, body_start) = split_header(bytes)?;
+    let (format, elements) = parse_header(header)?;
+    let mut body = open_body(format.as_deref(), &bytes[body_start..])?;
+    // A count larger than the file could hold is a corrupt header: refuse before allocating.
+    let (positions, triangles) = read_elements(&elements, &mut body, bytes.len())?;
+    let face_entries = elements
+        .iter()
+        .filter(|e| e.name == "face")
+        .map(|e| e.count)
+        .sum();
+    Ok(PlyData {
+        positions,
+        triangles,
+        face_entries,
+    })
+}
+
+/// The header's text (up to `end_header`) and where the body starts (after that line's
+/// `\n` or `\r\n`).
+fn split_header(bytes: &[u8]) -> Result<(&str, usize)> {
     const END: &[u8] = b"end_header";
     let header_end = bytes
         .windows(END.len())
         .position(|w| w == END)
         .ok_or_else(|| Error::input("PLY: no end_header line"))?;
     let mut body_start = header_end + END.len();
-    // the header line ends with \n or \r\n
     while body_start < bytes.len() && bytes[body_start] != b'\n' {
         body_start += 1;
     }
     body_start = (body_start + 1).min(bytes.len());
     let header = std::str::from_utf8(&bytes[..header_end])
         .map_err(|_| Error::input("PLY header is not text"))?;
+    Ok((header, body_start))
+}
+
+/// The format line's value and the elements with their properties, in file order.
+fn parse_header(header: &str) -> Result<(Option<String>, Vec<Element>)> {
     let mut lines = header.lines().map(str::trim);
     if lines.next() != Some("ply") {
         return Err(Error::input("not a PLY file (first line is not 'ply')"));
@@ -548,8 +572,11 @@ pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
             }
         }
     }
-    let data = &bytes[body_start..];
-    let mut body = match format.as_deref() {
+    Ok((format, elements))
+}
+
+fn open_body<'a>(format: Option<&str>, data: &'a [u8]) -> Result<Body<'a>> {
+    Ok(match format {
         Some("ascii") => Body::Ascii(
             std::str::from_utf8(data)
                 .map_err(|_| Error::input("PLY ascii body is not text"))?
@@ -571,12 +598,19 @@ pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
             )))
         }
         None => return Err(Error::input("PLY: no format line")),
-    };
-    // A count larger than the file could hold is a corrupt header: refuse before allocating.
-    let limit = bytes.len();
+    })
+}
+
+/// Every element's entries: the vertex element's x, y, z and the face element's index
+/// lists (fanned into triangles); other elements and properties are read and dropped.
+fn read_elements(
+    elements: &[Element],
+    body: &mut Body,
+    limit: usize,
+) -> Result<(Vec<DVec3>, Vec<[u32; 3]>)> {
     let mut positions = Vec::new();
     let mut triangles = Vec::new();
-    for el in &elements {
+    for el in elements {
         if el.count > limit {
             return Err(Error::input(format!(
                 "PLY: element '{}' claims {} entries",
@@ -632,16 +666,7 @@ pub fn parse_ply_data(bytes: &[u8]) -> Result<PlyData> {
             }
         }
     }
-    let face_entries = elements
-        .iter()
-        .filter(|e| e.name == "face")
-        .map(|e| e.count)
-        .sum();
-    Ok(PlyData {
-        positions,
-        triangles,
-        face_entries,
-    })
+    Ok((positions, triangles))
 }
 
 #[cfg(test)]

@@ -357,6 +357,278 @@ fn texture(
     })
 }
 
+/// The three render pipelines (shadow depth pass, shaded mesh, shaded ground) and the
+/// bind-group layouts they were made with.
+struct Pipelines {
+    shadow: wgpu::RenderPipeline,
+    mesh: wgpu::RenderPipeline,
+    ground: wgpu::RenderPipeline,
+    shadow_layout: wgpu::BindGroupLayout,
+    scene_layout: wgpu::BindGroupLayout,
+}
+
+impl Pipelines {
+    fn new(device: &wgpu::Device) -> Pipelines {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("render_mesh"),
+            source: wgpu::ShaderSource::Wgsl(SHADER.into()),
+        });
+        let uniform_entry = |visibility| wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        // the shadow pass binds only the uniform: the shadow map is its attachment
+        let shadow_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("render_mesh shadow"),
+            entries: &[uniform_entry(wgpu::ShaderStages::VERTEX)],
+        });
+        let scene_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("render_mesh scene"),
+            entries: &[
+                uniform_entry(wgpu::ShaderStages::VERTEX_FRAGMENT),
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Depth,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 2,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison),
+                    count: None,
+                },
+            ],
+        });
+        let pipeline_layout = |bgl: &wgpu::BindGroupLayout| {
+            device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: None,
+                bind_group_layouts: &[Some(bgl)],
+                immediate_size: 0,
+            })
+        };
+        let shadow_pl = pipeline_layout(&shadow_layout);
+        let scene_pl = pipeline_layout(&scene_layout);
+        let positions = [Some(wgpu::VertexBufferLayout {
+            array_stride: 12,
+            step_mode: wgpu::VertexStepMode::Vertex,
+            attributes: &[wgpu::VertexAttribute {
+                format: wgpu::VertexFormat::Float32x3,
+                offset: 0,
+                shader_location: 0,
+            }],
+        })];
+        let depth = |bias: wgpu::DepthBiasState| wgpu::DepthStencilState {
+            format: DEPTH_FORMAT,
+            depth_write_enabled: Some(true),
+            depth_compare: Some(wgpu::CompareFunction::Less),
+            stencil: Default::default(),
+            bias,
+        };
+        let primitive = wgpu::PrimitiveState {
+            topology: wgpu::PrimitiveTopology::TriangleList,
+            cull_mode: None, // meshes may be open or wound either way
+            ..Default::default()
+        };
+        let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("render_mesh shadow"),
+            layout: Some(&shadow_pl),
+            vertex: wgpu::VertexState {
+                module: &module,
+                entry_point: Some("vs_shadow"),
+                compilation_options: Default::default(),
+                buffers: &positions,
+            },
+            primitive,
+            // slope-scaled bias against shadow acne on the lit faces
+            depth_stencil: Some(depth(wgpu::DepthBiasState {
+                constant: 2,
+                slope_scale: 2.0,
+                clamp: 0.0,
+            })),
+            multisample: Default::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
+        let shaded = |label, vs, fs, buffers: &[Option<wgpu::VertexBufferLayout>]| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(label),
+                layout: Some(&scene_pl),
+                vertex: wgpu::VertexState {
+                    module: &module,
+                    entry_point: Some(vs),
+                    compilation_options: Default::default(),
+                    buffers,
+                },
+                primitive,
+                depth_stencil: Some(depth(Default::default())),
+                multisample: wgpu::MultisampleState {
+                    count: SAMPLES,
+                    ..Default::default()
+                },
+                fragment: Some(wgpu::FragmentState {
+                    module: &module,
+                    entry_point: Some(fs),
+                    compilation_options: Default::default(),
+                    targets: &[Some(wgpu::ColorTargetState {
+                        format: COLOR_FORMAT,
+                        blend: None,
+                        write_mask: wgpu::ColorWrites::ALL,
+                    })],
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        let mesh_pipeline = shaded("render_mesh mesh", "vs_mesh", "fs_mesh", &positions);
+        let ground_pipeline = shaded("render_mesh ground", "vs_ground", "fs_ground", &[]);
+
+        Pipelines {
+            shadow: shadow_pipeline,
+            mesh: mesh_pipeline,
+            ground: ground_pipeline,
+            shadow_layout,
+            scene_layout,
+        }
+    }
+}
+
+/// The scene uniform and the shadow map with its comparison sampler, bound for the shadow
+/// pass (the uniform only: the map is that pass's attachment) and the shaded passes.
+struct Bindings {
+    uniform: wgpu::Buffer,
+    shadow_view: wgpu::TextureView,
+    shadow_bind_group: wgpu::BindGroup,
+    scene_bind_group: wgpu::BindGroup,
+}
+
+impl Bindings {
+    fn new(device: &wgpu::Device, pipelines: &Pipelines) -> Bindings {
+        let (shadow_layout, scene_layout) = (&pipelines.shadow_layout, &pipelines.scene_layout);
+        let uniform = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("render_mesh scene"),
+            size: std::mem::size_of::<SceneUniform>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let shadow_map = texture(
+            device,
+            "render_mesh shadow map",
+            SHADOW_MAP_SIZE,
+            1,
+            DEPTH_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+        );
+        let shadow_view = shadow_map.create_view(&Default::default());
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("render_mesh shadow"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            compare: Some(wgpu::CompareFunction::LessEqual),
+            ..Default::default()
+        });
+        let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("render_mesh shadow"),
+            layout: shadow_layout,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: uniform.as_entire_binding(),
+            }],
+        });
+        let scene_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("render_mesh scene"),
+            layout: scene_layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: uniform.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::TextureView(&shadow_view),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::Sampler(&sampler),
+                },
+            ],
+        });
+        Bindings {
+            uniform,
+            shadow_view,
+            shadow_bind_group,
+            scene_bind_group,
+        }
+    }
+}
+
+/// One tile size's targets: multisampled colour and depth, the resolved colour and the
+/// buffer it is copied to for reading (rows padded to wgpu's copy alignment).
+struct Targets {
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+    resolved: wgpu::Texture,
+    resolved_view: wgpu::TextureView,
+    readback: wgpu::Buffer,
+    padded_row: u32,
+}
+
+impl Targets {
+    fn new(device: &wgpu::Device, size: u32) -> Targets {
+        let attachment = wgpu::TextureUsages::RENDER_ATTACHMENT;
+        let color = texture(
+            device,
+            "render_mesh colour",
+            size,
+            SAMPLES,
+            COLOR_FORMAT,
+            attachment,
+        );
+        let depth_target = texture(
+            device,
+            "render_mesh depth",
+            size,
+            SAMPLES,
+            DEPTH_FORMAT,
+            attachment,
+        );
+        let resolved = texture(
+            device,
+            "render_mesh resolved",
+            size,
+            1,
+            COLOR_FORMAT,
+            attachment | wgpu::TextureUsages::COPY_SRC,
+        );
+        let padded_row = (4 * size).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+        let readback = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("render_mesh readback"),
+            size: padded_row as u64 * size as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Targets {
+            color_view: color.create_view(&Default::default()),
+            depth_view: depth_target.create_view(&Default::default()),
+            resolved_view: resolved.create_view(&Default::default()),
+            resolved,
+            readback,
+            padded_row,
+        }
+    }
+}
+
 impl<'g> MeshRenderer<'g> {
     fn new(gpu: &'g Gpu, size: u32) -> Result<Self> {
         let device = gpu.device();
@@ -371,227 +643,25 @@ impl<'g> MeshRenderer<'g> {
             ));
         }
         scoped(device, "creating the mesh render pipelines", || {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("render_mesh"),
-                source: wgpu::ShaderSource::Wgsl(SHADER.into()),
-            });
-            let uniform_entry = |visibility| wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            // the shadow pass binds only the uniform: the shadow map is its attachment
-            let shadow_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("render_mesh shadow"),
-                entries: &[uniform_entry(wgpu::ShaderStages::VERTEX)],
-            });
-            let scene_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("render_mesh scene"),
-                entries: &[
-                    uniform_entry(wgpu::ShaderStages::VERTEX_FRAGMENT),
-                    wgpu::BindGroupLayoutEntry {
-                        binding: 1,
-                        visibility: wgpu::ShaderStages::FRAGMENT,
-                        ty: wgpu::BindingType::Texture {
-                            sample_type: wgpu::TextureSampleType::Depth,
-                            view_dimension: wgpu::TextureViewDimension::D2,
-                            multisampled: false,
-                        },
-                        count: None,
-                    },
-                    wgpu::BindGroupLayoutEntry {
-                        binding: 2,
-                        visibility: wgpu::ShaderStages::FRAGMENT,
-                        ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison),
-                        count: None,
-                    },
-                ],
-            });
-            let pipeline_layout = |bgl: &wgpu::BindGroupLayout| {
-                device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                    label: None,
-                    bind_group_layouts: &[Some(bgl)],
-                    immediate_size: 0,
-                })
-            };
-            let shadow_pl = pipeline_layout(&shadow_layout);
-            let scene_pl = pipeline_layout(&scene_layout);
-            let positions = [Some(wgpu::VertexBufferLayout {
-                array_stride: 12,
-                step_mode: wgpu::VertexStepMode::Vertex,
-                attributes: &[wgpu::VertexAttribute {
-                    format: wgpu::VertexFormat::Float32x3,
-                    offset: 0,
-                    shader_location: 0,
-                }],
-            })];
-            let depth = |bias: wgpu::DepthBiasState| wgpu::DepthStencilState {
-                format: DEPTH_FORMAT,
-                depth_write_enabled: Some(true),
-                depth_compare: Some(wgpu::CompareFunction::Less),
-                stencil: Default::default(),
-                bias,
-            };
-            let primitive = wgpu::PrimitiveState {
-                topology: wgpu::PrimitiveTopology::TriangleList,
-                cull_mode: None, // meshes may be open or wound either way
-                ..Default::default()
-            };
-            let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some("render_mesh shadow"),
-                layout: Some(&shadow_pl),
-                vertex: wgpu::VertexState {
-                    module: &module,
-                    entry_point: Some("vs_shadow"),
-                    compilation_options: Default::default(),
-                    buffers: &positions,
-                },
-                primitive,
-                // slope-scaled bias against shadow acne on the lit faces
-                depth_stencil: Some(depth(wgpu::DepthBiasState {
-                    constant: 2,
-                    slope_scale: 2.0,
-                    clamp: 0.0,
-                })),
-                multisample: Default::default(),
-                fragment: None,
-                multiview_mask: None,
-                cache: None,
-            });
-            let shaded = |label, vs, fs, buffers: &[Option<wgpu::VertexBufferLayout>]| {
-                device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                    label: Some(label),
-                    layout: Some(&scene_pl),
-                    vertex: wgpu::VertexState {
-                        module: &module,
-                        entry_point: Some(vs),
-                        compilation_options: Default::default(),
-                        buffers,
-                    },
-                    primitive,
-                    depth_stencil: Some(depth(Default::default())),
-                    multisample: wgpu::MultisampleState {
-                        count: SAMPLES,
-                        ..Default::default()
-                    },
-                    fragment: Some(wgpu::FragmentState {
-                        module: &module,
-                        entry_point: Some(fs),
-                        compilation_options: Default::default(),
-                        targets: &[Some(wgpu::ColorTargetState {
-                            format: COLOR_FORMAT,
-                            blend: None,
-                            write_mask: wgpu::ColorWrites::ALL,
-                        })],
-                    }),
-                    multiview_mask: None,
-                    cache: None,
-                })
-            };
-            let mesh_pipeline = shaded("render_mesh mesh", "vs_mesh", "fs_mesh", &positions);
-            let ground_pipeline = shaded("render_mesh ground", "vs_ground", "fs_ground", &[]);
-
-            let uniform = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("render_mesh scene"),
-                size: std::mem::size_of::<SceneUniform>() as u64,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            let shadow_map = texture(
-                device,
-                "render_mesh shadow map",
-                SHADOW_MAP_SIZE,
-                1,
-                DEPTH_FORMAT,
-                wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
-            );
-            let shadow_view = shadow_map.create_view(&Default::default());
-            let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
-                label: Some("render_mesh shadow"),
-                mag_filter: wgpu::FilterMode::Linear,
-                min_filter: wgpu::FilterMode::Linear,
-                compare: Some(wgpu::CompareFunction::LessEqual),
-                ..Default::default()
-            });
-            let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("render_mesh shadow"),
-                layout: &shadow_layout,
-                entries: &[wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: uniform.as_entire_binding(),
-                }],
-            });
-            let scene_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("render_mesh scene"),
-                layout: &scene_layout,
-                entries: &[
-                    wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: uniform.as_entire_binding(),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 1,
-                        resource: wgpu::BindingResource::TextureView(&shadow_view),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 2,
-                        resource: wgpu::BindingResource::Sampler(&sampler),
-                    },
-                ],
-            });
-            let attachment = wgpu::TextureUsages::RENDER_ATTACHMENT;
-            let color = texture(
-                device,
-                "render_mesh colour",
-                size,
-                SAMPLES,
-                COLOR_FORMAT,
-                attachment,
-            );
-            let depth_target = texture(
-                device,
-                "render_mesh depth",
-                size,
-                SAMPLES,
-                DEPTH_FORMAT,
-                attachment,
-            );
-            let resolved = texture(
-                device,
-                "render_mesh resolved",
-                size,
-                1,
-                COLOR_FORMAT,
-                attachment | wgpu::TextureUsages::COPY_SRC,
-            );
-            let padded_row = (4 * size).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
-            let readback = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("render_mesh readback"),
-                size: padded_row as u64 * size as u64,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
+            let pipelines = Pipelines::new(device);
+            let bindings = Bindings::new(device, &pipelines);
+            let targets = Targets::new(device, size);
             MeshRenderer {
                 gpu,
                 size,
-                shadow_pipeline,
-                mesh_pipeline,
-                ground_pipeline,
-                uniform,
-                shadow_bind_group,
-                scene_bind_group,
-                shadow_view,
-                color_view: color.create_view(&Default::default()),
-                depth_view: depth_target.create_view(&Default::default()),
-                resolved_view: resolved.create_view(&Default::default()),
-                resolved,
-                readback,
-                padded_row,
+                shadow_pipeline: pipelines.shadow,
+                mesh_pipeline: pipelines.mesh,
+                ground_pipeline: pipelines.ground,
+                uniform: bindings.uniform,
+                shadow_bind_group: bindings.shadow_bind_group,
+                scene_bind_group: bindings.scene_bind_group,
+                shadow_view: bindings.shadow_view,
+                color_view: targets.color_view,
+                depth_view: targets.depth_view,
+                resolved_view: targets.resolved_view,
+                resolved: targets.resolved,
+                readback: targets.readback,
+                padded_row: targets.padded_row,
             }
         })
     }

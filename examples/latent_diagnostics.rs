@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use qemesh::gpu::Gpu;
 use qemesh::model::bridge;
 use qemesh::model::bundle::Bundle;
-use qemesh::model::diffusion::{self, Sampler, Schedule};
+use qemesh::model::diffusion::{self, ClipRange, Sampler, Schedule};
 use qemesh::model::latents::LatentCache;
 use qemesh::nn::Ctx;
 use qemesh::tensor::{no_grad, Tensor};
@@ -160,7 +160,7 @@ fn main() -> qemesh::Result<()> {
 
     let sched = Schedule::from_config(&bundle.unet.config.diffusion);
     let prediction = bundle.unet.config.diffusion.prediction;
-    let clip = bundle.stats.clip_range(&gpu)?;
+    let clip = ClipRange::of_latents(&gpu, &bundle.stats)?;
     println!("3. U-Net error by timestep (mean |error|)");
     for t in [10usize, 50, 100, 200, 400, 600, 800, 999] {
         let ab = sched.alphas_cumprod[t];

@@ -21,7 +21,7 @@ use crate::geometry::Mesh;
 use crate::gpu::Gpu;
 use crate::model::bridge::{self, DecodedShape};
 use crate::model::config::UnetConfig;
-use crate::model::diffusion::{sample_from, sample_noise, slerp, Guidance, Sampler};
+use crate::model::diffusion::{sample_from, sample_noise, slerp, ClipRange, Guidance, Sampler};
 use crate::model::files::{latent_metadata, load_diffusion};
 use crate::model::inpaint::{sample_inpaint, Inpaint, LatentMask, Resample};
 use crate::model::latents::LatentStats;
@@ -640,7 +640,7 @@ pub fn denoise(
     on_step: impl FnMut(usize, usize) -> Result<()>,
 ) -> Result<Tensor> {
     let clip = match clip_x0 {
-        true => Some(bundle.stats.clip_range(x_t.gpu())?),
+        true => Some(ClipRange::of_latents(x_t.gpu(), &bundle.stats)?),
         false => None,
     };
     let x = sample_from(
@@ -673,7 +673,7 @@ pub fn denoise_masked(
 ) -> Result<Tensor> {
     let gpu = x_t.gpu().clone();
     let clip = match opts.clip_x0 {
-        true => Some(bundle.stats.clip_range(&gpu)?),
+        true => Some(ClipRange::of_latents(&gpu, &bundle.stats)?),
         false => None,
     };
     let host = known.to_vec()?;

@@ -12,6 +12,7 @@
 //! `normal(S, j·STREAM_STRIDE)` and step k adds `normal(S, j·STREAM_STRIDE + 1 + k)`, so a
 //! sample's result does not depend on the batch it was drawn in.
 use crate::model::config::{DiffusionConfig, Prediction};
+use crate::model::latents::LatentStats;
 use crate::model::unet::Unet;
 use crate::nn::Ctx;
 use crate::ops;
@@ -310,7 +311,7 @@ pub fn apply_step(x: &Tensor, eps: &Tensor, c: &StepCoefs, z: Option<&Tensor>) -
 
 /// Per-channel bounds `[1, c, 1, 1, 1]` that a sampler clips its estimate of x_0 to at
 /// every step (Ho et al.'s "clipped" sampling): the training latents' range in the
-/// normalised space ([`crate::model::latents::LatentStats::normalized_range`]). An
+/// normalised space ([`LatentStats::normalized_range`]). An
 /// ε-network's x̂_0 = (x_t - √(1 - ᾱ_t) ε̂) / √ᾱ_t multiplies the error of ε̂ by up to
 /// 1/√ᾱ_t (166 at t = 999 of the default schedule); unclipped, a weak network's early
 /// errors carry into latents far outside anything the decoders saw.
@@ -334,6 +335,13 @@ impl ClipRange {
             lo: Tensor::from_slice(gpu, &shape, lo)?,
             hi: Tensor::from_slice(gpu, &shape, hi)?,
         })
+    }
+
+    /// The training latents' range in the normalised space
+    /// ([`LatentStats::normalized_range`]), for the sampler.
+    pub fn of_latents(gpu: &crate::gpu::Gpu, stats: &LatentStats) -> Result<ClipRange> {
+        let (lo, hi) = stats.normalized_range();
+        ClipRange::new(gpu, &lo, &hi)
     }
 }
 

@@ -140,12 +140,6 @@ impl LatentStats {
         (lo, hi)
     }
 
-    /// [`Self::normalized_range`] on the GPU, for the sampler.
-    pub fn clip_range(&self, gpu: &crate::gpu::Gpu) -> Result<crate::model::diffusion::ClipRange> {
-        let (lo, hi) = self.normalized_range();
-        crate::model::diffusion::ClipRange::new(gpu, &lo, &hi)
-    }
-
     /// Host rows `[.., c, plane]` → the normalised space (the training data, prepared
     /// once like the VAE's SDF band).
     pub fn normalize_host(&self, data: &[f32], plane: usize) -> Vec<f32> {

@@ -16,7 +16,7 @@ use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
 use crate::model::config::UnetConfig;
-use crate::model::diffusion::{q_sample, sample, target, Sampler, Schedule};
+use crate::model::diffusion::{q_sample, sample, target, ClipRange, Sampler, Schedule};
 pub use crate::model::files::{
     latent_metadata, load_diffusion, unet_from_file, KIND_DIFFUSION, KIND_DIFFUSION_TRAIN,
 };
@@ -158,7 +158,7 @@ pub fn sample_check(
     let _g = no_grad();
     let ids: Vec<u64> = (0..count as u64).collect();
     let labels = (unet.classes > 0).then(|| vec![unet.null_label(); count]);
-    let clip = stats.clip_range(unet.store.gpu())?;
+    let clip = ClipRange::of_latents(unet.store.gpu(), &stats)?;
     let x = sample(
         unet,
         &Sampler::Ddim {

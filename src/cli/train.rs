@@ -4,8 +4,78 @@ use std::path::PathBuf;
 
 use crate::gpu::Gpu;
 use crate::model::VaeConfig;
-use crate::train::vae::{train_vae, TrainVaeOptions};
+use crate::train::dist::Group;
+use crate::train::vae::{train_vae_in, TrainVaeOptions};
 use crate::Result;
+
+/// The data-parallel group this process is a rank of (`None`: one process) and its GPU.
+/// Built with the feature `mpi`, a process started by `mpirun` / `srun` with more than
+/// one rank joins the job; each rank takes `QEMESH_ADAPTER`, or the GPU of its local rank.
+#[cfg(feature = "mpi")]
+fn start() -> Result<(Option<Group>, Gpu)> {
+    let (group, local) = crate::train::dist::mpi_world()?;
+    if group.size() == 1 {
+        return Ok((None, Gpu::new()?));
+    }
+    if std::env::var_os("QEMESH_ADAPTER").is_none() {
+        if let Some(f) = crate::train::dist::adapter_filter(local) {
+            // read by Gpu::new below; set before any other thread reads the environment
+            std::env::set_var("QEMESH_ADAPTER", f);
+        }
+    }
+    let gpu = match Gpu::new() {
+        Ok(g) => g,
+        Err(e) => fail(&group, e),
+    };
+    eprintln!(
+        "rank {} of {} (local rank {local}): adapter {}",
+        group.rank(),
+        group.size(),
+        gpu.info().name
+    );
+    Ok((Some(group), gpu))
+}
+
+#[cfg(not(feature = "mpi"))]
+fn start() -> Result<(Option<Group>, Gpu)> {
+    if let Some(n) = launched_ranks() {
+        return Err(crate::Error::config(format!(
+            "this process is one of {n} ranks started by an MPI launcher, but this qemesh is \
+             built without MPI: rebuild it with `cargo build --release --features mpi` \
+             (docs/distributed.md), or run it without mpirun/srun"
+        )));
+    }
+    Ok((None, Gpu::new()?))
+}
+
+/// The world size an MPI launcher announces in the environment, when above 1.
+#[cfg(not(feature = "mpi"))]
+fn launched_ranks() -> Option<usize> {
+    ["PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "PMIX_SIZE"]
+        .iter()
+        .find_map(|k| std::env::var(k).ok()?.trim().parse::<usize>().ok())
+        .filter(|&n| n > 1)
+}
+
+/// A rank's failure ends every rank of the job (the others would wait for it in the next
+/// gradient sum), after printing which rank failed and why.
+#[cfg(feature = "mpi")]
+fn fail(group: &Group, e: crate::Error) -> ! {
+    eprintln!("error on rank {} of {}: {e}", group.rank(), group.size());
+    crate::train::dist::abort(2)
+}
+
+/// Run `f`; in a data-parallel run an error ends the whole job.
+fn ranked<T>(group: Option<&Group>, r: Result<T>) -> Result<T> {
+    #[cfg(feature = "mpi")]
+    if let (Some(g), Err(e)) = (group, &r) {
+        if g.size() > 1 {
+            fail(g, crate::Error::config(e.to_string()))
+        }
+    }
+    let _ = group;
+    r
+}
 
 #[derive(clap::Subcommand, Debug)]
 pub enum TrainCommand {
@@ -76,7 +146,7 @@ pub struct RunArgs {
 }
 
 fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
-    use crate::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
+    use crate::train::diffusion::{train_diffusion_in, LatentSource, TrainDiffusionOptions};
     let mut cfg = crate::model::unet::UnetConfig::resolve(&args.config)?;
     let r = &args.run;
     if let Some(n) = r.max_steps {
@@ -107,7 +177,7 @@ fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
             ))
         }
     };
-    let gpu = Gpu::new()?;
+    let (group, gpu) = start()?;
     let opts = TrainDiffusionOptions {
         latents,
         vae: args.vae.clone(),
@@ -119,7 +189,13 @@ fn run_diffusion(args: TrainDiffusionArgs) -> Result<()> {
         progress: !r.no_progress,
         stop_at: r.stop_at,
     };
-    let s = train_diffusion(&gpu, &opts)?;
+    let s = ranked(
+        group.as_ref(),
+        train_diffusion_in(&gpu, &opts, group.as_ref()),
+    )?;
+    if group.as_ref().is_some_and(|g| !g.is_writer()) {
+        return Ok(());
+    }
     let first = s.losses.first().copied().unwrap_or(f32::NAN);
     let last = s.losses.last().copied().unwrap_or(f32::NAN);
     println!(
@@ -194,7 +270,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
         TrainCommand::Diffusion(args) => run_diffusion(args),
         TrainCommand::Vae(args) => {
             let cfg = config_with_overrides(&args)?;
-            let gpu = Gpu::new()?;
+            let (group, gpu) = start()?;
             let opts = TrainVaeOptions {
                 data: args.data.clone(),
                 config: cfg,
@@ -208,7 +284,10 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
                 init: args.init.clone(),
                 freeze: args.freeze.clone(),
             };
-            let s = train_vae(&gpu, &opts)?;
+            let s = ranked(group.as_ref(), train_vae_in(&gpu, &opts, group.as_ref()))?;
+            if group.as_ref().is_some_and(|g| !g.is_writer()) {
+                return Ok(());
+            }
             let first = s.losses.first().copied().unwrap_or(f32::NAN);
             let last = s.losses.last().copied().unwrap_or(f32::NAN);
             println!(

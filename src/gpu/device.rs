@@ -54,7 +54,30 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
         return Err(Error::gpu_kind(GpuError::Unavailable, no_adapter_message()));
     }
     let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+    let index = filter.and_then(|f| f.strip_prefix('#'));
     let adapter = match filter {
+        // `#N`: the N-th adapter as `qemesh devices` lists them (identical GPUs of one
+        // node share a name; data-parallel ranks pick theirs by index)
+        Some(f) if index.is_some() => {
+            let i = index.and_then(|i| i.trim().parse::<usize>().ok());
+            match i.filter(|&i| i < adapters.len()) {
+                Some(i) => adapters.into_iter().nth(i).ok_or_else(|| {
+                    Error::gpu_kind(GpuError::Unavailable, "adapter list changed".to_string())
+                })?,
+                None => {
+                    return Err(Error::gpu_kind(
+                        GpuError::Unavailable,
+                        format!(
+                            "QEMESH_ADAPTER={f:?}: #N must name one of the {} adapters found \
+                             (#0..#{}: {})",
+                            names.len(),
+                            names.len().saturating_sub(1),
+                            names.join(", ")
+                        ),
+                    ))
+                }
+            }
+        }
         Some(f) => {
             let f_low = f.to_lowercase();
             adapters

@@ -30,6 +30,10 @@ pub struct VaeBatch {
     pub occupancy: OccupancyQuery,
     /// `[B, P]` 0/1.
     pub occupancy_targets: Tensor,
+    /// This batch's share of the batch its losses are normalised over (1: itself); the
+    /// per-element means (occupancy, KL) are scaled by it, the QEM terms divide by the
+    /// whole batch's counts ([`VaeBatch::as_part_of`]).
+    pub fraction: f32,
 }
 
 impl VaeBatch {
@@ -57,6 +61,26 @@ impl VaeBatch {
             )?,
             occupancy: OccupancyQuery::upload(gpu, &host.occ_points, b, cfg.latent_n)?,
             occupancy_targets: Tensor::from_slice(gpu, &[b, p], &host.occ_targets)?,
+            fraction: 1.0,
+        })
+    }
+
+    /// This batch as one part of `whole` (a data-parallel rank's rows of the global
+    /// batch): every loss term becomes this part's share of the whole batch's term, so
+    /// the parts' losses and gradients sum to those of the whole batch in one pass.
+    pub fn as_part_of(self, whole: &HostBatch) -> Result<VaeBatch> {
+        if whole.batch < self.batch || whole.batch == 0 {
+            return Err(Error::input(format!(
+                "a batch of {} shapes cannot be part of one of {}",
+                self.batch, whole.batch
+            )));
+        }
+        Ok(VaeBatch {
+            samples: self
+                .samples
+                .as_part_of(whole.sample_points.len(), whole.cells.len())?,
+            fraction: (self.batch as f64 / whole.batch as f64) as f32,
+            ..self
         })
     }
 }
@@ -95,8 +119,12 @@ pub fn vae_loss(vae: &Vae, batch: &VaeBatch, ctx: &Ctx) -> Result<VaeLoss> {
         &batch.samples,
     )?;
     let logits = vae.occupancy.forward(&z, &batch.occupancy)?;
-    let bce = ops::bce_with_logits(&logits, &batch.occupancy_targets)?;
-    let kl = ops::kl_normal(&mu, &logvar)?;
+    let mut bce = ops::bce_with_logits(&logits, &batch.occupancy_targets)?;
+    let mut kl = ops::kl_normal(&mu, &logvar)?;
+    if batch.fraction != 1.0 {
+        bce = bce.scale(batch.fraction)?;
+        kl = kl.scale(batch.fraction)?;
+    }
     let w = &cfg.loss;
     let total = qem
         .mul(&qem_weights(gpu, w)?)?

@@ -276,7 +276,9 @@ impl TimeResBlock {
         let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?.add(&t)?;
         let mut h = self.norm2.forward_silu(&h)?;
         if ctx.train && self.dropout > 0.0 {
-            h = ops::diffusion::dropout(&h, self.dropout, ctx.seed, ctx.stream(self.stream))?;
+            // ops::diffusion::dropout's mask, drawn for the pass's rows of the whole batch
+            let u = ctx.uniform_rows(h.gpu(), h.shape(), self.stream)?;
+            h = h.mul(&ops::diffusion::dropout_mask(&u, self.dropout)?)?;
         }
         let h = self.conv2.forward(&h)?;
         match &self.skip {

@@ -274,11 +274,10 @@ impl Vae {
         if !ctx.train {
             return Ok(mu.clone());
         }
-        let eps = ops::random::normal(
+        let eps = ctx.normal_rows(
             mu.gpu(),
             mu.shape(),
-            ctx.seed,
-            ctx.stream(crate::nn::streams::VAE_POSTERIOR_NOISE),
+            crate::nn::streams::VAE_POSTERIOR_NOISE,
         )?;
         logvar.scale(0.5)?.exp()?.mul(&eps)?.add(mu)
     }

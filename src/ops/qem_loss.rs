@@ -54,7 +54,15 @@ struct QemParams {
 /// The surface samples of one training batch, on the GPU: the active-cell table followed by
 /// every sample's point and normal, in one buffer (see shaders/qem_loss.wgsl).
 #[derive(Clone)]
-pub struct QemSamples(Arc<SamplesInner>);
+pub struct QemSamples(Arc<SamplesInner>, Denominators);
+
+/// The losses' denominators: S samples and the active cells of P = K · cells. A batch's
+/// own, or those of a larger batch it is one part of ([`QemSamples::as_part_of`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Denominators {
+    samples: usize,
+    cells: usize,
+}
 
 struct SamplesInner {
     data: Storage,
@@ -182,13 +190,35 @@ impl QemSamples {
         }
         let data = gpu.alloc(rows * 16, "QEM samples (cell table + samples)")?;
         gpu.write(&data, bytemuck::cast_slice(&rows_data))?;
-        Ok(QemSamples(Arc::new(SamplesInner {
-            data,
-            batch,
-            grid_n,
-            cells: cells.len(),
+        let own = Denominators {
             samples: referenced as usize,
-        })))
+            cells: cells.len(),
+        };
+        Ok(QemSamples(
+            Arc::new(SamplesInner {
+                data,
+                batch,
+                grid_n,
+                cells: cells.len(),
+                samples: referenced as usize,
+            }),
+            own,
+        ))
+    }
+
+    /// These samples as one part of a larger batch with `samples` samples and `cells`
+    /// active cells in all: the losses divide by those, so the parts' losses (and their
+    /// gradients) sum to the whole batch's. How data-parallel ranks split a batch exactly
+    /// when its shapes hold different numbers of active cells.
+    pub fn as_part_of(&self, samples: usize, cells: usize) -> Result<QemSamples> {
+        if samples < self.0.samples || cells < self.0.cells || cells == 0 {
+            return Err(Error::input(format!(
+                "QEM samples: a part with {} samples in {} cells cannot belong to a batch of \
+                 {samples} samples in {cells} cells",
+                self.0.samples, self.0.cells
+            )));
+        }
+        Ok(QemSamples(self.0.clone(), Denominators { samples, cells }))
     }
 
     /// Active cells of the batch.
@@ -263,8 +293,8 @@ pub fn qem_loss(
         grid_cells: samples.grid_n().pow(3) as u32,
         partials: partials as u32,
         pad0: 0,
-        inv_samples: (1.0 / samples.num_samples() as f64) as f32,
-        inv_points: (1.0 / (k * cells) as f64) as f32,
+        inv_samples: (1.0 / samples.1.samples as f64) as f32,
+        inv_points: (1.0 / (k * samples.1.cells) as f64) as f32,
         pad1: [0.0; 2],
     };
     let constants = [("K", k as f64)];

@@ -103,4 +103,19 @@ impl Parameter {
     pub fn zero_grad(&self) {
         *lock(&self.grad) = None;
     }
+
+    /// Replace the accumulated gradient (data-parallel training writes back the gradient
+    /// summed over ranks); its shape must be the parameter's.
+    pub fn set_grad(&self, g: Tensor) -> Result<()> {
+        if g.shape() != self.value.shape() {
+            return Err(Error::shape(format!(
+                "parameter {}: gradient of shape {:?} for shape {:?}",
+                self.name,
+                g.shape(),
+                self.value.shape()
+            )));
+        }
+        *lock(&self.grad) = Some(g);
+        Ok(())
+    }
 }

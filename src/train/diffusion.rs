@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
+use super::dist::{self, Group};
 use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
 use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
@@ -83,7 +84,14 @@ pub struct TrainingLatents {
     pub labels: Vec<String>,
 }
 
-fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result<TrainingLatents> {
+/// `writer`: this process saves an encoded cache (the other ranks of a data-parallel run
+/// encode the same latents and keep them in memory).
+fn load_latents(
+    opts: &TrainDiffusionOptions,
+    run: &RunDir,
+    gpu: &Gpu,
+    writer: bool,
+) -> Result<TrainingLatents> {
     let norm = opts.config.diffusion.latent_norm;
     let cache = match &opts.latents {
         LatentSource::Cache(dir) => LatentCache::load(dir)?,
@@ -103,7 +111,9 @@ fn load_latents(opts: &TrainDiffusionOptions, run: &RunDir, gpu: &Gpu) -> Result
                         dir.display()
                     );
                     let mut c = LatentCache::encode(&v, &split, &hash, 8)?;
-                    c.save(&dir)?;
+                    if writer {
+                        c.save(&dir)?;
+                    }
                     c
                 }
             }
@@ -208,8 +218,10 @@ struct DiffusionRecipe<'a> {
     position: LoaderPosition,
     batches_per_epoch: u64,
     meta_base: BTreeMap<String, String>,
-    pending: Option<(crate::tensor::Grads, f32, usize, Instant)>,
+    /// The computed step's loss, global batch and start (its gradients accumulated).
+    pending: Option<(f32, usize, Instant)>,
     last_valid_fraction: Option<f64>,
+    dist: Option<dist::Ranks>,
 }
 
 impl Recipe for DiffusionRecipe<'_> {
@@ -217,24 +229,35 @@ impl Recipe for DiffusionRecipe<'_> {
         let (gpu, cfg, data, unet) = (self.gpu, self.cfg, &self.data, &self.unet);
         let (c, n) = (data.cache.channels, data.cache.side);
         let per = c * n.pow(3);
-        let batch_rows = batch_rows(data.cache.len(), cfg.train.batch, self.seed, self.position);
-        let b = batch_rows.len();
+        let global_rows = batch_rows(data.cache.len(), cfg.train.batch, self.seed, self.position);
+        let whole = global_rows.len();
+        // a data-parallel rank computes its rows of the global batch; the draws below are
+        // the whole batch's, so each row's timestep, label and noise do not depend on it
+        let (first, b) = match &self.dist {
+            Some(d) => d.group.share(whole)?,
+            None => (0, whole),
+        };
+        let batch_rows = &global_rows[first..first + b];
         let mut x0 = Vec::with_capacity(b * per);
-        for &r in &batch_rows {
+        for &r in batch_rows {
             x0.extend_from_slice(&data.normalized[r * per..(r + 1) * per]);
         }
         let x0 = Tensor::from_vec(gpu, &[b, c, n, n, n], x0)?;
         // timesteps and null labels of step s: the CPU twin of Philox keyed by (seed, s)
         let steps_t = cfg.diffusion.timesteps;
-        let u = ops::random::uniform_cpu(2 * b, self.seed ^ streams::DIFFUSION_TIMESTEP_KEY, step);
-        let ts: Vec<usize> = u[..b]
+        let u = ops::random::uniform_cpu(
+            2 * whole,
+            self.seed ^ streams::DIFFUSION_TIMESTEP_KEY,
+            step,
+        );
+        let ts: Vec<usize> = u[first..first + b]
             .iter()
             .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))
             .collect();
         let labels: Option<Vec<usize>> = data.rows_labels.as_ref().map(|l| {
             batch_rows
                 .iter()
-                .zip(&u[b..])
+                .zip(&u[whole + first..])
                 .map(|(&r, &u)| {
                     if u < NULL_LABEL_RATE {
                         unet.null_label()
@@ -244,28 +267,35 @@ impl Recipe for DiffusionRecipe<'_> {
                 })
                 .collect()
         });
-        let ctx = Ctx::train(self.seed, step);
-        let noise = ctx.stream(streams::DIFFUSION_TRAIN_NOISE);
-        let eps = ops::random::normal(gpu, x0.shape(), self.seed, noise)?;
+        let ctx = Ctx::train(self.seed, step).with_part(first, whole);
+        let eps = ctx.normal_rows(gpu, x0.shape(), streams::DIFFUSION_TRAIN_NOISE)?;
         let started = Instant::now();
         let x_t = q_sample(&self.sched, &x0, &eps, &ts)?;
         let pred = unet.forward(&x_t, &ts, labels.as_deref(), &ctx)?;
         let goal = target(&self.sched, cfg.diffusion.prediction, &x0, &eps, &ts)?;
-        let loss = ops::l1(&pred, &goal)?;
+        let mut loss = ops::l1(&pred, &goal)?;
+        if b != whole {
+            // the mean over this part's elements, as its share of the whole batch's mean
+            loss = loss.scale((b as f64 / whole as f64) as f32)?;
+        }
         let grads = loss.backward()?;
-        let lv = loss.item()?;
-        self.pending = Some((grads, lv, b, started));
+        let mut terms = vec![loss.item()?];
+        self.unet.store.accumulate_grads(&grads)?;
+        drop(grads);
+        if let Some(d) = &mut self.dist {
+            d.sum_step(step + 1, &self.unet.store.trainable(), &mut terms, started)?;
+        }
+        let lv = terms[0];
+        self.pending = Some((lv, whole, started));
         Ok(vec![("l1", lv)])
     }
 
     fn apply(&mut self, _step: u64, lr: f32) -> Result<StepReport> {
-        let (grads, lv, b, started) = self
+        let (lv, b, started) = self
             .pending
             .take()
             .ok_or_else(|| Error::config("diffusion step applied before it was computed"))?;
         self.opt.set_lr(lr);
-        self.unet.store.accumulate_grads(&grads)?;
-        drop(grads);
         self.opt.step()?;
         self.opt.zero_grad();
         self.ema.update()?;
@@ -284,6 +314,10 @@ impl Recipe for DiffusionRecipe<'_> {
             message: format!("l1 {lv:.4} {rate:.2} latents/s"),
             epoch_done: None,
         })
+    }
+
+    fn agree_stop(&mut self, local: bool) -> Result<bool> {
+        Ok(self.dist.as_ref().map_or(local, dist::Ranks::stop))
     }
 
     fn validate(&mut self, step: u64) -> Result<Option<Validation>> {
@@ -330,6 +364,7 @@ impl Recipe for DiffusionRecipe<'_> {
             "loader_position".into(),
             serde_json::to_string(&self.position).expect("plain JSON"),
         );
+        dist::note_world(&mut meta, self.dist.as_ref());
         run.save_checkpoint(step, &tensors, &self.cfg.to_json(), &meta)?;
         let mut wmeta = self.meta_base.clone();
         wmeta.insert("kind".into(), KIND_DIFFUSION.into());
@@ -410,11 +445,22 @@ fn resume_diffusion(
 
 /// Train (or resume) the diffusion U-Net. See the module doc.
 pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<DiffusionSummary> {
+    train_diffusion_in(gpu, opts, None)
+}
+
+/// [`train_diffusion`] as one rank of a data-parallel `group` (`None`: one process): every
+/// rank calls it with the same options; rank 0 writes the run folder.
+pub fn train_diffusion_in(
+    gpu: &Gpu,
+    opts: &TrainDiffusionOptions,
+    group: Option<&Group>,
+) -> Result<DiffusionSummary> {
     let cfg = &opts.config;
     cfg.validate()?;
     let t = &cfg.train;
+    let writer = group.is_none_or(Group::is_writer);
     let run = RunDir::create(&opts.out, t.keep_checkpoints)?;
-    let data = load_latents(opts, &run, gpu)?;
+    let data = load_latents(opts, &run, gpu, writer)?;
     let (c, n) = (data.cache.channels, data.cache.side);
     let rows = data.cache.len();
     if rows < t.batch {
@@ -465,6 +511,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
         meta_base,
         pending: None,
         last_valid_fraction: None,
+        dist: dist::Ranks::open(group, &run, t.batch, step)?,
     };
     let settings = LoopSettings {
         run: &run,
@@ -484,6 +531,7 @@ pub fn train_diffusion(gpu: &Gpu, opts: &TrainDiffusionOptions) -> Result<Diffus
             every => ValidateWhen::Every(every),
         },
         progress: opts.progress,
+        writer,
     };
     let out = run_loop(&mut recipe, &settings, step, f64::INFINITY)?;
     Ok(DiffusionSummary {

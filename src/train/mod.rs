@@ -4,6 +4,7 @@
 //! Ctrl-C flag.
 pub mod diagnose;
 pub mod diffusion;
+pub mod dist;
 pub mod run;
 pub mod vae;
 

@@ -53,6 +53,12 @@ pub trait Recipe {
     fn validate(&mut self, step: u64) -> Result<Option<Validation>>;
     /// Write the checkpoint of `step` (and the run's weights file) into `run`.
     fn save(&mut self, run: &RunDir, step: u64, best: f64) -> Result<()>;
+    /// Whether to stop before the next step, given this process's Ctrl-C flag: a
+    /// data-parallel recipe agrees with its other ranks (any rank's flag stops all of them
+    /// at the same step).
+    fn agree_stop(&mut self, local: bool) -> Result<bool> {
+        Ok(local)
+    }
 }
 
 /// The schedule and files of a run.
@@ -69,6 +75,10 @@ pub struct LoopSettings<'a> {
     pub checkpoint_every: u64,
     pub validate: ValidateWhen,
     pub progress: bool,
+    /// This process writes the run's files (log.csv, val.csv, checkpoints, loss.png) and
+    /// validates: true but on the ranks other than 0 of a data-parallel run, which only
+    /// compute their share of every step.
+    pub writer: bool,
 }
 
 /// What a leg of the loop did.
@@ -97,16 +107,25 @@ pub fn run_loop(
     super::install_ctrlc();
     let stop = super::stop_requested();
     let run = s.run;
-    let mut log = CsvLog::open(&run.log_csv(), &s.log_header, Some(step))?;
-    let mut val_log = CsvLog::open(&run.val_csv(), &s.val_header, Some(step))?;
+    let (mut log, mut val_log) = if s.writer {
+        (
+            Some(CsvLog::open(&run.log_csv(), &s.log_header, Some(step))?),
+            Some(CsvLog::open(&run.val_csv(), &s.val_header, Some(step))?),
+        )
+    } else {
+        (None, None)
+    };
     let mut out = LoopOutcome {
         first_step: step,
         ..Default::default()
     };
     let started = Instant::now();
     let mut examples = 0usize;
-    let bar = crate::bar::Bar::steps(s.progress, s.max_steps, step);
+    let bar = crate::bar::Bar::steps(s.progress && s.writer, s.max_steps, step);
     let plot = || {
+        if !s.writer {
+            return;
+        }
         if let Err(e) =
             crate::render::plot::plot_log_csv(&run.log_csv(), &run.loss_png(), &[], true)
         {
@@ -115,7 +134,7 @@ pub fn run_loop(
     };
     let end = s.stop_at.map_or(s.max_steps, |e| e.min(s.max_steps));
     while step < end {
-        if stop.load(Ordering::SeqCst) {
+        if recipe.agree_stop(stop.load(Ordering::SeqCst))? {
             out.stopped_by_user = true;
             break;
         }
@@ -127,11 +146,13 @@ pub fn run_loop(
         examples += report.examples;
         let mut row = vec![step.to_string()];
         row.extend(report.row);
-        log.row(&row)?;
+        if let Some(log) = &mut log {
+            log.row(&row)?;
+        }
         out.losses.push(terms.first().map_or(f32::NAN, |t| t.1));
         bar.set_position(step);
         bar.set_message(|| report.message);
-        if step % s.checkpoint_every == 0 || step == s.max_steps || step == end {
+        if s.writer && (step % s.checkpoint_every == 0 || step == s.max_steps || step == end) {
             recipe.save(run, step, best)?;
         }
         if let Some(line) = &report.epoch_done {
@@ -143,7 +164,7 @@ pub fn run_loop(
             ValidateWhen::EpochEnd => report.epoch_done.is_some() || step == s.max_steps,
             ValidateWhen::Never => false,
         };
-        if validate_now {
+        if let (true, Some(val_log)) = (validate_now, &mut val_log) {
             if let Some(v) = recipe.validate(step)? {
                 val_log.row(&v.row)?;
                 bar.println(&v.message);
@@ -155,7 +176,7 @@ pub fn run_loop(
             }
         }
     }
-    if out.stopped_by_user {
+    if out.stopped_by_user && s.writer {
         recipe.save(run, step, best)?;
         eprintln!(
             "stopped at step {step}; checkpoint saved to {} (continue with --resume)",

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use super::dist::{self, Group};
 use super::run::{run_loop, LoopSettings, Recipe, StepReport, ValidateWhen, Validation};
 use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{BatchOptions, HostBatch, Loader, LoaderPosition, SplitData};
@@ -359,11 +360,13 @@ struct VaeRecipe<'a> {
     started: Instant,
     pending: Option<PendingStep>,
     last_val: Option<ValReport>,
+    /// The data-parallel group this rank computes its share of each batch in.
+    dist: Option<dist::Ranks>,
 }
 
-/// A computed step waiting for [`Recipe::apply`].
+/// A computed step waiting for [`Recipe::apply`] (its gradients already accumulated into
+/// the parameters, summed over the ranks in a data-parallel run).
 struct PendingStep {
-    grads: crate::tensor::Grads,
     terms: Vec<f32>,
     host_batch: usize,
     position: LoaderPosition,
@@ -389,18 +392,32 @@ fn eval_net<'v>(
 impl Recipe for VaeRecipe<'_> {
     fn compute(&mut self, step: u64, _lr: f32) -> Result<Vec<(&'static str, f32)>> {
         let host: HostBatch = self.loader.next()?;
-        let batch = VaeBatch::upload(self.gpu, &host, self.cfg)?;
+        let mut ctx = Ctx::train(self.seed, step);
         let started = Instant::now();
-        let loss = vae_loss(&self.vae, &batch, &Ctx::train(self.seed, step))?;
+        let batch = match &self.dist {
+            None => VaeBatch::upload(self.gpu, &host, self.cfg)?,
+            Some(d) => {
+                // this rank's rows of the global batch, its losses its part of the whole's
+                let (first, count) = d.group.share(host.batch)?;
+                ctx = ctx.with_part(first, host.batch);
+                let part = dist::rows_of(&host, first, count)?;
+                VaeBatch::upload(self.gpu, &part, self.cfg)?.as_part_of(&host)?
+            }
+        };
+        let loss = vae_loss(&self.vae, &batch, &ctx)?;
         let grads = loss.total.backward()?;
-        let terms = loss.terms.to_vec()?;
+        let mut terms = loss.terms.to_vec()?;
+        self.vae.store.accumulate_grads(&grads)?;
+        drop(grads);
+        if let Some(d) = &mut self.dist {
+            d.sum_step(step + 1, &self.vae.store.trainable(), &mut terms, started)?;
+        }
         let named = TERM_NAMES
             .iter()
             .copied()
             .zip(terms.iter().copied())
             .collect();
         self.pending = Some(PendingStep {
-            grads,
             terms,
             host_batch: host.batch,
             position: host.position,
@@ -415,8 +432,6 @@ impl Recipe for VaeRecipe<'_> {
             .take()
             .ok_or_else(|| Error::config("VAE step applied before it was computed"))?;
         self.opt.set_lr(lr);
-        self.vae.store.accumulate_grads(&p.grads)?;
-        drop(p.grads);
         self.opt.step()?;
         self.opt.zero_grad();
         if let Some(ema) = &mut self.ema {
@@ -456,6 +471,10 @@ impl Recipe for VaeRecipe<'_> {
         })
     }
 
+    fn agree_stop(&mut self, local: bool) -> Result<bool> {
+        Ok(self.dist.as_ref().map_or(local, dist::Ranks::stop))
+    }
+
     fn validate(&mut self, step: u64) -> Result<Option<Validation>> {
         let Some(test) = &self.test else {
             return Ok(None);
@@ -479,7 +498,7 @@ impl Recipe for VaeRecipe<'_> {
 
     fn save(&mut self, run: &RunDir, step: u64, best: f64) -> Result<()> {
         let next = self.loader.position();
-        let (tensors, meta) = checkpoint_state(
+        let (tensors, mut meta) = checkpoint_state(
             &self.vae,
             &self.opt,
             self.ema.as_ref(),
@@ -489,6 +508,7 @@ impl Recipe for VaeRecipe<'_> {
             self.seed,
             best,
         );
+        dist::note_world(&mut meta, self.dist.as_ref());
         run.save_checkpoint(step, &tensors, &self.cfg.to_json(), &meta)?;
         let net = eval_net(&self.vae, &self.ema, &self.averaged)?;
         save_weights(net, &run.dir.join("vae.safetensors"), step)
@@ -591,6 +611,16 @@ fn weight_average(
 
 /// Train (or resume training) a VAE. See the module doc.
 pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
+    train_vae_in(gpu, opts, None)
+}
+
+/// [`train_vae`] as one rank of a data-parallel `group` (`None`: one process): every rank
+/// calls it with the same options; rank 0 writes the run folder.
+pub fn train_vae_in(
+    gpu: &Gpu,
+    opts: &TrainVaeOptions,
+    group: Option<&Group>,
+) -> Result<TrainSummary> {
     let cfg = &opts.config;
     cfg.validate()?;
     if opts.resume && opts.init.is_some() {
@@ -661,6 +691,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
         started: Instant::now(),
         pending: None,
         last_val: None,
+        dist: dist::Ranks::open(group, &run, cfg.train.batch, step)?,
     };
     let settings = LoopSettings {
         run: &run,
@@ -679,6 +710,7 @@ pub fn train_vae(gpu: &Gpu, opts: &TrainVaeOptions) -> Result<TrainSummary> {
             .val_every
             .map_or(ValidateWhen::EpochEnd, ValidateWhen::Every),
         progress: opts.progress,
+        writer: group.is_none_or(Group::is_writer),
     };
     let out = run_loop(&mut recipe, &settings, step, best)?;
     Ok(TrainSummary {

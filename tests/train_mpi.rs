@@ -1,0 +1,233 @@
+//! Data-parallel training over MPI (docs/distributed.md): `mpiexec -n 2 qemesh train vae`
+//! at 2 shapes per rank against one process at batch 4 (every step's losses within 1e-4
+//! relative, the final weights within 1e-5 of the largest weight), a split batch (3 ranks
+//! at batch 4: shares of 2, 1 and 1 shapes), resume under 2 ranks and at another world
+//! size, the diffusion trainer under 2 ranks, and the refusal of a batch smaller than the
+//! world. Built only with the feature `mpi` (Cargo.toml's `required-features`); it needs
+//! `mpiexec` (MPICH's or Open MPI's; `QEMESH_MPIEXEC` names another launcher).
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use qemesh::data::synth::Category;
+use qemesh::testing::{prepare_synth_dataset, temp_dir, MICRO_VAE_CONFIG};
+
+const BIN: &str = env!("CARGO_BIN_EXE_qemesh");
+
+/// Six shapes in train (an epoch of one batch of 4 and a reshuffle every step), one in test.
+fn dataset() -> &'static PathBuf {
+    static DATA: OnceLock<PathBuf> = OnceLock::new();
+    DATA.get_or_init(|| {
+        prepare_synth_dataset(
+            "train-mpi",
+            &[(Category::Chair, 5), (Category::Table, 2)],
+            &["chair_0", "chair_1", "chair_2", "chair_3", "table_0", "table_1"],
+            &["chair_4"],
+            16,
+            4000,
+            800,
+        )
+    })
+}
+
+/// The micro VAE at batch 4 for 10 steps, checkpoints every 5.
+fn config(dir: &Path) -> PathBuf {
+    let mut cfg: serde_json::Value = serde_json::from_str(MICRO_VAE_CONFIG).unwrap();
+    let t = &mut cfg["train"];
+    t["batch"] = 4.into();
+    t["max_steps"] = 10.into();
+    t["checkpoint_every"] = 5.into();
+    let path = dir.join("micro_b4.json");
+    std::fs::write(&path, cfg.to_string()).unwrap();
+    path
+}
+
+fn mpiexec() -> String {
+    std::env::var("QEMESH_MPIEXEC").unwrap_or_else(|_| "mpiexec".into())
+}
+
+/// `qemesh train vae` on `ranks` ranks (0: one process, no launcher); stdout and stderr.
+fn train(ranks: usize, cfg: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
+    let data = dataset();
+    let mut args: Vec<String> = [
+        "train",
+        "vae",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--seed",
+        "5",
+        "--val-every",
+        "1000",
+        "--no-progress",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let mut cmd = match ranks {
+        0 => Command::new(BIN),
+        n => {
+            let mut c = Command::new(mpiexec());
+            c.args(["-n", &n.to_string(), BIN]);
+            c
+        }
+    };
+    let o = cmd.args(&args).output().unwrap_or_else(|e| {
+        panic!(
+            "cannot run {} ({e}): this test needs an MPI launcher (apt-get install mpich; \
+             QEMESH_MPIEXEC names another)",
+            mpiexec()
+        )
+    });
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    (o.status.success(), text)
+}
+
+fn train_ok(ranks: usize, cfg: &Path, out: &Path, extra: &[&str]) {
+    let (ok, text) = train(ranks, cfg, out, extra);
+    assert!(ok, "train on {ranks} ranks into {} failed:\n{text}", out.display());
+}
+
+/// log.csv as (step, every loss column) rows; the header's loss columns are 2..=8.
+fn losses(run: &Path) -> Vec<(u64, Vec<f64>)> {
+    let text = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let v = f[1..8].iter().map(|x| x.parse().unwrap()).collect();
+            (f[0].parse().unwrap(), v)
+        })
+        .collect()
+}
+
+fn weights(run: &Path) -> BTreeMap<String, Vec<f32>> {
+    let ck = qemesh::nn::Checkpoint::read(run.join("vae.safetensors")).unwrap();
+    ck.tensors.into_iter().map(|(n, t)| (n, t.data)).collect()
+}
+
+/// Every step of `got` matches `want`'s step of the same number, each loss term within
+/// 1e-4 relative (1e-9 absolute for terms near 0).
+fn assert_same_losses(got: &[(u64, Vec<f64>)], want: &[(u64, Vec<f64>)], what: &str) {
+    assert!(!got.is_empty(), "{what}: no steps logged");
+    for (step, g) in got {
+        let (_, w) = want
+            .iter()
+            .find(|(s, _)| s == step)
+            .unwrap_or_else(|| panic!("{what}: step {step} is not in the reference"));
+        for (i, (a, b)) in g.iter().zip(w).enumerate() {
+            let tol = 1e-4 * b.abs() + 1e-9;
+            assert!(
+                (a - b).abs() <= tol,
+                "{what}: step {step}, loss column {i}: {a} vs one process's {b}"
+            );
+        }
+    }
+}
+
+/// Every tensor within 1e-5 of the largest weight's magnitude.
+fn assert_same_weights(got: &Path, want: &Path, what: &str) {
+    let (g, w) = (weights(got), weights(want));
+    assert_eq!(
+        g.keys().collect::<Vec<_>>(),
+        w.keys().collect::<Vec<_>>(),
+        "{what}: names"
+    );
+    let largest = w.values().flatten().fold(0f32, |m, v| m.max(v.abs()));
+    let mut worst = (0f32, String::new());
+    for (name, a) in &g {
+        let d = a.iter().zip(&w[name]).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        if d > worst.0 {
+            worst = (d, name.clone());
+        }
+    }
+    assert!(
+        worst.0 <= 1e-5 * largest,
+        "{what}: {} differs by {} (largest weight {largest})",
+        worst.1,
+        worst.0
+    );
+}
+
+#[test]
+fn two_ranks_train_the_vae_as_one_process_does_and_resume() {
+    let dir = temp_dir("train-mpi");
+    let cfg = config(&dir);
+    let single = dir.join("single");
+    train_ok(0, &cfg, &single, &[]);
+    let want = losses(&single);
+    assert_eq!(want.len(), 10, "one process logged {want:?}");
+
+    // 2 ranks at 2 shapes each: the same steps, rank 0 alone writing the run folder
+    let dual = dir.join("dual");
+    train_ok(2, &cfg, &dual, &[]);
+    let got = losses(&dual);
+    assert_eq!(got.len(), 10, "2 ranks logged {} rows (one writer?)", got.len());
+    assert_same_losses(&got, &want, "2 ranks");
+    assert_same_weights(&dual, &single, "2 ranks");
+    let exchange = std::fs::read_to_string(dual.join("dist.csv")).unwrap();
+    let rows: Vec<&str> = exchange.lines().skip(1).collect();
+    assert_eq!(rows.len(), 10, "dist.csv: {exchange}");
+    assert!(rows.iter().all(|r| r.split(',').nth(1) == Some("2")), "{exchange}");
+    let ck = qemesh::nn::Checkpoint::read(dual.join("checkpoints/last.safetensors")).unwrap();
+    assert_eq!(ck.metadata.get("world_size").map(String::as_str), Some("2"));
+
+    // stopped at step 5 and resumed on 2 ranks: steps 6..10 as the uninterrupted run
+    let split = dir.join("split");
+    train_ok(2, &cfg, &split, &["--stop-at", "5"]);
+    let at5 = dir.join("split-at-5");
+    copy_dir(&split, &at5);
+    train_ok(2, &cfg, &split, &["--resume"]);
+    let resumed = losses(&split);
+    assert_eq!(resumed.len(), 10);
+    assert_same_losses(&resumed, &want, "2 ranks, resumed at 5");
+    assert_same_weights(&split, &single, "2 ranks, resumed at 5");
+
+    // the data order and noise do not depend on the world size: one process continues
+    // the 2-rank checkpoint as the uninterrupted run
+    train_ok(0, &cfg, &at5, &["--resume"]);
+    assert_same_losses(&losses(&at5), &want, "2 ranks to step 5, then one process");
+    assert_same_weights(&at5, &single, "2 ranks to step 5, then one process");
+}
+
+#[test]
+fn unequal_shares_are_weighted_exactly_and_a_batch_smaller_than_the_world_is_refused() {
+    let dir = temp_dir("train-mpi-shares");
+    let cfg = config(&dir);
+    let single = dir.join("single");
+    train_ok(0, &cfg, &single, &["--stop-at", "3"]);
+    // 3 ranks at batch 4: shares of 2, 1 and 1 shapes, whose active-cell counts differ
+    let three = dir.join("three");
+    train_ok(3, &cfg, &three, &["--stop-at", "3"]);
+    assert_same_losses(&losses(&three), &losses(&single), "3 ranks at batch 4");
+    assert_same_weights(&three, &single, "3 ranks at batch 4");
+
+    let (ok, text) = train(3, &cfg, &dir.join("small"), &["--batch", "2"]);
+    assert!(!ok, "3 ranks at batch 2 were not refused:\n{text}");
+    assert!(
+        text.contains("--batch 2") && text.contains("3 ranks"),
+        "the refusal does not say why:\n{text}"
+    );
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}

@@ -99,19 +99,23 @@ fn train_ok(ranks: usize, cfg: &Path, out: &Path, extra: &[&str]) {
 
 /// log.csv as (step, every loss column) rows; the header's loss columns are 2..=8.
 fn losses(run: &Path) -> Vec<(u64, Vec<f64>)> {
+    columns(run, 1..8)
+}
+
+fn columns(run: &Path, cols: std::ops::Range<usize>) -> Vec<(u64, Vec<f64>)> {
     let text = std::fs::read_to_string(run.join("log.csv")).unwrap();
     text.lines()
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            let v = f[1..8].iter().map(|x| x.parse().unwrap()).collect();
+            let v = f[cols.clone()].iter().map(|x| x.parse().unwrap()).collect();
             (f[0].parse().unwrap(), v)
         })
         .collect()
 }
 
-fn weights(run: &Path) -> BTreeMap<String, Vec<f32>> {
-    let ck = qemesh::nn::Checkpoint::read(run.join("vae.safetensors")).unwrap();
+fn weights(file: &Path) -> BTreeMap<String, Vec<f32>> {
+    let ck = qemesh::nn::Checkpoint::read(file).unwrap();
     ck.tensors.into_iter().map(|(n, t)| (n, t.data)).collect()
 }
 
@@ -134,9 +138,13 @@ fn assert_same_losses(got: &[(u64, Vec<f64>)], want: &[(u64, Vec<f64>)], what: &
     }
 }
 
-/// Every tensor within 1e-5 of the largest weight's magnitude.
+/// Every tensor of the runs' `file` within 1e-5 of the largest weight's magnitude.
 fn assert_same_weights(got: &Path, want: &Path, what: &str) {
-    let (g, w) = (weights(got), weights(want));
+    assert_same_tensors(got, want, "vae.safetensors", what)
+}
+
+fn assert_same_tensors(got: &Path, want: &Path, file: &str, what: &str) {
+    let (g, w) = (weights(&got.join(file)), weights(&want.join(file)));
     assert_eq!(
         g.keys().collect::<Vec<_>>(),
         w.keys().collect::<Vec<_>>(),
@@ -217,6 +225,86 @@ fn unequal_shares_are_weighted_exactly_and_a_batch_smaller_than_the_world_is_ref
         text.contains("--batch 2") && text.contains("3 ranks"),
         "the refusal does not say why:\n{text}"
     );
+}
+
+/// Eight seeded random latents of 4 × 4³ in two categories, as `train diffusion --latents`
+/// reads them.
+fn latent_cache(dir: &Path) -> PathBuf {
+    use qemesh::model::latents::{file_hash, LatentCache, LatentStats};
+    let (c, n, rows) = (4usize, 4usize, 8usize);
+    let data = qemesh::testing::random_vec(23, rows * c * n * n * n, -1.0, 1.0);
+    let stand_in = dir.join("vae-stand-in.txt");
+    std::fs::write(&stand_in, "the latents' VAE").unwrap();
+    let mut cache = LatentCache {
+        path: Default::default(),
+        channels: c,
+        side: n,
+        stats: LatentStats::of(&data, rows, c).unwrap(),
+        data,
+        shape_ids: (0..rows).map(|i| format!("shape_{i}")).collect(),
+        categories: (0..rows)
+            .map(|i| Some(["chair", "table"][i % 2].to_string()))
+            .collect(),
+        vae_hash: file_hash(&stand_in).unwrap(),
+    };
+    let out = dir.join("latents");
+    cache.save(&out).unwrap();
+    out
+}
+
+#[test]
+fn two_ranks_train_the_conditional_unet_as_one_process_does() {
+    let dir = temp_dir("train-mpi-unet");
+    let latents = latent_cache(&dir);
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(qemesh::testing::MICRO_UNET_CONFIG).unwrap();
+    cfg["train"]["batch"] = 4.into();
+    cfg["train"]["max_steps"] = 6.into();
+    cfg["train"]["checkpoint_every"] = 6.into();
+    let cfg_path = dir.join("unet_b4.json");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let run = |ranks: usize, out: &Path| {
+        let args = [
+            "train",
+            "diffusion",
+            "--latents",
+            latents.to_str().unwrap(),
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            "4",
+            "--conditional",
+            "--no-progress",
+        ];
+        let mut cmd = match ranks {
+            0 => Command::new(BIN),
+            n => {
+                let mut c = Command::new(mpiexec());
+                c.args(["-n", &n.to_string(), BIN]);
+                c
+            }
+        };
+        let o = cmd.args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "train diffusion on {ranks} ranks: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let (single, dual) = (dir.join("single"), dir.join("dual"));
+    run(0, &single);
+    run(2, &dual);
+    let want = columns(&single, 1..2);
+    assert_eq!(want.len(), 6);
+    assert_same_losses(&columns(&dual, 1..2), &want, "U-Net on 2 ranks");
+    // the live weights (with dropout, timesteps, labels and noise drawn per row) and the
+    // weight average
+    let last = "checkpoints/last.safetensors";
+    assert_same_tensors(&dual, &single, last, "U-Net on 2 ranks");
+    assert_same_tensors(&dual, &single, "diffusion.safetensors", "U-Net average, 2 ranks");
 }
 
 fn copy_dir(from: &Path, to: &Path) {

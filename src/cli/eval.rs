@@ -1,7 +1,7 @@
 //! `qemesh eval`: the paper's table (MMD / COV / 1-NNA × CD, EMD, LFD, JSD, mesh rates)
 //! for a folder of generated shapes against reference shapes.
 use crate::eval::matrix::{shared_gpu, DistanceBackend};
-use crate::eval::pipeline::{evaluate, EmdVariant, EvalConfig, MetricSet, Phase, Progress};
+use crate::eval::pipeline::{evaluate_with, EmdVariant, EvalConfig, Matrices, MetricSet, Phase, Progress};
 use crate::eval::shapes::Normalize;
 use crate::{Error, Result};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
@@ -54,6 +54,19 @@ pub struct EvalArgs {
     /// on every face.
     #[arg(long, default_value = "all")]
     pub reference_surface: String,
+    /// Compute only the rows i ≡ I (mod N) of every distance matrix (one job of N, each on
+    /// its own machine or core set) and write them to PARTIALS/eval.shard-I-of-N.json; no
+    /// scores. `--merge` then reads all N and reports what one run would.
+    #[arg(long, value_name = "I/N", value_parser = super::prepare::parse_shard,
+          requires = "partials", conflicts_with = "merge")]
+    pub shard: Option<(usize, usize)>,
+    /// Take the distance matrices from the shards' partial files in PARTIALS (same
+    /// shapes, metrics and protocol, checked) instead of computing them.
+    #[arg(long, requires = "partials")]
+    pub merge: bool,
+    /// Folder of the partial matrices of `--shard` and `--merge`.
+    #[arg(long, value_name = "DIR")]
+    pub partials: Option<PathBuf>,
 }
 
 struct Bars {
@@ -178,7 +191,26 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let bars = Bars {
         multi: MultiProgress::new(),
     };
-    let report = evaluate(&config, &bars)?;
+    let source = match (args.shard, args.merge, &args.partials) {
+        (Some((i, n)), _, _) => Matrices::Shard(i, n),
+        (None, true, Some(dir)) => Matrices::Merge(dir.clone()),
+        _ => Matrices::Compute,
+    };
+    let done = evaluate_with(&config, &bars, &source)?;
+    if let (Some(shard), Some(dir)) = (args.shard, &args.partials) {
+        let path = crate::eval::shard::write_partial(dir, shard, &done.fingerprint, &done.computed)?;
+        println!(
+            "wrote {} (rows i mod {} = {} of {} distance matrices); when every shard is done: \
+             qemesh eval ... --merge --partials {}",
+            path.display(),
+            shard.1,
+            shard.0,
+            done.computed.len(),
+            dir.display()
+        );
+        return Ok(());
+    }
+    let report = done.report;
     let p = &report.protocol;
     println!(
         "generated: {} shapes ({} failed), reference: {} shapes ({} failed, surface {}); {} points, normalization {}, EMD {}",

@@ -60,7 +60,7 @@ pub struct PrepareArgs {
     pub merge: Option<PathBuf>,
 }
 
-fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
+pub(super) fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
     let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 3/16")?;
     let i: usize = i
         .trim()

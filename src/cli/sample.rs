@@ -117,6 +117,13 @@ pub struct SampleArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
+    /// Generate only the ids i ≡ I (mod N) of the `--count` run, under the same file names
+    /// (one job of an array: the N shards' meshes together are the unsharded run's, byte
+    /// for byte). The shard's summary is DIR/samples.shard-I-of-N.json and its contact
+    /// sheet DIR/contact_sheet.shard-I-of-N.png.
+    #[arg(long, value_name = "I/N", value_parser = super::prepare::parse_shard,
+          conflicts_with = "interpolate")]
+    pub shard: Option<(usize, usize)>,
 }
 
 /// DDIM's default step count.
@@ -250,12 +257,40 @@ fn obj_name(args: &SampleArgs, s: &GeneratedShape) -> String {
     }
 }
 
+/// The sample ids of a `--count` run that `--shard I/N` generates (all without a shard).
+pub fn shard_ids(count: usize, shard: Option<(usize, usize)>) -> Result<Vec<u64>> {
+    let (i, n) = shard.unwrap_or((0, 1));
+    if n == 0 || i >= n {
+        return Err(Error::input(format!("--shard {i}/{n}: need 0 <= I < N")));
+    }
+    let ids: Vec<u64> = (0..count as u64).filter(|id| id % n as u64 == i as u64).collect();
+    if ids.is_empty() {
+        return Err(Error::input(format!(
+            "--shard {i}/{n} of --count {count} holds no sample (ids i with i mod {n} = {i}); \
+             use at most {count} shards"
+        )));
+    }
+    Ok(ids)
+}
+
+/// `name.ext`, or `name.shard-I-of-N.ext` for a shard (prepare's manifests are named so).
+fn shard_file(args: &SampleArgs, name: &str, ext: &str) -> PathBuf {
+    args.out.join(match args.shard {
+        Some((i, n)) => format!("{name}.shard-{i}-of-{n}.{ext}"),
+        None => format!("{name}.{ext}"),
+    })
+}
+
 /// Generate and write everything on `gpu` (`run` makes its own device).
 pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let sampler = sampler_of(args)?;
     if args.interpolate.is_none() && args.count == 0 {
         return Err(Error::input("--count must be at least 1"));
     }
+    let ids = match args.interpolate {
+        Some(_) => Vec::new(),
+        None => shard_ids(args.count, args.shard)?,
+    };
     let bundle = match &args.weights {
         Some(path) => Bundle::load(gpu, path)?,
         None => Bundle::from_bytes(
@@ -284,7 +319,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let total = args
         .interpolate
         .as_ref()
-        .map_or(args.count, |_| args.frames);
+        .map_or(ids.len(), |_| args.frames);
     let bar = progress_bar(total, "samples", args.no_progress);
     let mut progress = |p: Progress| {
         show_progress(&bar, p);
@@ -293,10 +328,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let t = Instant::now();
     let samples = match &args.interpolate {
         Some(ab) => interpolate(&bundle, ab[0], ab[1], args.frames, &opts, &mut progress)?,
-        None => {
-            let ids: Vec<u64> = (0..args.count as u64).collect();
-            generate(&bundle, &ids, &opts, &mut progress)?
-        }
+        None => generate(&bundle, &ids, &opts, &mut progress)?,
     };
     let wall_s = t.elapsed().as_secs_f64();
     if let Some(b) = &bar {
@@ -351,6 +383,9 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
             "seed_a": ab[0], "seed_b": ab[1], "frames": args.frames
         })),
         "count": samples.len(),
+        "shard": args.shard.map(|(i, n)| serde_json::json!({
+            "index": i, "of": n, "of_count": args.count
+        })),
         "valid": valid,
         "wall_seconds": wall_s,
         "mean_ms": {
@@ -360,7 +395,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         },
         "samples": rows,
     });
-    let json_path = args.out.join("samples.json");
+    let json_path = shard_file(args, "samples", "json");
     crate::error::write_atomic(
         &json_path,
         serde_json::to_string_pretty(&json)
@@ -370,7 +405,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
     let contact_sheet = if args.no_contact_sheet || sheet.is_empty() {
         None
     } else {
-        let p = args.out.join("contact_sheet.png");
+        let p = shard_file(args, "contact_sheet", "png");
         crate::render::mesh::contact_sheet(gpu, &sheet, args.sheet_cell, &p)?;
         Some(p)
     };

@@ -73,19 +73,47 @@ pub fn pairwise<T: Sync, S>(
     dist: impl Fn(&T, &T, &mut S) -> Result<f64> + Sync,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DistMatrix> {
+    pairwise_rows(a, b, symmetric, None, make_scratch, dist, progress)
+}
+
+/// A shard of a matrix's rows, `(I, N)`: the rows i ≡ I (mod N). `None`: every row.
+pub type RowShard = Option<(usize, usize)>;
+
+/// Whether row `i` is in `shard`.
+pub fn owns_row(shard: RowShard, i: usize) -> bool {
+    shard.is_none_or(|(k, n)| i % n == k)
+}
+
+/// The pairs `(i, j)` of an `n` × `m` matrix that are computed (`symmetric`: i < j), of
+/// the rows of `shard`; `offset` is added to j.
+fn matrix_pairs(n: usize, m: usize, symmetric: bool, shard: RowShard, offset: u32) -> Vec<(u32, u32)> {
+    (0..n)
+        .filter(|&i| owns_row(shard, i))
+        .flat_map(|i| {
+            let from = if symmetric { i + 1 } else { 0 };
+            (from..m).map(move |j| (i as u32, offset + j as u32))
+        })
+        .collect()
+}
+
+/// [`pairwise`] for the rows of `shard` only: the entries of the other rows are NaN (of a
+/// symmetric matrix, the shard's rows hold their entries right of the diagonal, as the
+/// whole matrix computes them, and their mirror images; the diagonal is 0). The shards'
+/// entries are those of the whole matrix, bit for bit (`eval --shard`, `--merge`).
+pub fn pairwise_rows<T: Sync, S>(
+    a: &[T],
+    b: &[T],
+    symmetric: bool,
+    shard: RowShard,
+    make_scratch: impl Fn() -> S + Sync,
+    dist: impl Fn(&T, &T, &mut S) -> Result<f64> + Sync,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
     let (n, m) = (a.len(), b.len());
     if symmetric && n != m {
         return Err(Error::input("a symmetric distance matrix needs one set"));
     }
-    let pairs: Vec<(u32, u32)> = if symmetric {
-        (0..n)
-            .flat_map(|i| (i + 1..n).map(move |j| (i as u32, j as u32)))
-            .collect()
-    } else {
-        (0..n)
-            .flat_map(|i| (0..m).map(move |j| (i as u32, j as u32)))
-            .collect()
-    };
+    let pairs = matrix_pairs(n, m, symmetric, shard, 0);
     let next = AtomicUsize::new(0);
     let first_error: Mutex<Option<Error>> = Mutex::new(None);
     let results: Mutex<Vec<(usize, f64)>> = Mutex::new(Vec::with_capacity(pairs.len()));
@@ -116,7 +144,7 @@ pub fn pairwise<T: Sync, S>(
     if let Some(e) = first_error.into_inner().unwrap() {
         return Err(e);
     }
-    let mut data = vec![0.0; n * m];
+    let mut data = empty_matrix(n, m, symmetric, shard);
     for (k, d) in results.into_inner().unwrap() {
         let (i, j) = (pairs[k].0 as usize, pairs[k].1 as usize);
         data[i * m + j] = d;
@@ -125,6 +153,22 @@ pub fn pairwise<T: Sync, S>(
         }
     }
     Ok(DistMatrix::new(n, m, data))
+}
+
+/// The matrix before its pairs are filled in: 0 everywhere for a whole matrix (the
+/// diagonal of a symmetric one stays 0), NaN outside a shard's rows.
+fn empty_matrix(n: usize, m: usize, symmetric: bool, shard: RowShard) -> Vec<f64> {
+    let mut data = vec![0.0; n * m];
+    if shard.is_some() {
+        for i in 0..n {
+            for j in 0..m {
+                if !(symmetric && i == j) {
+                    data[i * m + j] = f64::NAN;
+                }
+            }
+        }
+    }
+    data
 }
 
 /// `f` over every item on all cores, results in item order; `progress` told of each item.
@@ -171,29 +215,52 @@ pub fn cloud_matrix(
     backend: DistanceBackend,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DistMatrix> {
+    cloud_matrix_rows(a, b, symmetric, None, kind, backend, progress)
+}
+
+/// [`cloud_matrix`] for the rows of `shard` (see [`pairwise_rows`]).
+pub fn cloud_matrix_rows(
+    a: &[Cloud],
+    b: &[Cloud],
+    symmetric: bool,
+    shard: RowShard,
+    kind: PointDistance,
+    backend: DistanceBackend,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
     match backend {
         DistanceBackend::Cpu => match kind {
-            PointDistance::Chamfer => pairwise(
+            PointDistance::Chamfer => pairwise_rows(
                 a,
                 b,
                 symmetric,
+                shard,
                 || (),
                 |x, y, _| Ok(chamfer(x, y)),
                 progress,
             ),
-            PointDistance::ApproxEmd => pairwise(
+            PointDistance::ApproxEmd => pairwise_rows(
                 a,
                 b,
                 symmetric,
+                shard,
                 ApproxScratch::default,
                 |x, y, s| approx_emd_with(x, y, s),
                 progress,
             ),
-            PointDistance::ExactEmd => {
-                pairwise(a, b, symmetric, || (), |x, y, _| exact_emd(x, y), progress)
-            }
+            PointDistance::ExactEmd => pairwise_rows(
+                a,
+                b,
+                symmetric,
+                shard,
+                || (),
+                |x, y, _| exact_emd(x, y),
+                progress,
+            ),
         },
-        DistanceBackend::Gpu => cloud_matrix_gpu(&shared_gpu()?, a, b, symmetric, kind, progress),
+        DistanceBackend::Gpu => {
+            cloud_matrix_gpu_rows(&shared_gpu()?, a, b, symmetric, shard, kind, progress)
+        }
     }
 }
 
@@ -223,12 +290,25 @@ pub fn cloud_matrix_gpu(
     kind: PointDistance,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DistMatrix> {
+    cloud_matrix_gpu_rows(gpu, a, b, symmetric, None, kind, progress)
+}
+
+/// [`cloud_matrix_gpu`] for the rows of `shard` (see [`pairwise_rows`]).
+pub fn cloud_matrix_gpu_rows(
+    gpu: &Gpu,
+    a: &[Cloud],
+    b: &[Cloud],
+    symmetric: bool,
+    shard: RowShard,
+    kind: PointDistance,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DistMatrix> {
     let (n, m) = (a.len(), b.len());
     if symmetric && n != m {
         return Err(Error::input("a symmetric distance matrix needs one set"));
     }
     if kind == PointDistance::ExactEmd {
-        return cloud_matrix(a, b, symmetric, kind, DistanceBackend::Cpu, progress);
+        return cloud_matrix_rows(a, b, symmetric, shard, kind, DistanceBackend::Cpu, progress);
     }
     // One upload: a's clouds are 0..n, b's follow (a symmetric matrix uploads a once).
     let mut all: Vec<&Cloud> = a.iter().collect();
@@ -237,20 +317,14 @@ pub fn cloud_matrix_gpu(
         all.extend(b.iter());
     }
     let clouds = GpuClouds::upload(gpu, &all)?;
-    let pairs: Vec<(u32, u32)> = if symmetric {
-        (0..n as u32)
-            .flat_map(|i| (i + 1..n as u32).map(move |j| (i, j)))
-            .collect()
-    } else {
-        (0..n as u32)
-            .flat_map(|i| (0..m as u32).map(move |j| (i, offset + j)))
-            .collect()
-    };
+    let pairs = matrix_pairs(n, m, symmetric, shard, offset);
     let values = match kind {
+        // a shard may hold no pair of a matrix (the last row of a symmetric one)
+        _ if pairs.is_empty() => Vec::new(),
         PointDistance::Chamfer => chamfer_pairs(gpu, &clouds, &pairs, progress)?,
         _ => approx_emd_pairs(gpu, &clouds, &pairs, progress)?,
     };
-    let mut data = vec![0.0; n * m];
+    let mut data = empty_matrix(n, m, symmetric, shard);
     for (&(i, j), d) in pairs.iter().zip(values) {
         let (i, j) = (i as usize, (j - offset) as usize);
         data[i * m + j] = d;

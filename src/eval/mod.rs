@@ -25,6 +25,7 @@ pub mod prepared;
 pub mod quality;
 pub mod report;
 pub mod shapes;
+pub mod shard;
 
 /// The params structs of eval's kernels against naga's layout of their WGSL.
 #[test]

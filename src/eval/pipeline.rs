@@ -3,7 +3,8 @@
 use super::distance::Cloud;
 use super::lfd::{lfd_distance, lfd_features, LfdFeatures};
 use super::matrix::{
-    cloud_matrix, pair_count, pairwise, parallel_map, DistMatrix, DistanceBackend, PointDistance,
+    cloud_matrix_rows, owns_row, pairwise_rows, parallel_map, DistMatrix, DistanceBackend,
+    PointDistance, RowShard,
 };
 use super::metrics::{jsd_sets, mmd_cov, one_nna};
 use super::prepared::{is_prepared, split_sources};
@@ -144,29 +145,91 @@ fn failures_json(f: &[LoadFailure]) -> serde_json::Value {
 }
 
 /// Three matrices (gen×ref, gen×gen, ref×ref) and the set scores from them.
+/// Where [`evaluate_with`] takes its distance matrices from.
+#[derive(Clone, Debug, Default)]
+pub enum Matrices {
+    /// Compute every matrix (one process).
+    #[default]
+    Compute,
+    /// Compute the rows i ≡ I (mod N) of every matrix and hand them back, no scores
+    /// (`eval --shard I/N`).
+    Shard(usize, usize),
+    /// The whole matrices, merged from the shards' partial files in this folder
+    /// (`eval --merge`; [`super::shard::merge_partials`]).
+    Merge(PathBuf),
+}
+
+/// Merged matrices by name (`"<metric>/gen_ref"`, `"/gen_gen"`, `"/ref_ref"`).
+type Merged = std::collections::BTreeMap<String, DistMatrix>;
+
+impl Matrices {
+    fn shard(&self) -> RowShard {
+        match self {
+            Matrices::Shard(i, n) => Some((*i, *n)),
+            _ => None,
+        }
+    }
+}
+
+/// Pairs of an `n` × `m` matrix that a shard computes (for progress bars).
+fn pairs_of(n: usize, m: usize, symmetric: bool, shard: RowShard) -> u64 {
+    (0..n)
+        .filter(|&i| owns_row(shard, i))
+        .map(|i| (if symmetric { m - i - 1 } else { m }) as u64)
+        .sum()
+}
+
+/// The matrix function of a metric: (generated rows?, reference columns?, rows, progress).
+type MatrixFn<'a> = dyn Fn(bool, bool, RowShard, &(dyn Fn(u64) + Sync)) -> Result<DistMatrix> + 'a;
+
+/// A metric's MMD / COV / 1-NNA from its three matrices (computed, or merged); `None` for
+/// a shard, whose rows go to `computed`.
 fn set_scores(
     label: &str,
     progress: &dyn Progress,
     n_gen: usize,
     n_ref: usize,
-    matrix: &dyn Fn(bool, bool, &(dyn Fn(u64) + Sync)) -> Result<DistMatrix>,
-) -> Result<SetScores> {
-    let total = pair_count(n_gen, n_ref, false)
-        + pair_count(n_gen, n_gen, true)
-        + pair_count(n_ref, n_ref, true);
-    let phase = progress.phase(label, total);
-    let tick = |n| phase.inc(n);
-    // (generated rows?, reference columns?) selects the pair of sets
-    let gen_ref = matrix(true, true, &tick)?;
-    let gen_gen = matrix(true, false, &tick)?;
-    let ref_ref = matrix(false, true, &tick)?;
-    phase.finish();
-    let mc = mmd_cov(&gen_ref)?;
-    Ok(SetScores {
+    matrix: &MatrixFn,
+    source: &Matrices,
+    merged: Option<&Merged>,
+    computed: &mut Vec<(String, DistMatrix)>,
+) -> Result<Option<SetScores>> {
+    // (generated rows?, reference columns?, name) selects the pair of sets
+    let which = [(true, true, "gen_ref"), (true, false, "gen_gen"), (false, true, "ref_ref")];
+    let mut got = Vec::with_capacity(3);
+    if let Some(all) = merged {
+        for (_, _, part) in which {
+            let name = format!("{label}/{part}");
+            let m = all.get(&name).ok_or_else(|| {
+                Error::config(format!("the merged partials hold no {name} matrix"))
+            })?;
+            got.push(m.clone());
+        }
+    } else {
+        let shard = source.shard();
+        let total = pairs_of(n_gen, n_ref, false, shard)
+            + pairs_of(n_gen, n_gen, true, shard)
+            + pairs_of(n_ref, n_ref, true, shard);
+        let phase = progress.phase(label, total);
+        let tick = |n| phase.inc(n);
+        for (rows_gen, cols_ref, _) in which {
+            got.push(matrix(rows_gen, cols_ref, shard, &tick)?);
+        }
+        phase.finish();
+    }
+    if let Matrices::Shard(..) = source {
+        for ((_, _, part), m) in which.iter().zip(got) {
+            computed.push((format!("{label}/{part}"), m));
+        }
+        return Ok(None);
+    }
+    let (gen_ref, gen_gen, ref_ref) = (&got[0], &got[1], &got[2]);
+    let mc = mmd_cov(gen_ref)?;
+    Ok(Some(SetScores {
         mmd: mc.mmd,
         cov: mc.cov,
-        nna: one_nna(&gen_gen, &ref_ref, &gen_ref)?,
-    })
+        nna: one_nna(gen_gen, ref_ref, gen_ref)?,
+    }))
 }
 
 fn lfd_set_features(shapes: &[Shape], progress: &dyn Progress, label: &str) -> Vec<LfdFeatures> {
@@ -182,6 +245,27 @@ fn lfd_set_features(shapes: &[Shape], progress: &dyn Progress, label: &str) -> V
 
 /// Run the evaluation described by `config`.
 pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalReport> {
+    Ok(evaluate_with(config, progress, &Matrices::Compute)?.report)
+}
+
+/// What [`evaluate_with`] produced.
+pub struct Evaluation {
+    /// The report (of a shard: its protocol, no scores).
+    pub report: EvalReport,
+    /// A shard's rows of every matrix.
+    pub computed: Vec<(String, DistMatrix)>,
+    /// What every shard of this evaluation and its merge share: the metrics, the
+    /// protocol's settings and the loaded shapes in order.
+    pub fingerprint: serde_json::Value,
+}
+
+/// [`evaluate`] with the matrices from `source`: computed whole, a shard's rows (no
+/// scores, JSD or mesh rates), or merged from the shards.
+pub fn evaluate_with(
+    config: &EvalConfig,
+    progress: &dyn Progress,
+    source: &Matrices,
+) -> Result<Evaluation> {
     let started = Instant::now();
     let mut timings = serde_json::Map::new();
     let params = CloudParams {
@@ -250,6 +334,24 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         )));
     }
     timings.insert("load".into(), started.elapsed().as_secs_f64().into());
+    let names = |s: &[Shape]| s.iter().map(|x| x.name.clone()).collect::<Vec<_>>();
+    let fingerprint = serde_json::json!({
+        "metrics": config.metrics.names(),
+        "points": config.points,
+        "seed": config.seed,
+        "normalize_meshes": params.mesh_normalize.name(),
+        "normalize_point_clouds": params.cloud_normalize.name(),
+        "emd": match config.emd { EmdVariant::Approx => "approx", EmdVariant::Exact => "exact" },
+        "reference_surface": if config.reference_outer_surface { "outer" } else { "all" },
+        "generated": names(&generated),
+        "reference": names(&reference),
+    });
+    let sharded = matches!(source, Matrices::Shard(..));
+    let merged: Option<Merged> = match source {
+        Matrices::Merge(dir) => Some(super::shard::merge_partials(dir, &fingerprint)?),
+        _ => None,
+    };
+    let mut computed = Vec::new();
 
     let gen_clouds: Vec<Cloud> = generated
         .iter()
@@ -261,11 +363,16 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         .collect();
     let cloud_fn = |kind: PointDistance| {
         let (g, r) = (&gen_clouds, &ref_clouds);
-        move |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| -> Result<DistMatrix> {
+        move |rows_gen: bool,
+              cols_ref: bool,
+              rows: RowShard,
+              tick: &(dyn Fn(u64) + Sync)|
+              -> Result<DistMatrix> {
+            let b = config.backend;
             match (rows_gen, cols_ref) {
-                (true, true) => cloud_matrix(g, r, false, kind, config.backend, tick),
-                (true, false) => cloud_matrix(g, g, true, kind, config.backend, tick),
-                _ => cloud_matrix(r, r, true, kind, config.backend, tick),
+                (true, true) => cloud_matrix_rows(g, r, false, rows, kind, b, tick),
+                (true, false) => cloud_matrix_rows(g, g, true, rows, kind, b, tick),
+                _ => cloud_matrix_rows(r, r, true, rows, kind, b, tick),
             }
         }
     };
@@ -276,13 +383,16 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
     let mut notes = Vec::new();
     if config.metrics.cd {
         let t = Instant::now();
-        report.cd = Some(set_scores(
+        report.cd = set_scores(
             "Chamfer",
             progress,
             generated.len(),
             reference.len(),
             &cloud_fn(PointDistance::Chamfer),
-        )?);
+            source,
+            merged.as_ref(),
+            &mut computed,
+        )?;
         timings.insert("cd".into(), t.elapsed().as_secs_f64().into());
     }
     if config.metrics.emd {
@@ -308,13 +418,16 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
             PointDistance::ApproxEmd
         };
         let t = Instant::now();
-        report.emd = Some(set_scores(
+        report.emd = set_scores(
             "EMD",
             progress,
             generated.len(),
             reference.len(),
             &cloud_fn(kind),
-        )?);
+            source,
+            merged.as_ref(),
+            &mut computed,
+        )?;
         timings.insert("emd".into(), t.elapsed().as_secs_f64().into());
     }
     if config.metrics.lfd {
@@ -327,36 +440,47 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
             progress.note("LFD skipped: it needs meshes and a set holds point clouds");
         } else {
             let t = Instant::now();
-            let gf = lfd_set_features(&generated, progress, "LFD features (generated)");
-            let rf = lfd_set_features(&reference, progress, "LFD features (reference)");
+            // merged matrices need no features
+            let (gf, rf) = if merged.is_some() {
+                (Vec::new(), Vec::new())
+            } else {
+                (
+                    lfd_set_features(&generated, progress, "LFD features (generated)"),
+                    lfd_set_features(&reference, progress, "LFD features (reference)"),
+                )
+            };
             timings.insert("lfd_features".into(), t.elapsed().as_secs_f64().into());
             let t = Instant::now();
             let lfd = |a: &LfdFeatures, b: &LfdFeatures, _: &mut ()| Ok(lfd_distance(a, b) as f64);
-            let matrix = |rows_gen: bool, cols_ref: bool, tick: &(dyn Fn(u64) + Sync)| match (
-                rows_gen, cols_ref,
-            ) {
-                (true, true) => pairwise(&gf, &rf, false, || (), lfd, tick),
-                (true, false) => pairwise(&gf, &gf, true, || (), lfd, tick),
-                _ => pairwise(&rf, &rf, true, || (), lfd, tick),
+            let matrix = |rows_gen: bool,
+                          cols_ref: bool,
+                          rows: RowShard,
+                          tick: &(dyn Fn(u64) + Sync)| match (rows_gen, cols_ref) {
+                (true, true) => pairwise_rows(&gf, &rf, false, rows, || (), lfd, tick),
+                (true, false) => pairwise_rows(&gf, &gf, true, rows, || (), lfd, tick),
+                _ => pairwise_rows(&rf, &rf, true, rows, || (), lfd, tick),
             };
-            report.lfd = Some(set_scores(
+            report.lfd = set_scores(
                 "LFD",
                 progress,
                 generated.len(),
                 reference.len(),
                 &matrix,
-            )?);
+                source,
+                merged.as_ref(),
+                &mut computed,
+            )?;
             timings.insert("lfd_distances".into(), t.elapsed().as_secs_f64().into());
         }
     }
-    if config.metrics.jsd {
+    if config.metrics.jsd && !sharded {
         let t = Instant::now();
         let g: Vec<&[[f32; 3]]> = generated.iter().map(|s| s.points.as_slice()).collect();
         let r: Vec<&[[f32; 3]]> = reference.iter().map(|s| s.points.as_slice()).collect();
         report.jsd = Some(jsd_sets(&g, &r)?);
         timings.insert("jsd".into(), t.elapsed().as_secs_f64().into());
     }
-    if config.metrics.mesh {
+    if config.metrics.mesh && !sharded {
         let t = Instant::now();
         let meshes = generated.iter().filter(|s| s.mesh.is_some()).count() as u64;
         let phase = progress.phase("mesh checks", meshes);
@@ -406,6 +530,15 @@ pub fn evaluate(config: &EvalConfig, progress: &dyn Progress) -> Result<EvalRepo
         },
         "notes": notes,
         "timings_s": timings,
+        "matrices": match source {
+            Matrices::Compute => serde_json::json!("computed"),
+            Matrices::Shard(i, n) => serde_json::json!(format!("shard {i}/{n} (rows i mod {n} = {i})")),
+            Matrices::Merge(dir) => serde_json::json!(format!("merged from the shards in {}", dir.display())),
+        },
     });
-    Ok(report)
+    Ok(Evaluation {
+        report,
+        computed,
+        fingerprint,
+    })
 }

@@ -10,7 +10,13 @@ fn eval(gen: &Path, refs: &Path, extra: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .args(["eval", "--generated", gen.to_str().unwrap()])
         .args(["--reference", refs.to_str().unwrap()])
-        .args(["--metrics", "cd,emd,lfd,jsd,mesh", "--points", "128", "--no-cache"])
+        .args([
+            "--metrics",
+            "cd,emd,lfd,jsd,mesh",
+            "--points",
+            "128",
+            "--no-cache",
+        ])
         .args(extra)
         .output()
         .unwrap();
@@ -52,20 +58,42 @@ fn merged_shards_report_what_one_run_reports() {
     let (ok, text) = eval(&gen, &refs, &["--shard", "1/3", "--partials", p]);
     assert!(ok, "{text}");
     let merged = root.join("merged.json");
-    let (ok, text) = eval(&gen, &refs, &["--merge", "--partials", p, "--json", merged.to_str().unwrap()]);
+    let (ok, text) = eval(
+        &gen,
+        &refs,
+        &[
+            "--merge",
+            "--partials",
+            p,
+            "--json",
+            merged.to_str().unwrap(),
+        ],
+    );
     assert!(ok, "{text}");
     let (a, b) = (report(&whole), report(&merged));
-    assert!(a["mmd_cd"].as_f64().unwrap() > 0.0 && a["mmd_lfd"].as_f64().is_some(), "{a}");
+    assert!(
+        a["mmd_cd"].as_f64().unwrap() > 0.0 && a["mmd_lfd"].as_f64().is_some(),
+        "{a}"
+    );
     assert_eq!(a, b, "the merged report differs from the unsharded one");
 
     // partials of other settings are not merged into this evaluation
     let out = Command::new(env!("CARGO_BIN_EXE_qemesh"))
         .args(["eval", "--generated", gen.to_str().unwrap()])
         .args(["--reference", refs.to_str().unwrap()])
-        .args(["--metrics", "cd,emd,lfd,jsd,mesh", "--points", "64", "--no-cache"])
+        .args([
+            "--metrics",
+            "cd,emd,lfd,jsd,mesh",
+            "--points",
+            "64",
+            "--no-cache",
+        ])
         .args(["--merge", "--partials", p])
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && e.contains("another evaluation"), "{e}");
+    assert!(
+        !out.status.success() && e.contains("another evaluation"),
+        "{e}"
+    );
 }

@@ -63,7 +63,10 @@ fn the_union_of_shards_is_the_unsharded_run_byte_for_byte() {
         let r = sample::run_with(gpu(), &args(&bundle, &shards, &["--shard", shard])).unwrap();
         let (i, _) = shard.split_once('/').unwrap();
         let i: u64 = i.parse().unwrap();
-        assert!(r.samples.iter().all(|s| s.stats.id % 3 == i), "shard {shard}");
+        assert!(
+            r.samples.iter().all(|s| s.stats.id % 3 == i),
+            "shard {shard}"
+        );
         ids.extend(r.samples.iter().map(|s| s.stats.id));
         let json = shards.join(format!("samples.shard-{i}-of-3.json"));
         let v: serde_json::Value =
@@ -86,12 +89,21 @@ fn the_union_of_shards_is_the_unsharded_run_byte_for_byte() {
         "the shards wrote other files than the unsharded run"
     );
     for (name, bytes) in &a {
-        assert!(bytes == &b[name], "{name} differs between the shards and the whole run");
+        assert!(
+            bytes == &b[name],
+            "{name} differs between the shards and the whole run"
+        );
     }
-    assert!(!shards.join("samples.json").exists(), "a shard wrote the run's samples.json");
+    assert!(
+        !shards.join("samples.json").exists(),
+        "a shard wrote the run's samples.json"
+    );
 
-    let e = sample::run_with(gpu(), &args(&bundle, &dir.join("empty"), &["--shard", "5/6"]))
-        .unwrap_err()
-        .to_string();
+    let e = sample::run_with(
+        gpu(),
+        &args(&bundle, &dir.join("empty"), &["--shard", "5/6"]),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("--shard 5/6") && e.contains("--count 5"), "{e}");
 }

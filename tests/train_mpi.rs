@@ -2,9 +2,10 @@
 //! at 2 shapes per rank against one process at batch 4 (every step's losses within 1e-4
 //! relative, the final weights within 1e-5 of the largest weight), a split batch (3 ranks
 //! at batch 4: shares of 2, 1 and 1 shapes), resume under 2 ranks and at another world
-//! size, the diffusion trainer under 2 ranks, and the refusal of a batch smaller than the
-//! world. Built only with the feature `mpi` (Cargo.toml's `required-features`); it needs
-//! `mpiexec` (MPICH's or Open MPI's; `QEMESH_MPIEXEC` names another launcher).
+//! size, the diffusion trainer under 2 ranks, the refusal of a batch smaller than the
+//! world, and a killed or stopped rank ending the job instead of hanging it. Built only
+//! with the feature `mpi` (Cargo.toml's `required-features`); it needs `mpiexec`
+//! (MPICH's or Open MPI's; `QEMESH_MPIEXEC` names another launcher).
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -22,7 +23,9 @@ fn dataset() -> &'static PathBuf {
         prepare_synth_dataset(
             "train-mpi",
             &[(Category::Chair, 5), (Category::Table, 2)],
-            &["chair_0", "chair_1", "chair_2", "chair_3", "table_0", "table_1"],
+            &[
+                "chair_0", "chair_1", "chair_2", "chair_3", "table_0", "table_1",
+            ],
             &["chair_4"],
             16,
             4000,
@@ -94,7 +97,11 @@ fn train(ranks: usize, cfg: &Path, out: &Path, extra: &[&str]) -> (bool, String)
 
 fn train_ok(ranks: usize, cfg: &Path, out: &Path, extra: &[&str]) {
     let (ok, text) = train(ranks, cfg, out, extra);
-    assert!(ok, "train on {ranks} ranks into {} failed:\n{text}", out.display());
+    assert!(
+        ok,
+        "train on {ranks} ranks into {} failed:\n{text}",
+        out.display()
+    );
 }
 
 /// log.csv as (step, every loss column) rows; the header's loss columns are 2..=8.
@@ -153,7 +160,10 @@ fn assert_same_tensors(got: &Path, want: &Path, file: &str, what: &str) {
     let largest = w.values().flatten().fold(0f32, |m, v| m.max(v.abs()));
     let mut worst = (0f32, String::new());
     for (name, a) in &g {
-        let d = a.iter().zip(&w[name]).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        let d = a
+            .iter()
+            .zip(&w[name])
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
         if d > worst.0 {
             worst = (d, name.clone());
         }
@@ -179,13 +189,21 @@ fn two_ranks_train_the_vae_as_one_process_does_and_resume() {
     let dual = dir.join("dual");
     train_ok(2, &cfg, &dual, &[]);
     let got = losses(&dual);
-    assert_eq!(got.len(), 10, "2 ranks logged {} rows (one writer?)", got.len());
+    assert_eq!(
+        got.len(),
+        10,
+        "2 ranks logged {} rows (one writer?)",
+        got.len()
+    );
     assert_same_losses(&got, &want, "2 ranks");
     assert_same_weights(&dual, &single, "2 ranks");
     let exchange = std::fs::read_to_string(dual.join("dist.csv")).unwrap();
     let rows: Vec<&str> = exchange.lines().skip(1).collect();
     assert_eq!(rows.len(), 10, "dist.csv: {exchange}");
-    assert!(rows.iter().all(|r| r.split(',').nth(1) == Some("2")), "{exchange}");
+    assert!(
+        rows.iter().all(|r| r.split(',').nth(1) == Some("2")),
+        "{exchange}"
+    );
     let ck = qemesh::nn::Checkpoint::read(dual.join("checkpoints/last.safetensors")).unwrap();
     assert_eq!(ck.metadata.get("world_size").map(String::as_str), Some("2"));
 
@@ -304,7 +322,117 @@ fn two_ranks_train_the_conditional_unet_as_one_process_does() {
     // weight average
     let last = "checkpoints/last.safetensors";
     assert_same_tensors(&dual, &single, last, "U-Net on 2 ranks");
-    assert_same_tensors(&dual, &single, "diffusion.safetensors", "U-Net average, 2 ranks");
+    assert_same_tensors(
+        &dual,
+        &single,
+        "diffusion.safetensors",
+        "U-Net average, 2 ranks",
+    );
+}
+
+/// The pid of rank `rank` of a job training into `out` (MPICH's PMI_RANK, Open MPI's
+/// OMPI_COMM_WORLD_RANK), found in /proc.
+fn rank_pid(out: &Path, rank: usize) -> Option<u32> {
+    let out = out.to_str().unwrap();
+    let marks = [
+        format!("PMI_RANK={rank}"),
+        format!("OMPI_COMM_WORLD_RANK={rank}"),
+    ];
+    std::fs::read_dir("/proc").ok()?.find_map(|e| {
+        let pid: u32 = e.ok()?.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let cmd = String::from_utf8_lossy(&cmd);
+        if !cmd.contains(out) || !cmd.contains("train") || cmd.contains("mpiexec") {
+            return None;
+        }
+        let env = std::fs::read(format!("/proc/{pid}/environ")).ok()?;
+        let env = String::from_utf8_lossy(&env);
+        env.split('\0')
+            .any(|v| marks.iter().any(|m| v == m))
+            .then_some(pid)
+    })
+}
+
+/// Start a long 2-rank run into `out`, wait for its second step, send `signal` to rank 1
+/// and return how the job ended (it must end within a minute): (success, stderr).
+fn signal_rank_one(dir: &Path, out: &Path, signal: &str) -> (bool, String) {
+    let mut cfg: serde_json::Value = serde_json::from_str(MICRO_VAE_CONFIG).unwrap();
+    cfg["train"]["batch"] = 4.into();
+    cfg["train"]["max_steps"] = 100_000.into();
+    cfg["train"]["checkpoint_every"] = 100_000.into();
+    let cfg_path = dir.join(format!("long-{signal}.json"));
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let mut child = Command::new(mpiexec())
+        .args([
+            "-n",
+            "2",
+            BIN,
+            "train",
+            "vae",
+            "--data",
+            dataset().to_str().unwrap(),
+        ])
+        .args([
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(["--val-every", "1000000", "--no-progress"])
+        .env("QEMESH_MPI_TIMEOUT", "5")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    let steps = || {
+        std::fs::read_to_string(out.join("log.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1))
+    };
+    while steps() < 2 {
+        assert!(
+            started.elapsed().as_secs() < 180 && child.try_wait().unwrap().is_none(),
+            "the 2-rank run did not reach step 2"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let pid = rank_pid(out, 1).expect("rank 1's process");
+    let sent = Command::new("kill")
+        .args([&format!("-{signal}"), &pid.to_string()])
+        .status();
+    assert!(sent.unwrap().success(), "kill -{signal} {pid}");
+    let signalled = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if signalled.elapsed().as_secs() > 60 {
+            let _ = child.kill();
+            let _ = Command::new("kill")
+                .args(["-KILL", &pid.to_string()])
+                .status();
+            panic!("the job still runs 60 s after rank 1 got SIG{signal}: a hang");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    (status.success(), err)
+}
+
+#[test]
+fn a_dead_or_stuck_rank_ends_the_job_instead_of_hanging_it() {
+    let dir = temp_dir("train-mpi-fail");
+    // killed: the launcher ends the other rank
+    let (ok, err) = signal_rank_one(&dir, &dir.join("killed"), "KILL");
+    assert!(!ok, "the job succeeded after rank 1 was killed:\n{err}");
+    // stopped (a hang): rank 0's watchdog gives up after QEMESH_MPI_TIMEOUT and says why
+    let (ok, err) = signal_rank_one(&dir, &dir.join("stopped"), "STOP");
+    assert!(!ok, "the job succeeded with rank 1 stopped:\n{err}");
+    assert!(
+        err.contains("did not join the gradient sum within 5 s"),
+        "no watchdog message:\n{err}"
+    );
 }
 
 fn copy_dir(from: &Path, to: &Path) {

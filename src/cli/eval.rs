@@ -1,7 +1,9 @@
 //! `qemesh eval`: the paper's table (MMD / COV / 1-NNA × CD, EMD, LFD, JSD, mesh rates)
 //! for a folder of generated shapes against reference shapes.
 use crate::eval::matrix::{shared_gpu, DistanceBackend};
-use crate::eval::pipeline::{evaluate_with, EmdVariant, EvalConfig, Matrices, MetricSet, Phase, Progress};
+use crate::eval::pipeline::{
+    evaluate_with, EmdVariant, EvalConfig, Matrices, MetricSet, Phase, Progress,
+};
 use crate::eval::shapes::Normalize;
 use crate::{Error, Result};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
@@ -198,7 +200,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let done = evaluate_with(&config, &bars, &source)?;
     if let (Some(shard), Some(dir)) = (args.shard, &args.partials) {
-        let path = crate::eval::shard::write_partial(dir, shard, &done.fingerprint, &done.computed)?;
+        let path =
+            crate::eval::shard::write_partial(dir, shard, &done.fingerprint, &done.computed)?;
         println!(
             "wrote {} (rows i mod {} = {} of {} distance matrices); when every shard is done: \
              qemesh eval ... --merge --partials {}",

@@ -263,7 +263,9 @@ pub fn shard_ids(count: usize, shard: Option<(usize, usize)>) -> Result<Vec<u64>
     if n == 0 || i >= n {
         return Err(Error::input(format!("--shard {i}/{n}: need 0 <= I < N")));
     }
-    let ids: Vec<u64> = (0..count as u64).filter(|id| id % n as u64 == i as u64).collect();
+    let ids: Vec<u64> = (0..count as u64)
+        .filter(|id| id % n as u64 == i as u64)
+        .collect();
     if ids.is_empty() {
         return Err(Error::input(format!(
             "--shard {i}/{n} of --count {count} holds no sample (ids i with i mod {n} = {i}); \
@@ -316,10 +318,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         guidance: guidance_of(args, &bundle)?,
         ..Default::default()
     };
-    let total = args
-        .interpolate
-        .as_ref()
-        .map_or(ids.len(), |_| args.frames);
+    let total = args.interpolate.as_ref().map_or(ids.len(), |_| args.frames);
     let bar = progress_bar(total, "samples", args.no_progress);
     let mut progress = |p: Progress| {
         show_progress(&bar, p);

@@ -86,7 +86,13 @@ pub fn owns_row(shard: RowShard, i: usize) -> bool {
 
 /// The pairs `(i, j)` of an `n` × `m` matrix that are computed (`symmetric`: i < j), of
 /// the rows of `shard`; `offset` is added to j.
-fn matrix_pairs(n: usize, m: usize, symmetric: bool, shard: RowShard, offset: u32) -> Vec<(u32, u32)> {
+fn matrix_pairs(
+    n: usize,
+    m: usize,
+    symmetric: bool,
+    shard: RowShard,
+    offset: u32,
+) -> Vec<(u32, u32)> {
     (0..n)
         .filter(|&i| owns_row(shard, i))
         .flat_map(|i| {
@@ -245,7 +251,7 @@ pub fn cloud_matrix_rows(
                 symmetric,
                 shard,
                 ApproxScratch::default,
-                |x, y, s| approx_emd_with(x, y, s),
+                approx_emd_with,
                 progress,
             ),
             PointDistance::ExactEmd => pairwise_rows(

@@ -187,15 +187,18 @@ type MatrixFn<'a> = dyn Fn(bool, bool, RowShard, &(dyn Fn(u64) + Sync)) -> Resul
 fn set_scores(
     label: &str,
     progress: &dyn Progress,
-    n_gen: usize,
-    n_ref: usize,
+    (n_gen, n_ref): (usize, usize),
     matrix: &MatrixFn,
     source: &Matrices,
     merged: Option<&Merged>,
     computed: &mut Vec<(String, DistMatrix)>,
 ) -> Result<Option<SetScores>> {
     // (generated rows?, reference columns?, name) selects the pair of sets
-    let which = [(true, true, "gen_ref"), (true, false, "gen_gen"), (false, true, "ref_ref")];
+    let which = [
+        (true, true, "gen_ref"),
+        (true, false, "gen_gen"),
+        (false, true, "ref_ref"),
+    ];
     let mut got = Vec::with_capacity(3);
     if let Some(all) = merged {
         for (_, _, part) in which {
@@ -386,8 +389,7 @@ pub fn evaluate_with(
         report.cd = set_scores(
             "Chamfer",
             progress,
-            generated.len(),
-            reference.len(),
+            (generated.len(), reference.len()),
             &cloud_fn(PointDistance::Chamfer),
             source,
             merged.as_ref(),
@@ -421,8 +423,7 @@ pub fn evaluate_with(
         report.emd = set_scores(
             "EMD",
             progress,
-            generated.len(),
-            reference.len(),
+            (generated.len(), reference.len()),
             &cloud_fn(kind),
             source,
             merged.as_ref(),
@@ -455,7 +456,9 @@ pub fn evaluate_with(
             let matrix = |rows_gen: bool,
                           cols_ref: bool,
                           rows: RowShard,
-                          tick: &(dyn Fn(u64) + Sync)| match (rows_gen, cols_ref) {
+                          tick: &(dyn Fn(u64) + Sync)| match (
+                rows_gen, cols_ref,
+            ) {
                 (true, true) => pairwise_rows(&gf, &rf, false, rows, || (), lfd, tick),
                 (true, false) => pairwise_rows(&gf, &gf, true, rows, || (), lfd, tick),
                 _ => pairwise_rows(&rf, &rf, true, rows, || (), lfd, tick),
@@ -463,8 +466,7 @@ pub fn evaluate_with(
             report.lfd = set_scores(
                 "LFD",
                 progress,
-                generated.len(),
-                reference.len(),
+                (generated.len(), reference.len()),
                 &matrix,
                 source,
                 merged.as_ref(),

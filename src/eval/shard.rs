@@ -76,7 +76,10 @@ pub fn merge_partials(
         let doc: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::bad_file(path, format!("not a partial-matrix file: {e}")))?;
         if doc["format"] != FORMAT {
-            return Err(Error::bad_file(path, "not a partial-matrix file of qemesh eval"));
+            return Err(Error::bad_file(
+                path,
+                "not a partial-matrix file of qemesh eval",
+            ));
         }
         let (i, n) = match (doc["shard"]["index"].as_u64(), doc["shard"]["of"].as_u64()) {
             (Some(i), Some(n)) if i < n => (i as usize, n as usize),
@@ -180,7 +183,9 @@ fn add_partial(
             DistMatrix::new(rows, cols, data)
         });
         if (target.rows, target.cols) != (rows, cols) {
-            return Err(bad(format!("matrix {name} is {rows}×{cols}, other partials'")));
+            return Err(bad(format!(
+                "matrix {name} is {rows}×{cols}, other partials'"
+            )));
         }
         for entry in m["entries"].as_array().into_iter().flatten() {
             let r = entry[0].as_u64().map(|r| r as usize).filter(|&r| r < rows);
@@ -189,7 +194,10 @@ fn add_partial(
             };
             let from = if sym { r + 1 } else { 0 };
             if bits.len() != cols.saturating_sub(from) {
-                return Err(bad(format!("matrix {name}: row {r} has {} entries", bits.len())));
+                return Err(bad(format!(
+                    "matrix {name}: row {r} has {} entries",
+                    bits.len()
+                )));
             }
             for (c, b) in (from..cols).zip(bits) {
                 let v = f64::from_bits(b.as_u64().ok_or_else(|| bad(format!("{name}: an entry")))?);

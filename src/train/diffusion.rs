@@ -245,11 +245,8 @@ impl Recipe for DiffusionRecipe<'_> {
         let x0 = Tensor::from_vec(gpu, &[b, c, n, n, n], x0)?;
         // timesteps and null labels of step s: the CPU twin of Philox keyed by (seed, s)
         let steps_t = cfg.diffusion.timesteps;
-        let u = ops::random::uniform_cpu(
-            2 * whole,
-            self.seed ^ streams::DIFFUSION_TIMESTEP_KEY,
-            step,
-        );
+        let u =
+            ops::random::uniform_cpu(2 * whole, self.seed ^ streams::DIFFUSION_TIMESTEP_KEY, step);
         let ts: Vec<usize> = u[first..first + b]
             .iter()
             .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))

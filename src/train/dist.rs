@@ -144,7 +144,9 @@ pub struct Exchange {
 pub fn sum_gradients(group: &Group, vars: &[Arc<Var>], extra: &mut [f32]) -> Result<Exchange> {
     let _g = no_grad();
     let Some(gpu) = vars.first().map(|v| v.tensor().gpu().clone()) else {
-        return Err(Error::config("data-parallel training of a model without parameters"));
+        return Err(Error::config(
+            "data-parallel training of a model without parameters",
+        ));
     };
     let started = Instant::now();
     let mut flat: Vec<Tensor> = Vec::with_capacity(vars.len());
@@ -295,7 +297,7 @@ pub fn watchdog_timeout() -> Result<Option<Duration>> {
     match std::env::var("QEMESH_MPI_TIMEOUT") {
         Err(_) => Ok(Some(Duration::from_secs(1800))),
         Ok(v) => match v.trim().parse::<f64>() {
-            Ok(s) if s == 0.0 => Ok(None),
+            Ok(0.0) => Ok(None),
             Ok(s) if s.is_finite() && s > 0.0 => Ok(Some(Duration::from_secs_f64(s))),
             _ => Err(Error::config(format!(
                 "QEMESH_MPI_TIMEOUT={v:?}: give seconds (> 0), or 0 for no timeout"
@@ -319,7 +321,7 @@ impl Watchdog {
                     if began == 0 {
                         continue;
                     }
-                    let waited = epoch.elapsed().as_millis() as u64 - began.min(u64::MAX);
+                    let waited = (epoch.elapsed().as_millis() as u64).saturating_sub(began);
                     if waited as f64 > limit.as_secs_f64() * 1000.0 {
                         eprintln!(
                             "rank {rank}: the other ranks did not join the gradient sum within \

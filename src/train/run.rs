@@ -155,7 +155,7 @@ pub fn run_loop(
         if s.writer && (step % s.checkpoint_every == 0 || step == s.max_steps || step == end) {
             recipe.save(run, step, best)?;
         }
-        if let Some(line) = &report.epoch_done {
+        if let (Some(line), true) = (&report.epoch_done, s.writer) {
             bar.println(line);
             plot();
         }

@@ -485,8 +485,9 @@ pub fn train_diffusion_in(
         LatentSource::Encode { vae, .. } => Some(vae.clone()),
         LatentSource::Cache(_) => None,
     });
+    // the sample check is rank 0's
     let check = match (&vae_path, t.sample_every) {
-        (Some(p), s) if s > 0 => Some((
+        (Some(p), s) if s > 0 && writer => Some((
             super::vae::load_vae(gpu, p)?,
             Unet::new(gpu, cfg, c, n, data.labels.len(), opts.seed)?,
         )),

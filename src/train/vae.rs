@@ -630,9 +630,12 @@ pub fn train_vae_in(
         ));
     }
     let train = open_train_split(opts)?;
-    let test = match SplitData::open(&opts.data, "test") {
-        Ok(t) => Some(t),
-        Err(e) => {
+    // validation is rank 0's
+    let writer = group.is_none_or(Group::is_writer);
+    let test = match writer.then(|| SplitData::open(&opts.data, "test")) {
+        None => None,
+        Some(Ok(t)) => Some(t),
+        Some(Err(e)) => {
             eprintln!("note: no validation ({e})");
             None
         }
@@ -663,7 +666,11 @@ pub fn train_vae_in(
         }
         (0, LoaderPosition::default(), f64::INFINITY, None)
     };
-    let ema = weight_average(&vae, cfg, resumed.as_ref(), &mut best)?;
+    // the average serves validation and the files, which are rank 0's
+    let ema = match writer {
+        true => weight_average(&vae, cfg, resumed.as_ref(), &mut best)?,
+        false => None,
+    };
     drop(resumed);
     // The averaged network holds every weight: the frozen ones are copied once (they
     // never change), the trained ones come from the average before each use.
@@ -710,7 +717,7 @@ pub fn train_vae_in(
             .val_every
             .map_or(ValidateWhen::EpochEnd, ValidateWhen::Every),
         progress: opts.progress,
-        writer: group.is_none_or(Group::is_writer),
+        writer,
     };
     let out = run_loop(&mut recipe, &settings, step, best)?;
     Ok(TrainSummary {

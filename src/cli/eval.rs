@@ -60,7 +60,7 @@ pub struct EvalArgs {
     /// its own machine or core set) and write them to PARTIALS/eval.shard-I-of-N.json; no
     /// scores. `--merge` then reads all N and reports what one run would.
     #[arg(long, value_name = "I/N", value_parser = super::prepare::parse_shard,
-          requires = "partials", conflicts_with = "merge")]
+          requires = "partials", conflicts_with_all = ["merge", "json"])]
     pub shard: Option<(usize, usize)>,
     /// Take the distance matrices from the shards' partial files in PARTIALS (same
     /// shapes, metrics and protocol, checked) instead of computing them.
@@ -193,6 +193,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let bars = Bars {
         multi: MultiProgress::new(),
     };
+    if args.partials.is_some() && args.shard.is_none() && !args.merge {
+        return Err(Error::config(
+            "--partials DIR is where --shard I/N writes and --merge reads partial matrices: \
+             give one of them",
+        ));
+    }
     let source = match (args.shard, args.merge, &args.partials) {
         (Some((i, n)), _, _) => Matrices::Shard(i, n),
         (None, true, Some(dir)) => Matrices::Merge(dir.clone()),

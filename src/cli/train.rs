@@ -65,7 +65,8 @@ fn fail(group: &Group, e: crate::Error) -> ! {
     crate::train::dist::abort(2)
 }
 
-/// Run `f`; in a data-parallel run an error ends the whole job.
+/// A trainer's result, passed on; in a data-parallel run an error on this rank ends the
+/// whole job instead (the other ranks would wait for it in the next gradient sum).
 fn ranked<T>(group: Option<&Group>, r: Result<T>) -> Result<T> {
     #[cfg(feature = "mpi")]
     if let (Some(g), Err(e)) = (group, &r) {

@@ -393,7 +393,6 @@ impl Recipe for VaeRecipe<'_> {
     fn compute(&mut self, step: u64, _lr: f32) -> Result<Vec<(&'static str, f32)>> {
         let host: HostBatch = self.loader.next()?;
         let mut ctx = Ctx::train(self.seed, step);
-        let started = Instant::now();
         let batch = match &self.dist {
             None => VaeBatch::upload(self.gpu, &host, self.cfg)?,
             Some(d) => {
@@ -404,6 +403,7 @@ impl Recipe for VaeRecipe<'_> {
                 VaeBatch::upload(self.gpu, &part, self.cfg)?.as_part_of(&host)?
             }
         };
+        let started = Instant::now();
         let loss = vae_loss(&self.vae, &batch, &ctx)?;
         let grads = loss.total.backward()?;
         let mut terms = loss.terms.to_vec()?;

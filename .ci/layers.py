@@ -15,6 +15,7 @@ import sys
 # Layer -> the layers it may import directly (closed under "and what those may import").
 MAY = {
     "cli": {"generator", "train"},
+    "web": {"generator"},
     "generator": {"model", "render"},
     "train": {"model", "render"},
     "model": {"nn", "data"},
@@ -28,8 +29,8 @@ MAY = {
     "ponq": {"geometry"},
     "geometry": set(),
 }
-# Usable from every layer: the error type, the progress line, the tests' helpers.
-ANYWHERE = {"error", "bar", "testing"}
+# Usable from every layer: the error type, the progress line, the clock, the tests' helpers.
+ANYWHERE = {"error", "bar", "time", "testing"}
 # Crate-root re-exports and the module they come from.
 ROOT_ITEMS = {"Error": "error", "GpuError": "error", "Result": "error", "wgpu": None}
 # Known breaks of the rule (docs/architecture.md lists them); remove an entry once fixed.

@@ -829,7 +829,7 @@ fn completion_options(o: &CompleteOptions) -> CompletionOptions {
 }
 
 /// The drawable mesh of one generated sample.
-fn to_mesh(shape: GeneratedShape) -> Result<Mesh> {
+pub(crate) fn to_mesh(shape: GeneratedShape) -> Result<Mesh> {
     let s = shape.stats;
     let Some(mesh) = shape.mesh else {
         return Err(Error::NoSurface {

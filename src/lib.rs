@@ -58,6 +58,7 @@ pub mod tensor;
 #[doc(hidden)]
 #[allow(missing_docs)]
 pub mod testing;
+mod time;
 #[allow(missing_docs)]
 pub mod train;
 

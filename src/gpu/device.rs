@@ -30,13 +30,19 @@ pub struct AdapterSummary {
     pub features: wgpu::Features,
 }
 
-/// All adapters the instance sees (after WGPU_BACKEND filtering).
+/// All adapters the instance sees (after WGPU_BACKEND filtering). None on wasm32, where
+/// the browser hands out one adapter per request ([`super::Gpu::new_async`]).
 pub fn list_adapters() -> Vec<AdapterSummary> {
-    let instance = instance();
-    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
-        .iter()
-        .map(adapter_summary)
-        .collect()
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        let instance = instance();
+        pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+            .iter()
+            .map(adapter_summary)
+            .collect()
+    }
+    #[cfg(target_arch = "wasm32")]
+    Vec::new()
 }
 
 pub fn adapter_summary(adapter: &wgpu::Adapter) -> AdapterSummary {
@@ -47,6 +53,61 @@ pub fn adapter_summary(adapter: &wgpu::Adapter) -> AdapterSummary {
     }
 }
 
+/// On wasm32 a device comes only from an awaited request: [`super::Gpu::new_async`].
+#[cfg(target_arch = "wasm32")]
+pub(super) fn create(_filter: Option<&str>) -> Result<Gpu> {
+    Err(Error::gpu_kind(
+        GpuError::Unavailable,
+        "Gpu::new blocks, which wasm32 cannot: create the device with Gpu::new_async",
+    ))
+}
+
+/// A device on the adapter a WebGPU implementation (a browser, Deno) prefers for high
+/// performance, with that adapter's own limits and the features of [`WANTED_FEATURES`]
+/// it has (on the web usually none but `shader-f16` and `timestamp-query`).
+pub(super) async fn create_async() -> Result<Gpu> {
+    let instance = instance();
+    let adapter = instance
+        .request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        })
+        .await
+        .map_err(|e| {
+            Error::gpu_kind(
+                GpuError::Unavailable,
+                format!("no WebGPU adapter: {e} (this browser or runtime has no WebGPU)"),
+            )
+        })?;
+    let info = adapter.get_info();
+    let (device, queue) = adapter
+        .request_device(&device_descriptor(&adapter))
+        .await
+        .map_err(|e| {
+            Error::gpu_kind(
+                GpuError::Unavailable,
+                format!("creating a device on {}: {e}", info.name),
+            )
+        })?;
+    Ok(Gpu::assemble(device, queue, info, true, None))
+}
+
+/// What qemesh asks of an adapter: its own limits and the wanted features it has.
+fn device_descriptor(adapter: &wgpu::Adapter) -> wgpu::DeviceDescriptor<'static> {
+    wgpu::DeviceDescriptor {
+        label: Some("qemesh"),
+        required_features: adapter.features() & WANTED_FEATURES,
+        // The defaults are far lower than what adapters offer (e.g. the 128 MiB binding cap).
+        required_limits: adapter.limits(),
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }
+}
+
+#[cfg(not(target_arch = "wasm32"))]
 pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
     let instance = instance();
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
@@ -91,21 +152,12 @@ pub(super) fn create(filter: Option<&str>) -> Result<Gpu> {
         }
     };
     let info = adapter.get_info();
-    let features = adapter.features() & WANTED_FEATURES;
-    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-        label: Some("qemesh"),
-        required_features: features,
-        // The defaults are far lower than what adapters offer (e.g. the 128 MiB binding cap).
-        required_limits: adapter.limits(),
-        experimental_features: wgpu::ExperimentalFeatures::disabled(),
-        memory_hints: wgpu::MemoryHints::Performance,
-        trace: wgpu::Trace::Off,
-    }))
-    .map_err(|e| {
-        Error::gpu_kind(
-            GpuError::Unavailable,
-            format!("creating a device on {}: {e}", info.name),
-        )
-    })?;
+    let (device, queue) = pollster::block_on(adapter.request_device(&device_descriptor(&adapter)))
+        .map_err(|e| {
+            Error::gpu_kind(
+                GpuError::Unavailable,
+                format!("creating a device on {}: {e}", info.name),
+            )
+        })?;
     Ok(Gpu::assemble(device, queue, info, true, None))
 }

@@ -10,6 +10,8 @@ pub(crate) mod params_layout;
 mod pipeline_cache;
 mod pool;
 mod profile;
+mod readback;
+mod scope;
 
 pub use device::{adapter_summary, list_adapters, no_adapter_message, AdapterSummary};
 pub use pipeline_cache::location as pipeline_cache_location;
@@ -177,7 +179,7 @@ pub(crate) struct Shared {
     recording: Mutex<Recording>,
     pool: Arc<Mutex<Pool>>,
     // Uncaptured errors and device loss, reported as Error::Gpu at the next flush/readback.
-    fault: Arc<Mutex<Option<(GpuError, String)>>>,
+    fault: scope::FaultSlot,
 }
 
 impl Drop for Shared {
@@ -242,6 +244,14 @@ impl Gpu {
         *lock(&gpu.0.variants) = None;
         *lock(&gpu.0.subgroups) = None;
         Ok(gpu)
+    }
+
+    /// A device of its own without blocking: the adapter the WebGPU implementation
+    /// prefers for high performance (natively: wgpu's choice among `WGPU_BACKEND`'s), its
+    /// own limits and the features of [`WANTED_FEATURES`] it has. The web build's way to a
+    /// device ([`Gpu::new`] blocks).
+    pub async fn new_async() -> Result<Gpu> {
+        device::create_async().await
     }
 
     /// Like [`Gpu::new`] with an explicit adapter-name filter (None: first adapter).
@@ -461,7 +471,13 @@ impl Gpu {
             ),
             ));
         }
-        pool::take(&self.0.pool, &self.0.device, bytes.max(4), cap)
+        pool::take(
+            &self.0.pool,
+            &self.0.device,
+            &self.0.fault,
+            bytes.max(4),
+            cap,
+        )
     }
 
     /// Upload `data` into `storage` (from offset 0).
@@ -576,7 +592,7 @@ impl Gpu {
                 if wall_profile {
                     pass.dispatch_workgroups(wx, wy, wz);
                     rec.queued += 1;
-                    let started = std::time::Instant::now();
+                    let started = crate::time::Instant::now();
                     let own = self.submit_locked(rec);
                     self.wait_for(own)?;
                     let seconds = started.elapsed().as_secs_f64();
@@ -677,7 +693,7 @@ impl Gpu {
                 .1
                 .clone()
         };
-        let started = std::time::Instant::now();
+        let started = crate::time::Instant::now();
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(launch.entry),
             layout: Some(&pipeline_layout),
@@ -689,13 +705,11 @@ impl Gpu {
             },
             cache: self.0.disk_cache.as_ref().map(|c| &c.cache),
         });
-        if let Some(err) = pollster::block_on(scope.pop()) {
+        let what = format!("pipeline {}::{} failed", launch.kernel.family, launch.entry);
+        if let Err(e) = scope::settle(scope.pop(), &self.0.fault, &what) {
             // Forget the module too: a broken source must not stay cached.
             lock(&self.0.modules).remove(launch.kernel.family);
-            return Err(Error::from_wgpu(
-                &format!("pipeline {}::{} failed", launch.kernel.family, launch.entry),
-                &err,
-            ));
+            return Err(e);
         }
         {
             let mut c = lock(&self.0.compiled);
@@ -766,10 +780,17 @@ impl Gpu {
     }
 
     /// Block until submission `index` has finished (`None`: nothing was submitted yet).
+    /// On wasm32 a wait that is needed is an error (nothing may block there; the async
+    /// calls of `readback.rs` are the way).
     fn wait_for(&self, index: Option<wgpu::SubmissionIndex>) -> Result<()> {
         let Some(index) = index else {
             return Ok(());
         };
+        if cfg!(target_arch = "wasm32") {
+            return Err(Error::gpu(
+                "a blocking GPU wait (Gpu::read, Gpu::sync, a profile) is not possible on                  wasm32: use the async calls (Gpu::read_async, Gpu::sync_async, qemesh::web)",
+            ));
+        }
         self.0
             .device
             .poll(wgpu::PollType::Wait {
@@ -965,9 +986,24 @@ impl Gpu {
     }
 
     /// Copy the first `bytes` bytes of `storage` back to the CPU (flushes and waits).
+    /// Blocks; on wasm32, where nothing may block, it is an error: use
+    /// [`Gpu::read_async`] there.
     pub fn read(&self, storage: &Storage, bytes: u64) -> Result<Vec<u8>> {
+        let (staging, padded, copied_by) = self.copy_to_staging(storage, bytes)?;
+        self.map_for_reading(staging.buffer(), 0..padded, "readback", copied_by)?;
+        self.copy_out(&staging, padded, bytes)
+    }
+
+    /// Record a copy of `storage`'s first `bytes` bytes into a staging buffer after the
+    /// recorded work and submit it all: the staging buffer, the padded size copied and the
+    /// submission.
+    fn copy_to_staging(
+        &self,
+        storage: &Storage,
+        bytes: u64,
+    ) -> Result<(Storage, u64, wgpu::SubmissionIndex)> {
         let padded = bytes.max(4).next_multiple_of(4);
-        let staging = pool::take_staging(&self.0.pool, &self.0.device, padded)?;
+        let staging = pool::take_staging(&self.0.pool, &self.0.device, &self.0.fault, padded)?;
         let copied_by = {
             let mut rec = lock(&self.0.recording);
             rec.pass = None;
@@ -980,7 +1016,11 @@ impl Gpu {
             self.submit_locked(&mut rec)
                 .expect("an encoder with the copy was just submitted")
         };
-        self.map_for_reading(staging.buffer(), 0..padded, "readback", copied_by)?;
+        Ok((staging, padded, copied_by))
+    }
+
+    /// The first `bytes` bytes of a mapped staging buffer of `padded` bytes; unmaps it.
+    fn copy_out(&self, staging: &Storage, padded: u64, bytes: u64) -> Result<Vec<u8>> {
         let out = {
             let view = staging
                 .buffer()

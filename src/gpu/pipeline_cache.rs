@@ -90,7 +90,11 @@ pub(crate) struct DiskCache {
 
 impl DiskCache {
     /// Open the cache of `device` (None where the adapter, backend or environment has none).
+    /// On wasm32 there are no files (and WebGPU has no pipeline cache): always None.
     pub(super) fn open(device: &wgpu::Device, info: &wgpu::AdapterInfo) -> Option<DiskCache> {
+        if cfg!(target_arch = "wasm32") {
+            return None;
+        }
         let path = location(info, device.features()).ok()?;
         Some(DiskCache::open_at(device, path))
     }

@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::lock;
-use crate::{Error, Result};
+use crate::Result;
 
 /// Counters of the pool (bytes are size-class bytes, i.e. what wgpu actually holds).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -173,6 +173,7 @@ fn size_class(bytes: u64) -> u64 {
 fn take_kind(
     pool: &Arc<Mutex<Pool>>,
     device: &wgpu::Device,
+    fault: &super::scope::FaultSlot,
     bytes: u64,
     cap: u64,
     kind: Kind,
@@ -205,12 +206,11 @@ fn take_kind(
                 usage,
                 mapped_at_creation: false,
             });
-            if let Some(err) = pollster::block_on(scope.pop()) {
-                return Err(Error::from_wgpu(
-                    &format!("allocating a {class}-byte buffer"),
-                    &err,
-                ));
-            }
+            super::scope::settle(
+                scope.pop(),
+                fault,
+                &format!("allocating a {class}-byte buffer"),
+            )?;
             let mut p = lock(pool);
             p.count_fixed(class);
             p.stats.bytes_in_use += class;
@@ -231,18 +231,20 @@ fn take_kind(
 pub(crate) fn take(
     pool: &Arc<Mutex<Pool>>,
     device: &wgpu::Device,
+    fault: &super::scope::FaultSlot,
     bytes: u64,
     cap: u64,
 ) -> Result<Storage> {
-    take_kind(pool, device, bytes, cap, Kind::Storage)
+    take_kind(pool, device, fault, bytes, cap, Kind::Storage)
 }
 
 pub(crate) fn take_staging(
     pool: &Arc<Mutex<Pool>>,
     device: &wgpu::Device,
+    fault: &super::scope::FaultSlot,
     bytes: u64,
 ) -> Result<Storage> {
-    take_kind(pool, device, bytes, u64::MAX, Kind::Staging)
+    take_kind(pool, device, fault, bytes, u64::MAX, Kind::Staging)
 }
 
 #[cfg(test)]

@@ -58,6 +58,32 @@ pub fn cell_logits(vae: &Vae, z: &Tensor) -> Result<Vec<Vec<f32>>> {
     Ok(out)
 }
 
+/// [`cell_logits`] without blocking: the same launches, each chunk's logits awaited.
+pub async fn cell_logits_async(vae: &Vae, z: &Tensor) -> Result<Vec<Vec<f32>>> {
+    let cfg = &vae.config;
+    let centres = cell_centres(cfg.grid_n);
+    let cells = cfg.grid_n.pow(3);
+    let mut out = Vec::with_capacity(z.shape()[0]);
+    for b in 0..z.shape()[0] {
+        let zb = z.narrow(0, b, 1)?;
+        let mut logits = Vec::with_capacity(cells);
+        for start in (0..cells).step_by(OCC_CHUNK) {
+            let end = (start + OCC_CHUNK).min(cells);
+            let q = OccupancyQuery::upload(z.gpu(), &centres[start * 3..end * 3], 1, cfg.latent_n)?;
+            let chunk = no_grad_scope(|| vae.occupancy.forward(&zb, &q))?;
+            logits.extend(chunk.to_vec_async().await?);
+        }
+        out.push(logits);
+    }
+    Ok(out)
+}
+
+/// `f` under `no_grad` (a guard that must not live across an await).
+fn no_grad_scope<T>(f: impl FnOnce() -> T) -> T {
+    let _g = no_grad();
+    f()
+}
+
 /// Gather the PoNQ of shape `b` from downloaded fields at the cells whose logit is > 0.
 pub fn gather_ponq(
     grid_n: usize,
@@ -113,7 +139,31 @@ pub fn decode(vae: &Vae, z: &Tensor) -> Result<Vec<DecodedShape>> {
         fields.normals.to_vec()?,
         fields.quadrics.to_vec()?,
     );
-    if let Some(v) = p.iter().chain(&n).chain(&q).find(|v| !v.is_finite()) {
+    assemble(vae, logits, &p, &n, &q)
+}
+
+/// [`decode`] without blocking: the same launches, every download awaited.
+pub async fn decode_async(vae: &Vae, z: &Tensor) -> Result<Vec<DecodedShape>> {
+    let cfg = &vae.config;
+    let fields: PonqFields =
+        no_grad_scope(|| vae.decode_fields(z, &crate::nn::Ctx::eval())?.to_ponq(cfg))?;
+    let logits = cell_logits_async(vae, z).await?;
+    let p = fields.points.to_vec_async().await?;
+    let n = fields.normals.to_vec_async().await?;
+    let q = fields.quadrics.to_vec_async().await?;
+    assemble(vae, logits, &p, &n, &q)
+}
+
+/// The decoded shapes from the downloaded fields and logits (refused when not finite).
+fn assemble(
+    vae: &Vae,
+    logits: Vec<Vec<f32>>,
+    p: &[f32],
+    n: &[f32],
+    q: &[f32],
+) -> Result<Vec<DecodedShape>> {
+    let cfg = &vae.config;
+    if let Some(v) = p.iter().chain(n).chain(q).find(|v| !v.is_finite()) {
         return Err(Error::input(format!(
             "the decoders produced a non-finite value ({v}): the weights are broken"
         )));
@@ -122,7 +172,7 @@ pub fn decode(vae: &Vae, z: &Tensor) -> Result<Vec<DecodedShape>> {
         .into_iter()
         .enumerate()
         .map(|(b, l)| DecodedShape {
-            ponq: gather_ponq(cfg.grid_n, cfg.k, b, &p, &n, &q, &l),
+            ponq: gather_ponq(cfg.grid_n, cfg.k, b, p, n, q, &l),
             cell_logits: l,
         })
         .collect())

@@ -10,10 +10,10 @@
 //! [`add_encoder`] makes a new file with it). Metadata `kind = "bundle"`, `latent_channels`,
 //! `latent_n`, `latent_stats`, `labels`, and where the parts came from; the config entry
 //! is `{"vae": VaeConfig, "unet": UnetConfig}`. `qemesh checkpoint-info` shows all of it.
+use crate::time::Instant;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -568,12 +568,12 @@ impl Progress {
 pub type OnProgress<'a> = &'a mut dyn FnMut(Progress) -> Result<()>;
 
 /// One decoded sample waiting for its extraction.
-struct Pending {
-    stats: SampleStats,
-    decoded: DecodedShape,
+pub(crate) struct Pending {
+    pub stats: SampleStats,
+    pub decoded: DecodedShape,
 }
 
-fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
+pub(crate) fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
     let t = Instant::now();
     let mut stats = p.stats;
     stats.active_cells = p.decoded.ponq.cells.len();

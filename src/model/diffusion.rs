@@ -442,25 +442,101 @@ pub fn sample_from(
     mut on_step: impl FnMut(usize, usize) -> Result<()>,
 ) -> Result<Tensor> {
     let _g = no_grad();
-    let sched = Schedule::from_config(&unet.config.diffusion);
-    let plan = sampler.plan(&sched)?;
-    check_sampler_inputs(unet, x_t.shape()[0], ids, labels, guidance)?;
-    let mut x = x_t;
-    for (k, c) in plan.iter().enumerate() {
-        let out = guided_forward(unet, &x, c.t, labels, guidance)?;
-        let mut eps = predicted_eps(&sched, unet.config.diffusion.prediction, c.t, &x, &out)?;
-        if let Some(clip) = clip {
-            eps = clipped_eps(&sched, c.t, &x, &eps, clip)?;
+    let mut run = Denoiser::new(unet, sampler, x_t, labels, clip, guidance, seed, ids)?;
+    while run.step()? {
+        on_step(run.done(), run.steps())?;
+    }
+    Ok(run.into_latent())
+}
+
+/// [`sample_from`] one sampler move at a time, for a caller that does something between
+/// the moves (the web build awaits the GPU there, to report progress and to cancel).
+/// Call it under `no_grad`.
+pub struct Denoiser<'a> {
+    unet: &'a Unet,
+    sched: Schedule,
+    plan: Vec<StepCoefs>,
+    labels: Option<&'a [usize]>,
+    clip: Option<&'a ClipRange>,
+    guidance: Option<Guidance>,
+    seed: u64,
+    ids: &'a [u64],
+    x: Tensor,
+    done: usize,
+}
+
+impl<'a> Denoiser<'a> {
+    /// The arguments of [`sample_from`] (checked here, before the first move).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        unet: &'a Unet,
+        sampler: &Sampler,
+        x_t: Tensor,
+        labels: Option<&'a [usize]>,
+        clip: Option<&'a ClipRange>,
+        guidance: Option<Guidance>,
+        seed: u64,
+        ids: &'a [u64],
+    ) -> Result<Self> {
+        let sched = Schedule::from_config(&unet.config.diffusion);
+        let plan = sampler.plan(&sched)?;
+        check_sampler_inputs(unet, x_t.shape()[0], ids, labels, guidance)?;
+        Ok(Denoiser {
+            unet,
+            sched,
+            plan,
+            labels,
+            clip,
+            guidance,
+            seed,
+            ids,
+            x: x_t,
+            done: 0,
+        })
+    }
+
+    /// Record the next move; false when every move was made (nothing recorded then).
+    pub fn step(&mut self) -> Result<bool> {
+        let Some(c) = self.plan.get(self.done) else {
+            return Ok(false);
+        };
+        let (unet, x) = (self.unet, &self.x);
+        let out = guided_forward(unet, x, c.t, self.labels, self.guidance)?;
+        let mut eps = predicted_eps(&self.sched, unet.config.diffusion.prediction, c.t, x, &out)?;
+        if let Some(clip) = self.clip {
+            eps = clipped_eps(&self.sched, c.t, x, &eps, clip)?;
         }
         let z = if c.sigma > 0.0 {
-            Some(sample_noise(x.gpu(), x.shape(), seed, ids, 1 + k as u64)?)
+            let stream = 1 + self.done as u64;
+            Some(sample_noise(
+                x.gpu(),
+                x.shape(),
+                self.seed,
+                self.ids,
+                stream,
+            )?)
         } else {
             None
         };
-        x = apply_step(&x, &eps, c, z.as_ref())?;
-        on_step(k + 1, plan.len())?;
+        self.x = apply_step(x, &eps, c, z.as_ref())?;
+        self.done += 1;
+        Ok(true)
     }
-    Ok(x)
+
+    /// Moves made.
+    pub fn done(&self) -> usize {
+        self.done
+    }
+
+    /// Moves in the plan.
+    pub fn steps(&self) -> usize {
+        self.plan.len()
+    }
+
+    /// The latent after the moves made (x_0 once [`Denoiser::step`] returned false).
+    pub fn into_latent(self) -> Tensor {
+        self.x
+    }
 }
 
 /// Sample the latents `ids` of a run with `seed` (initial noise from each id's stream).

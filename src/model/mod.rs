@@ -9,6 +9,7 @@ pub mod completion;
 pub mod config;
 pub mod diffusion;
 pub mod files;
+pub mod generate_async;
 pub mod info;
 pub mod inpaint;
 pub mod latents;

@@ -132,18 +132,30 @@ pub fn check_mesh(mesh: &Mesh) -> MeshCheck {
         ..Default::default()
     };
 
-    // the pair search (most of the time) runs beside the topology checks
+    let (pairs, degenerate) = beside_topology(mesh, &mut out);
+    out.intersecting_pairs = pairs;
+    out.degenerate_faces = degenerate;
+    out.self_intersecting = pairs > 0;
+    out
+}
+
+/// The pair search (most of the time) on a thread beside the topology checks.
+#[cfg(not(target_arch = "wasm32"))]
+fn beside_topology(mesh: &Mesh, out: &mut MeshCheck) -> (usize, usize) {
     std::thread::scope(|scope| {
         let intersections = scope.spawn(|| self_intersections(mesh));
-        topology(mesh, &mut out);
-        let (pairs, degenerate) = intersections
+        topology(mesh, out);
+        intersections
             .join()
-            .unwrap_or_else(|e| std::panic::resume_unwind(e));
-        out.intersecting_pairs = pairs;
-        out.degenerate_faces = degenerate;
-        out.self_intersecting = pairs > 0;
-    });
-    out
+            .unwrap_or_else(|e| std::panic::resume_unwind(e))
+    })
+}
+
+/// wasm32 has no threads: one after the other (the same results).
+#[cfg(target_arch = "wasm32")]
+fn beside_topology(mesh: &Mesh, out: &mut MeshCheck) -> (usize, usize) {
+    topology(mesh, out);
+    self_intersections(mesh)
 }
 
 /// The edges of `triangles` ascending by (min, max) vertex, each with how many faces use

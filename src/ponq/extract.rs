@@ -10,9 +10,9 @@ use super::qem::{optimal_vertex, sym3_mul_vec, Quadric4, Sym3};
 use super::tet_graph::{FaceCosts, VertexTets};
 use super::Ponq;
 use crate::geometry::Mesh;
+use crate::time::Instant;
 use glam::DVec3;
 use serde::Serialize;
-use std::time::Instant;
 
 /// Corners of the extraction domain: slightly outside [-1, 1]^3 so every point is
 /// strictly inside the hull (step 1).

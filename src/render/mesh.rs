@@ -280,9 +280,15 @@ fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result
     let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
     let out = f();
-    let invalid = pollster::block_on(validation.pop());
-    let out_of_memory = pollster::block_on(oom.pop());
-    match invalid.or(out_of_memory) {
+    let (invalid, out_of_memory) = (validation.pop(), oom.pop());
+    // On wasm32 nothing may block; there the host's uncaptured-error handler sees them.
+    #[cfg(target_arch = "wasm32")]
+    {
+        let _ = (what, invalid, out_of_memory);
+        Ok(out)
+    }
+    #[cfg(not(target_arch = "wasm32"))]
+    match pollster::block_on(invalid).or(pollster::block_on(out_of_memory)) {
         Some(e) => Err(Error::from_wgpu(what, &e)),
         None => Ok(out),
     }

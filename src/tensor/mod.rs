@@ -165,6 +165,15 @@ impl Tensor {
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 
+    /// [`Tensor::to_vec`] without blocking (awaited; the web build's download).
+    pub async fn to_vec_async(&self) -> Result<Vec<f32>> {
+        let bytes = self
+            .gpu()
+            .read_async(self.storage(), self.numel() as u64 * 4)
+            .await?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
     /// The value of a one-element tensor.
     pub fn item(&self) -> Result<f32> {
         if self.numel() != 1 {

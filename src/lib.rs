@@ -61,6 +61,8 @@ pub mod testing;
 mod time;
 #[allow(missing_docs)]
 pub mod train;
+#[cfg(target_arch = "wasm32")]
+pub mod web;
 
 /// The wgpu this crate is built against: a host passes its own `wgpu::Device` and `Queue`,
 /// which must come from this version (`qemesh::wgpu::...` names it without guessing).

@@ -64,8 +64,10 @@ pub(super) fn create(_filter: Option<&str>) -> Result<Gpu> {
 
 /// A device on the adapter a WebGPU implementation (a browser, Deno) prefers for high
 /// performance, with that adapter's own limits and the features of [`WANTED_FEATURES`]
-/// it has (on the web usually none but `shader-f16` and `timestamp-query`).
-pub(super) async fn create_async() -> Result<Gpu> {
+/// it has (on the web usually none but `shader-f16` and `timestamp-query`); with
+/// `webgpu_defaults`, WebGPU's default limits and no optional feature instead (what
+/// every WebGPU implementation must offer, to measure what they cost).
+pub(super) async fn create_async(webgpu_defaults: bool) -> Result<Gpu> {
     let instance = instance();
     let adapter = instance
         .request_adapter(&wgpu::RequestAdapterOptions {
@@ -82,15 +84,17 @@ pub(super) async fn create_async() -> Result<Gpu> {
             )
         })?;
     let info = adapter.get_info();
-    let (device, queue) = adapter
-        .request_device(&device_descriptor(&adapter))
-        .await
-        .map_err(|e| {
-            Error::gpu_kind(
-                GpuError::Unavailable,
-                format!("creating a device on {}: {e}", info.name),
-            )
-        })?;
+    let mut descriptor = device_descriptor(&adapter);
+    if webgpu_defaults {
+        descriptor.required_limits = wgpu::Limits::default();
+        descriptor.required_features = wgpu::Features::empty();
+    }
+    let (device, queue) = adapter.request_device(&descriptor).await.map_err(|e| {
+        Error::gpu_kind(
+            GpuError::Unavailable,
+            format!("creating a device on {}: {e}", info.name),
+        )
+    })?;
     Ok(Gpu::assemble(device, queue, info, true, None))
 }
 

@@ -251,7 +251,13 @@ impl Gpu {
     /// own limits and the features of [`WANTED_FEATURES`] it has. The web build's way to a
     /// device ([`Gpu::new`] blocks).
     pub async fn new_async() -> Result<Gpu> {
-        device::create_async().await
+        device::create_async(false).await
+    }
+
+    /// [`Gpu::new_async`] with WebGPU's default limits and no optional feature: the
+    /// least any WebGPU implementation offers (to measure what the defaults cost).
+    pub async fn new_async_with_webgpu_defaults() -> Result<Gpu> {
+        device::create_async(true).await
     }
 
     /// Like [`Gpu::new`] with an explicit adapter-name filter (None: first adapter).

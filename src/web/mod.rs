@@ -75,14 +75,19 @@ fn js_message(message: &str) -> JsValue {
 
 #[wasm_bindgen]
 impl Qemesh {
-    /// `await Qemesh.load(bundleBytes)`: a WebGPU device (the adapter the browser prefers
-    /// for high performance, with its own limits) and the weights of a bundle file's bytes
-    /// (`weights/default.safetensors`). Rejects without WebGPU or with a bad file.
-    pub async fn load(bundle: Vec<u8>) -> Result<Qemesh, JsValue> {
+    /// `await Qemesh.load(bundleBytes, {limits})`: a WebGPU device (the adapter the browser
+    /// prefers for high performance, with its own limits; `limits: "default"`: WebGPU's
+    /// default limits and no optional feature instead) and the weights of a bundle file's
+    /// bytes (`weights/default.safetensors`). Rejects without WebGPU or with a bad file.
+    pub async fn load(bundle: Vec<u8>, options: JsValue) -> Result<Qemesh, JsValue> {
         std::panic::set_hook(Box::new(|info| {
             console_error(&format!("qemesh panicked: {info}"))
         }));
-        let gpu = Gpu::new_async().await.map_err(|e| js_error(&e))?;
+        let gpu = match options::limits(&options).map_err(|e| js_message(&e))? {
+            options::Limits::Adapter => Gpu::new_async().await,
+            options::Limits::WebGpuDefaults => Gpu::new_async_with_webgpu_defaults().await,
+        }
+        .map_err(|e| js_error(&e))?;
         let bundle = Bundle::from_bytes(&gpu, BUNDLE_NAME, &bundle).map_err(|e| js_error(&e))?;
         // the uploads and allocations ran: a device fault shows now, not at the first click
         gpu.sync_async().await.map_err(|e| js_error(&e))?;
@@ -123,6 +128,7 @@ impl Qemesh {
             "maxComputeWorkgroupStorageSize": l.max_compute_workgroup_storage_size,
             "maxComputeInvocationsPerWorkgroup": l.max_compute_invocations_per_workgroup,
             "kernels": format!("{caps:?}"),
+            "bytesAllocated": gpu.pool_stats().bytes_allocated,
         })
         .to_string()
     }

@@ -1,4 +1,5 @@
-//! The JS options object of `Qemesh.generate`, checked: `{category, seed, steps}`.
+//! The JS options objects, checked: `Qemesh.load`'s `{limits}` and `Qemesh.generate`'s
+//! `{category, seed, steps}`.
 use js_sys::Reflect;
 use wasm_bindgen::JsValue;
 
@@ -68,4 +69,38 @@ fn integer(v: &JsValue, name: &str, lo: f64, hi: f64) -> Result<Option<f64>, Str
         ));
     }
     Ok(Some(x))
+}
+
+/// Which limits `Qemesh.load` asks the adapter for.
+pub(super) enum Limits {
+    /// The adapter's own (the default).
+    Adapter,
+    /// WebGPU's defaults and no optional feature.
+    WebGpuDefaults,
+}
+
+/// `{limits?: "adapter" | "default"}` (or nothing).
+pub(super) fn limits(value: &JsValue) -> Result<Limits, String> {
+    if value.is_undefined() || value.is_null() {
+        return Ok(Limits::Adapter);
+    }
+    if !value.is_object() {
+        return Err(
+            "Qemesh.load(bytes, options): options must be an object like {limits: \"default\"}"
+                .into(),
+        );
+    }
+    let v = Reflect::get(value, &JsValue::from_str("limits")).unwrap_or(JsValue::UNDEFINED);
+    match v.as_string().as_deref() {
+        _ if v.is_undefined() || v.is_null() => Ok(Limits::Adapter),
+        Some("adapter") => Ok(Limits::Adapter),
+        Some("default") => Ok(Limits::WebGpuDefaults),
+        _ => Err(format!(
+            "Qemesh.load(bytes, options): limits must be \"adapter\" or \"default\", not {}",
+            js_sys::JSON::stringify(&v)
+                .ok()
+                .and_then(|s| s.as_string())
+                .unwrap_or_default()
+        )),
+    }
 }

@@ -60,7 +60,9 @@ const denoising = seen.filter((p) => p.stage === "denoising").map((p) => p.step)
 check(same(denoising, [...Array(steps + 1).keys()]), `progress after every step: ${denoising}`);
 check(same(seen.slice(-3).map((p) => p.stage), ["decoding", "extracting", "done"]) && seen.at(-1).fraction === 1, "then decoding, extracting, done");
 
+const warmStart = performance.now();
 const b = await q.generate(options);
+const warmMs = performance.now() - warmStart;
 check(same(a.positions, b.positions) && same(a.indices, b.indices) && same(a.glb, b.glb), "the same seed: the same bytes");
 const c = await q.generate({ ...options, seed: seed + 1 });
 check(!same(a.positions, c.positions), `seed ${seed + 1}: another mesh (valid ${c.valid})`);
@@ -78,12 +80,28 @@ await rejects(q.generate(options, () => { throw new Error("boom"); }), /onProgre
 const d = await q.generate(options);
 check(same(a.positions, d.positions), "after the cancel and the errors: the same mesh again");
 
+// WebGPU's default limits and no optional feature: what every implementation offers
+await rejects(Qemesh.load(bundle, { limits: "huge" }), /limits must be/, "load with unknown limits");
+const plain = await Qemesh.load(bundle, { limits: "default" });
+const plainInfo = JSON.parse(plain.adapterInfo());
+await plain.generate(options); // compiles its pipelines
+const plainStart = performance.now();
+const e = await plain.generate(options);
+const plainMs = performance.now() - plainStart;
+check(e.valid, `with WebGPU's default limits (${plainInfo.maxComputeWorkgroupStorageSize} B workgroup storage, ${plainInfo.maxStorageBufferBindingSize} B bindings): a valid solid, ${same(a.glb, e.glb) ? "the same bytes" : "other bytes"}`);
+
 const report = {
   steps, category, seed,
   adapter,
   ms_load: loaded - started,
   ms_first_mesh: firstMesh - started,
   timings: a.timings,
+  // the same generation again in this process: its pipelines are compiled
+  ms_warm_generate: warmMs,
+  warm_timings: b.timings,
+  ms_extract_min: Math.min(a.timings.extractMs, b.timings.extractMs, d.timings.extractMs),
+  bytes_allocated: JSON.parse(q.adapterInfo()).bytesAllocated,
+  webgpu_defaults: { ms_warm_generate: plainMs, same_bytes: same(a.glb, e.glb), adapter: plainInfo, timings: e.timings },
   vertices: a.vertices, triangles: a.triangles, valid: a.valid,
 };
 console.log("deno:", JSON.stringify(report));

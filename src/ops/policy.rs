@@ -226,7 +226,26 @@ pub fn conv_weight_grad_co_block(c_out: usize) -> usize {
 fn cpu_threads() -> usize {
     // Read once: on Linux it reads the affinity mask and the cgroup's CPU quota.
     static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *THREADS.get_or_init(|| std::thread::available_parallelism().map_or(1, |t| t.get()))
+    *THREADS.get_or_init(|| {
+        std::thread::available_parallelism().map_or_else(|_| web_threads(), |t| t.get())
+    })
+}
+
+/// wasm32 has no threads of its own, but a CPU adapter under the browser runs on the
+/// machine's cores: `navigator.hardwareConcurrency` (1 where absent).
+#[cfg(target_arch = "wasm32")]
+fn web_threads() -> usize {
+    let navigator = js_sys::Reflect::get(&js_sys::global(), &"navigator".into());
+    navigator
+        .and_then(|n| js_sys::Reflect::get(&n, &"hardwareConcurrency".into()))
+        .ok()
+        .and_then(|v| v.as_f64())
+        .map_or(1, |n| (n as usize).clamp(1, 256))
+}
+
+#[cfg(not(target_arch = "wasm32"))]
+fn web_threads() -> usize {
+    1
 }
 
 /// The device's variant family: as set on it, else (a [`Gpu::new`] device) from

@@ -84,7 +84,7 @@ check(same(a.positions, d.positions), "after the cancel and the errors: the same
 await rejects(Qemesh.load(bundle, { limits: "huge" }), /limits must be/, "load with unknown limits");
 const plain = await Qemesh.load(bundle, { limits: "default" });
 const plainInfo = JSON.parse(plain.adapterInfo());
-await plain.generate(options); // compiles its pipelines
+const plainFirst = await plain.generate(options); // compiles its pipelines
 const plainStart = performance.now();
 const e = await plain.generate(options);
 const plainMs = performance.now() - plainStart;
@@ -100,6 +100,8 @@ const report = {
   ms_warm_generate: warmMs,
   warm_timings: b.timings,
   ms_extract_min: Math.min(a.timings.extractMs, b.timings.extractMs, d.timings.extractMs),
+  // the same mesh's extraction, snap and check, five times (wasm's geometry speed)
+  ms_extract_all: [a, b, d, e, plainFirst].map((m) => m.timings.extractMs),
   bytes_allocated: JSON.parse(q.adapterInfo()).bytesAllocated,
   webgpu_defaults: { ms_warm_generate: plainMs, same_bytes: same(a.glb, e.glb), adapter: plainInfo, timings: e.timings },
   vertices: a.vertices, triangles: a.triangles, valid: a.valid,

@@ -105,6 +105,13 @@ export class Viewer {
       return b;
     };
     if (this.mesh) for (const b of [this.mesh.position, this.mesh.normal, this.mesh.index]) b.destroy();
+    // orbit about the centre of the bounding box
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    for (let i = 0; i < positions.length; i++) {
+      lo[i % 3] = Math.min(lo[i % 3], positions[i]);
+      hi[i % 3] = Math.max(hi[i % 3], positions[i]);
+    }
+    this.centre = lo.map((l, k) => (l + hi[k]) / 2);
     this.mesh = {
       position: buffer(positions, GPUBufferUsage.VERTEX),
       normal: buffer(normals, GPUBufferUsage.VERTEX),
@@ -130,7 +137,10 @@ export class Viewer {
   draw() {
     this.targets();
     const aspect = this.canvas.width / this.canvas.height;
-    const mvp = multiply(perspective(0.8, aspect, 0.1, 50), orbit(this.yaw, this.pitch, this.distance));
+    const [cx, cy, cz] = this.centre ?? [0, 0, 0];
+    const recentre = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, -cx, -cy, -cz, 1];
+    const view = multiply(orbit(this.yaw, this.pitch, this.distance), recentre);
+    const mvp = multiply(perspective(0.8, aspect, 0.1, 50), view);
     // a headlight: the direction to the camera is the third row of the orbit's rotation
     const cp = Math.cos(this.pitch);
     const toCamera = [Math.sin(this.yaw) * cp, -Math.sin(this.pitch), Math.cos(this.yaw) * cp];

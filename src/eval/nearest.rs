@@ -37,6 +37,9 @@ struct Soa {
     x: Vec<f64>,
     y: Vec<f64>,
     z: Vec<f64>,
+    /// Points before the padding (read by the x86-64 kernel; the portable one pads B's
+    /// columns itself).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     len: usize,
 }
 
@@ -44,6 +47,7 @@ struct Soa {
 const CHUNK: usize = 4;
 /// Rows of A per pass over B: each loaded chunk of B feeds this many rows, and the column
 /// minima are loaded and stored once per pass.
+#[cfg(target_arch = "x86_64")]
 const ROWS: usize = 4;
 
 impl Soa {

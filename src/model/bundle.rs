@@ -469,7 +469,7 @@ impl Default for GenerateOptions {
 /// Figures of one generated sample (a row of samples.json). The denoising and decoding
 /// times are the sample's batch's divided by its size; the extraction time is its own
 /// (extraction, float32 snap and the exact check).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct SampleStats {
     pub seed: u64,
     pub id: u64,
@@ -569,24 +569,36 @@ impl Progress {
 pub type OnProgress<'a> = &'a mut dyn FnMut(Progress) -> Result<()>;
 
 /// One decoded sample waiting for its extraction.
-pub(crate) struct Pending {
+struct Pending {
     pub stats: SampleStats,
     pub decoded: DecodedShape,
 }
 
-pub(crate) fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
+fn extract_one(p: Pending, opts: &ExtractOptions) -> Result<GeneratedShape> {
+    finish_sample(p.stats, &p.decoded, opts)
+}
+
+/// A decoded sample made a mesh, the one rule of every generation path (`sample`,
+/// `complete`, the training's sample check): extract the PoNQ, snap it to float32 as it
+/// will be written and judge that mesh. `stats` gets the mesh's figures, validity and
+/// extraction time; a sample without a surface gets a note instead of a mesh.
+pub fn finish_sample(
+    stats: SampleStats,
+    decoded: &DecodedShape,
+    opts: &ExtractOptions,
+) -> Result<GeneratedShape> {
     let t = Instant::now();
-    let mut stats = p.stats;
-    stats.active_cells = p.decoded.ponq.cells.len();
+    let mut stats = stats;
+    stats.active_cells = decoded.ponq.cells.len();
     let mut out = GeneratedShape {
         stats,
         mesh: None,
         check: None,
     };
-    if p.decoded.ponq.cells.is_empty() {
+    if decoded.ponq.cells.is_empty() {
         out.stats.note = Some("no active cell: D_occ found no surface".into());
     } else {
-        let (mesh, _) = extract(&p.decoded.ponq, opts);
+        let (mesh, _) = extract(&decoded.ponq, opts);
         if mesh.triangles.is_empty() {
             out.stats.note = Some("the extraction came out empty".into());
         } else {

@@ -6,9 +6,9 @@
 use super::bridge;
 use super::bundle::{
     self, check_batch, check_cycle, empty_stats, sample_label, Bundle, GenerateOptions,
-    GeneratedShape, Pending, Progress, Stage,
+    GeneratedShape, Progress, Stage,
 };
-use super::diffusion::{sample_noise, Denoiser};
+use super::diffusion::{sample_noise, ClipRange, Denoiser};
 use crate::tensor::no_grad;
 use crate::time::Instant;
 use crate::Result;
@@ -42,7 +42,7 @@ pub async fn generate_one(
     report(Stage::Denoising, 0, 0)?;
     let t = Instant::now();
     let clip = match opts.clip_x0 {
-        true => Some(bundle.stats.clip_range(&gpu)?),
+        true => Some(ClipRange::of_latents(&gpu, &bundle.stats)?),
         false => None,
     };
     let x_t = sample_noise(&gpu, &[1, c, n, n, n], opts.seed, &ids, 0)?;
@@ -72,7 +72,7 @@ pub async fn generate_one(
     stats.ms_denoise = ms_denoise;
     stats.ms_decode = t.elapsed().as_secs_f64() * 1e3;
     report(Stage::Extracting, 0, 0)?;
-    let shape = bundle::extract_one(Pending { stats, decoded }, &opts.extract)?;
+    let shape = bundle::finish_sample(stats, &decoded, &opts.extract)?;
     // the work is finished: a cancel that arrives now does not throw it away
     let _ = report(Stage::Done, 0, 1);
     Ok(shape)

@@ -16,6 +16,7 @@ use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
+use crate::model::bundle::{finish_sample, SampleStats};
 use crate::model::config::UnetConfig;
 use crate::model::diffusion::{q_sample, sample, target, ClipRange, Sampler, Schedule};
 pub use crate::model::files::{
@@ -28,8 +29,7 @@ use crate::nn::store::{AdamWConfig, StoreAdamW, StoreEma};
 use crate::nn::streams;
 use crate::nn::Ctx;
 use crate::ops;
-use crate::ponq::check::check_mesh;
-use crate::ponq::extract::{extract, ExtractOptions};
+use crate::ponq::extract::ExtractOptions;
 use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
 
@@ -156,7 +156,8 @@ fn load_latents(
 }
 
 /// Sample `count` latents with `unet` (DDIM, `steps`), decode them with `vae` and count the
-/// valid solids.
+/// valid solids, judged as `sample` judges them: the float32 mesh as written
+/// ([`finish_sample`]).
 pub fn sample_check(
     unet: &Unet,
     vae: &Vae,
@@ -185,10 +186,8 @@ pub fn sample_check(
     let z = stats.denormalize(&x)?;
     let mut valid = 0usize;
     for d in bridge::decode(vae, &z)? {
-        if !d.ponq.cells.is_empty() {
-            let (mesh, _) = extract(&d.ponq, &ExtractOptions::default());
-            valid += (mesh.num_triangles() > 0 && check_mesh(&mesh).is_valid_solid()) as usize;
-        }
+        let shape = finish_sample(SampleStats::default(), &d, &ExtractOptions::default())?;
+        valid += shape.stats.valid as usize;
     }
     Ok(valid as f64 / count.max(1) as f64)
 }

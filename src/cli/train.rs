@@ -25,7 +25,7 @@ fn start() -> Result<(Option<Group>, Gpu)> {
     }
     let gpu = match Gpu::new() {
         Ok(g) => g,
-        Err(e) => fail(&group, e),
+        Err(e) => fail(&group, &e),
     };
     eprintln!(
         "rank {} of {} (local rank {local}): adapter {}",
@@ -60,7 +60,7 @@ fn launched_ranks() -> Option<usize> {
 /// A rank's failure ends every rank of the job (the others would wait for it in the next
 /// gradient sum), after printing which rank failed and why.
 #[cfg(feature = "mpi")]
-fn fail(group: &Group, e: crate::Error) -> ! {
+fn fail(group: &Group, e: &crate::Error) -> ! {
     eprintln!("error on rank {} of {}: {e}", group.rank(), group.size());
     crate::train::dist::abort(2)
 }
@@ -71,7 +71,7 @@ fn ranked<T>(group: Option<&Group>, r: Result<T>) -> Result<T> {
     #[cfg(feature = "mpi")]
     if let (Some(g), Err(e)) = (group, &r) {
         if g.size() > 1 {
-            fail(g, crate::Error::config(e.to_string()))
+            fail(g, e)
         }
     }
     let _ = group;

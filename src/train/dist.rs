@@ -276,7 +276,8 @@ impl Ranks {
 }
 
 /// A checkpoint's note of the world size it was written at (the data order and noise do
-/// not depend on it, so a run may resume at any size that divides its batch).
+/// not depend on it, and uneven shares are weighted exactly, so a run may resume at any
+/// size up to its batch).
 pub fn note_world(meta: &mut std::collections::BTreeMap<String, String>, r: Option<&Ranks>) {
     let size = r.map_or(1, |r| r.group.size());
     meta.insert("world_size".into(), size.to_string());
@@ -359,16 +360,21 @@ pub fn local_rank_from_env() -> Option<usize> {
 }
 
 /// The adapter filter of rank `local` on its node: `QEMESH_ADAPTER` when set (every rank
-/// uses it), else the `local`-th GPU (`#index` among the adapters wgpu lists, CPU adapters
-/// left out) when the node has one per rank at least, else `None` (the default choice).
+/// uses it), else GPU `local mod G` of the node's G GPUs (`#index` among the adapters wgpu
+/// lists) when it has more than one, else `None` (the default choice). A GPU counts once:
+/// only the adapters of the first GPU's backend are counted, since wgpu lists the same
+/// card under Vulkan and again under GL, and CPU adapters are left out.
 pub fn adapter_filter(local: usize) -> Option<String> {
     if let Ok(f) = std::env::var("QEMESH_ADAPTER") {
         return Some(f);
     }
-    let gpus: Vec<usize> = crate::gpu::list_adapters()
+    let adapters = crate::gpu::list_adapters();
+    let is_gpu = |a: &crate::gpu::AdapterSummary| a.info.device_type != wgpu::DeviceType::Cpu;
+    let backend = adapters.iter().find(|a| is_gpu(a)).map(|a| a.info.backend);
+    let gpus: Vec<usize> = adapters
         .iter()
         .enumerate()
-        .filter(|(_, a)| a.info.device_type != wgpu::DeviceType::Cpu)
+        .filter(|(_, a)| is_gpu(a) && Some(a.info.backend) == backend)
         .map(|(i, _)| i)
         .collect();
     (gpus.len() > 1).then(|| format!("#{}", gpus[local % gpus.len()]))

@@ -184,7 +184,8 @@ fn add_partial(
         });
         if (target.rows, target.cols) != (rows, cols) {
             return Err(bad(format!(
-                "matrix {name} is {rows}×{cols}, other partials'"
+                "matrix {name} is {rows}×{cols}, other partials' {}×{}",
+                target.rows, target.cols
             )));
         }
         for entry in m["entries"].as_array().into_iter().flatten() {

@@ -794,7 +794,8 @@ impl Gpu {
         };
         if cfg!(target_arch = "wasm32") {
             return Err(Error::gpu(
-                "a blocking GPU wait (Gpu::read, Gpu::sync, a profile) is not possible on                  wasm32: use the async calls (Gpu::read_async, Gpu::sync_async, qemesh::web)",
+                "a blocking GPU wait (Gpu::read, Gpu::sync, a profile) is not possible on \
+                 wasm32: use the async calls (Gpu::read_async, Gpu::sync_async, qemesh::web)",
             ));
         }
         self.0

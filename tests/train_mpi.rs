@@ -379,7 +379,9 @@ fn signal_rank_one(dir: &Path, out: &Path, signal: &str) -> (bool, String) {
             out.to_str().unwrap(),
         ])
         .args(["--val-every", "1000000", "--no-progress"])
-        .env("QEMESH_MPI_TIMEOUT", "5")
+        // long enough that two ranks compiling their pipelines on a loaded 2-core machine
+        // do not drift apart by that much before step 2, short enough to keep the test quick
+        .env("QEMESH_MPI_TIMEOUT", "15")
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -430,7 +432,7 @@ fn a_dead_or_stuck_rank_ends_the_job_instead_of_hanging_it() {
     let (ok, err) = signal_rank_one(&dir, &dir.join("stopped"), "STOP");
     assert!(!ok, "the job succeeded with rank 1 stopped:\n{err}");
     assert!(
-        err.contains("did not join the gradient sum within 5 s"),
+        err.contains("did not join the gradient sum within 15 s"),
         "no watchdog message:\n{err}"
     );
 }

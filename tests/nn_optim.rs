@@ -321,6 +321,33 @@ fn ema_follows_the_weights_with_its_decay() {
         );
     }
     assert!(Ema::new(&refs, 1.5).is_err());
+    // Warmed up, update n uses min(decay, (1 + n) / (10 + n)): 0.1, then 2/11, ...
+    let w = Parameter::new(g, "w", &[2], &[0.0, 4.0]).unwrap();
+    let mut warm = Ema::new(&[&w], 0.998).unwrap();
+    warm.warmup = true;
+    let mut want = [0.0f64, 4.0];
+    for (n, v) in [[1.0f32, 2.0], [3.0, -1.0], [5.0, 0.5]].iter().enumerate() {
+        let d = (1.0 + n as f64) / (10.0 + n as f64);
+        assert!((warm.current_decay() as f64 - d).abs() < 1e-7);
+        w.load(v).unwrap();
+        warm.update(&[&w]).unwrap();
+        for (s, &x) in want.iter_mut().zip(v) {
+            *s = d * *s + (1.0 - d) * x as f64;
+        }
+    }
+    assert_close(
+        &warm.shadow("w").unwrap().to_vec().unwrap(),
+        &as_f32(&want),
+        1e-6,
+        1e-6,
+        "warmed-up decay",
+    );
+    warm.updates = 10_000;
+    assert_eq!(
+        warm.current_decay(),
+        0.998,
+        "the decay takes over late in a run"
+    );
     // The default decay barely moves after one update.
     let w = Parameter::new(g, "w", &[3], &[1.0, 2.0, 3.0]).unwrap();
     let mut slow = Ema::new(&[&w], qemesh::nn::ema::DEFAULT_DECAY).unwrap();

@@ -26,6 +26,11 @@ pub struct Ema {
     pub decay: f32,
     /// Updates applied.
     pub updates: u64,
+    /// Warm the decay up: update n (from 0) uses min(decay, (1 + n) / (10 + n)), so an
+    /// average begun at initialisation forgets the untrained weights within the run
+    /// (with decay 0.998 alone, 800 updates still leave them a fifth of the weight); the
+    /// window grows with the run until the decay itself takes over (n ≈ 4500 at 0.998).
+    pub warmup: bool,
     shadows: Vec<Shadow>,
 }
 
@@ -63,6 +68,7 @@ impl Ema {
         Ok(Ema {
             decay,
             updates: 0,
+            warmup: false,
             shadows,
         })
     }
@@ -87,11 +93,21 @@ impl Ema {
         Ok(())
     }
 
+    /// The decay the next update uses (see [`Ema::warmup`]).
+    pub fn current_decay(&self) -> f32 {
+        let n = self.updates as f64;
+        match self.warmup {
+            true => self.decay.min(((1.0 + n) / (10.0 + n)) as f32),
+            false => self.decay,
+        }
+    }
+
     /// Move every shadow toward its parameter's current value.
     pub fn update(&mut self, params: &[&Parameter]) -> Result<()> {
         self.check(params, "update")?;
+        let decay = self.current_decay();
         for (p, s) in params.iter().zip(&self.shadows) {
-            kernels::ema_update(&s.value, &p.tensor(), self.decay)?;
+            kernels::ema_update(&s.value, &p.tensor(), decay)?;
         }
         self.updates += 1;
         // Submit now (like AdamW::step), so every training step leaves the recording queue

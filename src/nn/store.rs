@@ -382,6 +382,11 @@ pub struct StoreEma {
 }
 
 impl StoreEma {
+    /// The same average with its decay warmed up ([`Ema::warmup`]).
+    pub fn with_warmup(mut self) -> StoreEma {
+        self.inner.warmup = true;
+        self
+    }
     pub fn update(&mut self) -> Result<()> {
         let params: Vec<&Parameter> = self.vars.iter().map(|v| &v.param).collect();
         self.inner.update(&params)

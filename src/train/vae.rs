@@ -592,7 +592,8 @@ fn weight_average(
     if cfg.train.ema_decay <= 0.0 {
         return Ok(None);
     }
-    let mut ema = vae.store.ema(cfg.train.ema_decay)?;
+    // warmed up: a run from scratch must not keep its untrained weights in the average
+    let mut ema = vae.store.ema(cfg.train.ema_decay)?.with_warmup();
     if let Some(ck) = resumed {
         if ema.in_checkpoint(ck) && ck.metadata.contains_key(EMA_UPDATES_KEY) {
             ema.load_state(ck)?;

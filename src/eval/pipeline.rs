@@ -270,7 +270,60 @@ pub fn evaluate_with(
     source: &Matrices,
 ) -> Result<Evaluation> {
     let started = Instant::now();
+    let (params, ref_params) = cloud_params(config);
+    if config.points == 0 {
+        return Err(Error::config("--points must be at least 1"));
+    }
+    let sets = load_sets(config, progress, &params, &ref_params)?;
     let mut timings = serde_json::Map::new();
+    timings.insert("load".into(), started.elapsed().as_secs_f64().into());
+    let fingerprint = fingerprint_of(config, &params, &sets);
+    let merged: Option<Merged> = match source {
+        Matrices::Merge(dir) => Some(super::shard::merge_partials(dir, &fingerprint)?),
+        _ => None,
+    };
+    let mut run = Scoring {
+        config,
+        progress,
+        source,
+        merged,
+        sizes: (sets.generated.len(), sets.reference.len()),
+        computed: Vec::new(),
+        notes: Vec::new(),
+        timings,
+    };
+    let mut report = EvalReport {
+        nna_ideal: super::metrics::nna_ideal(sets.generated.len(), sets.reference.len()),
+        ..Default::default()
+    };
+    point_cloud_scores(&mut run, &sets, &mut report)?;
+    if config.metrics.lfd {
+        lfd_scores(&mut run, &sets, &mut report)?;
+    }
+    // JSD and the mesh rates need whole sets, which a shard does not score
+    let sharded = matches!(source, Matrices::Shard(..));
+    if config.metrics.jsd && !sharded {
+        let t = Instant::now();
+        let g: Vec<&[[f32; 3]]> = sets.generated.iter().map(|s| s.points.as_slice()).collect();
+        let r: Vec<&[[f32; 3]]> = sets.reference.iter().map(|s| s.points.as_slice()).collect();
+        report.jsd = Some(jsd_sets(&g, &r)?);
+        run.timed("jsd", t);
+    }
+    if config.metrics.mesh && !sharded {
+        mesh_rates(&mut run, &sets, &mut report);
+    }
+    run.timed("total", started);
+    report.protocol = protocol_json(config, &params, &sets, source, &run.notes, run.timings);
+    Ok(Evaluation {
+        report,
+        computed: run.computed,
+        fingerprint,
+    })
+}
+
+/// How the generated and the reference shapes are sampled (the reference may be sampled
+/// on its outer surface only).
+fn cloud_params(config: &EvalConfig) -> (CloudParams, CloudParams) {
     let params = CloudParams {
         points: config.points,
         seed: config.seed,
@@ -282,30 +335,58 @@ pub fn evaluate_with(
         outer_surface: config.reference_outer_surface,
         ..params
     };
-    if config.points == 0 {
-        return Err(Error::config("--points must be at least 1"));
-    }
-    let gen_files = list_shape_files(&config.generated)?;
-    let mut ref_failures = Vec::new();
-    let (ref_files, ref_source) = if is_prepared(&config.reference) {
+    (params, ref_params)
+}
+
+/// Both sets, loaded, and what failed to load.
+struct Sets {
+    generated: Vec<Shape>,
+    gen_failures: Vec<LoadFailure>,
+    reference: Vec<Shape>,
+    ref_failures: Vec<LoadFailure>,
+    /// Where the reference's files came from, for the report.
+    ref_source: String,
+}
+
+/// The reference's files: a prepared folder's split (its missing sources are failures),
+/// or every shape file of a plain folder; and how they were found.
+fn reference_files(config: &EvalConfig) -> Result<(Vec<PathBuf>, String, Vec<LoadFailure>)> {
+    let mut failures = Vec::new();
+    if is_prepared(&config.reference) {
         let split = config.split.clone().unwrap_or_else(|| "test".to_string());
         let mut files = Vec::new();
         for r in split_sources(&config.reference, &split)? {
             match r {
                 Ok(p) => files.push(p),
-                Err((path, error)) => ref_failures.push(LoadFailure { path, error }),
+                Err((path, error)) => failures.push(LoadFailure { path, error }),
             }
         }
-        (files, format!("prepared data, split {split}"))
-    } else {
-        if let Some(split) = &config.split {
-            return Err(Error::config(format!(
-                "--split {split}: {} is a plain folder (no manifest.json or split files)",
-                config.reference.display()
-            )));
-        }
-        (list_shape_files(&config.reference)?, "folder".to_string())
-    };
+        return Ok((files, format!("prepared data, split {split}"), failures));
+    }
+    if let Some(split) = &config.split {
+        return Err(Error::config(format!(
+            "--split {split}: {} is a plain folder (no manifest.json or split files)",
+            config.reference.display()
+        )));
+    }
+    Ok((
+        list_shape_files(&config.reference)?,
+        "folder".to_string(),
+        failures,
+    ))
+}
+
+/// Load both sets (with a progress phase each), note every file skipped, and refuse an
+/// empty set.
+fn load_sets(
+    config: &EvalConfig,
+    progress: &dyn Progress,
+    params: &CloudParams,
+    ref_params: &CloudParams,
+) -> Result<Sets> {
+    let gen_files = list_shape_files(&config.generated)?;
+    let (ref_files, ref_source, mut ref_failures) = reference_files(config)?;
+    // LFD and the mesh rates need the generated meshes, LFD the reference's too
     let keep_gen_mesh = config.metrics.lfd || config.metrics.mesh;
     let load = |files: &[PathBuf], params: &CloudParams, keep: bool, label: &str| {
         let phase = progress.phase(label, files.len() as u64);
@@ -313,32 +394,37 @@ pub fn evaluate_with(
         phase.finish();
         r
     };
-    let (generated, gen_failures) = load(&gen_files, &params, keep_gen_mesh, "load generated");
-    let (reference, more_ref_failures) = load(
-        &ref_files,
-        &ref_params,
-        config.metrics.lfd,
-        "load reference",
-    );
+    let (generated, gen_failures) = load(&gen_files, params, keep_gen_mesh, "load generated");
+    let (reference, more_ref_failures) =
+        load(&ref_files, ref_params, config.metrics.lfd, "load reference");
     ref_failures.extend(more_ref_failures);
     for f in gen_failures.iter().chain(&ref_failures) {
         progress.note(&format!("skipped {}: {}", f.path.display(), f.error));
     }
-    if generated.is_empty() {
-        return Err(Error::config(format!(
-            "no usable shape in {}",
-            config.generated.display()
-        )));
+    for (set, dir) in [
+        (&generated, &config.generated),
+        (&reference, &config.reference),
+    ] {
+        if set.is_empty() {
+            return Err(Error::config(format!(
+                "no usable shape in {}",
+                dir.display()
+            )));
+        }
     }
-    if reference.is_empty() {
-        return Err(Error::config(format!(
-            "no usable shape in {}",
-            config.reference.display()
-        )));
-    }
-    timings.insert("load".into(), started.elapsed().as_secs_f64().into());
+    Ok(Sets {
+        generated,
+        gen_failures,
+        reference,
+        ref_failures,
+        ref_source,
+    })
+}
+
+/// What every shard of an evaluation and its merge must agree on.
+fn fingerprint_of(config: &EvalConfig, params: &CloudParams, sets: &Sets) -> serde_json::Value {
     let names = |s: &[Shape]| s.iter().map(|x| x.name.clone()).collect::<Vec<_>>();
-    let fingerprint = serde_json::json!({
+    serde_json::json!({
         "metrics": config.metrics.names(),
         "points": config.points,
         "seed": config.seed,
@@ -346,21 +432,62 @@ pub fn evaluate_with(
         "normalize_point_clouds": params.cloud_normalize.name(),
         "emd": match config.emd { EmdVariant::Approx => "approx", EmdVariant::Exact => "exact" },
         "reference_surface": if config.reference_outer_surface { "outer" } else { "all" },
-        "generated": names(&generated),
-        "reference": names(&reference),
-    });
-    let sharded = matches!(source, Matrices::Shard(..));
-    let merged: Option<Merged> = match source {
-        Matrices::Merge(dir) => Some(super::shard::merge_partials(dir, &fingerprint)?),
-        _ => None,
-    };
-    let mut computed = Vec::new();
+        "generated": names(&sets.generated),
+        "reference": names(&sets.reference),
+    })
+}
 
-    let gen_clouds: Vec<Cloud> = generated
+/// What the metrics of one evaluation share (where the matrices come from) and add to
+/// (a shard's matrices, the notes, the timings).
+struct Scoring<'a> {
+    config: &'a EvalConfig,
+    progress: &'a dyn Progress,
+    source: &'a Matrices,
+    merged: Option<Merged>,
+    /// (generated, reference) shapes.
+    sizes: (usize, usize),
+    computed: Vec<(String, DistMatrix)>,
+    notes: Vec<String>,
+    timings: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Scoring<'_> {
+    /// [`set_scores`] of one metric.
+    fn scores(&mut self, label: &str, matrix: &MatrixFn) -> Result<Option<SetScores>> {
+        set_scores(
+            label,
+            self.progress,
+            self.sizes,
+            matrix,
+            self.source,
+            self.merged.as_ref(),
+            &mut self.computed,
+        )
+    }
+
+    /// Record the seconds since `t` under `key`.
+    fn timed(&mut self, key: &str, t: Instant) {
+        self.timings
+            .insert(key.into(), t.elapsed().as_secs_f64().into());
+    }
+
+    /// Tell the user and the report that a metric was skipped.
+    fn skipped(&mut self, message: &str) {
+        self.notes.push(message.to_string());
+        self.progress.note(message);
+    }
+}
+
+/// The point-cloud metrics: Chamfer and EMD, on the backend the config names.
+fn point_cloud_scores(run: &mut Scoring, sets: &Sets, report: &mut EvalReport) -> Result<()> {
+    let config = run.config;
+    let gen_clouds: Vec<Cloud> = sets
+        .generated
         .iter()
         .map(|s| Cloud::from_points(&s.points))
         .collect();
-    let ref_clouds: Vec<Cloud> = reference
+    let ref_clouds: Vec<Cloud> = sets
+        .reference
         .iter()
         .map(|s| Cloud::from_points(&s.points))
         .collect();
@@ -379,130 +506,116 @@ pub fn evaluate_with(
             }
         }
     };
-    let mut report = EvalReport {
-        nna_ideal: super::metrics::nna_ideal(generated.len(), reference.len()),
-        ..Default::default()
-    };
-    let mut notes = Vec::new();
     if config.metrics.cd {
         let t = Instant::now();
-        report.cd = set_scores(
-            "Chamfer",
-            progress,
-            (generated.len(), reference.len()),
-            &cloud_fn(PointDistance::Chamfer),
-            source,
-            merged.as_ref(),
-            &mut computed,
-        )?;
-        timings.insert("cd".into(), t.elapsed().as_secs_f64().into());
+        report.cd = run.scores("Chamfer", &cloud_fn(PointDistance::Chamfer))?;
+        run.timed("cd", t);
     }
     if config.metrics.emd {
-        let sizes: std::collections::BTreeSet<usize> = generated
-            .iter()
-            .chain(&reference)
-            .map(|s| s.points.len())
-            .collect();
-        if sizes.len() > 1 {
-            return Err(Error::config(format!(
-                "EMD needs every cloud to have the same number of points; found sizes {sizes:?}"
-            )));
-        }
-        let n = *sizes.iter().next().unwrap();
-        if config.emd == EmdVariant::Exact && n > EXACT_EMD_MAX_POINTS {
-            return Err(Error::config(format!(
-                "--emd exact is O(n³) per pair; {n} points is above {EXACT_EMD_MAX_POINTS} (use --points or --emd approx)"
-            )));
-        }
-        let kind = if config.emd == EmdVariant::Exact {
-            PointDistance::ExactEmd
-        } else {
-            PointDistance::ApproxEmd
+        let kind = emd_distance(config, sets)?;
+        let t = Instant::now();
+        report.emd = run.scores("EMD", &cloud_fn(kind))?;
+        run.timed("emd", t);
+    }
+    Ok(())
+}
+
+/// The EMD the config asks for, once the clouds allow it: one size for all, and not too
+/// many points for the exact assignment.
+fn emd_distance(config: &EvalConfig, sets: &Sets) -> Result<PointDistance> {
+    let sizes: std::collections::BTreeSet<usize> = sets
+        .generated
+        .iter()
+        .chain(&sets.reference)
+        .map(|s| s.points.len())
+        .collect();
+    if sizes.len() > 1 {
+        return Err(Error::config(format!(
+            "EMD needs every cloud to have the same number of points; found sizes {sizes:?}"
+        )));
+    }
+    let n = *sizes.iter().next().unwrap();
+    if config.emd == EmdVariant::Exact && n > EXACT_EMD_MAX_POINTS {
+        return Err(Error::config(format!(
+            "--emd exact is O(n³) per pair; {n} points is above {EXACT_EMD_MAX_POINTS} (use --points or --emd approx)"
+        )));
+    }
+    Ok(if config.emd == EmdVariant::Exact {
+        PointDistance::ExactEmd
+    } else {
+        PointDistance::ApproxEmd
+    })
+}
+
+/// The light-field distance: features of every mesh, then its three matrices (skipped,
+/// with a note, when a set holds point clouds).
+fn lfd_scores(run: &mut Scoring, sets: &Sets, report: &mut EvalReport) -> Result<()> {
+    let (generated, reference) = (&sets.generated, &sets.reference);
+    if generated
+        .iter()
+        .chain(reference)
+        .any(|s| s.kind != ShapeKind::Mesh)
+    {
+        run.skipped("LFD skipped: it needs meshes and a set holds point clouds");
+        return Ok(());
+    }
+    let t = Instant::now();
+    // merged matrices need no features
+    let (gf, rf) = if run.merged.is_some() {
+        (Vec::new(), Vec::new())
+    } else {
+        (
+            lfd_set_features(generated, run.progress, "LFD features (generated)"),
+            lfd_set_features(reference, run.progress, "LFD features (reference)"),
+        )
+    };
+    run.timed("lfd_features", t);
+    let t = Instant::now();
+    let lfd = |a: &LfdFeatures, b: &LfdFeatures, _: &mut ()| Ok(lfd_distance(a, b) as f64);
+    let matrix =
+        |rows_gen: bool, cols_ref: bool, rows: RowShard, tick: &(dyn Fn(u64) + Sync)| match (
+            rows_gen, cols_ref,
+        ) {
+            (true, true) => pairwise_rows(&gf, &rf, false, rows, || (), lfd, tick),
+            (true, false) => pairwise_rows(&gf, &gf, true, rows, || (), lfd, tick),
+            _ => pairwise_rows(&rf, &rf, true, rows, || (), lfd, tick),
         };
-        let t = Instant::now();
-        report.emd = set_scores(
-            "EMD",
-            progress,
-            (generated.len(), reference.len()),
-            &cloud_fn(kind),
-            source,
-            merged.as_ref(),
-            &mut computed,
-        )?;
-        timings.insert("emd".into(), t.elapsed().as_secs_f64().into());
+    report.lfd = run.scores("LFD", &matrix)?;
+    run.timed("lfd_distances", t);
+    Ok(())
+}
+
+/// The generated meshes' quality rates (skipped, with a note, for a set of point clouds).
+fn mesh_rates(run: &mut Scoring, sets: &Sets, report: &mut EvalReport) {
+    let t = Instant::now();
+    let meshes = sets.generated.iter().filter(|s| s.mesh.is_some()).count() as u64;
+    let phase = run.progress.phase("mesh checks", meshes);
+    let rates = super::quality::mesh_rates(&sets.generated, &|n| phase.inc(n));
+    match rates {
+        Some(rates) => report.mesh = Some(rates),
+        None => run.skipped("mesh rates skipped: the generated set holds no meshes"),
     }
-    if config.metrics.lfd {
-        if generated
-            .iter()
-            .chain(&reference)
-            .any(|s| s.kind != ShapeKind::Mesh)
-        {
-            notes.push("LFD skipped: it needs meshes and a set holds point clouds".to_string());
-            progress.note("LFD skipped: it needs meshes and a set holds point clouds");
-        } else {
-            let t = Instant::now();
-            // merged matrices need no features
-            let (gf, rf) = if merged.is_some() {
-                (Vec::new(), Vec::new())
-            } else {
-                (
-                    lfd_set_features(&generated, progress, "LFD features (generated)"),
-                    lfd_set_features(&reference, progress, "LFD features (reference)"),
-                )
-            };
-            timings.insert("lfd_features".into(), t.elapsed().as_secs_f64().into());
-            let t = Instant::now();
-            let lfd = |a: &LfdFeatures, b: &LfdFeatures, _: &mut ()| Ok(lfd_distance(a, b) as f64);
-            let matrix = |rows_gen: bool,
-                          cols_ref: bool,
-                          rows: RowShard,
-                          tick: &(dyn Fn(u64) + Sync)| match (
-                rows_gen, cols_ref,
-            ) {
-                (true, true) => pairwise_rows(&gf, &rf, false, rows, || (), lfd, tick),
-                (true, false) => pairwise_rows(&gf, &gf, true, rows, || (), lfd, tick),
-                _ => pairwise_rows(&rf, &rf, true, rows, || (), lfd, tick),
-            };
-            report.lfd = set_scores(
-                "LFD",
-                progress,
-                (generated.len(), reference.len()),
-                &matrix,
-                source,
-                merged.as_ref(),
-                &mut computed,
-            )?;
-            timings.insert("lfd_distances".into(), t.elapsed().as_secs_f64().into());
-        }
-    }
-    if config.metrics.jsd && !sharded {
-        let t = Instant::now();
-        let g: Vec<&[[f32; 3]]> = generated.iter().map(|s| s.points.as_slice()).collect();
-        let r: Vec<&[[f32; 3]]> = reference.iter().map(|s| s.points.as_slice()).collect();
-        report.jsd = Some(jsd_sets(&g, &r)?);
-        timings.insert("jsd".into(), t.elapsed().as_secs_f64().into());
-    }
-    if config.metrics.mesh && !sharded {
-        let t = Instant::now();
-        let meshes = generated.iter().filter(|s| s.mesh.is_some()).count() as u64;
-        let phase = progress.phase("mesh checks", meshes);
-        match super::quality::mesh_rates(&generated, &|n| phase.inc(n)) {
-            Some(rates) => report.mesh = Some(rates),
-            None => {
-                let msg = "mesh rates skipped: the generated set holds no meshes";
-                notes.push(msg.to_string());
-                progress.note(msg);
-            }
-        }
-        phase.finish();
-        timings.insert("mesh".into(), t.elapsed().as_secs_f64().into());
-    }
-    timings.insert("total".into(), started.elapsed().as_secs_f64().into());
+    phase.finish();
+    run.timed("mesh", t);
+}
+
+/// The report's protocol: every setting, both sets and their failures, the notes and
+/// timings, and where the matrices came from.
+fn protocol_json(
+    config: &EvalConfig,
+    params: &CloudParams,
+    sets: &Sets,
+    source: &Matrices,
+    notes: &[String],
+    timings: serde_json::Map<String, serde_json::Value>,
+) -> serde_json::Value {
     let kinds = |s: &[Shape]| {
         let meshes = s.iter().filter(|x| x.kind == ShapeKind::Mesh).count();
         serde_json::json!({"meshes": meshes, "point_clouds": s.len() - meshes})
     };
-    report.protocol = serde_json::json!({
+    let (generated, reference) = (&sets.generated, &sets.reference);
+    let (gen_failures, ref_failures) = (&sets.gen_failures, &sets.ref_failures);
+    serde_json::json!({
         "points": config.points,
         "seed": config.seed,
         "normalize_meshes": params.mesh_normalize.name(),
@@ -521,14 +634,14 @@ pub fn evaluate_with(
         "metrics": config.metrics.names(),
         "generated": {
             "dir": config.generated.display().to_string(),
-            "count": generated.len(), "kinds": kinds(&generated),
-            "failed": gen_failures.len(), "failures": failures_json(&gen_failures),
+            "count": generated.len(), "kinds": kinds(generated),
+            "failed": gen_failures.len(), "failures": failures_json(gen_failures),
         },
         "reference": {
-            "dir": config.reference.display().to_string(), "source": ref_source,
+            "dir": config.reference.display().to_string(), "source": sets.ref_source,
             "surface": if config.reference_outer_surface { "outer" } else { "all" },
-            "count": reference.len(), "kinds": kinds(&reference),
-            "failed": ref_failures.len(), "failures": failures_json(&ref_failures),
+            "count": reference.len(), "kinds": kinds(reference),
+            "failed": ref_failures.len(), "failures": failures_json(ref_failures),
         },
         "notes": notes,
         "timings_s": timings,
@@ -537,10 +650,5 @@ pub fn evaluate_with(
             Matrices::Shard(i, n) => serde_json::json!(format!("shard {i}/{n} (rows i mod {n} = {i})")),
             Matrices::Merge(dir) => serde_json::json!(format!("merged from the shards in {}", dir.display())),
         },
-    });
-    Ok(Evaluation {
-        report,
-        computed,
-        fingerprint,
     })
 }

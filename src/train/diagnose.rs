@@ -313,6 +313,62 @@ fn param_group(name: &str) -> String {
 pub fn diagnose(vae: &Vae, data: &Path, split: &str, opts: &DiagnoseOptions) -> Result<Diagnosis> {
     let cfg = &vae.config;
     let gpu = vae.store.gpu().clone();
+    let set = open_split(vae, data, split)?;
+    let picked = pick_shapes(&set, opts.per_category);
+    let bopts = BatchOptions {
+        batch: 1,
+        surface_samples: cfg.train.surface_samples,
+        occupancy_points: cfg.train.occupancy_points,
+        seed: opts.seed,
+        shuffle: false,
+        drop_last: false,
+        occupancy_at_centres: cfg.train.occupancy_at_centres,
+    };
+    let run = ShapeRun {
+        vae,
+        set: &set,
+        bopts: &bopts,
+        metric: MetricOptions {
+            samples: opts.metric_samples,
+            ..Default::default()
+        },
+        metric_samples: opts.metric_samples,
+        data,
+        split,
+    };
+    let mut per_cat: BTreeMap<String, (Vec<ShapeDiagnosis>, [Vec<f64>; 4])> = BTreeMap::new();
+    for (cat, idx) in &picked {
+        for &i in idx {
+            let (s, extra) = run.diagnose_shape(i, cat)?;
+            let e = per_cat.entry(cat.clone()).or_default();
+            for (all, more) in e.1.iter_mut().zip(extra) {
+                all.extend(more);
+            }
+            e.0.push(s);
+        }
+    }
+    let mut report = Diagnosis {
+        split: split.to_string(),
+        ..Default::default()
+    };
+    summarize_categories(&per_cat, &mut report);
+    if opts.gradient_batch > 0 {
+        let gb = BatchOptions {
+            batch: opts.gradient_batch.min(set.len()),
+            shuffle: true,
+            ..bopts
+        };
+        let host = set.collate(&gb, LoaderPosition::default())?;
+        let batch = VaeBatch::upload(&gpu, &host, cfg)?;
+        report.gradients = gradient_shares(vae, &batch, opts.seed)?;
+    }
+    Ok(report)
+}
+
+/// `split` of `data`, refused when it was prepared at another resolution or K than the
+/// VAE's.
+fn open_split(vae: &Vae, data: &Path, split: &str) -> Result<SplitData> {
+    let cfg = &vae.config;
     let set = SplitData::open(data, split)?;
     if set.grid_n() != cfg.grid_n || set.k() != cfg.k {
         return Err(Error::config(format!(
@@ -325,163 +381,179 @@ pub fn diagnose(vae: &Vae, data: &Path, split: &str, opts: &DiagnoseOptions) -> 
             cfg.k
         )));
     }
-    // Shapes per category in split order.
+    Ok(set)
+}
+
+/// The first `per_category` shapes of each category, in split order.
+fn pick_shapes(set: &SplitData, per_category: usize) -> BTreeMap<String, Vec<usize>> {
     let mut picked: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     for (i, r) in set.records().iter().enumerate() {
         let v = picked.entry(category_of(r)).or_default();
-        if v.len() < opts.per_category {
+        if v.len() < per_category {
             v.push(i);
         }
     }
-    let bopts = BatchOptions {
-        batch: 1,
-        surface_samples: cfg.train.surface_samples,
-        occupancy_points: cfg.train.occupancy_points,
-        seed: opts.seed,
-        shuffle: false,
-        drop_last: false,
-        occupancy_at_centres: cfg.train.occupancy_at_centres,
-    };
-    let metric = MetricOptions {
-        samples: opts.metric_samples,
-        ..Default::default()
-    };
-    let n = cfg.grid_n;
-    let k = cfg.k;
-    let mut report = Diagnosis {
-        split: split.to_string(),
-        ..Default::default()
-    };
-    let mut per_cat: BTreeMap<String, (Vec<ShapeDiagnosis>, [Vec<f64>; 4])> = BTreeMap::new();
-    for (cat, idx) in &picked {
-        for &i in idx {
-            let _g = no_grad();
-            let rec = &set.records()[i];
-            // The loader's batch order over the split is its sorted order with batch 1.
-            let host = set.collate(
-                &bopts,
-                LoaderPosition {
-                    epoch: 0,
-                    batch_in_epoch: i as u64,
-                },
-            )?;
-            if host.shape_ids.first() != Some(&rec.meta.shape_id) {
-                return Err(Error::input(format!(
-                    "{}: batch {i} of the {split} split is not its record {i}",
-                    data.display()
-                )));
+    picked
+}
+
+/// What the diagnosis of every shape shares.
+struct ShapeRun<'a> {
+    vae: &'a Vae,
+    set: &'a SplitData,
+    /// Batches of one shape, in split order.
+    bopts: &'a BatchOptions,
+    metric: MetricOptions,
+    metric_samples: usize,
+    data: &'a Path,
+    split: &'a str,
+}
+
+impl ShapeRun<'_> {
+    /// Shape `i` of the split (category `cat`): its figures, and its per-sample normal
+    /// angles and offset coordinates, predicted and ground truth (pa, ga, po, go).
+    fn diagnose_shape(&self, i: usize, cat: &str) -> Result<(ShapeDiagnosis, [Vec<f64>; 4])> {
+        let (vae, cfg) = (self.vae, &self.vae.config);
+        let (n, k) = (cfg.grid_n, cfg.k);
+        let gpu = vae.store.gpu();
+        let _g = no_grad();
+        let rec = &self.set.records()[i];
+        // The loader's batch order over the split is its sorted order with batch 1.
+        let host = self.set.collate(
+            self.bopts,
+            LoaderPosition {
+                epoch: 0,
+                batch_in_epoch: i as u64,
+            },
+        )?;
+        if host.shape_ids.first() != Some(&rec.meta.shape_id) {
+            return Err(Error::input(format!(
+                "{}: batch {i} of the {} split is not its record {i}",
+                self.data.display(),
+                self.split
+            )));
+        }
+        let batch = VaeBatch::upload(gpu, &host, cfg)?;
+        let (mu, _) = vae.encode(&batch.sdf, &Ctx::eval())?;
+        let f = vae.decode_fields(&mu, &Ctx::eval())?.to_ponq(cfg)?;
+        let pred = ops::qem_loss::qem_loss(&f.points, &f.normals, &f.quadrics, k, &batch.samples)?
+            .to_vec()?;
+        let [gp, gn, gq] = gt_fields(gpu, &[rec], n, k)?;
+        let gt = ops::qem_loss::qem_loss(&gp, &gn, &gq, k, &batch.samples)?.to_vec()?;
+        let logits = vae.occupancy.forward(&mu, &batch.occupancy)?;
+        let bce = ops::bce_with_logits(&logits, &batch.occupancy_targets)?.to_vec()?[0] as f64;
+        let (pa, po) =
+            angles_and_offsets(&host, 0, n, k, &f.points.to_vec()?, &f.normals.to_vec()?);
+        let (ga, go) = angles_and_offsets(&host, 0, n, k, &gp.to_vec()?, &gn.to_vec()?);
+        let decoded = bridge::decode(vae, &mu)?;
+        let d = &decoded[0];
+        let (fp, fneg, tp) = occupancy_counts(&d.cell_logits, &host.occupancy);
+        let reference = super::vae::reference_samples(rec, self.metric_samples);
+        let (gt_mesh, _) = extract(&rec.ponq(), &ExtractOptions::default());
+        let gm = metrics_against(&reference, &gt_mesh, &self.metric, 0);
+        let mut s = ShapeDiagnosis {
+            shape_id: rec.meta.shape_id.clone(),
+            category: cat.to_string(),
+            predicted_terms: [0, 1, 2, 3].map(|t| pred[t] as f64),
+            gt_terms: [0, 1, 2, 3].map(|t| gt[t] as f64),
+            occupancy_bce: bce,
+            occ_fp: fp,
+            occ_fn: fneg,
+            occ_tp: tp,
+            gt_chamfer: gm.chamfer,
+            gt_normal_consistency: gm.normal_consistency,
+            gt_f_score: gm.f_score,
+            gt_components: check_mesh(&gt_mesh).components,
+            chamfer: f64::INFINITY,
+            ..Default::default()
+        };
+        // no active cell or an empty extraction: no reconstruction (Chamfer stays ∞)
+        if !d.ponq.cells.is_empty() {
+            let (mesh, _) = extract(&d.ponq, &ExtractOptions::default());
+            if mesh.num_triangles() > 0 {
+                let c = check_mesh(&mesh);
+                let m = metrics_against(&reference, &mesh, &self.metric, 0);
+                s.chamfer = m.chamfer;
+                s.normal_consistency = m.normal_consistency;
+                s.f_score = m.f_score;
+                s.components = c.components;
+                s.valid_solid = c.is_valid_solid();
             }
-            let batch = VaeBatch::upload(&gpu, &host, cfg)?;
-            let (mu, _) = vae.encode(&batch.sdf, &Ctx::eval())?;
-            let f = vae.decode_fields(&mu, &Ctx::eval())?.to_ponq(cfg)?;
-            let pred =
-                ops::qem_loss::qem_loss(&f.points, &f.normals, &f.quadrics, k, &batch.samples)?
-                    .to_vec()?;
-            let [gp, gn, gq] = gt_fields(&gpu, &[rec], n, k)?;
-            let gt = ops::qem_loss::qem_loss(&gp, &gn, &gq, k, &batch.samples)?.to_vec()?;
-            let logits = vae.occupancy.forward(&mu, &batch.occupancy)?;
-            let bce = ops::bce_with_logits(&logits, &batch.occupancy_targets)?.to_vec()?[0] as f64;
-            let (pa, po) =
-                angles_and_offsets(&host, 0, n, k, &f.points.to_vec()?, &f.normals.to_vec()?);
-            let (ga, go) = angles_and_offsets(&host, 0, n, k, &gp.to_vec()?, &gn.to_vec()?);
-            let decoded = bridge::decode(vae, &mu)?;
-            let d = &decoded[0];
-            let (mut fp, mut fneg, mut tp) = (0, 0, 0);
-            for (l, t) in d.cell_logits.iter().zip(&host.occupancy) {
-                match (*l > 0.0, *t > 0.5) {
-                    (true, false) => fp += 1,
-                    (false, true) => fneg += 1,
-                    (true, true) => tp += 1,
-                    _ => {}
-                }
-            }
-            let reference = super::vae::reference_samples(rec, opts.metric_samples);
-            let (gt_mesh, _) = extract(&rec.ponq(), &ExtractOptions::default());
-            let gm = metrics_against(&reference, &gt_mesh, &metric, 0);
-            let mut s = ShapeDiagnosis {
-                shape_id: rec.meta.shape_id.clone(),
-                category: cat.clone(),
-                predicted_terms: [0, 1, 2, 3].map(|t| pred[t] as f64),
-                gt_terms: [0, 1, 2, 3].map(|t| gt[t] as f64),
-                occupancy_bce: bce,
-                occ_fp: fp,
-                occ_fn: fneg,
-                occ_tp: tp,
-                gt_chamfer: gm.chamfer,
-                gt_normal_consistency: gm.normal_consistency,
-                gt_f_score: gm.f_score,
-                gt_components: check_mesh(&gt_mesh).components,
-                chamfer: f64::INFINITY,
-                ..Default::default()
-            };
-            if !d.ponq.cells.is_empty() {
-                let (mesh, _) = extract(&d.ponq, &ExtractOptions::default());
-                if mesh.num_triangles() > 0 {
-                    let c = check_mesh(&mesh);
-                    let m = metrics_against(&reference, &mesh, &metric, 0);
-                    s.chamfer = m.chamfer;
-                    s.normal_consistency = m.normal_consistency;
-                    s.f_score = m.f_score;
-                    s.components = c.components;
-                    s.valid_solid = c.is_valid_solid();
-                }
-            }
-            let e = per_cat.entry(cat.clone()).or_default();
-            e.1[0].extend(pa);
-            e.1[1].extend(ga);
-            e.1[2].extend(po);
-            e.1[3].extend(go);
-            e.0.push(s);
+        }
+        Ok((s, [pa, ga, po, go]))
+    }
+}
+
+/// Cell centres' false positives, false negatives and true positives of D_occ's logits
+/// against the occupancy targets.
+fn occupancy_counts(logits: &[f32], targets: &[f32]) -> (usize, usize, usize) {
+    let (mut fp, mut fneg, mut tp) = (0, 0, 0);
+    for (l, t) in logits.iter().zip(targets) {
+        match (*l > 0.0, *t > 0.5) {
+            (true, false) => fp += 1,
+            (false, true) => fneg += 1,
+            (true, true) => tp += 1,
+            _ => {}
         }
     }
-    let summarize = |name: &str, shapes: &[&ShapeDiagnosis], extra: [&[f64]; 4]| {
-        let col = |f: &dyn Fn(&ShapeDiagnosis) -> f64| -> Vec<f64> {
-            shapes.iter().map(|s| f(s)).collect()
-        };
-        let terms = |gt: bool| {
-            [0, 1, 2, 3].map(|t| {
-                median(&col(&|s| {
-                    if gt {
-                        s.gt_terms[t]
-                    } else {
-                        s.predicted_terms[t]
-                    }
-                }))
-            })
-        };
-        let ch = median(&col(&|s| s.chamfer));
-        let gch = median(&col(&|s| s.gt_chamfer));
-        let ratios = col(&|s| s.chamfer / s.gt_chamfer);
-        let (tp, fp, fneg) = shapes.iter().fold((0, 0, 0), |a, s| {
-            (a.0 + s.occ_tp, a.1 + s.occ_fp, a.2 + s.occ_fn)
-        });
-        CategoryDiagnosis {
-            category: name.to_string(),
-            shapes: shapes.len(),
-            predicted_terms: terms(false),
-            gt_terms: terms(true),
-            occupancy_bce: median(&col(&|s| s.occupancy_bce)),
-            occupancy_iou: tp as f64 / (tp + fp + fneg).max(1) as f64,
-            chamfer: ch,
-            gt_chamfer: gch,
-            chamfer_ratio: median(&ratios),
-            normal_consistency: median(&col(&|s| s.normal_consistency)),
-            gt_normal_consistency: median(&col(&|s| s.gt_normal_consistency)),
-            f_score: median(&col(&|s| s.f_score)),
-            gt_f_score: median(&col(&|s| s.gt_f_score)),
-            extra_components: shapes
-                .iter()
-                .filter(|s| s.components > s.gt_components)
-                .count(),
-            valid_solids: shapes.iter().filter(|s| s.valid_solid).count(),
-            predicted_angle: [quantile(extra[0], 0.5), quantile(extra[0], 0.9)],
-            gt_angle: [quantile(extra[1], 0.5), quantile(extra[1], 0.9)],
-            predicted_offsets: histogram(extra[2]),
-            gt_offsets: histogram(extra[3]),
-        }
+    (fp, fneg, tp)
+}
+
+/// One category's row (or the row of all shapes): medians of the shapes' figures, the
+/// occupancy IoU over all their cells, and the angle quantiles and offset histograms of
+/// `extra` (pa, ga, po, go).
+fn summarize(name: &str, shapes: &[&ShapeDiagnosis], extra: [&[f64]; 4]) -> CategoryDiagnosis {
+    let col =
+        |f: &dyn Fn(&ShapeDiagnosis) -> f64| -> Vec<f64> { shapes.iter().map(|s| f(s)).collect() };
+    let terms = |gt: bool| {
+        [0, 1, 2, 3].map(|t| {
+            median(&col(&|s| {
+                if gt {
+                    s.gt_terms[t]
+                } else {
+                    s.predicted_terms[t]
+                }
+            }))
+        })
     };
+    let ch = median(&col(&|s| s.chamfer));
+    let gch = median(&col(&|s| s.gt_chamfer));
+    let ratios = col(&|s| s.chamfer / s.gt_chamfer);
+    let (tp, fp, fneg) = shapes.iter().fold((0, 0, 0), |a, s| {
+        (a.0 + s.occ_tp, a.1 + s.occ_fp, a.2 + s.occ_fn)
+    });
+    CategoryDiagnosis {
+        category: name.to_string(),
+        shapes: shapes.len(),
+        predicted_terms: terms(false),
+        gt_terms: terms(true),
+        occupancy_bce: median(&col(&|s| s.occupancy_bce)),
+        occupancy_iou: tp as f64 / (tp + fp + fneg).max(1) as f64,
+        chamfer: ch,
+        gt_chamfer: gch,
+        chamfer_ratio: median(&ratios),
+        normal_consistency: median(&col(&|s| s.normal_consistency)),
+        gt_normal_consistency: median(&col(&|s| s.gt_normal_consistency)),
+        f_score: median(&col(&|s| s.f_score)),
+        gt_f_score: median(&col(&|s| s.gt_f_score)),
+        extra_components: shapes
+            .iter()
+            .filter(|s| s.components > s.gt_components)
+            .count(),
+        valid_solids: shapes.iter().filter(|s| s.valid_solid).count(),
+        predicted_angle: [quantile(extra[0], 0.5), quantile(extra[0], 0.9)],
+        gt_angle: [quantile(extra[1], 0.5), quantile(extra[1], 0.9)],
+        predicted_offsets: histogram(extra[2]),
+        gt_offsets: histogram(extra[3]),
+    }
+}
+
+/// The report's rows per category and over all shapes, and its shapes.
+fn summarize_categories(
+    per_cat: &BTreeMap<String, (Vec<ShapeDiagnosis>, [Vec<f64>; 4])>,
+    report: &mut Diagnosis,
+) {
     let mut all_extra: [Vec<f64>; 4] = Default::default();
-    for (cat, (shapes, extra)) in &per_cat {
+    for (cat, (shapes, extra)) in per_cat {
         let refs: Vec<&ShapeDiagnosis> = shapes.iter().collect();
         report.categories.push(summarize(
             cat,
@@ -500,17 +572,6 @@ pub fn diagnose(vae: &Vae, data: &Path, split: &str, opts: &DiagnoseOptions) -> 
         [&all_extra[0], &all_extra[1], &all_extra[2], &all_extra[3]],
     );
     report.shapes = all;
-    if opts.gradient_batch > 0 {
-        let gb = BatchOptions {
-            batch: opts.gradient_batch.min(set.len()),
-            shuffle: true,
-            ..bopts
-        };
-        let host = set.collate(&gb, LoaderPosition::default())?;
-        let batch = VaeBatch::upload(&gpu, &host, cfg)?;
-        report.gradients = gradient_shares(vae, &batch, opts.seed)?;
-    }
-    Ok(report)
 }
 
 /// The report as text tables.

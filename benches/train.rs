@@ -609,55 +609,88 @@ struct UnetTwinReport {
     torch: String,
 }
 
-/// `--unet`: the diffusion trainer's step on the U-Net, then (with `--twin`) the PyTorch twin.
-fn run_unet(args: &Args) -> Result<()> {
-    use qemesh::model::config::UnetConfig;
-    use qemesh::model::diffusion::{q_sample, target, Schedule};
-    let name = args.config.strip_prefix("unet_").unwrap_or(&args.config);
-    let mut cfg = UnetConfig::resolve(name)?;
-    if let Some(b) = args.batch {
-        cfg.train.batch = b;
+/// The U-Net's training setup of `--unet`: the network, its optimizer and schedule, and two
+/// batches of random latents of the paired VAE config's shape.
+struct UnetTrainer {
+    gpu: Gpu,
+    cfg: qemesh::model::config::UnetConfig,
+    unet: qemesh::model::unet::Unet,
+    opt: StoreAdamW,
+    sched: qemesh::model::diffusion::Schedule,
+    latents: [Tensor; 2],
+    /// Latent channels, latent side, batch.
+    c: usize,
+    n: usize,
+    b: usize,
+    /// Parameter values of the U-Net (the twin must count the same).
+    params: usize,
+}
+
+impl UnetTrainer {
+    fn new(args: &Args) -> Result<UnetTrainer> {
+        use qemesh::model::config::UnetConfig;
+        use qemesh::model::diffusion::Schedule;
+        let name = args.config.strip_prefix("unet_").unwrap_or(&args.config);
+        let mut cfg = UnetConfig::resolve(name)?;
+        if let Some(b) = args.batch {
+            cfg.train.batch = b;
+        }
+        // the latent shape of the paired VAE config (tiny: 8 × 8³)
+        let vae = VaeConfig::resolve(name)?;
+        let (c, n, b) = (vae.latent_channels, vae.latent_n, cfg.train.batch);
+        let gpu = Gpu::new()?;
+        let info = gpu.info();
+        println!(
+            "adapter: {} ({:?}, {})",
+            info.name, info.backend, info.driver_info
+        );
+        let unet = qemesh::model::unet::Unet::new(&gpu, &cfg, c, n, 0, 1)?;
+        let params: usize = unet
+            .store
+            .vars()
+            .iter()
+            .map(|v| v.parameter().tensor().numel())
+            .sum();
+        let sched = Schedule::from_config(&cfg.diffusion);
+        let opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
+            lr: cfg.train.lr,
+            weight_decay: cfg.train.weight_decay,
+            max_grad_norm: Some(cfg.train.clip),
+            ..Default::default()
+        })?;
+        let shape = [b, c, n, n, n];
+        let latents = [
+            qemesh::ops::random::normal(&gpu, &shape, 7, 0)?,
+            qemesh::ops::random::normal(&gpu, &shape, 7, 1)?,
+        ];
+        Ok(UnetTrainer {
+            gpu,
+            cfg,
+            unet,
+            opt,
+            sched,
+            latents,
+            c,
+            n,
+            b,
+            params,
+        })
     }
-    // the latent shape of the paired VAE config (tiny: 8 × 8³)
-    let vae = VaeConfig::resolve(name)?;
-    let (c, n, b) = (vae.latent_channels, vae.latent_n, cfg.train.batch);
-    let gpu = Gpu::new()?;
-    let info = gpu.info();
-    println!(
-        "adapter: {} ({:?}, {})",
-        info.name, info.backend, info.driver_info
-    );
-    let unet = qemesh::model::unet::Unet::new(&gpu, &cfg, c, n, 0, 1)?;
-    let params: usize = unet
-        .store
-        .vars()
-        .iter()
-        .map(|v| v.parameter().tensor().numel())
-        .sum();
-    let sched = Schedule::from_config(&cfg.diffusion);
-    let mut opt: StoreAdamW = unet.store.adamw(&AdamWConfig {
-        lr: cfg.train.lr,
-        weight_decay: cfg.train.weight_decay,
-        max_grad_norm: Some(cfg.train.clip),
-        ..Default::default()
-    })?;
-    let shape = [b, c, n, n, n];
-    let latents = [
-        qemesh::ops::random::normal(&gpu, &shape, 7, 0)?,
-        qemesh::ops::random::normal(&gpu, &shape, 7, 1)?,
-    ];
-    let steps_t = cfg.diffusion.timesteps;
-    let mut step = |i: usize| -> Result<()> {
+
+    /// Training step `i`, as `qemesh train diffusion` steps.
+    fn step(&mut self, i: usize) -> Result<()> {
+        use qemesh::model::diffusion::{q_sample, target};
+        let (b, steps_t) = (self.b, self.cfg.diffusion.timesteps);
         let ts: Vec<usize> = qemesh::testing::random_vec(100 + i as u64, b, 0.0, 1.0)
             .iter()
             .map(|&u| ((u * steps_t as f32) as usize).min(steps_t - 1))
             .collect();
         let ctx = Ctx::train(3, i as u64);
-        let x0 = &latents[i % 2];
-        let eps = qemesh::ops::random::normal(&gpu, x0.shape(), 3, ctx.stream(1 << 15))?;
-        let x_t = q_sample(&sched, x0, &eps, &ts)?;
-        let pred = unet.forward(&x_t, &ts, None, &ctx)?;
-        let goal = target(&sched, cfg.diffusion.prediction, x0, &eps, &ts)?;
+        let x0 = &self.latents[i % 2];
+        let eps = qemesh::ops::random::normal(&self.gpu, x0.shape(), 3, ctx.stream(1 << 15))?;
+        let x_t = q_sample(&self.sched, x0, &eps, &ts)?;
+        let pred = self.unet.forward(&x_t, &ts, None, &ctx)?;
+        let goal = target(&self.sched, self.cfg.diffusion.prediction, x0, &eps, &ts)?;
         let loss = qemesh::ops::l1(&pred, &goal)?;
         let grads = loss.backward()?;
         let lv = loss.item()?;
@@ -666,36 +699,66 @@ fn run_unet(args: &Args) -> Result<()> {
                 "U-Net step {i}: non-finite loss {lv}"
             )));
         }
-        unet.store.accumulate_grads(&grads)?;
+        self.unet.store.accumulate_grads(&grads)?;
         drop(grads);
-        opt.step()?;
-        opt.zero_grad();
-        opt.inner.last_grad_norm()?;
+        self.opt.step()?;
+        self.opt.zero_grad();
+        self.opt.inner.last_grad_norm()?;
         Ok(())
-    };
+    }
+}
+
+/// Run `warmup` steps; after the first, print what starting up cost. Returns when the
+/// warm-up began.
+fn warm_up(gpu: &Gpu, warmup: usize, mut step: impl FnMut(usize) -> Result<()>) -> Result<Instant> {
     let (warm, warm_cpu) = (Instant::now(), process_cpu_seconds());
-    for i in 0..args.warmup {
+    for i in 0..warmup {
         step(i)?;
         if i == 0 {
             gpu.sync()?;
             let cpu = process_cpu_seconds().zip(warm_cpu).map(|(a, b)| a - b);
-            print_startup(&gpu, warm.elapsed().as_secs_f64(), cpu);
+            print_startup(gpu, warm.elapsed().as_secs_f64(), cpu);
         }
     }
+    Ok(warm)
+}
+
+/// The plain timed steps' figures: wall seconds of them all, process CPU seconds per step,
+/// and items (shapes or latents) per second.
+struct Timing {
+    wall: f64,
+    cpu: Option<f64>,
+    rate: f64,
+}
+
+/// `--unet`: the diffusion trainer's step on the U-Net, then (with `--twin`) the PyTorch twin.
+fn run_unet(args: &Args) -> Result<()> {
+    let mut t = UnetTrainer::new(args)?;
+    let gpu = t.gpu.clone();
+    warm_up(&gpu, args.warmup, |i| t.step(i))?;
     let (c0, w0) = (process_cpu_seconds(), Instant::now());
     for i in 0..args.steps {
-        step(args.warmup + i)?;
+        t.step(args.warmup + i)?;
     }
     let wall = w0.elapsed().as_secs_f64();
     let cpu = process_cpu_seconds()
         .zip(c0)
         .map(|(a, b)| (a - b) / args.steps as f64);
-    let ours = (args.steps * b) as f64 / wall;
+    let timing = Timing {
+        wall,
+        cpu,
+        rate: (args.steps * t.b) as f64 / wall,
+    };
     println!(
-        "qemesh U-Net ({}, {params} parameters, {c}x{n}^3 latents, batch {b}, {} steps): \
-         {ours:.2} latents/s, {:.0} ms per step, {} CPU-s per step",
-        cfg.name,
+        "qemesh U-Net ({}, {} parameters, {}x{}^3 latents, batch {}, {} steps): \
+         {:.2} latents/s, {:.0} ms per step, {} CPU-s per step",
+        t.cfg.name,
+        t.params,
+        t.c,
+        t.n,
+        t.b,
         args.steps,
+        timing.rate,
         1e3 * wall / args.steps as f64,
         cpu.map_or("?".into(), |v| format!("{v:.2}"))
     );
@@ -708,11 +771,21 @@ fn run_unet(args: &Args) -> Result<()> {
         pool.bytes_in_use as f64 / (1 << 20) as f64,
         pool.bytes_allocated as f64 / (1 << 20) as f64
     );
-    // The same number of steps again under the profiler: every dispatch timed.
+    profile_unet(&mut t, args)?;
+    if !args.twin {
+        return Ok(());
+    }
+    unet_twin(&t, args, &timing)
+}
+
+/// The same number of U-Net steps again under the profiler, every dispatch timed: a table
+/// by kernel family and the slowest entry points.
+fn profile_unet(t: &mut UnetTrainer, args: &Args) -> Result<()> {
+    let gpu = t.gpu.clone();
     let mut profile = qemesh::gpu::Profile::empty(gpu.profile_method());
     let w1 = Instant::now();
     for i in 0..args.steps {
-        let ((), p) = gpu.profile(|| step(args.warmup + args.steps + i))?;
+        let ((), p) = gpu.profile(|| t.step(args.warmup + args.steps + i))?;
         profile.merge(&p);
     }
     let step_wall = w1.elapsed().as_secs_f64() / args.steps as f64;
@@ -748,18 +821,21 @@ fn run_unet(args: &Args) -> Result<()> {
             100.0 * k.seconds / gpu_total
         );
     }
-    if !args.twin {
-        return Ok(());
-    }
+    Ok(())
+}
+
+/// `--unet --twin`: benches/unet_twin.py on the same U-Net and step, its parameter count
+/// checked against ours, and the ratio of the two.
+fn unet_twin(t: &UnetTrainer, args: &Args, timing: &Timing) -> Result<()> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/unet_twin.py");
     let mut cmd = std::process::Command::new(&args.python);
     cmd.arg(&script)
         .args(["--steps", &args.steps.to_string()])
         .args(["--warmup", &args.warmup.to_string()])
-        .args(["--batch", &b.to_string()])
-        .args(["--config", &cfg.name])
-        .args(["--latent-channels", &c.to_string()])
-        .args(["--latent-n", &n.to_string()]);
+        .args(["--batch", &t.b.to_string()])
+        .args(["--config", &t.cfg.name])
+        .args(["--latent-channels", &t.c.to_string()])
+        .args(["--latent-n", &t.n.to_string()]);
     eprintln!("running the PyTorch twin: {cmd:?}");
     let out = cmd
         .stderr(std::process::Stdio::inherit())
@@ -779,26 +855,28 @@ fn run_unet(args: &Args) -> Result<()> {
         .rev()
         .find_map(|l| l.strip_prefix("twin: "))
         .ok_or_else(|| Error::input(format!("{}: no `twin:` line", script.display())))?;
-    let t: UnetTwinReport = serde_json::from_str(line)
+    let twin: UnetTwinReport = serde_json::from_str(line)
         .map_err(|e| Error::input(format!("twin report {line:?}: {e}")))?;
-    if t.parameters != params {
+    let params = t.params;
+    if twin.parameters != params {
         return Err(Error::input(format!(
             "the twin has {} parameters, qemesh's U-Net {params}: not the same network",
-            t.parameters
+            twin.parameters
         )));
     }
+    let ours = timing.rate;
     println!(
         "U-Net step, qemesh / PyTorch {} ({} threads): {:.3}x latents/s ({ours:.2} vs {:.2}; \
          {:.0} vs {:.0} ms per step){}",
-        t.torch,
-        t.threads,
-        ours / t.latents_per_s,
-        t.latents_per_s,
-        1e3 * wall / args.steps as f64,
-        t.ms_per_step,
-        cpu.map_or(String::new(), |v| format!(
+        twin.torch,
+        twin.threads,
+        ours / twin.latents_per_s,
+        twin.latents_per_s,
+        1e3 * timing.wall / args.steps as f64,
+        twin.ms_per_step,
+        timing.cpu.map_or(String::new(), |v| format!(
             ", {:.3}x latents per CPU-second",
-            t.cpu_s_per_step / v
+            twin.cpu_s_per_step / v
         ))
     );
     Ok(())
@@ -809,6 +887,27 @@ fn main() -> Result<()> {
     if args.unet {
         return run_unet(&args);
     }
+    let (mut t, flops) = vae_trainer(&args)?;
+    let gpu = t.gpu.clone();
+    let warm = warm_up(&gpu, args.warmup, |_| t.step(None).map(drop))?;
+    gpu.sync()?;
+    println!(
+        "warm-up: {} steps in {:.1} s (pipeline compilation included)",
+        args.warmup,
+        warm.elapsed().as_secs_f64()
+    );
+    let timing = plain_steps(&mut t, &args)?;
+    profiled_steps(&mut t, &args, &flops)?;
+    print_memory(&t, &args);
+    if args.twin {
+        vae_twin(&t, &args, &timing)?;
+    }
+    Ok(())
+}
+
+/// The VAE trainer of the config (`--batch` in place of its batch) on a prepared synthetic
+/// dataset, after printing the adapter, the config and the FLOPs of a step.
+fn vae_trainer(args: &Args) -> Result<(Trainer, Flops)> {
     let mut cfg = VaeConfig::resolve(&args.config)?;
     if let Some(b) = args.batch {
         cfg.train.batch = b;
@@ -860,9 +959,9 @@ fn main() -> Result<()> {
         flops.conv_total() * 1e-9,
         flops.matmul * 1e-9
     );
-    let mut t = Trainer {
+    let trainer = Trainer {
         gpu: gpu.clone(),
-        cfg: cfg.clone(),
+        cfg,
         vae,
         opt,
         loader,
@@ -872,23 +971,13 @@ fn main() -> Result<()> {
         memory: Vec::new(),
         by_phase: std::array::from_fn(|_| Profile::empty(gpu.profile_method())),
     };
-    let (warm, warm_cpu) = (Instant::now(), process_cpu_seconds());
-    for i in 0..args.warmup {
-        t.step(None)?;
-        if i == 0 {
-            gpu.sync()?;
-            let cpu = process_cpu_seconds().zip(warm_cpu).map(|(a, b)| a - b);
-            print_startup(&gpu, warm.elapsed().as_secs_f64(), cpu);
-        }
-    }
-    gpu.sync()?;
-    println!(
-        "warm-up: {} steps in {:.1} s (pipeline compilation included)",
-        args.warmup,
-        warm.elapsed().as_secs_f64()
-    );
+    Ok((trainer, flops))
+}
 
-    // Plain steps: the trainer's loop as it runs.
+/// Plain steps: the trainer's loop as it runs.
+fn plain_steps(t: &mut Trainer, args: &Args) -> Result<Timing> {
+    let gpu = t.gpu.clone();
+    let batch = t.cfg.train.batch;
     let mut walls = Vec::new();
     let mut plain = Phases::default();
     let cpu0 = process_cpu_seconds();
@@ -912,9 +1001,17 @@ fn main() -> Result<()> {
         1e3 * wall / args.steps as f64,
         1e3 * median(walls)
     );
+    Ok(Timing {
+        wall,
+        cpu,
+        rate: ours_rate,
+    })
+}
 
-    // Profiled steps: every phase to completion, every dispatch timed.
-    let mut profile = Profile::empty(gpu.profile_method());
+/// Profiled steps: every phase to completion, every dispatch timed; tables by phase, by
+/// kernel family (with GFLOP/s and the split over the phases) and the slowest entry points.
+fn profiled_steps(t: &mut Trainer, args: &Args, flops: &Flops) -> Result<()> {
+    let mut profile = Profile::empty(t.gpu.profile_method());
     let mut phases = Phases::default();
     for _ in 0..args.steps {
         phases.add(&t.step(Some(&mut profile))?);
@@ -937,11 +1034,33 @@ fn main() -> Result<()> {
             100.0 * s / n / step_wall
         );
     }
+    let phase_tables: Vec<Profile> = t.by_phase.iter().map(|p| p.scaled(args.steps)).collect();
+    print_families(&per_step, &phase_tables, flops, step_wall);
+    println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
+    for k in per_step.kernels.iter().take(top_entries(15)) {
+        let gf = flops
+            .for_entry(k.entry)
+            .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));
+        println!(
+            "  {}::{}: {} | {:.1} ms | {:.1} % | {gf}",
+            k.family,
+            k.entry,
+            k.dispatches,
+            1e3 * k.seconds,
+            100.0 * k.seconds / gpu_total
+        );
+    }
+    Ok(())
+}
+
+/// The profiled step by kernel family: dispatches, time, shares, GFLOP/s where the bench
+/// knows the family's FLOPs, and the family's time in each phase.
+fn print_families(per_step: &Profile, phase_tables: &[Profile], flops: &Flops, step_wall: f64) {
+    let gpu_total = per_step.total_seconds();
     println!(
         "kernel family | dispatches per step | ms per step | % of step wall | % of GPU | GFLOP/s \
          | ms in upload / forward / backward / optimizer"
     );
-    let phase_tables: Vec<Profile> = t.by_phase.iter().map(|p| p.scaled(args.steps)).collect();
     // Where the device has subgroups, conv3d's and matmul's FLOPs run partly on their
     // `_subgroup` twins: the GFLOP/s on the base family's line is over both.
     let base = |family: &str| family.trim_end_matches("_subgroup").to_string();
@@ -981,20 +1100,10 @@ fn main() -> Result<()> {
             split.join(" / ")
         );
     }
-    println!("slowest entry points | dispatches per step | ms per step | % of GPU | GFLOP/s");
-    for k in per_step.kernels.iter().take(top_entries(15)) {
-        let gf = flops
-            .for_entry(k.entry)
-            .map_or("-".into(), |fl| format!("{:.2}", fl / k.seconds * 1e-9));
-        println!(
-            "  {}::{}: {} | {:.1} ms | {:.1} % | {gf}",
-            k.family,
-            k.entry,
-            k.dispatches,
-            1e3 * k.seconds,
-            100.0 * k.seconds / gpu_total
-        );
-    }
+}
+
+/// GPU memory after every step, and whether it stayed flat after the warm-up.
+fn print_memory(t: &Trainer, args: &Args) {
     let mib = |b: u64| format!("{:.1}", b as f64 / 1048576.0);
     let in_use: Vec<String> = t.memory.iter().map(|m| mib(m.0)).collect();
     let pooled: Vec<String> = t.memory.iter().map(|m| mib(m.1)).collect();
@@ -1012,36 +1121,40 @@ fn main() -> Result<()> {
          after warm-up; {} buffers created in all)",
         pooled.join(" "),
         if flat(|m| m.1) { "flat" } else { "NOT flat" },
-        gpu.pool_stats().allocations
+        t.gpu.pool_stats().allocations
     );
+}
 
-    if args.twin {
-        let check_dir = args.check.then(|| {
-            std::env::temp_dir().join(format!("qemesh-bench-train-check-{}", std::process::id()))
-        });
-        if let Some(d) = &check_dir {
-            export_check(&t, d)?;
-        }
-        let twin = run_twin(&args, batch, &cfg.name, check_dir.as_deref())?;
-        if let Some(d) = &check_dir {
-            let _ = std::fs::remove_dir_all(d);
-        }
-        let cpu_ratio = cpu.map(|c| twin.cpu_s_per_step / c);
-        println!(
-            "ratio qemesh / PyTorch {} ({} threads): {:.3}x shapes/s ({ours_rate:.2} vs {:.2}; \
-             {:.0} vs {:.0} ms per step), {} shapes per CPU-second ({cpu_text} vs {:.2} CPU-s \
-             per step); issue 9's floor 0.1x, issue 12's target 0.3x{}",
-            twin.torch,
-            twin.threads,
-            ours_rate / twin.shapes_per_s,
-            twin.shapes_per_s,
-            1e3 * wall / n,
-            twin.ms_per_step,
-            cpu_ratio.map_or("n/a".into(), |r| format!("{r:.3}x")),
-            twin.cpu_s_per_step,
-            twin.check
-                .map_or(String::new(), |c| format!("; forward check: {c}"))
-        );
+/// `--twin` (and `--check`): benches/vae_twin.py with the same batch and steps, and the
+/// ratio of the two.
+fn vae_twin(t: &Trainer, args: &Args, timing: &Timing) -> Result<()> {
+    let check_dir = args.check.then(|| {
+        std::env::temp_dir().join(format!("qemesh-bench-train-check-{}", std::process::id()))
+    });
+    if let Some(d) = &check_dir {
+        export_check(t, d)?;
     }
+    let twin = run_twin(args, t.cfg.train.batch, &t.cfg.name, check_dir.as_deref())?;
+    if let Some(d) = &check_dir {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    let cpu_ratio = timing.cpu.map(|c| twin.cpu_s_per_step / c);
+    let cpu_text = timing.cpu.map_or("n/a".into(), |c| format!("{c:.2}"));
+    let ours_rate = timing.rate;
+    println!(
+        "ratio qemesh / PyTorch {} ({} threads): {:.3}x shapes/s ({ours_rate:.2} vs {:.2}; \
+         {:.0} vs {:.0} ms per step), {} shapes per CPU-second ({cpu_text} vs {:.2} CPU-s \
+         per step); issue 9's floor 0.1x, issue 12's target 0.3x{}",
+        twin.torch,
+        twin.threads,
+        ours_rate / twin.shapes_per_s,
+        twin.shapes_per_s,
+        1e3 * timing.wall / args.steps as f64,
+        twin.ms_per_step,
+        cpu_ratio.map_or("n/a".into(), |r| format!("{r:.3}x")),
+        twin.cpu_s_per_step,
+        twin.check
+            .map_or(String::new(), |c| format!("; forward check: {c}"))
+    );
     Ok(())
 }

@@ -22,6 +22,7 @@ use qemesh::eval::matrix::{
 use qemesh::eval::metrics::jsd_sets;
 use qemesh::eval::quality::check_flags;
 use qemesh::eval::shapes::{sample_mesh, CloudParams, Normalize};
+use qemesh::geometry::Mesh;
 use std::path::Path;
 use std::time::Instant;
 
@@ -75,37 +76,14 @@ fn parse_args() -> Args {
     a
 }
 
+/// Pairs of the three matrices of a 200 vs 200 table (gen×ref whole, the two symmetric
+/// ones above the diagonal).
+const PAIRS_200: f64 = (200 * 200 + 2 * 199 * 100) as f64;
+
 fn main() {
     let args = parse_args();
-    let params = |points| CloudParams {
-        points,
-        seed: 0,
-        mesh_normalize: Normalize::Unit,
-        cloud_normalize: Normalize::None,
-        outer_surface: false,
-    };
-    let meshes: Vec<_> = (0..24u64)
-        .map(|s| {
-            generate(
-                if s % 2 == 0 {
-                    Category::Chair
-                } else {
-                    Category::Airplane
-                },
-                s,
-            )
-        })
-        .collect();
-    let clouds = |points: usize| -> Vec<Cloud> {
-        meshes
-            .iter()
-            .enumerate()
-            .map(|(i, m)| {
-                Cloud::from_points(&sample_mesh(m, &format!("s{i}"), &params(points)).unwrap())
-            })
-            .collect()
-    };
-    let c2048 = clouds(2048);
+    let meshes = bench_meshes();
+    let c2048 = sample_clouds(&meshes, 2048);
     if std::env::var_os("QEMESH_BENCH_GPU_ONLY").is_some() {
         println!("| measurement | value |");
         println!("|---|---|");
@@ -118,6 +96,55 @@ fn main() {
         emd_rows(&c2048, &args);
         return;
     }
+    chamfer_rows(&meshes, &c2048);
+    emd_pair_rows(&meshes, &c2048);
+    matrix_rows(&c2048);
+    lfd_rows(&meshes);
+    jsd_row(&c2048);
+    mesh_check_row(&meshes);
+    gpu_rows(&c2048);
+}
+
+/// 24 synthetic shapes, chairs and airplanes in turn.
+fn bench_meshes() -> Vec<Mesh> {
+    (0..24u64)
+        .map(|s| {
+            generate(
+                if s % 2 == 0 {
+                    Category::Chair
+                } else {
+                    Category::Airplane
+                },
+                s,
+            )
+        })
+        .collect()
+}
+
+/// How the bench samples a mesh: `points` points, seed 0, the evaluation's unit frame.
+fn params(points: usize) -> CloudParams {
+    CloudParams {
+        points,
+        seed: 0,
+        mesh_normalize: Normalize::Unit,
+        cloud_normalize: Normalize::None,
+        outer_surface: false,
+    }
+}
+
+/// A cloud of `points` points on each mesh.
+fn sample_clouds(meshes: &[Mesh], points: usize) -> Vec<Cloud> {
+    meshes
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            Cloud::from_points(&sample_mesh(m, &format!("s{i}"), &params(points)).unwrap())
+        })
+        .collect()
+}
+
+/// Chamfer per pair at 2048 points (brute force and kd-tree), and both at 8192.
+fn chamfer_rows(meshes: &[Mesh], c2048: &[Cloud]) {
     let cd = per(20, || {
         std::hint::black_box(chamfer(&c2048[0], &c2048[1]));
     });
@@ -132,11 +159,7 @@ fn main() {
     );
     // Where the brute force stops paying: both at growing sizes (chamfer() switches to the
     // kd-tree above BRUTE_FORCE_MAX_PAIRS, here forced either way).
-    let big: Vec<Cloud> = meshes[..2]
-        .iter()
-        .enumerate()
-        .map(|(i, m)| Cloud::from_points(&sample_mesh(m, &format!("s{i}"), &params(8192)).unwrap()))
-        .collect();
+    let big = sample_clouds(&meshes[..2], 8192);
     let (a8, b8) = (&big[0], &big[1]);
     let brute_8k = per(2, || {
         std::hint::black_box(chamfer_with(a8, b8, NearestSearch::BruteForce));
@@ -149,6 +172,10 @@ fn main() {
         brute_8k * 1e3,
         tree_8k * 1e3
     );
+}
+
+/// approxmatch EMD per pair at 2048 points, exact EMD at 256 and 512.
+fn emd_pair_rows(meshes: &[Mesh], c2048: &[Cloud]) {
     let emd = per(3, || {
         std::hint::black_box(approx_emd(&c2048[0], &c2048[1]).unwrap());
     });
@@ -157,7 +184,7 @@ fn main() {
         emd * 1e3
     );
     for n in [256, 512] {
-        let c = clouds(n);
+        let c = sample_clouds(meshes, n);
         let e = per(2, || {
             std::hint::black_box(exact_emd(&c[0], &c[1]).unwrap());
         });
@@ -166,6 +193,10 @@ fn main() {
             e * 1e3
         );
     }
+}
+
+/// The three CD and EMD matrices of 8 vs 8 on all cores, extrapolated to 200 vs 200.
+fn matrix_rows(c2048: &[Cloud]) {
     let (g, r) = (&c2048[..8], &c2048[8..16]);
     let none = |_: u64| {};
     let t = Instant::now();
@@ -182,7 +213,6 @@ fn main() {
     }
     let pairs = (8 * 8 + 2 * 28) as f64;
     let per_pair = t.elapsed().as_secs_f64() / pairs;
-    let pairs_200 = (200 * 200 + 2 * 199 * 100) as f64;
     println!(
         "| CD + EMD matrices 8 vs 8 on {} threads | {:.1} s ({:.1} ms per pair: CD {:.1}, EMD {:.1}) -> 200 vs 200: {:.0} min |",
         worker_count(),
@@ -190,8 +220,12 @@ fn main() {
         per_pair * 1e3,
         split[0] / pairs * 1e3,
         split[1] / pairs * 1e3,
-        per_pair * pairs_200 / 60.0
+        per_pair * PAIRS_200 / 60.0
     );
+}
+
+/// LFD features per shape and distance per pair, and the 200 vs 200 estimate from them.
+fn lfd_rows(meshes: &[Mesh]) {
     let t = Instant::now();
     let feats: Vec<_> = meshes.iter().take(6).map(lfd_features).collect();
     let per_shape = t.elapsed().as_secs_f64() / 6.0;
@@ -212,8 +246,12 @@ fn main() {
     println!(
         "| LFD 200 vs 200 (400 shapes' features + 79800 pairs) on {} threads, estimated | {:.1} min |",
         worker_count(),
-        (400.0 * per_shape + pairs_200 * lfd) / worker_count() as f64 / 60.0
+        (400.0 * per_shape + PAIRS_200 * lfd) / worker_count() as f64 / 60.0
     );
+}
+
+/// JSD of 200 vs 200 clouds (the 24 clouds repeated).
+fn jsd_row(c2048: &[Cloud]) {
     let pts: Vec<Vec<[f32; 3]>> = (0..400)
         .map(|i| {
             c2048[i % 24]
@@ -236,8 +274,12 @@ fn main() {
         "| JSD 200 vs 200 clouds of 2048 pts, 1 core | {:.2} s |",
         jsd
     );
+}
+
+/// The exact mesh checks per mesh.
+fn mesh_check_row(meshes: &[Mesh]) {
     let check = per(1, || {
-        for m in &meshes {
+        for m in meshes {
             std::hint::black_box(check_flags(m));
         }
     }) / meshes.len() as f64;
@@ -246,7 +288,6 @@ fn main() {
         meshes.iter().map(|m| m.num_triangles()).sum::<usize>() as f64 / meshes.len() as f64,
         check * 1e3
     );
-    gpu_rows(&c2048);
 }
 
 /// The four pairs the approxmatch rows and the numpy twin time.

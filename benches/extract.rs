@@ -96,6 +96,34 @@ fn delaunay_points_bench(path: &std::path::Path) {
     );
 }
 
+/// The remesh sweep's settings (flags of `cargo bench --bench extract -- ...`).
+struct Sweep {
+    res: Vec<usize>,
+    synthetic: usize,
+    real_limit: usize,
+    lloyd: usize,
+    k: usize,
+    /// `--repeat N`: extract each shape's PoNQ N more times and print the best wall ms per
+    /// stage (steadier than one run on a shared machine; the CPU clock ticks in 4 ms)
+    repeat: usize,
+    lite: bool,
+    seed_outside: bool,
+    /// `--only a,b` keeps the named shapes of the sweep (e.g. to re-check failures)
+    only: Option<String>,
+}
+
+/// One resolution's row of the summary.
+#[derive(Default)]
+struct ResSummary {
+    count: usize,
+    ok: usize,
+    within2x: usize,
+    ms_sum: f64,
+    cpu_sum: f64,
+    cd_sum: f64,
+    cdp_sum: f64,
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let value = |flag: &str| {
@@ -114,23 +142,31 @@ fn main() {
     if has("--delaunay-only") {
         return;
     }
-    let res: Vec<usize> = value("--res")
-        .unwrap_or("32,64,128".into())
-        .split(',')
-        .filter_map(|s| s.parse().ok())
-        .collect();
-    let synthetic: usize = value("--synthetic")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(50);
-    let real_limit: usize = value("--real-limit")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(usize::MAX);
-    let lloyd: usize = value("--lloyd").and_then(|s| s.parse().ok()).unwrap_or(3);
-    let k: usize = value("--k").and_then(|s| s.parse().ok()).unwrap_or(4);
-    // `--repeat N`: extract each shape's PoNQ N more times and print the best wall ms per
-    // stage (steadier than one run on a shared machine; the CPU clock ticks in 4 ms)
-    let repeat: usize = value("--repeat").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let sweep = Sweep {
+        res: value("--res")
+            .unwrap_or("32,64,128".into())
+            .split(',')
+            .filter_map(|s| s.parse().ok())
+            .collect(),
+        synthetic: value("--synthetic")
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(50),
+        real_limit: value("--real-limit")
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(usize::MAX),
+        lloyd: value("--lloyd").and_then(|s| s.parse().ok()).unwrap_or(3),
+        k: value("--k").and_then(|s| s.parse().ok()).unwrap_or(4),
+        repeat: value("--repeat").and_then(|s| s.parse().ok()).unwrap_or(0),
+        lite: has("--lite"),
+        seed_outside: !has("--no-outside-seeding"),
+        only: value("--only"),
+    };
+    remesh_sweep(&sweep);
+}
 
+/// The sweep's shapes: the shared real meshes (up to `real_limit`), then `synthetic`
+/// procedural ones, less those `--only` leaves out.
+fn sweep_shapes(sweep: &Sweep) -> Vec<(String, Mesh)> {
     let mut shapes: Vec<(String, Mesh)> = Vec::new();
     match shared_meshes_dir() {
         Some(dir) => {
@@ -140,7 +176,7 @@ fn main() {
                 .filter(|p| p.extension().is_some_and(|e| e == "obj"))
                 .collect();
             files.sort();
-            for f in files.into_iter().take(real_limit) {
+            for f in files.into_iter().take(sweep.real_limit) {
                 match load_mesh(&f) {
                     Ok(m) => {
                         shapes.push((f.file_stem().unwrap().to_string_lossy().into_owned(), m))
@@ -152,106 +188,134 @@ fn main() {
         None => println!("shared meshes not found (set QEMESH_SHARED_DATA): real meshes skipped"),
     }
     use qemesh::data::synth::{generate, Category};
-    for s in 0..synthetic {
+    for s in 0..sweep.synthetic {
         let cat = Category::ALL[s % Category::ALL.len()];
         shapes.push((format!("synth-{}-{s}", cat.name()), generate(cat, s as u64)));
     }
-    // `--only a,b` keeps the named shapes of the sweep (e.g. to re-check failures)
-    if let Some(only) = value("--only") {
+    if let Some(only) = &sweep.only {
         let names: Vec<&str> = only.split(',').collect();
         shapes.retain(|(name, _)| names.contains(&name.as_str()));
     }
+    shapes
+}
+
+/// Remesh every shape at every resolution: a table row per (shape, resolution), then the
+/// summary per resolution.
+fn remesh_sweep(sweep: &Sweep) {
+    let shapes = sweep_shapes(sweep);
+    let k = sweep.k;
     println!("\n## Remesh sweep (K = {k}, {} shapes; CD squared summed both ways, [-1,1] frame, 100k samples; F at 0.02)", shapes.len());
     println!("| mesh | res | points | faces | comps | closed | manifold | self-int | CD | CD PoNQ pts | NC | F | filter ms | fit ms | delaunay | costs | labels | maxflow | repair | output | extract ms | extract CPU ms |");
     println!("(delaunay … output: the extracting thread's CPU ms per stage)");
     println!(
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
-    let mut summary: Vec<(usize, usize, usize, usize, f64, f64, f64, f64)> = Vec::new();
-    for &n in &res {
-        let (mut ok, mut count, mut within2x, mut ms_sum, mut cd_sum, mut cdp_sum, mut cpu_sum) =
-            (0, 0, 0, 0.0, 0.0, 0.0, 0.0);
+    let mut summary: Vec<(usize, ResSummary)> = Vec::new();
+    for &n in &sweep.res {
+        let mut sum = ResSummary::default();
         for (name, mesh) in &shapes {
-            let mut m = mesh.clone();
-            normalize_mesh(&mut m, 0.9);
-            let opts = RemeshOptions {
-                grid_n: n,
-                k,
-                lite: has("--lite"),
-                fit: qemesh::ponq::fit::FitOptions {
-                    lloyd_iterations: lloyd,
-                    ..Default::default()
-                },
-                extract: qemesh::ponq::extract::ExtractOptions {
-                    seed_outside: !has("--no-outside-seeding"),
-                    ..Default::default()
-                },
-                ..Default::default()
-            };
-            let r = remesh_normalized(&m, &opts);
-            let cpu_ms = r.stats.cpu_ms.unwrap_or(f64::NAN);
-            let c = check_mesh(&r.mesh);
-            let ref_samples = r.reference(100_000);
-            let met = metrics_against(&ref_samples, &r.mesh, &MetricOptions::default(), 11);
-            let cdp = points_chamfer(&r.ponq.points, &ref_samples);
-            let s = &r.stats;
-            let valid = c.is_valid_solid();
-            println!(
-                "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
-                s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.cpu_ms_stages[0], s.cpu_ms_stages[1], s.cpu_ms_stages[2], s.cpu_ms_stages[3], s.cpu_ms_stages[4], s.cpu_ms_stages[5], s.ms_total(), cpu_ms
-            );
-            if repeat > 0 {
-                let mut best = [f64::INFINITY; 7];
-                for _ in 0..repeat {
-                    let (_, t) = if opts.lite {
-                        extract_lite(&r.ponq, &opts.extract)
-                    } else {
-                        extract(&r.ponq, &opts.extract)
-                    };
-                    let stages = [
-                        t.ms_delaunay,
-                        t.ms_costs,
-                        t.ms_labels,
-                        t.ms_maxflow,
-                        t.ms_repair,
-                        t.ms_output,
-                        t.ms_total(),
-                    ];
-                    for (b, x) in best.iter_mut().zip(stages) {
-                        *b = b.min(x);
-                    }
-                }
-                println!(
-                    "<!-- {name} {n}: best of {repeat} wall ms: delaunay {:.1}, costs {:.1}, labels {:.1}, maxflow {:.1}, repair {:.1}, output {:.1}, total {:.1} -->",
-                    best[0], best[1], best[2], best[3], best[4], best[5], best[6]
-                );
-            }
-            count += 1;
-            ok += valid as usize;
-            within2x += (met.chamfer <= 2.0 * cdp) as usize;
-            ms_sum += s.ms_total();
-            cpu_sum += cpu_ms;
-            cd_sum += met.chamfer;
-            cdp_sum += cdp;
+            remesh_row(sweep, name, mesh, n, &mut sum);
         }
-        summary.push((
-            n,
-            count,
+        let ResSummary {
             ok,
+            count,
             within2x,
-            cpu_sum / count.max(1) as f64,
-            ms_sum / count.max(1) as f64,
-            cd_sum / count.max(1) as f64,
-            cdp_sum / count.max(1) as f64,
-        ));
+            ..
+        } = sum;
         println!(
             "<!-- res {n}: {ok}/{count} valid, {within2x}/{count} CD within 2x of PoNQ points -->"
         );
+        summary.push((n, sum));
     }
     println!("\n## Summary");
     println!("| res | shapes | closed+manifold+no self-int+outward | CD ≤ 2× PoNQ points' | mean extract CPU ms | mean extract wall ms | mean CD | mean CD PoNQ points |");
     println!("|---|---|---|---|---|---|---|---|");
-    for (n, count, ok, w2, cpu, ms, cd, cdp) in summary {
+    for (n, s) in summary {
+        let mean = |v: f64| v / s.count.max(1) as f64;
+        let (count, ok, w2) = (s.count, s.ok, s.within2x);
+        let (cpu, ms, cd, cdp) = (
+            mean(s.cpu_sum),
+            mean(s.ms_sum),
+            mean(s.cd_sum),
+            mean(s.cdp_sum),
+        );
         println!("| {n} | {count} | {ok}/{count} | {w2}/{count} | {cpu:.0} | {ms:.0} | {cd:.3e} | {cdp:.3e} |");
     }
+}
+
+/// Remesh one shape at resolution `n`: print its row (and with `--repeat` its best stage
+/// times) and add it to the resolution's summary.
+fn remesh_row(sweep: &Sweep, name: &str, mesh: &Mesh, n: usize, sum: &mut ResSummary) {
+    let mut m = mesh.clone();
+    normalize_mesh(&mut m, 0.9);
+    let opts = RemeshOptions {
+        grid_n: n,
+        k: sweep.k,
+        lite: sweep.lite,
+        fit: qemesh::ponq::fit::FitOptions {
+            lloyd_iterations: sweep.lloyd,
+            ..Default::default()
+        },
+        extract: qemesh::ponq::extract::ExtractOptions {
+            seed_outside: sweep.seed_outside,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let r = remesh_normalized(&m, &opts);
+    let cpu_ms = r.stats.cpu_ms.unwrap_or(f64::NAN);
+    let c = check_mesh(&r.mesh);
+    let ref_samples = r.reference(100_000);
+    let met = metrics_against(&ref_samples, &r.mesh, &MetricOptions::default(), 11);
+    let cdp = points_chamfer(&r.ponq.points, &ref_samples);
+    let s = &r.stats;
+    let valid = c.is_valid_solid();
+    println!(
+        "| {name} | {n} | {} | {} | {} | {} | {} | {} | {:.3e} | {:.3e} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
+        s.points, c.faces, c.components, c.closed, c.edge_manifold && c.vertex_manifold, c.intersecting_pairs, met.chamfer, cdp, met.normal_consistency, met.f_score, r.ms_filter, r.ms_fit, s.cpu_ms_stages[0], s.cpu_ms_stages[1], s.cpu_ms_stages[2], s.cpu_ms_stages[3], s.cpu_ms_stages[4], s.cpu_ms_stages[5], s.ms_total(), cpu_ms
+    );
+    if sweep.repeat > 0 {
+        print_best_of_repeats(sweep.repeat, name, n, &r.ponq, &opts);
+    }
+    sum.count += 1;
+    sum.ok += valid as usize;
+    sum.within2x += (met.chamfer <= 2.0 * cdp) as usize;
+    sum.ms_sum += s.ms_total();
+    sum.cpu_sum += cpu_ms;
+    sum.cd_sum += met.chamfer;
+    sum.cdp_sum += cdp;
+}
+
+/// Extract `ponq` `repeat` more times and print the best wall ms of each stage.
+fn print_best_of_repeats(
+    repeat: usize,
+    name: &str,
+    n: usize,
+    ponq: &qemesh::ponq::Ponq,
+    opts: &RemeshOptions,
+) {
+    let mut best = [f64::INFINITY; 7];
+    for _ in 0..repeat {
+        let (_, t) = if opts.lite {
+            extract_lite(ponq, &opts.extract)
+        } else {
+            extract(ponq, &opts.extract)
+        };
+        let stages = [
+            t.ms_delaunay,
+            t.ms_costs,
+            t.ms_labels,
+            t.ms_maxflow,
+            t.ms_repair,
+            t.ms_output,
+            t.ms_total(),
+        ];
+        for (b, x) in best.iter_mut().zip(stages) {
+            *b = b.min(x);
+        }
+    }
+    println!(
+        "<!-- {name} {n}: best of {repeat} wall ms: delaunay {:.1}, costs {:.1}, labels {:.1}, maxflow {:.1}, repair {:.1}, output {:.1}, total {:.1} -->",
+        best[0], best[1], best[2], best[3], best[4], best[5], best[6]
+    );
 }

@@ -122,13 +122,38 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
         return Err(format!("--size {}: use 16..=4096 pixels", args.size).into());
     }
     let (device, queue, adapter) = device()?;
+    let (mesh, buffers) = generate(&device, &queue, args)?;
+    let (pipeline, layout) = mesh_pipeline(&device);
+    let (bind_group, _uniform) = scene_bind_group(&device, &queue, &layout, &mesh.positions);
+    let targets = Targets::new(&device, args.size);
+    draw(&device, &queue, &pipeline, &bind_group, &buffers, &targets);
+    let rgba = read_image(&device, &targets)?;
 
-    // 1. qemesh on the application's device and queue
+    // 4. the PNG
+    let background = rgba[..4].to_vec();
+    let covered_pixels = rgba.chunks_exact(4).filter(|p| *p != background).count();
+    write_png(&args.output, args.size, &rgba)?;
+    Ok(Report {
+        adapter,
+        category: mesh.category.clone(),
+        vertices: mesh.vertex_count(),
+        triangles: mesh.triangle_count(),
+        valid: mesh.valid,
+        covered_pixels,
+    })
+}
+
+/// 1. qemesh on the application's device and queue: the mesh and its buffers.
+fn generate(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    args: &Args,
+) -> Result<(qemesh::Mesh, MeshBuffers), BoxError> {
     let weights = match &args.weights {
         Some(path) => Weights::from(path),
         None => Weights::Default,
     };
-    let generator = Generator::load(&device, &queue, weights)?;
+    let generator = Generator::load(device, queue, weights)?;
     let mut options = GenerateOptions::default().with_sampler(Sampler::Ddim {
         spacing: qemesh::model::diffusion::Spacing::Leading,
         steps: args.steps,
@@ -142,8 +167,12 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
     let buffers = generator.upload(&mesh)?;
     // generation is over: give its pooled working memory back to wgpu
     generator.release_memory()?;
+    Ok((mesh, buffers))
+}
 
-    // 2. the application's own pipeline and targets
+/// 2. the application's own pipeline (shader.wgsl over qemesh's vertex layout) and the
+/// layout of its scene uniform.
+fn mesh_pipeline(device: &wgpu::Device) -> (wgpu::RenderPipeline, wgpu::BindGroupLayout) {
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some("headless_render"),
         source: wgpu::ShaderSource::Wgsl(SHADER.into()),
@@ -203,9 +232,20 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
         multiview_mask: None,
         cache: None,
     });
+    (pipeline, layout)
+}
+
+/// The scene uniform (camera on the mesh, light, colour) and its bind group; the buffer is
+/// returned so that it lives as long as the frame that reads it.
+fn scene_bind_group(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    layout: &wgpu::BindGroupLayout,
+    positions: &[[f32; 3]],
+) -> (wgpu::BindGroup, wgpu::Buffer) {
     let light = Vec3::new(-0.4, 0.8, 0.6).normalize();
     let scene = Scene {
-        view_proj: view_proj(&mesh.positions).to_cols_array_2d(),
+        view_proj: view_proj(positions).to_cols_array_2d(),
         light: [light.x, light.y, light.z, 0.0],
         color: [SURFACE[0], SURFACE[1], SURFACE[2], AMBIENT],
     };
@@ -218,51 +258,82 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
     queue.write_buffer(&uniform, 0, bytemuck::bytes_of(&scene));
     let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
         label: Some("scene"),
-        layout: &layout,
+        layout,
         entries: &[wgpu::BindGroupEntry {
             binding: 0,
             resource: uniform.as_entire_binding(),
         }],
     });
-    let size = args.size;
-    let extent = wgpu::Extent3d {
-        width: size,
-        height: size,
-        depth_or_array_layers: 1,
-    };
-    let target = |label, format, usage| {
-        device.create_texture(&wgpu::TextureDescriptor {
-            label: Some(label),
-            size: extent,
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format,
-            usage,
-            view_formats: &[],
-        })
-    };
-    let color = target(
-        "colour",
-        COLOR_FORMAT,
-        wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-    );
-    let depth = target(
-        "depth",
-        DEPTH_FORMAT,
-        wgpu::TextureUsages::RENDER_ATTACHMENT,
-    );
-    let padded_row = (4 * size).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
-    let readback = device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("readback"),
-        size: padded_row as u64 * size as u64,
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    });
+    (bind_group, uniform)
+}
 
-    // 3. one frame: draw qemesh's buffers, copy the image out
-    let color_view = color.create_view(&Default::default());
-    let depth_view = depth.create_view(&Default::default());
+/// The offscreen colour and depth targets of one `size`² frame, and the buffer the image
+/// is copied into (rows padded to wgpu's copy alignment).
+struct Targets {
+    color: wgpu::Texture,
+    depth: wgpu::Texture,
+    readback: wgpu::Buffer,
+    extent: wgpu::Extent3d,
+    padded_row: u32,
+}
+
+impl Targets {
+    fn new(device: &wgpu::Device, size: u32) -> Targets {
+        let extent = wgpu::Extent3d {
+            width: size,
+            height: size,
+            depth_or_array_layers: 1,
+        };
+        let target = |label, format, usage| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size: extent,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let color = target(
+            "colour",
+            COLOR_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+        );
+        let depth = target(
+            "depth",
+            DEPTH_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT,
+        );
+        let padded_row = (4 * size).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+        let readback = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: padded_row as u64 * size as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Targets {
+            color,
+            depth,
+            readback,
+            extent,
+            padded_row,
+        }
+    }
+}
+
+/// 3. one frame: draw qemesh's buffers, copy the image out.
+fn draw(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    pipeline: &wgpu::RenderPipeline,
+    bind_group: &wgpu::BindGroup,
+    buffers: &MeshBuffers,
+    targets: &Targets,
+) {
+    let color_view = targets.color.create_view(&Default::default());
+    let depth_view = targets.depth.create_view(&Default::default());
     let mut encoder = device.create_command_encoder(&Default::default());
     {
         let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -286,59 +357,55 @@ pub fn run(args: &Args) -> Result<Report, BoxError> {
             }),
             ..Default::default()
         });
-        pass.set_pipeline(&pipeline);
-        pass.set_bind_group(0, &bind_group, &[]);
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, bind_group, &[]);
         pass.set_vertex_buffer(0, buffers.vertex.slice(..));
         pass.set_index_buffer(buffers.index.slice(..), MeshBuffers::INDEX_FORMAT);
         pass.draw_indexed(0..buffers.index_count, 0, 0..1);
     }
     encoder.copy_texture_to_buffer(
         wgpu::TexelCopyTextureInfo {
-            texture: &color,
+            texture: &targets.color,
             mip_level: 0,
             origin: wgpu::Origin3d::ZERO,
             aspect: wgpu::TextureAspect::All,
         },
         wgpu::TexelCopyBufferInfo {
-            buffer: &readback,
+            buffer: &targets.readback,
             layout: wgpu::TexelCopyBufferLayout {
                 offset: 0,
-                bytes_per_row: Some(padded_row),
-                rows_per_image: Some(size),
+                bytes_per_row: Some(targets.padded_row),
+                rows_per_image: Some(targets.extent.height),
             },
         },
-        extent,
+        targets.extent,
     );
     queue.submit([encoder.finish()]);
+}
+
+/// Wait for the frame's copy and take its rows out of the padded readback buffer: RGBA,
+/// 8 bits per channel, top row first.
+fn read_image(device: &wgpu::Device, targets: &Targets) -> Result<Vec<u8>, BoxError> {
+    let readback = &targets.readback;
     let (tx, rx) = std::sync::mpsc::channel();
     readback.slice(..).map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);
     });
     device.poll(wgpu::PollType::wait_indefinitely())?;
     rx.recv()??;
-    let row = 4 * size as usize;
-    let mut rgba = Vec::with_capacity(row * size as usize);
+    let size = targets.extent.width as usize;
+    let padded_row = targets.padded_row as usize;
+    let row = 4 * size;
+    let mut rgba = Vec::with_capacity(row * size);
     {
         let mapped = readback.get_mapped_range(..)?;
-        for y in 0..size as usize {
-            let start = y * padded_row as usize;
+        for y in 0..size {
+            let start = y * padded_row;
             rgba.extend_from_slice(&mapped[start..start + row]);
         }
     }
     readback.unmap();
-
-    // 4. the PNG
-    let background = rgba[..4].to_vec();
-    let covered_pixels = rgba.chunks_exact(4).filter(|p| *p != background).count();
-    write_png(&args.output, size, &rgba)?;
-    Ok(Report {
-        adapter,
-        category: mesh.category.clone(),
-        vertices: mesh.vertex_count(),
-        triangles: mesh.triangle_count(),
-        valid: mesh.valid,
-        covered_pixels,
-    })
+    Ok(rgba)
 }
 
 fn write_png(path: &std::path::Path, size: u32, rgba: &[u8]) -> Result<(), BoxError> {

@@ -24,9 +24,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use qemesh::gpu::Gpu;
-use qemesh::model::bundle::{denoise, generate, Bundle, GenerateOptions};
+use qemesh::model::bundle::Bundle;
 use qemesh::model::config::UnetConfig;
 use qemesh::model::diffusion::{sample_noise, Sampler};
+use qemesh::model::generate::{denoise, generate, GenerateOptions};
 use qemesh::model::latents::LatentStats;
 use qemesh::model::unet::Unet;
 use qemesh::model::{Vae, VaeConfig};
@@ -170,7 +171,7 @@ fn main() {
             let out = generate(&bundle, &ids, &opts, &mut |_| Ok(())).unwrap();
             let wall = t.elapsed().as_secs_f64();
             let k = out.len() as f64;
-            let mean = |f: &dyn Fn(&qemesh::model::bundle::SampleStats) -> f64| {
+            let mean = |f: &dyn Fn(&qemesh::model::generate::SampleStats) -> f64| {
                 out.iter().map(|s| f(&s.stats)).sum::<f64>() / k
             };
             println!(

@@ -44,11 +44,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
 use crate::gpu::Gpu;
-use crate::model::bundle::{self, Bundle, GeneratedShape};
-pub use crate::model::bundle::{Progress, Stage};
+use crate::model::bundle::Bundle;
 use crate::model::completion::{self, CompletionOptions};
 pub use crate::model::completion::{Frame, Keep};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
+use crate::model::generate::{self, GeneratedShape};
+pub use crate::model::generate::{Progress, Stage};
 pub use crate::model::inpaint::{FrameBox, Resample};
 pub use crate::ponq::extract::ExtractOptions;
 use crate::{Error, Result};
@@ -469,7 +470,7 @@ impl Generator {
     pub fn warm_up(&self, options: &GenerateOptions) -> Result<()> {
         let _turn = crate::gpu::lock(&self.inner.turn);
         let opts = bundle_options(0, options, options.batch, false);
-        bundle::warm_up(&self.inner.bundle, &opts, &[1, options.batch])
+        generate::warm_up(&self.inner.bundle, &opts, &[1, options.batch])
     }
 
     /// Make vertex and index buffers of `mesh` on the generator's device (the host's, for
@@ -508,7 +509,7 @@ impl Generator {
     /// Run the generation of `ids` on a worker thread and turn its shapes into `T`.
     fn start<T: Send + 'static>(
         &self,
-        opts: bundle::GenerateOptions,
+        opts: generate::GenerateOptions,
         ids: Vec<u64>,
         finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
     ) -> GenerationJob<T> {
@@ -518,7 +519,7 @@ impl Generator {
         self.start_work(
             total,
             steps,
-            move |b, p| bundle::generate(b, &ids, &opts, p),
+            move |b, p| generate::generate(b, &ids, &opts, p),
             finish,
         )
     }
@@ -593,7 +594,7 @@ impl Generator {
         &self,
         total: usize,
         steps: usize,
-        work: impl FnOnce(&Bundle, bundle::OnProgress) -> Result<Vec<GeneratedShape>> + Send + 'static,
+        work: impl FnOnce(&Bundle, generate::OnProgress) -> Result<Vec<GeneratedShape>> + Send + 'static,
         finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
     ) -> GenerationJob<T> {
         let shared = Arc::new(JobShared {
@@ -748,8 +749,8 @@ fn bundle_options(
     o: &GenerateOptions,
     batch: usize,
     overlap: bool,
-) -> bundle::GenerateOptions {
-    bundle::GenerateOptions {
+) -> generate::GenerateOptions {
+    generate::GenerateOptions {
         sampler: o.sampler,
         seed,
         category: o.category.clone(),

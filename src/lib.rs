@@ -11,7 +11,7 @@
 //! - [`generator`]: the embedding API over the generation pipeline.
 //! - [`train`]: the VAE and diffusion trainers, `diagnose`.
 //! - [`model`]: the VAE, the occupancy decoder, the U-Net, diffusion sampling, the
-//!   generation pipeline (`model::bundle`).
+//!   generation bundle (`model::bundle`) and the pipeline (`model::generate`).
 //! - [`data`], [`eval`], [`render`]: dataset preparation, metrics, PNG previews of meshes
 //!   (a wgpu render pipeline) and loss-curve charts.
 //! - [`nn`]: layers, AdamW, EMA, safetensors checkpoints.

@@ -172,7 +172,7 @@ fn completions_decode_to_what_was_kept_and_are_deterministic_per_seed() {
     );
     // up to the decoder: the kept cells decode as the encoded input does (D_occ's
     // logits at the cell centres of kept latent cells, far from the seam, agree)
-    let z = qemesh::model::bundle::denoise_masked(
+    let z = qemesh::model::generate::denoise_masked(
         &b,
         &opts.generate,
         Some(&[0]),
@@ -423,12 +423,13 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
     .unwrap();
     let b = Bundle::load(gpu(), &old).unwrap();
     assert!(!b.has_encoder);
-    let sample_opts = qemesh::model::bundle::GenerateOptions {
+    let sample_opts = qemesh::model::generate::GenerateOptions {
         sampler: ddim(2),
         batch: 1,
         ..Default::default()
     };
-    let sampled = qemesh::model::bundle::generate(&b, &[0], &sample_opts, &mut |_| Ok(())).unwrap();
+    let sampled =
+        qemesh::model::generate::generate(&b, &[0], &sample_opts, &mut |_| Ok(())).unwrap();
     assert!(sampled[0].mesh.is_some(), "an old bundle still samples");
     let mut argv = vec![
         "qemesh",

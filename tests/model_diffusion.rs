@@ -993,8 +993,9 @@ mod generation {
 
     use clap::Parser;
     use qemesh::cli::{sample, Cli, Command};
-    use qemesh::model::bundle::{write_bundle, Bundle, GenerateOptions, KIND_BUNDLE};
+    use qemesh::model::bundle::{write_bundle, Bundle, KIND_BUNDLE};
     use qemesh::model::diffusion::Sampler;
+    use qemesh::model::generate::GenerateOptions;
     use qemesh::nn::Checkpoint;
     use qemesh::testing::{gpu, temp_dir};
     use qemesh::train::diffusion::train_diffusion;
@@ -1361,7 +1362,7 @@ mod generation {
         assert!(read(dir.join("interp_3_9_000.obj")) == read(ends.join("sample_s3_0000.obj")));
         assert!(read(dir.join("interp_3_9_003.obj")) == read(ends.join("sample_s9_0000.obj")));
         assert!(read(dir.join("interp_3_9_001.obj")) != read(dir.join("interp_3_9_000.obj")));
-        let e = qemesh::model::bundle::interpolate(
+        let e = qemesh::model::generate::interpolate(
             &Bundle::load(gpu(), &bundle_files().2).unwrap(),
             3,
             9,
@@ -1403,7 +1404,7 @@ mod generation {
             overlap: false,
             ..Default::default()
         };
-        let g = qemesh::model::bundle::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
+        let g = qemesh::model::generate::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
         assert_eq!(g[0].stats.category.as_deref(), Some("chair"));
         assert!(g[0].stats.valid, "{:?}", g[0].stats);
     }

@@ -130,9 +130,10 @@ fn bare_gpu() -> Gpu {
 
 /// Train the micro VAE and U-Net two steps each and generate with guidance on `gpu`.
 fn workload(gpu: &Gpu, tag: &str, data: &Path, bundle: &Path) {
-    use qemesh::model::bundle::{generate, Bundle, GenerateOptions};
+    use qemesh::model::bundle::Bundle;
     use qemesh::model::config::UnetConfig;
     use qemesh::model::diffusion::{Guidance, Sampler, Spacing};
+    use qemesh::model::generate::{generate, GenerateOptions};
     use qemesh::model::VaeConfig;
     use qemesh::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
     use qemesh::train::vae::{train_vae, TrainVaeOptions};

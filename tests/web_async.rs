@@ -4,8 +4,9 @@
 //! progress in order, and stop on a cancel leaving the bundle usable.
 use std::sync::OnceLock;
 
-use qemesh::model::bundle::{self, Bundle, Progress, Stage};
+use qemesh::model::bundle::Bundle;
 use qemesh::model::diffusion::{Sampler, Spacing};
+use qemesh::model::generate::{self, Progress, Stage};
 use qemesh::model::generate_async::generate_one;
 use qemesh::tensor::Tensor;
 use qemesh::testing::{gpu, micro_bundle};
@@ -26,8 +27,8 @@ fn sampler() -> Sampler {
     }
 }
 
-fn async_options(seed: u64, category: &str) -> bundle::GenerateOptions {
-    bundle::GenerateOptions {
+fn async_options(seed: u64, category: &str) -> generate::GenerateOptions {
+    generate::GenerateOptions {
         sampler: sampler(),
         seed,
         category: Some(category.into()),

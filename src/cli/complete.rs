@@ -16,9 +16,10 @@ use crate::eval::completion::{sample_points, uhd, POINTS};
 use crate::geometry::io::load_mesh;
 use crate::geometry::Mesh;
 use crate::gpu::Gpu;
-use crate::model::bundle::{Bundle, GenerateOptions, GeneratedShape};
+use crate::model::bundle::Bundle;
 use crate::model::completion::{complete, encode_mesh, CompletionOptions, Frame, Keep};
 use crate::model::diffusion::Guidance;
+use crate::model::generate::{GenerateOptions, GeneratedShape};
 use crate::model::inpaint::{FrameBox, LatentMask, Resample};
 use crate::{Error, Result};
 

@@ -19,8 +19,9 @@ use crate::geometry::normalize::{Normalization, DEFAULT_MARGIN};
 use crate::geometry::rng::fnv1a64;
 use crate::geometry::{Mesh, Rng};
 use crate::gpu::Gpu;
-use crate::model::bundle::{Bundle, GenerateOptions};
+use crate::model::bundle::Bundle;
 use crate::model::completion::{complete, encode_mesh, CompletionOptions, Keep};
+use crate::model::generate::GenerateOptions;
 use crate::model::inpaint::{FrameBox, Resample};
 use crate::{Error, Result};
 

@@ -1,4 +1,4 @@
-//! `qemesh sample`: generate meshes with a bundle (see `model::bundle`): one float32-exact,
+//! `qemesh sample`: generate meshes with a bundle (see `model::generate`): one float32-exact,
 //! checked OBJ per sample, DIR/samples.json with each sample's figures and timings, and
 //! DIR/contact_sheet.png. Without `--weights` it samples the shipped bundle built into
 //! the binary ([`crate::generator::default_bundle_bytes`]).
@@ -6,10 +6,11 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use crate::gpu::Gpu;
-use crate::model::bundle::{
-    generate, interpolate, Bundle, GenerateOptions, GeneratedShape, Progress, Stage,
-};
+use crate::model::bundle::Bundle;
 use crate::model::diffusion::{Guidance, Sampler, Spacing};
+use crate::model::generate::{
+    generate, interpolate, GenerateOptions, GeneratedShape, Progress, Stage,
+};
 use crate::{Error, Result};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]

@@ -10,11 +10,12 @@ use crate::geometry::bvh::Bvh;
 use crate::geometry::normalize::{Normalization, DEFAULT_MARGIN};
 use crate::geometry::sdf::{signed_distance_grid, SdfOptions};
 use crate::geometry::{Grid, Mesh, Rng};
-use crate::model::bundle::{
-    check_batch, empty_stats, run_batches, BatchInpaint, BatchPlan, Bundle, GenerateOptions,
+use crate::model::bundle::Bundle;
+use crate::model::diffusion::sample_noise;
+use crate::model::generate::{
+    check_batch, empty_stats, run_batches, BatchInpaint, BatchPlan, GenerateOptions,
     GeneratedShape, OnProgress,
 };
-use crate::model::diffusion::sample_noise;
 use crate::model::inpaint::{moves, FrameBox, LatentMask, Resample};
 use crate::nn::Ctx;
 use crate::tensor::{no_grad, Tensor};

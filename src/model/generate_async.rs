@@ -1,19 +1,20 @@
 //! One generation without blocking, for the web build (nothing may block on wasm32): the
-//! launches of [`bundle::generate`] for sample 0 of a seed at batch 1, with the GPU
+//! launches of [`generate::generate`] for sample 0 of a seed at batch 1, with the GPU
 //! awaited after every sampler move (so the progress it reports is the GPU's, and a
 //! cancel stops it within one move) and every download awaited. Natively the awaits
 //! poll the device, which is how the tests compare it with the blocking pipeline.
 use super::bridge;
-use super::bundle::{
-    self, check_batch, check_cycle, empty_stats, sample_label, Bundle, GenerateOptions,
-    GeneratedShape, Progress, Stage,
-};
+use super::bundle::Bundle;
 use super::diffusion::{sample_noise, ClipRange, Denoiser};
+use super::generate::{
+    self, check_batch, check_cycle, empty_stats, sample_label, GenerateOptions, GeneratedShape,
+    Progress, Stage,
+};
 use crate::tensor::no_grad;
 use crate::time::Instant;
 use crate::Result;
 
-/// Sample 0 of `opts.seed` (what `bundle::generate` gives for id 0 at batch 1).
+/// Sample 0 of `opts.seed` (what `generate::generate` gives for id 0 at batch 1).
 /// `progress` is called at each stage and after each sampler move once the GPU has run
 /// it; an error it returns (`Error::Cancelled`) stops the generation there.
 pub async fn generate_one(
@@ -72,7 +73,7 @@ pub async fn generate_one(
     stats.ms_denoise = ms_denoise;
     stats.ms_decode = t.elapsed().as_secs_f64() * 1e3;
     report(Stage::Extracting, 0, 0)?;
-    let shape = bundle::finish_sample(stats, &decoded, &opts.extract)?;
+    let shape = generate::finish_sample(stats, &decoded, &opts.extract)?;
     // the work is finished: a cancel that arrives now does not throw it away
     let _ = report(Stage::Done, 0, 1);
     Ok(shape)

@@ -16,12 +16,12 @@ use super::{fmt_f, LrSchedule, RunDir};
 use crate::data::batch::{LoaderPosition, SplitData};
 use crate::geometry::rng::Rng;
 use crate::gpu::Gpu;
-use crate::model::bundle::{finish_sample, SampleStats};
 use crate::model::config::UnetConfig;
 use crate::model::diffusion::{q_sample, sample, target, ClipRange, Sampler, Schedule};
 pub use crate::model::files::{
     latent_metadata, load_diffusion, unet_from_file, KIND_DIFFUSION, KIND_DIFFUSION_TRAIN,
 };
+use crate::model::generate::{finish_sample, SampleStats};
 use crate::model::latents::{file_hash, LatentCache, LatentStats};
 use crate::model::unet::Unet;
 use crate::model::{bridge, Vae};

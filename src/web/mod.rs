@@ -21,7 +21,8 @@ use std::rc::Rc;
 use wasm_bindgen::prelude::*;
 
 use crate::gpu::Gpu;
-use crate::model::bundle::{Bundle, Progress};
+use crate::model::bundle::Bundle;
+use crate::model::generate::Progress;
 use crate::model::generate_async::generate_one;
 use crate::Error;
 
@@ -179,7 +180,7 @@ impl Qemesh {
 /// One generation: progress to `on_progress`, the cancel flag checked at every report.
 async fn run(
     state: &State,
-    opts: &crate::model::bundle::GenerateOptions,
+    opts: &crate::model::generate::GenerateOptions,
     on_progress: Option<&js_sys::Function>,
 ) -> crate::Result<JsValue> {
     let mut report = |p: Progress| -> crate::Result<()> {

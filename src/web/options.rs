@@ -3,8 +3,8 @@
 use js_sys::Reflect;
 use wasm_bindgen::JsValue;
 
-use crate::model::bundle::GenerateOptions;
 use crate::model::diffusion::{Sampler, Spacing};
+use crate::model::generate::GenerateOptions;
 
 /// Most DDIM steps a page may ask for (the schedule's own length is checked later too).
 const MAX_STEPS: f64 = 1000.0;

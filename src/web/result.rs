@@ -3,7 +3,7 @@ use js_sys::{Float32Array, Object, Reflect, Uint32Array, Uint8Array};
 use wasm_bindgen::JsValue;
 
 use crate::generator::Mesh;
-use crate::model::bundle::{Progress, SampleStats, Stage};
+use crate::model::generate::{Progress, SampleStats, Stage};
 
 fn set(o: &Object, key: &str, value: impl Into<JsValue>) {
     // Reflect.set on a plain object cannot fail.

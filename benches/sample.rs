@@ -140,16 +140,14 @@ fn main() {
         cases.push(("DDPM-1000", Sampler::Ddpm, vec![1]));
     }
     // warm-up: pipelines compiled, buffers pooled
-    let warm = GenerateOptions {
-        sampler: Sampler::Ddim {
+    let warm = GenerateOptions::default()
+        .with_sampler(Sampler::Ddim {
             steps: 2,
             eta: 0.0,
             spacing: qemesh::model::diffusion::Spacing::Leading,
-        },
-        batch: *batches.iter().max().unwrap(),
-        overlap: false,
-        ..Default::default()
-    };
+        })
+        .with_batch(*batches.iter().max().unwrap())
+        .with_overlap(false);
     let ids: Vec<u64> = (0..warm.batch as u64).collect();
     generate(&bundle, &ids, &warm, &mut |_| Ok(())).unwrap();
     println!(
@@ -159,13 +157,11 @@ fn main() {
     for (name, sampler, bs) in cases {
         for b in bs {
             let count: usize = arg("--count").map(|s| s.parse().unwrap()).unwrap_or(2 * b);
-            let opts = GenerateOptions {
-                sampler,
-                seed: 11,
-                batch: b,
-                overlap: false,
-                ..Default::default()
-            };
+            let opts = GenerateOptions::default()
+                .with_sampler(sampler)
+                .with_seed(11)
+                .with_batch(b)
+                .with_overlap(false);
             let ids: Vec<u64> = (0..count as u64).collect();
             let t = Instant::now();
             let out = generate(&bundle, &ids, &opts, &mut |_| Ok(())).unwrap();

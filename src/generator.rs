@@ -49,7 +49,8 @@ use crate::model::completion::{self, CompletionOptions};
 pub use crate::model::completion::{Frame, Keep};
 pub use crate::model::diffusion::{Guidance, Sampler, Spacing};
 use crate::model::generate::{self, GeneratedShape};
-pub use crate::model::generate::{Progress, Stage};
+// The pipeline's options are the API's: one type, so a field added there reaches both.
+pub use crate::model::generate::{GenerateOptions, Progress, Stage};
 pub use crate::model::inpaint::{FrameBox, Resample};
 pub use crate::ponq::extract::ExtractOptions;
 use crate::{Error, Result};
@@ -90,88 +91,6 @@ pub enum Weights<'a> {
 impl<'a, P: AsRef<Path> + ?Sized> From<&'a P> for Weights<'a> {
     fn from(path: &'a P) -> Self {
         Weights::Path(path.as_ref())
-    }
-}
-
-/// How to generate. Start from `GenerateOptions::default()` and change what you need
-/// with the `with_*` methods (or the public fields); new fields may come in minor
-/// versions (`#[non_exhaustive]`).
-///
-/// ```
-/// use qemesh::{GenerateOptions, Sampler, Spacing};
-/// let options = GenerateOptions::default()
-///     .with_category("chair")
-///     .with_sampler(Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading });
-/// assert_eq!(options.category.as_deref(), Some("chair"));
-/// ```
-#[derive(Clone, Debug)]
-#[non_exhaustive]
-pub struct GenerateOptions {
-    /// A category of a conditional bundle, one of [`Generator::categories`]; `None`: no
-    /// category (the unconditional or "any category" model).
-    pub category: Option<String>,
-    /// The sampler: DDIM with 50 steps and η = 0 by default (fewer steps are faster and
-    /// coarser; η > 0 adds noise per step).
-    pub sampler: Sampler,
-    /// Options of the mesh extraction (the defaults give watertight manifold meshes).
-    pub extract: ExtractOptions,
-    /// Samples denoised together by [`Generator::generate_many`] (more use more memory).
-    pub batch: usize,
-    /// Clip the sampler's estimate of the clean latent to the training latents' range at
-    /// every step (on by default: without it a weakly trained model drifts far outside
-    /// what the decoders know).
-    pub clip_x0: bool,
-    /// Classifier-free guidance with a conditional bundle and a category (`None`: off).
-    pub guidance: Option<Guidance>,
-}
-
-impl Default for GenerateOptions {
-    fn default() -> Self {
-        GenerateOptions {
-            category: None,
-            sampler: Sampler::Ddim {
-                spacing: Spacing::Leading,
-                steps: 50,
-                eta: 0.0,
-            },
-            extract: ExtractOptions::default(),
-            batch: 4,
-            clip_x0: true,
-            guidance: None,
-        }
-    }
-}
-
-impl GenerateOptions {
-    /// Generate shapes of `category` (one of [`Generator::categories`]).
-    pub fn with_category(mut self, category: impl Into<String>) -> Self {
-        self.category = Some(category.into());
-        self
-    }
-    /// Use `sampler`.
-    pub fn with_sampler(mut self, sampler: Sampler) -> Self {
-        self.sampler = sampler;
-        self
-    }
-    /// Denoise `batch` samples together in [`Generator::generate_many`].
-    pub fn with_batch(mut self, batch: usize) -> Self {
-        self.batch = batch;
-        self
-    }
-    /// Classifier-free guidance of weight `weight` (1: none; needs a category).
-    pub fn with_guidance(mut self, weight: f64) -> Self {
-        self.guidance = Some(Guidance { weight });
-        self
-    }
-    /// Clip the sampler's x̂_0 to the training latents' range, or not.
-    pub fn with_clip_x0(mut self, clip: bool) -> Self {
-        self.clip_x0 = clip;
-        self
-    }
-    /// Use these extraction options.
-    pub fn with_extract(mut self, extract: ExtractOptions) -> Self {
-        self.extract = extract;
-        self
     }
 }
 
@@ -416,7 +335,8 @@ impl Generator {
     /// # Ok(()) }
     /// ```
     pub fn spawn(&self, seed: u64, options: &GenerateOptions) -> GenerationJob<Mesh> {
-        let opts = bundle_options(seed, options, 1, false);
+        // one sample: one batch of one, nothing to extract beside it
+        let opts = run_options(seed, options, 1, false);
         self.start(opts, vec![0], |mut shapes| {
             let shape = shapes
                 .pop()
@@ -433,7 +353,7 @@ impl Generator {
         count: usize,
         options: &GenerateOptions,
     ) -> GenerationJob<Vec<Result<Mesh>>> {
-        let opts = bundle_options(seed, options, options.batch, true);
+        let opts = run_options(seed, options, options.batch, options.overlap);
         let ids: Vec<u64> = (0..count as u64).collect();
         self.start(opts, ids, |shapes| {
             Ok(shapes.into_iter().map(to_mesh).collect())
@@ -469,8 +389,7 @@ impl Generator {
     /// Blocks; call it on a worker thread, or at load time.
     pub fn warm_up(&self, options: &GenerateOptions) -> Result<()> {
         let _turn = crate::gpu::lock(&self.inner.turn);
-        let opts = bundle_options(0, options, options.batch, false);
-        generate::warm_up(&self.inner.bundle, &opts, &[1, options.batch])
+        generate::warm_up(&self.inner.bundle, options, &[1, options.batch])
     }
 
     /// Make vertex and index buffers of `mesh` on the generator's device (the host's, for
@@ -509,7 +428,7 @@ impl Generator {
     /// Run the generation of `ids` on a worker thread and turn its shapes into `T`.
     fn start<T: Send + 'static>(
         &self,
-        opts: generate::GenerateOptions,
+        opts: GenerateOptions,
         ids: Vec<u64>,
         finish: impl FnOnce(Vec<GeneratedShape>) -> Result<T> + Send + 'static,
     ) -> GenerationJob<T> {
@@ -744,22 +663,19 @@ impl<T> Drop for GenerationJob<T> {
     }
 }
 
-fn bundle_options(
+/// The pipeline's options for a run of the generator: its `seed` argument in place of
+/// `options.seed`, and the batching the method asks for.
+fn run_options(
     seed: u64,
-    o: &GenerateOptions,
+    options: &GenerateOptions,
     batch: usize,
     overlap: bool,
-) -> generate::GenerateOptions {
-    generate::GenerateOptions {
-        sampler: o.sampler,
+) -> GenerateOptions {
+    GenerateOptions {
         seed,
-        category: o.category.clone(),
-        cycle_categories: false,
         batch,
-        extract: o.extract.clone(),
         overlap,
-        clip_x0: o.clip_x0,
-        guidance: o.guidance,
+        ..options.clone()
     }
 }
 
@@ -769,7 +685,8 @@ fn bundle_options(
 #[derive(Clone, Debug)]
 #[non_exhaustive]
 pub struct CompleteOptions {
-    /// Category, sampler, batch, guidance, clipping and extraction.
+    /// Category, sampler, batch, guidance, clipping and extraction (its `seed` is
+    /// replaced by [`CompleteOptions::seed`]).
     pub generate: GenerateOptions,
     /// The seed: the same seed, input, options, weights and adapter give the same meshes.
     pub seed: u64,
@@ -824,7 +741,7 @@ impl CompleteOptions {
 
 fn completion_options(o: &CompleteOptions) -> CompletionOptions {
     CompletionOptions {
-        generate: bundle_options(o.seed, &o.generate, o.generate.batch, true),
+        generate: run_options(o.seed, &o.generate, o.generate.batch, o.generate.overlap),
         resample: o.resample,
     }
 }

@@ -423,11 +423,9 @@ fn inputs_that_make_no_sense_are_errors_with_nothing_written() {
     .unwrap();
     let b = Bundle::load(gpu(), &old).unwrap();
     assert!(!b.has_encoder);
-    let sample_opts = qemesh::model::generate::GenerateOptions {
-        sampler: ddim(2),
-        batch: 1,
-        ..Default::default()
-    };
+    let sample_opts = qemesh::model::generate::GenerateOptions::default()
+        .with_sampler(ddim(2))
+        .with_batch(1);
     let sampled =
         qemesh::model::generate::generate(&b, &[0], &sample_opts, &mut |_| Ok(())).unwrap();
     assert!(sampled[0].mesh.is_some(), "an old bundle still samples");

@@ -1394,16 +1394,14 @@ mod generation {
             e.contains("unknown category \"lamp\"") && e.contains("chair, table"),
             "{e}"
         );
-        let opts = GenerateOptions {
-            sampler: Sampler::Ddim {
+        let opts = GenerateOptions::default()
+            .with_sampler(Sampler::Ddim {
                 steps: 2,
                 eta: 0.0,
                 spacing: qemesh::model::diffusion::Spacing::Leading,
-            },
-            category: Some("chair".into()),
-            overlap: false,
-            ..Default::default()
-        };
+            })
+            .with_category("chair")
+            .with_overlap(false);
         let g = qemesh::model::generate::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
         assert_eq!(g[0].stats.category.as_deref(), Some("chair"));
         assert!(g[0].stats.valid, "{:?}", g[0].stats);

@@ -132,7 +132,7 @@ fn bare_gpu() -> Gpu {
 fn workload(gpu: &Gpu, tag: &str, data: &Path, bundle: &Path) {
     use qemesh::model::bundle::Bundle;
     use qemesh::model::config::UnetConfig;
-    use qemesh::model::diffusion::{Guidance, Sampler, Spacing};
+    use qemesh::model::diffusion::{Sampler, Spacing};
     use qemesh::model::generate::{generate, GenerateOptions};
     use qemesh::model::VaeConfig;
     use qemesh::train::diffusion::{train_diffusion, LatentSource, TrainDiffusionOptions};
@@ -174,17 +174,15 @@ fn workload(gpu: &Gpu, tag: &str, data: &Path, bundle: &Path) {
     )
     .expect("training the micro U-Net");
     let b = Bundle::load(gpu, bundle).unwrap();
-    let opts = GenerateOptions {
-        sampler: Sampler::Ddim {
+    let opts = GenerateOptions::default()
+        .with_sampler(Sampler::Ddim {
             steps: 2,
             eta: 0.5,
             spacing: Spacing::Leading,
-        },
-        category: Some("chair".into()),
-        guidance: Some(Guidance { weight: 2.0 }),
-        batch: 2,
-        ..Default::default()
-    };
+        })
+        .with_category("chair")
+        .with_guidance(2.0)
+        .with_batch(2);
     generate(&b, &[0, 1], &opts, &mut |_| Ok(())).expect("generating");
 }
 

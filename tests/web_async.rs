@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 
 use qemesh::model::bundle::Bundle;
 use qemesh::model::diffusion::{Sampler, Spacing};
-use qemesh::model::generate::{self, Progress, Stage};
+use qemesh::model::generate::{Progress, Stage};
 use qemesh::model::generate_async::generate_one;
 use qemesh::tensor::Tensor;
 use qemesh::testing::{gpu, micro_bundle};
@@ -27,15 +27,13 @@ fn sampler() -> Sampler {
     }
 }
 
-fn async_options(seed: u64, category: &str) -> generate::GenerateOptions {
-    generate::GenerateOptions {
-        sampler: sampler(),
-        seed,
-        category: Some(category.into()),
-        batch: 1,
-        overlap: false,
-        ..Default::default()
-    }
+fn async_options(seed: u64, category: &str) -> GenerateOptions {
+    GenerateOptions::default()
+        .with_sampler(sampler())
+        .with_seed(seed)
+        .with_category(category)
+        .with_batch(1)
+        .with_overlap(false)
 }
 
 #[test]

@@ -20,26 +20,51 @@ use crate::ponq::extract::{extract, ExtractOptions};
 use crate::tensor::{no_grad, Tensor};
 use crate::{Error, Result};
 
-/// How to generate.
+/// How to generate: the one options type of the pipeline below, of the commands and of the
+/// embedding API (`qemesh::GenerateOptions` is this type). Start from
+/// `GenerateOptions::default()` and change what you need with the `with_*` methods (or
+/// the public fields); new fields may come in minor versions (`#[non_exhaustive]`).
+///
+/// ```
+/// use qemesh::{GenerateOptions, Sampler, Spacing};
+/// let options = GenerateOptions::default()
+///     .with_category("chair")
+///     .with_sampler(Sampler::Ddim { steps: 25, eta: 0.0, spacing: Spacing::Leading });
+/// assert_eq!(options.category.as_deref(), Some("chair"));
+/// ```
 #[derive(Clone, Debug)]
+#[non_exhaustive]
 pub struct GenerateOptions {
+    /// The sampler: DDIM with 50 steps and η = 0 by default (fewer steps are faster and
+    /// coarser; η > 0 adds noise per step).
     pub sampler: Sampler,
+    /// The seed of the noise (0 by default): sample j of a seed starts from its own noise
+    /// stream. The [`crate::Generator`] methods take the seed as an argument, which
+    /// replaces this one.
     pub seed: u64,
-    /// A category of a conditional model (`None`: unconditional).
+    /// A category of a conditional bundle, one of [`Bundle::labels`]
+    /// ([`crate::Generator::categories`]); `None`: no category (the unconditional or "any
+    /// category" model).
     pub category: Option<String>,
     /// Cycle a conditional model's categories over the samples: sample id `i` gets label
     /// `i mod L` (so a sample's category does not depend on its batch). Needs `category`
-    /// `None` and a conditional model; [`interpolate`] refuses it.
+    /// `None` and a conditional model; [`interpolate`] and completions refuse it. Off by
+    /// default.
     pub cycle_categories: bool,
-    /// Samples per denoising batch.
+    /// Samples denoised together (4 by default; more use more memory).
+    /// [`crate::Generator::generate`] denoises its one sample alone.
     pub batch: usize,
+    /// Options of the mesh extraction (the defaults give watertight manifold meshes).
     pub extract: ExtractOptions,
-    /// Extract a batch on a second thread while the next batch is denoised and decoded.
+    /// Extract a batch on a second thread while the next batch is denoised and decoded (on
+    /// by default; [`crate::Generator::generate`], one sample, has nothing to overlap).
     pub overlap: bool,
-    /// Clip the sampler's estimate of x_0 to the training latents' range at every step
-    /// ([`crate::model::diffusion::ClipRange`]).
+    /// Clip the sampler's estimate of the clean latent x_0 to the training latents' range
+    /// at every step ([`crate::model::diffusion::ClipRange`]; on by default: without it a
+    /// weakly trained model drifts far outside what the decoders know).
     pub clip_x0: bool,
-    /// Classifier-free guidance of a conditional model (`None`: the plain model).
+    /// Classifier-free guidance of a conditional bundle with a category (`None`: off, the
+    /// plain model).
     pub guidance: Option<Guidance>,
 }
 
@@ -60,6 +85,54 @@ impl Default for GenerateOptions {
             clip_x0: true,
             guidance: None,
         }
+    }
+}
+
+impl GenerateOptions {
+    /// Generate shapes of `category` (one of [`crate::Generator::categories`]).
+    pub fn with_category(mut self, category: impl Into<String>) -> Self {
+        self.category = Some(category.into());
+        self
+    }
+    /// Use `sampler`.
+    pub fn with_sampler(mut self, sampler: Sampler) -> Self {
+        self.sampler = sampler;
+        self
+    }
+    /// Start from the noise of `seed`.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+    /// Denoise `batch` samples together.
+    pub fn with_batch(mut self, batch: usize) -> Self {
+        self.batch = batch;
+        self
+    }
+    /// Classifier-free guidance of weight `weight` (1: none; needs a category).
+    pub fn with_guidance(mut self, weight: f64) -> Self {
+        self.guidance = Some(Guidance { weight });
+        self
+    }
+    /// Clip the sampler's x̂_0 to the training latents' range, or not.
+    pub fn with_clip_x0(mut self, clip: bool) -> Self {
+        self.clip_x0 = clip;
+        self
+    }
+    /// Use these extraction options.
+    pub fn with_extract(mut self, extract: ExtractOptions) -> Self {
+        self.extract = extract;
+        self
+    }
+    /// Cycle the categories over the samples, or not.
+    pub fn with_cycle_categories(mut self, cycle: bool) -> Self {
+        self.cycle_categories = cycle;
+        self
+    }
+    /// Extract on a second thread while the next batch is denoised, or not.
+    pub fn with_overlap(mut self, overlap: bool) -> Self {
+        self.overlap = overlap;
+        self
     }
 }
 

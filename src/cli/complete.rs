@@ -9,9 +9,7 @@ use std::time::Instant;
 
 use glam::DVec3;
 
-use super::sample::{
-    progress_bar, sampler_from, show_progress, MeshFormat, SamplerKind, SpacingKind,
-};
+use super::sample::{progress_bar, show_progress, MeshFormat, SamplingArgs, SpacingKind};
 use crate::eval::completion::{sample_points, uhd, POINTS};
 use crate::geometry::io::load_mesh;
 use crate::geometry::Mesh;
@@ -23,8 +21,18 @@ use crate::model::generate::{GenerateOptions, GeneratedShape};
 use crate::model::inpaint::{FrameBox, LatentMask, Resample};
 use crate::{Error, Result};
 
-/// The options `complete` and `edit` share.
+/// The options `complete` and `edit` share. The sampling flags are `sample`'s, their help
+/// worded for completions (no spacing flag: completions use leading DDIM steps).
 #[derive(clap::Args, Debug)]
+// (help given raw, as the derive gives a doc comment: without its final period)
+#[command(
+    mut_arg("eta", |a| a.help("DDIM stochasticity η")),
+    mut_arg("guidance", |a| a.help("Classifier-free guidance weight with --category (1: none)")),
+    mut_arg("batch", |a| a.help("Results per denoising batch")),
+    mut_arg("no_clip", |a| a.help(
+        "Do not clip the sampler's estimate of the clean latent to the training range"
+    )),
+)]
 pub struct CompletionArgs {
     /// A generation bundle with the encoder (default: the shipped weights built into
     /// qemesh). Bundles made before `bundle` kept the encoder are refused, saying so.
@@ -46,14 +54,8 @@ pub struct CompletionArgs {
     /// Category of a conditional bundle (default: none, the "any category" label).
     #[arg(long)]
     pub category: Option<String>,
-    #[arg(long, value_enum, default_value_t = SamplerKind::Ddim)]
-    pub sampler: SamplerKind,
-    /// DDIM steps (DDPM runs all of the schedule's steps).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// DDIM stochasticity η.
-    #[arg(long)]
-    pub eta: Option<f64>,
+    #[command(flatten)]
+    pub sampling: SamplingArgs,
     /// RePaint resampling: every block of --jump steps is run R times in all, going back
     /// up by the forward process in between, so the new cells agree with the kept ones at
     /// the seam (1: none; R times the U-Net cost).
@@ -62,15 +64,6 @@ pub struct CompletionArgs {
     /// Steps per resampled block.
     #[arg(long, value_name = "J", default_value_t = 5)]
     pub jump: usize,
-    /// Classifier-free guidance weight with --category (1: none).
-    #[arg(long, value_name = "W")]
-    pub guidance: Option<f64>,
-    /// Results per denoising batch.
-    #[arg(long, default_value_t = 4)]
-    pub batch: usize,
-    /// Do not clip the sampler's estimate of the clean latent to the training range.
-    #[arg(long)]
-    pub no_clip: bool,
     /// Output folder (created): the meshes, completions.json, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -200,7 +193,7 @@ fn options_of(a: &CompletionArgs, bundle: &Bundle) -> Result<CompletionOptions> 
     }
     let category = a.category.clone().filter(|c| c != "none");
     bundle.label(category.as_deref())?;
-    let guidance = match a.guidance {
+    let guidance = match a.sampling.guidance {
         None => None,
         Some(w) if category.is_none() => {
             return Err(Error::input(format!(
@@ -211,11 +204,11 @@ fn options_of(a: &CompletionArgs, bundle: &Bundle) -> Result<CompletionOptions> 
     };
     let opts = CompletionOptions {
         generate: GenerateOptions {
-            sampler: sampler_from(a.sampler, a.steps, a.eta, SpacingKind::Leading)?,
+            sampler: a.sampling.sampler(SpacingKind::Leading)?,
             seed: a.seed,
             category,
-            batch: a.batch,
-            clip_x0: !a.no_clip,
+            batch: a.sampling.batch,
+            clip_x0: !a.sampling.no_clip,
             guidance,
             ..Default::default()
         },

@@ -52,6 +52,42 @@ pub enum SpacingKind {
     Trailing,
 }
 
+/// The sampling flags of every command that samples (`sample`, `complete`, `edit`),
+/// declared once so that their names, defaults and parsing cannot drift apart. The help
+/// texts are `sample`'s; the completion commands reword some of them for their own terms
+/// (`CompletionArgs`).
+#[derive(clap::Args, Debug)]
+pub struct SamplingArgs {
+    #[arg(long, value_enum, default_value_t = SamplerKind::Ddim)]
+    pub sampler: SamplerKind,
+    /// DDIM steps (DDPM runs all of the schedule's steps).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// DDIM stochasticity η (0: deterministic; 1 with all steps: DDPM).
+    #[arg(long)]
+    pub eta: Option<f64>,
+    /// Classifier-free guidance weight W of a conditional bundle: the U-Net's output is
+    /// out(none) + W·(out(category) − out(none)) at every step, at twice the U-Net's cost.
+    /// 1 is the plain conditional model (no guidance, the default); larger pushes samples
+    /// towards their category, at some cost in variety.
+    #[arg(long, value_name = "W")]
+    pub guidance: Option<f64>,
+    /// Samples per denoising batch.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Do not clip the sampler's estimate of the clean latent to the training latents'
+    /// range at each step (the plain DDPM / DDIM update).
+    #[arg(long)]
+    pub no_clip: bool,
+}
+
+impl SamplingArgs {
+    /// The sampler of `--sampler`, `--steps` and `--eta` with DDIM's steps at `spacing`.
+    pub fn sampler(&self, spacing: SpacingKind) -> Result<Sampler> {
+        sampler_from(self.sampler, self.steps, self.eta, spacing)
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct SampleArgs {
     /// A generation bundle from `qemesh bundle` (default: the shipped weights,
@@ -70,32 +106,13 @@ pub struct SampleArgs {
     /// model (`none` for an interpolation); an unconditional model takes no category.
     #[arg(long, value_name = "NAME|all|none")]
     pub category: Option<String>,
-    #[arg(long, value_enum, default_value_t = SamplerKind::Ddim)]
-    pub sampler: SamplerKind,
-    /// DDIM steps (DDPM runs all of the schedule's steps).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// DDIM stochasticity η (0: deterministic; 1 with all steps: DDPM).
-    #[arg(long)]
-    pub eta: Option<f64>,
+    #[command(flatten)]
+    pub sampling: SamplingArgs,
     /// Where DDIM's S steps sit among the schedule's T: leading (i·T/S, the DDIM paper's;
     /// its first step is at T − T/S, not at the pure noise it starts from) or trailing
     /// (T − 1 − i·T/S: the first step is at T − 1).
     #[arg(long, value_enum, default_value_t = SpacingKind::Leading)]
     pub spacing: SpacingKind,
-    /// Classifier-free guidance weight W of a conditional bundle: the U-Net's output is
-    /// out(none) + W·(out(category) − out(none)) at every step, at twice the U-Net's cost.
-    /// 1 is the plain conditional model (no guidance, the default); larger pushes samples
-    /// towards their category, at some cost in variety.
-    #[arg(long, value_name = "W")]
-    pub guidance: Option<f64>,
-    /// Samples per denoising batch.
-    #[arg(long, default_value_t = 4)]
-    pub batch: usize,
-    /// Do not clip the sampler's estimate of the clean latent to the training latents'
-    /// range at each step (the plain DDPM / DDIM update).
-    #[arg(long)]
-    pub no_clip: bool,
     /// Output folder (created): the meshes, samples.json, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -132,7 +149,7 @@ const DEFAULT_DDIM_STEPS: usize = 50;
 
 /// The sampler the arguments ask for.
 pub fn sampler_of(args: &SampleArgs) -> Result<Sampler> {
-    sampler_from(args.sampler, args.steps, args.eta, args.spacing)
+    args.sampling.sampler(args.spacing)
 }
 
 /// The sampler of `--sampler`, `--steps`, `--eta` and `--spacing` (shared by the commands
@@ -165,7 +182,7 @@ pub fn sampler_from(
 
 /// `--guidance W` checked against the bundle (`None` for W = 1 or no flag).
 fn guidance_of(args: &SampleArgs, bundle: &Bundle) -> Result<Option<Guidance>> {
-    let Some(w) = args.guidance else {
+    let Some(w) = args.sampling.guidance else {
         return Ok(None);
     };
     if !(w.is_finite() && w >= 0.0) {
@@ -314,8 +331,8 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         seed: args.seed,
         category,
         cycle_categories,
-        batch: args.batch,
-        clip_x0: !args.no_clip,
+        batch: args.sampling.batch,
+        clip_x0: !args.sampling.no_clip,
         guidance: guidance_of(args, &bundle)?,
         ..Default::default()
     };
@@ -378,7 +395,7 @@ pub fn run_with(gpu: &Gpu, args: &SampleArgs) -> Result<SampleRun> {
         "seed": args.seed,
         "category": opts.category,
         "cycle_categories": opts.cycle_categories,
-        "batch": args.batch,
+        "batch": args.sampling.batch,
         "interpolate": args.interpolate.as_ref().map(|ab| serde_json::json!({
             "seed_a": ab[0], "seed_b": ab[1], "frames": args.frames
         })),

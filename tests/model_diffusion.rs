@@ -993,8 +993,9 @@ mod generation {
 
     use clap::Parser;
     use qemesh::cli::{sample, Cli, Command};
-    use qemesh::model::bundle::{write_bundle, Bundle, GenerateOptions, KIND_BUNDLE};
+    use qemesh::model::bundle::{write_bundle, Bundle, KIND_BUNDLE};
     use qemesh::model::diffusion::Sampler;
+    use qemesh::model::generate::GenerateOptions;
     use qemesh::nn::Checkpoint;
     use qemesh::testing::{gpu, temp_dir};
     use qemesh::train::diffusion::train_diffusion;
@@ -1361,7 +1362,7 @@ mod generation {
         assert!(read(dir.join("interp_3_9_000.obj")) == read(ends.join("sample_s3_0000.obj")));
         assert!(read(dir.join("interp_3_9_003.obj")) == read(ends.join("sample_s9_0000.obj")));
         assert!(read(dir.join("interp_3_9_001.obj")) != read(dir.join("interp_3_9_000.obj")));
-        let e = qemesh::model::bundle::interpolate(
+        let e = qemesh::model::generate::interpolate(
             &Bundle::load(gpu(), &bundle_files().2).unwrap(),
             3,
             9,
@@ -1393,17 +1394,15 @@ mod generation {
             e.contains("unknown category \"lamp\"") && e.contains("chair, table"),
             "{e}"
         );
-        let opts = GenerateOptions {
-            sampler: Sampler::Ddim {
+        let opts = GenerateOptions::default()
+            .with_sampler(Sampler::Ddim {
                 steps: 2,
                 eta: 0.0,
                 spacing: qemesh::model::diffusion::Spacing::Leading,
-            },
-            category: Some("chair".into()),
-            overlap: false,
-            ..Default::default()
-        };
-        let g = qemesh::model::bundle::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
+            })
+            .with_category("chair")
+            .with_overlap(false);
+        let g = qemesh::model::generate::generate(&b, &[0], &opts, &mut |_| Ok(())).unwrap();
         assert_eq!(g[0].stats.category.as_deref(), Some("chair"));
         assert!(g[0].stats.valid, "{:?}", g[0].stats);
     }

@@ -12,7 +12,7 @@ want=$(awk '/^name = "wasm-bindgen"$/ { getline; gsub(/[^0-9.]/, ""); print; exi
 have=$(wasm-bindgen --version 2>/dev/null | awk '{print $2}' || true)
 if [ "$have" != "$want" ]; then
   echo "web: installing wasm-bindgen-cli $want (Cargo.lock's wasm-bindgen; found: ${have:-none})"
-  cargo install --locked wasm-bindgen-cli --version "$want"
+  cargo install wasm-bindgen-cli --version "$want"
 fi
 if command -v rustup >/dev/null && ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
   rustup target add wasm32-unknown-unknown

@@ -59,9 +59,20 @@ fn launched_ranks() -> Option<usize> {
 
 /// A rank's failure ends every rank of the job (the others would wait for it in the next
 /// gradient sum), after printing which rank failed and why.
+///
+/// The line goes out in one write, and the abort waits a moment: an error that every rank
+/// meets at once (a batch smaller than the world) has each rank abort within microseconds,
+/// and the first abort kills the others, so a line written piecewise came out cut after
+/// "configuration error: " and the launcher dropped output not yet forwarded.
 #[cfg(feature = "mpi")]
 fn fail(group: &Group, e: &crate::Error) -> ! {
-    eprintln!("error on rank {} of {}: {e}", group.rank(), group.size());
+    use std::io::Write;
+    let line = format!("error on rank {} of {}: {e}\n", group.rank(), group.size());
+    let mut err = std::io::stderr().lock();
+    let _ = err.write_all(line.as_bytes());
+    let _ = err.flush();
+    drop(err);
+    std::thread::sleep(std::time::Duration::from_millis(500));
     crate::train::dist::abort(2)
 }
 

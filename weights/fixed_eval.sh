@@ -29,7 +29,11 @@ for c in $cats; do
   ref=$out/ref40/$c
   if [ ! -d "$ref" ]; then
     mkdir -p "$ref"
-    grep "^$c/" "$split" | sort | head -40 | while read -r n; do
+    # awk, not head: head exits after 40 lines, and under pipefail the SIGPIPE that sort
+    # may then get ends the script without a word
+    names=$({ grep "^$c/" "$split" || true; } | sort | awk 'NR <= 40')
+    [ -n "$names" ] || { echo "$0: no $c shapes in $split" >&2; exit 1; }
+    for n in $names; do
       [ -f "$data/shapes/$n.obj" ] || { echo "$0: missing source $data/shapes/$n.obj" >&2; exit 1; }
       ln -sf "$data/shapes/$n.obj" "$ref/"
     done

@@ -6,9 +6,10 @@ use std::process::Command;
 
 use qemesh::nn::checkpoint;
 
-fn run(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+/// `qemesh SUBCOMMAND ARGS`: (success, stdout, stderr).
+fn qemesh<S: AsRef<std::ffi::OsStr>>(subcommand: &str, args: &[S]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_qemesh"))
-        .arg("checkpoint-info")
+        .arg(subcommand)
         .args(args)
         .output()
         .unwrap();
@@ -17,6 +18,10 @@ fn run(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+fn run(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    qemesh("checkpoint-info", args)
 }
 
 #[test]
@@ -69,16 +74,7 @@ fn checkpoint_info_describes_a_file_and_rejects_a_broken_one() {
 }
 
 fn model_info(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_qemesh"))
-        .arg("model-info")
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    qemesh("model-info", args)
 }
 
 fn rows(text: &str) -> Vec<serde_json::Value> {

@@ -76,7 +76,6 @@ fn run_unet(args: &ModelInfoArgs, ucfg: &UnetConfig) -> Result<()> {
     let gpu = Gpu::new()?;
     // a latent the config cannot halve is refused by Unet::new, naming both
     let unet = Unet::new(&gpu, ucfg, channels, side, 0, 0)?;
-
     let rows = vec![unet_cost(&unet)];
     if args.json {
         return print_json(&rows);

@@ -8,8 +8,10 @@
 #   weights/fixed_eval.sh BUNDLE OUT [extra `qemesh sample` flags, e.g. --guidance 2]
 #
 # SAMPLES (default 16) and REFERENCES (default 40, or `all`: the category's whole test split)
-# size the sets: SAMPLES=100 REFERENCES=all is the issue-27 protocol of the card's
-# "Evaluation" section (100 samples per category against the test split).
+# size the sets: SAMPLES=100 REFERENCES=40 is the issue-27 protocol of the card's top
+# section (100 samples per category against the first 40 test shapes: against the whole
+# 190-209-shape split, 100 samples could cover at most about half, so COV >= 50 % would be
+# out of reach by construction).
 #
 # DATA names the folder that holds `shapes/` (the `qemesh data synth` sources) and
 # `synth5k32/` (what `qemesh prepare` made of them); QEMESH the binary. A bundle of GT PoNQ
